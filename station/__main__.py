@@ -1,0 +1,5 @@
+"""`python -m station` runs the station CLI."""
+
+from station.cli import main
+
+main()

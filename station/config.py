@@ -1,0 +1,403 @@
+"""The bench config: one TOML file describes a bench.
+
+`load_config(path)` parses and validates a file before anything is touched. Every
+problem (unknown key, wrong type, out-of-range or missing value) is collected into
+one `ConfigError` listing each problem with its key path, e.g.
+``sensor.pixel_pitch_um: must be > 0, got -3``. Loading never raises anything else.
+
+Every key, its unit and default is documented in docs/config.md. Units are in the
+key names (`_um`, `_mm`, `_deg`, `_s`, `_px`, `_e` electrons, `_adu`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import tomli_w
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from station.errors import ConfigError
+
+AXIS = Literal["X", "Y", "Z", "U", "V", "W"]
+Sign = Literal[-1, 1]
+Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class _Section(BaseModel):
+    """Strict base: unknown keys are errors, ints are not silently taken for strings."""
+
+    model_config = ConfigDict(extra="forbid", strict=False, frozen=True)
+
+
+# ---------------------------------------------------------------- station and sensor
+
+
+class StationSection(_Section):
+    name: str = "bench"
+    operator: str = ""
+    notes: str = ""
+
+
+class BandLine(_Section):
+    wavelength_nm: Positive
+    weight: Positive
+
+
+class SensorSection(_Section):
+    name: str = "sensor"
+    serial_number: str = ""
+    pixel_pitch_um: Positive
+    width_px: Annotated[int, Field(gt=0, le=65536)]
+    height_px: Annotated[int, Field(gt=0, le=65536)]
+    fill_factor: Annotated[float, Field(gt=0, le=1)] = 1.0
+    focal_length_mm: Positive
+    f_number: Positive
+    wavelength_nm: Positive | None = None
+    band: list[BandLine] | None = None
+    bit_depth: Annotated[int, Field(ge=8, le=16)] = 12
+
+    @model_validator(mode="after")
+    def _one_wavelength_spec(self) -> SensorSection:
+        if (self.wavelength_nm is None) == (self.band is None):
+            raise ValueError("give exactly one of wavelength_nm or band")
+        if self.band is not None and not self.band:
+            raise ValueError("band must list at least one wavelength")
+        return self
+
+    def wavelengths_nm(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(wavelengths, weights) of the configured light, monochromatic or band."""
+        if self.band is None:
+            return (float(self.wavelength_nm),), (1.0,)
+        return (
+            tuple(line.wavelength_nm for line in self.band),
+            tuple(line.weight for line in self.band),
+        )
+
+    @property
+    def field_of_view_deg(self) -> tuple[float, float]:
+        """Nominal full field of view (x, y) from pitch, size and nominal focal length."""
+        half_x = self.width_px * self.pixel_pitch_um * 1e-3 / 2
+        half_y = self.height_px * self.pixel_pitch_um * 1e-3 / 2
+        return (
+            2 * math.degrees(math.atan(half_x / self.focal_length_mm)),
+            2 * math.degrees(math.atan(half_y / self.focal_length_mm)),
+        )
+
+
+class BenchSection(_Section):
+    mount: Literal["detector", "sensor"]
+    time_scale: Positive = 1.0
+    settle_s: NonNegative = 0.1
+
+
+# ---------------------------------------------------------------- devices
+
+
+class StageAxes(_Section):
+    """How stage motion maps to spot motion on the detector (detector mount).
+
+    The spot moves on the detector by ``sign * stage_move * 1000 / pitch_um`` pixels
+    along the named stage axis (a detector moved +X sees the spot move -x: sign -1),
+    then rotated by `rotation_deg` and multiplied by `scale`. Leave `rotation_deg`
+    or `scale` unset (omit) to have the S-curve procedure fit them.
+    """
+
+    spot_x_axis: Literal["X", "Y"] = "X"
+    spot_x_sign: Sign = -1
+    spot_y_axis: Literal["X", "Y"] = "Y"
+    spot_y_sign: Sign = -1
+    rotation_deg: Finite | None = 0.0
+    scale: Positive | None = 1.0
+    focus_axis: Literal["Z"] = "Z"
+    roll_axis: Literal["W"] = "W"
+
+    @model_validator(mode="after")
+    def _distinct_axes(self) -> StageAxes:
+        if self.spot_x_axis == self.spot_y_axis:
+            raise ValueError("spot_x_axis and spot_y_axis must be different stage axes")
+        return self
+
+
+def _default_limits() -> dict[str, tuple[float, float]]:
+    return {"X": (-25.0, 25.0), "Y": (-25.0, 25.0), "Z": (-10.0, 10.0),
+            "U": (-15.0, 15.0), "V": (-15.0, 15.0), "W": (-30.0, 30.0)}
+
+
+class StageSection(_Section):
+    backend: Literal["sim", "gcs"]
+    port: str | None = None
+    baudrate: Annotated[int, Field(gt=0)] = 115200
+    timeout_s: Positive = 2.0
+    move_timeout_s: Positive = 60.0
+    velocity: Positive | None = None
+    reference_on_connect: bool = True
+    limits: dict[AXIS, tuple[Finite, Finite]] = Field(default_factory=_default_limits)
+    axes: StageAxes = Field(default_factory=StageAxes)
+
+    @field_validator("limits")
+    @classmethod
+    def _ordered_limits(cls, limits: dict[str, tuple[float, float]]):
+        for axis, (lo, hi) in limits.items():
+            if not lo < hi:
+                raise ValueError(f"limits.{axis}: lower limit must be below upper, got [{lo}, {hi}]")
+        return limits
+
+    @model_validator(mode="after")
+    def _port_for_real(self) -> StageSection:
+        if self.backend == "gcs" and not self.port:
+            raise ValueError(
+                "backend 'gcs' needs port (a serial device like /dev/ttyUSB0 "
+                "or socket://HOST:PORT for GCS over TCP)"
+            )
+        return self
+
+
+class CollimatorSection(_Section):
+    backend: Literal["sim", "modbus"]
+    transport: Literal["tcp", "rtu"] = "tcp"
+    host: str = "127.0.0.1"
+    port: Annotated[int, Field(gt=0, lt=65536)] = 502
+    serial_port: str | None = None
+    baudrate: Annotated[int, Field(gt=0)] = 19200
+    unit_id: Annotated[int, Field(ge=0, le=247)] = 1
+    timeout_s: Positive = 1.0
+    warmup_timeout_s: Positive = 120.0
+    intensity: Annotated[float, Field(ge=0, le=1)] = 0.8
+    registers: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _serial_for_rtu(self) -> CollimatorSection:
+        if self.backend == "modbus" and self.transport == "rtu" and not self.serial_port:
+            raise ValueError("transport 'rtu' needs serial_port (e.g. /dev/ttyUSB1)")
+        return self
+
+
+class CameraSection(_Section):
+    backend: Literal["sim", "opencv", "files"]
+    index: Annotated[int, Field(ge=0)] = 0
+    directory: str | None = None
+    exposure_ms: Positive = 10.0
+    gain: Positive = 1.0
+    window_px: Annotated[int, Field(ge=5, le=255)] = 15
+
+    @model_validator(mode="after")
+    def _directory_for_files(self) -> CameraSection:
+        if self.backend == "files" and not self.directory:
+            raise ValueError("backend 'files' needs directory (recorded frames + manifest.csv)")
+        return self
+
+
+# ---------------------------------------------------------------- simulator truth
+
+
+class SimOptics(_Section):
+    """Wavefront of the simulated optics: Noll index -> waves RMS."""
+
+    zernike_waves_rms: dict[str, Finite] = Field(default_factory=dict)
+    field_zernike_waves_rms: dict[str, Finite] = Field(default_factory=dict)
+    obscuration: Annotated[float, Field(ge=0, lt=1)] = 0.0
+    defocus_waves_per_mm: Finite = 0.0
+
+    @field_validator("zernike_waves_rms", "field_zernike_waves_rms")
+    @classmethod
+    def _noll_keys(cls, terms: dict[str, float]):
+        for key in terms:
+            if not key.isdigit() or not 1 <= int(key) <= 66:
+                raise ValueError(f"key {key!r} must be a Noll index 1..66 (as a string, e.g. \"4\")")
+        return terms
+
+    def noll_terms(self, field_dependent: bool = False) -> dict[int, float]:
+        terms = self.field_zernike_waves_rms if field_dependent else self.zernike_waves_rms
+        return {int(k): float(v) for k, v in terms.items()}
+
+
+class SimDetector(_Section):
+    quantum_efficiency: Annotated[float, Field(gt=0, le=1)] = 0.6
+    read_noise_e: NonNegative = 5.0
+    dark_current_e_per_s: NonNegative = 1.0
+    bias_adu: NonNegative = 100.0
+    gain_e_per_adu: Positive = 1.0
+    full_well_e: Positive = 20000.0
+    prnu_rms: Annotated[float, Field(ge=0, lt=0.5)] = 0.0
+    noise: bool = True
+
+
+class SimSource(_Section):
+    """The simulated star: electrons per second in the spot at full intensity."""
+
+    star_flux_e_per_s: Positive = 1.0e6
+    background_e_per_s_per_px: NonNegative = 0.0
+
+
+class Distortion(_Section):
+    """He et al. eq. 8 coefficients, image coordinates in mm about the principal point."""
+
+    k1: Finite = 0.0
+    k2: Finite = 0.0
+    k3: Finite = 0.0
+    p1: Finite = 0.0
+    p2: Finite = 0.0
+    p3: Finite = 0.0
+
+
+class SimGeometry(_Section):
+    focal_length_mm: Positive | None = None  # default: the sensor's nominal focal length
+    principal_offset_px: tuple[Finite, Finite] = (0.0, 0.0)
+    distortion: Distortion = Field(default_factory=Distortion)
+    mounting_misalignment_deg: tuple[Finite, Finite, Finite] = (0.0, 0.0, 0.0)
+    spot_home_px: tuple[Finite, Finite] | None = None  # detector mount; default: array centre
+    stage_to_detector_rotation_deg: Finite = 0.0
+    stage_to_detector_scale: Positive = 1.0
+
+
+class SimStage(_Section):
+    accuracy_um: NonNegative = 0.06
+    accuracy_urad: NonNegative = 1.0
+    resolution_um: Positive = 0.01
+    resolution_urad: Positive = 0.01
+    velocity_mm_s: Positive = 5.0
+    velocity_deg_s: Positive = 2.0
+    settle_s: NonNegative = 0.05
+
+
+class SimCollimator(_Section):
+    warmup_s: NonNegative = 30.0
+    settle_time_constant_s: NonNegative = 0.2
+
+
+class SimSection(_Section):
+    seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
+    optics: SimOptics = Field(default_factory=SimOptics)
+    detector: SimDetector = Field(default_factory=SimDetector)
+    source: SimSource = Field(default_factory=SimSource)
+    geometry: SimGeometry = Field(default_factory=SimGeometry)
+    stage: SimStage = Field(default_factory=SimStage)
+    collimator: SimCollimator = Field(default_factory=SimCollimator)
+
+
+class AcceptanceSection(_Section):
+    """Pass/fail limits shown in the report's sign-off block (omit a limit to skip it)."""
+
+    scurve_rms_max_px: Positive | None = None
+    focal_error_max_um: Positive | None = None
+    holdout_rms_max_px: Positive | None = None
+    angular_distance_max_arcsec: Positive | None = None
+
+
+class BenchConfig(_Section):
+    """A whole bench: sensor under test, mount, devices and (for `sim`) the simulator's truth."""
+
+    station: StationSection = Field(default_factory=StationSection)
+    sensor: SensorSection
+    bench: BenchSection
+    stage: StageSection
+    collimator: CollimatorSection
+    camera: CameraSection
+    sim: SimSection | None = None
+    acceptance: AcceptanceSection = Field(default_factory=AcceptanceSection)
+
+    @model_validator(mode="after")
+    def _sim_truth_for_sim_devices(self) -> BenchConfig:
+        simulated = [
+            name
+            for name, section in (("stage", self.stage), ("collimator", self.collimator),
+                                  ("camera", self.camera))
+            if section.backend == "sim"
+        ]
+        if simulated and self.sim is None:
+            raise ValueError(f"{', '.join(simulated)} use backend 'sim': add a [sim] section")
+        if self.camera.backend == "sim" and len(simulated) != 3:
+            raise ValueError("the simulated camera needs the simulated stage and collimator")
+        return self
+
+    @property
+    def is_simulated(self) -> bool:
+        return self.camera.backend == "sim"
+
+    def to_toml(self) -> str:
+        """The resolved config (defaults filled in) as TOML text."""
+        return tomli_w.dumps(_drop_none(self.model_dump(mode="json")))
+
+    def hash(self) -> str:
+        """SHA-256 of the resolved config, first 16 hex digits."""
+        return hashlib.sha256(self.to_toml().encode()).hexdigest()[:16]
+
+
+def _drop_none(value: Any) -> Any:
+    """TOML has no null: omit keys whose value is None."""
+    if isinstance(value, dict):
+        return {k: _drop_none(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list):
+        return [_drop_none(v) for v in value]
+    return value
+
+
+# ---------------------------------------------------------------- loading
+
+
+def _describe(error: dict[str, Any]) -> str:
+    path = ".".join(str(p) for p in error["loc"] if not str(p).startswith("function-after"))
+    message = error["msg"]
+    for prefix in ("Value error, ", "Assertion failed, "):
+        message = message.removeprefix(prefix)
+    message = (
+        message.replace("Input should be greater than or equal to", "must be >=")
+        .replace("Input should be greater than", "must be >")
+        .replace("Input should be less than or equal to", "must be <=")
+        .replace("Input should be less than", "must be <")
+        .replace("Extra inputs are not permitted", "unknown key (see docs/config.md)")
+        .replace("Field required", "missing required key")
+    )
+    if error["type"] not in ("missing", "extra_forbidden") and "input" in error:
+        shown = repr(error["input"])
+        if len(shown) > 60:
+            shown = shown[:57] + "..."
+        if not isinstance(error["input"], dict):
+            message += f", got {shown}"
+    return f"{path or '<top>'}: {message}"
+
+
+def load_config_dict(data: Any, source: str = "<config>") -> BenchConfig:
+    """Validate an already-parsed config mapping."""
+    if not isinstance(data, dict):
+        raise ConfigError([f"<top>: must be a table of sections, got {type(data).__name__}"], source)
+    try:
+        return BenchConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError([_describe(e) for e in exc.errors()], source) from None
+    except (ValueError, TypeError, OverflowError) as exc:  # validator edge cases
+        raise ConfigError([f"<top>: {exc}"], source) from None
+
+
+def load_config_text(text: str, source: str = "<config>") -> BenchConfig:
+    """Parse and validate TOML text."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError([f"<toml>: not valid TOML: {exc}"], source) from None
+    return load_config_dict(data, source)
+
+
+def load_config(path: str | Path) -> BenchConfig:
+    """Read, parse and validate a bench config file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError([f"<file>: no such file {path}"], str(path)) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError([f"<file>: cannot read {path}: {exc}"], str(path)) from None
+    return load_config_text(text, str(path))
