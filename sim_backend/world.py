@@ -1,0 +1,204 @@
+"""The simulated bench's world state: where the star falls on the detector, now.
+
+`SimWorld` owns the simulator clock, the stage and collimator emulators (which the
+real drivers talk to over a pseudo-terminal and a loopback Modbus port) and the
+optical/detector models. The simulated camera asks it, at each exposure, where the
+spot is (from the stage emulator's *actual* pose, including its positioning error)
+and how bright it is (from the collimator emulator's shutter and lamp state).
+
+Nothing here imports `station.analysis`: this is the independent forward model.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_backend.clock import SimClock
+from sim_backend.collimator_emulator import CollimatorEmulator
+from sim_backend.detector import Detector, DetectorSpec
+from sim_backend.geometry import (
+    CameraTruth,
+    DistortionSpec,
+    field_position,
+    project,
+    star_direction_sensor,
+)
+from sim_backend.optics import OpticsSpec
+from sim_backend.spot import PixelSpec, SpotRenderer
+from sim_backend.stage_emulator import StageEmulator
+
+
+@dataclass(frozen=True)
+class SpotState:
+    """Where the star image is at one instant (sensor pixels, pixel centres at integers)."""
+
+    x_px: float
+    y_px: float
+    field: tuple[float, float]
+    defocus_mm: float
+
+
+class SimWorld:
+    """World state shared by the simulated devices of one bench (built from a BenchConfig)."""
+
+    def __init__(self, config) -> None:
+        sim = config.sim
+        sensor = config.sensor
+        self.config = config
+        self.seed = int(sim.seed)
+        self.clock = SimClock(config.bench.time_scale)
+        self.mount = config.bench.mount
+        self._step = 0
+        self._lock = threading.Lock()
+
+        self.stage = StageEmulator(
+            self.clock,
+            limits={axis: tuple(lim) for axis, lim in config.stage.limits.items()},
+            velocity_mm_s=sim.stage.velocity_mm_s,
+            velocity_deg_s=sim.stage.velocity_deg_s,
+            settle_s=sim.stage.settle_s,
+            resolution_mm=sim.stage.resolution_um * 1e-3,
+            resolution_deg=math.degrees(sim.stage.resolution_urad * 1e-6),
+            accuracy_mm=sim.stage.accuracy_um * 1e-3,
+            accuracy_deg=math.degrees(sim.stage.accuracy_urad * 1e-6),
+            seed=self.seed,
+        )
+        self.collimator = CollimatorEmulator(
+            self.clock,
+            warmup_s=sim.collimator.warmup_s,
+            settle_time_constant_s=sim.collimator.settle_time_constant_s,
+            seed=self.seed,
+        )
+
+        wavelengths_nm, weights = sensor.wavelengths_nm()
+        self.optics = OpticsSpec(
+            f_number=sensor.f_number,
+            wavelengths_nm=wavelengths_nm,
+            weights=weights,
+            zernike_waves_rms=sim.optics.noll_terms(),
+            obscuration=sim.optics.obscuration,
+            field_zernike_waves_rms=sim.optics.noll_terms(field_dependent=True),
+        )
+        self.pixel = PixelSpec(pitch_um=sensor.pixel_pitch_um, fill_factor=sensor.fill_factor)
+        self.renderer = SpotRenderer(
+            self.optics, self.pixel, defocus_waves_per_mm=sim.optics.defocus_waves_per_mm
+        )
+        det = sim.detector
+        self.detector = Detector(
+            DetectorSpec(
+                quantum_efficiency=det.quantum_efficiency,
+                read_noise_e=det.read_noise_e,
+                dark_current_e_per_s=det.dark_current_e_per_s,
+                bias_adu=det.bias_adu,
+                gain_e_per_adu=det.gain_e_per_adu,
+                bit_depth=sensor.bit_depth,
+                full_well_e=det.full_well_e,
+                prnu_rms=det.prnu_rms,
+                noise=det.noise,
+            ),
+            sensor.width_px,
+            sensor.height_px,
+            self.seed,
+        )
+        geo = sim.geometry
+        distortion = geo.distortion
+        self.camera_truth = CameraTruth(
+            focal_mm=geo.focal_length_mm or sensor.focal_length_mm,
+            pitch_um=sensor.pixel_pitch_um,
+            width_px=sensor.width_px,
+            height_px=sensor.height_px,
+            principal_offset_px=tuple(geo.principal_offset_px),
+            distortion=DistortionSpec(
+                k1=distortion.k1,
+                k2=distortion.k2,
+                k3=distortion.k3,
+                p1=distortion.p1,
+                p2=distortion.p2,
+                p3=distortion.p3,
+            ),
+        )
+        self.misalignment_deg = tuple(geo.mounting_misalignment_deg)
+        home = geo.spot_home_px
+        if home is None:
+            home = ((sensor.width_px - 1) / 2.0, (sensor.height_px - 1) / 2.0)
+        self.spot_home_px = (float(home[0]), float(home[1]))
+        angle = math.radians(geo.stage_to_detector_rotation_deg)
+        self._stage_to_detector = geo.stage_to_detector_scale * np.array(
+            [[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]]
+        )
+        self.star_flux_e_per_s = sim.source.star_flux_e_per_s
+        self.background_e_per_s_per_px = sim.source.background_e_per_s_per_px
+
+    # ------------------------------------------------------------ lifecycle
+
+    def start(self) -> tuple[str, int]:
+        """Start both emulators: returns (stage pty path, collimator Modbus TCP port)."""
+        stage_path = self.stage.serve_pty()
+        modbus_port = self.collimator.serve_tcp(0)
+        return stage_path, modbus_port
+
+    def stop(self) -> None:
+        self.stage.stop()
+        self.collimator.stop()
+
+    # ------------------------------------------------------------ state
+
+    @property
+    def step(self) -> int:
+        return self._step
+
+    def set_step(self, step: int) -> None:
+        """Key the simulator's randomness to procedure step `step` (see docs/architecture.md)."""
+        with self._lock:
+            self._step = int(step)
+        self.stage.set_step(step)
+
+    def spot_state(self, t_sim: float | None = None) -> SpotState:
+        """True position of the star image at simulated time `t_sim` (default now)."""
+        pose = self.stage.actual_pose(t_sim)
+        if self.mount == "detector":
+            pitch_mm = self.pixel.pitch_um * 1e-3
+            # The detector moves with the stage, so the spot moves the other way.
+            move_px = -np.array([pose.get("X", 0.0), pose.get("Y", 0.0)]) / pitch_mm
+            dx, dy = self._stage_to_detector @ move_px
+            return SpotState(
+                x_px=self.spot_home_px[0] + float(dx),
+                y_px=self.spot_home_px[1] + float(dy),
+                field=(0.0, 0.0),
+                defocus_mm=float(pose.get("Z", 0.0)),
+            )
+        direction = star_direction_sensor(pose, self.misalignment_deg)
+        x_px, y_px = project(direction, self.camera_truth)
+        hx, hy = field_position(direction, self.camera_truth)
+        return SpotState(
+            x_px=float(np.asarray(x_px)),
+            y_px=float(np.asarray(y_px)),
+            field=(float(np.asarray(hx)), float(np.asarray(hy))),
+            defocus_mm=0.0,
+        )
+
+    def truth(self) -> dict:
+        """The simulator's truth, for scoring results (never used by procedures' plans)."""
+        t = self.camera_truth
+        return {
+            "mount": self.mount,
+            "focal_mm": t.focal_mm,
+            "pitch_um": t.pitch_um,
+            "principal_point_px": list(t.principal_point_px),
+            "principal_offset_px": list(t.principal_offset_px),
+            "distortion": {
+                "k1": t.distortion.k1,
+                "k2": t.distortion.k2,
+                "k3": t.distortion.k3,
+                "p1": t.distortion.p1,
+                "p2": t.distortion.p2,
+                "p3": t.distortion.p3,
+            },
+            "mounting_misalignment_deg": list(self.misalignment_deg),
+            "spot_home_px": list(self.spot_home_px),
+            "stage_to_detector": self._stage_to_detector.tolist(),
+        }

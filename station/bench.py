@@ -1,0 +1,306 @@
+"""Bench assembly: the one place where real-or-simulated is decided.
+
+`open_bench(config)` opens every device the config describes, real or simulated,
+and yields a `Bench`. Procedures see only the device Protocols and the bench's
+geometry helpers, so they cannot tell which they drive. On exit, whatever the
+reason, every device is put in its safe state (stage halted, shutter closed) and
+closed, and simulated emulators are stopped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import time
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+
+import numpy as np
+
+from drivers.interfaces import STAGE_AXES, Camera, Collimator, Stage
+from station.config import BenchConfig
+from station.device_log import DeviceLog
+from station.errors import DeviceError
+
+log = logging.getLogger(__name__)
+
+
+class Bench:
+    """Open devices of one bench plus the nominal geometry that plans need.
+
+    `stage`, `collimator`, `camera` follow `drivers.interfaces`. `world` is the
+    simulated world for a simulated bench, else None (used only to score results
+    against truth and to key the simulator's randomness by step).
+    """
+
+    def __init__(
+        self,
+        config: BenchConfig,
+        stage: Stage,
+        collimator: Collimator,
+        camera: Camera,
+        world=None,
+        logs: dict[str, DeviceLog] | None = None,
+    ) -> None:
+        self.config = config
+        self.stage = stage
+        self.collimator = collimator
+        self.camera = camera
+        self.world = world
+        self.mount = config.bench.mount
+        self.logs = logs or {}
+        self._t0 = time.monotonic()
+
+    # ------------------------------------------------------------ engine hooks
+
+    @property
+    def simulated(self) -> bool:
+        return self.world is not None
+
+    def begin_step(self, index: int) -> None:
+        """Tell the bench a new procedure step starts (keys the simulator's randomness)."""
+        if self.world is not None:
+            self.world.set_step(index)
+
+    def now(self) -> float:
+        """Bench clock in seconds: simulated seconds on a simulated bench, else wall clock."""
+        if self.world is not None:
+            return self.world.clock.now()
+        return time.monotonic() - self._t0
+
+    def attach_logs(self, directory: Path) -> None:
+        """Write the bytes exchanged with each device to `directory/<device>.log`."""
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        for name, device_log in self.logs.items():
+            device_log.attach(directory / f"{name}.log")
+
+    def safe_state(self) -> None:
+        """Halt the stage and close the shutter. Never raises: a dead link is logged."""
+        for device in (self.stage, self.collimator):
+            try:
+                device.safe_state()
+            except Exception as error:  # noqa: BLE001 - safe state must reach every device
+                log.error("safe state of %s failed: %s", getattr(device, "name", device), error)
+
+    def check_pose(self, pose: Mapping[str, float]) -> list[str]:
+        """Problems of `pose` against the configured workspace limits (empty if fine)."""
+        problems = []
+        for axis, value in pose.items():
+            if axis not in STAGE_AXES:
+                problems.append(f"unknown stage axis {axis!r}")
+                continue
+            lo, hi = self.config.stage.limits.get(axis, (-math.inf, math.inf))
+            if not lo <= value <= hi:
+                unit = "mm" if axis in "XYZ" else "deg"
+                problems.append(f"{axis} = {value:.6g} {unit} is outside the limits [{lo}, {hi}]")
+        return problems
+
+    def estimate_step_s(self, step, previous_pose: Mapping[str, float] | None = None) -> float:
+        """Modelled duration of an acquisition step in seconds (move + settle + frames)."""
+        sim = self.config.sim
+        v_mm_s = sim.stage.velocity_mm_s if sim else (self.config.stage.velocity or 5.0)
+        v_deg_s = sim.stage.velocity_deg_s if sim else (self.config.stage.velocity or 2.0)
+        move_s = 0.0
+        pose = getattr(step, "pose", None)
+        if pose:
+            previous_pose = previous_pose or {}
+            for axis, value in pose.items():
+                delta = abs(value - previous_pose.get(axis, 0.0))
+                move_s = max(move_s, delta / (v_mm_s if axis in "XYZ" else v_deg_s))
+            move_s += self.config.bench.settle_s + getattr(step, "settle_s", 0.0)
+        frames = getattr(step, "frames", 0)
+        exposure_s = self.config.camera.exposure_ms * 1e-3
+        return move_s + frames * (exposure_s + 0.005)
+
+    def describe(self) -> dict:
+        """Identity of every device, and whether the bench is simulated."""
+        info = {"simulated": self.simulated, "mount": self.mount}
+        for name, device in (
+            ("stage", self.stage),
+            ("collimator", self.collimator),
+            ("camera", self.camera),
+        ):
+            try:
+                info[name] = device.identify()
+            except DeviceError as error:
+                info[name] = f"unavailable: {error}"
+        return info
+
+    def truth(self) -> dict | None:
+        """The simulator's truth (simulated bench only), for scoring results."""
+        return self.world.truth() if self.world is not None else None
+
+    # ------------------------------------------------------------ nominal geometry
+
+    def spot_offset_pose(
+        self, dx_px: float, dy_px: float, base_pose: Mapping[str, float] | None = None
+    ) -> dict[str, float]:
+        """Detector mount: the stage pose that moves the spot by (dx, dy) px on the detector.
+
+        Uses the nominal stage-to-detector mapping of `config.stage.axes` (unset rotation
+        or scale count as 0 deg and 1).
+        """
+        axes = self.config.stage.axes
+        pitch_mm = self.config.sensor.pixel_pitch_um * 1e-3
+        angle = math.radians(axes.rotation_deg or 0.0)
+        scale = axes.scale or 1.0
+        rotation = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+        stage_px = np.linalg.solve(scale * rotation, np.array([dx_px, dy_px]))
+        pose = dict(base_pose or {})
+        pose[axes.spot_x_axis] = pose.get(axes.spot_x_axis, 0.0) + axes.spot_x_sign * float(
+            stage_px[0]
+        ) * pitch_mm
+        pose[axes.spot_y_axis] = pose.get(axes.spot_y_axis, 0.0) + axes.spot_y_sign * float(
+            stage_px[1]
+        ) * pitch_mm
+        return pose
+
+    def nominal_principal_point_px(self) -> tuple[float, float]:
+        s = self.config.sensor
+        return ((s.width_px - 1) / 2.0, (s.height_px - 1) / 2.0)
+
+    def pose_for_pixel(self, x_px: float, y_px: float, roll_deg: float = 0.0) -> dict[str, float]:
+        """Sensor mount: stage angles (U, V, W) that put the star at pixel (x, y), nominally.
+
+        Nominal model: pinhole with the nominal focal length, principal point at the array
+        centre, no distortion, no misalignment; stage rotation `Rx(U) @ Ry(V) @ Rz(W)`
+        (docs/architecture.md).
+        """
+        cx, cy = self.nominal_principal_point_px()
+        pitch_mm = self.config.sensor.pixel_pitch_um * 1e-3
+        f_mm = self.config.sensor.focal_length_mm
+        s = np.array([-(x_px - cx) * pitch_mm, -(y_px - cy) * pitch_mm, f_mm])
+        s /= np.linalg.norm(s)
+        w = math.radians(roll_deg)
+        # s_sensor = Rz(W).T @ Ry(V).T @ Rx(U).T @ z, so Rz(W) @ s = (-sinV cosU, sinU, cosU cosV)
+        sx, sy, sz = (
+            math.cos(w) * s[0] - math.sin(w) * s[1],
+            math.sin(w) * s[0] + math.cos(w) * s[1],
+            s[2],
+        )
+        u_deg = math.degrees(math.asin(max(-1.0, min(1.0, sy))))
+        v_deg = math.degrees(math.atan2(-sx, sz))
+        return {"U": u_deg, "V": v_deg, "W": roll_deg}
+
+    def predicted_pixel(self, pose: Mapping[str, float]) -> tuple[float, float]:
+        """Sensor mount: nominal pixel of the star for a stage pose (inverse of pose_for_pixel)."""
+        u, v, w = (math.radians(pose.get(a, 0.0)) for a in ("U", "V", "W"))
+        s = np.array([-math.sin(v) * math.cos(u), math.sin(u), math.cos(u) * math.cos(v)])
+        s = np.array(
+            [math.cos(w) * s[0] + math.sin(w) * s[1], -math.sin(w) * s[0] + math.cos(w) * s[1], s[2]]
+        )
+        cx, cy = self.nominal_principal_point_px()
+        pitch_mm = self.config.sensor.pixel_pitch_um * 1e-3
+        f_mm = self.config.sensor.focal_length_mm
+        return (cx - f_mm * s[0] / s[2] / pitch_mm, cy - f_mm * s[1] / s[2] / pitch_mm)
+
+
+# ---------------------------------------------------------------- assembly
+
+
+@contextlib.contextmanager
+def open_bench(config: BenchConfig, connect: bool = True) -> Iterator[Bench]:
+    """Open the bench described by `config`; safe state and close on exit, whatever happens."""
+    world = None
+    logs = {name: DeviceLog(name) for name in ("stage", "collimator")}
+    opened: list = []
+    try:
+        if config.is_simulated:
+            from sim_backend.camera import SimCamera
+            from sim_backend.world import SimWorld
+
+            world = SimWorld(config)
+            stage_path, modbus_port = world.start()
+            stage = _make_stage(config, stage_path, logs["stage"])
+            collimator = _make_collimator(config, logs["collimator"], tcp_port=modbus_port)
+            camera = SimCamera(world, config.camera.exposure_ms, config.camera.gain)
+        else:
+            stage = _make_stage(config, config.stage.port, logs["stage"])
+            collimator = _make_collimator(config, logs["collimator"])
+            camera = _make_camera(config)
+        bench = Bench(config, stage, collimator, camera, world=world, logs=logs)
+        if connect:
+            for device in (stage, collimator, camera):
+                device.connect()
+                opened.append(device)
+            _prepare(bench)
+        yield bench
+    finally:
+        for device in opened[:2]:
+            try:
+                device.safe_state()
+            except Exception as error:  # noqa: BLE001 - reach every device
+                log.error("safe state of %s failed: %s", device.name, error)
+        for device in reversed(opened):
+            try:
+                device.close()
+            except Exception as error:  # noqa: BLE001
+                log.error("closing %s failed: %s", device.name, error)
+        if world is not None:
+            world.stop()
+        for device_log in logs.values():
+            device_log.close()
+
+
+def _prepare(bench: Bench) -> None:
+    """Bring a freshly connected bench to a usable state: servo on, referenced, exposure set."""
+    config = bench.config
+    bench.stage.set_servo(True)
+    if config.stage.reference_on_connect and not bench.stage.is_referenced():
+        bench.stage.reference(timeout_s=config.stage.move_timeout_s)
+    if config.stage.velocity is not None:
+        bench.stage.set_velocity(config.stage.velocity)
+    bench.camera.set_exposure_ms(config.camera.exposure_ms)
+    bench.camera.set_gain(config.camera.gain)
+    bench.collimator.set_intensity(config.collimator.intensity)
+
+
+def _make_stage(config: BenchConfig, url: str, device_log: DeviceLog) -> Stage:
+    from drivers.gcs_stage import GcsStage
+
+    return GcsStage(
+        url,
+        baudrate=config.stage.baudrate,
+        timeout_s=config.stage.timeout_s,
+        transcript=device_log,
+    )
+
+
+def _make_collimator(
+    config: BenchConfig, device_log: DeviceLog, tcp_port: int | None = None
+) -> Collimator:
+    from drivers.collimator_registers import RegisterMap
+    from drivers.modbus_collimator import ModbusCollimator
+
+    section = config.collimator
+    register_map = RegisterMap.from_dict(section.registers) if section.registers else None
+    if tcp_port is not None or section.transport == "tcp":
+        return ModbusCollimator.tcp(
+            host="127.0.0.1" if tcp_port is not None else section.host,
+            port=tcp_port if tcp_port is not None else section.port,
+            unit_id=section.unit_id,
+            timeout_s=section.timeout_s,
+            register_map=register_map,
+            transcript=device_log,
+        )
+    return ModbusCollimator.rtu(
+        port=section.serial_port,
+        baudrate=section.baudrate,
+        unit_id=section.unit_id,
+        timeout_s=section.timeout_s,
+        register_map=register_map,
+        transcript=device_log,
+    )
+
+
+def _make_camera(config: BenchConfig) -> Camera:
+    section = config.camera
+    if section.backend == "opencv":
+        from drivers.camera_opencv import OpenCvCamera
+
+        return OpenCvCamera(index=section.index)
+    from drivers.camera_files import FrameFileCamera
+
+    return FrameFileCamera(section.directory)

@@ -1,0 +1,221 @@
+"""Acceptance checks, the overall verdict and the sign-off fields of a report.
+
+Limits come from the ``[acceptance]`` table of the run's config.toml. Each limit is checked against
+every run whose results hold the section it needs. Verdicts of a check:
+``PASS`` / ``FAIL`` (value <= limit or not), ``N/A`` (needs the simulator's truth, which a real
+bench has not), ``MISSING`` (section absent or its analysis failed), ``INVALID`` (limit or value is
+not a finite number), ``UNKNOWN`` (a limit name this report does not know: a typo must not pass).
+
+Overall: ``FAIL`` if any check fails; else ``INCOMPLETE`` if a run did not end in success, an
+analysis failed, a check could not be evaluated, or there was nothing to check; else ``PASS``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+from station.report.rundata import RunData
+
+ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
+UM_PER_MM = 1000.0
+
+
+@dataclass(frozen=True)
+class Check:
+    """One acceptance limit applied to one value of one run."""
+
+    key: str
+    name: str
+    run: str
+    limit: float | None
+    value: float | None
+    unit: str
+    verdict: str
+    note: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def as_float(value: Any) -> float | None:
+    """`value` as a finite float, else None (bools and strings are not numbers here)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    number = float(value)
+    return number if math.isfinite(number) else None
+
+
+# A limit's extractor yields (name, value, note) from a results section; value None = missing.
+Extracted = Iterator[tuple[str, float | None, str]]
+
+
+def _scurve_rms(section: dict[str, Any]) -> Extracted:
+    algorithm = section.get("default_algorithm")
+    table = section.get("algorithms")
+    row = table.get(algorithm) if isinstance(table, dict) and isinstance(algorithm, str) else None
+    if not isinstance(row, dict):
+        note = "no default_algorithm in the S-curve results" if row is None else "bad S-curve row"
+        yield "S-curve RMS x", None, note
+        yield "S-curve RMS y", None, note
+        return
+    yield f"S-curve RMS x ({algorithm})", as_float(row.get("rms_x_px")), ""
+    yield f"S-curve RMS y ({algorithm})", as_float(row.get("rms_y_px")), ""
+
+
+def _focal_error(section: dict[str, Any]) -> Extracted:
+    truth = section.get("truth")
+    truth_mm = as_float(truth.get("focal_mm")) if isinstance(truth, dict) else None
+    if truth_mm is None:
+        yield "focal length error vs truth", math.nan, "needs the simulator's truth (not recorded)"
+        return
+    focal_mm = as_float(section.get("focal_mm"))
+    error_um = None if focal_mm is None else abs(focal_mm - truth_mm) * UM_PER_MM
+    yield "focal length error vs truth", error_um, f"truth {truth_mm:.6f} mm"
+
+
+def _holdout_rms(section: dict[str, Any]) -> Extracted:
+    yield "hold-out residual RMS", as_float(section.get("holdout_rms_px")), ""
+
+
+def _angular_distance(section: dict[str, Any]) -> Extracted:
+    rad = as_float(section.get("angular_distance_calibrated_rad"))
+    yield "angular-distance deviation", None if rad is None else rad * ARCSEC_PER_RAD, ""
+
+
+@dataclass(frozen=True)
+class LimitSpec:
+    section: str
+    unit: str
+    extract: Callable[[dict[str, Any]], Extracted]
+
+
+LIMITS: dict[str, LimitSpec] = {
+    "scurve_rms_max_px": LimitSpec("scurve", "px", _scurve_rms),
+    "focal_error_max_um": LimitSpec("distortion", "um", _focal_error),
+    "holdout_rms_max_px": LimitSpec("distortion", "px", _holdout_rms),
+    "angular_distance_max_arcsec": LimitSpec("distortion", "arcsec", _angular_distance),
+}
+
+
+def acceptance_limits(runs: list[RunData]) -> dict[str, Any]:
+    """The ``[acceptance]`` table: the first run's (the parent of a full run) wins per key."""
+    limits: dict[str, Any] = {}
+    for run in runs:
+        table = run.config.get("acceptance")
+        if isinstance(table, dict):
+            for key, value in table.items():
+                limits.setdefault(str(key), value)
+    return limits
+
+
+def _verdict(limit: float, value: float | None) -> str:
+    if value is None:
+        return "MISSING"
+    return "PASS" if value <= limit else "FAIL"
+
+
+def evaluate(limits: dict[str, Any], runs: list[RunData]) -> list[Check]:
+    """Apply each limit to every run that holds its section (MISSING if none does)."""
+    checks: list[Check] = []
+    for key, raw_limit in limits.items():
+        spec = LIMITS.get(key)
+        if spec is None:
+            checks.append(
+                Check(key, key, "—", None, None, "", "UNKNOWN", "limit name not known; check spelling")
+            )
+            continue
+        limit = as_float(raw_limit)
+        holders = [run for run in runs if spec.section in run.results]
+        if not holders:
+            note = f"no {spec.section} results in this run"
+            checks.append(Check(key, spec.section, "—", limit, None, spec.unit, "MISSING", note))
+            continue
+        for run in holders:
+            section = run.results[spec.section]
+            if not isinstance(section, dict) or "error" in section:
+                error = section.get("error") if isinstance(section, dict) else "not an object"
+                note = f"{spec.section} analysis failed: {error}"
+                checks.append(Check(key, spec.section, run.label, limit, None, spec.unit, "MISSING", note))
+                continue
+            for name, value, note in spec.extract(section):
+                if value is not None and math.isnan(value):
+                    verdict, value = "N/A", None
+                elif limit is None:
+                    verdict, note = "INVALID", f"limit {raw_limit!r} is not a number"
+                else:
+                    verdict = _verdict(limit, value)
+                checks.append(Check(key, name, run.label, limit, value, spec.unit, verdict, note))
+    return checks
+
+
+def overall_verdict(checks: list[Check], runs: list[RunData]) -> tuple[str, list[str]]:
+    """``PASS | FAIL | INCOMPLETE`` and the reasons behind it (one line each)."""
+    reasons: list[str] = []
+    failed = [c for c in checks if c.verdict == "FAIL"]
+    for check in failed:
+        reasons.append(
+            f"{check.name} = {check.value:.6g} {check.unit} exceeds limit {check.limit:g} {check.unit}"
+        )
+    for run in runs:
+        if run.status.status != "success":
+            text = f"run {run.title}: {run.status.status}"
+            reasons.append(f"{text} ({run.status.message})" if run.status.message else text)
+        for name, section in run.results.items():
+            if isinstance(section, dict) and "error" in section:
+                reasons.append(f"run {run.title}: {name} analysis failed: {section['error']}")
+    for check in checks:
+        if check.verdict in ("MISSING", "INVALID", "UNKNOWN"):
+            reasons.append(f"limit {check.key}: {check.verdict.lower()} ({check.note})")
+    if failed:
+        return "FAIL", reasons
+    if not any(c.verdict == "PASS" for c in checks):
+        reasons.append("no acceptance limit could be evaluated: add [acceptance] to the config")
+    return ("INCOMPLETE", reasons) if reasons else ("PASS", reasons)
+
+
+@dataclass(frozen=True)
+class SignOff:
+    """Who, what and when, for the signature block. Empty strings are shown as "—"."""
+
+    operator: str
+    sensor_serial: str
+    run_date: str
+    config_hash: str
+    software_version: str
+    report_date: str
+
+
+def _first(runs: list[RunData], get: Callable[[RunData], Any]) -> str:
+    for run in runs:
+        value = get(run)
+        if value not in (None, ""):
+            return str(value)
+    return ""
+
+
+def _table(run: RunData, section: str) -> dict[str, Any]:
+    table = run.config.get(section)
+    return table if isinstance(table, dict) else {}
+
+
+def _software(run: RunData) -> Any:
+    software = run.meta.get("software")
+    return software.get("station") if isinstance(software, dict) else None
+
+
+def sign_off(runs: list[RunData]) -> SignOff:
+    """Sign-off fields, from run.json first and the config second."""
+    return SignOff(
+        operator=_first(runs, lambda r: r.meta.get("operator"))
+        or _first(runs, lambda r: _table(r, "station").get("operator")),
+        sensor_serial=_first(runs, lambda r: r.meta.get("sensor_serial"))
+        or _first(runs, lambda r: _table(r, "sensor").get("serial_number")),
+        run_date=_first(runs, lambda r: r.meta.get("created")),
+        config_hash=_first(runs, lambda r: r.meta.get("config_hash")),
+        software_version=_first(runs, _software),
+        report_date=datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),
+    )
