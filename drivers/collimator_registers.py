@@ -27,16 +27,16 @@ WORD_ORDERS: tuple[str, ...] = ("big", "little")
 
 # Modbus exception codes -> (meaning, what to do).
 MODBUS_EXCEPTIONS: dict[int, tuple[str, str]] = {
-    1: ("illegal function", "the device does not support this request; check the register map"),
-    2: ("illegal data address", "check the register map (collimator.registers) against the manual"),
-    3: ("illegal data value", "the value is outside what the device accepts; check scale factors"),
-    4: ("device failure", "the light source reports an internal failure; check its front panel"),
-    5: ("acknowledge (busy with a long command)", "retry later"),
-    6: ("device busy", "the device is busy; retry later or lengthen the timeout"),
-    7: ("negative acknowledge", "the device refused the command; check its mode (local/remote)"),
-    8: ("memory parity error", "the device memory is faulty; contact the vendor"),
-    10: ("gateway path unavailable", "check the Modbus gateway configuration"),
-    11: ("gateway target did not respond", "check the unit id and the serial line behind the gateway"),
+    1: ("illegal function", "The device does not support this request; check the register map"),
+    2: ("illegal data address", "Check the register map (collimator.registers) against the manual"),
+    3: ("illegal data value", "The value is outside what the device accepts; check scale factors"),
+    4: ("device failure", "The light source reports an internal failure; check its front panel"),
+    5: ("acknowledge (busy with a long command)", "Retry later"),
+    6: ("device busy", "The device is busy; retry later or lengthen the timeout"),
+    7: ("negative acknowledge", "The device refused the command; check its mode (local/remote)"),
+    8: ("memory parity error", "The device memory is faulty; contact the vendor"),
+    10: ("gateway path unavailable", "Check the Modbus gateway configuration"),
+    11: ("gateway target did not respond", "Check the unit id and the serial line behind the gateway"),
 }
 
 _ADDRESS_KEYS_HOLDING: tuple[str, ...] = (

@@ -1,0 +1,159 @@
+"""Fraunhofer optics of the simulated lens: Zernike wavefront on a circular pupil -> OTF.
+
+The optical transfer function (OTF) is computed on the frequency grid ``f = k / period_px``
+cycles/pixel (k integer), which is the Fourier series of the PSF periodised with period
+``period_px`` pixels. It is the (normalised) autocorrelation of the pupil function, evaluated by
+FFT: the pupil is sampled so that one pupil sample is one grid frequency step, hence exact on the
+grid and band-limited to the cut-off ``1 / (lambda N)`` (``pitch / (lambda N)`` cycles/pixel).
+Orientation: pupil x maps to image x (columns), pupil y to image y (rows).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from math import ceil
+
+import numpy as np
+import scipy.fft
+
+from station.errors import ConfigError
+
+from .zernike import wavefront_waves
+
+DEFOCUS_NOLL = 4
+
+
+@dataclass(frozen=True)
+class OpticsSpec:
+    """Lens: F-number, spectral band (wavelengths in nm, relative spot energy per wavelength),
+    wavefront (Noll index -> waves RMS), central obscuration (fraction of pupil diameter), and
+    extra Zernike terms reached at the field edge, scaled by ``(h / h_max)^2 = hx^2 + hy^2``."""
+
+    f_number: float
+    wavelengths_nm: tuple[float, ...]
+    weights: tuple[float, ...]
+    zernike_waves_rms: Mapping[int, float] = field(default_factory=dict)
+    obscuration: float = 0.0
+    field_zernike_waves_rms: Mapping[int, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        problems = []
+        if not self.f_number > 0:
+            problems.append(f"optics.f_number: must be > 0, got {self.f_number}")
+        if len(self.wavelengths_nm) == 0 or len(self.wavelengths_nm) != len(self.weights):
+            problems.append(
+                "optics.wavelengths_nm / optics.weights: need the same, non-zero length, got "
+                f"{len(self.wavelengths_nm)} and {len(self.weights)}"
+            )
+        if any(not w > 0 for w in self.wavelengths_nm):
+            problems.append(f"optics.wavelengths_nm: must all be > 0, got {self.wavelengths_nm}")
+        if any(w < 0 for w in self.weights) or not sum(self.weights) > 0:
+            problems.append(f"optics.weights: must be >= 0 with a positive sum, got {self.weights}")
+        if not 0.0 <= self.obscuration < 1.0:
+            problems.append(f"optics.obscuration: must be in [0, 1), got {self.obscuration}")
+        for key in ("zernike_waves_rms", "field_zernike_waves_rms"):
+            bad = [j for j in getattr(self, key) if int(j) != j or j < 1]
+            if bad:
+                problems.append(f"optics.{key}: Noll indices must be integers >= 1, got {bad}")
+        if problems:
+            raise ConfigError(problems, source="OpticsSpec")
+
+    def zernike_at(self, field_h: tuple[float, float], extra_defocus_waves: float = 0.0) -> dict:
+        """Total Noll coefficients (waves RMS) at normalised field (hx, hy) plus extra defocus."""
+        h2 = field_h[0] ** 2 + field_h[1] ** 2
+        total: dict[int, float] = {int(j): float(c) for j, c in self.zernike_waves_rms.items()}
+        for j, c in self.field_zernike_waves_rms.items():
+            total[int(j)] = total.get(int(j), 0.0) + h2 * float(c)
+        if extra_defocus_waves != 0.0:
+            total[DEFOCUS_NOLL] = total.get(DEFOCUS_NOLL, 0.0) + extra_defocus_waves
+        return {j: c for j, c in sorted(total.items()) if c != 0.0}
+
+
+@dataclass(frozen=True)
+class OpticalTransfer:
+    """Band OTF on the grid ``f = k / period_px`` cycles/px, complex [2K+1, 2K+1] indexed
+    ``[ky + K, kx + K]``, 1 at f = 0; `centroid_px` = (x, y) centroid of the optical PSF relative
+    to the chief-ray point (zero Zernike tilt), in pixels."""
+
+    otf: np.ndarray
+    period_px: int
+    centroid_px: tuple[float, float]
+
+    @property
+    def k_max(self) -> int:
+        return (self.otf.shape[0] - 1) // 2
+
+
+def cutoff_cycles_per_px(wavelength_nm: float, f_number: float, pitch_um: float) -> float:
+    """OTF cut-off ``1 / (lambda N)`` expressed in cycles per pixel."""
+    return pitch_um * 1e3 / (wavelength_nm * f_number)
+
+
+def _pupil(radius_samples: float, obscuration: float, zernike: Mapping[int, float]) -> np.ndarray:
+    """Complex pupil function on a square grid, unit-disc radius = `radius_samples` samples.
+
+    The edges are anti-aliased (amplitude ramps over one sample across the rim)."""
+    half = int(ceil(radius_samples)) + 1
+    i = np.arange(-half, half + 1, dtype=np.float64)
+    xx, yy = np.meshgrid(i, i)
+    r_samples = np.hypot(xx, yy)
+    amplitude = np.clip(radius_samples - r_samples + 0.5, 0.0, 1.0)
+    if obscuration > 0.0:
+        amplitude *= np.clip(r_samples - obscuration * radius_samples + 0.5, 0.0, 1.0)
+    rho = r_samples / radius_samples
+    theta = np.arctan2(yy, xx)
+    phase = 2.0 * np.pi * wavefront_waves(zernike, rho, theta)
+    return amplitude * np.exp(1j * phase)
+
+
+def monochromatic_otf(
+    wavelength_nm: float,
+    f_number: float,
+    zernike: Mapping[int, float],
+    obscuration: float,
+    pitch_um: float,
+    period_px: int,
+    k_max: int,
+) -> tuple[np.ndarray, tuple[float, float]]:
+    """OTF [2k_max+1, 2k_max+1] (indexed [ky + k_max, kx + k_max], f = k / period_px cycles/px,
+    normalised to 1 at f = 0) and PSF centroid (x, y) px of one wavelength."""
+    # Pupil diameter in samples = cut-off in grid steps: one sample shift <-> one frequency step.
+    diameter_samples = cutoff_cycles_per_px(wavelength_nm, f_number, pitch_um) * period_px
+    pupil = _pupil(diameter_samples / 2.0, obscuration, zernike)
+    n_fft = scipy.fft.next_fast_len(2 * pupil.shape[0] + 1)
+    psf = np.abs(scipy.fft.fft2(pupil, s=(n_fft, n_fft))) ** 2  # PSF at u = s * period / n_fft
+    otf_full = scipy.fft.fft2(psf)
+    otf_full /= otf_full[0, 0]
+    k = np.arange(-k_max, k_max + 1)
+    otf = otf_full[np.ix_(k % n_fft, k % n_fft)]
+    outside = np.hypot(*np.meshgrid(k, k)) > diameter_samples + 1.5
+    otf[outside] = 0.0  # beyond the pupil-autocorrelation support: FFT rounding only
+    u = np.fft.fftfreq(n_fft) * period_px  # wrapped sample positions in px
+    total = psf.sum()
+    centroid = (
+        float((psf.sum(axis=0) * u).sum() / total),
+        float((psf.sum(axis=1) * u).sum() / total),
+    )
+    return otf, centroid
+
+
+def optical_transfer(
+    spec: OpticsSpec, zernike: Mapping[int, float], pitch_um: float, period_px: int
+) -> OpticalTransfer:
+    """Band OTF: weighted sum of the monochromatic OTFs (weights = relative spot energy)."""
+    fc_max = max(cutoff_cycles_per_px(w, spec.f_number, pitch_um) for w in spec.wavelengths_nm)
+    k_max = int(ceil(fc_max * period_px)) + 2
+    weights = np.asarray(spec.weights, dtype=np.float64) / float(sum(spec.weights))
+    otf = np.zeros((2 * k_max + 1, 2 * k_max + 1), dtype=np.complex128)
+    cx = cy = 0.0
+    for wavelength_nm, weight in zip(spec.wavelengths_nm, weights):
+        if weight == 0.0:
+            continue
+        otf_w, (cx_w, cy_w) = monochromatic_otf(
+            wavelength_nm, spec.f_number, zernike, spec.obscuration, pitch_um, period_px, k_max
+        )
+        otf += weight * otf_w
+        cx += weight * cx_w
+        cy += weight * cy_w
+    return OpticalTransfer(otf=otf, period_px=period_px, centroid_px=(cx, cy))

@@ -1,0 +1,279 @@
+"""Reference ePSF from an M x M grid of sub-pixel-shifted star images (Cao et al. eq. 4, 10).
+
+Coordinates. Window pixel ``[r, c]`` has window coordinates ``(x = c, y = r)`` (pixel centres at
+integers). The *reference star position* is where the spot sits at zero commanded displacement,
+given in window coordinates (default: the window centre). A spot displaced by ``+d`` px samples the
+ePSF at ``(pixel centre - reference star position - d)``. The interleaved table holds
+``samples[l, k] = f(u_k, v_l)`` with ``u_k = origin_x_px + k * spacing_px`` (same for ``v``), in px
+relative to the reference star position; ``spacing_px = 1 / M``. For a 7 px window, the star at
+its centre and offsets ``-0.5, -0.25, 0, +0.25`` px: 28 x 28 samples, origin ``-3.25`` px, last
+sample ``+3.5`` px.
+
+Normalisation: ``samples`` sum to ``M**2`` (so the ePSF integrates to 1 and a star of window flux
+``F`` gives pixel values ``F * f``); ``flux_adu`` is the mean window flux of the input images.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from station.analysis.epsf_resample import SampledEpsf, fit_shift
+from station.errors import AnalysisError
+
+
+@dataclass
+class ReferenceEpsf:
+    """Oversampled reference ePSF (see module docstring for the coordinates)."""
+
+    samples: np.ndarray  # float [M * h, M * w], sums to M**2
+    oversampling: int
+    origin_x_px: float
+    origin_y_px: float
+    centroid_x_px: float  # eq. 10: plain CoG of the samples, px relative to the reference position
+    centroid_y_px: float
+    flux_adu: float
+    provenance: dict[str, Any] = field(default_factory=dict)
+    half_width: float | None = None  # interpolation kernel (Lanczos half-width in samples)
+
+    @property
+    def spacing_px(self) -> float:
+        return 1.0 / self.oversampling
+
+    def sampled(self) -> SampledEpsf:
+        """The table in the form the resampling kernels use."""
+        return SampledEpsf(
+            self.samples, self.origin_x_px, self.origin_y_px, self.spacing_px, self.half_width
+        )
+
+    def grid_px(self) -> tuple[np.ndarray, np.ndarray]:
+        """Sample positions ``u [cols]``, ``v [rows]`` in px relative to the reference position."""
+        rows, cols = self.samples.shape
+        return (
+            self.origin_x_px + self.spacing_px * np.arange(cols),
+            self.origin_y_px + self.spacing_px * np.arange(rows),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain arrays and numbers, for a run file."""
+        return {
+            "samples": np.asarray(self.samples, dtype=float),
+            "oversampling": int(self.oversampling),
+            "origin_x_px": float(self.origin_x_px),
+            "origin_y_px": float(self.origin_y_px),
+            "centroid_x_px": float(self.centroid_x_px),
+            "centroid_y_px": float(self.centroid_y_px),
+            "flux_adu": float(self.flux_adu),
+            "half_width": None if self.half_width is None else float(self.half_width),
+            "provenance": dict(self.provenance),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ReferenceEpsf:
+        hw = d.get("half_width")
+        return cls(
+            samples=np.asarray(d["samples"], dtype=float),
+            oversampling=int(d["oversampling"]),
+            origin_x_px=float(d["origin_x_px"]),
+            origin_y_px=float(d["origin_y_px"]),
+            centroid_x_px=float(d["centroid_x_px"]),
+            centroid_y_px=float(d["centroid_y_px"]),
+            flux_adu=float(d["flux_adu"]),
+            provenance=dict(d.get("provenance", {})),
+            half_width=None if hw is None else float(hw),
+        )
+
+
+def _grid_indices(d_px: np.ndarray, name: str) -> tuple[int, np.ndarray, float]:
+    """Number of steps M, each image's step index and the first offset, from commanded offsets."""
+    levels = np.unique(np.round(d_px, 6))
+    m = len(levels)
+    if m < 1 or not np.allclose(np.diff(levels), 1.0 / m, atol=1e-6):
+        raise AnalysisError(
+            f"commanded {name} offsets {levels.tolist()} are not M equal steps of 1/M px; "
+            "command the grid -0.5, -0.5 + 1/M, ... (M steps over one pixel)."
+        )
+    idx = np.round((d_px - levels[0]) * m).astype(int)
+    return m, idx, float(levels[0])
+
+
+def interleave(
+    images: np.ndarray, dx_px: np.ndarray, dy_px: np.ndarray, star_x: float, star_y: float
+) -> tuple[np.ndarray, int, float, float]:
+    """Eq. 4: interleave ``images [M*M, h, w]`` displaced by commanded ``(dx, dy)`` into one table.
+
+    Returns the table, M and the origin ``(u_0, v_0)`` in px relative to the reference position.
+    """
+    k_img, h, w = images.shape
+    mx, ix, dx0 = _grid_indices(np.asarray(dx_px, float), "x")
+    my, iy, dy0 = _grid_indices(np.asarray(dy_px, float), "y")
+    if mx != my or k_img != mx * my or len({(a, b) for a, b in zip(ix, iy, strict=True)}) != k_img:
+        raise AnalysisError(
+            f"got {k_img} images on a {mx} x {my} grid; give exactly one image per grid node "
+            "of a square M x M grid."
+        )
+    m = mx
+    table = np.empty((h * m, w * m))
+    for img, i, j in zip(images, ix, iy, strict=True):
+        # u = c - star_x - d_i; sorted index k = c * M + (M - 1 - i).
+        table[(m - 1 - j) :: m, (m - 1 - i) :: m] = img
+    u0 = -star_x - (dx0 + (m - 1) / m)
+    v0 = -star_y - (dy0 + (m - 1) / m)
+    return table, m, u0, v0
+
+
+def _normalised(
+    table: np.ndarray, m: int, u0: float, v0: float, flux: float, provenance: dict,
+    half_width: float | None,
+) -> ReferenceEpsf:
+    total = table.sum()
+    if not total > 0:
+        raise AnalysisError(
+            "the reference images hold no signal; check the lamp, exposure and dark subtraction."
+        )
+    samples = table * (m * m / total)
+    rows, cols = samples.shape
+    u = u0 + np.arange(cols) / m
+    v = v0 + np.arange(rows) / m
+    cx = float(np.sum(samples * u[None, :]) / samples.sum())
+    cy = float(np.sum(samples * v[:, None]) / samples.sum())
+    return ReferenceEpsf(samples, m, u0, v0, cx, cy, flux, provenance, half_width)
+
+
+def build_reference_epsf(
+    images: np.ndarray,
+    dx_px: np.ndarray,
+    dy_px: np.ndarray,
+    star_x: float | None = None,
+    star_y: float | None = None,
+    estimate_offsets: bool = False,
+    half_width: float | None = None,
+    n_refine: int = 3,
+) -> ReferenceEpsf:
+    """Reference ePSF from ``images [M*M, h, w]`` (averaged, dark-subtracted) and their commanded
+    spot displacements ``dx_px, dy_px [M*M]`` (px on the detector).
+
+    ``star_x, star_y``: reference star position in window coordinates (default: window centre).
+    ``estimate_offsets``: estimate each image's actual offset and flux from the data
+    (see `estimate_grid_offsets`) and build the table at the nominal grid from those.
+    ``half_width``: Lanczos half-width (samples) of the interpolation kernel; None = plain sinc.
+    """
+    imgs = np.asarray(images, dtype=float)
+    if imgs.ndim != 3:
+        raise AnalysisError(f"images must be [M*M, h, w], got shape {imgs.shape}.")
+    h, w = imgs.shape[1:]
+    sx = (w - 1) / 2.0 if star_x is None else float(star_x)
+    sy = (h - 1) / 2.0 if star_y is None else float(star_y)
+    dx = np.asarray(dx_px, float)
+    dy = np.asarray(dy_px, float)
+    fluxes = imgs.sum(axis=(1, 2))
+    prov: dict[str, Any] = {
+        "method": "interleave (Cao et al. eq. 4)",
+        "window_px": [int(w), int(h)],
+        "star_x_px": sx,
+        "star_y_px": sy,
+        "dx_commanded_px": dx.tolist(),
+        "dy_commanded_px": dy.tolist(),
+        "image_flux_adu": fluxes.tolist(),
+    }
+    table, m, u0, v0 = interleave(imgs, dx, dy, sx, sy)
+    ref = _normalised(table, m, u0, v0, float(fluxes.mean()), prov, half_width)
+    if not estimate_offsets:
+        return ref
+    est = estimate_grid_offsets(imgs, dx, dy, sx, sy, half_width=half_width, n_refine=n_refine)
+    prov.update(
+        method="interleave at estimated offsets (Taylor-corrected to the nominal grid)",
+        dx_estimated_px=est.dx_px.tolist(),
+        dy_estimated_px=est.dy_px.tolist(),
+        relative_flux=est.relative_flux.tolist(),
+        background_adu=est.background_adu.tolist(),
+    )
+    return _normalised(est.table, m, u0, v0, float(fluxes.mean()), prov, half_width)
+
+
+@dataclass
+class GridOffsets:
+    """Per-image actual offsets (px), relative flux and background (ADU) estimated from the data."""
+
+    dx_px: np.ndarray
+    dy_px: np.ndarray
+    relative_flux: np.ndarray
+    background_adu: np.ndarray
+    table: np.ndarray  # corrected interleaved table at the nominal grid (not normalised)
+
+
+def _fill_phase(table: np.ndarray, m: int, i: int, j: int) -> np.ndarray:
+    """Copy of ``table`` with the samples of phase (i, j) replaced by 4-point interpolation.
+
+    The neighbours at +-1, +-2 samples along x and along y belong to other images; the two
+    1-D estimates (weights -1/6, 2/3, 2/3, -1/6) are averaged.
+    """
+    out = table.copy()
+    wts = np.array([-1 / 6, 2 / 3, 2 / 3, -1 / 6])
+    pad = np.pad(table, 2, mode="edge")
+    rows = np.arange(m - 1 - j, table.shape[0], m)
+    cols = np.arange(m - 1 - i, table.shape[1], m)
+    rr, cc = np.meshgrid(rows + 2, cols + 2, indexing="ij")
+    est_x = sum(wt * pad[rr, cc + o] for wt, o in zip(wts, (-2, -1, 1, 2), strict=True))
+    est_y = sum(wt * pad[rr + o, cc] for wt, o in zip(wts, (-2, -1, 1, 2), strict=True))
+    out[np.ix_(rows, cols)] = 0.5 * (est_x + est_y)
+    return out
+
+
+def estimate_grid_offsets(
+    images: np.ndarray,
+    dx_px: np.ndarray,
+    dy_px: np.ndarray,
+    star_x: float,
+    star_y: float,
+    half_width: float | None = None,
+    n_refine: int = 3,
+) -> GridOffsets:
+    """Estimate each grid image's actual displacement, flux and background from the data.
+
+    Leave-one-out: image ``k`` is fitted (flux, background and shift free, full window) against
+    the table built from the other images, its own samples filled by interpolation of their
+    neighbours; the table is then rebuilt with every image's samples moved to the nominal grid by
+    a first-order Taylor step and normalised to the mean flux; repeated ``n_refine`` times. A
+    common shift of all images is not observable and is removed (mean error zero).
+    """
+    imgs = np.asarray(images, float)
+    k_img, h, w = imgs.shape
+    dx = np.asarray(dx_px, float)
+    dy = np.asarray(dy_px, float)
+    table, m, u0, v0 = interleave(imgs, dx, dy, star_x, star_y)
+    _, ix, _ = _grid_indices(dx, "x")
+    _, iy, _ = _grid_indices(dy, "y")
+    ex = np.zeros(k_img)
+    ey = np.zeros(k_img)
+    rel = np.ones(k_img)
+    bg = np.zeros(k_img)
+    for _ in range(n_refine):
+        for k in range(k_img):
+            loo = _fill_phase(table, m, ix[k], iy[k])
+            ep = SampledEpsf(loo, u0, v0, 1.0 / m, half_width)
+            # Window coordinates with the reference position at the origin: col0 = -star_x.
+            fit = fit_shift(
+                ep, imgs[k : k + 1], np.array([-star_x]), np.array([-star_y]),
+                np.array([dx[k]]), np.array([dy[k]]),
+            )
+            ex[k] = fit.sx[0] - dx[k]
+            ey[k] = fit.sy[0] - dy[k]
+            rel[k] = fit.flux[0]
+            bg[k] = fit.background[0]
+        ex -= ex.mean()
+        ey -= ey.mean()
+        rel_n = rel / rel.mean()
+        bg_n = bg - bg.mean()
+        grad_y, grad_x = np.gradient(table, 1.0 / m)
+        corrected = np.empty_like(imgs)
+        for k in range(k_img):
+            rows = slice(m - 1 - iy[k], None, m)
+            cols = slice(m - 1 - ix[k], None, m)
+            g = (imgs[k] - bg_n[k]) / rel_n[k]
+            # f(nominal) = f(actual + e) ~ g + e . grad f
+            corrected[k] = g + ex[k] * grad_x[rows, cols] + ey[k] * grad_y[rows, cols]
+        table, _, _, _ = interleave(corrected, dx, dy, star_x, star_y)
+    return GridOffsets(dx + ex, dy + ey, rel_n, bg_n, table)

@@ -1,0 +1,176 @@
+"""Separable windowed-sinc resampling of a sampled ePSF and the batched shift fit (Cao et al. eq. 9, 11).
+
+A sampled ePSF is a table ``samples[l, k]`` (row ``l`` along y, column ``k`` along x) of the
+ePSF ``f(u, v)`` at ``u_k = origin_x_px + k * spacing_px``, ``v_l = origin_y_px + l * spacing_px``,
+where ``(u, v)`` is a pixel centre minus the star's reference position, in px. A star whose
+reference position is ``(s_x, s_y)`` (sensor px) gives pixel ``(X, Y)`` the value
+``flux * f(X - s_x, Y - s_y) + background``.
+
+Interpolation (eq. 9) is separable: ``f(u, v) = sum_kl samples[l, k] w(u - u_k) w(v - v_l)`` with
+``w(t) = sinc(t / h) * taper(t)``; ``taper`` is a Lanczos window of ``half_width`` samples, or 1
+(the paper's sinc, truncated by the table) when ``half_width`` is None.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SampledEpsf:
+    """The table and its grid (px, relative to the star's reference position)."""
+
+    samples: np.ndarray  # float [rows, cols]
+    origin_x_px: float
+    origin_y_px: float
+    spacing_px: float
+    half_width: float | None = None  # Lanczos half-width in samples; None = plain sinc
+
+
+def _sinc_and_derivative(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """sinc(x) = sin(pi x) / (pi x) and its derivative d/dx."""
+    s = np.sinc(x)
+    small = np.abs(x) < 1e-6
+    safe = np.where(small, 1.0, x)
+    ds = np.where(small, -(np.pi**2) * x / 3.0, (np.cos(np.pi * x) - s) / safe)
+    return s, ds
+
+
+def kernel_weights(
+    t_px: np.ndarray, spacing_px: float, half_width: float | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Kernel ``w(t)`` and ``dw/dt`` (per px) at offsets ``t_px`` (px) for a grid of ``spacing_px``."""
+    x = t_px / spacing_px
+    s, ds = _sinc_and_derivative(x)
+    if half_width is None:
+        return s, ds / spacing_px
+    a = float(half_width)
+    inside = np.abs(x) < a
+    win, dwin = _sinc_and_derivative(x / a)
+    w = np.where(inside, s * win, 0.0)
+    dw = np.where(inside, ds * win + s * dwin / a, 0.0)
+    return w, dw / spacing_px
+
+
+def kernel_matrices(
+    pix_px: np.ndarray, star_px: np.ndarray, origin_px: float, spacing_px: float, n_samples: int,
+    half_width: float | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Kernel matrix ``K[n, p, k] = w(pix[n, p] - star[n] - u_k)`` and ``dK/dstar`` (per px).
+
+    ``pix_px [n, p]``: sensor coordinates of the window's pixel centres along one axis;
+    ``star_px [n]``: star reference position along that axis.
+    """
+    u_k = origin_px + spacing_px * np.arange(n_samples)
+    t = pix_px[:, :, None] - star_px[:, None, None] - u_k[None, None, :]
+    w, dw = kernel_weights(t, spacing_px, half_width)
+    return w, -dw
+
+
+def render(
+    epsf: SampledEpsf, x_pix: np.ndarray, y_pix: np.ndarray, sx: np.ndarray, sy: np.ndarray,
+    derivatives: bool = True,
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Unit-flux model ``P[n, rows, cols]`` and ``dP/dsx``, ``dP/dsy`` for stars at ``(sx, sy)``.
+
+    ``x_pix [n, cols]``, ``y_pix [n, rows]``: sensor coordinates of each window's pixel centres.
+    """
+    rows_t, cols_t = epsf.samples.shape
+    kx, dkx = kernel_matrices(
+        x_pix, sx, epsf.origin_x_px, epsf.spacing_px, cols_t, epsf.half_width
+    )
+    ky, dky = kernel_matrices(
+        y_pix, sy, epsf.origin_y_px, epsf.spacing_px, rows_t, epsf.half_width
+    )
+    n, h = ky.shape[:2]
+    a = (ky.reshape(n * h, rows_t) @ epsf.samples).reshape(n, h, cols_t)
+    p = np.matmul(a, kx.transpose(0, 2, 1))
+    if not derivatives:
+        return p, None, None
+    px = np.matmul(a, dkx.transpose(0, 2, 1))
+    b = (dky.reshape(n * h, rows_t) @ epsf.samples).reshape(n, h, cols_t)
+    py = np.matmul(b, kx.transpose(0, 2, 1))
+    return p, px, py
+
+
+@dataclass(frozen=True)
+class ShiftFit:
+    """Batched fit result: star reference positions (sensor px), flux, background, covariance."""
+
+    sx: np.ndarray  # [n]
+    sy: np.ndarray  # [n]
+    flux: np.ndarray  # [n], sum-normalised units of the table (window ADU for a unit-sum ePSF)
+    background: np.ndarray  # [n], ADU per pixel
+    cov: np.ndarray  # [n, 4, 4] over (flux, background, sx, sy)
+    chi2: np.ndarray  # [n] weighted residual sum of squares
+    converged: np.ndarray  # [n] bool
+
+
+def fit_shift(
+    epsf: SampledEpsf,
+    windows: np.ndarray,
+    col0: np.ndarray,
+    row0: np.ndarray,
+    sx0: np.ndarray,
+    sy0: np.ndarray,
+    variance_fn=None,
+    n_iter: int = 6,
+    tol_px: float = 1e-6,
+) -> ShiftFit:
+    """Least squares (eq. 11) of ``flux * f(X - sx, Y - sy) + background`` to each window.
+
+    Gauss-Newton on (flux, background, sx, sy) with analytic derivatives, vectorised over the
+    batch. ``variance_fn(model_adu) -> variance_adu2`` gives weights (re-evaluated from the model
+    each iteration); None means unweighted, and the covariance is then scaled by the residual
+    variance. ``windows [n, h, w]`` ADU; ``col0, row0 [n]``: sensor position of pixel [0, 0].
+    """
+    data = np.asarray(windows, dtype=float)
+    n, h, w = data.shape
+    x_pix = np.asarray(col0, float)[:, None] + np.arange(w)[None, :]
+    y_pix = np.asarray(row0, float)[:, None] + np.arange(h)[None, :]
+    sx = np.asarray(sx0, float).copy()
+    sy = np.asarray(sy0, float).copy()
+    d = data.reshape(n, h * w)
+    weights = np.ones_like(d)
+    if variance_fn is not None:
+        weights = 1.0 / variance_fn(d)
+    converged = np.zeros(n, dtype=bool)
+    for it in range(n_iter + 1):
+        p, px, py = render(epsf, x_pix, y_pix, sx, sy)
+        p = p.reshape(n, h * w)
+        ones = np.ones_like(p)
+        # Linear parameters in closed form for the current shift (weighted 2x2 normal equations).
+        s_pp = np.sum(weights * p * p, 1)
+        s_p1 = np.sum(weights * p, 1)
+        s_11 = np.sum(weights, 1)
+        s_pd = np.sum(weights * p * d, 1)
+        s_1d = np.sum(weights * d, 1)
+        det = s_pp * s_11 - s_p1**2
+        flux = (s_pd * s_11 - s_p1 * s_1d) / det
+        bg = (s_pp * s_1d - s_p1 * s_pd) / det
+        model = flux[:, None] * p + bg[:, None]
+        if variance_fn is not None:
+            weights = 1.0 / variance_fn(model)
+        jac = np.stack(
+            [p, ones, flux[:, None] * px.reshape(n, -1), flux[:, None] * py.reshape(n, -1)], axis=2
+        )
+        jw = jac * weights[:, :, None]
+        hess = np.matmul(jw.transpose(0, 2, 1), jac)
+        resid = d - model
+        if it == n_iter or np.all(converged):
+            break
+        grad = np.einsum("npk,np->nk", jw, resid)
+        step = np.linalg.solve(hess, grad[:, :, None])[:, :, 0]
+        dsx = np.clip(step[:, 2], -0.5, 0.5)
+        dsy = np.clip(step[:, 3], -0.5, 0.5)
+        sx += dsx
+        sy += dsy
+        converged = (np.abs(dsx) < tol_px) & (np.abs(dsy) < tol_px)
+    chi2 = np.sum(weights * resid**2, 1)
+    cov = np.linalg.inv(hess)
+    if variance_fn is None:
+        dof = max(h * w - 4, 1)
+        cov = cov * (chi2 / dof)[:, None, None]
+    return ShiftFit(sx, sy, flux, bg, cov, chi2, converged)

@@ -1,0 +1,134 @@
+"""S-curve analysis: systematic centroid error against the commanded spot displacement.
+
+The procedure only knows the commanded moves. Measured centroids relate to them by an
+unknown constant offset and, unless the config fixes them, an unknown stage-to-detector
+rotation and scale (a 2 x 2 matrix). The fit estimates that linear part *jointly with
+periodic terms of the pixel period* (harmonics of the sub-pixel phase), so the linear
+part cannot absorb the S-curve. The systematic error is then
+
+    error = measured - (offset + A @ commanded)
+
+which still holds the periodic S-curve: that is what is reported.
+
+Statistics (px): RMS about the mean, peak-to-valley, and the random error (single-frame
+scatter about each position's mean, pooled over positions).
+Arrays: positions `[n, 2]` as (x, y); frames `[n, n_frames, 2]`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from station.errors import AnalysisError
+
+
+@dataclass(frozen=True)
+class ScurveStats:
+    """Per-axis error statistics in px."""
+
+    rms_x_px: float
+    rms_y_px: float
+    pv_x_px: float
+    pv_y_px: float
+    random_x_px: float
+    random_y_px: float
+
+    def to_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class ScurveFit:
+    """Result of `fit_scurve`: the linear stage-to-detector part and the errors."""
+
+    offset_px: np.ndarray  # (2,)
+    matrix: np.ndarray  # (2, 2): measured = offset + matrix @ commanded
+    errors_px: np.ndarray  # (n, 2) systematic error per position
+    stats: ScurveStats
+
+    @property
+    def rotation_deg(self) -> float:
+        return float(np.degrees(np.arctan2(self.matrix[1, 0] - self.matrix[0, 1],
+                                           self.matrix[0, 0] + self.matrix[1, 1])))
+
+    @property
+    def scale(self) -> float:
+        return float(np.sqrt(abs(np.linalg.det(self.matrix))))
+
+
+def error_stats(errors_px: np.ndarray, frames_px: np.ndarray | None = None) -> ScurveStats:
+    """Statistics of systematic errors `[n, 2]` and, if given, single-frame centroids `[n, f, 2]`."""
+    errors_px = np.asarray(errors_px, dtype=float)
+    centred = errors_px - errors_px.mean(axis=0)
+    rms = np.sqrt(np.mean(centred**2, axis=0))
+    pv = errors_px.max(axis=0) - errors_px.min(axis=0)
+    random = np.array([np.nan, np.nan])
+    if frames_px is not None and np.asarray(frames_px).shape[1] > 1:
+        frames_px = np.asarray(frames_px, dtype=float)
+        random = np.sqrt(np.mean(np.var(frames_px, axis=1, ddof=1), axis=0))
+    return ScurveStats(
+        rms_x_px=float(rms[0]),
+        rms_y_px=float(rms[1]),
+        pv_x_px=float(pv[0]),
+        pv_y_px=float(pv[1]),
+        random_x_px=float(random[0]),
+        random_y_px=float(random[1]),
+    )
+
+
+def _harmonics(phase_px: np.ndarray, n_harmonics: int) -> np.ndarray:
+    """Design columns sin/cos(2 pi k p) for k = 1..n of each column of `phase_px` [n, 2]."""
+    columns = []
+    for k in range(1, n_harmonics + 1):
+        for axis in range(phase_px.shape[1]):
+            angle = 2 * np.pi * k * phase_px[:, axis]
+            columns += [np.sin(angle), np.cos(angle)]
+    return np.stack(columns, axis=1) if columns else np.zeros((len(phase_px), 0))
+
+
+def fit_scurve(
+    commanded_px: np.ndarray,
+    measured_px: np.ndarray,
+    frames_px: np.ndarray | None = None,
+    fixed_matrix: np.ndarray | None = None,
+    n_harmonics: int = 3,
+    iterations: int = 3,
+) -> ScurveFit:
+    """Fit offset (+ matrix unless `fixed_matrix`) jointly with pixel-period harmonics.
+
+    commanded_px: `[n, 2]` commanded spot displacements (px, detector axes, nominal mapping).
+    measured_px: `[n, 2]` mean measured centroids (px).
+    """
+    commanded_px = np.asarray(commanded_px, dtype=float)
+    measured_px = np.asarray(measured_px, dtype=float)
+    n = len(commanded_px)
+    n_linear = 1 if fixed_matrix is not None else 3
+    n_unknown = n_linear + 4 * n_harmonics
+    if n < n_unknown + 2:
+        raise AnalysisError(
+            f"S-curve fit needs at least {n_unknown + 2} positions, got {n}: scan a larger grid"
+        )
+    matrix = np.eye(2) if fixed_matrix is None else np.asarray(fixed_matrix, dtype=float)
+    offset = (measured_px - commanded_px @ matrix.T).mean(axis=0)
+    for _ in range(iterations):
+        phase = offset + commanded_px @ matrix.T
+        periodic = _harmonics(phase, n_harmonics)
+        new_matrix = np.empty((2, 2))
+        new_offset = np.empty(2)
+        for axis in range(2):
+            if fixed_matrix is None:
+                design = np.column_stack([np.ones(n), commanded_px, periodic])
+            else:
+                design = np.column_stack([np.ones(n), periodic])
+            target = measured_px[:, axis]
+            if fixed_matrix is not None:
+                target = target - commanded_px @ matrix[axis]
+            coef, *_ = np.linalg.lstsq(design, target, rcond=None)
+            new_offset[axis] = coef[0]
+            new_matrix[axis] = coef[1:3] if fixed_matrix is None else matrix[axis]
+        offset, matrix = new_offset, new_matrix
+    errors = measured_px - (offset + commanded_px @ matrix.T)
+    return ScurveFit(offset, matrix, errors, error_stats(errors, frames_px))
+

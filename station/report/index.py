@@ -1,0 +1,61 @@
+"""`write_index`: one HTML page linking several reports, with each report's verdict."""
+
+from __future__ import annotations
+
+import json
+import os
+from html import escape
+from pathlib import Path
+
+from station.report.html import STYLE
+
+
+def _summary(html_path: Path) -> dict:
+    path = html_path.with_name("summary.json")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def _html_path(item) -> Path:
+    html = getattr(item, "html", None)
+    path = Path(html if html is not None else item)
+    return path / "report.html" if path.is_dir() else path
+
+
+def write_index(paths: list, out: Path | str, title: str = "Calibration reports") -> Path:
+    """Write an index page at `out` linking each report (`ReportPaths`, report.html or its dir).
+
+    Links are relative to the index, so the folder can be moved as a whole.
+    """
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for item in paths:
+        html_path = _html_path(item)
+        summary = _summary(html_path)
+        runs = summary.get("runs") if isinstance(summary.get("runs"), list) else []
+        first = runs[0] if runs and isinstance(runs[0], dict) else {}
+        href = os.path.relpath(html_path.resolve(), out.parent.resolve())
+        verdict = str(summary.get("verdict", "—"))
+        rows.append((href, first.get("run_id") or html_path.parent.name, first.get("procedure"),
+                     verdict, len(runs)))
+    body = []
+    for href, run_id, procedure, verdict, n_runs in rows:
+        css = verdict if verdict in ("PASS", "FAIL") else "MISSING"
+        link = f'<a href="{escape(Path(href).as_posix())}">{escape(str(run_id))}</a>'
+        body.append(
+            f"<tr><td>{link}</td><td>{escape(str(procedure or '—'))}</td>"
+            f'<td class="v-{css}">{escape(verdict)}</td><td class="num">{n_runs}</td></tr>'
+        )
+    head = "".join(f"<th>{h}</th>" for h in ("report", "procedure", "verdict", "runs"))
+    table = f"<table><tr>{head}</tr>\n" + "\n".join(body) + "\n</table>"
+    page = (
+        '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
+        f"<title>{escape(title)}</title><style>{STYLE}</style></head><body>"
+        f"<h1>{escape(title)}</h1>\n{table}\n</body></html>\n"
+    )
+    out.write_text(page, encoding="utf-8")
+    return out

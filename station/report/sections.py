@@ -1,0 +1,395 @@
+"""Report content of one run: tables, figures and 3-D surfaces per results section.
+
+Every function tolerates a missing key, a wrong type or an empty array: it shows a dash or a
+note instead. Paper figures quoted next to the station's: Cao et al. 2019 (S-curve RMS) and
+He et al. 2011 (focal length and principal point), see the project's SEEDS.md.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.interpolate import griddata
+from scipy.spatial import QhullError
+
+from station.report import plots
+from station.report.html import Image, Note, Section, Table, fmt
+from station.report.render3d import Surface
+from station.report.rundata import RunData
+from station.report.signoff import ARCSEC_PER_RAD, UM_PER_MM, as_float
+
+# Cao et al. 2019, systematic S-curve RMS in px (defocus 0.6 lambda simulation; lab experiment).
+CAO_SIMULATION_PX = {"cog": 0.040, "resampling": 0.006}
+CAO_LAB_PX = {"cog": 0.148, "cog+sine": 0.024, "resampling": 0.008}
+# He et al. 2011, simulation section 5: focal length (mm) and principal point (px) per estimator.
+HE_ESTIMATORS = {
+    "lms_raw": (51.5820, (-30.9, -2.0)),
+    "ekf_raw": (51.5813, (-28.0, -2.2)),
+    "lms_corrected": (51.5031, None),
+    "ekf_corrected": (51.5022, None),
+}
+MAX_TABLE_ROWS = 64
+SURFACE_GRID = 80
+
+
+@dataclass
+class RunContent:
+    """What one run adds to a report; figure and surface names are safe file stems."""
+
+    sections: list[Section] = field(default_factory=list)
+    figures: dict[str, bytes] = field(default_factory=dict)
+    surfaces: dict[str, Surface] = field(default_factory=dict)
+    render_slots: dict[str, Section] = field(default_factory=dict)
+
+
+def safe_stem(text: str) -> str:
+    """`text` reduced to a file stem of letters, digits, ``-`` and ``_`` (never a path)."""
+    stem = re.sub(r"[^A-Za-z0-9_-]+", "_", text).strip("_")[:60]
+    return stem or "x"
+
+
+def _dict(value: Any) -> dict[str, Any]:
+    return value if isinstance(value, dict) else {}
+
+
+def _array(arrays: dict[str, np.ndarray], key: str, ndim: int, cols: int | None = None):
+    """A finite float array of `ndim` dims (and `cols` columns), else None."""
+    value = arrays.get(key)
+    if value is None or value.dtype.kind not in "iuf":
+        return None
+    value = np.asarray(value, dtype=float)
+    if value.ndim != ndim or value.size == 0 or (cols is not None and value.shape[-1] != cols):
+        return None
+    return value
+
+
+def _paper_key(name: str) -> str:
+    key = re.sub(r"[^a-z]", "", name.lower())
+    if "sine" in key or "sin" == key:
+        return "cog+sine"
+    if key.startswith("resampl") or key == "epsf":
+        return "resampling"
+    return key
+
+
+def _error_section(title: str, anchor: str, section: Any) -> Section | None:
+    if not isinstance(section, dict):
+        return Section(title, [Note("results section is not a JSON object", "error")], anchor)
+    if "error" in section:
+        note = Note(f"analysis failed: {fmt(section['error'])}", "error")
+        return Section(title, [note], anchor)
+    return None
+
+
+def _figure(content: RunContent, section: Section, name: str, fig, caption: str) -> None:
+    png = plots.to_png(fig)
+    content.figures[name] = png
+    section.blocks.append(Image(png, caption, f"{name}.png"))
+
+
+def reference_psf(run: RunData, prefix: str, content: RunContent) -> None:
+    title, anchor = f"Reference ePSF — {run.title}", f"{prefix}epsf"
+    raw = run.results["reference-psf"]
+    failed = _error_section(title, anchor, raw)
+    if failed:
+        content.sections.append(failed)
+        return
+    section = Section(title, [], anchor)
+    rows = [
+        ["oversampling M", raw.get("oversampling")],
+        ["window [px]", raw.get("window_px")],
+        ["reference centroid (x, y) [px]", raw.get("centroid_px")],
+        ["energy above the grid Nyquist", raw.get("energy_above_nyquist")],
+        ["M sufficient", raw.get("m_sufficient")],
+        ["recommended M", raw.get("recommended_m")],
+    ]
+    section.blocks.append(Table(["quantity", "value"], rows, "reference ePSF"))
+    offsets = raw.get("estimated_offsets_px")
+    flux = raw.get("flux_relative")
+    if isinstance(offsets, list) and offsets:
+        flux = flux if isinstance(flux, list) else []
+        rows = [
+            [i, o, flux[i] if i < len(flux) else None]
+            for i, o in enumerate(offsets[:MAX_TABLE_ROWS])
+        ]
+        caption = "estimated sub-pixel offsets of the grid images"
+        if len(offsets) > MAX_TABLE_ROWS:
+            caption += f" (first {MAX_TABLE_ROWS} of {len(offsets)})"
+        section.blocks.append(Table(["image", "offset (dx, dy) [px]", "relative flux"], rows, caption))
+    truth = _dict(raw.get("truth"))
+    if truth:
+        rows = [[key, raw.get(key), value] for key, value in truth.items()]
+        section.blocks.append(Table(["quantity", "estimate", "simulator truth"], rows, "vs truth"))
+    arrays = run.arrays.get("reference-psf", {})
+    samples = _array(arrays, "samples", 2)
+    stored_m = arrays.get("oversampling")
+    m = as_float(stored_m.item()) if stored_m is not None and stored_m.size == 1 else None
+    m = m or as_float(raw.get("oversampling"))
+    if samples is None or m is None or m < 1 or not np.isfinite(samples).all():
+        section.blocks.append(Note("no usable ePSF samples (results/reference_epsf.npz)", "warn"))
+    else:
+        m_int = int(round(m))
+        fig = plots.epsf_figure(samples, m_int)
+        caption = "reference ePSF: image, radial profile, spectrum (computed from the samples)"
+        _figure(content, section, f"{prefix}epsf", fig, caption)
+        rows_px = np.arange(samples.shape[0]) / m_int
+        cols_px = np.arange(samples.shape[1]) / m_int
+        x, y = np.meshgrid(cols_px, rows_px)
+        peak = float(samples.max()) or 1.0
+        content.surfaces[f"{prefix}epsf_3d"] = Surface(
+            x, y, samples / peak, "reference ePSF surface (x, y in px)", "relative intensity"
+        )
+        content.render_slots[f"{prefix}epsf_3d"] = section
+    content.sections.append(section)
+
+
+def _rms_table(raw: dict[str, Any]) -> Table:
+    algorithms = _dict(raw.get("algorithms"))
+    truth = _dict(raw.get("truth"))
+    paper = _dict(raw.get("paper"))
+    default = raw.get("default_algorithm")
+    headers = ["algorithm", "RMS x [px]", "RMS y [px]", "PV x [px]", "PV y [px]"]
+    headers += ["random x [px]", "random y [px]"]
+    if truth:
+        headers += ["truth RMS x [px]", "truth RMS y [px]"]
+    headers += ["Cao 2019 simulation [px]", "Cao 2019 lab [px]"]
+    if paper:
+        headers.append("paper value given by the run [px]")
+    rows = []
+    for name, value in algorithms.items():
+        row_data = _dict(value)
+        label = f"{name} (default)" if name == default else name
+        row = [label] + [as_float(row_data.get(k)) for k in ("rms_x_px", "rms_y_px", "pv_x_px")]
+        row += [as_float(row_data.get(k)) for k in ("pv_y_px", "random_x_px", "random_y_px")]
+        if truth:
+            t = _dict(truth.get(name))
+            row += [as_float(t.get("rms_x_px")), as_float(t.get("rms_y_px"))]
+        key = _paper_key(str(name))
+        row += [CAO_SIMULATION_PX.get(key), CAO_LAB_PX.get(key)]
+        if paper:
+            row.append(as_float(paper.get(name, paper.get(key))))
+        rows.append(row)
+    caption = (
+        "S-curve errors per algorithm beside Cao et al. 2019 (systematic RMS, one value per "
+        "algorithm; simulation at defocus 0.6 lambda, lab with 3.75 um pixels)"
+    )
+    return Table(headers, rows, caption)
+
+
+def _scurve_truth_table(raw: dict[str, Any]) -> Table | None:
+    truth = _dict(raw.get("truth"))
+    algorithms = _dict(raw.get("algorithms"))
+    rows = []
+    for name, true_row in truth.items():
+        measured = _dict(algorithms.get(name))
+        for key, true_value in _dict(true_row).items():
+            est, tru = as_float(measured.get(key)), as_float(true_value)
+            diff = est - tru if est is not None and tru is not None else None
+            rows.append([name, key, est, tru, diff])
+    if not rows:
+        return None
+    headers = ["algorithm", "quantity", "measured", "simulator truth", "measured - truth"]
+    return Table(headers, rows, "S-curve figures vs the simulator's truth")
+
+
+def scurve(run: RunData, prefix: str, content: RunContent) -> None:
+    title, anchor = f"Centroid S-curves — {run.title}", f"{prefix}scurve"
+    raw = run.results["scurve"]
+    failed = _error_section(title, anchor, raw)
+    if failed:
+        content.sections.append(failed)
+        return
+    section = Section(title, [_rms_table(raw)], anchor)
+    truth_table = _scurve_truth_table(raw)
+    if truth_table:
+        section.blocks.append(truth_table)
+    arrays = run.arrays.get("scurve", {})
+    offsets = _array(arrays, "true_offset_px", 2, 2)
+    errors = {}
+    for key in sorted(arrays):
+        if key.startswith("err_"):
+            error = _array(arrays, key, 2, 2)
+            if error is not None and offsets is not None and len(error) == len(offsets):
+                errors[key[4:]] = error
+    if offsets is None or not errors:
+        section.blocks.append(Note("no usable S-curve arrays (results/scurve.npz)", "warn"))
+    else:
+        fig = plots.scurve_figure(offsets, errors)
+        caption = "centroid error vs true offset (mean over the repeated positions)"
+        _figure(content, section, f"{prefix}scurve", fig, caption)
+    content.sections.append(section)
+
+
+def _he_paper(name: str) -> tuple[Any, Any]:
+    focal_mm, pp_px = HE_ESTIMATORS.get(name, (None, None))
+    return focal_mm, pp_px
+
+
+def _distortion_tables(raw: dict[str, Any]) -> list[Table]:
+    truth = _dict(raw.get("truth"))
+    truth_f = as_float(truth.get("focal_mm"))
+    rows = [
+        ["model", raw.get("model")],
+        ["focal length [mm]", raw.get("focal_mm")],
+        ["focal length 1-sigma [mm]", raw.get("focal_sigma_mm")],
+        ["principal point (x, y) [px]", raw.get("principal_point_px")],
+        ["principal point 1-sigma [px]", raw.get("principal_point_sigma_px")],
+        ["principal point from rotation [px]", raw.get("principal_point_rotation_px")],
+        ["residual RMS [px]", raw.get("residual_rms_px")],
+        ["hold-out residual RMS [px]", raw.get("holdout_rms_px")],
+    ]
+    tables = [Table(["quantity", "value"], rows, "camera model")]
+    models = _dict(raw.get("models"))
+    if models:
+        rows = []
+        for name, value in models.items():
+            data = _dict(value)
+            label = f"{name} (chosen)" if name == raw.get("model") else name
+            keys = ("holdout_rms_px", "residual_rms_px", "focal_mm")
+            rows.append([label] + [as_float(data.get(k)) for k in keys])
+        headers = ["model", "hold-out RMS [px]", "residual RMS [px]", "focal length [mm]"]
+        tables.append(Table(headers, rows, "camera models compared"))
+    classic = as_float(raw.get("angular_distance_classic_rad"))
+    calibrated = as_float(raw.get("angular_distance_calibrated_rad"))
+    if classic is not None or calibrated is not None:
+        ratio = calibrated / classic if classic and calibrated is not None else None
+        rows = [
+            ["classic (no distortion correction)", classic * ARCSEC_PER_RAD if classic else classic],
+            ["calibrated", calibrated * ARCSEC_PER_RAD if calibrated is not None else None],
+            ["calibrated / classic (He et al. 2011: 1/10 to 1/8)", ratio],
+        ]
+        tables.append(Table(["angular-distance deviation", "arcsec"], rows, "eq. 13 deviation"))
+    estimators = _dict(raw.get("estimators"))
+    if estimators:
+        headers = ["estimator", "focal length [mm]", "principal point [px]"]
+        if truth_f is not None:
+            headers.append("focal error vs truth [um]")
+        headers += ["He 2011 focal [mm]", "He 2011 principal point [px]"]
+        rows = []
+        for name, value in estimators.items():
+            data = _dict(value)
+            focal = as_float(data.get("focal_mm"))
+            row = [name, focal, data.get("principal_point_px")]
+            if truth_f is not None:
+                row.append((focal - truth_f) * UM_PER_MM if focal is not None else None)
+            paper_f, paper_pp = _he_paper(str(name))
+            rows.append(row + [paper_f, paper_pp])
+        caption = "focal length and principal point by estimator (He et al. 2011 simulation beside)"
+        tables.append(Table(headers, rows, caption))
+    if truth:
+        rows = []
+        for key, true_value in truth.items():
+            estimate = raw.get(key)
+            est, tru = as_float(estimate), as_float(true_value)
+            diff = est - tru if est is not None and tru is not None else None
+            if isinstance(estimate, list) and isinstance(true_value, list):
+                pairs = zip(estimate, true_value)
+                diffs = [as_float(a) - as_float(b) for a, b in pairs if None not in (as_float(a), as_float(b))]
+                diff = diffs if len(diffs) == len(estimate) else None
+            rows.append([key, estimate, true_value, diff])
+        headers = ["quantity", "estimate", "simulator truth", "estimate - truth"]
+        tables.append(Table(headers, rows, "camera model vs the simulator's truth"))
+    return tables
+
+
+def _magnitude_surface(pixels_px: np.ndarray, magnitude_px: np.ndarray) -> Surface | None:
+    x_lin = np.linspace(pixels_px[:, 0].min(), pixels_px[:, 0].max(), SURFACE_GRID)
+    y_lin = np.linspace(pixels_px[:, 1].min(), pixels_px[:, 1].max(), SURFACE_GRID)
+    x, y = np.meshgrid(x_lin, y_lin)
+    try:
+        z = griddata(pixels_px, magnitude_px, (x, y), method="linear")
+        nearest = griddata(pixels_px, magnitude_px, (x, y), method="nearest")
+    except (QhullError, ValueError):
+        return None
+    z = np.where(np.isfinite(z), z, nearest)
+    title = "distortion magnitude [px] over the detector (x, y in px)"
+    return Surface(x, y, z, title, "distortion [px]")
+
+
+def distortion(run: RunData, prefix: str, content: RunContent) -> None:
+    title, anchor = f"Distortion and camera model — {run.title}", f"{prefix}distortion"
+    raw = run.results["distortion"]
+    failed = _error_section(title, anchor, raw)
+    if failed:
+        content.sections.append(failed)
+        return
+    section = Section(title, _distortion_tables(raw), anchor)
+    arrays = run.arrays.get("distortion", {})
+    pixels = _array(arrays, "pixels_px", 2, 2)
+    displacement = _array(arrays, "displacement_px", 2, 2)
+    usable = pixels is not None and displacement is not None and len(pixels) == len(displacement)
+    if usable and np.isfinite(pixels).all() and np.isfinite(displacement).all():
+        fig = plots.distortion_figure(pixels, displacement)
+        _figure(content, section, f"{prefix}distortion", fig, "distortion map: measured - pinhole")
+        residuals = {}
+        for key in sorted(arrays):
+            if key.startswith("residual_"):
+                residual = _array(arrays, key, 2, 2)
+                if residual is not None and len(residual) == len(pixels):
+                    residuals[key[len("residual_") :]] = residual
+        if residuals:
+            fig = plots.residuals_figure(pixels, residuals)
+            _figure(content, section, f"{prefix}residuals", fig, "residual maps per camera model")
+        magnitude = np.hypot(displacement[:, 0], displacement[:, 1])
+        surface = _magnitude_surface(pixels, magnitude) if len(pixels) >= 3 else None
+        if surface is not None:
+            content.surfaces[f"{prefix}distortion_3d"] = surface
+            content.render_slots[f"{prefix}distortion_3d"] = section
+    else:
+        section.blocks.append(Note("no usable distortion arrays (results/distortion.npz)", "warn"))
+    content.sections.append(section)
+
+
+BUILDERS = {"reference-psf": reference_psf, "scurve": scurve, "distortion": distortion}
+
+
+def run_content(run: RunData, prefix: str) -> RunContent:
+    """Sections, figures and 3-D surfaces of one run (`prefix` keeps names unique)."""
+    content = RunContent()
+    for name, build in BUILDERS.items():
+        if name in run.results:
+            build(run, prefix, content)
+    others = [name for name in run.results if name not in BUILDERS]
+    if others:
+        rows = [[name, _dict(run.results[name]).get("error", "present")] for name in others]
+        note = Table(["section", "content"], rows, "other results sections (not plotted)")
+        content.sections.append(Section(f"Other results — {run.title}", [note]))
+    return content
+
+
+def _scalars(section: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in _dict(section).items():
+        if isinstance(value, bool | str) or as_float(value) is not None:
+            out[key] = value
+        elif isinstance(value, list) and len(value) <= 3 and all(as_float(v) is not None for v in value):
+            out[key] = value
+        elif isinstance(value, dict) and key in ("algorithms", "models", "estimators", "truth"):
+            out[key] = {str(k): _scalars(v) if isinstance(v, dict) else v for k, v in value.items()}
+    return out
+
+
+def key_figures(run: RunData) -> dict[str, Any]:
+    """The scalar results of each section (no arrays), for summary.json."""
+    figures = {name: _scalars(section) for name, section in run.results.items()}
+    distortion_data = figures.get("distortion", {})
+    for key in ("angular_distance_classic_rad", "angular_distance_calibrated_rad"):
+        rad = as_float(distortion_data.get(key))
+        if rad is not None:
+            distortion_data[key.replace("_rad", "_arcsec")] = rad * ARCSEC_PER_RAD
+    return figures
+
+
+def finite_or_none(value: Any) -> Any:
+    """`value` with non-finite floats replaced by None, recursively (strict JSON)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {str(k): finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [finite_or_none(v) for v in value]
+    return value
