@@ -238,7 +238,7 @@ class RichProgress:
 
 
 def make_progress(mode: str = "auto", stream: TextIO | None = None) -> Progress:
-    """"rich", "plain", "quiet", or "auto" (rich on a terminal, plain lines otherwise)."""
+    """ "rich", "plain", "quiet", or "auto" (rich on a terminal, plain lines otherwise)."""
     out = stream if stream is not None else sys.stdout
     if mode == "auto":
         mode = "rich" if out.isatty() else "plain"

@@ -343,7 +343,7 @@ class CollimatorEmulator:
         if n == 0:
             return regs
         for key in ("vendor", "model", "serial_number", "firmware"):
-            for i, value in enumerate(encode_string(getattr(identity, key), n)):
+            for i, value in enumerate(encode_string(getattr(identity, key)[: 2 * n], n)):
                 regs[getattr(self.map, key) + i] = value
         return regs
 

@@ -102,7 +102,7 @@ def ideal_image_mm(
 def distort_mm(
     x_mm: np.ndarray, y_mm: np.ndarray, d: DistortionSpec
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Distorted image point (mm about the principal point) = ideal + delta(ideal), He et al. eq. 8."""
+    """Distorted point (mm about the principal point) = ideal + delta(ideal), He et al. eq. 8."""
     x = np.asarray(x_mm, dtype=np.float64)
     y = np.asarray(y_mm, dtype=np.float64)
     r2 = x * x + y * y
@@ -140,5 +140,5 @@ def roi_bounds(roi: object) -> tuple[int, int, int, int]:
     else:
         vals = tuple(roi)  # type: ignore[arg-type]
     if len(vals) != 4 or any(int(v) != v for v in vals) or vals[2] < 1 or vals[3] < 1:
-        raise ValueError(f"roi must be (col0, row0, width, height) integers, size >= 1; got {roi!r}")
+        raise ValueError(f"roi must be integers (col0, row0, width, height), size >= 1: {roi!r}")
     return int(vals[0]), int(vals[1]), int(vals[2]), int(vals[3])

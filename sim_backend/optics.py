@@ -130,6 +130,8 @@ def monochromatic_otf(
     outside = np.hypot(*np.meshgrid(k, k)) > diameter_samples + 1.5
     otf[outside] = 0.0  # beyond the pupil-autocorrelation support: FFT rounding only
     u = np.fft.fftfreq(n_fft) * period_px  # wrapped sample positions in px
+    if n_fft % 2 == 0:
+        u[n_fft // 2] = 0.0  # the +-L/2 sample belongs to both sides: no net moment
     total = psf.sum()
     centroid = (
         float((psf.sum(axis=0) * u).sum() / total),

@@ -3,7 +3,7 @@
 With Noll normalisation the RMS of ``Z_j`` over the unit disc is 1, so a coefficient in waves is
 the RMS wavefront error of that term in waves. Index ``j >= 1``: 1 piston, 2/3 x/y tilt,
 4 defocus, 5/6 astigmatism, 7/8 y/x coma, 11 spherical. For ``m != 0`` even ``j`` carries
-``cos(m theta)`` and odd ``j`` carries ``sin(m theta)``; ``theta`` is measured from the pupil x axis.
+``cos(m theta)`` and odd ``j`` carries ``sin(m theta)``; ``theta`` is measured from pupil x.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import numpy as np
 
 
 def noll_to_nm(j: int) -> tuple[int, int]:
-    """Radial order ``n`` and signed azimuthal order ``m`` of Noll index ``j`` (m < 0: sine term)."""
+    """Radial order ``n`` and signed azimuthal order ``m`` of Noll index ``j`` (m < 0: sine)."""
     if j < 1:
         raise ValueError(f"Noll index must be >= 1, got {j}")
     n = 0

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.interfaces import STAGE_AXES, Camera, Collimator, Stage
+from station.analysis import geometry
 from station.config import BenchConfig
 from station.device_log import DeviceLog
 from station.errors import DeviceError
@@ -161,40 +162,34 @@ class Bench:
         s = self.config.sensor
         return ((s.width_px - 1) / 2.0, (s.height_px - 1) / 2.0)
 
+    def _nominal_camera(self) -> tuple[np.ndarray, float, float]:
+        s = self.config.sensor
+        return np.array(self.nominal_principal_point_px()), s.pixel_pitch_um, s.focal_length_mm
+
     def pose_for_pixel(self, x_px: float, y_px: float, roll_deg: float = 0.0) -> dict[str, float]:
         """Sensor mount: stage angles (U, V, W) that put the star at pixel (x, y), nominally.
 
         Nominal model: pinhole with the nominal focal length, principal point at the array
-        centre, no distortion, no misalignment; stage rotation `Rx(U) @ Ry(V) @ Rz(W)`
-        (docs/architecture.md).
+        centre, no distortion, no misalignment. `roll_deg` rolls the platform about its own Z
+        axis (the boresight) after the tilt (docs/architecture.md).
         """
-        cx, cy = self.nominal_principal_point_px()
-        pitch_mm = self.config.sensor.pixel_pitch_um * 1e-3
-        f_mm = self.config.sensor.focal_length_mm
-        s = np.array([-(x_px - cx) * pitch_mm, -(y_px - cy) * pitch_mm, f_mm])
-        s /= np.linalg.norm(s)
-        w = math.radians(roll_deg)
-        # s_sensor = Rz(W).T @ Ry(V).T @ Rx(U).T @ z, so Rz(W) @ s = (-sinV cosU, sinU, cosU cosV)
-        sx, sy, sz = (
-            math.cos(w) * s[0] - math.sin(w) * s[1],
-            math.sin(w) * s[0] + math.cos(w) * s[1],
-            s[2],
-        )
-        u_deg = math.degrees(math.asin(max(-1.0, min(1.0, sy))))
-        v_deg = math.degrees(math.atan2(-sx, sz))
-        return {"U": u_deg, "V": v_deg, "W": roll_deg}
+        centre, pitch_um, focal_mm = self._nominal_camera()
+        ideal_mm = geometry.pixels_to_mm(np.array([[x_px, y_px]]), centre, pitch_um)
+        direction = geometry.ideal_mm_to_direction(ideal_mm, focal_mm)[0]
+        # The roll about the platform Z turns the sensor-frame direction about Z first.
+        direction = geometry.rot_z(roll_deg) @ direction
+        u_deg, v_deg, _ = geometry.pose_for_direction(direction[None])[0]
+        u, v, w = geometry.body_roll_pose(float(u_deg), float(v_deg), roll_deg)
+        return {"U": u, "V": v, "W": w}
 
     def predicted_pixel(self, pose: Mapping[str, float]) -> tuple[float, float]:
         """Sensor mount: nominal pixel of the star for a stage pose (inverse of pose_for_pixel)."""
-        u, v, w = (math.radians(pose.get(a, 0.0)) for a in ("U", "V", "W"))
-        s = np.array([-math.sin(v) * math.cos(u), math.sin(u), math.cos(u) * math.cos(v)])
-        s = np.array(
-            [math.cos(w) * s[0] + math.sin(w) * s[1], -math.sin(w) * s[0] + math.cos(w) * s[1], s[2]]
-        )
-        cx, cy = self.nominal_principal_point_px()
-        pitch_mm = self.config.sensor.pixel_pitch_um * 1e-3
-        f_mm = self.config.sensor.focal_length_mm
-        return (cx - f_mm * s[0] / s[2] / pitch_mm, cy - f_mm * s[1] / s[2] / pitch_mm)
+        centre, pitch_um, focal_mm = self._nominal_camera()
+        direction = geometry.star_directions_sensor([dict(pose)])
+        pixel = geometry.mm_to_pixels(
+            geometry.direction_to_ideal_mm(direction, focal_mm), centre, pitch_um
+        )[0]
+        return float(pixel[0]), float(pixel[1])
 
 
 # ---------------------------------------------------------------- assembly

@@ -387,7 +387,9 @@ class Run:
         try:
             header = json.loads(header_path.read_text(encoding="utf-8"))
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise RunFileError(f"{header_path} is not valid JSON ({exc}); the run is damaged")
+            raise RunFileError(
+                f"{header_path} is not valid JSON ({exc}); the run is damaged"
+            ) from exc
         if not isinstance(header, dict) or header.get("format") != RUN_FORMAT:
             raise RunFileError(f"{header_path} is not a run header of this station")
         if int(header.get("format_version", 0)) > RUN_FORMAT_VERSION:
@@ -466,7 +468,7 @@ class Run:
                 frames = data["frames"]
                 timestamps_s = data["timestamps_s"]
         except (OSError, ValueError, KeyError) as exc:
-            raise RunFileError(f"{path} is unreadable ({exc}); the step file is damaged")
+            raise RunFileError(f"{path} is unreadable ({exc}); the step file is damaged") from exc
         return StepRecord.from_info(info, frames, timestamps_s)
 
     def steps(self) -> Iterator[StepRecord]:
@@ -553,7 +555,9 @@ class Run:
         try:
             return json.loads(self.results_path.read_text(encoding="utf-8"))
         except json.JSONDecodeError as exc:
-            raise RunFileError(f"{self.results_path} is not valid JSON ({exc}); rerun analysis")
+            raise RunFileError(
+                f"{self.results_path} is not valid JSON ({exc}); rerun analysis"
+            ) from exc
 
     def write_results(self, name: str, section: Mapping[str, Any]) -> None:
         """Set ``results.json[name] = section`` (atomic rewrite of the whole file)."""

@@ -16,7 +16,7 @@ from typing import Any
 DASH = "—"
 
 
-def fmt(value: Any, digits: int = 4) -> str:
+def fmt(value: Any, digits: int = 6) -> str:
     """A number with `digits` significant digits, text as is, missing values as a dash."""
     if value is None or value == "":
         return DASH
@@ -164,7 +164,8 @@ def render_page(page: Page) -> str:
     out.append('<h2 id="signoff">Sign-off</h2>')
     rows = [[label, value] for label, value in page.signoff_rows]
     rows.append(["result against the acceptance limits", page.signoff_verdict])
-    out.append('<div class="signoff">' + table_html(Table(["item", "value"], rows)) + "</div>")
+    out.append('<div class="signoff">' + table_html(Table(["item", "value"], rows)))
+    out.append(table_html(page.checks) + "</div>")
     out.append(
         '<div class="sig"><div>Operator: name, signature, date</div>'
         "<div>Reviewer: name, signature, date</div></div>"

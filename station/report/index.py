@@ -40,8 +40,15 @@ def write_index(paths: list, out: Path | str, title: str = "Calibration reports"
         first = runs[0] if runs and isinstance(runs[0], dict) else {}
         href = os.path.relpath(html_path.resolve(), out.parent.resolve())
         verdict = str(summary.get("verdict", "—"))
-        rows.append((href, first.get("run_id") or html_path.parent.name, first.get("procedure"),
-                     verdict, len(runs)))
+        rows.append(
+            (
+                href,
+                first.get("run_id") or html_path.parent.name,
+                first.get("procedure"),
+                verdict,
+                len(runs),
+            )
+        )
     body = []
     for href, run_id, procedure, verdict, n_runs in rows:
         css = verdict if verdict in ("PASS", "FAIL") else "MISSING"

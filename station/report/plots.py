@@ -69,17 +69,20 @@ def epsf_figure(samples: np.ndarray, oversampling: int) -> Figure:
     else:
         cy, cx = (n_rows - 1) / 2, (n_cols - 1) / 2
     r_px = np.hypot(rows - cy, cols - cx) / m
-    ax_prof.plot(r_px.ravel(), samples.ravel() / peak, ".", ms=2, alpha=0.4, label="samples")
-    edges = np.arange(0.0, r_px.max() + 0.5 / m, 0.5 / m)
+    ax_prof.plot(r_px.ravel(), samples.ravel() / peak, ".", ms=4, alpha=0.5, label="samples")
+    edges = np.arange(0.0, r_px.max() + 1.0 / m, 1.0 / m)
     mean = _radial_mean(r_px, samples / peak, edges)
-    ax_prof.plot(0.5 * (edges[:-1] + edges[1:]), mean, "-", color="C1", label="radial mean")
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    keep = np.isfinite(mean)
+    ax_prof.plot(centres[keep], mean[keep], "-", color="C1", label="radial mean (1/M px bins)")
     ax_prof.set(title="radial profile about the CoG", xlabel="radius [px]")
     ax_prof.set_ylabel("relative intensity")
     ax_prof.legend()
     ax_prof.grid(alpha=0.3)
 
     freq, amplitude = epsf_spectrum(samples, m)
-    ax_spec.semilogy(freq, np.clip(amplitude, 1e-8, None), "-", color="C2")
+    shown = amplitude > 1e-12  # below that is rounding noise of the FFT
+    ax_spec.semilogy(freq[shown], amplitude[shown], "-", color="C2")
     ax_spec.axvline(m / 2, color="C3", ls="--", label=f"grid Nyquist M/2 = {m / 2:g} cycles/px")
     ax_spec.axvline(0.5, color="0.5", ls=":", label="detector Nyquist 0.5 cycles/px")
     ax_spec.set(title="spectrum (radial mean of |FFT|)", xlabel="spatial frequency [cycles/px]")
@@ -137,11 +140,20 @@ def _quiver(ax, xy_px: np.ndarray, vectors_px: np.ndarray, title: str) -> None:
     scale = longest / (0.08 * span)  # longest arrow is 8 % of the field
     # Vectors are in image coordinates (y down); the y axis is inverted, so draw them as data.
     arrows = ax.quiver(
-        xy_px[:, 0], xy_px[:, 1], vectors_px[:, 0], vectors_px[:, 1],
-        magnitude, angles="xy", scale_units="xy", scale=scale, cmap="viridis", width=0.003,
+        xy_px[:, 0],
+        xy_px[:, 1],
+        vectors_px[:, 0],
+        vectors_px[:, 1],
+        magnitude,
+        angles="xy",
+        scale_units="xy",
+        scale=scale,
+        cmap="viridis",
+        width=0.003,
     )
-    ax.quiverkey(arrows, 0.85, 1.02, longest, f"{longest:.3g} px", labelpos="E", coordinates="axes")
-    _image_axes(ax, title)
+    ax.quiverkey(arrows, 0.80, 1.03, longest, f"{longest:.3g} px", labelpos="E", coordinates="axes")
+    _image_axes(ax, "")
+    ax.set_title(title, loc="left")
 
 
 def distortion_figure(pixels_px: np.ndarray, displacement_px: np.ndarray) -> Figure:
@@ -150,7 +162,9 @@ def distortion_figure(pixels_px: np.ndarray, displacement_px: np.ndarray) -> Fig
     ax_vec, ax_mag = fig.subplots(1, 2)
     _quiver(ax_vec, pixels_px, displacement_px, f"distortion vectors ({len(pixels_px)} points)")
     magnitude = np.hypot(displacement_px[:, 0], displacement_px[:, 1])
-    _magnitude_map(fig, ax_mag, pixels_px, magnitude, f"distortion magnitude (max {magnitude.max():.3g} px)")
+    _magnitude_map(
+        fig, ax_mag, pixels_px, magnitude, f"distortion magnitude (max {magnitude.max():.3g} px)"
+    )
     return fig
 
 

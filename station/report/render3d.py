@@ -29,7 +29,8 @@ WINDOW_PX = (900, 650)
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
 HELP_GL = (
     "VTK needs Mesa EGL for off-screen rendering (apt install libegl1 libegl-mesa0 "
-    "libgl1-mesa-dri), or OSMesa (libosmesa6 with VTK_DEFAULT_OPENGL_WINDOW=vtkOSOpenGLRenderWindow)"
+    "libgl1-mesa-dri), or OSMesa (libosmesa6 with "
+    "VTK_DEFAULT_OPENGL_WINDOW=vtkOSOpenGLRenderWindow)"
 )
 
 
@@ -110,7 +111,9 @@ def render_surfaces(
         spec = {}
         for name, surface in surfaces.items():
             arrays[f"x_{name}"], arrays[f"y_{name}"], arrays[f"z_{name}"] = (
-                surface.x, surface.y, surface.z
+                surface.x,
+                surface.y,
+                surface.z,
             )
             spec[name] = {"title": surface.title, "z_label": surface.z_label}
         np.savez(Path(job) / "surfaces.npz", **arrays)
@@ -159,9 +162,28 @@ def _render_child(job: Path, out_dir: Path) -> None:
         height = (z - z.min()) / z_range * 0.4 * span
         grid = pyvista.StructuredGrid(x, -y, height)  # -y: image rows run downwards
         grid.point_data[spec[name]["z_label"]] = z.ravel(order="F")
-        plotter.add_mesh(grid, scalars=spec[name]["z_label"], cmap="viridis", smooth_shading=True)
+        bar = {
+            "title": spec[name]["z_label"],
+            "fmt": "%.3g",
+            "vertical": True,
+            "position_x": 0.88,
+            "position_y": 0.2,
+            "height": 0.6,
+            "width": 0.06,
+        }
+        low = min(0.0, float(z.min()))  # non-negative data: colour scale from 0
+        plotter.add_mesh(
+            grid,
+            scalars=spec[name]["z_label"],
+            cmap="viridis",
+            smooth_shading=True,
+            clim=(low, float(z.max())),
+            scalar_bar_args=bar,
+        )
         plotter.add_text(spec[name]["title"], font_size=11)
         plotter.view_isometric()
+        plotter.camera.elevation = 15.0  # look a little more from above
+        plotter.camera.zoom(0.95)
         plotter.screenshot(str(out_dir / f"{name}.png"))
         plotter.close()
 

@@ -130,7 +130,9 @@ def read_status(path: Path | None, problems: list[str]) -> RunStatus:
         if isinstance(event, dict) and event.get("event") == "stop":
             stop = event
     if bad_lines:
-        problems.append(f"{EVENTS_FILE}: {bad_lines} line(s) are not JSON (torn write?) and were skipped")
+        problems.append(
+            f"{EVENTS_FILE}: {bad_lines} line(s) are not JSON (torn write?) and were skipped"
+        )
     if stop is None:
         return RunStatus("incomplete", "no stop event: the run is still going or was killed")
     status = str(stop.get("status", "unknown"))
@@ -138,7 +140,9 @@ def read_status(path: Path | None, problems: list[str]) -> RunStatus:
     return RunStatus(status, str(message))
 
 
-def _read_arrays(root: Path, run_dir: Path, problems: list[str]) -> dict[str, dict[str, np.ndarray]]:
+def _read_arrays(
+    root: Path, run_dir: Path, problems: list[str]
+) -> dict[str, dict[str, np.ndarray]]:
     arrays: dict[str, dict[str, np.ndarray]] = {}
     for procedure, name in ARRAY_FILES.items():
         path = _safe_file(root, run_dir, name, problems)
@@ -182,7 +186,9 @@ def load_runs(run_dir: Path) -> list[RunData]:
     """
     root = Path(run_dir)
     if not root.is_dir():
-        raise RunFileError(f"{root}: not a directory; pass a run directory written by `station run`")
+        raise RunFileError(
+            f"{root}: not a directory; pass a run directory written by `station run`"
+        )
     children = sub_run_dirs(root)
     has_own = (root / RUN_FILE).is_file()
     if not has_own and not children:

@@ -119,7 +119,9 @@ def reference_psf(run: RunData, prefix: str, content: RunContent) -> None:
         caption = "estimated sub-pixel offsets of the grid images"
         if len(offsets) > MAX_TABLE_ROWS:
             caption += f" (first {MAX_TABLE_ROWS} of {len(offsets)})"
-        section.blocks.append(Table(["image", "offset (dx, dy) [px]", "relative flux"], rows, caption))
+        section.blocks.append(
+            Table(["image", "offset (dx, dy) [px]", "relative flux"], rows, caption)
+        )
     truth = _dict(raw.get("truth"))
     if truth:
         rows = [[key, raw.get(key), value] for key, value in truth.items()]
@@ -258,7 +260,10 @@ def _distortion_tables(raw: dict[str, Any]) -> list[Table]:
     if classic is not None or calibrated is not None:
         ratio = calibrated / classic if classic and calibrated is not None else None
         rows = [
-            ["classic (no distortion correction)", classic * ARCSEC_PER_RAD if classic else classic],
+            [
+                "classic (no distortion correction)",
+                classic * ARCSEC_PER_RAD if classic else classic,
+            ],
             ["calibrated", calibrated * ARCSEC_PER_RAD if calibrated is not None else None],
             ["calibrated / classic (He et al. 2011: 1/10 to 1/8)", ratio],
         ]
@@ -288,7 +293,11 @@ def _distortion_tables(raw: dict[str, Any]) -> list[Table]:
             diff = est - tru if est is not None and tru is not None else None
             if isinstance(estimate, list) and isinstance(true_value, list):
                 pairs = zip(estimate, true_value)
-                diffs = [as_float(a) - as_float(b) for a, b in pairs if None not in (as_float(a), as_float(b))]
+                diffs = [
+                    as_float(a) - as_float(b)
+                    for a, b in pairs
+                    if None not in (as_float(a), as_float(b))
+                ]
                 diff = diffs if len(diffs) == len(estimate) else None
             rows.append([key, estimate, true_value, diff])
         headers = ["quantity", "estimate", "simulator truth", "estimate - truth"]
@@ -366,7 +375,11 @@ def _scalars(section: Any) -> dict[str, Any]:
     for key, value in _dict(section).items():
         if isinstance(value, bool | str) or as_float(value) is not None:
             out[key] = value
-        elif isinstance(value, list) and len(value) <= 3 and all(as_float(v) is not None for v in value):
+        elif (
+            isinstance(value, list)
+            and len(value) <= 3
+            and all(as_float(v) is not None for v in value)
+        ):
             out[key] = value
         elif isinstance(value, dict) and key in ("algorithms", "models", "estimators", "truth"):
             out[key] = {str(k): _scalars(v) if isinstance(v, dict) else v for k, v in value.items()}

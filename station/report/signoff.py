@@ -125,7 +125,9 @@ def evaluate(limits: dict[str, Any], runs: list[RunData]) -> list[Check]:
         spec = LIMITS.get(key)
         if spec is None:
             checks.append(
-                Check(key, key, "—", None, None, "", "UNKNOWN", "limit name not known; check spelling")
+                Check(
+                    key, key, "—", None, None, "", "UNKNOWN", "limit name not known; check spelling"
+                )
             )
             continue
         limit = as_float(raw_limit)
@@ -139,7 +141,9 @@ def evaluate(limits: dict[str, Any], runs: list[RunData]) -> list[Check]:
             if not isinstance(section, dict) or "error" in section:
                 error = section.get("error") if isinstance(section, dict) else "not an object"
                 note = f"{spec.section} analysis failed: {error}"
-                checks.append(Check(key, spec.section, run.label, limit, None, spec.unit, "MISSING", note))
+                checks.append(
+                    Check(key, spec.section, run.title, limit, None, spec.unit, "MISSING", note)
+                )
                 continue
             for name, value, note in spec.extract(section):
                 if value is not None and math.isnan(value):
@@ -148,7 +152,7 @@ def evaluate(limits: dict[str, Any], runs: list[RunData]) -> list[Check]:
                     verdict, note = "INVALID", f"limit {raw_limit!r} is not a number"
                 else:
                     verdict = _verdict(limit, value)
-                checks.append(Check(key, name, run.label, limit, value, spec.unit, verdict, note))
+                checks.append(Check(key, name, run.title, limit, value, spec.unit, verdict, note))
     return checks
 
 
@@ -158,7 +162,8 @@ def overall_verdict(checks: list[Check], runs: list[RunData]) -> tuple[str, list
     failed = [c for c in checks if c.verdict == "FAIL"]
     for check in failed:
         reasons.append(
-            f"{check.name} = {check.value:.6g} {check.unit} exceeds limit {check.limit:g} {check.unit}"
+            f"{check.name} = {check.value:.6g} {check.unit} "
+            f"exceeds limit {check.limit:g} {check.unit}"
         )
     for run in runs:
         if run.status.status != "success":

@@ -61,9 +61,7 @@ def _do_renders(surfaces: dict, out_dir: Path, enabled: bool) -> dict[str, tuple
 
 def _checks_table(checks) -> Table:
     headers = ["limit", "quantity", "run", "limit value", "measured", "unit", "verdict", "note"]
-    rows = [
-        [c.key, c.name, c.run, c.limit, c.value, c.unit, c.verdict, c.note] for c in checks
-    ]
+    rows = [[c.key, c.name, c.run, c.limit, c.value, c.unit, c.verdict, c.note] for c in checks]
     caption = "each limit of [acceptance] in config.toml against the measured value (<= passes)"
     return Table(headers, rows, caption)
 
@@ -152,7 +150,9 @@ def write_report(run_dir: Path | str, out_dir: Path | str | None = None, *, rend
         title=f"Calibration report — {main.title}",
         verdict=verdict,
         reasons=reasons,
-        status_rows=[[r.title, r.meta.get("procedure"), r.status.status, r.status.message] for r in runs],
+        status_rows=[
+            [r.title, r.meta.get("procedure"), r.status.status, r.status.message] for r in runs
+        ],
         checks=_checks_table(checks),
         sections=sections,
         signoff_rows=[

@@ -54,16 +54,30 @@ def results(scurve_rms_px: float = 0.004) -> dict:
             "energy_above_nyquist": 1.2e-4,
             "m_sufficient": True,
             "recommended_m": 4,
-            "estimated_offsets_px": [[-0.5 + 0.25 * i, -0.5 + 0.25 * j] for j in range(4) for i in range(4)],
+            "estimated_offsets_px": [
+                [-0.5 + 0.25 * i, -0.5 + 0.25 * j] for j in range(4) for i in range(4)
+            ],
             "flux_relative": [1.0] * 16,
         },
         "scurve": {
             "default_algorithm": "resampling",
             "algorithms": {
-                "cog": {"rms_x_px": 0.040, "rms_y_px": 0.041, "pv_x_px": 0.11, "pv_y_px": 0.11,
-                        "random_x_px": 0.002, "random_y_px": 0.002},
-                "resampling": {"rms_x_px": scurve_rms_px, "rms_y_px": 0.005, "pv_x_px": 0.012,
-                               "pv_y_px": 0.013, "random_x_px": 0.002, "random_y_px": 0.002},
+                "cog": {
+                    "rms_x_px": 0.040,
+                    "rms_y_px": 0.041,
+                    "pv_x_px": 0.11,
+                    "pv_y_px": 0.11,
+                    "random_x_px": 0.002,
+                    "random_y_px": 0.002,
+                },
+                "resampling": {
+                    "rms_x_px": scurve_rms_px,
+                    "rms_y_px": 0.005,
+                    "pv_x_px": 0.012,
+                    "pv_y_px": 0.013,
+                    "random_x_px": 0.002,
+                    "random_y_px": 0.002,
+                },
             },
             "truth": {"cog": {"rms_x_px": 0.0400, "rms_y_px": 0.0401}},
         },
@@ -133,8 +147,11 @@ def make_run(
     (run_dir / "results.json").write_text(json.dumps(sections), encoding="utf-8")
     if arrays:
         (run_dir / "results").mkdir(exist_ok=True)
-        np.savez(run_dir / "results/reference_epsf.npz", samples=epsf_samples(),
-                 oversampling=OVERSAMPLING)
+        np.savez(
+            run_dir / "results/reference_epsf.npz",
+            samples=epsf_samples(),
+            oversampling=OVERSAMPLING,
+        )
         np.savez(run_dir / "results/scurve.npz", **scurve_arrays())
         np.savez(run_dir / "results/distortion.npz", **distortion_arrays())
     return run_dir
@@ -143,3 +160,15 @@ def make_run(
 @pytest.fixture
 def good_run(tmp_path: Path) -> Path:
     return make_run(tmp_path / "good")
+
+
+@pytest.fixture
+def run_factory():
+    """`make_run` itself, for tests that need a variant run."""
+    return make_run
+
+
+@pytest.fixture
+def base_results() -> dict:
+    """A fresh copy of the complete results.json sections."""
+    return results()

@@ -1,0 +1,556 @@
+"""Camera models of a star sensor, fitted jointly with the mounting misalignment.
+
+A model maps a direction in the sensor frame to a pixel (docs/architecture.md): pinhole after
+He et al. eq. 1 (``x_mm = -f s_x / s_z``), then *distorted = ideal + delta(ideal)* in mm about the
+principal point, then ``x_px = cx + x_mm / pitch_mm``. The fit takes (reference direction,
+measured pixel) pairs; the reference directions are *nominal*: the sensor-frame directions the
+stage poses give with no misalignment. The sensor sits on the stage with an unknown small
+rotation ``M`` (3 angles, fitted unless ``fit_misalignment=False``), so the true direction is
+``M.T @ s_nominal``.
+
+Models (`MODEL_NAMES`): ``pinhole`` (focal length, principal point), ``brown`` (eq. 8),
+``polynomial`` (eq. 9, ``order`` 3-5), ``zernike`` (eq. 10-11, ``n_max``, ``m_max``) and
+``partition`` (section 3.2.4: a global brown model plus a grid of regions with their own affine
+correction, similar neighbours merged). In every model the linear part is the pinhole's, so
+`focal_mm` and `principal_point_px` mean the same (see `distortion_models`).
+
+Parameter standard errors come from the Jacobian at the solution, scaled by the residual variance
+or by a given pixel sigma. Residual RMS values are per coordinate: ``sqrt(mean(residuals**2))``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from station.analysis import geometry
+from station.analysis.distortion_models import (
+    BrownDistortion,
+    PartitionCorrection,
+    PolynomialDistortion,
+    ZernikeDistortion,
+    fit_partition_correction,
+)
+from station.errors import AnalysisError
+
+MODEL_NAMES = ("pinhole", "brown", "polynomial", "zernike", "partition")
+
+_GX = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+_GY = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+_GZ = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+
+
+class _NoDistortion:
+    """The pinhole's empty distortion field."""
+
+    names: list[str] = []
+    n_params = 0
+
+    def delta(self, xy_mm: np.ndarray, d: np.ndarray) -> np.ndarray:
+        return np.zeros_like(xy_mm)
+
+    def jac_params(self, xy_mm: np.ndarray, d: np.ndarray) -> np.ndarray:
+        return np.zeros((len(xy_mm), 2, 0))
+
+    def jac_xy(self, xy_mm: np.ndarray, d: np.ndarray) -> np.ndarray:
+        return np.zeros((len(xy_mm), 2, 2))
+
+
+def _distortion_for(name: str, norm_mm: float, fit_misalignment: bool, options: dict):
+    """The distortion field of model `name` (the partition's global part is brown)."""
+    tilt_terms = not fit_misalignment
+    if name == "pinhole":
+        return _NoDistortion()
+    if name in ("brown", "partition"):
+        return BrownDistortion(fit_p3=bool(options.get("fit_p3", True)))
+    if name == "polynomial":
+        return PolynomialDistortion(int(options.get("order", 3)), norm_mm, tilt_terms)
+    if name == "zernike":
+        return ZernikeDistortion(
+            norm_mm, int(options.get("n_max", 7)), int(options.get("m_max", 3)), tilt_terms
+        )
+    raise AnalysisError(f"unknown camera model {name!r}; choose one of {', '.join(MODEL_NAMES)}.")
+
+
+def _misalignment_matrix(m_rad: np.ndarray) -> np.ndarray:
+    return geometry.rotation_uvw(*np.degrees(m_rad))
+
+
+@dataclass(frozen=True)
+class DistortionGrid:
+    """Distortion look-up table on a grid of measured pixel positions.
+
+    ``ideal_px = measured_px + correction`` at node ``[row j, col i]`` = ``(x_px[i], y_px[j])``;
+    the ideal pixel is the pinhole image ``cx + x_mm / pitch_mm`` of the same direction.
+    """
+
+    x_px: np.ndarray
+    y_px: np.ndarray
+    correction_x_px: np.ndarray
+    correction_y_px: np.ndarray
+
+
+@dataclass
+class CameraModelFit:
+    """A fitted camera model. Units: mm, px, deg; arrays [n, 2] pixels and [n, 3] directions.
+
+    `params` holds every fitted parameter by name (``focal_mm``, ``cx_px``, ``cy_px``,
+    ``m_u_deg``, ``m_v_deg``, ``m_w_deg``, then the distortion terms in mm units); `covariance`
+    is over `param_names` in the same order and units. A principal point or misalignment held
+    fixed appears in `params` but not in `param_names`.
+    """
+
+    name: str
+    params: dict[str, float]
+    param_names: list[str]
+    covariance: np.ndarray
+    param_sigma: dict[str, float]
+    residuals_px: np.ndarray
+    pitch_um: float
+    width_px: int
+    height_px: int
+    options: dict[str, Any]
+    distortion: Any = field(repr=False)
+    distortion_params: np.ndarray = field(repr=False)
+    partition: PartitionCorrection | None = field(default=None, repr=False)
+
+    @property
+    def focal_mm(self) -> float:
+        return self.params["focal_mm"]
+
+    @property
+    def focal_sigma_mm(self) -> float:
+        return self.param_sigma.get("focal_mm", 0.0)
+
+    @property
+    def principal_point_px(self) -> np.ndarray:
+        return np.array([self.params["cx_px"], self.params["cy_px"]])
+
+    @property
+    def principal_point_sigma_px(self) -> np.ndarray:
+        return np.array([self.param_sigma.get("cx_px", 0.0), self.param_sigma.get("cy_px", 0.0)])
+
+    @property
+    def misalignment_deg(self) -> np.ndarray:
+        return np.array([self.params[k] for k in ("m_u_deg", "m_v_deg", "m_w_deg")])
+
+    @property
+    def misalignment_sigma_deg(self) -> np.ndarray:
+        return np.array([self.param_sigma.get(k, 0.0) for k in ("m_u_deg", "m_v_deg", "m_w_deg")])
+
+    @property
+    def rms_px(self) -> float:
+        return float(np.sqrt(np.mean(self.residuals_px**2)))
+
+    @property
+    def n_points(self) -> int:
+        return len(self.residuals_px)
+
+    @property
+    def pitch_mm(self) -> float:
+        return self.pitch_um * 1e-3
+
+    # -- forward and inverse ---------------------------------------------------------------
+    def distort_mm(self, ideal_mm: np.ndarray) -> np.ndarray:
+        """Distorted image points [n, 2] mm of ideal points [n, 2] mm (about the principal point)."""
+        ideal_mm = np.atleast_2d(np.asarray(ideal_mm, dtype=float))
+        out = ideal_mm + self.distortion.delta(ideal_mm, self.distortion_params)
+        if self.partition is not None:
+            out = out + self.partition.delta_mm(ideal_mm)
+        return out
+
+    def _distort_jac_xy(self, ideal_mm: np.ndarray) -> np.ndarray:
+        jac = np.eye(2) + self.distortion.jac_xy(ideal_mm, self.distortion_params)
+        if self.partition is not None:
+            jac = jac + self.partition.jac_xy(ideal_mm)
+        return jac
+
+    def undistort_mm(self, distorted_mm: np.ndarray, iterations: int = 20) -> np.ndarray:
+        """Ideal points [n, 2] mm whose distorted image is `distorted_mm` [n, 2] (Newton)."""
+        target = np.atleast_2d(np.asarray(distorted_mm, dtype=float))
+        ideal = target.copy()
+        for _ in range(iterations):
+            err = self.distort_mm(ideal) - target
+            ideal = ideal - np.linalg.solve(self._distort_jac_xy(ideal), err[..., None])[..., 0]
+            if np.max(np.abs(err)) < 1e-12:
+                break
+        return ideal
+
+    def project(self, directions_sensor: np.ndarray) -> np.ndarray:
+        """Pixels [n, 2] of directions [n, 3] in the sensor frame."""
+        ideal = geometry.direction_to_ideal_mm(directions_sensor, self.focal_mm)
+        return self.principal_point_px + self.distort_mm(ideal) / self.pitch_mm
+
+    def project_nominal(self, directions_nominal: np.ndarray) -> np.ndarray:
+        """Pixels [n, 2] of nominal (stage, M = I) directions [n, 3], applying the misalignment."""
+        return self.project(geometry.apply_misalignment(directions_nominal, self.misalignment_deg))
+
+    def undistort(self, pixels: np.ndarray) -> np.ndarray:
+        """Pinhole-equivalent pixels [n, 2] (distortion removed) of measured pixels [n, 2]."""
+        dist_mm = geometry.pixels_to_mm(pixels, self.principal_point_px, self.pitch_um)
+        return self.principal_point_px + self.undistort_mm(dist_mm) / self.pitch_mm
+
+    def inverse(self, pixels: np.ndarray, nominal: bool = False) -> np.ndarray:
+        """Unit directions [n, 3] of measured pixels [n, 2]: sensor frame (eq. 1), or the nominal
+        stage frame (misalignment removed) with ``nominal=True``."""
+        dist_mm = geometry.pixels_to_mm(pixels, self.principal_point_px, self.pitch_um)
+        w = geometry.ideal_mm_to_direction(self.undistort_mm(dist_mm), self.focal_mm)
+        return w @ geometry.rotation_uvw(*self.misalignment_deg).T if nominal else w
+
+    # -- exports ---------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready summary: parameters, standard errors, covariance, residual RMS."""
+        return {
+            "model": self.name,
+            "options": dict(self.options),
+            "params": {k: float(v) for k, v in self.params.items()},
+            "param_sigma": {k: float(v) for k, v in self.param_sigma.items()},
+            "param_names": list(self.param_names),
+            "covariance": self.covariance.tolist(),
+            "focal_mm": self.focal_mm,
+            "focal_sigma_mm": self.focal_sigma_mm,
+            "principal_point_px": self.principal_point_px.tolist(),
+            "principal_point_sigma_px": self.principal_point_sigma_px.tolist(),
+            "misalignment_deg": self.misalignment_deg.tolist(),
+            "misalignment_sigma_deg": self.misalignment_sigma_deg.tolist(),
+            "rms_px": self.rms_px,
+            "n_points": self.n_points,
+            "pitch_um": self.pitch_um,
+            "width_px": self.width_px,
+            "height_px": self.height_px,
+            "partition": None if self.partition is None else self.partition.to_dict(),
+        }
+
+    def opencv(self, max_p3_error_px: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+        """OpenCV camera matrix K (3 x 3) and distortion ``(k1, k2, p1, p2, k3)``.
+
+        Object points must be in OpenCV's camera frame, ``geometry.to_opencv_frame(s)``. With
+        ``x' = X / Z`` the station's ``x_mm = f x'``, so the mapping is exact for pinhole and for
+        brown without p3: ``fx = fy = f / pitch``, ``k1_cv = k1 f^2``, ``k2_cv = k2 f^4``,
+        ``k3_cv = k3 f^6``, ``p1_cv = f p2`` and ``p2_cv = f p1`` (swapped). OpenCV has no p3: it
+        is dropped, which is allowed only if it moves no point of the array by more than
+        `max_p3_error_px`. Other models raise `AnalysisError`: use `lookup_grid` for them.
+        """
+        if self.name not in ("pinhole", "brown"):
+            raise AnalysisError(
+                f"the {self.name} model has no OpenCV form; export its lookup_grid() instead."
+            )
+        f = self.focal_mm
+        cx, cy = self.principal_point_px
+        k = np.array([[f / self.pitch_mm, 0.0, cx], [0.0, f / self.pitch_mm, cy], [0.0, 0.0, 1.0]])
+        if self.name == "pinhole":
+            return k, np.zeros(5)
+        k1, k2, k3, p1, p2, p3 = self.distortion.coefficients(self.distortion_params)
+        r2_max = float(np.sum(self._half_size_mm() ** 2))
+        p3_px = abs(p3) * r2_max * (abs(p1) + abs(p2)) * 3.0 * r2_max / self.pitch_mm
+        if p3_px > max_p3_error_px:
+            raise AnalysisError(
+                f"dropping p3 = {p3:.3g} mm^-2 would move corner points by up to {p3_px:.3g} px "
+                f"(> {max_p3_error_px} px); refit with fit_p3=False for an OpenCV export."
+            )
+        dist = np.array([k1 * f**2, k2 * f**4, f * p2, f * p1, k3 * f**6])
+        return k, dist
+
+    def _half_size_mm(self) -> np.ndarray:
+        return np.array([self.width_px, self.height_px]) * 0.5 * self.pitch_mm
+
+    def lookup_grid(self, n: int = 33) -> DistortionGrid:
+        """Correction LUT on an n x n grid of measured pixels spanning the whole array."""
+        xs = np.linspace(0.0, self.width_px - 1.0, n)
+        ys = np.linspace(0.0, self.height_px - 1.0, n)
+        gx, gy = np.meshgrid(xs, ys)
+        measured = np.column_stack([gx.ravel(), gy.ravel()])
+        corr = self.undistort(measured) - measured
+        return DistortionGrid(xs, ys, corr[:, 0].reshape(n, n), corr[:, 1].reshape(n, n))
+
+
+def _as_nominal_directions(references: Any) -> np.ndarray:
+    """Nominal directions [n, 3] from an array of unit vectors or a sequence of pose dicts."""
+    if isinstance(references, np.ndarray) or (
+        isinstance(references, Sequence) and references and not isinstance(references[0], Mapping)
+    ):
+        s = np.atleast_2d(np.asarray(references, dtype=float))
+        if s.ndim != 2 or s.shape[1] != 3:
+            raise AnalysisError(f"directions must be an array [n, 3]; got shape {s.shape}.")
+        norms = np.linalg.norm(s, axis=1)
+        if np.any(np.abs(norms - 1.0) > 1e-6):
+            raise AnalysisError(
+                "reference directions must be unit vectors; to pass stage poses use dicts with "
+                "U, V, W, or convert with geometry.star_directions_sensor(poses)."
+            )
+        return s
+    return geometry.star_directions_sensor(list(references))
+
+
+class _Problem:
+    """Residuals and Jacobian of the joint fit, parameter vector
+    ``[f_mm, (cx_px, cy_px), (m_u, m_v, m_w rad), distortion...]``."""
+
+    def __init__(self, s_nom, pixels, pitch_mm, distortion, fixed_pp, fit_mis, sigma):
+        self.s_nom, self.pixels, self.pitch_mm = s_nom, pixels, pitch_mm
+        self.dist, self.fixed_pp, self.fit_mis, self.sigma = distortion, fixed_pp, fit_mis, sigma
+
+    def split(self, theta: np.ndarray):
+        i = 1
+        f = theta[0]
+        if self.fixed_pp is None:
+            c = theta[1:3]
+            i = 3
+        else:
+            c = self.fixed_pp
+        if self.fit_mis:
+            m = theta[i : i + 3]
+            i += 3
+        else:
+            m = np.zeros(3)
+        return f, c, m, theta[i:]
+
+    def _parts(self, theta):
+        f, c, m, d = self.split(theta)
+        mat = _misalignment_matrix(m)
+        s = self.s_nom @ mat
+        ideal = -f * s[:, :2] / s[:, 2:3]
+        return f, c, m, d, mat, s, ideal
+
+    def residuals(self, theta):
+        f, c, m, d, mat, s, ideal = self._parts(theta)
+        pred = c + (ideal + self.dist.delta(ideal, d)) / self.pitch_mm
+        return ((pred - self.pixels) / self.sigma).ravel()
+
+    def jacobian(self, theta):
+        f, c, m, d, mat, s, ideal = self._parts(theta)
+        n = len(s)
+        dmat = np.eye(2) + self.dist.jac_xy(ideal, d)
+        cols = [np.einsum("nij,nj->ni", dmat, ideal / f)[..., None]]
+        if self.fixed_pp is None:
+            cols.append(np.broadcast_to(np.eye(2) * self.pitch_mm, (n, 2, 2)))
+        if self.fit_mis:
+            sz = s[:, 2]
+            dideal_ds = np.zeros((n, 2, 3))
+            dideal_ds[:, 0, 0] = -f / sz
+            dideal_ds[:, 0, 2] = f * s[:, 0] / sz**2
+            dideal_ds[:, 1, 1] = -f / sz
+            dideal_ds[:, 1, 2] = f * s[:, 1] / sz**2
+            rx = geometry.rot_x(np.degrees(m[0]))
+            ry = geometry.rot_y(np.degrees(m[1]))
+            rz = geometry.rot_z(np.degrees(m[2]))
+            dms = [mat @ _GX, rz @ ry @ _GY @ rx, _GZ @ mat]
+            ds = np.stack([self.s_nom @ dm for dm in dms], axis=-1)  # [n, 3, 3 params]
+            cols.append(np.einsum("nij,njk,nkp->nip", dmat, dideal_ds, ds))
+        cols.append(self.dist.jac_params(ideal, d))
+        jac = np.concatenate(cols, axis=2) / self.pitch_mm
+        return jac.reshape(2 * n, -1) / self.sigma
+
+
+def _covariance(jac: np.ndarray, scale2: float) -> np.ndarray:
+    """``scale2 * (J^T J)^+`` with column equilibration (pseudo-inverse of a normalised matrix)."""
+    norms = np.linalg.norm(jac, axis=0)
+    norms[norms == 0] = 1.0
+    jn = jac / norms
+    return scale2 * np.linalg.pinv(jn.T @ jn, rcond=1e-13) / np.outer(norms, norms)
+
+
+def fit_camera_model(
+    name: str,
+    references: Any,
+    pixels: np.ndarray,
+    pitch_um: float,
+    width_px: int,
+    height_px: int,
+    focal_guess_mm: float,
+    fit_misalignment: bool = True,
+    pixel_sigma_px: float | None = None,
+    principal_point_px: tuple[float, float] | None = None,
+    **options: Any,
+) -> CameraModelFit:
+    """Fit camera model `name` to (reference direction, measured pixel) pairs.
+
+    `references`: nominal directions [n, 3] (unit vectors in the sensor frame for M = I) or a
+    sequence of stage poses (dicts with U, V, W deg). `pixels`: measured centroids [n, 2].
+    `principal_point_px`: hold the principal point fixed at this absolute pixel (e.g. from the
+    rotation method) instead of fitting it. `pixel_sigma_px`: known centroid noise per
+    coordinate; without it the covariance is scaled by the residual variance.
+    Options: brown/partition ``fit_p3`` (True); polynomial ``order`` (3); zernike ``n_max`` (7),
+    ``m_max`` (3); partition ``grid`` (4), ``merge_tol_px`` (0.05), ``min_points`` (12).
+    """
+    s_nom = _as_nominal_directions(references)
+    pixels = np.atleast_2d(np.asarray(pixels, dtype=float))
+    if pixels.shape != (len(s_nom), 2):
+        raise AnalysisError(
+            f"pixels must be [n, 2] with one row per direction ({len(s_nom)}); got {pixels.shape}."
+        )
+    pitch_mm = pitch_um * 1e-3
+    norm_mm = 0.5 * np.hypot(width_px, height_px) * pitch_mm
+    distortion = _distortion_for(name, norm_mm, fit_misalignment, options)
+    fixed_pp = None if principal_point_px is None else np.asarray(principal_point_px, dtype=float)
+    n_free = 1 + (2 if fixed_pp is None else 0) + (3 if fit_misalignment else 0)
+    n_free += distortion.n_params
+    if 2 * len(s_nom) <= n_free:
+        raise AnalysisError(
+            f"{name} needs more than {n_free / 2:.0f} control points ({n_free} parameters); "
+            f"got {len(s_nom)}. Add poses to the plan."
+        )
+    sigma = 1.0 if pixel_sigma_px is None else float(pixel_sigma_px)
+    problem = _Problem(s_nom, pixels, pitch_mm, distortion, fixed_pp, fit_misalignment, sigma)
+    theta0 = [focal_guess_mm]
+    if fixed_pp is None:
+        theta0 += list(geometry.array_centre_px(width_px, height_px))
+    theta0 += [0.0] * (3 if fit_misalignment else 0) + [0.0] * distortion.n_params
+    sol = least_squares(
+        problem.residuals, np.array(theta0), jac=problem.jacobian, method="lm", x_scale="jac",
+        xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200,
+    )
+    theta = sol.x
+    jac = problem.jacobian(theta)
+    resid = problem.residuals(theta)
+    dof = max(len(resid) - len(theta), 1)
+    scale2 = float(resid @ resid / dof) if pixel_sigma_px is None else 1.0
+    cov = _covariance(jac, scale2)
+    f, c, m, d = problem.split(theta)
+    names = ["focal_mm"] + (["cx_px", "cy_px"] if fixed_pp is None else [])
+    names += ["m_u_deg", "m_v_deg", "m_w_deg"] if fit_misalignment else []
+    names += distortion.names
+    units = np.ones(len(theta))
+    if fit_misalignment:
+        i0 = names.index("m_u_deg")
+        units[i0 : i0 + 3] = np.degrees(1.0)
+    cov = cov * np.outer(units, units)
+    params = {"focal_mm": float(f), "cx_px": float(c[0]), "cy_px": float(c[1])}
+    params.update(zip(("m_u_deg", "m_v_deg", "m_w_deg"), np.degrees(m).tolist(), strict=True))
+    params.update(zip(distortion.names, np.asarray(d, dtype=float).tolist(), strict=True))
+    sig = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    residuals_px = resid.reshape(-1, 2) * sigma
+    fit = CameraModelFit(
+        name=name,
+        params=params,
+        param_names=names,
+        covariance=cov,
+        param_sigma=dict(zip(names, sig.tolist(), strict=True)),
+        residuals_px=residuals_px,
+        pitch_um=pitch_um,
+        width_px=width_px,
+        height_px=height_px,
+        options=dict(options, fit_misalignment=fit_misalignment),
+        distortion=distortion,
+        distortion_params=np.asarray(d, dtype=float),
+    )
+    if name == "partition":
+        fit = _add_partition(fit, s_nom, pixels, sigma, pixel_sigma_px, options)
+    return fit
+
+
+def _add_partition(fit, s_nom, pixels, sigma, pixel_sigma_px, options) -> CameraModelFit:
+    """Second stage of the partition model: per-region corrections on the brown residuals."""
+    s = geometry.apply_misalignment(s_nom, fit.misalignment_deg)
+    ideal = geometry.direction_to_ideal_mm(s, fit.focal_mm)
+    half = fit._half_size_mm()
+    centre_mm = (geometry.array_centre_px(fit.width_px, fit.height_px) - fit.principal_point_px)
+    centre_mm = centre_mm * fit.pitch_mm
+    correction = fit_partition_correction(
+        ideal,
+        fit.residuals_px * -fit.pitch_mm,
+        bounds_mm=(centre_mm - half, centre_mm + half),
+        grid=int(options.get("grid", 4)),
+        merge_tol_mm=float(options.get("merge_tol_px", 0.05)) * fit.pitch_mm,
+        min_points=int(options.get("min_points", 12)),
+        sigma_mm=None if pixel_sigma_px is None else sigma * fit.pitch_mm,
+    )
+    fit.partition = correction
+    fit.residuals_px = fit.project_nominal(s_nom) - pixels
+    return fit
+
+
+@dataclass(frozen=True)
+class ModelScore:
+    """One row of a model-selection table (RMS per coordinate, px)."""
+
+    label: str
+    name: str
+    options: dict[str, Any]
+    n_params: int
+    train_rms_px: float
+    heldout_rms_px: float
+
+
+@dataclass(frozen=True)
+class ModelSelection:
+    """Held-out scores of every candidate and the pick (lowest held-out RMS)."""
+
+    scores: list[ModelScore]
+    best_label: str
+
+    @property
+    def best(self) -> ModelScore:
+        return next(s for s in self.scores if s.label == self.best_label)
+
+    def table(self) -> list[dict[str, Any]]:
+        return [
+            {
+                "model": s.label,
+                "n_params": s.n_params,
+                "train_rms_px": s.train_rms_px,
+                "heldout_rms_px": s.heldout_rms_px,
+            }
+            for s in self.scores
+        ]
+
+
+DEFAULT_CANDIDATES: tuple[tuple[str, str, dict[str, Any]], ...] = (
+    ("pinhole", "pinhole", {}),
+    ("brown", "brown", {}),
+    ("polynomial3", "polynomial", {"order": 3}),
+    ("polynomial4", "polynomial", {"order": 4}),
+    ("polynomial5", "polynomial", {"order": 5}),
+    ("zernike", "zernike", {}),
+    ("partition", "partition", {}),
+)
+
+
+def select_model(
+    references: Any,
+    pixels: np.ndarray,
+    pitch_um: float,
+    width_px: int,
+    height_px: int,
+    focal_guess_mm: float,
+    candidates: Sequence[tuple[str, str, dict[str, Any]]] = DEFAULT_CANDIDATES,
+    folds: int = 5,
+    seed: int = 0,
+    fit_misalignment: bool = True,
+) -> ModelSelection:
+    """K-fold cross-validation of camera models; the pick has the lowest held-out RMS.
+
+    `candidates`: (label, model name, options) triples. Folds are a random split keyed by `seed`;
+    the held-out RMS is per coordinate over all points, each predicted by the fit without its fold.
+    """
+    s_nom = _as_nominal_directions(references)
+    pixels = np.atleast_2d(np.asarray(pixels, dtype=float))
+    if folds < 2 or folds > len(s_nom):
+        raise AnalysisError(f"folds must be between 2 and the number of points; got {folds}.")
+    fold_of = np.random.default_rng(seed).permutation(len(s_nom)) % folds
+    scores = []
+    for label, name, opts in candidates:
+        heldout = np.empty_like(pixels)
+        n_params = 0
+        for k in range(folds):
+            train, test = fold_of != k, fold_of == k
+            fit = fit_camera_model(
+                name, s_nom[train], pixels[train], pitch_um, width_px, height_px,
+                focal_guess_mm, fit_misalignment=fit_misalignment, **opts,
+            )
+            heldout[test] = fit.project_nominal(s_nom[test]) - pixels[test]
+            n_params = len(fit.param_names) + (0 if fit.partition is None else fit.partition.n_params)
+        full = fit_camera_model(
+            name, s_nom, pixels, pitch_um, width_px, height_px, focal_guess_mm,
+            fit_misalignment=fit_misalignment, **opts,
+        )
+        scores.append(
+            ModelScore(label, name, dict(opts), n_params, full.rms_px,
+                       float(np.sqrt(np.mean(heldout**2))))
+        )
+    best = min(scores, key=lambda s: s.heldout_rms_px)
+    return ModelSelection(scores, best.label)

@@ -1,0 +1,170 @@
+"""Model-fitting centroiders: pixel-integrated Gaussian, reference-ePSF resampling (Cao et al.)
+and the pupil-model ePSF (``epsf_model``). Batch convention as in `station.analysis.centroid`."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.special import erf
+
+from station.analysis.centroid import (
+    Centroider,
+    CentroidResult,
+    NoiseModel,
+    estimate_background,
+    weighted_cog,
+)
+from station.analysis.epsf import ReferenceEpsf
+from station.analysis.epsf_model import PupilOptics, fit_pupil_model
+from station.analysis.epsf_resample import fit_shift
+
+
+def _initial_guess(data, col0, row0):
+    """Border-median background and CoG of the positive remainder (px, sensor)."""
+    level, _ = estimate_background(data, "border")
+    signal = np.maximum(data - level[:, None, None], 0.0)
+    x, y, _, _, total = weighted_cog(signal, col0, row0, None)
+    h, w = data.shape[1:]
+    bad = ~np.isfinite(x) | ~np.isfinite(y)
+    x = np.where(bad, col0 + (w - 1) / 2, x)
+    y = np.where(bad, row0 + (h - 1) / 2, y)
+    return x, y, level, signal, total
+
+
+class ResamplingCentroider(Centroider):
+    """Cao et al.: fit ``flux * ePSF(X - sx, Y - sy) + background`` (eq. 9, 11) with the sampled
+    reference; centroid = reference centroid + fitted position (eq. 12). With a `NoiseModel`
+    the fit is weighted by the model's Poisson + read-noise variance."""
+
+    name = "resampling"
+
+    def __init__(self, reference: ReferenceEpsf, noise: NoiseModel | None = None,
+                 n_iter: int = 5, **kw) -> None:
+        super().__init__(noise, **kw)
+        self.reference = reference
+        self.n_iter = int(n_iter)
+
+    def _measure(self, data, col0, row0):
+        ref = self.reference
+        x0, y0, _, _, _ = _initial_guess(data, col0, row0)
+        var_fn = None if self.noise is None else self.noise.variance_adu2
+        fit = fit_shift(
+            ref.sampled(), data, col0, row0, x0 - ref.centroid_x_px, y0 - ref.centroid_y_px,
+            variance_fn=var_fn, n_iter=self.n_iter,
+        )
+        x = fit.sx + ref.centroid_x_px
+        y = fit.sy + ref.centroid_y_px
+        ok = fit.converged & (fit.flux > 0)
+        return CentroidResult(
+            x, y, np.sqrt(fit.cov[:, 2, 2]), np.sqrt(fit.cov[:, 3, 3]),
+            flux=fit.flux, background=fit.background, ok=ok,
+        )
+
+
+class EpsfModelCentroider(ResamplingCentroider):
+    """Resampling fit against a finely tabulated pupil-phase + pixel-aperture ePSF model fitted to
+    the measured reference grid (see `station.analysis.epsf_model`).
+
+    Either pass ``optics`` (`PupilOptics`) and the model is fitted to ``reference`` here, or pass
+    ``model`` (an already fitted `PupilModel`).
+    """
+
+    name = "epsf_model"
+
+    def __init__(self, reference: ReferenceEpsf, noise: NoiseModel | None = None,
+                 optics: PupilOptics | None = None, model=None, oversampling: int = 16,
+                 n_iter: int = 5, **kw) -> None:
+        if model is None:
+            if optics is None:
+                raise ValueError("epsf_model needs optics=PupilOptics(...) or model=...")
+            model = fit_pupil_model(reference, optics)
+        self.model = model
+        fine = model.tabulate(reference, oversampling=oversampling)
+        super().__init__(fine, noise=noise, n_iter=n_iter, **kw)
+
+
+def _pixel_integrals(pix, centre, sigma):
+    """Integral of a unit 1-D Gaussian over each pixel and its derivatives by centre and sigma."""
+    s2 = np.sqrt(2.0) * sigma[:, None]
+    hi = (pix + 0.5 - centre[:, None]) / s2
+    lo = (pix - 0.5 - centre[:, None]) / s2
+    e = 0.5 * (erf(hi) - erf(lo))
+    g_hi = np.exp(-(hi**2)) / np.sqrt(np.pi)
+    g_lo = np.exp(-(lo**2)) / np.sqrt(np.pi)
+    de_dc = -(g_hi - g_lo) / s2
+    de_ds = -(g_hi * hi - g_lo * lo) / sigma[:, None]
+    return e, de_dc, de_ds
+
+
+class GaussCentroider(Centroider):
+    """Pixel-integrated 2-D Gaussian (axis-aligned, sigma_x, sigma_y) plus background, fitted by
+    Levenberg-Marquardt over the batch; noise weighting with a `NoiseModel`."""
+
+    name = "gauss"
+
+    def __init__(self, noise: NoiseModel | None = None, n_iter: int = 20, **kw) -> None:
+        super().__init__(noise, **kw)
+        self.n_iter = int(n_iter)
+
+    def _model(self, theta, xs, ys):
+        x, y, sgx, sgy, flux, bg = theta.T
+        ex, ex_c, ex_s = _pixel_integrals(xs, x, sgx)
+        ey, ey_c, ey_s = _pixel_integrals(ys, y, sgy)
+        n = len(x)
+        prof = ey[:, :, None] * ex[:, None, :]
+        model = flux[:, None, None] * prof + bg[:, None, None]
+        f = flux[:, None, None]
+        jac = np.stack(
+            [
+                f * ey[:, :, None] * ex_c[:, None, :],
+                f * ey_c[:, :, None] * ex[:, None, :],
+                f * ey[:, :, None] * ex_s[:, None, :],
+                f * ey_s[:, :, None] * ex[:, None, :],
+                prof,
+                np.ones_like(prof),
+            ],
+            axis=-1,
+        )
+        return model.reshape(n, -1), jac.reshape(n, -1, 6)
+
+    def _measure(self, data, col0, row0):
+        n, h, w = data.shape
+        xs = col0[:, None] + np.arange(w)[None, :]
+        ys = row0[:, None] + np.arange(h)[None, :]
+        x0, y0, level, signal, total = _initial_guess(data, col0, row0)
+        mxx = np.einsum("nrc,nc->n", signal, (xs - x0[:, None]) ** 2) / total
+        myy = np.einsum("nrc,nr->n", signal, (ys - y0[:, None]) ** 2) / total
+        sg0 = np.sqrt(np.clip(0.5 * (mxx + myy) - 1 / 12, 0.09, 4.0))
+        theta = np.stack([x0, y0, sg0, sg0, total, level], axis=1)
+        d = data.reshape(n, -1)
+        var_fn = None if self.noise is None else self.noise.variance_adu2
+        wts = np.ones_like(d) if var_fn is None else 1.0 / var_fn(d)
+        lam = np.full(n, 1e-3)
+        model, jac = self._model(theta, xs, ys)
+        chi2 = np.sum(wts * (d - model) ** 2, 1)
+        for _ in range(self.n_iter):
+            jw = jac * wts[:, :, None]
+            hess = np.matmul(jw.transpose(0, 2, 1), jac)
+            grad = np.einsum("npk,np->nk", jw, d - model)
+            damp = hess + lam[:, None, None] * np.eye(6) * np.diagonal(hess, 0, 1, 2)[:, :, None]
+            step = np.linalg.solve(damp, grad[:, :, None])[:, :, 0]
+            trial = theta + step
+            trial[:, 2:4] = np.clip(trial[:, 2:4], 0.05, 10.0)
+            m_t, j_t = self._model(trial, xs, ys)
+            chi2_t = np.sum(wts * (d - m_t) ** 2, 1)
+            better = chi2_t < chi2
+            theta = np.where(better[:, None], trial, theta)
+            model = np.where(better[:, None], m_t, model)
+            jac = np.where(better[:, None, None], j_t, jac)
+            chi2 = np.where(better, chi2_t, chi2)
+            lam = np.where(better, lam * 0.3, lam * 10.0)
+            if var_fn is not None:
+                wts = 1.0 / var_fn(model)
+                chi2 = np.sum(wts * (d - model) ** 2, 1)
+        jw = jac * wts[:, :, None]
+        cov = np.linalg.inv(np.matmul(jw.transpose(0, 2, 1), jac))
+        if var_fn is None:
+            cov = cov * (chi2 / max(h * w - 6, 1))[:, None, None]
+        return CentroidResult(
+            theta[:, 0], theta[:, 1], np.sqrt(cov[:, 0, 0]), np.sqrt(cov[:, 1, 1]),
+            flux=theta[:, 4], background=theta[:, 5], ok=theta[:, 4] > 0,
+        )

@@ -1,0 +1,84 @@
+"""Cramer-Rao lower bound of a star's position in one window (Poisson + Gaussian read noise).
+
+Pixel means in electrons: ``mu = flux_e * p(x, y) + background_e`` with ``p`` the unit-flux pixel
+model. Fisher information over ``theta = (x, y, flux, background)`` (or ``(x, y)`` only):
+``I_ab = sum_pixels d_a mu d_b mu / (mu + read_noise_e**2)`` (the read noise treated as a Poisson
+offset of variance ``read_noise_e**2``, the usual approximation of the Poisson-Gaussian law).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from station.analysis.epsf import ReferenceEpsf
+from station.analysis.epsf_resample import render
+from station.errors import AnalysisError
+
+PixelModel = Callable[[float, float], np.ndarray]
+
+
+@dataclass(frozen=True)
+class CramerRao:
+    """Bounds (px) and the Fisher matrix over (x, y[, flux, background])."""
+
+    sigma_x_px: float
+    sigma_y_px: float
+    fisher: np.ndarray
+
+
+def epsf_pixel_model(
+    reference: ReferenceEpsf, col0: float, row0: float, height: int, width: int
+) -> Callable[[float, float], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Unit-flux pixel values of a window and their x, y derivatives from a reference ePSF,
+    for a star whose CoG centroid is at ``(x, y)`` sensor px."""
+    table = reference.sampled()
+    xs = (col0 + np.arange(width, dtype=float))[None]
+    ys = (row0 + np.arange(height, dtype=float))[None]
+
+    def model(x: float, y: float):
+        sx = np.array([x - reference.centroid_x_px])
+        sy = np.array([y - reference.centroid_y_px])
+        p, px, py = render(table, xs, ys, sx, sy)
+        return p[0], px[0], py[0]
+
+    return model
+
+
+def cramer_rao_position(
+    model: Callable,
+    x_px: float,
+    y_px: float,
+    flux_e: float,
+    background_e: float,
+    read_noise_e: float,
+    free_flux_background: bool = True,
+    step_px: float = 1e-3,
+) -> CramerRao:
+    """CRB of ``(x, y)`` for a pixel model at a star position.
+
+    ``model(x, y)`` returns unit-flux expected pixel values ``p [h, w]`` (fraction of the star's
+    electrons), or a tuple ``(p, dp/dx, dp/dy)``; without derivatives they are taken by central
+    differences of ``step_px``. Flux and background are nuisance parameters unless
+    ``free_flux_background`` is False.
+    """
+    out = model(x_px, y_px)
+    if isinstance(out, tuple):
+        p, px, py = (np.asarray(a, float) for a in out)
+    else:
+        p = np.asarray(out, float)
+        px = (np.asarray(model(x_px + step_px, y_px)) - model(x_px - step_px, y_px)) / (2 * step_px)
+        py = (np.asarray(model(x_px, y_px + step_px)) - model(x_px, y_px - step_px)) / (2 * step_px)
+    mu = flux_e * p + background_e
+    var = np.maximum(mu, 0.0) + read_noise_e**2
+    if not np.all(var > 0):
+        raise AnalysisError("zero pixel variance: give a read noise or a background > 0.")
+    derivs = [flux_e * px, flux_e * py]
+    if free_flux_background:
+        derivs += [p, np.ones_like(p)]
+    d = np.stack([a.ravel() for a in derivs])
+    fisher = (d / var.ravel()) @ d.T
+    cov = np.linalg.inv(fisher)
+    return CramerRao(float(np.sqrt(cov[0, 0])), float(np.sqrt(cov[1, 1])), fisher)

@@ -1,0 +1,245 @@
+"""Physical ePSF model fitted to the measured reference grid: pupil phase (Zernike, Noll order,
+waves RMS) + square pixel active area (fill factor), by Fraunhofer diffraction (FFT).
+
+Why: the ePSF of a real pixel is not band limited to the M x M grid's Nyquist frequency (the
+pixel aperture's spectrum decays slowly), so sinc resampling of the grid aliases. A model with a
+few parameters, fitted to the grid's samples, is evaluated on a much finer grid; the measured
+grid's residual from the model (smooth, small) is sinc-interpolated and added back, so what the
+model misses is still taken from the data.
+
+Fine grid: ``q`` samples per px (a multiple of 16 and of M, above twice the optical cut-off), a
+field of view of at least 9 px and 96 lambda F, positions ``(i - P/2) / q`` px about the PSF
+origin (chief ray). The pixel aperture and the star's sub-sample shift are applied in the
+Fourier domain.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from station.analysis.epsf import ReferenceEpsf
+from station.analysis.epsf_resample import kernel_weights
+from station.errors import AnalysisError
+
+
+@dataclass(frozen=True)
+class PupilOptics:
+    """Known optics: F-number, pixel pitch (um), wavelengths (nm) with weights, obscuration
+    (fraction of the pupil radius), and the Noll terms to fit (tilts excluded: they are a shift)."""
+
+    f_number: float
+    pitch_um: float
+    wavelengths_nm: tuple[float, ...] = (600.0,)
+    weights: tuple[float, ...] = (1.0,)
+    obscuration: float = 0.0
+    noll: tuple[int, ...] = (4, 5, 6, 7, 8, 11)
+
+
+def noll_to_nm(j: int) -> tuple[int, int]:
+    """Noll index -> (n, m); m > 0 cosine (even j), m < 0 sine (odd j)."""
+    n = 0
+    while (n + 1) * (n + 2) // 2 < j:
+        n += 1
+    k = j - n * (n + 1) // 2 - 1
+    m_abs = 2 * ((k + 1) // 2) if n % 2 == 0 else 2 * (k // 2) + 1
+    if m_abs == 0:
+        return n, 0
+    return n, m_abs if j % 2 == 0 else -m_abs
+
+
+def zernike(j: int, rho: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Noll-normalised Zernike polynomial (unit RMS over the unit disc)."""
+    n, m = noll_to_nm(j)
+    ma = abs(m)
+    radial = np.zeros_like(rho)
+    for s in range((n - ma) // 2 + 1):
+        c = (-1) ** s * math.factorial(n - s)
+        c /= math.factorial(s) * math.factorial((n + ma) // 2 - s) * math.factorial((n - ma) // 2 - s)
+        radial += c * rho ** (n - 2 * s)
+    if m == 0:
+        return math.sqrt(n + 1) * radial
+    ang = np.cos(ma * theta) if m > 0 else np.sin(ma * theta)
+    return math.sqrt(2 * (n + 1)) * radial * ang
+
+
+class _Engine:
+    """FFT machinery for one optics and reference grid: ePSF on the fine grid for parameters."""
+
+    def __init__(self, optics: PupilOptics, window_px: int, m_ref: int) -> None:
+        self.optics = optics
+        lam_f_px = [lam * 1e-3 * optics.f_number / optics.pitch_um for lam in optics.wavelengths_nm]
+        step = math.lcm(16, m_ref)
+        self.q = step * max(1, math.ceil(2.2 / min(lam_f_px) / step))
+        fov_px = max(window_px + 2, math.ceil(96 * max(lam_f_px)))
+        self.size = self.q * fov_px + (self.q * fov_px) % 2
+        p = self.size
+        idx = np.arange(p) - p // 2
+        self.pupils = []
+        for lf, wt in zip(lam_f_px, optics.weights, strict=True):
+            half_diam = p / (self.q * lf) / 2.0  # pupil radius in samples
+            yy, xx = np.meshgrid(idx / half_diam, idx / half_diam, indexing="ij")
+            rho = np.hypot(xx, yy)
+            inside = (rho <= 1.0) & (rho >= optics.obscuration)
+            theta = np.arctan2(yy, xx)
+            basis = np.stack([np.where(inside, zernike(j, rho, theta), 0.0) for j in optics.noll])
+            self.pupils.append((inside, basis, wt / sum(optics.weights)))
+        k = np.fft.fftfreq(p, d=1.0 / self.q)  # cycles/px
+        self.kx = k[None, :]
+        self.ky = k[:, None]
+
+    def otf(self, coefs: np.ndarray) -> np.ndarray:
+        """Polychromatic optical transfer function (unnormalised FFT of the PSF, DC = 1)."""
+        psf = np.zeros((self.size, self.size))
+        for inside, basis, wt in self.pupils:
+            phase = np.tensordot(coefs, basis, axes=1)
+            field_ = np.where(inside, np.exp(2j * np.pi * phase), 0.0)
+            amp = np.fft.fft2(np.fft.ifftshift(field_))
+            inten = np.abs(amp) ** 2
+            psf += wt * inten / inten.sum()
+        return np.fft.fft2(psf)
+
+    def epsf(self, coefs, aperture_px, sx, sy) -> np.ndarray:
+        """ePSF (unit sum over the fine grid times q**2) at fine positions, star at (sx, sy)."""
+        spec = self.otf(coefs) * np.sinc(aperture_px * self.kx) * np.sinc(aperture_px * self.ky)
+        spec = spec * np.exp(-2j * np.pi * (self.kx * sx + self.ky * sy))
+        img = np.fft.fftshift(np.real(np.fft.ifft2(spec)))
+        return img * self.q**2
+
+    def positions_px(self) -> np.ndarray:
+        return (np.arange(self.size) - self.size // 2) / self.q
+
+
+def _sample(engine: _Engine, img: np.ndarray, u0: float, v0: float, n_u: int, n_v: int,
+            m: int) -> np.ndarray:
+    """Fine image at positions u0 + k/m (grid-aligned), ``[n_v, n_u]``."""
+    stride = engine.q // m
+    i0 = round(u0 * engine.q) + engine.size // 2
+    j0 = round(v0 * engine.q) + engine.size // 2
+    if min(i0, j0) < 0 or max(i0 + (n_u - 1) * stride, j0 + (n_v - 1) * stride) >= engine.size:
+        raise AnalysisError("reference window larger than the model's field; report this bug.")
+    return img[j0 : j0 + n_v * stride : stride, i0 : i0 + n_u * stride : stride]
+
+
+@dataclass
+class PupilModel:
+    """Fitted model: Zernike coefficients (waves RMS), fill factor, and where the reference star
+    position sits relative to the PSF origin (``shift_x_px, shift_y_px``)."""
+
+    optics: PupilOptics
+    zernike_waves_rms: dict[int, float]
+    fill_factor: float
+    shift_x_px: float
+    shift_y_px: float
+    flux: float
+    background: float
+    rms_residual: float  # of the fit, relative to the reference's peak
+    info: dict = field(default_factory=dict)
+
+    def tabulate(self, reference: ReferenceEpsf, oversampling: int = 16,
+                 residual_correction: bool = True) -> ReferenceEpsf:
+        """The model ePSF on a grid ``oversampling`` times finer per px than the pixel, over the
+        reference's span and in its coordinates, plus (optionally) the sinc-interpolated
+        residual of the reference from the model."""
+        rows, cols = reference.samples.shape
+        m = reference.oversampling
+        h_px = rows // m
+        engine = _Engine(self.optics, max(rows, cols) // m, math.lcm(m, oversampling))
+        coefs = np.array([self.zernike_waves_rms[j] for j in self.optics.noll])
+        aperture = math.sqrt(self.fill_factor)
+        u0, v0 = reference.origin_x_px, reference.origin_y_px
+        fu = (u0 * oversampling) % 1.0 / oversampling
+        fv = (v0 * oversampling) % 1.0 / oversampling
+        img = engine.epsf(coefs, aperture, self.shift_x_px - fu, self.shift_y_px - fv)
+        n_u = (cols - 1) * oversampling // m + 1
+        n_v = (rows - 1) * oversampling // m + 1
+        fine = self.flux * _sample(engine, img, u0 - fu, v0 - fv, n_u, n_v, oversampling)
+        fine = fine + self.background
+        info = {"model": "pupil Zernike + square aperture", "oversampling": oversampling,
+                "residual_correction": residual_correction, "window_px": h_px}
+        if residual_correction:
+            coarse = self.flux * _sample(engine, img, u0 - fu, v0 - fv, cols, rows, m)
+            resid = reference.samples - (coarse + self.background)
+            tf = np.arange(n_u) / oversampling
+            tc = np.arange(cols) / m
+            kx, _ = kernel_weights(tf[:, None] - tc[None, :], 1.0 / m, reference.half_width)
+            tfy = np.arange(n_v) / oversampling
+            tcy = np.arange(rows) / m
+            ky, _ = kernel_weights(tfy[:, None] - tcy[None, :], 1.0 / m, reference.half_width)
+            fine = fine + ky @ resid @ kx.T
+        samples = fine * (oversampling**2 / fine.sum())
+        u = u0 + np.arange(n_u) / oversampling
+        v = v0 + np.arange(n_v) / oversampling
+        cx = float(np.sum(samples * u[None, :]) / samples.sum())
+        cy = float(np.sum(samples * v[:, None]) / samples.sum())
+        prov = dict(reference.provenance)
+        prov.update(epsf_model={**info, "zernike_waves_rms": dict(self.zernike_waves_rms),
+                                "fill_factor": self.fill_factor,
+                                "rms_residual": self.rms_residual})
+        return ReferenceEpsf(samples, oversampling, u0, v0, cx, cy, reference.flux_adu, prov,
+                             half_width=4.0)
+
+
+def fit_pupil_model(reference: ReferenceEpsf, optics: PupilOptics,
+                    defocus_guesses_waves: tuple[float, ...] = (0.15, 0.35, 0.6, 0.9, 1.3),
+                    ) -> PupilModel:
+    """Fit Zernike terms, fill factor and shift to the reference samples (flux and background
+    solved linearly at each step). Starts from the best of a few defocus values, both signs."""
+    rows, cols = reference.samples.shape
+    m = reference.oversampling
+    engine = _Engine(optics, max(rows, cols) // m, m)
+    data = reference.samples
+    u0, v0 = reference.origin_x_px, reference.origin_y_px
+    fu = (u0 * m) % 1.0 / m
+    fv = (v0 * m) % 1.0 / m
+    n_z = len(optics.noll)
+
+    def model_and_linear(params):
+        coefs, aperture, sx, sy = params[:n_z], params[n_z], params[n_z + 1], params[n_z + 2]
+        img = engine.epsf(coefs, aperture, sx - fu, sy - fv)
+        s = _sample(engine, img, u0 - fu, v0 - fv, cols, rows, m).ravel()
+        design = np.stack([s, np.ones_like(s)], axis=1)
+        lin, *_ = np.linalg.lstsq(design, data.ravel(), rcond=None)
+        return design @ lin, lin
+
+    def resid(params):
+        return model_and_linear(params)[0] - data.ravel()
+
+    i4 = optics.noll.index(4) if 4 in optics.noll else None
+    starts = []
+    for d in defocus_guesses_waves:
+        p = np.zeros(n_z + 3)
+        p[n_z] = 0.9
+        p[n_z + 1] = reference.centroid_x_px
+        p[n_z + 2] = reference.centroid_y_px
+        if i4 is not None:
+            p[i4] = d
+        starts.append((float(np.sum(resid(p) ** 2)), p))
+    starts.sort(key=lambda t: t[0])
+    lower = np.r_[np.full(n_z, -3.0), 0.05, -2.0, -2.0]
+    upper = np.r_[np.full(n_z, 3.0), 1.0, 2.0, 2.0]
+    best = None
+    for sign in (1.0, -1.0):
+        p0 = starts[0][1].copy()
+        if i4 is not None:
+            p0[i4] *= sign
+        sol = least_squares(resid, p0, bounds=(lower, upper), x_scale="jac", xtol=1e-10,
+                            ftol=1e-12, diff_step=1e-4)
+        if best is None or sol.cost < best.cost:
+            best = sol
+    _, lin = model_and_linear(best.x)
+    p = best.x
+    return PupilModel(
+        optics=optics,
+        zernike_waves_rms={j: float(c) for j, c in zip(optics.noll, p[:n_z], strict=True)},
+        fill_factor=float(p[n_z] ** 2),
+        shift_x_px=float(p[n_z + 1]),
+        shift_y_px=float(p[n_z + 2]),
+        flux=float(lin[0]),
+        background=float(lin[1]),
+        rms_residual=float(np.sqrt(np.mean(best.fun**2)) / data.max()),
+        info={"nfev": int(best.nfev), "fft_size": engine.size, "samples_per_px": engine.q},
+    )

@@ -1,0 +1,93 @@
+"""Star windows: find the star in a frame and cut centroid windows around it.
+
+Frames are `[row, col]` arrays of a readout region whose top-left pixel sits at sensor
+position `(col0, row0)`; returned window offsets are sensor positions of window pixel
+`[0, 0]`, so centroids come out in sensor pixels (pixel centres at integers).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from station.errors import SaturatedFrame, StarNotFound
+
+
+def brightest_pixel(frame: np.ndarray, smooth: bool = True) -> tuple[int, int]:
+    """(col, row) of the brightest pixel, after a 3 x 3 box sum if `smooth` (robust to hot pixels)."""
+    image = np.asarray(frame, dtype=float)
+    if smooth and min(image.shape) >= 3:
+        padded = np.pad(image, 1, mode="edge")
+        image = sum(
+            padded[1 + dr : 1 + dr + frame.shape[0], 1 + dc : 1 + dc + frame.shape[1]]
+            for dr in (-1, 0, 1)
+            for dc in (-1, 0, 1)
+        )
+    row, col = np.unravel_index(int(np.argmax(image)), image.shape)
+    return int(col), int(row)
+
+
+def locate_star(
+    frame: np.ndarray, background_adu: float | None = None, min_snr: float = 5.0
+) -> tuple[int, int]:
+    """(col, row) of the star in `frame`; `StarNotFound` if nothing stands out of the noise."""
+    image = np.asarray(frame, dtype=float)
+    if background_adu is None:
+        background_adu = float(np.median(image))
+    noise = 1.4826 * float(np.median(np.abs(image - np.median(image)))) + 1e-9
+    col, row = brightest_pixel(image)
+    if image[row, col] - background_adu < min_snr * max(noise, 1.0):
+        raise StarNotFound(
+            f"no star found: brightest pixel ({col}, {row}) is {image[row, col]:.0f} ADU over a "
+            f"background of {background_adu:.0f} ADU; open the shutter, check the lamp and the "
+            "exposure, or point the stage at the star"
+        )
+    return col, row
+
+
+def cut_windows(
+    frames: np.ndarray,
+    col0: int,
+    row0: int,
+    size_px: int,
+    centres: np.ndarray | None = None,
+    saturation_adu: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cut `size_px` x `size_px` windows from `frames [n, rows, cols]`.
+
+    Each window is centred on that frame's brightest pixel (as a star sensor does), or on
+    `centres [n, 2]` (col, row in frame coordinates) if given. Returns
+    `(windows [n, size, size] float64, col0 [n], row0 [n])` with sensor offsets.
+    Raises `StarNotFound` when a window would leave the frame and `SaturatedFrame` when a
+    window reaches `saturation_adu`.
+    """
+    frames = np.asarray(frames)
+    if frames.ndim == 2:
+        frames = frames[None]
+    n, rows, cols = frames.shape
+    half = size_px // 2
+    windows = np.empty((n, size_px, size_px))
+    offsets_c = np.empty(n, dtype=int)
+    offsets_r = np.empty(n, dtype=int)
+    for k in range(n):
+        if centres is None:
+            c, r = brightest_pixel(frames[k])
+        else:
+            c, r = (int(v) for v in centres[k])
+        c_lo, r_lo = c - half, r - half
+        if c_lo < 0 or r_lo < 0 or c_lo + size_px > cols or r_lo + size_px > rows:
+            raise StarNotFound(
+                f"the star at ({col0 + c}, {row0 + r}) is too close to the edge of the "
+                f"{cols} x {rows} readout window for a {size_px} px centroid window; "
+                "centre the readout window on the star or use a larger one"
+            )
+        window = frames[k, r_lo : r_lo + size_px, c_lo : c_lo + size_px]
+        if saturation_adu is not None and window.max() >= saturation_adu:
+            raise SaturatedFrame(
+                f"frame {k}: star window at ({col0 + c}, {row0 + r}) reaches "
+                f"{window.max():.0f} ADU (saturation {saturation_adu:.0f}); "
+                "lower the collimator intensity or the exposure"
+            )
+        windows[k] = window
+        offsets_c[k] = col0 + c_lo
+        offsets_r[k] = row0 + r_lo
+    return windows, offsets_c, offsets_r

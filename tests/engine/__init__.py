@@ -1,0 +1,1 @@
+"""Tests of the procedure engine, run files, progress and the procedure loader."""
