@@ -36,7 +36,10 @@ MODBUS_EXCEPTIONS: dict[int, tuple[str, str]] = {
     7: ("negative acknowledge", "The device refused the command; check its mode (local/remote)"),
     8: ("memory parity error", "The device memory is faulty; contact the vendor"),
     10: ("gateway path unavailable", "Check the Modbus gateway configuration"),
-    11: ("gateway target did not respond", "Check the unit id and the serial line behind the gateway"),
+    11: (
+        "gateway target did not respond",
+        "Check the unit id and the serial line behind the gateway",
+    ),
 }
 
 _ADDRESS_KEYS_HOLDING: tuple[str, ...] = (

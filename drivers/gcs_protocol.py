@@ -271,3 +271,18 @@ def parse_ready(raw: bytes) -> bool:
     if raw == bytes([BUSY_BYTE]) + LF:
         return False
     raise ReplyFormatError(f"expected 0xB1 or 0xB0 to #7, got {raw!r}")
+
+
+def escape_bytes(data: bytes) -> str:
+    """Bytes as one printable line for a transcript: LF as ``\\n``, other control/non-ASCII as ``\\xNN``."""
+    out = []
+    for byte in data:
+        if byte == 0x0A:
+            out.append("\\n")
+        elif byte == 0x5C:
+            out.append("\\\\")
+        elif 0x20 <= byte < 0x7F:
+            out.append(chr(byte))
+        else:
+            out.append(f"\\x{byte:02x}")
+    return "".join(out)

@@ -5,7 +5,8 @@ Implements `drivers.interfaces.Collimator` on the register map of
 
 Errors
 - Modbus exception reply -> `DeviceFault` (code, meaning, hint naming function and address).
-- No reply within `timeout_s` (the TOTAL wait: the client runs with ``retries=0``) -> `DeviceTimeout`.
+- No reply within `timeout_s` (the TOTAL wait: the client runs with ``retries=0``)
+  -> `DeviceTimeout`.
 - Failed connection -> `DeviceError` naming host and port (or serial port).
 - Impossible read-back (intensity > 100 %, temperature outside -40..150 degC, short reply)
   -> `ProtocolError`.
@@ -97,7 +98,8 @@ class ModbusCollimator:
         transcript: Transcript | None = None,
         **options: Any,
     ) -> ModbusCollimator:
-        """Collimator on Modbus TCP at `host`:`port`; `options` go to the constructor."""
+        """Collimator on Modbus TCP at `host`:`port`; `options` (settle_tolerance,
+        poll_interval_s) go to the constructor."""
         client = ModbusTcpClient(host, port=port, timeout=timeout_s, retries=0)
         return cls(
             client, f"{host}:{port}", unit_id, timeout_s, register_map, name, transcript, **options
@@ -117,7 +119,7 @@ class ModbusCollimator:
         stopbits: int = 1,
         **options: Any,
     ) -> ModbusCollimator:
-        """Collimator on Modbus RTU on serial `port` (8 data bits); `options` go to the constructor."""
+        """Collimator on Modbus RTU on serial `port` (8 data bits); `options` as for `tcp`."""
         client = ModbusSerialClient(
             port, baudrate=baudrate, parity=parity, stopbits=stopbits, timeout=timeout_s, retries=0
         )
@@ -167,7 +169,9 @@ class ModbusCollimator:
         """Set the lamp output set-point, a fraction of full output in [0, 1]."""
         if not 0.0 <= fraction <= 1.0:
             raise ValueError(f"intensity must be a fraction in [0, 1], got {fraction}")
-        self._write("write_register", self.map.intensity_setpoint, self.map.intensity_to_counts(fraction))
+        self._write(
+            "write_register", self.map.intensity_setpoint, self.map.intensity_to_counts(fraction)
+        )
 
     def setpoint(self) -> float:
         """The intensity set-point held by the device (fraction of full output)."""

@@ -29,7 +29,7 @@ from station.runfile import (
     EventLog,
     Run,
     StepRecord,
-    dumps,
+    json_normalise,
     process_identity,
     software_versions,
     utc_now_iso,
@@ -320,7 +320,7 @@ def _open_for_resume(procedure: Procedure, run_dir: Path, config_text: str | Non
         )
     stored = run.params
     wanted = procedure.param_values()
-    if dumps(stored) != dumps(wanted):
+    if json_normalise(stored) != json_normalise(wanted):
         raise RunFileError(
             f"{run_dir} was run with params {stored}, not {wanted}; resume with the stored "
             "params or start a new run"
@@ -461,7 +461,7 @@ class _Execution:
             estimated_s = float(self.bench.estimate_step_s(step))
             if index <= self.n_stored:
                 record = self.run.step(index)
-                if dumps(record.request) != dumps(step.to_json()):
+                if json_normalise(record.request) != step.to_json():
                     raise RunFileError(
                         f"{self.run_dir}: stored step {index} was {record.request}, the plan now "
                         f"asks {step.to_json()}; the plan is not deterministic or changed"

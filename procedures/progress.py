@@ -177,8 +177,8 @@ class _EtaColumn(ProgressColumn):
 
 class _BarWithSummary(RichProgressBar):
     def __init__(self, owner: RichProgress, *columns: Any, **kwargs: Any) -> None:
+        self.owner = owner  # before super(): rich renders once while constructing
         super().__init__(*columns, **kwargs)
-        self.owner = owner
 
     def get_renderables(self) -> list[RenderableType]:
         return [Group(self.make_tasks_table(self.tasks), Text(self.owner.summary, style="dim"))]

@@ -109,7 +109,7 @@ class PtyNullModem:
 class CollimatorEmulator:
     """A Modbus collimator light source on simulated time. Thread-safe; context manager.
 
-    `warmup_s` and `settle_time_constant_s` are simulated seconds; `drift_fraction` is
+    `warmup_s` and `settle_time_constant_s` are simulated seconds (0: no lag); `drift_fraction` is
     the relative amplitude of the slow output drift (0: none).
     """
 
@@ -131,8 +131,8 @@ class CollimatorEmulator:
         lamp_on: bool = True,
         identity: EmulatorIdentity | None = None,
     ) -> None:
-        if warmup_s < 0 or settle_time_constant_s <= 0:
-            raise ValueError("warmup_s must be >= 0 and settle_time_constant_s > 0")
+        if warmup_s < 0 or settle_time_constant_s < 0:
+            raise ValueError("warmup_s and settle_time_constant_s must be >= 0")
         self.clock = clock
         self.warmup_s = float(warmup_s)
         self.tau_s = float(settle_time_constant_s)
@@ -296,6 +296,8 @@ class CollimatorEmulator:
 
     def _level(self, t: float) -> float:
         t0, level0 = self._segment
+        if self.tau_s == 0:
+            return self._setpoint
         return self._setpoint + (level0 - self._setpoint) * math.exp(-max(0.0, t - t0) / self.tau_s)
 
     def _warm_fraction(self, t: float) -> float:

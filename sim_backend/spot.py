@@ -232,8 +232,9 @@ class SpotRenderer:
     def spot_centroid_offset_px(
         self, field: tuple[float, float] = (0.0, 0.0), defocus_mm: float = 0.0
     ) -> tuple[float, float]:
-        """True centroid of the rendered spot (ePSF on an infinite window) minus (x_px, y_px):
-        optical PSF centroid (coma etc.) minus the active-area response centroid, px."""
+        """True centroid of the rendered spot minus (x_px, y_px), px: optical PSF centroid (coma
+        etc.) minus the active-area response centroid. Computed over the period_px box about the
+        star; the far tails beyond it shift the infinite-window centroid by ~1e-4 px."""
         ox, oy = self._state(field, defocus_mm).optical_centroid_px
         rx, ry = _response_centroid_px(self.pixel)
         return ox - rx, oy - ry

@@ -51,6 +51,9 @@ class Bench:
         self.world = world
         self.mount = config.bench.mount
         self.logs = logs or {}
+        self.move_timeout_s = config.stage.move_timeout_s
+        self.ready_timeout_s = config.collimator.warmup_timeout_s
+        self.settle_s = config.bench.settle_s
         self._t0 = time.monotonic()
 
     # ------------------------------------------------------------ engine hooks
@@ -69,6 +72,13 @@ class Bench:
         if self.world is not None:
             return self.world.clock.now()
         return time.monotonic() - self._t0
+
+    def sleep(self, seconds: float) -> None:
+        """Wait `seconds` on the bench clock (simulated seconds on a simulated bench)."""
+        if self.world is not None:
+            self.world.clock.sleep(seconds)
+        elif seconds > 0:
+            time.sleep(seconds)
 
     def attach_logs(self, directory: Path) -> None:
         """Write the bytes exchanged with each device to `directory/<device>.log`."""

@@ -1,18 +1,35 @@
 """The `station` command line.
 
-Every command turns the station's typed errors into one clear message and a
-non-zero exit status; tracebacks are only for bugs.
+Every command turns the station's typed errors into one clear message and a non-zero
+exit status; tracebacks are only for bugs. Commands:
+
+  station config check FILE                  validate a config, print it resolved
+  station check --config FILE                connect to every device, print a status table
+  station sim serve --config FILE            run the stage and collimator emulators
+  station sim render --config FILE --x --y   write one simulated frame
+  station procedures                         list procedures and their parameters
+  station run PROC|FILE.py --config --out    run a procedure (also --resume, --dry-run)
+  station runs DIR                           list runs with their status
+  station analyze RUN                        recompute results from a run's raw data
+  station report RUN                         write the report of a run
+  station demo --out DIR                     the main job on both simulated benches
 """
 
 from __future__ import annotations
 
+import logging
+import signal
 import sys
+import time
 from pathlib import Path
 
 import click
+import numpy as np
 
-from station.config import load_config
+from station.config import BenchConfig, load_config, load_config_text
 from station.errors import ConfigError, StationError
+
+log = logging.getLogger("station")
 
 
 class StationGroup(click.Group):
@@ -30,6 +47,11 @@ class StationGroup(click.Group):
 @click.version_option(package_name="star-calibration-station")
 def main() -> None:
     """Star-sensor ground-calibration station."""
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
+
+
+# ---------------------------------------------------------------- config
 
 
 @main.group("config")
@@ -44,3 +66,264 @@ def config_check(config_file: Path) -> None:
     config = load_config(config_file)
     click.echo(f"# {config_file}: valid, config hash {config.hash()}")
     click.echo(config.to_toml())
+
+
+# ---------------------------------------------------------------- devices
+
+
+@main.command("check")
+@click.option("--config", "config_file", required=True, type=click.Path(path_type=Path))
+def check(config_file: Path) -> None:
+    """Connect to every device and print identity, status and position."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from station.bench import open_bench
+
+    config = load_config(config_file)
+    with open_bench(config) as bench:
+        table = Table(title=f"bench {config.station.name} ({config.bench.mount} mount)")
+        table.add_column("device")
+        table.add_column("identity")
+        table.add_column("state")
+        position = bench.stage.position()
+        table.add_row(
+            "stage",
+            bench.stage.identify(),
+            ", ".join(f"{a}={v:.5f}" for a, v in position.items())
+            + f"; referenced={bench.stage.is_referenced()}",
+        )
+        status = bench.collimator.status()
+        table.add_row(
+            "collimator",
+            bench.collimator.identify(),
+            f"ready={status.ready} warming_up={status.warming_up} lamp_fault={status.lamp_fault} "
+            f"over_temp={status.over_temperature} shutter_open={status.shutter_open} "
+            f"intensity={status.intensity:.3f} {status.temperature_c:.1f} degC "
+            f"{status.lamp_hours:.1f} h",
+        )
+        roi = bench.camera.roi()
+        table.add_row(
+            "camera",
+            bench.camera.identify(),
+            f"{bench.camera.width_px}x{bench.camera.height_px} px, {bench.camera.bit_depth} bit, "
+            f"exposure {bench.camera.exposure_ms():.3g} ms, roi {roi.width}x{roi.height}",
+        )
+        Console().print(table)
+    click.echo("all devices answered; stage halted and shutter closed")
+
+
+@main.group("sim")
+def sim_group() -> None:
+    """The simulated bench."""
+
+
+@sim_group.command("serve")
+@click.option("--config", "config_file", required=True, type=click.Path(path_type=Path))
+@click.option("--duration-s", type=float, default=None, help="stop after this many seconds")
+def sim_serve(config_file: Path, duration_s: float | None) -> None:
+    """Run the stage and collimator emulators until Ctrl-C, for any external client."""
+    from sim_backend.world import SimWorld
+
+    config = _simulated(load_config(config_file))
+    world = SimWorld(config)
+    stage_path, modbus_port = world.start()
+    stage_tcp = world.stage.serve_tcp(0)
+    click.echo(f"stage (PI GCS 2.0) on pseudo-terminal {stage_path}")
+    click.echo(f"stage (PI GCS 2.0) on TCP 127.0.0.1:{stage_tcp}")
+    click.echo(f"collimator (Modbus TCP) on 127.0.0.1:{modbus_port}, unit id 1")
+    click.echo("Ctrl-C to stop")
+    stop = {"now": False}
+
+    def _stop(*_):
+        stop["now"] = True
+
+    previous = signal.signal(signal.SIGTERM, _stop)
+    deadline = None if duration_s is None else time.monotonic() + duration_s
+    try:
+        while not stop["now"] and (deadline is None or time.monotonic() < deadline):
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        world.stop()
+        click.echo("emulators stopped")
+
+
+@sim_group.command("render")
+@click.option("--config", "config_file", required=True, type=click.Path(path_type=Path))
+@click.option("--x", "x_px", required=True, type=float, help="star x on the sensor, px")
+@click.option("--y", "y_px", required=True, type=float, help="star y on the sensor, px")
+@click.option("--out", "out_file", required=True, type=click.Path(path_type=Path),
+              help="output image (.png or .tif, 16 bit); a .npy is written beside it")
+@click.option("--window-px", type=int, default=64, help="window size for large sensors")
+@click.option("--frame", type=int, default=0, help="frame number (noise key)")
+def sim_render(config_file: Path, x_px: float, y_px: float, out_file: Path, window_px: int,
+               frame: int) -> None:
+    """Write one simulated frame with the star at (X, Y)."""
+    import cv2
+
+    from sim_backend.rng import frame_rng
+    from sim_backend.world import SimWorld
+
+    config = _simulated(load_config(config_file))
+    world = SimWorld(config)
+    sensor = config.sensor
+    if sensor.width_px * sensor.height_px <= 1024 * 1024:
+        roi = (0, 0, sensor.width_px, sensor.height_px)
+    else:
+        half = window_px // 2
+        col0 = int(np.clip(round(x_px) - half, 0, sensor.width_px - window_px))
+        row0 = int(np.clip(round(y_px) - half, 0, sensor.height_px - window_px))
+        roi = (col0, row0, window_px, window_px)
+    exposure_s = config.camera.exposure_ms * 1e-3
+    light = config.collimator.intensity
+    signal_e = world.renderer.render(x_px, y_px, roi, world.star_flux_e_per_s * exposure_s * light)
+    background = world.background_e_per_s_per_px * exposure_s * light
+    image = world.detector.expose(signal_e, exposure_s, roi, frame_rng(world.seed, 0, frame),
+                                  background)
+    out_file.parent.mkdir(parents=True, exist_ok=True)
+    if out_file.suffix.lower() not in (".png", ".tif", ".tiff"):
+        raise ConfigError([f"--out: use a .png or .tif file name, got {out_file.name}"], "cli")
+    cv2.imwrite(str(out_file), image)
+    np.save(out_file.with_suffix(".npy"), image)
+    click.echo(
+        f"wrote {out_file} and {out_file.with_suffix('.npy')}: {roi[2]}x{roi[3]} px at "
+        f"({roi[0]}, {roi[1]}), peak {int(image.max())} ADU"
+    )
+
+
+def _simulated(config: BenchConfig) -> BenchConfig:
+    if config.sim is None:
+        raise ConfigError(["sim: this command needs a simulated bench ([sim] section)"], "cli")
+    return config
+
+
+# ---------------------------------------------------------------- procedures
+
+
+@main.command("procedures")
+def procedures_list() -> None:
+    """List the built-in procedures and their parameters (set them with -p KEY=VALUE)."""
+    from procedures.registry import PROCEDURES
+
+    for name, cls in PROCEDURES.items():
+        click.secho(f"{name}: {cls.title}", bold=True)
+        for key, param in cls.params().items():
+            limits = ""
+            if param.minimum is not None or param.maximum is not None:
+                limits = f" [{param.minimum}, {param.maximum}]"
+            unit = f" {param.unit}" if param.unit else ""
+            click.echo(f"  {key} = {param.default!r}{unit}{limits}  {param.help}")
+    click.echo("full: every procedure the configured mount supports, in order, one report")
+
+
+def _parse_params(pairs: tuple[str, ...]) -> dict[str, str]:
+    values = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError([f"-p {pair!r}: write parameters as KEY=VALUE"], "command line")
+        values[key.strip().replace("-", "_")] = value
+    return values
+
+
+@main.command("run")
+@click.argument("procedure")
+@click.option("--config", "config_file", type=click.Path(path_type=Path),
+              help="bench config (not needed with --resume)")
+@click.option("--out", "out_dir", type=click.Path(path_type=Path), default=Path("runs"),
+              show_default=True, help="folder the run directory is made in")
+@click.option("--name", default=None, help="run directory name (default: time + procedure)")
+@click.option("--resume", "resume_dir", type=click.Path(path_type=Path), default=None,
+              help="continue this run after its last checkpoint")
+@click.option("--dry-run", is_flag=True, help="check the plan (limits, frames, duration) only")
+@click.option("--reference", default=None, help="reference-psf run to use (scurve, distortion)")
+@click.option("-p", "--param", "params", multiple=True, help="procedure parameter KEY=VALUE")
+@click.option("--progress", "progress_mode", default="auto",
+              type=click.Choice(["auto", "rich", "plain", "quiet"]))
+@click.option("--no-report", is_flag=True, help="do not write the report at the end")
+def run(procedure: str, config_file: Path | None, out_dir: Path, name: str | None,
+        resume_dir: Path | None, dry_run: bool, reference: str | None, params: tuple[str, ...],
+        progress_mode: str, no_report: bool) -> None:
+    """Run PROCEDURE (a built-in name, `full`, or an operator's FILE.py) on the bench."""
+    from procedures.runner import run_full, run_single
+
+    values = _parse_params(params)
+    if reference:
+        values["reference"] = reference
+    if resume_dir is not None:
+        config_text = (Path(resume_dir) / "config.toml").read_text(encoding="utf-8")
+        config = load_config_text(config_text, f"{resume_dir}/config.toml")
+    elif config_file is None:
+        raise ConfigError(["--config: give the bench config file (or --resume RUN)"], "cli")
+    else:
+        config = load_config(config_file)
+    options = dict(progress_mode=progress_mode, report=not no_report, dry_run=dry_run)
+    if procedure == "full":
+        outcome_dir = run_full(config, out_dir, name=name, resume_dir=resume_dir, **options)
+    else:
+        outcome_dir = run_single(procedure, config, out_dir, values, name=name,
+                                 resume_dir=resume_dir, **options)
+    if outcome_dir is not None:
+        click.echo(f"run directory: {outcome_dir}")
+
+
+@main.command("runs")
+@click.argument("directory", type=click.Path(path_type=Path))
+def runs(directory: Path) -> None:
+    """List the runs in DIRECTORY with their status; crashed runs are flagged."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from station.runfile import list_runs
+
+    infos = list_runs(directory)
+    table = Table(title=f"runs in {directory}")
+    for column in ("run", "procedure", "status", "steps", "started (UTC)", "message"):
+        table.add_column(column)
+    for info in infos:
+        status = info.status
+        if info.crashed:
+            status = "[bold red]CRASHED[/] (resume with --resume)"
+        table.add_row(info.run_id, info.procedure, status, str(info.n_steps), info.started_utc,
+                      info.message[:60])
+    Console(width=160).print(table)
+    if not infos:
+        click.echo("no runs found")
+
+
+@main.command("analyze")
+@click.argument("run_dir", type=click.Path(path_type=Path))
+@click.option("--algorithm", default=None, help="centroid algorithm(s) to use")
+@click.option("--model", default=None, help="camera model (distortion runs)")
+@click.option("--no-report", is_flag=True)
+def analyze(run_dir: Path, algorithm: str | None, model: str | None, no_report: bool) -> None:
+    """Recompute the results of RUN_DIR from its raw data alone (no devices)."""
+    from procedures.runner import reanalyze
+
+    section = reanalyze(run_dir, algorithm=algorithm, model=model, report=not no_report)
+    click.echo(f"results written to {run_dir / 'results.json'} ({len(section)} keys)")
+
+
+@main.command("report")
+@click.argument("run_dir", type=click.Path(path_type=Path))
+def report(run_dir: Path) -> None:
+    """Write the HTML/JSON/PNG report of RUN_DIR (a run, or a folder of runs)."""
+    from station.report import write_report
+
+    paths = write_report(run_dir)
+    click.echo(f"report: {getattr(paths, 'html', paths)}")
+
+
+@main.command("demo")
+@click.option("--out", "out_dir", type=click.Path(path_type=Path), default=Path("demo-output"))
+@click.option("--progress", "progress_mode", default="auto",
+              type=click.Choice(["auto", "rich", "plain", "quiet"]))
+def demo(out_dir: Path, progress_mode: str) -> None:
+    """The main job on both shipped simulated benches, with an index page of the reports."""
+    from procedures.runner import run_demo
+
+    index = run_demo(out_dir, progress_mode=progress_mode)
+    click.secho(f"demo done: open {index}", fg="green")

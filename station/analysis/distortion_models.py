@@ -23,6 +23,7 @@ space kept contains the eq. 8 decentring patterns ``p1 (3x^2 + y^2, 2xy)`` and
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from math import factorial
 
 import numpy as np
@@ -99,7 +100,7 @@ def _monomials(order: int) -> list[tuple[int, int]]:
 
 
 class _MonomialFieldDistortion:
-    """A distortion field linear in its parameters: ``delta = norm-free sum_k d_k F_k(x/n, y/n)``.
+    """A distortion field linear in its parameters: ``delta = sum_k d_k F_k(x / norm, y / norm)`` mm.
 
     Each basis field ``F_k`` is a pair of polynomials (u, v) given by coefficients on the
     monomials of `exponents`: ``basis[k, component, monomial]``.
@@ -119,8 +120,9 @@ class _MonomialFieldDistortion:
 
     def _values(self, xy_mm: np.ndarray, dx: int = 0, dy: int = 0) -> np.ndarray:
         """Monomials (or their d/dx^, d/dy^ derivatives) at normalised points, [n, n_mono]."""
-        xn = xy_mm[:, 0:1] / self.norm_mm
-        yn = xy_mm[:, 1:2] / self.norm_mm
+        order = int(self.exponents.max())
+        xp = np.cumprod(np.column_stack([np.ones(len(xy_mm))] + [xy_mm[:, 0] / self.norm_mm] * order), axis=1)
+        yp = np.cumprod(np.column_stack([np.ones(len(xy_mm))] + [xy_mm[:, 1] / self.norm_mm] * order), axis=1)
         a, b = self.exponents[:, 0], self.exponents[:, 1]
         coef = np.ones(len(a))
         if dx:
@@ -129,7 +131,7 @@ class _MonomialFieldDistortion:
         if dy:
             coef = b.astype(float)
             b = np.maximum(b - 1, 0)
-        return coef * xn**a * yn**b
+        return coef * xp[:, a] * yp[:, b]
 
     def jac_params(self, xy_mm: np.ndarray, d: np.ndarray) -> np.ndarray:
         v = self._values(xy_mm)
@@ -276,3 +278,144 @@ def _independent(terms: np.ndarray, names: list[str]) -> tuple[np.ndarray, list[
         if s[-1] > 1e-8 * s[0]:
             kept.append(i)
     return terms[kept], [names[i] for i in kept]
+
+
+@dataclass
+class PartitionCorrection:
+    """Piecewise affine correction in mm (section 3.2.4) on a grid of regions of the ideal plane.
+
+    Cell ``(i, j)`` of the ``grid x grid`` split of `bounds_mm` belongs to group
+    ``group_of_cell[j, i]`` (-1: no correction, too few points). Group ``g`` adds
+    ``coef[g] @ (1, (x - x0) / scale, (y - y0) / scale)`` mm with ``(x0, y0) = origin_mm[g]``.
+    `covariance[g]` (6 x 6, order ``coef[g].ravel()``) is conditional on the global model.
+    """
+
+    bounds_mm: tuple[np.ndarray, np.ndarray]
+    grid: int
+    group_of_cell: np.ndarray
+    origin_mm: np.ndarray
+    coef: np.ndarray
+    covariance: np.ndarray
+    scale_mm: float
+
+    @property
+    def n_groups(self) -> int:
+        return len(self.coef)
+
+    @property
+    def n_params(self) -> int:
+        return 6 * self.n_groups
+
+    def cells(self, xy_mm: np.ndarray) -> np.ndarray:
+        """Flat cell index (row-major, y then x) of points [n, 2] mm, clipped to the grid."""
+        lo, hi = self.bounds_mm
+        ij = np.floor((xy_mm - lo) / (hi - lo) * self.grid).astype(int)
+        ij = np.clip(ij, 0, self.grid - 1)
+        return ij[:, 1] * self.grid + ij[:, 0]
+
+    def groups(self, xy_mm: np.ndarray) -> np.ndarray:
+        return self.group_of_cell.ravel()[self.cells(xy_mm)]
+
+    def delta_mm(self, xy_mm: np.ndarray) -> np.ndarray:
+        g = self.groups(xy_mm)
+        out = np.zeros_like(xy_mm)
+        ok = g >= 0
+        if np.any(ok):
+            loc = (xy_mm[ok] - self.origin_mm[g[ok]]) / self.scale_mm
+            feats = np.column_stack([np.ones(ok.sum()), loc])
+            out[ok] = np.einsum("nck,nk->nc", self.coef[g[ok]], feats)
+        return out
+
+    def jac_xy(self, xy_mm: np.ndarray) -> np.ndarray:
+        g = self.groups(xy_mm)
+        out = np.zeros((len(xy_mm), 2, 2))
+        ok = g >= 0
+        out[ok] = self.coef[g[ok]][:, :, 1:] / self.scale_mm
+        return out
+
+    def to_dict(self) -> dict:
+        return {
+            "grid": self.grid,
+            "bounds_mm": [np.asarray(b).tolist() for b in self.bounds_mm],
+            "group_of_cell": self.group_of_cell.tolist(),
+            "origin_mm": self.origin_mm.tolist(),
+            "coef_mm": self.coef.tolist(),
+            "scale_mm": self.scale_mm,
+        }
+
+
+def _affine_fit(xy_mm, target_mm, origin, scale, sigma_mm):
+    """Least-squares affine field [2, 3] and its 6 x 6 covariance."""
+    a = np.column_stack([np.ones(len(xy_mm)), (xy_mm - origin) / scale])
+    coef, *_ = np.linalg.lstsq(a, target_mm, rcond=None)
+    resid = target_mm - a @ coef
+    dof = max(2 * len(xy_mm) - 6, 1)
+    s2 = float(np.sum(resid**2) / dof) if sigma_mm is None else sigma_mm**2
+    cov3 = np.linalg.pinv(a.T @ a) * s2
+    return coef.T, np.kron(np.eye(2), cov3)
+
+
+def fit_partition_correction(
+    ideal_mm: np.ndarray,
+    target_mm: np.ndarray,
+    bounds_mm: tuple[np.ndarray, np.ndarray],
+    grid: int = 4,
+    merge_tol_mm: float = 0.0,
+    min_points: int = 12,
+    sigma_mm: float | None = None,
+) -> PartitionCorrection:
+    """Fit per-cell affine corrections of `target_mm` [n, 2] at `ideal_mm` [n, 2], then merge
+    4-neighbour cells whose fields differ by less than `merge_tol_mm` at their corners, and refit
+    each merged group as one region."""
+    if grid < 1:
+        raise AnalysisError(f"partition grid must be >= 1, got {grid}.")
+    lo, hi = (np.asarray(b, dtype=float) for b in bounds_mm)
+    scale = float(np.max(hi - lo) / grid)
+    shell = PartitionCorrection((lo, hi), grid, np.zeros((grid, grid), int), np.zeros((0, 2)),
+                                np.zeros((0, 2, 3)), np.zeros((0, 6, 6)), scale)
+    cell = shell.cells(ideal_mm)
+    size = (hi - lo) / grid
+    fits: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for c in range(grid * grid):
+        sel = cell == c
+        if sel.sum() >= min_points:
+            origin = lo + (np.array([c % grid, c // grid]) + 0.5) * size
+            fits[c] = (origin, _affine_fit(ideal_mm[sel], target_mm[sel], origin, scale, None)[0])
+    parent = {c: c for c in fits}
+
+    def root(c: int) -> int:
+        while parent[c] != c:
+            c = parent[c]
+        return c
+
+    def field_at(c: int, pts: np.ndarray) -> np.ndarray:
+        origin, coef = fits[c]
+        return np.column_stack([np.ones(len(pts)), (pts - origin) / scale]) @ coef.T
+
+    for c in fits:
+        for nb in (c + 1 if (c + 1) % grid else -1, c + grid):
+            if nb not in fits:
+                continue
+            corners = []
+            for k in (c, nb):
+                x0 = lo + np.array([k % grid, k // grid]) * size
+                corners += [x0, x0 + [size[0], 0], x0 + [0, size[1]], x0 + size]
+            pts = np.array(corners)
+            if np.max(np.linalg.norm(field_at(c, pts) - field_at(nb, pts), axis=1)) < merge_tol_mm:
+                parent[root(nb)] = root(c)
+    roots = sorted({root(c) for c in fits})
+    group_of_cell = -np.ones(grid * grid, dtype=int)
+    origins, coefs, covs = [], [], []
+    for g, r in enumerate(roots):
+        members = [c for c in fits if root(c) == r]
+        group_of_cell[members] = g
+        sel = np.isin(cell, members)
+        origin = ideal_mm[sel].mean(axis=0)
+        coef, cov = _affine_fit(ideal_mm[sel], target_mm[sel], origin, scale, sigma_mm)
+        origins.append(origin)
+        coefs.append(coef)
+        covs.append(cov)
+    return PartitionCorrection(
+        (lo, hi), grid, group_of_cell.reshape(grid, grid), np.array(origins).reshape(-1, 2),
+        np.array(coefs).reshape(-1, 2, 3), np.array(covs).reshape(-1, 6, 6), scale,
+    )

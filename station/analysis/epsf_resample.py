@@ -60,13 +60,42 @@ def kernel_matrices(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Kernel matrix ``K[n, p, k] = w(pix[n, p] - star[n] - u_k)`` and ``dK/dstar`` (per px).
 
-    ``pix_px [n, p]``: sensor coordinates of the window's pixel centres along one axis;
-    ``star_px [n]``: star reference position along that axis.
+    ``pix_px [n, p]``: sensor coordinates of the window's pixel centres along one axis, one px
+    apart (``1 / spacing_px`` must be an integer); ``star_px [n]``: star reference position.
+    Fast form: with ``x = t / h = a - j`` (``a`` per star, ``j`` integer), ``sin(pi x) =
+    (-1)^j sin(pi a)``, so one sine and cosine per star give the whole matrix.
     """
-    u_k = origin_px + spacing_px * np.arange(n_samples)
-    t = pix_px[:, :, None] - star_px[:, None, None] - u_k[None, None, :]
-    w, dw = kernel_weights(t, spacing_px, half_width)
-    return w, -dw
+    m = round(1.0 / spacing_px)
+    n, n_pix = pix_px.shape
+    if abs(m * spacing_px - 1.0) > 1e-9 or n_pix > 1 and np.any(np.diff(pix_px, axis=1) != 1):
+        u_k = origin_px + spacing_px * np.arange(n_samples)
+        t = pix_px[:, :, None] - star_px[:, None, None] - u_k[None, None, :]
+        w, dw = kernel_weights(t, spacing_px, half_width)
+        return w, -dw
+    a = (pix_px[:, 0] - star_px - origin_px) * m
+    near = np.abs(a - np.round(a)) < 1e-9
+    a = np.where(near, np.round(a) + 1e-9, a)
+    j = np.arange(n_samples)[None, :] - m * np.arange(n_pix)[:, None]  # [p, k]
+    sign = 1.0 - 2.0 * (j % 2)
+    x = a[:, None, None] - j[None]
+    inv = 1.0 / x
+    sin_x = np.sin(np.pi * a)[:, None, None] * sign
+    cos_x = np.cos(np.pi * a)[:, None, None] * sign
+    s = sin_x * inv / np.pi
+    ds = (cos_x - s) * inv
+    if half_width is None:
+        return s, -ds * m
+    aw = float(half_width)
+    cj, sj = np.cos(np.pi * j / aw), np.sin(np.pi * j / aw)
+    sa, ca = np.sin(np.pi * a / aw)[:, None, None], np.cos(np.pi * a / aw)[:, None, None]
+    sin_w = sa * cj - ca * sj
+    cos_w = ca * cj + sa * sj
+    win = sin_w * inv * (aw / np.pi)
+    dwin = (cos_w - win) * inv
+    inside = np.abs(x) < aw
+    w = np.where(inside, s * win, 0.0)
+    dw = np.where(inside, ds * win + s * dwin, 0.0)
+    return w, -dw * m
 
 
 def render(

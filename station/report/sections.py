@@ -356,9 +356,28 @@ def distortion(run: RunData, prefix: str, content: RunContent) -> None:
 BUILDERS = {"reference-psf": reference_psf, "scurve": scurve, "distortion": distortion}
 
 
+def _details(run: RunData, prefix: str) -> Section | None:
+    blocks: list[Table | Image | Note] = []
+    params = _dict(run.meta.get("params"))
+    if params:
+        rows = [
+            [name, _dict(p).get("value", p), _dict(p).get("unit")] for name, p in params.items()
+        ]
+        blocks.append(Table(["parameter", "value", "unit"], rows, "procedure parameters"))
+    bench = _dict(run.meta.get("bench"))
+    if bench:
+        blocks.append(Table(["item", "value"], [[k, v] for k, v in bench.items()], "bench"))
+    if not blocks:
+        return None
+    return Section(f"Run details — {run.title}", blocks, f"{prefix}details")
+
+
 def run_content(run: RunData, prefix: str) -> RunContent:
     """Sections, figures and 3-D surfaces of one run (`prefix` keeps names unique)."""
     content = RunContent()
+    details = _details(run, prefix)
+    if details:
+        content.sections.append(details)
     for name, build in BUILDERS.items():
         if name in run.results:
             build(run, prefix, content)
@@ -371,16 +390,13 @@ def run_content(run: RunData, prefix: str) -> RunContent:
 
 
 def _scalars(section: Any) -> dict[str, Any]:
+    """Numbers, text, short number lists and the per-name tables of a section (no long lists)."""
     out: dict[str, Any] = {}
     for key, value in _dict(section).items():
-        if isinstance(value, bool | str) or as_float(value) is not None:
+        if isinstance(value, bool | str | int | float):
             out[key] = value
-        elif (
-            isinstance(value, list)
-            and len(value) <= 3
-            and all(as_float(v) is not None for v in value)
-        ):
-            out[key] = value
+        elif isinstance(value, list) and len(value) <= 3:
+            out[key] = [v if isinstance(v, int | float) else None for v in value]
         elif isinstance(value, dict) and key in ("algorithms", "models", "estimators", "truth"):
             out[key] = {str(k): _scalars(v) if isinstance(v, dict) else v for k, v in value.items()}
     return out

@@ -82,9 +82,7 @@ def test_transcript_session(emulator, link):
         assert not col.status().shutter_open
         assert emulator.optical_state()[0] is False
     assert all(LINE.match(line) for line in lines), lines
-    assert any(
-        "write_register unit=1 addr=0 values=[2500] -> ok" in line for line in lines
-    )
+    assert any("write_register unit=1 addr=0 values=[2500] -> ok" in line for line in lines)
     assert any("write_register unit=1 addr=1 values=[1] -> ok" in line for line in lines)
     assert any(re.search(r"read_input_registers unit=1 addr=0 count=5 -> \[", ln) for ln in lines)
 
@@ -264,8 +262,13 @@ def test_no_reply_times_out_within_the_configured_total(emulator, collimator):
 
 @pytest.mark.parametrize(
     ("code", "words"),
-    [(1, "illegal function"), (2, "Check the register map"), (3, "scale"), (4, "front panel"),
-     (6, "busy")],
+    [
+        (1, "illegal function"),
+        (2, "Check the register map"),
+        (3, "scale"),
+        (4, "front panel"),
+        (6, "busy"),
+    ],
 )
 def test_exception_replies_become_device_faults(emulator, collimator, code, words):
     collimator.open_shutter()
@@ -412,3 +415,11 @@ def test_emulator_rejects_unknown_faults():
         emu.inject("smoke")
     with pytest.raises(ValueError):
         emu.inject("exception", code=9)
+
+
+def test_emulator_without_lag_follows_the_set_point_at_once():
+    with CollimatorEmulator(SimClock(1.0), warmup_s=0.0, settle_time_constant_s=0.0) as emu:
+        with ModbusCollimator.tcp(port=emu.serve_tcp()) as col:
+            col.set_intensity(0.3)
+            assert emu.optical_state()[1] == pytest.approx(0.3)
+            assert col.status().ready

@@ -60,7 +60,8 @@ class FakeStage:
         self._state = state
         self.move_sleep_s = move_sleep_s
         self.pose = dict.fromkeys(STAGE_AXES, 0.0)
-        self.fail: dict[str, DeviceError] = {}
+        self.step_index = 0  # set by the bench
+        self.fail_at_step: dict[int, DeviceError] = {}  # wait_on_target of that step raises
 
     def connect(self) -> None: ...
     def close(self) -> None: ...
@@ -83,8 +84,8 @@ class FakeStage:
         self.move_absolute({k: self.pose[k] + v for k, v in delta.items()})
 
     def wait_on_target(self, timeout_s: float) -> None:
-        if "wait_on_target" in self.fail:
-            raise self.fail["wait_on_target"]
+        if self.step_index in self.fail_at_step:
+            raise self.fail_at_step[self.step_index]
         time.sleep(self.move_sleep_s)  # a kill or signal lands here, mid-move
         self._state.set(moving=False)
 
@@ -226,7 +227,7 @@ class FakeBench:
         self._t0 = time.monotonic()
 
     def begin_step(self, index: int) -> None:
-        self.step_index = index
+        self.step_index = self.stage.step_index = index
         self.steps_begun.append(index)
 
     def safe_state(self) -> None:

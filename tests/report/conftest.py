@@ -135,6 +135,7 @@ def make_run(
         "params": {"steps_per_pixel": {"value": 4, "unit": ""}},
         "config_hash": "sha256:0123abcd",
         "software": {"station": "0.1.0", "python": "3.11", "numpy": np.__version__},
+        "bench": {"simulated": True, "mount": "detector", "seed": 1234},
         "operator": operator,
         "sensor_serial": "SN-0042",
         "created": "2025-01-01T12:00:00Z",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+from html.parser import HTMLParser
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +25,27 @@ def _strict_json(path: Path):
     return json.loads(path.read_text(encoding="utf-8"), parse_constant=refuse)
 
 
+class _RefCollector(HTMLParser):
+    """Collects every src/href attribute and every tag name of a page."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.refs: list[str] = []
+        self.tags: set[str] = set()
+
+    def handle_starttag(self, tag, attrs) -> None:
+        self.tags.add(tag)
+        self.refs += [value or "" for name, value in attrs if name in ("src", "href")]
+
+
+def _parse(html: str) -> _RefCollector:
+    collector = _RefCollector()
+    collector.feed(html)
+    return collector
+
+
 def _external_refs(html: str) -> list[str]:
-    refs = re.findall(r"""(?:src|href)\s*=\s*["']?([^"'\s>]+)""", html, flags=re.I)
+    refs = _parse(html).refs
     return [r for r in refs if not (r.startswith("data:image/png;base64,") or r.startswith("#"))]
 
 
@@ -123,6 +143,7 @@ def test_hostile_text_is_escaped_and_names_cannot_make_paths(
     html = paths.html.read_text(encoding="utf-8")
     assert "<script" not in html.lower()
     assert "<img src=x" not in html
+    assert "script" not in _parse(html).tags
     assert "&lt;script&gt;alert(1)&lt;/script&gt;" in html
     assert "&lt;img src=x onerror=&quot;alert(2)&quot;&gt;" in html
     assert _external_refs(html) == []

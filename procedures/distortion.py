@@ -1,0 +1,156 @@
+"""Distortion-map procedure and camera-model calibration (He et al. 2011, and past it).
+
+Sensor mount: the stage's rotations set the field angle of the collimated star, so each
+control point has a known reference direction (up to the unknown mounting misalignment,
+fitted jointly). The plan:
+
+1. locate the star at the field centre with one full frame, take a dark;
+2. a reference ePSF grid there (small sub-pixel rotations), for the default centroid;
+3. the field grid (default 21 x 21 over the field minus a margin; also `rings`, `random`),
+   each point read through a small window around the spot predicted by the nominal model,
+   corrected on the fly by an affine fit of the points already measured (no full frames);
+4. roll steps about the boresight at a few field radii: each star traces a circle whose
+   centre is the image of the stage's roll axis (principal point by the rotation method).
+
+The analysis centroids every point, fits every camera model with held-out points, runs the
+paper's classic LMS/EKF (raw points) and the distortion-first chain, and writes
+`calibration.json`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from procedures.base import Param, Procedure
+from procedures.reference_psf import readout_window, reference_plan
+from procedures.steps import Acquire
+from station.analysis import geometry
+from station.analysis.windows import locate_star
+
+DEFAULT_ALGORITHM = "epsf_model"
+
+
+def field_points(layout: str, n: int, width: int, height: int, margin: float, seed: int = 0):
+    """Target pixels (x, y) [k, 2] of a layout over the field minus `margin` (fraction)."""
+    cx, cy = (width - 1) / 2, (height - 1) / 2
+    hx, hy = (1 - margin) * (width - 1) / 2, (1 - margin) * (height - 1) / 2
+    if layout == "grid":
+        gx, gy = np.meshgrid(np.linspace(-hx, hx, n), np.linspace(-hy, hy, n))
+        return np.column_stack([cx + gx.ravel(), cy + gy.ravel()])
+    if layout == "rings":
+        points = [[cx, cy]]
+        for r in np.linspace(0, 1, n)[1:]:
+            k = max(6, int(round(2 * np.pi * r * n / 2)))
+            a = np.linspace(0, 2 * np.pi, k, endpoint=False)
+            points += np.column_stack([cx + r * hx * np.cos(a), cy + r * hy * np.sin(a)]).tolist()
+        return np.array(points)
+    rng = np.random.default_rng(seed)
+    return np.column_stack(
+        [cx + rng.uniform(-hx, hx, n * n), cy + rng.uniform(-hy, hy, n * n)]
+    )
+
+
+class _Tracker:
+    """Predicts where the star lands from the points measured so far (affine correction)."""
+
+    def __init__(self) -> None:
+        self.nominal: list[tuple[float, float]] = []
+        self.measured: list[tuple[float, float]] = []
+
+    def add(self, nominal, measured) -> None:
+        self.nominal.append(tuple(nominal))
+        self.measured.append(tuple(measured))
+
+    def predict(self, nominal) -> tuple[float, float]:
+        if len(self.nominal) < 6:
+            if not self.nominal:
+                return tuple(nominal)
+            offset = np.mean(np.subtract(self.measured, self.nominal), axis=0)
+            return tuple(np.add(nominal, offset))
+        a = np.column_stack([np.ones(len(self.nominal)), np.array(self.nominal)])
+        coef, *_ = np.linalg.lstsq(a, np.array(self.measured), rcond=None)
+        return tuple(np.array([1.0, *nominal]) @ coef)
+
+
+class Distortion(Procedure):
+    """Distortion map, principal point, focal length and camera models (He et al. 2011)."""
+
+    name = "distortion"
+    title = "Distortion map and camera-model calibration"
+
+    grid_n = Param(21, minimum=3, maximum=101, help="points per side (grid) or rings")
+    layout = Param("grid", choices=("grid", "rings", "random"), help="control-point layout")
+    margin = Param(0.08, minimum=0.0, maximum=0.5, help="field margin, fraction of half size")
+    frames_per_point = Param(20, minimum=1, maximum=10000, unit="frames")
+    window_px = Param(5, minimum=3, maximum=15, unit="px", help="centroid window size")
+    readout_px = Param(31, minimum=9, maximum=255, unit="px", help="readout window size")
+    algorithm = Param(DEFAULT_ALGORITHM, help="centroid algorithm")
+    model = Param("auto", help="camera model, or auto (best held-out RMS)")
+    roll_radii_px = Param("300,600,900", help="field radii of the roll circles, px")
+    roll_span_deg = Param(25.0, minimum=1.0, maximum=180.0, unit="deg",
+                          help="half span of the roll about the boresight")
+    roll_steps = Param(11, minimum=0, maximum=361, help="roll positions per circle (0: none)")
+    steps_per_pixel = Param(4, minimum=2, maximum=16, help="M of the reference grid")
+    reference_frames = Param(20, minimum=1, maximum=10000, unit="frames")
+    dark_frames = Param(20, minimum=1, maximum=10000, unit="frames")
+    reference_window_px = Param(7, minimum=3, maximum=31, unit="px")
+    seed = Param(0, minimum=0, help="seed of the random layout")
+
+    def plan(self, bench):
+        if bench.mount != "sensor":
+            raise ValueError("the distortion procedure needs the sensor mount (bench.mount)")
+        camera = bench.camera
+        centre = bench.nominal_principal_point_px()
+        base = {"X": 0.0, "Y": 0.0, "Z": 0.0, **bench.pose_for_pixel(*centre)}
+        roi, star = yield from reference_plan(
+            bench, base, self.steps_per_pixel, self.reference_frames, self.dark_frames,
+            self.reference_window_px, label_prefix="reference ",
+        )
+        tracker = _Tracker()
+        tracker.add(centre, star)
+        targets = field_points(self.layout, self.grid_n, camera.width_px, camera.height_px,
+                               self.margin, self.seed)
+        for k, (x, y) in enumerate(targets):
+            pose = {"X": 0.0, "Y": 0.0, "Z": 0.0, **bench.pose_for_pixel(x, y)}
+            record = yield self._point(bench, tracker, f"field {k}", pose, (x, y),
+                                       {"role": "field", "point": k, "target_px": [x, y]})
+            _track(tracker, (x, y), record, self.readout_px)
+        radii = [float(r) for r in self.roll_radii_px.split(",") if r.strip()]
+        rolls = np.linspace(-self.roll_span_deg, self.roll_span_deg, self.roll_steps)
+        for ring, radius in enumerate(radii if self.roll_steps else []):
+            target = (centre[0] + radius, centre[1])
+            tilt = bench.pose_for_pixel(*target)
+            for k, roll in enumerate(rolls):
+                u, v, w = geometry.body_roll_pose(tilt["U"], tilt["V"], float(roll))
+                pose = {"X": 0.0, "Y": 0.0, "Z": 0.0, "U": u, "V": v, "W": w}
+                nominal = bench.predicted_pixel(pose)
+                record = yield self._point(
+                    bench, tracker, f"roll {ring},{k}", pose, nominal,
+                    {"role": "roll", "ring": ring, "roll_deg": float(roll),
+                     "target_px": list(nominal)},
+                )
+                _track(tracker, nominal, record, self.readout_px)
+
+    def _point(self, bench, tracker, label, pose, nominal, meta) -> Acquire:
+        x, y = tracker.predict(nominal)
+        roi = readout_window(bench, x, y, self.readout_px)
+        return Acquire(label, pose=pose, frames=self.frames_per_point, roi=roi, meta=meta)
+
+    def analyze(self, run) -> dict[str, Any]:
+        from procedures.distortion_analysis import analyze_distortion
+
+        return analyze_distortion(self, run)
+
+
+def _track(tracker: _Tracker, nominal, record, readout_px: int) -> None:
+    """Feed the tracker with where the star really was (skipped in dry runs)."""
+    if record is None:
+        return
+    try:
+        col, row = locate_star(record.frames[0])
+    except Exception:  # noqa: BLE001 - a missed point is reported by the analysis
+        return
+    tracker.add(nominal, (record.roi.col0 + col, record.roi.row0 + row))
+

@@ -1,0 +1,203 @@
+"""Running procedures on a bench from a config: the glue behind `station run`/`analyze`/`demo`.
+
+One run is a directory made by the engine (docs/run-format.md). A `full` run is a parent
+directory holding one sub-run per procedure the mount supports, in order, with one report.
+The report is written at the end of every run; a failing report never loses the run.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+from procedures.base import Procedure
+from procedures.engine import analyze_run, run_procedure
+from procedures.loader import load_procedure_file
+from procedures.progress import make_progress
+from procedures.registry import FULL_RUN_ORDER, PROCEDURES
+from station.bench import open_bench
+from station.config import BenchConfig, load_config
+from station.errors import ConfigError, RunFileError
+from station.runfile import Run, atomic_write_text, dumps, new_run_id, run_path
+
+log = logging.getLogger(__name__)
+
+CONFIGS_DIR = Path(__file__).resolve().parents[1] / "configs"
+
+
+def procedure_class(name_or_file: str) -> type[Procedure]:
+    """A built-in procedure by name, or the one defined in an operator's FILE.py."""
+    if name_or_file.endswith(".py"):
+        return load_procedure_file(name_or_file)
+    if name_or_file not in PROCEDURES:
+        raise ConfigError(
+            [f"procedure {name_or_file!r}: unknown; choose one of {sorted(PROCEDURES)}, "
+             "full, or an operator's procedure FILE.py"],
+            "command line",
+        )
+    return PROCEDURES[name_or_file]
+
+
+def _header(config: BenchConfig, bench) -> dict[str, Any]:
+    header = {
+        "operator": config.station.operator,
+        "sensor_serial": config.sensor.serial_number,
+        "bench_name": config.station.name,
+        "config_hash": config.hash(),
+        "mount": config.bench.mount,
+    }
+    truth = bench.truth()
+    if truth is not None:
+        header["truth"] = truth
+    return header
+
+
+def run_single(
+    procedure: str | type[Procedure],
+    config: BenchConfig,
+    out_dir: Path,
+    values: dict[str, Any] | None = None,
+    *,
+    name: str | None = None,
+    resume_dir: Path | None = None,
+    progress_mode: str = "auto",
+    report: bool = True,
+    dry_run: bool = False,
+) -> Path | None:
+    """Run one procedure; returns its run directory (None for a dry run)."""
+    cls = procedure_class(procedure) if isinstance(procedure, str) else procedure
+    if resume_dir is not None:
+        stored = Run.open(resume_dir)
+        proc = cls.from_param_values(stored.params)
+        run_dir = Path(resume_dir)
+    else:
+        proc = cls(**(values or {}))
+        run_dir = run_path(out_dir, name or new_run_id(cls.name))
+    config_text = config.to_toml()
+    progress = make_progress(progress_mode)
+    with open_bench(config) as bench:
+        outcome = run_procedure(
+            proc,
+            bench,
+            run_dir,
+            resume=resume_dir is not None,
+            dry_run=dry_run,
+            progress=progress,
+            header=None if dry_run or resume_dir else _header(config, bench),
+            config_text=config_text,
+        )
+    if dry_run:
+        print(outcome.message)
+        return None
+    if report:
+        write_report_safely(run_dir)
+    if outcome.status != "success":
+        raise RunFileError(f"run {run_dir} ended {outcome.status}: {outcome.message}")
+    return run_dir
+
+
+def run_full(
+    config: BenchConfig,
+    out_dir: Path,
+    *,
+    name: str | None = None,
+    resume_dir: Path | None = None,
+    progress_mode: str = "auto",
+    report: bool = True,
+    dry_run: bool = False,
+    overrides: dict[str, dict[str, Any]] | None = None,
+) -> Path | None:
+    """Every procedure the mount supports, in order, as sub-runs of one parent directory.
+
+    A later procedure uses the reference ePSF of the reference-psf sub-run. With
+    `resume_dir` (the parent), finished sub-runs are kept and the first unfinished resumed.
+    """
+    order = FULL_RUN_ORDER[config.bench.mount]
+    parent = Path(resume_dir) if resume_dir else run_path(out_dir, name or new_run_id("full"))
+    parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(parent / "full.json", dumps({"procedures": list(order),
+                                                    "config_hash": config.hash()}, indent=2))
+    started = time.monotonic()
+    reference_run = None
+    for position, proc_name in enumerate(order, start=1):
+        sub_name = f"{position:02d}-{proc_name}"
+        sub_dir = parent / sub_name
+        values = dict((overrides or {}).get(proc_name, {}))
+        if reference_run is not None and "reference" in PROCEDURES[proc_name].params():
+            values.setdefault("reference", str(reference_run))
+        resume = sub_dir.exists() and (sub_dir / "run.json").exists()
+        if resume and Run.open(sub_dir).status() == "success":
+            log.info("%s already finished", sub_dir)
+        else:
+            run_single(proc_name, config, parent, values, name=sub_name,
+                       resume_dir=sub_dir if resume else None, progress_mode=progress_mode,
+                       report=False, dry_run=dry_run)
+        if proc_name == "reference-psf":
+            reference_run = sub_dir
+    if dry_run:
+        return None
+    atomic_write_text(parent / "full.json", dumps({
+        "procedures": list(order), "config_hash": config.hash(),
+        "wall_time_s": time.monotonic() - started}, indent=2))
+    if report:
+        write_report_safely(parent)
+    return parent
+
+
+def write_report_safely(run_dir: Path):
+    """Write the report; a failure is logged and never loses the run."""
+    from station.report import write_report
+
+    try:
+        return write_report(run_dir)
+    except Exception as error:  # noqa: BLE001 - the run on disk matters more than its report
+        log.error("report of %s failed: %s (run `station report %s` again)", run_dir, error,
+                  run_dir)
+        return None
+
+
+def reanalyze(run_dir: Path, algorithm: str | None = None, model: str | None = None,
+              report: bool = True) -> dict[str, Any]:
+    """Recompute a run's results from its raw data alone (no devices)."""
+    run = Run.open(run_dir)
+    cls = procedure_class(run.procedure_name)
+    values = {key: entry["value"] for key, entry in run.params.items()}
+    params = cls.params()
+    if algorithm is not None:
+        key = "algorithms" if "algorithms" in params else "algorithm"
+        if key not in params:
+            raise ConfigError([f"--algorithm: {cls.name} runs have no algorithm choice"], "cli")
+        values[key] = algorithm
+    if model is not None:
+        if "model" not in params:
+            raise ConfigError([f"--model: {cls.name} runs have no camera model"], "cli")
+        values["model"] = model
+    section = analyze_run(run_dir, cls(**values))
+    if report:
+        write_report_safely(Path(run_dir))
+    return section
+
+
+def run_demo(out_dir: Path, progress_mode: str = "auto") -> Path:
+    """The main job on both shipped simulated benches, and an index page of the reports."""
+    from station.report import write_index
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    reports = []
+    timings = {}
+    for config_name in ("sim-cao2019", "sim-he2011"):
+        config = load_config(CONFIGS_DIR / f"{config_name}.toml")
+        target = out_dir / config_name
+        started = time.monotonic()
+        parent = run_full(config, out_dir, name=config_name,
+                          resume_dir=target if target.exists() else None,
+                          progress_mode=progress_mode)
+        timings[config_name] = time.monotonic() - started
+        reports.append(parent / "report" / "index.html")
+    index = write_index(reports, out_dir / "index.html")
+    atomic_write_text(out_dir / "demo.json", dumps({"wall_time_s": timings}, indent=2))
+    return Path(index)
+

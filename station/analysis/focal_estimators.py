@@ -1,0 +1,208 @@
+"""Attitude-free focal length and principal point from inter-star angles (He et al. eq. 3-7, 12).
+
+The measured unit vectors follow eq. 1, ``w = [-(x - cx), -(y - cy), f] / norm``, with the image
+points and the principal point in mm (pixels times the pitch). The reference vectors are unit
+vectors in any one frame (star catalogue, stage directions): only their dot products
+``v_i . v_j`` enter, so neither the attitude nor the mounting misalignment matters.
+
+- `lms_focal`: Gauss-Newton on ``R_ij = v_i.v_j - w_i.w_j`` over star pairs i < j (eq. 4-6), or
+  on the focal length alone with the principal point held (eq. 12). Paper setting: 70 steps;
+  this stops earlier once a step changes f by less than `tol_mm`.
+- `ekf_focal`: the eq. 7 filter over batches of pairs, with the covariance update corrected to
+  ``P_{k+1} = (I - K_k H_k) P_k``; the gain is computed in information form (the same matrix as
+  ``P H^T (H P H^T + R)^-1``, cheaper for large batches). Paper setting: 200 steps.
+
+Covariances treat the pair residuals as independent with the residual variance (LMS) or with
+`cos_sigma` (EKF); pairs sharing a star are correlated, so both are optimistic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from station.errors import AnalysisError
+
+
+@dataclass(frozen=True)
+class FocalEstimate:
+    """Result of LMS or EKF. Covariance over (cx_px, cy_px, f_mm) or, principal point held, (f_mm).
+
+    `history` [steps + 1, 3] holds (cx_px, cy_px, f_mm) after each step (row 0: the start).
+    """
+
+    method: str
+    focal_mm: float
+    principal_point_px: np.ndarray
+    covariance: np.ndarray
+    history: np.ndarray
+    n_pairs: int
+    n_steps: int
+    converged: bool
+
+    @property
+    def focal_sigma_mm(self) -> float:
+        return float(np.sqrt(self.covariance[-1, -1]))
+
+    @property
+    def principal_point_sigma_px(self) -> np.ndarray:
+        if self.covariance.shape[0] == 1:
+            return np.zeros(2)
+        return np.sqrt(np.diag(self.covariance)[:2])
+
+
+def _check(points_px: np.ndarray, refs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    p = np.atleast_2d(np.asarray(points_px, dtype=float))
+    v = np.atleast_2d(np.asarray(refs, dtype=float))
+    if p.ndim != 2 or p.shape[1] != 2 or v.shape != (len(p), 3):
+        raise AnalysisError(
+            f"need image points [n, 2] and reference vectors [n, 3]; got {p.shape} and {v.shape}."
+        )
+    if len(p) < 3:
+        raise AnalysisError(f"need at least 3 stars (3 pairs) for eq. 5; got {len(p)}.")
+    return p, v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def star_pairs(n: int, max_pairs: int | None = None, seed: int = 0) -> np.ndarray:
+    """Index pairs [m, 2] with i < j; a random subset of `max_pairs` if given (keyed by `seed`)."""
+    i, j = np.triu_indices(n, k=1)
+    pairs = np.column_stack([i, j])
+    if max_pairs is not None and len(pairs) > max_pairs:
+        keep = np.random.default_rng(seed).choice(len(pairs), size=max_pairs, replace=False)
+        pairs = pairs[np.sort(keep)]
+    return pairs
+
+
+def _model(points_mm: np.ndarray, state: np.ndarray, pairs: np.ndarray):
+    """g_ij = w_i.w_j and its Jacobian [m, 3] with respect to (cx_mm, cy_mm, f_mm)."""
+    cx, cy, f = state
+    u = np.column_stack([-(points_mm[:, 0] - cx), -(points_mm[:, 1] - cy), np.full(len(points_mm), f)])
+    norm = np.linalg.norm(u, axis=1)
+    w = u / norm[:, None]
+    # d w / d (cx, cy, f): d u / d state = [[1,0,0],[0,1,0],[0,0,1]] (columns), then normalise.
+    dw = np.empty((len(points_mm), 3, 3))
+    for k in range(3):
+        du = np.zeros(3)
+        du[k] = 1.0
+        dw[:, :, k] = (du[None, :] - w * (w @ du)[:, None]) / norm[:, None]
+    wi, wj = w[pairs[:, 0]], w[pairs[:, 1]]
+    g = np.sum(wi * wj, axis=1)
+    jac = np.einsum("mc,mck->mk", wj, dw[pairs[:, 0]]) + np.einsum("mc,mck->mk", wi, dw[pairs[:, 1]])
+    return g, jac
+
+
+def _state_to_output(state_mm: np.ndarray, pitch_mm: float) -> np.ndarray:
+    return np.array([state_mm[0] / pitch_mm, state_mm[1] / pitch_mm, state_mm[2]])
+
+
+def lms_focal(
+    points_px: np.ndarray,
+    reference_vectors: np.ndarray,
+    pitch_um: float,
+    principal_point_guess_px: tuple[float, float],
+    focal_guess_mm: float = 51.0,
+    fix_principal_point: bool = False,
+    max_steps: int = 70,
+    tol_mm: float = 1e-10,
+    max_pairs: int | None = None,
+    seed: int = 0,
+) -> FocalEstimate:
+    """LMS estimate of (cx, cy, f) (eq. 6) or of f alone with the principal point held (eq. 12).
+
+    `points_px`: image points [n, 2] (raw or distortion-corrected); `reference_vectors` [n, 3].
+    `max_pairs`: use a random subset of the n(n-1)/2 pairs (keyed by `seed`) to bound the cost.
+    """
+    p, v = _check(points_px, reference_vectors)
+    pitch_mm = pitch_um * 1e-3
+    pairs = star_pairs(len(p), max_pairs, seed)
+    target = np.sum(v[pairs[:, 0]] * v[pairs[:, 1]], axis=1)
+    pts = p * pitch_mm
+    state = np.array([*np.asarray(principal_point_guess_px, float) * pitch_mm, focal_guess_mm])
+    free = [2] if fix_principal_point else [0, 1, 2]
+    history = [_state_to_output(state, pitch_mm)]
+    converged = False
+    for _ in range(max_steps):
+        g, jac = _model(pts, state, pairs)
+        step = np.linalg.lstsq(jac[:, free], target - g, rcond=None)[0]
+        state[free] += step
+        history.append(_state_to_output(state, pitch_mm))
+        if np.all(np.abs(step) < tol_mm):
+            converged = True
+            break
+    g, jac = _model(pts, state, pairs)
+    resid = target - g
+    a = jac[:, free]
+    s2 = float(resid @ resid) / max(len(resid) - len(free), 1)
+    cov = np.linalg.pinv(a.T @ a) * s2
+    out_scale = np.array([1 / pitch_mm, 1 / pitch_mm, 1.0])[free]
+    return FocalEstimate(
+        method="lms-f" if fix_principal_point else "lms",
+        focal_mm=float(state[2]),
+        principal_point_px=state[:2] / pitch_mm,
+        covariance=cov * np.outer(out_scale, out_scale),
+        history=np.array(history),
+        n_pairs=len(pairs),
+        n_steps=len(history) - 1,
+        converged=converged,
+    )
+
+
+def ekf_focal(
+    points_px: np.ndarray,
+    reference_vectors: np.ndarray,
+    pitch_um: float,
+    principal_point_guess_px: tuple[float, float],
+    focal_guess_mm: float = 51.0,
+    fix_principal_point: bool = False,
+    n_steps: int = 200,
+    cos_sigma: float | None = None,
+    pixel_sigma_px: float = 0.2,
+    initial_sigma: tuple[float, float] = (100.0, 1.0),
+    max_pairs: int | None = None,
+    seed: int = 0,
+) -> FocalEstimate:
+    """EKF estimate of (cx, cy, f) (eq. 7, corrected covariance update) over `n_steps` batches.
+
+    The state is static (no process noise). Star pairs are shuffled (keyed by `seed`) and split into
+    `n_steps` batches; each step linearises ``g_ij`` at the current state (H_k) and updates with the
+    residuals ``v_i.v_j - g_ij``. `cos_sigma` is the standard deviation of one dot product; by
+    default ``sqrt(2) * pixel_sigma_px * pitch / f * sin(median pair angle)``. `initial_sigma` =
+    (principal point px, focal length mm) of the initial covariance P_0.
+    """
+    p, v = _check(points_px, reference_vectors)
+    pitch_mm = pitch_um * 1e-3
+    pairs = star_pairs(len(p), max_pairs, seed)
+    pairs = pairs[np.random.default_rng(seed).permutation(len(pairs))]
+    target = np.sum(v[pairs[:, 0]] * v[pairs[:, 1]], axis=1)
+    if cos_sigma is None:
+        angle = np.median(np.arccos(np.clip(target, -1.0, 1.0)))
+        cos_sigma = np.sqrt(2.0) * pixel_sigma_px * pitch_mm / focal_guess_mm * np.sin(angle)
+    pts = p * pitch_mm
+    state = np.array([*np.asarray(principal_point_guess_px, float) * pitch_mm, focal_guess_mm])
+    free = np.array([2] if fix_principal_point else [0, 1, 2])
+    sig0 = np.array([initial_sigma[0] * pitch_mm, initial_sigma[0] * pitch_mm, initial_sigma[1]])
+    cov = np.diag(sig0[free] ** 2)
+    batches = np.array_split(np.arange(len(pairs)), min(n_steps, len(pairs)))
+    history = [_state_to_output(state, pitch_mm)]
+    for k in range(n_steps):
+        idx = batches[k % len(batches)]
+        g, jac = _model(pts, state, pairs[idx])
+        h = jac[:, free]
+        r_inv = 1.0 / cos_sigma**2
+        cov_post = np.linalg.inv(np.linalg.inv(cov) + r_inv * h.T @ h)
+        gain = cov_post @ h.T * r_inv  # == P H^T (H P H^T + R)^-1
+        state[free] += gain @ (target[idx] - g)
+        cov = (np.eye(len(free)) - gain @ h) @ cov
+        history.append(_state_to_output(state, pitch_mm))
+    out_scale = np.array([1 / pitch_mm, 1 / pitch_mm, 1.0])[free]
+    return FocalEstimate(
+        method="ekf-f" if fix_principal_point else "ekf",
+        focal_mm=float(state[2]),
+        principal_point_px=state[:2] / pitch_mm,
+        covariance=cov * np.outer(out_scale, out_scale),
+        history=np.array(history),
+        n_pairs=len(pairs),
+        n_steps=n_steps,
+        converged=bool(abs(history[-1][2] - history[-2][2]) < 1e-6),
+    )

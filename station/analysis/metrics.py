@@ -1,0 +1,154 @@
+"""Calibration metrics: inter-star angle deviation (He et al. eq. 13), angle-set deviation J
+(eq. 14) and the attitude error of QUEST solutions on sets of vector pairs.
+
+Vectors are unit vectors [n, 3]: `measured` from the calibrated camera model (eq. 1), `reference`
+from the catalogue or the stage. Angles are computed as ``atan2(|a x b|, a . b)``, exact also for
+close pairs where ``acos`` loses precision. Results are in radians.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from station.errors import AnalysisError
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    v = np.atleast_2d(np.asarray(v, dtype=float))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def _pair_angles(vectors: np.ndarray) -> np.ndarray:
+    """Matrix [n, n] of angles between all vectors (rad)."""
+    v = _unit(vectors)
+    cross = np.linalg.norm(np.cross(v[:, None, :], v[None, :, :]), axis=2)
+    return np.arctan2(cross, v @ v.T)
+
+
+def _checked(measured: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    w, v = _unit(measured), _unit(reference)
+    if w.shape != v.shape or w.shape[1] != 3 or len(w) < 2:
+        raise AnalysisError(
+            f"need two matching sets of >= 2 unit vectors [n, 3]; got {w.shape} and {v.shape}."
+        )
+    return w, v
+
+
+def angular_distance_deviation_rad(
+    measured: np.ndarray, reference: np.ndarray, pairs: str = "ordered"
+) -> float:
+    """Statistical deviation of inter-star angular distance, eq. 13 (rad).
+
+    ``dr = (1 / sqrt(N)) sqrt(2 / (N (N + 1)) sum [theta_w - theta_v]^2)``. ``pairs="ordered"``
+    sums over all ordered pairs (i, j) as printed (the diagonal is zero); ``pairs="upper"`` sums
+    over i < j only, a factor sqrt(2) smaller.
+    """
+    w, v = _checked(measured, reference)
+    diff2 = (_pair_angles(w) - _pair_angles(v)) ** 2
+    if pairs == "ordered":
+        total = float(diff2.sum())
+    elif pairs == "upper":
+        total = float(np.triu(diff2, k=1).sum())
+    else:
+        raise AnalysisError(f"pairs must be 'ordered' or 'upper', got {pairs!r}.")
+    n = len(w)
+    return float(np.sqrt(2.0 / (n * (n + 1)) * total) / np.sqrt(n))
+
+
+@dataclass(frozen=True)
+class AngleSetDeviation:
+    """Eq. 14 over pairs i < j: signed ``sum(sin Theta_ij - sin theta_ij)`` and absolute
+    ``sum |sin Theta_ij - sin theta_ij|`` (Theta reference, theta measured), and the pair count."""
+
+    signed: float
+    absolute: float
+    n_pairs: int
+
+
+def angle_set_deviation(measured: np.ndarray, reference: np.ndarray) -> AngleSetDeviation:
+    """Angle-set deviation J of eq. 14, signed and absolute, over the pairs i < j."""
+    w, v = _checked(measured, reference)
+    iu = np.triu_indices(len(w), k=1)
+    diff = np.sin(_pair_angles(v)[iu]) - np.sin(_pair_angles(w)[iu])
+    return AngleSetDeviation(float(diff.sum()), float(np.abs(diff).sum()), len(diff))
+
+
+def quest(
+    body: np.ndarray, reference: np.ndarray, weights: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """QUEST attitude (Shuster): quaternion ``(x, y, z, w)`` and matrix A with ``body ~ A @ ref``.
+
+    Newton iteration on the characteristic equation from ``lambda = sum(weights)``. Near a half
+    turn the QUEST formula is singular (gamma ~ 0); there the q-method eigenvector is used, which is
+    the exact solution QUEST approximates.
+    """
+    b, r = _checked(body, reference)
+    a = np.full(len(b), 1.0 / len(b)) if weights is None else np.asarray(weights, dtype=float)
+    mat_b = (a[:, None] * b).T @ r
+    s = mat_b + mat_b.T
+    z = np.sum(a[:, None] * np.cross(b, r), axis=0)
+    sigma = np.trace(mat_b)
+    kappa = 0.5 * (np.trace(s) ** 2 - np.trace(s @ s))  # trace of adj(S)
+    delta = np.linalg.det(s)
+    ca, cb = sigma**2 - kappa, sigma**2 + z @ z
+    cc, cd = delta + z @ s @ z, z @ s @ s @ z
+    lam = float(a.sum())
+    for _ in range(50):
+        poly = lam**4 - (ca + cb) * lam**2 - cc * lam + (ca * cb + cc * sigma - cd)
+        dpoly = 4 * lam**3 - 2 * (ca + cb) * lam - cc
+        step = poly / dpoly
+        lam -= step
+        if abs(step) < 1e-15:
+            break
+    alpha = lam**2 - sigma**2 + kappa
+    beta = lam - sigma
+    gamma = (lam + sigma) * alpha - delta
+    x = (alpha * np.eye(3) + beta * s + s @ s) @ z
+    norm = np.sqrt(gamma**2 + x @ x)
+    if abs(gamma) < 1e-6 * norm:
+        k = np.zeros((4, 4))
+        k[:3, :3] = s - sigma * np.eye(3)
+        k[:3, 3] = k[3, :3] = z
+        k[3, 3] = sigma
+        q = np.linalg.eigh(k)[1][:, -1]
+    else:
+        q = np.append(x, gamma) / norm
+    return q, _quat_to_matrix(q)
+
+
+def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Attitude matrix of quaternion (x, y, z, w), Shuster's convention (body = A @ ref)."""
+    e, w = q[:3], q[3]
+    ex = np.array([[0, -e[2], e[1]], [e[2], 0, -e[0]], [-e[1], e[0], 0]])
+    return (w**2 - e @ e) * np.eye(3) + 2 * np.outer(e, e) - 2 * w * ex
+
+
+def rotation_angle_rad(rotation: np.ndarray) -> float:
+    """Rotation angle (rad) of a 3 x 3 rotation matrix."""
+    return float(np.arccos(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def quest_attitude_errors_rad(
+    measured: np.ndarray,
+    reference: np.ndarray,
+    set_size: int = 10,
+    true_attitude: np.ndarray | None = None,
+) -> np.ndarray:
+    """Attitude error (rad) of QUEST on consecutive sets of `set_size` vector pairs.
+
+    Each set's QUEST matrix A (measured ~ A @ reference) is compared with `true_attitude`
+    (identity by default: reference already in the sensor frame); the error is the rotation angle
+    of ``A @ true_attitude.T``. Leftover pairs that do not fill a set are not used.
+    """
+    w, v = _checked(measured, reference)
+    if set_size < 2 or len(w) < set_size:
+        raise AnalysisError(f"need sets of >= 2 pairs and at least one set; set_size={set_size}.")
+    truth = np.eye(3) if true_attitude is None else np.asarray(true_attitude, dtype=float)
+    errors = []
+    for k in range(len(w) // set_size):
+        sl = slice(k * set_size, (k + 1) * set_size)
+        _, att = quest(w[sl], v[sl])
+        errors.append(rotation_angle_rad(att @ truth.T))
+    return np.array(errors)

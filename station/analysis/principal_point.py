@@ -1,0 +1,176 @@
+"""Principal point by the image-plane rotation method (He et al. section 3.1 and 5).
+
+The sensor rolls about the platform's own Z axis near the boresight (`geometry.body_roll_pose`;
+a plain W move does not move the image because the lab Z axis is the star direction). Each star
+then traces a circle about the image of the roll axis; fitting circles to the rings of points
+gives that centre. The roll axis is off the boresight by the mounting misalignment, so the centre
+is off the principal point by about f times the misalignment
+(`geometry.roll_axis_image_offset_px`: 0.05 deg at f = 51.5 mm is 6.8 px at 6.59 um). Radial
+distortion about the principal point keeps circles about the principal point circular;
+decentring distortion and the misalignment offset bend them slightly, so rings close to the
+centre give the least biased result (the paper used the 20 nearest rings).
+
+Circle fits: algebraic (Kasa) for a start, then geometric least squares on the distances, with
+standard errors from the Jacobian scaled by the residual variance. Points are (x, y) pixels [n, 2].
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from station.analysis.geometry import roll_axis_image_offset_px
+from station.errors import AnalysisError
+
+
+@dataclass(frozen=True)
+class CircleFit:
+    """A fitted circle: centre (x, y) px, radius px, covariance over (cx, cy, r), residual RMS."""
+
+    centre_px: np.ndarray
+    radius_px: float
+    covariance: np.ndarray
+    rms_px: float
+    n_points: int
+
+    @property
+    def centre_sigma_px(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.covariance)[:2])
+
+    @property
+    def radius_sigma_px(self) -> float:
+        return float(np.sqrt(self.covariance[2, 2]))
+
+
+@dataclass(frozen=True)
+class ConcentricFit:
+    """Common centre of several rings, one radius per ring; covariance over (cx, cy, r_1..r_K)."""
+
+    centre_px: np.ndarray
+    radii_px: np.ndarray
+    covariance: np.ndarray
+    rms_px: float
+    n_points: int
+
+    @property
+    def centre_sigma_px(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.covariance)[:2])
+
+
+def _points(points: np.ndarray) -> np.ndarray:
+    p = np.atleast_2d(np.asarray(points, dtype=float))
+    if p.ndim != 2 or p.shape[1] != 2 or len(p) < 3:
+        raise AnalysisError(f"a circle needs at least 3 points [n, 2]; got shape {p.shape}.")
+    return p
+
+
+def fit_circle_kasa(points: np.ndarray) -> CircleFit:
+    """Algebraic (Kasa) circle fit: least squares on ``x^2 + y^2 + D x + E y + F = 0``.
+
+    Biased towards smaller radii for short arcs; use `fit_circle` for the final answer. The
+    covariance is the geometric one evaluated at the Kasa solution.
+    """
+    p = _points(points)
+    a = np.column_stack([p, np.ones(len(p))])
+    rhs = -(p**2).sum(axis=1)
+    (d, e, f), *_ = np.linalg.lstsq(a, rhs, rcond=None)
+    centre = np.array([-d / 2.0, -e / 2.0])
+    r2 = centre @ centre - f
+    if r2 <= 0:
+        raise AnalysisError("points do not lie on a circle (collinear or coincident); check the rings.")
+    return _geometric_summary(p, centre, float(np.sqrt(r2)))
+
+
+def _geometric_summary(p: np.ndarray, centre: np.ndarray, radius: float) -> CircleFit:
+    diff = p - centre
+    dist = np.linalg.norm(diff, axis=1)
+    resid = dist - radius
+    jac = np.column_stack([-diff / dist[:, None], -np.ones(len(p))])
+    s2 = float(resid @ resid) / max(len(p) - 3, 1)
+    cov = np.linalg.pinv(jac.T @ jac) * s2
+    return CircleFit(centre, radius, cov, float(np.sqrt(np.mean(resid**2))), len(p))
+
+
+def fit_circle(points: np.ndarray, max_iter: int = 50) -> CircleFit:
+    """Geometric circle fit (Gauss-Newton on point-to-circle distances), Kasa start."""
+    p = _points(points)
+    start = fit_circle_kasa(p)
+    centre, radius = start.centre_px.copy(), start.radius_px
+    for _ in range(max_iter):
+        diff = p - centre
+        dist = np.linalg.norm(diff, axis=1)
+        jac = np.column_stack([-diff / dist[:, None], -np.ones(len(p))])
+        step = np.linalg.lstsq(jac, -(dist - radius), rcond=None)[0]
+        centre, radius = centre + step[:2], radius + step[2]
+        if np.max(np.abs(step)) < 1e-12 * max(radius, 1.0):
+            break
+    return _geometric_summary(p, centre, float(radius))
+
+
+def fit_concentric_circles(rings: Sequence[np.ndarray], max_iter: int = 50) -> ConcentricFit:
+    """Joint geometric fit of one common centre and one radius per ring (rings of [n_k, 2] px)."""
+    rings = [_points(r) for r in rings]
+    if not rings:
+        raise AnalysisError("no rings given; acquire at least one roll sequence.")
+    starts = [fit_circle_kasa(r) for r in rings]
+    centre = np.mean([s.centre_px for s in starts], axis=0)
+    radii = np.array([s.radius_px for s in starts])
+    pts = np.concatenate(rings)
+    ring_of = np.concatenate([np.full(len(r), k) for k, r in enumerate(rings)])
+    k_rings = len(rings)
+    for _ in range(max_iter):
+        jac, resid = _concentric_system(pts, ring_of, k_rings, centre, radii)
+        step = np.linalg.lstsq(jac, -resid, rcond=None)[0]
+        centre, radii = centre + step[:2], radii + step[2:]
+        if np.max(np.abs(step)) < 1e-12 * max(radii.max(), 1.0):
+            break
+    jac, resid = _concentric_system(pts, ring_of, k_rings, centre, radii)
+    s2 = float(resid @ resid) / max(len(pts) - 2 - k_rings, 1)
+    cov = np.linalg.pinv(jac.T @ jac) * s2
+    return ConcentricFit(centre, radii, cov, float(np.sqrt(np.mean(resid**2))), len(pts))
+
+
+def _concentric_system(pts, ring_of, k_rings, centre, radii):
+    diff = pts - centre
+    dist = np.linalg.norm(diff, axis=1)
+    resid = dist - radii[ring_of]
+    jac = np.zeros((len(pts), 2 + k_rings))
+    jac[:, :2] = -diff / dist[:, None]
+    jac[np.arange(len(pts)), 2 + ring_of] = -1.0
+    return jac, resid
+
+
+@dataclass(frozen=True)
+class RotationMethodResult:
+    """Roll centre (image of the roll axis) and, with a known misalignment, the principal point."""
+
+    roll_centre_px: np.ndarray
+    roll_centre_sigma_px: np.ndarray
+    principal_point_px: np.ndarray
+    axis_offset_px: np.ndarray
+    fit: ConcentricFit
+
+
+def rotation_method(
+    rings: Sequence[np.ndarray],
+    misalignment_deg: tuple[float, float, float] | None = None,
+    focal_mm: float | None = None,
+    pitch_um: float | None = None,
+) -> RotationMethodResult:
+    """Principal point from star rings traced by rolling the sensor about the platform Z axis.
+
+    Without a misalignment estimate the principal point is taken as the roll centre (an error of
+    about f times the misalignment); with `misalignment_deg`, `focal_mm` and `pitch_um` the
+    centre is moved back by `geometry.roll_axis_image_offset_px`.
+    """
+    fit = fit_concentric_circles(rings)
+    offset = np.zeros(2)
+    if misalignment_deg is not None:
+        if focal_mm is None or pitch_um is None:
+            raise AnalysisError("the axis offset needs focal_mm and pitch_um with misalignment_deg.")
+        offset = roll_axis_image_offset_px(misalignment_deg, focal_mm, pitch_um)
+    return RotationMethodResult(
+        fit.centre_px, fit.centre_sigma_px, fit.centre_px - offset, offset, fit
+    )
