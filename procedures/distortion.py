@@ -92,6 +92,7 @@ class Distortion(Procedure):
     roll_span_deg = Param(25.0, minimum=1.0, maximum=180.0, unit="deg",
                           help="half span of the roll about the boresight")
     roll_steps = Param(11, minimum=0, maximum=361, help="roll positions per circle (0: none)")
+    reference = Param("", help="reference-psf run directory; empty: build it in this run")
     steps_per_pixel = Param(4, minimum=2, maximum=16, help="M of the reference grid")
     reference_frames = Param(20, minimum=1, maximum=10000, unit="frames")
     dark_frames = Param(20, minimum=1, maximum=10000, unit="frames")
@@ -106,7 +107,7 @@ class Distortion(Procedure):
         base = {"X": 0.0, "Y": 0.0, "Z": 0.0, **bench.pose_for_pixel(*centre)}
         roi, star = yield from reference_plan(
             bench, base, self.steps_per_pixel, self.reference_frames, self.dark_frames,
-            self.reference_window_px, label_prefix="reference ",
+            self.reference_window_px, label_prefix="reference ", grid=not self.reference,
         )
         tracker = _Tracker()
         tracker.add(centre, star)

@@ -367,11 +367,13 @@ def run_procedure(
         raise ConfigError(report.problems, source=f"procedure {procedure.name} (plan walk)")
     if resume:
         run = _open_for_resume(procedure, run_dir, config_text)
-        run.discard_incomplete()
     else:
         run_header = build_header(procedure, bench, run_dir.name, config_text, header)
         run = Run.create(run_dir, run_header, config_text or "")
-    return _Execution(procedure, bench, run, progress, report, resume).execute()
+    with run.writer_lock():
+        if resume:
+            run.discard_incomplete()
+        return _Execution(procedure, bench, run, progress, report, resume).execute()
 
 
 class _Execution:
@@ -418,7 +420,7 @@ class _Execution:
         finally:
             self.guard.disarm()
             log.close()
-        self.progress.finish(status, message)
+            self.progress.finish(status, message)
         return RunOutcome(status, self.run_dir, self.run.n_steps, message, device, analysis_error)
 
     def _acquire(self, log: EventLog) -> tuple[str, str, str | None]:

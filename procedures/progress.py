@@ -15,7 +15,6 @@ from typing import Any, Protocol, TextIO
 from rich.console import Console, Group, RenderableType
 from rich.progress import (
     BarColumn,
-    MofNCompleteColumn,
     ProgressColumn,
     Task,
     TextColumn,
@@ -201,14 +200,16 @@ class RichProgress:
             self,
             TextColumn("{task.description}"),
             BarColumn(),
-            MofNCompleteColumn(),
+            TextColumn("{task.fields[count]}"),
             TimeElapsedColumn(),
             _EtaColumn(self),
             console=self.console,
             transient=False,
         )
-        self._run_task = self._bar.add_task(title, total=total_steps, kind="run")
-        self._step_task = self._bar.add_task("waiting", total=None, kind="step")
+        self._run_task = self._bar.add_task(
+            title, total=total_steps, kind="run", count=f"0/{total_steps}"
+        )
+        self._step_task = self._bar.add_task("waiting", total=None, kind="step", count="")
         self._bar.start()
 
     def step_started(self, index: int, label: str, estimated_s: float) -> None:
@@ -221,7 +222,10 @@ class RichProgress:
         self.eta.step_done(estimated_s, replayed)
         if not replayed:
             self.summary = summary
-        self._bar.update(self._run_task, completed=self.eta.done_steps, total=self.eta.total_steps)
+        done, total = self.eta.done_steps, self.eta.total_steps
+        self._bar.update(self._run_task, completed=done, total=total, count=f"{done}/{total}")
+        if not replayed:
+            self._bar.update(self._step_task, total=1, completed=1)
 
     def message(self, text: str) -> None:
         if self._bar is not None:
@@ -231,7 +235,10 @@ class RichProgress:
 
     def finish(self, status: str, message: str) -> None:
         if self._bar is not None:
+            refresher = self._bar.live._refresh_thread  # rich stops it but does not join it
             self._bar.stop()
+            if refresher is not None:
+                refresher.join(timeout=2.0)
             self._bar = None
         style = {"success": "green", "aborted": "yellow"}.get(status, "red")
         self.console.print(Text(f"{status}: {message}", style=style))

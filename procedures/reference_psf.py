@@ -26,7 +26,7 @@ from station.analysis.epsf import ReferenceEpsf, build_reference_epsf
 from station.analysis.epsf_diagnostics import epsf_diagnostics
 from station.analysis.windows import locate_star
 from station.errors import AnalysisError
-from station.runfile import to_jsonable
+from station.runfile import dumps
 
 
 def subpixel_grid(steps_per_pixel: int) -> list[tuple[int, int, float, float]]:
@@ -203,7 +203,7 @@ def _arrays(reference: ReferenceEpsf) -> dict[str, np.ndarray]:
     out = {}
     for key, value in reference.to_dict().items():
         if key == "provenance":
-            out["provenance_json"] = np.asarray(json.dumps(to_jsonable(value)))
+            out["provenance_json"] = np.asarray(dumps(value))
         elif value is not None:
             out[key] = np.asarray(value)
     return out

@@ -21,6 +21,7 @@ Frames in step files are ``uint16 [frame, row, col]``; timestamps are seconds on
 from __future__ import annotations
 
 import datetime as _dt
+import fcntl
 import json
 import os
 import platform
@@ -28,6 +29,7 @@ import re
 import secrets
 import socket
 from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -47,6 +49,7 @@ HEADER_FILE = "run.json"
 CONFIG_FILE = "config.toml"
 EVENTS_FILE = "events.jsonl"
 RESULTS_FILE = "results.json"
+LOCK_FILE = ".lock"
 STEPS_DIR = "steps"
 DEVICES_DIR = "devices"
 RESULTS_DIR = "results"
@@ -519,6 +522,21 @@ class Run:
 
     def open_event_log(self) -> EventLog:
         return EventLog(self.events_path)
+
+    @contextmanager
+    def writer_lock(self) -> Iterator[None]:
+        """Exclusive lock of the run for one writing process (``.lock``, flock); else raises."""
+        with open(self.path / LOCK_FILE, "a") as handle:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise RunFileError(
+                    f"{self.path} is being written by another process; wait for it to stop"
+                ) from None
+            try:
+                yield
+            finally:
+                fcntl.flock(handle, fcntl.LOCK_UN)
 
     def last_stop(self) -> dict[str, Any] | None:
         """The stop event of the latest start, None if that start has none."""

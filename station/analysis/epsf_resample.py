@@ -73,29 +73,43 @@ def kernel_matrices(
         w, dw = kernel_weights(t, spacing_px, half_width)
         return w, -dw
     a = (pix_px[:, 0] - star_px - origin_px) * m
-    near = np.abs(a - np.round(a)) < 1e-9
-    a = np.where(near, np.round(a) + 1e-9, a)
-    j = np.arange(n_samples)[None, :] - m * np.arange(n_pix)[:, None]  # [p, k]
-    sign = 1.0 - 2.0 * (j % 2)
-    x = a[:, None, None] - j[None]
+    # Row c of K is row 0 shifted by c * m samples: evaluate the kernel once per star on
+    # x = a - j, j = -(n_pix - 1) m ... n_samples - 1, and view K as a strided window of it.
+    # sin(pi (a - j)) = (-1)^j sin(pi a): sines of the fractional part only, exact signs.
+    a_int = np.round(a)
+    a_frac = a - a_int
+    a_frac = np.where(np.abs(a_frac) < 1e-9, 1e-9, a_frac)
+    lead = (n_pix - 1) * m
+    j = np.arange(-lead, n_samples, dtype=float)
+    x = a_frac[:, None] - (j[None, :] - a_int[:, None])
+    parity = 1.0 - 2.0 * (np.abs(a_int) % 2)
+    sign_j = 1.0 - 2.0 * (np.arange(-lead, n_samples) % 2)
     inv = 1.0 / x
-    sin_x = np.sin(np.pi * a)[:, None, None] * sign
-    cos_x = np.cos(np.pi * a)[:, None, None] * sign
-    s = sin_x * inv / np.pi
-    ds = (cos_x - s) * inv
-    if half_width is None:
-        return s, -ds * m
-    aw = float(half_width)
-    cj, sj = np.cos(np.pi * j / aw), np.sin(np.pi * j / aw)
-    sa, ca = np.sin(np.pi * a / aw)[:, None, None], np.cos(np.pi * a / aw)[:, None, None]
-    sin_w = sa * cj - ca * sj
-    cos_w = ca * cj + sa * sj
-    win = sin_w * inv * (aw / np.pi)
-    dwin = (cos_w - win) * inv
-    inside = np.abs(x) < aw
-    w = np.where(inside, s * win, 0.0)
-    dw = np.where(inside, ds * win + s * dwin, 0.0)
-    return w, -dw * m
+    sin_x = (np.sin(np.pi * a_frac) * parity)[:, None] * sign_j
+    cos_x = (np.cos(np.pi * a_frac) * parity)[:, None] * sign_j
+    w = sin_x * inv * (1.0 / np.pi)
+    dw = (cos_x - w) * inv
+    if half_width is not None:
+        aw = float(half_width)
+        sin_w = np.sin(np.pi * x / aw)
+        win = sin_w * inv * (aw / np.pi)
+        dwin = (np.cos(np.pi * x / aw) - win) * inv
+        inside = np.abs(x) < aw
+        dw = np.where(inside, dw * win + w * dwin, 0.0)
+        w = np.where(inside, w * win, 0.0)
+    dw *= -m
+    return _sliding(w, n_pix, n_samples, m), _sliding(dw, n_pix, n_samples, m)
+
+
+def _sliding(kappa: np.ndarray, n_pix: int, n_samples: int, m: int) -> np.ndarray:
+    """``K[n, c, k] = kappa[n, k - c m + (n_pix - 1) m]`` as a read-only strided view."""
+    kappa = np.ascontiguousarray(kappa)
+    s0, s1 = kappa.strides
+    base = kappa[:, (n_pix - 1) * m :]
+    return np.lib.stride_tricks.as_strided(
+        base, shape=(kappa.shape[0], n_pix, n_samples), strides=(s0, -m * s1, s1),
+        writeable=False,
+    )
 
 
 def render(
@@ -114,14 +128,15 @@ def render(
         y_pix, sy, epsf.origin_y_px, epsf.spacing_px, rows_t, epsf.half_width
     )
     n, h = ky.shape[:2]
-    a = (ky.reshape(n * h, rows_t) @ epsf.samples).reshape(n, h, cols_t)
-    p = np.matmul(a, kx.transpose(0, 2, 1))
+    w = kx.shape[1]
     if not derivatives:
-        return p, None, None
-    px = np.matmul(a, dkx.transpose(0, 2, 1))
-    b = (dky.reshape(n * h, rows_t) @ epsf.samples).reshape(n, h, cols_t)
-    py = np.matmul(b, kx.transpose(0, 2, 1))
-    return p, px, py
+        a = (np.ascontiguousarray(ky).reshape(n * h, rows_t) @ epsf.samples).reshape(n, h, cols_t)
+        return np.matmul(a, kx.transpose(0, 2, 1)), None, None
+    kyy = np.concatenate([ky, dky], axis=1)  # [n, 2h, rows_t]
+    ab = (kyy.reshape(n * 2 * h, rows_t) @ epsf.samples).reshape(n, 2 * h, cols_t)
+    kxx = np.concatenate([kx, dkx], axis=1).transpose(0, 2, 1)  # [n, cols_t, 2w]
+    out = np.matmul(ab, kxx)  # [[P, Px], [Py, -]]
+    return out[:, :h, :w], out[:, :h, w:], out[:, h:, :w]
 
 
 @dataclass(frozen=True)

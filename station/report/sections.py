@@ -226,11 +226,6 @@ def scurve(run: RunData, prefix: str, content: RunContent) -> None:
     content.sections.append(section)
 
 
-def _he_paper(name: str) -> tuple[Any, Any]:
-    focal_mm, pp_px = HE_ESTIMATORS.get(name, (None, None))
-    return focal_mm, pp_px
-
-
 def _distortion_tables(raw: dict[str, Any]) -> list[Table]:
     truth = _dict(raw.get("truth"))
     truth_f = as_float(truth.get("focal_mm"))
@@ -281,7 +276,7 @@ def _distortion_tables(raw: dict[str, Any]) -> list[Table]:
             row = [name, focal, data.get("principal_point_px")]
             if truth_f is not None:
                 row.append((focal - truth_f) * UM_PER_MM if focal is not None else None)
-            paper_f, paper_pp = _he_paper(str(name))
+            paper_f, paper_pp = HE_ESTIMATORS.get(str(name), (None, None))
             rows.append(row + [paper_f, paper_pp])
         caption = "focal length and principal point by estimator (He et al. 2011 simulation beside)"
         tables.append(Table(headers, rows, caption))
@@ -369,7 +364,7 @@ def _details(run: RunData, prefix: str) -> Section | None:
         blocks.append(Table(["item", "value"], [[k, v] for k, v in bench.items()], "bench"))
     if not blocks:
         return None
-    return Section(f"Run details — {run.title}", blocks, f"{prefix}details")
+    return Section(f"Run details — {run.title}", blocks)  # not in the page's navigation
 
 
 def run_content(run: RunData, prefix: str) -> RunContent:

@@ -254,6 +254,9 @@ def test_no_reply_times_out_within_the_configured_total(emulator, collimator):
     collimator.safe_state()  # dead link: logs, does not raise
     assert_quick(t0, TIMEOUT_S)
     assert emulator.optical_state()[0] is True  # the link is dead: nothing could close it
+    for _ in range(2):  # 4 timeouts in a row: pymodbus drops the connection, the driver recovers
+        with pytest.raises(DeviceTimeout):
+            collimator.intensity()
     emulator.clear_faults()
     collimator.safe_state()
     assert emulator.optical_state()[0] is False

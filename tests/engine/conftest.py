@@ -70,9 +70,20 @@ class Child:
         self.out = open(tmp_path / "child.out", "w")  # noqa: SIM115 - closed in wait()
         env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), str(REPO)]))
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "engine.child_run", str(self.run_dir), str(self.state_file),
-             "--n-points", str(CHILD_POINTS), *extra],
-            cwd=REPO, env=env, stdout=self.out, stderr=subprocess.STDOUT,
+            [
+                sys.executable,
+                "-m",
+                "engine.child_run",
+                str(self.run_dir),
+                str(self.state_file),
+                "--n-points",
+                str(CHILD_POINTS),
+                *extra,
+            ],
+            cwd=REPO,
+            env=env,
+            stdout=self.out,
+            stderr=subprocess.STDOUT,
         )
 
     def wait_for_checkpoints(self, n: int, timeout_s: float = 30.0) -> None:

@@ -42,20 +42,37 @@ class ScanProcedure(Procedure):
     x_start_mm = Param(-0.1, minimum=-5.0, maximum=5.0, unit="mm", help="first X")
 
     def plan(self, bench):
-        located = yield Acquire("locate", pose={"X": 0.0, "Y": 0.0}, frames=1, meta={"role": "locate"})
+        home = {"X": 0.0, "Y": 0.0}
+        located = yield Acquire("locate", pose=home, frames=1, meta={"role": "locate"})
         if located is None:  # dry run: assume the spot at the sensor centre
             x_px, y_px = (bench.camera.width_px - 1) / 2, (bench.camera.height_px - 1) / 2
         else:
             x_px, y_px = _peak_px(located)
-        roi = Roi(int(round(x_px)) - WINDOW_PX // 2, int(round(y_px)) - WINDOW_PX // 2,
-                  WINDOW_PX, WINDOW_PX)
-        yield Acquire("dark", pose=None, frames=self.frames, shutter_open=False, roi=roi,
-                      meta={"role": "dark"})
+        roi = Roi(
+            int(round(x_px)) - WINDOW_PX // 2,
+            int(round(y_px)) - WINDOW_PX // 2,
+            WINDOW_PX,
+            WINDOW_PX,
+        )
+        yield Acquire(
+            "dark",
+            pose=None,
+            frames=self.frames,
+            shutter_open=False,
+            roi=roi,
+            meta={"role": "dark"},
+        )
         for k in range(self.n_points):
             x_mm = self.x_start_mm + k * self.spacing_mm
-            yield Acquire(f"scan {k}", pose={"X": x_mm, "Y": 0.0}, frames=self.frames, roi=roi,
-                          intensity=0.8, exposure_ms=20.0,
-                          meta={"role": "scan", "k": k, "x_mm": x_mm})
+            yield Acquire(
+                f"scan {k}",
+                pose={"X": x_mm, "Y": 0.0},
+                frames=self.frames,
+                roi=roi,
+                intensity=0.8,
+                exposure_ms=20.0,
+                meta={"role": "scan", "k": k, "x_mm": x_mm},
+            )
 
     def analyze(self, run) -> dict[str, Any]:
         steps = list(run.steps())

@@ -13,7 +13,7 @@ from station.runfile import Run
 from .fakes import FakeBench
 from .procs import ScanProcedure
 
-ONE = '''
+ONE = """
 from procedures.base import Param, Procedure
 from procedures.steps import Acquire
 
@@ -28,13 +28,13 @@ class DarkSeries(Procedure):
 
     def analyze(self, run):
         return {"mean_adu": [float(r.mean_frame().mean()) for r in run.steps()]}
-'''
+"""
 
-SECOND = '''
+SECOND = """
 
 class Another(DarkSeries):
     name = "another"
-'''
+"""
 
 
 def write(tmp_path, text, name="my_proc.py"):

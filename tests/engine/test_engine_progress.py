@@ -52,8 +52,9 @@ def test_format_duration():
 
 def test_plain_progress_one_line_per_step(tmp_path):
     out = io.StringIO()
-    run_procedure(ScanProcedure(n_points=2), FakeBench(), tmp_path / "run",
-                  progress=PlainProgress(out))
+    run_procedure(
+        ScanProcedure(n_points=2), FakeBench(), tmp_path / "run", progress=PlainProgress(out)
+    )
     lines = out.getvalue().splitlines()
     assert lines[0].startswith("Fake scan: 4 steps")
     steps = [line for line in lines if line.startswith("[")]
@@ -66,8 +67,9 @@ def test_rich_progress_runs_and_stops_its_thread(tmp_path):
     threads = threading.active_count()
     out = io.StringIO()
     console = Console(file=out, force_terminal=True, width=120)
-    outcome = run_procedure(ScanProcedure(n_points=2), FakeBench(), tmp_path / "run",
-                            progress=RichProgress(console))
+    outcome = run_procedure(
+        ScanProcedure(n_points=2), FakeBench(), tmp_path / "run", progress=RichProgress(console)
+    )
     assert outcome.status == "success"
     assert "success" in out.getvalue() and "4/4" in out.getvalue()
     assert threading.active_count() == threads

@@ -20,8 +20,13 @@ from .procs import BrokenAnalysis, OtherScan, ScanProcedure
 def test_success_stores_every_step_with_readback_and_results(tmp_path):
     bench = FakeBench()
     proc = ScanProcedure(n_points=4, frames=2)
-    outcome = run_procedure(proc, bench, tmp_path / "run", header={"operator": "ada"},
-                            config_text="[bench]\nmount = 'detector'\n")
+    outcome = run_procedure(
+        proc,
+        bench,
+        tmp_path / "run",
+        header={"operator": "ada"},
+        config_text="[bench]\nmount = 'detector'\n",
+    )
     assert outcome.status == "success" and outcome.n_steps == 6
     run = Run.open(tmp_path / "run")
     assert run.status() == "success"
@@ -104,8 +109,9 @@ def test_resume_refusals(tmp_path):
     with pytest.raises(RunFileError, match="fake-broken-analysis"):
         run_procedure(BrokenAnalysis(n_points=2), FakeBench(), failed_dir, resume=True)
     with pytest.raises(RunFileError, match="another config"):
-        run_procedure(ScanProcedure(n_points=2), FakeBench(), failed_dir, resume=True,
-                      config_text="a = 2\n")
+        run_procedure(
+            ScanProcedure(n_points=2), FakeBench(), failed_dir, resume=True, config_text="a = 2\n"
+        )
     with pytest.raises(RunFileError, match="not a run directory"):
         run_procedure(ScanProcedure(n_points=2), FakeBench(), tmp_path / "none", resume=True)
 

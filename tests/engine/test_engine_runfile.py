@@ -160,8 +160,14 @@ def test_list_runs(tmp_path):
 
 @pytest.mark.parametrize(
     "name, expected",
-    [("../x", "x"), ("/etc/passwd", "etc-passwd"), ("a/b", "a-b"), ("..hidden", "hidden"),
-     ("ok_name-1.2", "ok_name-1.2"), ("C:\\tmp\\x", "C-tmp-x")],
+    [
+        ("../x", "x"),
+        ("/etc/passwd", "etc-passwd"),
+        ("a/b", "a-b"),
+        ("..hidden", "hidden"),
+        ("ok_name-1.2", "ok_name-1.2"),
+        ("C:\\tmp\\x", "C-tmp-x"),
+    ],
 )
 def test_safe_run_name(name, expected):
     assert safe_run_name(name) == expected

@@ -25,17 +25,30 @@ def _strict_json(path: Path):
     return json.loads(path.read_text(encoding="utf-8"), parse_constant=refuse)
 
 
+VOID_TAGS = {"meta", "img", "br", "hr", "link", "input"}
+
+
 class _RefCollector(HTMLParser):
-    """Collects every src/href attribute and every tag name of a page."""
+    """Collects src/href attributes and tag names, and checks that tags nest properly."""
 
     def __init__(self) -> None:
         super().__init__()
         self.refs: list[str] = []
         self.tags: set[str] = set()
+        self.open: list[str] = []
+        self.misnested: list[str] = []
 
     def handle_starttag(self, tag, attrs) -> None:
         self.tags.add(tag)
         self.refs += [value or "" for name, value in attrs if name in ("src", "href")]
+        if tag not in VOID_TAGS:
+            self.open.append(tag)
+
+    def handle_endtag(self, tag) -> None:
+        if self.open and self.open[-1] == tag:
+            self.open.pop()
+        else:
+            self.misnested.append(tag)
 
 
 def _parse(html: str) -> _RefCollector:
@@ -77,6 +90,8 @@ def test_complete_run_passes_and_writes_all_files(good_run: Path) -> None:
     assert _banner(html) == "PASS"
     assert _external_refs(html) == []
     assert html.count("data:image/png;base64,") == 4
+    parsed = _parse(html)
+    assert parsed.open == [] and parsed.misnested == []  # well-formed page
     summary = _strict_json(paths.summary)
     assert summary["verdict"] == "PASS"
     assert {c["verdict"] for c in summary["checks"]} == {"PASS"}
