@@ -274,7 +274,7 @@ def parse_ready(raw: bytes) -> bool:
 
 
 def escape_bytes(data: bytes) -> str:
-    """Bytes as one printable line for a transcript: LF as ``\\n``, other control/non-ASCII as ``\\xNN``."""
+    """Bytes as one printable transcript line: LF as ``\\n``, other non-printables as ``\\xNN``."""
     out = []
     for byte in data:
         if byte == 0x0A:

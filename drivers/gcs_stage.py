@@ -263,7 +263,7 @@ class GcsStage:
             return self._transact(bytes([code]), label, reply=True)
 
     def command(self, command: str, ok_codes: tuple[int, ...] = ()) -> None:
-        """Send a set command, then ``ERR?``; `DeviceFault` unless the code is 0 or in `ok_codes`."""
+        """Send a set command and ``ERR?``; `DeviceFault` unless the code is 0 or in `ok_codes`."""
         with self._lock:
             self._transact(gcs.encode_command(command), command, reply=False)
             code = self.last_error()

@@ -11,10 +11,10 @@ from typing import Any
 
 import numpy as np
 
+from procedures.centroiding import bench_centroider
 from procedures.reference_psf import load_reference, reference_from_steps
 from station.analysis import geometry
 from station.analysis.camera_models import fit_camera_model, select_model
-from station.analysis.centroid import make_centroider
 from station.analysis.focal_estimators import ekf_focal, lms_focal
 from station.analysis.metrics import angular_distance_deviation_rad
 from station.analysis.noise import estimate_noise_model
@@ -54,7 +54,7 @@ def _vectors_from_pixels(pixels, principal_point_px, focal_mm, pitch_um):
 
 
 def analyze_distortion(proc, run: Run) -> dict[str, Any]:
-    config = load_config_text(run.config_text, f"{run.path}/config.toml")
+    config = load_config_text(run.config_text(), f"{run.path}/config.toml")
     sensor = config.sensor
     steps = list(run.steps())
     field = [s for s in steps if s.meta.get("role") == "field"]
@@ -67,7 +67,7 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         reference, _ = reference_from_steps(steps, proc.reference_window_px)
     dark = [s for s in steps if s.meta.get("role") == "dark"]
     noise = estimate_noise_model(dark[-1].frames if dark else None, [s.frames for s in field[:20]])
-    centroider = make_centroider(proc.algorithm, reference=reference, noise=noise)
+    centroider = bench_centroider(proc.algorithm, config, reference, noise)
     saturation = 2**sensor.bit_depth - 1
 
     pixels, pixel_errors = _centroids(field, centroider, proc.window_px, saturation)
@@ -162,7 +162,7 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     }
     if rotation is not None:
         section["principal_point_rotation_px"] = rotation.principal_point_px.tolist()
-        section["principal_point_rotation_sigma_px"] = rotation.centre_sigma_px.tolist()
+        section["principal_point_rotation_sigma_px"] = rotation.roll_centre_sigma_px.tolist()
         section["roll_centre_px"] = rotation.roll_centre_px.tolist()
         section["principal_point_difference_px"] = (
             rotation.principal_point_px - fit.principal_point_px).tolist()

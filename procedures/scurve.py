@@ -27,7 +27,8 @@ from procedures.reference_psf import (
     reference_plan,
 )
 from procedures.steps import Acquire
-from station.analysis.centroid import NoiseModel, fit_sine_compensation, make_centroider
+from procedures.centroiding import bench_centroider
+from station.analysis.centroid import NoiseModel, fit_sine_compensation
 from station.analysis.noise import estimate_noise_model
 from station.analysis.scurve import error_stats, fit_scurve
 from station.analysis.windows import cut_windows
@@ -97,7 +98,7 @@ class Scurve(Procedure):
             )
 
     def analyze(self, run: Run) -> dict[str, Any]:
-        config = load_config_text(run.config_text, f"{run.path}/config.toml")
+        config = load_config_text(run.config_text(), f"{run.path}/config.toml")
         steps = list(run.steps())
         scan = [s for s in steps if s.meta.get("role") == "scan"]
         if not scan:
@@ -134,7 +135,7 @@ class Scurve(Procedure):
             section["truth"] = {}
             arrays["truth_px"] = truth_px
         for name in names:
-            centroider = _centroider(name, reference, noise, grid_steps, self)
+            centroider = _centroider(name, config, reference, noise, grid_steps, self)
             result = centroider(windows, col0, row0, saturation_adu=saturation)
             xy = np.column_stack([result.x_px, result.y_px]).reshape(n_pos, n_frames, 2)
             mean = xy.mean(axis=1)
@@ -175,14 +176,14 @@ def _truth_positions(scan) -> np.ndarray | None:
     )
 
 
-def _centroider(name: str, reference, noise: NoiseModel, grid_steps, proc):
+def _centroider(name: str, config, reference, noise: NoiseModel, grid_steps, proc):
     """Build one algorithm; cog_sine is calibrated on the reference grid, never on the scan."""
     if name != "cog_sine":
-        return make_centroider(name, reference=reference, noise=noise)
+        return bench_centroider(name, config, reference, noise)
     grid = [s for s in grid_steps if s.meta.get("role") == "grid"]
     if not grid:
         raise AnalysisError("cog_sine needs the reference grid steps to fit its sine model")
-    base = make_centroider("cog_threshold", noise=noise)
+    base = bench_centroider("cog_threshold", config, noise=noise)
     measured, true = [], []
     prov = reference.provenance
     star_x = prov["window_origin_px"][0] + prov["star_x_px"] + reference.centroid_x_px
@@ -195,8 +196,9 @@ def _centroider(name: str, reference, noise: NoiseModel, grid_steps, proc):
         measured.append([result.x_px.mean(), result.y_px.mean()])
         true.append([star_x + dx_est[k], star_y + dy_est[k]])
     measured, true = np.array(measured), np.array(true)
-    return make_centroider(
+    return bench_centroider(
         "cog_sine",
+        config,
         noise=noise,
         compensation_x=fit_sine_compensation(true[:, 0], measured[:, 0]),
         compensation_y=fit_sine_compensation(true[:, 1], measured[:, 1]),

@@ -198,6 +198,11 @@ class SpotRenderer:
         RMS of defocus (Noll 4).
         """
         col0, row0, width, height = roi_bounds(roi)
+        if not (np.isfinite(x_px) and np.isfinite(y_px) and np.isfinite(flux_e) and flux_e >= 0):
+            raise ValueError(
+                f"star at ({x_px}, {y_px}) with flux {flux_e} e-: position must be finite and "
+                "flux >= 0 (a NaN position means the star is behind the sensor)"
+            )
         out = np.zeros((height, width), dtype=np.float64)
         lp = self.period_px
         bx0 = ceil(x_px - lp / 2)  # box of pixels with -L/2 <= c - x < L/2

@@ -71,7 +71,9 @@ class _Move:
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         if t >= self.t1:
             return self.rep1.copy(), self.true1.copy()
-        s = max(0.0, (t - self.t0) / (self.t1 - self.t0))
+        if t <= self.t0:
+            return self.rep0.copy(), self.true0.copy()
+        s = (t - self.t0) / (self.t1 - self.t0)
         return (
             self.rep0 + (self.rep1 - self.rep0) * s,
             self.true0 + (self.true1 - self.true0) * s,
@@ -197,7 +199,7 @@ class StageEmulator:
         self.stop()
 
     def serve_pty(self) -> str:
-        """Serve on a raw pseudo-terminal; returns the path a client opens (stable over hang-ups)."""
+        """Serve on a raw pseudo-terminal; returns the path a client opens (kept over hang-ups)."""
         if self._pty is None:
             self._pty = PtyLink(name="ttyGCS")
             self._pty_rx.clear()
@@ -226,7 +228,7 @@ class StageEmulator:
             self._move_index = 0
 
     def actual_pose(self, t_sim: float | None = None) -> dict[str, float]:
-        """True pose (mm, deg) at simulated time `t_sim` (default now), positioning error included."""
+        """True pose (mm, deg) at simulated time `t_sim` (default now), including the error."""
         with self._lock:
             _, true = self._pose_at(self._now(t_sim))
             return dict(zip(AXES, map(float, true)))

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.collimator_registers import RegisterMap
 from sim_backend.clock import SimClock
 from sim_backend.collimator_emulator import CollimatorEmulator
 from sim_backend.detector import Detector, DetectorSpec
@@ -67,8 +68,10 @@ class SimWorld:
             accuracy_deg=math.degrees(sim.stage.accuracy_urad * 1e-6),
             seed=self.seed,
         )
+        registers = config.collimator.registers
         self.collimator = CollimatorEmulator(
             self.clock,
+            register_map=RegisterMap.from_dict(registers) if registers else None,
             warmup_s=sim.collimator.warmup_s,
             settle_time_constant_s=sim.collimator.settle_time_constant_s,
             seed=self.seed,

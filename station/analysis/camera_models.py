@@ -405,6 +405,11 @@ def fit_camera_model(
         xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200,
     )
     theta = sol.x
+    if sol.status <= 0 or not np.all(np.isfinite(sol.fun)):
+        raise AnalysisError(
+            f"the {name} fit did not converge ({sol.message}); check focal_guess_mm "
+            f"({focal_guess_mm} mm), the pitch and that pixels match the directions."
+        )
     jac = problem.jacobian(theta)
     resid = problem.residuals(theta)
     dof = max(len(resid) - len(theta), 1)

@@ -277,3 +277,82 @@ def estimate_grid_offsets(
             corrected[k] = g + ex[k] * grad_x[rows, cols] + ey[k] * grad_y[rows, cols]
         table, _, _, _ = interleave(corrected, dx, dy, star_x, star_y)
     return GridOffsets(dx + ex, dy + ey, rel_n, bg_n, table)
+
+
+@dataclass
+class EpsfSpectrum:
+    """2-D power spectrum of a reference ePSF and its aliasing diagnostics.
+
+    ``power`` is ``|FFT(samples)|**2 / |FFT|**2 at 0`` (fft-shifted, ``[rows, cols]``) at
+    ``freq_x_cpp, freq_y_cpp`` (cycles/px). Energy above the grid's Nyquist frequency
+    ``M / 2`` cannot be measured on the grid itself: it is extrapolated from a power law
+    ``P(k) ~ k**slope`` fitted to the radial spectrum between 0.35 and 0.85 of Nyquist.
+    ``fraction_above`` maps an oversampling M' to the energy fraction above ``M' / 2``
+    (measured below ``M / 2``, extrapolated above); ``recommended_m`` is the smallest M' with a
+    fraction below ``threshold`` (None if none up to 32).
+    """
+
+    freq_x_cpp: np.ndarray
+    freq_y_cpp: np.ndarray
+    power: np.ndarray
+    radial_k_cpp: np.ndarray
+    radial_power: np.ndarray
+    nyquist_cpp: float
+    slope: float
+    fraction_above_nyquist: float
+    fraction_above: dict[int, float]
+    threshold: float
+    recommended_m: int | None
+
+    @property
+    def enough(self) -> bool:
+        return self.fraction_above_nyquist <= self.threshold
+
+
+def epsf_spectrum(reference: ReferenceEpsf, threshold: float = 1e-5) -> EpsfSpectrum:
+    """Spectrum of the reference ePSF, its energy above the grid's Nyquist frequency and the
+    smallest oversampling M whose Nyquist frequency leaves less than ``threshold`` of the energy
+    above it."""
+    s = reference.samples
+    m = reference.oversampling
+    rows, cols = s.shape
+    spec = np.fft.fftshift(np.abs(np.fft.fft2(s)) ** 2)
+    spec /= spec.max()
+    fx = np.fft.fftshift(np.fft.fftfreq(cols, d=1.0 / m))
+    fy = np.fft.fftshift(np.fft.fftfreq(rows, d=1.0 / m))
+    k = np.hypot(fx[None, :], fy[:, None])
+    dk = m / max(rows, cols)
+    edges = np.arange(0.0, k.max() + dk, dk)
+    idx = np.digitize(k.ravel(), edges) - 1
+    counts = np.bincount(idx, minlength=len(edges))
+    sums = np.bincount(idx, weights=spec.ravel(), minlength=len(edges))
+    keep = counts > 0
+    kr = (edges + 0.5 * dk)[keep]
+    pr = sums[keep] / counts[keep]
+    k_nyq = m / 2.0
+    band = (kr > 0.35 * k_nyq) & (kr < 0.85 * k_nyq) & (pr > 0)
+    if band.sum() < 2:
+        raise AnalysisError("reference too small for a spectrum fit; use a window of >= 5 px.")
+    slope, icpt = np.polyfit(np.log(kr[band]), np.log(pr[band]), 1)
+    cell = (m / cols) * (m / rows)  # area of one frequency bin
+    inside = k <= k_nyq
+    measured = spec[inside].sum() * cell
+
+    def tail(k0: float) -> float:
+        # integral_{k0}^{inf} A k^slope 2 pi k dk (diverges for slope >= -2: report 1)
+        if slope >= -2.0:
+            return np.inf
+        return 2 * np.pi * np.exp(icpt) * k0 ** (slope + 2) / -(slope + 2)
+
+    total = measured + tail(k_nyq)
+    fractions: dict[int, float] = {}
+    for mm in range(1, 33):
+        kn = mm / 2.0
+        if kn < k_nyq:
+            above = spec[(k > kn) & inside].sum() * cell + tail(k_nyq)
+        else:
+            above = tail(kn)
+        fractions[mm] = float(min(above / total, 1.0)) if np.isfinite(total) else 1.0
+    rec = next((mm for mm in sorted(fractions) if fractions[mm] <= threshold), None)
+    return EpsfSpectrum(fx, fy, spec, kr, pr, k_nyq, float(slope), fractions[m], fractions,
+                        threshold, rec)

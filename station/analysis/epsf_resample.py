@@ -161,14 +161,17 @@ def fit_shift(
     sy0: np.ndarray,
     variance_fn=None,
     n_iter: int = 6,
-    tol_px: float = 1e-6,
+    tol_px: float = 1e-4,
 ) -> ShiftFit:
     """Least squares (eq. 11) of ``flux * f(X - sx, Y - sy) + background`` to each window.
 
-    Gauss-Newton on (flux, background, sx, sy) with analytic derivatives, vectorised over the
-    batch. ``variance_fn(model_adu) -> variance_adu2`` gives weights (re-evaluated from the model
-    each iteration); None means unweighted, and the covariance is then scaled by the residual
-    variance. ``windows [n, h, w]`` ADU; ``col0, row0 [n]``: sensor position of pixel [0, 0].
+    Gauss-Newton on (sx, sy) with analytic derivatives, flux and background solved in closed form
+    at every step (variable projection), vectorised over the batch. ``variance_fn(model_adu) ->
+    variance_adu2`` gives weights, re-evaluated from the model after every step (the first
+    step is unweighted): iteratively reweighted least squares; None means unweighted, and the covariance is then scaled by the residual variance.
+    ``windows [n, h, w]`` ADU; ``col0, row0 [n]``: sensor position of pixel [0, 0]. A star is
+    ``converged`` when its last step was below ``tol_px``; iteration stops early when all steps
+    are below ``tol_px / 100``.
     """
     data = np.asarray(windows, dtype=float)
     n, h, w = data.shape
@@ -178,32 +181,29 @@ def fit_shift(
     sy = np.asarray(sy0, float).copy()
     d = data.reshape(n, h * w)
     weights = np.ones_like(d)
-    if variance_fn is not None:
-        weights = 1.0 / variance_fn(d)
-    converged = np.zeros(n, dtype=bool)
+    last_step = np.full(n, np.inf)
     for it in range(n_iter + 1):
         p, px, py = render(epsf, x_pix, y_pix, sx, sy)
         p = p.reshape(n, h * w)
-        ones = np.ones_like(p)
         # Linear parameters in closed form for the current shift (weighted 2x2 normal equations).
-        s_pp = np.sum(weights * p * p, 1)
-        s_p1 = np.sum(weights * p, 1)
+        wp = weights * p
+        s_pp = np.sum(wp * p, 1)
+        s_p1 = np.sum(wp, 1)
         s_11 = np.sum(weights, 1)
-        s_pd = np.sum(weights * p * d, 1)
+        s_pd = np.sum(wp * d, 1)
         s_1d = np.sum(weights * d, 1)
         det = s_pp * s_11 - s_p1**2
         flux = (s_pd * s_11 - s_p1 * s_1d) / det
         bg = (s_pp * s_1d - s_p1 * s_pd) / det
         model = flux[:, None] * p + bg[:, None]
-        if variance_fn is not None:
-            weights = 1.0 / variance_fn(model)
         jac = np.stack(
-            [p, ones, flux[:, None] * px.reshape(n, -1), flux[:, None] * py.reshape(n, -1)], axis=2
+            [p, np.ones_like(p), flux[:, None] * px.reshape(n, -1),
+             flux[:, None] * py.reshape(n, -1)], axis=2,
         )
         jw = jac * weights[:, :, None]
         hess = np.matmul(jw.transpose(0, 2, 1), jac)
         resid = d - model
-        if it == n_iter or np.all(converged):
+        if it == n_iter or np.all(last_step < tol_px * 1e-2):
             break
         grad = np.einsum("npk,np->nk", jw, resid)
         step = np.linalg.solve(hess, grad[:, :, None])[:, :, 0]
@@ -211,10 +211,12 @@ def fit_shift(
         dsy = np.clip(step[:, 3], -0.5, 0.5)
         sx += dsx
         sy += dsy
-        converged = (np.abs(dsx) < tol_px) & (np.abs(dsy) < tol_px)
+        last_step = np.maximum(np.abs(dsx), np.abs(dsy))
+        if variance_fn is not None:
+            weights = 1.0 / variance_fn(model)
     chi2 = np.sum(weights * resid**2, 1)
     cov = np.linalg.inv(hess)
     if variance_fn is None:
         dof = max(h * w - 4, 1)
         cov = cov * (chi2 / dof)[:, None, None]
-    return ShiftFit(sx, sy, flux, bg, cov, chi2, converged)
+    return ShiftFit(sx, sy, flux, bg, cov, chi2, last_step < tol_px)

@@ -127,6 +127,10 @@ def lms_focal(
         step = np.linalg.lstsq(jac[:, free], target - g, rcond=None)[0]
         state[free] += step
         history.append(_state_to_output(state, pitch_mm))
+        if not np.all(np.isfinite(state)):
+            raise AnalysisError(
+                "LMS diverged; check focal_guess_mm, the principal point guess and the pitch."
+            )
         if np.all(np.abs(step) < tol_mm):
             converged = True
             break

@@ -55,7 +55,8 @@ def test_no_reply(rig) -> None:
     stage.safe_state()  # HLT is executed, its ERR? is not answered: logged, not raised
     _assert_halted(emu, halts)
     emu.clear_faults()
-    assert stage.last_error() == 10  # the halt's error: the unanswered ERR? did not clear it
+    # the emulator executed the unanswered ERR? (clearing error 10); answers again now
+    assert stage.last_error() == 0
 
 
 @pytest.mark.parametrize("fault", ["garbled", "truncated"])

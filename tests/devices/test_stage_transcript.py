@@ -76,7 +76,9 @@ def make_stage(monkeypatch: pytest.MonkeyPatch):
 
         monkeypatch.setattr(gcs_stage.serial, "serial_for_url", fake_serial_for_url)
         lines: list[str] = []
-        stage = GcsStage("socket://127.0.0.1:50000", timeout_s=TIMEOUT_S, transcript=lines.append, **kw)
+        stage = GcsStage(
+            "socket://127.0.0.1:50000", timeout_s=TIMEOUT_S, transcript=lines.append, **kw
+        )
         stage.connect()
         assert opened["url"] == "socket://127.0.0.1:50000"
         assert opened["baudrate"] == 115200
@@ -146,7 +148,14 @@ def test_single_byte_commands(make_stage) -> None:
     stage, port, lines = make_stage(
         [(b"\x05", b"3\n"), (b"\x05", b"0\n"), (b"\x07", b"\xb0\n"), (b"\x07", b"\xb1\n")]
     )
-    assert stage.moving_axes() == {"X": True, "Y": True, "Z": False, "U": False, "V": False, "W": False}
+    assert stage.moving_axes() == {
+        "X": True,
+        "Y": True,
+        "Z": False,
+        "U": False,
+        "V": False,
+        "W": False,
+    }
     assert not any(stage.moving_axes().values())
     assert stage.is_ready() is False
     assert stage.is_ready() is True

@@ -112,6 +112,9 @@ def test_resume_refusals(tmp_path):
         run_procedure(
             ScanProcedure(n_points=2), FakeBench(), failed_dir, resume=True, config_text="a = 2\n"
         )
+    with Run.open(failed_dir).writer_lock():  # another writer holds the run
+        with pytest.raises(RunFileError, match="another process"):
+            run_procedure(ScanProcedure(n_points=2), FakeBench(), failed_dir, resume=True)
     with pytest.raises(RunFileError, match="not a run directory"):
         run_procedure(ScanProcedure(n_points=2), FakeBench(), tmp_path / "none", resume=True)
 

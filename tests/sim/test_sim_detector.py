@@ -94,10 +94,8 @@ def test_frames_are_reproducible_from_their_key():
 
 
 def test_streams_and_keys_give_independent_generators():
-    draws = {
-        key: frame_rng(*key[:3], stream=key[3]).random(4).tolist()
-        for key in [(1, 0, 0, "camera"), (1, 0, 0, "stage"), (2, 0, 0, "camera"), (1, 1, 0, "camera")]
-    }
+    keys = [(1, 0, 0, "camera"), (1, 0, 0, "stage"), (2, 0, 0, "camera"), (1, 1, 0, "camera")]
+    draws = {key: frame_rng(*key[:3], stream=key[3]).random(4).tolist() for key in keys}
     assert len({tuple(v) for v in draws.values()}) == len(draws)
     with pytest.raises(ValueError):
         frame_rng(-1, 0, 0)

@@ -241,6 +241,28 @@ def test_diffraction_limited_mtf_matches_the_analytic_formula():
     assert not mtf[f > fc + 2 / transfer.period_px].any()  # nothing beyond the cut-off
 
 
+def test_central_obscuration_otf_at_high_frequency():
+    """For shifts s > 1 + eps (radius units) the two shifted annuli overlap outside both holes,
+    so the normalised OTF is the clear one divided by the annulus area fraction 1 - eps^2."""
+    eps = 0.3
+    clear = cao_renderer({}).optical_transfer()
+    annulus = SpotRenderer(
+        OpticsSpec(F_NUMBER, (WAVELENGTH_NM,), (1.0,), {}, obscuration=eps), PixelSpec(PITCH_UM)
+    ).optical_transfer()
+    k = clear.k_max
+    nu = np.arange(0, k + 1) / clear.period_px / cutoff_cycles_per_px(600.0, 1.2, 10.0)
+    band = (nu > (1 + eps) / 2 + 0.02) & (nu < 0.97)
+    ratio = annulus.otf[k, k:][band].real / clear.otf[k, k:][band].real
+    assert np.allclose(ratio, 1 / (1 - eps**2), rtol=2e-3)
+    low = (nu > 0.1) & (nu < 0.4)  # the hole takes contrast from the middle frequencies
+    assert (annulus.otf[k, k:][low].real < clear.otf[k, k:][low].real).all()
+
+
+def test_bad_star_position_is_rejected(defocus_renderer):
+    with pytest.raises(ValueError, match="behind the sensor"):
+        defocus_renderer.render(float("nan"), 3.0, (0, 0, 5, 5), 1.0)
+
+
 def test_band_is_weighted_sum_of_wavelengths():
     band = OpticsSpec(1.2, (500.0, 700.0), (3.0, 1.0), DEFOCUS)
     pixel = PixelSpec(PITCH_UM, 0.81)

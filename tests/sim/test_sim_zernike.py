@@ -8,7 +8,8 @@ import pytest
 from sim_backend.zernike import noll_to_nm, wavefront_waves, zernike
 
 NOLL_TABLE = {1: (0, 0), 2: (1, 1), 3: (1, -1), 4: (2, 0), 5: (2, -2), 6: (2, 2), 7: (3, -1),
-              8: (3, 1), 9: (3, -3), 10: (3, 3), 11: (4, 0), 12: (4, 2), 13: (4, -2), 22: (6, 0)}  # fmt: skip
+              8: (3, 1), 9: (3, -3), 10: (3, 3), 11: (4, 0), 12: (4, 2), 13: (4, -2),
+              22: (6, 0)}  # fmt: skip
 
 
 @pytest.mark.parametrize("j, nm", NOLL_TABLE.items())

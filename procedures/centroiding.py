@@ -1,0 +1,26 @@
+"""Build centroid algorithms for a bench: the config supplies what an algorithm must know.
+
+`epsf_model` fits a pupil-phase + pixel-aperture model to the reference grid and needs the
+optics that are known on any bench (F-number, pitch, wavelengths): they come from the
+config's `[sensor]`, never from the simulator's truth.
+"""
+
+from __future__ import annotations
+
+from station.analysis.centroid import NoiseModel, make_centroider
+from station.analysis.epsf_model import PupilOptics
+from station.config import BenchConfig
+
+
+def bench_centroider(name: str, config: BenchConfig, reference=None,
+                     noise: NoiseModel | None = None, **options):
+    """`make_centroider` with the bench's known optics for model-based algorithms."""
+    if name == "epsf_model" and "optics" not in options and "model" not in options:
+        wavelengths_nm, weights = config.sensor.wavelengths_nm()
+        options["optics"] = PupilOptics(
+            f_number=config.sensor.f_number,
+            pitch_um=config.sensor.pixel_pitch_um,
+            wavelengths_nm=wavelengths_nm,
+            weights=weights,
+        )
+    return make_centroider(name, reference=reference, noise=noise, **options)
