@@ -6,10 +6,13 @@ sensor: 17 deg field, 2336 px, f = 51.5 mm, 31 x 31 stage poses, mounting misali
 held-out sets.
 
 How OpenCV is fed: the collimated star is at infinity, so each nominal direction s (sensor frame,
-no misalignment) is turned into OpenCV's camera frame (-s_x, -s_y, s_z) and scaled to a distant
-object point D * s with D = 1e6 (non-coplanar, so one view is allowed with
-CALIB_USE_INTRINSIC_GUESS). The single view's extrinsic rotation then plays the mounting
-misalignment; its translation has no visible effect at that distance. Intrinsic guess: f = 51 mm,
+no misalignment) is turned into OpenCV's camera frame (-s_x, -s_y, s_z) and placed as object
+point d_i * s at a random depth d_i in [1, 10] (non-coplanar, so one view is allowed with
+CALIB_USE_INTRINSIC_GUESS). With zero translation every depth projects to the same pixel; the
+spread of depths makes the view's translation observable (parallax), so calibrateCamera, which
+cannot hold the extrinsics fixed, finds t ~ 0 and its rotation plays the mounting misalignment.
+(With all points at one distance D, the free translation t_z trades against f: f came out
+0.5-7 mm off for D = 1e6..1e12, the held-out RMS unchanged.) Intrinsic guess: f = 51 mm,
 principal point at the array centre; fx = fy (CALIB_FIX_ASPECT_RATIO). Two OpenCV variants:
 the standard (k1, k2, p1, p2, k3) model and the rational + thin-prism model (k1..k6, p1, p2,
 s1..s4). Held-out pixels are predicted with cv2.projectPoints.
@@ -79,9 +82,10 @@ def control_points(truth: CameraTruth, trefoil_px: float = 0.0, grid: int = 31):
     return s_nom, pixels
 
 
-def opencv_fit(s_train, px_train, s_test, flags):
-    """calibrateCamera on one view of distant object points; held-out pixels and focal (mm)."""
-    obj = (geometry.to_opencv_frame(s_train) * 1e6).astype(np.float32)
+def opencv_fit(s_train, px_train, s_test, flags, seed):
+    """calibrateCamera on one view of object points along the directions; held-out pixels, f mm."""
+    depth = np.random.default_rng(seed).uniform(1.0, 10.0, len(s_train))
+    obj = (geometry.to_opencv_frame(s_train) * depth[:, None]).astype(np.float32)
     k0 = np.array(
         [[51.0 / (PITCH_UM * 1e-3), 0, (N_PX - 1) / 2], [0, 51.0 / (PITCH_UM * 1e-3), (N_PX - 1) / 2],
          [0, 0, 1]]
@@ -90,7 +94,7 @@ def opencv_fit(s_train, px_train, s_test, flags):
     _, k, dist, rvecs, tvecs = cv2.calibrateCamera(
         [obj], [px_train.astype(np.float32)], (N_PX, N_PX), k0, None, flags=flags, criteria=crit
     )
-    obj_test = geometry.to_opencv_frame(s_test) * 1e6
+    obj_test = geometry.to_opencv_frame(s_test)
     pred, _ = cv2.projectPoints(obj_test, rvecs[0], tvecs[0], k, dist)
     return pred.reshape(-1, 2), k[0, 0] * PITCH_UM * 1e-3
 
@@ -117,7 +121,7 @@ def run_peer(seeds: int) -> list[dict]:
                     (float(np.sqrt(np.mean(res**2))), (fit.focal_mm - F_MM) * 1e3)
                 )
             for label, flags in OPENCV_MODELS:
-                pred, focal = opencv_fit(s_nom[train], meas[train], s_nom[test], flags)
+                pred, focal = opencv_fit(s_nom[train], meas[train], s_nom[test], flags, seed)
                 res = pred - meas[test]
                 results.setdefault(label, []).append(
                     (float(np.sqrt(np.mean(res**2))), (focal - F_MM) * 1e3)

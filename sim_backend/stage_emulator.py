@@ -572,8 +572,12 @@ class StageEmulator:
                 watched.append(pty.fileno())
             if listener is not None:
                 watched.append(listener)
-            ready, _, _ = select.select(watched, [], [], 0.5)
-            for item in ready:
+            by_fd = {item if isinstance(item, int) else item.fileno(): item for item in watched}
+            poller = select.poll()  # no FD_SETSIZE limit, unlike select()
+            for fd in by_fd:
+                poller.register(fd, select.POLLIN)
+            for fd, _ in poller.poll(500):
+                item = by_fd[fd]
                 if item == self._wake_r:
                     os.read(self._wake_r, 256)
                 elif pty is not None and item == pty.fileno():

@@ -17,8 +17,11 @@ principal point mean the same in every model: constants (principal point), the i
 quadratic fields ``(x^2, x y)`` and ``(x y, y^2)`` that a small tilt of the sensor produces under
 perspective (a tilt ``d`` moves a point by ``-f d - (d / f)(x^2, x y)``: with free quadratic terms a
 principal-point shift, a tilt and a quadratic field would be interchangeable). The quadratic
-space kept contains the eq. 8 decentring patterns ``p1 (3x^2 + y^2, 2xy)`` and
-``p2 (2xy, x^2 + 3y^2)``, so Brown-family data give the same principal point in every model.
+space kept holds the eq. 8 decentring patterns ``p1 (3x^2 + y^2, 2xy)`` and
+``p2 (2xy, x^2 + 3y^2)``, so Brown-family data give the same principal point in every model, and
+the two fields of ``dx + i dy = (x - i y)^2``, orthogonal on the unit disk to the decentring and
+tilt fields. The principal point and the tilt are then told apart only by perspective against the
+decentring terms (as in eq. 8): expect principal-point standard errors of pixels, not tenths.
 """
 
 from __future__ import annotations
@@ -165,10 +168,10 @@ def _allowed_fields(order: int, with_tilt_terms: bool) -> tuple[list, list[np.nd
         _field(exps, {(0, 1): 1.0}, {(1, 0): 1.0}),  # shear (y, x)
         _field(exps, {(2, 0): 3.0, (0, 2): 1.0}, {(1, 1): 2.0}),  # p1 pattern
         _field(exps, {(1, 1): 2.0}, {(2, 0): 1.0, (0, 2): 3.0}),  # p2 pattern
-        _field(exps, {(0, 2): 1.0}, {}),
-        _field(exps, {}, {(2, 0): 1.0}),
+        _field(exps, {(2, 0): 1.0, (0, 2): -1.0}, {(1, 1): -2.0}),  # Re/Im of (x - iy)^2
+        _field(exps, {(1, 1): 2.0}, {(2, 0): 1.0, (0, 2): -1.0}),
     ]
-    names = ["lin_aspect", "lin_shear", "q_p1", "q_p2", "q_u_y2", "q_v_x2"]
+    names = ["lin_aspect", "lin_shear", "q_p1", "q_p2", "q_conj_a", "q_conj_b"]
     if with_tilt_terms:
         fields += [_field(exps, {(2, 0): 1.0}, {(1, 1): 1.0}), _field(exps, {(1, 1): 1.0}, {(0, 2): 1.0})]
         names += ["q_tilt_v", "q_tilt_u"]

@@ -150,7 +150,6 @@ def build_reference_epsf(
     star_y: float | None = None,
     estimate_offsets: bool = False,
     half_width: float | None = None,
-    n_refine: int = 3,
 ) -> ReferenceEpsf:
     """Reference ePSF from ``images [M*M, h, w]`` (averaged, dark-subtracted) and their commanded
     spot displacements ``dx_px, dy_px [M*M]`` (px on the detector).
@@ -182,7 +181,7 @@ def build_reference_epsf(
     ref = _normalised(table, m, u0, v0, float(fluxes.mean()), prov, half_width)
     if not estimate_offsets:
         return ref
-    est = estimate_grid_offsets(imgs, dx, dy, sx, sy, half_width=half_width, n_refine=n_refine)
+    est = estimate_grid_offsets(imgs, dx, dy, sx, sy, half_width=half_width)
     prov.update(
         method="interleave at estimated offsets (Taylor-corrected to the nominal grid)",
         dx_estimated_px=est.dx_px.tolist(),
@@ -204,22 +203,43 @@ class GridOffsets:
     table: np.ndarray  # corrected interleaved table at the nominal grid (not normalised)
 
 
-def _fill_phase(table: np.ndarray, m: int, i: int, j: int) -> np.ndarray:
-    """Copy of ``table`` with the samples of phase (i, j) replaced by 4-point interpolation.
+class _Completion:
+    """Smoothest completion of one image's missing samples in a table: the values minimising the
+    table's spectral energy above ``cut`` times the grid's Nyquist frequency (linear least
+    squares; the pseudo-inverse is computed once per phase)."""
 
-    The neighbours at +-1, +-2 samples along x and along y belong to other images; the two
-    1-D estimates (weights -1/6, 2/3, 2/3, -1/6) are averaged.
-    """
-    out = table.copy()
-    wts = np.array([-1 / 6, 2 / 3, 2 / 3, -1 / 6])
-    pad = np.pad(table, 2, mode="edge")
-    rows = np.arange(m - 1 - j, table.shape[0], m)
-    cols = np.arange(m - 1 - i, table.shape[1], m)
-    rr, cc = np.meshgrid(rows + 2, cols + 2, indexing="ij")
-    est_x = sum(wt * pad[rr, cc + o] for wt, o in zip(wts, (-2, -1, 1, 2), strict=True))
-    est_y = sum(wt * pad[rr + o, cc] for wt, o in zip(wts, (-2, -1, 1, 2), strict=True))
-    out[np.ix_(rows, cols)] = 0.5 * (est_x + est_y)
-    return out
+    def __init__(self, shape: tuple[int, int], m: int, cut: float = 0.8) -> None:
+        rows_t, cols_t = shape
+        fy = np.abs(np.fft.fftfreq(rows_t))[:, None]
+        fx = np.abs(np.fft.fftfreq(cols_t))[None, :]
+        self.high = np.hypot(fx, fy) > 0.5 * cut  # cycles per sample; Nyquist is 0.5
+        self.m = m
+        self.shape = shape
+        self._pinv: dict[tuple[int, int], np.ndarray] = {}
+
+    def _index(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+        rows = np.arange(self.m - 1 - j, self.shape[0], self.m)
+        cols = np.arange(self.m - 1 - i, self.shape[1], self.m)
+        return rows, cols
+
+    def _operator(self, i: int, j: int) -> np.ndarray:
+        if (i, j) not in self._pinv:
+            rows, cols = self._index(i, j)
+            basis = np.zeros((len(rows) * len(cols), *self.shape))
+            rr, cc = np.meshgrid(rows, cols, indexing="ij")
+            basis[np.arange(basis.shape[0]), rr.ravel(), cc.ravel()] = 1.0
+            spec = np.fft.fft2(basis)[:, self.high].T
+            self._pinv[(i, j)] = np.linalg.pinv(np.concatenate([spec.real, spec.imag]))
+        return self._pinv[(i, j)]
+
+    def fill(self, table: np.ndarray, i: int, j: int) -> np.ndarray:
+        rows, cols = self._index(i, j)
+        base = table.copy()
+        base[np.ix_(rows, cols)] = 0.0
+        spec = np.fft.fft2(base)[self.high]
+        vals = -self._operator(i, j) @ np.concatenate([spec.real, spec.imag])
+        base[np.ix_(rows, cols)] = vals.reshape(len(rows), len(cols))
+        return base
 
 
 def estimate_grid_offsets(
@@ -229,54 +249,71 @@ def estimate_grid_offsets(
     star_x: float,
     star_y: float,
     half_width: float | None = None,
-    n_refine: int = 3,
+    n_newton: int = 2,
 ) -> GridOffsets:
-    """Estimate each grid image's actual displacement, flux and background from the data.
+    """Estimate each grid image's actual displacement and flux from the data.
 
     Leave-one-out: image ``k`` is fitted (flux, background and shift free, full window) against
-    the table built from the other images, its own samples filled by interpolation of their
-    neighbours; the table is then rebuilt with every image's samples moved to the nominal grid by
-    a first-order Taylor step and normalised to the mean flux; repeated ``n_refine`` times. A
-    common shift of all images is not observable and is removed (mean error zero).
+    the table built from the other images (moved to the nominal grid by a first-order Taylor
+    step with their current offset estimates, divided by their relative flux), its own samples
+    filled by the smoothest completion. The estimates ``G(theta)`` depend on the others'
+    estimates; the consistent set ``theta = G(theta)`` is found by Newton steps with the
+    Jacobian of ``G`` by finite differences. A common shift and a common flux factor are not
+    observable and are removed (mean offset error 0, mean relative flux 1).
     """
     imgs = np.asarray(images, float)
-    k_img, h, w = imgs.shape
+    k_img = imgs.shape[0]
     dx = np.asarray(dx_px, float)
     dy = np.asarray(dy_px, float)
-    table, m, u0, v0 = interleave(imgs, dx, dy, star_x, star_y)
+    table0, m, u0, v0 = interleave(imgs, dx, dy, star_x, star_y)
     _, ix, _ = _grid_indices(dx, "x")
     _, iy, _ = _grid_indices(dy, "y")
-    ex = np.zeros(k_img)
-    ey = np.zeros(k_img)
-    rel = np.ones(k_img)
-    bg = np.zeros(k_img)
-    for _ in range(n_refine):
-        for k in range(k_img):
-            loo = _fill_phase(table, m, ix[k], iy[k])
-            ep = SampledEpsf(loo, u0, v0, 1.0 / m, half_width)
-            # Window coordinates with the reference position at the origin: col0 = -star_x.
-            fit = fit_shift(
-                ep, imgs[k : k + 1], np.array([-star_x]), np.array([-star_y]),
-                np.array([dx[k]]), np.array([dy[k]]),
-            )
-            ex[k] = fit.sx[0] - dx[k]
-            ey[k] = fit.sy[0] - dy[k]
-            rel[k] = fit.flux[0]
-            bg[k] = fit.background[0]
-        ex -= ex.mean()
-        ey -= ey.mean()
-        rel_n = rel / rel.mean()
-        bg_n = bg - bg.mean()
-        grad_y, grad_x = np.gradient(table, 1.0 / m)
+    grad_y, grad_x = np.gradient(table0, 1.0 / m)
+    completion = _Completion(table0.shape, m)
+    col0, row0 = np.array([-star_x]), np.array([-star_y])
+
+    def table_for(theta: np.ndarray) -> np.ndarray:
+        ex, ey, lf = theta.reshape(3, k_img)
         corrected = np.empty_like(imgs)
         for k in range(k_img):
-            rows = slice(m - 1 - iy[k], None, m)
-            cols = slice(m - 1 - ix[k], None, m)
-            g = (imgs[k] - bg_n[k]) / rel_n[k]
+            sl = (slice(m - 1 - iy[k], None, m), slice(m - 1 - ix[k], None, m))
             # f(nominal) = f(actual + e) ~ g + e . grad f
-            corrected[k] = g + ex[k] * grad_x[rows, cols] + ey[k] * grad_y[rows, cols]
-        table, _, _, _ = interleave(corrected, dx, dy, star_x, star_y)
-    return GridOffsets(dx + ex, dy + ey, rel_n, bg_n, table)
+            corrected[k] = imgs[k] * np.exp(-lf[k]) + ex[k] * grad_x[sl] + ey[k] * grad_y[sl]
+        return interleave(corrected, dx, dy, star_x, star_y)[0]
+
+    def estimates(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        table = table_for(theta)
+        out = np.empty((3, k_img))
+        bg = np.empty(k_img)
+        for k in range(k_img):
+            ep = SampledEpsf(completion.fill(table, ix[k], iy[k]), u0, v0, 1.0 / m, half_width)
+            fit = fit_shift(ep, imgs[k : k + 1], col0, row0, dx[k : k + 1], dy[k : k + 1])
+            out[:, k] = fit.sx[0] - dx[k], fit.sy[0] - dy[k], np.log(max(fit.flux[0], 1e-300))
+            bg[k] = fit.background[0]
+        return out.ravel(), bg
+
+    def gauge(theta: np.ndarray) -> np.ndarray:
+        t = theta.reshape(3, k_img)
+        return (t - t.mean(axis=1, keepdims=True)).ravel()
+
+    theta = np.zeros(3 * k_img)
+    g0, _ = estimates(theta)
+    step = 1e-3
+    jac = np.empty((3 * k_img, 3 * k_img))
+    for q in range(3 * k_img):
+        pert = theta.copy()
+        pert[q] = step
+        jac[:, q] = (estimates(pert)[0] - g0) / step
+    # theta = G(theta), G(t) ~ g0 + J t, with the gauge rows (means zero) appended
+    ones = np.kron(np.eye(3), np.ones((1, k_img)))
+    system = np.vstack([np.eye(3 * k_img) - jac, ones])
+    g = g0
+    for _ in range(n_newton):
+        rhs = np.concatenate([g - theta + (np.eye(3 * k_img) - jac) @ theta, np.zeros(3)])
+        theta = gauge(np.linalg.lstsq(system, rhs, rcond=None)[0])
+        g, bg = estimates(theta)
+    ex, ey, lf = theta.reshape(3, k_img)
+    return GridOffsets(dx + ex, dy + ey, np.exp(lf), bg - bg.mean(), table_for(theta))
 
 
 @dataclass

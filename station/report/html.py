@@ -49,6 +49,7 @@ class Image:
 class Note:
     text: str
     kind: str = "info"  # "info" | "warn" | "error"
+    detail: str = ""  # pre-formatted text (a traceback), folded away
 
 
 @dataclass
@@ -88,7 +89,7 @@ figure{margin:.8em 0}figure img{max-width:100%;border:1px solid #d0d7de}
 figcaption{font-size:.9em;color:#57606a}
 .note{padding:.5em .8em;border-left:4px solid #0969da;background:#ddf4ff;margin:.6em 0}
 .note.warn{border-color:#9a6700;background:#fff8c5}.note.error{border-color:#cf222e;background:#ffebe9}
-nav a{margin-right:1em}
+nav a{margin-right:1em}pre{white-space:pre-wrap;font-size:.85em}
 .signoff td{min-width:14em}.sig{margin-top:2.2em;display:flex;gap:3em;flex-wrap:wrap}
 .sig div{border-top:1px solid #1d232a;min-width:22em;padding-top:.3em;font-size:.9em}
 @media print{nav{display:none}h2{page-break-after:avoid}figure{page-break-inside:avoid}}
@@ -131,7 +132,10 @@ def _block_html(block: Table | Image | Note) -> str:
     if isinstance(block, Image):
         return _image_html(block)
     kind = block.kind if block.kind in ("info", "warn", "error") else "info"
-    return f'<div class="note {kind}">{escape(block.text)}</div>'
+    detail = ""
+    if block.detail:
+        detail = f"<details><summary>details</summary><pre>{escape(block.detail)}</pre></details>"
+    return f'<div class="note {kind}">{escape(block.text)}{detail}</div>'
 
 
 def render_page(page: Page) -> str:

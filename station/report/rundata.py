@@ -61,6 +61,28 @@ class RunData:
         run_id = self.meta.get("run_id")
         return str(run_id) if run_id not in (None, "") else self.label
 
+    @property
+    def procedure(self) -> str:
+        """Procedure name: run.json holds a name or ``{"name", "class", "title"}``."""
+        procedure = self.meta.get("procedure")
+        if isinstance(procedure, dict):
+            procedure = procedure.get("name")
+        return str(procedure) if procedure not in (None, "") else ""
+
+
+def error_text(error: Any) -> str:
+    """One line for a section's ``"error"``: a message, or ``{"type", "message", ...}``."""
+    if isinstance(error, dict):
+        kind, message = error.get("type"), error.get("message")
+        return f"{kind}: {message}" if kind else str(message)
+    return str(error)
+
+
+def error_traceback(error: Any) -> str:
+    """The traceback stored with an error, if any."""
+    trace = error.get("traceback") if isinstance(error, dict) else None
+    return trace if isinstance(trace, str) else ""
+
 
 def inside(root: Path, path: Path) -> bool:
     """True when `path` resolves (symlinks followed) to `root` or below it."""

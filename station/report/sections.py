@@ -17,9 +17,9 @@ from scipy.interpolate import griddata
 from scipy.spatial import QhullError
 
 from station.report import plots
-from station.report.html import Image, Note, Section, Table, fmt
+from station.report.html import Image, Note, Section, Table
 from station.report.render3d import Surface
-from station.report.rundata import RunData
+from station.report.rundata import RunData, error_text, error_traceback
 from station.report.signoff import ARCSEC_PER_RAD, UM_PER_MM, as_float
 
 # Cao et al. 2019, systematic S-curve RMS in px (defocus 0.6 lambda simulation; lab experiment).
@@ -80,7 +80,8 @@ def _error_section(title: str, anchor: str, section: Any) -> Section | None:
     if not isinstance(section, dict):
         return Section(title, [Note("results section is not a JSON object", "error")], anchor)
     if "error" in section:
-        note = Note(f"analysis failed: {fmt(section['error'])}", "error")
+        error = section["error"]
+        note = Note(f"analysis failed: {error_text(error)}", "error", error_traceback(error))
         return Section(title, [note], anchor)
     return None
 
@@ -89,6 +90,49 @@ def _figure(content: RunContent, section: Section, name: str, fig, caption: str)
     png = plots.to_png(fig)
     content.figures[name] = png
     section.blocks.append(Image(png, caption, f"{name}.png"))
+
+
+def _short(value: Any) -> Any:
+    """Long lists are summarised (their elements are tabulated elsewhere)."""
+    if isinstance(value, list) and len(value) > 3:
+        return f"{len(value)} values"
+    return value
+
+
+def _pair(value: Any) -> tuple[float, float] | None:
+    if isinstance(value, list) and len(value) == 2:
+        x, y = as_float(value[0]), as_float(value[1])
+        if x is not None and y is not None:
+            return x, y
+    return None
+
+
+def _offsets_table(raw: dict[str, Any], truth: dict[str, Any]) -> Table | None:
+    offsets = raw.get("estimated_offsets_px")
+    if not isinstance(offsets, list) or not offsets:
+        return None
+    flux = raw.get("flux_relative")
+    flux = flux if isinstance(flux, list) else []
+    commanded = raw.get("commanded_offsets_px")
+    commanded = commanded if isinstance(commanded, list) else []
+    true = truth.get("true_offsets_px")
+    true = true if isinstance(true, list) and len(true) == len(offsets) else []
+    headers = ["image", "commanded (dx, dy) [px]", "estimated (dx, dy) [px]", "relative flux"]
+    if true:
+        headers += ["true (dx, dy) [px]", "estimated - true [px]"]
+    rows = []
+    for i, offset in enumerate(offsets[:MAX_TABLE_ROWS]):
+        row = [i, commanded[i] if i < len(commanded) else None, offset]
+        row.append(flux[i] if i < len(flux) else None)
+        if true:
+            est, tru = _pair(offset), _pair(true[i])
+            diff = [est[0] - tru[0], est[1] - tru[1]] if est and tru else None
+            row += [true[i], diff]
+        rows.append(row)
+    caption = "sub-pixel offsets of the grid images"
+    if len(offsets) > MAX_TABLE_ROWS:
+        caption += f" (first {MAX_TABLE_ROWS} of {len(offsets)})"
+    return Table(headers, rows, caption)
 
 
 def reference_psf(run: RunData, prefix: str, content: RunContent) -> None:
@@ -108,23 +152,12 @@ def reference_psf(run: RunData, prefix: str, content: RunContent) -> None:
         ["recommended M", raw.get("recommended_m")],
     ]
     section.blocks.append(Table(["quantity", "value"], rows, "reference ePSF"))
-    offsets = raw.get("estimated_offsets_px")
-    flux = raw.get("flux_relative")
-    if isinstance(offsets, list) and offsets:
-        flux = flux if isinstance(flux, list) else []
-        rows = [
-            [i, o, flux[i] if i < len(flux) else None]
-            for i, o in enumerate(offsets[:MAX_TABLE_ROWS])
-        ]
-        caption = "estimated sub-pixel offsets of the grid images"
-        if len(offsets) > MAX_TABLE_ROWS:
-            caption += f" (first {MAX_TABLE_ROWS} of {len(offsets)})"
-        section.blocks.append(
-            Table(["image", "offset (dx, dy) [px]", "relative flux"], rows, caption)
-        )
     truth = _dict(raw.get("truth"))
+    offsets_table = _offsets_table(raw, truth)
+    if offsets_table:
+        section.blocks.append(offsets_table)
     if truth:
-        rows = [[key, raw.get(key), value] for key, value in truth.items()]
+        rows = [[key, _short(raw.get(key)), _short(value)] for key, value in truth.items()]
         section.blocks.append(Table(["quantity", "estimate", "simulator truth"], rows, "vs truth"))
     arrays = run.arrays.get("reference-psf", {})
     samples = _array(arrays, "samples", 2)
@@ -156,6 +189,9 @@ def _rms_table(raw: dict[str, Any]) -> Table:
     default = raw.get("default_algorithm")
     headers = ["algorithm", "RMS x [px]", "RMS y [px]", "PV x [px]", "PV y [px]"]
     headers += ["random x [px]", "random y [px]"]
+    with_bad = any("bad_windows" in _dict(v) for v in algorithms.values())
+    if with_bad:
+        headers.append("rejected windows")
     if truth:
         headers += ["truth RMS x [px]", "truth RMS y [px]"]
     headers += ["Cao 2019 simulation [px]", "Cao 2019 lab [px]"]
@@ -167,6 +203,8 @@ def _rms_table(raw: dict[str, Any]) -> Table:
         label = f"{name} (default)" if name == default else name
         row = [label] + [as_float(row_data.get(k)) for k in ("rms_x_px", "rms_y_px", "pv_x_px")]
         row += [as_float(row_data.get(k)) for k in ("pv_y_px", "random_x_px", "random_y_px")]
+        if with_bad:
+            row.append(row_data.get("bad_windows"))
         if truth:
             t = _dict(truth.get(name))
             row += [as_float(t.get("rms_x_px")), as_float(t.get("rms_y_px"))]
@@ -211,19 +249,34 @@ def scurve(run: RunData, prefix: str, content: RunContent) -> None:
         section.blocks.append(truth_table)
     arrays = run.arrays.get("scurve", {})
     offsets = _array(arrays, "true_offset_px", 2, 2)
-    errors = {}
-    for key in sorted(arrays):
-        if key.startswith("err_"):
-            error = _array(arrays, key, 2, 2)
-            if error is not None and offsets is not None and len(error) == len(offsets):
-                errors[key[4:]] = error
+    errors = _per_algorithm(arrays, "err_", offsets)
     if offsets is None or not errors:
         section.blocks.append(Note("no usable S-curve arrays (results/scurve.npz)", "warn"))
     else:
         fig = plots.scurve_figure(offsets, errors)
-        caption = "centroid error vs true offset (mean over the repeated positions)"
+        caption = "centroid error vs commanded offset (mean over the repeated positions)"
         _figure(content, section, f"{prefix}scurve", fig, caption)
+    truth_errors = _per_algorithm(arrays, "truth_err_", offsets)
+    if offsets is not None and truth_errors:
+        fig = plots.scurve_figure(offsets, truth_errors)
+        caption = "simulator truth: error against the true spot position, vs commanded offset"
+        _figure(content, section, f"{prefix}scurve_truth", fig, caption)
     content.sections.append(section)
+
+
+def _per_algorithm(
+    arrays: dict[str, np.ndarray], key_prefix: str, offsets: np.ndarray | None
+) -> dict[str, np.ndarray]:
+    """``{algorithm: [n, 2] error}`` from the arrays named ``<key_prefix><algorithm>``."""
+    if offsets is None:
+        return {}
+    found = {}
+    for key in sorted(arrays):
+        if key.startswith(key_prefix):
+            error = _array(arrays, key, 2, 2)
+            if error is not None and len(error) == len(offsets):
+                found[key[len(key_prefix) :]] = error
+    return found
 
 
 def _distortion_tables(raw: dict[str, Any]) -> list[Table]:
@@ -362,6 +415,10 @@ def _details(run: RunData, prefix: str) -> Section | None:
     bench = _dict(run.meta.get("bench"))
     if bench:
         blocks.append(Table(["item", "value"], [[k, v] for k, v in bench.items()], "bench"))
+    truth = _dict(run.meta.get("truth"))
+    if truth:
+        rows = [[k, v] for k, v in truth.items()]
+        blocks.append(Table(["quantity", "value"], rows, "simulated bench: the simulator's truth"))
     if not blocks:
         return None
     return Section(f"Run details — {run.title}", blocks)  # not in the page's navigation

@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from typing import Any
 
-from station.report.rundata import RunData
+from station.report.rundata import RunData, error_text
 
 ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
 UM_PER_MM = 1000.0
@@ -133,14 +133,17 @@ def evaluate(limits: dict[str, Any], runs: list[RunData]) -> list[Check]:
         limit = as_float(raw_limit)
         holders = [run for run in runs if spec.section in run.results]
         if not holders:
-            note = f"no {spec.section} results in this run"
-            checks.append(Check(key, spec.section, "—", limit, None, spec.unit, "MISSING", note))
+            if _expected(spec.section, runs):
+                verdict, note = "MISSING", f"no {spec.section} results in this run"
+            else:
+                verdict, note = "N/A", f"no {spec.section} in a {runs[0].procedure} run"
+            checks.append(Check(key, spec.section, "—", limit, None, spec.unit, verdict, note))
             continue
         for run in holders:
             section = run.results[spec.section]
             if not isinstance(section, dict) or "error" in section:
                 error = section.get("error") if isinstance(section, dict) else "not an object"
-                note = f"{spec.section} analysis failed: {error}"
+                note = f"{spec.section} analysis failed: {error_text(error)}"
                 checks.append(
                     Check(key, spec.section, run.title, limit, None, spec.unit, "MISSING", note)
                 )
@@ -154,6 +157,14 @@ def evaluate(limits: dict[str, Any], runs: list[RunData]) -> list[Check]:
                     verdict = _verdict(limit, value)
                 checks.append(Check(key, name, run.title, limit, value, spec.unit, verdict, note))
     return checks
+
+
+def _expected(section: str, runs: list[RunData]) -> bool:
+    """Whether the procedure(s) of these runs should have produced `section`.
+
+    A "full" run, or a run whose procedure is not recorded, is expected to produce everything.
+    """
+    return any(run.procedure in (section, "full", "") for run in runs)
 
 
 def overall_verdict(checks: list[Check], runs: list[RunData]) -> tuple[str, list[str]]:
@@ -171,14 +182,20 @@ def overall_verdict(checks: list[Check], runs: list[RunData]) -> tuple[str, list
             reasons.append(f"{text} ({run.status.message})" if run.status.message else text)
         for name, section in run.results.items():
             if isinstance(section, dict) and "error" in section:
-                reasons.append(f"run {run.title}: {name} analysis failed: {section['error']}")
+                error = error_text(section["error"])
+                reasons.append(f"run {run.title}: {name} analysis failed: {error}")
     for check in checks:
-        if check.verdict in ("MISSING", "INVALID", "UNKNOWN"):
+        if (
+            check.verdict in ("MISSING", "INVALID", "UNKNOWN")
+            and "analysis failed" not in check.note
+        ):
             reasons.append(f"limit {check.key}: {check.verdict.lower()} ({check.note})")
     if failed:
         return "FAIL", reasons
-    if not any(c.verdict == "PASS" for c in checks):
-        reasons.append("no acceptance limit could be evaluated: add [acceptance] to the config")
+    if not checks:
+        reasons.append("no [acceptance] limits in the config: nothing to sign off against")
+    elif not any(c.verdict == "PASS" for c in checks):
+        reasons.append("none of the acceptance limits could be checked on this run's results")
     return ("INCOMPLETE", reasons) if reasons else ("PASS", reasons)
 
 
@@ -219,7 +236,7 @@ def sign_off(runs: list[RunData]) -> SignOff:
         or _first(runs, lambda r: _table(r, "station").get("operator")),
         sensor_serial=_first(runs, lambda r: r.meta.get("sensor_serial"))
         or _first(runs, lambda r: _table(r, "sensor").get("serial_number")),
-        run_date=_first(runs, lambda r: r.meta.get("created")),
+        run_date=_first(runs, lambda r: r.meta.get("created") or r.meta.get("created_utc")),
         config_hash=_first(runs, lambda r: r.meta.get("config_hash")),
         software_version=_first(runs, _software),
         report_date=datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),

@@ -150,9 +150,7 @@ def write_report(run_dir: Path | str, out_dir: Path | str | None = None, *, rend
         title=f"Calibration report — {main.title}",
         verdict=verdict,
         reasons=reasons,
-        status_rows=[
-            [r.title, r.meta.get("procedure"), r.status.status, r.status.message] for r in runs
-        ],
+        status_rows=[[r.title, r.procedure, r.status.status, r.status.message] for r in runs],
         checks=_checks_table(checks),
         sections=sections,
         signoff_rows=[
@@ -176,7 +174,7 @@ def write_report(run_dir: Path | str, out_dir: Path | str | None = None, *, rend
             {
                 "label": r.label,
                 "run_id": r.meta.get("run_id"),
-                "procedure": r.meta.get("procedure"),
+                "procedure": r.procedure,
                 "status": r.status.status,
                 "message": r.status.message,
                 "problems": r.problems,

@@ -1,0 +1,129 @@
+"""Reference ePSF: interleaving geometry and sign convention, normalisation, run-file dict,
+offset/flux estimation from the data, spectrum diagnostics. Truth: a pixel-integrated Gaussian
+(erf differences), defined here."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.special import erf
+
+from station.analysis.epsf import (
+    ReferenceEpsf,
+    build_reference_epsf,
+    epsf_spectrum,
+    estimate_grid_offsets,
+)
+from station.errors import AnalysisError
+
+SIGMA = 0.45
+
+
+def gauss_pixels(x, y, col0, row0, h, w, sigma=SIGMA, flux=1.0):
+    """Pixel-integrated Gaussian star at sensor (x, y): window [h, w] at (col0, row0)."""
+    c = col0 + np.arange(w)
+    r = row0 + np.arange(h)
+    s2 = np.sqrt(2) * sigma
+    ex = 0.5 * (erf((c + 0.5 - x) / s2) - erf((c - 0.5 - x) / s2))
+    ey = 0.5 * (erf((r + 0.5 - y) / s2) - erf((r - 0.5 - y) / s2))
+    return flux * ey[:, None] * ex[None, :]
+
+
+def grid(m=4):
+    offs = -0.5 + np.arange(m) / m
+    dx, dy = np.meshgrid(offs, offs)
+    return dx.ravel(), dy.ravel()
+
+
+def grid_images(dx, dy, star=(3.0, 3.0), size=7, flux=1000.0, sigma=SIGMA):
+    return np.array(
+        [gauss_pixels(star[0] + a, star[1] + b, 0, 0, size, size, sigma, flux)
+         for a, b in zip(dx, dy, strict=True)]
+    )
+
+
+def test_interleave_geometry_and_sign_convention():
+    dx, dy = grid(4)
+    ref = build_reference_epsf(grid_images(dx, dy), dx, dy)
+    assert ref.samples.shape == (28, 28)
+    assert ref.oversampling == 4 and ref.spacing_px == 0.25
+    assert ref.origin_x_px == pytest.approx(-3.25) and ref.origin_y_px == pytest.approx(-3.25)
+    u, v = ref.grid_px()
+    assert u[-1] == pytest.approx(3.5)
+    # each sample is the ePSF at (pixel centre - star - d): compare with the analytic ePSF
+    # (a pixel-integrated Gaussian centred on the star), the star being at the window centre
+    truth = np.array([[gauss_pixels(-uu, -vv, 0, 0, 1, 1)[0, 0] for uu in u] for vv in v])
+    scale = ref.samples.sum() / truth.sum()
+    np.testing.assert_allclose(ref.samples, truth * scale, atol=1e-12)
+    assert ref.samples.sum() == pytest.approx(16.0)
+    assert ref.flux_adu == pytest.approx(1000.0, rel=1e-3)
+    # symmetric ePSF about the star: the grid's reference centroid is 0 (eq. 10)
+    assert ref.centroid_x_px == pytest.approx(0.0, abs=1e-9)
+
+
+def test_reference_position_and_centroid_follow_star():
+    dx, dy = grid(4)
+    imgs = grid_images(dx, dy, star=(3.2, 2.9))
+    ref = build_reference_epsf(imgs, dx, dy)  # reference position assumed at the centre
+    assert ref.centroid_x_px == pytest.approx(0.2, abs=1e-6)
+    assert ref.centroid_y_px == pytest.approx(-0.1, abs=1e-6)
+    ref2 = build_reference_epsf(imgs, dx, dy, star_x=3.2, star_y=2.9)
+    assert ref2.origin_x_px == pytest.approx(-3.45)
+    assert ref2.centroid_x_px == pytest.approx(0.0, abs=1e-6)
+
+
+def test_dict_round_trip():
+    dx, dy = grid(4)
+    ref = build_reference_epsf(grid_images(dx, dy), dx, dy, half_width=8.0)
+    d = ref.to_dict()
+    assert all(isinstance(v, (np.ndarray, int, float, dict, type(None))) for v in d.values())
+    back = ReferenceEpsf.from_dict(d)
+    np.testing.assert_array_equal(back.samples, ref.samples)
+    assert back.to_dict()["provenance"] == d["provenance"]
+    assert (back.origin_x_px, back.half_width, back.oversampling) == (-3.25, 8.0, 4)
+
+
+def test_bad_grid_raises():
+    dx, dy = grid(4)
+    with pytest.raises(AnalysisError, match="M equal steps"):
+        build_reference_epsf(grid_images(dx, dy), dx * 1.1 + 0.013, dy)
+    with pytest.raises(AnalysisError, match="one image per grid node"):
+        build_reference_epsf(grid_images(dx, dy)[:-1], dx[:-1], dy[:-1])
+    with pytest.raises(AnalysisError, match="no signal"):
+        build_reference_epsf(np.zeros((16, 7, 7)), dx, dy)
+
+
+def test_estimated_offsets_and_flux_recover_stage_and_lamp_errors():
+    dx, dy = grid(4)
+    rng = np.random.default_rng(3)
+    ex = rng.normal(0, 0.02, dx.size)
+    ey = rng.normal(0, 0.02, dy.size)
+    lamp = 1.0 + rng.normal(0, 0.02, dx.size)
+    imgs = grid_images(dx + ex, dy + ey) * lamp[:, None, None]
+    est = estimate_grid_offsets(imgs, dx, dy, 3.0, 3.0)
+    # a common shift is unobservable: compare about the mean
+    err_x = (est.dx_px - dx) - (ex - ex.mean())
+    err_y = (est.dy_px - dy) - (ey - ey.mean())
+    assert np.sqrt(np.mean(err_x**2 + err_y**2)) < 0.002  # from 0.028 px injected
+    np.testing.assert_allclose(est.relative_flux, lamp / lamp.mean(), atol=2e-3)
+    exact = build_reference_epsf(grid_images(dx + ex.mean(), dy + ey.mean()), dx, dy)
+    naive = build_reference_epsf(imgs, dx, dy)
+    fixed = build_reference_epsf(imgs, dx, dy, estimate_offsets=True)
+    err_naive = np.abs(naive.samples - exact.samples).max()
+    err_fixed = np.abs(fixed.samples - exact.samples).max()
+    assert err_fixed < 0.15 * err_naive
+    assert "dx_estimated_px" in fixed.provenance
+
+
+def test_spectrum_diagnostics_flag_undersampled_grid():
+    dx, dy = grid(4)
+    wide = epsf_spectrum(build_reference_epsf(grid_images(dx, dy, sigma=0.8), dx, dy))
+    sharp = epsf_spectrum(build_reference_epsf(grid_images(dx, dy, sigma=0.25), dx, dy))
+    assert wide.power.shape == (28, 28) and wide.nyquist_cpp == 2.0
+    assert wide.fraction_above_nyquist < sharp.fraction_above_nyquist
+    assert wide.enough and wide.recommended_m is not None and wide.recommended_m <= 4
+    assert not sharp.enough
+    assert sharp.recommended_m is None or sharp.recommended_m > 4
+    # fractions decrease with M
+    f = [sharp.fraction_above[m] for m in (2, 4, 8, 16)]
+    assert all(a >= b for a, b in zip(f, f[1:], strict=False))

@@ -1,0 +1,104 @@
+"""One reduced end-to-end run per procedure on the simulated bench, through the real channels
+(GCS stage on a pseudo-terminal, Modbus collimator on 127.0.0.1), scored against the truth."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from procedures.runner import run_full, run_single
+from station.config import load_config
+from station.runfile import Run
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+
+
+def _results(run_dir: Path) -> dict:
+    return json.loads((run_dir / "results.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def cao_config():
+    return load_config(CONFIGS / "sim-cao2019.toml")
+
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory, cao_config):
+    out = tmp_path_factory.mktemp("runs")
+    return run_single("reference-psf", cao_config, out, {"frames_per_position": 4},
+                      name="ref", progress_mode="quiet", report=False)
+
+
+def test_reference_psf_run_holds_raw_data_and_the_reference(reference_run):
+    run = Run.open(reference_run)
+    assert run.status() == "success"
+    assert run.n_steps == 18  # locate + dark + 16 grid positions
+    section = _results(reference_run)["reference-psf"]
+    assert "error" not in section, section
+    assert section["oversampling"] == 4
+    arrays = run.load_array("reference_epsf")
+    assert arrays["samples"].shape == (28, 28)
+    # the simulated spot sits on a pixel centre at the stage origin: the reference centroid
+    # (relative to the window centre) is within the stage accuracy of zero
+    assert np.hypot(*section["centroid_px"]) < 0.05
+    truth = section["truth"]
+    assert truth["estimated_offset_error_rms_px"] < 0.02
+    assert (reference_run / "devices" / "stage.log").stat().st_size > 0
+
+
+def test_scurve_with_external_reference_ranks_algorithms(tmp_path, cao_config, reference_run):
+    params = {
+        "frames_per_position": 4,
+        "step_px": 0.2,
+        "span_x_px": 1.0,
+        "span_y_px": 0.6,
+        "algorithms": "cog,cog_threshold,gauss,resampling",
+    }
+    params["reference"] = str(reference_run)
+    run_dir = run_single("scurve", cao_config, tmp_path, params, name="sc",
+                         progress_mode="quiet", report=False)
+    section = _results(run_dir)["scurve"]
+    assert "error" not in section, section
+    algorithms = section["algorithms"]
+    for name in ("cog", "cog_threshold", "gauss", "resampling"):
+        for key in ("rms_x_px", "rms_y_px", "pv_x_px", "pv_y_px", "random_x_px", "random_y_px"):
+            assert np.isfinite(algorithms[name][key])
+    truth = section["truth"]
+    # plain CoG in a 5 x 5 window with background is far worse than the model fits
+    assert truth["resampling"]["rms_x_px"] < truth["cog"]["rms_x_px"] / 3
+    # scoring against commanded moves agrees with the truth to the stage accuracy
+    assert abs(algorithms["cog"]["rms_x_px"] - truth["cog"]["rms_x_px"]) < 0.01
+
+
+def test_distortion_run_calibrates_focal_length_and_principal_point(tmp_path):
+    config = load_config(CONFIGS / "sim-he2011.toml")
+    params = {"grid_n": 7, "frames_per_point": 3, "reference_frames": 3, "roll_steps": 5}
+    run_dir = run_single("distortion", config, tmp_path, params, name="dist",
+                         progress_mode="quiet", report=False)
+    section = _results(run_dir)["distortion"]
+    assert "error" not in section, section
+    truth = section["truth"]
+    assert abs(truth["focal_error_um"]) < 5.0
+    assert abs(truth["classic_focal_error_um"]) > 20.0  # the classic method is biased
+    assert np.all(np.abs(truth["principal_point_error_px"]) < 2.0)
+    assert section["angular_distance_calibrated_rad"] < section["angular_distance_classic_rad"] / 5
+    calibration = json.loads((run_dir / "calibration.json").read_text())
+    assert calibration["focal_mm"] == pytest.approx(section["focal_mm"])
+    assert "principal_point_rotation_px" in section
+
+
+def test_full_run_on_the_detector_mount_writes_one_report(tmp_path, cao_config):
+    overrides = {
+        "reference-psf": {"frames_per_position": 2, "dark_frames": 2},
+        "scurve": {"frames_per_position": 2, "step_px": 0.25, "span_x_px": 1.25,
+                   "span_y_px": 0.75, "algorithms": "cog,resampling", "dark_frames": 2},
+    }
+    parent = run_full(cao_config, tmp_path, name="full", progress_mode="quiet",
+                      overrides=overrides)
+    assert Run.open(parent / "01-reference-psf").status() == "success"
+    assert Run.open(parent / "02-scurve").status() == "success"
+    assert _results(parent / "02-scurve")["scurve"]["positions"] == 24
+    assert (parent / "report" / "index.html").is_file()
