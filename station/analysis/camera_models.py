@@ -375,7 +375,9 @@ def fit_camera_model(
     rotation method) instead of fitting it. `pixel_sigma_px`: known centroid noise per
     coordinate; without it the covariance is scaled by the residual variance.
     Options: brown/partition ``fit_p3`` (True); polynomial ``order`` (3); zernike ``n_max`` (7),
-    ``m_max`` (3); partition ``grid`` (4), ``merge_tol_px`` (0.05), ``min_points`` (12).
+    ``m_max`` (3); partition ``grid`` (4), ``merge_tol_px`` (0.05), ``min_points`` (12),
+    ``iterations`` (3: backfitting rounds of global brown fit and regional corrections; the
+    regional covariances are conditional on the global model).
     """
     s_nom = _as_nominal_directions(references)
     pixels = np.atleast_2d(np.asarray(pixels, dtype=float))
@@ -445,11 +447,26 @@ def fit_camera_model(
     )
     if name == "partition":
         fit = _add_partition(fit, s_nom, pixels, sigma, pixel_sigma_px, options)
+        for _ in range(int(options.get("iterations", 3)) - 1):
+            # backfitting: refit the global model on pixels minus the regional correction
+            ideal = geometry.direction_to_ideal_mm(
+                geometry.apply_misalignment(s_nom, fit.misalignment_deg), fit.focal_mm
+            )
+            shifted = pixels - fit.partition.delta_mm(ideal) / pitch_mm
+            glob = fit_camera_model(
+                "brown", s_nom, shifted, pitch_um, width_px, height_px, fit.focal_mm,
+                fit_misalignment, pixel_sigma_px, principal_point_px,
+                fit_p3=options.get("fit_p3", True),
+            )
+            glob.name, glob.options = name, fit.options
+            fit = _add_partition(glob, s_nom, pixels, sigma, pixel_sigma_px, options)
     return fit
 
 
 def _add_partition(fit, s_nom, pixels, sigma, pixel_sigma_px, options) -> CameraModelFit:
     """Second stage of the partition model: per-region corrections on the brown residuals."""
+    fit.partition = None
+    fit.residuals_px = fit.project_nominal(s_nom) - pixels
     s = geometry.apply_misalignment(s_nom, fit.misalignment_deg)
     ideal = geometry.direction_to_ideal_mm(s, fit.focal_mm)
     half = fit._half_size_mm()

@@ -20,8 +20,19 @@ from typing import Any
 
 import numpy as np
 
-from station.analysis.epsf_resample import SampledEpsf, fit_shift
+from station.analysis.epsf_resample import SampledEpsf
 from station.errors import AnalysisError
+
+
+@dataclass
+class GridOffsets:
+    """Per-image actual spot offsets (px, same frame as the commanded ones) and relative flux
+    (mean 1) of the M x M grid images, with how they were obtained."""
+
+    dx_px: np.ndarray
+    dy_px: np.ndarray
+    relative_flux: np.ndarray
+    method: str = ""
 
 
 @dataclass
@@ -148,16 +159,17 @@ def build_reference_epsf(
     dy_px: np.ndarray,
     star_x: float | None = None,
     star_y: float | None = None,
-    estimate_offsets: bool = False,
     half_width: float | None = None,
+    actual: GridOffsets | None = None,
 ) -> ReferenceEpsf:
     """Reference ePSF from ``images [M*M, h, w]`` (averaged, dark-subtracted) and their commanded
     spot displacements ``dx_px, dy_px [M*M]`` (px on the detector).
 
     ``star_x, star_y``: reference star position in window coordinates (default: window centre).
-    ``estimate_offsets``: estimate each image's actual offset and flux from the data
-    (see `estimate_grid_offsets`) and build the table at the nominal grid from those.
     ``half_width``: Lanczos half-width (samples) of the interpolation kernel; None = plain sinc.
+    ``actual``: the images' actual offsets and relative fluxes estimated from the data (e.g.
+    `station.analysis.epsf_model.estimate_grid_offsets`); each image is then divided by its
+    relative flux and moved to its nominal grid node by a first-order Taylor step.
     """
     imgs = np.asarray(images, dtype=float)
     if imgs.ndim != 3:
@@ -178,142 +190,39 @@ def build_reference_epsf(
         "image_flux_adu": fluxes.tolist(),
     }
     table, m, u0, v0 = interleave(imgs, dx, dy, sx, sy)
-    ref = _normalised(table, m, u0, v0, float(fluxes.mean()), prov, half_width)
-    if not estimate_offsets:
-        return ref
-    est = estimate_grid_offsets(imgs, dx, dy, sx, sy, half_width=half_width)
-    prov.update(
-        method="interleave at estimated offsets (Taylor-corrected to the nominal grid)",
-        dx_estimated_px=est.dx_px.tolist(),
-        dy_estimated_px=est.dy_px.tolist(),
-        relative_flux=est.relative_flux.tolist(),
-        background_adu=est.background_adu.tolist(),
-    )
-    return _normalised(est.table, m, u0, v0, float(fluxes.mean()), prov, half_width)
+    if actual is not None:
+        table = corrected_table(imgs, dx, dy, sx, sy, actual)
+        prov.update(
+            method="interleave at estimated offsets (Taylor step to the nominal grid)",
+            dx_estimated_px=np.asarray(actual.dx_px).tolist(),
+            dy_estimated_px=np.asarray(actual.dy_px).tolist(),
+            relative_flux=np.asarray(actual.relative_flux).tolist(),
+            offsets_method=actual.method,
+        )
+    return _normalised(table, m, u0, v0, float(fluxes.mean()), prov, half_width)
 
 
-@dataclass
-class GridOffsets:
-    """Per-image actual offsets (px), relative flux and background (ADU) estimated from the data."""
-
-    dx_px: np.ndarray
-    dy_px: np.ndarray
-    relative_flux: np.ndarray
-    background_adu: np.ndarray
-    table: np.ndarray  # corrected interleaved table at the nominal grid (not normalised)
-
-
-class _Completion:
-    """Smoothest completion of one image's missing samples in a table: the values minimising the
-    table's spectral energy above ``cut`` times the grid's Nyquist frequency (linear least
-    squares; the pseudo-inverse is computed once per phase)."""
-
-    def __init__(self, shape: tuple[int, int], m: int, cut: float = 0.8) -> None:
-        rows_t, cols_t = shape
-        fy = np.abs(np.fft.fftfreq(rows_t))[:, None]
-        fx = np.abs(np.fft.fftfreq(cols_t))[None, :]
-        self.high = np.hypot(fx, fy) > 0.5 * cut  # cycles per sample; Nyquist is 0.5
-        self.m = m
-        self.shape = shape
-        self._pinv: dict[tuple[int, int], np.ndarray] = {}
-
-    def _index(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
-        rows = np.arange(self.m - 1 - j, self.shape[0], self.m)
-        cols = np.arange(self.m - 1 - i, self.shape[1], self.m)
-        return rows, cols
-
-    def _operator(self, i: int, j: int) -> np.ndarray:
-        if (i, j) not in self._pinv:
-            rows, cols = self._index(i, j)
-            basis = np.zeros((len(rows) * len(cols), *self.shape))
-            rr, cc = np.meshgrid(rows, cols, indexing="ij")
-            basis[np.arange(basis.shape[0]), rr.ravel(), cc.ravel()] = 1.0
-            spec = np.fft.fft2(basis)[:, self.high].T
-            self._pinv[(i, j)] = np.linalg.pinv(np.concatenate([spec.real, spec.imag]))
-        return self._pinv[(i, j)]
-
-    def fill(self, table: np.ndarray, i: int, j: int) -> np.ndarray:
-        rows, cols = self._index(i, j)
-        base = table.copy()
-        base[np.ix_(rows, cols)] = 0.0
-        spec = np.fft.fft2(base)[self.high]
-        vals = -self._operator(i, j) @ np.concatenate([spec.real, spec.imag])
-        base[np.ix_(rows, cols)] = vals.reshape(len(rows), len(cols))
-        return base
-
-
-def estimate_grid_offsets(
-    images: np.ndarray,
-    dx_px: np.ndarray,
-    dy_px: np.ndarray,
-    star_x: float,
-    star_y: float,
-    half_width: float | None = None,
-    n_newton: int = 2,
-) -> GridOffsets:
-    """Estimate each grid image's actual displacement and flux from the data.
-
-    Leave-one-out: image ``k`` is fitted (flux, background and shift free, full window) against
-    the table built from the other images (moved to the nominal grid by a first-order Taylor
-    step with their current offset estimates, divided by their relative flux), its own samples
-    filled by the smoothest completion. The estimates ``G(theta)`` depend on the others'
-    estimates; the consistent set ``theta = G(theta)`` is found by Newton steps with the
-    Jacobian of ``G`` by finite differences. A common shift and a common flux factor are not
-    observable and are removed (mean offset error 0, mean relative flux 1).
-    """
-    imgs = np.asarray(images, float)
-    k_img = imgs.shape[0]
-    dx = np.asarray(dx_px, float)
-    dy = np.asarray(dy_px, float)
-    table0, m, u0, v0 = interleave(imgs, dx, dy, star_x, star_y)
-    _, ix, _ = _grid_indices(dx, "x")
-    _, iy, _ = _grid_indices(dy, "y")
-    grad_y, grad_x = np.gradient(table0, 1.0 / m)
-    completion = _Completion(table0.shape, m)
-    col0, row0 = np.array([-star_x]), np.array([-star_y])
-
-    def table_for(theta: np.ndarray) -> np.ndarray:
-        ex, ey, lf = theta.reshape(3, k_img)
+def corrected_table(
+    images: np.ndarray, dx_px: np.ndarray, dy_px: np.ndarray, star_x: float, star_y: float,
+    actual: GridOffsets, n_iter: int = 3,
+) -> np.ndarray:
+    """Interleaved table at the nominal grid from images at ``actual`` offsets and fluxes:
+    ``f(nominal) = f(actual + e) ~ g + e . grad f`` with ``e = actual - commanded``, the
+    gradient taken from the table itself (iterated ``n_iter`` times)."""
+    imgs = np.asarray(images, float) / np.asarray(actual.relative_flux, float)[:, None, None]
+    ex = np.asarray(actual.dx_px, float) - dx_px
+    ey = np.asarray(actual.dy_px, float) - dy_px
+    table, m, _, _ = interleave(imgs, dx_px, dy_px, star_x, star_y)
+    _, ix, _ = _grid_indices(dx_px, "x")
+    _, iy, _ = _grid_indices(dy_px, "y")
+    for _ in range(n_iter):
+        grad_y, grad_x = np.gradient(table, 1.0 / m)
         corrected = np.empty_like(imgs)
-        for k in range(k_img):
+        for k in range(len(imgs)):
             sl = (slice(m - 1 - iy[k], None, m), slice(m - 1 - ix[k], None, m))
-            # f(nominal) = f(actual + e) ~ g + e . grad f
-            corrected[k] = imgs[k] * np.exp(-lf[k]) + ex[k] * grad_x[sl] + ey[k] * grad_y[sl]
-        return interleave(corrected, dx, dy, star_x, star_y)[0]
-
-    def estimates(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        table = table_for(theta)
-        out = np.empty((3, k_img))
-        bg = np.empty(k_img)
-        for k in range(k_img):
-            ep = SampledEpsf(completion.fill(table, ix[k], iy[k]), u0, v0, 1.0 / m, half_width)
-            fit = fit_shift(ep, imgs[k : k + 1], col0, row0, dx[k : k + 1], dy[k : k + 1])
-            out[:, k] = fit.sx[0] - dx[k], fit.sy[0] - dy[k], np.log(max(fit.flux[0], 1e-300))
-            bg[k] = fit.background[0]
-        return out.ravel(), bg
-
-    def gauge(theta: np.ndarray) -> np.ndarray:
-        t = theta.reshape(3, k_img)
-        return (t - t.mean(axis=1, keepdims=True)).ravel()
-
-    theta = np.zeros(3 * k_img)
-    g0, _ = estimates(theta)
-    step = 1e-3
-    jac = np.empty((3 * k_img, 3 * k_img))
-    for q in range(3 * k_img):
-        pert = theta.copy()
-        pert[q] = step
-        jac[:, q] = (estimates(pert)[0] - g0) / step
-    # theta = G(theta), G(t) ~ g0 + J t, with the gauge rows (means zero) appended
-    ones = np.kron(np.eye(3), np.ones((1, k_img)))
-    system = np.vstack([np.eye(3 * k_img) - jac, ones])
-    g = g0
-    for _ in range(n_newton):
-        rhs = np.concatenate([g - theta + (np.eye(3 * k_img) - jac) @ theta, np.zeros(3)])
-        theta = gauge(np.linalg.lstsq(system, rhs, rcond=None)[0])
-        g, bg = estimates(theta)
-    ex, ey, lf = theta.reshape(3, k_img)
-    return GridOffsets(dx + ex, dy + ey, np.exp(lf), bg - bg.mean(), table_for(theta))
+            corrected[k] = imgs[k] + ex[k] * grad_x[sl] + ey[k] * grad_y[sl]
+        table = interleave(corrected, dx_px, dy_px, star_x, star_y)[0]
+    return table
 
 
 @dataclass

@@ -12,8 +12,9 @@ vectors in any one frame (star catalogue, stage directions): only their dot prod
   ``P_{k+1} = (I - K_k H_k) P_k``; the gain is computed in information form (the same matrix as
   ``P H^T (H P H^T + R)^-1``, cheaper for large batches). Paper setting: 200 steps.
 
-Covariances treat the pair residuals as independent with the residual variance (LMS) or with
-`cos_sigma` (EKF); pairs sharing a star are correlated, so both are optimistic.
+The LMS covariance propagates centroid noise through the pairs (pairs sharing a star are
+correlated); the EKF covariance P treats the pair residuals as independent with `cos_sigma`, so
+it is optimistic by a large factor (about 7 for 60 stars): use the LMS figure as the error bar.
 """
 
 from __future__ import annotations
@@ -74,8 +75,9 @@ def star_pairs(n: int, max_pairs: int | None = None, seed: int = 0) -> np.ndarra
     return pairs
 
 
-def _model(points_mm: np.ndarray, state: np.ndarray, pairs: np.ndarray):
-    """g_ij = w_i.w_j and its Jacobian [m, 3] with respect to (cx_mm, cy_mm, f_mm)."""
+def _model(points_mm: np.ndarray, state: np.ndarray, pairs: np.ndarray, with_points=False):
+    """g_ij = w_i.w_j and its Jacobian [m, 3] with respect to (cx_mm, cy_mm, f_mm); with
+    `with_points` also d g_ij / d (x_i, y_i) and d g_ij / d (x_j, y_j) in mm, [m, 2] each."""
     cx, cy, f = state
     u = np.column_stack([-(points_mm[:, 0] - cx), -(points_mm[:, 1] - cy), np.full(len(points_mm), f)])
     norm = np.linalg.norm(u, axis=1)
@@ -88,8 +90,29 @@ def _model(points_mm: np.ndarray, state: np.ndarray, pairs: np.ndarray):
         dw[:, :, k] = (du[None, :] - w * (w @ du)[:, None]) / norm[:, None]
     wi, wj = w[pairs[:, 0]], w[pairs[:, 1]]
     g = np.sum(wi * wj, axis=1)
-    jac = np.einsum("mc,mck->mk", wj, dw[pairs[:, 0]]) + np.einsum("mc,mck->mk", wi, dw[pairs[:, 1]])
-    return g, jac
+    dgi = np.einsum("mc,mck->mk", wj, dw[pairs[:, 0]])
+    dgj = np.einsum("mc,mck->mk", wi, dw[pairs[:, 1]])
+    if with_points:  # w depends on (x - cx, y - cy): d/dx_i = -d/dcx
+        return g, dgi + dgj, -dgi[:, :2], -dgj[:, :2]
+    return g, dgi + dgj
+
+
+def _lms_covariance(resid, a, dgi, dgj, pairs, n_points, pixel_sigma_px, pitch_mm):
+    """Sandwich covariance of the LMS step for centroid noise: ``s2 G G^T``,
+    ``G = (A^T A)^-1 A^T J_pix`` with J_pix the pair sensitivities to the points (mm)."""
+    at_j = np.zeros((a.shape[1], n_points, 2))
+    np.add.at(at_j, (slice(None), pairs[:, 0]), np.einsum("mk,mc->kmc", a, dgi))
+    np.add.at(at_j, (slice(None), pairs[:, 1]), np.einsum("mk,mc->kmc", a, dgj))
+    at_j = at_j.reshape(a.shape[1], -1)
+    ata_inv = np.linalg.pinv(a.T @ a)
+    gmat = ata_inv @ at_j
+    if pixel_sigma_px is None:
+        # E[RSS] = s2 * tr((I - H) J J^T), H the hat matrix of A
+        trace = float(np.sum(dgi**2) + np.sum(dgj**2)) - float(np.sum(at_j * (ata_inv @ at_j)))
+        s2_mm = float(resid @ resid) / max(trace, 1e-300)
+    else:
+        s2_mm = (pixel_sigma_px * pitch_mm) ** 2
+    return s2_mm * gmat @ gmat.T
 
 
 def _state_to_output(state_mm: np.ndarray, pitch_mm: float) -> np.ndarray:
@@ -107,11 +130,15 @@ def lms_focal(
     tol_mm: float = 1e-10,
     max_pairs: int | None = None,
     seed: int = 0,
+    pixel_sigma_px: float | None = None,
 ) -> FocalEstimate:
     """LMS estimate of (cx, cy, f) (eq. 6) or of f alone with the principal point held (eq. 12).
 
     `points_px`: image points [n, 2] (raw or distortion-corrected); `reference_vectors` [n, 3].
     `max_pairs`: use a random subset of the n(n-1)/2 pairs (keyed by `seed`) to bound the cost.
+    The covariance propagates independent centroid noise of `pixel_sigma_px` per coordinate
+    through the pairs (so pairs sharing a star are correlated, as they are); without it the
+    pixel sigma is estimated from the pair residuals. Distortion left in the points is not in it.
     """
     p, v = _check(points_px, reference_vectors)
     pitch_mm = pitch_um * 1e-3
@@ -134,11 +161,8 @@ def lms_focal(
         if np.all(np.abs(step) < tol_mm):
             converged = True
             break
-    g, jac = _model(pts, state, pairs)
-    resid = target - g
-    a = jac[:, free]
-    s2 = float(resid @ resid) / max(len(resid) - len(free), 1)
-    cov = np.linalg.pinv(a.T @ a) * s2
+    g, jac, dgi, dgj = _model(pts, state, pairs, with_points=True)
+    cov = _lms_covariance(target - g, jac[:, free], dgi, dgj, pairs, len(p), pixel_sigma_px, pitch_mm)
     out_scale = np.array([1 / pitch_mm, 1 / pitch_mm, 1.0])[free]
     return FocalEstimate(
         method="lms-f" if fix_principal_point else "lms",

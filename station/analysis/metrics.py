@@ -81,8 +81,9 @@ def quest(
     """QUEST attitude (Shuster): quaternion ``(x, y, z, w)`` and matrix A with ``body ~ A @ ref``.
 
     Newton iteration on the characteristic equation from ``lambda = sum(weights)``. Near a half
-    turn the QUEST formula is singular (gamma ~ 0); there the q-method eigenvector is used, which is
-    the exact solution QUEST approximates.
+    turn the QUEST formula is singular (gamma ~ 0): when the QUEST quaternion does not reach the
+    eigenvalue ``q^T K q = lambda`` of Davenport's K, the q-method eigenvector is used instead (the
+    exact solution QUEST approximates).
     """
     b, r = _checked(body, reference)
     a = np.full(len(b), 1.0 / len(b)) if weights is None else np.asarray(weights, dtype=float)
@@ -106,15 +107,14 @@ def quest(
     beta = lam - sigma
     gamma = (lam + sigma) * alpha - delta
     x = (alpha * np.eye(3) + beta * s + s @ s) @ z
+    k = np.zeros((4, 4))
+    k[:3, :3] = s - sigma * np.eye(3)
+    k[:3, 3] = k[3, :3] = z
+    k[3, 3] = sigma
     norm = np.sqrt(gamma**2 + x @ x)
-    if abs(gamma) < 1e-6 * norm:
-        k = np.zeros((4, 4))
-        k[:3, :3] = s - sigma * np.eye(3)
-        k[:3, 3] = k[3, :3] = z
-        k[3, 3] = sigma
-        q = np.linalg.eigh(k)[1][:, -1]
-    else:
-        q = np.append(x, gamma) / norm
+    q = np.append(x, gamma) / norm if norm > 0 else np.zeros(4)
+    if not abs(q @ k @ q - lam) < 1e-9 * max(lam, 1e-300):
+        q = np.linalg.eigh(k)[1][:, -1]  # QUEST singular (rotation near a half turn)
     return q, _quat_to_matrix(q)
 
 
@@ -126,8 +126,10 @@ def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle_rad(rotation: np.ndarray) -> float:
-    """Rotation angle (rad) of a 3 x 3 rotation matrix."""
-    return float(np.arccos(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0)))
+    """Rotation angle (rad) of a 3 x 3 rotation matrix (atan2 form, precise near zero)."""
+    r = np.asarray(rotation, dtype=float)
+    sin_half2 = 0.5 * np.linalg.norm([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return float(np.arctan2(sin_half2, (np.trace(r) - 1.0) / 2.0))
 
 
 def quest_attitude_errors_rad(

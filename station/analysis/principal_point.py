@@ -75,7 +75,9 @@ def fit_circle_kasa(points: np.ndarray) -> CircleFit:
     p = _points(points)
     a = np.column_stack([p, np.ones(len(p))])
     rhs = -(p**2).sum(axis=1)
-    (d, e, f), *_ = np.linalg.lstsq(a, rhs, rcond=None)
+    (d, e, f), _, rank, _ = np.linalg.lstsq(a, rhs, rcond=None)
+    if rank < 3:
+        raise AnalysisError("points are collinear or coincident: no circle; check the rings.")
     centre = np.array([-d / 2.0, -e / 2.0])
     r2 = centre @ centre - f
     if r2 <= 0:

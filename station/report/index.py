@@ -8,10 +8,11 @@ from html import escape
 from pathlib import Path
 
 from station.report.html import STYLE
+from station.report.writer import HTML_FILE, SUMMARY_FILE
 
 
 def _summary(html_path: Path) -> dict:
-    path = html_path.with_name("summary.json")
+    path = html_path.with_name(SUMMARY_FILE)
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
@@ -22,11 +23,11 @@ def _summary(html_path: Path) -> dict:
 def _html_path(item) -> Path:
     html = getattr(item, "html", None)
     path = Path(html if html is not None else item)
-    return path / "report.html" if path.is_dir() else path
+    return path / HTML_FILE if path.is_dir() else path
 
 
 def write_index(paths: list, out: Path | str, title: str = "Calibration reports") -> Path:
-    """Write an index page at `out` linking each report (`ReportPaths`, report.html or its dir).
+    """Write an index page at `out` linking each report (`ReportPaths`, its HTML or its folder).
 
     Links are relative to the index, so the folder can be moved as a whole.
     """

@@ -100,9 +100,12 @@ def _binned(offset: np.ndarray, error: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return unique, mean
 
 
-def scurve_figure(true_offset_px: np.ndarray, errors_px: dict[str, np.ndarray]) -> Figure:
-    """Centroid error vs true offset, x and y, one line per algorithm."""
-    fig = Figure(figsize=(12, 4.2), layout="constrained")
+def scurve_figure(
+    true_offset_px: np.ndarray, errors_px: dict[str, np.ndarray], title: str = "S-curves"
+) -> Figure:
+    """Centroid error vs offset of the spot, x and y, one line per algorithm."""
+    fig = Figure(figsize=(12, 4.4), layout="constrained")
+    fig.suptitle(title)
     axes = fig.subplots(1, 2, sharey=True)
     for axis, (ax, label) in enumerate(zip(axes, ("x", "y"))):
         for index, (name, error) in enumerate(errors_px.items()):
@@ -110,7 +113,7 @@ def scurve_figure(true_offset_px: np.ndarray, errors_px: dict[str, np.ndarray]) 
             offset, mean = _binned(true_offset_px[ok, axis], error[ok, axis])
             ax.plot(offset, mean, "o-", ms=3, color=f"C{index % 10}", label=name)
         ax.axhline(0.0, color="0.4", lw=0.8)
-        ax.set(title=f"S-curve, {label}", xlabel=f"true offset {label} [px]")
+        ax.set(title=f"{label}", xlabel=f"spot offset {label} [px]")
         ax.set_ylabel(f"centroid error {label} [px]")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize="small")
@@ -174,6 +177,6 @@ def residuals_figure(pixels_px: np.ndarray, residuals_px: dict[str, np.ndarray])
     fig = Figure(figsize=(4.6 * n + 0.5, 4.8), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, n))
     for ax, (name, residual) in zip(axes, residuals_px.items()):
-        rms = float(np.sqrt(np.mean(np.sum(residual**2, axis=1))))
-        _quiver(ax, pixels_px, residual, f"{name}: residual RMS {rms:.3g} px")
+        rms = float(np.sqrt(np.mean(residual**2)))  # per axis, as in the results
+        _quiver(ax, pixels_px, residual, f"{name}: residual RMS per axis {rms:.3g} px")
     return fig

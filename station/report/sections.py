@@ -253,13 +253,14 @@ def scurve(run: RunData, prefix: str, content: RunContent) -> None:
     if offsets is None or not errors:
         section.blocks.append(Note("no usable S-curve arrays (results/scurve.npz)", "warn"))
     else:
-        fig = plots.scurve_figure(offsets, errors)
-        caption = "centroid error vs commanded offset (mean over the repeated positions)"
+        fig = plots.scurve_figure(offsets, errors, "S-curves: centroid error vs the spot offset")
+        caption = "centroid error vs spot offset (mean over the repeated positions)"
         _figure(content, section, f"{prefix}scurve", fig, caption)
     truth_errors = _per_algorithm(arrays, "truth_err_", offsets)
     if offsets is not None and truth_errors:
-        fig = plots.scurve_figure(offsets, truth_errors)
-        caption = "simulator truth: error against the true spot position, vs commanded offset"
+        title = "S-curves against the simulator's true spot position"
+        fig = plots.scurve_figure(offsets, truth_errors, title)
+        caption = "simulator truth: centroid error against the true spot position"
         _figure(content, section, f"{prefix}scurve_truth", fig, caption)
     content.sections.append(section)
 
@@ -295,14 +296,14 @@ def _distortion_tables(raw: dict[str, Any]) -> list[Table]:
     tables = [Table(["quantity", "value"], rows, "camera model")]
     models = _dict(raw.get("models"))
     if models:
+        keys = ["holdout_rms_px", "residual_rms_px"]
+        keys += sorted({k for m in models.values() for k in _dict(m)} - set(keys))
         rows = []
         for name, value in models.items():
             data = _dict(value)
             label = f"{name} (chosen)" if name == raw.get("model") else name
-            keys = ("holdout_rms_px", "residual_rms_px", "focal_mm")
-            rows.append([label] + [as_float(data.get(k)) for k in keys])
-        headers = ["model", "hold-out RMS [px]", "residual RMS [px]", "focal length [mm]"]
-        tables.append(Table(headers, rows, "camera models compared"))
+            rows.append([label] + [data.get(k) for k in keys])
+        tables.append(Table(["model", *keys], rows, "camera models compared"))
     classic = as_float(raw.get("angular_distance_classic_rad"))
     calibrated = as_float(raw.get("angular_distance_calibrated_rad"))
     if classic is not None or calibrated is not None:

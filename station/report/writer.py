@@ -1,4 +1,4 @@
-"""`write_report`: a run directory -> report.html, summary.json, PNG plots and 3-D renders."""
+"""`write_report`: a run directory -> index.html, summary.json, PNG plots and 3-D renders."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from station.report.rundata import RunData, inside, load_runs
 from station.report.sections import finite_or_none, key_figures, run_content, safe_stem
 from station.report.signoff import acceptance_limits, evaluate, overall_verdict, sign_off
 
-HTML_FILE = "report.html"
+HTML_FILE = "index.html"
 SUMMARY_FILE = "summary.json"
 DEFAULT_OUT = "report"
 

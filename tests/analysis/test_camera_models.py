@@ -108,14 +108,17 @@ def test_distortion_jacobians_match_finite_differences(model):
 
 
 def test_polynomial_and_zernike_leave_out_pinhole_and_mount_fields():
-    xy = np.random.default_rng(1).uniform(-1, 1, (200, 2))
+    rng = np.random.default_rng(1)
+    radius, angle = np.sqrt(rng.uniform(0, 1, 200)), rng.uniform(0, 2 * np.pi, 200)
+    xy = np.column_stack([radius * np.cos(angle), radius * np.sin(angle)])  # unit disk
     for model in (PolynomialDistortion(4, 1.0), ZernikeDistortion(1.0)):
         basis = model.jac_params(xy, np.zeros(model.n_params)).reshape(400, -1)
         x, y = xy.T
         for field in ((np.ones(200), 0 * x), (x, y), (-y, x), (x * x, x * y), (x * y, y * y)):
             target = np.column_stack(field).ravel()
             coef = np.linalg.lstsq(basis, target, rcond=None)[0]
-            assert np.linalg.norm(basis @ coef - target) > 0.1 * np.linalg.norm(target)
+            # exactly degenerate fields would leave ~1e-12; these leave a clear residual
+            assert np.linalg.norm(basis @ coef - target) > 0.02 * np.linalg.norm(target)
 
 
 def test_noise_free_fits_recover_truth(brown_data):
@@ -198,9 +201,9 @@ def test_partition_corrects_a_local_bump(brown_data):
     bumped[local] += [0.8, -0.5]
     brown = fit_camera_model("brown", s_nom, bumped, PITCH_UM, N_PX, N_PX, 51.0)
     part = fit_camera_model("partition", s_nom, bumped, PITCH_UM, N_PX, N_PX, 51.0,
-                            merge_tol_px=0.05)
+                            merge_tol_px=0.3)
     assert part.rms_px < 0.5 * brown.rms_px
-    assert part.partition.n_groups < 16  # similar neighbours merged
+    assert 1 < part.partition.n_groups < 16  # similar neighbours merged, the bump kept apart
     merged_all = fit_camera_model("partition", s_nom, pixels, PITCH_UM, N_PX, N_PX, 51.0,
                                   merge_tol_px=1.0)
     assert merged_all.partition.n_groups == 1

@@ -177,7 +177,7 @@ def test_missing_sections_and_files_give_incomplete(tmp_path: Path) -> None:
     assert paths.verdict == "INCOMPLETE"
     assert _banner(html) == "INCOMPLETE"
     assert "no events.jsonl" in html
-    assert "no acceptance limit could be evaluated" in html
+    assert "no [acceptance] limits in the config" in html
     assert _strict_json(paths.summary)["runs"][0]["run_id"] == "bare-1"
 
 
@@ -201,7 +201,10 @@ def test_partial_results_without_arrays(base_results, tmp_path, run_factory) -> 
 
 def test_failed_analysis_and_failed_run_are_shown(base_results, tmp_path, run_factory) -> None:
     sections = base_results
-    sections["distortion"] = {"error": "only 2 control points; need at least 15"}
+    trace = "Traceback (most recent call last):\n  File <x>\nValueError: too few"
+    sections["distortion"] = {
+        "error": {"type": "ValueError", "message": "only 2 control points", "traceback": trace}
+    }
     run = run_factory(
         tmp_path / "r",
         status="failed",
@@ -211,7 +214,8 @@ def test_failed_analysis_and_failed_run_are_shown(base_results, tmp_path, run_fa
     paths = write_report(run, renders=False)
     html = paths.html.read_text(encoding="utf-8")
     assert paths.verdict == "INCOMPLETE"
-    assert "analysis failed: only 2 control points; need at least 15" in html
+    assert "analysis failed: ValueError: only 2 control points" in html
+    assert "<pre>Traceback (most recent call last):\n  File &lt;x&gt;" in html
     assert "stage error 5: limit switch" in html
     assert "failed" in _strict_json(paths.summary)["runs"][0]["status"]
 
@@ -346,7 +350,7 @@ def test_index_links_reports_relatively(base_results, tmp_path, run_factory) -> 
     index = write_index([good, bad.html], tmp_path / "index.html")
     html = index.read_text(encoding="utf-8")
     hrefs = re.findall(r'href="([^"]+)"', html)
-    assert hrefs == ["a/good/report/report.html", "b/&lt;bad&gt;/report/report.html"]
+    assert hrefs == ["a/good/report/index.html", "b/&lt;bad&gt;/report/index.html"]
     assert ">PASS<" in html and ">FAIL<" in html
     assert "<bad>" not in html
 
@@ -358,3 +362,17 @@ def test_fmt_and_safe_stem() -> None:
     assert fmt(True) == "yes"
     assert safe_stem("../../etc/passwd") == "etc_passwd"
     assert safe_stem("..") == "x"
+
+
+def test_limits_for_other_procedures_do_not_apply(base_results, tmp_path, run_factory) -> None:
+    sections = {"reference-psf": base_results["reference-psf"]}
+    run = run_factory(tmp_path / "r", result_sections=sections, procedure="reference-psf")
+    meta = json.loads((run / "run.json").read_text())
+    meta["procedure"] = {"name": "reference-psf", "class": "procedures.X", "title": "<ePSF>"}
+    (run / "run.json").write_text(json.dumps(meta))
+    paths = write_report(run, renders=False)
+    summary = _strict_json(paths.summary)
+    assert {c["verdict"] for c in summary["checks"]} == {"N/A"}
+    assert summary["runs"][0]["procedure"] == "reference-psf"
+    assert paths.verdict == "INCOMPLETE"  # nothing checked: no PASS without a check
+    assert "none of the acceptance limits could be checked" in summary["reasons"][0]
