@@ -87,8 +87,11 @@ def opencv_fit(s_train, px_train, s_test, flags, seed):
     depth = np.random.default_rng(seed).uniform(1.0, 10.0, len(s_train))
     obj = (geometry.to_opencv_frame(s_train) * depth[:, None]).astype(np.float32)
     k0 = np.array(
-        [[51.0 / (PITCH_UM * 1e-3), 0, (N_PX - 1) / 2], [0, 51.0 / (PITCH_UM * 1e-3), (N_PX - 1) / 2],
-         [0, 0, 1]]
+        [
+            [51.0 / (PITCH_UM * 1e-3), 0, (N_PX - 1) / 2],
+            [0, 51.0 / (PITCH_UM * 1e-3), (N_PX - 1) / 2],
+            [0, 0, 1],
+        ]
     )
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     _, k, dist, rvecs, tvecs = cv2.calibrateCamera(
@@ -128,13 +131,15 @@ def run_peer(seeds: int) -> list[dict]:
                 )
         for label, vals in results.items():
             arr = np.array(vals)
-            rows.append({
-                "distortion": family,
-                "model": label,
-                "heldout_rms_px": float(arr[:, 0].mean()),
-                "focal_abs_error_um_median": float(np.median(np.abs(arr[:, 1]))),
-                "focal_error_um_mean": float(arr[:, 1].mean()),
-            })
+            rows.append(
+                {
+                    "distortion": family,
+                    "model": label,
+                    "heldout_rms_px": float(arr[:, 0].mean()),
+                    "focal_abs_error_um_median": float(np.median(np.abs(arr[:, 1]))),
+                    "focal_error_um_mean": float(arr[:, 1].mean()),
+                }
+            )
     return rows
 
 
@@ -189,15 +194,21 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=5, help="noise seeds per case")
     args = parser.parse_args()
     rows = run_peer(args.seeds)
-    print(f"{'distortion':<10} {'model':<22} {'held-out RMS px':>16} {'|df| median um':>15} "
-          f"{'df mean um':>11}")
+    print(
+        f"{'distortion':<10} {'model':<22} {'held-out RMS px':>16} {'|df| median um':>15} "
+        f"{'df mean um':>11}"
+    )
     for r in rows:
-        print(f"{r['distortion']:<10} {r['model']:<22} {r['heldout_rms_px']:>16.4f} "
-              f"{r['focal_abs_error_um_median']:>15.2f} {r['focal_error_um_mean']:>11.2f}")
+        print(
+            f"{r['distortion']:<10} {r['model']:<22} {r['heldout_rms_px']:>16.4f} "
+            f"{r['focal_abs_error_um_median']:>15.2f} {r['focal_error_um_mean']:>11.2f}"
+        )
     print(json.dumps({"bench": "calibration_peer", "seeds": args.seeds, "rows": rows}))
     he = run_he_targets(max(args.seeds, 20))
-    print("He et al. 2011 targets (paper: ideal 51.4928/51.4975 mm, classic 51.5820/51.5813 mm, "
-          "distortion-first 3.1/2.2 um, ring centre (3.4939, 1.9970) px):")
+    print(
+        "He et al. 2011 targets (paper: ideal 51.4928/51.4975 mm, classic 51.5820/51.5813 mm, "
+        "distortion-first 3.1/2.2 um, ring centre (3.4939, 1.9970) px):"
+    )
     for key, val in he.items():
         print(f"  {key}: {val}")
     print(json.dumps({"bench": "he2011_targets", **he}))

@@ -12,8 +12,9 @@ from station.analysis.epsf_model import PupilOptics
 from station.config import BenchConfig
 
 
-def bench_centroider(name: str, config: BenchConfig, reference=None,
-                     noise: NoiseModel | None = None, **options):
+def bench_centroider(
+    name: str, config: BenchConfig, reference=None, noise: NoiseModel | None = None, **options
+):
     """`make_centroider` with the bench's known optics for model-based algorithms."""
     if name == "epsf_model" and "optics" not in options and "model" not in options:
         wavelengths_nm, weights = config.sensor.wavelengths_nm()

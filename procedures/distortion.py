@@ -47,9 +47,7 @@ def field_points(layout: str, n: int, width: int, height: int, margin: float, se
             points += np.column_stack([cx + r * hx * np.cos(a), cy + r * hy * np.sin(a)]).tolist()
         return np.array(points)
     rng = np.random.default_rng(seed)
-    return np.column_stack(
-        [cx + rng.uniform(-hx, hx, n * n), cy + rng.uniform(-hy, hy, n * n)]
-    )
+    return np.column_stack([cx + rng.uniform(-hx, hx, n * n), cy + rng.uniform(-hy, hy, n * n)])
 
 
 class _Tracker:
@@ -89,8 +87,13 @@ class Distortion(Procedure):
     algorithm = Param(DEFAULT_ALGORITHM, help="centroid algorithm")
     model = Param("auto", help="camera model, or auto (best held-out RMS)")
     roll_radii_px = Param("300,600,900", help="field radii of the roll circles, px")
-    roll_span_deg = Param(25.0, minimum=1.0, maximum=180.0, unit="deg",
-                          help="half span of the roll about the boresight")
+    roll_span_deg = Param(
+        25.0,
+        minimum=1.0,
+        maximum=180.0,
+        unit="deg",
+        help="half span of the roll about the boresight",
+    )
     roll_steps = Param(11, minimum=0, maximum=361, help="roll positions per circle (0: none)")
     reference = Param("", help="reference-psf run directory; empty: build it in this run")
     steps_per_pixel = Param(4, minimum=2, maximum=16, help="M of the reference grid")
@@ -106,17 +109,30 @@ class Distortion(Procedure):
         centre = bench.nominal_principal_point_px()
         base = {"X": 0.0, "Y": 0.0, "Z": 0.0, **bench.pose_for_pixel(*centre)}
         roi, star = yield from reference_plan(
-            bench, base, self.steps_per_pixel, self.reference_frames, self.dark_frames,
-            self.reference_window_px, label_prefix="reference ", grid=not self.reference,
+            bench,
+            base,
+            self.steps_per_pixel,
+            self.reference_frames,
+            self.dark_frames,
+            self.reference_window_px,
+            label_prefix="reference ",
+            grid=not self.reference,
         )
         tracker = _Tracker()
         tracker.add(centre, star)
-        targets = field_points(self.layout, self.grid_n, camera.width_px, camera.height_px,
-                               self.margin, self.seed)
+        targets = field_points(
+            self.layout, self.grid_n, camera.width_px, camera.height_px, self.margin, self.seed
+        )
         for k, (x, y) in enumerate(targets):
             pose = {"X": 0.0, "Y": 0.0, "Z": 0.0, **bench.pose_for_pixel(x, y)}
-            record = yield self._point(bench, tracker, f"field {k}", pose, (x, y),
-                                       {"role": "field", "point": k, "target_px": [x, y]})
+            record = yield self._point(
+                bench,
+                tracker,
+                f"field {k}",
+                pose,
+                (x, y),
+                {"role": "field", "point": k, "target_px": [x, y]},
+            )
             _track(tracker, (x, y), record, self.readout_px)
         radii = [float(r) for r in self.roll_radii_px.split(",") if r.strip()]
         rolls = np.linspace(-self.roll_span_deg, self.roll_span_deg, self.roll_steps)
@@ -128,9 +144,17 @@ class Distortion(Procedure):
                 pose = {"X": 0.0, "Y": 0.0, "Z": 0.0, "U": u, "V": v, "W": w}
                 nominal = bench.predicted_pixel(pose)
                 record = yield self._point(
-                    bench, tracker, f"roll {ring},{k}", pose, nominal,
-                    {"role": "roll", "ring": ring, "roll_deg": float(roll),
-                     "target_px": list(nominal)},
+                    bench,
+                    tracker,
+                    f"roll {ring},{k}",
+                    pose,
+                    nominal,
+                    {
+                        "role": "roll",
+                        "ring": ring,
+                        "roll_deg": float(roll),
+                        "target_px": list(nominal),
+                    },
                 )
                 _track(tracker, nominal, record, self.readout_px)
 
@@ -154,4 +178,3 @@ def _track(tracker: _Tracker, nominal, record, readout_px: int) -> None:
     except Exception:  # noqa: BLE001 - a missed point is reported by the analysis
         return
     tracker.add(nominal, (record.roi.col0 + col, record.roi.row0 + row))
-

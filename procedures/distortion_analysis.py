@@ -33,8 +33,7 @@ def _centroids(steps, centroider, window_px: int, saturation: float):
     errors = np.full((len(steps), 2), np.nan)
     for k, step in enumerate(steps):
         try:
-            windows, col0, row0 = cut_windows(step.frames, step.roi.col0, step.roi.row0,
-                                              window_px)
+            windows, col0, row0 = cut_windows(step.frames, step.roi.col0, step.roi.row0, window_px)
         except StationError:
             continue
         result = centroider(windows, col0, row0, saturation_adu=saturation)
@@ -78,21 +77,31 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     pixels = pixels[valid]
     sigma_px = float(np.nanmedian(pixel_errors[valid])) if np.isfinite(pixel_errors).any() else None
     directions = geometry.star_directions_sensor(poses)
-    geometry_args = dict(pitch_um=sensor.pixel_pitch_um, width_px=sensor.width_px,
-                         height_px=sensor.height_px, focal_guess_mm=sensor.focal_length_mm)
+    geometry_args = dict(
+        pitch_um=sensor.pixel_pitch_um,
+        width_px=sensor.width_px,
+        height_px=sensor.height_px,
+        focal_guess_mm=sensor.focal_length_mm,
+    )
 
     selection = select_model(directions, pixels, **geometry_args)
     model_label = selection.best.label if proc.model == "auto" else proc.model
     chosen = next((s for s in selection.scores if s.label == model_label), None)
     name, options = (chosen.name, chosen.options) if chosen else (model_label, {})
-    fit = fit_camera_model(name, directions, pixels, pixel_sigma_px=sigma_px, **geometry_args,
-                           **options)
-    pinhole = fit_camera_model("pinhole", directions, pixels, pixel_sigma_px=sigma_px,
-                               **geometry_args)
+    fit = fit_camera_model(
+        name, directions, pixels, pixel_sigma_px=sigma_px, **geometry_args, **options
+    )
+    pinhole = fit_camera_model(
+        "pinhole", directions, pixels, pixel_sigma_px=sigma_px, **geometry_args
+    )
 
     centre = geometry.array_centre_px(sensor.width_px, sensor.height_px)
-    estimator_args = dict(pitch_um=sensor.pixel_pitch_um, principal_point_guess_px=tuple(centre),
-                          focal_guess_mm=sensor.focal_length_mm, max_pairs=20000)
+    estimator_args = dict(
+        pitch_um=sensor.pixel_pitch_um,
+        principal_point_guess_px=tuple(centre),
+        focal_guess_mm=sensor.focal_length_mm,
+        max_pairs=20000,
+    )
     corrected = fit.undistort(pixels)
     estimators = {}
     for label, points in (("raw", pixels), ("corrected", corrected)):
@@ -105,8 +114,9 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
                 "converged": bool(estimate.converged),
             }
     classic = estimators["lms_raw"]
-    classic_vectors = _vectors_from_pixels(pixels, classic["principal_point_px"],
-                                           classic["focal_mm"], sensor.pixel_pitch_um)
+    classic_vectors = _vectors_from_pixels(
+        pixels, classic["principal_point_px"], classic["focal_mm"], sensor.pixel_pitch_um
+    )
     calibrated_vectors = fit.inverse(pixels)
     # Angular distances are invariant to the (unknown) mounting rotation.
     deviation_classic = angular_distance_deviation_rad(classic_vectors, directions)
@@ -123,8 +133,9 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
             if len(points) >= 3:
                 rings.append(points)
         if rings:
-            rotation = rotation_method(rings, tuple(fit.misalignment_deg), fit.focal_mm,
-                                       sensor.pixel_pitch_um)
+            rotation = rotation_method(
+                rings, tuple(fit.misalignment_deg), fit.focal_mm, sensor.pixel_pitch_um
+            )
 
     predicted_pinhole = pinhole.project_nominal(directions)
     arrays = {
@@ -146,16 +157,25 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         "principal_point_sigma_px": fit.principal_point_sigma_px.tolist(),
         "misalignment_deg": fit.misalignment_deg.tolist(),
         "residual_rms_px": fit.rms_px,
-        "holdout_rms_px": next(s.heldout_rms_px for s in selection.scores
-                               if s.label == model_label) if chosen else None,
-        "models": {s.label: {"holdout_rms_px": s.heldout_rms_px, "residual_rms_px": s.train_rms_px,
-                             "n_params": s.n_params} for s in selection.scores},
+        "holdout_rms_px": next(s.heldout_rms_px for s in selection.scores if s.label == model_label)
+        if chosen
+        else None,
+        "models": {
+            s.label: {
+                "holdout_rms_px": s.heldout_rms_px,
+                "residual_rms_px": s.train_rms_px,
+                "n_params": s.n_params,
+            }
+            for s in selection.scores
+        },
         "angular_distance_classic_rad": deviation_classic,
         "angular_distance_calibrated_rad": deviation_calibrated,
         "angular_distance_pairs": "ordered (eq. 13 as printed)",
         "estimators": estimators,
-        "validity_region_px": {"x": [float(pixels[:, 0].min()), float(pixels[:, 0].max())],
-                               "y": [float(pixels[:, 1].min()), float(pixels[:, 1].max())]},
+        "validity_region_px": {
+            "x": [float(pixels[:, 0].min()), float(pixels[:, 0].max())],
+            "y": [float(pixels[:, 1].min()), float(pixels[:, 1].max())],
+        },
         "points": int(valid.sum()),
         "points_rejected": int((~valid).sum()),
         "centroid_sigma_px": sigma_px,
@@ -165,7 +185,8 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         section["principal_point_rotation_sigma_px"] = rotation.roll_centre_sigma_px.tolist()
         section["roll_centre_px"] = rotation.roll_centre_px.tolist()
         section["principal_point_difference_px"] = (
-            rotation.principal_point_px - fit.principal_point_px).tolist()
+            rotation.principal_point_px - fit.principal_point_px
+        ).tolist()
     truth = run.header.get("truth")
     if truth and truth.get("mount") == "sensor":
         true_pp = np.array(truth["principal_point_px"])
@@ -199,8 +220,10 @@ def _write_calibration(run: Run, config, fit, section: dict[str, Any]) -> None:
     }
     try:
         camera_matrix, dist = fit.opencv()
-        calibration["opencv"] = {"camera_matrix": camera_matrix.tolist(),
-                                 "dist_coeffs": list(map(float, np.ravel(dist)))}
+        calibration["opencv"] = {
+            "camera_matrix": camera_matrix.tolist(),
+            "dist_coeffs": list(map(float, np.ravel(dist))),
+        }
     except StationError as error:
         calibration["opencv"] = {"unavailable": str(error)}
     atomic_write_text(run.path / "calibration.json", dumps(calibration, indent=2))

@@ -50,8 +50,12 @@ def home_pose(bench, x_px: float | None, y_px: float | None) -> dict[str, float]
     if bench.mount == "detector":
         return {"X": 0.0, "Y": 0.0, "Z": 0.0}
     cx, cy = bench.nominal_principal_point_px()
-    return {"X": 0.0, "Y": 0.0, "Z": 0.0, **bench.pose_for_pixel(
-        cx if x_px is None else x_px, cy if y_px is None else y_px)}
+    return {
+        "X": 0.0,
+        "Y": 0.0,
+        "Z": 0.0,
+        **bench.pose_for_pixel(cx if x_px is None else x_px, cy if y_px is None else y_px),
+    }
 
 
 def grid_pose(bench, base: dict[str, float], star_px: tuple[float, float], dx: float, dy: float):
@@ -82,25 +86,39 @@ def reference_plan(
     `star` is the sensor pixel (col, row) where `base` puts the spot, found with one full frame.
     """
     size = max(bench.config.camera.window_px, window_px + 4)
-    located = yield Acquire(f"{label_prefix}locate", pose=base, frames=1, roi=None,
-                            meta={"role": "locate"})
+    located = yield Acquire(
+        f"{label_prefix}locate", pose=base, frames=1, roi=None, meta={"role": "locate"}
+    )
     if located is None:  # dry run: assume the nominal spot position
-        star = bench.predicted_pixel(base) if bench.mount == "sensor" else (
-            (bench.camera.width_px - 1) / 2, (bench.camera.height_px - 1) / 2)
+        star = (
+            bench.predicted_pixel(base)
+            if bench.mount == "sensor"
+            else ((bench.camera.width_px - 1) / 2, (bench.camera.height_px - 1) / 2)
+        )
     else:
         col, row = locate_star(located.mean_frame())
         star = (located.roi.col0 + col, located.roi.row0 + row)
     roi = readout_window(bench, star[0], star[1], size)
-    yield Acquire(f"{label_prefix}dark", pose=None, frames=dark_frames, shutter_open=False,
-                  roi=roi, meta={"role": "dark"})
+    yield Acquire(
+        f"{label_prefix}dark",
+        pose=None,
+        frames=dark_frames,
+        shutter_open=False,
+        roi=roi,
+        meta={"role": "dark"},
+    )
     for i, j, dx, dy in subpixel_grid(steps_per_pixel) if grid else ():
         yield Acquire(
             f"{label_prefix}grid {i},{j}",
             pose=grid_pose(bench, base, star, dx, dy),
             frames=frames_per_position,
             roi=roi,
-            meta={"role": "grid", "grid": [i, j], "spot_offset_px": [dx, dy],
-                  "star_px": [float(star[0]), float(star[1])]},
+            meta={
+                "role": "grid",
+                "grid": [i, j],
+                "spot_offset_px": [dx, dy],
+                "star_px": [float(star[0]), float(star[1])],
+            },
         )
     return roi, star
 
@@ -118,10 +136,12 @@ def reference_from_steps(steps: list[StepRecord], window_px: int) -> tuple[Refer
     r_lo = int(round(star_row)) - roi.row0 - window_px // 2
     if c_lo < 0 or r_lo < 0 or c_lo + window_px > roi.width or r_lo + window_px > roi.height:
         raise AnalysisError(f"a {window_px} px reference window does not fit the readout window")
-    images = np.stack([
-        (s.mean_frame() - dark_mean)[r_lo : r_lo + window_px, c_lo : c_lo + window_px]
-        for s in grid
-    ])
+    images = np.stack(
+        [
+            (s.mean_frame() - dark_mean)[r_lo : r_lo + window_px, c_lo : c_lo + window_px]
+            for s in grid
+        ]
+    )
     dx = np.array([s.meta["spot_offset_px"][0] for s in grid])
     dy = np.array([s.meta["spot_offset_px"][1] for s in grid])
     reference = build_reference_epsf(images, dx, dy, estimate_offsets=True)
@@ -141,9 +161,11 @@ def reference_from_steps(steps: list[StepRecord], window_px: int) -> tuple[Refer
         truth = {
             "true_offsets_px": np.column_stack([true_dx, true_dy]).tolist(),
             "commanded_offset_error_rms_px": float(
-                np.sqrt(np.mean((dx - true_dx) ** 2 + (dy - true_dy) ** 2) / 2)),
+                np.sqrt(np.mean((dx - true_dx) ** 2 + (dy - true_dy) ** 2) / 2)
+            ),
             "estimated_offset_error_rms_px": float(
-                np.sqrt(np.mean((est_dx - true_dx) ** 2 + (est_dy - true_dy) ** 2) / 2)),
+                np.sqrt(np.mean((est_dx - true_dx) ** 2 + (est_dy - true_dy) ** 2) / 2)
+            ),
         }
     return reference, truth
 
@@ -155,10 +177,12 @@ class ReferencePsf(Procedure):
     title = "Reference ePSF (M x M sub-pixel grid)"
 
     steps_per_pixel = Param(4, minimum=2, maximum=16, help="M: grid steps per pixel")
-    frames_per_position = Param(20, minimum=1, maximum=10000, unit="frames",
-                                help="frames averaged at each grid position")
-    dark_frames = Param(20, minimum=1, maximum=10000, unit="frames",
-                        help="frames of the dark (shutter closed)")
+    frames_per_position = Param(
+        20, minimum=1, maximum=10000, unit="frames", help="frames averaged at each grid position"
+    )
+    dark_frames = Param(
+        20, minimum=1, maximum=10000, unit="frames", help="frames of the dark (shutter closed)"
+    )
     window_px = Param(7, minimum=3, maximum=31, unit="px", help="reference window size")
 
     def plan(self, bench):
@@ -186,9 +210,11 @@ class ReferencePsf(Procedure):
             "m_sufficient": diagnostics.m_sufficient,
             "recommended_m": diagnostics.recommended_m,
             "estimated_offsets_px": np.column_stack(
-                [prov["dx_estimated_px"], prov["dy_estimated_px"]]).tolist(),
+                [prov["dx_estimated_px"], prov["dy_estimated_px"]]
+            ).tolist(),
             "commanded_offsets_px": np.column_stack(
-                [prov["dx_commanded_px"], prov["dy_commanded_px"]]).tolist(),
+                [prov["dx_commanded_px"], prov["dy_commanded_px"]]
+            ).tolist(),
             "flux_relative": prov["relative_flux"],
             "flux_adu": reference.flux_adu,
         }
@@ -212,7 +238,10 @@ def _arrays(reference: ReferenceEpsf) -> dict[str, np.ndarray]:
 def load_reference(run) -> ReferenceEpsf:
     """The reference ePSF stored by a reference-psf (or scurve) run."""
     arrays = run.load_array("reference_epsf")
-    data = {key: (value.item() if value.ndim == 0 else value) for key, value in arrays.items()
-            if key not in ("spectrum", "provenance_json")}
+    data = {
+        key: (value.item() if value.ndim == 0 else value)
+        for key, value in arrays.items()
+        if key not in ("spectrum", "provenance_json")
+    }
     data["provenance"] = {**json.loads(str(arrays["provenance_json"])), "run_id": run.run_id}
     return ReferenceEpsf.from_dict(data)

@@ -33,8 +33,10 @@ def procedure_class(name_or_file: str) -> type[Procedure]:
         return load_procedure_file(name_or_file)
     if name_or_file not in PROCEDURES:
         raise ConfigError(
-            [f"procedure {name_or_file!r}: unknown; choose one of {sorted(PROCEDURES)}, "
-             "full, or an operator's procedure FILE.py"],
+            [
+                f"procedure {name_or_file!r}: unknown; choose one of {sorted(PROCEDURES)}, "
+                "full, or an operator's procedure FILE.py"
+            ],
             "command line",
         )
     return PROCEDURES[name_or_file]
@@ -117,8 +119,10 @@ def run_full(
     order = FULL_RUN_ORDER[config.bench.mount]
     parent = Path(resume_dir) if resume_dir else run_path(out_dir, name or new_run_id("full"))
     parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(parent / "full.json", dumps({"procedures": list(order),
-                                                    "config_hash": config.hash()}, indent=2))
+    atomic_write_text(
+        parent / "full.json",
+        dumps({"procedures": list(order), "config_hash": config.hash()}, indent=2),
+    )
     started = time.monotonic()
     reference_run = None
     for position, proc_name in enumerate(order, start=1):
@@ -131,16 +135,32 @@ def run_full(
         if resume and Run.open(sub_dir).status() == "success":
             log.info("%s already finished", sub_dir)
         else:
-            run_single(proc_name, config, parent, values, name=sub_name,
-                       resume_dir=sub_dir if resume else None, progress_mode=progress_mode,
-                       report=False, dry_run=dry_run)
+            run_single(
+                proc_name,
+                config,
+                parent,
+                values,
+                name=sub_name,
+                resume_dir=sub_dir if resume else None,
+                progress_mode=progress_mode,
+                report=False,
+                dry_run=dry_run,
+            )
         if proc_name == "reference-psf":
             reference_run = sub_dir
     if dry_run:
         return None
-    atomic_write_text(parent / "full.json", dumps({
-        "procedures": list(order), "config_hash": config.hash(),
-        "wall_time_s": time.monotonic() - started}, indent=2))
+    atomic_write_text(
+        parent / "full.json",
+        dumps(
+            {
+                "procedures": list(order),
+                "config_hash": config.hash(),
+                "wall_time_s": time.monotonic() - started,
+            },
+            indent=2,
+        ),
+    )
     if report:
         write_report_safely(parent)
     return parent
@@ -153,13 +173,15 @@ def write_report_safely(run_dir: Path):
     try:
         return write_report(run_dir)
     except Exception as error:  # noqa: BLE001 - the run on disk matters more than its report
-        log.error("report of %s failed: %s (run `station report %s` again)", run_dir, error,
-                  run_dir)
+        log.error(
+            "report of %s failed: %s (run `station report %s` again)", run_dir, error, run_dir
+        )
         return None
 
 
-def reanalyze(run_dir: Path, algorithm: str | None = None, model: str | None = None,
-              report: bool = True) -> dict[str, Any]:
+def reanalyze(
+    run_dir: Path, algorithm: str | None = None, model: str | None = None, report: bool = True
+) -> dict[str, Any]:
     """Recompute a run's results from its raw data alone (no devices)."""
     run = Run.open(run_dir)
     cls = procedure_class(run.procedure_name)
@@ -192,12 +214,15 @@ def run_demo(out_dir: Path, progress_mode: str = "auto") -> Path:
         config = load_config(CONFIGS_DIR / f"{config_name}.toml")
         target = out_dir / config_name
         started = time.monotonic()
-        parent = run_full(config, out_dir, name=config_name,
-                          resume_dir=target if target.exists() else None,
-                          progress_mode=progress_mode)
+        parent = run_full(
+            config,
+            out_dir,
+            name=config_name,
+            resume_dir=target if target.exists() else None,
+            progress_mode=progress_mode,
+        )
         timings[config_name] = time.monotonic() - started
         reports.append(parent / "report" / "index.html")
     index = write_index(reports, out_dir / "index.html")
     atomic_write_text(out_dir / "demo.json", dumps({"wall_time_s": timings}, indent=2))
     return Path(index)
-

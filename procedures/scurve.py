@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from procedures.base import Param, Procedure
+from procedures.centroiding import bench_centroider
 from procedures.reference_psf import (
     grid_pose,
     home_pose,
@@ -27,7 +28,6 @@ from procedures.reference_psf import (
     reference_plan,
 )
 from procedures.steps import Acquire
-from procedures.centroiding import bench_centroider
 from station.analysis.centroid import NoiseModel, fit_sine_compensation
 from station.analysis.noise import estimate_noise_model
 from station.analysis.scurve import error_stats, fit_scurve
@@ -50,17 +50,20 @@ class Scurve(Procedure):
     step_px = Param(0.1, minimum=0.005, maximum=0.5, unit="px", help="scan step on the detector")
     span_x_px = Param(2.0, minimum=0.0, maximum=10.0, unit="px", help="scan length along x")
     span_y_px = Param(1.0, minimum=0.0, maximum=10.0, unit="px", help="scan length along y")
-    frames_per_position = Param(20, minimum=2, maximum=10000, unit="frames",
-                                help="frames at each scan position")
+    frames_per_position = Param(
+        20, minimum=2, maximum=10000, unit="frames", help="frames at each scan position"
+    )
     window_px = Param(5, minimum=3, maximum=15, unit="px", help="centroid window size")
     algorithms = Param(ALL_ALGORITHMS, help="comma-separated centroid algorithms")
     reference = Param("", help="reference-psf run directory; empty: build it in this run")
     steps_per_pixel = Param(4, minimum=2, maximum=16, help="M of the reference grid")
-    reference_frames = Param(20, minimum=1, maximum=10000, unit="frames",
-                             help="frames per reference grid position")
+    reference_frames = Param(
+        20, minimum=1, maximum=10000, unit="frames", help="frames per reference grid position"
+    )
     dark_frames = Param(20, minimum=1, maximum=10000, unit="frames", help="dark frames")
-    reference_window_px = Param(7, minimum=3, maximum=31, unit="px",
-                                help="reference ePSF window size")
+    reference_window_px = Param(
+        7, minimum=3, maximum=31, unit="px", help="reference ePSF window size"
+    )
 
     def scan_offsets(self) -> list[tuple[int, int, float, float]]:
         """Scan nodes (i, j, dx_px, dy_px), x fastest, centred on the start position."""
@@ -127,8 +130,11 @@ class Scurve(Procedure):
             "paper": PAPER_RMS_PX,
             "positions": n_pos,
             "frames_per_position": n_frames,
-            "noise_model": {"read_noise_adu": noise.read_noise_adu,
-                            "gain_e_per_adu": noise.gain_e_per_adu, "bias_adu": noise.bias_adu},
+            "noise_model": {
+                "read_noise_adu": noise.read_noise_adu,
+                "gain_e_per_adu": noise.gain_e_per_adu,
+                "bias_adu": noise.bias_adu,
+            },
         }
         arrays: dict[str, np.ndarray] = {"true_offset_px": commanded}
         if truth_px is not None:
@@ -141,8 +147,9 @@ class Scurve(Procedure):
             mean = xy.mean(axis=1)
             fit = fit_scurve(commanded, mean, xy, fixed_matrix=fixed)
             stats = fit.stats.to_dict()
-            stats.update(rotation_deg=fit.rotation_deg, scale=fit.scale,
-                         bad_windows=int((~result.ok).sum()))
+            stats.update(
+                rotation_deg=fit.rotation_deg, scale=fit.scale, bad_windows=int((~result.ok).sum())
+            )
             section["algorithms"][name] = stats
             arrays[f"err_{name}"] = fit.errors_px
             if truth_px is not None:
@@ -171,8 +178,7 @@ def _truth_positions(scan) -> np.ndarray | None:
     if "truth_x_px" not in scan[0].camera_meta:
         return None
     return np.array(
-        [[np.mean(s.camera_meta["truth_x_px"]), np.mean(s.camera_meta["truth_y_px"])]
-         for s in scan]
+        [[np.mean(s.camera_meta["truth_x_px"]), np.mean(s.camera_meta["truth_y_px"])] for s in scan]
     )
 
 

@@ -157,15 +157,17 @@ class Bench:
         pitch_mm = self.config.sensor.pixel_pitch_um * 1e-3
         angle = math.radians(axes.rotation_deg or 0.0)
         scale = axes.scale or 1.0
-        rotation = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+        rotation = np.array(
+            [[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]]
+        )
         stage_px = np.linalg.solve(scale * rotation, np.array([dx_px, dy_px]))
         pose = dict(base_pose or {})
-        pose[axes.spot_x_axis] = pose.get(axes.spot_x_axis, 0.0) + axes.spot_x_sign * float(
-            stage_px[0]
-        ) * pitch_mm
-        pose[axes.spot_y_axis] = pose.get(axes.spot_y_axis, 0.0) + axes.spot_y_sign * float(
-            stage_px[1]
-        ) * pitch_mm
+        pose[axes.spot_x_axis] = (
+            pose.get(axes.spot_x_axis, 0.0) + axes.spot_x_sign * float(stage_px[0]) * pitch_mm
+        )
+        pose[axes.spot_y_axis] = (
+            pose.get(axes.spot_y_axis, 0.0) + axes.spot_y_sign * float(stage_px[1]) * pitch_mm
+        )
         return pose
 
     def nominal_principal_point_px(self) -> tuple[float, float]:

@@ -155,12 +155,18 @@ def sim_serve(config_file: Path, duration_s: float | None) -> None:
 @click.option("--config", "config_file", required=True, type=click.Path(path_type=Path))
 @click.option("--x", "x_px", required=True, type=float, help="star x on the sensor, px")
 @click.option("--y", "y_px", required=True, type=float, help="star y on the sensor, px")
-@click.option("--out", "out_file", required=True, type=click.Path(path_type=Path),
-              help="output image (.png or .tif, 16 bit); a .npy is written beside it")
+@click.option(
+    "--out",
+    "out_file",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="output image (.png or .tif, 16 bit); a .npy is written beside it",
+)
 @click.option("--window-px", type=int, default=64, help="window size for large sensors")
 @click.option("--frame", type=int, default=0, help="frame number (noise key)")
-def sim_render(config_file: Path, x_px: float, y_px: float, out_file: Path, window_px: int,
-               frame: int) -> None:
+def sim_render(
+    config_file: Path, x_px: float, y_px: float, out_file: Path, window_px: int, frame: int
+) -> None:
     """Write one simulated frame with the star at (X, Y)."""
     import cv2
 
@@ -181,8 +187,9 @@ def sim_render(config_file: Path, x_px: float, y_px: float, out_file: Path, wind
     light = config.collimator.intensity
     signal_e = world.renderer.render(x_px, y_px, roi, world.star_flux_e_per_s * exposure_s * light)
     background = world.background_e_per_s_per_px * exposure_s * light
-    image = world.detector.expose(signal_e, exposure_s, roi, frame_rng(world.seed, 0, frame),
-                                  background)
+    image = world.detector.expose(
+        signal_e, exposure_s, roi, frame_rng(world.seed, 0, frame), background
+    )
     out_file.parent.mkdir(parents=True, exist_ok=True)
     if out_file.suffix.lower() not in (".png", ".tif", ".tiff"):
         raise ConfigError([f"--out: use a .png or .tif file name, got {out_file.name}"], "cli")
@@ -231,22 +238,50 @@ def _parse_params(pairs: tuple[str, ...]) -> dict[str, str]:
 
 @main.command("run")
 @click.argument("procedure")
-@click.option("--config", "config_file", type=click.Path(path_type=Path),
-              help="bench config (not needed with --resume)")
-@click.option("--out", "out_dir", type=click.Path(path_type=Path), default=Path("runs"),
-              show_default=True, help="folder the run directory is made in")
+@click.option(
+    "--config",
+    "config_file",
+    type=click.Path(path_type=Path),
+    help="bench config (not needed with --resume)",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(path_type=Path),
+    default=Path("runs"),
+    show_default=True,
+    help="folder the run directory is made in",
+)
 @click.option("--name", default=None, help="run directory name (default: time + procedure)")
-@click.option("--resume", "resume_dir", type=click.Path(path_type=Path), default=None,
-              help="continue this run after its last checkpoint")
+@click.option(
+    "--resume",
+    "resume_dir",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="continue this run after its last checkpoint",
+)
 @click.option("--dry-run", is_flag=True, help="check the plan (limits, frames, duration) only")
 @click.option("--reference", default=None, help="reference-psf run to use (scurve, distortion)")
 @click.option("-p", "--param", "params", multiple=True, help="procedure parameter KEY=VALUE")
-@click.option("--progress", "progress_mode", default="auto",
-              type=click.Choice(["auto", "rich", "plain", "quiet"]))
+@click.option(
+    "--progress",
+    "progress_mode",
+    default="auto",
+    type=click.Choice(["auto", "rich", "plain", "quiet"]),
+)
 @click.option("--no-report", is_flag=True, help="do not write the report at the end")
-def run(procedure: str, config_file: Path | None, out_dir: Path, name: str | None,
-        resume_dir: Path | None, dry_run: bool, reference: str | None, params: tuple[str, ...],
-        progress_mode: str, no_report: bool) -> None:
+def run(
+    procedure: str,
+    config_file: Path | None,
+    out_dir: Path,
+    name: str | None,
+    resume_dir: Path | None,
+    dry_run: bool,
+    reference: str | None,
+    params: tuple[str, ...],
+    progress_mode: str,
+    no_report: bool,
+) -> None:
     """Run PROCEDURE (a built-in name, `full`, or an operator's FILE.py) on the bench."""
     from procedures.runner import run_full, run_single
 
@@ -264,8 +299,9 @@ def run(procedure: str, config_file: Path | None, out_dir: Path, name: str | Non
     if procedure == "full":
         outcome_dir = run_full(config, out_dir, name=name, resume_dir=resume_dir, **options)
     else:
-        outcome_dir = run_single(procedure, config, out_dir, values, name=name,
-                                 resume_dir=resume_dir, **options)
+        outcome_dir = run_single(
+            procedure, config, out_dir, values, name=name, resume_dir=resume_dir, **options
+        )
     if outcome_dir is not None:
         click.echo(f"run directory: {outcome_dir}")
 
@@ -287,8 +323,14 @@ def runs(directory: Path) -> None:
         status = info.status
         if info.crashed:
             status = "[bold red]CRASHED[/] (resume with --resume)"
-        table.add_row(info.run_id, info.procedure, status, str(info.n_steps), info.started_utc,
-                      info.message[:60])
+        table.add_row(
+            info.run_id,
+            info.procedure,
+            status,
+            str(info.n_steps),
+            info.started_utc,
+            info.message[:60],
+        )
     Console(width=160).print(table)
     if not infos:
         click.echo("no runs found")
@@ -319,8 +361,12 @@ def report(run_dir: Path) -> None:
 
 @main.command("demo")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), default=Path("demo-output"))
-@click.option("--progress", "progress_mode", default="auto",
-              type=click.Choice(["auto", "rich", "plain", "quiet"]))
+@click.option(
+    "--progress",
+    "progress_mode",
+    default="auto",
+    type=click.Choice(["auto", "rich", "plain", "quiet"]),
+)
 def demo(out_dir: Path, progress_mode: str) -> None:
     """The main job on both shipped simulated benches, with an index page of the reports."""
     from procedures.runner import run_demo

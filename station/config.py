@@ -132,8 +132,14 @@ class StageAxes(_Section):
 
 
 def _default_limits() -> dict[str, tuple[float, float]]:
-    return {"X": (-25.0, 25.0), "Y": (-25.0, 25.0), "Z": (-10.0, 10.0),
-            "U": (-15.0, 15.0), "V": (-15.0, 15.0), "W": (-30.0, 30.0)}
+    return {
+        "X": (-25.0, 25.0),
+        "Y": (-25.0, 25.0),
+        "Z": (-10.0, 10.0),
+        "U": (-15.0, 15.0),
+        "V": (-15.0, 15.0),
+        "W": (-30.0, 30.0),
+    }
 
 
 class StageSection(_Section):
@@ -152,7 +158,9 @@ class StageSection(_Section):
     def _ordered_limits(cls, limits: dict[str, tuple[float, float]]):
         for axis, (lo, hi) in limits.items():
             if not lo < hi:
-                raise ValueError(f"limits.{axis}: lower limit must be below upper, got [{lo}, {hi}]")
+                raise ValueError(
+                    f"limits.{axis}: lower limit must be below upper, got [{lo}, {hi}]"
+                )
         return limits
 
     @model_validator(mode="after")
@@ -216,7 +224,7 @@ class SimOptics(_Section):
     def _noll_keys(cls, terms: dict[str, float]):
         for key in terms:
             if not key.isdigit() or not 1 <= int(key) <= 66:
-                raise ValueError(f"key {key!r} must be a Noll index 1..66 (as a string, e.g. \"4\")")
+                raise ValueError(f'key {key!r} must be a Noll index 1..66 (as a string, e.g. "4")')
         return terms
 
     def noll_terms(self, field_dependent: bool = False) -> dict[int, float]:
@@ -313,8 +321,11 @@ class BenchConfig(_Section):
     def _sim_truth_for_sim_devices(self) -> BenchConfig:
         simulated = [
             name
-            for name, section in (("stage", self.stage), ("collimator", self.collimator),
-                                  ("camera", self.camera))
+            for name, section in (
+                ("stage", self.stage),
+                ("collimator", self.collimator),
+                ("camera", self.camera),
+            )
             if section.backend == "sim"
         ]
         if simulated and self.sim is None:
@@ -373,7 +384,9 @@ def _describe(error: dict[str, Any]) -> str:
 def load_config_dict(data: Any, source: str = "<config>") -> BenchConfig:
     """Validate an already-parsed config mapping."""
     if not isinstance(data, dict):
-        raise ConfigError([f"<top>: must be a table of sections, got {type(data).__name__}"], source)
+        raise ConfigError(
+            [f"<top>: must be a table of sections, got {type(data).__name__}"], source
+        )
     try:
         return BenchConfig.model_validate(data)
     except ValidationError as exc:

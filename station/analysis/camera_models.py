@@ -403,8 +403,15 @@ def fit_camera_model(
         theta0 += list(geometry.array_centre_px(width_px, height_px))
     theta0 += [0.0] * (3 if fit_misalignment else 0) + [0.0] * distortion.n_params
     sol = least_squares(
-        problem.residuals, np.array(theta0), jac=problem.jacobian, method="lm", x_scale="jac",
-        xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200,
+        problem.residuals,
+        np.array(theta0),
+        jac=problem.jacobian,
+        method="lm",
+        x_scale="jac",
+        xtol=1e-15,
+        ftol=1e-15,
+        gtol=1e-15,
+        max_nfev=200,
     )
     theta = sol.x
     if sol.status <= 0 or not np.all(np.isfinite(sol.fun)):
@@ -454,8 +461,16 @@ def fit_camera_model(
             )
             shifted = pixels - fit.partition.delta_mm(ideal) / pitch_mm
             glob = fit_camera_model(
-                "brown", s_nom, shifted, pitch_um, width_px, height_px, fit.focal_mm,
-                fit_misalignment, pixel_sigma_px, principal_point_px,
+                "brown",
+                s_nom,
+                shifted,
+                pitch_um,
+                width_px,
+                height_px,
+                fit.focal_mm,
+                fit_misalignment,
+                pixel_sigma_px,
+                principal_point_px,
                 fit_p3=options.get("fit_p3", True),
             )
             glob.name, glob.options = name, fit.options
@@ -470,7 +485,7 @@ def _add_partition(fit, s_nom, pixels, sigma, pixel_sigma_px, options) -> Camera
     s = geometry.apply_misalignment(s_nom, fit.misalignment_deg)
     ideal = geometry.direction_to_ideal_mm(s, fit.focal_mm)
     half = fit._half_size_mm()
-    centre_mm = (geometry.array_centre_px(fit.width_px, fit.height_px) - fit.principal_point_px)
+    centre_mm = geometry.array_centre_px(fit.width_px, fit.height_px) - fit.principal_point_px
     centre_mm = centre_mm * fit.pitch_mm
     correction = fit_partition_correction(
         ideal,
@@ -561,18 +576,35 @@ def select_model(
         for k in range(folds):
             train, test = fold_of != k, fold_of == k
             fit = fit_camera_model(
-                name, s_nom[train], pixels[train], pitch_um, width_px, height_px,
-                focal_guess_mm, fit_misalignment=fit_misalignment, **opts,
+                name,
+                s_nom[train],
+                pixels[train],
+                pitch_um,
+                width_px,
+                height_px,
+                focal_guess_mm,
+                fit_misalignment=fit_misalignment,
+                **opts,
             )
             heldout[test] = fit.project_nominal(s_nom[test]) - pixels[test]
-            n_params = len(fit.param_names) + (0 if fit.partition is None else fit.partition.n_params)
+            n_params = len(fit.param_names) + (
+                0 if fit.partition is None else fit.partition.n_params
+            )
         full = fit_camera_model(
-            name, s_nom, pixels, pitch_um, width_px, height_px, focal_guess_mm,
-            fit_misalignment=fit_misalignment, **opts,
+            name,
+            s_nom,
+            pixels,
+            pitch_um,
+            width_px,
+            height_px,
+            focal_guess_mm,
+            fit_misalignment=fit_misalignment,
+            **opts,
         )
         scores.append(
-            ModelScore(label, name, dict(opts), n_params, full.rms_px,
-                       float(np.sqrt(np.mean(heldout**2))))
+            ModelScore(
+                label, name, dict(opts), n_params, full.rms_px, float(np.sqrt(np.mean(heldout**2)))
+            )
         )
     best = min(scores, key=lambda s: s.heldout_rms_px)
     return ModelSelection(scores, best.label)

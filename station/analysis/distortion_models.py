@@ -111,7 +111,9 @@ class _MonomialFieldDistortion:
 
     def __init__(self, exponents, basis: np.ndarray, names: list[str], norm_mm: float) -> None:
         if norm_mm <= 0:
-            raise AnalysisError(f"norm_mm must be > 0, got {norm_mm}; pass the half diagonal in mm.")
+            raise AnalysisError(
+                f"norm_mm must be > 0, got {norm_mm}; pass the half diagonal in mm."
+            )
         self.exponents = np.asarray(exponents, dtype=int)
         self.basis = np.asarray(basis, dtype=float)
         self.names = list(names)
@@ -124,8 +126,12 @@ class _MonomialFieldDistortion:
     def _values(self, xy_mm: np.ndarray, dx: int = 0, dy: int = 0) -> np.ndarray:
         """Monomials (or their d/dx^, d/dy^ derivatives) at normalised points, [n, n_mono]."""
         order = int(self.exponents.max())
-        xp = np.cumprod(np.column_stack([np.ones(len(xy_mm))] + [xy_mm[:, 0] / self.norm_mm] * order), axis=1)
-        yp = np.cumprod(np.column_stack([np.ones(len(xy_mm))] + [xy_mm[:, 1] / self.norm_mm] * order), axis=1)
+        xp = np.cumprod(
+            np.column_stack([np.ones(len(xy_mm))] + [xy_mm[:, 0] / self.norm_mm] * order), axis=1
+        )
+        yp = np.cumprod(
+            np.column_stack([np.ones(len(xy_mm))] + [xy_mm[:, 1] / self.norm_mm] * order), axis=1
+        )
         a, b = self.exponents[:, 0], self.exponents[:, 1]
         coef = np.ones(len(a))
         if dx:
@@ -173,7 +179,10 @@ def _allowed_fields(order: int, with_tilt_terms: bool) -> tuple[list, list[np.nd
     ]
     names = ["lin_aspect", "lin_shear", "q_p1", "q_p2", "q_conj_a", "q_conj_b"]
     if with_tilt_terms:
-        fields += [_field(exps, {(2, 0): 1.0}, {(1, 1): 1.0}), _field(exps, {(1, 1): 1.0}, {(0, 2): 1.0})]
+        fields += [
+            _field(exps, {(2, 0): 1.0}, {(1, 1): 1.0}),
+            _field(exps, {(1, 1): 1.0}, {(0, 2): 1.0}),
+        ]
         names += ["q_tilt_v", "q_tilt_u"]
     for a, b in exps:
         if a + b >= 3:
@@ -193,7 +202,10 @@ def _excluded_fields(exps, with_tilt_terms: bool) -> list[np.ndarray]:
         _field(exps, {(0, 1): -1.0}, {(1, 0): 1.0}),
     ]
     if not with_tilt_terms:
-        out += [_field(exps, {(2, 0): 1.0}, {(1, 1): 1.0}), _field(exps, {(1, 1): 1.0}, {(0, 2): 1.0})]
+        out += [
+            _field(exps, {(2, 0): 1.0}, {(1, 1): 1.0}),
+            _field(exps, {(1, 1): 1.0}, {(0, 2): 1.0}),
+        ]
     return out
 
 
@@ -206,7 +218,9 @@ class PolynomialDistortion(_MonomialFieldDistortion):
 
     def __init__(self, order: int, norm_mm: float, with_tilt_terms: bool = False) -> None:
         if not 3 <= order <= 5:
-            raise AnalysisError(f"polynomial order must be 3, 4 or 5 (He et al. eq. 9); got {order}.")
+            raise AnalysisError(
+                f"polynomial order must be 3, 4 or 5 (He et al. eq. 9); got {order}."
+            )
         exps, fields, names = _allowed_fields(order, with_tilt_terms)
         super().__init__(exps, np.array(fields), names, norm_mm)
         self.order = order
@@ -244,7 +258,9 @@ class ZernikeDistortion(_MonomialFieldDistortion):
         self, norm_mm: float, n_max: int = 7, m_max: int = 3, with_tilt_terms: bool = False
     ) -> None:
         if n_max < 2 or m_max < 0:
-            raise AnalysisError(f"need n_max >= 2 and m_max >= 0, got n_max={n_max}, m_max={m_max}.")
+            raise AnalysisError(
+                f"need n_max >= 2 and m_max >= 0, got n_max={n_max}, m_max={m_max}."
+            )
         exps, allowed, _ = _allowed_fields(max(n_max, 3), with_tilt_terms)
         excluded = _excluded_fields(exps, with_tilt_terms)
         rng = np.random.default_rng(0)
@@ -374,8 +390,15 @@ def fit_partition_correction(
         raise AnalysisError(f"partition grid must be >= 1, got {grid}.")
     lo, hi = (np.asarray(b, dtype=float) for b in bounds_mm)
     scale = float(np.max(hi - lo) / grid)
-    shell = PartitionCorrection((lo, hi), grid, np.zeros((grid, grid), int), np.zeros((0, 2)),
-                                np.zeros((0, 2, 3)), np.zeros((0, 6, 6)), scale)
+    shell = PartitionCorrection(
+        (lo, hi),
+        grid,
+        np.zeros((grid, grid), int),
+        np.zeros((0, 2)),
+        np.zeros((0, 2, 3)),
+        np.zeros((0, 6, 6)),
+        scale,
+    )
     cell = shell.cells(ideal_mm)
     size = (hi - lo) / grid
     fits: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -419,6 +442,11 @@ def fit_partition_correction(
         coefs.append(coef)
         covs.append(cov)
     return PartitionCorrection(
-        (lo, hi), grid, group_of_cell.reshape(grid, grid), np.array(origins).reshape(-1, 2),
-        np.array(coefs).reshape(-1, 2, 3), np.array(covs).reshape(-1, 6, 6), scale,
+        (lo, hi),
+        grid,
+        group_of_cell.reshape(grid, grid),
+        np.array(origins).reshape(-1, 2),
+        np.array(coefs).reshape(-1, 2, 3),
+        np.array(covs).reshape(-1, 6, 6),
+        scale,
     )

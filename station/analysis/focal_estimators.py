@@ -79,7 +79,9 @@ def _model(points_mm: np.ndarray, state: np.ndarray, pairs: np.ndarray, with_poi
     """g_ij = w_i.w_j and its Jacobian [m, 3] with respect to (cx_mm, cy_mm, f_mm); with
     `with_points` also d g_ij / d (x_i, y_i) and d g_ij / d (x_j, y_j) in mm, [m, 2] each."""
     cx, cy, f = state
-    u = np.column_stack([-(points_mm[:, 0] - cx), -(points_mm[:, 1] - cy), np.full(len(points_mm), f)])
+    u = np.column_stack(
+        [-(points_mm[:, 0] - cx), -(points_mm[:, 1] - cy), np.full(len(points_mm), f)]
+    )
     norm = np.linalg.norm(u, axis=1)
     w = u / norm[:, None]
     # d w / d (cx, cy, f): d u / d state = [[1,0,0],[0,1,0],[0,0,1]] (columns), then normalise.
@@ -162,7 +164,9 @@ def lms_focal(
             converged = True
             break
     g, jac, dgi, dgj = _model(pts, state, pairs, with_points=True)
-    cov = _lms_covariance(target - g, jac[:, free], dgi, dgj, pairs, len(p), pixel_sigma_px, pitch_mm)
+    cov = _lms_covariance(
+        target - g, jac[:, free], dgi, dgj, pairs, len(p), pixel_sigma_px, pitch_mm
+    )
     out_scale = np.array([1 / pitch_mm, 1 / pitch_mm, 1.0])[free]
     return FocalEstimate(
         method="lms-f" if fix_principal_point else "lms",

@@ -138,7 +138,9 @@ def pixels_to_mm(pixels: np.ndarray, principal_point_px: np.ndarray, pitch_um: f
     return (np.atleast_2d(np.asarray(pixels, dtype=float)) - principal_point_px) * pitch_um * 1e-3
 
 
-def mm_to_pixels(points_mm: np.ndarray, principal_point_px: np.ndarray, pitch_um: float) -> np.ndarray:
+def mm_to_pixels(
+    points_mm: np.ndarray, principal_point_px: np.ndarray, pitch_um: float
+) -> np.ndarray:
     """Pixels [n, 2] of image points [n, 2] in mm about the principal point."""
     return np.asarray(principal_point_px) + np.atleast_2d(points_mm) / (pitch_um * 1e-3)
 
@@ -162,4 +164,6 @@ def roll_axis_image_offset_px(
     f times the misalignment (0.05 deg at f = 51.5 mm is 45 um, 6.8 px at 6.59 um).
     """
     mu, mv = np.radians(misalignment_deg[0]), np.radians(misalignment_deg[1])
-    return np.array([focal_mm * np.tan(mv) / np.cos(mu), -focal_mm * np.tan(mu)]) / (pitch_um * 1e-3)
+    return np.array([focal_mm * np.tan(mv) / np.cos(mu), -focal_mm * np.tan(mu)]) / (
+        pitch_um * 1e-3
+    )

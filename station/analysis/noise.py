@@ -13,7 +13,9 @@ import numpy as np
 from station.analysis.centroid import NoiseModel
 
 
-def estimate_noise_model(dark_frames: np.ndarray | None, lit_stacks: list[np.ndarray]) -> NoiseModel:
+def estimate_noise_model(
+    dark_frames: np.ndarray | None, lit_stacks: list[np.ndarray]
+) -> NoiseModel:
     """NoiseModel (ADU) from a dark stack and stacks of lit frames (>= 2 frames each)."""
     if dark_frames is not None and len(dark_frames) >= 2:
         dark = np.asarray(dark_frames, dtype=float)
@@ -38,5 +40,6 @@ def estimate_noise_model(dark_frames: np.ndarray | None, lit_stacks: list[np.nda
         if lit.sum() >= 10 and np.sum(excess[lit]) > 0:
             # least squares through the origin: excess = signal / gain
             gain = float(np.sum(signal[lit] ** 2) / np.sum(signal[lit] * excess[lit]))
-    return NoiseModel(read_noise_adu=float(np.sqrt(max(read_var, 1e-12))),
-                      gain_e_per_adu=gain, bias_adu=bias_adu)
+    return NoiseModel(
+        read_noise_adu=float(np.sqrt(max(read_var, 1e-12))), gain_e_per_adu=gain, bias_adu=bias_adu
+    )

@@ -81,7 +81,9 @@ def fit_circle_kasa(points: np.ndarray) -> CircleFit:
     centre = np.array([-d / 2.0, -e / 2.0])
     r2 = centre @ centre - f
     if r2 <= 0:
-        raise AnalysisError("points do not lie on a circle (collinear or coincident); check the rings.")
+        raise AnalysisError(
+            "points do not lie on a circle (collinear or coincident); check the rings."
+        )
     return _geometric_summary(p, centre, float(np.sqrt(r2)))
 
 
@@ -171,7 +173,9 @@ def rotation_method(
     offset = np.zeros(2)
     if misalignment_deg is not None:
         if focal_mm is None or pitch_um is None:
-            raise AnalysisError("the axis offset needs focal_mm and pitch_um with misalignment_deg.")
+            raise AnalysisError(
+                "the axis offset needs focal_mm and pitch_um with misalignment_deg."
+            )
         offset = roll_axis_image_offset_px(misalignment_deg, focal_mm, pitch_um)
     return RotationMethodResult(
         fit.centre_px, fit.centre_sigma_px, fit.centre_px - offset, offset, fit

@@ -50,8 +50,13 @@ class ScurveFit:
 
     @property
     def rotation_deg(self) -> float:
-        return float(np.degrees(np.arctan2(self.matrix[1, 0] - self.matrix[0, 1],
-                                           self.matrix[0, 0] + self.matrix[1, 1])))
+        return float(
+            np.degrees(
+                np.arctan2(
+                    self.matrix[1, 0] - self.matrix[0, 1], self.matrix[0, 0] + self.matrix[1, 1]
+                )
+            )
+        )
 
     @property
     def scale(self) -> float:
@@ -59,7 +64,7 @@ class ScurveFit:
 
 
 def error_stats(errors_px: np.ndarray, frames_px: np.ndarray | None = None) -> ScurveStats:
-    """Statistics of systematic errors `[n, 2]` and, if given, single-frame centroids `[n, f, 2]`."""
+    """Statistics of systematic errors `[n, 2]` and of single-frame centroids `[n, f, 2]`."""
     errors_px = np.asarray(errors_px, dtype=float)
     centred = errors_px - errors_px.mean(axis=0)
     rms = np.sqrt(np.mean(centred**2, axis=0))
@@ -131,4 +136,3 @@ def fit_scurve(
         offset, matrix = new_offset, new_matrix
     errors = measured_px - (offset + commanded_px @ matrix.T)
     return ScurveFit(offset, matrix, errors, error_stats(errors, frames_px))
-

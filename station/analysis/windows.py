@@ -13,7 +13,7 @@ from station.errors import SaturatedFrame, StarNotFound
 
 
 def brightest_pixel(frame: np.ndarray, smooth: bool = True) -> tuple[int, int]:
-    """(col, row) of the brightest pixel, after a 3 x 3 box sum if `smooth` (robust to hot pixels)."""
+    """(col, row) of the brightest pixel, after a 3 x 3 box sum if `smooth` (hot pixels)."""
     image = np.asarray(frame, dtype=float)
     if smooth and min(image.shape) >= 3:
         padded = np.pad(image, 1, mode="edge")

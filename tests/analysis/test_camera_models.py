@@ -28,7 +28,9 @@ def _forward(s_true, pp, dist=BROWN):
     rad = k1 * r2 + k2 * r2**2 + k3 * r2**3
     dx = x * rad + (p1 * (r2 + 2 * x * x) + 2 * p2 * x * y) * (1 + p3 * r2)
     dy = y * rad + (2 * p1 * x * y + p2 * (r2 + 2 * y * y)) * (1 + p3 * r2)
-    return np.column_stack([pp[0] + (x + dx) / (PITCH_UM * 1e-3), pp[1] + (y + dy) / (PITCH_UM * 1e-3)])
+    return np.column_stack(
+        [pp[0] + (x + dx) / (PITCH_UM * 1e-3), pp[1] + (y + dy) / (PITCH_UM * 1e-3)]
+    )
 
 
 def _directions(n_side=21, half_deg=8.0):
@@ -101,8 +103,15 @@ def test_distortion_jacobians_match_finite_differences(model):
     jac = model.jac_params(xy, d)
     steps = 1e-6 / np.max(np.abs(jac), axis=(0, 1))  # moves points by ~1 nm
     num_p = np.stack(
-        [(model.delta(xy, d + np.eye(len(d))[k] * h) - model.delta(xy, d - np.eye(len(d))[k] * h))
-         / (2 * h) for k, h in enumerate(steps)], -1
+        [
+            (
+                model.delta(xy, d + np.eye(len(d))[k] * h)
+                - model.delta(xy, d - np.eye(len(d))[k] * h)
+            )
+            / (2 * h)
+            for k, h in enumerate(steps)
+        ],
+        -1,
     )
     assert np.allclose(jac, num_p, rtol=1e-5, atol=1e-9 * np.max(np.abs(jac)))
 
@@ -148,8 +157,14 @@ def test_poses_input_and_forward_inverse(brown_data):
     lut = fit.lookup_grid(9)
     assert lut.correction_x_px.shape == (9, 9)
     corner = np.array([[lut.x_px[-1], lut.y_px[-1]]])
-    back = fit.distort_mm((corner + [lut.correction_x_px[-1, -1], lut.correction_y_px[-1, -1]]
-                           - fit.principal_point_px) * fit.pitch_mm)
+    back = fit.distort_mm(
+        (
+            corner
+            + [lut.correction_x_px[-1, -1], lut.correction_y_px[-1, -1]]
+            - fit.principal_point_px
+        )
+        * fit.pitch_mm
+    )
     assert np.allclose(fit.principal_point_px + back / fit.pitch_mm, corner, atol=1e-6)
     assert fit.to_dict()["model"] == "brown"
 
@@ -181,15 +196,25 @@ def test_standard_errors_match_scatter(brown_data):
     # 30 samples: the std of unit-normal pulls lies in [0.48, 1.52] at 4 sigma
     assert 0.48 < np.std(pulls) < 1.52
     assert abs(np.mean(pulls)) < 4 / np.sqrt(30)
-    known = fit_camera_model("brown", s_nom, meas, PITCH_UM, N_PX, N_PX, 51.0, fit_p3=False,
-                             pixel_sigma_px=0.2)
+    known = fit_camera_model(
+        "brown", s_nom, meas, PITCH_UM, N_PX, N_PX, 51.0, fit_p3=False, pixel_sigma_px=0.2
+    )
     assert abs(known.focal_sigma_mm / sigmas[-1] - 0.2 / fit.rms_px) < 0.05
 
 
 def test_fixed_principal_point_and_no_misalignment(brown_data):
     s_true, _, pixels = brown_data
-    fit = fit_camera_model("brown", s_true, pixels, PITCH_UM, N_PX, N_PX, 51.0,
-                           fit_misalignment=False, principal_point_px=tuple(PP))
+    fit = fit_camera_model(
+        "brown",
+        s_true,
+        pixels,
+        PITCH_UM,
+        N_PX,
+        N_PX,
+        51.0,
+        fit_misalignment=False,
+        principal_point_px=tuple(PP),
+    )
     assert "cx_px" not in fit.param_names and "m_u_deg" not in fit.param_names
     assert abs(fit.focal_mm - F_MM) < 1e-7 and fit.rms_px < 1e-6
 
@@ -200,12 +225,14 @@ def test_partition_corrects_a_local_bump(brown_data):
     local = (pixels[:, 0] > 1762) & (pixels[:, 1] > 1762)  # one cell of the 4 x 4 grid
     bumped[local] += [0.8, -0.5]
     brown = fit_camera_model("brown", s_nom, bumped, PITCH_UM, N_PX, N_PX, 51.0)
-    part = fit_camera_model("partition", s_nom, bumped, PITCH_UM, N_PX, N_PX, 51.0,
-                            merge_tol_px=0.3)
+    part = fit_camera_model(
+        "partition", s_nom, bumped, PITCH_UM, N_PX, N_PX, 51.0, merge_tol_px=0.3
+    )
     assert part.rms_px < 0.5 * brown.rms_px
     assert 1 < part.partition.n_groups < 16  # similar neighbours merged, the bump kept apart
-    merged_all = fit_camera_model("partition", s_nom, pixels, PITCH_UM, N_PX, N_PX, 51.0,
-                                  merge_tol_px=1.0)
+    merged_all = fit_camera_model(
+        "partition", s_nom, pixels, PITCH_UM, N_PX, N_PX, 51.0, merge_tol_px=1.0
+    )
     assert merged_all.partition.n_groups == 1
 
 

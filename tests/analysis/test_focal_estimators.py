@@ -21,7 +21,9 @@ def _stars(n=60, seed=0, half_deg=8.0):
     px = PP - F_MM * s[:, :2] / s[:, 2:3] / (PITCH_UM * 1e-3)
     # reference vectors in another frame: the estimators use only dot products
     c, sn = np.cos(0.3), np.sin(0.3)
-    rot = np.array([[c, -sn, 0], [sn, c, 0], [0, 0, 1]]) @ np.array([[1, 0, 0], [0, c, -sn], [0, sn, c]])
+    rot = np.array([[c, -sn, 0], [sn, c, 0], [0, 0, 1]]) @ np.array(
+        [[1, 0, 0], [0, c, -sn], [0, sn, c]]
+    )
     return px, s @ rot.T
 
 

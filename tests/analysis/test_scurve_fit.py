@@ -23,8 +23,9 @@ def test_fit_recovers_rotation_scale_and_the_scurve():
     fit = fit_scurve(commanded, true + scurve)
     assert fit.rotation_deg == pytest.approx(0.7, abs=1e-3)
     assert fit.scale == pytest.approx(1.002, abs=1e-4)
-    np.testing.assert_allclose(fit.errors_px - fit.errors_px.mean(0), scurve - scurve.mean(0),
-                               atol=2e-4)
+    np.testing.assert_allclose(
+        fit.errors_px - fit.errors_px.mean(0), scurve - scurve.mean(0), atol=2e-4
+    )
     assert fit.stats.rms_x_px == pytest.approx(0.04 / np.sqrt(2), rel=0.02)
     assert fit.stats.pv_x_px == pytest.approx(0.08, rel=0.05)
 

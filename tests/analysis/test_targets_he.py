@@ -83,10 +83,26 @@ def _distortion_first_errors_um(s_nom, pixels, seed, truth, focal_guess_mm=51.0)
     )
     corrected = fit.undistort(meas)
     pp = fit.principal_point_px
-    lms = lms_focal(corrected, s_nom, truth.pitch_um, pp, focal_guess_mm,
-                    fix_principal_point=True, max_pairs=MAX_PAIRS, seed=seed)
-    ekf = ekf_focal(corrected, s_nom, truth.pitch_um, pp, focal_guess_mm,
-                    fix_principal_point=True, max_pairs=MAX_PAIRS, seed=seed)
+    lms = lms_focal(
+        corrected,
+        s_nom,
+        truth.pitch_um,
+        pp,
+        focal_guess_mm,
+        fix_principal_point=True,
+        max_pairs=MAX_PAIRS,
+        seed=seed,
+    )
+    ekf = ekf_focal(
+        corrected,
+        s_nom,
+        truth.pitch_um,
+        pp,
+        focal_guess_mm,
+        fix_principal_point=True,
+        max_pairs=MAX_PAIRS,
+        seed=seed,
+    )
     return (lms.focal_mm - truth.focal_mm) * 1e3, (ekf.focal_mm - truth.focal_mm) * 1e3
 
 
@@ -114,8 +130,10 @@ def test_other_sensor_25deg_1024px_opposite_distortion():
     assert np.median(np.abs(errs)) < 0.5 * abs(classic.focal_mm - f_mm) * 1e3
     assert np.median(np.abs(errs)) < 3.0
     fit = fit_camera_model("brown", s_nom, noisy(pixels, 4), pitch_um, 1024, 1024, 19.5)
-    assert np.all(np.abs(fit.principal_point_px - truth.principal_point_px)
-                  < 4 * fit.principal_point_sigma_px + 0.05)
+    assert np.all(
+        np.abs(fit.principal_point_px - truth.principal_point_px)
+        < 4 * fit.principal_point_sigma_px + 0.05
+    )
     assert fit.rms_px < 0.2 * 1.1
 
 

@@ -100,7 +100,9 @@ ALL_PATHS = list(_paths(BASE))
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     edits=st.lists(
-        st.tuples(st.sampled_from(ALL_PATHS), st.sampled_from(["delete", "replace", "extra"]), junk),
+        st.tuples(
+            st.sampled_from(ALL_PATHS), st.sampled_from(["delete", "replace", "extra"]), junk
+        ),
         min_size=1,
         max_size=4,
     )

@@ -28,8 +28,15 @@ def cao_config():
 @pytest.fixture(scope="module")
 def reference_run(tmp_path_factory, cao_config):
     out = tmp_path_factory.mktemp("runs")
-    return run_single("reference-psf", cao_config, out, {"frames_per_position": 4},
-                      name="ref", progress_mode="quiet", report=False)
+    return run_single(
+        "reference-psf",
+        cao_config,
+        out,
+        {"frames_per_position": 4},
+        name="ref",
+        progress_mode="quiet",
+        report=False,
+    )
 
 
 def test_reference_psf_run_holds_raw_data_and_the_reference(reference_run):
@@ -58,8 +65,9 @@ def test_scurve_with_external_reference_ranks_algorithms(tmp_path, cao_config, r
         "algorithms": "cog,cog_threshold,gauss,resampling",
     }
     params["reference"] = str(reference_run)
-    run_dir = run_single("scurve", cao_config, tmp_path, params, name="sc",
-                         progress_mode="quiet", report=False)
+    run_dir = run_single(
+        "scurve", cao_config, tmp_path, params, name="sc", progress_mode="quiet", report=False
+    )
     section = _results(run_dir)["scurve"]
     assert "error" not in section, section
     algorithms = section["algorithms"]
@@ -76,8 +84,9 @@ def test_scurve_with_external_reference_ranks_algorithms(tmp_path, cao_config, r
 def test_distortion_run_calibrates_focal_length_and_principal_point(tmp_path):
     config = load_config(CONFIGS / "sim-he2011.toml")
     params = {"grid_n": 7, "frames_per_point": 3, "reference_frames": 3, "roll_steps": 5}
-    run_dir = run_single("distortion", config, tmp_path, params, name="dist",
-                         progress_mode="quiet", report=False)
+    run_dir = run_single(
+        "distortion", config, tmp_path, params, name="dist", progress_mode="quiet", report=False
+    )
     section = _results(run_dir)["distortion"]
     assert "error" not in section, section
     truth = section["truth"]
@@ -93,11 +102,16 @@ def test_distortion_run_calibrates_focal_length_and_principal_point(tmp_path):
 def test_full_run_on_the_detector_mount_writes_one_report(tmp_path, cao_config):
     overrides = {
         "reference-psf": {"frames_per_position": 2, "dark_frames": 2},
-        "scurve": {"frames_per_position": 2, "step_px": 0.25, "span_x_px": 1.25,
-                   "span_y_px": 0.75, "algorithms": "cog,resampling", "dark_frames": 2},
+        "scurve": {
+            "frames_per_position": 2,
+            "step_px": 0.25,
+            "span_x_px": 1.25,
+            "span_y_px": 0.75,
+            "algorithms": "cog,resampling",
+            "dark_frames": 2,
+        },
     }
-    parent = run_full(cao_config, tmp_path, name="full", progress_mode="quiet",
-                      overrides=overrides)
+    parent = run_full(cao_config, tmp_path, name="full", progress_mode="quiet", overrides=overrides)
     assert Run.open(parent / "01-reference-psf").status() == "success"
     assert Run.open(parent / "02-scurve").status() == "success"
     assert _results(parent / "02-scurve")["scurve"]["positions"] == 24
