@@ -156,7 +156,7 @@ class CameraModelFit:
 
     # -- forward and inverse ---------------------------------------------------------------
     def distort_mm(self, ideal_mm: np.ndarray) -> np.ndarray:
-        """Distorted image points [n, 2] mm of ideal points [n, 2] mm (about the principal point)."""
+        """Distorted points [n, 2] mm of ideal points [n, 2] mm (about the principal point)."""
         ideal_mm = np.atleast_2d(np.asarray(ideal_mm, dtype=float))
         out = ideal_mm + self.distortion.delta(ideal_mm, self.distortion_params)
         if self.partition is not None:

@@ -103,7 +103,7 @@ def _monomials(order: int) -> list[tuple[int, int]]:
 
 
 class _MonomialFieldDistortion:
-    """A distortion field linear in its parameters: ``delta = sum_k d_k F_k(x / norm, y / norm)`` mm.
+    """A field linear in its parameters: ``delta = sum_k d_k F_k(x / norm, y / norm)`` mm.
 
     Each basis field ``F_k`` is a pair of polynomials (u, v) given by coefficients on the
     monomials of `exponents`: ``basis[k, component, monomial]``.
@@ -249,9 +249,10 @@ class ZernikeDistortion(_MonomialFieldDistortion):
     """Eq. 10-11 Zernike expansion of dx and dy about the principal point, coefficients in mm.
 
     Terms ``U_n^m`` with ``n <= n_max`` and ``|m| <= m_max`` (default 7 and 3: the eq. 8 radial
-    terms up to r^7 and the decentring terms are inside, plus trefoil-like m = 3 terms). Each term is
-    reduced to its part outside the pinhole/mount fields (see the module docstring), and terms that
-    become dependent on earlier ones are dropped; `names` lists the kept ones, ``zx_n_m``/``zy_n_m``.
+    terms up to r^7 and the decentring terms are inside, plus trefoil-like m = 3 terms). Each term
+    is reduced to its part outside the pinhole/mount fields (see the module docstring), and terms
+    that become dependent on earlier ones are dropped; `names` lists the kept ones
+    (``zx_n_m`` / ``zy_n_m``).
     """
 
     def __init__(

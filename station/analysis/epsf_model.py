@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
-from station.analysis.epsf import ReferenceEpsf
-from station.analysis.epsf_resample import kernel_weights
+from station.analysis.epsf import GridOffsets, ReferenceEpsf, build_reference_epsf
+from station.analysis.epsf_resample import fit_shift, kernel_weights
 from station.errors import AnalysisError
 
 
@@ -243,3 +243,44 @@ def fit_pupil_model(reference: ReferenceEpsf, optics: PupilOptics,
         rms_residual=float(np.sqrt(np.mean(best.fun**2)) / data.max()),
         info={"nfev": int(best.nfev), "fft_size": engine.size, "samples_per_px": engine.q},
     )
+
+
+def estimate_grid_offsets(
+    images: np.ndarray,
+    dx_px: np.ndarray,
+    dy_px: np.ndarray,
+    optics: PupilOptics,
+    star_x: float | None = None,
+    star_y: float | None = None,
+    half_width: float | None = None,
+    n_iter: int = 2,
+) -> GridOffsets:
+    """Actual offsets and relative fluxes of the M x M grid images ``[M*M, h, w]``.
+
+    The pupil model is fitted to the interleaved table, then every image is fitted (shift, flux
+    and background free, whole window) against the model tabulated 16 times per px (no residual
+    correction, so the table's own errors do not come back); the table is rebuilt from those
+    estimates and the cycle repeated ``n_iter`` times. The mean offset error is set to zero (a
+    common shift is not observable) and the mean relative flux to 1.
+    """
+    imgs = np.asarray(images, float)
+    k_img, h, w = imgs.shape
+    dx = np.asarray(dx_px, float)
+    dy = np.asarray(dy_px, float)
+    sx = (w - 1) / 2.0 if star_x is None else float(star_x)
+    sy = (h - 1) / 2.0 if star_y is None else float(star_y)
+    actual = None
+    for _ in range(n_iter):
+        ref = build_reference_epsf(imgs, dx, dy, sx, sy, half_width=half_width, actual=actual)
+        fine = fit_pupil_model(ref, optics).tabulate(ref, residual_correction=False)
+        fit = fit_shift(
+            fine.sampled(), imgs, np.full(k_img, -sx), np.full(k_img, -sy), dx.copy(), dy.copy(),
+            n_iter=8,
+        )
+        ex = fit.sx - dx
+        ey = fit.sy - dy
+        actual = GridOffsets(
+            dx + ex - ex.mean(), dy + ey - ey.mean(), fit.flux / fit.flux.mean(),
+            method="pupil-model registration",
+        )
+    return actual

@@ -2,7 +2,8 @@
 
 - Rotations are active and right-handed; stage pose angles ``(U, V, W)`` in degrees about the lab
   X, Y, Z axes: ``R_stage = Rz(W) @ Ry(V) @ Rx(U)`` (platform -> lab). The mounting misalignment
-  ``M = Rz(m_w) @ Ry(m_v) @ Rx(m_u)`` maps sensor -> platform, so ``v_lab = R_stage @ M @ v_sensor``.
+  ``M = Rz(m_w) @ Ry(m_v) @ Rx(m_u)`` maps sensor -> platform:
+  ``v_lab = R_stage @ M @ v_sensor``.
 - The collimated star is at lab direction ``(0, 0, 1)``; in the sensor frame
   ``s = (R_stage @ M).T @ (0, 0, 1)``. Translations do not move the image.
 - He et al. eq. 1: ``w = [-(x - cx), -(y - cy), f] / norm``, so the ideal image point in mm about

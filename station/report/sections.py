@@ -322,7 +322,7 @@ def _distortion_tables(raw: dict[str, Any]) -> list[Table]:
         headers = ["estimator", "focal length [mm]", "principal point [px]"]
         if truth_f is not None:
             headers.append("focal error vs truth [um]")
-        headers += ["He 2011 focal [mm]", "He 2011 principal point [px]"]
+        headers += ["He 2011 focal [mm]", "He 2011 principal point offset [px]"]
         rows = []
         for name, value in estimators.items():
             data = _dict(value)
@@ -336,7 +336,8 @@ def _distortion_tables(raw: dict[str, Any]) -> list[Table]:
         tables.append(Table(headers, rows, caption))
     if truth:
         rows = []
-        for key, true_value in truth.items():
+        # quantities the run estimated first, then the errors the analysis computed itself
+        for key, true_value in sorted(truth.items(), key=lambda kv: kv[0] not in raw):
             estimate = raw.get(key)
             est, tru = as_float(estimate), as_float(true_value)
             diff = est - tru if est is not None and tru is not None else None
@@ -350,7 +351,10 @@ def _distortion_tables(raw: dict[str, Any]) -> list[Table]:
                 diff = diffs if len(diffs) == len(estimate) else None
             rows.append([key, estimate, true_value, diff])
         headers = ["quantity", "estimate", "simulator truth", "estimate - truth"]
-        tables.append(Table(headers, rows, "camera model vs the simulator's truth"))
+        caption = (
+            "camera model vs the simulator's truth (rows without an estimate: the analysis's own)"
+        )
+        tables.append(Table(headers, rows, caption))
     return tables
 
 
