@@ -12,16 +12,21 @@ from station.analysis.epsf_model import PupilOptics
 from station.config import BenchConfig
 
 
+def bench_optics(config: BenchConfig) -> PupilOptics:
+    """The optics known on any bench (from `[sensor]`), for model-based ePSF estimates."""
+    wavelengths_nm, weights = config.sensor.wavelengths_nm()
+    return PupilOptics(
+        f_number=config.sensor.f_number,
+        pitch_um=config.sensor.pixel_pitch_um,
+        wavelengths_nm=wavelengths_nm,
+        weights=weights,
+    )
+
+
 def bench_centroider(
     name: str, config: BenchConfig, reference=None, noise: NoiseModel | None = None, **options
 ):
     """`make_centroider` with the bench's known optics for model-based algorithms."""
     if name == "epsf_model" and "optics" not in options and "model" not in options:
-        wavelengths_nm, weights = config.sensor.wavelengths_nm()
-        options["optics"] = PupilOptics(
-            f_number=config.sensor.f_number,
-            pitch_um=config.sensor.pixel_pitch_um,
-            wavelengths_nm=wavelengths_nm,
-            weights=weights,
-        )
+        options["optics"] = bench_optics(config)
     return make_centroider(name, reference=reference, noise=noise, **options)

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from procedures.centroiding import bench_centroider
+from procedures.centroiding import bench_centroider, bench_optics
 from procedures.reference_psf import load_reference, reference_from_steps
 from station.analysis import geometry
 from station.analysis.camera_models import fit_camera_model, select_model
@@ -63,7 +63,7 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     if getattr(proc, "reference", ""):
         reference = load_reference(Run.open(proc.reference))
     else:
-        reference, _ = reference_from_steps(steps, proc.reference_window_px)
+        reference, _ = reference_from_steps(steps, proc.reference_window_px, bench_optics(config))
     dark = [s for s in steps if s.meta.get("role") == "dark"]
     noise = estimate_noise_model(dark[-1].frames if dark else None, [s.frames for s in field[:20]])
     centroider = bench_centroider(proc.algorithm, config, reference, noise)

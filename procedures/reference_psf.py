@@ -21,10 +21,11 @@ import numpy as np
 
 from drivers.interfaces import Roi
 from procedures.base import Param, Procedure
+from procedures.centroiding import bench_optics
 from procedures.steps import Acquire, StepRecord
-from station.analysis.epsf import ReferenceEpsf, build_reference_epsf
-from station.analysis.epsf_diagnostics import epsf_diagnostics
+from station.analysis.epsf import ReferenceEpsf, build_reference_epsf, epsf_spectrum
 from station.analysis.windows import locate_star
+from station.config import load_config_text
 from station.errors import AnalysisError
 from station.runfile import dumps
 
@@ -123,7 +124,9 @@ def reference_plan(
     return roi, star
 
 
-def reference_from_steps(steps: list[StepRecord], window_px: int) -> tuple[ReferenceEpsf, dict]:
+def reference_from_steps(
+    steps: list[StepRecord], window_px: int, optics
+) -> tuple[ReferenceEpsf, dict]:
     """Build the reference ePSF from stored dark + grid steps. Returns (reference, truth info)."""
     dark = [s for s in steps if s.meta.get("role") == "dark"]
     grid = [s for s in steps if s.meta.get("role") == "grid"]
@@ -144,7 +147,7 @@ def reference_from_steps(steps: list[StepRecord], window_px: int) -> tuple[Refer
     )
     dx = np.array([s.meta["spot_offset_px"][0] for s in grid])
     dy = np.array([s.meta["spot_offset_px"][1] for s in grid])
-    reference = build_reference_epsf(images, dx, dy, estimate_offsets=True)
+    reference = build_reference_epsf(images, dx, dy, estimate_offsets=True, optics=optics)
     reference.provenance.update(
         window_origin_px=[roi.col0 + c_lo, roi.row0 + r_lo],
         steps=[s.index for s in grid],
@@ -197,18 +200,20 @@ class ReferencePsf(Procedure):
 
     def analyze(self, run) -> dict[str, Any]:
         steps = list(run.steps())
-        reference, truth = reference_from_steps(steps, self.window_px)
-        diagnostics = epsf_diagnostics(reference)
-        run.save_array("reference_epsf", **_arrays(reference), spectrum=diagnostics.spectrum)
+        config = load_config_text(run.config_text(), f"{run.path}/config.toml")
+        reference, truth = reference_from_steps(steps, self.window_px, bench_optics(config))
+        spectrum = epsf_spectrum(reference)
+        run.save_array("reference_epsf", **_arrays(reference), spectrum=spectrum.radial_power)
         prov = reference.provenance
         section = {
             "oversampling": reference.oversampling,
             "window_px": self.window_px,
             "centroid_px": [reference.centroid_x_px, reference.centroid_y_px],
             "window_origin_px": prov["window_origin_px"],
-            "energy_above_nyquist": diagnostics.energy_above_nyquist,
-            "m_sufficient": diagnostics.m_sufficient,
-            "recommended_m": diagnostics.recommended_m,
+            "energy_above_nyquist": spectrum.fraction_above_nyquist,
+            "m_sufficient": spectrum.enough,
+            "recommended_m": spectrum.recommended_m,
+            "spectrum_slope": spectrum.slope,
             "estimated_offsets_px": np.column_stack(
                 [prov["dx_estimated_px"], prov["dy_estimated_px"]]
             ).tolist(),

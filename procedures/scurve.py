@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from procedures.base import Param, Procedure
-from procedures.centroiding import bench_centroider
+from procedures.centroiding import bench_centroider, bench_optics
 from procedures.reference_psf import (
     grid_pose,
     home_pose,
@@ -111,7 +111,9 @@ class Scurve(Procedure):
             reference = load_reference(reference_run)
             grid_steps = list(reference_run.steps())
         else:
-            reference, _ = reference_from_steps(steps, self.reference_window_px)
+            reference, _ = reference_from_steps(
+                steps, self.reference_window_px, bench_optics(config)
+            )
             grid_steps = steps
         dark = [s for s in steps if s.meta.get("role") == "dark"]
         noise = estimate_noise_model(dark[-1].frames if dark else None, [s.frames for s in scan])

@@ -131,7 +131,8 @@ def test_each_limit_can_fail_the_report(
 
 def test_value_at_the_limit_passes(base_results, tmp_path, run_factory) -> None:
     sections = _changed(base_results, distortion__holdout_rms_px=0.05)
-    paths = write_report(run_factory(tmp_path / "r", result_sections=sections), renders=False)
+    run = run_factory(tmp_path / "r", result_sections=sections, arrays=False)
+    paths = write_report(run, renders=False)
     assert paths.verdict == "PASS"
 
 
@@ -209,6 +210,7 @@ def test_failed_analysis_and_failed_run_are_shown(base_results, tmp_path, run_fa
         tmp_path / "r",
         status="failed",
         message="stage error 5: limit switch",
+        arrays=False,
         result_sections=sections,
     )
     paths = write_report(run, renders=False)
@@ -267,10 +269,14 @@ def test_files_outside_the_run_are_refused(tmp_path, run_factory) -> None:
     secret.write_text(json.dumps({"scurve": {"error": "SECRET-CONTENT"}}))
     (run / "results.json").unlink()
     (run / "results.json").symlink_to(secret)
+    outside_npz = tmp_path / "outside.npz"
+    (run / "results/scurve.npz").rename(outside_npz)
+    (run / "results/scurve.npz").symlink_to(outside_npz)
     paths = write_report(run, renders=False)
     html = paths.html.read_text(encoding="utf-8")
     assert "SECRET-CONTENT" not in html
-    assert "refused, it points outside the run directory" in html
+    assert "results.json: refused, it points outside the run directory" in html
+    assert "results/scurve.npz: refused, it points outside the run directory" in html
 
 
 def test_pickled_arrays_are_not_loaded(tmp_path, run_factory) -> None:
@@ -366,7 +372,9 @@ def test_fmt_and_safe_stem() -> None:
 
 def test_limits_for_other_procedures_do_not_apply(base_results, tmp_path, run_factory) -> None:
     sections = {"reference-psf": base_results["reference-psf"]}
-    run = run_factory(tmp_path / "r", result_sections=sections, procedure="reference-psf")
+    run = run_factory(
+        tmp_path / "r", result_sections=sections, procedure="reference-psf", arrays=False
+    )
     meta = json.loads((run / "run.json").read_text())
     meta["procedure"] = {"name": "reference-psf", "class": "procedures.X", "title": "<ePSF>"}
     (run / "run.json").write_text(json.dumps(meta))
