@@ -88,8 +88,10 @@ class Centroider:
         empty = ~(span > 0) | ~np.isfinite(result.x_px) | ~np.isfinite(result.y_px)
         m = self.edge_margin_px
         edge = (
-            (result.x_px < c0 + m) | (result.x_px > c0 + w - 1 - m)
-            | (result.y_px < r0 + m) | (result.y_px > r0 + h - 1 - m)
+            (result.x_px < c0 + m)
+            | (result.x_px > c0 + w - 1 - m)
+            | (result.y_px < r0 + m)
+            | (result.y_px > r0 + h - 1 - m)
         )
         saturated = np.zeros(n, bool)
         if saturation_adu is not None:
@@ -179,8 +181,9 @@ class CogThresholdCentroider(Centroider):
 
     name = "cog_threshold"
 
-    def __init__(self, noise=None, background: str = "border", threshold_sigma: float = 3.0,
-                 **kw) -> None:
+    def __init__(
+        self, noise=None, background: str = "border", threshold_sigma: float = 3.0, **kw
+    ) -> None:
         super().__init__(noise, **kw)
         self.background_method = background
         self.threshold_sigma = float(threshold_sigma)
@@ -251,8 +254,13 @@ class CogSineCentroider(CogThresholdCentroider):
 
     name = "cog_sine"
 
-    def __init__(self, noise=None, compensation_x: SineCompensation | None = None,
-                 compensation_y: SineCompensation | None = None, **kw) -> None:
+    def __init__(
+        self,
+        noise=None,
+        compensation_x: SineCompensation | None = None,
+        compensation_y: SineCompensation | None = None,
+        **kw,
+    ) -> None:
         super().__init__(noise, **kw)
         if compensation_x is None:
             raise AnalysisError(
@@ -284,7 +292,9 @@ def make_centroider(
         "epsf_model": centroid_fit.EpsfModelCentroider,
     }
     if name not in factories:
-        raise AnalysisError(f"unknown centroid algorithm {name!r}; choose one of {list(ALGORITHMS)}.")
+        raise AnalysisError(
+            f"unknown centroid algorithm {name!r}; choose one of {list(ALGORITHMS)}."
+        )
     if name in ("resampling", "epsf_model"):
         if reference is None:
             raise AnalysisError(

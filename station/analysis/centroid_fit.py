@@ -37,8 +37,9 @@ class ResamplingCentroider(Centroider):
 
     name = "resampling"
 
-    def __init__(self, reference: ReferenceEpsf, noise: NoiseModel | None = None,
-                 n_iter: int = 5, **kw) -> None:
+    def __init__(
+        self, reference: ReferenceEpsf, noise: NoiseModel | None = None, n_iter: int = 5, **kw
+    ) -> None:
         super().__init__(noise, **kw)
         self.reference = reference
         self.n_iter = int(n_iter)
@@ -48,15 +49,26 @@ class ResamplingCentroider(Centroider):
         x0, y0, _, _, _ = _initial_guess(data, col0, row0)
         var_fn = None if self.noise is None else self.noise.variance_adu2
         fit = fit_shift(
-            ref.sampled(), data, col0, row0, x0 - ref.centroid_x_px, y0 - ref.centroid_y_px,
-            variance_fn=var_fn, n_iter=self.n_iter,
+            ref.sampled(),
+            data,
+            col0,
+            row0,
+            x0 - ref.centroid_x_px,
+            y0 - ref.centroid_y_px,
+            variance_fn=var_fn,
+            n_iter=self.n_iter,
         )
         x = fit.sx + ref.centroid_x_px
         y = fit.sy + ref.centroid_y_px
         ok = fit.converged & (fit.flux > 0)
         return CentroidResult(
-            x, y, np.sqrt(fit.cov[:, 2, 2]), np.sqrt(fit.cov[:, 3, 3]),
-            flux=fit.flux, background=fit.background, ok=ok,
+            x,
+            y,
+            np.sqrt(fit.cov[:, 2, 2]),
+            np.sqrt(fit.cov[:, 3, 3]),
+            flux=fit.flux,
+            background=fit.background,
+            ok=ok,
         )
 
 
@@ -70,9 +82,16 @@ class EpsfModelCentroider(ResamplingCentroider):
 
     name = "epsf_model"
 
-    def __init__(self, reference: ReferenceEpsf, noise: NoiseModel | None = None,
-                 optics: PupilOptics | None = None, model=None, oversampling: int = 16,
-                 n_iter: int = 5, **kw) -> None:
+    def __init__(
+        self,
+        reference: ReferenceEpsf,
+        noise: NoiseModel | None = None,
+        optics: PupilOptics | None = None,
+        model=None,
+        oversampling: int = 16,
+        n_iter: int = 5,
+        **kw,
+    ) -> None:
         if model is None:
             if optics is None:
                 raise ValueError("epsf_model needs optics=PupilOptics(...) or model=...")
@@ -165,6 +184,11 @@ class GaussCentroider(Centroider):
         if var_fn is None:
             cov = cov * (chi2 / max(h * w - 6, 1))[:, None, None]
         return CentroidResult(
-            theta[:, 0], theta[:, 1], np.sqrt(cov[:, 0, 0]), np.sqrt(cov[:, 1, 1]),
-            flux=theta[:, 4], background=theta[:, 5], ok=theta[:, 4] > 0,
+            theta[:, 0],
+            theta[:, 1],
+            np.sqrt(cov[:, 0, 0]),
+            np.sqrt(cov[:, 1, 1]),
+            flux=theta[:, 4],
+            background=theta[:, 5],
+            ok=theta[:, 4] > 0,
         )

@@ -136,7 +136,12 @@ def interleave(
 
 
 def _normalised(
-    table: np.ndarray, m: int, u0: float, v0: float, flux: float, provenance: dict,
+    table: np.ndarray,
+    m: int,
+    u0: float,
+    v0: float,
+    flux: float,
+    provenance: dict,
     half_width: float | None,
 ) -> ReferenceEpsf:
     total = table.sum()
@@ -216,8 +221,13 @@ def build_reference_epsf(
 
 
 def corrected_table(
-    images: np.ndarray, dx_px: np.ndarray, dy_px: np.ndarray, star_x: float, star_y: float,
-    actual: GridOffsets, n_iter: int = 3,
+    images: np.ndarray,
+    dx_px: np.ndarray,
+    dy_px: np.ndarray,
+    star_x: float,
+    star_y: float,
+    actual: GridOffsets,
+    n_iter: int = 3,
 ) -> np.ndarray:
     """Interleaved table at the nominal grid from images at ``actual`` offsets and fluxes:
     ``f(nominal) = f(actual + e) ~ g + e . grad f`` with ``e = actual - commanded``, the
@@ -313,5 +323,6 @@ def epsf_spectrum(reference: ReferenceEpsf, threshold: float = 1e-5) -> EpsfSpec
             above = tail(kn)
         fractions[mm] = float(min(above / total, 1.0)) if np.isfinite(total) else 1.0
     rec = next((mm for mm in sorted(fractions) if fractions[mm] <= threshold), None)
-    return EpsfSpectrum(fx, fy, spec, kr, pr, k_nyq, float(slope), fractions[m], fractions,
-                        threshold, rec)
+    return EpsfSpectrum(
+        fx, fy, spec, kr, pr, k_nyq, float(slope), fractions[m], fractions, threshold, rec
+    )

@@ -58,7 +58,11 @@ def zernike(j: int, rho: np.ndarray, theta: np.ndarray) -> np.ndarray:
     radial = np.zeros_like(rho)
     for s in range((n - ma) // 2 + 1):
         c = (-1) ** s * math.factorial(n - s)
-        c /= math.factorial(s) * math.factorial((n + ma) // 2 - s) * math.factorial((n - ma) // 2 - s)
+        c /= (
+            math.factorial(s)
+            * math.factorial((n + ma) // 2 - s)
+            * math.factorial((n - ma) // 2 - s)
+        )
         radial += c * rho ** (n - 2 * s)
     if m == 0:
         return math.sqrt(n + 1) * radial
@@ -113,8 +117,9 @@ class _Engine:
         return (np.arange(self.size) - self.size // 2) / self.q
 
 
-def _sample(engine: _Engine, img: np.ndarray, u0: float, v0: float, n_u: int, n_v: int,
-            m: int) -> np.ndarray:
+def _sample(
+    engine: _Engine, img: np.ndarray, u0: float, v0: float, n_u: int, n_v: int, m: int
+) -> np.ndarray:
     """Fine image at positions u0 + k/m (grid-aligned), ``[n_v, n_u]``."""
     stride = engine.q // m
     i0 = round(u0 * engine.q) + engine.size // 2
@@ -139,8 +144,9 @@ class PupilModel:
     rms_residual: float  # of the fit, relative to the reference's peak
     info: dict = field(default_factory=dict)
 
-    def tabulate(self, reference: ReferenceEpsf, oversampling: int = 16,
-                 residual_correction: bool = True) -> ReferenceEpsf:
+    def tabulate(
+        self, reference: ReferenceEpsf, oversampling: int = 16, residual_correction: bool = True
+    ) -> ReferenceEpsf:
         """The model ePSF on a grid ``oversampling`` times finer per px than the pixel, over the
         reference's span and in its coordinates, plus (optionally) the sinc-interpolated
         residual of the reference from the model."""
@@ -158,8 +164,12 @@ class PupilModel:
         n_v = (rows - 1) * oversampling // m + 1
         fine = self.flux * _sample(engine, img, u0 - fu, v0 - fv, n_u, n_v, oversampling)
         fine = fine + self.background
-        info = {"model": "pupil Zernike + square aperture", "oversampling": oversampling,
-                "residual_correction": residual_correction, "window_px": h_px}
+        info = {
+            "model": "pupil Zernike + square aperture",
+            "oversampling": oversampling,
+            "residual_correction": residual_correction,
+            "window_px": h_px,
+        }
         if residual_correction:
             coarse = self.flux * _sample(engine, img, u0 - fu, v0 - fv, cols, rows, m)
             resid = reference.samples - (coarse + self.background)
@@ -176,16 +186,24 @@ class PupilModel:
         cx = float(np.sum(samples * u[None, :]) / samples.sum())
         cy = float(np.sum(samples * v[:, None]) / samples.sum())
         prov = dict(reference.provenance)
-        prov.update(epsf_model={**info, "zernike_waves_rms": dict(self.zernike_waves_rms),
-                                "fill_factor": self.fill_factor,
-                                "rms_residual": self.rms_residual})
-        return ReferenceEpsf(samples, oversampling, u0, v0, cx, cy, reference.flux_adu, prov,
-                             half_width=4.0)
+        prov.update(
+            epsf_model={
+                **info,
+                "zernike_waves_rms": dict(self.zernike_waves_rms),
+                "fill_factor": self.fill_factor,
+                "rms_residual": self.rms_residual,
+            }
+        )
+        return ReferenceEpsf(
+            samples, oversampling, u0, v0, cx, cy, reference.flux_adu, prov, half_width=4.0
+        )
 
 
-def fit_pupil_model(reference: ReferenceEpsf, optics: PupilOptics,
-                    defocus_guesses_waves: tuple[float, ...] = (0.15, 0.35, 0.6, 0.9, 1.3),
-                    ) -> PupilModel:
+def fit_pupil_model(
+    reference: ReferenceEpsf,
+    optics: PupilOptics,
+    defocus_guesses_waves: tuple[float, ...] = (0.15, 0.35, 0.6, 0.9, 1.3),
+) -> PupilModel:
     """Fit Zernike terms, fill factor and shift to the reference samples (flux and background
     solved linearly at each step). Starts from the best of a few defocus values, both signs."""
     rows, cols = reference.samples.shape
@@ -226,8 +244,9 @@ def fit_pupil_model(reference: ReferenceEpsf, optics: PupilOptics,
         p0 = starts[0][1].copy()
         if i4 is not None:
             p0[i4] *= sign
-        sol = least_squares(resid, p0, bounds=(lower, upper), x_scale="jac", xtol=1e-10,
-                            ftol=1e-12, diff_step=1e-4)
+        sol = least_squares(
+            resid, p0, bounds=(lower, upper), x_scale="jac", xtol=1e-10, ftol=1e-12, diff_step=1e-4
+        )
         if best is None or sol.cost < best.cost:
             best = sol
     _, lin = model_and_linear(best.x)
@@ -274,13 +293,20 @@ def estimate_grid_offsets(
         ref = build_reference_epsf(imgs, dx, dy, sx, sy, half_width=half_width, actual=actual)
         fine = fit_pupil_model(ref, optics).tabulate(ref, residual_correction=False)
         fit = fit_shift(
-            fine.sampled(), imgs, np.full(k_img, -sx), np.full(k_img, -sy), dx.copy(), dy.copy(),
+            fine.sampled(),
+            imgs,
+            np.full(k_img, -sx),
+            np.full(k_img, -sy),
+            dx.copy(),
+            dy.copy(),
             n_iter=8,
         )
         ex = fit.sx - dx
         ey = fit.sy - dy
         actual = GridOffsets(
-            dx + ex - ex.mean(), dy + ey - ey.mean(), fit.flux / fit.flux.mean(),
+            dx + ex - ex.mean(),
+            dy + ey - ey.mean(),
+            fit.flux / fit.flux.mean(),
             method="pupil-model registration",
         )
     return actual

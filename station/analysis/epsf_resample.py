@@ -1,4 +1,5 @@
-"""Separable windowed-sinc resampling of a sampled ePSF and the batched shift fit (Cao et al. eq. 9, 11).
+"""Separable windowed-sinc resampling of a sampled ePSF and the batched shift fit
+(Cao et al. eq. 9, 11).
 
 A sampled ePSF is a table ``samples[l, k]`` (row ``l`` along y, column ``k`` along x) of the
 ePSF ``f(u, v)`` at ``u_k = origin_x_px + k * spacing_px``, ``v_l = origin_y_px + l * spacing_px``,
@@ -41,7 +42,7 @@ def _sinc_and_derivative(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def kernel_weights(
     t_px: np.ndarray, spacing_px: float, half_width: float | None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Kernel ``w(t)`` and ``dw/dt`` (per px) at offsets ``t_px`` (px) for a grid of ``spacing_px``."""
+    """Kernel ``w(t)`` and ``dw/dt`` (per px) at offsets ``t_px`` (px), grid of ``spacing_px``."""
     x = t_px / spacing_px
     s, ds = _sinc_and_derivative(x)
     if half_width is None:
@@ -55,7 +56,11 @@ def kernel_weights(
 
 
 def kernel_matrices(
-    pix_px: np.ndarray, star_px: np.ndarray, origin_px: float, spacing_px: float, n_samples: int,
+    pix_px: np.ndarray,
+    star_px: np.ndarray,
+    origin_px: float,
+    spacing_px: float,
+    n_samples: int,
     half_width: float | None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Kernel matrix ``K[n, p, k] = w(pix[n, p] - star[n] - u_k)`` and ``dK/dstar`` (per px).
@@ -107,13 +112,19 @@ def _sliding(kappa: np.ndarray, n_pix: int, n_samples: int, m: int) -> np.ndarra
     s0, s1 = kappa.strides
     base = kappa[:, (n_pix - 1) * m :]
     return np.lib.stride_tricks.as_strided(
-        base, shape=(kappa.shape[0], n_pix, n_samples), strides=(s0, -m * s1, s1),
+        base,
+        shape=(kappa.shape[0], n_pix, n_samples),
+        strides=(s0, -m * s1, s1),
         writeable=False,
     )
 
 
 def render(
-    epsf: SampledEpsf, x_pix: np.ndarray, y_pix: np.ndarray, sx: np.ndarray, sy: np.ndarray,
+    epsf: SampledEpsf,
+    x_pix: np.ndarray,
+    y_pix: np.ndarray,
+    sx: np.ndarray,
+    sy: np.ndarray,
     derivatives: bool = True,
 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Unit-flux model ``P[n, rows, cols]`` and ``dP/dsx``, ``dP/dsy`` for stars at ``(sx, sy)``.
@@ -121,12 +132,8 @@ def render(
     ``x_pix [n, cols]``, ``y_pix [n, rows]``: sensor coordinates of each window's pixel centres.
     """
     rows_t, cols_t = epsf.samples.shape
-    kx, dkx = kernel_matrices(
-        x_pix, sx, epsf.origin_x_px, epsf.spacing_px, cols_t, epsf.half_width
-    )
-    ky, dky = kernel_matrices(
-        y_pix, sy, epsf.origin_y_px, epsf.spacing_px, rows_t, epsf.half_width
-    )
+    kx, dkx = kernel_matrices(x_pix, sx, epsf.origin_x_px, epsf.spacing_px, cols_t, epsf.half_width)
+    ky, dky = kernel_matrices(y_pix, sy, epsf.origin_y_px, epsf.spacing_px, rows_t, epsf.half_width)
     n, h = ky.shape[:2]
     w = kx.shape[1]
     if not derivatives:
@@ -168,7 +175,8 @@ def fit_shift(
     Gauss-Newton on (sx, sy) with analytic derivatives, flux and background solved in closed form
     at every step (variable projection), vectorised over the batch. ``variance_fn(model_adu) ->
     variance_adu2`` gives weights, re-evaluated from the model after every step (the first
-    step is unweighted): iteratively reweighted least squares; None means unweighted, and the covariance is then scaled by the residual variance.
+    step is unweighted): iteratively reweighted least squares; None means unweighted, and the
+    covariance is then scaled by the residual variance.
     ``windows [n, h, w]`` ADU; ``col0, row0 [n]``: sensor position of pixel [0, 0]. A star is
     ``converged`` when its last step was below ``tol_px``; iteration stops early when all steps
     are below ``tol_px / 100``.
@@ -197,8 +205,13 @@ def fit_shift(
         bg = (s_pp * s_1d - s_p1 * s_pd) / det
         model = flux[:, None] * p + bg[:, None]
         jac = np.stack(
-            [p, np.ones_like(p), flux[:, None] * px.reshape(n, -1),
-             flux[:, None] * py.reshape(n, -1)], axis=2,
+            [
+                p,
+                np.ones_like(p),
+                flux[:, None] * px.reshape(n, -1),
+                flux[:, None] * py.reshape(n, -1),
+            ],
+            axis=2,
         )
         jw = jac * weights[:, :, None]
         hess = np.matmul(jw.transpose(0, 2, 1), jac)

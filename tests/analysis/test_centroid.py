@@ -45,8 +45,12 @@ def star_batch(n, seed=0, flux=2e4, bg=100.0, size=5, spread=0.5):
     row0 = rng.integers(10, 1000, n).astype(float)
     x = col0 + (size - 1) / 2 + rng.uniform(-spread, spread, n)
     y = row0 + (size - 1) / 2 + rng.uniform(-spread, spread, n)
-    win = np.array([gauss_pixels(a, b, c, r, size, size, flux=flux) + bg
-                    for a, b, c, r in zip(x, y, col0, row0, strict=True)])
+    win = np.array(
+        [
+            gauss_pixels(a, b, c, r, size, size, flux=flux) + bg
+            for a, b, c, r in zip(x, y, col0, row0, strict=True)
+        ]
+    )
     return win, col0, row0, x, y
 
 
@@ -106,8 +110,9 @@ def test_cog_sine_removes_fitted_s_curve():
     cx = fit_sine_compensation(cal_x, base.x_px, harmonics=2)
     cy = fit_sine_compensation(cal_y, base.y_px, harmonics=2)
     raw = make_centroider("cog_threshold", threshold_sigma=0.0)(win, c0, r0)
-    comp = make_centroider("cog_sine", compensation_x=cx, compensation_y=cy,
-                           threshold_sigma=0.0)(win, c0, r0)
+    comp = make_centroider("cog_sine", compensation_x=cx, compensation_y=cy, threshold_sigma=0.0)(
+        win, c0, r0
+    )
     assert np.std(comp.x_px - x) < 0.2 * np.std(raw.x_px - x)
 
 
@@ -137,8 +142,7 @@ def test_resampling_reaches_cramer_rao_bound_on_gaussian(reference):
     mean_e = gauss_pixels(x, y, 18, 28, 5, 5, flux=flux) + bg
     frames = rng.poisson(mean_e, (n, 5, 5)) + rng.normal(0, read_e, (n, 5, 5))
     res = make_centroider("resampling", reference, noise=noise)(frames, 18, 28)
-    crb = cramer_rao_position(lambda a, b: gauss_pixels(a, b, 18, 28, 5, 5), x, y, flux, bg,
-                              read_e)
+    crb = cramer_rao_position(lambda a, b: gauss_pixels(a, b, 18, 28, 5, 5), x, y, flux, bg, read_e)
     tol = 4 * np.sqrt(1 / (2 * n))
     assert np.std(res.x_px) / crb.sigma_x_px == pytest.approx(1.0, abs=tol + 0.02)
     assert np.std(res.y_px) / crb.sigma_y_px == pytest.approx(1.0, abs=tol + 0.02)
@@ -147,8 +151,15 @@ def test_resampling_reaches_cramer_rao_bound_on_gaussian(reference):
     crb_ref = cramer_rao_position(model, x, y, flux, bg, read_e)
     assert crb_ref.sigma_x_px == pytest.approx(crb.sigma_x_px, rel=1e-3)
     # nuisance parameters cost information
-    fixed = cramer_rao_position(lambda a, b: gauss_pixels(a, b, 18, 28, 5, 5), x, y, flux, bg,
-                                read_e, free_flux_background=False)
+    fixed = cramer_rao_position(
+        lambda a, b: gauss_pixels(a, b, 18, 28, 5, 5),
+        x,
+        y,
+        flux,
+        bg,
+        read_e,
+        free_flux_background=False,
+    )
     assert fixed.sigma_x_px < crb.sigma_x_px
 
 

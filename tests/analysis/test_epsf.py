@@ -37,8 +37,10 @@ def grid(m=4):
 
 def grid_images(dx, dy, star=(3.0, 3.0), size=7, flux=1000.0, sigma=SIGMA):
     return np.array(
-        [gauss_pixels(star[0] + a, star[1] + b, 0, 0, size, size, sigma, flux)
-         for a, b in zip(dx, dy, strict=True)]
+        [
+            gauss_pixels(star[0] + a, star[1] + b, 0, 0, size, size, sigma, flux)
+            for a, b in zip(dx, dy, strict=True)
+        ]
     )
 
 
