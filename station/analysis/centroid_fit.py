@@ -15,7 +15,7 @@ from station.analysis.centroid import (
 )
 from station.analysis.epsf import ReferenceEpsf
 from station.analysis.epsf_model import PupilOptics, fit_pupil_model
-from station.analysis.epsf_resample import fit_shift
+from station.analysis.epsf_resample import fit_shift, solve_regularised
 
 
 def _initial_guess(data, col0, row0):
@@ -150,8 +150,9 @@ class GaussCentroider(Centroider):
         xs = col0[:, None] + np.arange(w)[None, :]
         ys = row0[:, None] + np.arange(h)[None, :]
         x0, y0, level, signal, total = _initial_guess(data, col0, row0)
-        mxx = np.einsum("nrc,nc->n", signal, (xs - x0[:, None]) ** 2) / total
-        myy = np.einsum("nrc,nr->n", signal, (ys - y0[:, None]) ** 2) / total
+        safe = np.where(total > 0, total, 1.0)
+        mxx = np.einsum("nrc,nc->n", signal, (xs - x0[:, None]) ** 2) / safe
+        myy = np.einsum("nrc,nr->n", signal, (ys - y0[:, None]) ** 2) / safe
         sg0 = np.sqrt(np.clip(0.5 * (mxx + myy) - 1 / 12, 0.09, 4.0))
         theta = np.stack([x0, y0, sg0, sg0, total, level], axis=1)
         d = data.reshape(n, -1)
@@ -165,7 +166,7 @@ class GaussCentroider(Centroider):
             hess = np.matmul(jw.transpose(0, 2, 1), jac)
             grad = np.einsum("npk,np->nk", jw, d - model)
             damp = hess + lam[:, None, None] * np.eye(6) * np.diagonal(hess, 0, 1, 2)[:, :, None]
-            step = np.linalg.solve(damp, grad[:, :, None])[:, :, 0]
+            step = solve_regularised(damp, grad)
             trial = theta + step
             trial[:, 2:4] = np.clip(trial[:, 2:4], 0.05, 10.0)
             m_t, j_t = self._model(trial, xs, ys)
@@ -180,7 +181,7 @@ class GaussCentroider(Centroider):
                 wts = 1.0 / var_fn(model)
                 chi2 = np.sum(wts * (d - model) ** 2, 1)
         jw = jac * wts[:, :, None]
-        cov = np.linalg.inv(np.matmul(jw.transpose(0, 2, 1), jac))
+        cov = solve_regularised(np.matmul(jw.transpose(0, 2, 1), jac), None)
         if var_fn is None:
             cov = cov * (chi2 / max(h * w - 6, 1))[:, None, None]
         return CentroidResult(

@@ -33,6 +33,7 @@ class GridOffsets:
     dy_px: np.ndarray
     relative_flux: np.ndarray
     method: str = ""
+    images_at_nominal: np.ndarray | None = None  # [M*M, h, w] moved by a model, if one was used
 
 
 @dataclass
@@ -231,7 +232,11 @@ def corrected_table(
 ) -> np.ndarray:
     """Interleaved table at the nominal grid from images at ``actual`` offsets and fluxes:
     ``f(nominal) = f(actual + e) ~ g + e . grad f`` with ``e = actual - commanded``, the
-    gradient taken from the table itself (iterated ``n_iter`` times)."""
+    gradient taken from the table itself (iterated ``n_iter`` times). If ``actual`` carries
+    ``images_at_nominal`` (moved with a model), those are interleaved instead."""
+    if actual.images_at_nominal is not None:
+        return interleave(np.asarray(actual.images_at_nominal, float), dx_px, dy_px, star_x,
+                          star_y)[0]
     imgs = np.asarray(images, float) / np.asarray(actual.relative_flux, float)[:, None, None]
     ex = np.asarray(actual.dx_px, float) - dx_px
     ey = np.asarray(actual.dy_px, float) - dy_px

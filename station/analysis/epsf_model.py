@@ -22,7 +22,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from station.analysis.epsf import GridOffsets, ReferenceEpsf, build_reference_epsf
-from station.analysis.epsf_resample import fit_shift, kernel_weights
+from station.analysis.epsf_resample import fit_shift, kernel_weights, render
 from station.errors import AnalysisError
 
 
@@ -289,24 +289,19 @@ def estimate_grid_offsets(
     sx = (w - 1) / 2.0 if star_x is None else float(star_x)
     sy = (h - 1) / 2.0 if star_y is None else float(star_y)
     actual = None
+    cols = np.full(k_img, -sx)[:, None] + np.arange(w)[None, :]
+    rows = np.full(k_img, -sy)[:, None] + np.arange(h)[None, :]
     for _ in range(n_iter):
         ref = build_reference_epsf(imgs, dx, dy, sx, sy, half_width=half_width, actual=actual)
         fine = fit_pupil_model(ref, optics).tabulate(ref, residual_correction=False)
-        fit = fit_shift(
-            fine.sampled(),
-            imgs,
-            np.full(k_img, -sx),
-            np.full(k_img, -sy),
-            dx.copy(),
-            dy.copy(),
-            n_iter=8,
-        )
-        ex = fit.sx - dx
-        ey = fit.sy - dy
-        actual = GridOffsets(
-            dx + ex - ex.mean(),
-            dy + ey - ey.mean(),
-            fit.flux / fit.flux.mean(),
-            method="pupil-model registration",
-        )
+        table = fine.sampled()
+        fit = fit_shift(table, imgs, cols[:, 0], rows[:, 0], dx.copy(), dy.copy(), n_iter=8)
+        shift_x = fit.sx - np.mean(fit.sx - dx)
+        shift_y = fit.sy - np.mean(fit.sy - dy)
+        rel = fit.flux / fit.flux.mean()
+        # move each image to its nominal node with the model: g + F (f(nominal) - f(actual))
+        at_nominal = render(table, cols, rows, dx, dy, derivatives=False)[0]
+        at_actual = render(table, cols, rows, shift_x, shift_y, derivatives=False)[0]
+        moved = imgs / rel[:, None, None] + fit.flux.mean() * (at_nominal - at_actual)
+        actual = GridOffsets(shift_x, shift_y, rel, "pupil-model registration", moved)
     return actual

@@ -146,6 +146,18 @@ def render(
     return out[:, :h, :w], out[:, :h, w:], out[:, h:, :w]
 
 
+def solve_regularised(hess: np.ndarray, grad: np.ndarray | None) -> np.ndarray:
+    """Batched ``hess^-1 grad`` (or ``hess^-1`` when ``grad`` is None) with a 1e-12 relative
+    ridge so that an empty window (singular normal matrix) gives a finite, flagged result."""
+    k = hess.shape[-1]
+    scale = np.trace(hess, axis1=1, axis2=2) / k
+    ridge = np.where(np.isfinite(scale) & (scale > 0), scale, 1.0) * 1e-12
+    h = np.nan_to_num(hess) + ridge[:, None, None] * np.eye(k)
+    if grad is None:
+        return np.linalg.inv(h)
+    return np.linalg.solve(h, np.nan_to_num(grad)[:, :, None])[:, :, 0]
+
+
 @dataclass(frozen=True)
 class ShiftFit:
     """Batched fit result: star reference positions (sensor px), flux, background, covariance."""
@@ -219,7 +231,7 @@ def fit_shift(
         if it == n_iter or np.all(last_step < tol_px * 1e-2):
             break
         grad = np.einsum("npk,np->nk", jw, resid)
-        step = np.linalg.solve(hess, grad[:, :, None])[:, :, 0]
+        step = solve_regularised(hess, grad)
         dsx = np.clip(step[:, 2], -0.5, 0.5)
         dsy = np.clip(step[:, 3], -0.5, 0.5)
         sx += dsx
@@ -228,7 +240,7 @@ def fit_shift(
         if variance_fn is not None:
             weights = 1.0 / variance_fn(model)
     chi2 = np.sum(weights * resid**2, 1)
-    cov = np.linalg.inv(hess)
+    cov = solve_regularised(hess, None)
     if variance_fn is None:
         dof = max(h * w - 4, 1)
         cov = cov * (chi2 / dof)[:, None, None]

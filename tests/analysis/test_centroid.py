@@ -38,7 +38,7 @@ def reference():
     return build_reference_epsf(imgs, dx, dy)
 
 
-def star_batch(n, seed=0, flux=2e4, bg=100.0, size=5, spread=0.5):
+def star_batch(n, seed=0, flux=2e4, bg=100.0, size=5, spread=0.5, sigma=SIGMA):
     """Stars at random sub-pixel positions in windows at random sensor places."""
     rng = np.random.default_rng(seed)
     col0 = rng.integers(10, 1000, n).astype(float)
@@ -47,7 +47,7 @@ def star_batch(n, seed=0, flux=2e4, bg=100.0, size=5, spread=0.5):
     y = row0 + (size - 1) / 2 + rng.uniform(-spread, spread, n)
     win = np.array(
         [
-            gauss_pixels(a, b, c, r, size, size, flux=flux) + bg
+            gauss_pixels(a, b, c, r, size, size, sigma, flux) + bg
             for a, b, c, r in zip(x, y, col0, row0, strict=True)
         ]
     )
@@ -78,15 +78,20 @@ def test_model_fits_are_exact_on_noise_free_gaussians(reference):
 
 
 def test_cog_family_biases_and_background(reference):
-    win, c0, r0, x, y = star_batch(300, bg=0.0)
+    win, c0, r0, x, y = star_batch(300, bg=0.0, sigma=0.3)
     plain = make_centroider("cog")(win, c0, r0)
     err = plain.x_px - x
     assert 1e-3 < np.std(err) < 0.05  # the S-curve of a sampled spot
     thr = make_centroider("cog_threshold", threshold_sigma=0.0)(win + 50.0, c0, r0)
     np.testing.assert_allclose(thr.background, 50.0, atol=0.1)
-    # a background pulls the plain CoG to the window centre; the thresholded one is immune
+    # a background pulls the plain CoG towards the window centre (by bg * 25 / total = 6 %);
+    # the background-subtracted one follows the background-free CoG
+    def pull(res):
+        return np.polyfit(x - (c0 + 2), res.x_px - x, 1)[0]
+
     biased = make_centroider("cog")(win + 50.0, c0, r0)
-    assert np.std(biased.x_px - x) > 3 * np.std(thr.x_px - x)
+    assert pull(biased) - pull(plain) == pytest.approx(-50 * 25 / (2e4 + 50 * 25), abs=0.01)
+    assert abs(pull(thr) - pull(plain)) < 0.002
     clip = make_centroider("cog_threshold", background="sigma_clip")(win + 50.0, c0, r0)
     assert np.std(clip.x_px - x) < 0.1
 
@@ -104,8 +109,8 @@ def test_sine_compensation_fit_and_inversion():
 
 
 def test_cog_sine_removes_fitted_s_curve():
-    win, c0, r0, x, y = star_batch(400, bg=0.0, seed=1)
-    cal_w, cal_c, cal_r, cal_x, cal_y = star_batch(400, bg=0.0, seed=2)
+    win, c0, r0, x, y = star_batch(400, bg=0.0, seed=1, sigma=0.3)
+    cal_w, cal_c, cal_r, cal_x, cal_y = star_batch(400, bg=0.0, seed=2, sigma=0.3)
     base = make_centroider("cog_threshold", threshold_sigma=0.0)(cal_w, cal_c, cal_r)
     cx = fit_sine_compensation(cal_x, base.x_px, harmonics=2)
     cy = fit_sine_compensation(cal_y, base.y_px, harmonics=2)
@@ -116,8 +121,10 @@ def test_cog_sine_removes_fitted_s_curve():
     assert np.std(comp.x_px - x) < 0.2 * np.std(raw.x_px - x)
 
 
-@pytest.mark.parametrize("name", ["gauss", "resampling", "cog_threshold"])
-def test_standard_errors_match_scatter(name, reference):
+@pytest.mark.parametrize(
+    ("name", "options"), [("gauss", {}), ("resampling", {}), ("cog_threshold", {"threshold_sigma": 0})]
+)
+def test_standard_errors_match_scatter(name, options, reference):
     """Reported sigma vs the scatter over 600 noisy frames of one star (4-sigma bounds)."""
     gain, read, bias = 2.0, 3.0, 100.0
     noise = NoiseModel(np.sqrt(read**2 + 1 / 12), gain, bias)
@@ -126,7 +133,7 @@ def test_standard_errors_match_scatter(name, reference):
     mean_e = gauss_pixels(50.2, 60.7, 48, 58, 5, 5, flux=8000) + 20.0
     frames = (rng.poisson(mean_e, (n, 5, 5)) + rng.normal(0, read * gain, (n, 5, 5))) / gain
     frames = np.rint(frames + bias)
-    res = make_centroider(name, reference, noise=noise)(frames, 48, 58)
+    res = make_centroider(name, reference, noise=noise, **options)(frames, 48, 58)
     assert res.ok.mean() > 0.99
     tol = 4 * np.sqrt(1 / (2 * n))  # relative error of a standard deviation
     for est, sig in ((res.x_px, res.sigma_x_px), (res.y_px, res.sigma_y_px)):
