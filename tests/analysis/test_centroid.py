@@ -122,7 +122,8 @@ def test_cog_sine_removes_fitted_s_curve():
 
 
 @pytest.mark.parametrize(
-    ("name", "options"), [("gauss", {}), ("resampling", {}), ("cog_threshold", {"threshold_sigma": 0})]
+    ("name", "options"),
+    [("gauss", {}), ("resampling", {}), ("cog_threshold", {"threshold_sigma": 0})],
 )
 def test_standard_errors_match_scatter(name, options, reference):
     """Reported sigma vs the scatter over 600 noisy frames of one star (4-sigma bounds)."""
