@@ -84,6 +84,7 @@ def test_cog_family_biases_and_background(reference):
     assert 1e-3 < np.std(err) < 0.05  # the S-curve of a sampled spot
     thr = make_centroider("cog_threshold", threshold_sigma=0.0)(win + 50.0, c0, r0)
     np.testing.assert_allclose(thr.background, 50.0, atol=0.1)
+
     # a background pulls the plain CoG towards the window centre (by bg * 25 / total = 6 %);
     # the background-subtracted one follows the background-free CoG
     def pull(res):
