@@ -235,8 +235,9 @@ def corrected_table(
     gradient taken from the table itself (iterated ``n_iter`` times). If ``actual`` carries
     ``images_at_nominal`` (moved with a model), those are interleaved instead."""
     if actual.images_at_nominal is not None:
-        return interleave(np.asarray(actual.images_at_nominal, float), dx_px, dy_px, star_x,
-                          star_y)[0]
+        return interleave(
+            np.asarray(actual.images_at_nominal, float), dx_px, dy_px, star_x, star_y
+        )[0]
     imgs = np.asarray(images, float) / np.asarray(actual.relative_flux, float)[:, None, None]
     ex = np.asarray(actual.dx_px, float) - dx_px
     ey = np.asarray(actual.dy_px, float) - dy_px

@@ -38,8 +38,12 @@ def renderer(case):
 def reference_grid(rend, m=4):
     offs = -0.5 + np.arange(m) / m
     dx, dy = (a.ravel() for a in np.meshgrid(offs, offs))
-    imgs = np.array([rend.render(X0 + a, Y0 + b, (X0 - 3, Y0 - 3, 7, 7), 1e5)
-                     for a, b in zip(dx, dy, strict=True)])
+    imgs = np.array(
+        [
+            rend.render(X0 + a, Y0 + b, (X0 - 3, Y0 - 3, 7, 7), 1e5)
+            for a, b in zip(dx, dy, strict=True)
+        ]
+    )
     return imgs, dx, dy
 
 
@@ -51,8 +55,12 @@ def bench(request):
     ref = build_reference_epsf(imgs, dx, dy)
     t = np.linspace(-0.5, 0.5, 21)
     tx, ty = (a.ravel() for a in np.meshgrid(t, t))
-    win = np.array([rend.render(X0 + a, Y0 + b, (X0 - 2, Y0 - 2, 5, 5), 1e5)
-                    for a, b in zip(tx, ty, strict=True)])
+    win = np.array(
+        [
+            rend.render(X0 + a, Y0 + b, (X0 - 2, Y0 - 2, 5, 5), 1e5)
+            for a, b in zip(tx, ty, strict=True)
+        ]
+    )
     on_grid = np.isin(np.round(tx, 6), np.round(dx, 6)) & np.isin(np.round(ty, 6), np.round(dy, 6))
     results = {}
     for name in ("cog", "resampling", "epsf_model"):
@@ -75,8 +83,11 @@ def test_systematic_errors_meet_targets(bench):
     rms = {k: sys_rms(*v) for k, v in results.items()}
     # the model algorithm is also judged on the 425 positions that built nothing it uses
     off = sys_rms(*results["epsf_model"], keep=~on_grid)
-    print(f"\n[{case}] systematic RMS px: " + ", ".join(f"{k} {v:.4f}" for k, v in rms.items())
-          + f", epsf_model off-grid {off:.4f}")
+    print(
+        f"\n[{case}] systematic RMS px: "
+        + ", ".join(f"{k} {v:.4f}" for k, v in rms.items())
+        + f", epsf_model off-grid {off:.4f}"
+    )
     if cog_t is not None:
         assert rms["cog"] == pytest.approx(cog_t, rel=0.10)  # the paper's CoG figure
     if res_t is not None:
@@ -93,9 +104,19 @@ def test_resampling_random_error_near_cramer_rao_bound():
     rend, _ = renderer("defocus")
     ref = build_reference_epsf(*reference_grid(rend))
     gain, read_e, bg_e = 4.0, 5.0, 20.0
-    det = Detector(DetectorSpec(read_noise_e=read_e, gain_e_per_adu=gain, bias_adu=100,
-                                bit_depth=16, full_well_e=1e7, dark_current_e_per_s=0.0),
-                   256, 256, seed=1)
+    det = Detector(
+        DetectorSpec(
+            read_noise_e=read_e,
+            gain_e_per_adu=gain,
+            bias_adu=100,
+            bit_depth=16,
+            full_well_e=1e7,
+            dark_current_e_per_s=0.0,
+        ),
+        256,
+        256,
+        seed=1,
+    )
     read_eff = np.hypot(read_e, gain / np.sqrt(12))  # ADC rounding adds gain^2 / 12
     cen = make_centroider("resampling", ref, noise=NoiseModel(read_eff / gain, gain, 100.0))
     roi = (X0 - 2, Y0 - 2, 5, 5)
@@ -108,24 +129,39 @@ def test_resampling_random_error_near_cramer_rao_bound():
             x, y = X0 + px, Y0 + py
             unit = rend.render(x, y, roi, 1.0)
             flux = star_e / unit.sum()
-            frames = np.array([
-                det.expose(unit * flux, 0.0, roi, frame_rng(7, snr * 10 + k, f), background_e=bg_e)
-                for f in range(n)
-            ]).astype(float)
+            frames = np.array(
+                [
+                    det.expose(
+                        unit * flux, 0.0, roi, frame_rng(7, snr * 10 + k, f), background_e=bg_e
+                    )
+                    for f in range(n)
+                ]
+            ).astype(float)
             res = cen(frames, roi[0], roi[1])
             assert res.ok.mean() >= 0.98  # a few low-SNR fits take more than 6 iterations
-            crb = cramer_rao_position(lambda a, b: rend.render(a, b, roi, 1.0), x, y, flux, bg_e,
-                                      read_eff)
+            crb = cramer_rao_position(
+                lambda a, b: rend.render(a, b, roi, 1.0), x, y, flux, bg_e, read_eff
+            )
             # local slope of the estimator's systematic error (a biased estimator's bound
             # is |slope| * CRB), from noise-free frames 0.01 px apart
             d = 0.01
-            clean = np.array([rend.render(x + s, y + t, roi, flux) + bg_e
-                              for s, t in ((-d, 0), (d, 0), (0, -d), (0, d))]) / gain + 100
+            clean = (
+                np.array(
+                    [
+                        rend.render(x + s, y + t, roi, flux) + bg_e
+                        for s, t in ((-d, 0), (d, 0), (0, -d), (0, d))
+                    ]
+                )
+                / gain
+                + 100
+            )
             cr = cen(clean, roi[0], roi[1])
             slope_x = (cr.x_px[1] - cr.x_px[0]) / (2 * d)
             slope_y = (cr.y_px[3] - cr.y_px[2]) / (2 * d)
-            for est, bound, slope, axis in ((res.x_px, crb.sigma_x_px, slope_x, "x"),
-                                            (res.y_px, crb.sigma_y_px, slope_y, "y")):
+            for est, bound, slope, axis in (
+                (res.x_px, crb.sigma_x_px, slope_x, "x"),
+                (res.y_px, crb.sigma_y_px, slope_y, "y"),
+            ):
                 ratio = np.std(est[res.ok]) / bound
                 print(f"SNR {snr} pos {k} {axis}: std/CRB {ratio:.3f} (slope {slope:.3f})")
                 assert ratio <= 1.15
