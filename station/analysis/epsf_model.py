@@ -203,9 +203,11 @@ def fit_pupil_model(
     reference: ReferenceEpsf,
     optics: PupilOptics,
     defocus_guesses_waves: tuple[float, ...] = (0.15, 0.35, 0.6, 0.9, 1.3),
+    start: PupilModel | None = None,
 ) -> PupilModel:
     """Fit Zernike terms, fill factor and shift to the reference samples (flux and background
-    solved linearly at each step). Starts from the best of a few defocus values, both signs."""
+    solved linearly at each step). Starts from the best of a few defocus values, both signs,
+    or from ``start`` (a model fitted before, e.g. to a nearby reference)."""
     rows, cols = reference.samples.shape
     m = reference.oversampling
     engine = _Engine(optics, max(rows, cols) // m, m)
@@ -228,6 +230,15 @@ def fit_pupil_model(
 
     i4 = optics.noll.index(4) if 4 in optics.noll else None
     starts = []
+    if start is not None:
+        p = np.r_[
+            [start.zernike_waves_rms.get(j, 0.0) for j in optics.noll],
+            np.sqrt(start.fill_factor),
+            start.shift_x_px,
+            start.shift_y_px,
+        ]
+        starts.append((0.0, p))
+        defocus_guesses_waves = ()
     for d in defocus_guesses_waves:
         p = np.zeros(n_z + 3)
         p[n_z] = 0.9
@@ -240,7 +251,7 @@ def fit_pupil_model(
     lower = np.r_[np.full(n_z, -3.0), 0.05, -2.0, -2.0]
     upper = np.r_[np.full(n_z, 3.0), 1.0, 2.0, 2.0]
     best = None
-    for sign in (1.0, -1.0):
+    for sign in (1.0,) if start is not None else (1.0, -1.0):
         p0 = starts[0][1].copy()
         if i4 is not None:
             p0[i4] *= sign
@@ -289,11 +300,13 @@ def estimate_grid_offsets(
     sx = (w - 1) / 2.0 if star_x is None else float(star_x)
     sy = (h - 1) / 2.0 if star_y is None else float(star_y)
     actual = None
+    model = None
     cols = np.full(k_img, -sx)[:, None] + np.arange(w)[None, :]
     rows = np.full(k_img, -sy)[:, None] + np.arange(h)[None, :]
     for _ in range(n_iter):
         ref = build_reference_epsf(imgs, dx, dy, sx, sy, half_width=half_width, actual=actual)
-        fine = fit_pupil_model(ref, optics).tabulate(ref, residual_correction=False)
+        model = fit_pupil_model(ref, optics, start=model)
+        fine = model.tabulate(ref, residual_correction=False)
         table = fine.sampled()
         fit = fit_shift(table, imgs, cols[:, 0], rows[:, 0], dx.copy(), dy.copy(), n_iter=8)
         shift_x = fit.sx - np.mean(fit.sx - dx)

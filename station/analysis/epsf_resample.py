@@ -181,6 +181,7 @@ def fit_shift(
     variance_fn=None,
     n_iter: int = 6,
     tol_px: float = 1e-4,
+    chunk: int = 1024,
 ) -> ShiftFit:
     """Least squares (eq. 11) of ``flux * f(X - sx, Y - sy) + background`` to each window.
 
@@ -190,11 +191,34 @@ def fit_shift(
     step is unweighted): iteratively reweighted least squares; None means unweighted, and the
     covariance is then scaled by the residual variance.
     ``windows [n, h, w]`` ADU; ``col0, row0 [n]``: sensor position of pixel [0, 0]. A star is
-    ``converged`` when its last step was below ``tol_px``; iteration stops early when all steps
-    are below ``tol_px / 100``.
+    ``converged`` when its last step was below ``tol_px`` or 2 % of its standard error;
+    iteration stops early when all steps are below ``tol_px / 100`` or 0.5 % of their error.
+    Batches are processed in chunks of ``chunk`` stars (working arrays stay in cache).
     """
     data = np.asarray(windows, dtype=float)
     n, h, w = data.shape
+    if n > chunk:
+        parts = [
+            fit_shift(
+                epsf,
+                data[i : i + chunk],
+                np.asarray(col0)[i : i + chunk],
+                np.asarray(row0)[i : i + chunk],
+                np.asarray(sx0)[i : i + chunk],
+                np.asarray(sy0)[i : i + chunk],
+                variance_fn,
+                n_iter,
+                tol_px,
+                chunk,
+            )
+            for i in range(0, n, chunk)
+        ]
+        return ShiftFit(
+            *(
+                np.concatenate([getattr(p, f) for p in parts])
+                for f in ("sx", "sy", "flux", "background", "cov", "chi2", "converged")
+            )
+        )
     x_pix = np.asarray(col0, float)[:, None] + np.arange(w)[None, :]
     y_pix = np.asarray(row0, float)[:, None] + np.arange(h)[None, :]
     sx = np.asarray(sx0, float).copy()
@@ -228,7 +252,10 @@ def fit_shift(
         jw = jac * weights[:, :, None]
         hess = np.matmul(jw.transpose(0, 2, 1), jac)
         resid = d - model
-        if it == n_iter or np.all(last_step < tol_px * 1e-2):
+        # stop when every step is below tol_px / 100 or 0.5 % of a lower bound of its error
+        scale = 1.0 if variance_fn is not None else np.sum(resid**2, 1) / max(h * w - 4, 1)
+        sig_lo = np.sqrt(scale / np.maximum(hess[:, 2, 2], hess[:, 3, 3]))
+        if it == n_iter or np.all(last_step < np.maximum(tol_px * 1e-2, 5e-3 * sig_lo)):
             break
         grad = np.einsum("npk,np->nk", jw, resid)
         step = solve_regularised(hess, grad)
@@ -244,4 +271,6 @@ def fit_shift(
     if variance_fn is None:
         dof = max(h * w - 4, 1)
         cov = cov * (chi2 / dof)[:, None, None]
-    return ShiftFit(sx, sy, flux, bg, cov, chi2, last_step < tol_px)
+    sigma = np.sqrt(np.maximum(cov[:, 2, 2], cov[:, 3, 3]))
+    converged = last_step < np.maximum(tol_px, 0.02 * np.nan_to_num(sigma))
+    return ShiftFit(sx, sy, flux, bg, cov, chi2, converged)

@@ -138,7 +138,7 @@ def test_resampling_random_error_near_cramer_rao_bound():
                 ]
             ).astype(float)
             res = cen(frames, roi[0], roi[1])
-            assert res.ok.mean() >= 0.98  # a few low-SNR fits take more than 6 iterations
+            assert res.ok.mean() >= 0.98
             crb = cramer_rao_position(
                 lambda a, b: rend.render(a, b, roi, 1.0), x, y, flux, bg_e, read_eff
             )

@@ -1,0 +1,227 @@
+"""Centroid speed and accuracy on one core: every algorithm, batch of 10,000 and one star at a
+time, against photutils' PSF fitting (PSFPhotometry + ImagePSF from the same reference).
+
+Stars: the paper's optics (10 um pixels, fill 0.81, 600 nm, F/1.2, defocus 0.6 wave RMS) from the
+simulator, 5 x 5 windows at random sub-pixel positions, shot + read noise at SNR ~100 (200
+distinct positions, independent noise per star). Errors are RMS over both axes against truth.
+
+    .venv/bin/python bench/centroid_speed.py [--quick]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from sim_backend.detector import Detector, DetectorSpec  # noqa: E402
+from sim_backend.optics import OpticsSpec  # noqa: E402
+from sim_backend.rng import frame_rng  # noqa: E402
+from sim_backend.spot import PixelSpec, SpotRenderer  # noqa: E402
+from station.analysis.centroid import NoiseModel, fit_sine_compensation, make_centroider  # noqa: E402
+from station.analysis.epsf import build_reference_epsf  # noqa: E402
+from station.analysis.epsf_model import PupilOptics  # noqa: E402
+
+X0 = Y0 = 100
+GAIN, READ_E, BG_E, BIAS = 1.0, 5.0, 20.0, 100.0
+
+
+def make_stars(rend, n, n_pos, snr, seed):
+    """Windows [n, 5, 5] ADU, col0, row0 and true (x, y); flux set for the wanted SNR."""
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(-0.5, 0.5, (n_pos, 2))
+    roi = (X0 - 2, Y0 - 2, 5, 5)
+    c = 25 * (BG_E + READ_E**2)
+    star_e = (snr**2 + np.sqrt(snr**4 + 4 * snr**2 * c)) / 2
+    units = [rend.render(X0 + p[0], Y0 + p[1], roi, 1.0) for p in pos]
+    det = Detector(
+        DetectorSpec(
+            read_noise_e=READ_E,
+            gain_e_per_adu=GAIN,
+            bias_adu=BIAS,
+            bit_depth=16,
+            full_well_e=1e7,
+            dark_current_e_per_s=0.0,
+        ),
+        256,
+        256,
+        seed=seed,
+    )
+    idx = np.arange(n) % n_pos
+    win = np.array(
+        [
+            det.expose(
+                units[i] * star_e / units[i].sum(),
+                0.0,
+                roi,
+                frame_rng(seed, 0, k),
+                background_e=BG_E,
+            )
+            for k, i in enumerate(idx)
+        ]
+    ).astype(float)
+    return win, X0 + pos[idx, 0], Y0 + pos[idx, 1]
+
+
+def time_batch(cen, win, repeats):
+    ts = []
+    res = None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        res = cen(win, X0 - 2, Y0 - 2)
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)) / len(win), res
+
+
+def time_single(cen, win, n_single):
+    ts = []
+    for k in range(n_single):
+        t0 = time.perf_counter()
+        cen(win[k], X0 - 2, Y0 - 2)
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def rms_err(x, y, tx, ty):
+    return float(np.sqrt(0.5 * np.mean((x - tx) ** 2 + (y - ty) ** 2)))
+
+
+def photutils_peer(ref, win, tx, ty, noise):
+    """PSFPhotometry on a mosaic of the windows, background given, weighted by the noise."""
+    from astropy.table import Table
+    from photutils.psf import ImagePSF, PSFPhotometry
+
+    n = len(win)
+    side = int(np.ceil(np.sqrt(n)))
+    tile = 9  # each 5 x 5 window in the middle of a 9 x 9 tile; the ring is masked
+    mosaic = np.zeros((tile * side, tile * side))
+    err = np.ones_like(mosaic)
+    mask = np.ones_like(mosaic, dtype=bool)
+    bg_adu = BIAS + BG_E / GAIN
+    col_off = np.empty(n)
+    row_off = np.empty(n)
+    for k in range(n):
+        r, c = divmod(k, side)
+        sl = (slice(tile * r + 2, tile * r + 7), slice(tile * c + 2, tile * c + 7))
+        mosaic[sl] = win[k] - bg_adu
+        err[sl] = np.sqrt(noise.variance_adu2(win[k]))
+        mask[sl] = False
+        col_off[k], row_off[k] = tile * c + 2 - (X0 - 2), tile * r + 2 - (Y0 - 2)
+    origin = (-ref.origin_x_px * ref.oversampling, -ref.origin_y_px * ref.oversampling)
+    psf = ImagePSF(ref.samples, oversampling=ref.oversampling, origin=origin)
+    cog = make_centroider("cog_threshold")(win, X0 - 2, Y0 - 2)
+    init = Table(
+        {
+            "x": cog.x_px - ref.centroid_x_px + col_off,
+            "y": cog.y_px - ref.centroid_y_px + row_off,
+            "flux": win.sum(axis=(1, 2)) - 25 * bg_adu,
+        }
+    )
+    # a 7 x 7 cutout holds the whole 5 x 5 window wherever the initial guess rounds to
+    phot = PSFPhotometry(psf, fit_shape=(7, 7), aperture_radius=2.5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t0 = time.perf_counter()
+        tab = phot(mosaic, mask=mask, error=err, init_params=init)
+        dt = (time.perf_counter() - t0) / n
+    x = np.asarray(tab["x_fit"]) - col_off + ref.centroid_x_px
+    y = np.asarray(tab["y_fit"]) - row_off + ref.centroid_y_px
+    return dt, rms_err(x, y, tx, ty)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="2,000 stars, fewer repeats")
+    args = ap.parse_args()
+    n = 2000 if args.quick else 10000
+    repeats = 2 if args.quick else 3
+    n_single = 50 if args.quick else 200
+    n_peer = 100 if args.quick else 200
+
+    rend = SpotRenderer(OpticsSpec(1.2, (600.0,), (1.0,), {4: 0.6}), PixelSpec(10.0, 0.81))
+    offs = -0.5 + np.arange(4) / 4
+    dx, dy = (a.ravel() for a in np.meshgrid(offs, offs))
+    imgs = np.array(
+        [
+            rend.render(X0 + a, Y0 + b, (X0 - 3, Y0 - 3, 7, 7), 1e5)
+            for a, b in zip(dx, dy, strict=True)
+        ]
+    )
+    ref = build_reference_epsf(imgs, dx, dy)
+    noise = NoiseModel(READ_E / GAIN, GAIN, BIAS)
+    win, tx, ty = make_stars(rend, n, 200, snr=100.0, seed=11)
+
+    # sine compensation fitted on a separate, noise-free S-curve
+    t = np.linspace(-0.5, 0.5, 41)
+    cal = np.array([rend.render(X0 + a, Y0, (X0 - 2, Y0 - 2, 5, 5), 1e4) + BIAS for a in t])
+    base = make_centroider("cog_threshold")(cal, X0 - 2, Y0 - 2)
+    comp = fit_sine_compensation(t, base.x_px - X0, harmonics=2)
+
+    algorithms = {
+        "cog": make_centroider("cog"),
+        "cog_threshold": make_centroider("cog_threshold"),
+        "cog_sine": make_centroider("cog_sine", compensation_x=comp, compensation_y=comp),
+        "gauss": make_centroider("gauss", noise=noise),
+        "resampling": make_centroider("resampling", ref),
+        "resampling (weighted)": make_centroider("resampling", ref, noise=noise),
+        "epsf_model": make_centroider("epsf_model", ref, optics=PupilOptics(1.2, 10.0)),
+        "epsf_model (weighted)": make_centroider(
+            "epsf_model", ref, noise=noise, optics=PupilOptics(1.2, 10.0)
+        ),
+    }
+    rows = {}
+    for name, cen in algorithms.items():
+        per_star, res = time_batch(cen, win, repeats)
+        single = time_single(cen, win, n_single)
+        rows[name] = {
+            "batch_us": per_star * 1e6,
+            "single_us": single * 1e6,
+            "rms_err_px": rms_err(res.x_px, res.y_px, tx, ty),
+            "rms_err_peer_subset_px": rms_err(
+                res.x_px[:n_peer], res.y_px[:n_peer], tx[:n_peer], ty[:n_peer]
+            ),
+        }
+    peer_s, peer_err = photutils_peer(ref, win[:n_peer], tx[:n_peer], ty[:n_peer], noise)
+    rows["photutils PSFPhotometry"] = {
+        "batch_us": peer_s * 1e6,
+        "single_us": float("nan"),
+        "rms_err_px": float("nan"),
+        "rms_err_peer_subset_px": peer_err,
+    }
+
+    print(f"{n} stars, 5 x 5 windows, SNR 100, one core; photutils on the first {n_peer}")
+    print(
+        f"{'algorithm':24s} {'batch us/star':>14s} {'single us':>10s} {'RMS err px':>11s} "
+        f"{'RMS err (subset)':>17s}"
+    )
+    for name, r in rows.items():
+        print(
+            f"{name:24s} {r['batch_us']:14.1f} {r['single_us']:10.1f} {r['rms_err_px']:11.4f} "
+            f"{r['rms_err_peer_subset_px']:17.4f}"
+        )
+    res_us = rows["resampling"]["batch_us"]
+    summary = {
+        "n_stars": n,
+        "rows": rows,
+        "resampling_batch_us": res_us,
+        "resampling_target_50us_met": res_us <= 50.0,
+        "speedup_vs_photutils": peer_s * 1e6 / res_us,
+        "speedup_target_100x_met": peer_s * 1e6 / res_us >= 100.0,
+        "resampling_at_least_as_accurate_as_photutils": rows["resampling (weighted)"][
+            "rms_err_peer_subset_px"
+        ]
+        <= peer_err,
+    }
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()
