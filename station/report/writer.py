@@ -146,8 +146,9 @@ def write_report(run_dir: Path | str, out_dir: Path | str | None = None, *, rend
 
     signoff = sign_off(runs)
     main = runs[0]
+    subject = root.resolve().name if len(runs) > 1 else main.title
     page = Page(
-        title=f"Calibration report — {main.title}",
+        title=f"Calibration report — {subject}",
         verdict=verdict,
         reasons=reasons,
         status_rows=[[r.title, r.procedure, r.status.status, r.status.message] for r in runs],
