@@ -24,7 +24,15 @@ from typing import Any, Protocol
 import numpy as np
 
 from drivers.interfaces import Camera, Collimator, Stage
-from station.errors import ConfigError, DeviceError, ProcedureAborted, ProtocolError, RunFileError
+from station.errors import (
+    AnalysisError,
+    ConfigError,
+    DeviceError,
+    ProcedureAborted,
+    ProtocolError,
+    RunFileError,
+    StationError,
+)
 from station.runfile import (
     EventLog,
     Run,
@@ -553,8 +561,10 @@ def analyze_run(run_dir: str | Path, procedure: Procedure | type[Procedure]) -> 
     """Rerun the analysis of a stored run (``station analyze``); returns the results section.
 
     A class is instantiated from the run's stored params. Raises `RunFileError` for another
-    procedure's run or a live run; a failing analysis is recorded (event + error section in
-    results.json) and its exception re-raised.
+    procedure's run or a live run. A failing analysis is recorded (an ``analysis`` event with
+    ``ok: false`` that supersedes the stop record's analysis state, and an error section in
+    results.json); a station error is re-raised as is, any other exception as `AnalysisError`
+    naming the run (its traceback is in events.jsonl and results.json).
     """
     run = Run.open(run_dir)
     if isinstance(procedure, type):
@@ -564,5 +574,13 @@ def analyze_run(run_dir: str | Path, procedure: Procedure | type[Procedure]) -> 
     if run.status() == "running":
         raise RunFileError(f"{run.path} is still being written; analyse it when it has stopped")
     with run.open_event_log() as log:
-        analyze_into(run, procedure, log, reraise=True)
+        try:
+            analyze_into(run, procedure, log, reraise=True)
+        except StationError:
+            raise
+        except Exception as exc:
+            raise AnalysisError(
+                f"analysis of {run.path} failed: {type(exc).__name__}: {exc} (traceback in "
+                f"{run.events_path.name} and results.json; the raw data are untouched)"
+            ) from exc
     return run.read_results()[procedure.name]

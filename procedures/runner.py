@@ -7,6 +7,7 @@ The report is written at the end of every run; a failing report never loses the 
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from pathlib import Path
@@ -42,6 +43,39 @@ def procedure_class(name_or_file: str) -> type[Procedure]:
     return PROCEDURES[name_or_file]
 
 
+def check_params(procedure: Procedure, check_reference: bool = True) -> None:
+    """Refuse, before the bench opens, values that would only fail in the analysis.
+
+    Checks centroid algorithm names (`algorithm`, `algorithms`) and, with `check_reference`,
+    that a `reference` run exists and holds a reference ePSF. Raises `ConfigError`.
+    """
+    from station.analysis.centroid import ALGORITHMS
+
+    values = procedure.param_values()
+    problems = []
+    for key in ("algorithm", "algorithms"):
+        if key in values:
+            names = [n.strip() for n in str(values[key]["value"]).split(",") if n.strip()]
+            problems += [
+                f"{key}: unknown centroid algorithm {n!r}; choose from {', '.join(ALGORITHMS)}"
+                for n in names
+                if n not in ALGORITHMS
+            ]
+            if not names:
+                problems.append(f"{key}: name at least one of {', '.join(ALGORITHMS)}")
+    reference = str(values.get("reference", {}).get("value", ""))
+    if check_reference and reference:
+        try:
+            Run.open(reference).load_array("reference_epsf")
+        except RunFileError as error:
+            problems.append(
+                f"reference: {error} (give a finished reference-psf run, or leave it empty "
+                "to build the reference in this run)"
+            )
+    if problems:
+        raise ConfigError(problems, f"procedure {procedure.name} parameters")
+
+
 def _header(config: BenchConfig, bench) -> dict[str, Any]:
     header = {
         "operator": config.station.operator,
@@ -67,16 +101,26 @@ def run_single(
     progress_mode: str = "auto",
     report: bool = True,
     dry_run: bool = False,
+    check_reference: bool = True,
 ) -> Path | None:
-    """Run one procedure; returns its run directory (None for a dry run)."""
+    """Run one procedure; returns its run directory (None for a dry run).
+
+    Parameters are checked before the bench opens (`check_params`). A dry run prints the plan
+    summary and raises `ConfigError` listing the poses outside the limits, if any. A live run
+    that ends failed or aborted raises `RunFileError` with the stop message.
+    """
     cls = procedure_class(procedure) if isinstance(procedure, str) else procedure
     if resume_dir is not None:
         stored = Run.open(resume_dir)
         proc = cls.from_param_values(stored.params)
         run_dir = Path(resume_dir)
     else:
-        proc = cls(**(values or {}))
+        values = dict(values or {})
+        if values.get("reference"):  # stored in the header: make it independent of the cwd
+            values["reference"] = str(Path(values["reference"]).resolve())
+        proc = cls(**values)
         run_dir = run_path(out_dir, name or new_run_id(cls.name))
+    check_params(proc, check_reference=check_reference)
     config_text = config.to_toml()
     progress = make_progress(progress_mode)
     with open_bench(config) as bench:
@@ -91,7 +135,11 @@ def run_single(
             config_text=config_text,
         )
     if dry_run:
-        print(outcome.message)
+        print(f"{proc.name}: {outcome.message}")
+        if outcome.dry_run.problems:
+            raise ConfigError(
+                outcome.dry_run.problems, f"procedure {proc.name} (dry run: would be refused)"
+            )
         return None
     if report:
         write_report_safely(run_dir)
@@ -113,22 +161,32 @@ def run_full(
 ) -> Path | None:
     """Every procedure the mount supports, in order, as sub-runs of one parent directory.
 
-    A later procedure uses the reference ePSF of the reference-psf sub-run. With
-    `resume_dir` (the parent), finished sub-runs are kept and the first unfinished resumed.
+    A later procedure uses the reference ePSF of the reference-psf sub-run. `overrides` maps
+    a procedure name to its parameter values; they are kept in ``full.json``. With
+    `resume_dir` (the parent), finished sub-runs are kept, the first unfinished resumed and the
+    later ones started with the stored overrides; another config is refused (`RunFileError`).
+    A dry run writes nothing.
     """
     order = FULL_RUN_ORDER[config.bench.mount]
     parent = Path(resume_dir) if resume_dir else run_path(out_dir, name or new_run_id("full"))
-    parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(
-        parent / "full.json",
-        dumps({"procedures": list(order), "config_hash": config.hash()}, indent=2),
-    )
+    if resume_dir is not None:
+        overrides = _stored_full_overrides(parent, config, overrides)
+    overrides = {key: dict(value) for key, value in (overrides or {}).items()}
+    if not dry_run:
+        parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(
+            parent / "full.json",
+            dumps(
+                {"procedures": list(order), "config_hash": config.hash(), "overrides": overrides},
+                indent=2,
+            ),
+        )
     started = time.monotonic()
     reference_run = None
     for position, proc_name in enumerate(order, start=1):
         sub_name = f"{position:02d}-{proc_name}"
         sub_dir = parent / sub_name
-        values = dict((overrides or {}).get(proc_name, {}))
+        values = dict(overrides.get(proc_name, {}))
         if reference_run is not None and "reference" in PROCEDURES[proc_name].params():
             values.setdefault("reference", str(reference_run))
         resume = sub_dir.exists() and (sub_dir / "run.json").exists()
@@ -145,6 +203,7 @@ def run_full(
                 progress_mode=progress_mode,
                 report=False,
                 dry_run=dry_run,
+                check_reference=not dry_run,
             )
         if proc_name == "reference-psf":
             reference_run = sub_dir
@@ -156,6 +215,7 @@ def run_full(
             {
                 "procedures": list(order),
                 "config_hash": config.hash(),
+                "overrides": overrides,
                 "wall_time_s": time.monotonic() - started,
             },
             indent=2,
@@ -164,6 +224,24 @@ def run_full(
     if report:
         write_report_safely(parent)
     return parent
+
+
+def _stored_full_overrides(
+    parent: Path, config: BenchConfig, overrides: dict[str, dict[str, Any]] | None
+) -> dict[str, dict[str, Any]] | None:
+    """The overrides a `full` run was started with (full.json); refuses another config."""
+    path = parent / "full.json"
+    if not path.is_file():
+        raise RunFileError(f"{parent} is not a full run (no full.json); check the path")
+    stored = json.loads(path.read_text(encoding="utf-8"))
+    if stored.get("config_hash") not in (None, config.hash()):
+        raise RunFileError(
+            f"{parent} was run with another config (hash {stored['config_hash']}); resume with "
+            "its own config or start a new run"
+        )
+    if overrides and overrides != stored.get("overrides", overrides):
+        raise RunFileError(f"{parent} was started with parameters {stored.get('overrides')}")
+    return overrides or stored.get("overrides")
 
 
 def write_report_safely(run_dir: Path):
@@ -196,7 +274,9 @@ def reanalyze(
         if "model" not in params:
             raise ConfigError([f"--model: {cls.name} runs have no camera model"], "cli")
         values["model"] = model
-    section = analyze_run(run_dir, cls(**values))
+    procedure = cls(**values)
+    check_params(procedure)
+    section = analyze_run(run_dir, procedure)
     if report:
         write_report_safely(Path(run_dir))
     return section

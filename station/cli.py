@@ -11,6 +11,7 @@ exit status; tracebacks are only for bugs. Commands:
   station run PROC|FILE.py --config --out    run a procedure (also --resume, --dry-run)
   station runs DIR                           list runs with their status
   station analyze RUN                        recompute results from a run's raw data
+  station import --frames --poses --config --out --procedure   recorded frames -> a run
   station report RUN                         write the report of a run
   station demo --out DIR                     the main job on both simulated benches
 """
@@ -173,6 +174,8 @@ def sim_render(
     from sim_backend.rng import frame_rng
     from sim_backend.world import SimWorld
 
+    if out_file.suffix.lower() not in (".png", ".tif", ".tiff"):
+        raise ConfigError([f"--out: use a .png or .tif file name, got {out_file.name}"], "cli")
     config = _simulated(load_config(config_file))
     world = SimWorld(config)
     sensor = config.sensor
@@ -191,8 +194,6 @@ def sim_render(
         signal_e, exposure_s, roi, frame_rng(world.seed, 0, frame), background
     )
     out_file.parent.mkdir(parents=True, exist_ok=True)
-    if out_file.suffix.lower() not in (".png", ".tif", ".tiff"):
-        raise ConfigError([f"--out: use a .png or .tif file name, got {out_file.name}"], "cli")
     cv2.imwrite(str(out_file), image)
     np.save(out_file.with_suffix(".npy"), image)
     click.echo(
@@ -288,22 +289,89 @@ def run(
     values = _parse_params(params)
     if reference:
         values["reference"] = reference
-    if resume_dir is not None:
-        config_text = (Path(resume_dir) / "config.toml").read_text(encoding="utf-8")
-        config = load_config_text(config_text, f"{resume_dir}/config.toml")
-    elif config_file is None:
-        raise ConfigError(["--config: give the bench config file (or --resume RUN)"], "cli")
+    if resume_dir is not None and values:
+        raise ConfigError(
+            [
+                "-p/--reference: a resumed run keeps its stored parameters; drop them or "
+                "start a new run"
+            ],
+            "command line",
+        )
+    if config_file is not None:
+        config = load_config(config_file)  # with --resume the engine refuses another config
+    elif resume_dir is not None:
+        config = _stored_config(resume_dir)
     else:
-        config = load_config(config_file)
+        raise ConfigError(["--config: give the bench config file (or --resume RUN)"], "cli")
     options = dict(progress_mode=progress_mode, report=not no_report, dry_run=dry_run)
     if procedure == "full":
-        outcome_dir = run_full(config, out_dir, name=name, resume_dir=resume_dir, **options)
+        overrides = _full_overrides(config, values)
+        outcome_dir = run_full(
+            config, out_dir, name=name, resume_dir=resume_dir, overrides=overrides, **options
+        )
     else:
         outcome_dir = run_single(
             procedure, config, out_dir, values, name=name, resume_dir=resume_dir, **options
         )
     if outcome_dir is not None:
         click.echo(f"run directory: {outcome_dir}")
+
+
+def _stored_config(resume_dir: Path) -> BenchConfig:
+    """The config a run was made with: RUN/config.toml, or a `full` run's first sub-run's."""
+    from station.errors import RunFileError
+
+    candidates = [Path(resume_dir) / "config.toml", *sorted(Path(resume_dir).glob("*/config.toml"))]
+    for path in candidates:
+        if path.is_file():
+            return load_config_text(path.read_text(encoding="utf-8"), str(path))
+    raise RunFileError(
+        f"{resume_dir}: no config.toml found (is it a run directory written by `station run`?); "
+        "check the path or give --config"
+    )
+
+
+def _full_overrides(config: BenchConfig, values: dict[str, str]) -> dict[str, dict[str, str]]:
+    """`-p` of a `full` run: `PROC.KEY=V` sets one procedure, `KEY=V` each one that has KEY."""
+    from procedures.registry import FULL_RUN_ORDER, PROCEDURES
+
+    order = FULL_RUN_ORDER[config.bench.mount]
+    overrides: dict[str, dict[str, str]] = {}
+    problems = []
+    for key, value in values.items():
+        proc_name, dot, param = key.rpartition(".")
+        targets = [proc_name] if dot else [n for n in order if param in PROCEDURES[n].params()]
+        if dot and proc_name not in order:
+            problems.append(f"{key}: full runs {', '.join(order)} on this mount")
+        elif not targets:
+            problems.append(f"{key}: no procedure of this full run has that parameter")
+        else:
+            for name in targets:
+                overrides.setdefault(name, {})[param] = value
+    if problems:
+        raise ConfigError(problems, "command line")
+    return overrides
+
+
+def _message_with_analysis(info) -> str:
+    """The stop message, updated by an `analysis` event written after it (`station analyze`)."""
+    from station.errors import RunFileError
+    from station.runfile import Run
+
+    try:
+        events = Run.open(info.path).events()
+    except RunFileError:
+        return info.message
+    stops = [i for i, e in enumerate(events) if e["event"] == "stop"]
+    later = [e for e in events[stops[-1] + 1 :] if e["event"] == "analysis"] if stops else []
+    if not later:
+        return info.message
+    latest = later[-1]
+    acquired = info.message.split("; analysis", 1)[0]
+    when = str(latest.get("t_utc", ""))[:19]
+    if latest.get("ok"):
+        return f"{acquired}; re-analysed {when}: ok"
+    return f"{acquired}; re-analysed {when}: failed: {latest.get('message', '')}"
 
 
 @main.command("runs")
@@ -329,7 +397,7 @@ def runs(directory: Path) -> None:
             status,
             str(info.n_steps),
             info.started_utc,
-            info.message[:60],
+            _message_with_analysis(info)[:90],
         )
     Console(width=160).print(table)
     if not infos:
@@ -347,6 +415,67 @@ def analyze(run_dir: Path, algorithm: str | None, model: str | None, no_report: 
 
     section = reanalyze(run_dir, algorithm=algorithm, model=model, report=not no_report)
     click.echo(f"results written to {run_dir / 'results.json'} ({len(section)} keys)")
+
+
+@main.command("import")
+@click.option(
+    "--frames",
+    "frames_dir",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="folder of the recorded frames (16-bit TIFF, FITS or .npy)",
+)
+@click.option(
+    "--poses",
+    "poses_csv",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="CSV of stage poses, one row per frame (docs/import.md)",
+)
+@click.option(
+    "--config",
+    "config_file",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="bench config the frames were taken with",
+)
+@click.option(
+    "--out", "out_dir", required=True, type=click.Path(path_type=Path), help="run directory"
+)
+@click.option("--procedure", required=True, help="procedure whose analysis the data are for")
+@click.option("-p", "--param", "params", multiple=True, help="procedure parameter KEY=VALUE")
+@click.option("--no-report", is_flag=True, help="do not write the report at the end")
+def import_frames(
+    frames_dir: Path,
+    poses_csv: Path,
+    config_file: Path,
+    out_dir: Path,
+    procedure: str,
+    params: tuple[str, ...],
+    no_report: bool,
+) -> None:
+    """Turn externally recorded frames and their stage poses into a run, and analyse it."""
+    from station.errors import AnalysisError
+    from station.importer import import_run
+
+    outcome = import_run(
+        frames_dir,
+        poses_csv,
+        config_file,
+        out_dir,
+        procedure,
+        _parse_params(params),
+        report=not no_report,
+    )
+    click.echo(
+        f"imported {outcome.n_frames} frames as {outcome.n_steps} steps into {outcome.run_dir}"
+    )
+    if outcome.analysis_error:
+        raise AnalysisError(
+            f"analysis of {outcome.run_dir} failed: {outcome.analysis_error}; the imported data "
+            f"are kept: fix the parameters and run `station analyze {outcome.run_dir}`"
+        )
+    click.echo(f"results written to {outcome.run_dir / 'results.json'}")
 
 
 @main.command("report")

@@ -1,0 +1,1 @@
+"""Tests of the `station` command line as an operator uses it."""

@@ -1,0 +1,346 @@
+"""`station import`: round trips of simulated runs through exported frames + poses CSV, and the
+errors a lab's bad input must give (file and line named, nothing written)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from procedures.registry import PROCEDURES
+from procedures.runner import run_single
+from station.cli import main
+from station.config import load_config
+from station.errors import ConfigError, RunFileError
+from station.importer import export_run_frames, group_steps, import_run, read_poses
+from station.runfile import Run
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CAO = CONFIGS / "sim-cao2019.toml"
+REFERENCE_PARAMS = {"frames_per_position": 3, "dark_frames": 3, "window_px": 5}
+SCURVE_PARAMS = {
+    "frames_per_position": 3,
+    "dark_frames": 3,
+    "step_px": 0.25,
+    "span_x_px": 1.0,
+    "span_y_px": 0.5,
+    "algorithms": "cog,cog_sine,resampling,epsf_model",
+}
+
+
+def _section(run_dir: Path, name: str) -> dict:
+    section = json.loads((Path(run_dir) / "results.json").read_text())[name]
+    assert "error" not in section, section
+    return section
+
+
+def _assert_close(a, b, path: str = "") -> None:
+    """Same structure, numbers equal to 1e-9 (relative or absolute), everything else equal."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and sorted(a) == sorted(b), f"{path}: keys {sorted(a)}"
+        for key in a:
+            _assert_close(a[key], b[key], f"{path}.{key}")
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), f"{path}: lengths differ"
+        for k, (x, y) in enumerate(zip(a, b, strict=True)):
+            _assert_close(x, y, f"{path}[{k}]")
+    elif isinstance(a, float) and not isinstance(b, bool):
+        assert isinstance(b, (int, float)), f"{path}: {a!r} vs {b!r}"
+        assert math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-9) or (
+            math.isnan(a) and math.isnan(b)
+        ), f"{path}: {a!r} vs {b!r}"
+    else:
+        assert a == b, f"{path}: {a!r} vs {b!r}"
+
+
+def _without_truth(section: dict) -> dict:
+    return {key: value for key, value in section.items() if key != "truth"}
+
+
+@pytest.fixture(scope="module")
+def originals(tmp_path_factory):
+    """A reduced simulated reference-psf run and an scurve run that uses it."""
+    out = tmp_path_factory.mktemp("original")
+    config = load_config(CAO)
+    ref = run_single(
+        "reference-psf",
+        config,
+        out,
+        REFERENCE_PARAMS,
+        name="ref",
+        progress_mode="quiet",
+        report=False,
+    )
+    scurve = run_single(
+        "scurve",
+        config,
+        out,
+        {**SCURVE_PARAMS, "reference": str(ref)},
+        name="sc",
+        progress_mode="quiet",
+        report=False,
+    )
+    return {"ref": ref, "scurve": scurve}
+
+
+@pytest.fixture(scope="module")
+def imported_reference(originals, tmp_path_factory):
+    """The original reference run exported (TIFF, FITS and .npy frames) and imported again."""
+    base = tmp_path_factory.mktemp("roundtrip")
+    formats = ("tiff", "fits", "npy")
+    poses = export_run_frames(
+        originals["ref"], base / "frames", file_format=lambda r: formats[r.index % 3]
+    )
+    outcome = import_run(
+        base / "frames",
+        poses,
+        base / "frames" / "config.toml",
+        base / "ref-imported",
+        "reference-psf",
+        REFERENCE_PARAMS,
+        report=False,
+    )
+    return outcome
+
+
+def test_reference_round_trip_gives_the_same_results(originals, imported_reference):
+    outcome = imported_reference
+    assert outcome.analysis_error is None
+    assert (outcome.n_steps, outcome.n_frames) == (18, 1 + 3 + 16 * 3)
+    original = _section(originals["ref"], "reference-psf")
+    imported = _section(outcome.run_dir, "reference-psf")
+    assert "truth" in original and "truth" not in imported
+    _assert_close(_without_truth(original), imported)
+    a, b = Run.open(originals["ref"]), Run.open(outcome.run_dir)
+    np.testing.assert_array_equal(
+        a.load_array("reference_epsf")["samples"], b.load_array("reference_epsf")["samples"]
+    )
+    for step_a, step_b in zip(a.steps(), b.steps(), strict=True):
+        assert step_b.frames.dtype == np.uint16
+        np.testing.assert_array_equal(step_a.frames, step_b.frames)
+        assert (step_a.label, step_a.meta, step_a.roi) == (step_b.label, step_b.meta, step_b.roi)
+        assert step_a.pose_readback == step_b.pose_readback
+        assert step_a.exposure_ms == step_b.exposure_ms
+        np.testing.assert_array_equal(step_a.timestamps_s, step_b.timestamps_s)
+        assert "truth_x_px" not in step_b.camera_meta
+
+
+def test_imported_run_header_and_events(imported_reference):
+    run = Run.open(imported_reference.run_dir)
+    assert run.status() == "success"
+    header = run.header
+    assert header["procedure"]["name"] == "reference-psf"
+    assert header["params"]["frames_per_position"] == {"value": 3, "unit": "frames"}
+    assert header["params"]["steps_per_pixel"]["value"] == 4  # defaults filled in by the Params
+    assert "truth" not in header
+    source = header["imported_from"]
+    assert Path(source["poses_csv"]).name == "poses.csv"
+    assert Path(source["frames_dir"]).is_dir()
+    assert header["bench"]["imported"] is True
+    assert load_config(CAO).to_toml() == run.config_text()
+    kinds = [e["event"] for e in run.events()]
+    assert kinds[0] == "start" and kinds[-1] == "stop"
+    assert kinds.count("step") == kinds.count("checkpoint") == 18
+    assert "analysis" in kinds
+    assert run.last_stop()["status"] == "success"
+
+
+def test_scurve_round_trip_through_the_cli(originals, imported_reference, tmp_path):
+    poses = export_run_frames(originals["scurve"], tmp_path / "frames")
+    out = tmp_path / "sc-imported"
+    args = ["import", "--frames", str(tmp_path / "frames"), "--poses", str(poses)]
+    args += ["--config", str(CAO), "--out", str(out), "--procedure", "scurve"]
+    for key, value in {**SCURVE_PARAMS, "reference": imported_reference.run_dir}.items():
+        args += ["-p", f"{key}={value}"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    assert "results written" in result.output
+    original = _without_truth(_section(originals["scurve"], "scurve"))
+    _assert_close(original, _section(out, "scurve"))
+    assert (out / "report" / "index.html").is_file()
+
+    (out / "results.json").unlink()
+    result = CliRunner().invoke(main, ["analyze", str(out), "--no-report"])
+    assert result.exit_code == 0, result.output
+    _assert_close(original, _section(out, "scurve"))
+
+
+# ---------------------------------------------------------------- bad input
+def _frame(value: int = 100, shape=(9, 9), dtype=np.uint16) -> np.ndarray:
+    frame = np.full(shape, value, dtype=dtype)
+    frame[shape[0] // 2, shape[1] // 2] = value + (1000 if dtype == np.uint16 else 100)
+    return frame
+
+
+def _write_csv(path: Path, rows: list[dict], columns: list[str] | None = None) -> Path:
+    columns = columns or list(rows[0])
+    with path.open("w", newline="") as stream:
+        writer = csv.DictWriter(stream, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+@pytest.fixture
+def lab(tmp_path):
+    """A small valid recording: a locate frame, two darks, two grid frames."""
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for name in ("locate.npy", "d0.npy", "d1.npy", "g0.npy", "g1.npy"):
+        np.save(frames / name, _frame())
+    grid = {"spot_offset_x_px": "-0.5", "spot_offset_y_px": "-0.5"}
+    grid |= {"star_x_px": "128", "star_y_px": "128", "col0": "124", "row0": "124"}
+    rows = [
+        {"file": "locate.npy", "role": "locate"},
+        {"file": "d0.npy", "role": "dark", "col0": "124", "row0": "124"},
+        {"file": "d1.npy", "role": "dark", "col0": "124", "row0": "124"},
+        {"file": "g0.npy", "role": "grid", "X": "0.005", "Y": "0.005", **grid},
+        {"file": "g1.npy", "role": "grid", "X": "0.005", "Y": "0.005", **grid},
+    ]
+    columns = ["file", "X", "Y", "role", "col0", "row0", *grid]
+    columns = list(dict.fromkeys(columns))
+    return {"dir": frames, "rows": rows, "columns": columns, "out": tmp_path / "run"}
+
+
+def _import(lab, rows=None, columns=None, procedure="reference-psf", values=None):
+    poses = _write_csv(lab["dir"] / "poses.csv", rows or lab["rows"], columns or lab["columns"])
+    return import_run(lab["dir"], poses, CAO, lab["out"], procedure, values, report=False)
+
+
+def test_rows_group_into_steps_by_pose_and_role(lab):
+    poses = _write_csv(lab["dir"] / "poses.csv", lab["rows"], lab["columns"])
+    groups = group_steps(read_poses(poses, lab["dir"]), poses)
+    assert [(g.label, g.role, len(g.rows)) for g in groups] == [
+        ("locate 0", "locate", 1),
+        ("dark 0", "dark", 2),
+        ("grid 0", "grid", 2),
+    ]
+    assert groups[2].pose == {"X": 0.005, "Y": 0.005, "Z": 0.0, "U": 0.0, "V": 0.0, "W": 0.0}
+    assert groups[2].meta == {"spot_offset_px": [-0.5, -0.5], "star_px": [128.0, 128.0]}
+    rows = [dict(r) for r in lab["rows"]]
+    rows[4]["X"] = "0.0075"  # another pose: another step
+    poses = _write_csv(lab["dir"] / "poses.csv", rows, lab["columns"])
+    assert len(group_steps(read_poses(poses, lab["dir"]), poses)) == 4
+
+
+def test_unknown_column_names_the_header_line(lab):
+    rows = [{**{k: v for k, v in r.items() if k != "role"}, "rol": r["role"]} for r in lab["rows"]]
+    columns = [("rol" if c == "role" else c) for c in lab["columns"]]
+    with pytest.raises(RunFileError, match=r"poses.csv line 1: .*unknown columns \['rol'\]"):
+        _import(lab, rows, columns)
+    assert not lab["out"].exists()
+
+
+def test_bad_cells_are_all_reported_with_their_lines(lab):
+    rows = [dict(r) for r in lab["rows"]]
+    rows[1]["X"] = "0,5"
+    rows[3]["col0"] = "-3"
+    with pytest.raises(RunFileError) as info:
+        _import(lab, rows)
+    message = str(info.value)
+    assert "line 3: column X: '0,5' is not a number" in message
+    assert "line 5: column col0: -3 is below 0" in message
+    assert not lab["out"].exists()
+
+
+def test_missing_frame_file_names_file_and_line(lab):
+    (lab["dir"] / "g1.npy").unlink()
+    with pytest.raises(RunFileError, match=r"line 6: column file: frame file .*g1.npy not found"):
+        _import(lab)
+    assert not lab["out"].exists()
+
+
+def test_eight_bit_image_is_refused(lab):
+    cv2.imwrite(str(lab["dir"] / "g0.tif"), _frame(dtype=np.uint8, value=10))
+    rows = [dict(r) for r in lab["rows"]]
+    rows[3]["file"] = "g0.tif"
+    with pytest.raises(RunFileError, match=r"line 5: frame file .*g0.tif holds uint8 .*16-bit"):
+        _import(lab, rows)
+    assert not lab["out"].exists()
+
+
+def test_mixed_window_sizes_within_a_step_are_refused(lab):
+    np.save(lab["dir"] / "d1.npy", _frame(shape=(11, 11)))
+    with pytest.raises(RunFileError, match=r"line 4: frame d1.npy is 11x11 px.*line 3 with 9x9"):
+        _import(lab)
+    assert not lab["out"].exists()
+
+
+def test_role_the_procedure_does_not_know(lab):
+    rows = [dict(r) for r in lab["rows"]]
+    rows[3]["role"] = rows[4]["role"] = "scan"
+    with pytest.raises(RunFileError, match=r"lines 5-6 .*role 'scan' is not one the reference-psf"):
+        _import(lab, rows)
+
+
+def test_grid_steps_need_their_metadata(lab):
+    columns = [c for c in lab["columns"] if not c.startswith("star_")]
+    rows = [{k: v for k, v in r.items() if k in columns} for r in lab["rows"]]
+    with pytest.raises(RunFileError, match=r"role 'grid' needs the columns star_x_px, star_y_px"):
+        _import(lab, rows, columns)
+
+
+def test_window_past_the_sensor_is_refused(lab):
+    rows = [dict(r) for r in lab["rows"]]
+    rows[1]["col0"] = rows[2]["col0"] = "250"  # 9 px wide: past the 256 px sensor
+    with pytest.raises(RunFileError, match=r"lines 3-4: window 9x9 px at \(250, 124\) extends"):
+        _import(lab, rows)
+
+
+def test_counts_past_the_sensor_bit_depth_are_refused(lab):
+    np.save(lab["dir"] / "g0.npy", _frame(value=60000))  # the Cao bench is 12-bit
+    with pytest.raises(RunFileError, match=r"counts up to 61000 exceed the 12-bit range"):
+        _import(lab)
+
+
+def test_unknown_procedure_and_bad_params(lab):
+    with pytest.raises(ConfigError, match="procedure 'psf': unknown"):
+        _import(lab, procedure="psf")
+    with pytest.raises(ConfigError, match="frames_per_position"):
+        _import(lab, values={"frames_per_position": "0"})
+    with pytest.raises(ConfigError, match="unknown centroid algorithm 'cgo'"):
+        _import(lab, procedure="scurve", values={"algorithms": "cog,cgo"})
+    with pytest.raises(ConfigError, match="reference: .* is not a run directory"):
+        _import(lab, procedure="scurve", values={"reference": str(lab["dir"])})
+    assert not lab["out"].exists()
+
+
+def test_out_may_not_escape_its_parent(lab):
+    with pytest.raises(RunFileError, match="no usable characters"):
+        import_run(lab["dir"], lab["dir"] / "x.csv", CAO, lab["dir"] / "..", "reference-psf")
+
+
+def test_cli_reports_a_bad_csv_as_an_error(lab):
+    rows = [dict(r) for r in lab["rows"]]
+    rows[2]["exposure_ms"] = "fast"
+    poses = _write_csv(lab["dir"] / "poses.csv", rows, [*lab["columns"], "exposure_ms"])
+    args = ["import", "--frames", str(lab["dir"]), "--poses", str(poses), "--config", str(CAO)]
+    args += ["--out", str(lab["out"]), "--procedure", "reference-psf"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 1
+    assert "line 4: column exposure_ms: 'fast' is not a number" in result.output
+    assert not lab["out"].exists()
+
+
+def test_every_built_in_procedure_has_its_roles_declared():
+    from station.importer import PROCEDURE_ROLES
+
+    assert set(PROCEDURE_ROLES) == set(PROCEDURES)
+
+
+def test_a_failure_while_writing_ends_the_run_failed(lab, monkeypatch):
+    def full_disk(self, record):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Run, "write_step", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        _import(lab)
+    run = Run.open(lab["out"])
+    assert run.status() == "failed"
+    assert "No space left" in run.last_stop()["message"]
