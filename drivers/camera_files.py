@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from drivers.interfaces import LINEAR_AXES, STAGE_AXES, FrameStack, Roi
-from station.errors import DeviceNotConnected, RunFileError
+from station.errors import DeviceError, DeviceNotConnected, RunFileError
 
 DEVICE = "camera"
 REQUIRED_COLUMNS: tuple[str, ...] = ("file", *STAGE_AXES)
@@ -194,10 +194,17 @@ class FrameFileCamera:
 
     # ---------------------------------------------------------------- lifecycle
     def connect(self) -> None:
-        """Read the manifest (all files must exist) and the first frame's size."""
-        rows = read_manifest(self.manifest_path)
-        if self._sensor_size_px is None:
+        """Read the manifest (all files must exist) and the first frame's size.
+
+        A missing or broken manifest or frame is a `DeviceError` of this camera here (the
+        bench names the device); the helpers themselves raise `RunFileError`.
+        """
+        try:
+            rows = read_manifest(self.manifest_path)
             rows0 = load_frame(rows[0]["path"]).shape
+        except RunFileError as error:
+            raise DeviceError(self.name, str(error)) from None
+        if self._sensor_size_px is None:
             self.width_px = rows[0]["col0"] + rows0[1]
             self.height_px = rows[0]["row0"] + rows0[0]
         self._rows = rows

@@ -372,7 +372,11 @@ def run_procedure(
     if dry_run:
         return RunOutcome("dry-run", run_dir, report.n_steps, report.summary(), dry_run=report)
     if report.problems:
-        raise ConfigError(report.problems, source=f"procedure {procedure.name} (plan walk)")
+        raise ConfigError(
+            report.problems,
+            source=f"procedure {procedure.name} (plan walk)",
+            hint="Nothing moved. Change the procedure parameters or [stage.limits] in the config.",
+        )
     if resume:
         run = _open_for_resume(procedure, run_dir, config_text)
     else:

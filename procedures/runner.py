@@ -123,7 +123,7 @@ def run_single(
     check_params(proc, check_reference=check_reference)
     config_text = config.to_toml()
     progress = make_progress(progress_mode)
-    with open_bench(config) as bench:
+    with open_bench(config, connect=not dry_run) as bench:
         outcome = run_procedure(
             proc,
             bench,
@@ -258,11 +258,27 @@ def write_report_safely(run_dir: Path):
 
 
 def reanalyze(
-    run_dir: Path, algorithm: str | None = None, model: str | None = None, report: bool = True
+    run_dir: Path,
+    algorithm: str | None = None,
+    model: str | None = None,
+    report: bool = True,
+    procedure_file: str | None = None,
 ) -> dict[str, Any]:
-    """Recompute a run's results from its raw data alone (no devices)."""
+    """Recompute a run's results from its raw data alone (no devices).
+
+    A run of an operator's own procedure needs its file again (`procedure_file`): a run
+    directory is data and never names code to run.
+    """
     run = Run.open(run_dir)
-    cls = procedure_class(run.procedure_name)
+    cls = procedure_class(procedure_file or run.procedure_name)
+    if cls.name != run.procedure_name:
+        raise ConfigError(
+            [
+                f"--procedure: {procedure_file} defines {cls.name!r}, the run is of "
+                f"{run.procedure_name!r}"
+            ],
+            "cli",
+        )
     values = {key: entry["value"] for key, entry in run.params.items()}
     params = cls.params()
     if algorithm is not None:

@@ -208,8 +208,15 @@ class Bench:
 
 
 @contextlib.contextmanager
-def open_bench(config: BenchConfig, connect: bool = True) -> Iterator[Bench]:
-    """Open the bench described by `config`; safe state and close on exit, whatever happens."""
+def open_bench(
+    config: BenchConfig, connect: bool = True, prepare: bool = True
+) -> Iterator[Bench]:
+    """Open the bench described by `config`; safe state and close on exit, whatever happens.
+
+    `connect=False` builds the devices without talking to them (dry runs: nothing moves);
+    `prepare=False` connects but neither references the stage nor changes settings
+    (`station check`).
+    """
     world = None
     logs = {name: DeviceLog(name) for name in ("stage", "collimator")}
     opened: list = []
@@ -232,7 +239,8 @@ def open_bench(config: BenchConfig, connect: bool = True) -> Iterator[Bench]:
             for device in (stage, collimator, camera):
                 device.connect()
                 opened.append(device)
-            _prepare(bench)
+            if prepare:
+                _prepare(bench)
         yield bench
     finally:
         for device in opened[:2]:

@@ -82,7 +82,7 @@ def check(config_file: Path) -> None:
     from station.bench import open_bench
 
     config = load_config(config_file)
-    with open_bench(config) as bench:
+    with open_bench(config, prepare=False) as bench:
         table = Table(title=f"bench {config.station.name} ({config.bench.mount} mount)")
         table.add_column("device")
         table.add_column("identity")
@@ -408,12 +408,30 @@ def runs(directory: Path) -> None:
 @click.argument("run_dir", type=click.Path(path_type=Path))
 @click.option("--algorithm", default=None, help="centroid algorithm(s) to use")
 @click.option("--model", default=None, help="camera model (distortion runs)")
+@click.option(
+    "--procedure",
+    "procedure_file",
+    default=None,
+    help="the operator's FILE.py of a run of an own procedure",
+)
 @click.option("--no-report", is_flag=True)
-def analyze(run_dir: Path, algorithm: str | None, model: str | None, no_report: bool) -> None:
+def analyze(
+    run_dir: Path,
+    algorithm: str | None,
+    model: str | None,
+    procedure_file: str | None,
+    no_report: bool,
+) -> None:
     """Recompute the results of RUN_DIR from its raw data alone (no devices)."""
     from procedures.runner import reanalyze
 
-    section = reanalyze(run_dir, algorithm=algorithm, model=model, report=not no_report)
+    section = reanalyze(
+        run_dir,
+        algorithm=algorithm,
+        model=model,
+        report=not no_report,
+        procedure_file=procedure_file,
+    )
     click.echo(f"results written to {run_dir / 'results.json'} ({len(section)} keys)")
 
 

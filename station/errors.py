@@ -20,14 +20,24 @@ class ConfigError(StationError):
     shows them all, one per line, under the file name.
     """
 
-    def __init__(self, problems: list[str], source: str = "<config>") -> None:
+    def __init__(
+        self, problems: list[str], source: str = "<config>", hint: str | None = None
+    ) -> None:
         self.problems = list(problems)
         self.source = source
+        is_config = source.endswith(".toml") or source == "<config>"
+        what = f"config {source}" if is_config else source
+        if hint is None:
+            if is_config:
+                hint = (
+                    "Fix these keys (see docs/config.md) and run `station config check FILE` again."
+                )
+            else:
+                hint = (
+                    "Fix the parameters or options named above (`station procedures` lists them)."
+                )
         lines = "\n".join(f"  - {p}" for p in self.problems)
-        super().__init__(
-            f"invalid config {source} ({len(self.problems)} problem(s)):\n{lines}\n"
-            "Fix these keys (see docs/config.md) and run `station config check FILE` again."
-        )
+        super().__init__(f"invalid {what} ({len(self.problems)} problem(s)):\n{lines}\n{hint}")
 
 
 class DeviceError(StationError):

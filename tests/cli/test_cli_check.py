@@ -18,7 +18,8 @@ def test_check_of_the_simulated_bench_prints_every_device():
     rows = {line.split("│")[1].strip() for line in result.output.splitlines() if "│" in line}
     assert {"stage", "collimator", "camera"} <= rows
     assert "C-887 (simulated)" in result.output or "C-887" in result.output
-    assert "referenced=True" in result.output
+    # `station check` only looks: it does not reference (home) the stage
+    assert "referenced=False" in result.output
     assert "all devices answered" in result.output
 
 
@@ -79,7 +80,6 @@ def test_check_names_the_camera_when_its_frame_folder_is_empty(tmp_path, emulato
     config = _lab_config(tmp_path, *emulators_tcp)
     result = station("check", "--config", config)
     assert result.exit_code == 1
-    # the frame-replay camera raises RunFileError("manifest ... not found"), not a DeviceError
-    # naming "camera" (reported to the lead); the message still points at the folder
+    assert "error: camera:" in result.stderr, result.stderr
     assert "frames/manifest.csv not found" in result.stderr, result.stderr
     assert "Traceback" not in result.output

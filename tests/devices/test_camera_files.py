@@ -9,7 +9,7 @@ from astropy.io import fits
 
 from drivers.camera_files import FrameFileCamera, load_frame, read_manifest
 from drivers.interfaces import Camera, Roi
-from station.errors import DeviceNotConnected, RunFileError
+from station.errors import DeviceError, DeviceNotConnected, RunFileError
 
 HEADER = "file,X,Y,Z,U,V,W,exposure_ms,col0,row0\n"
 
@@ -111,8 +111,8 @@ def test_bad_manifests_name_file_and_line(tmp_path, text, match):
     assert "manifest.csv" in str(info.value)
 
 
-def test_missing_manifest(tmp_path):
-    with pytest.raises(RunFileError, match="manifest .* not found"):
+def test_missing_manifest_is_an_error_of_the_camera(tmp_path):
+    with pytest.raises(DeviceError, match="camera: manifest .* not found"):
         FrameFileCamera(tmp_path).connect()
 
 

@@ -3,11 +3,15 @@
 import json
 from pathlib import Path
 
-from procedures.runner import run_single
+import pytest
+
+from procedures.runner import reanalyze, run_single
 from station.config import load_config
+from station.errors import ConfigError
 from station.runfile import Run
 
 ROOT = Path(__file__).resolve().parents[2]
+EXAMPLE = ROOT / "examples" / "dark_stability.py"
 
 
 def test_example_procedure_runs_with_run_file_and_results(tmp_path):
@@ -28,3 +32,8 @@ def test_example_procedure_runs_with_run_file_and_results(tmp_path):
     assert all(abs(level - 100.0) < 2.0 for level in section["dark_level_adu"])
     assert all(2.0 < n < 3.2 for n in section["read_noise_adu"])
     assert (run_dir / "report" / "index.html").is_file()
+    # re-analysis needs the procedure file named again (a run never names code to run)
+    with pytest.raises(ConfigError, match="unknown"):
+        reanalyze(run_dir, report=False)
+    again = reanalyze(run_dir, report=False, procedure_file=str(EXAMPLE))
+    assert again["dark_level_adu"] == section["dark_level_adu"]
