@@ -208,9 +208,7 @@ class Bench:
 
 
 @contextlib.contextmanager
-def open_bench(
-    config: BenchConfig, connect: bool = True, prepare: bool = True
-) -> Iterator[Bench]:
+def open_bench(config: BenchConfig, connect: bool = True, prepare: bool = True) -> Iterator[Bench]:
     """Open the bench described by `config`; safe state and close on exit, whatever happens.
 
     `connect=False` builds the devices without talking to them (dry runs: nothing moves);
