@@ -17,6 +17,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Generator, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar
 
+from station.analysis.windows import quick_centroid
 from station.errors import ConfigError
 
 from .steps import Step, StepRecord
@@ -193,6 +194,15 @@ class Procedure(ABC):
         """The results section (JSON data) computed from the stored run alone."""
 
     def live_summary(self, record: StepRecord) -> str:
-        """One line for the progress display; default: peak and mean of the mean frame (ADU)."""
+        """One line for the progress display; default: the spot's peak (ADU) and, with the shutter
+        open, a rough star position in sensor pixels from the mean frame."""
         mean = record.mean_frame()
-        return f"{record.label}: peak {mean.max():.0f} ADU, mean {mean.mean():.1f} ADU"
+        text = f"{record.label}: peak {mean.max():.0f} ADU"
+        if record.request.get("shutter_open", True):
+            position = quick_centroid(mean)
+            if position is not None:
+                text += (
+                    f", star at ({record.roi.col0 + position[0]:.2f}, "
+                    f"{record.roi.row0 + position[1]:.2f}) px"
+                )
+        return text

@@ -91,3 +91,23 @@ def cut_windows(
         offsets_c[k] = col0 + c_lo
         offsets_r[k] = row0 + r_lo
     return windows, offsets_c, offsets_r
+
+
+def quick_centroid(frame: np.ndarray, size_px: int = 5) -> tuple[float, float] | None:
+    """Rough star position (x, y) in frame coordinates for live displays: centre of gravity of a
+    `size_px` window on the brightest pixel, median background removed. None if no star fits."""
+    image = np.asarray(frame, dtype=float)
+    col, row = brightest_pixel(image)
+    half = size_px // 2
+    if not (half <= col < image.shape[1] - half and half <= row < image.shape[0] - half):
+        return None
+    window = image[row - half : row + half + 1, col - half : col + half + 1] - np.median(image)
+    window = np.clip(window, 0.0, None)
+    total = window.sum()
+    if not total > 0:
+        return None
+    offsets = np.arange(-half, half + 1)
+    return (
+        col + float((window.sum(axis=0) * offsets).sum() / total),
+        row + float((window.sum(axis=1) * offsets).sum() / total),
+    )
