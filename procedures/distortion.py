@@ -5,7 +5,9 @@ control point has a known reference direction (up to the unknown mounting misali
 fitted jointly). The plan:
 
 1. locate the star at the field centre with one full frame, take a dark;
-2. a reference ePSF grid there (small sub-pixel rotations), for the default centroid;
+2. a reference ePSF grid there (small sub-pixel rotations), for the default centroid; past the
+   paper, optionally more reference grids at `reference_field_points` field points (at
+   `reference_field_radius` of the half field) for a field-dependent reference library;
 3. the field grid (default 21 x 21 over the field minus a margin; also `rings`, `random`),
    each point read through a small window around the spot predicted by the nominal model,
    corrected on the fly by an affine fit of the points already measured (no full frames);
@@ -19,6 +21,7 @@ paper's classic LMS/EKF (raw points) and the distortion-first chain, and writes
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -48,6 +51,26 @@ def field_points(layout: str, n: int, width: int, height: int, margin: float, se
         return np.array(points)
     rng = np.random.default_rng(seed)
     return np.column_stack([cx + rng.uniform(-hx, hx, n * n), cy + rng.uniform(-hy, hy, n * n)])
+
+
+def reference_field_pixels(count: int, radius: float, width: int, height: int) -> np.ndarray:
+    """Pixels (x, y) [count, 2] of the field-reference grids: `count` (4 or 8) points at
+    `radius` of the half field, on the axes first (x, y, -x, -y), then on the diagonals."""
+    cx, cy = (width - 1) / 2, (height - 1) / 2
+    hx, hy = radius * (width - 1) / 2, radius * (height - 1) / 2
+    angles = np.radians([0, 90, 180, 270, 45, 135, 225, 315][:count])
+    return np.column_stack([cx + hx * np.cos(angles), cy + hy * np.sin(angles)])
+
+
+def _tagged(plan, **meta):
+    """Forward the steps of sub-plan `plan`, adding `meta` to each; returns its value."""
+    try:
+        step = next(plan)
+        while True:
+            record = yield replace(step, meta={**step.meta, **meta})
+            step = plan.send(record)
+    except StopIteration as stop:
+        return stop.value
 
 
 class _Tracker:
@@ -100,6 +123,17 @@ class Distortion(Procedure):
     reference_frames = Param(20, minimum=1, maximum=10000, unit="frames")
     dark_frames = Param(20, minimum=1, maximum=10000, unit="frames")
     reference_window_px = Param(7, minimum=3, maximum=31, unit="px")
+    reference_field_points = Param(
+        0, choices=(0, 4, 8), help="extra reference grids across the field (0: centre only)"
+    )
+    reference_field_radius = Param(
+        0.7, minimum=0.1, maximum=0.95, help="field radius of those grids, fraction of half size"
+    )
+    reference_field_mode = Param(
+        "interpolate",
+        choices=("interpolate", "nearest"),
+        help="field references: interpolate the pupil model across the field, or nearest",
+    )
     seed = Param(0, minimum=0, help="seed of the random layout")
 
     def plan(self, bench):
@@ -118,6 +152,25 @@ class Distortion(Procedure):
             label_prefix="reference ",
             grid=not self.reference,
         )
+        field_refs = reference_field_pixels(
+            self.reference_field_points,
+            self.reference_field_radius,
+            camera.width_px,
+            camera.height_px,
+        )
+        for k, (x, y) in enumerate(field_refs):
+            yield from _tagged(
+                reference_plan(
+                    bench,
+                    {"X": 0.0, "Y": 0.0, "Z": 0.0, **bench.pose_for_pixel(x, y)},
+                    self.steps_per_pixel,
+                    self.reference_frames,
+                    self.dark_frames,
+                    self.reference_window_px,
+                    label_prefix=f"reference {k + 1} ",
+                ),
+                field_reference=k + 1,
+            )
         tracker = _Tracker()
         tracker.add(centre, star)
         targets = field_points(

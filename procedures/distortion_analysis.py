@@ -3,6 +3,16 @@
 Kept apart from the plan (`procedures.distortion`) because it is long. Reads only the run.
 Writes `results.json["distortion"]`, `results/distortion.npz`, `results/distortion_lut.npz`
 and `calibration.json` (docs/results.md).
+
+Centroids of the `epsf_model` algorithm are chief-ray positions: the fitted shift plus the pupil
+model's origin (zero Zernike tilt), not the reference's centre of gravity, so a field-dependent
+coma that moves the spot's centroid does not enter the camera model. With field references
+(`reference_field_points`) each point is centroided with the nearest reference, or with the
+pupil model interpolated across the field (a quadratic in the normalised field per term).
+
+Standard errors of the camera model are scaled by the fit's residual variance: the residuals hold
+the stage's pointing errors and the centroid's systematic errors, which the frame-to-frame
+scatter (`centroid_sigma_px`) does not see.
 """
 
 from __future__ import annotations
@@ -15,6 +25,8 @@ from procedures.centroiding import bench_centroider, bench_optics
 from procedures.reference_psf import load_reference, reference_from_steps
 from station.analysis import geometry
 from station.analysis.camera_models import fit_camera_model, select_model
+from station.analysis.centroid_fit import EpsfModelCentroider, ResamplingCentroider
+from station.analysis.epsf_model import PupilModel, fit_pupil_model
 from station.analysis.focal_estimators import ekf_focal, lms_focal
 from station.analysis.metrics import angular_distance_deviation_rad
 from station.analysis.noise import estimate_noise_model
@@ -24,11 +36,119 @@ from station.config import load_config_text
 from station.errors import AnalysisError, StationError
 from station.runfile import Run, atomic_write_text, dumps, software_versions
 
-MODEL_OPTIONS = {"polynomial": {"order": 3}}
+FIELD_STEP = 0.02  # field quantisation (normalised) of interpolated references
 
 
-def _centroids(steps, centroider, window_px: int, saturation: float):
-    """Mean centroid [n, 2] and its standard error [n, 2] per step; NaN where none is valid."""
+class _ChiefRay:
+    """A resampling centroider whose positions are moved by a fixed (dx, dy) px: from the
+    reference's centre of gravity to the pupil model's origin (chief ray)."""
+
+    def __init__(self, centroider, offset_px) -> None:
+        self.centroider = centroider
+        self.offset_px = np.asarray(offset_px, dtype=float)
+
+    def __call__(self, windows, col0, row0, **kw):
+        result = self.centroider(windows, col0, row0, **kw)
+        result.x_px = result.x_px + self.offset_px[0]
+        result.y_px = result.y_px + self.offset_px[1]
+        return result
+
+
+def _chief_ray(centroider: ResamplingCentroider, model: PupilModel) -> _ChiefRay:
+    ref = centroider.reference
+    return _ChiefRay(
+        centroider, (model.shift_x_px - ref.centroid_x_px, model.shift_y_px - ref.centroid_y_px)
+    )
+
+
+def _field_basis(h: np.ndarray, n_refs: int) -> np.ndarray:
+    """Quadratic field terms [n, k] of normalised field points h [n, 2]; the cross term only with
+    at least 6 references (4 on the axes + the centre determine the other 5 exactly)."""
+    hx, hy = h[:, 0], h[:, 1]
+    terms = [np.ones_like(hx), hx, hy, hx**2, hy**2]
+    if n_refs >= 6:
+        terms.append(hx * hy)
+    return np.column_stack(terms)[:, : max(1, min(n_refs, 6))]
+
+
+class FieldCentroiders:
+    """Centroider for a field position from one or several references (field h, normalised).
+
+    `references`: [(h (2,), ReferenceEpsf)], the centre first. `mode`: ``nearest`` reference, or
+    ``interpolate`` (epsf_model only): the pupil model's Zernike terms and fill factor fitted
+    as a quadratic across the field, evaluated at the point (quantised to `FIELD_STEP`).
+    """
+
+    def __init__(self, algorithm: str, config, references, noise, mode: str = "interpolate"):
+        self.field_h = np.array([h for h, _ in references], dtype=float)
+        self.references = [ref for _, ref in references]
+        self.noise = noise
+        self.mode = mode if algorithm == "epsf_model" and len(references) > 1 else "nearest"
+        self.models: list[PupilModel] = []
+        self.centroiders = []
+        for ref in self.references:
+            if algorithm != "epsf_model":
+                self.centroiders.append(bench_centroider(algorithm, config, ref, noise))
+                continue
+            start = self.models[0] if self.models else None
+            model = fit_pupil_model(ref, bench_optics(config), start=start)
+            self.models.append(model)
+            self.centroiders.append(_chief_ray(EpsfModelCentroider(ref, noise, model=model), model))
+        self._cache: dict[tuple[int, int], Any] = {}
+        if self.mode == "interpolate":
+            params = np.array(
+                [
+                    [*(m.zernike_waves_rms[j] for j in m.optics.noll), m.fill_factor]
+                    for m in self.models
+                ]
+            )
+            basis = _field_basis(self.field_h, len(self.models))
+            self._coef, *_ = np.linalg.lstsq(basis, params, rcond=None)
+
+    def nearest(self, h) -> int:
+        return int(np.argmin(np.linalg.norm(self.field_h - np.asarray(h), axis=1)))
+
+    def __call__(self, h):
+        k = self.nearest(h)
+        if self.mode == "nearest":
+            return self.centroiders[k]
+        key = (int(round(h[0] / FIELD_STEP)), int(round(h[1] / FIELD_STEP)))
+        if key not in self._cache:
+            hq = np.array([key]) * FIELD_STEP
+            values = (_field_basis(hq, len(self.models)) @ self._coef)[0]
+            near = self.models[k]
+            model = PupilModel(
+                optics=near.optics,
+                zernike_waves_rms=dict(zip(near.optics.noll, values[:-1].tolist(), strict=True)),
+                fill_factor=float(np.clip(values[-1], 0.05, 1.0)),
+                shift_x_px=near.shift_x_px,
+                shift_y_px=near.shift_y_px,
+                flux=near.flux,
+                background=near.background,
+                rms_residual=near.rms_residual,
+            )
+            fine = model.tabulate(self.references[k], residual_correction=False)
+            self._cache[key] = _chief_ray(ResamplingCentroider(fine, noise=self.noise), model)
+        return self._cache[key]
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"mode": self.mode, "field_h": self.field_h.tolist()}
+        if self.models:
+            out["zernike_waves_rms"] = [
+                {str(j): c for j, c in m.zernike_waves_rms.items()} for m in self.models
+            ]
+        return out
+
+
+def _field_h(pixels, width_px: int, height_px: int) -> np.ndarray:
+    """Normalised field [n, 2] of pixels [n, 2]: +-1 at the array edges."""
+    centre = geometry.array_centre_px(width_px, height_px)
+    return (np.atleast_2d(np.asarray(pixels, dtype=float)) - centre) / centre
+
+
+def _centroids(steps, centroider_for, window_px: int, saturation: float, field_h):
+    """Mean centroid [n, 2] and its standard error [n, 2] per step (centroider
+    `centroider_for(h)` at the step's field `field_h[k]`); NaN where none is valid."""
     means = np.full((len(steps), 2), np.nan)
     errors = np.full((len(steps), 2), np.nan)
     for k, step in enumerate(steps):
@@ -36,7 +156,7 @@ def _centroids(steps, centroider, window_px: int, saturation: float):
             windows, col0, row0 = cut_windows(step.frames, step.roi.col0, step.roi.row0, window_px)
         except StationError:
             continue
-        result = centroider(windows, col0, row0, saturation_adu=saturation)
+        result = centroider_for(field_h[k])(windows, col0, row0, saturation_adu=saturation)
         good = result.ok
         if good.sum() == 0:
             continue
@@ -52,6 +172,30 @@ def _vectors_from_pixels(pixels, principal_point_px, focal_mm, pitch_um):
     return geometry.ideal_mm_to_direction(mm, focal_mm)
 
 
+def _references(proc, steps, config) -> list[tuple[np.ndarray, Any]]:
+    """[(field h, ReferenceEpsf)]: the centre reference (this run's or `proc.reference`), then
+    the field references of this run (steps tagged ``field_reference``)."""
+    optics = bench_optics(config)
+    sensor = config.sensor
+    groups: dict[int, list] = {}
+    for step in steps:
+        if step.meta.get("role") in ("locate", "dark", "grid"):
+            groups.setdefault(int(step.meta.get("field_reference", 0)), []).append(step)
+    if getattr(proc, "reference", ""):
+        references = [(np.zeros(2), load_reference(Run.open(proc.reference)))]
+    else:
+        reference, _ = reference_from_steps(groups.get(0, []), proc.reference_window_px, optics)
+        references = [(np.zeros(2), reference)]
+    # the field references are used only if asked for (a reanalysis may compare without them)
+    extra = sorted(key for key in groups if 0 < key <= proc.reference_field_points)
+    for k in extra:
+        star = groups[k][-1].meta["star_px"]
+        reference, _ = reference_from_steps(groups[k], proc.reference_window_px, optics)
+        h = _field_h(star, sensor.width_px, sensor.height_px)[0]
+        references.append((h, reference))
+    return references
+
+
 def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     config = load_config_text(run.config_text(), f"{run.path}/config.toml")
     sensor = config.sensor
@@ -60,16 +204,18 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     rolls = [s for s in steps if s.meta.get("role") == "roll"]
     if len(field) < 15:
         raise AnalysisError(f"{len(field)} field points: at least 15 are needed for a model")
-    if getattr(proc, "reference", ""):
-        reference = load_reference(Run.open(proc.reference))
-    else:
-        reference, _ = reference_from_steps(steps, proc.reference_window_px, bench_optics(config))
-    dark = [s for s in steps if s.meta.get("role") == "dark"]
+    references = _references(proc, steps, config)
+    dark = [s for s in steps if s.meta.get("role") == "dark" and not s.meta.get("field_reference")]
     noise = estimate_noise_model(dark[-1].frames if dark else None, [s.frames for s in field[:20]])
-    centroider = bench_centroider(proc.algorithm, config, reference, noise)
+    mode = getattr(proc, "reference_field_mode", "interpolate")
+    library = FieldCentroiders(proc.algorithm, config, references, noise, mode)
     saturation = 2**sensor.bit_depth - 1
 
-    pixels, pixel_errors = _centroids(field, centroider, proc.window_px, saturation)
+    def field_of(records):
+        targets = [s.meta["target_px"] for s in records]
+        return _field_h(targets, sensor.width_px, sensor.height_px)
+
+    pixels, pixel_errors = _centroids(field, library, proc.window_px, saturation, field_of(field))
     valid = np.all(np.isfinite(pixels), axis=1)
     if valid.sum() < 15:
         raise AnalysisError(f"only {valid.sum()} field points gave a centroid; check the run")
@@ -88,12 +234,11 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     model_label = selection.best.label if proc.model == "auto" else proc.model
     chosen = next((s for s in selection.scores if s.label == model_label), None)
     name, options = (chosen.name, chosen.options) if chosen else (model_label, {})
-    fit = fit_camera_model(
-        name, directions, pixels, pixel_sigma_px=sigma_px, **geometry_args, **options
-    )
-    pinhole = fit_camera_model(
-        "pinhole", directions, pixels, pixel_sigma_px=sigma_px, **geometry_args
-    )
+    # Covariances scaled by the residual variance (see the module docstring).
+    fit = fit_camera_model(name, directions, pixels, **geometry_args, **options)
+    pinhole = fit_camera_model("pinhole", directions, pixels, **geometry_args)
+    dof = max(fit.residuals_px.size - len(fit.param_names), 1)
+    point_sigma_px = float(np.sqrt(np.sum(fit.residuals_px**2) / dof))
 
     centre = geometry.array_centre_px(sensor.width_px, sensor.height_px)
     estimator_args = dict(
@@ -124,7 +269,7 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
 
     rotation = None
     if rolls:
-        roll_px, _ = _centroids(rolls, centroider, proc.window_px, saturation)
+        roll_px, _ = _centroids(rolls, library, proc.window_px, saturation, field_of(rolls))
         rings = []
         for ring in sorted({s.meta["ring"] for s in rolls}):
             members = [k for k, s in enumerate(rolls) if s.meta["ring"] == ring]
@@ -179,14 +324,11 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         "points": int(valid.sum()),
         "points_rejected": int((~valid).sum()),
         "centroid_sigma_px": sigma_px,
+        "point_sigma_px": point_sigma_px,
+        "references": library.summary(),
     }
     if rotation is not None:
-        section["principal_point_rotation_px"] = rotation.principal_point_px.tolist()
-        section["principal_point_rotation_sigma_px"] = rotation.roll_centre_sigma_px.tolist()
-        section["roll_centre_px"] = rotation.roll_centre_px.tolist()
-        section["principal_point_difference_px"] = (
-            rotation.principal_point_px - fit.principal_point_px
-        ).tolist()
+        section.update(_rotation_section(rotation, fit, sensor.pixel_pitch_um))
     truth = run.header.get("truth")
     if truth and truth.get("mount") == "sensor":
         true_pp = np.array(truth["principal_point_px"])
@@ -197,10 +339,37 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
             "focal_error_um": (fit.focal_mm - truth["focal_mm"]) * 1e3,
             "focal_error_sigmas": (fit.focal_mm - truth["focal_mm"]) / fit.focal_sigma_mm,
             "principal_point_error_px": (fit.principal_point_px - true_pp).tolist(),
+            "principal_point_error_sigmas": (
+                (fit.principal_point_px - true_pp) / fit.principal_point_sigma_px
+            ).tolist(),
             "classic_focal_error_um": (classic["focal_mm"] - truth["focal_mm"]) * 1e3,
         }
     _write_calibration(run, config, fit, section)
     return section
+
+
+def _rotation_section(rotation, fit, pitch_um: float) -> dict[str, Any]:
+    """Rotation-method keys. The roll centre is the image of the platform Z axis, which the joint
+    fit also predicts (`roll_centre_predicted_px`): their difference checks the mount model. The
+    principal point follows only with the misalignment, from the same joint fit, so its standard
+    error includes the misalignment's (f / pitch times sigma(m_u, m_v)); it is not independent of
+    the joint fit's principal point."""
+    scale_px = fit.focal_mm / (pitch_um * 1e-3)
+    m_sigma_px = scale_px * np.radians(fit.misalignment_sigma_deg[[1, 0]])
+    predicted = fit.project_nominal(np.array([[0.0, 0.0, 1.0]]))[0]
+    return {
+        "principal_point_rotation_px": rotation.principal_point_px.tolist(),
+        "principal_point_rotation_sigma_px": np.hypot(
+            rotation.roll_centre_sigma_px, m_sigma_px
+        ).tolist(),
+        "roll_centre_px": rotation.roll_centre_px.tolist(),
+        "roll_centre_sigma_px": rotation.roll_centre_sigma_px.tolist(),
+        "roll_centre_predicted_px": predicted.tolist(),
+        "roll_centre_difference_px": (rotation.roll_centre_px - predicted).tolist(),
+        "principal_point_difference_px": (
+            rotation.principal_point_px - fit.principal_point_px
+        ).tolist(),
+    }
 
 
 def _write_calibration(run: Run, config, fit, section: dict[str, Any]) -> None:

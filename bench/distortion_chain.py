@@ -1,0 +1,124 @@
+"""Benchmark: the full distortion chain (simulated frames, default 21 x 21 grid, 20-frame
+averages, the default centroid) on several sensors and seeds, scored against the truth.
+
+For each config and seed (`[sim] seed` changed through `load_config_dict`) one `distortion` run;
+the table gives the focal-length error (um) and its reported sigma, the principal-point error
+(px) and its reported sigma, the held-out RMS (px) and the angular-distance ratio (eq. 13,
+calibrated / classic). The summary per config checks the reported standard errors: the RMS of
+error / sigma over seeds and coordinates should be near 1 (with n samples its own scatter is about
+1 / sqrt(2 n)).
+
+Run: ``.venv/bin/python bench/distortion_chain.py [--seeds 3] [--configs he2011,wide25,fieldpsf]
+[-p key=value ...]``. About 1 min per run on 2 cores (fieldpsf: about 2.5 min, more with field
+references). Prints the table and one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from procedures.runner import run_single
+from station.config import load_config_dict
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def run_once(config_name: str, seed: int, params: dict, out: Path) -> dict:
+    data = tomllib.loads((CONFIGS / f"sim-{config_name}.toml").read_text())
+    data["sim"]["seed"] = seed
+    config = load_config_dict(data, f"sim-{config_name} seed {seed}")
+    started = time.monotonic()
+    run_dir = run_single(
+        "distortion",
+        config,
+        out,
+        params,
+        name=f"{config_name}-{seed}",
+        progress_mode="quiet",
+        report=False,
+    )
+    section = json.loads((run_dir / "results.json").read_text())["distortion"]
+    if "error" in section:
+        raise RuntimeError(section["error"]["message"])
+    truth = section["truth"]
+    return {
+        "config": config_name,
+        "seed": seed,
+        "model": section["model"],
+        "focal_error_um": truth["focal_error_um"],
+        "focal_sigma_um": section["focal_sigma_mm"] * 1e3,
+        "pp_error_px": truth["principal_point_error_px"],
+        "pp_sigma_px": section["principal_point_sigma_px"],
+        "holdout_rms_px": section["holdout_rms_px"],
+        "angular_ratio": section["angular_distance_calibrated_rad"]
+        / section["angular_distance_classic_rad"],
+        "seconds": time.monotonic() - started,
+    }
+
+
+def summary(rows: list[dict]) -> dict:
+    """RMS of error / sigma (focal; principal point over both coordinates) and worst figures."""
+    z_f = np.array([r["focal_error_um"] / r["focal_sigma_um"] for r in rows])
+    z_pp = np.array([np.divide(r["pp_error_px"], r["pp_sigma_px"]) for r in rows]).ravel()
+    return {
+        "runs": len(rows),
+        "focal_z_rms": float(np.sqrt(np.mean(z_f**2))),
+        "pp_z_rms": float(np.sqrt(np.mean(z_pp**2))),
+        "max_abs_focal_error_um": float(np.max(np.abs([r["focal_error_um"] for r in rows]))),
+        "max_abs_pp_error_px": float(np.max(np.abs([r["pp_error_px"] for r in rows]))),
+        "max_pp_sigma_px": float(np.max([r["pp_sigma_px"] for r in rows])),
+        "max_holdout_rms_px": float(np.max([r["holdout_rms_px"] for r in rows])),
+        "max_angular_ratio": float(np.max([r["angular_ratio"] for r in rows])),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--configs", default="he2011,wide25,fieldpsf")
+    parser.add_argument("-p", action="append", default=[], help="procedure parameter key=value")
+    args = parser.parse_args()
+    params = dict(item.split("=", 1) for item in args.p)
+    rows = []
+    header = (
+        f"{'config':9s} {'seed':>5s} {'model':12s} {'f err um':>9s} {'f sig':>7s} "
+        f"{'pp err x':>9s} {'pp err y':>9s} {'pp sig':>7s} {'holdout':>8s} {'ang ratio':>10s}"
+    )
+    print(header)
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.configs.split(","):
+            for k in range(args.seeds):
+                row = run_once(name, 1000 + k, params, Path(tmp))
+                rows.append(row)
+                ex, ey = row["pp_error_px"]
+                print(
+                    f"{name:9s} {row['seed']:5d} {row['model']:12s} {row['focal_error_um']:+9.3f} "
+                    f"{row['focal_sigma_um']:7.3f} {ex:+9.3f} {ey:+9.3f} "
+                    f"{max(row['pp_sigma_px']):7.3f} {row['holdout_rms_px']:8.4f} "
+                    f"{row['angular_ratio']:10.4f}",
+                    flush=True,
+                )
+    per_config = {
+        name: summary([r for r in rows if r["config"] == name]) for name in args.configs.split(",")
+    }
+    for name, s in per_config.items():
+        print(
+            f"{name}: focal z RMS {s['focal_z_rms']:.2f}, principal-point z RMS "
+            f"{s['pp_z_rms']:.2f} over {s['runs']} seeds"
+        )
+    print(
+        json.dumps(
+            {"bench": "distortion_chain", "params": params, "rows": rows, "summary": per_config}
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
