@@ -282,10 +282,12 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
                 rings, tuple(fit.misalignment_deg), fit.focal_mm, sensor.pixel_pitch_um
             )
 
-    predicted_pinhole = pinhole.project_nominal(directions)
+    # The distortion map: measured points minus their ideal (undistorted) positions under the
+    # selected model, i.e. the displacement eq. 8 describes (3 to 5 px at the he2011 corners).
     arrays = {
         "pixels_px": pixels,
-        "displacement_px": pixels - predicted_pinhole,
+        "displacement_px": pixels - corrected,
+        "pinhole_displacement_px": pixels - pinhole.project_nominal(directions),
         f"residual_{model_label}": fit.residuals_px,
         "residual_pinhole": pinhole.residuals_px,
     }
