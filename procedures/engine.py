@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import signal
 import threading
+import time
 import traceback
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
@@ -414,6 +415,7 @@ class _Execution:
     def execute(self) -> RunOutcome:
         status, message, device, analysis_error = "failed", "", None, None
         log = self.run.open_event_log()
+        bench_t0_s, wall_t0_s = float(self.bench.now()), time.monotonic()
         try:
             with self.guard:
                 log.append(
@@ -428,7 +430,14 @@ class _Execution:
                 status, message, device = self._acquire(log)
                 if status == "success":
                     status, message, analysis_error = self._analyze(log, message)
-                log.append("stop", status=status, message=message, device=device)
+                log.append(
+                    "stop",
+                    status=status,
+                    message=message,
+                    device=device,
+                    bench_elapsed_s=float(self.bench.now()) - bench_t0_s,
+                    wall_elapsed_s=time.monotonic() - wall_t0_s,
+                )
         finally:
             self.guard.disarm()
             log.close()

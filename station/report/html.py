@@ -158,7 +158,11 @@ def render_page(page: Page) -> str:
     out.append(
         "<nav>" + "".join(f'<a href="#{escape(a)}">{escape(t)}</a>' for a, t in links) + "</nav>"
     )
-    status = Table(["run", "procedure", "status", "message"], page.status_rows)
+    status = Table(
+        ["run", "procedure", "status", "modelled lab time", "wall time", "message"],
+        page.status_rows,
+        "modelled lab time: the bench clock (simulated seconds on a simulated bench)",
+    )
     out += ['<h2 id="status">Run status</h2>', table_html(status)]
     out += ['<h2 id="acceptance">Acceptance</h2>', table_html(page.checks)]
     for section in page.sections:

@@ -36,6 +36,8 @@ class RunStatus:
 
     status: str
     message: str = ""
+    bench_elapsed_s: float | None = None  # modelled lab time (bench clock), summed over resumes
+    wall_elapsed_s: float | None = None  # wall-clock time of the acquisitions
 
 
 @dataclass
@@ -136,6 +138,7 @@ def read_status(path: Path | None, problems: list[str]) -> RunStatus:
         return RunStatus("incomplete", "no events.jsonl: the run never started or was not saved")
     stop: dict[str, Any] | None = None
     bad_lines = 0
+    durations: dict[str, float | None] = {"bench_elapsed_s": None, "wall_elapsed_s": None}
     try:
         lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
     except OSError as exc:
@@ -151,6 +154,9 @@ def read_status(path: Path | None, problems: list[str]) -> RunStatus:
             continue
         if isinstance(event, dict) and event.get("event") == "stop":
             stop = event
+            for key in durations:
+                if isinstance(event.get(key), int | float):
+                    durations[key] = (durations[key] or 0.0) + float(event[key])
     if bad_lines:
         problems.append(
             f"{EVENTS_FILE}: {bad_lines} line(s) are not JSON (torn write?) and were skipped"
@@ -159,7 +165,7 @@ def read_status(path: Path | None, problems: list[str]) -> RunStatus:
         return RunStatus("incomplete", "no stop event: the run is still going or was killed")
     status = str(stop.get("status", "unknown"))
     message = stop.get("message") or stop.get("error") or stop.get("reason") or ""
-    return RunStatus(status, str(message))
+    return RunStatus(status, str(message), **durations)
 
 
 def _read_arrays(

@@ -83,6 +83,15 @@ def _software_rows(runs: list[RunData]) -> list[list[Any]]:
     return rows
 
 
+def _duration(seconds: float | None) -> str:
+    """h:mm:ss, or "—" when the run did not record it."""
+    if seconds is None:
+        return "—"
+    minutes, secs = divmod(int(round(seconds)), 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours}:{minutes:02d}:{secs:02d}"
+
+
 def write_report(run_dir: Path | str, out_dir: Path | str | None = None, *, renders: bool = True):
     """Write the report of `run_dir` (a run, or a parent holding sub-runs) into `out_dir`.
 
@@ -151,7 +160,17 @@ def write_report(run_dir: Path | str, out_dir: Path | str | None = None, *, rend
         title=f"Calibration report — {subject}",
         verdict=verdict,
         reasons=reasons,
-        status_rows=[[r.title, r.procedure, r.status.status, r.status.message] for r in runs],
+        status_rows=[
+            [
+                r.title,
+                r.procedure,
+                r.status.status,
+                _duration(r.status.bench_elapsed_s),
+                _duration(r.status.wall_elapsed_s),
+                r.status.message,
+            ]
+            for r in runs
+        ],
         checks=_checks_table(checks),
         sections=sections,
         signoff_rows=[

@@ -118,4 +118,8 @@ def test_full_run_on_the_detector_mount_writes_one_report(tmp_path, cao_config):
     assert Run.open(parent / "01-reference-psf").status() == "success"
     assert Run.open(parent / "02-scurve").status() == "success"
     assert _results(parent / "02-scurve")["scurve"]["positions"] == 24
-    assert (parent / "report" / "index.html").is_file()
+    html = (parent / "report" / "index.html").read_text()
+    assert "modelled lab time" in html
+    # the simulator clock runs faster than real time, and the modelled duration is recorded
+    stop = [e for e in Run.open(parent / "02-scurve").events() if e["event"] == "stop"][-1]
+    assert stop["bench_elapsed_s"] > stop["wall_elapsed_s"] > 0
