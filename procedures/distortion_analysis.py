@@ -28,7 +28,12 @@ from station.analysis.camera_models import fit_camera_model, select_model
 from station.analysis.centroid_fit import EpsfModelCentroider, ResamplingCentroider
 from station.analysis.epsf_model import PupilModel, fit_pupil_model
 from station.analysis.focal_estimators import ekf_focal, lms_focal
-from station.analysis.metrics import angular_distance_deviation_rad
+from station.analysis.metrics import (
+    angle_set_deviation,
+    angular_distance_deviation_rad,
+    quest,
+    quest_attitude_errors_rad,
+)
 from station.analysis.noise import estimate_noise_model
 from station.analysis.principal_point import rotation_method
 from station.analysis.windows import cut_windows
@@ -196,6 +201,23 @@ def _references(proc, steps, config) -> list[tuple[np.ndarray, Any]]:
     return references
 
 
+def _vector_set_quality(measured: np.ndarray, reference: np.ndarray) -> dict[str, Any]:
+    """Eq. 14 (signed and absolute, pairs i < j) and the QUEST attitude scatter: the RMS angle
+    between the attitude of each set of 10 consecutive points and that of all points (rad);
+    an unmodelled distortion makes different parts of the field disagree on the attitude."""
+    deviation = angle_set_deviation(measured, reference)
+    _, overall = quest(measured, reference)
+    errors = quest_attitude_errors_rad(measured, reference, 10, true_attitude=overall)
+    return {
+        "angle_set": {
+            "signed": deviation.signed,
+            "absolute": deviation.absolute,
+            "pairs": deviation.n_pairs,
+        },
+        "quest_rms_rad": float(np.sqrt(np.mean(errors**2))),
+    }
+
+
 def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     config = load_config_text(run.config_text(), f"{run.path}/config.toml")
     sensor = config.sensor
@@ -266,6 +288,10 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     # Angular distances are invariant to the (unknown) mounting rotation.
     deviation_classic = angular_distance_deviation_rad(classic_vectors, directions)
     deviation_calibrated = angular_distance_deviation_rad(calibrated_vectors, directions)
+    quality = {
+        label: _vector_set_quality(vectors, directions)
+        for label, vectors in (("classic", classic_vectors), ("calibrated", calibrated_vectors))
+    }
 
     rotation = None
     if rolls:
@@ -317,6 +343,8 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         },
         "angular_distance_classic_rad": deviation_classic,
         "angular_distance_calibrated_rad": deviation_calibrated,
+        "angle_set_deviation": {k: v["angle_set"] for k, v in quality.items()},
+        "quest_attitude_scatter_rad": {k: v["quest_rms_rad"] for k, v in quality.items()},
         "angular_distance_pairs": "ordered (eq. 13 as printed)",
         "estimators": estimators,
         "validity_region_px": {

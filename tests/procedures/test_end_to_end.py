@@ -94,6 +94,10 @@ def test_distortion_run_calibrates_focal_length_and_principal_point(tmp_path):
     assert abs(truth["classic_focal_error_um"]) > 20.0  # the classic method is biased
     assert np.all(np.abs(truth["principal_point_error_px"]) < 2.0)
     assert section["angular_distance_calibrated_rad"] < section["angular_distance_classic_rad"] / 5
+    j = section["angle_set_deviation"]
+    assert j["calibrated"]["absolute"] < j["classic"]["absolute"] / 5
+    quest_rms = section["quest_attitude_scatter_rad"]
+    assert quest_rms["calibrated"] < quest_rms["classic"] / 3
     # the distortion map is eq. 8's displacement: several px at the corners of this sensor
     arrays = Run.open(run_dir).load_array("distortion")
     assert np.hypot(*arrays["displacement_px"].T).max() > 2.0
