@@ -64,6 +64,12 @@ class Scurve(Procedure):
     reference_window_px = Param(
         7, minimum=3, maximum=31, unit="px", help="reference ePSF window size"
     )
+    read_noise_adu = Param(
+        0.0, minimum=0.0, unit="ADU", help="fixed read noise (e.g. EMVA 1288); 0: from the dark"
+    )
+    gain_e_per_adu = Param(
+        0.0, minimum=0.0, unit="e-/ADU", help="fixed conversion gain; 0: from the scan frames"
+    )
 
     def scan_offsets(self) -> list[tuple[int, int, float, float]]:
         """Scan nodes (i, j, dx_px, dy_px), x fastest, centred on the start position."""
@@ -116,7 +122,7 @@ class Scurve(Procedure):
             )
             grid_steps = steps
         dark = [s for s in steps if s.meta.get("role") == "dark"]
-        noise = estimate_noise_model(dark[-1].frames if dark else None, [s.frames for s in scan])
+        noise = self._noise_model(dark, scan)
         saturation = 2**config.sensor.bit_depth - 1
         names = [a.strip() for a in self.algorithms.split(",") if a.strip()]
         commanded = np.array([s.meta["spot_offset_px"] for s in scan])
@@ -160,6 +166,17 @@ class Scurve(Procedure):
                 arrays[f"truth_err_{name}"] = errors
         run.save_array("scurve", **arrays)
         return section
+
+    def _noise_model(self, dark, scan) -> NoiseModel:
+        """Pixel noise (ADU) estimated from the dark and the scan frames, with the read noise
+        and the gain replaced by the fixed values where given (> 0). A noise-free simulated
+        bench has no noise to estimate: fix both to compare it with a noisy run."""
+        noise = estimate_noise_model(dark[-1].frames if dark else None, [s.frames for s in scan])
+        return NoiseModel(
+            read_noise_adu=self.read_noise_adu or noise.read_noise_adu,
+            gain_e_per_adu=self.gain_e_per_adu or noise.gain_e_per_adu,
+            bias_adu=noise.bias_adu,
+        )
 
     def live_summary(self, record) -> str:
         mean = record.mean_frame()
