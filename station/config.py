@@ -119,8 +119,8 @@ class StageAxes(_Section):
     spot_x_sign: Sign = -1
     spot_y_axis: Literal["X", "Y"] = "Y"
     spot_y_sign: Sign = -1
-    rotation_deg: Finite | None = 0.0
-    scale: Positive | None = 1.0
+    rotation_deg: Finite | None = None
+    scale: Positive | None = None
     focus_axis: Literal["Z"] = "Z"
     roll_axis: Literal["W"] = "W"
 
