@@ -33,6 +33,9 @@ bench: $(STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[test,bench]'
 	$(BIN)/python bench/centroid_speed.py
 	$(BIN)/python bench/calibration_peer.py
+	$(BIN)/python bench/sim_render_speed.py
+	$(BIN)/python bench/scurve_procedure.py
+	$(BIN)/python bench/distortion_chain.py --seeds 4
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache
