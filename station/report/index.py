@@ -38,18 +38,16 @@ def write_index(paths: list, out: Path | str, title: str = "Calibration reports"
         html_path = _html_path(item)
         summary = _summary(html_path)
         runs = summary.get("runs") if isinstance(summary.get("runs"), list) else []
-        first = runs[0] if runs and isinstance(runs[0], dict) else {}
+        runs = [run for run in runs if isinstance(run, dict)]
         href = os.path.relpath(html_path.resolve(), out.parent.resolve())
         verdict = str(summary.get("verdict", "—"))
-        rows.append(
-            (
-                href,
-                first.get("run_id") or html_path.parent.name,
-                first.get("procedure"),
-                verdict,
-                len(runs),
-            )
-        )
+        # A report of several sub-runs (a full run) is named after its parent folder.
+        if len(runs) > 1:
+            name = Path(str(summary.get("run_dir") or html_path.parent.parent)).name
+        else:
+            name = (runs[0].get("run_id") if runs else None) or html_path.parent.parent.name
+        procedures = " + ".join(str(run.get("procedure") or "?") for run in runs) or None
+        rows.append((href, name, procedures, verdict, len(runs)))
     body = []
     for href, run_id, procedure, verdict, n_runs in rows:
         css = verdict if verdict in ("PASS", "FAIL") else "MISSING"
