@@ -226,47 +226,59 @@ def fit_shift(
     d = data.reshape(n, h * w)
     weights = np.ones_like(d)
     last_step = np.full(n, np.inf)
+    flux = np.empty(n)
+    bg = np.empty(n)
+    hess = np.empty((n, 4, 4))
+    chi2 = np.empty(n)
+    # Stars leave the iteration once converged (their last evaluation is final), so later
+    # Gauss-Newton steps only cost what the stars still moving need.
+    active = np.arange(n)
     for it in range(n_iter + 1):
-        p, px, py = render(epsf, x_pix, y_pix, sx, sy)
-        p = p.reshape(n, h * w)
+        k = active
+        p, px, py = render(epsf, x_pix[k], y_pix[k], sx[k], sy[k])
+        p = p.reshape(len(k), h * w)
+        dk, wk = d[k], weights[k]
         # Linear parameters in closed form for the current shift (weighted 2x2 normal equations).
-        wp = weights * p
+        wp = wk * p
         s_pp = np.sum(wp * p, 1)
         s_p1 = np.sum(wp, 1)
-        s_11 = np.sum(weights, 1)
-        s_pd = np.sum(wp * d, 1)
-        s_1d = np.sum(weights * d, 1)
+        s_11 = np.sum(wk, 1)
+        s_pd = np.sum(wp * dk, 1)
+        s_1d = np.sum(wk * dk, 1)
         det = s_pp * s_11 - s_p1**2
-        flux = (s_pd * s_11 - s_p1 * s_1d) / det
-        bg = (s_pp * s_1d - s_p1 * s_pd) / det
-        model = flux[:, None] * p + bg[:, None]
+        flux_k = (s_pd * s_11 - s_p1 * s_1d) / det
+        bg_k = (s_pp * s_1d - s_p1 * s_pd) / det
+        model = flux_k[:, None] * p + bg_k[:, None]
         jac = np.stack(
             [
                 p,
                 np.ones_like(p),
-                flux[:, None] * px.reshape(n, -1),
-                flux[:, None] * py.reshape(n, -1),
+                flux_k[:, None] * px.reshape(len(k), -1),
+                flux_k[:, None] * py.reshape(len(k), -1),
             ],
             axis=2,
         )
-        jw = jac * weights[:, :, None]
-        hess = np.matmul(jw.transpose(0, 2, 1), jac)
-        resid = d - model
-        # stop when every step is below tol_px / 100 or 0.5 % of a lower bound of its error
+        jw = jac * wk[:, :, None]
+        hess_k = np.matmul(jw.transpose(0, 2, 1), jac)
+        resid = dk - model
+        flux[k], bg[k], hess[k] = flux_k, bg_k, hess_k
+        chi2[k] = np.sum(wk * resid**2, 1)
+        # done when the step is below tol_px / 100 or 0.5 % of a lower bound of its error
         scale = 1.0 if variance_fn is not None else np.sum(resid**2, 1) / max(h * w - 4, 1)
-        sig_lo = np.sqrt(scale / np.maximum(hess[:, 2, 2], hess[:, 3, 3]))
-        if it == n_iter or np.all(last_step < np.maximum(tol_px * 1e-2, 5e-3 * sig_lo)):
+        sig_lo = np.sqrt(scale / np.maximum(hess_k[:, 2, 2], hess_k[:, 3, 3]))
+        moving = ~(last_step[k] < np.maximum(tol_px * 1e-2, 5e-3 * sig_lo))
+        if it == n_iter or not moving.any():
             break
-        grad = np.einsum("npk,np->nk", jw, resid)
-        step = solve_regularised(hess, grad)
+        grad = np.einsum("npk,np->nk", jw[moving], resid[moving])
+        step = solve_regularised(hess_k[moving], grad)
         dsx = np.clip(step[:, 2], -0.5, 0.5)
         dsy = np.clip(step[:, 3], -0.5, 0.5)
-        sx += dsx
-        sy += dsy
-        last_step = np.maximum(np.abs(dsx), np.abs(dsy))
+        active = k[moving]
+        sx[active] += dsx
+        sy[active] += dsy
+        last_step[active] = np.maximum(np.abs(dsx), np.abs(dsy))
         if variance_fn is not None:
-            weights = 1.0 / variance_fn(model)
-    chi2 = np.sum(weights * resid**2, 1)
+            weights[active] = 1.0 / variance_fn(model[moving])
     cov = solve_regularised(hess, None)
     if variance_fn is None:
         dof = max(h * w - 4, 1)
