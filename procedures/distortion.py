@@ -186,7 +186,7 @@ class Distortion(Procedure):
                 (x, y),
                 {"role": "field", "point": k, "target_px": [x, y]},
             )
-            _track(tracker, (x, y), record, self.readout_px)
+            _track(tracker, (x, y), record)
         radii = [float(r) for r in self.roll_radii_px.split(",") if r.strip()]
         rolls = np.linspace(-self.roll_span_deg, self.roll_span_deg, self.roll_steps)
         for ring, radius in enumerate(radii if self.roll_steps else []):
@@ -209,7 +209,7 @@ class Distortion(Procedure):
                         "target_px": list(nominal),
                     },
                 )
-                _track(tracker, nominal, record, self.readout_px)
+                _track(tracker, nominal, record)
 
     def _point(self, bench, tracker, label, pose, nominal, meta) -> Acquire:
         x, y = tracker.predict(nominal)
@@ -222,7 +222,7 @@ class Distortion(Procedure):
         return analyze_distortion(self, run)
 
 
-def _track(tracker: _Tracker, nominal, record, readout_px: int) -> None:
+def _track(tracker: _Tracker, nominal, record) -> None:
     """Feed the tracker with where the star really was (skipped in dry runs)."""
     if record is None:
         return

@@ -130,7 +130,7 @@ class Scurve(Procedure):
         fixed = np.eye(2) if axes.rotation_deg is not None and axes.scale is not None else None
         truth_px = _truth_positions(scan)
 
-        windows, col0, row0 = _scan_windows(scan, self.window_px, saturation)
+        windows, col0, row0 = _scan_windows(scan, self.window_px)
         n_pos, n_frames = len(scan), scan[0].n_frames
         section: dict[str, Any] = {
             "default_algorithm": DEFAULT_ALGORITHM if DEFAULT_ALGORITHM in names else names[0],
@@ -183,7 +183,7 @@ class Scurve(Procedure):
         return f"{record.label}: peak {mean.max():.0f} ADU"
 
 
-def _scan_windows(scan, window_px: int, saturation: float):
+def _scan_windows(scan, window_px: int):
     """Windows of every frame of every scan step, each centred on its brightest pixel."""
     parts = [cut_windows(s.frames, s.roi.col0, s.roi.row0, window_px) for s in scan]
     windows = np.concatenate([p[0] for p in parts])

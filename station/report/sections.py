@@ -409,7 +409,7 @@ def distortion(run: RunData, prefix: str, content: RunContent) -> None:
 BUILDERS = {"reference-psf": reference_psf, "scurve": scurve, "distortion": distortion}
 
 
-def _details(run: RunData, prefix: str) -> Section | None:
+def _details(run: RunData) -> Section | None:
     blocks: list[Table | Image | Note] = []
     params = _dict(run.meta.get("params"))
     if params:
@@ -432,7 +432,7 @@ def _details(run: RunData, prefix: str) -> Section | None:
 def run_content(run: RunData, prefix: str) -> RunContent:
     """Sections, figures and 3-D surfaces of one run (`prefix` keeps names unique)."""
     content = RunContent()
-    details = _details(run, prefix)
+    details = _details(run)
     if details:
         content.sections.append(details)
     for name, build in BUILDERS.items():
