@@ -31,6 +31,7 @@ from procedures.reference_psf import readout_window, reference_plan
 from procedures.steps import Acquire
 from station.analysis import geometry
 from station.analysis.windows import locate_star
+from station.errors import ConfigError
 
 DEFAULT_ALGORITHM = "epsf_model"
 
@@ -138,7 +139,14 @@ class Distortion(Procedure):
 
     def plan(self, bench):
         if bench.mount != "sensor":
-            raise ValueError("the distortion procedure needs the sensor mount (bench.mount)")
+            raise ConfigError(
+                [
+                    f"bench.mount: the distortion procedure needs the sensor mount, "
+                    f"got {bench.mount!r}"
+                ],
+                "procedure distortion",
+                hint='Mount the whole star sensor on the stage and set bench.mount = "sensor".',
+            )
         camera = bench.camera
         centre = bench.nominal_principal_point_px()
         base = {"X": 0.0, "Y": 0.0, "Z": 0.0, **bench.pose_for_pixel(*centre)}

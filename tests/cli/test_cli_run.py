@@ -209,3 +209,18 @@ def test_procedures_lists_every_builtin_with_its_params():
         assert listed == set(cls.params()), name
     assert {"reference-psf", "scurve", "distortion"} <= set(PROCEDURES)
     assert any(line.startswith("full: ") for line in lines)
+
+
+def test_a_procedure_on_the_wrong_mount_is_refused_before_anything_moves(tmp_path):
+    result = station(
+        "run",
+        "distortion",
+        "--config",
+        CAO,
+        "--out",
+        str(tmp_path),
+        "--dry-run",
+    )
+    assert result.exit_code == 2
+    assert "needs the sensor mount" in result.stderr
+    assert "Traceback" not in result.output
