@@ -55,6 +55,7 @@ class Bench:
         self.ready_timeout_s = config.collimator.warmup_timeout_s
         self.settle_s = config.bench.settle_s
         self._t0 = time.monotonic()
+        self._estimated_pose: dict[str, float] = {}
 
     # ------------------------------------------------------------ engine hooks
 
@@ -108,19 +109,23 @@ class Bench:
                 problems.append(f"{axis} = {value:.6g} {unit} is outside the limits [{lo}, {hi}]")
         return problems
 
-    def estimate_step_s(self, step, previous_pose: Mapping[str, float] | None = None) -> float:
-        """Modelled duration of an acquisition step in seconds (move + settle + frames)."""
+    def estimate_step_s(self, step) -> float:
+        """Modelled duration of an acquisition step in seconds (move + settle + frames).
+
+        Steps are estimated in plan order: each move starts where the previous estimated step
+        left the stage (the first from the stage's zero pose).
+        """
         sim = self.config.sim
         v_mm_s = sim.stage.velocity_mm_s if sim else (self.config.stage.velocity or 5.0)
         v_deg_s = sim.stage.velocity_deg_s if sim else (self.config.stage.velocity or 2.0)
         move_s = 0.0
         pose = getattr(step, "pose", None)
         if pose:
-            previous_pose = previous_pose or {}
             for axis, value in pose.items():
-                delta = abs(value - previous_pose.get(axis, 0.0))
+                delta = abs(value - self._estimated_pose.get(axis, 0.0))
                 move_s = max(move_s, delta / (v_mm_s if axis in "XYZ" else v_deg_s))
             move_s += self.config.bench.settle_s + getattr(step, "settle_s", 0.0)
+            self._estimated_pose.update(pose)
         frames = getattr(step, "frames", 0)
         exposure_s = self.config.camera.exposure_ms * 1e-3
         return move_s + frames * (exposure_s + 0.005)

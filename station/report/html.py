@@ -161,7 +161,8 @@ def render_page(page: Page) -> str:
     status = Table(
         ["run", "procedure", "status", "modelled lab time", "wall time", "message"],
         page.status_rows,
-        "modelled lab time: the bench clock (simulated seconds on a simulated bench)",
+        "modelled lab time: the plan's duration on the lab bench (moves at the configured "
+        "velocities, settling, exposures), the same on a simulated and a real bench",
     )
     out += ['<h2 id="status">Run status</h2>', table_html(status)]
     out += ['<h2 id="acceptance">Acceptance</h2>', table_html(page.checks)]

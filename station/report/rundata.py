@@ -36,8 +36,8 @@ class RunStatus:
 
     status: str
     message: str = ""
-    bench_elapsed_s: float | None = None  # modelled lab time (bench clock), summed over resumes
-    wall_elapsed_s: float | None = None  # wall-clock time of the acquisitions
+    modelled_s: float | None = None  # modelled lab duration of the whole plan (first start event)
+    wall_elapsed_s: float | None = None  # wall-clock time of the acquisitions, over resumes
 
 
 @dataclass
@@ -138,7 +138,8 @@ def read_status(path: Path | None, problems: list[str]) -> RunStatus:
         return RunStatus("incomplete", "no events.jsonl: the run never started or was not saved")
     stop: dict[str, Any] | None = None
     bad_lines = 0
-    durations: dict[str, float | None] = {"bench_elapsed_s": None, "wall_elapsed_s": None}
+    modelled_s: float | None = None
+    wall_s: float | None = None
     try:
         lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
     except OSError as exc:
@@ -152,11 +153,15 @@ def read_status(path: Path | None, problems: list[str]) -> RunStatus:
         except json.JSONDecodeError:
             bad_lines += 1
             continue
-        if isinstance(event, dict) and event.get("event") == "stop":
+        if not isinstance(event, dict):
+            continue
+        if event.get("event") == "start" and modelled_s is None:
+            if isinstance(event.get("estimated_s"), int | float):
+                modelled_s = float(event["estimated_s"])
+        if event.get("event") == "stop":
             stop = event
-            for key in durations:
-                if isinstance(event.get(key), int | float):
-                    durations[key] = (durations[key] or 0.0) + float(event[key])
+            if isinstance(event.get("wall_elapsed_s"), int | float):
+                wall_s = (wall_s or 0.0) + float(event["wall_elapsed_s"])
     if bad_lines:
         problems.append(
             f"{EVENTS_FILE}: {bad_lines} line(s) are not JSON (torn write?) and were skipped"
@@ -165,7 +170,7 @@ def read_status(path: Path | None, problems: list[str]) -> RunStatus:
         return RunStatus("incomplete", "no stop event: the run is still going or was killed")
     status = str(stop.get("status", "unknown"))
     message = stop.get("message") or stop.get("error") or stop.get("reason") or ""
-    return RunStatus(status, str(message), **durations)
+    return RunStatus(status, str(message), modelled_s, wall_s)
 
 
 def _read_arrays(

@@ -165,7 +165,7 @@ def write_report(run_dir: Path | str, out_dir: Path | str | None = None, *, rend
                 r.title,
                 r.procedure,
                 r.status.status,
-                _duration(r.status.bench_elapsed_s),
+                _duration(r.status.modelled_s),
                 _duration(r.status.wall_elapsed_s),
                 r.status.message,
             ]
