@@ -4,9 +4,9 @@ offset/flux estimation from the data, spectrum diagnostics. Truth: a pixel-integ
 
 from __future__ import annotations
 
+import analytic_star
 import numpy as np
 import pytest
-from scipy.special import erf
 
 from station.analysis.epsf import (
     GridOffsets,
@@ -20,13 +20,7 @@ SIGMA = 0.45
 
 
 def gauss_pixels(x, y, col0, row0, h, w, sigma=SIGMA, flux=1.0):
-    """Pixel-integrated Gaussian star at sensor (x, y): window [h, w] at (col0, row0)."""
-    c = col0 + np.arange(w)
-    r = row0 + np.arange(h)
-    s2 = np.sqrt(2) * sigma
-    ex = 0.5 * (erf((c + 0.5 - x) / s2) - erf((c - 0.5 - x) / s2))
-    ey = 0.5 * (erf((r + 0.5 - y) / s2) - erf((r - 0.5 - y) / s2))
-    return flux * ey[:, None] * ex[None, :]
+    return analytic_star.gauss_pixels(x, y, col0, row0, h, w, sigma, flux)
 
 
 def grid(m=4):
