@@ -83,20 +83,17 @@ class Scurve(Procedure):
 
     def plan(self, bench):
         base = home_pose(bench, None, None)
-        if self.reference:  # external reference: only locate the star and take a dark
-            roi, star = yield from reference_plan(
-                bench, base, 2, 1, self.dark_frames, self.reference_window_px, grid=False
-            )
-        else:
-            roi, star = yield from reference_plan(
-                bench,
-                base,
-                self.steps_per_pixel,
-                self.reference_frames,
-                self.dark_frames,
-                self.reference_window_px,
-                label_prefix="reference ",
-            )
+        # With an external reference the run only locates the star and takes a dark.
+        roi, star = yield from reference_plan(
+            bench,
+            base,
+            self.steps_per_pixel,
+            self.reference_frames,
+            self.dark_frames,
+            self.reference_window_px,
+            label_prefix="" if self.reference else "reference ",
+            grid=not self.reference,
+        )
         for i, j, dx, dy in self.scan_offsets():
             yield Acquire(
                 f"scan {i},{j}",

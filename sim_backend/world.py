@@ -11,6 +11,7 @@ Nothing here imports `station.analysis`: this is the independent forward model.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 from dataclasses import dataclass
@@ -90,39 +91,20 @@ class SimWorld:
         self.renderer = SpotRenderer(
             self.optics, self.pixel, defocus_waves_per_mm=sim.optics.defocus_waves_per_mm
         )
-        det = sim.detector
         self.detector = Detector(
-            DetectorSpec(
-                quantum_efficiency=det.quantum_efficiency,
-                read_noise_e=det.read_noise_e,
-                dark_current_e_per_s=det.dark_current_e_per_s,
-                bias_adu=det.bias_adu,
-                gain_e_per_adu=det.gain_e_per_adu,
-                bit_depth=sensor.bit_depth,
-                full_well_e=det.full_well_e,
-                prnu_rms=det.prnu_rms,
-                noise=det.noise,
-            ),
+            DetectorSpec(**sim.detector.model_dump(), bit_depth=sensor.bit_depth),
             sensor.width_px,
             sensor.height_px,
             self.seed,
         )
         geo = sim.geometry
-        distortion = geo.distortion
         self.camera_truth = CameraTruth(
             focal_mm=geo.focal_length_mm or sensor.focal_length_mm,
             pitch_um=sensor.pixel_pitch_um,
             width_px=sensor.width_px,
             height_px=sensor.height_px,
             principal_offset_px=tuple(geo.principal_offset_px),
-            distortion=DistortionSpec(
-                k1=distortion.k1,
-                k2=distortion.k2,
-                k3=distortion.k3,
-                p1=distortion.p1,
-                p2=distortion.p2,
-                p3=distortion.p3,
-            ),
+            distortion=DistortionSpec(**geo.distortion.model_dump()),
         )
         self.misalignment_deg = tuple(geo.mounting_misalignment_deg)
         home = geo.spot_home_px
@@ -193,14 +175,7 @@ class SimWorld:
             "pitch_um": t.pitch_um,
             "principal_point_px": list(t.principal_point_px),
             "principal_offset_px": list(t.principal_offset_px),
-            "distortion": {
-                "k1": t.distortion.k1,
-                "k2": t.distortion.k2,
-                "k3": t.distortion.k3,
-                "p1": t.distortion.p1,
-                "p2": t.distortion.p2,
-                "p3": t.distortion.p3,
-            },
+            "distortion": dataclasses.asdict(t.distortion),
             "mounting_misalignment_deg": list(self.misalignment_deg),
             "spot_home_px": list(self.spot_home_px),
             "stage_to_detector": self._stage_to_detector.tolist(),
