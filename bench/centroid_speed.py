@@ -26,7 +26,8 @@ from sim_backend.detector import Detector, DetectorSpec  # noqa: E402
 from sim_backend.optics import OpticsSpec  # noqa: E402
 from sim_backend.rng import frame_rng  # noqa: E402
 from sim_backend.spot import PixelSpec, SpotRenderer  # noqa: E402
-from station.analysis.centroid import NoiseModel, fit_sine_compensation, make_centroider  # noqa: E402
+from station.analysis.centroid import NoiseModel, fit_sine_compensation  # noqa: E402
+from station.analysis.centroiders import make_centroider  # noqa: E402
 from station.analysis.epsf import build_reference_epsf  # noqa: E402
 from station.analysis.epsf_model import PupilOptics  # noqa: E402
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from procedures.runner import run_single
+from station.app.runner import run_single
 from station.config import load_config_dict
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"

@@ -18,7 +18,7 @@ import time
 import tomllib
 from pathlib import Path
 
-from procedures.runner import run_single
+from station.app.runner import run_single
 from station.config import load_config_dict
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"

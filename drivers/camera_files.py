@@ -25,7 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from drivers.interfaces import LINEAR_AXES, STAGE_AXES, FrameStack, Roi
+from station.devices import LINEAR_AXES, STAGE_AXES, FrameStack, Roi
 from station.errors import DeviceError, DeviceNotConnected, RunFileError
 
 DEVICE = "camera"
@@ -165,7 +165,7 @@ def poses_match(
 
 
 class FrameFileCamera:
-    """Replays recorded frames (implements `drivers.interfaces.Camera`); see module docstring.
+    """Replays recorded frames (implements `station.devices.Camera`); see module docstring.
 
     `sensor_size_px` ``(width, height)`` of the full sensor; default: the extent of the first
     frame's window (``col0 + cols``, ``row0 + rows``). Timestamps are wall-clock seconds at `grab`.

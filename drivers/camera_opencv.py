@@ -21,7 +21,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from drivers.interfaces import FrameStack, Roi
+from station.devices import FrameStack, Roi
 from station.errors import DeviceError, DeviceNotConnected, DeviceTimeout, ProtocolError
 
 DEVICE = "camera"
@@ -38,7 +38,7 @@ def _open_capture(index: int, api_preference: int) -> Any:
 
 
 class OpenCvCamera:
-    """A camera behind `cv2.VideoCapture` (implements `drivers.interfaces.Camera`).
+    """A camera behind `cv2.VideoCapture` (implements `station.devices.Camera`).
 
     `exposure_unit_ms` converts milliseconds to the backend's ``CAP_PROP_EXPOSURE`` unit
     (V4L2: 0.1 ms). `capture_factory(index, api_preference)` builds the capture object

@@ -1,6 +1,6 @@
 """Six-axis stage (PI hexapod controller, e.g. C-887) over GCS 2.0 on serial or TCP.
 
-`GcsStage` implements `drivers.interfaces.Stage` in *stage* coordinates only (X, Y, Z in
+`GcsStage` implements `station.devices.Stage` in *stage* coordinates only (X, Y, Z in
 mm, U, V, W in degrees); mapping stage axes to detector axes is the bench's job.
 
 Transport: ``serial.serial_for_url(url, ...)``, so `url` is a serial device
@@ -31,7 +31,7 @@ from typing import Any
 import serial
 
 from drivers import gcs_protocol as gcs
-from drivers.interfaces import STAGE_AXES
+from station.devices import STAGE_AXES
 from station.errors import (
     DeviceError,
     DeviceFault,

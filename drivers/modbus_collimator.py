@@ -1,6 +1,6 @@
 """Collimator light source over Modbus TCP or Modbus RTU (pymodbus sync clients).
 
-Implements `drivers.interfaces.Collimator` on the register map of
+Implements `station.devices.Collimator` on the register map of
 `drivers.collimator_registers.RegisterMap` (default map in docs/devices-collimator.md).
 
 Errors
@@ -33,7 +33,7 @@ from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOEx
 from pymodbus.pdu import ExceptionResponse
 
 from drivers.collimator_registers import MODBUS_EXCEPTIONS, RegisterMap, decode_string
-from drivers.interfaces import CollimatorStatus
+from station.devices import CollimatorStatus
 from station.errors import (
     DeviceError,
     DeviceFault,

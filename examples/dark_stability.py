@@ -28,7 +28,7 @@ class DarkStability(Procedure):
     window_px = Param(32, minimum=4, maximum=512, unit="px", help="readout window size")
 
     def plan(self, bench):
-        from drivers.interfaces import Roi
+        from station.devices import Roi
 
         camera = bench.camera
         size = min(self.window_px, camera.width_px, camera.height_px)

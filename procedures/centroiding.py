@@ -7,7 +7,8 @@ config's `[sensor]`, never from the simulator's truth.
 
 from __future__ import annotations
 
-from station.analysis.centroid import NoiseModel, make_centroider
+from station.analysis.centroid import NoiseModel
+from station.analysis.centroiders import make_centroider
 from station.analysis.epsf_model import PupilOptics
 from station.config import BenchConfig
 

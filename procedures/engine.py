@@ -24,7 +24,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from drivers.interfaces import Camera, Collimator, Stage
+from station.devices import Camera, Collimator, Stage
 from station.errors import (
     AnalysisError,
     ConfigError,
@@ -50,7 +50,7 @@ from .steps import Acquire, Step
 
 
 class Bench(Protocol):
-    """What the engine drives (implemented by `station.bench`; tests use fakes).
+    """What the engine drives (implemented by `station.app.bench`; tests use fakes).
 
     Times are seconds on the bench clock. `move_timeout_s` bounds `wait_on_target`,
     `ready_timeout_s` bounds the collimator's `wait_ready`, `settle_s` is waited after every

@@ -19,13 +19,14 @@ from typing import Any
 
 import numpy as np
 
-from drivers.interfaces import Roi
 from procedures.base import Param, Procedure
 from procedures.centroiding import bench_optics
 from procedures.steps import Acquire, StepRecord
 from station.analysis.epsf import ReferenceEpsf, build_reference_epsf, epsf_spectrum
+from station.analysis.epsf_model import estimate_grid_offsets
 from station.analysis.windows import locate_star
 from station.config import load_config_text
+from station.devices import Roi
 from station.errors import AnalysisError
 from station.runfile import dumps
 
@@ -147,7 +148,8 @@ def reference_from_steps(
     )
     dx = np.array([s.meta["spot_offset_px"][0] for s in grid])
     dy = np.array([s.meta["spot_offset_px"][1] for s in grid])
-    reference = build_reference_epsf(images, dx, dy, estimate_offsets=True, optics=optics)
+    offsets = estimate_grid_offsets(images, dx, dy, optics)
+    reference = build_reference_epsf(images, dx, dy, actual=offsets)
     reference.provenance.update(
         window_origin_px=[roi.col0 + c_lo, roi.row0 + r_lo],
         steps=[s.index for s in grid],

@@ -29,6 +29,7 @@ from procedures.reference_psf import (
 )
 from procedures.steps import Acquire
 from station.analysis.centroid import NoiseModel, fit_sine_compensation
+from station.analysis.centroiders import ALGORITHMS
 from station.analysis.noise import estimate_noise_model
 from station.analysis.scurve import error_stats, fit_scurve
 from station.analysis.windows import cut_windows
@@ -36,7 +37,7 @@ from station.config import load_config_text
 from station.errors import AnalysisError
 from station.runfile import Run
 
-ALL_ALGORITHMS = "cog,cog_threshold,cog_sine,gauss,resampling,epsf_model"
+ALL_ALGORITHMS = ",".join(ALGORITHMS)
 DEFAULT_ALGORITHM = "epsf_model"
 PAPER_RMS_PX = {"cog": 0.040, "resampling": 0.006}  # Cao et al. 2019, simulation, defocus 0.6
 

@@ -16,7 +16,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from drivers.interfaces import STAGE_AXES, Roi
+from station.devices import STAGE_AXES, Roi
 from station.runfile import StepRecord, json_normalise
 
 

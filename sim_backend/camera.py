@@ -1,6 +1,6 @@
 """The simulated camera: renders frames of the star from the simulated world.
 
-Implements `drivers.interfaces.Camera`. Each frame is rendered at the spot's true
+Implements `station.devices.Camera`. Each frame is rendered at the spot's true
 position at mid-exposure (stage emulator's actual pose), with the collimator's
 shutter and lamp state, through the pixel response and the detector model. Only the
 region of interest is rendered. Frame noise is keyed by (seed, step, frame number in
@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.interfaces import FrameStack, Roi
 from sim_backend.rng import frame_rng
 from sim_backend.world import SimWorld
+from station.devices import FrameStack, Roi
 from station.errors import DeviceError
 
 READOUT_S_PER_MPIX = 0.02  # modelled readout time per million pixels

@@ -1,5 +1,5 @@
 """`python -m station` runs the station CLI."""
 
-from station.cli import main
+from station.app.cli import main
 
 main()

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.interfaces import Roi
+from station.devices import Roi
 from station.errors import RunFileError
 
 RUN_FORMAT = "star-calibration-station/run"

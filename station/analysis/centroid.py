@@ -1,31 +1,22 @@
-"""Star centroiding: the common batch interface, the registry and the centre-of-gravity family.
+"""Star centroiding: the common batch interface and the centre-of-gravity family.
 
 Batch convention: ``windows [n, h, w]`` in ADU (not necessarily background-free), ``col0, row0
 [n]`` the sensor position of window pixel ``[0, 0]`` (window pixel ``[r, c]`` is sensor pixel
 ``x = col0 + c, y = row0 + r``; pixel centres at integers). Results are sensor coordinates in px.
 
-Algorithms (``ALGORITHMS``): ``cog``, ``cog_threshold``, ``cog_sine`` (here), ``gauss``,
-``resampling`` and ``epsf_model`` (`station.analysis.centroid_fit`). Build one with
-`make_centroider`; call it as ``centroider(windows, col0, row0)``.
+Algorithms: ``cog``, ``cog_threshold``, ``cog_sine`` (here), ``gauss``, ``resampling`` and
+``epsf_model`` (`station.analysis.centroid_fit`), registered once in
+`station.analysis.centroiders`. Build one with `make_centroider` there; call it as
+``centroider(windows, col0, row0)``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from station.errors import AnalysisError, SaturatedFrame, StarNotFound
-
-ALGORITHMS: dict[str, str] = {
-    "cog": "plain centre of gravity over the window",
-    "cog_threshold": "background-subtracted, thresholded centre of gravity",
-    "cog_sine": "thresholded CoG with sine (S-curve) compensation",
-    "gauss": "pixel-integrated 2-D Gaussian fit with background (LM)",
-    "resampling": "least-squares fit of the sinc-resampled reference ePSF (Cao et al.)",
-    "epsf_model": "resampling fit of a pupil-phase + pixel-aperture ePSF model fitted to the grid",
-}
 
 
 @dataclass(frozen=True)
@@ -275,31 +266,3 @@ class CogSineCentroider(CogThresholdCentroider):
         res.x_px = self.comp_x.correct(res.x_px)
         res.y_px = self.comp_y.correct(res.y_px)
         return res
-
-
-def make_centroider(
-    name: str, reference: Any = None, noise: NoiseModel | None = None, **options: Any
-) -> Centroider:
-    """Build the centroider ``name`` (one of `ALGORITHMS`) with its options."""
-    from station.analysis import centroid_fit
-
-    factories = {
-        "cog": CogCentroider,
-        "cog_threshold": CogThresholdCentroider,
-        "cog_sine": CogSineCentroider,
-        "gauss": centroid_fit.GaussCentroider,
-        "resampling": centroid_fit.ResamplingCentroider,
-        "epsf_model": centroid_fit.EpsfModelCentroider,
-    }
-    if name not in factories:
-        raise AnalysisError(
-            f"unknown centroid algorithm {name!r}; choose one of {list(ALGORITHMS)}."
-        )
-    if name in ("resampling", "epsf_model"):
-        if reference is None:
-            raise AnalysisError(
-                f"{name} needs a reference ePSF: build one with build_reference_epsf "
-                "from the M x M grid and pass reference=..."
-            )
-        return factories[name](reference, noise=noise, **options)
-    return factories[name](noise=noise, **options)

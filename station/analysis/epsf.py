@@ -166,8 +166,6 @@ def build_reference_epsf(
     star_x: float | None = None,
     star_y: float | None = None,
     half_width: float | None = None,
-    estimate_offsets: bool = False,
-    optics: Any = None,
     actual: GridOffsets | None = None,
 ) -> ReferenceEpsf:
     """Reference ePSF from ``images [M*M, h, w]`` (averaged, dark-subtracted) and their commanded
@@ -175,11 +173,10 @@ def build_reference_epsf(
 
     ``star_x, star_y``: reference star position in window coordinates (default: window centre).
     ``half_width``: Lanczos half-width (samples) of the interpolation kernel; None = plain sinc.
-    ``estimate_offsets``: estimate each image's actual offset and relative flux from the data
-    with the pupil model (`station.analysis.epsf_model.estimate_grid_offsets`; needs ``optics``,
-    a `PupilOptics`) instead of trusting the commanded steps and a steady lamp.
-    ``actual``: offsets and fluxes known otherwise. With either, each image is divided by its
-    relative flux and moved to its nominal grid node by a first-order Taylor step.
+    ``actual``: each image's actual offset and relative flux, measured rather than trusted from
+    the commanded steps and a steady lamp (e.g. by `epsf_model.estimate_grid_offsets`). With
+    it, each image is divided by its relative flux and moved to its nominal grid node by a
+    first-order Taylor step.
     """
     imgs = np.asarray(images, dtype=float)
     if imgs.ndim != 3:
@@ -200,15 +197,6 @@ def build_reference_epsf(
         "image_flux_adu": fluxes.tolist(),
     }
     table, m, u0, v0 = interleave(imgs, dx, dy, sx, sy)
-    if estimate_offsets:
-        if optics is None:
-            raise AnalysisError(
-                "estimate_offsets needs the known optics: pass optics=PupilOptics(f_number, "
-                "pitch_um, wavelengths_nm, weights)."
-            )
-        from station.analysis.epsf_model import estimate_grid_offsets
-
-        actual = estimate_grid_offsets(imgs, dx, dy, optics, sx, sy, half_width=half_width)
     if actual is not None:
         table = corrected_table(imgs, dx, dy, sx, sy, actual)
         prov.update(

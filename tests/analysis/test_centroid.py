@@ -8,12 +8,11 @@ import numpy as np
 import pytest
 
 from station.analysis.centroid import (
-    ALGORITHMS,
     NoiseModel,
     SineCompensation,
     fit_sine_compensation,
-    make_centroider,
 )
+from station.analysis.centroiders import ALGORITHMS, make_centroider
 from station.analysis.cramer_rao import cramer_rao_position, epsf_pixel_model
 from station.analysis.epsf import build_reference_epsf
 from station.errors import AnalysisError, SaturatedFrame, StarNotFound

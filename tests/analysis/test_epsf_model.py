@@ -9,7 +9,7 @@ import pytest
 
 from sim_backend.optics import OpticsSpec
 from sim_backend.spot import PixelSpec, SpotRenderer
-from station.analysis.centroid import make_centroider
+from station.analysis.centroiders import make_centroider
 from station.analysis.epsf import build_reference_epsf
 from station.analysis.epsf_model import (
     PupilOptics,

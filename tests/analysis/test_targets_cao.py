@@ -15,7 +15,8 @@ from sim_backend.detector import Detector, DetectorSpec
 from sim_backend.optics import OpticsSpec
 from sim_backend.rng import frame_rng
 from sim_backend.spot import PixelSpec, SpotRenderer
-from station.analysis.centroid import NoiseModel, make_centroider
+from station.analysis.centroid import NoiseModel
+from station.analysis.centroiders import make_centroider
 from station.analysis.cramer_rao import cramer_rao_position
 from station.analysis.epsf import build_reference_epsf
 from station.analysis.epsf_model import PupilOptics

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner, Result
 
-from station.cli import main
+from station.app.cli import main
 
 REPO = Path(__file__).resolve().parents[2]
 CONFIGS = REPO / "configs"

@@ -8,7 +8,7 @@ import pytest
 from astropy.io import fits
 
 from drivers.camera_files import FrameFileCamera, load_frame, read_manifest
-from drivers.interfaces import Camera, Roi
+from station.devices import Camera, Roi
 from station.errors import DeviceError, DeviceNotConnected, RunFileError
 
 HEADER = "file,X,Y,Z,U,V,W,exposure_ms,col0,row0\n"

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from drivers.camera_opencv import OpenCvCamera
-from drivers.interfaces import Camera, Roi
+from station.devices import Camera, Roi
 from station.errors import DeviceError, DeviceNotConnected, DeviceTimeout, ProtocolError
 
 

@@ -10,10 +10,10 @@ import time
 import pytest
 
 from drivers.collimator_registers import RegisterMap
-from drivers.interfaces import Collimator
 from drivers.modbus_collimator import ModbusCollimator
 from sim_backend.clock import SimClock
 from sim_backend.collimator_emulator import CollimatorEmulator
+from station.devices import Collimator
 from station.errors import (
     DeviceError,
     DeviceFault,

@@ -1,4 +1,4 @@
-"""Fake bench for engine tests: deterministic devices implementing `drivers.interfaces`.
+"""Fake bench for engine tests: deterministic devices implementing `station.devices`.
 
 The camera draws a Gaussian spot where the stage pose puts it (X, Y mm -> 10 px/mm) plus noise
 keyed by ``SeedSequence([seed, step, frame])``, so a frame is the same however a run got there.
@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.interfaces import STAGE_AXES, CollimatorStatus, FrameStack, Roi
+from station.devices import STAGE_AXES, CollimatorStatus, FrameStack, Roi
 from station.errors import DeviceError
 
 SENSOR_W_PX = 40

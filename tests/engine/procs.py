@@ -6,9 +6,9 @@ from typing import Any
 
 import numpy as np
 
-from drivers.interfaces import Roi
 from procedures.base import Param, Procedure
 from procedures.steps import Acquire
+from station.devices import Roi
 from station.errors import AnalysisError
 
 WINDOW_PX = 12

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from drivers.interfaces import Roi
+from station.devices import Roi
 from station.errors import RunFileError
 from station.runfile import (
     Run,

@@ -14,11 +14,11 @@ import pytest
 from click.testing import CliRunner
 
 from procedures.registry import PROCEDURES
-from procedures.runner import run_single
-from station.cli import main
+from station.app.cli import main
+from station.app.importer import export_run_frames, group_steps, import_run, read_poses
+from station.app.runner import run_single
 from station.config import load_config
 from station.errors import ConfigError, RunFileError
-from station.importer import export_run_frames, group_steps, import_run, read_poses
 from station.runfile import Run
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
@@ -329,7 +329,7 @@ def test_cli_reports_a_bad_csv_as_an_error(lab):
 
 
 def test_every_built_in_procedure_has_its_roles_declared():
-    from station.importer import PROCEDURE_ROLES
+    from station.app.importer import PROCEDURE_ROLES
 
     assert set(PROCEDURE_ROLES) == set(PROCEDURES)
 

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from procedures.distortion import _tagged, reference_field_pixels
-from procedures.runner import run_single
 from procedures.steps import Acquire
+from station.app.runner import run_single
 from station.config import load_config
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"

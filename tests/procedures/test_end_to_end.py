@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from procedures.runner import run_full, run_single
+from station.app.runner import run_full, run_single
 from station.config import load_config
 from station.runfile import Run
 

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from procedures.runner import reanalyze, run_single
+from station.app.runner import reanalyze, run_single
 from station.config import load_config
 from station.errors import ConfigError
 from station.runfile import Run

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from procedures.runner import run_single
+from station.app.runner import run_single
 from station.config import load_config_dict
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"

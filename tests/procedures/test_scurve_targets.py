@@ -29,8 +29,8 @@ import numpy as np
 import pytest
 
 from procedures.engine import analyze_run
-from procedures.runner import run_single
 from procedures.scurve import Scurve
+from station.app.runner import run_single
 from station.config import load_config_dict
 from station.runfile import Run
 

@@ -25,12 +25,12 @@ import cv2
 import numpy as np
 
 from drivers.camera_files import load_frame
-from drivers.interfaces import STAGE_AXES, Roi
 from procedures.base import Procedure
 from procedures.engine import analyze_into, config_sha256
-from procedures.runner import check_params, procedure_class, write_report_safely
 from procedures.steps import Acquire
+from station.app.runner import check_params, procedure_class, write_report_safely
 from station.config import BenchConfig, load_config
+from station.devices import STAGE_AXES, Roi
 from station.errors import RunFileError
 from station.runfile import (
     Run,

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.interfaces import STAGE_AXES, Camera, Collimator, Stage
 from station.analysis import geometry
 from station.config import BenchConfig
 from station.device_log import DeviceLog
+from station.devices import STAGE_AXES, Camera, Collimator, Stage
 from station.errors import DeviceError
 
 log = logging.getLogger(__name__)
@@ -30,7 +30,7 @@ log = logging.getLogger(__name__)
 class Bench:
     """Open devices of one bench plus the nominal geometry that plans need.
 
-    `stage`, `collimator`, `camera` follow `drivers.interfaces`. `world` is the
+    `stage`, `collimator`, `camera` follow `station.devices`. `world` is the
     simulated world for a simulated bench, else None (used only to score results
     against truth and to key the simulator's randomness by step).
     """

@@ -18,7 +18,8 @@ from procedures.engine import analyze_run, run_procedure
 from procedures.loader import load_procedure_file
 from procedures.progress import make_progress
 from procedures.registry import FULL_RUN_ORDER, PROCEDURES
-from station.bench import open_bench
+from station.analysis.centroiders import ALGORITHMS
+from station.app.bench import open_bench
 from station.config import BenchConfig, load_config
 from station.errors import ConfigError, RunFileError
 from station.runfile import Run, atomic_write_text, dumps, new_run_id, run_path
@@ -49,8 +50,6 @@ def check_params(procedure: Procedure, check_reference: bool = True) -> None:
     Checks centroid algorithm names (`algorithm`, `algorithms`) and, with `check_reference`,
     that a `reference` run exists and holds a reference ePSF. Raises `ConfigError`.
     """
-    from station.analysis.centroid import ALGORITHMS
-
     values = procedure.param_values()
     problems = []
     for key in ("algorithm", "algorithms"):

@@ -79,7 +79,7 @@ def check(config_file: Path) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from station.bench import open_bench
+    from station.app.bench import open_bench
 
     config = load_config(config_file)
     with open_bench(config, prepare=False) as bench:
@@ -284,7 +284,7 @@ def run(
     no_report: bool,
 ) -> None:
     """Run PROCEDURE (a built-in name, `full`, or an operator's FILE.py) on the bench."""
-    from procedures.runner import run_full, run_single
+    from station.app.runner import run_full, run_single
 
     values = _parse_params(params)
     if reference:
@@ -423,7 +423,7 @@ def analyze(
     no_report: bool,
 ) -> None:
     """Recompute the results of RUN_DIR from its raw data alone (no devices)."""
-    from procedures.runner import reanalyze
+    from station.app.runner import reanalyze
 
     section = reanalyze(
         run_dir,
@@ -473,8 +473,8 @@ def import_frames(
     no_report: bool,
 ) -> None:
     """Turn externally recorded frames and their stage poses into a run, and analyse it."""
+    from station.app.importer import import_run
     from station.errors import AnalysisError
-    from station.importer import import_run
 
     outcome = import_run(
         frames_dir,
@@ -516,7 +516,7 @@ def report(run_dir: Path) -> None:
 )
 def demo(out_dir: Path, progress_mode: str) -> None:
     """The main job on both shipped simulated benches, with an index page of the reports."""
-    from procedures.runner import run_demo
+    from station.app.runner import run_demo
 
     index = run_demo(out_dir, progress_mode=progress_mode)
     click.secho(f"demo done: open {index}", fg="green")
