@@ -25,10 +25,7 @@ import asyncio
 import contextlib
 import logging
 import math
-import os
-import select
 import threading
-import tty
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +36,7 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 
 from drivers.collimator_registers import RegisterMap, encode_string
 from sim_backend.clock import SimClock
+from sim_backend.pty_link import PtyNullModem
 
 logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
 
@@ -58,52 +56,6 @@ class EmulatorIdentity:
     model: str = "COL-SIM-1"
     serial_number: str = "SIM-0001"
     firmware: str = "1.0.0"
-
-
-class PtyNullModem:
-    """Two pseudo-terminal pairs bridged by a copying thread: a null-modem cable.
-
-    The server opens `server_path`, the client opens `client_path`. Both slave fds
-    stay open here (else reads on the masters fail with EIO when a side closes).
-    """
-
-    def __init__(self) -> None:
-        self._master_a, self._slave_a = os.openpty()
-        self._master_b, self._slave_b = os.openpty()
-        tty.setraw(self._slave_a)
-        tty.setraw(self._slave_b)
-        self.server_path = os.ttyname(self._slave_a)
-        self.client_path = os.ttyname(self._slave_b)
-        self._wake_r, self._wake_w = os.pipe()
-        self._thread = threading.Thread(target=self._copy, name="pty-null-modem", daemon=True)
-        self._thread.start()
-
-    def _copy(self) -> None:
-        peer = {self._master_a: self._master_b, self._master_b: self._master_a}
-        while True:
-            ready, _, _ = select.select([self._master_a, self._master_b, self._wake_r], [], [])
-            if self._wake_r in ready:
-                return
-            for fd in ready:
-                try:
-                    data = os.read(fd, 4096)
-                    os.write(peer[fd], data)
-                except OSError:
-                    continue
-
-    def close(self) -> None:
-        """Stop the copying thread and close every fd."""
-        os.write(self._wake_w, b"x")
-        self._thread.join()
-        for fd in (
-            self._master_a,
-            self._slave_a,
-            self._master_b,
-            self._slave_b,
-            self._wake_r,
-            self._wake_w,
-        ):
-            os.close(fd)
 
 
 class CollimatorEmulator:

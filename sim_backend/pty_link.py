@@ -13,6 +13,9 @@ client (pyserial) opens `path` as if it were a serial port. Rules learnt the har
 or write fails) and a fresh pair appears under the same `path` for a reconnect.
 The master fd is non-blocking: bytes written while nobody reads are dropped once the
 pty buffer is full, as on a serial line with nothing attached.
+
+A `PtyNullModem` is two `PtyLink`s bridged by a `PollThread` that copies bytes both ways:
+a null-modem cable between a server that opens a serial port itself (pymodbus) and a client.
 """
 
 from __future__ import annotations
@@ -23,6 +26,9 @@ import os
 import shutil
 import tempfile
 import tty
+from collections.abc import Callable
+
+from sim_backend.poll_thread import PollThread
 
 
 class PtyLink:
@@ -102,3 +108,32 @@ class PtyLink:
 
     def __exit__(self, *exc_info: object) -> None:
         self.close()
+
+
+class PtyNullModem:
+    """Two raw pty pairs bridged by a copying thread: a null-modem cable.
+
+    The server opens `server_path`, the client opens `client_path` (the ``/dev/pts/N`` slaves).
+    Bytes one side writes are copied to the other as they arrive.
+    """
+
+    def __init__(self) -> None:
+        self._server = PtyLink(name="ttyServer")
+        self._client = PtyLink(name="ttyClient")
+        self.server_path = self._server.slave_name
+        self.client_path = self._client.slave_name
+        self._thread = PollThread("pty-null-modem", self._handlers)
+        self._thread.start()
+
+    def _handlers(self) -> dict[int, Callable[[], None]]:
+        server, client = self._server, self._client
+        return {
+            server.fileno(): lambda: client.write(server.read()),
+            client.fileno(): lambda: server.write(client.read()),
+        }
+
+    def close(self) -> None:
+        """Stop the copying thread and close both pairs."""
+        self._thread.stop()
+        self._server.close()
+        self._client.close()
