@@ -6,7 +6,8 @@ documented default map instead (in the spirit of PyMeasure's `expected_protocol`
 - driver -> device: `ModbusCollimator` talks to a scripted peer on 127.0.0.1 that checks each
   request ADU byte for byte and plays the scripted reply;
 - device -> client: a raw socket sends hand-written requests to the emulator's real Modbus TCP
-  server and checks each reply ADU byte for byte.
+  server and checks each reply ADU byte for byte; a few RTU frames (unit id + PDU + CRC) go
+  through its pty null-modem the same way.
 
 A Modbus TCP ADU is the MBAP header (transaction id, protocol id 0, length = the bytes that
 follow it, unit id) and the PDU (function code + data), big-endian. Function codes: 3 read
@@ -21,6 +22,7 @@ import socket
 import threading
 
 import pytest
+import serial
 
 from drivers.modbus_collimator import ModbusCollimator
 from sim_backend.clock import SimClock
@@ -208,23 +210,25 @@ def test_driver_maps_an_exception_reply_to_device_fault() -> None:
 # ------------------------------------------------------------------ emulator replies
 
 
+class RawClient:
+    """A raw socket to an emulator's Modbus TCP server: `raw(request hex) -> reply hex`."""
+
+    def __init__(self, emulator: CollimatorEmulator) -> None:
+        self.emulator = emulator
+        self.conn = socket.create_connection(("127.0.0.1", emulator.serve_tcp(0)), TIMEOUT_S)
+
+    def __call__(self, request: str) -> str:
+        self.conn.sendall(hexbytes(request))
+        return read_adu(self.conn).hex(" ")
+
+
 @pytest.fixture
 def raw():
-    """send(request hex) -> reply hex, on a raw socket to the emulator's Modbus TCP server.
-
-    No warm-up and no lag, so the read-backs are exact: lamp on, set-point 100 %, shutter closed.
-    """
+    """An emulator without warm-up or lag (exact read-backs): lamp on, 100 %, shutter closed."""
     emulator = CollimatorEmulator(SimClock(1.0), warmup_s=0.0, settle_time_constant_s=0.0)
-    port = emulator.serve_tcp(0)
-    conn = socket.create_connection(("127.0.0.1", port), timeout=TIMEOUT_S)
-
-    def send(request: str) -> str:
-        conn.sendall(hexbytes(request))
-        return read_adu(conn).hex(" ")
-
-    send.emulator = emulator
-    yield send
-    conn.close()
+    client = RawClient(emulator)
+    yield client
+    client.conn.close()
     emulator.stop()
 
 
@@ -299,3 +303,41 @@ def test_emulator_injected_exception(raw) -> None:
     assert raw("0001 0000 0006 01  04 0000 0005") == h("0001 0000 0003 01  84 04")
     raw.emulator.clear_faults()
     assert raw("0002 0000 0006 01  04 0000 0001") == h("0002 0000 0005 01  04 02 0021")
+
+
+# ------------------------------------------------------------------ emulator over RTU (pty)
+
+
+def crc16_modbus(frame: bytes) -> bytes:
+    """Modbus RTU CRC (polynomial 0xA001 reflected, start 0xFFFF), low byte first."""
+    crc = 0xFFFF
+    for byte in frame:
+        crc ^= byte
+        for _ in range(8):
+            crc = (crc >> 1) ^ 0xA001 if crc & 1 else crc >> 1
+    return crc.to_bytes(2, "little")
+
+
+def test_crc_matches_the_published_example() -> None:
+    # Modbus over serial line guide: read holding register 0 of unit 1 is 01 03 00 00 00 01 84 0A
+    assert crc16_modbus(hexbytes("01 03 0000 0001")) == hexbytes("84 0a")
+
+
+def test_emulator_rtu_frames_over_the_pty_null_modem() -> None:
+    """RTU ADU = unit id + PDU + CRC; same replies as over TCP, through the pty bridge."""
+    emulator = CollimatorEmulator(SimClock(1.0), warmup_s=0.0, settle_time_constant_s=0.0)
+    try:
+        port = serial.Serial(emulator.serve_rtu(), baudrate=19200, timeout=TIMEOUT_S)
+        with port:
+            for request, reply in [
+                ("01 04 0000 0005", "01 04 0a 0021 2710 012c 0000 04b0"),
+                ("01 06 0000 1f40", "01 06 0000 1f40"),
+                ("01 03 0000 0001", "01 03 02 1f40"),
+                ("01 06 0000 2711", "01 86 03"),
+            ]:
+                frame = hexbytes(request)
+                port.write(frame + crc16_modbus(frame))
+                expected = hexbytes(reply) + crc16_modbus(hexbytes(reply))
+                assert port.read(len(expected)).hex(" ") == expected.hex(" ")
+    finally:
+        emulator.stop()
