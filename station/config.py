@@ -194,9 +194,13 @@ class CollimatorSection(_Section):
 
 
 class CameraSection(_Section):
-    backend: Literal["sim", "opencv", "files"]
+    backend: Literal["sim", "opencv", "files", "pylon"]
     index: Annotated[int, Field(ge=0)] = 0
     directory: str | None = None
+    serial: str | None = None
+    user_name: str | None = None
+    pixel_format: Literal["Mono10", "Mono12", "Mono14", "Mono16"] | None = None
+    grab_timeout_s: Positive = 1.0
     exposure_ms: Positive = 10.0
     gain: Positive = 1.0
     window_px: Annotated[int, Field(ge=5, le=255)] = 15
@@ -205,6 +209,8 @@ class CameraSection(_Section):
     def _directory_for_files(self) -> CameraSection:
         if self.backend == "files" and not self.directory:
             raise ValueError("backend 'files' needs directory (recorded frames + manifest.csv)")
+        if self.serial and self.user_name:
+            raise ValueError("give serial or user_name to choose the pylon camera, not both")
         return self
 
 
@@ -332,7 +338,22 @@ class BenchConfig(_Section):
             raise ValueError(f"{', '.join(simulated)} use backend 'sim': add a [sim] section")
         if self.camera.backend == "sim" and len(simulated) != 3:
             raise ValueError("the simulated camera needs the simulated stage and collimator")
+        if self.camera.backend == "pylon" and len(simulated) == 1:
+            raise ValueError(
+                "a pylon camera on the simulated bench (pylon's emulator showing the simulated "
+                "star) needs both the simulated stage and collimator"
+            )
+        if self.renders_through_pylon and self.camera.pixel_format not in (None, "Mono16"):
+            raise ValueError(
+                "camera.pixel_format: the simulated bench through pylon's emulator grabs Mono16 "
+                f"(bit-exact frames), got {self.camera.pixel_format}; remove the key"
+            )
         return self
+
+    @property
+    def renders_through_pylon(self) -> bool:
+        """Simulated stage and collimator, frames rendered into pylon's camera emulator."""
+        return self.camera.backend == "pylon" and self.stage.backend == "sim"
 
     @property
     def is_simulated(self) -> bool:

@@ -224,15 +224,14 @@ def open_bench(config: BenchConfig, connect: bool = True, prepare: bool = True) 
     logs = {name: DeviceLog(name) for name in ("stage", "collimator")}
     opened: list = []
     try:
-        if config.is_simulated:
-            from sim_backend.camera import SimCamera
+        if config.is_simulated or config.renders_through_pylon:
             from sim_backend.world import SimWorld
 
             world = SimWorld(config)
             stage_path, modbus_port = world.start()
             stage = _make_stage(config, stage_path, logs["stage"])
             collimator = _make_collimator(config, logs["collimator"], tcp_port=modbus_port)
-            camera = SimCamera(world, config.camera.exposure_ms, config.camera.gain)
+            camera = _make_sim_camera(config, world)
         else:
             stage = _make_stage(config, config.stage.port, logs["stage"])
             collimator = _make_collimator(config, logs["collimator"])
@@ -313,12 +312,39 @@ def _make_collimator(
     )
 
 
+def _make_sim_camera(config: BenchConfig, world) -> Camera:
+    """The simulated camera, or its frames served by pylon's emulator (`renders_through_pylon`)."""
+    from sim_backend.camera import SimCamera
+
+    sim_camera = SimCamera(world, config.camera.exposure_ms, config.camera.gain)
+    if not config.renders_through_pylon:
+        return sim_camera
+    from station.app.sim_pylon import EmulatedPylonCamera
+
+    return EmulatedPylonCamera(sim_camera, _make_pylon_camera(config, pixel_format="Mono16"))
+
+
+def _make_pylon_camera(config: BenchConfig, pixel_format: str | None):
+    from drivers.camera_pylon import PylonCamera
+
+    section = config.camera
+    return PylonCamera(
+        serial=section.serial,
+        user_name=section.user_name,
+        bit_depth=config.sensor.bit_depth,
+        pixel_format=pixel_format,
+        grab_timeout_s=section.grab_timeout_s,
+    )
+
+
 def _make_camera(config: BenchConfig) -> Camera:
     section = config.camera
     if section.backend == "opencv":
         from drivers.camera_opencv import OpenCvCamera
 
         return OpenCvCamera(index=section.index)
+    if section.backend == "pylon":
+        return _make_pylon_camera(config, pixel_format=section.pixel_format)
     from drivers.camera_files import FrameFileCamera
 
     return FrameFileCamera(section.directory)

@@ -104,11 +104,13 @@ def check(config_file: Path) -> None:
             f"{status.lamp_hours:.1f} h",
         )
         roi = bench.camera.roi()
+        temperature = getattr(bench.camera, "temperature_c", lambda: None)()
         table.add_row(
             "camera",
             bench.camera.identify(),
             f"{bench.camera.width_px}x{bench.camera.height_px} px, {bench.camera.bit_depth} bit, "
-            f"exposure {bench.camera.exposure_ms():.3g} ms, roi {roi.width}x{roi.height}",
+            f"exposure {bench.camera.exposure_ms():.3g} ms, roi {roi.width}x{roi.height}"
+            + ("" if temperature is None else f", {temperature:.1f} degC"),
         )
         Console().print(table)
     click.echo("all devices answered; stage halted and shutter closed")
