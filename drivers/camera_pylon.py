@@ -12,8 +12,9 @@ Conventions
   the config. 8-bit formats are never used: they lose the counts the centroids need. A camera
   that does not offer the format -> `DeviceError` naming it and listing what the camera offers.
   `bit_depth` is the chosen format's number of bits; frames are ``uint16`` counts.
-- Exposure in ms on the camera's ``ExposureTime`` (SFNC) or ``ExposureTimeAbs`` (older GigE)
-  feature, both in us. Gain is a linear factor (1 = 0 dB) written to ``Gain`` in dB.
+- Exposure in ms on the camera's ``ExposureTimeAbs`` (GigE cameras; the one pylon's emulator
+  acts on, though it lists both) or else ``ExposureTime`` (SFNC, USB3), both in us. Gain is a
+  linear factor (1 = 0 dB) written to ``Gain`` in dB.
 - The region of interest is the camera's own (``OffsetX/Y``, ``Width/Height``), read back
   from the device; `width_px` x `height_px` is ``WidthMax`` x ``HeightMax``.
 - Timestamps: wall clock (``time.time()``) when each frame arrived. The camera's own tick
@@ -184,7 +185,7 @@ class PylonCamera:
     def set_exposure_ms(self, exposure_ms: float) -> None:
         if not exposure_ms > 0:
             raise ValueError(f"exposure must be > 0 ms, got {exposure_ms}")
-        self._set_in_range(self._exposure_feature(), exposure_ms * 1e3, "exposure", "us")
+        self._set_in_range(self._exposure_feature(), exposure_ms * 1e3, "exposure_ms", "us")
 
     def exposure_ms(self) -> float:
         """Exposure read back from the camera (ms)."""
@@ -324,11 +325,11 @@ class PylonCamera:
         offered = tuple(self._require().PixelFormat.Symbolics)
         wanted = self.requested_format or pixel_format_for(self.sensor_bit_depth, offered)
         if wanted not in offered:
+            usable = ", ".join(f for f in MONO_FORMATS if f in offered) or "none (no 10-16 bit)"
             raise DeviceError(
                 DEVICE,
                 f"{self.label} refuses pixel format {wanted} (it offers {', '.join(offered)}): "
-                f"set camera.pixel_format to one of "
-                f"{', '.join(f for f in MONO_FORMATS if f in offered) or 'none (no 10-16 bit mono)'}",
+                f"set camera.pixel_format to one of {usable}",
             )
         with self._errors(f"setting pixel format {wanted}"):
             self._set("PixelFormat", wanted)
@@ -403,21 +404,24 @@ class PylonCamera:
     def _exposure_feature(self) -> str:
         _, genicam = _sdk()
         nodes = self._require().GetNodeMap()
-        for feature in ("ExposureTime", "ExposureTimeAbs"):
+        for feature in ("ExposureTimeAbs", "ExposureTime"):
             node = nodes.GetNode(feature)
             if node is not None and genicam.IsAvailable(node):
                 return feature
-        raise DeviceError(DEVICE, f"{self.label} has no ExposureTime feature: set it by hand")
+        raise DeviceError(
+            DEVICE, f"{self.label} has no ExposureTimeAbs or ExposureTime feature: set it by hand"
+        )
 
-    def _set_in_range(self, feature: str, value: float, what: str, unit: str) -> None:
+    def _set_in_range(self, feature: str, value: float, key: str, unit: str) -> None:
+        """Write `feature` (in `unit`) after checking its range; `key` is the config key."""
         parameter = self._parameter(feature)
-        with self._errors(f"setting {what}"):
+        with self._errors(f"setting {feature}"):
             lo, hi = float(parameter.Min), float(parameter.Max)
             if not lo <= value <= hi:
                 raise DeviceError(
                     DEVICE,
-                    f"{self.label} takes {what} {feature} in [{lo:g}, {hi:g}] {unit}, asked "
-                    f"{value:g} {unit}: change camera.{'exposure_ms' if what == 'exposure' else what}",
+                    f"{self.label} takes {feature} in [{lo:g}, {hi:g}] {unit}, asked {value:g} "
+                    f"{unit}: change camera.{key}",
                 )
             parameter.Value = value
 

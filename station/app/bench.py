@@ -319,17 +319,20 @@ def _make_sim_camera(config: BenchConfig, world) -> Camera:
     sim_camera = SimCamera(world, config.camera.exposure_ms, config.camera.gain)
     if not config.renders_through_pylon:
         return sim_camera
-    from station.app.sim_pylon import EmulatedPylonCamera
+    from station.app.sim_pylon import EMULATOR_SERIAL, EmulatedPylonCamera
 
-    return EmulatedPylonCamera(sim_camera, _make_pylon_camera(config, pixel_format="Mono16"))
+    section = config.camera
+    serial = section.serial or (None if section.user_name else EMULATOR_SERIAL)
+    pylon_camera = _make_pylon_camera(config, pixel_format="Mono16", serial=serial)
+    return EmulatedPylonCamera(sim_camera, pylon_camera)
 
 
-def _make_pylon_camera(config: BenchConfig, pixel_format: str | None):
+def _make_pylon_camera(config: BenchConfig, pixel_format: str | None, serial: str | None):
     from drivers.camera_pylon import PylonCamera
 
     section = config.camera
     return PylonCamera(
-        serial=section.serial,
+        serial=serial,
         user_name=section.user_name,
         bit_depth=config.sensor.bit_depth,
         pixel_format=pixel_format,
@@ -344,7 +347,7 @@ def _make_camera(config: BenchConfig) -> Camera:
 
         return OpenCvCamera(index=section.index)
     if section.backend == "pylon":
-        return _make_pylon_camera(config, pixel_format=section.pixel_format)
+        return _make_pylon_camera(config, section.pixel_format, section.serial)
     from drivers.camera_files import FrameFileCamera
 
     return FrameFileCamera(section.directory)

@@ -30,6 +30,7 @@ from station.devices import FrameStack, Roi
 from station.errors import DeviceError
 
 EMULATOR_CLASS = "BaslerCamEmu"
+EMULATOR_SERIAL = "0815-0000"  # the first emulated camera; used when the config chooses none
 
 
 class EmulatedPylonCamera:
@@ -57,7 +58,7 @@ class EmulatedPylonCamera:
                 "camera",
                 f"{label} is a real camera, but the simulated bench shows its star only in "
                 "pylon's camera emulator: set PYLON_CAMEMU=1 before starting the station and "
-                "camera.serial to the emulator's (0815-0000)",
+                f"camera.serial to an emulator's ({EMULATOR_SERIAL})",
             )
         if self.pylon.width_px < self.width_px or self.pylon.height_px < self.height_px:
             self.pylon.close()
@@ -129,6 +130,5 @@ class EmulatedPylonCamera:
             "camera_frame_numbers": numbers,
             "image_source": "simulated camera",
         }
-        return FrameStack(
-            frames=frames, timestamps_s=rendered.timestamps_s, roi=self.pylon.roi(), metadata=metadata
-        )
+        window = self.pylon.roi()
+        return FrameStack(frames, rendered.timestamps_s, window, metadata)
