@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from click.testing import CliRunner
 
 os.environ["PYLON_CAMEMU"] = "2"  # two emulated cameras, read at every enumeration
 
@@ -27,6 +28,7 @@ from drivers.camera_pylon import PylonCamera, list_cameras, pixel_format_for
 from procedures.base import Param, Procedure
 from procedures.engine import run_procedure
 from procedures.steps import Acquire
+from station.app.cli import main
 from station.app.runner import run_single
 from station.config import load_config_text
 from station.devices import Camera, Roi
@@ -173,9 +175,20 @@ def test_no_frame_within_the_timeout_is_a_device_timeout(camera):
     assert len(camera.grab(2)) == 2  # grabbing stopped cleanly; the camera still works
 
 
-def test_not_connected_is_typed():
+def test_not_connected_is_typed_and_close_then_reopen_works():
+    cam = PylonCamera(serial=FIRST)
     with pytest.raises(DeviceNotConnected):
-        PylonCamera(serial=FIRST).grab(1)
+        cam.grab(1)
+    cam.connect()
+    cam.close()
+    with pytest.raises(DeviceNotConnected):
+        cam.roi()
+    cam.connect()  # the device was released: it opens again
+    try:
+        cam.set_roi(Roi(0, 0, 16, 16))
+        assert len(cam.grab(1)) == 1
+    finally:
+        cam.close()
 
 
 class WindowSeries(Procedure):
@@ -257,7 +270,9 @@ def _cao_config(backend: str):
     )
 
 
+@pytest.mark.slow
 def test_simulated_bench_through_pylon_gives_the_same_frames_and_results(tmp_path):
+    """Acquisition takes a few seconds; the two ePSF analyses (one per run) take the rest."""
     runs = {}
     for backend in ("sim", "pylon"):
         runs[backend] = Run.open(
@@ -282,3 +297,15 @@ def test_simulated_bench_through_pylon_gives_the_same_frames_and_results(tmp_pat
         assert mine.camera_meta["truth_x_px"] == ref.camera_meta["truth_x_px"]
     assert pylon.read_results() == sim.read_results()
     assert "Basler Emulation" in pylon.header["bench"]["camera"]
+
+
+def test_station_check_reports_model_serial_and_firmware(tmp_path):
+    text = (REPO / "configs/sim-cao2019.toml").read_text()
+    path = tmp_path / "bench.toml"
+    path.write_text(text.replace('[camera]\nbackend = "sim"', '[camera]\nbackend = "pylon"'))
+    result = CliRunner().invoke(main, ["check", "--config", str(path)])
+    assert result.exit_code == 0, result.output
+    rows = [line.split("│") for line in result.output.splitlines() if line.count("│") >= 3]
+    first = next(i for i, cells in enumerate(rows) if cells[1].strip() == "camera")
+    camera_cells = " ".join(cells[2].strip() for cells in rows[first:])
+    assert f"Basler Emulation serial {FIRST} firmware 1.1" in camera_cells
