@@ -75,6 +75,7 @@ class SimWorld:
             register_map=RegisterMap.from_dict(registers) if registers else None,
             warmup_s=sim.collimator.warmup_s,
             settle_time_constant_s=sim.collimator.settle_time_constant_s,
+            drift_fraction=sim.collimator.drift_fraction,
             seed=self.seed,
         )
 

@@ -101,6 +101,9 @@ class BenchSection(_Section):
     mount: Literal["detector", "sensor"]
     time_scale: Positive = 1.0
     settle_s: NonNegative = 0.1
+    # operator-side specification: how well a mounted sensor's attitude on the platform is known
+    # before calibration (1 sigma per axis, deg); None: not stated
+    mounting_tolerance_deg: NonNegative | None = None
 
 
 # ---------------------------------------------------------------- devices
@@ -152,6 +155,9 @@ class StageSection(_Section):
     reference_on_connect: bool = True
     limits: dict[AXIS, tuple[Finite, Finite]] = Field(default_factory=_default_limits)
     axes: StageAxes = Field(default_factory=StageAxes)
+    # operator-side specifications (the stage's data sheet, 1 sigma); None: not stated
+    accuracy_um: NonNegative | None = None
+    repeatability_urad: NonNegative | None = None
 
     @field_validator("limits")
     @classmethod
@@ -185,6 +191,9 @@ class CollimatorSection(_Section):
     warmup_timeout_s: Positive = 120.0
     intensity: Annotated[float, Field(ge=0, le=1)] = 0.8
     registers: dict[str, Any] = Field(default_factory=dict)
+    # operator-side specifications (the collimator's data sheet); None: not stated
+    intensity_stability: NonNegative | None = None  # relative output drift, 1 sigma
+    collimation_error_arcsec: NonNegative | None = None
 
     @model_validator(mode="after")
     def _serial_for_rtu(self) -> CollimatorSection:
@@ -284,6 +293,7 @@ class SimStage(_Section):
 class SimCollimator(_Section):
     warmup_s: NonNegative = 30.0
     settle_time_constant_s: NonNegative = 0.2
+    drift_fraction: Annotated[float, Field(ge=0, lt=0.5)] = 0.0  # slow relative output drift
 
 
 class SimSection(_Section):

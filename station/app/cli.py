@@ -496,6 +496,138 @@ def import_frames(
     click.echo(f"results written to {outcome.run_dir / 'results.json'}")
 
 
+@main.command("study")
+@click.argument("procedure", required=False)
+@click.option("--config", "config_file", type=click.Path(path_type=Path), help="bench config")
+@click.option("--trials", type=click.IntRange(1, 100000), default=None, help="number of trials")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(path_type=Path),
+    default=Path("studies"),
+    show_default=True,
+    help="folder the study directory is made in",
+)
+@click.option("--name", default=None, help="study directory name (default: time + procedure)")
+@click.option(
+    "--resume",
+    "resume_dir",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="finish the missing trials of this study",
+)
+@click.option("--scheduler", default=None, help="Dask scheduler tcp://HOST:PORT (default: local)")
+@click.option("--workers", type=click.IntRange(1, 256), default=2, show_default=True)
+@click.option("--seed", "base_seed", type=int, default=None, help="base seed (default: [sim] seed)")
+@click.option("--keep-runs", type=click.Path(path_type=Path), default=None, help="keep trial runs")
+@click.option("-p", "--param", "params", multiple=True, help="procedure parameter KEY=VALUE")
+def study(
+    procedure: str | None,
+    config_file: Path | None,
+    trials: int | None,
+    out_dir: Path,
+    name: str | None,
+    resume_dir: Path | None,
+    scheduler: str | None,
+    workers: int,
+    base_seed: int | None,
+    keep_runs: Path | None,
+    params: tuple[str, ...],
+) -> None:
+    """Monte-Carlo study of PROCEDURE: N simulated replicas and the coverage of the stated
+    uncertainties (docs/study.md)."""
+    from station.app import study as studies
+    from station.report.study import write_study_report
+    from station.runfile import new_run_id, run_path
+
+    if resume_dir is not None:
+        if procedure or config_file or trials or params:
+            raise ConfigError(
+                ["--resume: a resumed study keeps its procedure, config, trials and parameters"],
+                "command line",
+            )
+        study_dir = Path(resume_dir)
+        header = studies.open_study(study_dir)
+    else:
+        problems = [
+            text
+            for missing, text in (
+                (procedure is None, "PROCEDURE: name the procedure to study (e.g. distortion)"),
+                (config_file is None, "--config: give the simulated bench config"),
+                (trials is None, "--trials: give the number of trials"),
+            )
+            if missing
+        ]
+        if problems:
+            raise ConfigError(problems, "command line")
+        config = load_config(config_file)
+        study_dir = run_path(out_dir, name or new_run_id(f"study-{procedure}"))
+        header = studies.create_study(
+            study_dir, procedure, config, trials, _parse_params(params), base_seed
+        )
+    click.echo(f"study {study_dir}: {header['trials']} trials of {header['procedure']}")
+
+    def _progress(record, n_done, n_total):
+        state = record["status"]
+        click.echo(
+            f"  trial {record['trial']:6d} {state:6s} {record['seconds']:7.1f} s  "
+            f"({n_done}/{n_total})"
+        )
+
+    results = studies.run_trials(
+        study_dir,
+        header,
+        scheduler=scheduler,
+        workers=workers,
+        keep_runs=keep_runs,
+        on_trial=_progress,
+    )
+    summary, z_values = studies.summarize(study_dir, header, results)
+    page = write_study_report(study_dir, summary, z_values)
+    for verdict in summary["verdicts"]:
+        click.echo(("  " if verdict["ok"] else "! ") + verdict["text"])
+    click.echo(f"report: {page}")
+
+
+@main.command("compare")
+@click.argument("calibration_a", type=click.Path(path_type=Path))
+@click.argument("calibration_b", type=click.Path(path_type=Path))
+@click.option(
+    "--k",
+    "coverage_k",
+    type=float,
+    default=2.0,
+    show_default=True,
+    help="coverage factor of the change test",
+)
+@click.option("--json", "as_json", is_flag=True, help="print the comparison as JSON")
+def compare(calibration_a: Path, calibration_b: Path, coverage_k: float, as_json: bool) -> None:
+    """Change of every calibrated quantity from CALIBRATION_A to CALIBRATION_B (calibration.json
+    files or distortion runs) against their combined uncertainty."""
+    import json
+
+    from station.compare import compare_calibrations
+
+    result = compare_calibrations(calibration_a, calibration_b, coverage_k)
+    if as_json:
+        click.echo(json.dumps(result, indent=2))
+        return
+    click.echo(f"{'quantity':28s} {'A':>14s} {'B':>14s} {'B - A':>12s} {'u_c':>10s} {'/u_c':>7s}")
+    for c in result["changes"]:
+        flag = "  CHANGED" if c["changed"] else ""
+        click.echo(
+            f"{c['name']:28s} {c['a']:14.8g} {c['b']:14.8g} {c['change']:+12.4g} "
+            f"{c['combined_sigma']:10.3g} {c['change_over_sigma']:+7.2f}{flag}"
+        )
+    for note in result["notes"]:
+        click.echo(f"note: {note}")
+    changed = result["changed"]
+    click.echo(
+        f"{len(changed)} of {len(result['changes'])} quantities changed by more than "
+        f"{coverage_k:g} u_c" + (f": {', '.join(changed)}" if changed else "")
+    )
+
+
 @main.command("report")
 @click.argument("run_dir", type=click.Path(path_type=Path))
 def report(run_dir: Path) -> None:

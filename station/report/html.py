@@ -181,3 +181,19 @@ def render_page(page: Page) -> str:
     )
     out.append("</body></html>")
     return "\n".join(out)
+
+
+def render_document(title: str, sections: list[Section]) -> str:
+    """A plain page of sections (no verdict banner, no sign-off), e.g. a study report."""
+    out = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
+        f"<title>{escape(title)}</title><style>{STYLE}</style></head><body>",
+        f"<h1>{escape(title)}</h1>",
+    ]
+    for section in sections:
+        anchor = f' id="{escape(section.anchor)}"' if section.anchor else ""
+        out.append(f"<h2{anchor}>{escape(section.title)}</h2>")
+        out += [_block_html(block) for block in section.blocks]
+    out.append("</body></html>")
+    return "\n".join(out)

@@ -11,6 +11,7 @@ import pytest
 
 from station.app.runner import run_full, run_single
 from station.config import load_config
+from station.compare import compare_calibrations
 from station.runfile import Run
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
@@ -104,6 +105,17 @@ def test_distortion_run_calibrates_focal_length_and_principal_point(tmp_path):
     calibration = json.loads((run_dir / "calibration.json").read_text())
     assert calibration["focal_mm"] == pytest.approx(section["focal_mm"])
     assert "principal_point_rotation_px" in section
+    # `station compare`: a calibration against itself changed nothing; a focal length moved by
+    # 5 combined sigma is flagged, and only that
+    same = compare_calibrations(run_dir, run_dir / "calibration.json")
+    assert same["changed"] == [] and len(same["changes"]) >= 8
+    moved = dict(
+        calibration, focal_mm=calibration["focal_mm"] + 5 * 2**0.5 * section["focal_sigma_mm"]
+    )
+    (tmp_path / "later.json").write_text(json.dumps(moved))
+    later = compare_calibrations(run_dir, tmp_path / "later.json")
+    assert later["changed"] == ["focal_length"]
+    assert later["changes"][0]["change_over_sigma"] == pytest.approx(5.0)
 
 
 def test_full_run_on_the_detector_mount_writes_one_report(tmp_path, cao_config):

@@ -1,0 +1,397 @@
+"""`station study`: Monte-Carlo replicas of a procedure on the simulated bench (GUM-S1, JCGM 101).
+
+A study runs N trials of one procedure. Trial ``k`` is the config with its simulator seed set to
+``base_seed + k`` and the truth perturbed within the config's stated operator-side uncertainties
+(`perturbed_config`): each replica gets its own noise, stage errors, mounting and lamp drift. The
+stated uncertainties of every trial are then checked against its known truth (coverage,
+`station.analysis.coverage`).
+
+Trials run on Dask distributed: a `LocalCluster` on this machine by default (workers bound to
+127.0.0.1, one thread each, ``OMP_NUM_THREADS=1``), or an existing scheduler given by address.
+
+Study directory (crash-safe like a run, docs/study.md):
+- ``study.json``: what was asked (procedure, parameters, trials, base seed, the resolved config);
+- ``trials/NNNNNN.json``: one file per finished trial, written atomically when it completes
+  (status ``done`` with the scored quantities and the perturbation, or ``failed`` with the error);
+- ``summary.json`` and ``report/index.html`` (with histogram PNGs), written at the end.
+A study killed at any point keeps every finished trial; ``--resume`` runs the missing ones.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import tempfile
+import time
+import tomllib
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from station.config import BenchConfig, load_config_dict, load_config_text
+from station.errors import ConfigError, RunFileError, StationError
+from station.runfile import atomic_write_text, dumps, utc_now_iso
+
+log = logging.getLogger(__name__)
+
+STUDY_FORMAT = "star-calibration-station/study"
+STUDY_FILE = "study.json"
+TRIALS_DIR = "trials"
+SUMMARY_FILE = "summary.json"
+TRIAL_NAME = "{:06d}.json"
+
+
+class StudyError(StationError):
+    """A study cannot start or go on (bad directory, unreachable scheduler, unknown procedure)."""
+
+
+@dataclass(frozen=True)
+class Quantity:
+    """One scored scalar of a trial: estimate - truth and its stated standard uncertainty."""
+
+    name: str
+    unit: str
+    error: float
+    sigma: float
+
+
+def _distortion_quantities(section: dict[str, Any]) -> list[Quantity]:
+    truth = section["truth"]
+    ex, ey = truth["principal_point_error_px"]
+    sx, sy = section["principal_point_sigma_px"]
+    return [
+        Quantity("focal_length", "um", truth["focal_error_um"], section["focal_sigma_mm"] * 1e3),
+        Quantity("principal_point_x", "px", ex, sx),
+        Quantity("principal_point_y", "px", ey, sy),
+    ]
+
+
+# procedure name -> the scored quantities of its results section (truth-scored, simulated only)
+SCORED: dict[str, Callable[[dict[str, Any]], list[Quantity]]] = {
+    "distortion": _distortion_quantities,
+}
+# pairs of quantities whose joint 2-D region coverage the study reports
+REGIONS: dict[str, tuple[str, str]] = {
+    "principal_point": ("principal_point_x", "principal_point_y")
+}
+
+
+# ---------------------------------------------------------------- the replicas
+
+
+def perturbed_config(config_data: dict[str, Any], base_seed: int, k: int) -> tuple[dict, dict]:
+    """Trial ``k``'s config (a new dict) and the record of what was perturbed.
+
+    - noise: ``[sim] seed = base_seed + k``;
+    - stage: the simulated stage's errors are the stated ``[stage] accuracy_um`` and
+      ``repeatability_urad`` where given (each trial draws its own errors from its seed);
+    - mounting: the true misalignment is drawn about the configured one with the stated
+      ``[bench] mounting_tolerance_deg`` (1 sigma per axis);
+    - lamp drift: the simulated collimator drifts with the stated
+      ``[collimator] intensity_stability`` (relative amplitude).
+    Perturbations whose specification the config does not state are not applied (and the
+    record says so).
+    """
+    data = json.loads(json.dumps(config_data))  # deep copy of plain TOML data
+    sim = data.setdefault("sim", {})
+    seed = int(base_seed) + int(k)
+    sim["seed"] = seed
+    rng = np.random.default_rng([int(base_seed), int(k), 7919])
+    record: dict[str, Any] = {"seed": seed}
+    stage = data.get("stage", {})
+    if stage.get("accuracy_um") is not None:
+        sim.setdefault("stage", {})["accuracy_um"] = float(stage["accuracy_um"])
+        record["stage_accuracy_um"] = float(stage["accuracy_um"])
+    if stage.get("repeatability_urad") is not None:
+        sim.setdefault("stage", {})["accuracy_urad"] = float(stage["repeatability_urad"])
+        record["stage_repeatability_urad"] = float(stage["repeatability_urad"])
+    tolerance = data.get("bench", {}).get("mounting_tolerance_deg")
+    if tolerance:
+        geometry = sim.setdefault("geometry", {})
+        nominal = np.asarray(geometry.get("mounting_misalignment_deg", (0.0, 0.0, 0.0)), float)
+        drawn = nominal + rng.normal(0.0, float(tolerance), 3)
+        geometry["mounting_misalignment_deg"] = [float(v) for v in drawn]
+        record["mounting_misalignment_deg"] = geometry["mounting_misalignment_deg"]
+    stability = data.get("collimator", {}).get("intensity_stability")
+    if stability:
+        sim.setdefault("collimator", {})["drift_fraction"] = float(stability)
+        record["lamp_drift_fraction"] = float(stability)
+    return data, record
+
+
+def run_trial(spec: dict[str, Any], k: int) -> dict[str, Any]:
+    """One trial, on a worker: run the procedure on its replica, return the scored quantities.
+
+    Never raises for a failing trial: the record then has ``status = "failed"`` and the error.
+    The run directory is made in a temporary folder and removed unless ``spec["keep_runs"]``
+    names a folder to keep it in.
+    """
+    from station.app.runner import run_single  # noqa: PLC0415  (workers import lazily)
+
+    started = time.monotonic()
+    record: dict[str, Any] = {"trial": int(k), "worker_pid": os.getpid()}
+    data, record["perturbation"] = perturbed_config(spec["config"], spec["base_seed"], k)
+    tmp = Path(tempfile.mkdtemp(prefix=f"study-trial-{k:06d}-"))
+    try:
+        config = load_config_dict(data, f"study trial {k}")
+        run_dir = run_single(
+            spec["procedure"],
+            config,
+            tmp,
+            dict(spec["params"]),
+            name=f"trial-{k:06d}",
+            progress_mode="quiet",
+            report=False,
+        )
+        section = json.loads((run_dir / "results.json").read_text())[spec["procedure"]]
+        if "error" in section:
+            raise RunFileError(section["error"]["message"])
+        quantities = SCORED[spec["procedure"]](section)
+        record.update(
+            status="done",
+            quantities=[q.__dict__ for q in quantities],
+        )
+        if spec.get("keep_runs"):
+            keep = Path(spec["keep_runs"])
+            keep.mkdir(parents=True, exist_ok=True)
+            shutil.move(str(run_dir), keep / run_dir.name)
+    except Exception as error:  # a trial's failure is data, not the end of the study
+        record.update(
+            status="failed",
+            error={
+                "type": type(error).__name__,
+                "message": str(error),
+                "traceback": traceback.format_exc(),
+            },
+        )
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    record["seconds"] = time.monotonic() - started
+    return record
+
+
+# ---------------------------------------------------------------- the study directory
+
+
+def trial_path(study_dir: Path, k: int) -> Path:
+    return study_dir / TRIALS_DIR / TRIAL_NAME.format(k)
+
+
+def read_trials(study_dir: Path) -> dict[int, dict[str, Any]]:
+    """Every finished trial record, by trial number (unreadable files are skipped: they are
+    the ones a crash cut short, and a resume runs them again)."""
+    trials: dict[int, dict[str, Any]] = {}
+    for path in sorted((Path(study_dir) / TRIALS_DIR).glob("*.json")):
+        try:
+            record = json.loads(path.read_text())
+            trials[int(record["trial"])] = record
+        except (OSError, ValueError, KeyError, TypeError):
+            log.warning("skipping unreadable trial file %s", path)
+    return trials
+
+
+def create_study(
+    study_dir: Path,
+    procedure: str,
+    config: BenchConfig,
+    trials: int,
+    params: dict[str, Any],
+    base_seed: int | None = None,
+) -> dict[str, Any]:
+    """Write ``study.json`` in a new directory; returns the study header."""
+    if procedure not in SCORED:
+        raise StudyError(
+            f"procedure {procedure!r} has no scored quantities for a study; choose one of "
+            f"{sorted(SCORED)}"
+        )
+    if not config.is_simulated:
+        raise ConfigError(
+            ["camera.backend: a study needs the simulated bench (backend = 'sim' everywhere)"],
+            "study config",
+        )
+    if study_dir.exists() and any(study_dir.iterdir()):
+        raise StudyError(
+            f"{study_dir} exists and is not empty: give a new --out/--name, or --resume it"
+        )
+    (study_dir / TRIALS_DIR).mkdir(parents=True, exist_ok=True)
+    header = {
+        "format": STUDY_FORMAT,
+        "format_version": 1,
+        "procedure": procedure,
+        "trials": int(trials),
+        "params": {k: str(v) for k, v in params.items()},
+        "base_seed": int(config.sim.seed if base_seed is None else base_seed),
+        "config_toml": config.to_toml(),
+        "created_utc": utc_now_iso(),
+    }
+    atomic_write_text(study_dir / STUDY_FILE, dumps(header, indent=2))
+    return header
+
+
+def open_study(study_dir: Path) -> dict[str, Any]:
+    """The header of an existing study directory."""
+    path = Path(study_dir) / STUDY_FILE
+    try:
+        header = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise StudyError(f"{study_dir} is not a study: no {STUDY_FILE}") from None
+    except (OSError, ValueError) as error:
+        raise StudyError(f"{path}: unreadable study header ({error})") from None
+    if header.get("format") != STUDY_FORMAT:
+        raise StudyError(f"{path}: not a study header (format {header.get('format')!r})")
+    return header
+
+
+def _spec(header: dict[str, Any], keep_runs: Path | None) -> dict[str, Any]:
+    config = load_config_text(header["config_toml"], "study.json config")
+    return {
+        "procedure": header["procedure"],
+        "params": header["params"],
+        "base_seed": header["base_seed"],
+        "config": tomllib.loads(config.to_toml()),
+        "keep_runs": str(keep_runs) if keep_runs else None,
+    }
+
+
+# ---------------------------------------------------------------- running on Dask
+
+
+def connect(scheduler: str | None, workers: int):
+    """A Dask client: to ``scheduler`` (``tcp://HOST:PORT``) or to a new local cluster of
+    ``workers`` single-threaded worker processes on 127.0.0.1. Returns (client, cluster or None).
+    """
+    from distributed import Client, LocalCluster  # noqa: PLC0415  (heavy import, only here)
+
+    if scheduler:
+        try:
+            client = Client(scheduler, timeout="10s")
+        except (OSError, TimeoutError) as error:
+            raise StudyError(
+                f"cannot reach the Dask scheduler at {scheduler} ({error}); start one with "
+                f"`dask scheduler` and workers with `dask worker {scheduler}` (docs/study.md), "
+                "or leave --scheduler out to use a local cluster"
+            ) from None
+        return client, None
+    cluster = LocalCluster(
+        n_workers=int(workers),
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+        env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
+    )
+    return Client(cluster), cluster
+
+
+def run_trials(
+    study_dir: Path,
+    header: dict[str, Any],
+    *,
+    scheduler: str | None = None,
+    workers: int = 2,
+    keep_runs: Path | None = None,
+    on_trial: Callable[[dict[str, Any], int, int], None] | None = None,
+) -> dict[int, dict[str, Any]]:
+    """Run the trials that have no file yet; each record is written as soon as it arrives."""
+    from distributed import as_completed  # noqa: PLC0415
+
+    done = read_trials(study_dir)
+    pending = [k for k in range(int(header["trials"])) if k not in done]
+    if not pending:
+        return done
+    spec = _spec(header, keep_runs)
+    client, cluster = connect(scheduler, workers)
+    try:
+        futures = [client.submit(run_trial, spec, k, pure=False) for k in pending]
+        for future in as_completed(futures):
+            record = future.result()
+            record["finished_utc"] = utc_now_iso()
+            atomic_write_text(trial_path(study_dir, record["trial"]), dumps(record, indent=1))
+            done[record["trial"]] = record
+            if on_trial is not None:
+                on_trial(record, len(done), int(header["trials"]))
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    return done
+
+
+# ---------------------------------------------------------------- summary and report
+
+# acceptance bands of a coverage check for about 400 trials (binomial spread 0.023 at 68 %,
+# 0.011 at 95 %): the nominal probability +- about 2.5 binomial sd
+ONE_SIGMA_BAND = (0.62, 0.74)
+U_BAND = (0.92, 0.98)
+
+
+def summarize(study_dir: Path, header: dict[str, Any], trials: dict[int, dict[str, Any]]):
+    """Coverage of every scored quantity over the finished trials; returns (summary, z by name)."""
+    from station.analysis.coverage import ONE_SIGMA_PROBABILITY, region_coverage, scalar_coverage
+
+    done = [t for _, t in sorted(trials.items()) if t.get("status") == "done"]
+    failed = [t for _, t in sorted(trials.items()) if t.get("status") != "done"]
+    by_name: dict[str, list[dict[str, Any]]] = {}
+    for t in done:
+        for q in t["quantities"]:
+            by_name.setdefault(q["name"], []).append(q)
+    coverage, z_values, verdicts = [], {}, []
+    for name, items in by_name.items():
+        errors = np.array([q["error"] for q in items], float)
+        sigmas = np.array([q["sigma"] for q in items], float)
+        c = scalar_coverage(name, items[0]["unit"], errors, sigmas).to_dict()
+        coverage.append(c)
+        z_values[name] = errors / sigmas
+        for label, value, band in (
+            ("1 sigma", c["within_1_sigma"], ONE_SIGMA_BAND),
+            ("U (k = 2)", c["within_U"], U_BAND),
+        ):
+            ok = bool(band[0] <= value <= band[1])
+            verdicts.append(
+                {
+                    "quantity": name,
+                    "interval": label,
+                    "ok": ok,
+                    "text": (
+                        f"{name}: {100 * value:.1f} % of {c['trials']} trials within {label} "
+                        f"({'inside' if ok else 'OUTSIDE'} the band "
+                        f"{100 * band[0]:.0f}-{100 * band[1]:.0f} %)"
+                    ),
+                }
+            )
+    regions = []
+    for region, (qx, qy) in REGIONS.items():
+        pairs = [
+            (
+                {q["name"]: q for q in t["quantities"]}.get(qx),
+                {q["name"]: q for q in t["quantities"]}.get(qy),
+            )
+            for t in done
+        ]
+        pairs = [(a, b) for a, b in pairs if a is not None and b is not None]
+        if not pairs:
+            continue
+        errors = np.array([[a["error"], b["error"]] for a, b in pairs])
+        sigmas = np.array([[a["sigma"], b["sigma"]] for a, b in pairs])
+        for probability in (ONE_SIGMA_PROBABILITY, 0.9545):
+            regions.append(region_coverage(region, errors, sigmas, probability))
+    seconds = [t["seconds"] for t in trials.values() if "seconds" in t]
+    summary = {
+        "study": {k: v for k, v in header.items() if k != "config_toml"},
+        "trials_done": len(done),
+        "trials_failed": len(failed),
+        "failed": [{"trial": t["trial"], "error": t.get("error", {})} for t in failed],
+        "median_trial_s": float(np.median(seconds)) if seconds else None,
+        "coverage": coverage,
+        "regions": regions,
+        "verdicts": verdicts,
+        "written_utc": utc_now_iso(),
+    }
+    atomic_write_text(Path(study_dir) / SUMMARY_FILE, dumps(summary, indent=2))
+    return summary, z_values
