@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from station.app.runner import run_full, run_single
-from station.config import load_config
 from station.compare import compare_calibrations
+from station.config import load_config
 from station.runfile import Run
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
