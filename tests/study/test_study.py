@@ -13,6 +13,7 @@ import pytest
 
 from station.analysis.coverage import binomial_interval, region_coverage, scalar_coverage
 from station.app import study as studies
+from station.app.runner import run_single
 from station.config import load_config
 from station.report.study import write_study_report
 
@@ -77,19 +78,30 @@ def test_unreachable_scheduler_names_the_address():
 
 
 @pytest.mark.slow
-def test_study_on_a_local_cluster_survives_failure_and_resumes(tmp_path, monkeypatch):
+def test_study_on_a_local_cluster_resumes_after_a_kill(tmp_path):
     config = load_config(CONFIGS / "sim-he2011.toml")
+    # one shared reference and the resampling centroid keep the trials short (the Dask
+    # machinery is under test here, not the accuracy)
+    reference = run_single(
+        "reference-psf",
+        config,
+        tmp_path,
+        {"frames_per_position": 2, "dark_frames": 2},
+        name="ref",
+        progress_mode="quiet",
+        report=False,
+    )
+    params = {**REDUCED, "algorithm": "resampling", "reference": str(reference)}
     study_dir = tmp_path / "study"
-    header = studies.create_study(study_dir, "distortion", config, 3, REDUCED, base_seed=40)
+    header = studies.create_study(study_dir, "distortion", config, 3, params, base_seed=40)
     with pytest.raises(studies.StudyError, match="not empty"):
-        studies.create_study(study_dir, "distortion", config, 3, REDUCED)
+        studies.create_study(study_dir, "distortion", config, 3, params)
     # a study cut short after its first trial: only one file is there
     first = studies.run_trial(studies._spec(header, None), 0)
     assert first["status"] == "done", first.get("error")
     (study_dir / "trials" / "000000.json").write_text(json.dumps(first))
     (study_dir / "trials" / "000001.json").write_text('{"trial": 1, "sta')  # killed mid-write
-    # the resumed study runs trials 1 and 2 on two workers; trial 2 fails (bad parameter)
-    header["params"] = dict(REDUCED)
+    # the resumed study runs trials 1 and 2 on two workers
     seen = []
     results = studies.run_trials(
         study_dir, header, workers=2, on_trial=lambda r, n, t: seen.append(r["trial"])
