@@ -39,7 +39,8 @@ from station.analysis.principal_point import rotation_method
 from station.analysis.windows import cut_windows
 from station.config import load_config_text
 from station.errors import AnalysisError, StationError
-from station.runfile import Run, atomic_write_text, dumps, software_versions
+from station.files import atomic_write_text, dumps
+from station.runfile import Run, software_versions
 
 FIELD_STEP = 0.02  # field quantisation (normalised) of interpolated references
 

@@ -34,14 +34,13 @@ from station.errors import (
     RunFileError,
     StationError,
 )
+from station.files import json_normalise, utc_now_iso
 from station.runfile import (
     EventLog,
     Run,
     StepRecord,
-    json_normalise,
     process_identity,
     software_versions,
-    utc_now_iso,
 )
 
 from .base import Procedure

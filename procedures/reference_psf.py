@@ -28,7 +28,7 @@ from station.analysis.windows import locate_star
 from station.config import load_config_text
 from station.devices import Roi
 from station.errors import AnalysisError
-from station.runfile import dumps
+from station.files import dumps
 
 
 def subpixel_grid(steps_per_pixel: int) -> list[tuple[int, int, float, float]]:

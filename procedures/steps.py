@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from station.devices import STAGE_AXES, Roi
-from station.runfile import StepRecord, json_normalise
+from station.files import json_normalise
+from station.runfile import StepRecord
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,8 @@ rename, so a file under a final name is always complete. Runs are data, never co
 JSON or an ``.npz`` read with ``allow_pickle=False``.
 
 Frames in step files are ``uint16 [frame, row, col]``; timestamps are seconds on the bench clock.
+The file primitives (atomic writes, JSON helpers) are in `station.files`; this module holds the
+runs: `Run`, its steps and event log, status and writer liveness, and the listing.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import platform
 import re
 import secrets
 import socket
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from importlib import metadata
@@ -39,6 +41,15 @@ import numpy as np
 
 from station.devices import Roi
 from station.errors import RunFileError
+from station.files import (
+    atomic_write_npz,
+    atomic_write_text,
+    dumps,
+    is_tmp_name,
+    json_normalise,
+    last_byte,
+    utc_now_iso,
+)
 
 RUN_FORMAT = "star-calibration-station/run"
 RUN_FORMAT_VERSION = 1
@@ -58,74 +69,6 @@ REPORT_DIR = "report"
 _STEP_NAME = re.compile(r"^(\d{6})\.npz$")
 _SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
 _ARRAY_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9._-]*$")
-
-
-# --------------------------------------------------------------------------- JSON and files
-def to_jsonable(value: Any) -> Any:
-    """`json.dumps` default: numpy scalars/arrays -> Python numbers/lists, paths -> str."""
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, (set, frozenset)):
-        return sorted(value)
-    raise TypeError(f"{type(value).__name__} is not JSON serialisable in a run file")
-
-
-def dumps(value: Any, *, indent: int | None = None) -> str:
-    """JSON text of `value` (strict: NaN/inf allowed as in Python's json, numpy converted)."""
-    return json.dumps(value, default=to_jsonable, indent=indent, sort_keys=indent is not None)
-
-
-def json_normalise(value: Any) -> Any:
-    """`value` as it reads back from a run file (tuples -> lists, numpy -> Python)."""
-    return json.loads(dumps(value))
-
-
-def utc_now_iso() -> str:
-    """Current UTC time, ISO 8601 with microseconds and a trailing ``Z``."""
-    return _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _tmp_name(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write `text` to `path` via a temp file, fsync, rename, fsync of the folder."""
-    tmp = _tmp_name(path)
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
-
-
-def atomic_write_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
-    """Write an uncompressed ``.npz`` of `arrays` atomically (temp, fsync, rename)."""
-    tmp = _tmp_name(path)
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
 
 
 # --------------------------------------------------------------------------- identity
@@ -175,6 +118,7 @@ def process_identity() -> dict[str, Any]:
 
 
 def _process_alive(start_event: Mapping[str, Any]) -> bool:
+    """Whether the process a ``start`` event of this host records is still the one running."""
     pid = int(start_event.get("pid", -1))
     if pid <= 0:
         return False
@@ -310,7 +254,7 @@ class EventLog:
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        needs_newline = path.exists() and path.stat().st_size > 0 and _last_byte(path) != b"\n"
+        needs_newline = path.exists() and path.stat().st_size > 0 and last_byte(path) != b"\n"
         self._file = open(path, "a", encoding="utf-8")
         if needs_newline:  # a crash cut the last line: end it so it stays one bad line
             self._file.write("\n")
@@ -333,25 +277,108 @@ class EventLog:
         self.close()
 
 
-def _last_byte(path: Path) -> bytes:
-    with open(path, "rb") as f:
-        f.seek(-1, os.SEEK_END)
-        return f.read(1)
+def scan_events(path: Path) -> tuple[list[dict[str, Any]], int]:
+    """Events of a log, and how many non-blank lines are not JSON events (skipped).
+
+    A torn line is what a writer killed mid-line leaves, or the line a live writer is
+    appending at this very moment; either way it is skipped, never an error.
+    """
+    if not path.exists():
+        return [], 0
+    events, torn = [], 0
+    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+        if not line.strip():
+            continue
+        try:
+            event = json.loads(line)
+        except json.JSONDecodeError:
+            torn += 1
+            continue
+        if isinstance(event, dict) and "event" in event:
+            events.append(event)
+        else:
+            torn += 1
+    return events, torn
 
 
 def read_events(path: Path) -> list[dict[str, Any]]:
     """Events of a log; lines a crash left incomplete (not valid JSON) are skipped."""
-    if not path.exists():
-        return []
-    events = []
-    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
-        try:
-            event = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(event, dict) and "event" in event:
-            events.append(event)
-    return events
+    return scan_events(path)[0]
+
+
+# --------------------------------------------------------------------------- status
+@dataclass(frozen=True)
+class RunState:
+    """Where a run stands, read from its event log (docs/run-format.md, "Status").
+
+    `status` is one of STATUSES; `message` the stop record's message, or why there is none.
+    `start`/`stop` are the latest ``start`` event and its ``stop`` (None if absent);
+    `reanalysis` the latest ``analysis`` event written after that stop (`station analyze`).
+    `modelled_s` is the modelled lab duration of the whole plan (first start), `wall_elapsed_s`
+    the wall-clock time of the acquisitions summed over every execution (resumes).
+    """
+
+    status: str
+    message: str
+    start: dict[str, Any] | None = None
+    stop: dict[str, Any] | None = None
+    reanalysis: dict[str, Any] | None = None
+    modelled_s: float | None = None
+    wall_elapsed_s: float | None = None
+
+    @property
+    def host(self) -> str:
+        """Host that wrote the latest start ("" if unknown)."""
+        return str((self.start or {}).get("host") or "")
+
+
+def run_state(events: Sequence[Mapping[str, Any]]) -> RunState:
+    """The state of a run from its events (in log order).
+
+    The latest ``start`` decides: its ``stop`` gives success, aborted or failed; without one
+    the run is ``running`` only while the recorded process of this host is alive (same boot,
+    pid and process start time), else ``crashed``. A start recorded on another host cannot be
+    checked from here and reads ``crashed`` (the message names the host). No start: crashed.
+    """
+    modelled_s = wall_s = None
+    start_at = None
+    for i, event in enumerate(events):
+        if event.get("event") == "start":
+            start_at = i
+            if modelled_s is None and _is_number(event.get("estimated_s")):
+                modelled_s = float(event["estimated_s"])
+        elif event.get("event") == "stop" and _is_number(event.get("wall_elapsed_s")):
+            wall_s = (wall_s or 0.0) + float(event["wall_elapsed_s"])
+    times = {"modelled_s": modelled_s, "wall_elapsed_s": wall_s}
+    if start_at is None:
+        message = "no start event in events.jsonl: the run never started or was not saved"
+        return RunState("crashed", message, **times)
+    start = dict(events[start_at])
+    stop, reanalysis = None, None
+    for event in events[start_at + 1 :]:
+        if event.get("event") == "stop" and event.get("status") in STOP_STATUSES:
+            stop, reanalysis = dict(event), None
+        elif event.get("event") == "analysis" and stop is not None:
+            reanalysis = dict(event)
+    if stop is not None:
+        message = str(stop.get("message") or "")
+        return RunState(str(stop["status"]), message, start, stop, reanalysis, **times)
+    host = str(start.get("host") or "")
+    pid = start.get("pid", "?")
+    if host and host != socket.gethostname():
+        message = (
+            f"no stop event; written on host {host} (pid {pid}), which cannot be checked from "
+            "here: the run crashed there unless it is still running"
+        )
+        return RunState("crashed", message, start, **times)
+    if _process_alive(start):
+        return RunState("running", f"no stop event yet: pid {pid} is writing it", start, **times)
+    message = f"no stop event: the writing process (pid {pid}) is gone; resume with --resume"
+    return RunState("crashed", message, start, **times)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 # --------------------------------------------------------------------------- the run
@@ -505,7 +532,7 @@ class Run:
             if not folder.is_dir():
                 continue
             for entry in folder.iterdir():
-                is_tmp = entry.name.startswith(".") and ".tmp-" in entry.name
+                is_tmp = is_tmp_name(entry.name)
                 match = _STEP_NAME.match(entry.name) if folder == self.steps_dir else None
                 if is_tmp or (match and int(match.group(1)) > n):
                     entry.unlink()
@@ -538,29 +565,17 @@ class Run:
             finally:
                 fcntl.flock(handle, fcntl.LOCK_UN)
 
+    def state(self) -> RunState:
+        """Status, stop record and timings from the event log (`run_state`)."""
+        return run_state(self.events())
+
     def last_stop(self) -> dict[str, Any] | None:
         """The stop event of the latest start, None if that start has none."""
-        stop = None
-        for event in self.events():
-            if event["event"] == "start":
-                stop = None
-            elif event["event"] == "stop":
-                stop = event
-        return stop
+        return self.state().stop
 
     def status(self) -> str:
         """success | aborted | failed (stop record), running (writer alive) or crashed."""
-        events = self.events()
-        starts = [i for i, e in enumerate(events) if e["event"] == "start"]
-        if not starts:
-            return "crashed"
-        start = events[starts[-1]]
-        for event in events[starts[-1] + 1 :]:
-            if event["event"] == "stop" and event.get("status") in STOP_STATUSES:
-                return str(event["status"])
-        if start.get("host") not in (None, socket.gethostname()):
-            return "running"  # another machine's process: cannot be checked from here
-        return "running" if _process_alive(start) else "crashed"
+        return self.state().status
 
     # ---- results
     @property
@@ -616,6 +631,7 @@ class RunInfo:
     n_steps: int
     started_utc: str
     message: str = ""
+    reanalysis: dict[str, Any] | None = None
 
     @property
     def crashed(self) -> bool:
@@ -636,16 +652,17 @@ def list_runs(directory: str | Path) -> list[RunInfo]:
         except RunFileError as exc:
             infos.append(RunInfo(entry.name, entry, "?", "invalid", 0, "", str(exc)))
             continue
-        stop = run.last_stop()
+        state = run.state()
         infos.append(
             RunInfo(
                 run_id=run.run_id,
                 path=entry,
                 procedure=run.procedure_name,
-                status=run.status(),
+                status=state.status,
                 n_steps=run.n_steps,
                 started_utc=str(run.header.get("created_utc", "")),
-                message=str(stop.get("message", "")) if stop else "",
+                message=state.message,
+                reanalysis=state.reanalysis,
             )
         )
     return sorted(infos, key=lambda info: (info.started_utc, info.run_id))
@@ -655,11 +672,15 @@ __all__ = [
     "EventLog",
     "Run",
     "RunInfo",
+    "RunState",
     "StepRecord",
     "list_runs",
     "new_run_id",
     "process_identity",
+    "read_events",
     "run_path",
+    "run_state",
     "safe_run_name",
+    "scan_events",
     "software_versions",
 ]

@@ -22,7 +22,8 @@ from station.analysis.centroiders import ALGORITHMS
 from station.app.bench import open_bench
 from station.config import BenchConfig, load_config
 from station.errors import ConfigError, RunFileError
-from station.runfile import Run, atomic_write_text, dumps, new_run_id, run_path
+from station.files import atomic_write_text, dumps
+from station.runfile import Run, new_run_id, run_path
 
 log = logging.getLogger(__name__)
 

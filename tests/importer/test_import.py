@@ -15,7 +15,8 @@ from click.testing import CliRunner
 
 from procedures.registry import PROCEDURES
 from station.app.cli import main
-from station.app.importer import export_run_frames, group_steps, import_run, read_poses
+from station.app.frame_export import export_run_frames
+from station.app.importer import group_steps, import_run, read_poses
 from station.app.runner import run_single
 from station.config import load_config
 from station.errors import ConfigError, RunFileError
