@@ -9,12 +9,17 @@ A procedure has two halves that never mix: `plan(bench)` yields steps (what to a
         frames = Param(20, minimum=1, unit="frames", help="frames averaged per position")
 
 On an instance, ``self.steps_per_pixel`` is the validated value; on the class it is the `Param`.
+
+A procedure declares itself once, on its class: besides its parameters, the step `roles` its
+analysis selects steps by (what `station import` checks), the `report_arrays` and
+`report_section` of its report, and its `acceptance_limits`. The importer, the report and its
+sign-off read them from the class; the registry only lists the classes.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Generator, Sequence
+from collections.abc import Generator, Mapping, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from station.analysis.windows import quick_centroid
@@ -23,6 +28,8 @@ from station.errors import ConfigError
 from .steps import Step, StepRecord
 
 if TYPE_CHECKING:
+    from station.report.rundata import SectionBuilder
+    from station.report.signoff import LimitSpec
     from station.runfile import Run
 
 _TYPES: tuple[type, ...] = (bool, int, float, str)
@@ -132,6 +139,16 @@ class Procedure(ABC):
 
     name: ClassVar[str] = ""
     title: ClassVar[str] = ""
+    # Step roles (``step.meta["role"]``) the analysis selects steps by, each with the step
+    # metadata keys a step of that role needs; None: any role is kept (checked on import).
+    roles: ClassVar[Mapping[str, tuple[str, ...]] | None] = None
+    # Result arrays (``results/<name>.npz``, written by `analyze`) that `report_section` plots.
+    report_arrays: ClassVar[tuple[str, ...]] = ()
+    # ``report_section(run_data, prefix, content)`` adds this procedure's report section (a
+    # `station.report` builder, wrapped in staticmethod); None: listed as "other results".
+    report_section: ClassVar[SectionBuilder | None] = None
+    # ``[acceptance]`` keys this procedure's results are checked against, with how.
+    acceptance_limits: ClassVar[Mapping[str, LimitSpec]] = {}
 
     def __init__(self, **values: Any) -> None:
         cls = type(self)

@@ -27,11 +27,17 @@ from typing import Any
 import numpy as np
 
 from procedures.base import Param, Procedure
-from procedures.reference_psf import readout_window, reference_plan
+from procedures.reference_psf import ReferencePsf, readout_window, reference_plan
 from procedures.steps import Acquire
 from station.analysis import geometry
 from station.analysis.windows import locate_star
 from station.errors import ConfigError
+from station.report import sections
+from station.report.signoff import (
+    ANGULAR_DISTANCE_LIMIT,
+    FOCAL_ERROR_LIMIT,
+    HOLDOUT_RMS_LIMIT,
+)
 
 DEFAULT_ALGORITHM = "epsf_model"
 
@@ -101,6 +107,14 @@ class Distortion(Procedure):
 
     name = "distortion"
     title = "Distortion map and camera-model calibration"
+    roles = {**ReferencePsf.roles, "field": (), "roll": ("ring",)}
+    report_arrays = ("distortion",)
+    report_section = staticmethod(sections.distortion)
+    acceptance_limits = {
+        "focal_error_max_um": FOCAL_ERROR_LIMIT,
+        "holdout_rms_max_px": HOLDOUT_RMS_LIMIT,
+        "angular_distance_max_arcsec": ANGULAR_DISTANCE_LIMIT,
+    }
 
     grid_n = Param(21, minimum=3, maximum=101, help="points per side (grid) or rings")
     layout = Param("grid", choices=("grid", "rings", "random"), help="control-point layout")

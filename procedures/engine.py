@@ -283,12 +283,16 @@ def config_sha256(config_text: str) -> str:
 
 def build_header(
     procedure: Procedure,
-    bench: Bench,
+    bench_description: Mapping[str, Any],
     run_id: str,
     config_text: str | None,
     extra: Mapping[str, Any] | None,
 ) -> dict[str, Any]:
-    """The run header: identity, procedure and params (with units), versions, bench, created."""
+    """The run header (the only builder: recorded and imported runs alike).
+
+    Identity, procedure and params (with units), config hash, versions, the bench's
+    `describe()` and the creation time; `extra` adds the caller's keys (operator, ...).
+    """
     clash = sorted(set(extra or {}) & set(_RESERVED_HEADER_KEYS))
     if clash:
         raise ValueError(f"header keys {clash} are written by the engine; do not pass them")
@@ -305,7 +309,7 @@ def build_header(
         "params": procedure.param_values(),
         "config_sha256": config_sha256(config_text) if config_text is not None else None,
         "software": software_versions(),
-        "bench": bench.describe(),
+        "bench": dict(bench_description),
         "created_utc": utc_now_iso(),
     }
     return header
@@ -313,13 +317,14 @@ def build_header(
 
 def _open_for_resume(procedure: Procedure, run_dir: Path, config_text: str | None) -> Run:
     run = Run.open(run_dir)
-    status = run.status()
+    state = run.state()
+    status = state.status
     if status == "success":
         raise RunFileError(f"{run_dir} finished with success; nothing to resume (start a new run)")
     if status == "running":
         raise RunFileError(
             f"{run_dir} is being written by a live process (pid "
-            f"{_last_start(run).get('pid')}); stop it before resuming"
+            f"{(state.start or {}).get('pid')}); stop it before resuming"
         )
     if run.procedure_name != procedure.name:
         raise RunFileError(
@@ -340,11 +345,6 @@ def _open_for_resume(procedure: Procedure, run_dir: Path, config_text: str | Non
             "with its config.toml or start a new run"
         )
     return run
-
-
-def _last_start(run: Run) -> dict[str, Any]:
-    starts = [e for e in run.events() if e["event"] == "start"]
-    return starts[-1] if starts else {}
 
 
 def run_procedure(
@@ -380,7 +380,7 @@ def run_procedure(
     if resume:
         run = _open_for_resume(procedure, run_dir, config_text)
     else:
-        run_header = build_header(procedure, bench, run_dir.name, config_text, header)
+        run_header = build_header(procedure, bench.describe(), run_dir.name, config_text, header)
         run = Run.create(run_dir, run_header, config_text or "")
     with run.writer_lock():
         if resume:

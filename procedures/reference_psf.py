@@ -29,6 +29,7 @@ from station.config import load_config_text
 from station.devices import Roi
 from station.errors import AnalysisError
 from station.files import dumps
+from station.report import sections
 
 
 def subpixel_grid(steps_per_pixel: int) -> list[tuple[int, int, float, float]]:
@@ -180,6 +181,9 @@ class ReferencePsf(Procedure):
 
     name = "reference-psf"
     title = "Reference ePSF (M x M sub-pixel grid)"
+    roles = {"locate": (), "dark": (), "grid": ("spot_offset_px", "star_px")}
+    report_arrays = ("reference_epsf",)
+    report_section = staticmethod(sections.reference_psf)
 
     steps_per_pixel = Param(4, minimum=2, maximum=16, help="M: grid steps per pixel")
     frames_per_position = Param(

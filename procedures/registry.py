@@ -1,4 +1,8 @@
-"""The built-in procedures by name, and which ones each mount supports (in order)."""
+"""The built-in procedures, listed once, and which ones each mount supports (in order).
+
+Everything else about a procedure (roles, report section and arrays, acceptance limits) is
+declared on its class (`procedures.base.Procedure`) and read from there.
+"""
 
 from __future__ import annotations
 
@@ -7,13 +11,15 @@ from procedures.distortion import Distortion
 from procedures.reference_psf import ReferencePsf
 from procedures.scurve import Scurve
 
-PROCEDURES: dict[str, type[Procedure]] = {
-    ReferencePsf.name: ReferencePsf,
-    Scurve.name: Scurve,
-    Distortion.name: Distortion,
-}
+BUILT_IN: tuple[type[Procedure], ...] = (ReferencePsf, Scurve, Distortion)
+PROCEDURES: dict[str, type[Procedure]] = {cls.name: cls for cls in BUILT_IN}
 
 FULL_RUN_ORDER: dict[str, tuple[str, ...]] = {
     "detector": (ReferencePsf.name, Scurve.name),
     "sensor": (ReferencePsf.name, Distortion.name),
 }
+
+
+def with_built_in(*extra: type[Procedure]) -> tuple[type[Procedure], ...]:
+    """The built-in procedures, then `extra` (an operator's own) unless one is already listed."""
+    return BUILT_IN + tuple(cls for cls in extra if cls not in BUILT_IN)

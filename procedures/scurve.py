@@ -21,6 +21,7 @@ import numpy as np
 from procedures.base import Param, Procedure
 from procedures.centroiding import bench_centroider, bench_optics
 from procedures.reference_psf import (
+    ReferencePsf,
     grid_pose,
     home_pose,
     load_reference,
@@ -35,6 +36,8 @@ from station.analysis.scurve import error_stats, fit_scurve
 from station.analysis.windows import cut_windows
 from station.config import load_config_text
 from station.errors import AnalysisError
+from station.report import sections
+from station.report.signoff import SCURVE_RMS_LIMIT
 from station.runfile import Run
 
 ALL_ALGORITHMS = ",".join(ALGORITHMS)
@@ -47,6 +50,10 @@ class Scurve(Procedure):
 
     name = "scurve"
     title = "Centroid S-curves"
+    roles = {**ReferencePsf.roles, "scan": ("spot_offset_px",)}
+    report_arrays = ("scurve",)
+    report_section = staticmethod(sections.scurve)
+    acceptance_limits = {"scurve_rms_max_px": SCURVE_RMS_LIMIT}
 
     step_px = Param(0.1, minimum=0.005, maximum=0.5, unit="px", help="scan step on the detector")
     span_x_px = Param(2.0, minimum=0.0, maximum=10.0, unit="px", help="scan length along x")

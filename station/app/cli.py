@@ -355,18 +355,9 @@ def _full_overrides(config: BenchConfig, values: dict[str, str]) -> dict[str, di
 
 def _message_with_analysis(info) -> str:
     """The stop message, updated by an `analysis` event written after it (`station analyze`)."""
-    from station.errors import RunFileError
-    from station.runfile import Run
-
-    try:
-        events = Run.open(info.path).events()
-    except RunFileError:
+    latest = info.reanalysis
+    if latest is None:
         return info.message
-    stops = [i for i, e in enumerate(events) if e["event"] == "stop"]
-    later = [e for e in events[stops[-1] + 1 :] if e["event"] == "analysis"] if stops else []
-    if not later:
-        return info.message
-    latest = later[-1]
     acquired = info.message.split("; analysis", 1)[0]
     when = str(latest.get("t_utc", ""))[:19]
     if latest.get("ok"):
@@ -498,11 +489,20 @@ def import_frames(
 
 @main.command("report")
 @click.argument("run_dir", type=click.Path(path_type=Path))
-def report(run_dir: Path) -> None:
+@click.option(
+    "--procedure",
+    "procedure_file",
+    default=None,
+    help="the operator's FILE.py of a run of an own procedure (for its report section)",
+)
+def report(run_dir: Path, procedure_file: str | None) -> None:
     """Write the HTML/JSON/PNG report of RUN_DIR (a run, or a folder of runs)."""
+    from procedures.registry import with_built_in
+    from station.app.runner import procedure_class
     from station.report import write_report
 
-    paths = write_report(run_dir)
+    extra = [procedure_class(procedure_file)] if procedure_file else []
+    paths = write_report(run_dir, procedures=with_built_in(*extra))
     click.echo(f"report: {getattr(paths, 'html', paths)}")
 
 

@@ -25,20 +25,18 @@ import numpy as np
 
 from drivers.camera_files import load_frame
 from procedures.base import Procedure
-from procedures.engine import analyze_into, config_sha256
+from procedures.engine import analyze_into, build_header
 from procedures.steps import Acquire
-from station.app.runner import check_params, procedure_class, write_report_safely
+from station.app.runner import (
+    check_params,
+    config_header,
+    procedure_class,
+    write_report_safely,
+)
 from station.config import BenchConfig, load_config
 from station.devices import STAGE_AXES, Roi
 from station.errors import RunFileError
-from station.runfile import (
-    Run,
-    StepRecord,
-    process_identity,
-    run_path,
-    software_versions,
-    utc_now_iso,
-)
+from station.runfile import Run, StepRecord, process_identity, run_path
 
 MAX_PROBLEMS_SHOWN = 20
 
@@ -58,17 +56,6 @@ META_COLUMNS: tuple[str, ...] = (
 FRAME_COLUMNS: tuple[str, ...] = ("role", "label", "col0", "row0", "exposure_ms", "timestamp_s")
 COLUMNS: tuple[str, ...] = ("file", *STAGE_AXES, *FRAME_COLUMNS, *META_COLUMNS)
 
-# Roles the built-in analyses select steps by, and the metadata each role needs.
-PROCEDURE_ROLES: dict[str, tuple[str, ...]] = {
-    "reference-psf": ("locate", "dark", "grid"),
-    "scurve": ("locate", "dark", "grid", "scan"),
-    "distortion": ("locate", "dark", "grid", "field", "roll"),
-}
-ROLE_NEEDS: dict[str, tuple[str, ...]] = {
-    "grid": ("spot_offset_px", "star_px"),
-    "scan": ("spot_offset_px",),
-    "roll": ("ring",),
-}
 
 
 @dataclass(frozen=True)
@@ -281,8 +268,9 @@ def _check_member(group: StepGroup, row: FrameRow, poses_csv: str | Path) -> Non
 
 
 def check_roles(groups: list[StepGroup], cls: type[Procedure], poses_csv: str | Path) -> None:
-    """Every step's role is one `cls`'s analysis knows, with the metadata that role needs."""
-    known = getattr(cls, "roles", None) or PROCEDURE_ROLES.get(cls.name)
+    """Every step's role is one `cls`'s analysis knows (`cls.roles`), with the metadata that
+    role needs. A procedure that declares no roles keeps any role."""
+    known = cls.roles
     for group in groups:
         where = f"poses file {poses_csv} {group.lines} (step {group.label!r})"
         if known is None:
@@ -292,7 +280,7 @@ def check_roles(groups: list[StepGroup], cls: type[Procedure], poses_csv: str | 
                 f"{where}: role {group.role!r} is not one the {cls.name} analysis knows; "
                 f"use one of {', '.join(known)} (column role)"
             )
-        missing = [key for key in ROLE_NEEDS.get(group.role, ()) if key not in group.meta]
+        missing = [key for key in known[group.role] if key not in group.meta]
         if missing:
             columns = [c for key in missing for c in _columns_of(key)]
             raise RunFileError(
@@ -384,7 +372,9 @@ def import_run(
         "poses_sha256": hashlib.sha256(poses_csv.read_bytes()).hexdigest(),
         "config_path": str(config_path.resolve()),
     }
-    run = Run.create(run_dir, _header(proc, config, config_text, bench, imported_from), config_text)
+    extra = {**config_header(config), "imported_from": imported_from}
+    header = build_header(proc, bench, run_dir.name, config_text, extra)
+    run = Run.create(run_dir, header, config_text)
     n_frames = sum(len(g.rows) for g in groups)
     with run.writer_lock(), run.open_event_log() as log:
         log.append(
@@ -415,7 +405,7 @@ def import_run(
         message += f"; analysis failed: {error}" if error else "; analysis written"
         log.append("stop", status="success", message=message, device=None)
     if report:
-        write_report_safely(run_dir)
+        write_report_safely(run_dir, cls)
     return ImportOutcome(run_dir, len(groups), n_frames, error)
 
 
@@ -428,34 +418,6 @@ def _describe_source(config: BenchConfig, frames_dir: Path, poses_csv: Path) -> 
         "stage": f"recorded poses ({poses_csv.name})",
         "collimator": "not recorded (shutter state implied by the role)",
         "camera": f"recorded frames ({frames_dir.name})",
-    }
-
-
-def _header(
-    proc: Procedure,
-    config: BenchConfig,
-    config_text: str,
-    bench: dict[str, Any],
-    imported_from: dict[str, Any],
-) -> dict[str, Any]:
-    cls = type(proc)
-    return {
-        "operator": config.station.operator,
-        "sensor_serial": config.sensor.serial_number,
-        "bench_name": config.station.name,
-        "config_hash": config.hash(),
-        "mount": config.bench.mount,
-        "imported_from": imported_from,
-        "procedure": {
-            "name": proc.name,
-            "title": proc.title,
-            "class": f"{cls.__module__}.{cls.__qualname__}",
-        },
-        "params": proc.param_values(),
-        "config_sha256": config_sha256(config_text),
-        "software": software_versions(),
-        "bench": bench,
-        "created_utc": utc_now_iso(),
     }
 
 

@@ -17,7 +17,7 @@ from procedures.base import Procedure
 from procedures.engine import analyze_run, run_procedure
 from procedures.loader import load_procedure_file
 from procedures.progress import make_progress
-from procedures.registry import FULL_RUN_ORDER, PROCEDURES
+from procedures.registry import FULL_RUN_ORDER, PROCEDURES, with_built_in
 from station.analysis.centroiders import ALGORITHMS
 from station.app.bench import open_bench
 from station.config import BenchConfig, load_config
@@ -76,7 +76,8 @@ def check_params(procedure: Procedure, check_reference: bool = True) -> None:
         raise ConfigError(problems, f"procedure {procedure.name} parameters")
 
 
-def _header(config: BenchConfig, bench) -> dict[str, Any]:
+def config_header(config: BenchConfig, truth: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The header keys a run takes from its config (and the simulator's truth, if any)."""
     header = {
         "operator": config.station.operator,
         "sensor_serial": config.sensor.serial_number,
@@ -84,7 +85,6 @@ def _header(config: BenchConfig, bench) -> dict[str, Any]:
         "config_hash": config.hash(),
         "mount": config.bench.mount,
     }
-    truth = bench.truth()
     if truth is not None:
         header["truth"] = truth
     return header
@@ -131,7 +131,7 @@ def run_single(
             resume=resume_dir is not None,
             dry_run=dry_run,
             progress=progress,
-            header=None if dry_run or resume_dir else _header(config, bench),
+            header=None if dry_run or resume_dir else config_header(config, bench.truth()),
             config_text=config_text,
         )
     if dry_run:
@@ -142,7 +142,7 @@ def run_single(
             )
         return None
     if report:
-        write_report_safely(run_dir)
+        write_report_safely(run_dir, cls)
     if outcome.status != "success":
         raise RunFileError(f"run {run_dir} ended {outcome.status}: {outcome.message}")
     return run_dir
@@ -244,12 +244,15 @@ def _stored_full_overrides(
     return overrides or stored.get("overrides")
 
 
-def write_report_safely(run_dir: Path):
-    """Write the report; a failure is logged and never loses the run."""
+def write_report_safely(run_dir: Path, procedure: type[Procedure] | None = None):
+    """Write the report (built-in procedures and `procedure`, e.g. an operator's own).
+
+    A failure is logged and never loses the run.
+    """
     from station.report import write_report
 
     try:
-        return write_report(run_dir)
+        return write_report(run_dir, procedures=with_built_in(*[procedure] if procedure else []))
     except Exception as error:  # noqa: BLE001 - the run on disk matters more than its report
         log.error(
             "report of %s failed: %s (run `station report %s` again)", run_dir, error, run_dir
@@ -294,7 +297,7 @@ def reanalyze(
     check_params(procedure)
     section = analyze_run(run_dir, procedure)
     if report:
-        write_report_safely(Path(run_dir))
+        write_report_safely(Path(run_dir), cls)
     return section
 
 

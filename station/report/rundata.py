@@ -10,34 +10,45 @@ from __future__ import annotations
 
 import json
 import tomllib
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from station.errors import RunFileError
+from station.runfile import (
+    CONFIG_FILE,
+    EVENTS_FILE,
+    HEADER_FILE,
+    RESULTS_DIR,
+    RESULTS_FILE,
+    RunState,
+    run_state,
+    scan_events,
+)
 
-RUN_FILE = "run.json"
-CONFIG_FILE = "config.toml"
-EVENTS_FILE = "events.jsonl"
-RESULTS_FILE = "results.json"
-ARRAY_FILES = {
-    "reference-psf": "results/reference_epsf.npz",
-    "scurve": "results/scurve.npz",
-    "distortion": "results/distortion.npz",
-}
-FINAL_STATUSES = ("success", "aborted", "failed")
+if TYPE_CHECKING:
+    from station.report.sections import RunContent
+    from station.report.signoff import LimitSpec
+
+SectionBuilder = Callable[["RunData", str, "RunContent"], None]
 
 
-@dataclass(frozen=True)
-class RunStatus:
-    """How a run ended: ``success | aborted | failed``, or ``incomplete`` with no stop event."""
+class ReportedProcedure(Protocol):
+    """What the report reads from a procedure class (declared on `procedures.base.Procedure`).
 
-    status: str
-    message: str = ""
-    modelled_s: float | None = None  # modelled lab duration of the whole plan (first start event)
-    wall_elapsed_s: float | None = None  # wall-clock time of the acquisitions, over resumes
+    `name` keys its results section; `report_arrays` names its ``results/<name>.npz`` files
+    the builder plots; `report_section(run, prefix, content)` adds its section (None: the
+    section is listed under "other results"); `acceptance_limits` maps an ``[acceptance]`` key
+    to the check of that section.
+    """
+
+    name: str
+    report_arrays: tuple[str, ...]
+    report_section: SectionBuilder | None
+    acceptance_limits: Mapping[str, LimitSpec]
 
 
 @dataclass
@@ -45,14 +56,15 @@ class RunData:
     """Everything the report reads from one run directory.
 
     `label` is the run's path relative to the report root (``"."`` for the root itself);
-    `arrays` maps a procedure name to the arrays of its npz file.
+    `status` is read by `station.runfile.run_state` (the one reader of the run format);
+    `arrays` maps a result-array name (``results/<name>.npz``) to its arrays.
     """
 
     run_dir: Path
     label: str
     meta: dict[str, Any]
     config: dict[str, Any]
-    status: RunStatus
+    status: RunState
     results: dict[str, Any]
     arrays: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
@@ -132,73 +144,50 @@ def _read_toml(path: Path | None, problems: list[str]) -> dict[str, Any]:
         return {}
 
 
-def read_status(path: Path | None, problems: list[str]) -> RunStatus:
-    """Status from the last ``{"event": "stop"}`` line of events.jsonl."""
+def _read_state(path: Path | None, problems: list[str]) -> RunState:
+    """The run's state from events.jsonl through `station.runfile` (torn lines noted)."""
     if path is None:
-        return RunStatus("incomplete", "no events.jsonl: the run never started or was not saved")
-    stop: dict[str, Any] | None = None
-    bad_lines = 0
-    modelled_s: float | None = None
-    wall_s: float | None = None
+        return run_state([])
     try:
-        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+        events, torn = scan_events(path)
     except OSError as exc:
         problems.append(f"{EVENTS_FILE}: unreadable ({exc})")
-        return RunStatus("incomplete", "events.jsonl could not be read")
-    for line in lines:
-        if not line.strip():
-            continue
-        try:
-            event = json.loads(line)
-        except json.JSONDecodeError:
-            bad_lines += 1
-            continue
-        if not isinstance(event, dict):
-            continue
-        if event.get("event") == "start" and modelled_s is None:
-            if isinstance(event.get("estimated_s"), int | float):
-                modelled_s = float(event["estimated_s"])
-        if event.get("event") == "stop":
-            stop = event
-            if isinstance(event.get("wall_elapsed_s"), int | float):
-                wall_s = (wall_s or 0.0) + float(event["wall_elapsed_s"])
-    if bad_lines:
+        return run_state([])
+    if torn:
         problems.append(
-            f"{EVENTS_FILE}: {bad_lines} line(s) are not JSON (torn write?) and were skipped"
+            f"{EVENTS_FILE}: {torn} line(s) are not JSON (torn write?) and were skipped"
         )
-    if stop is None:
-        return RunStatus("incomplete", "no stop event: the run is still going or was killed")
-    status = str(stop.get("status", "unknown"))
-    message = stop.get("message") or stop.get("error") or stop.get("reason") or ""
-    return RunStatus(status, str(message), modelled_s, wall_s)
+    return run_state(events)
 
 
 def _read_arrays(
-    root: Path, run_dir: Path, problems: list[str]
+    root: Path, run_dir: Path, procedures: Sequence[ReportedProcedure], problems: list[str]
 ) -> dict[str, dict[str, np.ndarray]]:
     arrays: dict[str, dict[str, np.ndarray]] = {}
-    for procedure, name in ARRAY_FILES.items():
+    for stem in dict.fromkeys(s for proc in procedures for s in proc.report_arrays):
+        name = f"{RESULTS_DIR}/{stem}.npz"
         path = _safe_file(root, run_dir, name, problems)
         if path is None:
             continue
         try:
             with np.load(path, allow_pickle=False) as npz:
-                arrays[procedure] = {key: np.asarray(npz[key]) for key in npz.files}
+                arrays[stem] = {key: np.asarray(npz[key]) for key in npz.files}
         except (OSError, ValueError, EOFError) as exc:
             problems.append(f"{name}: unreadable ({exc}); its plots are left out")
     return arrays
 
 
-def load_run(root: Path, run_dir: Path) -> RunData:
-    """Read one run directory (`run_dir` at or below `root`)."""
+def load_run(root: Path, run_dir: Path, procedures: Sequence[ReportedProcedure]) -> RunData:
+    """Read one run directory (`run_dir` at or below `root`) and the arrays of `procedures`."""
     problems: list[str] = []
-    meta = _read_json_object(_safe_file(root, run_dir, RUN_FILE, problems), RUN_FILE, problems)
+    header_path = _safe_file(root, run_dir, HEADER_FILE, problems)
+    meta = _read_json_object(header_path, HEADER_FILE, problems)
     config = _read_toml(_safe_file(root, run_dir, CONFIG_FILE, problems), problems)
-    status = read_status(_safe_file(root, run_dir, EVENTS_FILE, problems), problems)
+    status = _read_state(_safe_file(root, run_dir, EVENTS_FILE, problems), problems)
     results = _read_json_object(
         _safe_file(root, run_dir, RESULTS_FILE, problems), RESULTS_FILE, problems
     )
-    arrays = _read_arrays(root, run_dir, problems)
+    arrays = _read_arrays(root, run_dir, procedures, problems)
     label = run_dir.relative_to(root).as_posix() if run_dir != root else "."
     return RunData(run_dir, label, meta, config, status, results, arrays, problems)
 
@@ -207,12 +196,12 @@ def sub_run_dirs(root: Path) -> list[Path]:
     """Immediate sub-directories of `root` holding a run.json, sorted, never outside `root`."""
     found = []
     for child in sorted(root.iterdir()):
-        if child.is_dir() and (child / RUN_FILE).is_file() and inside(root, child):
+        if child.is_dir() and (child / HEADER_FILE).is_file() and inside(root, child):
             found.append(child)
     return found
 
 
-def load_runs(run_dir: Path) -> list[RunData]:
+def load_runs(run_dir: Path, procedures: Sequence[ReportedProcedure]) -> list[RunData]:
     """Every run a report on `run_dir` covers: the directory itself and/or its sub-runs.
 
     A parent ("full") run with its own run.json comes first, then its sub-runs.
@@ -223,12 +212,12 @@ def load_runs(run_dir: Path) -> list[RunData]:
             f"{root}: not a directory; pass a run directory written by `station run`"
         )
     children = sub_run_dirs(root)
-    has_own = (root / RUN_FILE).is_file()
+    has_own = (root / HEADER_FILE).is_file()
     if not has_own and not children:
         raise RunFileError(
-            f"{root}: no {RUN_FILE} here or in any sub-directory; "
+            f"{root}: no {HEADER_FILE} here or in any sub-directory; "
             "pass a run directory written by `station run`"
         )
-    runs = [load_run(root, root)] if has_own else []
-    runs += [load_run(root, child) for child in children]
+    runs = [load_run(root, root, procedures)] if has_own else []
+    runs += [load_run(root, child, procedures) for child in children]
     return runs

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -19,7 +20,7 @@ from scipy.spatial import QhullError
 from station.report import plots
 from station.report.html import Image, Note, Section, Table
 from station.report.render3d import Surface
-from station.report.rundata import RunData, error_text, error_traceback
+from station.report.rundata import ReportedProcedure, RunData, error_text, error_traceback
 from station.report.signoff import ARCSEC_PER_RAD, UM_PER_MM, as_float
 
 # Cao et al. 2019, systematic S-curve RMS in px (defocus 0.6 lambda simulation; lab experiment).
@@ -159,7 +160,7 @@ def reference_psf(run: RunData, prefix: str, content: RunContent) -> None:
     if truth:
         rows = [[key, _short(raw.get(key)), _short(value)] for key, value in truth.items()]
         section.blocks.append(Table(["quantity", "estimate", "simulator truth"], rows, "vs truth"))
-    arrays = run.arrays.get("reference-psf", {})
+    arrays = run.arrays.get("reference_epsf", {})
     samples = _array(arrays, "samples", 2)
     stored_m = arrays.get("oversampling")
     m = as_float(stored_m.item()) if stored_m is not None and stored_m.size == 1 else None
@@ -406,9 +407,6 @@ def distortion(run: RunData, prefix: str, content: RunContent) -> None:
     content.sections.append(section)
 
 
-BUILDERS = {"reference-psf": reference_psf, "scurve": scurve, "distortion": distortion}
-
-
 def _details(run: RunData) -> Section | None:
     blocks: list[Table | Image | Note] = []
     params = _dict(run.meta.get("params"))
@@ -429,16 +427,22 @@ def _details(run: RunData) -> Section | None:
     return Section(f"Run details — {run.title}", blocks)  # not in the page's navigation
 
 
-def run_content(run: RunData, prefix: str) -> RunContent:
-    """Sections, figures and 3-D surfaces of one run (`prefix` keeps names unique)."""
+def run_content(run: RunData, prefix: str, procedures: Sequence[ReportedProcedure]) -> RunContent:
+    """Sections, figures and 3-D surfaces of one run (`prefix` keeps names unique).
+
+    Each of `procedures` whose results section the run holds adds it with its own
+    `report_section`, in the order given; the other sections are listed as not plotted.
+    """
     content = RunContent()
     details = _details(run)
     if details:
         content.sections.append(details)
-    for name, build in BUILDERS.items():
-        if name in run.results:
-            build(run, prefix, content)
-    others = [name for name in run.results if name not in BUILDERS]
+    built = set()
+    for procedure in procedures:
+        if procedure.name in run.results and procedure.report_section is not None:
+            procedure.report_section(run, prefix, content)
+            built.add(procedure.name)
+    others = [name for name in run.results if name not in built]
     if others:
         rows = [[name, _dict(run.results[name]).get("error", "present")] for name in others]
         note = Table(["section", "content"], rows, "other results sections (not plotted)")

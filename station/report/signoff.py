@@ -13,12 +13,12 @@ analysis failed, a check could not be evaluated, or there was nothing to check; 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from typing import Any
 
-from station.report.rundata import RunData, error_text
+from station.report.rundata import ReportedProcedure, RunData, error_text
 
 ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
 UM_PER_MM = 1000.0
@@ -88,17 +88,28 @@ def _angular_distance(section: dict[str, Any]) -> Extracted:
 
 @dataclass(frozen=True)
 class LimitSpec:
-    section: str
+    """How an ``[acceptance]`` limit reads its values (in `unit`) from a results section.
+
+    A procedure lists its limits by key in `acceptance_limits`; the section is its own.
+    """
+
     unit: str
     extract: Callable[[dict[str, Any]], Extracted]
 
 
-LIMITS: dict[str, LimitSpec] = {
-    "scurve_rms_max_px": LimitSpec("scurve", "px", _scurve_rms),
-    "focal_error_max_um": LimitSpec("distortion", "um", _focal_error),
-    "holdout_rms_max_px": LimitSpec("distortion", "px", _holdout_rms),
-    "angular_distance_max_arcsec": LimitSpec("distortion", "arcsec", _angular_distance),
-}
+SCURVE_RMS_LIMIT = LimitSpec("px", _scurve_rms)
+FOCAL_ERROR_LIMIT = LimitSpec("um", _focal_error)
+HOLDOUT_RMS_LIMIT = LimitSpec("px", _holdout_rms)
+ANGULAR_DISTANCE_LIMIT = LimitSpec("arcsec", _angular_distance)
+
+
+def known_limits(procedures: Sequence[ReportedProcedure]) -> dict[str, tuple[str, LimitSpec]]:
+    """``{limit key: (results section, spec)}`` declared by `procedures`."""
+    return {
+        key: (procedure.name, spec)
+        for procedure in procedures
+        for key, spec in procedure.acceptance_limits.items()
+    }
 
 
 def acceptance_limits(runs: list[RunData]) -> dict[str, Any]:
@@ -118,34 +129,40 @@ def _verdict(limit: float, value: float | None) -> str:
     return "PASS" if value <= limit else "FAIL"
 
 
-def evaluate(limits: dict[str, Any], runs: list[RunData]) -> list[Check]:
-    """Apply each limit to every run that holds its section (MISSING if none does)."""
+def evaluate(
+    limits: dict[str, Any], runs: list[RunData], procedures: Sequence[ReportedProcedure]
+) -> list[Check]:
+    """Apply each limit to every run that holds its section (MISSING if none does).
+
+    The limits a key can name are those `procedures` declare (`acceptance_limits`).
+    """
+    known = known_limits(procedures)
     checks: list[Check] = []
     for key, raw_limit in limits.items():
-        spec = LIMITS.get(key)
-        if spec is None:
+        if key not in known:
             checks.append(
                 Check(
                     key, key, "—", None, None, "", "UNKNOWN", "limit name not known; check spelling"
                 )
             )
             continue
+        section_name, spec = known[key]
         limit = as_float(raw_limit)
-        holders = [run for run in runs if spec.section in run.results]
+        holders = [run for run in runs if section_name in run.results]
         if not holders:
-            if _expected(spec.section, runs):
-                verdict, note = "MISSING", f"no {spec.section} results in this run"
+            if _expected(section_name, runs):
+                verdict, note = "MISSING", f"no {section_name} results in this run"
             else:
-                verdict, note = "N/A", f"no {spec.section} in a {runs[0].procedure} run"
-            checks.append(Check(key, spec.section, "—", limit, None, spec.unit, verdict, note))
+                verdict, note = "N/A", f"no {section_name} in a {runs[0].procedure} run"
+            checks.append(Check(key, section_name, "—", limit, None, spec.unit, verdict, note))
             continue
         for run in holders:
-            section = run.results[spec.section]
+            section = run.results[section_name]
             if not isinstance(section, dict) or "error" in section:
                 error = section.get("error") if isinstance(section, dict) else "not an object"
-                note = f"{spec.section} analysis failed: {error_text(error)}"
+                note = f"{section_name} analysis failed: {error_text(error)}"
                 checks.append(
-                    Check(key, spec.section, run.title, limit, None, spec.unit, "MISSING", note)
+                    Check(key, section_name, run.title, limit, None, spec.unit, "MISSING", note)
                 )
                 continue
             for name, value, note in spec.extract(section):

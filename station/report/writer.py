@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -12,7 +13,7 @@ from typing import Any
 from station.errors import RunFileError
 from station.report import render3d
 from station.report.html import Image, Note, Page, Section, Table, render_page
-from station.report.rundata import RunData, inside, load_runs
+from station.report.rundata import ReportedProcedure, RunData, inside, load_runs
 from station.report.sections import finite_or_none, key_figures, run_content, safe_stem
 from station.report.signoff import acceptance_limits, evaluate, overall_verdict, sign_off
 
@@ -92,20 +93,28 @@ def _duration(seconds: float | None) -> str:
     return f"{hours}:{minutes:02d}:{secs:02d}"
 
 
-def write_report(run_dir: Path | str, out_dir: Path | str | None = None, *, renders: bool = True):
+def write_report(
+    run_dir: Path | str,
+    out_dir: Path | str | None = None,
+    *,
+    procedures: Sequence[ReportedProcedure],
+    renders: bool = True,
+):
     """Write the report of `run_dir` (a run, or a parent holding sub-runs) into `out_dir`.
 
+    `procedures` are the procedure classes the report knows (the application passes its
+    registry, plus an operator's procedure): their sections, arrays and acceptance limits.
     `out_dir` defaults to ``RUN/report``. Returns `ReportPaths`. Raises `RunFileError` when
     `run_dir` holds no run at all; anything less (missing sections, unreadable files, a failing
     3-D renderer) is reported in the page instead.
     """
     root = Path(run_dir)
-    runs = load_runs(root)
+    runs = load_runs(root, procedures)
     out = Path(out_dir) if out_dir is not None else root / DEFAULT_OUT
     out.mkdir(parents=True, exist_ok=True)
 
     limits = acceptance_limits(runs)
-    checks = evaluate(limits, runs)
+    checks = evaluate(limits, runs, procedures)
     verdict, reasons = overall_verdict(checks, runs)
 
     sections: list[Section] = []
@@ -121,7 +130,7 @@ def write_report(run_dir: Path | str, out_dir: Path | str | None = None, *, rend
                 prefix += "_"
             used_prefixes.add(prefix)
             prefix += "_"
-        content = run_content(run, prefix)
+        content = run_content(run, prefix, procedures)
         sections += content.sections
         figures.update(content.figures)
         surfaces.update(content.surfaces)

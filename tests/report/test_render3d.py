@@ -8,7 +8,15 @@ from pathlib import Path
 import numpy as np
 from matplotlib.image import imread
 
-from station.report import render3d, write_report
+from procedures.registry import BUILT_IN
+from station.report import render3d
+from station.report import write_report as _write_report
+
+
+def write_report(run_dir, out_dir=None, **options):
+    """The report with the built-in procedures handed in (as `station report` does)."""
+    return _write_report(run_dir, out_dir, procedures=BUILT_IN, **options)
+
 
 CRASH = "import os, signal; os.kill(os.getpid(), signal.SIGSEGV)"
 

@@ -10,10 +10,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from procedures.registry import BUILT_IN
 from station.errors import RunFileError
-from station.report import write_index, write_report
+from station.report import write_index
+from station.report import write_report as _write_report
 from station.report.html import fmt
 from station.report.sections import safe_stem
+
+
+def write_report(run_dir, out_dir=None, **options):
+    """The report with the built-in procedures handed in (as `station report` does)."""
+    return _write_report(run_dir, out_dir, procedures=BUILT_IN, **options)
+
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -177,7 +185,7 @@ def test_missing_sections_and_files_give_incomplete(tmp_path: Path) -> None:
     html = paths.html.read_text(encoding="utf-8")
     assert paths.verdict == "INCOMPLETE"
     assert _banner(html) == "INCOMPLETE"
-    assert "no events.jsonl" in html
+    assert "no start event in events.jsonl" in html
     assert "no [acceptance] limits in the config" in html
     assert _strict_json(paths.summary)["runs"][0]["run_id"] == "bare-1"
 
