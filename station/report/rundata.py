@@ -13,7 +13,7 @@ import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -29,11 +29,8 @@ from station.runfile import (
     scan_events,
 )
 
-if TYPE_CHECKING:
-    from station.report.sections import RunContent
-    from station.report.signoff import LimitSpec
-
-SectionBuilder = Callable[["RunData", str, "RunContent"], None]
+# ``builder(run_data, prefix, content)``: appends a section to a `sections.RunContent`.
+SectionBuilder = Callable[["RunData", str, Any], None]
 
 
 class ReportedProcedure(Protocol):
@@ -42,13 +39,13 @@ class ReportedProcedure(Protocol):
     `name` keys its results section; `report_arrays` names its ``results/<name>.npz`` files
     the builder plots; `report_section(run, prefix, content)` adds its section (None: the
     section is listed under "other results"); `acceptance_limits` maps an ``[acceptance]`` key
-    to the check of that section.
+    to the check of that section (a `signoff.LimitSpec`).
     """
 
     name: str
     report_arrays: tuple[str, ...]
     report_section: SectionBuilder | None
-    acceptance_limits: Mapping[str, LimitSpec]
+    acceptance_limits: Mapping[str, Any]
 
 
 @dataclass

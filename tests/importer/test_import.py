@@ -329,10 +329,11 @@ def test_cli_reports_a_bad_csv_as_an_error(lab):
     assert not lab["out"].exists()
 
 
-def test_every_built_in_procedure_has_its_roles_declared():
-    from station.app.importer import PROCEDURE_ROLES
-
-    assert set(PROCEDURE_ROLES) == set(PROCEDURES)
+def test_every_built_in_procedure_declares_its_roles():
+    for cls in PROCEDURES.values():
+        assert cls.roles, cls.name
+        assert {"locate", "dark", "grid"} <= set(cls.roles)
+        assert set(cls.roles["grid"]) == {"spot_offset_px", "star_px"}
 
 
 def test_a_failure_while_writing_ends_the_run_failed(lab, monkeypatch):
