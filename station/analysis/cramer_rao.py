@@ -17,9 +17,6 @@ from station.analysis.epsf import ReferenceEpsf
 from station.analysis.epsf_resample import render
 from station.errors import AnalysisError
 
-PixelModel = Callable[[float, float], np.ndarray]
-
-
 @dataclass(frozen=True)
 class CramerRao:
     """Bounds (px) and the Fisher matrix over (x, y[, flux, background])."""
