@@ -17,6 +17,7 @@ from station.analysis.epsf import ReferenceEpsf
 from station.analysis.epsf_resample import render
 from station.errors import AnalysisError
 
+
 @dataclass(frozen=True)
 class CramerRao:
     """Bounds (px) and the Fisher matrix over (x, y[, flux, background])."""

@@ -57,7 +57,6 @@ FRAME_COLUMNS: tuple[str, ...] = ("role", "label", "col0", "row0", "exposure_ms"
 COLUMNS: tuple[str, ...] = ("file", *STAGE_AXES, *FRAME_COLUMNS, *META_COLUMNS)
 
 
-
 @dataclass(frozen=True)
 class FrameRow:
     """One CSV row: a frame file and where it was taken. Pose in mm / deg; `meta` has no role."""
