@@ -1,10 +1,15 @@
-"""The shipped example of an operator's own procedure runs like a built-in one."""
+"""The shipped example of an operator's own procedure runs like a built-in one, and one file is
+all it takes: an imported run, its report section and `station analyze` without station code."""
 
+import csv
 import json
 from pathlib import Path
 
 import pytest
+from click.testing import CliRunner
 
+from station.app.cli import main
+from station.app.frame_export import export_run_frames
 from station.app.runner import reanalyze, run_single
 from station.config import load_config
 from station.errors import ConfigError
@@ -14,26 +19,90 @@ ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "dark_stability.py"
 
 
-def test_example_procedure_runs_with_run_file_and_results(tmp_path):
+def _station(*args) -> str:
+    result = CliRunner().invoke(main, [str(a) for a in args])
+    assert result.exit_code == 0, result.output
+    return result.output
+
+
+@pytest.fixture(scope="module")
+def darks(tmp_path_factory) -> Path:
     config = load_config(ROOT / "configs" / "sim-cao2019.toml")
-    run_dir = run_single(
-        str(ROOT / "examples" / "dark_stability.py"),
+    return run_single(
+        str(EXAMPLE),
         config,
-        tmp_path,
+        tmp_path_factory.mktemp("run"),
         {"blocks": 3, "frames_per_block": 4},
         name="darks",
         progress_mode="quiet",
         report=True,
     )
-    run = Run.open(run_dir)
+
+
+def test_example_procedure_runs_with_run_file_and_results(darks):
+    run = Run.open(darks)
     assert run.status() == "success" and run.n_steps == 3
-    section = json.loads((run_dir / "results.json").read_text())["dark-stability"]
+    section = json.loads((darks / "results.json").read_text())["dark-stability"]
     # simulated detector: bias 100 ADU, read noise 5 e- at 2 e-/ADU -> 2.5 ADU
     assert all(abs(level - 100.0) < 2.0 for level in section["dark_level_adu"])
     assert all(2.0 < n < 3.2 for n in section["read_noise_adu"])
-    assert (run_dir / "report" / "index.html").is_file()
+    html = (darks / "report" / "index.html").read_text(encoding="utf-8")
+    assert "Dark stability — " in html  # the example's own report section
+    assert "other results sections (not plotted)" not in html
     # re-analysis needs the procedure file named again (a run never names code to run)
     with pytest.raises(ConfigError, match="unknown"):
-        reanalyze(run_dir, report=False)
-    again = reanalyze(run_dir, report=False, procedure_file=str(EXAMPLE))
+        reanalyze(darks, report=False)
+    again = reanalyze(darks, report=False, procedure_file=str(EXAMPLE))
     assert again["dark_level_adu"] == section["dark_level_adu"]
+
+
+def test_imported_darks_get_a_run_a_report_section_and_analyze(darks, tmp_path):
+    frames = tmp_path / "frames"
+    poses = export_run_frames(darks, frames, file_format="tiff")
+    out = tmp_path / "imported"
+    _station(
+        *("import", "--frames", frames, "--poses", poses, "--config", frames / "config.toml"),
+        *("--out", out, "--procedure", EXAMPLE, "-p", "blocks=3", "-p", "frames_per_block=4"),
+    )
+    imported = Run.open(out)
+    assert imported.status() == "success" and imported.n_steps == 3
+    assert all(step.collimator == {"shutter_open": False} for step in imported.steps())
+    original = json.loads((darks / "results.json").read_text())["dark-stability"]
+    section = json.loads((out / "results.json").read_text())["dark-stability"]
+    assert section == original  # same frames, same numbers
+    assert "Dark stability — " in (out / "report" / "index.html").read_text(encoding="utf-8")
+
+    (out / "results.json").unlink()
+    (out / "report" / "index.html").unlink()
+    _station("analyze", out, "--procedure", EXAMPLE)
+    assert json.loads((out / "results.json").read_text())["dark-stability"] == original
+    assert "Dark stability — " in (out / "report" / "index.html").read_text(encoding="utf-8")
+    (out / "report" / "index.html").unlink()
+    _station("report", out, "--procedure", EXAMPLE)
+    assert "Dark stability — " in (out / "report" / "index.html").read_text(encoding="utf-8")
+
+
+def test_import_refuses_a_role_the_example_does_not_declare(darks, tmp_path):
+    frames = tmp_path / "frames"
+    poses = export_run_frames(darks, frames)
+    rows = list(csv.DictReader(poses.open()))
+    for row in rows:
+        if row["label"] == "dark 0":
+            row["role"] = "grid"
+    with poses.open("w", newline="") as stream:
+        writer = csv.DictWriter(stream, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    result = CliRunner().invoke(
+        main,
+        [
+            *("import", "--frames", str(frames), "--poses", str(poses)),
+            *("--config", str(frames / "config.toml"), "--out", str(tmp_path / "x")),
+            *("--procedure", str(EXAMPLE)),
+        ],
+    )
+    assert result.exit_code != 0
+    assert "role 'grid' is not one the dark-stability analysis knows; use one of dark" in (
+        result.output
+    )
+    assert not (tmp_path / "x").exists()
