@@ -392,3 +392,21 @@ def test_limits_for_other_procedures_do_not_apply(base_results, tmp_path, run_fa
     assert summary["runs"][0]["procedure"] == "reference-psf"
     assert paths.verdict == "INCOMPLETE"  # nothing checked: no PASS without a check
     assert "none of the acceptance limits could be checked" in summary["reasons"][0]
+
+
+def test_the_report_knows_only_the_procedures_it_is_handed(base_results, tmp_path, run_factory):
+    """Sections, arrays and limits come from the procedure classes, none from the report."""
+    run = run_factory(tmp_path / "r", result_sections={"scurve": base_results["scurve"]})
+    paths = _write_report(run, procedures=(), renders=False)
+    html = paths.html.read_text(encoding="utf-8")
+    assert "Centroid S-curves" not in html and "other results sections (not plotted)" in html
+    summary = _strict_json(paths.summary)
+    assert {c["key"]: c["verdict"] for c in summary["checks"]}["scurve_rms_max_px"] == "UNKNOWN"
+    assert paths.plots == {}
+    scurve_only = [cls for cls in BUILT_IN if cls.name == "scurve"]
+    paths = _write_report(run, tmp_path / "again", procedures=scurve_only, renders=False)
+    assert "Centroid S-curves" in paths.html.read_text(encoding="utf-8")
+    assert set(paths.plots) == {"scurve"}
+    verdicts = {c["key"]: c["verdict"] for c in _strict_json(paths.summary)["checks"]}
+    assert verdicts["scurve_rms_max_px"] == "PASS"
+    assert verdicts["focal_error_max_um"] == "UNKNOWN"  # declared by Distortion, not handed in
