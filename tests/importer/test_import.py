@@ -15,7 +15,8 @@ from click.testing import CliRunner
 
 from procedures.registry import PROCEDURES
 from station.app.cli import main
-from station.app.importer import export_run_frames, group_steps, import_run, read_poses
+from station.app.frame_export import export_run_frames
+from station.app.importer import group_steps, import_run, read_poses
 from station.app.runner import run_single
 from station.config import load_config
 from station.errors import ConfigError, RunFileError
@@ -328,10 +329,11 @@ def test_cli_reports_a_bad_csv_as_an_error(lab):
     assert not lab["out"].exists()
 
 
-def test_every_built_in_procedure_has_its_roles_declared():
-    from station.app.importer import PROCEDURE_ROLES
-
-    assert set(PROCEDURE_ROLES) == set(PROCEDURES)
+def test_every_built_in_procedure_declares_its_roles():
+    for cls in PROCEDURES.values():
+        assert cls.roles, cls.name
+        assert {"locate", "dark", "grid"} <= set(cls.roles)
+        assert set(cls.roles["grid"]) == {"spot_offset_px", "star_px"}
 
 
 def test_a_failure_while_writing_ends_the_run_failed(lab, monkeypatch):
