@@ -36,7 +36,7 @@ import numpy as np
 
 from station.config import BenchConfig, load_config_dict, load_config_text
 from station.errors import ConfigError, RunFileError, StationError
-from station.runfile import atomic_write_text, dumps, utc_now_iso
+from station.files import atomic_write_text, dumps, utc_now_iso
 
 log = logging.getLogger(__name__)
 

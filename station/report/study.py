@@ -10,9 +10,9 @@ import numpy as np
 from matplotlib.figure import Figure
 from scipy import stats
 
+from station.files import atomic_write_text, dumps
 from station.report.html import Image, Note, Section, Table, render_document
 from station.report.plots import to_png
-from station.runfile import atomic_write_text, dumps
 
 
 def z_histogram(name: str, z: np.ndarray) -> Figure:
