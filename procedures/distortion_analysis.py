@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from procedures.budgets import camera_model_uncertainty, reference_registration_px, temperatures_c
 from procedures.centroiding import bench_centroider, bench_optics
 from procedures.reference_psf import load_reference, reference_from_steps
 from station.analysis import geometry
@@ -359,6 +360,13 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     }
     if rotation is not None:
         section.update(_rotation_section(rotation, fit, sensor.pixel_pitch_um))
+    section["uncertainty"] = camera_model_uncertainty(
+        fit, directions, pixels, (name, options, geometry_args), config, run.header,
+        centroid_sigma_px=sigma_px, point_sigma_px=point_sigma_px,
+        holdout_rms_px=section["holdout_rms_px"], region=section["validity_region_px"],
+        reference_sigma_px=reference_registration_px(library.references[0]),
+        temps=temperatures_c(field),
+    )  # fmt: skip
     truth = run.header.get("truth")
     if truth and truth.get("mount") == "sensor":
         true_pp = np.array(truth["principal_point_px"])
@@ -416,6 +424,7 @@ def _write_calibration(run: Run, config, fit, section: dict[str, Any]) -> None:
         "config_hash": config.hash(),
         "software": software_versions(),
         "lookup_grid": "results/distortion_lut.npz",
+        "uncertainty": section["uncertainty"],
     }
     try:
         camera_matrix, dist = fit.opencv()

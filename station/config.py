@@ -34,6 +34,7 @@ Sign = Literal[-1, 1]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+IsoDate = Annotated[str, Field(pattern=r"^\d{4}-\d{2}-\d{2}$")]  # YYYY-MM-DD
 
 
 class _Section(BaseModel):
@@ -101,6 +102,7 @@ class BenchSection(_Section):
     mount: Literal["detector", "sensor"]
     time_scale: Positive = 1.0
     settle_s: NonNegative = 0.1
+    mounting_tolerance_deg: NonNegative | None = None
 
 
 # ---------------------------------------------------------------- devices
@@ -152,6 +154,10 @@ class StageSection(_Section):
     reference_on_connect: bool = True
     limits: dict[AXIS, tuple[Finite, Finite]] = Field(default_factory=_default_limits)
     axes: StageAxes = Field(default_factory=StageAxes)
+    accuracy_um: NonNegative | None = None
+    repeatability_urad: NonNegative | None = None
+    serial_number: str = ""
+    calibration_date: IsoDate | None = None
 
     @field_validator("limits")
     @classmethod
@@ -185,6 +191,10 @@ class CollimatorSection(_Section):
     warmup_timeout_s: Positive = 120.0
     intensity: Annotated[float, Field(ge=0, le=1)] = 0.8
     registers: dict[str, Any] = Field(default_factory=dict)
+    intensity_stability: NonNegative | None = None
+    collimation_error_arcsec: NonNegative | None = None
+    serial_number: str = ""
+    calibration_date: IsoDate | None = None
 
     @model_validator(mode="after")
     def _serial_for_rtu(self) -> CollimatorSection:
@@ -200,6 +210,8 @@ class CameraSection(_Section):
     exposure_ms: Positive = 10.0
     gain: Positive = 1.0
     window_px: Annotated[int, Field(ge=5, le=255)] = 15
+    serial_number: str = ""
+    calibration_date: IsoDate | None = None
 
     @model_validator(mode="after")
     def _directory_for_files(self) -> CameraSection:
