@@ -12,9 +12,11 @@ vectors in any one frame (star catalogue, stage directions): only their dot prod
   ``P_{k+1} = (I - K_k H_k) P_k``; the gain is computed in information form (the same matrix as
   ``P H^T (H P H^T + R)^-1``, cheaper for large batches). Paper setting: 200 steps.
 
-The LMS covariance propagates centroid noise through the pairs (pairs sharing a star are
-correlated); the EKF covariance P treats the pair residuals as independent with `cos_sigma`, so
-it is optimistic by a large factor (about 7 for 60 stars): use the LMS figure as the error bar.
+Both covariances propagate the centroid noise through the pairs (pairs sharing a star are
+correlated, as they are), with the pixel sigma estimated from the pair residuals unless given.
+The EKF's own P treats the pair residuals as independent, so it is optimistic by a large factor
+(about 7 for 60 stars, `tests/analysis/test_focal_estimators.py`): it sets the filter's gain
+only, and the EKF reports the propagated covariance at its final state instead.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ class FocalEstimate:
     n_pairs: int
     n_steps: int
     converged: bool
+    pixel_sigma_px: float
 
     @property
     def focal_sigma_mm(self) -> float:
@@ -101,7 +104,8 @@ def _model(points_mm: np.ndarray, state: np.ndarray, pairs: np.ndarray, with_poi
 
 def _lms_covariance(resid, a, dgi, dgj, pairs, n_points, pixel_sigma_px, pitch_mm):
     """Sandwich covariance of the LMS step for centroid noise: ``s2 G G^T``,
-    ``G = (A^T A)^-1 A^T J_pix`` with J_pix the pair sensitivities to the points (mm)."""
+    ``G = (A^T A)^-1 A^T J_pix`` with J_pix the pair sensitivities to the points (mm).
+    Returns (covariance, pixel sigma px: the given one or the one estimated from `resid`)."""
     at_j = np.zeros((a.shape[1], n_points, 2))
     np.add.at(at_j, (slice(None), pairs[:, 0]), np.einsum("mk,mc->kmc", a, dgi))
     np.add.at(at_j, (slice(None), pairs[:, 1]), np.einsum("mk,mc->kmc", a, dgj))
@@ -114,7 +118,7 @@ def _lms_covariance(resid, a, dgi, dgj, pairs, n_points, pixel_sigma_px, pitch_m
         s2_mm = float(resid @ resid) / max(trace, 1e-300)
     else:
         s2_mm = (pixel_sigma_px * pitch_mm) ** 2
-    return s2_mm * gmat @ gmat.T
+    return s2_mm * gmat @ gmat.T, float(np.sqrt(s2_mm) / pitch_mm)
 
 
 def _state_to_output(state_mm: np.ndarray, pitch_mm: float) -> np.ndarray:
@@ -164,7 +168,7 @@ def lms_focal(
             converged = True
             break
     g, jac, dgi, dgj = _model(pts, state, pairs, with_points=True)
-    cov = _lms_covariance(
+    cov, sigma_px = _lms_covariance(
         target - g, jac[:, free], dgi, dgj, pairs, len(p), pixel_sigma_px, pitch_mm
     )
     out_scale = np.array([1 / pitch_mm, 1 / pitch_mm, 1.0])[free]
@@ -177,7 +181,25 @@ def lms_focal(
         n_pairs=len(pairs),
         n_steps=len(history) - 1,
         converged=converged,
+        pixel_sigma_px=sigma_px,
     )
+
+
+def _filter(pts, target, pairs, state, cov, free, n_steps, cos_sigma):
+    """Eq. 7 over `n_steps` batches of `pairs` (state, P updated in place); history rows."""
+    batches = np.array_split(np.arange(len(pairs)), min(n_steps, len(pairs)))
+    history = []
+    r_inv = 1.0 / cos_sigma**2
+    for k in range(n_steps):
+        idx = batches[k % len(batches)]
+        g, jac = _model(pts, state, pairs[idx])
+        h = jac[:, free]
+        cov_post = np.linalg.inv(np.linalg.inv(cov) + r_inv * h.T @ h)
+        gain = cov_post @ h.T * r_inv  # == P H^T (H P H^T + R)^-1
+        state[free] += gain @ (target[idx] - g)
+        cov = (np.eye(len(free)) - gain @ h) @ cov
+        history.append(state.copy())
+    return history
 
 
 def ekf_focal(
@@ -189,7 +211,7 @@ def ekf_focal(
     fix_principal_point: bool = False,
     n_steps: int = 200,
     cos_sigma: float | None = None,
-    pixel_sigma_px: float = 0.2,
+    pixel_sigma_px: float | None = None,
     initial_sigma: tuple[float, float] = (100.0, 1.0),
     max_pairs: int | None = None,
     seed: int = 0,
@@ -199,42 +221,54 @@ def ekf_focal(
     The state is static (no process noise). Star pairs are shuffled (keyed by `seed`) and split into
     `n_steps` batches; each step linearises ``g_ij`` at the current state (H_k) and updates with the
     residuals ``v_i.v_j - g_ij``. `cos_sigma` is the standard deviation of one dot product; by
-    default ``sqrt(2) * pixel_sigma_px * pitch / f * sin(median pair angle)``. `initial_sigma` =
-    (principal point px, focal length mm) of the initial covariance P_0.
+    default ``sqrt(2) * pixel_sigma_px * pitch / f * sin(median pair angle)``. Without
+    `pixel_sigma_px` the filter runs twice: first with the RMS of the residuals at the start as
+    `cos_sigma`, then with the pixel sigma estimated from that pass's residuals (as in LMS).
+    `initial_sigma` = (principal point px, focal length mm) of the initial covariance P_0.
+    The reported covariance propagates the pixel sigma (given, or estimated from the final
+    residuals) through the pairs at the final state, as `lms_focal` does (module docstring).
     """
     p, v = _check(points_px, reference_vectors)
     pitch_mm = pitch_um * 1e-3
     pairs = star_pairs(len(p), max_pairs, seed)
     pairs = pairs[np.random.default_rng(seed).permutation(len(pairs))]
     target = np.sum(v[pairs[:, 0]] * v[pairs[:, 1]], axis=1)
-    if cos_sigma is None:
-        angle = np.median(np.arccos(np.clip(target, -1.0, 1.0)))
-        cos_sigma = np.sqrt(2.0) * pixel_sigma_px * pitch_mm / focal_guess_mm * np.sin(angle)
     pts = p * pitch_mm
-    state = np.array([*np.asarray(principal_point_guess_px, float) * pitch_mm, focal_guess_mm])
+    start = np.array([*np.asarray(principal_point_guess_px, float) * pitch_mm, focal_guess_mm])
     free = np.array([2] if fix_principal_point else [0, 1, 2])
     sig0 = np.array([initial_sigma[0] * pitch_mm, initial_sigma[0] * pitch_mm, initial_sigma[1]])
-    cov = np.diag(sig0[free] ** 2)
-    batches = np.array_split(np.arange(len(pairs)), min(n_steps, len(pairs)))
-    history = [_state_to_output(state, pitch_mm)]
-    for k in range(n_steps):
-        idx = batches[k % len(batches)]
-        g, jac = _model(pts, state, pairs[idx])
-        h = jac[:, free]
-        r_inv = 1.0 / cos_sigma**2
-        cov_post = np.linalg.inv(np.linalg.inv(cov) + r_inv * h.T @ h)
-        gain = cov_post @ h.T * r_inv  # == P H^T (H P H^T + R)^-1
-        state[free] += gain @ (target[idx] - g)
-        cov = (np.eye(len(free)) - gain @ h) @ cov
-        history.append(_state_to_output(state, pitch_mm))
+    cov0 = np.diag(sig0[free] ** 2)
+
+    def propagated(state, sigma_px):
+        g, jac, dgi, dgj = _model(pts, state, pairs, with_points=True)
+        return _lms_covariance(
+            target - g, jac[:, free], dgi, dgj, pairs, len(p), sigma_px, pitch_mm
+        )
+
+    if cos_sigma is None:
+        sigma_px = pixel_sigma_px
+        if sigma_px is None:
+            first = start.copy()
+            g0, _ = _model(pts, first, pairs)
+            _filter(
+                pts, target, pairs, first, cov0, free, n_steps, np.sqrt(np.mean((target - g0) ** 2))
+            )
+            _, sigma_px = propagated(first, None)
+        angle = np.median(np.arccos(np.clip(target, -1.0, 1.0)))
+        cos_sigma = np.sqrt(2.0) * sigma_px * pitch_mm / focal_guess_mm * np.sin(angle)
+    state = start.copy()
+    history = [start.copy(), *_filter(pts, target, pairs, state, cov0, free, n_steps, cos_sigma)]
+    cov, sigma_px = propagated(state, pixel_sigma_px)
     out_scale = np.array([1 / pitch_mm, 1 / pitch_mm, 1.0])[free]
+    history = np.array([_state_to_output(h, pitch_mm) for h in history])
     return FocalEstimate(
         method="ekf-f" if fix_principal_point else "ekf",
         focal_mm=float(state[2]),
         principal_point_px=state[:2] / pitch_mm,
         covariance=cov * np.outer(out_scale, out_scale),
-        history=np.array(history),
+        history=history,
         n_pairs=len(pairs),
         n_steps=n_steps,
         converged=bool(abs(history[-1][2] - history[-2][2]) < 1e-6),
+        pixel_sigma_px=sigma_px,
     )

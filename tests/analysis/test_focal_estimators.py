@@ -81,3 +81,24 @@ def test_bad_inputs():
         lms_focal(px[:2], v[:2], PITCH_UM, (0, 0))
     with pytest.raises(AnalysisError):
         ekf_focal(px, v[:-1], PITCH_UM, (0, 0))
+
+
+@pytest.mark.parametrize("noise_px", [0.2, 0.05])
+def test_ekf_sigma_matches_noise_scatter_over_seeds(noise_px):
+    """The EKF's own P (pairs taken as independent, 0.2 px assumed) was 7.2x optimistic at 0.2 px
+    and 1.8x at 0.05 px; the reported covariance now propagates the pixel sigma estimated from
+    the residuals through the correlated pairs."""
+    errs, sig, pixel = [], [], []
+    for seed in range(30):
+        px, v = _stars(60, seed=seed)
+        noisy = px + np.random.default_rng(100 + seed).normal(0, noise_px, px.shape)
+        est = ekf_focal(noisy, v, PITCH_UM, (1167.5, 1167.5), 51.0)
+        errs.append([est.focal_mm - F_MM, *(est.principal_point_px - PP)])
+        sig.append([est.focal_sigma_mm, *est.principal_point_sigma_px])
+        pixel.append(est.pixel_sigma_px)
+    errs, sig = np.array(errs), np.array(sig)
+    # 30 samples: the ratio of a sample std to the true one lies in [0.48, 1.52] at 4 sigma
+    ratio = np.std(errs, axis=0) / np.median(sig, axis=0)
+    assert np.all((0.48 < ratio) & (ratio < 1.52)), ratio
+    # the pixel sigma is the data's: 60 stars x 2 coordinates, ~7 % spread per seed
+    assert abs(np.median(pixel) / noise_px - 1) < 0.1
