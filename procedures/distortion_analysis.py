@@ -32,6 +32,7 @@ from station.analysis.focal_estimators import ekf_focal, lms_focal
 from station.analysis.metrics import (
     angle_set_deviation,
     angular_distance_deviation_rad,
+    out_of_fold_vectors,
     quest,
     quest_attitude_errors_rad,
 )
@@ -219,6 +220,39 @@ def _vector_set_quality(measured: np.ndarray, reference: np.ndarray) -> dict[str
     }
 
 
+def _holdout_quality(directions, pixels, fit_args, estimator_args) -> dict[str, Any]:
+    """Eq. 13, eq. 14 and the QUEST scatter on 5-fold hold-out vectors: each point's vector from
+    the classic LMS or the camera model fitted without its fold, in the nominal stage frame (by
+    the fitted misalignment, or for the classic model the QUEST attitude of its training
+    points), so that vectors of different folds share one frame."""
+    name, options, geometry_args = fit_args
+    pitch_um = geometry_args["pitch_um"]
+
+    def classic(d, p):  # camera frame -> nominal frame by the training points' QUEST attitude
+        e = lms_focal(p, d, **estimator_args)
+        _, attitude = quest(_vectors_from_pixels(p, e.principal_point_px, e.focal_mm, pitch_um), d)
+        return lambda q: (
+            _vectors_from_pixels(q, e.principal_point_px, e.focal_mm, pitch_um) @ attitude
+        )
+
+    def calibrated(d, p):
+        fit = fit_camera_model(name, d, p, **geometry_args, **options)
+        return lambda q: fit.inverse(q, nominal=True)
+
+    vectors = {
+        "classic": out_of_fold_vectors(directions, pixels, classic),
+        "calibrated": out_of_fold_vectors(directions, pixels, calibrated),
+    }
+    quality = {label: _vector_set_quality(v, directions) for label, v in vectors.items()}
+    return {
+        "angular_distance_holdout_rad": {
+            label: angular_distance_deviation_rad(v, directions) for label, v in vectors.items()
+        },
+        "angle_set_deviation_holdout": {k: v["angle_set"] for k, v in quality.items()},
+        "quest_attitude_scatter_holdout_rad": {k: v["quest_rms_rad"] for k, v in quality.items()},
+    }
+
+
 def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     config = load_config_text(run.config_text(), f"{run.path}/config.toml")
     sensor = config.sensor
@@ -280,6 +314,7 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
                 "focal_sigma_mm": estimate.focal_sigma_mm,
                 "principal_point_px": estimate.principal_point_px.tolist(),
                 "converged": bool(estimate.converged),
+                "pixel_sigma_px": estimate.pixel_sigma_px,
             }
     classic = estimators["lms_raw"]
     classic_vectors = _vectors_from_pixels(
@@ -293,6 +328,7 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         label: _vector_set_quality(vectors, directions)
         for label, vectors in (("classic", classic_vectors), ("calibrated", calibrated_vectors))
     }
+    holdout = _holdout_quality(directions, pixels, (name, options, geometry_args), estimator_args)
 
     rotation = None
     if rolls:
@@ -347,6 +383,8 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         "angle_set_deviation": {k: v["angle_set"] for k, v in quality.items()},
         "quest_attitude_scatter_rad": {k: v["quest_rms_rad"] for k, v in quality.items()},
         "angular_distance_pairs": "ordered (eq. 13 as printed)",
+        "vector_metrics_points": "in-sample (the fitted points); *_holdout: 5-fold hold-out",
+        **holdout,
         "estimators": estimators,
         "validity_region_px": {
             "x": [float(pixels[:, 0].min()), float(pixels[:, 0].max())],

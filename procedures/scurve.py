@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from procedures.base import Param, Procedure
+from procedures.budgets import scurve_uncertainty, temperatures_c
 from procedures.centroiding import bench_centroider, bench_optics
 from procedures.reference_psf import (
     grid_pose,
@@ -162,6 +163,9 @@ class Scurve(Procedure):
                 errors = mean - truth_px
                 section["truth"][name] = error_stats(errors, xy).to_dict()
                 arrays[f"truth_err_{name}"] = errors
+        section["uncertainty"] = scurve_uncertainty(
+            section["algorithms"], n_pos, n_frames, config, run.header, temperatures_c(scan)
+        )
         run.save_array("scurve", **arrays)
         return section
 

@@ -154,3 +154,28 @@ def quest_attitude_errors_rad(
         _, att = quest(w[sl], v[sl])
         errors.append(rotation_angle_rad(att @ truth.T))
     return np.array(errors)
+
+
+def out_of_fold_vectors(
+    directions: np.ndarray, pixels: np.ndarray, fit, folds: int = 5, seed: int = 0
+) -> np.ndarray:
+    """Unit vectors [n, 3] of `pixels` [n, 2], each from a model fitted without its fold.
+
+    `fit(directions_train, pixels_train)` returns a function pixels -> unit vectors (in one
+    frame common to all folds, e.g. the nominal stage frame). Folds are a random split keyed by
+    `seed` (the split of `camera_models.select_model`). Metrics on these vectors are hold-out
+    figures: the points they score did not shape the model.
+    """
+    d = np.atleast_2d(np.asarray(directions, dtype=float))
+    p = np.atleast_2d(np.asarray(pixels, dtype=float))
+    if len(d) != len(p) or not 2 <= folds <= len(d):
+        raise AnalysisError(
+            f"need matching directions and pixels and 2 <= folds <= n; got {len(d)}, {len(p)}, "
+            f"{folds} folds."
+        )
+    fold_of = np.random.default_rng(seed).permutation(len(d)) % folds
+    out = np.empty((len(d), 3))
+    for k in range(folds):
+        train, test = fold_of != k, fold_of == k
+        out[test] = _unit(fit(d[train], p[train])(p[test]))
+    return out

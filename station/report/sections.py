@@ -17,6 +17,7 @@ from scipy.interpolate import griddata
 from scipy.spatial import QhullError
 
 from station.report import plots
+from station.report.budget import budget_blocks
 from station.report.html import Image, Note, Section, Table
 from station.report.render3d import Surface
 from station.report.rundata import RunData, error_text, error_traceback
@@ -33,6 +34,13 @@ HE_ESTIMATORS = {
     "ekf_corrected": (51.5022, None),
 }
 MAX_TABLE_ROWS = 64
+DETAILED_BUDGETS = (
+    "focal_mm",
+    "principal_point_x_px",
+    "principal_point_y_px",
+    "distortion_map_rms_px",
+    "distortion_map_max_px",
+)
 SURFACE_GRID = 80
 
 
@@ -244,6 +252,7 @@ def scurve(run: RunData, prefix: str, content: RunContent) -> None:
         content.sections.append(failed)
         return
     section = Section(title, [_rms_table(raw)], anchor)
+    section.blocks += budget_blocks(raw.get("uncertainty"), algorithm=raw.get("default_algorithm"))
     truth_table = _scurve_truth_table(raw)
     if truth_table:
         section.blocks.append(truth_table)
@@ -307,16 +316,26 @@ def _distortion_tables(raw: dict[str, Any]) -> list[Table]:
     classic = as_float(raw.get("angular_distance_classic_rad"))
     calibrated = as_float(raw.get("angular_distance_calibrated_rad"))
     if classic is not None or calibrated is not None:
-        ratio = calibrated / classic if classic and calibrated is not None else None
+        held = _dict(raw.get("angular_distance_holdout_rad"))
+        h_classic, h_calibrated = as_float(held.get("classic")), as_float(held.get("calibrated"))
+
+        def ratio(a, b):
+            return b / a if a and b is not None else None
+
+        def arcsec(value):
+            return value * ARCSEC_PER_RAD if value is not None else None
+
         rows = [
+            ["classic (no distortion correction)", arcsec(classic), arcsec(h_classic)],
+            ["calibrated", arcsec(calibrated), arcsec(h_calibrated)],
             [
-                "classic (no distortion correction)",
-                classic * ARCSEC_PER_RAD if classic else classic,
+                "calibrated / classic (He et al. 2011: 1/10 to 1/8)",
+                ratio(classic, calibrated),
+                ratio(h_classic, h_calibrated),
             ],
-            ["calibrated", calibrated * ARCSEC_PER_RAD if calibrated is not None else None],
-            ["calibrated / classic (He et al. 2011: 1/10 to 1/8)", ratio],
         ]
-        tables.append(Table(["angular-distance deviation", "arcsec"], rows, "eq. 13 deviation"))
+        headers = ["angular-distance deviation", "in-sample [arcsec]", "5-fold hold-out [arcsec]"]
+        tables.append(Table(headers, rows, "eq. 13 deviation"))
     estimators = _dict(raw.get("estimators"))
     if estimators:
         headers = ["estimator", "focal length [mm]", "principal point [px]"]
@@ -380,6 +399,7 @@ def distortion(run: RunData, prefix: str, content: RunContent) -> None:
         content.sections.append(failed)
         return
     section = Section(title, _distortion_tables(raw), anchor)
+    section.blocks += budget_blocks(raw.get("uncertainty"), detailed=DETAILED_BUDGETS)
     arrays = run.arrays.get("distortion", {})
     pixels = _array(arrays, "pixels_px", 2, 2)
     displacement = _array(arrays, "displacement_px", 2, 2)
