@@ -38,12 +38,13 @@ def budget_table(budget: dict[str, Any]) -> Table:
             ]
         )
     nu = as_float(budget.get("effective_dof"))
+    k_95 = as_float(budget.get("k_95"))
     u_c = as_float(budget.get("combined_standard_uncertainty"))
     rows.append(["combined standard uncertainty u_c", "", u_c, "", "", ""])
     coverage = as_float(budget.get("coverage_probability"))
     rows.append(
         [
-            f"expanded uncertainty U (k = {budget.get('coverage_factor', 2)})",
+            f"expanded uncertainty U (k = {as_float(budget.get('coverage_factor')) or 2:g})",
             "",
             as_float(budget.get("expanded_uncertainty")),
             "",
@@ -58,11 +59,12 @@ def budget_table(budget: dict[str, Any]) -> Table:
             nu if nu is not None else "infinite",
             "",
             "",
-            f"k for 95.45 %: {as_float(budget.get('k_95'))}",
+            f"k for 95.45 %: {k_95:.3f}" if k_95 is not None else "—",
         ]
     )
     value = as_float(budget.get("value"))
-    caption = f"uncertainty budget: {budget.get('quantity')} = {value} {unit}"
+    shown = f"{value:.10g}" if value is not None else "—"
+    caption = f"uncertainty budget: {budget.get('quantity')} = {shown} {unit}"
     return Table(headers, rows, caption)
 
 

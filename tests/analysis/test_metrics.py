@@ -9,6 +9,7 @@ from station.analysis.geometry import rotation_uvw
 from station.analysis.metrics import (
     angle_set_deviation,
     angular_distance_deviation_rad,
+    out_of_fold_vectors,
     quest,
     quest_attitude_errors_rad,
     rotation_angle_rad,
@@ -81,3 +82,21 @@ def test_quest_attitude_errors_sets_of_10():
     assert np.all(quest_attitude_errors_rad(noisy, v) > 0)
     with pytest.raises(AnalysisError):
         quest_attitude_errors_rad(v[:5], v[:5], 10)
+
+
+def test_out_of_fold_vectors_use_a_model_without_the_point():
+    rng = np.random.default_rng(3)
+    directions = rng.normal(size=(20, 3)) + [0, 0, 8]
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    pixels = directions[:, :2] / directions[:, 2:3]
+    seen = []
+
+    def fit(d, p):  # an exact model that records the training points it was given
+        seen.append(len(d))
+        return lambda q: np.column_stack([q, np.ones(len(q))])
+
+    vectors = out_of_fold_vectors(directions, pixels, fit, folds=4)
+    assert np.allclose(vectors, directions)
+    assert seen == [15, 15, 15, 15]
+    with pytest.raises(AnalysisError):
+        out_of_fold_vectors(directions, pixels, fit, folds=1)
