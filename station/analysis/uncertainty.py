@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -106,7 +106,6 @@ class Budget:
     value: float
     contributions: tuple[Contribution, ...]
     correlation: np.ndarray | None = None
-    notes: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
         n = len(self.contributions)
@@ -136,10 +135,6 @@ class Budget:
         uc = self.combined
         denom = sum(c.standard_uncertainty**4 / c.dof for c in self.contributions)
         return math.inf if denom == 0 or uc == 0 else uc**4 / denom
-
-    @property
-    def coverage_factor(self) -> float:
-        return COVERAGE_FACTOR
 
     @property
     def expanded(self) -> float:
@@ -182,7 +177,6 @@ class Budget:
             "expanded_uncertainty": self.expanded,
             "coverage_probability": self.coverage_probability,
             "k_95": self.k_95,
-            "notes": list(self.notes),
             "warnings": self.warnings(),
         }
 
