@@ -34,6 +34,7 @@ Sign = Literal[-1, 1]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+IsoDate = Annotated[str, Field(pattern=r"^\d{4}-\d{2}-\d{2}$")]  # YYYY-MM-DD
 
 
 class _Section(BaseModel):
@@ -158,6 +159,8 @@ class StageSection(_Section):
     # operator-side specifications (the stage's data sheet, 1 sigma); None: not stated
     accuracy_um: NonNegative | None = None
     repeatability_urad: NonNegative | None = None
+    serial_number: str = ""
+    calibration_date: IsoDate | None = None
 
     @field_validator("limits")
     @classmethod
@@ -192,8 +195,10 @@ class CollimatorSection(_Section):
     intensity: Annotated[float, Field(ge=0, le=1)] = 0.8
     registers: dict[str, Any] = Field(default_factory=dict)
     # operator-side specifications (the collimator's data sheet); None: not stated
-    intensity_stability: NonNegative | None = None  # relative output drift, 1 sigma
+    intensity_stability: NonNegative | None = None
     collimation_error_arcsec: NonNegative | None = None
+    serial_number: str = ""
+    calibration_date: IsoDate | None = None
 
     @model_validator(mode="after")
     def _serial_for_rtu(self) -> CollimatorSection:
@@ -213,6 +218,8 @@ class CameraSection(_Section):
     exposure_ms: Positive = 10.0
     gain: Positive = 1.0
     window_px: Annotated[int, Field(ge=5, le=255)] = 15
+    serial_number: str = ""
+    calibration_date: IsoDate | None = None
 
     @model_validator(mode="after")
     def _directory_for_files(self) -> CameraSection:
