@@ -1,8 +1,10 @@
 """S-curve procedure: systematic centroid error against sub-pixel position, per algorithm.
 
 The spot is scanned over a grid (default 0.1 px steps, 2 px along x and 1 px along y:
-21 x 11 = 231 positions, 20 frames each). Each frame's centroid window is centred on its
-brightest pixel, as a star sensor does. Every algorithm's error is computed against the
+21 x 11 = 231 positions, 20 frames each). Every frame is dark-subtracted (the mean of the run's
+dark frames, bias and dark current included). One centroid window per scan position, centred on
+the brightest pixel of the position's mean frame, serves every frame of that position
+(`station.analysis.windows.cut_position_windows`). Every algorithm's error is computed against the
 commanded displacement, fitting the unknown constant offset (and the stage-to-detector
 rotation and scale where the config leaves them open) jointly with pixel-period harmonics
 (`station.analysis.scurve`). On a simulated bench the same figures are also scored against
@@ -32,7 +34,7 @@ from station.analysis.centroid import NoiseModel, fit_sine_compensation
 from station.analysis.centroiders import ALGORITHMS
 from station.analysis.noise import estimate_noise_model
 from station.analysis.scurve import error_stats, fit_scurve
-from station.analysis.windows import cut_windows
+from station.analysis.windows import cut_position_windows, dark_over
 from station.config import load_config_text
 from station.errors import AnalysisError
 from station.runfile import Run
@@ -119,7 +121,7 @@ class Scurve(Procedure):
                 steps, self.reference_window_px, bench_optics(config)
             )
             grid_steps = steps
-        dark = [s for s in steps if s.meta.get("role") == "dark"]
+        dark = _dark_step(steps)
         noise = self._noise_model(dark, scan)
         saturation = 2**config.sensor.bit_depth - 1
         names = [a.strip() for a in self.algorithms.split(",") if a.strip()]
@@ -128,7 +130,8 @@ class Scurve(Procedure):
         fixed = np.eye(2) if axes.rotation_deg is not None and axes.scale is not None else None
         truth_px = _truth_positions(scan)
 
-        windows, col0, row0 = _scan_windows(scan, self.window_px)
+        windows, col0, row0, raw_max = _position_windows(scan, self.window_px, dark)
+        saturated = raw_max >= saturation
         n_pos, n_frames = len(scan), scan[0].n_frames
         section: dict[str, Any] = {
             "default_algorithm": DEFAULT_ALGORITHM if DEFAULT_ALGORITHM in names else names[0],
@@ -140,6 +143,7 @@ class Scurve(Procedure):
                 "read_noise_adu": noise.read_noise_adu,
                 "gain_e_per_adu": noise.gain_e_per_adu,
                 "bias_adu": noise.bias_adu,
+                "dark_level_adu": float(np.median(dark.mean_frame())),
             },
         }
         arrays: dict[str, np.ndarray] = {"true_offset_px": commanded}
@@ -148,13 +152,15 @@ class Scurve(Procedure):
             arrays["truth_px"] = truth_px
         for name in names:
             centroider = _centroider(name, config, reference, noise, grid_steps, self)
-            result = centroider(windows, col0, row0, saturation_adu=saturation)
+            result = centroider(windows, col0, row0)
             xy = np.column_stack([result.x_px, result.y_px]).reshape(n_pos, n_frames, 2)
             mean = xy.mean(axis=1)
             fit = fit_scurve(commanded, mean, xy, fixed_matrix=fixed)
             stats = fit.stats.to_dict()
             stats.update(
-                rotation_deg=fit.rotation_deg, scale=fit.scale, bad_windows=int((~result.ok).sum())
+                rotation_deg=fit.rotation_deg,
+                scale=fit.scale,
+                bad_windows=int((~result.ok | saturated).sum()),
             )
             section["algorithms"][name] = stats
             arrays[f"err_{name}"] = fit.errors_px
@@ -166,14 +172,16 @@ class Scurve(Procedure):
         return section
 
     def _noise_model(self, dark, scan) -> NoiseModel:
-        """Pixel noise (ADU) estimated from the dark and the scan frames, with the read noise
-        and the gain replaced by the fixed values where given (> 0). A noise-free simulated
-        bench has no noise to estimate: fix both to compare it with a noisy run."""
-        noise = estimate_noise_model(dark[-1].frames if dark else None, [s.frames for s in scan])
+        """Pixel noise (ADU) of the dark-subtracted scan frames: read noise and gain estimated
+        from the raw dark and scan frames, replaced by the fixed values where given (> 0), and
+        bias 0 (the dark's mean, bias and dark current, is subtracted from every frame). A
+        noise-free simulated bench has no noise to estimate: fix both to compare it with a
+        noisy run."""
+        noise = estimate_noise_model(dark.frames, [s.frames for s in scan])
         return NoiseModel(
             read_noise_adu=self.read_noise_adu or noise.read_noise_adu,
             gain_e_per_adu=self.gain_e_per_adu or noise.gain_e_per_adu,
-            bias_adu=noise.bias_adu,
+            bias_adu=0.0,
         )
 
     def live_summary(self, record) -> str:
@@ -181,13 +189,32 @@ class Scurve(Procedure):
         return f"{record.label}: peak {mean.max():.0f} ADU"
 
 
-def _scan_windows(scan, window_px: int):
-    """Windows of every frame of every scan step, each centred on its brightest pixel."""
-    parts = [cut_windows(s.frames, s.roi.col0, s.roi.row0, window_px) for s in scan]
-    windows = np.concatenate([p[0] for p in parts])
-    col0 = np.concatenate([p[1] for p in parts])
-    row0 = np.concatenate([p[2] for p in parts])
-    return windows, col0, row0
+def _dark_step(steps):
+    """The last dark step of `steps`; `AnalysisError` if there is none."""
+    dark = [s for s in steps if s.meta.get("role") == "dark"]
+    if not dark:
+        raise AnalysisError(
+            "the run holds no dark step: the S-curve frames are dark-subtracted; take a dark "
+            "(shutter closed, same readout window) or import one with role 'dark'"
+        )
+    return dark[-1]
+
+
+def _position_windows(steps, window_px: int, dark):
+    """Dark-subtracted windows of every frame of `steps`, one window per step (position).
+    Returns (windows, col0, row0, raw_max_adu) over all frames, steps in order."""
+    dark_mean = dark.mean_frame()
+    parts = [
+        cut_position_windows(
+            s.frames,
+            s.roi.col0,
+            s.roi.row0,
+            window_px,
+            dark_over(dark_mean, dark.roi.col0, dark.roi.row0, s.roi),
+        )
+        for s in steps
+    ]
+    return tuple(np.concatenate([p[k] for p in parts]) for k in range(4))
 
 
 def _truth_positions(scan) -> np.ndarray | None:
@@ -206,6 +233,7 @@ def _centroider(name: str, config, reference, noise: NoiseModel, grid_steps, pro
     grid = [s for s in grid_steps if s.meta.get("role") == "grid"]
     if not grid:
         raise AnalysisError("cog_sine needs the reference grid steps to fit its sine model")
+    dark = _dark_step(grid_steps)
     base = bench_centroider("cog_threshold", config, noise=noise)
     measured, true = [], []
     prov = reference.provenance
@@ -214,7 +242,7 @@ def _centroider(name: str, config, reference, noise: NoiseModel, grid_steps, pro
     dx_est = prov.get("dx_estimated_px", prov["dx_commanded_px"])
     dy_est = prov.get("dy_estimated_px", prov["dy_commanded_px"])
     for k, step in enumerate(grid):
-        windows, c0, r0 = cut_windows(step.frames, step.roi.col0, step.roi.row0, proc.window_px)
+        windows, c0, r0, _ = _position_windows([step], proc.window_px, dark)
         result = base(windows, c0, r0)
         measured.append([result.x_px.mean(), result.y_px.mean()])
         true.append([star_x + dx_est[k], star_y + dy_est[k]])

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from station.errors import SaturatedFrame, StarNotFound
+from station.errors import AnalysisError, SaturatedFrame, StarNotFound
 
 
 def brightest_pixel(frame: np.ndarray, smooth: bool = True) -> tuple[int, int]:
@@ -91,6 +91,46 @@ def cut_windows(
         offsets_c[k] = col0 + c_lo
         offsets_r[k] = row0 + r_lo
     return windows, offsets_c, offsets_r
+
+
+def dark_over(dark_frame: np.ndarray, dark_col0: int, dark_row0: int, roi) -> np.ndarray:
+    """The part of a mean dark frame (ADU, top-left pixel at sensor `(dark_col0, dark_row0)`)
+    that covers the readout window `roi` (`col0, row0, width, height`); `AnalysisError` if the
+    dark does not cover it."""
+    dark = np.asarray(dark_frame, dtype=float)
+    c, r = roi.col0 - dark_col0, roi.row0 - dark_row0
+    if c < 0 or r < 0 or c + roi.width > dark.shape[1] or r + roi.height > dark.shape[0]:
+        raise AnalysisError(
+            f"the dark ({dark.shape[1]} x {dark.shape[0]} px at {dark_col0}, {dark_row0}) does "
+            f"not cover the readout window {roi.width} x {roi.height} px at {roi.col0}, "
+            f"{roi.row0}; take the dark with the same (or a larger) readout window"
+        )
+    return dark[r : r + roi.height, c : c + roi.width]
+
+
+def cut_position_windows(
+    frames: np.ndarray, col0: int, row0: int, size_px: int, dark: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Dark-subtracted windows of all frames `[n, rows, cols]` taken at one spot position.
+
+    Placement rule: one window for the position, centred on the brightest pixel (3 x 3 box
+    sum) of the position's dark-subtracted mean frame, the same for every frame, so the window
+    cannot flip between neighbouring pixels from frame to frame at a half-pixel position.
+    `dark` is the mean dark frame `[rows, cols]` (ADU, bias included) of the same readout
+    window; None: frames are used as they are. Returns `(windows [n, size, size] float64 ADU,
+    col0 [n], row0 [n], raw_max_adu [n])`, the last the brightest raw pixel of each window
+    (before the dark is subtracted, for the saturation check). Raises `StarNotFound` when the
+    window would leave the frame.
+    """
+    frames = np.asarray(frames)
+    if frames.ndim == 2:
+        frames = frames[None]
+    dark = np.zeros(frames.shape[1:]) if dark is None else np.asarray(dark, dtype=float)
+    centre = brightest_pixel(frames.astype(float).mean(axis=0) - dark)
+    centres = np.tile(centre, (len(frames), 1))
+    raw, offsets_c, offsets_r = cut_windows(frames, col0, row0, size_px, centres=centres)
+    dark_window = cut_windows(dark[None], col0, row0, size_px, centres=centres[:1])[0][0]
+    return raw - dark_window, offsets_c, offsets_r, raw.max(axis=(1, 2))
 
 
 def quick_centroid(frame: np.ndarray, size_px: int = 5) -> tuple[float, float] | None:

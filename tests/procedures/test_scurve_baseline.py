@@ -1,0 +1,67 @@
+"""The S-curve procedure's own plain CoG on sim-cao2019, noise off, truth-scored, reproduces the
+paper's 0.040 px (Cao et al. 2019, defocus 0.6 wave): the scan frames are dark-subtracted and
+each scan position has one window. Reduced scan: 0.2 px steps over 2 x 1 px (11 x 6 positions),
+2 frames each (noise off: the frames of a position are identical), 2 frames per grid image."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from station.app.runner import run_single
+from station.config import load_config_dict
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+PARAMS = {
+    "step_px": 0.2,
+    "frames_per_position": 2,
+    "reference_frames": 2,
+    "dark_frames": 2,
+    "read_noise_adu": 2.5,
+    "gain_e_per_adu": 2.0,
+}
+# Truth-scored RMS (x, y) px of this reduced scan before the dark was subtracted and the window
+# fixed per position (cog was 0.127 / 0.132 then); the other algorithms must not get worse.
+BEFORE_PX = {
+    "cog_sine": (0.00953, 0.01428),
+    "cog_threshold": (0.03899, 0.03546),
+    "epsf_model": (0.00169, 0.00280),
+    "gauss": (0.00579, 0.00707),
+    "resampling": (0.00375, 0.00472),
+}
+
+
+@pytest.fixture(scope="module")
+def section(tmp_path_factory):
+    data = tomllib.loads((CONFIGS / "sim-cao2019.toml").read_text(encoding="utf-8"))
+    data["sim"]["detector"]["noise"] = False
+    config = load_config_dict(data, "sim-cao2019")
+    out = tmp_path_factory.mktemp("baseline")
+    run_dir = run_single(
+        "scurve", config, out, PARAMS, name="clean", progress_mode="quiet", report=False
+    )
+    section = json.loads((run_dir / "results.json").read_text())["scurve"]
+    assert "error" not in section, section
+    return section
+
+
+def test_plain_cog_matches_the_paper(section):
+    assert section["positions"] == 66
+    truth = section["truth"]["cog"]
+    print(f"\ncog truth RMS {truth['rms_x_px']:.4f} / {truth['rms_y_px']:.4f} px (paper 0.040)")
+    for axis in ("x", "y"):
+        assert 0.036 <= truth[f"rms_{axis}_px"] <= 0.044
+    # the dark is subtracted, so the noise model sees no bias
+    assert section["noise_model"]["bias_adu"] == 0.0
+    assert section["noise_model"]["dark_level_adu"] == pytest.approx(100.0, abs=1.0)
+
+
+@pytest.mark.parametrize("name", sorted(BEFORE_PX))
+def test_other_algorithms_did_not_get_worse(section, name):
+    truth = section["truth"][name]
+    for k, axis in enumerate(("x", "y")):
+        assert truth[f"rms_{axis}_px"] <= BEFORE_PX[name][k] * 1.02 + 1e-5
+    assert section["algorithms"][name]["bad_windows"] == 0
