@@ -33,7 +33,7 @@ from procedures.steps import Acquire
 from station.analysis.centroid import NoiseModel, fit_sine_compensation
 from station.analysis.centroiders import ALGORITHMS
 from station.analysis.noise import estimate_noise_model
-from station.analysis.scurve import error_stats, fit_scurve
+from station.analysis.scurve import error_stats, fit_scurve, phase_scurve, scatter_budget
 from station.analysis.windows import cut_position_windows, dark_over
 from station.config import load_config_text
 from station.errors import AnalysisError
@@ -42,6 +42,7 @@ from station.runfile import Run
 ALL_ALGORITHMS = ",".join(ALGORITHMS)
 DEFAULT_ALGORITHM = "epsf_model"
 PAPER_RMS_PX = {"cog": 0.040, "resampling": 0.006}  # Cao et al. 2019, simulation, defocus 0.6
+PHASE_ORDER_SEED = 1  # the phase scan's fixed shuffle of its visits
 
 
 class Scurve(Procedure):
@@ -73,6 +74,16 @@ class Scurve(Procedure):
     gain_e_per_adu = Param(
         0.0, minimum=0.0, unit="e-/ADU", help="fixed conversion gain; 0: from the scan frames"
     )
+    scan = Param(
+        "grid",
+        choices=("grid", "phase"),
+        help="grid: each position of span_x x span_y once; phase: sub-pixel phases step_px "
+        "apart over one pixel, each visited by a fresh move on every pixel of a "
+        "phase_pixels x phase_pixels block, in a shuffled order (stage errors average out)",
+    )
+    phase_pixels = Param(
+        4, minimum=2, maximum=6, unit="px", help="phase scan: pixels per axis visited per phase"
+    )
 
     def scan_offsets(self) -> list[tuple[int, int, float, float]]:
         """Scan nodes (i, j, dx_px, dy_px), x fastest, centred on the start position."""
@@ -83,6 +94,28 @@ class Scurve(Procedure):
             for j in range(ny)
             for i in range(nx)
         ]
+
+    def phase_visits(self) -> list[tuple[int, int, int, int, float, float]]:
+        """Phase-scan visits (i, j, kx, ky, dx_px, dy_px) in acquisition order.
+
+        Node (i, j) is the sub-pixel phase (-0.5 + i * step, -0.5 + j * step) px, i, j <
+        round(1 / step); it is visited at (kx + phase_x, ky + phase_y) for every pixel
+        offset kx, ky in range(phase_pixels) - phase_pixels // 2, relative to the start
+        position. The order is a fixed pseudo-random permutation, so neighbouring visits are
+        on different pixels and phases and neither drift nor a stage error that depends on
+        the position lines up with the phase.
+        """
+        n = max(int(round(1.0 / self.step_px)), 2)
+        half = self.phase_pixels // 2
+        visits = [
+            (i, j, kx - half, ky - half, kx - half - 0.5 + i / n, ky - half - 0.5 + j / n)
+            for j in range(n)
+            for i in range(n)
+            for ky in range(self.phase_pixels)
+            for kx in range(self.phase_pixels)
+        ]
+        order = np.random.default_rng(PHASE_ORDER_SEED).permutation(len(visits))
+        return [visits[k] for k in order]
 
     def plan(self, bench):
         base = home_pose(bench, None, None)
@@ -97,13 +130,20 @@ class Scurve(Procedure):
             label_prefix="" if self.reference else "reference ",
             grid=not self.reference,
         )
-        for i, j, dx, dy in self.scan_offsets():
+        if self.scan == "phase":
+            nodes = [(i, j, [kx, ky], dx, dy) for i, j, kx, ky, dx, dy in self.phase_visits()]
+        else:
+            nodes = [(i, j, None, dx, dy) for i, j, dx, dy in self.scan_offsets()]
+        for i, j, visit, dx, dy in nodes:
+            meta = {"role": "scan", "scan": [i, j], "spot_offset_px": [dx, dy]}
+            if visit is not None:
+                meta["visit"] = visit
             yield Acquire(
-                f"scan {i},{j}",
+                f"scan {i},{j}" + ("" if visit is None else f" on {visit[0]},{visit[1]}"),
                 pose=grid_pose(bench, base, star, dx, dy),
                 frames=self.frames_per_position,
                 roi=roi,
-                meta={"role": "scan", "scan": [i, j], "spot_offset_px": [dx, dy]},
+                meta=meta,
             )
 
     def analyze(self, run: Run) -> dict[str, Any]:
@@ -133,10 +173,12 @@ class Scurve(Procedure):
         windows, col0, row0, raw_max = _position_windows(scan, self.window_px, dark)
         saturated = raw_max >= saturation
         n_pos, n_frames = len(scan), scan[0].n_frames
+        phase_scan = "visit" in scan[0].meta
         section: dict[str, Any] = {
             "default_algorithm": DEFAULT_ALGORITHM if DEFAULT_ALGORITHM in names else names[0],
             "algorithms": {},
             "paper": PAPER_RMS_PX,
+            "scan": "phase" if phase_scan else "grid",
             "positions": n_pos,
             "frames_per_position": n_frames,
             "noise_model": {
@@ -150,6 +192,15 @@ class Scurve(Procedure):
         if truth_px is not None:
             section["truth"] = {}
             arrays["truth_px"] = truth_px
+        if phase_scan:
+            node = np.unique([s.meta["scan"] for s in scan], axis=0, return_inverse=True)[1].ravel()
+            phase = (commanded + 0.5) % 1.0 - 0.5
+            stage_px = _stage_accuracy_px(config)
+            section["phase"] = {
+                "nodes": int(node.max()) + 1,
+                "visits_per_node": int(np.bincount(node).min()),
+                "stage_accuracy_stated_px": stage_px,
+            }
         for name in names:
             centroider = _centroider(name, config, reference, noise, grid_steps, self)
             result = centroider(windows, col0, row0)
@@ -164,10 +215,21 @@ class Scurve(Procedure):
             )
             section["algorithms"][name] = stats
             arrays[f"err_{name}"] = fit.errors_px
+            if phase_scan:
+                curve = phase_scurve(node, phase, fit.errors_px)
+                stats.update(_phase_stats(curve, stats, n_frames, stage_px))
+                arrays["phase_px"] = curve.phase_px
+                arrays[f"phase_err_{name}"] = curve.errors_px
+                arrays[f"phase_sigma_{name}"] = curve.sigma_px
             if truth_px is not None:
                 errors = mean - truth_px
                 section["truth"][name] = error_stats(errors, xy).to_dict()
                 arrays[f"truth_err_{name}"] = errors
+                if phase_scan:
+                    curve = phase_scurve(node, phase, errors)
+                    truth_stats = section["truth"][name]
+                    truth_stats.update(_phase_stats(curve, truth_stats, n_frames, None))
+                    arrays[f"truth_phase_err_{name}"] = curve.errors_px
         run.save_array("scurve", **arrays)
         return section
 
@@ -187,6 +249,33 @@ class Scurve(Procedure):
     def live_summary(self, record) -> str:
         mean = record.mean_frame()
         return f"{record.label}: peak {mean.max():.0f} ADU"
+
+
+def _stage_accuracy_px(config) -> float | None:
+    """The stage's stated accuracy (`[stage] accuracy_um` / `accuracy_urad`, 1 sigma) as a spot
+    displacement in px; None if the config does not state it."""
+    stage, sensor = config.stage, config.sensor
+    if config.bench.mount == "detector":
+        if stage.accuracy_um is None:
+            return None
+        return stage.accuracy_um * (stage.axes.scale or 1.0) / sensor.pixel_pitch_um
+    if stage.accuracy_urad is None:
+        return None
+    return stage.accuracy_urad * 1e-6 * sensor.focal_length_mm * 1e3 / sensor.pixel_pitch_um
+
+
+def _phase_stats(curve, stats: dict, n_frames: int, stage_px: float | None) -> dict[str, Any]:
+    """The phase S-curve's statistics (px) replacing the per-visit ones, and the split of one
+    visit's scatter into stage, noise and the rest."""
+    noise = np.array([stats["random_x_px"], stats["random_y_px"]]) / np.sqrt(n_frames)
+    out: dict[str, Any] = {}
+    for k, axis in enumerate("xy"):
+        out[f"rms_{axis}_px"] = float(curve.rms_px[k])
+        out[f"pv_{axis}_px"] = float(curve.pv_px[k])
+        out[f"rms_debiased_{axis}_px"] = float(curve.rms_debiased_px[k])
+        out[f"node_sigma_{axis}_px"] = float(np.median(curve.sigma_px[:, k]))
+    out["scatter"] = scatter_budget(curve, stage_px, noise)
+    return out
 
 
 def _dark_step(steps):

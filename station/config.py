@@ -152,6 +152,11 @@ class StageSection(_Section):
     reference_on_connect: bool = True
     limits: dict[AXIS, tuple[Finite, Finite]] = Field(default_factory=_default_limits)
     axes: StageAxes = Field(default_factory=StageAxes)
+    # operator-side specifications (the stage's data sheet, 1 sigma); None: not stated
+    accuracy_um: NonNegative | None = None
+    repeatability_um: NonNegative | None = None
+    accuracy_urad: NonNegative | None = None
+    repeatability_urad: NonNegative | None = None
 
     @field_validator("limits")
     @classmethod

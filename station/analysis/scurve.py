@@ -136,3 +136,94 @@ def fit_scurve(
         offset, matrix = new_offset, new_matrix
     errors = measured_px - (offset + commanded_px @ matrix.T)
     return ScurveFit(offset, matrix, errors, error_stats(errors, frames_px))
+
+
+@dataclass(frozen=True)
+class PhaseScurve:
+    """The S-curve at sub-pixel phase nodes, each the mean of several visits (fresh moves to
+    positions of that phase on different pixels); all in px, per axis (x, y).
+
+    `errors_px [m, 2]`: mean error of each node's visits; `sigma_px [m, 2]`: its standard
+    error (visit scatter / sqrt(visits)); `visit_scatter_px (2,)`: scatter of one visit about
+    its node's mean, pooled over nodes (stage error + the mean's noise + any error that
+    depends on the pixel rather than the phase). `rms_px`: RMS of the node errors about their
+    mean; `rms_debiased_px`: the same with the nodes' own variance removed (the S-curve's
+    RMS as if each node were known exactly; 0 where the noise explains all of it).
+    """
+
+    phase_px: np.ndarray
+    errors_px: np.ndarray
+    sigma_px: np.ndarray
+    visits: np.ndarray
+    visit_scatter_px: np.ndarray
+    visit_scatter_dof: int
+    rms_px: np.ndarray
+    rms_debiased_px: np.ndarray
+    pv_px: np.ndarray
+
+
+def phase_scurve(node: np.ndarray, phase_px: np.ndarray, errors_px: np.ndarray) -> PhaseScurve:
+    """Average per-visit errors `[n, 2]` over the visits of each node (`node [n]` integer
+    labels, `phase_px [n, 2]` each visit's node phase); every node needs >= 2 visits."""
+    node = np.asarray(node)
+    errors_px = np.asarray(errors_px, dtype=float)
+    labels, inverse, visits = np.unique(node, return_inverse=True, return_counts=True)
+    if visits.min() < 2:
+        raise AnalysisError(
+            "a phase S-curve needs at least 2 visits of every phase node; scan more pixels"
+        )
+    m = len(labels)
+    sums = np.zeros((m, 2))
+    np.add.at(sums, inverse, errors_px)
+    means = sums / visits[:, None]
+    resid = errors_px - means[inverse]
+    sq = np.zeros((m, 2))
+    np.add.at(sq, inverse, resid**2)
+    var_visit = sq / (visits - 1)[:, None]
+    pooled = np.sqrt(sq.sum(axis=0) / (len(node) - m))
+    sigma = np.sqrt(var_visit / visits[:, None])
+    phases = np.zeros((m, 2))
+    phases[inverse] = np.asarray(phase_px, dtype=float)
+    centred = means - means.mean(axis=0)
+    rms = np.sqrt(np.mean(centred**2, axis=0))
+    # E[rms^2] = true rms^2 + (1 - 1/m) mean(sigma^2): remove the nodes' own variance
+    excess = rms**2 - (1 - 1 / m) * np.mean(sigma**2, axis=0)
+    return PhaseScurve(
+        phase_px=phases,
+        errors_px=means,
+        sigma_px=sigma,
+        visits=visits,
+        visit_scatter_px=pooled,
+        visit_scatter_dof=int(len(node) - m),
+        rms_px=rms,
+        rms_debiased_px=np.sqrt(np.maximum(excess, 0.0)),
+        pv_px=means.max(axis=0) - means.min(axis=0),
+    )
+
+
+def scatter_budget(curve: PhaseScurve, stage_px: float | None, noise_px: np.ndarray) -> dict:
+    """Split one visit's scatter about its node mean (px, per axis) into what the stated stage
+    accuracy `stage_px` (None: not stated) and the mean's noise `noise_px` (single-frame
+    random error / sqrt(frames)) explain, and the rest (an error that depends on the pixel
+    rather than the phase, or a stage worse than stated). `stage_measured_px` is the stage
+    accuracy the data imply; `stage_consistent` whether the scatter's variance agrees with
+    stage + noise within 4 sigma of its own spread (sqrt(2 / dof) relative)."""
+    scatter = curve.visit_scatter_px
+    noise = np.asarray(noise_px, dtype=float)
+    out: dict = {
+        "visit_scatter_px": scatter.tolist(),
+        "visit_scatter_dof": curve.visit_scatter_dof,
+        "noise_part_px": noise.tolist(),
+        "stage_stated_px": stage_px,
+        "stage_measured_px": np.sqrt(np.maximum(scatter**2 - noise**2, 0.0)).tolist(),
+        "stage_fraction": None,
+        "unexplained_px": None,
+        "stage_consistent": None,
+    }
+    if stage_px is not None:
+        explained = stage_px**2 + noise**2
+        bound = 4 * np.sqrt(2 / max(curve.visit_scatter_dof, 1))
+        out["stage_fraction"] = (stage_px**2 / np.maximum(scatter**2, 1e-30)).tolist()
+        out["unexplained_px"] = np.sqrt(np.maximum(scatter**2 - explained, 0.0)).tolist()
+        out["stage_consistent"] = bool(np.all(np.abs(scatter**2 / explained - 1) < bound))
+    return out
