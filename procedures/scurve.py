@@ -10,6 +10,13 @@ rotation and scale where the config leaves them open) jointly with pixel-period 
 (`station.analysis.scurve`). On a simulated bench the same figures are also scored against
 the simulator's true spot positions (key ``truth``).
 
+With ``scan = phase`` the scan reads below the stage's accuracy: sub-pixel phase nodes
+`step_px` apart over one pixel, each visited by a fresh move on every pixel of a
+`phase_pixels` x `phase_pixels` block, in a shuffled order. A node's error is the mean over its
+visits, so the stage's error per move averages down by sqrt(visits) and an error that depends
+on the stage position does not line up with the phase; the visits' scatter about their node
+measures the stage, and is compared with the stated `[stage] accuracy_um` (`accuracy_urad`).
+
 The reference ePSF comes from `--reference RUN` (a reference-psf run) or, by default, is
 built in this run first from its own M x M grid.
 """
@@ -98,17 +105,25 @@ class Scurve(Procedure):
     def phase_visits(self) -> list[tuple[int, int, int, int, float, float]]:
         """Phase-scan visits (i, j, kx, ky, dx_px, dy_px) in acquisition order.
 
-        Node (i, j) is the sub-pixel phase (-0.5 + i * step, -0.5 + j * step) px, i, j <
-        round(1 / step); it is visited at (kx + phase_x, ky + phase_y) for every pixel
-        offset kx, ky in range(phase_pixels) - phase_pixels // 2, relative to the start
-        position. The order is a fixed pseudo-random permutation, so neighbouring visits are
-        on different pixels and phases and neither drift nor a stage error that depends on
-        the position lines up with the phase.
+        Node (i, j) is the sub-pixel phase (-0.5 + (i + 1/2) / n, -0.5 + (j + 1/2) / n) px,
+        n = round(1 / step_px), i, j < n: no node sits on a half-pixel position, where the
+        window's centre pixel would depend on the stage error. It is visited at (kx + phase_x,
+        ky + phase_y) for every pixel offset kx, ky in range(phase_pixels) - phase_pixels // 2,
+        relative to the start position. The order is a fixed pseudo-random permutation, so
+        neighbouring visits are on different pixels and phases and neither drift nor a stage
+        error that depends on the position lines up with the phase.
         """
         n = max(int(round(1.0 / self.step_px)), 2)
         half = self.phase_pixels // 2
         visits = [
-            (i, j, kx - half, ky - half, kx - half - 0.5 + i / n, ky - half - 0.5 + j / n)
+            (
+                i,
+                j,
+                kx - half,
+                ky - half,
+                kx - half + (i + 0.5) / n - 0.5,
+                ky - half + (j + 0.5) / n - 0.5,
+            )
             for j in range(n)
             for i in range(n)
             for ky in range(self.phase_pixels)

@@ -1,0 +1,107 @@
+"""The phase scan reads the S-curve below the stage's accuracy (sim-cao2019, noise off, reduced:
+5 x 5 phase nodes 0.2 px apart, each visited on the 3 x 3 pixels of a block, 2 frames a visit).
+
+A visit's commanded-scored error is its truth-scored error plus the stage's error of that move
+(0.06 um = 0.006 px, independent per move) minus the fitted offset. A node averages 9 visits, so
+per node ``e_commanded = e_truth + s``, ``s ~ N(0, sigma_stage^2 / 9)``: the commanded-scored
+RMS over the m nodes is ``rms_truth^2 + (1 - 1/m) sigma^2 / 9`` in expectation, with a spread from
+the cross term ``2 <e_truth, s>`` and the noise term's own scatter (as in test_scurve_targets)."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from station.app.runner import run_single
+from station.config import load_config_dict
+from station.runfile import Run
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+PARAMS = {
+    "scan": "phase",
+    "step_px": 0.2,
+    "phase_pixels": 3,
+    "frames_per_position": 2,
+    "reference_frames": 2,
+    "dark_frames": 2,
+    "algorithms": "epsf_model",
+    "read_noise_adu": 2.5,
+    "gain_e_per_adu": 2.0,
+}
+VISITS = 9
+NODES = 25
+
+
+@pytest.fixture(scope="module")
+def phase_run(tmp_path_factory):
+    data = tomllib.loads((CONFIGS / "sim-cao2019.toml").read_text(encoding="utf-8"))
+    data["sim"]["detector"]["noise"] = False
+    config = load_config_dict(data, "sim-cao2019")
+    out = tmp_path_factory.mktemp("phase")
+    run_dir = run_single(
+        "scurve", config, out, PARAMS, name="phase", progress_mode="quiet", report=False
+    )
+    section = json.loads((run_dir / "results.json").read_text())["scurve"]
+    assert "error" not in section, section
+    return section, Run.open(run_dir).load_array("scurve"), data
+
+
+def _stage_px(data) -> float:
+    """The stage error per move (px): the simulator's accuracy and resolution rounding."""
+    stage = data["sim"]["stage"]
+    return np.hypot(stage["accuracy_um"], stage["resolution_um"] / np.sqrt(12)) / 10.0
+
+
+def test_scan_visits_every_phase_on_every_pixel_of_the_block(phase_run):
+    section, arrays, _ = phase_run
+    assert section["scan"] == "phase" and section["positions"] == NODES * VISITS
+    assert section["phase"] == {
+        "nodes": NODES,
+        "visits_per_node": VISITS,
+        "stage_accuracy_stated_px": pytest.approx(0.006),
+    }
+    offsets = arrays["true_offset_px"]
+    phases = np.unique(np.round(offsets % 1, 6) % 1)
+    np.testing.assert_allclose(phases, np.arange(5) / 5, atol=1e-9)  # 0 +- k / 5: no half pixel
+    # consecutive visits are neither on neighbouring phases nor on one pixel, most of the time
+    pixel = np.round(offsets)
+    assert np.mean(np.all(pixel[1:] == pixel[:-1], axis=1)) < 0.3
+
+
+def test_commanded_scored_scurve_is_the_truth_plus_the_averaged_stage(phase_run):
+    section, arrays, data = phase_run
+    sigma = _stage_px(data) / np.sqrt(VISITS)
+    cmd, truth = section["algorithms"]["epsf_model"], section["truth"]["epsf_model"]
+    for axis in ("x", "y"):
+        t, c = truth[f"rms_{axis}_px"], cmd[f"rms_{axis}_px"]
+        expected_sq = t**2 + (1 - 1 / NODES) * sigma**2
+        sd_sq = np.sqrt(2 * sigma**4 / NODES + 4 * sigma**2 * t**2 / NODES)
+        print(f"\nepsf_model {axis}: truth {t:.4f}, commanded {c:.4f}, ratio {c / t:.2f}")
+        assert abs(c**2 - expected_sq) < 4 * sd_sq
+        # the debiased figure removes the stage part from the data alone (visit scatter)
+        assert abs(cmd[f"rms_debiased_{axis}_px"] ** 2 - t**2) < 4 * sd_sq + 2 * sigma**2 / 3
+        # each node's stated uncertainty is the stage's, averaged over its visits
+        assert cmd[f"node_sigma_{axis}_px"] == pytest.approx(sigma, rel=0.4)
+    diff = arrays["phase_err_epsf_model"] - arrays["truth_phase_err_epsf_model"]
+    diff -= diff.mean(axis=0)
+    chi2_dof = np.sum(diff**2) / sigma**2 / (2 * (NODES - 1))
+    print(f"node commanded - truth: chi2/dof {chi2_dof:.2f}")
+    assert abs(chi2_dof - 1) < 4 * np.sqrt(2 / (2 * (NODES - 1)))
+
+
+def test_visit_scatter_is_the_stated_stage(phase_run):
+    section, _, _ = phase_run
+    scatter = section["algorithms"]["epsf_model"]["scatter"]
+    truth_scatter = section["truth"]["epsf_model"]["scatter"]
+    print(f"\nvisit scatter {scatter}\ntruth-scored {truth_scatter['visit_scatter_px']}")
+    assert scatter["visit_scatter_dof"] == NODES * (VISITS - 1)
+    assert scatter["stage_consistent"] is True
+    bound = 4 * np.sqrt(2 / scatter["visit_scatter_dof"])
+    for measured in scatter["stage_measured_px"]:
+        assert abs(measured**2 / 0.006**2 - 1) < bound
+    # against the truth the visits agree: the scatter is the stage's, not the centroid's
+    assert max(truth_scatter["visit_scatter_px"]) < 0.006 / 4
