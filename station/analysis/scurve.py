@@ -205,7 +205,8 @@ def scatter_budget(curve: PhaseScurve, stage_px: float | None, noise_px: np.ndar
     """Split one visit's scatter about its node mean (px, per axis) into what the stated stage
     accuracy `stage_px` (None: not stated) and the mean's noise `noise_px` (single-frame
     random error / sqrt(frames)) explain, and the rest (an error that depends on the pixel
-    rather than the phase, or a stage worse than stated). `stage_measured_px` is the stage
+    rather than the phase, a steep S-curve, which moves the centroid by (1 + dS/dx) times the
+    stage's error, or a stage worse than stated). `stage_measured_px` is the stage
     accuracy the data imply; `stage_consistent` whether the scatter's variance agrees with
     stage + noise within 4 sigma of its own spread (sqrt(2 / dof) relative)."""
     scatter = curve.visit_scatter_px
