@@ -1,12 +1,21 @@
 """S-curve procedure: systematic centroid error against sub-pixel position, per algorithm.
 
 The spot is scanned over a grid (default 0.1 px steps, 2 px along x and 1 px along y:
-21 x 11 = 231 positions, 20 frames each). Each frame's centroid window is centred on its
-brightest pixel, as a star sensor does. Every algorithm's error is computed against the
+21 x 11 = 231 positions, 20 frames each). Every frame is dark-subtracted (the mean of the run's
+dark frames, bias and dark current included). One centroid window per scan position, centred on
+the brightest pixel of the position's mean frame, serves every frame of that position
+(`station.analysis.windows.cut_position_windows`). Every algorithm's error is computed against the
 commanded displacement, fitting the unknown constant offset (and the stage-to-detector
 rotation and scale where the config leaves them open) jointly with pixel-period harmonics
 (`station.analysis.scurve`). On a simulated bench the same figures are also scored against
 the simulator's true spot positions (key ``truth``).
+
+With ``scan = phase`` the scan reads below the stage's accuracy: sub-pixel phase nodes
+`step_px` apart over one pixel, each visited by a fresh move on every pixel of a
+`phase_pixels` x `phase_pixels` block, in a shuffled order. A node's error is the mean over its
+visits, so the stage's error per move averages down by sqrt(visits) and an error that depends
+on the stage position does not line up with the phase; the visits' scatter about their node
+measures the stage, and is compared with the stated `[stage] accuracy_um` (`accuracy_urad`).
 
 The reference ePSF comes from `--reference RUN` (a reference-psf run) or, by default, is
 built in this run first from its own M x M grid.
@@ -33,8 +42,8 @@ from procedures.steps import Acquire
 from station.analysis.centroid import NoiseModel, fit_sine_compensation
 from station.analysis.centroiders import ALGORITHMS
 from station.analysis.noise import estimate_noise_model
-from station.analysis.scurve import error_stats, fit_scurve
-from station.analysis.windows import cut_windows
+from station.analysis.scurve import error_stats, fit_scurve, phase_scurve, scatter_budget
+from station.analysis.windows import cut_position_windows, dark_over
 from station.config import load_config_text
 from station.errors import AnalysisError
 from station.report import sections
@@ -44,6 +53,7 @@ from station.runfile import Run
 ALL_ALGORITHMS = ",".join(ALGORITHMS)
 DEFAULT_ALGORITHM = "epsf_model"
 PAPER_RMS_PX = {"cog": 0.040, "resampling": 0.006}  # Cao et al. 2019, simulation, defocus 0.6
+PHASE_ORDER_SEED = 1  # the phase scan's fixed shuffle of its visits
 
 
 class Scurve(Procedure):
@@ -79,6 +89,16 @@ class Scurve(Procedure):
     gain_e_per_adu = Param(
         0.0, minimum=0.0, unit="e-/ADU", help="fixed conversion gain; 0: from the scan frames"
     )
+    scan = Param(
+        "grid",
+        choices=("grid", "phase"),
+        help="grid: each position of span_x x span_y once; phase: sub-pixel phases step_px "
+        "apart over one pixel, each visited by a fresh move on every pixel of a "
+        "phase_pixels x phase_pixels block, in a shuffled order (stage errors average out)",
+    )
+    phase_pixels = Param(
+        4, minimum=2, maximum=6, unit="px", help="phase scan: pixels per axis visited per phase"
+    )
 
     def scan_offsets(self) -> list[tuple[int, int, float, float]]:
         """Scan nodes (i, j, dx_px, dy_px), x fastest, centred on the start position."""
@@ -89,6 +109,36 @@ class Scurve(Procedure):
             for j in range(ny)
             for i in range(nx)
         ]
+
+    def phase_visits(self) -> list[tuple[int, int, int, int, float, float]]:
+        """Phase-scan visits (i, j, kx, ky, dx_px, dy_px) in acquisition order.
+
+        Node (i, j) is the sub-pixel phase (-0.5 + (i + 1/2) / n, -0.5 + (j + 1/2) / n) px,
+        n = round(1 / step_px), i, j < n: no node sits on a half-pixel position, where the
+        window's centre pixel would depend on the stage error. It is visited at (kx + phase_x,
+        ky + phase_y) for every pixel offset kx, ky in range(phase_pixels) - phase_pixels // 2,
+        relative to the start position. The order is a fixed pseudo-random permutation, so
+        neighbouring visits are on different pixels and phases and neither drift nor a stage
+        error that depends on the position lines up with the phase.
+        """
+        n = max(int(round(1.0 / self.step_px)), 2)
+        half = self.phase_pixels // 2
+        visits = [
+            (
+                i,
+                j,
+                kx - half,
+                ky - half,
+                kx - half + (i + 0.5) / n - 0.5,
+                ky - half + (j + 0.5) / n - 0.5,
+            )
+            for j in range(n)
+            for i in range(n)
+            for ky in range(self.phase_pixels)
+            for kx in range(self.phase_pixels)
+        ]
+        order = np.random.default_rng(PHASE_ORDER_SEED).permutation(len(visits))
+        return [visits[k] for k in order]
 
     def plan(self, bench):
         base = home_pose(bench, None, None)
@@ -103,13 +153,20 @@ class Scurve(Procedure):
             label_prefix="" if self.reference else "reference ",
             grid=not self.reference,
         )
-        for i, j, dx, dy in self.scan_offsets():
+        if self.scan == "phase":
+            nodes = [(i, j, [kx, ky], dx, dy) for i, j, kx, ky, dx, dy in self.phase_visits()]
+        else:
+            nodes = [(i, j, None, dx, dy) for i, j, dx, dy in self.scan_offsets()]
+        for i, j, visit, dx, dy in nodes:
+            meta = {"role": "scan", "scan": [i, j], "spot_offset_px": [dx, dy]}
+            if visit is not None:
+                meta["visit"] = visit
             yield Acquire(
-                f"scan {i},{j}",
+                f"scan {i},{j}" + ("" if visit is None else f" on {visit[0]},{visit[1]}"),
                 pose=grid_pose(bench, base, star, dx, dy),
                 frames=self.frames_per_position,
                 roi=roi,
-                meta={"role": "scan", "scan": [i, j], "spot_offset_px": [dx, dy]},
+                meta=meta,
             )
 
     def analyze(self, run: Run) -> dict[str, Any]:
@@ -127,7 +184,7 @@ class Scurve(Procedure):
                 steps, self.reference_window_px, bench_optics(config)
             )
             grid_steps = steps
-        dark = [s for s in steps if s.meta.get("role") == "dark"]
+        dark = _dark_step(steps)
         noise = self._noise_model(dark, scan)
         saturation = 2**config.sensor.bit_depth - 1
         names = [a.strip() for a in self.algorithms.split(",") if a.strip()]
@@ -136,40 +193,66 @@ class Scurve(Procedure):
         fixed = np.eye(2) if axes.rotation_deg is not None and axes.scale is not None else None
         truth_px = _truth_positions(scan)
 
-        windows, col0, row0 = _scan_windows(scan, self.window_px)
+        windows, col0, row0, raw_max = _position_windows(scan, self.window_px, dark)
+        saturated = raw_max >= saturation
         n_pos, n_frames = len(scan), scan[0].n_frames
+        phase_scan = "visit" in scan[0].meta
         section: dict[str, Any] = {
             "default_algorithm": DEFAULT_ALGORITHM if DEFAULT_ALGORITHM in names else names[0],
             "algorithms": {},
             "paper": PAPER_RMS_PX,
+            "scan": "phase" if phase_scan else "grid",
             "positions": n_pos,
             "frames_per_position": n_frames,
             "noise_model": {
                 "read_noise_adu": noise.read_noise_adu,
                 "gain_e_per_adu": noise.gain_e_per_adu,
                 "bias_adu": noise.bias_adu,
+                "dark_level_adu": float(np.median(dark.mean_frame())),
             },
         }
         arrays: dict[str, np.ndarray] = {"true_offset_px": commanded}
         if truth_px is not None:
             section["truth"] = {}
             arrays["truth_px"] = truth_px
+        if phase_scan:
+            node = np.unique([s.meta["scan"] for s in scan], axis=0, return_inverse=True)[1].ravel()
+            phase = (commanded + 0.5) % 1.0 - 0.5
+            stage_px = _stage_accuracy_px(config)
+            section["phase"] = {
+                "nodes": int(node.max()) + 1,
+                "visits_per_node": int(np.bincount(node).min()),
+                "stage_accuracy_stated_px": stage_px,
+            }
         for name in names:
             centroider = _centroider(name, config, reference, noise, grid_steps, self)
-            result = centroider(windows, col0, row0, saturation_adu=saturation)
+            result = centroider(windows, col0, row0)
             xy = np.column_stack([result.x_px, result.y_px]).reshape(n_pos, n_frames, 2)
             mean = xy.mean(axis=1)
             fit = fit_scurve(commanded, mean, xy, fixed_matrix=fixed)
             stats = fit.stats.to_dict()
             stats.update(
-                rotation_deg=fit.rotation_deg, scale=fit.scale, bad_windows=int((~result.ok).sum())
+                rotation_deg=fit.rotation_deg,
+                scale=fit.scale,
+                bad_windows=int((~result.ok | saturated).sum()),
             )
             section["algorithms"][name] = stats
             arrays[f"err_{name}"] = fit.errors_px
+            if phase_scan:
+                curve = phase_scurve(node, phase, fit.errors_px)
+                stats.update(_phase_stats(curve, stats, n_frames, stage_px))
+                arrays["phase_px"] = curve.phase_px
+                arrays[f"phase_err_{name}"] = curve.errors_px
+                arrays[f"phase_sigma_{name}"] = curve.sigma_px
             if truth_px is not None:
                 errors = mean - truth_px
                 section["truth"][name] = error_stats(errors, xy).to_dict()
                 arrays[f"truth_err_{name}"] = errors
+                if phase_scan:
+                    curve = phase_scurve(node, phase, errors)
+                    truth_stats = section["truth"][name]
+                    truth_stats.update(_phase_stats(curve, truth_stats, n_frames, None))
+                    arrays[f"truth_phase_err_{name}"] = curve.errors_px
         section["uncertainty"] = scurve_uncertainty(
             section["algorithms"], n_pos, n_frames, config, run.header, temperatures_c(scan)
         )
@@ -177,14 +260,16 @@ class Scurve(Procedure):
         return section
 
     def _noise_model(self, dark, scan) -> NoiseModel:
-        """Pixel noise (ADU) estimated from the dark and the scan frames, with the read noise
-        and the gain replaced by the fixed values where given (> 0). A noise-free simulated
-        bench has no noise to estimate: fix both to compare it with a noisy run."""
-        noise = estimate_noise_model(dark[-1].frames if dark else None, [s.frames for s in scan])
+        """Pixel noise (ADU) of the dark-subtracted scan frames: read noise and gain estimated
+        from the raw dark and scan frames, replaced by the fixed values where given (> 0), and
+        bias 0 (the dark's mean, bias and dark current, is subtracted from every frame). A
+        noise-free simulated bench has no noise to estimate: fix both to compare it with a
+        noisy run."""
+        noise = estimate_noise_model(dark.frames, [s.frames for s in scan])
         return NoiseModel(
             read_noise_adu=self.read_noise_adu or noise.read_noise_adu,
             gain_e_per_adu=self.gain_e_per_adu or noise.gain_e_per_adu,
-            bias_adu=noise.bias_adu,
+            bias_adu=0.0,
         )
 
     def live_summary(self, record) -> str:
@@ -192,13 +277,59 @@ class Scurve(Procedure):
         return f"{record.label}: peak {mean.max():.0f} ADU"
 
 
-def _scan_windows(scan, window_px: int):
-    """Windows of every frame of every scan step, each centred on its brightest pixel."""
-    parts = [cut_windows(s.frames, s.roi.col0, s.roi.row0, window_px) for s in scan]
-    windows = np.concatenate([p[0] for p in parts])
-    col0 = np.concatenate([p[1] for p in parts])
-    row0 = np.concatenate([p[2] for p in parts])
-    return windows, col0, row0
+def _stage_accuracy_px(config) -> float | None:
+    """The stage's stated accuracy (`[stage] accuracy_um` / `accuracy_urad`, 1 sigma) as a spot
+    displacement in px; None if the config does not state it."""
+    stage, sensor = config.stage, config.sensor
+    if config.bench.mount == "detector":
+        if stage.accuracy_um is None:
+            return None
+        return stage.accuracy_um * (stage.axes.scale or 1.0) / sensor.pixel_pitch_um
+    if stage.accuracy_urad is None:
+        return None
+    return stage.accuracy_urad * 1e-6 * sensor.focal_length_mm * 1e3 / sensor.pixel_pitch_um
+
+
+def _phase_stats(curve, stats: dict, n_frames: int, stage_px: float | None) -> dict[str, Any]:
+    """The phase S-curve's statistics (px) replacing the per-visit ones, and the split of one
+    visit's scatter into stage, noise and the rest."""
+    noise = np.array([stats["random_x_px"], stats["random_y_px"]]) / np.sqrt(n_frames)
+    out: dict[str, Any] = {}
+    for k, axis in enumerate("xy"):
+        out[f"rms_{axis}_px"] = float(curve.rms_px[k])
+        out[f"pv_{axis}_px"] = float(curve.pv_px[k])
+        out[f"rms_debiased_{axis}_px"] = float(curve.rms_debiased_px[k])
+        out[f"node_sigma_{axis}_px"] = float(np.median(curve.sigma_px[:, k]))
+    out["scatter"] = scatter_budget(curve, stage_px, noise)
+    return out
+
+
+def _dark_step(steps):
+    """The last dark step of `steps`; `AnalysisError` if there is none."""
+    dark = [s for s in steps if s.meta.get("role") == "dark"]
+    if not dark:
+        raise AnalysisError(
+            "the run holds no dark step: the S-curve frames are dark-subtracted; take a dark "
+            "(shutter closed, same readout window) or import one with role 'dark'"
+        )
+    return dark[-1]
+
+
+def _position_windows(steps, window_px: int, dark):
+    """Dark-subtracted windows of every frame of `steps`, one window per step (position).
+    Returns (windows, col0, row0, raw_max_adu) over all frames, steps in order."""
+    dark_mean = dark.mean_frame()
+    parts = [
+        cut_position_windows(
+            s.frames,
+            s.roi.col0,
+            s.roi.row0,
+            window_px,
+            dark_over(dark_mean, dark.roi.col0, dark.roi.row0, s.roi),
+        )
+        for s in steps
+    ]
+    return tuple(np.concatenate([p[k] for p in parts]) for k in range(4))
 
 
 def _truth_positions(scan) -> np.ndarray | None:
@@ -217,6 +348,7 @@ def _centroider(name: str, config, reference, noise: NoiseModel, grid_steps, pro
     grid = [s for s in grid_steps if s.meta.get("role") == "grid"]
     if not grid:
         raise AnalysisError("cog_sine needs the reference grid steps to fit its sine model")
+    dark = _dark_step(grid_steps)
     base = bench_centroider("cog_threshold", config, noise=noise)
     measured, true = [], []
     prov = reference.provenance
@@ -225,7 +357,7 @@ def _centroider(name: str, config, reference, noise: NoiseModel, grid_steps, pro
     dx_est = prov.get("dx_estimated_px", prov["dx_commanded_px"])
     dy_est = prov.get("dy_estimated_px", prov["dy_commanded_px"])
     for k, step in enumerate(grid):
-        windows, c0, r0 = cut_windows(step.frames, step.roi.col0, step.roi.row0, proc.window_px)
+        windows, c0, r0, _ = _position_windows([step], proc.window_px, dark)
         result = base(windows, c0, r0)
         measured.append([result.x_px.mean(), result.y_px.mean()])
         true.append([star_x + dx_est[k], star_y + dy_est[k]])

@@ -158,6 +158,8 @@ class StageSection(_Section):
     axes: StageAxes = Field(default_factory=StageAxes)
     # operator-side specifications (the stage's data sheet, 1 sigma); None: not stated
     accuracy_um: NonNegative | None = None
+    repeatability_um: NonNegative | None = None
+    accuracy_urad: NonNegative | None = None
     repeatability_urad: NonNegative | None = None
     serial_number: str = ""
     calibration_date: IsoDate | None = None

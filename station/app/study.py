@@ -90,7 +90,8 @@ def perturbed_config(config_data: dict[str, Any], base_seed: int, k: int) -> tup
 
     - noise: ``[sim] seed = base_seed + k``;
     - stage: the simulated stage's errors are the stated ``[stage] accuracy_um`` and
-      ``repeatability_urad`` where given (each trial draws its own errors from its seed);
+      ``accuracy_urad`` (else ``repeatability_urad``) where given (each trial draws its own
+      errors from its seed);
     - mounting: the true misalignment is drawn about the configured one with the stated
       ``[bench] mounting_tolerance_deg`` (1 sigma per axis);
     - lamp drift: the simulated collimator drifts with the stated
@@ -108,9 +109,10 @@ def perturbed_config(config_data: dict[str, Any], base_seed: int, k: int) -> tup
     if stage.get("accuracy_um") is not None:
         sim.setdefault("stage", {})["accuracy_um"] = float(stage["accuracy_um"])
         record["stage_accuracy_um"] = float(stage["accuracy_um"])
-    if stage.get("repeatability_urad") is not None:
-        sim.setdefault("stage", {})["accuracy_urad"] = float(stage["repeatability_urad"])
-        record["stage_repeatability_urad"] = float(stage["repeatability_urad"])
+    angular = stage.get("accuracy_urad", stage.get("repeatability_urad"))
+    if angular is not None:
+        sim.setdefault("stage", {})["accuracy_urad"] = float(angular)
+        record["stage_angular_error_urad"] = float(angular)
     tolerance = data.get("bench", {}).get("mounting_tolerance_deg")
     if tolerance:
         geometry = sim.setdefault("geometry", {})
