@@ -24,7 +24,7 @@ import numpy as np
 from procedures.centroiding import bench_centroider, bench_optics
 from procedures.reference_psf import load_reference, reference_from_steps
 from station.analysis import geometry
-from station.analysis.camera_models import fit_camera_model, select_model
+from station.analysis.camera_models import fit_camera_model, fit_selected_model, select_model
 from station.analysis.centroid_fit import EpsfModelCentroider, ResamplingCentroider
 from station.analysis.epsf_model import PupilModel, fit_pupil_model
 from station.analysis.focal_estimators import ekf_focal, lms_focal
@@ -255,9 +255,8 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     selection = select_model(directions, pixels, **geometry_args)
     model_label = selection.best.label if proc.model == "auto" else proc.model
     chosen = next((s for s in selection.scores if s.label == model_label), None)
-    name, options = (chosen.name, chosen.options) if chosen else (model_label, {})
     # Covariances scaled by the residual variance (see the module docstring).
-    fit = fit_camera_model(name, directions, pixels, **geometry_args, **options)
+    fit = fit_selected_model(selection, model_label, directions, pixels, **geometry_args)
     pinhole = fit_camera_model("pinhole", directions, pixels, **geometry_args)
     dof = max(fit.residuals_px.size - len(fit.param_names), 1)
     point_sigma_px = float(np.sqrt(np.sum(fit.residuals_px**2) / dof))
@@ -338,9 +337,13 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
                 "holdout_rms_px": s.heldout_rms_px,
                 "residual_rms_px": s.train_rms_px,
                 "n_params": s.n_params,
+                "status": _model_status(s.fixed_parameters),
             }
             for s in selection.scores
-        },
+        }
+        | {label: {"status": f"dropped: {reason}"} for label, reason in selection.dropped.items()},
+        "models_dropped": dict(selection.dropped),
+        "fixed_parameters": dict(fit.fixed_parameters),
         "angular_distance_classic_rad": deviation_classic,
         "angular_distance_calibrated_rad": deviation_calibrated,
         "angle_set_deviation": {k: v["angle_set"] for k, v in quality.items()},
@@ -376,6 +379,11 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         }
     _write_calibration(run, config, fit, section)
     return section
+
+
+def _model_status(fixed_parameters: dict[str, str]) -> str:
+    """One word for the models table: fitted, or fitted with the undetermined terms fixed."""
+    return "fitted" + (f"; fixed: {', '.join(fixed_parameters)}" if fixed_parameters else "")
 
 
 def _rotation_section(rotation, fit, pitch_um: float) -> dict[str, Any]:

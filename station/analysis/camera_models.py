@@ -16,6 +16,11 @@ correction, similar neighbours merged). In every model the linear part is the pi
 
 Parameter standard errors come from the Jacobian at the solution, scaled by the residual variance
 or by a given pixel sigma. Residual RMS values are per coordinate: ``sqrt(mean(residuals**2))``.
+
+Parameters the data do not determine are fixed and listed in `CameraModelFit.fixed_parameters`
+with the reason: the brown p3 multiplies the decentring p1, p2, so when the data show no
+decentring (p1, p2 jointly within 3 sigma of 0 in a fit without p3) p3 is fixed at 0. A model
+that cannot be fitted raises `FitFailed`; `select_model` drops it with the reason and goes on.
 """
 
 from __future__ import annotations
@@ -38,6 +43,15 @@ from station.analysis.distortion_models import (
 from station.errors import AnalysisError
 
 MODEL_NAMES = ("pinhole", "brown", "polynomial", "zernike", "partition")
+# p1, p2 jointly within 3 sigma of 0: chi-square (2 dof) below its 99.73 % point, -2 ln(0.0027).
+# A lens without decentring then has p3 freed in 0.27 % of noise draws, and a decentring under
+# this bound makes the p3 term (p3 r^2 times it) smaller than the noise anyway.
+P3_DECENTRING_CHI2 = 11.8
+
+
+class FitFailed(AnalysisError):
+    """A camera model could not be fitted to these data (no convergence, too few points)."""
+
 
 _GX = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 _GY = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
@@ -101,7 +115,8 @@ class CameraModelFit:
     `params` holds every fitted parameter by name (``focal_mm``, ``cx_px``, ``cy_px``,
     ``m_u_deg``, ``m_v_deg``, ``m_w_deg``, then the distortion terms in mm units); `covariance`
     is over `param_names` in the same order and units. A principal point or misalignment held
-    fixed appears in `params` but not in `param_names`.
+    fixed appears in `params` but not in `param_names`. `fixed_parameters`: distortion terms
+    held at 0 because the data do not determine them, ``{name: reason}``.
     """
 
     name: str
@@ -117,6 +132,7 @@ class CameraModelFit:
     distortion: Any = field(repr=False)
     distortion_params: np.ndarray = field(repr=False)
     partition: PartitionCorrection | None = field(default=None, repr=False)
+    fixed_parameters: dict[str, str] = field(default_factory=dict)
 
     @property
     def focal_mm(self) -> float:
@@ -223,6 +239,7 @@ class CameraModelFit:
             "width_px": self.width_px,
             "height_px": self.height_px,
             "partition": None if self.partition is None else self.partition.to_dict(),
+            "fixed_parameters": dict(self.fixed_parameters),
         }
 
     def opencv(self, max_p3_error_px: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
@@ -387,71 +404,77 @@ def fit_camera_model(
         )
     pitch_mm = pitch_um * 1e-3
     norm_mm = 0.5 * np.hypot(width_px, height_px) * pitch_mm
-    distortion = _distortion_for(name, norm_mm, fit_misalignment, options)
     fixed_pp = None if principal_point_px is None else np.asarray(principal_point_px, dtype=float)
-    n_free = 1 + (2 if fixed_pp is None else 0) + (3 if fit_misalignment else 0)
-    n_free += distortion.n_params
-    if 2 * len(s_nom) <= n_free:
-        raise AnalysisError(
-            f"{name} needs more than {n_free / 2:.0f} control points ({n_free} parameters); "
-            f"got {len(s_nom)}. Add poses to the plan."
-        )
     sigma = 1.0 if pixel_sigma_px is None else float(pixel_sigma_px)
-    problem = _Problem(s_nom, pixels, pitch_mm, distortion, fixed_pp, fit_misalignment, sigma)
-    theta0 = [focal_guess_mm]
-    if fixed_pp is None:
-        theta0 += list(geometry.array_centre_px(width_px, height_px))
-    theta0 += [0.0] * (3 if fit_misalignment else 0) + [0.0] * distortion.n_params
-    sol = least_squares(
-        problem.residuals,
-        np.array(theta0),
-        jac=problem.jacobian,
-        method="lm",
-        x_scale="jac",
-        xtol=1e-15,
-        ftol=1e-15,
-        gtol=1e-15,
-        max_nfev=200,
-    )
-    theta = sol.x
-    if sol.status <= 0 or not np.all(np.isfinite(sol.fun)):
-        raise AnalysisError(
-            f"the {name} fit did not converge ({sol.message}); check focal_guess_mm "
-            f"({focal_guess_mm} mm), the pitch and that pixels match the directions."
+
+    def solve(distortion) -> CameraModelFit:
+        n_free = 1 + (2 if fixed_pp is None else 0) + (3 if fit_misalignment else 0)
+        n_free += distortion.n_params
+        if 2 * len(s_nom) <= n_free:
+            raise FitFailed(
+                f"{name} needs more than {n_free / 2:.0f} control points ({n_free} parameters); "
+                f"got {len(s_nom)}. Add poses to the plan."
+            )
+        problem = _Problem(s_nom, pixels, pitch_mm, distortion, fixed_pp, fit_misalignment, sigma)
+        theta0 = [focal_guess_mm]
+        if fixed_pp is None:
+            theta0 += list(geometry.array_centre_px(width_px, height_px))
+        theta0 += [0.0] * (3 if fit_misalignment else 0) + [0.0] * distortion.n_params
+        sol = least_squares(
+            problem.residuals,
+            np.array(theta0),
+            jac=problem.jacobian,
+            method="lm",
+            x_scale="jac",
+            xtol=1e-15,
+            ftol=1e-15,
+            gtol=1e-15,
+            max_nfev=200,
         )
-    jac = problem.jacobian(theta)
-    resid = problem.residuals(theta)
-    dof = max(len(resid) - len(theta), 1)
-    scale2 = float(resid @ resid / dof) if pixel_sigma_px is None else 1.0
-    cov = _covariance(jac, scale2)
-    f, c, m, d = problem.split(theta)
-    names = ["focal_mm"] + (["cx_px", "cy_px"] if fixed_pp is None else [])
-    names += ["m_u_deg", "m_v_deg", "m_w_deg"] if fit_misalignment else []
-    names += distortion.names
-    units = np.ones(len(theta))
-    if fit_misalignment:
-        i0 = names.index("m_u_deg")
-        units[i0 : i0 + 3] = np.degrees(1.0)
-    cov = cov * np.outer(units, units)
-    params = {"focal_mm": float(f), "cx_px": float(c[0]), "cy_px": float(c[1])}
-    params.update(zip(("m_u_deg", "m_v_deg", "m_w_deg"), np.degrees(m).tolist(), strict=True))
-    params.update(zip(distortion.names, np.asarray(d, dtype=float).tolist(), strict=True))
-    sig = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    residuals_px = resid.reshape(-1, 2) * sigma
-    fit = CameraModelFit(
-        name=name,
-        params=params,
-        param_names=names,
-        covariance=cov,
-        param_sigma=dict(zip(names, sig.tolist(), strict=True)),
-        residuals_px=residuals_px,
-        pitch_um=pitch_um,
-        width_px=width_px,
-        height_px=height_px,
-        options=dict(options, fit_misalignment=fit_misalignment),
-        distortion=distortion,
-        distortion_params=np.asarray(d, dtype=float),
-    )
+        theta = sol.x
+        if sol.status <= 0 or not np.all(np.isfinite(sol.fun)):
+            raise FitFailed(
+                f"the {name} fit did not converge ({sol.message}); check focal_guess_mm "
+                f"({focal_guess_mm} mm), the pitch and that pixels match the directions."
+            )
+        jac = problem.jacobian(theta)
+        resid = problem.residuals(theta)
+        dof = max(len(resid) - len(theta), 1)
+        scale2 = float(resid @ resid / dof) if pixel_sigma_px is None else 1.0
+        cov = _covariance(jac, scale2)
+        f, c, m, d = problem.split(theta)
+        names = ["focal_mm"] + (["cx_px", "cy_px"] if fixed_pp is None else [])
+        names += ["m_u_deg", "m_v_deg", "m_w_deg"] if fit_misalignment else []
+        names += distortion.names
+        units = np.ones(len(theta))
+        if fit_misalignment:
+            i0 = names.index("m_u_deg")
+            units[i0 : i0 + 3] = np.degrees(1.0)
+        cov = cov * np.outer(units, units)
+        params = {"focal_mm": float(f), "cx_px": float(c[0]), "cy_px": float(c[1])}
+        params.update(zip(("m_u_deg", "m_v_deg", "m_w_deg"), np.degrees(m).tolist(), strict=True))
+        params.update(zip(distortion.names, np.asarray(d, dtype=float).tolist(), strict=True))
+        sig = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        return CameraModelFit(
+            name=name,
+            params=params,
+            param_names=names,
+            covariance=cov,
+            param_sigma=dict(zip(names, sig.tolist(), strict=True)),
+            residuals_px=resid.reshape(-1, 2) * sigma,
+            pitch_um=pitch_um,
+            width_px=width_px,
+            height_px=height_px,
+            options=dict(options, fit_misalignment=fit_misalignment),
+            distortion=distortion,
+            distortion_params=np.asarray(d, dtype=float),
+        )
+
+    distortion = _distortion_for(name, norm_mm, fit_misalignment, options)
+    if isinstance(distortion, BrownDistortion) and distortion.fit_p3:
+        fit = _brown_p3_if_determined(solve)
+    else:
+        fit = solve(distortion)
     if name == "partition":
         fit = _add_partition(fit, s_nom, pixels, sigma, pixel_sigma_px, options)
         for _ in range(int(options.get("iterations", 3)) - 1):
@@ -476,6 +499,27 @@ def fit_camera_model(
             glob.name, glob.options = name, fit.options
             fit = _add_partition(glob, s_nom, pixels, sigma, pixel_sigma_px, options)
     return fit
+
+
+def _brown_p3_if_determined(solve) -> CameraModelFit:
+    """Brown fit with p3 free only where the data determine it (see the module docstring):
+    `solve(distortion)` is fitted without p3 first; p3 is freed if that fit's (p1, p2) differ
+    from 0 by more than 3 sigma jointly, and stays fixed at 0 if the fit with it fails."""
+    probe = solve(BrownDistortion(fit_p3=False))
+    i = [probe.param_names.index(k) for k in ("p1", "p2")]
+    p = np.array([probe.params["p1"], probe.params["p2"]])
+    chi2 = float(p @ np.linalg.pinv(probe.covariance[np.ix_(i, i)]) @ p)
+    if chi2 < P3_DECENTRING_CHI2:
+        probe.fixed_parameters = {
+            "p3": f"undetermined: decentring p1, p2 within 3 sigma of 0 (chi-square "
+            f"{chi2:.3g} < {P3_DECENTRING_CHI2}, 2 dof); fixed at 0"
+        }
+        return probe
+    try:
+        return solve(BrownDistortion(fit_p3=True))
+    except FitFailed as error:
+        probe.fixed_parameters = {"p3": f"fixed at 0: the fit with p3 free failed ({error})"}
+        return probe
 
 
 def _add_partition(fit, s_nom, pixels, sigma, pixel_sigma_px, options) -> CameraModelFit:
@@ -511,14 +555,17 @@ class ModelScore:
     n_params: int
     train_rms_px: float
     heldout_rms_px: float
+    fixed_parameters: dict[str, str] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
 class ModelSelection:
-    """Held-out scores of every candidate and the pick (lowest held-out RMS)."""
+    """Held-out scores of every candidate that could be fitted and the pick (lowest held-out
+    RMS); `dropped`: ``{label: reason}`` of the candidates that could not."""
 
     scores: list[ModelScore]
     best_label: str
+    dropped: dict[str, str] = field(default_factory=dict)
 
     @property
     def best(self) -> ModelScore:
@@ -563,22 +610,40 @@ def select_model(
 
     `candidates`: (label, model name, options) triples. Folds are a random split keyed by `seed`;
     the held-out RMS is per coordinate over all points, each predicted by the fit without its fold.
+    A candidate whose fit fails on any fold or on all points is dropped with the reason; raises
+    `AnalysisError` only if every candidate is dropped.
     """
     s_nom = _as_nominal_directions(references)
     pixels = np.atleast_2d(np.asarray(pixels, dtype=float))
     if folds < 2 or folds > len(s_nom):
         raise AnalysisError(f"folds must be between 2 and the number of points; got {folds}.")
     fold_of = np.random.default_rng(seed).permutation(len(s_nom)) % folds
-    scores = []
+    scores, dropped = [], {}
     for label, name, opts in candidates:
         heldout = np.empty_like(pixels)
         n_params = 0
-        for k in range(folds):
-            train, test = fold_of != k, fold_of == k
-            fit = fit_camera_model(
+        try:
+            for k in range(folds):
+                train, test = fold_of != k, fold_of == k
+                fit = fit_camera_model(
+                    name,
+                    s_nom[train],
+                    pixels[train],
+                    pitch_um,
+                    width_px,
+                    height_px,
+                    focal_guess_mm,
+                    fit_misalignment=fit_misalignment,
+                    **opts,
+                )
+                heldout[test] = fit.project_nominal(s_nom[test]) - pixels[test]
+                n_params = len(fit.param_names) + (
+                    0 if fit.partition is None else fit.partition.n_params
+                )
+            full = fit_camera_model(
                 name,
-                s_nom[train],
-                pixels[train],
+                s_nom,
+                pixels,
                 pitch_um,
                 width_px,
                 height_px,
@@ -586,25 +651,46 @@ def select_model(
                 fit_misalignment=fit_misalignment,
                 **opts,
             )
-            heldout[test] = fit.project_nominal(s_nom[test]) - pixels[test]
-            n_params = len(fit.param_names) + (
-                0 if fit.partition is None else fit.partition.n_params
-            )
-        full = fit_camera_model(
-            name,
-            s_nom,
-            pixels,
-            pitch_um,
-            width_px,
-            height_px,
-            focal_guess_mm,
-            fit_misalignment=fit_misalignment,
-            **opts,
-        )
+        except FitFailed as error:
+            dropped[label] = str(error)
+            continue
+        heldout_rms_px = float(np.sqrt(np.mean(heldout**2)))
         scores.append(
             ModelScore(
-                label, name, dict(opts), n_params, full.rms_px, float(np.sqrt(np.mean(heldout**2)))
+                label,
+                name,
+                dict(opts),
+                n_params,
+                full.rms_px,
+                heldout_rms_px,
+                dict(full.fixed_parameters),
             )
         )
+    if not scores:
+        reasons = "; ".join(f"{label}: {reason}" for label, reason in dropped.items())
+        raise AnalysisError(f"no camera model could be fitted ({reasons}).")
     best = min(scores, key=lambda s: s.heldout_rms_px)
-    return ModelSelection(scores, best.label)
+    return ModelSelection(scores, best.label, dropped)
+
+
+def fit_selected_model(
+    selection: ModelSelection, label: str, references: Any, pixels: np.ndarray, **geometry: Any
+) -> CameraModelFit:
+    """Fit of candidate `label` of `selection` (or of a model name not among the candidates)
+    to all points; `geometry`: the keyword arguments of `fit_camera_model`. A dropped candidate
+    or a failed fit raises `AnalysisError` naming the model and the reason."""
+    others = ", ".join(s.label for s in selection.scores)
+    advice = f"choose another model with -p model=... (fitted: {others}) or -p model=auto"
+    if label in selection.dropped:
+        raise AnalysisError(
+            f"camera model {label!r} cannot be fitted to this run: "
+            f"{selection.dropped[label]} To go on, {advice}."
+        )
+    chosen = next((s for s in selection.scores if s.label == label), None)
+    name, options = (chosen.name, chosen.options) if chosen else (label, {})
+    try:
+        return fit_camera_model(name, references, pixels, **geometry, **options)
+    except FitFailed as error:
+        raise AnalysisError(
+            f"camera model {label!r} cannot be fitted to this run: {error} To go on, {advice}."
+        ) from error
