@@ -16,6 +16,7 @@ from station.analysis.camera_models import (
     fit_selected_model,
     select_model,
 )
+from station.analysis.principal_point import rotation_method
 from station.errors import AnalysisError
 
 F_MM, PITCH_UM, N_PX = 51.5, 6.59, 2336
@@ -126,3 +127,42 @@ def test_a_candidate_that_cannot_be_fitted_is_dropped_with_its_reason():
         fit_selected_model(sel, "zernike", s_nom, meas, **geometry_args)
     with pytest.raises(AnalysisError, match="no camera model could be fitted.*polynomial5"):
         select_model(s_nom, meas, candidates=candidates[2:], folds=4, **geometry_args)
+
+
+def _tilted_prism_pixels(s_sensor, prism_per_mm=0.0, tilt_u_deg=0.0, ftheta=0.0):
+    """Pixels [n, 2] of sensor-frame directions [n, 3] through a lens outside Brown: the ray
+    through the pinhole meets a detector tilted by `tilt_u_deg` about x (coordinates along the
+    tilted plane), a blend ``ftheta`` of f-theta radial mapping, a thin prism (s, s) r^2 mm."""
+    rt = geometry.rot_x(tilt_u_deg)
+    normal, p0 = rt @ [0.0, 0.0, 1.0], np.array([0.0, 0.0, -F_MM])
+    t = (normal @ p0) / (-s_sensor @ normal)
+    x, y = ((-s_sensor * t[:, None] - p0) @ rt)[:, :2].T
+    r = np.hypot(x, y)
+    scale = 1 - ftheta + ftheta * F_MM * np.arctan(r / F_MM) / np.maximum(r, 1e-12)
+    x, y = x * scale + prism_per_mm * r**2, y * scale + prism_per_mm * r**2
+    return PP_PX + np.column_stack([x, y]) / (PITCH_UM * 1e-3)
+
+
+@pytest.mark.parametrize(
+    "lens, low_px, high_px",
+    [
+        ({}, 0.0, 0.07),
+        ({"prism_per_mm": 5.5e-5}, 0.1, 0.25),  # 1 px at the corner
+        ({"tilt_u_deg": 0.05}, 0.05, 0.15),
+        ({"prism_per_mm": 5.5e-5, "tilt_u_deg": 0.05, "ftheta": 0.5}, 0.1, 0.4),
+    ],
+    ids=["pinhole", "prism", "tilt", "ftheta_prism_tilt"],
+)
+def test_circle_centre_bias_on_lenses_outside_brown(lens, low_px, high_px):
+    """Noise-free roll circles of the default plan (radii 300, 600, 900 px, +-25 deg, 11 steps):
+    the fitted centre misses the roll-axis image by the amounts docs/results.md states."""
+    rings = []
+    for radius_px in (300, 600, 900):
+        v_deg = -np.degrees(np.arctan(radius_px * PITCH_UM * 1e-3 / F_MM))
+        poses = [geometry.body_roll_pose(0.0, v_deg, r) for r in np.linspace(-25, 25, 11)]
+        s_nom = geometry.star_directions_sensor([dict(zip("UVW", p)) for p in poses])
+        rings.append(_tilted_prism_pixels(geometry.apply_misalignment(s_nom, MIS_DEG), **lens))
+    axis = geometry.apply_misalignment(np.array([[0.0, 0.0, 1.0]]), MIS_DEG)
+    bias_px = rotation_method(rings).roll_centre_px - _tilted_prism_pixels(axis, **lens)[0]
+    print(lens, np.round(bias_px, 3))
+    assert low_px <= np.max(np.abs(bias_px)) <= high_px
