@@ -1,7 +1,7 @@
 """The distortion procedure on a lens with purely radial distortion (sim-he2011 with
 p1 = p2 = p3 = 0): the brown p3 is undetermined, and the analysis fixes and reports it instead
-of failing (it exited with "the brown fit did not converge" before). Reduced run: 9 x 9 points
-x 3 frames, Gaussian centroids, no rolls."""
+of failing (with `[sim] seed` 1, 2 or 3 this run ended in "the brown fit did not converge").
+Reduced run: 9 x 9 points x 3 frames, Gaussian centroids, no rolls."""
 
 from __future__ import annotations
 
@@ -21,7 +21,8 @@ CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 def test_radial_only_lens_is_calibrated_with_p3_fixed(tmp_path):
     text = (CONFIGS / "sim-he2011.toml").read_text()
     text, n = re.subn(r"(?m)^(p[123]) = .*$", r"\1 = 0.0", text)
-    assert n == 3
+    assert n == 3 and "seed = 2011" in text
+    text = text.replace("seed = 2011", "seed = 1")  # a draw on which the brown fit used to fail
     params = {
         "grid_n": 9,
         "frames_per_point": 3,
