@@ -136,6 +136,12 @@ class Distortion(Procedure):
         help="field references: interpolate the pupil model across the field, or nearest",
     )
     seed = Param(0, minimum=0, help="seed of the random layout")
+    read_noise_adu = Param(
+        0.0, minimum=0.0, unit="ADU", help="fixed read noise (e.g. EMVA 1288); 0: from the dark"
+    )
+    gain_e_per_adu = Param(
+        0.0, minimum=0.0, unit="e-/ADU", help="fixed conversion gain; 0: from the field frames"
+    )
 
     def plan(self, bench):
         if bench.mount != "sensor":

@@ -25,6 +25,7 @@ from procedures.centroiding import bench_centroider, bench_optics
 from procedures.reference_psf import load_reference, reference_from_steps
 from station.analysis import geometry
 from station.analysis.camera_models import fit_camera_model, fit_selected_model, select_model
+from station.analysis.centroid import NoiseModel
 from station.analysis.centroid_fit import EpsfModelCentroider, ResamplingCentroider
 from station.analysis.epsf_model import PupilModel, fit_pupil_model
 from station.analysis.focal_estimators import ekf_focal, lms_focal
@@ -42,6 +43,7 @@ from station.errors import AnalysisError, StationError
 from station.runfile import Run, atomic_write_text, dumps, software_versions
 
 FIELD_STEP = 0.02  # field quantisation (normalised) of interpolated references
+MIN_READ_NOISE_ADU = 0.1  # temporal rms of a dark whose pixels barely change: no noise to measure
 
 
 class _ChiefRay:
@@ -228,7 +230,7 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         raise AnalysisError(f"{len(field)} field points: at least 15 are needed for a model")
     references = _references(proc, steps, config)
     dark = [s for s in steps if s.meta.get("role") == "dark" and not s.meta.get("field_reference")]
-    noise = estimate_noise_model(dark[-1].frames if dark else None, [s.frames for s in field[:20]])
+    noise, noise_source = _noise_model(proc, dark, field[:20])
     mode = getattr(proc, "reference_field_mode", "interpolate")
     library = FieldCentroiders(proc.algorithm, config, references, noise, mode)
     saturation = 2**sensor.bit_depth - 1
@@ -359,6 +361,12 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         "centroid_sigma_px": sigma_px,
         "point_sigma_px": point_sigma_px,
         "references": library.summary(),
+        "noise_model": {
+            "read_noise_adu": noise.read_noise_adu,
+            "gain_e_per_adu": noise.gain_e_per_adu,
+            "bias_adu": noise.bias_adu,
+            "source": noise_source,
+        },
     }
     if rotation is not None:
         section.update(_rotation_section(rotation, fit, sensor.pixel_pitch_um))
@@ -379,6 +387,39 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         }
     _write_calibration(run, config, fit, section)
     return section
+
+
+def _noise_model(proc, dark, field) -> tuple[NoiseModel, dict[str, str]]:
+    """Pixel noise (ADU) and where each term comes from: bias and read noise from the dark (never
+    from lit frames), gain from the photon transfer of the field frames; `proc.read_noise_adu`
+    and `proc.gain_e_per_adu` replace them where > 0. Refuses (`AnalysisError`) a run with no
+    dark, and a dark with no temporal noise (noise-free data) unless both are stated."""
+    frames = dark[-1].frames if dark else None
+    if frames is None or len(frames) < 2:
+        raise AnalysisError(
+            "the run holds no dark of at least 2 frames, so the bias and the read noise cannot "
+            "be estimated (they are not taken from lit frames); rerun with dark_frames >= 2."
+        )
+    noise = estimate_noise_model(frames, [s.frames for s in field])
+    stated = proc.read_noise_adu > 0 and proc.gain_e_per_adu > 0
+    if noise.read_noise_adu < MIN_READ_NOISE_ADU and not stated:
+        raise AnalysisError(
+            f"the dark shows no temporal noise (read noise {noise.read_noise_adu:.2g} ADU < "
+            f"{MIN_READ_NOISE_ADU} ADU): noise-free frames have no noise model to estimate, and "
+            "the centroid weights would be wrong. State it with -p read_noise_adu=... "
+            "-p gain_e_per_adu=... (e.g. from an EMVA 1288 test)."
+        )
+    source = {
+        "bias": "dark",
+        "read_noise": "stated" if proc.read_noise_adu > 0 else "dark",
+        "gain": "stated" if proc.gain_e_per_adu > 0 else "photon transfer of the field frames",
+    }
+    noise = NoiseModel(
+        read_noise_adu=proc.read_noise_adu or noise.read_noise_adu,
+        gain_e_per_adu=proc.gain_e_per_adu or noise.gain_e_per_adu,
+        bias_adu=noise.bias_adu,
+    )
+    return noise, source
 
 
 def _model_status(fixed_parameters: dict[str, str]) -> str:
