@@ -423,7 +423,7 @@ def _noise_model(proc, dark, field) -> tuple[NoiseModel, dict[str, str]]:
 
 
 def _model_status(fixed_parameters: dict[str, str]) -> str:
-    """One word for the models table: fitted, or fitted with the undetermined terms fixed."""
+    """Status in the models table: fitted, or fitted with the undetermined terms fixed."""
     return "fitted" + (f"; fixed: {', '.join(fixed_parameters)}" if fixed_parameters else "")
 
 
