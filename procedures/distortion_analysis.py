@@ -25,7 +25,8 @@ from procedures.budgets import camera_model_uncertainty, reference_registration_
 from procedures.centroiding import bench_centroider, bench_optics
 from procedures.reference_psf import load_reference, reference_from_steps
 from station.analysis import geometry
-from station.analysis.camera_models import fit_camera_model, select_model
+from station.analysis.camera_models import fit_camera_model, fit_selected_model, select_model
+from station.analysis.centroid import NoiseModel
 from station.analysis.centroid_fit import EpsfModelCentroider, ResamplingCentroider
 from station.analysis.epsf_model import PupilModel, fit_pupil_model
 from station.analysis.focal_estimators import ekf_focal, lms_focal
@@ -45,6 +46,7 @@ from station.files import atomic_write_text, dumps
 from station.runfile import Run, software_versions
 
 FIELD_STEP = 0.02  # field quantisation (normalised) of interpolated references
+MIN_READ_NOISE_ADU = 0.1  # temporal rms of a dark whose pixels barely change: no noise to measure
 
 
 class _ChiefRay:
@@ -264,7 +266,7 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         raise AnalysisError(f"{len(field)} field points: at least 15 are needed for a model")
     references = _references(proc, steps, config)
     dark = [s for s in steps if s.meta.get("role") == "dark" and not s.meta.get("field_reference")]
-    noise = estimate_noise_model(dark[-1].frames if dark else None, [s.frames for s in field[:20]])
+    noise, noise_source = _noise_model(proc, dark, field[:20])
     mode = getattr(proc, "reference_field_mode", "interpolate")
     library = FieldCentroiders(proc.algorithm, config, references, noise, mode)
     saturation = 2**sensor.bit_depth - 1
@@ -291,9 +293,8 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     selection = select_model(directions, pixels, **geometry_args)
     model_label = selection.best.label if proc.model == "auto" else proc.model
     chosen = next((s for s in selection.scores if s.label == model_label), None)
-    name, options = (chosen.name, chosen.options) if chosen else (model_label, {})
     # Covariances scaled by the residual variance (see the module docstring).
-    fit = fit_camera_model(name, directions, pixels, **geometry_args, **options)
+    fit = fit_selected_model(selection, model_label, directions, pixels, **geometry_args)
     pinhole = fit_camera_model("pinhole", directions, pixels, **geometry_args)
     dof = max(fit.residuals_px.size - len(fit.param_names), 1)
     point_sigma_px = float(np.sqrt(np.sum(fit.residuals_px**2) / dof))
@@ -376,9 +377,13 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
                 "holdout_rms_px": s.heldout_rms_px,
                 "residual_rms_px": s.train_rms_px,
                 "n_params": s.n_params,
+                "status": _model_status(s.fixed_parameters),
             }
             for s in selection.scores
-        },
+        }
+        | {label: {"status": f"dropped: {reason}"} for label, reason in selection.dropped.items()},
+        "models_dropped": dict(selection.dropped),
+        "fixed_parameters": dict(fit.fixed_parameters),
         "angular_distance_classic_rad": deviation_classic,
         "angular_distance_calibrated_rad": deviation_calibrated,
         "angle_set_deviation": {k: v["angle_set"] for k, v in quality.items()},
@@ -396,6 +401,12 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         "centroid_sigma_px": sigma_px,
         "point_sigma_px": point_sigma_px,
         "references": library.summary(),
+        "noise_model": {
+            "read_noise_adu": noise.read_noise_adu,
+            "gain_e_per_adu": noise.gain_e_per_adu,
+            "bias_adu": noise.bias_adu,
+            "source": noise_source,
+        },
     }
     if rotation is not None:
         section.update(_rotation_section(rotation, fit, sensor.pixel_pitch_um))
@@ -423,6 +434,44 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         }
     _write_calibration(run, config, fit, section)
     return section
+
+
+def _noise_model(proc, dark, field) -> tuple[NoiseModel, dict[str, str]]:
+    """Pixel noise (ADU) and where each term comes from: bias and read noise from the dark (never
+    from lit frames), gain from the photon transfer of the field frames; `proc.read_noise_adu`
+    and `proc.gain_e_per_adu` replace them where > 0. Refuses (`AnalysisError`) a run with no
+    dark, and a dark with no temporal noise (noise-free data) unless both are stated."""
+    frames = dark[-1].frames if dark else None
+    if frames is None or len(frames) < 2:
+        raise AnalysisError(
+            "the run holds no dark of at least 2 frames, so the bias and the read noise cannot "
+            "be estimated (they are not taken from lit frames); rerun with dark_frames >= 2."
+        )
+    noise = estimate_noise_model(frames, [s.frames for s in field])
+    stated = proc.read_noise_adu > 0 and proc.gain_e_per_adu > 0
+    if noise.read_noise_adu < MIN_READ_NOISE_ADU and not stated:
+        raise AnalysisError(
+            f"the dark shows no temporal noise (read noise {noise.read_noise_adu:.2g} ADU < "
+            f"{MIN_READ_NOISE_ADU} ADU): noise-free frames have no noise model to estimate, and "
+            "the centroid weights would be wrong. State it with -p read_noise_adu=... "
+            "-p gain_e_per_adu=... (e.g. from an EMVA 1288 test)."
+        )
+    source = {
+        "bias": "dark",
+        "read_noise": "stated" if proc.read_noise_adu > 0 else "dark",
+        "gain": "stated" if proc.gain_e_per_adu > 0 else "photon transfer of the field frames",
+    }
+    noise = NoiseModel(
+        read_noise_adu=proc.read_noise_adu or noise.read_noise_adu,
+        gain_e_per_adu=proc.gain_e_per_adu or noise.gain_e_per_adu,
+        bias_adu=noise.bias_adu,
+    )
+    return noise, source
+
+
+def _model_status(fixed_parameters: dict[str, str]) -> str:
+    """Status in the models table: fitted, or fitted with the undetermined terms fixed."""
+    return "fitted" + (f"; fixed: {', '.join(fixed_parameters)}" if fixed_parameters else "")
 
 
 def _rotation_section(rotation, fit, pitch_um: float) -> dict[str, Any]:
