@@ -5,14 +5,27 @@ misalignment ``M`` in the same convention, ``v_lab = R_stage @ M @ v_sensor``; t
 is at lab direction (0, 0, 1). Pinhole after He et al. eq. 1 (``x_mm = -f s_x / s_z``), distortion
 after He et al. eq. 8 (distorted = ideal + delta(ideal), mm about the principal point), then
 ``x_px = cx + (x_mm + dx) / pitch_mm`` with pixel centres at integers.
+
+Lenses outside that family (`LensSpec`, docs/config.md ``[sim.geometry]``), in this order: the
+radial projection ``r(theta)`` replaces ``f tan(theta)`` (equidistant ``f theta``, stereographic
+``2 f tan(theta / 2)``, or a blend with the pinhole); eq. 8 with its radial terms centred on a
+decentred element's axis; thin prism; the detector plane tilted about the axis point (OpenCV's
+tilted model, an exact ray-plane intersection); a displacement map in pixels. The principal point
+of `CameraTruth` is the *axis point*: where the optical axis meets the detector. With every
+`LensSpec` term at its default the projection is the pinhole + eq. 8 above, bit for bit.
 """
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
+from scipy.interpolate import RectBivariateSpline
+
+from station.errors import ConfigError
 
 STAR_LAB = np.array([0.0, 0.0, 1.0])
 
@@ -30,9 +43,149 @@ class DistortionSpec:
     p3: float = 0.0
 
 
+PROJECTIONS = ("pinhole", "equidistant", "stereographic")
+
+
+@dataclass(frozen=True, eq=False)
+class DistortionMap:
+    """Displacement map in pixels: ``dx_px``, ``dy_px`` [ny, nx] at the nodes ``x_px`` [nx],
+    ``y_px`` [ny] (sensor pixels, increasing), interpolated by bicubic splines through the nodes;
+    outside the grid the value at the nearest grid edge. `sha256` identifies the file."""
+
+    x_px: np.ndarray
+    y_px: np.ndarray
+    dx_px: np.ndarray
+    dy_px: np.ndarray
+    path: str = ""
+    sha256: str = ""
+    _splines: tuple = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        splines = tuple(
+            RectBivariateSpline(self.y_px, self.x_px, d, kx=3, ky=3, s=0)
+            for d in (self.dx_px, self.dy_px)
+        )
+        object.__setattr__(self, "_splines", splines)
+
+    def displacement_px(self, x_px: np.ndarray, y_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(dx, dy) px at sensor positions (x_px, y_px), any matching shapes; NaN stays NaN."""
+        x = np.asarray(x_px, dtype=np.float64)
+        y = np.asarray(y_px, dtype=np.float64)
+        xc = np.clip(np.nan_to_num(x), self.x_px[0], self.x_px[-1])
+        yc = np.clip(np.nan_to_num(y), self.y_px[0], self.y_px[-1])
+        bad = np.isnan(x) | np.isnan(y)
+        out = [np.where(bad, np.nan, sp.ev(yc, xc)) for sp in self._splines]
+        return out[0], out[1]
+
+
+def load_distortion_map(path: str | Path, width_px: int, height_px: int) -> DistortionMap:
+    """Read a displacement map (.npz with ``x_px``, ``y_px``, ``dx_px``, ``dy_px``) that must
+    cover every pixel centre of a `width_px` x `height_px` array; `ConfigError` if it is missing
+    or malformed."""
+    path = Path(path)
+    where = "sim.geometry.distortion_map"
+    try:
+        raw = path.read_bytes()
+        with np.load(path) as data:
+            arrays = {k: np.asarray(data[k], dtype=np.float64) for k in data.files}
+    except (OSError, ValueError) as error:
+        raise ConfigError(
+            [f"{where}: cannot read {path}: {error} (give an .npz with x_px, y_px, dx_px, dy_px)"],
+            str(path),
+        ) from None
+    problems = [f"{where}: {path} has no array {k!r}" for k in _MAP_KEYS if k not in arrays]
+    if not problems:
+        x, y = arrays["x_px"], arrays["y_px"]
+        if x.ndim != 1 or y.ndim != 1 or x.size < 4 or y.size < 4:
+            problems.append(f"{where}: x_px and y_px must be 1-D with at least 4 nodes each")
+        elif not (np.all(np.diff(x) > 0) and np.all(np.diff(y) > 0)):
+            problems.append(f"{where}: x_px and y_px must be strictly increasing")
+        elif x[0] > 0 or y[0] > 0 or x[-1] < width_px - 1 or y[-1] < height_px - 1:
+            problems.append(
+                f"{where}: the grid x {x[0]}..{x[-1]}, y {y[0]}..{y[-1]} px must cover the "
+                f"pixel centres 0..{width_px - 1}, 0..{height_px - 1}"
+            )
+        for k in ("dx_px", "dy_px"):
+            if arrays[k].shape != (y.size, x.size) or not np.all(np.isfinite(arrays[k])):
+                problems.append(f"{where}: {k} must be finite with shape (len(y_px), len(x_px))")
+    if problems:
+        raise ConfigError(problems, str(path))
+    return DistortionMap(
+        arrays["x_px"],
+        arrays["y_px"],
+        arrays["dx_px"],
+        arrays["dy_px"],
+        path=str(path),
+        sha256=hashlib.sha256(raw).hexdigest(),
+    )
+
+
+_MAP_KEYS = ("x_px", "y_px", "dx_px", "dy_px")
+
+
+@dataclass(frozen=True)
+class LensSpec:
+    """Lens terms beyond the pinhole + eq. 8 (defaults: none of them).
+
+    projection: radial mapping, ``r = (1 - t) f tan(theta) + t r_named(theta)`` with
+    t = `projection_blend` (equidistant ``r_named = f theta``, stereographic
+    ``2 f tan(theta / 2)``); f is the paraxial focal length in every case.
+    thin_prism: OpenCV's (s1, s2, s3, s4) in mm units about the axis point,
+    ``dx = s1 r^2 + s2 r^4``, ``dy = s3 r^2 + s4 r^4`` (s1, s3 [mm^-1]; s2, s4 [mm^-3]).
+    radial_centre_offset_px: a decentred element: eq. 8's radial terms (k1, k2, k3) are centred
+    on its axis, this far from the axis point (to first order p1 = -k1 c_x, p2 = -k1 c_y, mm).
+    detector_tilt_deg: (tau_x, tau_y), OpenCV's tilted-sensor angles: the detector plane turned
+    about the axis point by ``Rx(tau_x) @ Ry(tau_y)`` in OpenCV's camera frame (our sensor frame
+    turned 180 deg about Z: x_cv = -s_x, y_cv = -s_y).
+    distortion_map: a displacement added last, in pixels at the position reached so far.
+    """
+
+    projection: str = "pinhole"
+    projection_blend: float = 1.0
+    thin_prism: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    radial_centre_offset_px: tuple[float, float] = (0.0, 0.0)
+    detector_tilt_deg: tuple[float, float] = (0.0, 0.0)
+    distortion_map: DistortionMap | None = None
+
+    def __post_init__(self) -> None:
+        if self.projection not in PROJECTIONS:
+            raise ValueError(f"projection must be one of {PROJECTIONS}, got {self.projection!r}")
+        if not 0.0 <= self.projection_blend <= 1.0:
+            raise ValueError(f"projection_blend must be in [0, 1], got {self.projection_blend}")
+
+    @property
+    def tilt_matrix(self) -> np.ndarray:
+        """OpenCV's ``R(tau_x, tau_y) = RotY(tau_y) @ RotX(tau_x)``: rows are the detector's
+        axes (e1 along columns, e2 along rows, normal n) in OpenCV's camera frame."""
+        tx, ty = np.radians(self.detector_tilt_deg)
+        rot_x = np.array(
+            [[1.0, 0.0, 0.0], [0.0, np.cos(tx), np.sin(tx)], [0.0, -np.sin(tx), np.cos(tx)]]
+        )
+        rot_y = np.array(
+            [[np.cos(ty), 0.0, -np.sin(ty)], [0.0, 1.0, 0.0], [np.sin(ty), 0.0, np.cos(ty)]]
+        )
+        return rot_y @ rot_x
+
+
+def lens_spec(geometry, width_px: int, height_px: int) -> LensSpec:
+    """`LensSpec` of a config's ``[sim.geometry]`` section (absent keys: the defaults)."""
+    prism = geometry.thin_prism
+    return LensSpec(
+        projection=geometry.projection or "pinhole",
+        projection_blend=1.0 if geometry.projection_blend is None else geometry.projection_blend,
+        thin_prism=(0.0,) * 4 if prism is None else (prism.s1, prism.s2, prism.s3, prism.s4),
+        radial_centre_offset_px=tuple(geometry.radial_centre_offset_px or (0.0, 0.0)),
+        detector_tilt_deg=tuple(geometry.detector_tilt_deg or (0.0, 0.0)),
+        distortion_map=None
+        if geometry.distortion_map is None
+        else load_distortion_map(geometry.distortion_map, width_px, height_px),
+    )
+
+
 @dataclass(frozen=True)
 class CameraTruth:
-    """True camera model: focal length, pixel pitch, array size, principal point, distortion."""
+    """True camera model: focal length, pixel pitch, array size, principal point (the axis
+    point), eq. 8 distortion and the terms beyond them (`LensSpec`)."""
 
     focal_mm: float
     pitch_um: float
@@ -40,6 +193,7 @@ class CameraTruth:
     height_px: int
     principal_offset_px: tuple[float, float] = (0.0, 0.0)  # from ((W-1)/2, (H-1)/2)
     distortion: DistortionSpec = field(default_factory=DistortionSpec)
+    lens: LensSpec = field(default_factory=LensSpec)
 
     @property
     def pitch_mm(self) -> float:
@@ -99,27 +253,90 @@ def ideal_image_mm(
     return -truth.focal_mm * d[..., 0] * inv, -truth.focal_mm * d[..., 1] * inv
 
 
-def distort_mm(
-    x_mm: np.ndarray, y_mm: np.ndarray, d: DistortionSpec
+def lens_image_mm(
+    direction_sensor: np.ndarray, truth: CameraTruth
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Distorted point (mm about the principal point) = ideal + delta(ideal), He et al. eq. 8."""
+    """Undistorted image point in mm about the axis point under the lens's radial projection
+    (`LensSpec.projection`), for [..., 3] directions; NaN behind the sensor."""
+    x_mm, y_mm = ideal_image_mm(direction_sensor, truth)
+    lens = truth.lens
+    if lens.projection == "pinhole" or lens.projection_blend == 0.0:
+        return x_mm, y_mm
+    d = np.asarray(direction_sensor, dtype=np.float64)
+    rho = np.hypot(d[..., 0], d[..., 1])
+    theta = np.arctan2(rho, d[..., 2])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        named = theta if lens.projection == "equidistant" else 2.0 * np.tan(theta / 2.0)
+        ratio = np.where(rho > 0.0, named / np.tan(theta), 1.0)  # r_named / (f tan theta)
+    scale = (1.0 - lens.projection_blend) + lens.projection_blend * ratio
+    return x_mm * scale, y_mm * scale
+
+
+def distort_mm(
+    x_mm: np.ndarray,
+    y_mm: np.ndarray,
+    d: DistortionSpec,
+    radial_centre_mm: tuple[float, float] = (0.0, 0.0),
+) -> tuple[np.ndarray, np.ndarray]:
+    """Distorted point (mm about the principal point) = ideal + delta(ideal), He et al. eq. 8;
+    the radial terms are centred on `radial_centre_mm` (a decentred element's axis)."""
     x = np.asarray(x_mm, dtype=np.float64)
     y = np.asarray(y_mm, dtype=np.float64)
     r2 = x * x + y * y
-    radial = d.k1 * r2 + d.k2 * r2**2 + d.k3 * r2**3
+    xc = x - radial_centre_mm[0]
+    yc = y - radial_centre_mm[1]
+    rc2 = xc * xc + yc * yc
+    radial = d.k1 * rc2 + d.k2 * rc2**2 + d.k3 * rc2**3
     decentre = 1.0 + d.p3 * r2
-    dx = x * radial + (d.p1 * (r2 + 2.0 * x * x) + 2.0 * d.p2 * x * y) * decentre
-    dy = y * radial + (2.0 * d.p1 * x * y + d.p2 * (r2 + 2.0 * y * y)) * decentre
+    dx = xc * radial + (d.p1 * (r2 + 2.0 * x * x) + 2.0 * d.p2 * x * y) * decentre
+    dy = yc * radial + (2.0 * d.p1 * x * y + d.p2 * (r2 + 2.0 * y * y)) * decentre
     return x + dx, y + dy
+
+
+def thin_prism_mm(
+    x_mm: np.ndarray, y_mm: np.ndarray, s: tuple[float, float, float, float]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Point plus OpenCV's thin-prism displacement (mm about the axis point):
+    ``dx = s1 r^2 + s2 r^4``, ``dy = s3 r^2 + s4 r^4``."""
+    r2 = x_mm * x_mm + y_mm * y_mm
+    return x_mm + s[0] * r2 + s[1] * r2**2, y_mm + s[2] * r2 + s[3] * r2**2
+
+
+def tilt_mm(
+    x_mm: np.ndarray, y_mm: np.ndarray, focal_mm: float, lens: LensSpec
+) -> tuple[np.ndarray, np.ndarray]:
+    """Point of the untilted image plane (mm about the axis point, at distance f from the
+    projection centre) moved to where its ray meets the tilted detector, in the detector's own
+    coordinates about the axis point (OpenCV's tilt homography)."""
+    r = lens.tilt_matrix
+    a = np.asarray(x_mm, dtype=np.float64) / focal_mm
+    b = np.asarray(y_mm, dtype=np.float64) / focal_mm
+    q0 = r[0, 0] * a + r[0, 1] * b + r[0, 2]
+    q1 = r[1, 0] * a + r[1, 1] * b + r[1, 2]
+    q2 = r[2, 0] * a + r[2, 1] * b + r[2, 2]
+    return (
+        focal_mm * (r[2, 2] * q0 - r[0, 2] * q2) / q2,
+        focal_mm * (r[2, 2] * q1 - r[1, 2] * q2) / q2,
+    )
 
 
 def project(direction_sensor: np.ndarray, truth: CameraTruth) -> tuple[np.ndarray, np.ndarray]:
     """Sensor pixel position (x_px, y_px) of star directions [..., 3] in the sensor frame
-    (pinhole + distortion + principal point). NaN for directions behind the sensor."""
-    x_mm, y_mm = ideal_image_mm(direction_sensor, truth)
-    xd_mm, yd_mm = distort_mm(x_mm, y_mm, truth.distortion)
+    (projection, distortion, tilt, principal point, map). NaN for directions behind the sensor."""
+    lens = truth.lens
+    x_mm, y_mm = lens_image_mm(direction_sensor, truth)
+    centre_mm = tuple(c * truth.pitch_mm for c in lens.radial_centre_offset_px)
+    xd_mm, yd_mm = distort_mm(x_mm, y_mm, truth.distortion, centre_mm)
+    if any(lens.thin_prism):
+        xd_mm, yd_mm = thin_prism_mm(xd_mm, yd_mm, lens.thin_prism)
+    if any(lens.detector_tilt_deg):
+        xd_mm, yd_mm = tilt_mm(xd_mm, yd_mm, truth.focal_mm, lens)
     cx, cy = truth.principal_point_px
-    return cx + xd_mm / truth.pitch_mm, cy + yd_mm / truth.pitch_mm
+    x_px, y_px = cx + xd_mm / truth.pitch_mm, cy + yd_mm / truth.pitch_mm
+    if lens.distortion_map is not None:
+        dx_px, dy_px = lens.distortion_map.displacement_px(x_px, y_px)
+        x_px, y_px = x_px + dx_px, y_px + dy_px
+    return x_px, y_px
 
 
 def field_position(
@@ -131,6 +348,65 @@ def field_position(
     half_w_mm = 0.5 * truth.width_px * truth.pitch_mm
     half_h_mm = 0.5 * truth.height_px * truth.pitch_mm
     return x_mm / half_w_mm, y_mm / half_h_mm
+
+
+def rotation_angles_deg(matrix: np.ndarray) -> tuple[float, float, float]:
+    """(u, v, w) deg with ``rotation_matrix(u, v, w) == matrix`` (|v| < 90 deg)."""
+    m = np.asarray(matrix, dtype=np.float64)
+    u = np.arctan2(m[2, 1], m[2, 2])
+    v = -np.arcsin(np.clip(m[2, 0], -1.0, 1.0))
+    w = np.arctan2(m[1, 0], m[0, 0])
+    return float(np.degrees(u)), float(np.degrees(v)), float(np.degrees(w))
+
+
+def lens_truth(truth: CameraTruth, misalignment_deg: tuple[float, float, float]) -> dict:
+    """Truth of the lens beyond eq. 8, for scoring (docs/results.md, "Truth of a non-Brown lens").
+
+    ``axis_point_px``: where the optical axis meets the detector (the simulator's principal
+    point). ``perpendicular_foot_px`` and ``perpendicular_distance_mm``: foot of the perpendicular
+    from the projection centre onto the (tilted) detector and its length. ``pinhole_equivalent``:
+    the untilted pinhole camera that images every direction exactly as the tilted detector does
+    when no distortion acts (principal point at the foot, focal length the perpendicular distance,
+    misalignment turned by the tilt). ``platform_axis_image_px``: image of the platform's +Z axis
+    (stage at zero), which the roll circles are centred on; gauge-free.
+    """
+    lens = truth.lens
+    r = lens.tilt_matrix
+    cx, cy = truth.principal_point_px
+    foot_px = (
+        cx - truth.focal_mm * r[0, 2] / truth.pitch_mm,
+        cy - truth.focal_mm * r[1, 2] / truth.pitch_mm,
+    )
+    flip = np.diag([-1.0, -1.0, 1.0])  # sensor frame <-> OpenCV's camera frame
+    equivalent_mount = rotation_matrix(*misalignment_deg) @ flip @ r.T @ flip
+    platform_axis = star_direction_sensor({}, misalignment_deg)
+    px, py = project(platform_axis, truth)
+    dmap = lens.distortion_map
+    return {
+        "projection": lens.projection,
+        "projection_blend": lens.projection_blend,
+        "thin_prism": list(lens.thin_prism),
+        "radial_centre_offset_px": list(lens.radial_centre_offset_px),
+        "detector_tilt_deg": list(lens.detector_tilt_deg),
+        "distortion_map": None if dmap is None else {"path": dmap.path, "sha256": dmap.sha256},
+        "axis_point_px": [cx, cy],
+        "perpendicular_foot_px": [float(foot_px[0]), float(foot_px[1])],
+        "perpendicular_distance_mm": float(truth.focal_mm * r[2, 2]),
+        "pinhole_equivalent": {
+            "principal_point_px": [float(foot_px[0]), float(foot_px[1])],
+            "focal_mm": float(truth.focal_mm * r[2, 2]),
+            "mounting_misalignment_deg": list(rotation_angles_deg(equivalent_mount)),
+        },
+        "platform_axis_image_px": [float(px), float(py)],
+        "compare_with": {
+            "focal_mm": "focal_mm",
+            "principal_point_px": "axis_point_px, with mounting_misalignment_deg; tilted "
+            "detector: pinhole_equivalent (the data cannot tell the two gauges apart)",
+            "misalignment_deg": "mounting_misalignment_deg (axis-point gauge) or "
+            "pinhole_equivalent.mounting_misalignment_deg (foot gauge)",
+            "roll_centre_px": "platform_axis_image_px",
+        },
+    }
 
 
 def roi_bounds(roi: object) -> tuple[int, int, int, int]:

@@ -28,7 +28,8 @@ DEFOCUS_NOLL = 4
 class OpticsSpec:
     """Lens: F-number, spectral band (wavelengths in nm, relative spot energy per wavelength),
     wavefront (Noll index -> waves RMS), central obscuration (fraction of pupil diameter), and
-    extra Zernike terms reached at the field edge, scaled by ``(h / h_max)^2 = hx^2 + hy^2``."""
+    extra Zernike terms reached at the field edge, scaled by ``(h / h_max)^2 = hx^2 + hy^2``
+    (or by ``(h / h_max)^p`` with p from `field_zernike_power`, Noll index -> p)."""
 
     f_number: float
     wavelengths_nm: tuple[float, ...]
@@ -36,6 +37,7 @@ class OpticsSpec:
     zernike_waves_rms: Mapping[int, float] = field(default_factory=dict)
     obscuration: float = 0.0
     field_zernike_waves_rms: Mapping[int, float] = field(default_factory=dict)
+    field_zernike_power: Mapping[int, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         problems = []
@@ -64,7 +66,9 @@ class OpticsSpec:
         h2 = field_h[0] ** 2 + field_h[1] ** 2
         total: dict[int, float] = {int(j): float(c) for j, c in self.zernike_waves_rms.items()}
         for j, c in self.field_zernike_waves_rms.items():
-            total[int(j)] = total.get(int(j), 0.0) + h2 * float(c)
+            power = self.field_zernike_power.get(int(j), 2.0)
+            scale = h2 if power == 2.0 else h2 ** (power / 2.0)
+            total[int(j)] = total.get(int(j), 0.0) + scale * float(c)
         if extra_defocus_waves != 0.0:
             total[DEFOCUS_NOLL] = total.get(DEFOCUS_NOLL, 0.0) + extra_defocus_waves
         return {j: c for j, c in sorted(total.items()) if c != 0.0}

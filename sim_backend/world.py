@@ -26,6 +26,8 @@ from sim_backend.geometry import (
     CameraTruth,
     DistortionSpec,
     field_position,
+    lens_spec,
+    lens_truth,
     project,
     star_direction_sensor,
 )
@@ -87,6 +89,7 @@ class SimWorld:
             zernike_waves_rms=sim.optics.noll_terms(),
             obscuration=sim.optics.obscuration,
             field_zernike_waves_rms=sim.optics.noll_terms(field_dependent=True),
+            field_zernike_power=sim.optics.noll_field_powers(),
         )
         self.pixel = PixelSpec(pitch_um=sensor.pixel_pitch_um, fill_factor=sensor.fill_factor)
         self.renderer = SpotRenderer(
@@ -106,6 +109,7 @@ class SimWorld:
             height_px=sensor.height_px,
             principal_offset_px=tuple(geo.principal_offset_px),
             distortion=DistortionSpec(**geo.distortion.model_dump()),
+            lens=lens_spec(geo, sensor.width_px, sensor.height_px),
         )
         self.misalignment_deg = tuple(geo.mounting_misalignment_deg)
         home = geo.spot_home_px
@@ -180,4 +184,5 @@ class SimWorld:
             "mounting_misalignment_deg": list(self.misalignment_deg),
             "spot_home_px": list(self.spot_home_px),
             "stage_to_detector": self._stage_to_detector.tolist(),
+            **lens_truth(t, self.misalignment_deg),
         }

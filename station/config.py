@@ -23,6 +23,7 @@ from pydantic import (
     ConfigDict,
     Field,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
@@ -231,6 +232,8 @@ class SimOptics(_Section):
 
     zernike_waves_rms: dict[str, Finite] = Field(default_factory=dict)
     field_zernike_waves_rms: dict[str, Finite] = Field(default_factory=dict)
+    # exponent p of (h / h_edge)^p per field term; None or a term left out: 2 (quadratic)
+    field_zernike_power: dict[str, Positive] | None = None
     obscuration: Annotated[float, Field(ge=0, lt=1)] = 0.0
     defocus_waves_per_mm: Finite = 0.0
 
@@ -242,9 +245,23 @@ class SimOptics(_Section):
                 raise ValueError(f'key {key!r} must be a Noll index 1..66 (as a string, e.g. "4")')
         return terms
 
+    @model_validator(mode="after")
+    def _powers_of_field_terms(self) -> SimOptics:
+        extra = sorted(set(self.field_zernike_power or {}) - set(self.field_zernike_waves_rms))
+        if extra:
+            raise ValueError(
+                f"field_zernike_power: terms {extra} are not in field_zernike_waves_rms; "
+                "give a power only for a field-dependent term"
+            )
+        return self
+
     def noll_terms(self, field_dependent: bool = False) -> dict[int, float]:
         terms = self.field_zernike_waves_rms if field_dependent else self.zernike_waves_rms
         return {int(k): float(v) for k, v in terms.items()}
+
+    def noll_field_powers(self) -> dict[int, float]:
+        """Field exponent of each field term that is not quadratic (Noll index -> power)."""
+        return {int(k): float(v) for k, v in (self.field_zernike_power or {}).items()}
 
 
 class SimDetector(_Section):
@@ -276,7 +293,23 @@ class Distortion(_Section):
     p3: Finite = 0.0
 
 
+class ThinPrism(_Section):
+    """OpenCV's thin-prism terms in mm about the axis point: dx = s1 r^2 + s2 r^4,
+    dy = s3 r^2 + s4 r^4 (s1, s3 [mm^-1]; s2, s4 [mm^-3])."""
+
+    s1: Finite = 0.0
+    s2: Finite = 0.0
+    s3: Finite = 0.0
+    s4: Finite = 0.0
+
+
+TiltAngle = Annotated[float, Field(ge=-10, le=10, allow_inf_nan=False)]
+
+
 class SimGeometry(_Section):
+    """The simulated lens and mount (docs/config.md). The keys beyond eq. 8 default to None
+    (absent), so a config without them resolves, hashes and renders exactly as before them."""
+
     focal_length_mm: Positive | None = None  # default: the sensor's nominal focal length
     principal_offset_px: tuple[Finite, Finite] = (0.0, 0.0)
     distortion: Distortion = Field(default_factory=Distortion)
@@ -284,6 +317,36 @@ class SimGeometry(_Section):
     spot_home_px: tuple[Finite, Finite] | None = None  # detector mount; default: array centre
     stage_to_detector_rotation_deg: Finite = 0.0
     stage_to_detector_scale: Positive = 1.0
+    projection: Literal["pinhole", "equidistant", "stereographic"] | None = None  # None: pinhole
+    projection_blend: Annotated[float, Field(ge=0, le=1)] | None = None  # None: 1
+    thin_prism: ThinPrism | None = None
+    radial_centre_offset_px: tuple[Finite, Finite] | None = None  # decentred element's axis
+    detector_tilt_deg: tuple[TiltAngle, TiltAngle] | None = None  # OpenCV's (tau_x, tau_y)
+    distortion_map: str | None = None  # .npz; a relative path resolves against the config's folder
+
+    @field_validator("distortion_map")
+    @classmethod
+    def _map_file(cls, value: str | None, info: ValidationInfo) -> str | None:
+        """Resolve against the config file's folder (cwd if unknown); the file must exist."""
+        if value is None:
+            return None
+        base = Path((info.context or {}).get("base_dir", "."))
+        path = (base / Path(value).expanduser()).resolve()
+        if not path.is_file():
+            raise ValueError(
+                f"no such file {path} (a relative path is taken from the config file's folder, "
+                "or from the working directory when the config is not read from a file)"
+            )
+        return str(path)
+
+    @model_validator(mode="after")
+    def _blend_needs_projection(self) -> SimGeometry:
+        if self.projection_blend is not None and self.projection in (None, "pinhole"):
+            raise ValueError(
+                "projection_blend mixes the pinhole with another projection: set projection "
+                '= "equidistant" or "stereographic", or remove projection_blend'
+            )
+        return self
 
 
 class SimStage(_Section):
@@ -412,27 +475,33 @@ def _describe(error: dict[str, Any]) -> str:
     return f"{path or '<top>'}: {message}"
 
 
-def load_config_dict(data: Any, source: str = "<config>") -> BenchConfig:
-    """Validate an already-parsed config mapping."""
+def load_config_dict(
+    data: Any, source: str = "<config>", base_dir: str | Path | None = None
+) -> BenchConfig:
+    """Validate an already-parsed config mapping; relative file paths in it (the simulator's
+    `distortion_map`) resolve against `base_dir` (default: the working directory)."""
     if not isinstance(data, dict):
         raise ConfigError(
             [f"<top>: must be a table of sections, got {type(data).__name__}"], source
         )
+    context = {"base_dir": str(base_dir)} if base_dir is not None else None
     try:
-        return BenchConfig.model_validate(data)
+        return BenchConfig.model_validate(data, context=context)
     except ValidationError as exc:
         raise ConfigError([_describe(e) for e in exc.errors()], source) from None
     except (ValueError, TypeError, OverflowError) as exc:  # validator edge cases
         raise ConfigError([f"<top>: {exc}"], source) from None
 
 
-def load_config_text(text: str, source: str = "<config>") -> BenchConfig:
-    """Parse and validate TOML text."""
+def load_config_text(
+    text: str, source: str = "<config>", base_dir: str | Path | None = None
+) -> BenchConfig:
+    """Parse and validate TOML text (relative paths against `base_dir`, default the cwd)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError([f"<toml>: not valid TOML: {exc}"], source) from None
-    return load_config_dict(data, source)
+    return load_config_dict(data, source, base_dir)
 
 
 def load_config(path: str | Path) -> BenchConfig:
@@ -444,4 +513,4 @@ def load_config(path: str | Path) -> BenchConfig:
         raise ConfigError([f"<file>: no such file {path}"], str(path)) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError([f"<file>: cannot read {path}: {exc}"], str(path)) from None
-    return load_config_text(text, str(path))
+    return load_config_text(text, str(path), base_dir=path.parent)
