@@ -435,6 +435,7 @@ def test_radial_bench_has_no_decentring():
     assert t.lens.projection == "stereographic"
     assert not any(t.lens.thin_prism) and not any(t.lens.detector_tilt_deg)
     assert not any(t.lens.radial_centre_offset_px)
+    assert 3.0 < _corner_displacement_px(world) < 4.5
     # radially symmetric about the axis point: a star at azimuth a lands at azimuth a + 180 deg
     cx, cy = t.principal_point_px
     for azimuth in np.radians([10.0, 100.0, 215.0]):
