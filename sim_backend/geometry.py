@@ -77,6 +77,14 @@ class DistortionMap:
         out = [np.where(bad, np.nan, sp.ev(yc, xc)) for sp in self._splines]
         return out[0], out[1]
 
+    def jacobian(self, x_px: float, y_px: float) -> list[list[float]]:
+        """[[d dx/dx, d dx/dy], [d dy/dx, d dy/dy]] at one position inside the grid: the map's
+        change of local scale and rotation there (1e-4 of scale is 5 um of focal length at
+        51.5 mm)."""
+        return [
+            [float(sp.ev(y_px, x_px, dy=1)), float(sp.ev(y_px, x_px, dx=1))] for sp in self._splines
+        ]
+
 
 def load_distortion_map(path: str | Path, width_px: int, height_px: int) -> DistortionMap:
     """Read a displacement map (.npz with ``x_px``, ``y_px``, ``dx_px``, ``dy_px``) that must
@@ -388,7 +396,14 @@ def lens_truth(truth: CameraTruth, misalignment_deg: tuple[float, float, float])
         "thin_prism": list(lens.thin_prism),
         "radial_centre_offset_px": list(lens.radial_centre_offset_px),
         "detector_tilt_deg": list(lens.detector_tilt_deg),
-        "distortion_map": None if dmap is None else {"path": dmap.path, "sha256": dmap.sha256},
+        "distortion_map": None
+        if dmap is None
+        else {
+            "path": dmap.path,
+            "sha256": dmap.sha256,
+            "displacement_at_axis_px": [float(v) for v in dmap.displacement_px(cx, cy)],
+            "jacobian_at_axis": dmap.jacobian(cx, cy),
+        },
         "axis_point_px": [cx, cy],
         "perpendicular_foot_px": [float(foot_px[0]), float(foot_px[1])],
         "perpendicular_distance_mm": float(truth.focal_mm * r[2, 2]),

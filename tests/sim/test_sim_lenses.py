@@ -357,6 +357,18 @@ def test_map_is_reproduced_at_its_nodes_and_is_bicubic(tmp_path):
     np.testing.assert_allclose(px - qx, cubic(qx, qy), atol=1e-9)
     np.testing.assert_allclose(py - qy, -cubic(qy, qx), atol=1e-9)
     assert len(m3.sha256) == 64
+    u, v, h = 12.3, 17.9, 1e-4  # the Jacobian the truth records, against central differences
+    expected = [
+        [
+            (cubic(u + h, v) - cubic(u - h, v)) / (2 * h),
+            (cubic(u, v + h) - cubic(u, v - h)) / (2 * h),
+        ],
+        [
+            -(cubic(v, u + h) - cubic(v, u - h)) / (2 * h),
+            -(cubic(v + h, u) - cubic(v - h, u)) / (2 * h),
+        ],
+    ]
+    np.testing.assert_allclose(m3.jacobian(u, v), expected, atol=1e-8)
 
 
 def test_map_must_cover_the_array(tmp_path):
