@@ -309,6 +309,36 @@ def test_foot_of_the_perpendicular_and_the_pinhole_equivalent():
     np.testing.assert_allclose(record["platform_axis_image_px"], np.array(axis_img, float), atol=0)
 
 
+def test_no_stage_or_collimator_set_up_separates_axis_point_from_mounting():
+    """docs/results.md, "Can the rotation method separate them?": two lenses whose axis points
+    are 6.8 px apart (tilted detector; untilted pinhole at the foot, mount turned by the tilt)
+    image every platform attitude and every collimated star direction, body rolls about the
+    platform axis at 300..900 px included, onto the same pixel."""
+    tilt_deg, mis = (0.03, 0.04), (0.03, -0.04, 0.1)
+    tilted = _truth(LensSpec(detector_tilt_deg=tilt_deg))
+    eq = lens_truth(tilted, mis)["pinhole_equivalent"]
+    centre = (SIZE_PX - 1) / 2
+    offset = (eq["principal_point_px"][0] - centre, eq["principal_point_px"][1] - centre)
+    pinhole = CameraTruth(eq["focal_mm"], PITCH_UM, SIZE_PX, SIZE_PX, offset)
+    assert np.hypot(*np.subtract(pinhole.principal_point_px, tilted.principal_point_px)) > 6.7
+    mount_a, mount_b = rotation_matrix(*mis), rotation_matrix(*eq["mounting_misalignment_deg"])
+    rng = np.random.default_rng(7)
+    attitudes = []
+    for radius_px in (300.0, 600.0, 900.0):  # roll circles: tilt off-axis, roll about platform Z
+        tilt = np.degrees(np.arctan(radius_px * PITCH_UM * 1e-3 / FOCAL_MM))
+        for roll in np.linspace(-180.0, 180.0, 13):
+            attitudes.append(rotation_matrix(tilt, 0.0, 0.0) @ rotation_matrix(0.0, 0.0, roll))
+    attitudes += [rotation_matrix(*rng.uniform(-8, 8, 3)) for _ in range(20)]
+    stars = [np.array([0.0, 0.0, 1.0])] + [
+        v / np.linalg.norm(v) for v in rng.normal([0, 0, 1], 0.05, (5, 3))
+    ]
+    for r_stage in attitudes:
+        for star in stars:
+            a = project((r_stage @ mount_a).T @ star, tilted)
+            b = project((r_stage @ mount_b).T @ star, pinhole)
+            np.testing.assert_allclose(np.array(a, float), np.array(b, float), atol=1e-8)
+
+
 # ---------------------------------------------------------------- map file
 
 
