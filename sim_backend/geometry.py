@@ -376,7 +376,9 @@ def lens_truth(truth: CameraTruth, misalignment_deg: tuple[float, float, float])
     the untilted pinhole camera that images every direction exactly as the tilted detector does
     when no distortion acts (principal point at the foot, focal length the perpendicular distance,
     misalignment turned by the tilt). ``platform_axis_image_px``: image of the platform's +Z axis
-    (stage at zero), which the roll circles are centred on; gauge-free.
+    (stage at zero), which the roll circles are centred on; gauge-free. ``platform_direction_grid``:
+    25 unit vectors in the platform frame and the true pixel of each: the pixel -> platform
+    direction map, which every gauge shares.
     """
     lens = truth.lens
     r = lens.tilt_matrix
@@ -387,8 +389,15 @@ def lens_truth(truth: CameraTruth, misalignment_deg: tuple[float, float, float])
     )
     flip = np.diag([-1.0, -1.0, 1.0])  # sensor frame <-> OpenCV's camera frame
     equivalent_mount = rotation_matrix(*misalignment_deg) @ flip @ r.T @ flip
-    platform_axis = star_direction_sensor({}, misalignment_deg)
-    px, py = project(platform_axis, truth)
+    mount = rotation_matrix(*misalignment_deg)
+    px, py = project(mount.T @ STAR_LAB, truth)
+    # gauge-free check of a direction map: platform-frame directions over 90 % of the half
+    # field (5 x 5, imaged about the array centre by the nominal pinhole) and their true pixels
+    half_mm = 0.9 * 0.5 * truth.pitch_mm * np.array([truth.width_px, truth.height_px])
+    gx, gy = np.meshgrid(np.linspace(-1, 1, 5) * half_mm[0], np.linspace(-1, 1, 5) * half_mm[1])
+    platform = np.stack([-gx.ravel(), -gy.ravel(), np.full(gx.size, truth.focal_mm)], axis=-1)
+    platform /= np.linalg.norm(platform, axis=-1, keepdims=True)
+    grid_x, grid_y = project(platform @ mount, truth)  # rows: M.T @ d
     dmap = lens.distortion_map
     return {
         "projection": lens.projection,
@@ -413,6 +422,10 @@ def lens_truth(truth: CameraTruth, misalignment_deg: tuple[float, float, float])
             "mounting_misalignment_deg": list(rotation_angles_deg(equivalent_mount)),
         },
         "platform_axis_image_px": [float(px), float(py)],
+        "platform_direction_grid": {
+            "directions": platform.tolist(),
+            "pixels_px": np.stack([grid_x, grid_y], axis=-1).tolist(),
+        },
         "compare_with": {
             "focal_mm": "focal_mm",
             "principal_point_px": "axis_point_px, with mounting_misalignment_deg; tilted "
@@ -420,6 +433,7 @@ def lens_truth(truth: CameraTruth, misalignment_deg: tuple[float, float, float])
             "misalignment_deg": "mounting_misalignment_deg (axis-point gauge) or "
             "pinhole_equivalent.mounting_misalignment_deg (foot gauge)",
             "roll_centre_px": "platform_axis_image_px",
+            "direction_map": "platform_direction_grid (the fitted map with its misalignment)",
         },
     }
 

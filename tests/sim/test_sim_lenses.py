@@ -307,6 +307,12 @@ def test_foot_of_the_perpendicular_and_the_pinhole_equivalent():
     assert np.allclose(rotation_matrix(*eq_mis), rotation_matrix(*mis), atol=1e-3)
     axis_img = project(star_direction_sensor({}, mis), truth)
     np.testing.assert_allclose(record["platform_axis_image_px"], np.array(axis_img, float), atol=0)
+    grid = record["platform_direction_grid"]
+    for d_platform, pixel in zip(grid["directions"], grid["pixels_px"]):
+        pose_free = rotation_matrix(*mis).T @ np.array(d_platform)  # sensor frame
+        np.testing.assert_allclose(pixel, np.array(project(pose_free, truth), float), atol=1e-9)
+        inside = 0 <= pixel[0] <= SIZE_PX - 1 and 0 <= pixel[1] <= SIZE_PX - 1
+        assert inside
 
 
 def test_no_stage_or_collimator_set_up_separates_axis_point_from_mounting():
