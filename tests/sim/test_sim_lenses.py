@@ -504,3 +504,34 @@ def test_map_bench_ships_a_small_map():
     truth = world.truth()
     assert truth["distortion_map"]["path"] == str(path)
     assert 1.5 < _corner_displacement_px(world) < 2.5
+
+
+def test_decentred_bench_is_outside_eq8():
+    """Visible decentring (~0.9 px), which eq. 8's first-order p1, p2 match only to ~0.07 px."""
+    world = SimWorld(load_config(CONFIGS / "sim-lens-decentred.toml"))
+    t = world.camera_truth
+    assert (t.distortion.p1, t.distortion.p2, t.distortion.p3) == (0.0, 0.0, 0.0)
+    c_mm = np.array(t.lens.radial_centre_offset_px) * t.pitch_mm
+    centred = CameraTruth(
+        t.focal_mm, t.pitch_um, t.width_px, t.height_px, t.principal_offset_px, t.distortion
+    )
+    first_order = CameraTruth(
+        t.focal_mm,
+        t.pitch_um,
+        t.width_px,
+        t.height_px,
+        t.principal_offset_px,
+        DistortionSpec(
+            t.distortion.k1,
+            t.distortion.k2,
+            t.distortion.k3,
+            -t.distortion.k1 * c_mm[0],
+            -t.distortion.k1 * c_mm[1],
+        ),
+    )
+    d = _directions(15, 11.0)
+    got = np.array(project(d, t))
+    effect = np.max(np.hypot(*(got - np.array(project(d, centred)))))
+    beyond = np.max(np.hypot(*(got - np.array(project(d, first_order)))))
+    assert 0.5 < effect < 1.5
+    assert 0.02 < beyond < 0.2
