@@ -44,6 +44,7 @@ class DistortionSpec:
 
 
 PROJECTIONS = ("pinhole", "equidistant", "stereographic")
+_MAP_KEYS = ("x_px", "y_px", "dx_px", "dy_px")
 
 
 @dataclass(frozen=True, eq=False)
@@ -126,9 +127,6 @@ def load_distortion_map(path: str | Path, width_px: int, height_px: int) -> Dist
         path=str(path),
         sha256=hashlib.sha256(raw).hexdigest(),
     )
-
-
-_MAP_KEYS = ("x_px", "y_px", "dx_px", "dy_px")
 
 
 @dataclass(frozen=True)
@@ -387,9 +385,9 @@ def lens_truth(truth: CameraTruth, misalignment_deg: tuple[float, float, float])
         cx - truth.focal_mm * r[0, 2] / truth.pitch_mm,
         cy - truth.focal_mm * r[1, 2] / truth.pitch_mm,
     )
-    flip = np.diag([-1.0, -1.0, 1.0])  # sensor frame <-> OpenCV's camera frame
-    equivalent_mount = rotation_matrix(*misalignment_deg) @ flip @ r.T @ flip
     mount = rotation_matrix(*misalignment_deg)
+    flip = np.diag([-1.0, -1.0, 1.0])  # sensor frame <-> OpenCV's camera frame
+    equivalent_mount = mount @ flip @ r.T @ flip
     px, py = project(mount.T @ STAR_LAB, truth)
     # gauge-free check of a direction map: platform-frame directions over 90 % of the half
     # field (5 x 5, imaged about the array centre by the nominal pinhole) and their true pixels
