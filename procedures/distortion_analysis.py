@@ -293,6 +293,7 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     selection = select_model(directions, pixels, **geometry_args)
     model_label = selection.best.label if proc.model == "auto" else proc.model
     chosen = next((s for s in selection.scores if s.label == model_label), None)
+    name, options = (chosen.name, chosen.options) if chosen else (model_label, {})
     # Covariances scaled by the residual variance (see the module docstring).
     fit = fit_selected_model(selection, model_label, directions, pixels, **geometry_args)
     pinhole = fit_camera_model("pinhole", directions, pixels, **geometry_args)
