@@ -25,7 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from station.devices import LINEAR_AXES, STAGE_AXES, FrameStack, Roi
+from station.devices import LINEAR_AXES, STAGE_AXES, FrameStack, Roi, check_window
 from station.errors import DeviceError, DeviceNotConnected, RunFileError
 
 DEVICE = "camera"
@@ -235,7 +235,14 @@ class FrameFileCamera:
         self._gain = float(gain)
 
     def set_roi(self, roi: Roi | None) -> None:
-        """Crop the recorded windows to `roi` (sensor coordinates); None: as recorded."""
+        """Crop the recorded windows to `roi` (sensor coordinates); None: as recorded.
+
+        Without `sensor_size_px` the sensor size is known only after `connect()`.
+        """
+        if roi is not None:
+            if self._sensor_size_px is None:
+                self._require()
+            check_window(roi, self.width_px, self.height_px, self.name)
         self._roi = roi
 
     def roi(self) -> Roi:

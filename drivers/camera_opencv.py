@@ -21,7 +21,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from station.devices import FrameStack, Roi
+from station.devices import FrameStack, Roi, check_window
 from station.errors import DeviceError, DeviceNotConnected, DeviceTimeout, ProtocolError
 
 DEVICE = "camera"
@@ -120,15 +120,8 @@ class OpenCvCamera:
     def set_roi(self, roi: Roi | None) -> None:
         """Crop to `roi` in software (None: the full sensor)."""
         self._require()
-        if roi is not None and not (
-            roi.width > 0
-            and roi.height > 0
-            and 0 <= roi.col0
-            and 0 <= roi.row0
-            and roi.col0 + roi.width <= self.width_px
-            and roi.row0 + roi.height <= self.height_px
-        ):
-            raise ValueError(f"{roi} does not fit the {self.width_px}x{self.height_px} px sensor")
+        if roi is not None:
+            check_window(roi, self.width_px, self.height_px, self.name)
         self._roi = roi
 
     def roi(self) -> Roi:

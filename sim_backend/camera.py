@@ -16,7 +16,7 @@ import numpy as np
 
 from sim_backend.rng import frame_rng
 from sim_backend.world import SimWorld
-from station.devices import FrameStack, Roi
+from station.devices import FrameStack, Roi, check_window
 from station.errors import DeviceError
 
 READOUT_S_PER_MPIX = 0.02  # modelled readout time per million pixels
@@ -65,19 +65,7 @@ class SimCamera:
     def set_roi(self, roi: Roi | None) -> None:
         if roi is None:
             roi = Roi(0, 0, self.width_px, self.height_px)
-        if (
-            roi.width <= 0
-            or roi.height <= 0
-            or roi.col0 < 0
-            or roi.row0 < 0
-            or roi.col0 + roi.width > self.width_px
-            or roi.row0 + roi.height > self.height_px
-        ):
-            raise DeviceError(
-                "camera",
-                f"region of interest {roi} is outside the {self.width_px}x{self.height_px} sensor: "
-                "move the window inside the sensor",
-            )
+        check_window(roi, self.width_px, self.height_px, self.name)
         self._roi = roi
 
     def roi(self) -> Roi:

@@ -21,6 +21,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from station.errors import WindowOutsideSensor
+
 STAGE_AXES: tuple[str, ...] = ("X", "Y", "Z", "U", "V", "W")
 LINEAR_AXES: tuple[str, ...] = ("X", "Y", "Z")
 ROTARY_AXES: tuple[str, ...] = ("U", "V", "W")
@@ -109,6 +111,26 @@ class Roi:
             self.col0 - 0.5 + margin_px <= x_px <= self.col0 + self.width - 0.5 - margin_px
             and self.row0 - 0.5 + margin_px <= y_px <= self.row0 + self.height - 0.5 - margin_px
         )
+
+
+def check_window(roi: Roi, sensor_width_px: int, sensor_height_px: int, camera_name: str) -> None:
+    """The one window check of every camera: `WindowOutsideSensor` (naming `camera_name`)
+    unless `roi` has at least one pixel and lies inside the sensor of the given size (pixels)."""
+    if (
+        roi.width > 0
+        and roi.height > 0
+        and roi.col0 >= 0
+        and roi.row0 >= 0
+        and roi.col0 + roi.width <= sensor_width_px
+        and roi.row0 + roi.height <= sensor_height_px
+    ):
+        return
+    raise WindowOutsideSensor(
+        camera_name,
+        f"window {roi} is not inside the {sensor_width_px}x{sensor_height_px} px sensor: use "
+        f"col0, row0 >= 0, width, height >= 1, col0 + width <= {sensor_width_px} and "
+        f"row0 + height <= {sensor_height_px} (or no window, None, for the full sensor)",
+    )
 
 
 @dataclass

@@ -76,6 +76,10 @@ class DeviceNotConnected(DeviceError):
     """An operation needed an open connection and there was none."""
 
 
+class WindowOutsideSensor(DeviceError):
+    """A camera window (region of interest) is empty or reaches outside the sensor."""
+
+
 class ProcedureAborted(StationError):
     """A procedure was stopped by the operator (Ctrl-C, SIGTERM) or by a safety check."""
 

@@ -9,7 +9,7 @@ from astropy.io import fits
 
 from drivers.camera_files import FrameFileCamera, load_frame, read_manifest
 from station.devices import Camera, Roi
-from station.errors import DeviceError, DeviceNotConnected, RunFileError
+from station.errors import DeviceError, DeviceNotConnected, RunFileError, WindowOutsideSensor
 
 HEADER = "file,X,Y,Z,U,V,W,exposure_ms,col0,row0\n"
 
@@ -182,3 +182,14 @@ def test_frames_with_different_windows_are_not_stacked(tmp_path):
     cam.connect()
     with pytest.raises(RunFileError, match="lines 2-3: frames have different windows"):
         cam.grab(2)
+
+
+def test_a_window_needs_the_sensor_size_first(recording):
+    directory, _ = recording
+    cam = FrameFileCamera(directory)
+    with pytest.raises(DeviceNotConnected, match="call connect"):
+        cam.set_roi(Roi(0, 0, 4, 4))
+    sized = FrameFileCamera(directory, sensor_size_px=(640, 480))
+    sized.set_roi(Roi(600, 400, 40, 80))  # checked against the given size, no connection needed
+    with pytest.raises(WindowOutsideSensor, match="640x480 px sensor"):
+        sized.set_roi(Roi(600, 400, 41, 80))

@@ -10,7 +10,13 @@ import pytest
 
 from drivers.camera_opencv import OpenCvCamera
 from station.devices import Camera, Roi
-from station.errors import DeviceError, DeviceNotConnected, DeviceTimeout, ProtocolError
+from station.errors import (
+    DeviceError,
+    DeviceNotConnected,
+    DeviceTimeout,
+    ProtocolError,
+    WindowOutsideSensor,
+)
 
 
 class FakeCapture:
@@ -92,7 +98,7 @@ def test_software_roi():
     stack = cam.grab(2)
     assert stack.roi == roi and stack.metadata["software_roi"]
     np.testing.assert_array_equal(stack.frames[1], frames[0][5:13, 10:30])
-    with pytest.raises(ValueError, match="does not fit"):
+    with pytest.raises(WindowOutsideSensor, match="not inside the 64x48 px sensor"):
         cam.set_roi(Roi(60, 0, 10, 10))
     cam.set_roi(None)
     assert cam.roi() == Roi(0, 0, 64, 48)
