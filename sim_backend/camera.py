@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from sim_backend.rng import frame_rng
-from sim_backend.world import SimWorld
+from sim_backend.world import SimWorld, SpotState
 from station.devices import FrameStack, Roi, check_window
 from station.errors import DeviceError
 
@@ -89,10 +89,7 @@ class SimCamera:
             spot = world.spot_state(t_start + exposure_s / 2)
             shutter_open, intensity = world.collimator.optical_state(t_start + exposure_s / 2)
             light = intensity if shutter_open else 0.0
-            signal_e = self._signal(spot, roi, world.star_flux_e_per_s * exposure_s * light)
-            background_e = world.background_e_per_s_per_px * exposure_s * light
-            rng = frame_rng(world.seed, self._frame_step, self._frame_counter)
-            frames[k] = world.detector.expose(signal_e, exposure_s, _tuple(roi), rng, background_e)
+            frames[k] = self.expose(spot, light, self._frame_step, self._frame_counter)
             world.clock.sleep(exposure_s + readout_s)
             stamps[k] = t_start
             truth_x[k], truth_y[k] = spot.x_px, spot.y_px
@@ -111,7 +108,20 @@ class SimCamera:
             },
         )
 
-    def _signal(self, spot, roi: Roi, flux_e: float) -> np.ndarray:
+    def expose(self, spot: SpotState, light: float, step: int, frame: int) -> np.ndarray:
+        """One frame ``uint16 [rows, cols]`` of the current window with the star image at `spot`
+        and the source at `light` (fraction of full output, 0 for a closed shutter), noise keyed
+        by (seed, `step`, `frame`). `grab` takes each frame through here; so does
+        ``station sim render``. Does not advance the simulator clock."""
+        world = self.world
+        roi = self._roi
+        exposure_s = self._exposure_ms * 1e-3
+        signal_e = self._signal(spot, roi, world.star_flux_e_per_s * exposure_s * light)
+        background_e = world.background_e_per_s_per_px * exposure_s * light
+        rng = frame_rng(world.seed, step, frame)
+        return world.detector.expose(signal_e, exposure_s, _tuple(roi), rng, background_e)
+
+    def _signal(self, spot: SpotState, roi: Roi, flux_e: float) -> np.ndarray:
         """Expected electrons in `roi`; the spot is rendered only in a box around its centre."""
         key = (spot, roi, flux_e)
         if self._last_render is not None and self._last_render[0] == key:

@@ -25,6 +25,7 @@ from sim_backend.detector import Detector, DetectorSpec
 from sim_backend.geometry import (
     CameraTruth,
     DistortionSpec,
+    distort_mm,
     field_position,
     project,
     star_direction_sensor,
@@ -32,6 +33,7 @@ from sim_backend.geometry import (
 from sim_backend.optics import OpticsSpec
 from sim_backend.spot import PixelSpec, SpotRenderer
 from sim_backend.stage_emulator import StageEmulator
+from station.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -165,6 +167,38 @@ class SimWorld:
             field=(float(np.asarray(hx)), float(np.asarray(hy))),
             defocus_mm=0.0,
         )
+
+    def spot_at_pixel(self, x_px: float, y_px: float, defocus_mm: float = 0.0) -> SpotState:
+        """The star image with its chief ray at sensor pixel (x_px, y_px), as `spot_state` would
+        give it for a pose that puts it there: on the sensor mount its field is that of the
+        ideal image point (distortion inverted by fixed-point iteration, to 1e-12 mm); on the
+        detector mount the field is the axis and `defocus_mm` is the stage Z (mm)."""
+        if self.mount == "detector":
+            return SpotState(float(x_px), float(y_px), (0.0, 0.0), float(defocus_mm))
+        if defocus_mm != 0.0:
+            raise ConfigError(
+                [f"defocus {defocus_mm} mm: translations do not defocus a sensor-mount bench"],
+                "sim",
+                'Leave the defocus at 0 on a sensor mount (bench.mount = "sensor").',
+            )
+        t = self.camera_truth
+        cx, cy = t.principal_point_px
+        xd_mm, yd_mm = (x_px - cx) * t.pitch_mm, (y_px - cy) * t.pitch_mm
+        x_mm, y_mm = xd_mm, yd_mm
+        for _ in range(100):
+            ex_mm, ey_mm = distort_mm(x_mm, y_mm, t.distortion)
+            ex_mm, ey_mm = float(ex_mm) - xd_mm, float(ey_mm) - yd_mm
+            if max(abs(ex_mm), abs(ey_mm)) < 1e-12:
+                break
+            x_mm, y_mm = x_mm - ex_mm, y_mm - ey_mm
+        else:
+            raise ConfigError(
+                [f"star at ({x_px}, {y_px}) px: the simulated distortion does not invert there"],
+                "sim",
+                "Place the star nearer the principal point.",
+            )
+        half_w_mm, half_h_mm = 0.5 * t.width_px * t.pitch_mm, 0.5 * t.height_px * t.pitch_mm
+        return SpotState(float(x_px), float(y_px), (x_mm / half_w_mm, y_mm / half_h_mm), 0.0)
 
     def truth(self) -> dict:
         """The simulator's truth, for scoring results (never used by procedures' plans)."""

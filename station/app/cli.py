@@ -165,14 +165,27 @@ def sim_serve(config_file: Path, duration_s: float | None) -> None:
 )
 @click.option("--window-px", type=int, default=64, help="window size for large sensors")
 @click.option("--frame", type=int, default=0, help="frame number (noise key)")
+@click.option("--defocus-mm", type=float, default=0.0, help="stage Z of a detector-mount bench, mm")
 def sim_render(
-    config_file: Path, x_px: float, y_px: float, out_file: Path, window_px: int, frame: int
+    config_file: Path,
+    x_px: float,
+    y_px: float,
+    out_file: Path,
+    window_px: int,
+    frame: int,
+    defocus_mm: float,
 ) -> None:
-    """Write one simulated frame with the star at (X, Y)."""
+    """Write one simulated frame with the star at (X, Y).
+
+    The frame is the simulated camera's (`SimCamera.expose`): field aberrations at the star's
+    field position and the defocus apply, shutter open at the config's collimator intensity,
+    noise keyed by (seed, step 0, FRAME).
+    """
     import cv2
 
-    from sim_backend.rng import frame_rng
+    from sim_backend.camera import SimCamera
     from sim_backend.world import SimWorld
+    from station.devices import Roi
 
     if out_file.suffix.lower() not in (".png", ".tif", ".tiff"):
         raise ConfigError([f"--out: use a .png or .tif file name, got {out_file.name}"], "cli")
@@ -180,25 +193,22 @@ def sim_render(
     world = SimWorld(config)
     sensor = config.sensor
     if sensor.width_px * sensor.height_px <= 1024 * 1024:
-        roi = (0, 0, sensor.width_px, sensor.height_px)
+        roi = Roi(0, 0, sensor.width_px, sensor.height_px)
     else:
         half = window_px // 2
         col0 = int(np.clip(round(x_px) - half, 0, sensor.width_px - window_px))
         row0 = int(np.clip(round(y_px) - half, 0, sensor.height_px - window_px))
-        roi = (col0, row0, window_px, window_px)
-    exposure_s = config.camera.exposure_ms * 1e-3
-    light = config.collimator.intensity
-    signal_e = world.renderer.render(x_px, y_px, roi, world.star_flux_e_per_s * exposure_s * light)
-    background = world.background_e_per_s_per_px * exposure_s * light
-    image = world.detector.expose(
-        signal_e, exposure_s, roi, frame_rng(world.seed, 0, frame), background
-    )
+        roi = Roi(col0, row0, window_px, window_px)
+    camera = SimCamera(world, config.camera.exposure_ms, config.camera.gain)
+    camera.set_roi(roi)
+    spot = world.spot_at_pixel(x_px, y_px, defocus_mm)
+    image = camera.expose(spot, config.collimator.intensity, step=0, frame=frame)
     out_file.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(out_file), image)
     np.save(out_file.with_suffix(".npy"), image)
     click.echo(
-        f"wrote {out_file} and {out_file.with_suffix('.npy')}: {roi[2]}x{roi[3]} px at "
-        f"({roi[0]}, {roi[1]}), peak {int(image.max())} ADU"
+        f"wrote {out_file} and {out_file.with_suffix('.npy')}: {roi.width}x{roi.height} px at "
+        f"({roi.col0}, {roi.row0}), peak {int(image.max())} ADU"
     )
 
 
