@@ -4,11 +4,10 @@ Kept apart from the plan (`procedures.distortion`) because it is long. Reads onl
 Writes `results.json["distortion"]`, `results/distortion.npz`, `results/distortion_lut.npz`
 and `calibration.json` (docs/results.md).
 
-Centroids of the `epsf_model` algorithm are chief-ray positions: the fitted shift plus the pupil
-model's origin (zero Zernike tilt), not the reference's centre of gravity, so a field-dependent
-coma that moves the spot's centroid does not enter the camera model. With field references
-(`reference_field_points`) each point is centroided with the nearest reference, or with the
-pupil model interpolated across the field (a quadratic in the normalised field per term).
+Centroids of the `epsf_model` algorithm are chief-ray positions (`station.analysis.field_epsf`),
+so a field-dependent coma that moves the spot's centroid does not enter the camera model. With
+field references (`reference_field_points`) each point is centroided with the nearest reference,
+or with the pupil model interpolated across the field (`FieldCentroiders`).
 
 Standard errors of the camera model are scaled by the fit's residual variance: the residuals hold
 the stage's pointing errors and the centroid's systematic errors, which the frame-to-frame
@@ -21,12 +20,11 @@ from typing import Any
 
 import numpy as np
 
-from procedures.centroiding import bench_centroider, bench_optics
+from procedures.centroiding import bench_optics
 from procedures.reference_psf import load_reference, reference_from_steps
 from station.analysis import geometry
 from station.analysis.camera_models import fit_camera_model, select_model
-from station.analysis.centroid_fit import EpsfModelCentroider, ResamplingCentroider
-from station.analysis.epsf_model import PupilModel, fit_pupil_model
+from station.analysis.field_epsf import FieldCentroiders, field_h_of_pixels
 from station.analysis.focal_estimators import ekf_focal, lms_focal
 from station.analysis.metrics import (
     angle_set_deviation,
@@ -40,115 +38,6 @@ from station.analysis.windows import cut_windows
 from station.config import load_config_text
 from station.errors import AnalysisError, StationError
 from station.runfile import Run, atomic_write_text, dumps, software_versions
-
-FIELD_STEP = 0.02  # field quantisation (normalised) of interpolated references
-
-
-class _ChiefRay:
-    """A resampling centroider whose positions are moved by a fixed (dx, dy) px: from the
-    reference's centre of gravity to the pupil model's origin (chief ray)."""
-
-    def __init__(self, centroider, offset_px) -> None:
-        self.centroider = centroider
-        self.offset_px = np.asarray(offset_px, dtype=float)
-
-    def __call__(self, windows, col0, row0, **kw):
-        result = self.centroider(windows, col0, row0, **kw)
-        result.x_px = result.x_px + self.offset_px[0]
-        result.y_px = result.y_px + self.offset_px[1]
-        return result
-
-
-def _chief_ray(centroider: ResamplingCentroider, model: PupilModel) -> _ChiefRay:
-    ref = centroider.reference
-    return _ChiefRay(
-        centroider, (model.shift_x_px - ref.centroid_x_px, model.shift_y_px - ref.centroid_y_px)
-    )
-
-
-def _field_basis(h: np.ndarray, n_refs: int) -> np.ndarray:
-    """Quadratic field terms [n, k] of normalised field points h [n, 2]; the cross term only with
-    at least 6 references (4 on the axes + the centre determine the other 5 exactly)."""
-    hx, hy = h[:, 0], h[:, 1]
-    terms = [np.ones_like(hx), hx, hy, hx**2, hy**2]
-    if n_refs >= 6:
-        terms.append(hx * hy)
-    return np.column_stack(terms)[:, : max(1, min(n_refs, 6))]
-
-
-class FieldCentroiders:
-    """Centroider for a field position from one or several references (field h, normalised).
-
-    `references`: [(h (2,), ReferenceEpsf)], the centre first. `mode`: ``nearest`` reference, or
-    ``interpolate`` (epsf_model only): the pupil model's Zernike terms and fill factor fitted
-    as a quadratic across the field, evaluated at the point (quantised to `FIELD_STEP`).
-    """
-
-    def __init__(self, algorithm: str, config, references, noise, mode: str = "interpolate"):
-        self.field_h = np.array([h for h, _ in references], dtype=float)
-        self.references = [ref for _, ref in references]
-        self.noise = noise
-        self.mode = mode if algorithm == "epsf_model" and len(references) > 1 else "nearest"
-        self.models: list[PupilModel] = []
-        self.centroiders = []
-        for ref in self.references:
-            if algorithm != "epsf_model":
-                self.centroiders.append(bench_centroider(algorithm, config, ref, noise))
-                continue
-            start = self.models[0] if self.models else None
-            model = fit_pupil_model(ref, bench_optics(config), start=start)
-            self.models.append(model)
-            self.centroiders.append(_chief_ray(EpsfModelCentroider(ref, noise, model=model), model))
-        self._cache: dict[tuple[int, int], Any] = {}
-        if self.mode == "interpolate":
-            params = np.array(
-                [
-                    [*(m.zernike_waves_rms[j] for j in m.optics.noll), m.fill_factor]
-                    for m in self.models
-                ]
-            )
-            basis = _field_basis(self.field_h, len(self.models))
-            self._coef, *_ = np.linalg.lstsq(basis, params, rcond=None)
-
-    def nearest(self, h) -> int:
-        return int(np.argmin(np.linalg.norm(self.field_h - np.asarray(h), axis=1)))
-
-    def __call__(self, h):
-        k = self.nearest(h)
-        if self.mode == "nearest":
-            return self.centroiders[k]
-        key = (int(round(h[0] / FIELD_STEP)), int(round(h[1] / FIELD_STEP)))
-        if key not in self._cache:
-            hq = np.array([key]) * FIELD_STEP
-            values = (_field_basis(hq, len(self.models)) @ self._coef)[0]
-            near = self.models[k]
-            model = PupilModel(
-                optics=near.optics,
-                zernike_waves_rms=dict(zip(near.optics.noll, values[:-1].tolist(), strict=True)),
-                fill_factor=float(np.clip(values[-1], 0.05, 1.0)),
-                shift_x_px=near.shift_x_px,
-                shift_y_px=near.shift_y_px,
-                flux=near.flux,
-                background=near.background,
-                rms_residual=near.rms_residual,
-            )
-            fine = model.tabulate(self.references[k], residual_correction=False)
-            self._cache[key] = _chief_ray(ResamplingCentroider(fine, noise=self.noise), model)
-        return self._cache[key]
-
-    def summary(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"mode": self.mode, "field_h": self.field_h.tolist()}
-        if self.models:
-            out["zernike_waves_rms"] = [
-                {str(j): c for j, c in m.zernike_waves_rms.items()} for m in self.models
-            ]
-        return out
-
-
-def _field_h(pixels, width_px: int, height_px: int) -> np.ndarray:
-    """Normalised field [n, 2] of pixels [n, 2]: +-1 at the array edges."""
-    centre = geometry.array_centre_px(width_px, height_px)
-    return (np.atleast_2d(np.asarray(pixels, dtype=float)) - centre) / centre
 
 
 def _centroids(steps, centroider_for, window_px: int, saturation: float, field_h):
@@ -196,7 +85,7 @@ def _references(proc, steps, config) -> list[tuple[np.ndarray, Any]]:
     for k in extra:
         star = groups[k][-1].meta["star_px"]
         reference, _ = reference_from_steps(groups[k], proc.reference_window_px, optics)
-        h = _field_h(star, sensor.width_px, sensor.height_px)[0]
+        h = field_h_of_pixels(star, sensor.width_px, sensor.height_px)[0]
         references.append((h, reference))
     return references
 
@@ -230,12 +119,12 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     dark = [s for s in steps if s.meta.get("role") == "dark" and not s.meta.get("field_reference")]
     noise = estimate_noise_model(dark[-1].frames if dark else None, [s.frames for s in field[:20]])
     mode = getattr(proc, "reference_field_mode", "interpolate")
-    library = FieldCentroiders(proc.algorithm, config, references, noise, mode)
+    library = FieldCentroiders(proc.algorithm, bench_optics(config), references, noise, mode)
     saturation = 2**sensor.bit_depth - 1
 
     def field_of(records):
         targets = [s.meta["target_px"] for s in records]
-        return _field_h(targets, sensor.width_px, sensor.height_px)
+        return field_h_of_pixels(targets, sensor.width_px, sensor.height_px)
 
     pixels, pixel_errors = _centroids(field, library, proc.window_px, saturation, field_of(field))
     valid = np.all(np.isfinite(pixels), axis=1)
