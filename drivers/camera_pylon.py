@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from station.devices import FrameStack, Roi
+from station.devices import FrameStack, Roi, check_window
 from station.errors import DeviceError, DeviceNotConnected, DeviceTimeout
 
 DEVICE = "camera"
@@ -208,7 +208,7 @@ class PylonCamera:
         self._require()
         if roi is None:
             roi = Roi(0, 0, self.width_px, self.height_px)
-        _check_roi(roi, self.width_px, self.height_px)
+        check_window(roi, self.width_px, self.height_px, self.name)
         with self._errors("setting the region of interest"):
             self._set("OffsetX", 0)
             self._set("OffsetY", 0)
@@ -433,23 +433,3 @@ def _label(info: Any, with_user: bool = False) -> str:
         label += f" serial {info.GetSerialNumber()}"
     user = info.GetUserDefinedName()
     return label + (f" user name {user!r}" if with_user and user else "")
-
-
-def _check_roi(roi: Roi, width_px: int, height_px: int) -> None:
-    """`DeviceError` for a window outside the sensor.
-
-    Local check until the shared one in `station.devices` lands (same error as the others).
-    """
-    if (
-        roi.width <= 0
-        or roi.height <= 0
-        or roi.col0 < 0
-        or roi.row0 < 0
-        or roi.col0 + roi.width > width_px
-        or roi.row0 + roi.height > height_px
-    ):
-        raise DeviceError(
-            DEVICE,
-            f"region of interest {roi} is outside the {width_px}x{height_px} sensor: "
-            "move the window inside the sensor",
-        )

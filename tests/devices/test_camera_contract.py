@@ -1,11 +1,14 @@
 """One contract for every camera: a window outside the sensor is `WindowOutsideSensor`.
 
 Each camera is built connected with a known sensor size: the simulated camera (cao2019 bench,
-256 x 256 px), the OpenCV camera behind a fake capture and the frame-file replay.
+256 x 256 px), the OpenCV camera behind a fake capture, the frame-file replay and the Basler
+camera on pylon's own emulator (4096 x 4096 px).
 """
 
 from __future__ import annotations
 
+import importlib.util
+import os
 from pathlib import Path
 
 import numpy as np
@@ -64,13 +67,33 @@ def file_camera(tmp_path: Path) -> Camera:
     return FrameFileCamera(tmp_path)
 
 
-@pytest.mark.parametrize("make", [sim_camera, opencv_camera, file_camera])
-def test_a_window_outside_the_sensor_is_the_same_typed_error_in_every_camera(make, tmp_path):
+def pylon_camera(tmp_path: Path) -> Camera:
+    os.environ.setdefault("PYLON_CAMEMU", "2")  # pylon's emulated cameras
+    if importlib.util.find_spec("pypylon") is None and not os.environ.get("CI"):
+        pytest.skip("pypylon is not installed: pip install -e '.[pylon]'")
+    from drivers.camera_pylon import PylonCamera
+
+    return PylonCamera(serial="0815-0000", bit_depth=12)
+
+
+SENSOR_PX = {"sim": (256, 256), "opencv": SHAPE[::-1], "files": SHAPE[::-1], "pylon": (4096, 4096)}
+
+
+@pytest.mark.parametrize(
+    "kind, make",
+    [
+        ("sim", sim_camera),
+        ("opencv", opencv_camera),
+        ("files", file_camera),
+        ("pylon", pylon_camera),
+    ],
+)
+def test_a_window_outside_the_sensor_is_the_same_typed_error_in_every_camera(kind, make, tmp_path):
     camera = make(tmp_path)
     camera.connect()
     assert isinstance(camera, Camera)
     w, h = camera.width_px, camera.height_px
-    assert (w, h) == ((256, 256) if isinstance(camera, SimCamera) else SHAPE[::-1])
+    assert (w, h) == SENSOR_PX[kind]
     inside = Roi(w - 5, h - 3, 5, 3)  # touches the bottom-right corner
     camera.set_roi(inside)
     assert camera.roi() == inside

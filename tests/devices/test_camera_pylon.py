@@ -32,7 +32,7 @@ from station.app.cli import main
 from station.app.runner import run_single
 from station.config import load_config_text
 from station.devices import Camera, Roi
-from station.errors import DeviceError, DeviceNotConnected, DeviceTimeout
+from station.errors import DeviceError, DeviceNotConnected, DeviceTimeout, WindowOutsideSensor
 from station.runfile import Run
 
 REPO = Path(__file__).resolve().parents[2]
@@ -119,7 +119,7 @@ def test_roi_round_trip_and_refusal(camera):
     camera.set_roi(Roi(10, 20, 64, 32))
     assert camera.roi() == Roi(10, 20, 64, 32)
     assert camera.grab(2).frames.shape == (2, 32, 64)
-    with pytest.raises(DeviceError, match="outside the 4096x4096 sensor"):
+    with pytest.raises(WindowOutsideSensor, match="not inside the 4096x4096 px sensor"):
         camera.set_roi(Roi(4090, 0, 64, 32))
     assert camera.roi() == Roi(10, 20, 64, 32)
     camera.set_roi(None)
