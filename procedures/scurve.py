@@ -42,7 +42,13 @@ from procedures.steps import Acquire
 from station.analysis.centroid import NoiseModel, fit_sine_compensation
 from station.analysis.centroiders import ALGORITHMS
 from station.analysis.noise import estimate_noise_model
-from station.analysis.scurve import error_stats, fit_scurve, phase_scurve, scatter_budget
+from station.analysis.scurve import (
+    error_stats,
+    fit_scurve,
+    phase_scurve,
+    random_error_coverage,
+    scatter_budget,
+)
 from station.analysis.windows import cut_position_windows, dark_over
 from station.config import load_config_text
 from station.errors import AnalysisError
@@ -231,10 +237,14 @@ class Scurve(Procedure):
             mean = xy.mean(axis=1)
             fit = fit_scurve(commanded, mean, xy, fixed_matrix=fixed)
             stats = fit.stats.to_dict()
+            sigmas = np.column_stack([result.sigma_x_px, result.sigma_y_px])
+            sigmas = sigmas.reshape(n_pos, n_frames, 2)
             stats.update(
                 rotation_deg=fit.rotation_deg,
                 scale=fit.scale,
                 bad_windows=int((~result.ok | saturated).sum()),
+                stated_random_x_px=_nanmedian(sigmas[..., 0]),
+                stated_random_y_px=_nanmedian(sigmas[..., 1]),
             )
             section["algorithms"][name] = stats
             arrays[f"err_{name}"] = fit.errors_px
@@ -247,6 +257,7 @@ class Scurve(Procedure):
             if truth_px is not None:
                 errors = mean - truth_px
                 section["truth"][name] = error_stats(errors, xy).to_dict()
+                section["truth"][name]["random_coverage"] = random_error_coverage(xy, sigmas)
                 arrays[f"truth_err_{name}"] = errors
                 if phase_scan:
                     curve = phase_scurve(node, phase, errors)
@@ -339,6 +350,12 @@ def _truth_positions(scan) -> np.ndarray | None:
     return np.array(
         [[np.mean(s.camera_meta["truth_x_px"]), np.mean(s.camera_meta["truth_y_px"])] for s in scan]
     )
+
+
+def _nanmedian(values: np.ndarray) -> float | None:
+    """Median of the finite values, None when there are none (an algorithm without sigmas)."""
+    finite = values[np.isfinite(values)]
+    return float(np.median(finite)) if finite.size else None
 
 
 def _centroider(name: str, config, reference, noise: NoiseModel, grid_steps, proc):

@@ -228,3 +228,35 @@ def scatter_budget(curve: PhaseScurve, stage_px: float | None, noise_px: np.ndar
         out["unexplained_px"] = np.sqrt(np.maximum(scatter**2 - explained, 0.0)).tolist()
         out["stage_consistent"] = bool(np.all(np.abs(scatter**2 / explained - 1) < bound))
     return out
+
+
+def random_error_coverage(frames_px: np.ndarray, sigmas_px: np.ndarray) -> dict[str, float]:
+    """How often the stated single-frame sigmas cover the frame-to-frame scatter.
+
+    `frames_px` ``[n, f, 2]`` single-frame centroids at n positions, `sigmas_px` ``[n, f, 2]``
+    their stated standard errors. A frame's deviation from its position's mean, scaled by
+    ``sqrt(f / (f - 1))``, has the single-frame error's distribution when the star does not move
+    between the frames of a position (true on a bench whose stage is still during the frames).
+    Returns, per axis, the fraction of frames within 1 and 2 stated sigmas (nominal 68.27 % and
+    95.45 %), the RMS of deviation / sigma and the number of frames used.
+    """
+    frames_px = np.asarray(frames_px, dtype=float)
+    sigmas_px = np.asarray(sigmas_px, dtype=float)
+    n_frames = frames_px.shape[1]
+    out: dict[str, float] = {}
+    if n_frames < 2:
+        return out
+    deviation = (frames_px - frames_px.mean(axis=1, keepdims=True)) * np.sqrt(
+        n_frames / (n_frames - 1)
+    )
+    for k, axis in enumerate("xy"):
+        d, s = deviation[..., k].ravel(), sigmas_px[..., k].ravel()
+        keep = np.isfinite(d) & np.isfinite(s) & (s > 0)
+        if not keep.any():
+            continue
+        z = np.abs(d[keep] / s[keep])
+        out[f"within_1_sigma_{axis}"] = float(np.mean(z <= 1.0))
+        out[f"within_2_sigma_{axis}"] = float(np.mean(z <= 2.0))
+        out[f"z_rms_{axis}"] = float(np.sqrt(np.mean(z**2)))
+        out[f"frames_{axis}"] = int(keep.sum())
+    return out

@@ -158,6 +158,22 @@ def test_noisy_systematic_rms_matches_noise_free_with_noise_accounted(cao, name)
         assert reference_part < sigma / np.sqrt(FRAMES) * np.sqrt(1 + 4 * np.sqrt(2 / 16))
 
 
+@pytest.mark.parametrize("name", UNBIASED)
+def test_stated_single_frame_sigma_covers_the_frame_scatter(cao, name):
+    """The fits' stated single-frame sigma against the frame-to-frame scatter of the
+    truth-scored error: 231 x 20 frames per axis, binomial sd 0.007 (68 %) and 0.003 (95 %),
+    so the bands 0.62-0.74 and 0.92-0.98 hold the nominal values by more than 4 sd."""
+    section = cao[0]["noisy"][0]
+    coverage = section["truth"][name]["random_coverage"]
+    print(
+        f"\n{name}: stated {section['algorithms'][name]['stated_random_x_px']:.5f} px, {coverage}"
+    )
+    for axis in "xy":
+        assert coverage[f"frames_{axis}"] >= 4000
+        assert 0.62 <= coverage[f"within_1_sigma_{axis}"] <= 0.74
+        assert 0.92 <= coverage[f"within_2_sigma_{axis}"] <= 0.98
+
+
 def test_commanded_scoring_is_limited_by_the_stage_accuracy(cao):
     runs, data = cao
     section, arrays = runs["noisy"]
