@@ -15,7 +15,7 @@ from station.analysis.centroid import (
 )
 from station.analysis.epsf import ReferenceEpsf
 from station.analysis.epsf_model import PupilOptics, fit_pupil_model
-from station.analysis.epsf_resample import fit_shift, solve_regularised
+from station.analysis.epsf_resample import ShiftFitter, solve_regularised
 
 
 def _initial_guess(data, col0, row0):
@@ -43,13 +43,13 @@ class ResamplingCentroider(Centroider):
         super().__init__(noise, **kw)
         self.reference = reference
         self.n_iter = int(n_iter)
+        self._fitter = ShiftFitter(reference.sampled())
 
     def _measure(self, data, col0, row0):
         ref = self.reference
         x0, y0, _, _, _ = _initial_guess(data, col0, row0)
         var_fn = None if self.noise is None else self.noise.variance_adu2
-        fit = fit_shift(
-            ref.sampled(),
+        fit = self._fitter.fit(
             data,
             col0,
             row0,

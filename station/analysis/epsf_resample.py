@@ -14,9 +14,12 @@ Interpolation (eq. 9) is separable: ``f(u, v) = sum_kl samples[l, k] w(u - u_k) 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from station.errors import AnalysisError
 
 
 @dataclass(frozen=True)
@@ -158,6 +161,10 @@ def solve_regularised(hess: np.ndarray, grad: np.ndarray | None) -> np.ndarray:
     return np.linalg.solve(h, np.nan_to_num(grad)[:, :, None])[:, :, 0]
 
 
+FLOOR = True
+REWEIGHT_STEPS = 3  # IRLS: weights from the model after each of the first steps, then held
+
+
 @dataclass(frozen=True)
 class ShiftFit:
     """Batched fit result: star reference positions (sensor px), flux, background, covariance."""
@@ -169,120 +176,233 @@ class ShiftFit:
     cov: np.ndarray  # [n, 4, 4] over (flux, background, sx, sy)
     chi2: np.ndarray  # [n] weighted residual sum of squares
     converged: np.ndarray  # [n] bool
+    iterations: np.ndarray  # [n] Gauss-Newton steps taken
 
 
-def fit_shift(
-    epsf: SampledEpsf,
-    windows: np.ndarray,
-    col0: np.ndarray,
-    row0: np.ndarray,
-    sx0: np.ndarray,
-    sy0: np.ndarray,
-    variance_fn=None,
-    n_iter: int = 6,
-    tol_px: float = 1e-4,
-    chunk: int = 1024,
-) -> ShiftFit:
-    """Least squares (eq. 11) of ``flux * f(X - sx, Y - sy) + background`` to each window.
+class ShiftFitter:
+    """The shift fit (eq. 11) against one sampled ePSF, batched, with everything that depends
+    only on the table prepared once and kept: the zero-padded table, the kernel's taps and, per
+    window shape, the gather pattern (Lanczos kernel: each pixel needs ``2 ceil(a)`` samples per
+    axis) or the sliding kernel rows (plain sinc: every sample). Build one per table and reuse
+    it; the model and its derivatives are exactly those of `render`."""
 
-    Gauss-Newton on (sx, sy) with analytic derivatives, flux and background solved in closed form
-    at every step (variable projection), vectorised over the batch. ``variance_fn(model_adu) ->
-    variance_adu2`` gives weights, re-evaluated from the model after every step (the first
-    step is unweighted): iteratively reweighted least squares; None means unweighted, and the
-    covariance is then scaled by the residual variance.
-    ``windows [n, h, w]`` ADU; ``col0, row0 [n]``: sensor position of pixel [0, 0]. A star is
-    ``converged`` when its last step was below ``tol_px`` or 2 % of its standard error;
-    iteration stops early when all steps are below ``tol_px / 100`` or 0.5 % of their error.
-    Batches are processed in chunks of ``chunk`` stars (working arrays stay in cache).
-    """
-    data = np.asarray(windows, dtype=float)
-    n, h, w = data.shape
-    if n > chunk:
+    def __init__(self, epsf: SampledEpsf) -> None:
+        m = round(1.0 / epsf.spacing_px)
+        if m < 1 or abs(m * epsf.spacing_px - 1.0) > 1e-9:
+            raise AnalysisError(
+                f"ePSF table spacing {epsf.spacing_px} px is not 1/M px with M an integer; "
+                "build the reference from an M x M grid."
+            )
+        self.epsf = epsf
+        self.m = m
+        self._origin_px = np.array([epsf.origin_x_px, epsf.origin_y_px])
+        self._shapes: dict[tuple[int, int], tuple] = {}
+
+    def _prepared(self, h: int, w: int) -> tuple:
+        """Per window shape: padded flat table and its gather pattern (Lanczos), or the square
+        zero-padded table and the sample offsets of the sliding kernel rows (plain sinc)."""
+        key = (h, w)
+        if key in self._shapes:
+            return self._shapes[key]
+        m, table = self.m, self.epsf.samples
+        rows, cols = table.shape
+        if self.epsf.half_width is None:
+            size = max(rows, cols)
+            padded = np.zeros((size, size))
+            padded[:rows, :cols] = table
+            lead = (max(h, w) - 1) * m
+            j = np.arange(-lead, size)
+            prep = (padded, j.astype(float), 1.0 - 2.0 * (j % 2), lead)
+        else:
+            r = math.ceil(self.epsf.half_width)
+            taps = np.arange(1 - r, r + 1)
+            pad = (max(h, w) - 1) * m + 2 * r
+            padded = np.zeros((rows + 2 * pad, cols + 2 * pad))
+            padded[pad : pad + rows, pad : pad + cols] = table
+            width = padded.shape[1]
+            off_y = (np.arange(h)[:, None] * m + taps[None, :]).ravel()  # [h * T]
+            off_x = (np.arange(w)[:, None] * m + taps[None, :]).ravel()  # [w * T]
+            pattern = (off_y[:, None] * width + off_x[None, :]).ravel()
+            # flat index of sample (row, col) = (base_y + pad) * width + base_x + pad + pattern
+            lo = r - 1 - pad  # smallest base whose taps stay inside the padding
+            hi = np.array([cols, rows]) + pad - 1 - r - np.array([w - 1, h - 1]) * m
+            prep = (
+                padded.ravel(),
+                pattern,
+                taps.astype(float),
+                1.0 - 2.0 * (taps % 2),
+                width,
+                pad * width + pad,
+                lo,
+                hi,
+            )
+        self._shapes[key] = prep
+        return prep
+
+    def design(self, a: np.ndarray, h: int, w: int) -> np.ndarray:
+        """Unit-flux model and its derivatives ``G [n, h*w, 4] = (P, dP/dsx, dP/dsy, 1)`` for
+        ``a [n, 2] = (pixel [0, 0] - star - origin) * M`` (x, y), in table samples."""
+        n = len(a)
+        prep = self._prepared(h, w)
+        ai = np.round(a)
+        fr = a - ai
+        fr[np.abs(fr) < 1e-9] = 1e-9
+        if self.epsf.half_width is None:
+            padded, j, sign_j, lead = prep
+            size = padded.shape[0]
+            x = fr[:, :, None] - (j - ai[:, :, None])  # [n, 2, L]
+            parity = (1.0 - 2.0 * (ai % 2))[:, :, None] * sign_j
+            inv = 1.0 / x
+            kap = np.empty((n, 2, 2, len(j)))  # axis, (w, dw/dstar), sample
+            kap[:, :, 0] = np.sin(np.pi * fr)[:, :, None] * parity * inv * (1.0 / np.pi)
+            kap[:, :, 1] = (np.cos(np.pi * fr)[:, :, None] * parity - kap[:, :, 0]) * inv
+            kap[:, :, 1] *= -self.m
+            s = kap.strides
+            k = np.lib.stride_tricks.as_strided(
+                kap[..., lead:],
+                shape=(n, 2, 2, max(h, w), size),
+                strides=(s[0], s[1], s[2], -self.m * s[3], s[3]),
+                writeable=False,
+            )
+            ky = k[:, 1, :, :h].reshape(n, 2 * h, size)
+            kx = k[:, 0, :, :w].reshape(n, 2 * w, size)
+            out = np.matmul(ky @ padded, kx.transpose(0, 2, 1))  # [n, (a, r), (b, c)]
+            g = out.reshape(n, 2, h, 2, w).transpose(0, 2, 4, 1, 3).reshape(n, h * w, 4)
+        else:
+            flat, pattern, taps, sign_t, width, offset, lo, hi = prep
+            hw = self.epsf.half_width
+            neg = fr < 0  # taps start at floor(a): x = a - floor(a) - q
+            x = fr[:, :, None] - (taps - neg[:, :, None])  # [n, 2, T]
+            sgn = np.where(neg, -1.0, 1.0)
+            sin_x = (np.sin(np.pi * fr) * sgn)[:, :, None] * sign_t
+            cos_x = (np.cos(np.pi * fr) * sgn)[:, :, None] * sign_t
+            inv = 1.0 / x
+            z = np.exp(x * (1j * np.pi / hw))
+            sinc = sin_x * inv * (1.0 / np.pi)
+            win = z.imag * inv * (hw / np.pi)
+            ker = np.empty((n, 2, 2, len(taps)))  # axis, (w, dw/dstar), tap
+            ker[:, :, 0] = sinc * win
+            ker[:, :, 1] = ((cos_x - sinc) * win + sinc * (z.real - win)) * inv * -self.m
+            if hw != math.ceil(hw):
+                ker *= (np.abs(x) < hw)[:, :, None]
+            base = np.clip(ai - neg, lo, hi).astype(np.intp)
+            t = len(taps)
+            block = flat[((base[:, 1] * width + base[:, 0]) + offset)[:, None] + pattern]
+            t1 = ker[:, 1][:, None] @ block.reshape(n, h, t, w * t)  # [n, r, a, (c, i)]
+            t2 = t1.reshape(n, h * 2 * w, t) @ ker[:, 0].transpose(0, 2, 1)
+            g = t2.reshape(n, h, 2, w, 2).transpose(0, 1, 3, 2, 4).reshape(n, h * w, 4)
+        g[:, :, 3] = 1.0
+        return g
+        return g
+
+    def fit(
+        self,
+        windows: np.ndarray,
+        col0: np.ndarray,
+        row0: np.ndarray,
+        sx0: np.ndarray,
+        sy0: np.ndarray,
+        variance_fn=None,
+        n_iter: int = 10,
+        tol_px: float = 1e-4,
+        chunk: int = 256,
+    ) -> ShiftFit:
+        """Least squares (eq. 11) of ``flux * f(X - sx, Y - sy) + background`` to each window.
+
+        Gauss-Newton, vectorised over the batch: every step solves the weighted linear least
+        squares ``d = c0 P + c1 dP/dsx + c2 dP/dsy + c3`` at the current shift, so flux
+        ``c0`` and background ``c3`` are exact and the shift moves by ``(c1, c2) / c0``.
+        ``variance_fn(model_adu) -> variance_adu2`` gives weights, re-evaluated from the model
+        after every step (the first step is unweighted): iteratively reweighted least squares;
+        None means unweighted, and the covariance is then scaled by the residual variance.
+        ``windows [n, h, w]`` ADU; ``col0, row0 [n]``: sensor position of pixel [0, 0].
+        A star stops when its step is below ``tol_px / 100`` or 1 % of its standard error, and
+        is ``converged`` when its last step was below ``tol_px`` or 2 % of its standard error.
+        Batches are processed in chunks of ``chunk`` stars (working arrays stay in cache).
+        """
+        data = np.asarray(windows, dtype=float)
+        n, h, w = data.shape
+        c0 = np.broadcast_to(np.asarray(col0, float), (n,))
+        r0 = np.broadcast_to(np.asarray(row0, float), (n,))
+        start = np.stack([np.broadcast_to(sx0, (n,)), np.broadcast_to(sy0, (n,))], axis=1)
         parts = [
-            fit_shift(
-                epsf,
+            self._fit_chunk(
                 data[i : i + chunk],
-                np.asarray(col0)[i : i + chunk],
-                np.asarray(row0)[i : i + chunk],
-                np.asarray(sx0)[i : i + chunk],
-                np.asarray(sy0)[i : i + chunk],
+                np.stack([c0[i : i + chunk], r0[i : i + chunk]], axis=1),
+                start[i : i + chunk].astype(float),
                 variance_fn,
                 n_iter,
                 tol_px,
-                chunk,
             )
             for i in range(0, n, chunk)
         ]
-        return ShiftFit(
-            *(
-                np.concatenate([getattr(p, f) for p in parts])
-                for f in ("sx", "sy", "flux", "background", "cov", "chi2", "converged")
-            )
-        )
-    x_pix = np.asarray(col0, float)[:, None] + np.arange(w)[None, :]
-    y_pix = np.asarray(row0, float)[:, None] + np.arange(h)[None, :]
-    sx = np.asarray(sx0, float).copy()
-    sy = np.asarray(sy0, float).copy()
-    d = data.reshape(n, h * w)
-    weights = np.ones_like(d)
-    last_step = np.full(n, np.inf)
-    flux = np.empty(n)
-    bg = np.empty(n)
-    hess = np.empty((n, 4, 4))
-    chi2 = np.empty(n)
-    # Stars leave the iteration once converged (their last evaluation is final), so later
-    # Gauss-Newton steps only cost what the stars still moving need.
-    active = np.arange(n)
-    for it in range(n_iter + 1):
-        k = active
-        p, px, py = render(epsf, x_pix[k], y_pix[k], sx[k], sy[k])
-        p = p.reshape(len(k), h * w)
-        dk, wk = d[k], weights[k]
-        # Linear parameters in closed form for the current shift (weighted 2x2 normal equations).
-        wp = wk * p
-        s_pp = np.sum(wp * p, 1)
-        s_p1 = np.sum(wp, 1)
-        s_11 = np.sum(wk, 1)
-        s_pd = np.sum(wp * dk, 1)
-        s_1d = np.sum(wk * dk, 1)
-        det = s_pp * s_11 - s_p1**2
-        flux_k = (s_pd * s_11 - s_p1 * s_1d) / det
-        bg_k = (s_pp * s_1d - s_p1 * s_pd) / det
-        model = flux_k[:, None] * p + bg_k[:, None]
-        jac = np.stack(
-            [
-                p,
-                np.ones_like(p),
-                flux_k[:, None] * px.reshape(len(k), -1),
-                flux_k[:, None] * py.reshape(len(k), -1),
-            ],
-            axis=2,
-        )
-        jw = jac * wk[:, :, None]
-        hess_k = np.matmul(jw.transpose(0, 2, 1), jac)
-        resid = dk - model
-        flux[k], bg[k], hess[k] = flux_k, bg_k, hess_k
-        chi2[k] = np.sum(wk * resid**2, 1)
-        # done when the step is below tol_px / 100 or 0.5 % of a lower bound of its error
-        scale = 1.0 if variance_fn is not None else np.sum(resid**2, 1) / max(h * w - 4, 1)
-        sig_lo = np.sqrt(scale / np.maximum(hess_k[:, 2, 2], hess_k[:, 3, 3]))
-        moving = ~(last_step[k] < np.maximum(tol_px * 1e-2, 5e-3 * sig_lo))
-        if it == n_iter or not moving.any():
-            break
-        grad = np.einsum("npk,np->nk", jw[moving], resid[moving])
-        step = solve_regularised(hess_k[moving], grad)
-        dsx = np.clip(step[:, 2], -0.5, 0.5)
-        dsy = np.clip(step[:, 3], -0.5, 0.5)
-        active = k[moving]
-        sx[active] += dsx
-        sy[active] += dsy
-        last_step[active] = np.maximum(np.abs(dsx), np.abs(dsy))
-        if variance_fn is not None:
-            weights[active] = 1.0 / variance_fn(model[moving])
-    cov = solve_regularised(hess, None)
-    if variance_fn is None:
+        if len(parts) == 1:
+            return parts[0]
+        return ShiftFit(*(np.concatenate(a) for a in zip(*(p.__dict__.values() for p in parts))))
+
+    def _fit_chunk(self, data, pix0, s, variance_fn, n_iter, tol_px) -> ShiftFit:
+        n, h, w = data.shape
+        m = self.m
+        d = data.reshape(n, h * w)
+        a0 = (pix0 - self._origin_px) * m
+        weighted = variance_fn is not None
+        coef = np.zeros((n, 4))
+        minv = np.zeros((n, 4, 4))
+        chi2 = np.zeros(n)
+        last_step = np.full(n, np.inf)
+        prev = np.zeros((n, 2))
+        sigma = np.zeros(n)
+        iterations = np.zeros(n, int)
         dof = max(h * w - 4, 1)
-        cov = cov * (chi2 / dof)[:, None, None]
-    sigma = np.sqrt(np.maximum(cov[:, 2, 2], cov[:, 3, 3]))
-    converged = last_step < np.maximum(tol_px, 0.02 * np.nan_to_num(sigma))
-    return ShiftFit(sx, sy, flux, bg, cov, chi2, converged)
+        k = np.arange(n)
+        wk = None  # the first step is unweighted
+        for it in range(max(n_iter, 1)):
+            g = self.design(a0[k] - s[k] * m, h, w)
+            gw = g if wk is None else g * wk[:, :, None]
+            gwt = gw.transpose(0, 2, 1)
+            mk = gwt @ g
+            inv = solve_regularised(mk, None)
+            ck = (inv @ (gwt @ d[k][:, :, None]))[:, :, 0]  # (flux, flux dsx, flux dsy, bg)
+            raw = np.clip(ck[:, 1:3] / ck[:, :1], -0.5, 0.5)
+            # A step that reverses the previous one on an axis (Gauss-Newton overshooting on
+            # noisy data, or weights and shift feeding each other) is cut to the secant estimate
+            # of where the two meet: raw * |prev| / (|prev| + |raw|).
+            back = np.abs(prev[k])
+            flip = raw * prev[k] < -0.0625 * back * back
+            step = np.where(flip, raw * back / (back + np.abs(raw) + 1e-300), raw)
+            prev[k] = raw
+            s[k] += step
+            ck[:, 1:3] = ck[:, :1] * step
+            model = (g @ ck[:, :, None])[:, :, 0]  # the linearised model at the new shift
+            resid = d[k] - model
+            chi2_k = np.sum(resid * resid if wk is None else wk * resid * resid, axis=1)
+            scale = chi2_k / dof if not weighted else 1.0
+            sig = np.sqrt(scale * np.maximum(inv[:, 1, 1], inv[:, 2, 2])) / np.abs(ck[:, 0])
+            step_k = np.max(np.abs(step), axis=1)
+            coef[k], minv[k], chi2[k], last_step[k], sigma[k] = ck, inv, chi2_k, step_k, sig
+            iterations[k] = it + 1
+            moving = ~(step_k < np.maximum(tol_px * 1e-2, 1e-2 * np.nan_to_num(sig)))
+            if weighted:
+                moving |= wk is None
+            if not moving.any():
+                break
+            k = k[moving]
+            if weighted and it < REWEIGHT_STEPS:
+                wk = 1.0 / variance_fn(np.maximum(model[moving], ck[moving, 3:]) if FLOOR else model[moving])
+            elif weighted:
+                wk = wk[moving]
+        # covariance over (flux, background, sx, sy) from that over (c0, c3, c1 / c0, c2 / c0)
+        f = coef[:, 0]
+        order = [0, 3, 1, 2]
+        scale_j = np.stack([np.ones(n), np.ones(n), f, f], axis=1)
+        cov = minv[:, order][:, :, order] / (scale_j[:, :, None] * scale_j[:, None, :])
+        if not weighted:
+            cov = cov * (chi2 / dof)[:, None, None]
+        converged = last_step < np.maximum(tol_px, 0.02 * np.nan_to_num(sigma))
+        return ShiftFit(s[:, 0], s[:, 1], f, coef[:, 3], cov, chi2, converged, iterations)
+
+
+def fit_shift(epsf: SampledEpsf, windows, col0, row0, sx0, sy0, **options) -> ShiftFit:
+    """`ShiftFitter.fit` with a fitter built for this call (build one and keep it to fit many
+    batches against the same table)."""
+    return ShiftFitter(epsf).fit(windows, col0, row0, sx0, sy0, **options)
