@@ -38,7 +38,7 @@ class ResamplingCentroider(Centroider):
     name = "resampling"
 
     def __init__(
-        self, reference: ReferenceEpsf, noise: NoiseModel | None = None, n_iter: int = 10, **kw
+        self, reference: ReferenceEpsf, noise: NoiseModel | None = None, n_iter: int = 20, **kw
     ) -> None:
         super().__init__(noise, **kw)
         self.reference = reference
@@ -89,7 +89,7 @@ class EpsfModelCentroider(ResamplingCentroider):
         optics: PupilOptics | None = None,
         model=None,
         oversampling: int = 16,
-        n_iter: int = 10,
+        n_iter: int = 20,
         **kw,
     ) -> None:
         if model is None:

@@ -161,8 +161,9 @@ def solve_regularised(hess: np.ndarray, grad: np.ndarray | None) -> np.ndarray:
     return np.linalg.solve(h, np.nan_to_num(grad)[:, :, None])[:, :, 0]
 
 
-FLOOR = True
+STOP_SIGMA = 0.05  # a star stops when its step is below this fraction of its standard error
 REWEIGHT_STEPS = 3  # IRLS: weights from the model after each of the first steps, then held
+_EYE4 = np.eye(4)
 
 
 @dataclass(frozen=True)
@@ -219,23 +220,20 @@ class ShiftFitter:
             pad = (max(h, w) - 1) * m + 2 * r
             padded = np.zeros((rows + 2 * pad, cols + 2 * pad))
             padded[pad : pad + rows, pad : pad + cols] = table
-            width = padded.shape[1]
-            off_y = (np.arange(h)[:, None] * m + taps[None, :]).ravel()  # [h * T]
-            off_x = (np.arange(w)[:, None] * m + taps[None, :]).ravel()  # [w * T]
-            pattern = (off_y[:, None] * width + off_x[None, :]).ravel()
-            # flat index of sample (row, col) = (base_y + pad) * width + base_x + pad + pattern
-            lo = r - 1 - pad  # smallest base whose taps stay inside the padding
-            hi = np.array([cols, rows]) + pad - 1 - r - np.array([w - 1, h - 1]) * m
-            prep = (
-                padded.ravel(),
-                pattern,
-                taps.astype(float),
-                1.0 - 2.0 * (taps % 2),
-                width,
-                pad * width + pad,
-                lo,
-                hi,
+            # view[row, col, c, i] = padded[row, col + c m + i]: a window's samples are rows
+            # base_y + pad + (1 - r) + offsets, columns from base_x + pad + (1 - r); bases are
+            # kept inside [lo, hi] so that every tap stays inside the padding
+            s0, s1 = padded.strides
+            view = np.lib.stride_tricks.as_strided(
+                padded,
+                shape=(padded.shape[0], padded.shape[1] - (w - 1) * m - 2 * r + 1, w, 2 * r),
+                strides=(s0, s1, m * s1, s1),
+                writeable=False,
             )
+            offsets = (np.arange(h)[:, None] * m + np.arange(2 * r)[None, :]).ravel()
+            lo = r - 1 - pad
+            hi = np.array([cols, rows]) + pad - 1 - r - np.array([w - 1, h - 1]) * m
+            prep = (view, offsets, taps.astype(float), lo, hi, pad + 1 - r)
         self._shapes[key] = prep
         return prep
 
@@ -244,11 +242,11 @@ class ShiftFitter:
         ``a [n, 2] = (pixel [0, 0] - star - origin) * M`` (x, y), in table samples."""
         n = len(a)
         prep = self._prepared(h, w)
-        ai = np.round(a)
-        fr = a - ai
-        fr[np.abs(fr) < 1e-9] = 1e-9
         if self.epsf.half_width is None:
             padded, j, sign_j, lead = prep
+            ai = np.round(a)
+            fr = a - ai
+            fr[np.abs(fr) < 1e-9] = 1e-9
             size = padded.shape[0]
             x = fr[:, :, None] - (j - ai[:, :, None])  # [n, 2, L]
             parity = (1.0 - 2.0 * (ai % 2))[:, :, None] * sign_j
@@ -269,25 +267,24 @@ class ShiftFitter:
             out = np.matmul(ky @ padded, kx.transpose(0, 2, 1))  # [n, (a, r), (b, c)]
             g = out.reshape(n, 2, h, 2, w).transpose(0, 2, 4, 1, 3).reshape(n, h * w, 4)
         else:
-            flat, pattern, taps, sign_t, width, offset, lo, hi = prep
+            view, offsets, taps, lo, hi, shift = prep
             hw = self.epsf.half_width
-            neg = fr < 0  # taps start at floor(a): x = a - floor(a) - q
-            x = fr[:, :, None] - (taps - neg[:, :, None])  # [n, 2, T]
-            sgn = np.where(neg, -1.0, 1.0)
-            sin_x = (np.sin(np.pi * fr) * sgn)[:, :, None] * sign_t
-            cos_x = (np.cos(np.pi * fr) * sgn)[:, :, None] * sign_t
+            base = np.floor(a)  # taps at floor(a) + q: x = a - floor(a) - q
+            frac = np.maximum(a - base, 1e-9)
+            x = frac[:, :, None] - taps  # [n, 2, T], exact near 0
+            z = np.exp(x * (1j * np.pi))
+            zw = np.exp(x * (1j * np.pi / hw))
             inv = 1.0 / x
-            z = np.exp(x * (1j * np.pi / hw))
-            sinc = sin_x * inv * (1.0 / np.pi)
-            win = z.imag * inv * (hw / np.pi)
+            sinc = z.imag * inv * (1.0 / np.pi)
+            win = zw.imag * inv * (hw / np.pi)
             ker = np.empty((n, 2, 2, len(taps)))  # axis, (w, dw/dstar), tap
             ker[:, :, 0] = sinc * win
-            ker[:, :, 1] = ((cos_x - sinc) * win + sinc * (z.real - win)) * inv * -self.m
+            ker[:, :, 1] = ((z.real - sinc) * win + sinc * (zw.real - win)) * inv * -self.m
             if hw != math.ceil(hw):
                 ker *= (np.abs(x) < hw)[:, :, None]
-            base = np.clip(ai - neg, lo, hi).astype(np.intp)
+            b = np.minimum(np.maximum(base, lo), hi).astype(np.intp) + shift
+            block = view[b[:, 1:] + offsets, b[:, :1]]  # [n, h * T, w, T]
             t = len(taps)
-            block = flat[((base[:, 1] * width + base[:, 0]) + offset)[:, None] + pattern]
             t1 = ker[:, 1][:, None] @ block.reshape(n, h, t, w * t)  # [n, r, a, (c, i)]
             t2 = t1.reshape(n, h * 2 * w, t) @ ker[:, 0].transpose(0, 2, 1)
             g = t2.reshape(n, h, 2, w, 2).transpose(0, 1, 3, 2, 4).reshape(n, h * w, 4)
@@ -343,62 +340,76 @@ class ShiftFitter:
     def _fit_chunk(self, data, pix0, s, variance_fn, n_iter, tol_px) -> ShiftFit:
         n, h, w = data.shape
         m = self.m
-        d = data.reshape(n, h * w)
+        d = data.reshape(n, h * w, 1)
         a0 = (pix0 - self._origin_px) * m
         weighted = variance_fn is not None
-        coef = np.zeros((n, 4))
-        minv = np.zeros((n, 4, 4))
-        chi2 = np.zeros(n)
-        last_step = np.full(n, np.inf)
-        prev = np.zeros((n, 2))
-        sigma = np.zeros(n)
-        iterations = np.zeros(n, int)
+        coef = np.empty((n, 4))
+        minv = np.empty((n, 4, 4))
+        chi2 = np.empty(n)
+        last_step = np.empty(n)
+        sigma = np.empty(n)
+        iterations = np.empty(n, int)
         dof = max(h * w - 4, 1)
         k = np.arange(n)
-        wk = None  # the first step is unweighted
+        s_k, a_k, d_k = s, a0, d
+        w_k = None  # the first step is unweighted
+        prev = np.zeros((n, 2))
         for it in range(max(n_iter, 1)):
-            g = self.design(a0[k] - s[k] * m, h, w)
-            gw = g if wk is None else g * wk[:, :, None]
-            gwt = gw.transpose(0, 2, 1)
-            mk = gwt @ g
-            inv = solve_regularised(mk, None)
-            ck = (inv @ (gwt @ d[k][:, :, None]))[:, :, 0]  # (flux, flux dsx, flux dsy, bg)
-            raw = np.clip(ck[:, 1:3] / ck[:, :1], -0.5, 0.5)
-            # A step that reverses the previous one on an axis (Gauss-Newton overshooting on
-            # noisy data, or weights and shift feeding each other) is cut to the secant estimate
-            # of where the two meet: raw * |prev| / (|prev| + |raw|).
-            back = np.abs(prev[k])
-            flip = raw * prev[k] < -0.0625 * back * back
-            step = np.where(flip, raw * back / (back + np.abs(raw) + 1e-300), raw)
-            prev[k] = raw
-            s[k] += step
-            ck[:, 1:3] = ck[:, :1] * step
-            model = (g @ ck[:, :, None])[:, :, 0]  # the linearised model at the new shift
-            resid = d[k] - model
-            chi2_k = np.sum(resid * resid if wk is None else wk * resid * resid, axis=1)
-            scale = chi2_k / dof if not weighted else 1.0
-            sig = np.sqrt(scale * np.maximum(inv[:, 1, 1], inv[:, 2, 2])) / np.abs(ck[:, 0])
-            step_k = np.max(np.abs(step), axis=1)
-            coef[k], minv[k], chi2[k], last_step[k], sigma[k] = ck, inv, chi2_k, step_k, sig
-            iterations[k] = it + 1
-            moving = ~(step_k < np.maximum(tol_px * 1e-2, 1e-2 * np.nan_to_num(sig)))
-            if weighted:
-                moving |= wk is None
-            if not moving.any():
-                break
-            k = k[moving]
+            g = self.design(a_k - s_k * m, h, w)
+            gwt = (g if w_k is None else g * w_k).transpose(0, 2, 1)
+            hess = gwt @ g
+            ridge = hess[:, 3:, 3:] * 1e-12  # 1e-12 of the weight sum: an empty window stays finite
+            inv = np.linalg.inv(hess + ridge * _EYE4)
+            c = inv @ (gwt @ d_k)  # [n, 4, 1]: (flux, flux dsx, flux dsy, background)
+            raw = np.minimum(np.maximum(c[:, 1:3, 0] / c[:, :1, 0], -0.5), 0.5)
+            if it:
+                # A step that reverses the previous one on an axis (Gauss-Newton overshooting
+                # on noisy data, or weights and shift feeding each other) is cut to the secant
+                # estimate of where the two meet: raw * |prev| / (|prev| + |raw|).
+                back = np.abs(prev)
+                flip = raw * prev < -0.0625 * back * back
+                step = np.where(flip, raw * back / (back + np.abs(raw) + 1e-300), raw)
+            else:
+                step = raw
+            s_k = s_k + step
+            c[:, 1:3, 0] = c[:, :1, 0] * step
+            model = g @ c  # the linearised model at the new shift, [n, h*w, 1]
+            resid = d_k - model
+            r2 = resid * resid if w_k is None else w_k * resid * resid
+            chi2_k = r2.sum(axis=(1, 2))
+            var_s = np.maximum(inv[:, 1, 1], inv[:, 2, 2])
+            if not weighted:
+                var_s = var_s * chi2_k / dof
+            sig = np.sqrt(var_s) / np.abs(c[:, 0, 0])
+            step_k = np.abs(step).max(axis=1)
+            done = step_k < np.maximum(tol_px * 1e-2, STOP_SIGMA * sig)
+            if weighted and w_k is None:
+                done[:] = False
+            final = it == n_iter - 1
+            if final or done.any():
+                out = k if final else k[done]
+                sel = slice(None) if final else done
+                s[out], coef[out], minv[out], chi2[out] = s_k[sel], c[sel, :, 0], inv[sel], chi2_k[sel]
+                last_step[out], sigma[out], iterations[out] = step_k[sel], sig[sel], it + 1
+                if final or done.all():
+                    break
+                keep = ~done
+                k, s_k, a_k, d_k = k[keep], s_k[keep], a_k[keep], d_k[keep]
+                step, model, c = step[keep], model[keep], c[keep]
+                w_k = None if w_k is None else w_k[keep]
+            prev = step
             if weighted and it < REWEIGHT_STEPS:
-                wk = 1.0 / variance_fn(np.maximum(model[moving], ck[moving, 3:]) if FLOOR else model[moving])
-            elif weighted:
-                wk = wk[moving]
-        # covariance over (flux, background, sx, sy) from that over (c0, c3, c1 / c0, c2 / c0)
+                # the expected value of a pixel is never below the background
+                w_k = 1.0 / variance_fn(np.maximum(model, c[:, 3:]))
+        # covariance over (flux, background, sx, sy) from that over (c0, c3, c0 dsx, c0 dsy)
         f = coef[:, 0]
         order = [0, 3, 1, 2]
-        scale_j = np.stack([np.ones(n), np.ones(n), f, f], axis=1)
+        scale_j = np.ones((n, 4))
+        scale_j[:, 2:] = f[:, None]
         cov = minv[:, order][:, :, order] / (scale_j[:, :, None] * scale_j[:, None, :])
         if not weighted:
             cov = cov * (chi2 / dof)[:, None, None]
-        converged = last_step < np.maximum(tol_px, 0.02 * np.nan_to_num(sigma))
+        converged = last_step < np.maximum(tol_px, 0.1 * np.nan_to_num(sigma))
         return ShiftFit(s[:, 0], s[:, 1], f, coef[:, 3], cov, chi2, converged, iterations)
 
 
