@@ -4,6 +4,10 @@ time, against photutils' PSF fitting (PSFPhotometry + ImagePSF from the same ref
 Stars: the paper's optics (10 um pixels, fill 0.81, 600 nm, F/1.2, defocus 0.6 wave RMS) from the
 simulator, 5 x 5 windows at random sub-pixel positions, shot + read noise at SNR ~100 (200
 distinct positions, independent noise per star). Errors are RMS over both axes against truth.
+Times are medians of several repeats, wall clock (perf_counter) and, beside it, the process's CPU
+time (process_time), which a shared, loaded machine inflates less. The S-curve line times the
+centroiding of a default S-curve analysis (231 positions x 20 frames = 4,620 windows, the six
+algorithms, noise-weighted as the procedure runs them), not the reference build.
 
     .venv/bin/python bench/centroid_speed.py [--quick]
 """
@@ -72,23 +76,33 @@ def make_stars(rend, n, n_pos, snr, seed):
     return win, X0 + pos[idx, 0], Y0 + pos[idx, 1]
 
 
+def timed(fn):
+    """(wall s, CPU s, result) of one call."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    out = fn()
+    return time.perf_counter() - w0, time.process_time() - c0, out
+
+
 def time_batch(cen, win, repeats):
-    ts = []
-    res = None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        res = cen(win, X0 - 2, Y0 - 2)
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts)) / len(win), res
+    """Median wall and CPU seconds per star over ``repeats`` batch calls, and the result."""
+    runs = [timed(lambda: cen(win, X0 - 2, Y0 - 2)) for _ in range(repeats)]
+    wall, cpu = (float(np.median([r[i] for r in runs])) / len(win) for i in (0, 1))
+    return wall, cpu, runs[-1][2]
 
 
 def time_single(cen, win, n_single):
-    ts = []
-    for k in range(n_single):
-        t0 = time.perf_counter()
-        cen(win[k], X0 - 2, Y0 - 2)
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+    """Median wall and CPU seconds of a one-window call."""
+    runs = [timed(lambda k=k: cen(win[k], X0 - 2, Y0 - 2)) for k in range(n_single)]
+    return tuple(float(np.median([r[i] for r in runs])) for i in (0, 1))
+
+
+def time_scurve(algorithms, win, repeats):
+    """Median wall and CPU seconds to centroid ``win`` with every algorithm in turn."""
+    runs = [
+        timed(lambda: [cen(win, X0 - 2, Y0 - 2) for cen in algorithms.values()])
+        for _ in range(repeats)
+    ]
+    return tuple(float(np.median([r[i] for r in runs])) for i in (0, 1))
 
 
 def rms_err(x, y, tx, ty):
@@ -180,11 +194,14 @@ def main() -> None:
     }
     rows = {}
     for name, cen in algorithms.items():
-        per_star, res = time_batch(cen, win, repeats)
-        single = time_single(cen, win, n_single)
+        per_star, per_star_cpu, res = time_batch(cen, win, repeats)
+        single, single_cpu = time_single(cen, win, n_single)
         rows[name] = {
             "batch_us": per_star * 1e6,
+            "batch_cpu_us": per_star_cpu * 1e6,
             "single_us": single * 1e6,
+            "single_cpu_us": single_cpu * 1e6,
+            "not_ok": int((~res.ok).sum()),
             "rms_err_px": rms_err(res.x_px, res.y_px, tx, ty),
             "rms_err_peer_subset_px": rms_err(
                 res.x_px[:n_peer], res.y_px[:n_peer], tx[:n_peer], ty[:n_peer]
@@ -193,29 +210,54 @@ def main() -> None:
     peer_s, peer_err = photutils_peer(ref, win[:n_peer], tx[:n_peer], ty[:n_peer], noise)
     rows["photutils PSFPhotometry"] = {
         "batch_us": peer_s * 1e6,
+        "batch_cpu_us": float("nan"),
         "single_us": float("nan"),
+        "single_cpu_us": float("nan"),
+        "not_ok": 0,
         "rms_err_px": float("nan"),
         "rms_err_peer_subset_px": peer_err,
     }
+    # the S-curve analysis: 231 x 20 windows, the six algorithms as the procedure builds them
+    scurve_win = make_stars(rend, 231 * 20, 231, snr=300.0, seed=13)[0]
+    six = {
+        k: algorithms[k]
+        for k in ("cog", "cog_threshold", "cog_sine", "gauss")
+        + ("resampling (weighted)", "epsf_model (weighted)")
+    }
+    scurve_s, scurve_cpu_s = time_scurve(six, scurve_win, repeats)
 
     print(f"{n} stars, 5 x 5 windows, SNR 100, one core; photutils on the first {n_peer}")
     print(
-        f"{'algorithm':24s} {'batch us/star':>14s} {'single us':>10s} {'RMS err px':>11s} "
-        f"{'RMS err (subset)':>17s}"
+        f"{'algorithm':24s} {'batch us/star':>14s} {'(CPU)':>7s} {'single us':>10s} {'(CPU)':>7s}"
+        f" {'not ok':>7s} {'RMS err px':>11s} {'RMS err (subset)':>17s}"
     )
     for name, r in rows.items():
         print(
-            f"{name:24s} {r['batch_us']:14.1f} {r['single_us']:10.1f} {r['rms_err_px']:11.4f} "
-            f"{r['rms_err_peer_subset_px']:17.4f}"
+            f"{name:24s} {r['batch_us']:14.1f} {r['batch_cpu_us']:7.1f} {r['single_us']:10.1f}"
+            f" {r['single_cpu_us']:7.1f} {r['not_ok']:7d} {r['rms_err_px']:11.4f}"
+            f" {r['rms_err_peer_subset_px']:17.4f}"
         )
+    print(
+        f"S-curve analysis (231 x 20 windows, six algorithms): {scurve_s:.2f} s "
+        f"(CPU {scurve_cpu_s:.2f} s)"
+    )
     res_us = rows["resampling"]["batch_us"]
+    mod_us = rows["epsf_model"]["batch_us"]
+    single_max = max(rows[k]["single_us"] for k in ("resampling", "epsf_model"))
     summary = {
         "n_stars": n,
         "rows": rows,
         "resampling_batch_us": res_us,
         "resampling_target_50us_met": res_us <= 50.0,
+        "epsf_model_batch_us": mod_us,
+        "epsf_model_target_25us_met": mod_us <= 25.0,
+        "single_call_target_150us_met": single_max <= 150.0,
+        "scurve_analysis_s": scurve_s,
+        "scurve_analysis_cpu_s": scurve_cpu_s,
+        "scurve_target_3s_met": scurve_s <= 3.0,
         "speedup_vs_photutils": peer_s * 1e6 / res_us,
-        "speedup_target_100x_met": peer_s * 1e6 / res_us >= 100.0,
+        "epsf_model_speedup_vs_photutils": peer_s * 1e6 / mod_us,
+        "speedup_target_100x_met": min(peer_s * 1e6 / res_us, peer_s * 1e6 / mod_us) >= 100.0,
         "resampling_at_least_as_accurate_as_photutils": rows["resampling (weighted)"][
             "rms_err_peer_subset_px"
         ]

@@ -10,8 +10,7 @@ from station.analysis.centroid import (
     Centroider,
     CentroidResult,
     NoiseModel,
-    estimate_background,
-    weighted_cog,
+    border_pixels,
 )
 from station.analysis.epsf import ReferenceEpsf
 from station.analysis.epsf_model import PupilOptics, fit_pupil_model
@@ -20,13 +19,19 @@ from station.analysis.epsf_resample import ShiftFitter, solve_regularised
 
 def _initial_guess(data, col0, row0):
     """Border-median background and CoG of the positive remainder (px, sensor)."""
-    level, _ = estimate_background(data, "border")
+    n, h, w = data.shape
+    ring = np.sort(border_pixels(data), axis=1)
+    k = ring.shape[1]
+    level = 0.5 * (ring[:, (k - 1) // 2] + ring[:, k // 2])  # the median, exactly
     signal = np.maximum(data - level[:, None, None], 0.0)
-    x, y, _, _, total = weighted_cog(signal, col0, row0, None)
-    h, w = data.shape[1:]
+    total = signal.sum(axis=(1, 2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x = col0 + signal.sum(axis=1) @ np.arange(w, dtype=float) / total
+        y = row0 + signal.sum(axis=2) @ np.arange(h, dtype=float) / total
     bad = ~np.isfinite(x) | ~np.isfinite(y)
-    x = np.where(bad, col0 + (w - 1) / 2, x)
-    y = np.where(bad, row0 + (h - 1) / 2, y)
+    if bad.any():
+        x = np.where(bad, col0 + (w - 1) / 2, x)
+        y = np.where(bad, row0 + (h - 1) / 2, y)
     return x, y, level, signal, total
 
 

@@ -307,15 +307,18 @@ class ShiftFitter:
         """Least squares (eq. 11) of ``flux * f(X - sx, Y - sy) + background`` to each window.
 
         Gauss-Newton, vectorised over the batch: every step solves the weighted linear least
-        squares ``d = c0 P + c1 dP/dsx + c2 dP/dsy + c3`` at the current shift, so flux
-        ``c0`` and background ``c3`` are exact and the shift moves by ``(c1, c2) / c0``.
-        ``variance_fn(model_adu) -> variance_adu2`` gives weights, re-evaluated from the model
-        after every step (the first step is unweighted): iteratively reweighted least squares;
-        None means unweighted, and the covariance is then scaled by the residual variance.
+        squares ``d = c0 P + c1 dP/dsx + c2 dP/dsy + c3`` at the current shift, so flux ``c0``
+        and background ``c3`` are exact and the shift moves by ``(c1, c2) / c0`` (at most 0.5 px;
+        a step that reverses the previous one on an axis is cut to the secant estimate).
+        ``variance_fn(model_adu) -> variance_adu2`` gives weights from the model, floored at the
+        fitted background (a pixel's expected value is never below it), after each of the first
+        `REWEIGHT_STEPS` steps (the first step is unweighted), then held: iteratively reweighted
+        least squares that cannot oscillate when the table is inexact at high SNR. None means
+        unweighted, and the covariance is then scaled by the residual variance.
         ``windows [n, h, w]`` ADU; ``col0, row0 [n]``: sensor position of pixel [0, 0].
-        A star stops when its step is below ``tol_px / 100`` or 1 % of its standard error, and
-        is ``converged`` when its last step was below ``tol_px`` or 2 % of its standard error.
-        Batches are processed in chunks of ``chunk`` stars (working arrays stay in cache).
+        A star stops when its step is below ``tol_px / 100`` or `STOP_SIGMA` of its standard
+        error, and is ``converged`` when its last step was below ``tol_px`` or 10 % of its
+        standard error. Batches are processed in chunks of ``chunk`` stars.
         """
         data = np.asarray(windows, dtype=float)
         n, h, w = data.shape
@@ -389,7 +392,8 @@ class ShiftFitter:
             if final or done.any():
                 out = k if final else k[done]
                 sel = slice(None) if final else done
-                s[out], coef[out], minv[out], chi2[out] = s_k[sel], c[sel, :, 0], inv[sel], chi2_k[sel]
+                s[out], coef[out], minv[out] = s_k[sel], c[sel, :, 0], inv[sel]
+                chi2[out] = chi2_k[sel]
                 last_step[out], sigma[out], iterations[out] = step_k[sel], sig[sel], it + 1
                 if final or done.all():
                     break
