@@ -182,10 +182,10 @@ class ShiftFit:
 
 class ShiftFitter:
     """The shift fit (eq. 11) against one sampled ePSF, batched, with everything that depends
-    only on the table prepared once and kept: the zero-padded table, the kernel's taps and, per
-    window shape, the gather pattern (Lanczos kernel: each pixel needs ``2 ceil(a)`` samples per
-    axis) or the sliding kernel rows (plain sinc: every sample). Build one per table and reuse
-    it; the model and its derivatives are exactly those of `render`."""
+    only on the table prepared once and kept: per window shape, the zero-padded table and a
+    strided view of it (Lanczos kernel: each pixel needs ``2 ceil(a)`` samples per axis), or the
+    sliding kernel rows (plain sinc: every sample). Build one per table and reuse it; the model
+    and its derivatives are exactly those of `render`."""
 
     def __init__(self, epsf: SampledEpsf) -> None:
         m = round(1.0 / epsf.spacing_px)
@@ -200,8 +200,8 @@ class ShiftFitter:
         self._shapes: dict[tuple[int, int], tuple] = {}
 
     def _prepared(self, h: int, w: int) -> tuple:
-        """Per window shape: padded flat table and its gather pattern (Lanczos), or the square
-        zero-padded table and the sample offsets of the sliding kernel rows (plain sinc)."""
+        """Per window shape: the padded table's strided view, row offsets and base bounds
+        (Lanczos), or the square zero-padded table and the sliding kernel's samples (plain sinc)."""
         key = (h, w)
         if key in self._shapes:
             return self._shapes[key]
@@ -290,7 +290,6 @@ class ShiftFitter:
             g = t2.reshape(n, h, 2, w, 2).transpose(0, 1, 3, 2, 4).reshape(n, h * w, 4)
         g[:, :, 3] = 1.0
         return g
-        return g
 
     def fit(
         self,
@@ -364,7 +363,7 @@ class ShiftFitter:
             ridge = hess[:, 3:, 3:] * 1e-12  # 1e-12 of the weight sum: an empty window stays finite
             inv = np.linalg.inv(hess + ridge * _EYE4)
             c = inv @ (gwt @ d_k)  # [n, 4, 1]: (flux, flux dsx, flux dsy, background)
-            raw = np.minimum(np.maximum(c[:, 1:3, 0] / c[:, :1, 0], -0.5), 0.5)
+            raw = np.fmin(np.fmax(c[:, 1:3, 0] / c[:, :1, 0], -0.5), 0.5)  # NaN: -0.5
             if it:
                 # A step that reverses the previous one on an axis (Gauss-Newton overshooting
                 # on noisy data, or weights and shift feeding each other) is cut to the secant
