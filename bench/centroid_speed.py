@@ -144,12 +144,10 @@ def photutils_peer(ref, win, tx, ty, noise):
     phot = PSFPhotometry(psf, fit_shape=(7, 7), aperture_radius=2.5)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        t0 = time.perf_counter()
-        tab = phot(mosaic, mask=mask, error=err, init_params=init)
-        dt = (time.perf_counter() - t0) / n
+        wall, cpu, tab = timed(lambda: phot(mosaic, mask=mask, error=err, init_params=init))
     x = np.asarray(tab["x_fit"]) - col_off + ref.centroid_x_px
     y = np.asarray(tab["y_fit"]) - row_off + ref.centroid_y_px
-    return dt, rms_err(x, y, tx, ty)
+    return wall / n, cpu / n, rms_err(x, y, tx, ty)
 
 
 def main() -> None:
@@ -207,10 +205,12 @@ def main() -> None:
                 res.x_px[:n_peer], res.y_px[:n_peer], tx[:n_peer], ty[:n_peer]
             ),
         }
-    peer_s, peer_err = photutils_peer(ref, win[:n_peer], tx[:n_peer], ty[:n_peer], noise)
+    peer_s, peer_cpu_s, peer_err = photutils_peer(
+        ref, win[:n_peer], tx[:n_peer], ty[:n_peer], noise
+    )
     rows["photutils PSFPhotometry"] = {
         "batch_us": peer_s * 1e6,
-        "batch_cpu_us": float("nan"),
+        "batch_cpu_us": peer_cpu_s * 1e6,
         "single_us": float("nan"),
         "single_cpu_us": float("nan"),
         "not_ok": 0,
@@ -244,6 +244,7 @@ def main() -> None:
     res_us = rows["resampling"]["batch_us"]
     mod_us = rows["epsf_model"]["batch_us"]
     single_max = max(rows[k]["single_us"] for k in ("resampling", "epsf_model"))
+    peer_cpu_us = peer_cpu_s * 1e6
     summary = {
         "n_stars": n,
         "rows": rows,
@@ -257,6 +258,8 @@ def main() -> None:
         "scurve_target_3s_met": scurve_s <= 3.0,
         "speedup_vs_photutils": peer_s * 1e6 / res_us,
         "epsf_model_speedup_vs_photutils": peer_s * 1e6 / mod_us,
+        "speedup_vs_photutils_cpu": peer_cpu_us / rows["resampling"]["batch_cpu_us"],
+        "epsf_model_speedup_vs_photutils_cpu": peer_cpu_us / rows["epsf_model"]["batch_cpu_us"],
         "speedup_target_100x_met": min(peer_s * 1e6 / res_us, peer_s * 1e6 / mod_us) >= 100.0,
         "resampling_at_least_as_accurate_as_photutils": rows["resampling (weighted)"][
             "rms_err_peer_subset_px"
