@@ -12,6 +12,8 @@ exit status; tracebacks are only for bugs. Commands:
   station runs DIR                           list runs with their status
   station analyze RUN                        recompute results from a run's raw data
   station import --frames --poses --config --out --procedure   recorded frames -> a run
+  station import --hdf5 FILE --out RUN       a run exported as HDF5 -> its run directory
+  station export RUN --format hdf5|fits-run|frames [--out]   a run -> one file (or frames)
   station report RUN                         write the report of a run
   station demo --out DIR                     the main job on both simulated benches
 """
@@ -439,43 +441,62 @@ def analyze(
 @click.option(
     "--frames",
     "frames_dir",
-    required=True,
     type=click.Path(path_type=Path),
     help="folder of the recorded frames (16-bit TIFF, FITS or .npy)",
 )
 @click.option(
     "--poses",
     "poses_csv",
-    required=True,
     type=click.Path(path_type=Path),
     help="CSV of stage poses, one row per frame (docs/import.md)",
 )
 @click.option(
     "--config",
     "config_file",
-    required=True,
     type=click.Path(path_type=Path),
     help="bench config the frames were taken with",
 )
 @click.option(
+    "--hdf5",
+    "hdf5_file",
+    type=click.Path(path_type=Path),
+    help="a run exported by `station export RUN --format hdf5` (instead of the four above)",
+)
+@click.option(
     "--out", "out_dir", required=True, type=click.Path(path_type=Path), help="run directory"
 )
-@click.option("--procedure", required=True, help="procedure whose analysis the data are for")
+@click.option("--procedure", help="procedure whose analysis the data are for")
 @click.option("-p", "--param", "params", multiple=True, help="procedure parameter KEY=VALUE")
 @click.option("--no-report", is_flag=True, help="do not write the report at the end")
 def import_frames(
-    frames_dir: Path,
-    poses_csv: Path,
-    config_file: Path,
+    frames_dir: Path | None,
+    poses_csv: Path | None,
+    config_file: Path | None,
+    hdf5_file: Path | None,
     out_dir: Path,
-    procedure: str,
+    procedure: str | None,
     params: tuple[str, ...],
     no_report: bool,
 ) -> None:
-    """Turn externally recorded frames and their stage poses into a run, and analyse it."""
+    """Turn externally recorded frames and their stage poses into a run, and analyse it;
+    or restore a run exported as one HDF5 file (--hdf5 FILE --out RUN)."""
     from station.app.importer import import_run
     from station.errors import AnalysisError
 
+    frame_options = {"--frames": frames_dir, "--poses": poses_csv, "--config": config_file}
+    frame_options |= {"--procedure": procedure}
+    if hdf5_file is not None:
+        _import_hdf5(
+            hdf5_file, out_dir, [k for k, v in frame_options.items() if v] + ["-p"] * bool(params)
+        )
+        if not no_report:
+            from station.app.runner import write_report_safely
+
+            write_report_safely(out_dir)
+        return
+    missing = [key for key, value in frame_options.items() if value is None]
+    if missing:
+        raise ConfigError([f"{key}: required (or give --hdf5 FILE)" for key in missing], "cli")
     outcome = import_run(
         frames_dir,
         poses_csv,
@@ -494,6 +515,65 @@ def import_frames(
             f"are kept: fix the parameters and run `station analyze {outcome.run_dir}`"
         )
     click.echo(f"results written to {outcome.run_dir / 'results.json'}")
+
+
+def _import_hdf5(hdf5_file: Path, out_dir: Path, extra: list[str]) -> None:
+    """`station import --hdf5`: restore the exported run as it was (results included)."""
+    from station.run_hdf5 import restore_hdf5
+
+    if extra:
+        raise ConfigError(
+            [
+                f"{key}: not used with --hdf5 (the file holds config, procedure and params)"
+                for key in extra
+            ],
+            "cli",
+        )
+    run = restore_hdf5(hdf5_file, out_dir)
+    click.echo(f"restored {run.n_steps} steps of run {run.run_id} into {run.path}")
+    click.echo(f"results as exported; `station analyze {run.path}` recomputes them")
+
+
+@main.command("export")
+@click.argument("run_dir", type=click.Path(path_type=Path))
+@click.option(
+    "--format",
+    "fmt",
+    required=True,
+    type=click.Choice(["hdf5", "fits-run", "frames"]),
+    help="hdf5: the whole run in one file; fits-run: one FITS file, one HDU per step; "
+    "frames: one file per frame + poses.csv (the input of `station import`)",
+)
+@click.option(
+    "--out",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="output file (a folder for frames); default RUN.h5, RUN.fits or RUN-frames beside RUN",
+)
+@click.option(
+    "--frame-format",
+    default="npy",
+    type=click.Choice(["npy", "tiff", "fits"]),
+    help="file type of each frame with --format frames",
+)
+def export(run_dir: Path, fmt: str, out: Path | None, frame_format: str) -> None:
+    """Write RUN_DIR as one file that travels (docs/run-format.md) or as importable frames."""
+    run_dir = Path(run_dir)
+    suffix = {"hdf5": ".h5", "fits-run": ".fits", "frames": "-frames"}[fmt]
+    out = out if out is not None else run_dir.parent / f"{run_dir.resolve().name}{suffix}"
+    if fmt == "hdf5":
+        from station.run_hdf5 import export_hdf5
+
+        written = export_hdf5(run_dir, out)
+    elif fmt == "fits-run":
+        from station.run_fits import export_fits_run
+
+        written = export_fits_run(run_dir, out)
+    else:
+        from station.app.importer import export_run_frames
+
+        written = export_run_frames(run_dir, out, file_format=frame_format)
+    click.echo(f"exported {run_dir} to {written}")
 
 
 @main.command("report")

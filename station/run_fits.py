@@ -1,0 +1,167 @@
+"""The one-file FITS run (`station export RUN --format fits-run`): a primary HDU with the run
+header and one image HDU per step (``uint16 [frame, row, col]`` cube) whose header cards hold
+the pose, exposure, window, times and collimator state, for astronomy tools (astropy, ds9).
+
+Not to be confused with the *frames* export (`export_run_frames` in station/app/importer.py,
+`station export --format frames`): one FITS/TIFF/.npy file per frame plus a poses CSV, the
+input format of `station import`. Cards in docs/run-format.md ("One-file FITS run").
+
+Each step HDU also carries ``STEPJSON``, the step record exactly as stored in the step file
+(with the frame timestamps), so `read_fits_run` gives back the `StepRecord`s. Written one step
+at a time (`astropy.io.fits.StreamingHDU`) into a temp name renamed when complete.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from astropy.io import fits
+
+from station.devices import STAGE_AXES
+from station.errors import RunFileError
+from station.run_hdf5 import AXIS_UNITS, exportable_run, written_atomically
+from station.runfile import Run, StepRecord, dumps, software_versions, utc_now_iso
+
+FITS_RUN_FORMAT = "star-calibration-station/fits-run"
+FITS_RUN_FORMAT_VERSION = 1
+# Cards every step HDU must have for `read_fits_run`.
+STEP_CARDS: tuple[str, ...] = ("STEP", "LABEL", "EXPTIME", "STEPJSON")
+
+
+def export_fits_run(run_dir: str | Path, out: str | Path) -> Path:
+    """Write run `run_dir` as one FITS file `out` (refused if `out` exists); return `out`."""
+    run = exportable_run(run_dir, out)
+    with written_atomically(out) as tmp:
+        fits.PrimaryHDU(header=_primary_header(run)).writeto(tmp)
+        for record in run.steps():  # one step in memory at a time
+            hdu = fits.StreamingHDU(tmp, _step_header(record))
+            hdu.write((record.frames ^ np.uint16(0x8000)).view(np.int16))  # BZERO = 32768
+            hdu.close()
+    return Path(out)
+
+
+def _primary_header(run: Run) -> fits.Header:
+    header = run.header
+    cards = fits.Header()
+    cards["ORIGIN"] = ("star-calibration-station", "software that wrote the file")
+    cards["DATE"] = (utc_now_iso()[:19], "[UTC] file written")
+    cards["DATE-OBS"] = (str(header.get("created_utc", ""))[:19], "[UTC] run created")
+    cards["OBSERVER"] = (_card_value(str(header.get("operator", ""))), "operator")
+    cards["INSTRUME"] = (_card_value(str(header.get("bench_name", ""))), "bench name")
+    cards["RUNFMT"] = (FITS_RUN_FORMAT, "file format")
+    cards["RUNFMTV"] = (FITS_RUN_FORMAT_VERSION, "file format version")
+    cards["RUNID"] = (run.run_id, "run id")
+    cards["PROCEDUR"] = (run.procedure_name, "procedure")
+    cards["RUNSTAT"] = (run.status(), "run status when exported")
+    cards["NSTEPS"] = (run.n_steps, "number of step HDUs that follow")
+    cards["HIERARCH SENSOR_SERIAL"] = (_card_value(str(header.get("sensor_serial", ""))), "")
+    cards["HIERARCH CONFIG_SHA256"] = (str(header.get("config_sha256", "")), "of CONFIG")
+    cards["SOFTWARE"] = (dumps(software_versions()), "JSON: versions of the exporter")
+    cards["RUNJSON"] = (dumps(header), "JSON: run.json")
+    cards["CONFIG"] = (json.dumps(run.config_text()), "JSON string: config.toml")
+    return cards
+
+
+def _step_header(record: StepRecord) -> fits.Header:
+    n, rows, cols = record.frames.shape
+    cards = fits.Header()
+    for key, value, comment in (
+        ("XTENSION", "IMAGE", "image extension"),
+        ("BITPIX", 16, "16-bit integers"),
+        ("NAXIS", 3, "frame cube"),
+        ("NAXIS1", cols, "[px] window width (columns)"),
+        ("NAXIS2", rows, "[px] window height (rows)"),
+        ("NAXIS3", n, "frames"),
+        ("PCOUNT", 0, ""),
+        ("GCOUNT", 1, ""),
+        ("BSCALE", 1, ""),
+        ("BZERO", 32768, "unsigned 16-bit counts"),
+        ("EXTNAME", f"STEP{record.index:06d}", "step HDU"),
+        ("BUNIT", "adu", "detector counts"),
+        ("STEP", record.index, "step index (1-based)"),
+        ("LABEL", record.label, "step label"),
+        ("ROLE", str(record.meta.get("role", "")), "step role"),
+        ("EXPTIME", record.exposure_ms / 1e3, "[s] exposure time (read back)"),
+        ("TSTART", record.t_start_s, "[s] bench clock at the step's start"),
+        ("TSTOP", record.t_end_s, "[s] bench clock at the step's end"),
+        ("ROICOL0", record.roi.col0, "[px] sensor column of the window's first column"),
+        ("ROIROW0", record.roi.row0, "[px] sensor row of the window's first row"),
+    ):
+        cards[key] = (_card_value(value), comment)
+    for prefix, pose, what in (
+        ("POS", record.pose_readback, "read-back"),
+        ("CMD", record.pose_commanded or {}, "commanded"),
+    ):
+        for axis in STAGE_AXES:
+            if axis in pose:
+                unit = AXIS_UNITS[axis]
+                cards[f"{prefix}_{axis}"] = (float(pose[axis]), f"[{unit}] stage {axis} {what}")
+    for key, value in record.collimator.items():
+        if isinstance(value, (bool, int, float, str)):
+            cards[f"HIERARCH COLLIMATOR {key.upper()}"] = (_card_value(value), "read back")
+    step = {"info": record.info(), "timestamps_s": record.timestamps_s}
+    cards["STEPJSON"] = (dumps(step), "JSON: the step record and frame timestamps [s]")
+    return cards
+
+
+def _card_value(value: Any) -> Any:
+    """FITS cards hold ASCII and no NaN: other characters are escaped, NaN is undefined."""
+    if isinstance(value, str):
+        return value.encode("ascii", "backslashreplace").decode("ascii")
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
+def read_fits_run(path: str | Path) -> tuple[dict[str, Any], str, Iterator[StepRecord]]:
+    """The run header, config text and steps (read one at a time) of a one-file FITS run.
+
+    A file that is not one, or a step HDU without the cards `STEP_CARDS`, raises
+    `RunFileError` naming the file and the HDU.
+    """
+    path = Path(path)
+    try:
+        with fits.open(path, lazy_load_hdus=True) as hdus:
+            primary = hdus[0].header
+    except (OSError, ValueError) as exc:
+        raise RunFileError(f"{path} is not a readable FITS file ({exc})") from None
+    if primary.get("RUNFMT") != FITS_RUN_FORMAT:
+        raise RunFileError(
+            f"{path} is a FITS file but not a one-file FITS run (primary card RUNFMT is "
+            f"{primary.get('RUNFMT')!r}, expected {FITS_RUN_FORMAT!r}); write one with "
+            "`station export RUN --format fits-run`"
+        )
+    missing = [key for key in ("NSTEPS", "RUNJSON", "CONFIG") if key not in primary]
+    if missing:
+        raise RunFileError(f"{path}: the primary HDU lacks the cards {', '.join(missing)}")
+    header = json.loads(primary["RUNJSON"])
+    return header, json.loads(primary["CONFIG"]), _steps(path, int(primary["NSTEPS"]))
+
+
+def _steps(path: Path, n_steps: int) -> Iterator[StepRecord]:
+    with fits.open(path, lazy_load_hdus=True, memmap=True) as hdus:
+        for index in range(1, n_steps + 1):
+            try:
+                hdu = hdus[index]
+            except IndexError:
+                raise RunFileError(
+                    f"{path}: NSTEPS says {n_steps} steps, the file ends after {index - 1}"
+                ) from None
+            missing = [key for key in STEP_CARDS if key not in hdu.header]
+            if missing:
+                raise RunFileError(
+                    f"{path}: HDU {index} ({hdu.name}) lacks the cards {', '.join(missing)}; "
+                    "it is not a step of a one-file FITS run"
+                )
+            step = json.loads(hdu.header["STEPJSON"])
+            frames = np.array(hdu.data, dtype=np.uint16)
+            yield StepRecord.from_info(
+                step["info"], frames, np.asarray(step["timestamps_s"], dtype=np.float64)
+            )
+
+
+__all__ = ["FITS_RUN_FORMAT", "STEP_CARDS", "export_fits_run", "read_fits_run"]

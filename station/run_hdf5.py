@@ -1,0 +1,320 @@
+"""One-file HDF5 copy of a run directory: `station export RUN --format hdf5` writes it,
+`station import --hdf5 FILE --out RUN` restores the run directory from it.
+
+The file mirrors the run directory (layout and units in docs/run-format.md, "Run files that
+travel"): ``/run.json``, ``/config.toml``, ``/events.jsonl``, ``/results.json`` as text,
+``/results/<name>/<key>`` the result arrays, ``/devices/<name>`` the device logs as bytes and
+``/steps/NNNNNN`` one group per step with its frames, timestamps, poses and collimator state.
+Each step group's ``info_json`` attribute is the step record exactly as stored in the step
+file; the typed datasets and attributes beside it are the same values for other tools.
+
+Export reads and writes one step at a time (memory holds one step's frames, whatever the
+number of steps), into a temp name renamed when complete: a file under its final name is
+whole. Restore checks signature, format and every step before the run directory gets its
+final name, so bad input never leaves a half-restored run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from station.devices import STAGE_AXES
+from station.errors import RunFileError
+from station.runfile import (
+    CONFIG_FILE,
+    EVENTS_FILE,
+    HEADER_FILE,
+    RESULTS_FILE,
+    Run,
+    StepRecord,
+    atomic_write_text,
+    dumps,
+    run_path,
+    software_versions,
+    utc_now_iso,
+)
+
+HDF5_FORMAT = "star-calibration-station/run-hdf5"
+HDF5_FORMAT_VERSION = 1
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+AXIS_UNITS: dict[str, str] = {"X": "mm", "Y": "mm", "Z": "mm", "U": "deg", "V": "deg", "W": "deg"}
+_FILE_NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-")
+
+
+# --------------------------------------------------------------------------- shared by exports
+def exportable_run(run_dir: str | Path, out: str | Path) -> Run:
+    """The run to export; refuses a run being written and an existing output file."""
+    run = Run.open(run_dir)
+    if run.status() == "running":
+        raise RunFileError(
+            f"{run.path} is being written by a running process; export it when it has stopped"
+        )
+    if Path(out).exists():
+        raise RunFileError(f"{out} exists; give another --out or remove the file")
+    return run
+
+
+@contextmanager
+def written_atomically(out: str | Path) -> Iterator[Path]:
+    """Yield a temp path beside `out`; rename it to `out` on success, remove it on error."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    try:
+        yield tmp
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def pose_vector(pose: dict[str, float] | None) -> np.ndarray:
+    """Pose as float64 ``[X, Y, Z, U, V, W]`` (mm, deg); NaN for an axis not given."""
+    pose = pose or {}
+    return np.array([float(pose.get(axis, np.nan)) for axis in STAGE_AXES], dtype=np.float64)
+
+
+# --------------------------------------------------------------------------- export
+def export_hdf5(run_dir: str | Path, out: str | Path) -> Path:
+    """Write run `run_dir` as one HDF5 file `out` (refused if `out` exists); return `out`."""
+    run = exportable_run(run_dir, out)
+    with written_atomically(out) as tmp, h5py.File(tmp, "w") as f:
+        f.attrs["format"] = HDF5_FORMAT
+        f.attrs["format_version"] = HDF5_FORMAT_VERSION
+        f.attrs["run_id"] = run.run_id
+        f.attrs["procedure"] = run.procedure_name
+        f.attrs["status"] = run.status()
+        f.attrs["exported_utc"] = utc_now_iso()
+        f.attrs["exported_by"] = dumps(software_versions())
+        f.attrs["source_dir"] = str(run.path.resolve())
+        _text(f, HEADER_FILE, (run.path / HEADER_FILE).read_text(encoding="utf-8"))
+        _text(f, CONFIG_FILE, run.config_text())
+        events = run.events_path
+        _text(f, EVENTS_FILE, events.read_text(encoding="utf-8") if events.exists() else "")
+        results = run.results_path
+        _text(f, RESULTS_FILE, results.read_text(encoding="utf-8") if results.exists() else "")
+        arrays = f.create_group("results")
+        for path in sorted(run.results_dir.glob("*.npz")):
+            group = arrays.create_group(path.stem)
+            for key, value in run.load_array(path.stem).items():
+                group.create_dataset(key, data=value)
+        devices = f.create_group("devices")
+        for path in sorted(p for p in run.devices_dir.glob("*") if p.is_file()):
+            data = devices.create_dataset(path.name, data=np.frombuffer(path.read_bytes(), "u1"))
+            data.attrs["content"] = "bytes of the device log file (UTF-8 text)"
+        steps = f.create_group("steps")
+        n_frames = 0
+        for record in run.steps():  # one step in memory at a time
+            _write_step(steps, record)
+            n_frames += record.n_frames
+        f.attrs["n_steps"] = run.n_steps
+        f.attrs["n_frames"] = n_frames
+    return Path(out)
+
+
+def _text(f: h5py.File, name: str, text: str) -> None:
+    f.create_dataset(name, data=text, dtype=h5py.string_dtype("utf-8"))
+
+
+def _write_step(steps: h5py.Group, record: StepRecord) -> None:
+    group = steps.create_group(f"{record.index:06d}")
+    group.attrs["info_json"] = dumps(record.info())
+    group.attrs["index"] = record.index
+    group.attrs["label"] = record.label
+    group.attrs["role"] = str(record.meta.get("role", ""))
+    group.attrs["exposure_ms"] = record.exposure_ms
+    group.attrs["t_start_s"] = record.t_start_s
+    group.attrs["t_end_s"] = record.t_end_s
+    roi = record.roi
+    group.attrs["roi_px"] = np.array([roi.col0, roi.row0, roi.width, roi.height], dtype=np.int64)
+    n, rows, cols = record.frames.shape
+    frames = group.create_dataset(
+        "frames", data=record.frames, chunks=(1, rows, cols) if n else None
+    )
+    frames.attrs["unit"] = "adu"
+    frames.attrs["axes"] = ["frame", "row", "col"]
+    timestamps = group.create_dataset(
+        "timestamps_s", data=np.asarray(record.timestamps_s, dtype=np.float64)
+    )
+    timestamps.attrs["unit"] = "s"
+    for name, pose in (
+        ("pose_commanded", record.pose_commanded),
+        ("pose_readback", record.pose_readback),
+    ):
+        data = group.create_dataset(name, data=pose_vector(pose))
+        data.attrs["axes"] = list(STAGE_AXES)
+        data.attrs["unit"] = [AXIS_UNITS[a] for a in STAGE_AXES]
+    collimator = group.create_group("collimator")
+    for key, value in record.collimator.items():
+        scalar = isinstance(value, (bool, int, float, str))
+        collimator.attrs[key] = value if scalar else dumps(value)
+
+
+# --------------------------------------------------------------------------- restore
+def is_hdf5(path: str | Path) -> bool:
+    """Whether `path` starts with the HDF5 signature."""
+    try:
+        with open(path, "rb") as stream:
+            return stream.read(len(HDF5_SIGNATURE)) == HDF5_SIGNATURE
+    except OSError:
+        return False
+
+
+@contextmanager
+def open_hdf5_run(path: str | Path) -> Iterator[h5py.File]:
+    """Open a run export for reading; a file that is not one raises `RunFileError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise RunFileError(f"HDF5 file {path} not found; give the file `station export` wrote")
+    if not is_hdf5(path):
+        raise RunFileError(
+            f"{path} is not an HDF5 file (no HDF5 signature at its start); give a file "
+            "written by `station export RUN --format hdf5`"
+        )
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise RunFileError(
+            f"{path} is an unreadable HDF5 file ({exc}); it is truncated or damaged (an "
+            "incomplete copy?): copy or export it again"
+        ) from None
+    with f:
+        found = f.attrs.get("format")
+        if found != HDF5_FORMAT:
+            raise RunFileError(
+                f"{path} is an HDF5 file but not a run export of this station (root attribute "
+                f"format is {found!r}, expected {HDF5_FORMAT!r}); export runs with "
+                "`station export RUN --format hdf5`"
+            )
+        version = int(f.attrs.get("format_version", 0))
+        if version > HDF5_FORMAT_VERSION:
+            raise RunFileError(
+                f"{path} is run export format {version}, newer than this station reads "
+                f"({HDF5_FORMAT_VERSION}); update the station software"
+            )
+        yield f
+
+
+def restore_hdf5(path: str | Path, out: str | Path) -> Run:
+    """Rebuild the run directory `out` from the run export `path`; return the restored run.
+
+    Header, config, event log, steps, results, result arrays and device logs come back as
+    they were exported (the header gains ``imported_from``; the log an ``imported`` event).
+    `out` may not leave its parent folder and must not hold anything. The run is built under a
+    temp name and renamed when complete, so a damaged file leaves nothing behind.
+    """
+    path, out = Path(path), Path(out)
+    run_dir = run_path(out.parent, out.name)
+    if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
+        raise RunFileError(f"{run_dir} exists and is not an empty folder; choose another --out")
+    tmp = run_dir.with_name(f".{run_dir.name}.tmp-{os.getpid()}")
+    try:
+        with open_hdf5_run(path) as f:
+            _restore_into(f, path, tmp)
+        os.replace(tmp, run_dir)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return Run.open(run_dir)
+
+
+def _restore_into(f: h5py.File, path: Path, tmp: Path) -> None:
+    header = json.loads(_read_text(f, path, HEADER_FILE))
+    imported_from = {
+        "hdf5": str(path.resolve()),
+        "exported_utc": str(f.attrs.get("exported_utc", "")),
+        "source_dir": str(f.attrs.get("source_dir", "")),
+    }
+    config_text = _read_text(f, path, CONFIG_FILE)
+    run = Run.create(tmp, {**header, "imported_from": imported_from}, config_text)
+    atomic_write_text(run.events_path, _read_text(f, path, EVENTS_FILE))
+    results = _read_text(f, path, RESULTS_FILE)
+    if results:
+        atomic_write_text(run.results_path, results)
+    for name, group in _member(f, path, "results").items():
+        run.save_array(name, **{key: _read(data, path) for key, data in group.items()})
+    for name, data in _member(f, path, "devices").items():
+        if not set(name) <= _FILE_NAME_CHARS or name.startswith("."):
+            raise RunFileError(f"{path}: device log name {name!r} is not a plain file name")
+        (run.devices_dir / name).write_bytes(_read(data, path).tobytes())
+    steps = _member(f, path, "steps")
+    n_steps = int(f.attrs.get("n_steps", -1))
+    names = sorted(steps)
+    if names != [f"{k:06d}" for k in range(1, n_steps + 1)]:
+        raise RunFileError(
+            f"{path}: the file says {n_steps} steps but holds step groups "
+            f"{names[:3]}{'...' if len(names) > 3 else ''}; the export is incomplete: export "
+            "the run again"
+        )
+    for name in names:  # one step in memory at a time
+        run.write_step(_read_step(steps[name], path))
+    with run.open_event_log() as log:
+        log.append("imported", source=str(path.resolve()), n_steps=n_steps)
+
+
+def _member(group: h5py.Group, path: Path, name: str) -> Any:
+    try:
+        return group[name]
+    except KeyError:
+        raise RunFileError(
+            f"{path}: {group.name.rstrip('/')}/{name} is missing; the file is not a complete run "
+            "export: export the run again"
+        ) from None
+
+
+def _read(data: h5py.Dataset, path: Path) -> np.ndarray:
+    try:
+        return data[()]
+    except OSError as exc:
+        raise RunFileError(
+            f"{path}: {data.name} is unreadable ({exc}); the file is damaged: export it again"
+        ) from None
+
+
+def _read_text(f: h5py.File, path: Path, name: str) -> str:
+    data = _member(f, path, name)
+    try:
+        return data.asstr()[()]
+    except (OSError, TypeError) as exc:
+        raise RunFileError(f"{path}: /{name} is not readable text ({exc})") from None
+
+
+def _read_step(group: h5py.Group, path: Path) -> StepRecord:
+    where = f"{path}: step {group.name}"
+    try:
+        info = json.loads(group.attrs["info_json"])
+    except (KeyError, json.JSONDecodeError) as exc:
+        raise RunFileError(f"{where} has no valid info_json attribute ({exc})") from None
+    frames = _read(_member(group, path, "frames"), path)
+    timestamps_s = _read(_member(group, path, "timestamps_s"), path)
+    if frames.dtype != np.uint16 or frames.ndim != 3 or timestamps_s.shape != frames.shape[:1]:
+        raise RunFileError(
+            f"{where}: frames {frames.dtype} {frames.shape} with {timestamps_s.shape} timestamps; "
+            "a step holds uint16 [n, rows, cols] frames and n timestamps"
+        )
+    try:
+        return StepRecord.from_info(info, frames, timestamps_s)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise RunFileError(f"{where}: info_json lacks {exc}; the export is damaged") from None
+
+
+__all__ = [
+    "HDF5_FORMAT",
+    "HDF5_FORMAT_VERSION",
+    "export_hdf5",
+    "exportable_run",
+    "is_hdf5",
+    "open_hdf5_run",
+    "pose_vector",
+    "restore_hdf5",
+    "written_atomically",
+]
