@@ -106,7 +106,7 @@ def export_hdf5(run_dir: str | Path, out: str | Path) -> Path:
         for path in sorted(run.results_dir.glob("*.npz")):
             group = arrays.create_group(path.stem)
             for key, value in run.load_array(path.stem).items():
-                group.create_dataset(key, data=value)
+                _write_array(group, key, value)
         devices = f.create_group("devices")
         for path in sorted(p for p in run.devices_dir.glob("*") if p.is_file()):
             data = devices.create_dataset(path.name, data=np.frombuffer(path.read_bytes(), "u1"))
@@ -119,6 +119,23 @@ def export_hdf5(run_dir: str | Path, out: str | Path) -> Path:
         f.attrs["n_steps"] = run.n_steps
         f.attrs["n_frames"] = n_frames
     return Path(out)
+
+
+def _write_array(group: h5py.Group, key: str, value: np.ndarray) -> None:
+    """A result array; numpy text arrays (``<U``) are stored as UTF-8 strings."""
+    if value.dtype.kind == "U":
+        data = group.create_dataset(key, data=value.astype(object), dtype=h5py.string_dtype())
+        data.attrs["numpy_dtype"] = value.dtype.str
+    else:
+        group.create_dataset(key, data=value)
+
+
+def _read_array(data: h5py.Dataset, path: Path) -> np.ndarray:
+    raw = _read(data, path)
+    if "numpy_dtype" in data.attrs:  # UTF-8 bytes back to a numpy text array
+        text = np.char.decode(np.asarray(raw, dtype=bytes), "utf-8")
+        return text.astype(str(data.attrs["numpy_dtype"]))
+    return raw
 
 
 def _text(f: h5py.File, name: str, text: str) -> None:
@@ -241,7 +258,7 @@ def _restore_into(f: h5py.File, path: Path, tmp: Path) -> None:
     if results:
         atomic_write_text(run.results_path, results)
     for name, group in _member(f, path, "results").items():
-        run.save_array(name, **{key: _read(data, path) for key, data in group.items()})
+        run.save_array(name, **{key: _read_array(data, path) for key, data in group.items()})
     for name, data in _member(f, path, "devices").items():
         if not set(name) <= _FILE_NAME_CHARS or name.startswith("."):
             raise RunFileError(f"{path}: device log name {name!r} is not a plain file name")
@@ -271,7 +288,8 @@ def _member(group: h5py.Group, path: Path, name: str) -> Any:
         ) from None
 
 
-def _read(data: h5py.Dataset, path: Path) -> np.ndarray:
+def _read(data: h5py.Dataset, path: Path) -> Any:
+    """All of dataset `data`; a damaged dataset raises `RunFileError`."""
     try:
         return data[()]
     except OSError as exc:
