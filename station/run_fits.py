@@ -38,7 +38,7 @@ def export_fits_run(run_dir: str | Path, out: str | Path) -> Path:
     with written_atomically(out) as tmp:
         fits.PrimaryHDU(header=_primary_header(run)).writeto(tmp)
         for record in run.steps():  # one step in memory at a time
-            hdu = fits.StreamingHDU(tmp, _step_header(record))
+            hdu = fits.StreamingHDU(str(tmp), _step_header(record))
             hdu.write((record.frames ^ np.uint16(0x8000)).view(np.int16))  # BZERO = 32768
             hdu.close()
     return Path(out)
@@ -143,7 +143,7 @@ def read_fits_run(path: str | Path) -> tuple[dict[str, Any], str, Iterator[StepR
 
 
 def _steps(path: Path, n_steps: int) -> Iterator[StepRecord]:
-    with fits.open(path, lazy_load_hdus=True, memmap=True) as hdus:
+    with fits.open(path, lazy_load_hdus=True, memmap=False) as hdus:
         for index in range(1, n_steps + 1):
             try:
                 hdu = hdus[index]
