@@ -178,12 +178,19 @@ def _write_step(steps: h5py.Group, record: StepRecord) -> None:
 
 # --------------------------------------------------------------------------- restore
 def is_hdf5(path: str | Path) -> bool:
-    """Whether `path` starts with the HDF5 signature."""
+    """Whether `path` has the HDF5 signature (at byte 0, or after a user block of 512 * 2^k)."""
     try:
         with open(path, "rb") as stream:
-            return stream.read(len(HDF5_SIGNATURE)) == HDF5_SIGNATURE
+            size = os.fstat(stream.fileno()).st_size
+            offset = 0
+            while offset + len(HDF5_SIGNATURE) <= size:
+                stream.seek(offset)
+                if stream.read(len(HDF5_SIGNATURE)) == HDF5_SIGNATURE:
+                    return True
+                offset = max(512, 2 * offset)
     except OSError:
         return False
+    return False
 
 
 @contextmanager
@@ -194,7 +201,7 @@ def open_hdf5_run(path: str | Path) -> Iterator[h5py.File]:
         raise RunFileError(f"HDF5 file {path} not found; give the file `station export` wrote")
     if not is_hdf5(path):
         raise RunFileError(
-            f"{path} is not an HDF5 file (no HDF5 signature at its start); give a file "
+            f"{path} is not an HDF5 file (no HDF5 signature); give a file "
             "written by `station export RUN --format hdf5`"
         )
     try:

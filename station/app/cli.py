@@ -483,17 +483,18 @@ def import_frames(
     from station.app.importer import import_run
     from station.errors import AnalysisError
 
-    frame_options = {"--frames": frames_dir, "--poses": poses_csv, "--config": config_file}
-    frame_options |= {"--procedure": procedure}
+    frame_options = {
+        "--frames": frames_dir,
+        "--poses": poses_csv,
+        "--config": config_file,
+        "--procedure": procedure,
+        "-p": params or None,
+    }
     if hdf5_file is not None:
-        _import_hdf5(
-            hdf5_file, out_dir, [k for k, v in frame_options.items() if v] + ["-p"] * bool(params)
-        )
-        if not no_report:
-            from station.app.runner import write_report_safely
-
-            write_report_safely(out_dir)
+        extra = [key for key, value in frame_options.items() if value is not None]
+        _import_hdf5(hdf5_file, out_dir, extra, report=not no_report)
         return
+    del frame_options["-p"]
     missing = [key for key, value in frame_options.items() if value is None]
     if missing:
         raise ConfigError([f"{key}: required (or give --hdf5 FILE)" for key in missing], "cli")
@@ -517,8 +518,9 @@ def import_frames(
     click.echo(f"results written to {outcome.run_dir / 'results.json'}")
 
 
-def _import_hdf5(hdf5_file: Path, out_dir: Path, extra: list[str]) -> None:
+def _import_hdf5(hdf5_file: Path, out_dir: Path, extra: list[str], *, report: bool) -> None:
     """`station import --hdf5`: restore the exported run as it was (results included)."""
+    from station.app.runner import write_report_safely
     from station.run_hdf5 import restore_hdf5
 
     if extra:
@@ -530,6 +532,8 @@ def _import_hdf5(hdf5_file: Path, out_dir: Path, extra: list[str]) -> None:
             "cli",
         )
     run = restore_hdf5(hdf5_file, out_dir)
+    if report:
+        write_report_safely(run.path)
     click.echo(f"restored {run.n_steps} steps of run {run.run_id} into {run.path}")
     click.echo(f"results as exported; `station analyze {run.path}` recomputes them")
 

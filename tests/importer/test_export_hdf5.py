@@ -30,9 +30,14 @@ def original(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("original")
     config = load_config(CAO)
     return run_single(
-        "reference-psf", config, out, REFERENCE_PARAMS, name="ref", progress_mode="quiet",
+        "reference-psf",
+        config,
+        out,
+        REFERENCE_PARAMS,
+        name="ref",
+        progress_mode="quiet",
         report=False,
-    )  # fmt: skip
+    )
 
 
 @pytest.fixture(scope="module")
