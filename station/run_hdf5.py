@@ -5,7 +5,7 @@ The file mirrors the run directory (layout and units in docs/run-format.md, "Run
 travel"): ``/run.json``, ``/config.toml``, ``/events.jsonl``, ``/results.json`` as text,
 ``/results/<name>/<key>`` the result arrays, ``/devices/<name>`` the device logs as bytes and
 ``/steps/NNNNNN`` one group per step with its frames, timestamps, poses and collimator state.
-Each step group's ``info_json`` attribute is the step record exactly as stored in the step
+Each step group's ``info_json`` is the step record exactly as stored in the step
 file; the typed datasets and attributes beside it are the same values for other tools.
 
 Export reads and writes one step at a time (memory holds one step's frames, whatever the
@@ -138,13 +138,13 @@ def _read_array(data: h5py.Dataset, path: Path) -> np.ndarray:
     return raw
 
 
-def _text(f: h5py.File, name: str, text: str) -> None:
-    f.create_dataset(name, data=text, dtype=h5py.string_dtype("utf-8"))
+def _text(group: h5py.Group, name: str, text: str) -> None:
+    group.create_dataset(name, data=text, dtype=h5py.string_dtype("utf-8"))
 
 
 def _write_step(steps: h5py.Group, record: StepRecord) -> None:
     group = steps.create_group(f"{record.index:06d}")
-    group.attrs["info_json"] = dumps(record.info())
+    _text(group, "info_json", dumps(record.info()))  # a dataset: attributes stop at 64 kB
     group.attrs["index"] = record.index
     group.attrs["label"] = record.label
     group.attrs["role"] = str(record.meta.get("role", ""))
@@ -305,20 +305,20 @@ def _read(data: h5py.Dataset, path: Path) -> Any:
         ) from None
 
 
-def _read_text(f: h5py.File, path: Path, name: str) -> str:
-    data = _member(f, path, name)
+def _read_text(group: h5py.Group, path: Path, name: str) -> str:
+    data = _member(group, path, name)
     try:
         return data.asstr()[()]
     except (OSError, TypeError) as exc:
-        raise RunFileError(f"{path}: /{name} is not readable text ({exc})") from None
+        raise RunFileError(f"{path}: {data.name} is not readable text ({exc})") from None
 
 
 def _read_step(group: h5py.Group, path: Path) -> StepRecord:
     where = f"{path}: step {group.name}"
     try:
-        info = json.loads(group.attrs["info_json"])
-    except (KeyError, json.JSONDecodeError) as exc:
-        raise RunFileError(f"{where} has no valid info_json attribute ({exc})") from None
+        info = json.loads(_read_text(group, path, "info_json"))
+    except json.JSONDecodeError as exc:
+        raise RunFileError(f"{where}: info_json is not valid JSON ({exc})") from None
     frames = _read(_member(group, path, "frames"), path)
     timestamps_s = _read(_member(group, path, "timestamps_s"), path)
     if frames.dtype != np.uint16 or frames.ndim != 3 or timestamps_s.shape != frames.shape[:1]:
