@@ -1,6 +1,6 @@
-"""Peak memory of `station export` (HDF5 and one-file FITS) and of `station import --hdf5` for
-runs of 200 and 2,000 steps: flat if export and restore stream step by step (prints, asserts
-nothing).
+"""Peak memory of `station export` (HDF5 and one-file FITS), `station import --hdf5` and
+`read_fits_run` for runs of 200 and 2,000 steps: flat if they stream step by step (prints,
+asserts nothing).
 
 .venv/bin/python bench/export_memory.py [--steps 200 2000] [--frames 20] [--window-px 32]
 
@@ -65,10 +65,19 @@ def synthesise(path: Path, n_steps: int, n_frames: int, window_px: int) -> Run:
 
 def child(task: str, source: str, target: str) -> None:
     """One measurement, in this (fresh) process; prints JSON."""
-    from station.run_fits import export_fits_run
+    from station.run_fits import export_fits_run, read_fits_run
     from station.run_hdf5 import export_hdf5, restore_hdf5
 
-    call = {"hdf5": export_hdf5, "fits-run": export_fits_run, "import --hdf5": restore_hdf5}[task]
+    def read_fits(source: str, _target: str) -> None:
+        for _record in read_fits_run(source)[2]:
+            pass
+
+    call = {
+        "hdf5": export_hdf5,
+        "fits-run": export_fits_run,
+        "import --hdf5": restore_hdf5,
+        "read fits-run": read_fits,
+    }[task]
     tracemalloc.start()
     t0 = time.perf_counter()
     call(source, target)
@@ -111,6 +120,7 @@ def main() -> None:
                 ("hdf5", run.path, base / "run.h5"),
                 ("fits-run", run.path, base / "run.fits"),
                 ("import --hdf5", base / "run.h5", base / "restored"),
+                ("read fits-run", base / "run.fits", base),
             )
             for task, source, target in tasks:
                 m = measure(task, source, target)

@@ -159,6 +159,7 @@ def _steps(path: Path, n_steps: int) -> Iterator[StepRecord]:
                 )
             step = json.loads(hdu.header["STEPJSON"])
             frames = np.array(hdu.data, dtype=np.uint16)
+            del hdu.data  # astropy keeps read data: drop it, one step in memory at a time
             yield StepRecord.from_info(
                 step["info"], frames, np.asarray(step["timestamps_s"], dtype=np.float64)
             )
