@@ -9,9 +9,9 @@ Each step group's ``info_json`` is the step record exactly as stored in the step
 file; the typed datasets and attributes beside it are the same values for other tools.
 
 Export reads and writes one step at a time (memory holds one step's frames, whatever the
-number of steps), into a temp name renamed when complete: a file under its final name is
-whole. Restore checks signature, format and every step before the run directory gets its
-final name, so bad input never leaves a half-restored run.
+number of steps; HDF5's metadata cache is capped), into a temp name renamed when complete: a
+file under its final name is whole. Restore checks signature, format and every step before the
+run directory gets its final name, so bad input never leaves a half-restored run.
 """
 
 from __future__ import annotations
@@ -47,6 +47,7 @@ HDF5_FORMAT = "star-calibration-station/run-hdf5"
 HDF5_FORMAT_VERSION = 1
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 AXIS_UNITS: dict[str, str] = {"X": "mm", "Y": "mm", "Z": "mm", "U": "deg", "V": "deg", "W": "deg"}
+METADATA_CACHE_BYTES = 4 << 20  # HDF5's metadata cache grows to 32 MB by default: kept flat
 _FILE_NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-")
 
 
@@ -77,17 +78,28 @@ def written_atomically(out: str | Path) -> Iterator[Path]:
             tmp.unlink()
 
 
-def pose_vector(pose: dict[str, float] | None) -> np.ndarray:
+def _pose_vector(pose: dict[str, float] | None) -> np.ndarray:
     """Pose as float64 ``[X, Y, Z, U, V, W]`` (mm, deg); NaN for an axis not given."""
     pose = pose or {}
     return np.array([float(pose.get(axis, np.nan)) for axis in STAGE_AXES], dtype=np.float64)
+
+
+def _bounded_metadata_cache(f: h5py.File) -> h5py.File:
+    """Cap HDF5's metadata cache at `METADATA_CACHE_BYTES`, so memory stays flat per step."""
+    config = f.id.get_mdc_config()
+    config.set_initial_size = True
+    config.min_size = 1 << 20
+    config.initial_size = 2 << 20
+    config.max_size = METADATA_CACHE_BYTES
+    f.id.set_mdc_config(config)
+    return f
 
 
 # --------------------------------------------------------------------------- export
 def export_hdf5(run_dir: str | Path, out: str | Path) -> Path:
     """Write run `run_dir` as one HDF5 file `out` (refused if `out` exists); return `out`."""
     run = exportable_run(run_dir, out)
-    with written_atomically(out) as tmp, h5py.File(tmp, "w") as f:
+    with written_atomically(out) as tmp, _bounded_metadata_cache(h5py.File(tmp, "w")) as f:
         f.attrs["format"] = HDF5_FORMAT
         f.attrs["format_version"] = HDF5_FORMAT_VERSION
         f.attrs["run_id"] = run.run_id
@@ -112,11 +124,11 @@ def export_hdf5(run_dir: str | Path, out: str | Path) -> Path:
             data = devices.create_dataset(path.name, data=np.frombuffer(path.read_bytes(), "u1"))
             data.attrs["content"] = "bytes of the device log file (UTF-8 text)"
         steps = f.create_group("steps")
-        n_frames = 0
+        n_steps = n_frames = 0
         for record in run.steps():  # one step in memory at a time
             _write_step(steps, record)
-            n_frames += record.n_frames
-        f.attrs["n_steps"] = run.n_steps
+            n_steps, n_frames = n_steps + 1, n_frames + record.n_frames
+        f.attrs["n_steps"] = n_steps
         f.attrs["n_frames"] = n_frames
     return Path(out)
 
@@ -167,7 +179,7 @@ def _write_step(steps: h5py.Group, record: StepRecord) -> None:
         ("pose_commanded", record.pose_commanded),
         ("pose_readback", record.pose_readback),
     ):
-        data = group.create_dataset(name, data=pose_vector(pose))
+        data = group.create_dataset(name, data=_pose_vector(pose))
         data.attrs["axes"] = list(STAGE_AXES)
         data.attrs["unit"] = [AXIS_UNITS[a] for a in STAGE_AXES]
     collimator = group.create_group("collimator")
@@ -211,7 +223,7 @@ def open_hdf5_run(path: str | Path) -> Iterator[h5py.File]:
             f"{path} is an unreadable HDF5 file ({exc}); it is truncated or damaged (an "
             "incomplete copy?): copy or export it again"
         ) from None
-    with f:
+    with _bounded_metadata_cache(f):
         found = f.attrs.get("format")
         if found != HDF5_FORMAT:
             raise RunFileError(
@@ -339,7 +351,6 @@ __all__ = [
     "exportable_run",
     "is_hdf5",
     "open_hdf5_run",
-    "pose_vector",
     "restore_hdf5",
     "written_atomically",
 ]
