@@ -14,6 +14,8 @@ at a time (`astropy.io.fits.StreamingHDU`) into a temp name renamed when complet
 from __future__ import annotations
 
 import json
+import math
+import os
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -30,6 +32,7 @@ FITS_RUN_FORMAT = "star-calibration-station/fits-run"
 FITS_RUN_FORMAT_VERSION = 1
 # Cards every step HDU must have for `read_fits_run`.
 STEP_CARDS: tuple[str, ...] = ("STEP", "LABEL", "EXPTIME", "STEPJSON")
+FITS_BLOCK_BYTES = 2880
 
 
 def export_fits_run(run_dir: str | Path, out: str | Path) -> Path:
@@ -125,9 +128,9 @@ def read_fits_run(path: str | Path) -> tuple[dict[str, Any], str, Iterator[StepR
     """
     path = Path(path)
     try:
-        with fits.open(path, lazy_load_hdus=True) as hdus:
-            primary = hdus[0].header
-    except (OSError, ValueError) as exc:
+        with open(path, "rb") as stream:
+            primary = fits.Header.fromfile(stream)
+    except (OSError, ValueError, EOFError) as exc:
         raise RunFileError(f"{path} is not a readable FITS file ({exc})") from None
     if primary.get("RUNFMT") != FITS_RUN_FORMAT:
         raise RunFileError(
@@ -143,26 +146,56 @@ def read_fits_run(path: str | Path) -> tuple[dict[str, Any], str, Iterator[StepR
 
 
 def _steps(path: Path, n_steps: int) -> Iterator[StepRecord]:
-    with fits.open(path, lazy_load_hdus=True, memmap=False) as hdus:
+    """Step HDUs read from the byte stream one after the other (astropy's HDUList would keep
+    every header it has read)."""
+    with open(path, "rb") as stream:
+        stream.seek(_padded(_data_bytes(fits.Header.fromfile(stream))), os.SEEK_CUR)
         for index in range(1, n_steps + 1):
             try:
-                hdu = hdus[index]
-            except IndexError:
+                cards = fits.Header.fromfile(stream)
+            except (OSError, ValueError, EOFError):
                 raise RunFileError(
-                    f"{path}: NSTEPS says {n_steps} steps, the file ends after {index - 1}"
+                    f"{path}: NSTEPS says {n_steps} steps, the file ends (or is damaged) after "
+                    f"{index - 1}: export the run again"
                 ) from None
-            missing = [key for key in STEP_CARDS if key not in hdu.header]
+            where = f"{path}: HDU {index} ({cards.get('EXTNAME', 'no EXTNAME')})"
+            missing = [key for key in STEP_CARDS if key not in cards]
             if missing:
                 raise RunFileError(
-                    f"{path}: HDU {index} ({hdu.name}) lacks the cards {', '.join(missing)}; "
-                    "it is not a step of a one-file FITS run"
+                    f"{where} lacks the cards {', '.join(missing)}; it is not a step of a "
+                    "one-file FITS run"
                 )
-            step = json.loads(hdu.header["STEPJSON"])
-            frames = np.array(hdu.data, dtype=np.uint16)
-            del hdu.data  # astropy keeps read data: drop it, one step in memory at a time
+            layout = (cards.get("BITPIX"), cards.get("BZERO"), cards.get("BSCALE", 1))
+            if layout != (16, 32768, 1) or cards.get("NAXIS") != 3:
+                raise RunFileError(
+                    f"{where}: BITPIX, BZERO, BSCALE = {layout}, NAXIS = {cards.get('NAXIS')}; "
+                    "a step is a cube of unsigned 16-bit frames (16, 32768, 1; NAXIS = 3)"
+                )
+            shape = (cards["NAXIS3"], cards["NAXIS2"], cards["NAXIS1"])
+            n_bytes = _data_bytes(cards)
+            data = stream.read(n_bytes)
+            if len(data) != n_bytes:
+                raise RunFileError(f"{where}: the file ends inside the frames (truncated)")
+            stream.seek(_padded(n_bytes) - n_bytes, os.SEEK_CUR)
+            frames = (np.frombuffer(data, ">u2") ^ np.uint16(0x8000)).astype(np.uint16)
+            step = json.loads(cards["STEPJSON"])
             yield StepRecord.from_info(
-                step["info"], frames, np.asarray(step["timestamps_s"], dtype=np.float64)
+                step["info"],
+                frames.reshape(shape),
+                np.asarray(step["timestamps_s"], dtype=np.float64),
             )
+
+
+def _data_bytes(cards: fits.Header) -> int:
+    """Bytes of an HDU's data (without padding) from BITPIX and NAXISn."""
+    n_axes = int(cards.get("NAXIS", 0))
+    count = math.prod(int(cards[f"NAXIS{k}"]) for k in range(1, n_axes + 1)) if n_axes else 0
+    return abs(int(cards["BITPIX"])) // 8 * count
+
+
+def _padded(n_bytes: int) -> int:
+    """`n_bytes` rounded up to whole FITS blocks."""
+    return -(-n_bytes // FITS_BLOCK_BYTES) * FITS_BLOCK_BYTES
 
 
 __all__ = ["FITS_RUN_FORMAT", "STEP_CARDS", "export_fits_run", "read_fits_run"]

@@ -123,6 +123,16 @@ def test_fits_without_the_cards_is_refused_by_name(exported, tmp_path):
         read_fits_run(text)
 
 
+def test_truncated_fits_run_is_refused_by_name(exported, tmp_path):
+    _, out = exported
+    cut = tmp_path / "cut.fits"
+    data = out.read_bytes()
+    cut.write_bytes(data[: len(data) - 4000])  # into the last step's header or frames
+    _, _, steps = read_fits_run(cut)
+    with pytest.raises(RunFileError, match=r"cut\.fits: .*(ends inside the frames|ends \(or is)"):
+        list(steps)
+
+
 def test_existing_output_is_refused(exported):
     run, out = exported
     with pytest.raises(RunFileError, match=r"run\.fits exists; give another --out"):
