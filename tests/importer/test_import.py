@@ -61,7 +61,12 @@ def _assert_close(a, b, path: str = "") -> None:
 
 
 def _without_truth(section: dict) -> dict:
-    return {key: value for key, value in section.items() if key != "truth"}
+    """The section without what differs by design between a run and its import: the truth
+    (an import has none) and the equipment identities (an import names its pose file)."""
+    out = {key: value for key, value in section.items() if key != "truth"}
+    if isinstance(out.get("uncertainty"), dict):
+        out["uncertainty"] = {k: v for k, v in out["uncertainty"].items() if k != "equipment"}
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -117,7 +122,7 @@ def test_reference_round_trip_gives_the_same_results(originals, imported_referen
     original = _section(originals["ref"], "reference-psf")
     imported = _section(outcome.run_dir, "reference-psf")
     assert "truth" in original and "truth" not in imported
-    _assert_close(_without_truth(original), imported)
+    _assert_close(_without_truth(original), _without_truth(imported))
     a, b = Run.open(originals["ref"]), Run.open(outcome.run_dir)
     np.testing.assert_array_equal(
         a.load_array("reference_epsf")["samples"], b.load_array("reference_epsf")["samples"]
@@ -163,13 +168,13 @@ def test_scurve_round_trip_through_the_cli(originals, imported_reference, tmp_pa
     assert result.exit_code == 0, result.output
     assert "results written" in result.output
     original = _without_truth(_section(originals["scurve"], "scurve"))
-    _assert_close(original, _section(out, "scurve"))
+    _assert_close(original, _without_truth(_section(out, "scurve")))
     assert (out / "report" / "index.html").is_file()
 
     (out / "results.json").unlink()
     result = CliRunner().invoke(main, ["analyze", str(out), "--no-report"])
     assert result.exit_code == 0, result.output
-    _assert_close(original, _section(out, "scurve"))
+    _assert_close(original, _without_truth(_section(out, "scurve")))
 
 
 # ---------------------------------------------------------------- bad input
