@@ -36,6 +36,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/sim_render_speed.py
 	$(BIN)/python bench/scurve_procedure.py
 	$(BIN)/python bench/distortion_chain.py --seeds 4
+	$(BIN)/python bench/export_memory.py
 	$(BIN)/python bench/study_coverage.py --trials 400 --speedup 16
 
 clean:
