@@ -7,6 +7,15 @@ into one reference sampled every 1/M px. Past the paper, the actual offset and f
 each image are estimated from the data (stage errors and lamp drift are real), and the
 reference's spectrum tells whether M was enough.
 
+Offset registration: with the pupil model (`epsf_model.estimate_grid_offsets`) when that
+model's fit to the grid reaches the noise of the grid images (chi2 per degree of freedom at
+most `CHI2_TOLERANCE` above 1, or 4 sigma of the chi2 distribution if larger), otherwise
+model-free (`epsf_register.register_grid_offsets`, the stage's stated accuracy as the prior,
+or a prior width estimated from the data when it is not stated).
+The noise is the stated one (`read_noise_adu`, `gain_e_per_adu` > 0: a noise-free simulated
+bench has none to estimate) or else estimated from the dark and grid frames; with none, the
+model-free method is used.
+
 Sign convention: grid node (i, j) commands a spot displacement on the detector of
 ``(dx, dy) = (-0.5 + i/M, -0.5 + j/M)`` px; the bench turns it into a stage move (detector
 mount: a translation through `stage.axes`; sensor mount: a small rotation).
@@ -22,10 +31,20 @@ import numpy as np
 from procedures.base import Param, Procedure
 from procedures.centroiding import bench_optics
 from procedures.steps import Acquire, StepRecord
-from station.analysis.epsf import ReferenceEpsf, build_reference_epsf, epsf_spectrum
-from station.analysis.epsf_model import estimate_grid_offsets
+from station.analysis.centroid import NoiseModel
+from station.analysis.epsf import (
+    GridOffsets,
+    ReferenceEpsf,
+    build_reference_epsf,
+    epsf_spectrum,
+    interleave,
+)
+from station.analysis.epsf_model import estimate_grid_offsets, fit_pupil_model
+from station.analysis.epsf_register import register_grid_offsets
+from station.analysis.epsf_resample import fit_shift
+from station.analysis.noise import estimate_noise_model
 from station.analysis.windows import locate_star
-from station.config import load_config_text
+from station.config import BenchConfig, load_config_text
 from station.devices import Roi
 from station.errors import AnalysisError
 from station.files import dumps
@@ -126,10 +145,162 @@ def reference_plan(
     return roi, star
 
 
+CHI2_TOLERANCE = 0.25  # pupil model accepted while chi2/dof <= 1 + max(this, 4 sqrt(2/dof))
+
+
+def stage_prior_px(config: BenchConfig | None) -> tuple[float | None, str]:
+    """1-sigma stage positioning error as a spot displacement (px) and how it was obtained.
+
+    Detector mount: ``[stage] accuracy_um * scale / pitch_um`` (the spot moves by
+    ``move_mm * 1000 / pitch_um`` px per unit of the stage-axis scale). Sensor mount:
+    ``[stage] repeatability_urad * 1e-6 * focal_length_mm * 1000 / pitch_um``."""
+    if config is None:
+        return None, "no bench configuration given: prior width estimated from the data"
+    pitch_um = config.sensor.pixel_pitch_um
+    stage = config.stage
+    if config.bench.mount == "detector":
+        if stage.accuracy_um is None:
+            return None, "[stage] accuracy_um not stated: prior width estimated from the data"
+        scale = stage.axes.scale or 1.0
+        return stage.accuracy_um * scale / pitch_um, "[stage] accuracy_um"
+    if stage.repeatability_urad is None:
+        return None, "[stage] repeatability_urad not stated: prior width estimated from the data"
+    focal_um = config.sensor.focal_length_mm * 1e3
+    return stage.repeatability_urad * 1e-6 * focal_um / pitch_um, "[stage] repeatability_urad"
+
+
+def grid_noise(
+    dark, grid, read_noise_adu: float, gain_e_per_adu: float
+) -> tuple[NoiseModel | None, str]:
+    """Pixel noise of the grid frames (ADU) and its source: ``stated`` (both values > 0),
+    ``estimated`` from the dark and grid frames (stated parts substituted), or None when the
+    frames hold no noise to estimate (a noise-free simulation) and none is stated."""
+    if read_noise_adu > 0 and gain_e_per_adu > 0:
+        return NoiseModel(read_noise_adu, gain_e_per_adu), "stated"
+    stacks = [np.asarray(dark.frames)] + [np.asarray(s.frames) for s in grid]
+    if not any(len(f) > 1 and np.ptp(f, axis=0).max() > 0 for f in stacks):
+        return None, "none: the frames hold no noise and read_noise_adu / gain_e_per_adu unset"
+    est = estimate_noise_model(dark.frames, [s.frames for s in grid])
+    model = NoiseModel(read_noise_adu or est.read_noise_adu, gain_e_per_adu or est.gain_e_per_adu)
+    stated = [n for n, v in (("read noise", read_noise_adu), ("gain", gain_e_per_adu)) if v > 0]
+    return model, "estimated" + (f" ({', '.join(stated)} stated)" if stated else "")
+
+
+def _mean_image_variance(images, noise: NoiseModel, n_frames: int, n_dark: int) -> np.ndarray:
+    """Variance (ADU^2) of dark-subtracted mean images: signal shot noise and read noise of
+    the `n_frames` lit frames plus the read noise of the `n_dark` dark frames."""
+    shot = np.maximum(images, 0.0) / noise.gain_e_per_adu
+    read = noise.read_noise_adu**2
+    return (read + shot) / n_frames + read / n_dark
+
+
+def _pupil_fit_quality(images, dx, dy, offsets: GridOffsets, optics, variance_fn) -> dict:
+    """chi2/dof of the pupil model fitted to the reference built at the pupil-model offsets,
+    and the offsets' standard errors (px) from noise-weighted fits of each image against that
+    model. ``variance_fn(adu) -> ADU^2`` is the noise of one mean grid image pixel."""
+    ref = build_reference_epsf(images, dx, dy, actual=offsets)
+    model = fit_pupil_model(ref, optics)
+    m = ref.oversampling
+    tab = model.tabulate(ref, oversampling=m, residual_correction=False)
+    resid_adu = (ref.samples - tab.samples) * (images.sum() / m**2)
+    prov = ref.provenance
+    var_table = interleave(variance_fn(images), dx, dy, prov["star_x_px"], prov["star_y_px"])[0]
+    dof = resid_adu.size - (len(optics.noll) + 5)  # Zernike terms, fill, shift, flux, bg
+    h, w = images.shape[1:]
+    fit = fit_shift(
+        model.tabulate(ref, residual_correction=False).sampled(),
+        images,
+        np.full(len(images), -(w - 1) / 2.0),
+        np.full(len(images), -(h - 1) / 2.0),
+        np.asarray(offsets.dx_px),
+        np.asarray(offsets.dy_px),
+        variance_fn=variance_fn,
+    )
+    return {
+        "chi2_per_dof": float(np.sum(resid_adu**2 / var_table) / dof),
+        "dof": int(dof),
+        "rms_residual_adu": float(np.sqrt(np.mean(resid_adu**2))),
+        "noise_rms_adu": float(np.sqrt(np.mean(var_table))),
+        "sigma_px": np.sqrt(np.maximum(fit.cov[:, [2, 3], [2, 3]], 0.0)),
+    }
+
+
+def register_offsets(
+    images, dx, dy, optics, config, dark, grid, read_noise_adu: float, gain_e_per_adu: float
+) -> tuple[GridOffsets, dict]:
+    """The grid offsets from the pupil model or model-free (module docstring), and the record
+    of the choice: method, reason, fit quality against the noise, stage prior, and the
+    estimated minus commanded offsets (px) with their 1-sigma uncertainties."""
+    noise, noise_source = grid_noise(dark, grid, read_noise_adu, gain_e_per_adu)
+    prior_px, prior_source = stage_prior_px(config)
+    free = register_grid_offsets(images, dx, dy, prior_px)
+    pupil = estimate_grid_offsets(images, dx, dy, optics)
+    record: dict[str, Any] = {
+        "noise_source": noise_source,
+        "stage_prior_px": free.prior_sigma_px,
+        "stage_prior_stated": free.prior_stated,
+        "stage_prior_source": prior_source,
+        "model_free_truncation_rms_px": free.truncation_rms_px,
+        "model_free_offset_error_px": np.column_stack(
+            [free.offsets.dx_px - dx, free.offsets.dy_px - dy]
+        ).tolist(),
+        "pupil_model_offset_error_px": np.column_stack(
+            [pupil.dx_px - dx, pupil.dy_px - dy]
+        ).tolist(),
+    }
+    quality = None
+    if noise is None:
+        reason = "no noise model (none stated, none in the frames): model-free"
+    else:
+        n_frames, n_dark = grid[0].n_frames, dark.n_frames
+
+        def variance_fn(adu):
+            return _mean_image_variance(adu, noise, n_frames, n_dark)
+
+        quality = _pupil_fit_quality(images, dx, dy, pupil, optics, variance_fn)
+        limit = 1.0 + max(CHI2_TOLERANCE, 4.0 * np.sqrt(2.0 / quality["dof"]))
+        chi2 = quality["chi2_per_dof"]
+        record.update(
+            pupil_model_chi2_per_dof=chi2,
+            pupil_model_dof=quality["dof"],
+            pupil_model_rms_residual_adu=quality["rms_residual_adu"],
+            noise_rms_adu=quality["noise_rms_adu"],
+            chi2_per_dof_limit=float(limit),
+        )
+        if chi2 <= limit:
+            reason = f"pupil model fit reaches the noise: chi2/dof {chi2:.3g} <= {limit:.3g}"
+        else:
+            reason = (
+                f"pupil model fit does not reach the noise: chi2/dof {chi2:.3g} > {limit:.3g} "
+                "(the optics lie outside the fitted model): model-free"
+            )
+    use_pupil = quality is not None and quality["chi2_per_dof"] <= record["chi2_per_dof_limit"]
+    if use_pupil:
+        chosen, sigma = pupil, quality["sigma_px"]
+    else:
+        chosen, sigma = free.offsets, np.column_stack([free.sigma_x_px, free.sigma_y_px])
+    record.update(
+        method="pupil-model" if use_pupil else "model-free",
+        reason=reason,
+        offset_error_px=np.column_stack([chosen.dx_px - dx, chosen.dy_px - dy]).tolist(),
+        offset_uncertainty_px=np.asarray(sigma).tolist(),
+    )
+    return chosen, record
+
+
 def reference_from_steps(
-    steps: list[StepRecord], window_px: int, optics
+    steps: list[StepRecord],
+    window_px: int,
+    optics,
+    config: BenchConfig | None = None,
+    read_noise_adu: float = 0.0,
+    gain_e_per_adu: float = 0.0,
 ) -> tuple[ReferenceEpsf, dict]:
-    """Build the reference ePSF from stored dark + grid steps. Returns (reference, truth info)."""
+    """Build the reference ePSF from stored dark + grid steps. Returns (reference, truth info).
+
+    The offset registration (see the module docstring) is recorded in the reference's
+    provenance (``offset_registration``); `config` gives the stage prior, `read_noise_adu` and
+    `gain_e_per_adu` (> 0) state the noise."""
     dark = [s for s in steps if s.meta.get("role") == "dark"]
     grid = [s for s in steps if s.meta.get("role") == "grid"]
     if not dark or not grid:
@@ -149,9 +320,12 @@ def reference_from_steps(
     )
     dx = np.array([s.meta["spot_offset_px"][0] for s in grid])
     dy = np.array([s.meta["spot_offset_px"][1] for s in grid])
-    offsets = estimate_grid_offsets(images, dx, dy, optics)
+    offsets, registration = register_offsets(
+        images, dx, dy, optics, config, dark[-1], grid, read_noise_adu, gain_e_per_adu
+    )
     reference = build_reference_epsf(images, dx, dy, actual=offsets)
     reference.provenance.update(
+        offset_registration=registration,
         window_origin_px=[roi.col0 + c_lo, roi.row0 + r_lo],
         steps=[s.index for s in grid],
         dark_step=dark[-1].index,
@@ -169,11 +343,19 @@ def reference_from_steps(
             "commanded_offset_error_rms_px": float(
                 np.sqrt(np.mean((dx - true_dx) ** 2 + (dy - true_dy) ** 2) / 2)
             ),
-            "estimated_offset_error_rms_px": float(
-                np.sqrt(np.mean((est_dx - true_dx) ** 2 + (est_dy - true_dy) ** 2) / 2)
-            ),
+            "estimated_offset_error_rms_px": _rms_px(est_dx - true_dx, est_dy - true_dy),
         }
+        for method in ("model_free", "pupil_model"):
+            err = np.array(registration[f"{method}_offset_error_px"])
+            truth[f"{method}_offset_error_rms_px"] = _rms_px(
+                err[:, 0] + dx - true_dx, err[:, 1] + dy - true_dy
+            )
     return reference, truth
+
+
+def _rms_px(ex: np.ndarray, ey: np.ndarray) -> float:
+    """RMS over images and both axes (px)."""
+    return float(np.sqrt(np.mean(ex**2 + ey**2) / 2))
 
 
 class ReferencePsf(Procedure):
@@ -193,6 +375,12 @@ class ReferencePsf(Procedure):
         20, minimum=1, maximum=10000, unit="frames", help="frames of the dark (shutter closed)"
     )
     window_px = Param(7, minimum=3, maximum=31, unit="px", help="reference window size")
+    read_noise_adu = Param(
+        0.0, minimum=0.0, unit="ADU", help="fixed read noise (e.g. EMVA 1288); 0: from the dark"
+    )
+    gain_e_per_adu = Param(
+        0.0, minimum=0.0, unit="e-/ADU", help="fixed conversion gain; 0: from the grid frames"
+    )
 
     def plan(self, bench):
         yield from reference_plan(
@@ -207,7 +395,14 @@ class ReferencePsf(Procedure):
     def analyze(self, run) -> dict[str, Any]:
         steps = list(run.steps())
         config = load_config_text(run.config_text(), f"{run.path}/config.toml")
-        reference, truth = reference_from_steps(steps, self.window_px, bench_optics(config))
+        reference, truth = reference_from_steps(
+            steps,
+            self.window_px,
+            bench_optics(config),
+            config,
+            self.read_noise_adu,
+            self.gain_e_per_adu,
+        )
         spectrum = epsf_spectrum(reference)
         run.save_array("reference_epsf", **_arrays(reference), spectrum=spectrum.radial_power)
         prov = reference.provenance
@@ -228,6 +423,7 @@ class ReferencePsf(Procedure):
             ).tolist(),
             "flux_relative": prov["relative_flux"],
             "flux_adu": reference.flux_adu,
+            "offset_registration": prov["offset_registration"],
         }
         if truth:
             section["truth"] = truth

@@ -124,7 +124,12 @@ class Scurve(Procedure):
             grid_steps = list(reference_run.steps())
         else:
             reference, _ = reference_from_steps(
-                steps, self.reference_window_px, bench_optics(config)
+                steps,
+                self.reference_window_px,
+                bench_optics(config),
+                config,
+                self.read_noise_adu,
+                self.gain_e_per_adu,
             )
             grid_steps = steps
         dark = [s for s in steps if s.meta.get("role") == "dark"]
@@ -173,6 +178,8 @@ class Scurve(Procedure):
         section["uncertainty"] = scurve_uncertainty(
             section["algorithms"], n_pos, n_frames, config, run.header, temperatures_c(scan)
         )
+        if "offset_registration" in reference.provenance:
+            section["reference_registration"] = reference.provenance["offset_registration"]
         run.save_array("scurve", **arrays)
         return section
 

@@ -8,12 +8,13 @@ prediction from the neighbouring samples (4-point Lagrange stencil at +-1, +-2 s
 fit returns ``r = e - W (e - e_est)``, with ``e`` the true offset errors (actual minus commanded),
 ``e_est`` the errors the table was built with and ``W`` the stencil's coupling of each image to
 its neighbours; the errors are solved from ``(I - W) e = r - W e_est`` by weighted least squares
-with a Gaussian prior ``e ~ N(0, prior_sigma_px**2)`` (the stage's stated accuracy), their mean
+with a Gaussian prior ``e ~ N(0, prior_sigma_px**2)`` (the stage's stated accuracy, or a width
+estimated from the data when it is not stated), their mean
 set to zero (a common shift is not observable), and the cycle repeated.
 
 Offsets in px on the detector, same frame and sign as the commanded ones; uncertainties are
 1 sigma from the fit covariance (scaled by the fit's residual, so that what the stencil cannot
-predict counts as noise) combined with the prior.
+predict counts as noise) combined with a stated prior (an estimated one narrows nothing).
 """
 
 from __future__ import annotations
@@ -26,13 +27,13 @@ from station.analysis.epsf import GridOffsets, _grid_indices, build_reference_ep
 from station.analysis.epsf_resample import SampledEpsf, fit_shift
 from station.errors import AnalysisError
 
-WIDE_PRIOR_PX = 0.1  # prior sigma when the stage accuracy is not stated
+WIDE_PRIOR_PX = 0.1  # largest prior sigma estimated when the stage accuracy is not stated
 
 
 @dataclass
 class RegisteredOffsets:
     """Model-free estimate: the offsets (px) and relative fluxes, their 1-sigma uncertainties
-    (px), the prior used (px; `prior_stated` False: the wide default) and the RMS fit residual
+    (px), the prior used (px; `prior_stated` False: estimated from the data) and the RMS residual
     of the images against their left-out predictions (ADU per pixel)."""
 
     offsets: GridOffsets
@@ -145,7 +146,9 @@ def register_grid_offsets(
     """Actual offsets, relative fluxes (mean 1) and uncertainties of the grid images
     ``[M*M, h, w]`` (averaged, dark-subtracted) at commanded ``dx_px, dy_px`` (see module
     docstring). ``prior_sigma_px``: 1-sigma stage accuracy in px on the detector; None: not
-    stated, a wide prior (`WIDE_PRIOR_PX`) is used.
+    stated, the prior's width is estimated from the data (empirical Bayes: the RMS of the
+    measured errors beyond their uncertainties, at the commanded offsets, at most
+    `WIDE_PRIOR_PX`; near 0 when the data cannot tell the offsets from the commanded ones).
 
     The stencil's truncation error is estimated by measuring again with the next lower order
     (M >= 3): the RMS difference over images and axes is added in quadrature to each measured
@@ -160,7 +163,7 @@ def register_grid_offsets(
     m, ix, _ = _grid_indices(dx, "x")
     _, iy, _ = _grid_indices(dy, "y")
     stated = prior_sigma_px is not None and prior_sigma_px > 0
-    prior = float(prior_sigma_px) if stated else WIDE_PRIOR_PX
+    prior = float(prior_sigma_px) if stated else None
     sx = (w - 1) / 2.0 if star_x is None else float(star_x)
     sy = (h - 1) / 2.0 if star_y is None else float(star_y)
     order = stencil_order(m)
@@ -173,10 +176,14 @@ def register_grid_offsets(
         if len(measured) > 1:
             truncation = float(np.sqrt(np.mean((e - measured[1][0]) ** 2)))
             var = var + truncation**2
+        if not stated and prior is None:
+            # empirical Bayes: the spread of the measured errors beyond their uncertainties
+            prior = float(np.sqrt(np.clip(np.mean(e**2) - np.mean(var), 1e-16, WIDE_PRIOR_PX**2)))
         shrink = prior**2 / (prior**2 + var)
         e_post = e * shrink
         e_post -= e_post.mean(axis=0)
-        var_post = var * shrink
+        # an estimated prior earns no credit: the measurement's own variance is reported
+        var_post = var * shrink if stated else var
         current = GridOffsets(dx + e_post[:, 0], dy + e_post[:, 1], rel, "model-free")
     offsets = GridOffsets(
         current.dx_px, current.dy_px, rel, "model-free registration (left-out interpolant)"

@@ -125,15 +125,18 @@ def test_trefoil_noisy_grid_within_uncertainty(trefoil_bench):
         assert np.all(rms < 1.1 * commanded)
 
 
-def test_prior_decides_without_data_and_wide_prior_when_unstated(trefoil_bench):
+def test_prior_decides_without_data_and_is_estimated_when_unstated(trefoil_bench):
     defocus, dx, dy, true, clean = trefoil_bench
     tight = register_grid_offsets(clean, dx, dy, 1e-7)
     np.testing.assert_allclose(tight.offsets.dx_px, dx, atol=1e-6)
     assert np.all(tight.sigma_x_px < 1e-7)
-    wide = register_grid_offsets(clean, dx, dy, None)
-    assert not wide.prior_stated and wide.prior_sigma_px == WIDE_PRIOR_PX
-    rms, pull = score(wide, dx, dy, true)
+    unstated = register_grid_offsets(clean, dx, dy, None)
+    assert not unstated.prior_stated and unstated.prior_sigma_px <= WIDE_PRIOR_PX
+    rms, pull = score(unstated, dx, dy, true)
+    commanded = np.sqrt(np.mean(true**2, axis=1))
     print(
-        f"\ntrefoil, defocus {defocus}, noise-free, wide prior: estimate {rms} max pull {pull:.2f}"
+        f"\ntrefoil, defocus {defocus}, noise-free, prior not stated: estimate {rms} "
+        f"prior {unstated.prior_sigma_px:.4f} px, max pull {pull:.2f}"
     )
     assert pull < 4.0
+    assert np.mean(rms) < 1.1 * np.mean(commanded)
