@@ -127,12 +127,18 @@ def _offsets_table(raw: dict[str, Any], truth: dict[str, Any]) -> Table | None:
     true = truth.get("true_offsets_px")
     true = true if isinstance(true, list) and len(true) == len(offsets) else []
     headers = ["image", "commanded (dx, dy) [px]", "estimated (dx, dy) [px]", "relative flux"]
+    sigma = _dict(raw.get("offset_registration")).get("offset_uncertainty_px")
+    sigma = sigma if isinstance(sigma, list) and len(sigma) == len(offsets) else []
+    if sigma:
+        headers.append("uncertainty (x, y) [px, 1 sigma]")
     if true:
         headers += ["true (dx, dy) [px]", "estimated - true [px]"]
     rows = []
     for i, offset in enumerate(offsets[:MAX_TABLE_ROWS]):
         row = [i, commanded[i] if i < len(commanded) else None, offset]
         row.append(flux[i] if i < len(flux) else None)
+        if sigma:
+            row.append(sigma[i])
         if true:
             est, tru = _pair(offset), _pair(true[i])
             diff = [est[0] - tru[0], est[1] - tru[1]] if est and tru else None
@@ -142,6 +148,58 @@ def _offsets_table(raw: dict[str, Any], truth: dict[str, Any]) -> Table | None:
     if len(offsets) > MAX_TABLE_ROWS:
         caption += f" (first {MAX_TABLE_ROWS} of {len(offsets)})"
     return Table(headers, rows, caption)
+
+
+def _registration_blocks(raw: dict[str, Any]) -> list:
+    """How the grid offsets were registered, why, and the pupil model's fit against the noise;
+    a warning when the data lie outside what the pupil model represents."""
+    reg = _dict(raw.get("offset_registration"))
+    if not reg:
+        return []
+    chi2, limit = (
+        as_float(reg.get("pupil_model_chi2_per_dof")),
+        as_float(reg.get("chi2_per_dof_limit")),
+    )
+    prior = as_float(reg.get("stage_prior_px"))
+    rows = [
+        ["offset method", reg.get("method")],
+        ["why", reg.get("reason")],
+        ["noise of the grid frames", reg.get("noise_source")],
+        [
+            "pupil model fit chi2 / dof (limit)",
+            None if chi2 is None or limit is None else f"{chi2:.3g} ({limit:.3g})",
+        ],
+        ["pupil model RMS residual [ADU]", as_float(reg.get("pupil_model_rms_residual_adu"))],
+        ["noise RMS of the grid samples [ADU]", as_float(reg.get("noise_rms_adu"))],
+        [
+            "stage prior [px, 1 sigma]",
+            None if prior is None else f"{prior:.3g} ({reg.get('stage_prior_source')})",
+        ],
+        [
+            "model-free truncation estimate [px RMS]",
+            as_float(reg.get("model_free_truncation_rms_px")),
+        ],
+    ]
+    blocks: list = [Table(["quantity", "value"], rows, "grid offset registration")]
+    if chi2 is not None and limit is not None and chi2 > limit:
+        blocks.append(
+            Note(
+                f"the pupil model does not represent these data: its fit residual is "
+                f"{math.sqrt(chi2):.2g} x the noise (chi2/dof {chi2:.3g} > {limit:.3g}); the grid "
+                "offsets were registered without it, and epsf_model results rest on a model "
+                "outside the optics",
+                "warn",
+            )
+        )
+    elif chi2 is None:
+        blocks.append(
+            Note(
+                "no noise model for the grid frames (none stated, none measurable): the pupil "
+                "model's fit could not be judged; offsets registered without it",
+                "warn",
+            )
+        )
+    return blocks
 
 
 def reference_psf(run: RunData, prefix: str, content: RunContent) -> None:
@@ -161,6 +219,7 @@ def reference_psf(run: RunData, prefix: str, content: RunContent) -> None:
         ["recommended M", raw.get("recommended_m")],
     ]
     section.blocks.append(Table(["quantity", "value"], rows, "reference ePSF"))
+    section.blocks.extend(_registration_blocks(raw))
     truth = _dict(raw.get("truth"))
     offsets_table = _offsets_table(raw, truth)
     if offsets_table:
