@@ -10,7 +10,10 @@ fit returns ``r = e - W (e - e_est)``, with ``e`` the true offset errors (actual
 its neighbours; the errors are solved from ``(I - W) e = r - W e_est`` by weighted least squares
 with a Gaussian prior ``e ~ N(0, prior_sigma_px**2)`` (the stage's stated accuracy, or a width
 estimated from the data when it is not stated), their mean
-set to zero (a common shift is not observable), and the cycle repeated.
+set to zero (a common shift is not observable), and the cycle repeated. The relative fluxes are
+taken as 1 (a steady lamp): the left-out fits' fluxes are biased wherever the stencil cannot
+predict an image's peak (a sharp ePSF on a coarse grid), by several per cent on Cao et al.'s
+bench, and a flux error spoils the table more than an offset error of the same size.
 
 Offsets in px on the detector, same frame and sign as the commanded ones; uncertainties are
 1 sigma from the fit covariance (scaled by the fit's residual, so that what the stencil cannot
@@ -32,7 +35,7 @@ WIDE_PRIOR_PX = 0.1  # largest prior sigma estimated when the stage accuracy is 
 
 @dataclass
 class RegisteredOffsets:
-    """Model-free estimate: the offsets (px) and relative fluxes, their 1-sigma uncertainties
+    """Model-free estimate: the offsets (px; relative fluxes 1), their 1-sigma uncertainties
     (px), the prior used (px; `prior_stated` False: estimated from the data) and the RMS residual
     of the images against their left-out predictions (ADU per pixel)."""
 
@@ -95,7 +98,7 @@ def _solve(a, b, sigma):
 
 def _measure(imgs, dx, dy, ix, iy, m, sx, sy, current: GridOffsets, orders):
     """Offset errors (x, y) [K] and their variances measured with each stencil order against
-    the table built at `current`; relative fluxes and the RMS fit residual (ADU per pixel)."""
+    the table built at `current`, and the RMS fit residual (ADU per pixel)."""
     k_img, h, w = imgs.shape
     ref = build_reference_epsf(imgs, dx, dy, sx, sy, actual=current)
     e_cur = np.stack([current.dx_px - dx, current.dy_px - dy], axis=1)
@@ -104,7 +107,7 @@ def _measure(imgs, dx, dy, ix, iy, m, sx, sy, current: GridOffsets, orders):
     for order in orders:
         coupling = _coupling(ix, iy, m, order)
         predicted = _prediction(ref.samples, order)
-        r, var, flux, chi2 = np.empty((k_img, 2)), np.empty((k_img, 2)), np.empty(k_img), 0.0
+        r, var, chi2 = np.empty((k_img, 2)), np.empty((k_img, 2)), 0.0
         for k in range(k_img):
             left_out = ref.samples.copy()
             sl = (slice(m - 1 - iy[k], None, m), slice(m - 1 - ix[k], None, m))
@@ -120,14 +123,13 @@ def _measure(imgs, dx, dy, ix, iy, m, sx, sy, current: GridOffsets, orders):
             )
             r[k] = fit.sx[0] - dx[k], fit.sy[0] - dy[k]
             var[k] = np.maximum(np.diag(fit.cov[0])[2:], 1e-30)
-            flux[k], chi2 = fit.flux[0], chi2 + fit.chi2[0]
+            chi2 += fit.chi2[0]
         a = np.eye(k_img) - coupling
         solved = [_solve(a, r[:, i] - coupling @ e_cur[:, i], np.sqrt(var[:, i])) for i in (0, 1)]
         out.append(
             (
                 np.stack([e for e, _ in solved], axis=1),
                 np.stack([v for _, v in solved], axis=1),
-                flux / flux.mean(),
                 float(np.sqrt(chi2 / (k_img * h * w))),
             )
         )
@@ -143,7 +145,7 @@ def register_grid_offsets(
     star_y: float | None = None,
     n_iter: int = 3,
 ) -> RegisteredOffsets:
-    """Actual offsets, relative fluxes (mean 1) and uncertainties of the grid images
+    """Actual offsets (relative fluxes 1) and uncertainties of the grid images
     ``[M*M, h, w]`` (averaged, dark-subtracted) at commanded ``dx_px, dy_px`` (see module
     docstring). ``prior_sigma_px``: 1-sigma stage accuracy in px on the detector; None: not
     stated, the prior's width is estimated from the data (empirical Bayes: the RMS of the
@@ -168,10 +170,11 @@ def register_grid_offsets(
     sy = (h - 1) / 2.0 if star_y is None else float(star_y)
     order = stencil_order(m)
     orders = (order, order - 2) if order > 2 else (order,)
-    current = GridOffsets(dx.copy(), dy.copy(), np.ones(k_img), "commanded")
+    rel = np.ones(k_img)
+    current = GridOffsets(dx.copy(), dy.copy(), rel, "commanded")
     for _ in range(n_iter):
         measured = _measure(imgs, dx, dy, ix, iy, m, sx, sy, current, orders)
-        e, var, rel, rms = measured[0]
+        e, var, rms = measured[0]
         truncation = None
         if len(measured) > 1:
             truncation = float(np.sqrt(np.mean((e - measured[1][0]) ** 2)))

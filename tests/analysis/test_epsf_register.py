@@ -92,7 +92,6 @@ def test_gaussian_grid_offsets_recovered(sigma_psf_px):
     assert pull < 4.0
     assert result.prior_stated and result.prior_sigma_px == STAGE_PX
     assert abs(np.mean(result.offsets.dx_px - dx)) < 1e-12
-    np.testing.assert_allclose(result.offsets.relative_flux, 1.0, atol=1e-3)
 
 
 @pytest.fixture(scope="module", params=[1.0, 0.6])
