@@ -6,7 +6,9 @@ reference section shows it.
   it registers the offsets (behaviour unchanged).
 - the same bench with trefoil (Noll 9, outside the fitted Noll set) and the stage's accuracy
   stated: the fit does not reach the noise, the offsets are registered model-free, and they are
-  no worse than the commanded ones (the pupil model's are three times worse).
+  no worse than the commanded ones (the pupil model's are three times worse). With 4 frames
+  per grid position instead of 20 the same mismatch is within the grid's noise (chi2/dof about
+  1.1) and the pupil model would be kept.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from station.config import load_config_dict
 from station.report import write_report
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-STATED = {"read_noise_adu": 2.5, "gain_e_per_adu": 2.0, "frames_per_position": 4}
+STATED = {"read_noise_adu": 2.5, "gain_e_per_adu": 2.0}  # 20 frames per grid position
 
 
 def _run(tmp_path: Path, name: str, trefoil: bool, params: dict) -> tuple[Path, dict]:
