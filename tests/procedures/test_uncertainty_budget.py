@@ -4,28 +4,36 @@ uncertainty budget, with the operator-side specifications of the config propagat
 from __future__ import annotations
 
 import json
+import tomllib
 from pathlib import Path
 
 import pytest
 
 from station.app.runner import run_single
-from station.config import load_config_text
+from station.config import load_config_dict
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 SPECS = {
-    "[stage]": 'accuracy_um = 0.06\nrepeatability_urad = 1.0\nserial_number = "ST-7"\n'
-    'calibration_date = "2026-01-15"\n',
-    "[collimator]": "collimation_error_arcsec = 0.5\nintensity_stability = 0.002\n"
-    'calibration_date = "2025-11-02"\n',
-    "[camera]": 'serial_number = "CAM-42"\ncalibration_date = "2026-02-01"\n',
+    "stage": {
+        "accuracy_um": 0.06,
+        "repeatability_urad": 1.0,
+        "serial_number": "ST-7",
+        "calibration_date": "2026-01-15",
+    },
+    "collimator": {
+        "collimation_error_arcsec": 0.5,
+        "intensity_stability": 0.002,
+        "calibration_date": "2025-11-02",
+    },
+    "camera": {"serial_number": "CAM-42", "calibration_date": "2026-02-01"},
 }
 
 
 def _with_specs(name: str):
-    text = (CONFIGS / name).read_text()
-    for header, lines in SPECS.items():
-        text = text.replace(f"{header}\n", f"{header}\n{lines}", 1)
-    return load_config_text(text, name)
+    data = tomllib.loads((CONFIGS / name).read_text())
+    for section, keys in SPECS.items():
+        data[section].update(keys)
+    return load_config_dict(data, name)
 
 
 def _line(budget: dict, name: str) -> dict:
