@@ -102,7 +102,7 @@ class SimCamera:
             shutter_open, intensity = world.collimator.optical_state(t_start + exposure_s / 2)
             light = intensity if shutter_open else 0.0
             signal_e = self._signal(spot, roi, world.star_flux_e_per_s * exposure_s * light)
-            background_e = world.background_e_per_s_per_px * exposure_s * light
+            background_e = world.background_e_per_s(_tuple(roi)) * exposure_s * light
             rng = frame_rng(world.seed, self._frame_step, self._frame_counter)
             frames[k] = world.detector.expose(signal_e, exposure_s, _tuple(roi), rng, background_e)
             world.clock.sleep(exposure_s + readout_s)

@@ -1,6 +1,7 @@
 """Detector model: electrons -> noisy, saturated, digitised ADU frame.
 
-Chain (per pixel): signal + background + dark -> Poisson shot noise -> full-well clip -> PRNU
+Chain (per pixel): signal + background + dark -> Poisson shot noise -> full-well clip ->
+non-linearity ``e + k e^2`` -> PRNU
 (gain map fixed per sensor pixel from the detector seed) -> Gaussian read noise -> / gain ->
 + bias -> ADC (round, clip to [0, 2**bit_depth - 1]) -> uint16.
 """
@@ -21,7 +22,8 @@ _MASK64 = np.uint64(0xFFFFFFFFFFFFFFFF)
 
 @dataclass(frozen=True)
 class DetectorSpec:
-    """Detector parameters (electrons, ADU, seconds)."""
+    """Detector parameters (electrons, ADU, seconds); `nonlinearity_per_e` k: collected charge
+    ``e -> e + k e^2`` (k < 0: the response sags, by ``k full_well_e`` relative at full well)."""
 
     quantum_efficiency: float = 0.6
     read_noise_e: float = 5.0
@@ -32,6 +34,7 @@ class DetectorSpec:
     full_well_e: float = 20000.0
     prnu_rms: float = 0.0
     noise: bool = True  # False: the expected value, rounded (no shot or read noise)
+    nonlinearity_per_e: float = 0.0
 
     def __post_init__(self) -> None:
         problems = []
@@ -46,6 +49,11 @@ class DetectorSpec:
             problems.append(f"detector.gain_e_per_adu: must be > 0, got {self.gain_e_per_adu}")
         if not self.full_well_e > 0.0:
             problems.append(f"detector.full_well_e: must be > 0, got {self.full_well_e}")
+        if not abs(self.nonlinearity_per_e) * self.full_well_e < 0.5:
+            problems.append(
+                "detector.nonlinearity_per_e: |k| x full_well_e must be < 0.5 (monotonic "
+                f"response), got {self.nonlinearity_per_e}"
+            )
         if int(self.bit_depth) != self.bit_depth or not 1 <= self.bit_depth <= 16:
             problems.append(f"detector.bit_depth: must be an integer 1..16, got {self.bit_depth}")
         if problems:
@@ -130,6 +138,8 @@ class Detector:
         mean_e = np.maximum(mean_e, 0.0)
         electrons = rng.poisson(mean_e).astype(np.float64) if spec.noise else mean_e
         electrons = np.minimum(electrons, spec.full_well_e)
+        if spec.nonlinearity_per_e != 0.0:
+            electrons = electrons + spec.nonlinearity_per_e * electrons**2
         electrons = electrons * self.prnu_gain((col0, row0, width, height))
         if spec.noise and spec.read_noise_e > 0.0:
             electrons = electrons + rng.normal(0.0, spec.read_noise_e, electrons.shape)

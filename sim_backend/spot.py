@@ -35,11 +35,17 @@ from .optics import OpticalTransfer, OpticsSpec, optical_transfer
 class PixelSpec:
     """Pixel: pitch (um), centred square active area of side ``sqrt(fill_factor)`` px, or an
     intra-pixel response map ``[n, n]`` (rows along y, row 0 at the pixel's top edge y = -0.5,
-    piecewise constant cells, values = relative sensitivity 0..1) that replaces the square."""
+    piecewise constant cells, values = relative sensitivity 0..1) that replaces the square.
+
+    `response_gradient_per_px` (gx, gy): linear sensitivity ``1 + gx u + gy v`` across the
+    square active area (u, v px from the pixel centre; mean 1). `diffusion_sigma_px`: charge
+    diffusion, a Gaussian kernel of this sigma (px) convolved before the pixel collects."""
 
     pitch_um: float
     fill_factor: float = 1.0
     response_map: np.ndarray | None = field(default=None, compare=False)
+    response_gradient_per_px: tuple[float, float] = (0.0, 0.0)
+    diffusion_sigma_px: float = 0.0
 
     def __post_init__(self) -> None:
         problems = []
@@ -55,28 +61,64 @@ class PixelSpec:
                 problems.append("pixel.response_map: values must be finite, >= 0, not all 0")
             if self.fill_factor != 1.0:
                 problems.append("pixel.fill_factor: leave at 1.0 when a response_map is given")
+            if any(self.response_gradient_per_px):
+                problems.append("pixel.response_gradient_per_px: put the gradient in the map")
+        gx, gy = self.response_gradient_per_px
+        if not (abs(gx) + abs(gy)) * np.sqrt(self.fill_factor) / 2 <= 1.0:
+            problems.append(
+                "pixel.response_gradient_per_px: the response 1 + gx u + gy v must stay >= 0 on "
+                f"the active area (|gx| + |gy| <= 2 / side), got {self.response_gradient_per_px}"
+            )
+        if not self.diffusion_sigma_px >= 0.0:
+            problems.append(
+                f"pixel.diffusion_sigma_px: must be >= 0, got {self.diffusion_sigma_px}"
+            )
         if problems:
             raise ConfigError(problems, source="PixelSpec")
 
 
 def pixel_transfer(pixel: PixelSpec, fx: np.ndarray, fy: np.ndarray) -> np.ndarray:
     """Fourier transform of the pixel's active-area response at frequencies (cycles/px),
-    complex [len(fy), len(fx)]; its value at f = 0 is the active-area fraction."""
+    complex [len(fy), len(fx)]; its value at f = 0 is the active-area fraction. Charge
+    diffusion multiplies it by the Gaussian's transform ``exp(-2 pi^2 sigma^2 f^2)``."""
     if pixel.response_map is None:
         side = np.sqrt(pixel.fill_factor)
-        return np.outer(side * np.sinc(side * fy), side * np.sinc(side * fx)).astype(np.complex128)
-    rmap = np.asarray(pixel.response_map, dtype=np.float64)
-    n = rmap.shape[0]
-    centres = -0.5 + (np.arange(n) + 0.5) / n
-    ey = np.exp(-2j * np.pi * np.outer(fy, centres)) * np.sinc(fy / n)[:, None] / n
-    ex = np.exp(-2j * np.pi * np.outer(fx, centres)) * np.sinc(fx / n)[:, None] / n
-    return ey @ rmap @ ex.T
+        tx, ty = side * np.sinc(side * fx), side * np.sinc(side * fy)
+        transfer = np.outer(ty, tx).astype(np.complex128)
+        gx, gy = pixel.response_gradient_per_px
+        if gx != 0.0 or gy != 0.0:
+            transfer += gx * np.outer(ty, _moment_transfer(side, fx))
+            transfer += gy * np.outer(_moment_transfer(side, fy), tx)
+    else:
+        rmap = np.asarray(pixel.response_map, dtype=np.float64)
+        n = rmap.shape[0]
+        centres = -0.5 + (np.arange(n) + 0.5) / n
+        ey = np.exp(-2j * np.pi * np.outer(fy, centres)) * np.sinc(fy / n)[:, None] / n
+        ex = np.exp(-2j * np.pi * np.outer(fx, centres)) * np.sinc(fx / n)[:, None] / n
+        transfer = ey @ rmap @ ex.T
+    sigma = pixel.diffusion_sigma_px
+    if sigma > 0.0:
+        transfer *= np.outer(
+            np.exp(-2 * (np.pi * sigma * fy) ** 2), np.exp(-2 * (np.pi * sigma * fx) ** 2)
+        )
+    return transfer
+
+
+def _moment_transfer(side: float, f: np.ndarray) -> np.ndarray:
+    """Transform of ``u`` on ``|u| <= side / 2``: ``(i / 2 pi) d/df [side sinc(side f)]``."""
+    x = side * np.asarray(f, dtype=np.float64)
+    safe = np.where(x == 0.0, 1.0, x)
+    dsinc = np.where(x == 0.0, 0.0, (np.cos(np.pi * x) - np.sinc(x)) / safe)
+    return 1j / (2 * np.pi) * side**2 * dsinc
 
 
 def _response_centroid_px(pixel: PixelSpec) -> tuple[float, float]:
-    """Centroid (x, y) of the active-area response about the pixel centre, px."""
+    """Centroid (x, y) of the active-area response about the pixel centre, px (a gradient g on a
+    square of side s moves it by ``g s^2 / 12``; diffusion is symmetric and does not)."""
     if pixel.response_map is None:
-        return 0.0, 0.0
+        side2 = pixel.fill_factor
+        gx, gy = pixel.response_gradient_per_px
+        return gx * side2 / 12.0 + 0.0, gy * side2 / 12.0 + 0.0
     rmap = np.asarray(pixel.response_map, dtype=np.float64)
     centres = -0.5 + (np.arange(rmap.shape[0]) + 0.5) / rmap.shape[0]
     total = rmap.sum()

@@ -29,7 +29,7 @@ from sim_backend.geometry import (
     project,
     star_direction_sensor,
 )
-from sim_backend.optics import OpticsSpec
+from sim_backend.optics import OpticsSpec, blackbody_photons_per_nm, sampled_band
 from sim_backend.spot import PixelSpec, SpotRenderer
 from sim_backend.stage_emulator import StageEmulator
 
@@ -79,21 +79,48 @@ class SimWorld:
             seed=self.seed,
         )
 
-        wavelengths_nm, weights = sensor.wavelengths_nm()
+        opt = sim.optics
+        wavelengths_nm, weights = _true_light(config)
         self.optics = OpticsSpec(
-            f_number=sensor.f_number,
+            f_number=opt.f_number or sensor.f_number,
             wavelengths_nm=wavelengths_nm,
             weights=weights,
-            zernike_waves_rms=sim.optics.noll_terms(),
-            obscuration=sim.optics.obscuration,
-            field_zernike_waves_rms=sim.optics.noll_terms(field_dependent=True),
+            zernike_waves_rms=opt.noll_terms(),
+            obscuration=opt.obscuration,
+            field_zernike_waves_rms=opt.noll_terms(field_dependent=True),
+            spider_vanes=opt.spider_vanes,
+            spider_width=opt.spider_width,
+            spider_angle_deg=opt.spider_angle_deg,
+            apodisation_edge_amplitude=opt.apodisation_edge_amplitude,
+            jitter_rms_px=tuple(opt.jitter_rms_px),
         )
-        self.pixel = PixelSpec(pitch_um=sensor.pixel_pitch_um, fill_factor=sensor.fill_factor)
+        det = sim.detector
+        response_map = None
+        if det.response_map_file is not None:
+            response_map = np.load(det.response_map_file)
+        self.pixel = PixelSpec(
+            pitch_um=det.pixel_pitch_um or sensor.pixel_pitch_um,
+            fill_factor=1.0 if response_map is not None else det.fill_factor or sensor.fill_factor,
+            response_map=response_map,
+            response_gradient_per_px=tuple(det.response_gradient_per_px),
+            diffusion_sigma_px=det.diffusion_sigma_px,
+        )
         self.renderer = SpotRenderer(
-            self.optics, self.pixel, defocus_waves_per_mm=sim.optics.defocus_waves_per_mm
+            self.optics, self.pixel, defocus_waves_per_mm=opt.defocus_waves_per_mm
+        )
+        detector_keys = (
+            "quantum_efficiency",
+            "read_noise_e",
+            "dark_current_e_per_s",
+            "bias_adu",
+            "gain_e_per_adu",
+            "full_well_e",
+            "prnu_rms",
+            "noise",
+            "nonlinearity_per_e",
         )
         self.detector = Detector(
-            DetectorSpec(**sim.detector.model_dump(), bit_depth=sensor.bit_depth),
+            DetectorSpec(**{k: getattr(det, k) for k in detector_keys}, bit_depth=sensor.bit_depth),
             sensor.width_px,
             sensor.height_px,
             self.seed,
@@ -101,7 +128,7 @@ class SimWorld:
         geo = sim.geometry
         self.camera_truth = CameraTruth(
             focal_mm=geo.focal_length_mm or sensor.focal_length_mm,
-            pitch_um=sensor.pixel_pitch_um,
+            pitch_um=self.pixel.pitch_um,
             width_px=sensor.width_px,
             height_px=sensor.height_px,
             principal_offset_px=tuple(geo.principal_offset_px),
@@ -118,6 +145,7 @@ class SimWorld:
         )
         self.star_flux_e_per_s = sim.source.star_flux_e_per_s
         self.background_e_per_s_per_px = sim.source.background_e_per_s_per_px
+        self.background_gradient = tuple(sim.source.background_gradient_e_per_s_per_px2)
 
     # ------------------------------------------------------------ lifecycle
 
@@ -167,6 +195,21 @@ class SimWorld:
             defocus_mm=0.0,
         )
 
+    def background_e_per_s(self, roi: tuple[int, int, int, int]) -> float | np.ndarray:
+        """Background (stray light) e-/s per pixel in `roi`: the uniform level, plus the
+        gradient (e-/s/px per px) about the spot home, clipped at 0 ([rows, cols] if set)."""
+        gx, gy = self.background_gradient
+        if gx == 0.0 and gy == 0.0:
+            return self.background_e_per_s_per_px
+        col0, row0, width, height = roi
+        rows, cols = np.mgrid[row0 : row0 + height, col0 : col0 + width]
+        level = (
+            self.background_e_per_s_per_px
+            + gx * (cols - self.spot_home_px[0])
+            + gy * (rows - self.spot_home_px[1])
+        )
+        return np.maximum(level, 0.0)
+
     def truth(self) -> dict:
         """The simulator's truth, for scoring results (never used by procedures' plans)."""
         t = self.camera_truth
@@ -180,4 +223,80 @@ class SimWorld:
             "mounting_misalignment_deg": list(self.misalignment_deg),
             "spot_home_px": list(self.spot_home_px),
             "stage_to_detector": self._stage_to_detector.tolist(),
+            "optics": self._optics_truth(),
         }
+
+    def _optics_truth(self) -> dict:
+        """The light, lens, pixel and detector the frames were rendered with."""
+        o, p, sensor = self.optics, self.pixel, self.config.sensor
+        offset = self.renderer.spot_centroid_offset_px()
+        return {
+            "f_number": o.f_number,
+            "wavelengths_nm": list(o.wavelengths_nm),
+            "weights": [w / sum(o.weights) for w in o.weights],
+            "mean_wavelength_nm": sum(w * lam for w, lam in zip(o.weights, o.wavelengths_nm))
+            / sum(o.weights),
+            "zernike_waves_rms": {str(j): c for j, c in sorted(o.zernike_waves_rms.items())},
+            "field_zernike_waves_rms": {
+                str(j): c for j, c in sorted(o.field_zernike_waves_rms.items())
+            },
+            "obscuration": o.obscuration,
+            "spider_vanes": o.spider_vanes,
+            "spider_width": o.spider_width,
+            "spider_angle_deg": o.spider_angle_deg,
+            "apodisation_edge_amplitude": o.apodisation_edge_amplitude,
+            "jitter_rms_px": list(o.jitter_rms_px),
+            "pitch_um": p.pitch_um,
+            "fill_factor": p.fill_factor,
+            "response_map_file": self.config.sim.detector.response_map_file,
+            "response_gradient_per_px": list(p.response_gradient_per_px),
+            "diffusion_sigma_px": p.diffusion_sigma_px,
+            "nonlinearity_per_e": self.detector.spec.nonlinearity_per_e,
+            "background_gradient_e_per_s_per_px2": list(self.background_gradient),
+            "spot_centroid_offset_px": [float(offset[0]), float(offset[1])],
+            "differs_from_sensor": sorted(
+                key
+                for key, told, true in (
+                    ("f_number", sensor.f_number, o.f_number),
+                    ("pixel_pitch_um", sensor.pixel_pitch_um, p.pitch_um),
+                    ("fill_factor", sensor.fill_factor, p.fill_factor),
+                    ("light", sensor.wavelengths_nm(), (o.wavelengths_nm, o.weights)),
+                )
+                if told != true
+            ),
+        }
+
+
+def _true_light(config) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(wavelengths nm, weights) the frames are rendered with: a continuous [sim.source]
+    spectrum (x the QE curve), else [sim.optics] wavelength_nm / band, else [sensor]'s."""
+    source, optics, qe = config.sim.source, config.sim.optics, config.sim.detector.qe_curve
+    qe_table = tuple(tuple(row) for row in qe) if qe is not None else None
+    if source.spectrum == "flat":
+        return sampled_band(
+            source.spectrum_range(), source.spectrum_step_nm, np.ones_like, qe_table
+        )
+    if source.spectrum == "blackbody":
+        t_k = source.temperature_k
+        return sampled_band(
+            source.spectrum_range(),
+            source.spectrum_step_nm,
+            lambda nm: blackbody_photons_per_nm(nm, t_k),
+            qe_table,
+        )
+    if source.spectrum == "table":
+        table = np.asarray(sorted(source.spectrum_table), dtype=np.float64)
+        return sampled_band(
+            source.spectrum_range(),
+            source.spectrum_step_nm,
+            lambda nm: np.interp(nm, table[:, 0], table[:, 1]),
+            qe_table,
+        )
+    if optics.wavelength_nm is not None:
+        return (float(optics.wavelength_nm),), (1.0,)
+    if optics.band is not None:
+        return (
+            tuple(line.wavelength_nm for line in optics.band),
+            tuple(line.weight for line in optics.band),
+        )
+    return config.sensor.wavelengths_nm()

@@ -227,12 +227,29 @@ class CameraSection(_Section):
 
 
 class SimOptics(_Section):
-    """Wavefront of the simulated optics: Noll index -> waves RMS."""
+    """The simulated optics' truth: wavefront (Noll index -> waves RMS), pupil mask, jitter;
+    `f_number` and `wavelength_nm` / `band` override `[sensor]` (what the operator was told)."""
 
     zernike_waves_rms: dict[str, Finite] = Field(default_factory=dict)
     field_zernike_waves_rms: dict[str, Finite] = Field(default_factory=dict)
     obscuration: Annotated[float, Field(ge=0, lt=1)] = 0.0
     defocus_waves_per_mm: Finite = 0.0
+    f_number: Positive | None = None
+    wavelength_nm: Positive | None = None
+    band: list[BandLine] | None = None
+    spider_vanes: Annotated[int, Field(ge=0, le=16)] = 0
+    spider_width: Annotated[float, Field(ge=0, lt=0.5)] = 0.0  # fraction of the pupil diameter
+    spider_angle_deg: Finite = 0.0
+    apodisation_edge_amplitude: Annotated[float, Field(gt=0, le=1)] = 1.0
+    jitter_rms_px: tuple[NonNegative, NonNegative] = (0.0, 0.0)
+
+    @model_validator(mode="after")
+    def _at_most_one_light(self) -> SimOptics:
+        if self.wavelength_nm is not None and self.band is not None:
+            raise ValueError("give at most one of wavelength_nm or band")
+        if self.band is not None and not self.band:
+            raise ValueError("band must list at least one wavelength")
+        return self
 
     @field_validator("zernike_waves_rms", "field_zernike_waves_rms")
     @classmethod
@@ -256,13 +273,44 @@ class SimDetector(_Section):
     full_well_e: Positive = 20000.0
     prnu_rms: Annotated[float, Field(ge=0, lt=0.5)] = 0.0
     noise: bool = True
+    nonlinearity_per_e: Finite = 0.0  # collected charge e -> e + k e^2
+    pixel_pitch_um: Positive | None = None  # overrides [sensor] in the simulation
+    fill_factor: Annotated[float, Field(gt=0, le=1)] | None = None  # overrides [sensor]
+    response_gradient_per_px: tuple[Finite, Finite] = (0.0, 0.0)
+    response_map_file: str | None = None  # .npy [n, n] intra-pixel response, replaces the square
+    diffusion_sigma_px: NonNegative = 0.0
+    qe_curve: list[tuple[Positive, NonNegative]] | None = None  # (nm, QE) of a spectrum
 
 
 class SimSource(_Section):
-    """The simulated star: electrons per second in the spot at full intensity."""
+    """The simulated star: electrons per second in the spot at full intensity, its spectrum
+    (``spectrum`` replaces the lines of [sensor] / [sim.optics]), and the background."""
 
     star_flux_e_per_s: Positive = 1.0e6
     background_e_per_s_per_px: NonNegative = 0.0
+    background_gradient_e_per_s_per_px2: tuple[Finite, Finite] = (0.0, 0.0)  # about spot home
+    spectrum: Literal["flat", "blackbody", "table"] | None = None
+    temperature_k: Positive = 5800.0
+    spectrum_table: list[tuple[Positive, NonNegative]] | None = None  # (nm, photons / nm)
+    spectrum_range_nm: tuple[Positive, Positive] | None = None
+    spectrum_step_nm: Annotated[float, Field(gt=0, le=20)] = 5.0
+
+    @model_validator(mode="after")
+    def _spectrum_complete(self) -> SimSource:
+        if self.spectrum == "table" and not self.spectrum_table:
+            raise ValueError('spectrum = "table" needs spectrum_table = [[nm, photons], ...]')
+        if self.spectrum in ("flat", "blackbody") and self.spectrum_range_nm is None:
+            raise ValueError(f'spectrum = "{self.spectrum}" needs spectrum_range_nm = [lo, hi]')
+        if self.spectrum is None and (self.spectrum_table or self.spectrum_range_nm):
+            raise ValueError("spectrum_table / spectrum_range_nm need spectrum = ...")
+        return self
+
+    def spectrum_range(self) -> tuple[float, float]:
+        """Wavelength range (nm) of the continuous spectrum."""
+        if self.spectrum_range_nm is not None:
+            return self.spectrum_range_nm
+        nm = [row[0] for row in self.spectrum_table or ()]
+        return (min(nm), max(nm))
 
 
 class Distortion(_Section):
@@ -310,6 +358,18 @@ class SimSection(_Section):
     geometry: SimGeometry = Field(default_factory=SimGeometry)
     stage: SimStage = Field(default_factory=SimStage)
     collimator: SimCollimator = Field(default_factory=SimCollimator)
+
+    @model_validator(mode="after")
+    def _one_light(self) -> SimSection:
+        lines = self.optics.wavelength_nm is not None or self.optics.band is not None
+        if self.source.spectrum is not None and lines:
+            raise ValueError(
+                "give the light either as [sim.source] spectrum or as [sim.optics] "
+                "wavelength_nm / band, not both"
+            )
+        if self.detector.qe_curve is not None and self.source.spectrum is None:
+            raise ValueError("[sim.detector] qe_curve weights a [sim.source] spectrum: set one")
+        return self
 
 
 class AcceptanceSection(_Section):
