@@ -293,7 +293,7 @@ class SimSource(_Section):
     temperature_k: Positive = 5800.0
     spectrum_table: list[tuple[Positive, NonNegative]] | None = None  # (nm, photons / nm)
     spectrum_range_nm: tuple[Positive, Positive] | None = None
-    spectrum_step_nm: Annotated[float, Field(gt=0, le=20)] = 5.0
+    spectrum_step_nm: Annotated[float, Field(gt=0, le=20)] = 10.0
 
     @model_validator(mode="after")
     def _spectrum_complete(self) -> SimSource:
