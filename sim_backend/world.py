@@ -32,6 +32,7 @@ from sim_backend.geometry import (
 from sim_backend.optics import OpticsSpec, blackbody_photons_per_nm, sampled_band
 from sim_backend.spot import PixelSpec, SpotRenderer
 from sim_backend.stage_emulator import StageEmulator
+from station.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -97,7 +98,16 @@ class SimWorld:
         det = sim.detector
         response_map = None
         if det.response_map_file is not None:
-            response_map = np.load(det.response_map_file)
+            try:
+                response_map = np.load(det.response_map_file, allow_pickle=False)
+            except (OSError, ValueError) as exc:
+                raise ConfigError(
+                    [
+                        f"sim.detector.response_map_file: cannot read {det.response_map_file!r} "
+                        f"({exc}); give a .npy file of an [n, n] float array"
+                    ],
+                    source="SimWorld",
+                ) from exc
         self.pixel = PixelSpec(
             pitch_um=det.pixel_pitch_um or sensor.pixel_pitch_um,
             fill_factor=1.0 if response_map is not None else det.fill_factor or sensor.fill_factor,
@@ -143,6 +153,8 @@ class SimWorld:
         self._stage_to_detector = geo.stage_to_detector_scale * np.array(
             [[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]]
         )
+        self.periodic_error_mm = sim.stage.periodic_error_um * 1e-3
+        self.periodic_error_period_mm = sim.stage.periodic_error_period_um * 1e-3
         self.star_flux_e_per_s = sim.source.star_flux_e_per_s
         self.background_e_per_s_per_px = sim.source.background_e_per_s_per_px
         self.background_gradient = tuple(sim.source.background_gradient_e_per_s_per_px2)
@@ -177,7 +189,11 @@ class SimWorld:
         if self.mount == "detector":
             pitch_mm = self.pixel.pitch_um * 1e-3
             # The detector moves with the stage, so the spot moves the other way.
-            move_px = -np.array([pose.get("X", 0.0), pose.get("Y", 0.0)]) / pitch_mm
+            move_mm = np.array([pose.get("X", 0.0), pose.get("Y", 0.0)])
+            if self.periodic_error_mm > 0.0:  # position-dependent (encoder, screw) error
+                phase = 2.0 * np.pi * move_mm / self.periodic_error_period_mm
+                move_mm = move_mm + self.periodic_error_mm * np.sin(phase)
+            move_px = -move_mm / pitch_mm
             dx, dy = self._stage_to_detector @ move_px
             return SpotState(
                 x_px=self.spot_home_px[0] + float(dx),
@@ -223,6 +239,8 @@ class SimWorld:
             "mounting_misalignment_deg": list(self.misalignment_deg),
             "spot_home_px": list(self.spot_home_px),
             "stage_to_detector": self._stage_to_detector.tolist(),
+            "stage_periodic_error_um": self.periodic_error_mm * 1e3,
+            "stage_periodic_error_period_um": self.periodic_error_period_mm * 1e3,
             "optics": self._optics_truth(),
         }
 

@@ -336,6 +336,8 @@ class SimGeometry(_Section):
 
 class SimStage(_Section):
     accuracy_um: NonNegative = 0.06
+    periodic_error_um: NonNegative = 0.0  # detector mount: X/Y error A sin(2 pi pos / period)
+    periodic_error_period_um: Positive = 20.0
     accuracy_urad: NonNegative = 1.0
     resolution_um: Positive = 0.01
     resolution_urad: Positive = 0.01

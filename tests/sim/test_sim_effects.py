@@ -310,3 +310,31 @@ def test_background_gradient_about_the_spot_home():
 def test_conflicting_light_is_a_config_error(sim, message):
     with pytest.raises(ConfigError, match=message):
         load_config_dict(_cao(**sim))
+
+
+def test_stage_periodic_error_moves_the_true_spot():
+    """Detector mount: the true spot moves by -(x + A sin(2 pi x / P)) / pitch."""
+    amplitude_um, period_um = 0.05, 20.0
+    stage = {"periodic_error_um": amplitude_um, "periodic_error_period_um": period_um}
+    worlds = [SimWorld(load_config_dict(_cao(**extra))) for extra in ({}, {"stage": stage})]
+    pose = {"X": 0.0123, "Y": -0.0031}  # mm
+    for world in worlds:
+        world.stage.actual_pose = lambda t_sim=None: pose
+    plain, moved = (w.spot_state() for w in worlds)
+    for axis, got, ref in (("X", moved.x_px, plain.x_px), ("Y", moved.y_px, plain.y_px)):
+        error_um = amplitude_um * np.sin(2 * np.pi * pose[axis] * 1e3 / period_um)
+        assert got - ref == pytest.approx(-error_um / PITCH_UM, abs=1e-12)
+    assert worlds[1].truth()["stage_periodic_error_um"] == pytest.approx(amplitude_um)
+
+
+def test_response_map_file_reaches_the_pixel(tmp_path):
+    rmap = np.ones((4, 4))
+    rmap[:, 2:] = 3.0
+    np.save(tmp_path / "map.npy", rmap)
+    world = SimWorld(
+        load_config_dict(_cao(detector={"response_map_file": str(tmp_path / "map.npy")}))
+    )
+    assert world.pixel.fill_factor == 1.0 and np.array_equal(world.pixel.response_map, rmap)
+    assert world.truth()["optics"]["spot_centroid_offset_px"][0] == pytest.approx(-0.125, abs=1e-5)
+    with pytest.raises(ConfigError, match="response_map_file"):
+        SimWorld(load_config_dict(_cao(detector={"response_map_file": str(tmp_path / "no.npy")})))
