@@ -191,7 +191,7 @@ def sim_render(
     exposure_s = config.camera.exposure_ms * 1e-3
     light = config.collimator.intensity
     signal_e = world.renderer.render(x_px, y_px, roi, world.star_flux_e_per_s * exposure_s * light)
-    background = world.background_e_per_s_per_px * exposure_s * light
+    background = world.background_e_per_s(roi) * exposure_s * light
     image = world.detector.expose(
         signal_e, exposure_s, roi, frame_rng(world.seed, 0, frame), background
     )
