@@ -8,7 +8,7 @@ offsets only (no `actual=`, no pupil-model registration), applied to the same sc
 scored against the same truth. The noise-off runs state the cao bench's pixel noise
 (`read_noise_adu`, `gain_e_per_adu`), since there is none to estimate.
 
-    .venv/bin/python bench/robustness.py [--benches band,diffusion,...] [--small] [--out DIR]
+    .venv/bin/python bench/robustness.py [--benches band,...] [--noise off,on] [--small] [--out DIR]
 
 ``--small`` runs the reduced scan of the CI test (tests/procedures/test_foreign_benches.py).
 """
@@ -131,6 +131,7 @@ def bench_rms(run_dir: Path) -> dict[str, tuple[float, float]]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--benches", default=",".join(("sim-cao2019",) + BENCHES))
+    parser.add_argument("--noise", default="off,on", help="off, on or off,on")
     parser.add_argument("--small", action="store_true", help="the CI test's reduced scan")
     parser.add_argument("--out", type=Path, default=None, help="keep the runs here")
     args = parser.parse_args()
@@ -140,7 +141,7 @@ def main() -> None:
     results: dict[str, dict] = {}
     for bench in benches:
         results[bench] = {}
-        for noise in (False, True):
+        for noise in [n.strip() == "on" for n in args.noise.split(",")]:
             start = time.perf_counter()
             table = bench_rms(run_bench(bench, noise, out, params))
             label = "noise on" if noise else "noise off"
