@@ -281,6 +281,17 @@ class SimDetector(_Section):
     diffusion_sigma_px: NonNegative = 0.0
     qe_curve: list[tuple[Positive, NonNegative]] | None = None  # (nm, QE) of a spectrum
 
+    @model_validator(mode="after")
+    def _map_or_square(self) -> SimDetector:
+        if self.response_map_file is not None and (
+            self.fill_factor is not None or any(self.response_gradient_per_px)
+        ):
+            raise ValueError(
+                "response_map_file replaces the square active area: drop fill_factor and "
+                "response_gradient_per_px (put them in the map)"
+            )
+        return self
+
 
 class SimSource(_Section):
     """The simulated star: electrons per second in the spot at full intensity, its spectrum

@@ -298,6 +298,7 @@ def test_background_gradient_about_the_spot_home():
         ),
         ({"source": {"spectrum": "flat"}}, "spectrum_range_nm"),
         ({"detector": {"qe_curve": [[500.0, 0.5]]}}, "qe_curve"),
+        ({"detector": {"response_map_file": "map.npy", "fill_factor": 0.5}}, "replaces"),
         (
             {
                 "optics": {"wavelength_nm": 650.0},
