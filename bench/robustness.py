@@ -8,7 +8,8 @@ offsets only (no `actual=`, no pupil-model registration), applied to the same sc
 scored against the same truth. The noise-off runs state the cao bench's pixel noise
 (`read_noise_adu`, `gain_e_per_adu`), since there is none to estimate.
 
-    .venv/bin/python bench/robustness.py [--benches band,...] [--noise off,on] [--small] [--out DIR]
+    .venv/bin/python bench/robustness.py [--benches band,...] [--noise off,on] [--small]
+        [-p frames_per_position=10 ...] [--out DIR]
 
 ``--small`` runs the reduced scan of the CI test (tests/procedures/test_foreign_benches.py).
 """
@@ -133,9 +134,13 @@ def main() -> None:
     parser.add_argument("--benches", default=",".join(("sim-cao2019",) + BENCHES))
     parser.add_argument("--noise", default="off,on", help="off, on or off,on")
     parser.add_argument("--small", action="store_true", help="the CI test's reduced scan")
+    parser.add_argument("-p", action="append", default=[], help="S-curve parameter name=value")
     parser.add_argument("--out", type=Path, default=None, help="keep the runs here")
     args = parser.parse_args()
-    params = SMALL if args.small else {}
+    params = dict(SMALL) if args.small else {}
+    for item in args.p:
+        key, _, value = item.partition("=")
+        params[key.strip()] = json.loads(value)
     out = args.out or Path(tempfile.mkdtemp(prefix="robustness-"))
     benches = [b.strip() for b in args.benches.split(",") if b.strip()]
     results: dict[str, dict] = {}
