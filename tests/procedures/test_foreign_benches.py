@@ -18,12 +18,7 @@ from bench.robustness import BENCHES, REFERENCE_LINE, SMALL, bench_rms, run_benc
 pytestmark = pytest.mark.slow
 
 # measured on this reduced scan: default (epsf_model) vs the reference line, truth-scored x / y px
-GAPS: dict[str, str] = {
-    "combined": "epsf_model 0.0032 / 0.0084 px vs plain resampling 0.0040 / 0.0042 px (y)",
-    "everything": "epsf_model 0.0033 / 0.0086 px vs plain resampling 0.0039 / 0.0042 px (y)",
-    "spiders": "epsf_model 0.0021 / 0.0059 px vs plain resampling 0.0034 / 0.0036 px (y)",
-    "trefoil": "epsf_model 0.0035 / 0.0122 px vs plain resampling 0.0037 / 0.0038 px (y)",
-}
+GAPS: dict[str, str] = {}
 
 
 def _case(bench: str):
