@@ -117,7 +117,7 @@ class SimCamera:
         roi = self._roi
         exposure_s = self._exposure_ms * 1e-3
         signal_e = self._signal(spot, roi, world.star_flux_e_per_s * exposure_s * light)
-        background_e = world.background_e_per_s_per_px * exposure_s * light
+        background_e = world.background_e_per_s(_tuple(roi)) * exposure_s * light
         rng = frame_rng(world.seed, step, frame)
         return world.detector.expose(signal_e, exposure_s, _tuple(roi), rng, background_e)
 

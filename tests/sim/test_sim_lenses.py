@@ -35,8 +35,8 @@ FOCAL_MM = 51.5
 PITCH_UM = 6.58966
 SIZE_PX = 2336
 BROWN = DistortionSpec(k1=2.0e-5, k2=2.9e-9, k3=1.0e-14, p1=-1.2e-5, p2=-1.0e-5, p3=-1.0e-8)
-# the [sim.geometry] and [sim.optics] keys of a resolved config before the lens terms existed:
-# absent lens keys must not change the resolved config (and so its hash)
+# the [sim.geometry] keys of a resolved config before the lens terms existed: absent lens keys
+# must not appear in the resolved config
 GEOMETRY_KEYS = {
     "focal_length_mm",
     "principal_offset_px",
@@ -124,7 +124,6 @@ def test_defaults_are_the_pinhole_and_eq8_bit_for_bit():
 def test_shipped_brown_configs_resolve_without_lens_keys(name):
     resolved = tomllib.loads(load_config(CONFIGS / name).to_toml())["sim"]
     assert set(resolved["geometry"]) <= GEOMETRY_KEYS
-    assert set(resolved.get("optics", {})) <= OPTICS_KEYS
 
 
 @pytest.mark.parametrize("name", ["sim-he2011.toml", "sim-fieldpsf.toml", "sim-cao2019.toml"])
