@@ -163,7 +163,23 @@ def solve_regularised(hess: np.ndarray, grad: np.ndarray | None) -> np.ndarray:
 
 STOP_SIGMA = 0.05  # a star stops when its step is below this fraction of its standard error
 REWEIGHT_STEPS = 3  # IRLS: weights from the model after each of the first steps, then held
+SMALL_BATCH = 4  # batches up to this size are fitted star by star (`ShiftFitter._fit_one`)
 _EYE4 = np.eye(4)
+_COV_ORDER = np.array([0, 3, 1, 2])  # (c0, c1, c2, c3) -> (flux, background, sx, sy)
+
+
+def _clipped_ratio(num: float, den: float) -> float:
+    """``num / den`` clipped to [-0.5, 0.5] with IEEE semantics (NaN gives -0.5), as the batch
+    fit's ``fmin(fmax(num / den, -0.5), 0.5)``."""
+    if den != 0.0:
+        r = num / den
+    elif num == 0.0 or num != num:
+        return -0.5
+    else:
+        r = math.copysign(math.inf, num) * math.copysign(1.0, den)
+    if r != r:
+        return -0.5
+    return min(max(r, -0.5), 0.5)
 
 
 @dataclass(frozen=True)
@@ -291,6 +307,175 @@ class ShiftFitter:
         g[:, :, 3] = 1.0
         return g
 
+    def _prepared_one(self, h: int, w: int) -> tuple:
+        """Per window shape, for one window at a time: the batch constants plus flat index
+        arrays that gather the kernel rows and lay the model out as ``G [h*w, 4]``, and the
+        buffers they fill (overwritten by every call)."""
+        key = (h, w, 1)
+        if key in self._shapes:
+            return self._shapes[key]
+        prep = self._prepared(h, w)
+        r_, c_ = np.arange(h)[:, None], np.arange(w)[None, :]
+        if self.epsf.half_width is None:
+            padded, j, sign_j, lead = prep
+            size, n_j = padded.shape[0], len(j)
+            k = np.arange(size)
+            # kappa flat over (axis x/y, kind w/dw, sample): K[kind, c, k] = kappa[lead + k - c m]
+            rows_y = [(2 + kind) * n_j + lead + k - r * self.m for kind in (0, 1) for r in range(h)]
+            rows_x = [kind * n_j + lead + k - c * self.m for kind in (0, 1) for c in range(w)]
+            # out [(a, r), (b, c)] flat, then the constant 1 at the end
+            pos = [(a * h + r_) * 2 * w + b * w + c_ for a, b in ((0, 0), (0, 1), (1, 0))]
+            kap = np.empty((2, 2, n_j))
+            extra = (np.array(rows_y), np.array(rows_x), kap)
+        else:
+            taps = prep[2]
+            t = len(taps)
+            hw = float(self.epsf.half_width)
+            # sin(pi (f - q)) = (-1)^q sin(pi f); sin(pi (f - q) / a) by angle addition
+            sign_q = 1.0 - 2.0 * (np.abs(taps) % 2)
+            cq, sq = np.cos(np.pi * taps / hw), np.sin(np.pi * taps / hw)
+            zero = np.zeros(t)
+            # numerators (sinc, cos, win, cos_win) from (S/pi, C, Sw a/pi, Cw a/pi, Cw, Sw)
+            basis = np.array(
+                [
+                    [sign_q, zero, zero, zero],
+                    [zero, sign_q, zero, zero],
+                    [zero, zero, cq, zero],
+                    [zero, zero, -sq, zero],
+                    [zero, zero, zero, cq],
+                    [zero, zero, zero, sq],
+                ]
+            ).reshape(6, 4 * t)
+            # t2 [(r, a, c), b] flat
+            pos = [((r_ * 2 + a) * w + c_) * 2 + b for a, b in ((0, 0), (0, 1), (1, 0))]
+            extra = (basis, np.empty((2, 2, t)))
+        gidx = np.stack([p.ravel() for p in pos] + [np.full(h * w, 4 * h * w)], axis=1)
+        buf = np.empty(4 * h * w + 1)
+        buf[-1] = 1.0
+        one = (prep, extra, gidx, buf)
+        self._shapes[key] = one
+        return one
+
+    def _design_one(self, ax: float, ay: float, h: int, w: int) -> np.ndarray:
+        """`design` for one window: ``G [h*w, 4]`` at ``(ax, ay)`` (table samples)."""
+        prep, extra, gidx, buf = self._prepared_one(h, w)
+        m = self.m
+        if self.epsf.half_width is None:
+            padded, j, sign_j, _ = prep
+            rows_y, rows_x, kap = extra
+            ix, iy = round(ax), round(ay)
+            fx, fy = ax - ix, ay - iy
+            fx = 1e-9 if abs(fx) < 1e-9 else fx
+            fy = 1e-9 if abs(fy) < 1e-9 else fy
+            px, py = 1.0 - 2.0 * (ix % 2), 1.0 - 2.0 * (iy % 2)
+            coef = np.array(
+                [
+                    [fx, ix, math.sin(math.pi * fx) * px, math.cos(math.pi * fx) * px],
+                    [fy, iy, math.sin(math.pi * fy) * py, math.cos(math.pi * fy) * py],
+                ]
+            )
+            inv = 1.0 / (coef[:, :1] - (j - coef[:, 1:2]))
+            np.multiply(coef[:, 2:3] * sign_j, inv, out=kap[:, 0])
+            kap[:, 0] *= 1.0 / math.pi
+            np.subtract(coef[:, 3:] * sign_j, kap[:, 0], out=kap[:, 1])
+            kap[:, 1] *= inv
+            kap[:, 1] *= -m
+            flat = kap.ravel()
+            np.matmul(flat[rows_y] @ padded, flat[rows_x].T, out=buf[:-1].reshape(2 * h, 2 * w))
+        else:
+            view, offsets, taps, lo, hi, shift = prep
+            basis, ker = extra
+            hw = float(self.epsf.half_width)
+            bx, by = math.floor(ax), math.floor(ay)
+            fx, fy = max(ax - bx, 1e-9), max(ay - by, 1e-9)
+            sx_, cx_ = math.sin(math.pi * fx), math.cos(math.pi * fx)
+            sy_, cy_ = math.sin(math.pi * fy), math.cos(math.pi * fy)
+            swx, cwx = math.sin(math.pi * fx / hw), math.cos(math.pi * fx / hw)
+            swy, cwy = math.sin(math.pi * fy / hw), math.cos(math.pi * fy / hw)
+            k = hw / math.pi
+            coef = np.array(
+                [
+                    [fx, sx_ / math.pi, cx_, swx * k, cwx * k, cwx, swx],
+                    [fy, sy_ / math.pi, cy_, swy * k, cwy * k, cwy, swy],
+                ]
+            )
+            t = len(taps)
+            x = coef[:, :1] - taps
+            inv = 1.0 / x
+            num = (coef[:, 1:] @ basis).reshape(2, 4, t)  # sinc, cos, win, cos_win numerators
+            sw = num[:, ::2] * inv[:, None]  # sinc, win
+            sinc, win = sw[:, 0], sw[:, 1]
+            np.multiply(sinc, win, out=ker[:, 0])
+            d = (num[:, 1] - sinc) * win
+            d += sinc * (num[:, 3] - win)
+            d *= inv
+            np.multiply(d, -m, out=ker[:, 1])
+            if hw != math.ceil(hw):
+                ker *= (np.abs(x) < hw)[:, None]
+            bx = min(max(bx, lo), int(hi[0])) + shift
+            by = min(max(by, lo), int(hi[1])) + shift
+            block = view[by + offsets, bx]  # [h * T, w, T]
+            t1 = ker[1] @ block.reshape(h, t, w * t)  # [r, a, (c, i)]
+            np.matmul(t1.reshape(h * 2 * w, t), ker[0].T, out=buf[:-1].reshape(h * 2 * w, 2))
+        return buf[gidx]
+
+    def _fit_one(self, d, col0, row0, sx, sy, variance_fn, n_iter, tol_px) -> tuple:
+        """`_fit_chunk` for one window ``d [h, w]``, its scalar parts in Python floats: the same
+        steps, stops and results as the batch (to rounding). Returns ``(sx, sy, flux,
+        background, cov [4, 4], chi2, converged, iterations)``."""
+        h, w = d.shape
+        d = d.ravel()
+        m = self.m
+        a0x = (col0 - self.epsf.origin_x_px) * m
+        a0y = (row0 - self.epsf.origin_y_px) * m
+        weighted = variance_fn is not None
+        dof = max(h * w - 4, 1)
+        wts = None  # the first step is unweighted
+        prev_x = prev_y = 0.0
+        n_iter = max(n_iter, 1)
+        for it in range(n_iter):
+            g = self._design_one(a0x - sx * m, a0y - sy * m, h, w)
+            gwt = g.T if wts is None else g.T * wts
+            hess = gwt @ g
+            inv = np.linalg.inv(hess + (hess[3, 3] * 1e-12) * _EYE4)
+            c0, c1, c2, c3 = (inv @ (gwt @ d)).tolist()
+            rx, ry = _clipped_ratio(c1, c0), _clipped_ratio(c2, c0)
+            if it:
+                back = abs(prev_x)
+                if rx * prev_x < -0.0625 * back * back:
+                    rx = rx * back / (back + abs(rx) + 1e-300)
+                back = abs(prev_y)
+                if ry * prev_y < -0.0625 * back * back:
+                    ry = ry * back / (back + abs(ry) + 1e-300)
+            sx, sy = sx + rx, sy + ry
+            model = g @ np.array([c0, c0 * rx, c0 * ry, c3])
+            resid = d - model
+            chi2 = float((resid if wts is None else wts * resid) @ resid)
+            v11, v22 = inv[1, 1], inv[2, 2]
+            var_s = float(v11 if v11 >= v22 else v22)
+            if not weighted:
+                var_s *= chi2 / dof
+            root = math.sqrt(var_s) if var_s >= 0.0 else math.nan
+            sig = root / abs(c0) if c0 != 0.0 else (math.inf if root > 0 else math.nan)
+            step = max(abs(rx), abs(ry))
+            bound = STOP_SIGMA * sig
+            done = bound == bound and step < max(tol_px * 1e-2, bound)
+            if weighted and wts is None:
+                done = False
+            if done or it == n_iter - 1:
+                break
+            prev_x, prev_y = rx, ry
+            if weighted and it < REWEIGHT_STEPS:
+                # the expected value of a pixel is never below the background
+                wts = 1.0 / variance_fn(np.maximum(model, c3))
+        scale = np.array([1.0, 1.0, c0, c0])
+        cov = inv[_COV_ORDER][:, _COV_ORDER] / (scale[:, None] * scale)
+        if not weighted:
+            cov *= chi2 / dof
+        sig0 = 0.0 if sig != sig else min(sig, np.finfo(float).max)
+        converged = step < max(tol_px, 0.1 * sig0)
+        return sx, sy, c0, c3, cov, chi2, converged, it + 1
+
     def fit(
         self,
         windows: np.ndarray,
@@ -317,13 +502,27 @@ class ShiftFitter:
         ``windows [n, h, w]`` ADU; ``col0, row0 [n]``: sensor position of pixel [0, 0].
         A star stops when its step is below ``tol_px / 100`` or `STOP_SIGMA` of its standard
         error, and is ``converged`` when its last step was below ``tol_px`` or 10 % of its
-        standard error. Batches are processed in chunks of ``chunk`` stars.
+        standard error. Batches are processed in chunks of ``chunk`` stars; up to `SMALL_BATCH`
+        windows one at a time (same results to rounding, far fewer numpy calls).
         """
         data = np.asarray(windows, dtype=float)
         n, h, w = data.shape
         c0 = np.broadcast_to(np.asarray(col0, float), (n,))
         r0 = np.broadcast_to(np.asarray(row0, float), (n,))
         start = np.stack([np.broadcast_to(sx0, (n,)), np.broadcast_to(sy0, (n,))], axis=1)
+        if n <= SMALL_BATCH:
+            one = [
+                self._fit_one(data[i], c0[i], r0[i], *start[i].tolist(), variance_fn, n_iter, tol_px)
+                for i in range(n)
+            ]
+            cols = list(zip(*one, strict=True))
+            return ShiftFit(
+                *(np.array(v, dtype=float) for v in cols[:4]),
+                np.array(cols[4]),
+                np.array(cols[5], dtype=float),
+                np.array(cols[6], dtype=bool),
+                np.array(cols[7], dtype=int),
+            )
         parts = [
             self._fit_chunk(
                 data[i : i + chunk],
