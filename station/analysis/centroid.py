@@ -12,6 +12,7 @@ Algorithms: ``cog``, ``cog_threshold``, ``cog_sine`` (here), ``gauss``, ``resamp
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,13 +72,24 @@ class Centroider:
         if data.ndim != 3 or min(data.shape[1:]) < 3:
             raise AnalysisError(f"windows must be [n, h, w] with h, w >= 3, got {data.shape}.")
         n, h, w = data.shape
-        c0 = np.broadcast_to(np.asarray(col0, float), (n,)).copy()
-        r0 = np.broadcast_to(np.asarray(row0, float), (n,)).copy()
+        c0 = _offsets(col0, n)
+        r0 = _offsets(row0, n)
         result = self._measure(data, c0, r0)
+        m = self.edge_margin_px
+        if n == 1 and saturation_adu is None and not strict:
+            # one window, no saturation check: the same flags in Python floats (a sorted
+            # window gives max and median at once)
+            s = np.sort(data, axis=None)
+            k = len(s)
+            peak, med = float(s[-1]), 0.5 * float(s[(k - 1) // 2] + s[k // 2])
+            x, y, c, r = float(result.x_px[0]), float(result.y_px[0]), float(c0[0]), float(r0[0])
+            good = peak - med > 0 and math.isfinite(x) and math.isfinite(y)
+            good = good and c + m <= x <= c + w - 1 - m and r + m <= y <= r + h - 1 - m
+            result.ok = np.array([good and (result.ok is None or bool(result.ok[0]))])
+            return result
         ok = np.ones(n, bool) if result.ok is None else result.ok.copy()
         span = data.max(axis=(1, 2)) - np.median(data, axis=(1, 2))
         empty = ~(span > 0) | ~np.isfinite(result.x_px) | ~np.isfinite(result.y_px)
-        m = self.edge_margin_px
         edge = (
             (result.x_px < c0 + m)
             | (result.x_px > c0 + w - 1 - m)
@@ -105,6 +117,13 @@ class Centroider:
 
     def _measure(self, data: np.ndarray, col0: np.ndarray, row0: np.ndarray) -> CentroidResult:
         raise NotImplementedError
+
+
+def _offsets(value: np.ndarray | float, n: int) -> np.ndarray:
+    """A window offset (px) as a float array [n], a fresh copy."""
+    if isinstance(value, (int, float)):
+        return np.array([float(value)] * n)
+    return np.broadcast_to(np.asarray(value, float), (n,)).copy()
 
 
 def weighted_cog(

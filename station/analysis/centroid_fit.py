@@ -3,6 +3,8 @@ and the pupil-model ePSF (``epsf_model``). Batch convention as in `station.analy
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.special import erf
 
@@ -20,6 +22,8 @@ from station.analysis.epsf_resample import ShiftFitter, solve_regularised
 def _initial_guess(data, col0, row0):
     """Border-median background and CoG of the positive remainder (px, sensor)."""
     n, h, w = data.shape
+    if n == 1:
+        return _initial_guess_one(data, float(col0[0]), float(row0[0]))
     ring = np.sort(border_pixels(data), axis=1)
     k = ring.shape[1]
     level = 0.5 * (ring[:, (k - 1) // 2] + ring[:, k // 2])  # the median, exactly
@@ -33,6 +37,24 @@ def _initial_guess(data, col0, row0):
         x = np.where(bad, col0 + (w - 1) / 2, x)
         y = np.where(bad, row0 + (h - 1) / 2, y)
     return x, y, level, signal, total
+
+
+def _initial_guess_one(data, col0, row0):
+    """`_initial_guess` of one window ``data [1, h, w]`` with its scalar parts in Python floats."""
+    _, h, w = data.shape
+    d = data[0]
+    ring = np.sort(np.concatenate([d[0], d[-1], d[1:-1, 0], d[1:-1, -1]]))
+    k = len(ring)
+    level = 0.5 * float(ring[(k - 1) // 2] + ring[k // 2])
+    signal = np.maximum(d - level, 0.0)
+    total = float(signal.sum())
+    x = y = math.nan
+    if total > 0:
+        x = col0 + float(signal.sum(axis=0) @ np.arange(w, dtype=float)) / total
+        y = row0 + float(signal.sum(axis=1) @ np.arange(h, dtype=float)) / total
+    if not (math.isfinite(x) and math.isfinite(y)):
+        x, y = col0 + (w - 1) / 2, row0 + (h - 1) / 2
+    return np.array([x]), np.array([y]), np.array([level]), signal[None], np.array([total])
 
 
 class ResamplingCentroider(Centroider):

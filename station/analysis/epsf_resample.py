@@ -168,6 +168,61 @@ _EYE4 = np.eye(4)
 _COV_ORDER = np.array([0, 3, 1, 2])  # (c0, c1, c2, c3) -> (flux, background, sx, sy)
 
 
+def _floats(value, n: int) -> list[float]:
+    """A scalar or [n] array as n Python floats."""
+    if isinstance(value, (int, float)):
+        return [float(value)] * n
+    a = np.asarray(value, float)
+    if a.ndim == 0:
+        return [float(a)] * n
+    return a.tolist() if a.shape == (n,) else np.broadcast_to(a, (n,)).tolist()
+
+
+def _inverse4(hess: np.ndarray) -> list[list[float]]:
+    """Inverse of a symmetric 4 x 4 normal matrix plus the batch fit's ridge (1e-12 of its
+    [3, 3] element on the diagonal), by Cholesky in Python floats (a LAPACK call costs more for
+    one 4 x 4); `np.linalg.inv` when the matrix is not numerically positive definite."""
+    (a00, a01, a02, a03), (_, a11, a12, a13), (_, _, a22, a23), (_, _, _, a33) = hess.tolist()
+    r = a33 * 1e-12
+    a00, a11, a22, a33 = a00 + r, a11 + r, a22 + r, a33 + r
+    p0 = a00
+    if p0 > 0:
+        l00 = math.sqrt(p0)
+        l10, l20, l30 = a01 / l00, a02 / l00, a03 / l00
+        p1 = a11 - l10 * l10
+        if p1 > 0:
+            l11 = math.sqrt(p1)
+            l21, l31 = (a12 - l20 * l10) / l11, (a13 - l30 * l10) / l11
+            p2 = a22 - l20 * l20 - l21 * l21
+            if p2 > 0:
+                l22 = math.sqrt(p2)
+                l32 = (a23 - l30 * l20 - l31 * l21) / l22
+                p3 = a33 - l30 * l30 - l31 * l31 - l32 * l32
+                if p3 > 0:
+                    l33 = math.sqrt(p3)
+                    # M = L^-1 (lower triangular), inverse = M^T M
+                    m00, m11, m22, m33 = 1.0 / l00, 1.0 / l11, 1.0 / l22, 1.0 / l33
+                    m10 = -l10 * m00 * m11
+                    m21 = -l21 * m11 * m22
+                    m20 = -(l20 * m00 + l21 * m10) * m22
+                    m32 = -l32 * m22 * m33
+                    m31 = -(l31 * m11 + l32 * m21) * m33
+                    m30 = -(l30 * m00 + l31 * m10 + l32 * m20) * m33
+                    i00 = m00 * m00 + m10 * m10 + m20 * m20 + m30 * m30
+                    i01 = m10 * m11 + m20 * m21 + m30 * m31
+                    i02, i03 = m20 * m22 + m30 * m32, m30 * m33
+                    i11 = m11 * m11 + m21 * m21 + m31 * m31
+                    i12, i13 = m21 * m22 + m31 * m32, m31 * m33
+                    i22, i23, i33 = m22 * m22 + m32 * m32, m32 * m33, m33 * m33
+                    return [
+                        [i00, i01, i02, i03],
+                        [i01, i11, i12, i13],
+                        [i02, i12, i22, i23],
+                        [i03, i13, i23, i33],
+                    ]
+    return np.linalg.inv(hess + (hess[3, 3] * 1e-12) * _EYE4).tolist()
+
+
 def _clipped_ratio(num: float, den: float) -> float:
     """``num / den`` clipped to [-0.5, 0.5] with IEEE semantics (NaN gives -0.5), as the batch
     fit's ``fmin(fmax(num / den, -0.5), 0.5)``."""
@@ -436,9 +491,9 @@ class ShiftFitter:
         for it in range(n_iter):
             g = self._design_one(a0x - sx * m, a0y - sy * m, h, w)
             gwt = g.T if wts is None else g.T * wts
-            hess = gwt @ g
-            inv = np.linalg.inv(hess + (hess[3, 3] * 1e-12) * _EYE4)
-            c0, c1, c2, c3 = (inv @ (gwt @ d)).tolist()
+            inv = _inverse4(gwt @ g)
+            b0, b1, b2, b3 = (gwt @ d).tolist()
+            c0, c1, c2, c3 = (i0 * b0 + i1 * b1 + i2 * b2 + i3 * b3 for i0, i1, i2, i3 in inv)
             rx, ry = _clipped_ratio(c1, c0), _clipped_ratio(c2, c0)
             if it:
                 back = abs(prev_x)
@@ -451,8 +506,8 @@ class ShiftFitter:
             model = g @ np.array([c0, c0 * rx, c0 * ry, c3])
             resid = d - model
             chi2 = float((resid if wts is None else wts * resid) @ resid)
-            v11, v22 = inv[1, 1], inv[2, 2]
-            var_s = float(v11 if v11 >= v22 else v22)
+            v11, v22 = inv[1][1], inv[2][2]
+            var_s = v11 if v11 >= v22 else v22
             if not weighted:
                 var_s *= chi2 / dof
             root = math.sqrt(var_s) if var_s >= 0.0 else math.nan
@@ -469,7 +524,7 @@ class ShiftFitter:
                 # the expected value of a pixel is never below the background
                 wts = 1.0 / variance_fn(np.maximum(model, c3))
         scale = np.array([1.0, 1.0, c0, c0])
-        cov = inv[_COV_ORDER][:, _COV_ORDER] / (scale[:, None] * scale)
+        cov = np.array(inv)[_COV_ORDER][:, _COV_ORDER] / (scale[:, None] * scale)
         if not weighted:
             cov *= chi2 / dof
         sig0 = 0.0 if sig != sig else min(sig, np.finfo(float).max)
@@ -507,13 +562,10 @@ class ShiftFitter:
         """
         data = np.asarray(windows, dtype=float)
         n, h, w = data.shape
-        c0 = np.broadcast_to(np.asarray(col0, float), (n,))
-        r0 = np.broadcast_to(np.asarray(row0, float), (n,))
-        start = np.stack([np.broadcast_to(sx0, (n,)), np.broadcast_to(sy0, (n,))], axis=1)
         if n <= SMALL_BATCH:
+            args = zip(*(_floats(v, n) for v in (col0, row0, sx0, sy0)), strict=True)
             one = [
-                self._fit_one(data[i], c0[i], r0[i], *start[i].tolist(), variance_fn, n_iter, tol_px)
-                for i in range(n)
+                self._fit_one(data[i], *a, variance_fn, n_iter, tol_px) for i, a in enumerate(args)
             ]
             cols = list(zip(*one, strict=True))
             return ShiftFit(
@@ -523,6 +575,9 @@ class ShiftFitter:
                 np.array(cols[6], dtype=bool),
                 np.array(cols[7], dtype=int),
             )
+        c0 = np.broadcast_to(np.asarray(col0, float), (n,))
+        r0 = np.broadcast_to(np.asarray(row0, float), (n,))
+        start = np.stack([np.broadcast_to(sx0, (n,)), np.broadcast_to(sy0, (n,))], axis=1)
         parts = [
             self._fit_chunk(
                 data[i : i + chunk],
