@@ -3,7 +3,7 @@ time, against photutils' PSF fitting (PSFPhotometry + ImagePSF from the same ref
 
 Stars: the paper's optics (10 um pixels, fill 0.81, 600 nm, F/1.2, defocus 0.6 wave RMS) from the
 simulator, 5 x 5 windows at random sub-pixel positions, shot + read noise at SNR ~100 (200
-distinct positions, independent noise per star). Errors are RMS over both axes against truth.
+distinct positions, independent noise per star), dark-subtracted as the S-curve procedure does. Errors are RMS over both axes against truth.
 Times are medians of several repeats, wall clock (perf_counter) and, beside it, the process's CPU
 time (process_time), which a shared, loaded machine inflates less. The S-curve line times the
 centroiding of a default S-curve analysis (231 positions x 20 frames = 4,620 windows, the six
@@ -40,7 +40,8 @@ GAIN, READ_E, BG_E, BIAS = 1.0, 5.0, 20.0, 100.0
 
 
 def make_stars(rend, n, n_pos, snr, seed):
-    """Windows [n, 5, 5] ADU, col0, row0 and true (x, y); flux set for the wanted SNR."""
+    """Dark-subtracted windows [n, 5, 5] ADU (bias removed), col0, row0 and true (x, y); flux
+    set for the wanted SNR."""
     rng = np.random.default_rng(seed)
     pos = rng.uniform(-0.5, 0.5, (n_pos, 2))
     roi = (X0 - 2, Y0 - 2, 5, 5)
@@ -73,7 +74,8 @@ def make_stars(rend, n, n_pos, snr, seed):
             for k, i in enumerate(idx)
         ]
     ).astype(float)
-    return win, X0 + pos[idx, 0], Y0 + pos[idx, 1]
+    # dark-subtracted, as the S-curve procedure hands them to every algorithm
+    return win - BIAS, X0 + pos[idx, 0], Y0 + pos[idx, 1]
 
 
 def timed(fn):
@@ -120,7 +122,7 @@ def photutils_peer(ref, win, tx, ty, noise):
     mosaic = np.zeros((tile * side, tile * side))
     err = np.ones_like(mosaic)
     mask = np.ones_like(mosaic, dtype=bool)
-    bg_adu = BIAS + BG_E / GAIN
+    bg_adu = BG_E / GAIN  # the windows are dark-subtracted
     col_off = np.empty(n)
     row_off = np.empty(n)
     for k in range(n):
@@ -169,12 +171,12 @@ def main() -> None:
         ]
     )
     ref = build_reference_epsf(imgs, dx, dy)
-    noise = NoiseModel(READ_E / GAIN, GAIN, BIAS)
+    noise = NoiseModel(READ_E / GAIN, GAIN)  # dark-subtracted frames: bias 0
     win, tx, ty = make_stars(rend, n, 200, snr=100.0, seed=11)
 
     # sine compensation fitted on a separate, noise-free S-curve
     t = np.linspace(-0.5, 0.5, 41)
-    cal = np.array([rend.render(X0 + a, Y0, (X0 - 2, Y0 - 2, 5, 5), 1e4) + BIAS for a in t])
+    cal = np.array([rend.render(X0 + a, Y0, (X0 - 2, Y0 - 2, 5, 5), 1e4) for a in t])
     base = make_centroider("cog_threshold")(cal, X0 - 2, Y0 - 2)
     comp = fit_sine_compensation(t, base.x_px - X0, harmonics=2)
 
@@ -241,10 +243,16 @@ def main() -> None:
         f"S-curve analysis (231 x 20 windows, six algorithms): {scurve_s:.2f} s "
         f"(CPU {scurve_cpu_s:.2f} s)"
     )
+    cpu_ratio = {
+        k: peer_cpu_s * 1e6 / rows[k]["batch_cpu_us"] for k in ("resampling", "epsf_model")
+    }
+    print(
+        f"ratio to photutils (CPU): resampling {cpu_ratio['resampling']:.0f}x, default "
+        f"epsf_model {cpu_ratio['epsf_model']:.0f}x (target >= 100x); S-curve target < 3 s"
+    )
     res_us = rows["resampling"]["batch_us"]
     mod_us = rows["epsf_model"]["batch_us"]
     single_max = max(rows[k]["single_us"] for k in ("resampling", "epsf_model"))
-    peer_cpu_us = peer_cpu_s * 1e6
     summary = {
         "n_stars": n,
         "rows": rows,
@@ -258,8 +266,8 @@ def main() -> None:
         "scurve_target_3s_met": scurve_s <= 3.0,
         "speedup_vs_photutils": peer_s * 1e6 / res_us,
         "epsf_model_speedup_vs_photutils": peer_s * 1e6 / mod_us,
-        "speedup_vs_photutils_cpu": peer_cpu_us / rows["resampling"]["batch_cpu_us"],
-        "epsf_model_speedup_vs_photutils_cpu": peer_cpu_us / rows["epsf_model"]["batch_cpu_us"],
+        "speedup_vs_photutils_cpu": cpu_ratio["resampling"],
+        "epsf_model_speedup_vs_photutils_cpu": cpu_ratio["epsf_model"],
         "speedup_target_100x_met": min(peer_s * 1e6 / res_us, peer_s * 1e6 / mod_us) >= 100.0,
         "resampling_at_least_as_accurate_as_photutils": rows["resampling (weighted)"][
             "rms_err_peer_subset_px"
