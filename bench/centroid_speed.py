@@ -3,7 +3,8 @@ time, against photutils' PSF fitting (PSFPhotometry + ImagePSF from the same ref
 
 Stars: the paper's optics (10 um pixels, fill 0.81, 600 nm, F/1.2, defocus 0.6 wave RMS) from the
 simulator, 5 x 5 windows at random sub-pixel positions, shot + read noise at SNR ~100 (200
-distinct positions, independent noise per star), dark-subtracted as the S-curve procedure does. Errors are RMS over both axes against truth.
+distinct positions, independent noise per star), dark-subtracted as the S-curve procedure does.
+Errors are RMS over both axes against truth.
 Times are medians of several repeats, wall clock (perf_counter) and, beside it, the process's CPU
 time (process_time), which a shared, loaded machine inflates less. The S-curve line times the
 centroiding of a default S-curve analysis (231 positions x 20 frames = 4,620 windows, the six
