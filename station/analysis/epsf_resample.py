@@ -253,10 +253,11 @@ class ShiftFit:
 
 class ShiftFitter:
     """The shift fit (eq. 11) against one sampled ePSF, batched, with everything that depends
-    only on the table prepared once and kept: per window shape, the zero-padded table and a
-    strided view of it (Lanczos kernel: each pixel needs ``2 ceil(a)`` samples per axis), or the
-    sliding kernel rows (plain sinc: every sample). Build one per table and reuse it; the model
-    and its derivatives are exactly those of `render`."""
+    only on the table prepared once and kept: per window shape, the zero-padded table expanded
+    so that the samples a window row needs are contiguous (Lanczos kernel: each pixel needs
+    ``2 ceil(a)`` samples per axis; ``w * 2 ceil(a)`` times the padded table's memory, 15 MB for
+    5 x 5 windows on a 16x table), or the sliding kernel rows (plain sinc: every sample). Build
+    one per table and reuse it; the model and its derivatives are exactly those of `render`."""
 
     def __init__(self, epsf: SampledEpsf) -> None:
         m = round(1.0 / epsf.spacing_px)
@@ -271,8 +272,8 @@ class ShiftFitter:
         self._shapes: dict[tuple[int, int], tuple] = {}
 
     def _prepared(self, h: int, w: int) -> tuple:
-        """Per window shape: the padded table's strided view, row offsets and base bounds
-        (Lanczos), or the square zero-padded table and the sliding kernel's samples (plain sinc)."""
+        """Per window shape: the expanded padded table, row offsets and base bounds (Lanczos), or
+        the square zero-padded table and the sliding kernel's samples (plain sinc)."""
         key = (h, w)
         if key in self._shapes:
             return self._shapes[key]
@@ -301,10 +302,13 @@ class ShiftFitter:
                 strides=(s0, s1, m * s1, s1),
                 writeable=False,
             )
-            offsets = (np.arange(h)[:, None] * m + np.arange(2 * r)[None, :]).ravel()
+            # expanded[row * n_col + col] = view[row, col] flattened: one contiguous gather
+            n_col = view.shape[1]
+            expanded = np.ascontiguousarray(view).reshape(-1, w * 2 * r)
+            offsets = (np.arange(h)[:, None] * m + np.arange(2 * r)[None, :]).ravel() * n_col
             lo = r - 1 - pad
             hi = np.array([cols, rows]) + pad - 1 - r - np.array([w - 1, h - 1]) * m
-            prep = (view, offsets, taps.astype(float), lo, hi, pad + 1 - r)
+            prep = (expanded, offsets, n_col, taps.astype(float), lo, hi, pad + 1 - r)
         self._shapes[key] = prep
         return prep
 
@@ -338,7 +342,7 @@ class ShiftFitter:
             out = np.matmul(ky @ padded, kx.transpose(0, 2, 1))  # [n, (a, r), (b, c)]
             g = out.reshape(n, 2, h, 2, w).transpose(0, 2, 4, 1, 3).reshape(n, h * w, 4)
         else:
-            view, offsets, taps, lo, hi, shift = prep
+            expanded, offsets, n_col, taps, lo, hi, shift = prep
             hw = self.epsf.half_width
             base = np.floor(a)  # taps at floor(a) + q: x = a - floor(a) - q
             frac = np.maximum(a - base, 1e-9)
@@ -354,7 +358,7 @@ class ShiftFitter:
             if hw != math.ceil(hw):
                 ker *= (np.abs(x) < hw)[:, :, None]
             b = np.minimum(np.maximum(base, lo), hi).astype(np.intp) + shift
-            block = view[b[:, 1:] + offsets, b[:, :1]]  # [n, h * T, w, T]
+            block = np.take(expanded, b[:, 1:] * n_col + b[:, :1] + offsets, axis=0)
             t = len(taps)
             t1 = ker[:, 1][:, None] @ block.reshape(n, h, t, w * t)  # [n, r, a, (c, i)]
             t2 = t1.reshape(n, h * 2 * w, t) @ ker[:, 0].transpose(0, 2, 1)
@@ -383,7 +387,7 @@ class ShiftFitter:
             kap = np.empty((2, 2, n_j))
             extra = (np.array(rows_y), np.array(rows_x), kap)
         else:
-            taps = prep[2]
+            taps = prep[3]
             t = len(taps)
             hw = float(self.epsf.half_width)
             # sin(pi (f - q)) = (-1)^q sin(pi f); sin(pi (f - q) / a) by angle addition
@@ -438,7 +442,7 @@ class ShiftFitter:
             flat = kap.ravel()
             np.matmul(flat[rows_y] @ padded, flat[rows_x].T, out=buf[:-1].reshape(2 * h, 2 * w))
         else:
-            view, offsets, taps, lo, hi, shift = prep
+            expanded, offsets, n_col, taps, lo, hi, shift = prep
             basis, ker = extra
             hw = float(self.epsf.half_width)
             bx, by = math.floor(ax), math.floor(ay)
@@ -469,7 +473,7 @@ class ShiftFitter:
                 ker *= (np.abs(x) < hw)[:, None]
             bx = min(max(bx, lo), int(hi[0])) + shift
             by = min(max(by, lo), int(hi[1])) + shift
-            block = view[by + offsets, bx]  # [h * T, w, T]
+            block = expanded[by * n_col + bx + offsets]  # [h * T, w * T]
             t1 = ker[1] @ block.reshape(h, t, w * t)  # [r, a, (c, i)]
             np.matmul(t1.reshape(h * 2 * w, t), ker[0].T, out=buf[:-1].reshape(h * 2 * w, 2))
         return buf[gidx]
