@@ -481,7 +481,7 @@ class ShiftFitter:
     def _fit_one(self, d, col0, row0, sx, sy, variance_fn, n_iter, tol_px) -> tuple:
         """`_fit_chunk` for one window ``d [h, w]``, its scalar parts in Python floats: the same
         steps, stops and results as the batch (to rounding). Returns ``(sx, sy, flux,
-        background, cov [4, 4], chi2, converged, iterations)``."""
+        background, chi2, converged, iterations)`` as floats and ``cov [4, 4]``."""
         h, w = d.shape
         d = d.ravel()
         m = self.m
@@ -533,7 +533,7 @@ class ShiftFitter:
             cov *= chi2 / dof
         sig0 = 0.0 if sig != sig else min(sig, np.finfo(float).max)
         converged = step < max(tol_px, 0.1 * sig0)
-        return sx, sy, c0, c3, cov, chi2, converged, it + 1
+        return (sx, sy, c0, c3, chi2, float(converged), float(it + 1)), cov
 
     def fit(
         self,
@@ -571,14 +571,10 @@ class ShiftFitter:
             one = [
                 self._fit_one(data[i], *a, variance_fn, n_iter, tol_px) for i, a in enumerate(args)
             ]
-            cols = list(zip(*one, strict=True))
-            return ShiftFit(
-                *(np.array(v, dtype=float) for v in cols[:4]),
-                np.array(cols[4]),
-                np.array(cols[5], dtype=float),
-                np.array(cols[6], dtype=bool),
-                np.array(cols[7], dtype=int),
-            )
+            table = np.array([row for row, _ in one])  # sx, sy, flux, bg, chi2, conv, iter
+            cov = one[0][1][None] if n == 1 else np.array([c for _, c in one])
+            t = table.T
+            return ShiftFit(t[0], t[1], t[2], t[3], cov, t[4], t[5] > 0, t[6].astype(int))
         c0 = np.broadcast_to(np.asarray(col0, float), (n,))
         r0 = np.broadcast_to(np.asarray(row0, float), (n,))
         start = np.stack([np.broadcast_to(sx0, (n,)), np.broadcast_to(sy0, (n,))], axis=1)

@@ -188,3 +188,29 @@ def test_single_window_and_scalar_offsets(reference):
     one = make_centroider("resampling", reference)(win[2], c0[2], r0[2])
     assert one.x_px.shape == (1,)
     assert one.x_px[0] == pytest.approx(batch.x_px[2], abs=1e-9)
+
+
+@pytest.mark.parametrize("half_width", [None, 3.0, 2.5])
+@pytest.mark.parametrize("weighted", [False, True])
+def test_one_window_path_matches_the_batch(half_width, weighted):
+    """Up to SMALL_BATCH windows are fitted one at a time (scalar fast path) and one window's
+    flags are set in Python floats: results and flags equal those of a larger batch."""
+    offs = -0.5 + np.arange(4) / 4
+    dx, dy = (a.ravel() for a in np.meshgrid(offs, offs))
+    imgs = np.array([gauss_pixels(3 + a, 3 + b, 0, 0, 7, 7) for a, b in zip(dx, dy, strict=True)])
+    ref = build_reference_epsf(imgs * 1e4, dx, dy, half_width=half_width)
+    win, c0, r0, _, _ = star_batch(12, seed=3)
+    win[1] = 100.0  # empty window
+    win[2] = gauss_pixels(c0[2] + 4.3, r0[2] + 2, c0[2], r0[2], 5, 5, flux=2e4) + 100.0
+    noise = NoiseModel(4.0, 1.0, 100.0) if weighted else None
+    cen = make_centroider("resampling", ref, noise=noise)
+    batch = cen(win, c0, r0)
+    assert batch.ok.tolist() == [True, False, False] + [True] * 9
+    for k in range(len(win)):
+        one = cen(win[k], c0[k], r0[k])
+        assert one.ok[0] == batch.ok[k], k
+        if not batch.ok[k]:
+            continue  # a flagged window's numbers are ill-conditioned (flux ~ 0)
+        for field in ("x_px", "y_px", "sigma_x_px", "sigma_y_px", "flux", "background"):
+            a, b = getattr(one, field)[0], getattr(batch, field)[k]
+            assert a == pytest.approx(b, rel=1e-9, abs=1e-9, nan_ok=True), (k, field)
