@@ -405,8 +405,8 @@ class ShiftFitter:
                     [zero, zero, zero, sq],
                 ]
             ).reshape(6, 4 * t)
-            # t2 [(r, a, c), b] flat
-            pos = [((r_ * 2 + a) * w + c_) * 2 + b for a, b in ((0, 0), (0, 1), (1, 0))]
+            # t2 [(a, r, c), b] flat
+            pos = [((a * h + r_) * w + c_) * 2 + b for a, b in ((0, 0), (0, 1), (1, 0))]
             extra = (basis, np.empty((2, 2, t)))
         gidx = np.stack([p.ravel() for p in pos] + [np.full(h * w, 4 * h * w)], axis=1)
         buf = np.empty(4 * h * w + 1)
@@ -440,7 +440,7 @@ class ShiftFitter:
             kap[:, 1] *= inv
             kap[:, 1] *= -m
             flat = kap.ravel()
-            np.matmul(flat[rows_y] @ padded, flat[rows_x].T, out=buf[:-1].reshape(2 * h, 2 * w))
+            np.dot(np.dot(flat[rows_y], padded), flat[rows_x].T, out=buf[:-1].reshape(2 * h, -1))
         else:
             expanded, offsets, n_col, taps, lo, hi, shift = prep
             basis, ker = extra
@@ -474,8 +474,8 @@ class ShiftFitter:
             bx = min(max(bx, lo), int(hi[0])) + shift
             by = min(max(by, lo), int(hi[1])) + shift
             block = expanded[by * n_col + bx + offsets]  # [h * T, w * T]
-            t1 = ker[1] @ block.reshape(h, t, w * t)  # [r, a, (c, i)]
-            np.matmul(t1.reshape(h * 2 * w, t), ker[0].T, out=buf[:-1].reshape(h * 2 * w, 2))
+            t1 = np.dot(ker[1], block.reshape(h, t, w * t))  # [a, r, (c, i)]
+            np.dot(t1.reshape(2 * h * w, t), ker[0].T, out=buf[:-1].reshape(2 * h * w, 2))
         return buf[gidx]
 
     def _fit_one(self, d, col0, row0, sx, sy, variance_fn, n_iter, tol_px) -> tuple:
@@ -495,8 +495,8 @@ class ShiftFitter:
         for it in range(n_iter):
             g = self._design_one(a0x - sx * m, a0y - sy * m, h, w)
             gwt = g.T if wts is None else g.T * wts
-            inv = _inverse4(gwt @ g)
-            b0, b1, b2, b3 = (gwt @ d).tolist()
+            inv = _inverse4(np.dot(gwt, g))  # np.dot: less overhead than @ for one window
+            b0, b1, b2, b3 = np.dot(gwt, d).tolist()
             c0, c1, c2, c3 = (i0 * b0 + i1 * b1 + i2 * b2 + i3 * b3 for i0, i1, i2, i3 in inv)
             rx, ry = _clipped_ratio(c1, c0), _clipped_ratio(c2, c0)
             if it:
@@ -507,9 +507,9 @@ class ShiftFitter:
                 if ry * prev_y < -0.0625 * back * back:
                     ry = ry * back / (back + abs(ry) + 1e-300)
             sx, sy = sx + rx, sy + ry
-            model = g @ np.array([c0, c0 * rx, c0 * ry, c3])
+            model = np.dot(g, np.array([c0, c0 * rx, c0 * ry, c3]))
             resid = d - model
-            chi2 = float((resid if wts is None else wts * resid) @ resid)
+            chi2 = float(np.dot(resid if wts is None else wts * resid, resid))
             v11, v22 = inv[1][1], inv[2][2]
             var_s = v11 if v11 >= v22 else v22
             if not weighted:
