@@ -178,49 +178,82 @@ def _floats(value, n: int) -> list[float]:
     return a.tolist() if a.shape == (n,) else np.broadcast_to(a, (n,)).tolist()
 
 
+def _cholesky_inverse4(a, sqrt):
+    """Inverse of a symmetric 4 x 4 matrix from its upper triangle ``a = (a00, a01, a02, a03,
+    a11, a12, a13, a22, a23, a33)`` (floats, or arrays over a batch) by Cholesky ``L L^T``:
+    the inverse's upper triangle in the same order, and the four pivots (all > 0 when the
+    matrix is numerically positive definite; ``sqrt`` gives NaN, not an error, for the others)."""
+    a00, a01, a02, a03, a11, a12, a13, a22, a23, a33 = a
+    p0 = a00
+    l00 = sqrt(p0)
+    l10, l20, l30 = a01 / l00, a02 / l00, a03 / l00
+    p1 = a11 - l10 * l10
+    l11 = sqrt(p1)
+    l21, l31 = (a12 - l20 * l10) / l11, (a13 - l30 * l10) / l11
+    p2 = a22 - l20 * l20 - l21 * l21
+    l22 = sqrt(p2)
+    l32 = (a23 - l30 * l20 - l31 * l21) / l22
+    p3 = a33 - l30 * l30 - l31 * l31 - l32 * l32
+    l33 = sqrt(p3)
+    # M = L^-1 (lower triangular), inverse = M^T M
+    m00, m11, m22, m33 = 1.0 / l00, 1.0 / l11, 1.0 / l22, 1.0 / l33
+    m10 = -l10 * m00 * m11
+    m21 = -l21 * m11 * m22
+    m20 = -(l20 * m00 + l21 * m10) * m22
+    m32 = -l32 * m22 * m33
+    m31 = -(l31 * m11 + l32 * m21) * m33
+    m30 = -(l30 * m00 + l31 * m10 + l32 * m20) * m33
+    upper = (
+        m00 * m00 + m10 * m10 + m20 * m20 + m30 * m30,
+        m10 * m11 + m20 * m21 + m30 * m31,
+        m20 * m22 + m30 * m32,
+        m30 * m33,
+        m11 * m11 + m21 * m21 + m31 * m31,
+        m21 * m22 + m31 * m32,
+        m31 * m33,
+        m22 * m22 + m32 * m32,
+        m32 * m33,
+        m33 * m33,
+    )
+    return upper, (p0, p1, p2, p3)
+
+
+_UPPER = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3), (3, 3)]
+
+
+def _sqrt_or_nan(v: float) -> float:
+    return math.sqrt(v) if v > 0 else math.nan
+
+
 def _inverse4(hess: np.ndarray) -> list[list[float]]:
     """Inverse of a symmetric 4 x 4 normal matrix plus the batch fit's ridge (1e-12 of its
     [3, 3] element on the diagonal), by Cholesky in Python floats (a LAPACK call costs more for
     one 4 x 4); `np.linalg.inv` when the matrix is not numerically positive definite."""
     (a00, a01, a02, a03), (_, a11, a12, a13), (_, _, a22, a23), (_, _, _, a33) = hess.tolist()
     r = a33 * 1e-12
-    a00, a11, a22, a33 = a00 + r, a11 + r, a22 + r, a33 + r
-    p0 = a00
-    if p0 > 0:
-        l00 = math.sqrt(p0)
-        l10, l20, l30 = a01 / l00, a02 / l00, a03 / l00
-        p1 = a11 - l10 * l10
-        if p1 > 0:
-            l11 = math.sqrt(p1)
-            l21, l31 = (a12 - l20 * l10) / l11, (a13 - l30 * l10) / l11
-            p2 = a22 - l20 * l20 - l21 * l21
-            if p2 > 0:
-                l22 = math.sqrt(p2)
-                l32 = (a23 - l30 * l20 - l31 * l21) / l22
-                p3 = a33 - l30 * l30 - l31 * l31 - l32 * l32
-                if p3 > 0:
-                    l33 = math.sqrt(p3)
-                    # M = L^-1 (lower triangular), inverse = M^T M
-                    m00, m11, m22, m33 = 1.0 / l00, 1.0 / l11, 1.0 / l22, 1.0 / l33
-                    m10 = -l10 * m00 * m11
-                    m21 = -l21 * m11 * m22
-                    m20 = -(l20 * m00 + l21 * m10) * m22
-                    m32 = -l32 * m22 * m33
-                    m31 = -(l31 * m11 + l32 * m21) * m33
-                    m30 = -(l30 * m00 + l31 * m10 + l32 * m20) * m33
-                    i00 = m00 * m00 + m10 * m10 + m20 * m20 + m30 * m30
-                    i01 = m10 * m11 + m20 * m21 + m30 * m31
-                    i02, i03 = m20 * m22 + m30 * m32, m30 * m33
-                    i11 = m11 * m11 + m21 * m21 + m31 * m31
-                    i12, i13 = m21 * m22 + m31 * m32, m31 * m33
-                    i22, i23, i33 = m22 * m22 + m32 * m32, m32 * m33, m33 * m33
-                    return [
-                        [i00, i01, i02, i03],
-                        [i01, i11, i12, i13],
-                        [i02, i12, i22, i23],
-                        [i03, i13, i23, i33],
-                    ]
-    return np.linalg.inv(hess + (hess[3, 3] * 1e-12) * _EYE4).tolist()
+    a = (a00 + r, a01, a02, a03, a11 + r, a12, a13, a22 + r, a23, a33 + r)
+    (i00, i01, i02, i03, i11, i12, i13, i22, i23, i33), piv = _cholesky_inverse4(a, _sqrt_or_nan)
+    if not all(p > 0 for p in piv):
+        return np.linalg.inv(hess + (hess[3, 3] * 1e-12) * _EYE4).tolist()
+    return [[i00, i01, i02, i03], [i01, i11, i12, i13], [i02, i12, i22, i23], [i03, i13, i23, i33]]
+
+
+def _inverse4_batch(hess: np.ndarray) -> np.ndarray:
+    """`_inverse4` over a batch ``hess [n, 4, 4]``: vectorised Cholesky (a batched LAPACK
+    inverse costs more per 4 x 4), `np.linalg.inv` for the matrices that are not positive
+    definite."""
+    ridge = hess[:, 3, 3] * 1e-12
+    a = [hess[:, i, j] + ridge if i == j else hess[:, i, j] for i, j in _UPPER]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        upper, piv = _cholesky_inverse4(a, np.sqrt)
+    inv = np.empty_like(hess)
+    for (i, j), v in zip(_UPPER, upper, strict=True):
+        inv[:, i, j] = v
+        inv[:, j, i] = v
+    bad = ~((piv[0] > 0) & (piv[1] > 0) & (piv[2] > 0) & (piv[3] > 0))
+    if bad.any():
+        inv[bad] = np.linalg.inv(hess[bad] + ridge[bad, None, None] * _EYE4)
+    return inv
 
 
 def _clipped_ratio(num: float, den: float) -> float:
@@ -614,8 +647,7 @@ class ShiftFitter:
             g = self.design(a_k - s_k * m, h, w)
             gwt = (g if w_k is None else g * w_k).transpose(0, 2, 1)
             hess = gwt @ g
-            ridge = hess[:, 3:, 3:] * 1e-12  # 1e-12 of the weight sum: an empty window stays finite
-            inv = np.linalg.inv(hess + ridge * _EYE4)
+            inv = _inverse4_batch(hess)  # with a 1e-12 ridge: an empty window stays finite
             c = inv @ (gwt @ d_k)  # [n, 4, 1]: (flux, flux dsx, flux dsy, background)
             raw = np.fmin(np.fmax(c[:, 1:3, 0] / c[:, :1, 0], -0.5), 0.5)  # NaN: -0.5
             if it:
