@@ -494,7 +494,7 @@ class ShiftFitter:
             t = len(taps)
             x = coef[:, :1] - taps
             inv = 1.0 / x
-            num = (coef[:, 1:] @ basis).reshape(2, 4, t)  # sinc, cos, win, cos_win numerators
+            num = np.dot(coef[:, 1:], basis).reshape(2, 4, t)  # sinc, cos, win, cos_win numerators
             sw = num[:, ::2] * inv[:, None]  # sinc, win
             sinc, win = sw[:, 0], sw[:, 1]
             np.multiply(sinc, win, out=ker[:, 0])
