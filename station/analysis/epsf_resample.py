@@ -163,7 +163,111 @@ def solve_regularised(hess: np.ndarray, grad: np.ndarray | None) -> np.ndarray:
 
 STOP_SIGMA = 0.05  # a star stops when its step is below this fraction of its standard error
 REWEIGHT_STEPS = 3  # IRLS: weights from the model after each of the first steps, then held
+SMALL_BATCH = 4  # batches up to this size are fitted star by star (`ShiftFitter._fit_one`)
 _EYE4 = np.eye(4)
+_COV_ORDER = np.array([0, 3, 1, 2])  # (c0, c1, c2, c3) -> (flux, background, sx, sy)
+
+
+def _floats(value, n: int) -> list[float]:
+    """A scalar or [n] array as n Python floats."""
+    if isinstance(value, (int, float)):
+        return [float(value)] * n
+    a = np.asarray(value, float)
+    if a.ndim == 0:
+        return [float(a)] * n
+    return a.tolist() if a.shape == (n,) else np.broadcast_to(a, (n,)).tolist()
+
+
+def _cholesky_inverse4(a, sqrt):
+    """Inverse of a symmetric 4 x 4 matrix from its upper triangle ``a = (a00, a01, a02, a03,
+    a11, a12, a13, a22, a23, a33)`` (floats, or arrays over a batch) by Cholesky ``L L^T``:
+    the inverse's upper triangle in the same order, and the four pivots (all > 0 when the
+    matrix is numerically positive definite; ``sqrt`` gives NaN, not an error, for the others)."""
+    a00, a01, a02, a03, a11, a12, a13, a22, a23, a33 = a
+    p0 = a00
+    l00 = sqrt(p0)
+    l10, l20, l30 = a01 / l00, a02 / l00, a03 / l00
+    p1 = a11 - l10 * l10
+    l11 = sqrt(p1)
+    l21, l31 = (a12 - l20 * l10) / l11, (a13 - l30 * l10) / l11
+    p2 = a22 - l20 * l20 - l21 * l21
+    l22 = sqrt(p2)
+    l32 = (a23 - l30 * l20 - l31 * l21) / l22
+    p3 = a33 - l30 * l30 - l31 * l31 - l32 * l32
+    l33 = sqrt(p3)
+    # M = L^-1 (lower triangular), inverse = M^T M
+    m00, m11, m22, m33 = 1.0 / l00, 1.0 / l11, 1.0 / l22, 1.0 / l33
+    m10 = -l10 * m00 * m11
+    m21 = -l21 * m11 * m22
+    m20 = -(l20 * m00 + l21 * m10) * m22
+    m32 = -l32 * m22 * m33
+    m31 = -(l31 * m11 + l32 * m21) * m33
+    m30 = -(l30 * m00 + l31 * m10 + l32 * m20) * m33
+    upper = (
+        m00 * m00 + m10 * m10 + m20 * m20 + m30 * m30,
+        m10 * m11 + m20 * m21 + m30 * m31,
+        m20 * m22 + m30 * m32,
+        m30 * m33,
+        m11 * m11 + m21 * m21 + m31 * m31,
+        m21 * m22 + m31 * m32,
+        m31 * m33,
+        m22 * m22 + m32 * m32,
+        m32 * m33,
+        m33 * m33,
+    )
+    return upper, (p0, p1, p2, p3)
+
+
+_UPPER = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3), (3, 3)]
+
+
+def _sqrt_or_nan(v: float) -> float:
+    return math.sqrt(v) if v > 0 else math.nan
+
+
+def _inverse4(hess: np.ndarray) -> list[list[float]]:
+    """Inverse of a symmetric 4 x 4 normal matrix plus the batch fit's ridge (1e-12 of its
+    [3, 3] element on the diagonal), by Cholesky in Python floats (a LAPACK call costs more for
+    one 4 x 4); `np.linalg.inv` when the matrix is not numerically positive definite."""
+    (a00, a01, a02, a03), (_, a11, a12, a13), (_, _, a22, a23), (_, _, _, a33) = hess.tolist()
+    r = a33 * 1e-12
+    a = (a00 + r, a01, a02, a03, a11 + r, a12, a13, a22 + r, a23, a33 + r)
+    (i00, i01, i02, i03, i11, i12, i13, i22, i23, i33), piv = _cholesky_inverse4(a, _sqrt_or_nan)
+    if not all(p > 0 for p in piv):
+        return np.linalg.inv(hess + (hess[3, 3] * 1e-12) * _EYE4).tolist()
+    return [[i00, i01, i02, i03], [i01, i11, i12, i13], [i02, i12, i22, i23], [i03, i13, i23, i33]]
+
+
+def _inverse4_batch(hess: np.ndarray) -> np.ndarray:
+    """`_inverse4` over a batch ``hess [n, 4, 4]``: vectorised Cholesky (a batched LAPACK
+    inverse costs more per 4 x 4), `np.linalg.inv` for the matrices that are not positive
+    definite."""
+    ridge = hess[:, 3, 3] * 1e-12
+    a = [hess[:, i, j] + ridge if i == j else hess[:, i, j] for i, j in _UPPER]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        upper, piv = _cholesky_inverse4(a, np.sqrt)
+    inv = np.empty_like(hess)
+    for (i, j), v in zip(_UPPER, upper, strict=True):
+        inv[:, i, j] = v
+        inv[:, j, i] = v
+    bad = ~((piv[0] > 0) & (piv[1] > 0) & (piv[2] > 0) & (piv[3] > 0))
+    if bad.any():
+        inv[bad] = np.linalg.inv(hess[bad] + ridge[bad, None, None] * _EYE4)
+    return inv
+
+
+def _clipped_ratio(num: float, den: float) -> float:
+    """``num / den`` clipped to [-0.5, 0.5] with IEEE semantics (NaN gives -0.5), as the batch
+    fit's ``fmin(fmax(num / den, -0.5), 0.5)``."""
+    if den != 0.0:
+        r = num / den
+    elif num == 0.0 or num != num:
+        return -0.5
+    else:
+        r = math.copysign(math.inf, num) * math.copysign(1.0, den)
+    if r != r:
+        return -0.5
+    return min(max(r, -0.5), 0.5)
 
 
 @dataclass(frozen=True)
@@ -182,10 +286,11 @@ class ShiftFit:
 
 class ShiftFitter:
     """The shift fit (eq. 11) against one sampled ePSF, batched, with everything that depends
-    only on the table prepared once and kept: per window shape, the zero-padded table and a
-    strided view of it (Lanczos kernel: each pixel needs ``2 ceil(a)`` samples per axis), or the
-    sliding kernel rows (plain sinc: every sample). Build one per table and reuse it; the model
-    and its derivatives are exactly those of `render`."""
+    only on the table prepared once and kept: per window shape, the zero-padded table expanded
+    so that the samples a window row needs are contiguous (Lanczos kernel: each pixel needs
+    ``2 ceil(a)`` samples per axis; ``w * 2 ceil(a)`` times the padded table's memory, 15 MB for
+    5 x 5 windows on a 16x table), or the sliding kernel rows (plain sinc: every sample). Build
+    one per table and reuse it; the model and its derivatives are exactly those of `render`."""
 
     def __init__(self, epsf: SampledEpsf) -> None:
         m = round(1.0 / epsf.spacing_px)
@@ -200,8 +305,8 @@ class ShiftFitter:
         self._shapes: dict[tuple[int, int], tuple] = {}
 
     def _prepared(self, h: int, w: int) -> tuple:
-        """Per window shape: the padded table's strided view, row offsets and base bounds
-        (Lanczos), or the square zero-padded table and the sliding kernel's samples (plain sinc)."""
+        """Per window shape: the expanded padded table, row offsets and base bounds (Lanczos), or
+        the square zero-padded table and the sliding kernel's samples (plain sinc)."""
         key = (h, w)
         if key in self._shapes:
             return self._shapes[key]
@@ -230,10 +335,13 @@ class ShiftFitter:
                 strides=(s0, s1, m * s1, s1),
                 writeable=False,
             )
-            offsets = (np.arange(h)[:, None] * m + np.arange(2 * r)[None, :]).ravel()
+            # expanded[row * n_col + col] = view[row, col] flattened: one contiguous gather
+            n_col = view.shape[1]
+            expanded = np.ascontiguousarray(view).reshape(-1, w * 2 * r)
+            offsets = (np.arange(h)[:, None] * m + np.arange(2 * r)[None, :]).ravel() * n_col
             lo = r - 1 - pad
             hi = np.array([cols, rows]) + pad - 1 - r - np.array([w - 1, h - 1]) * m
-            prep = (view, offsets, taps.astype(float), lo, hi, pad + 1 - r)
+            prep = (expanded, offsets, n_col, taps.astype(float), lo, hi, pad + 1 - r)
         self._shapes[key] = prep
         return prep
 
@@ -267,7 +375,7 @@ class ShiftFitter:
             out = np.matmul(ky @ padded, kx.transpose(0, 2, 1))  # [n, (a, r), (b, c)]
             g = out.reshape(n, 2, h, 2, w).transpose(0, 2, 4, 1, 3).reshape(n, h * w, 4)
         else:
-            view, offsets, taps, lo, hi, shift = prep
+            expanded, offsets, n_col, taps, lo, hi, shift = prep
             hw = self.epsf.half_width
             base = np.floor(a)  # taps at floor(a) + q: x = a - floor(a) - q
             frac = np.maximum(a - base, 1e-9)
@@ -283,13 +391,182 @@ class ShiftFitter:
             if hw != math.ceil(hw):
                 ker *= (np.abs(x) < hw)[:, :, None]
             b = np.minimum(np.maximum(base, lo), hi).astype(np.intp) + shift
-            block = view[b[:, 1:] + offsets, b[:, :1]]  # [n, h * T, w, T]
+            block = np.take(expanded, b[:, 1:] * n_col + b[:, :1] + offsets, axis=0)
             t = len(taps)
             t1 = ker[:, 1][:, None] @ block.reshape(n, h, t, w * t)  # [n, r, a, (c, i)]
             t2 = t1.reshape(n, h * 2 * w, t) @ ker[:, 0].transpose(0, 2, 1)
             g = t2.reshape(n, h, 2, w, 2).transpose(0, 1, 3, 2, 4).reshape(n, h * w, 4)
         g[:, :, 3] = 1.0
         return g
+
+    def _prepared_one(self, h: int, w: int) -> tuple:
+        """Per window shape, for one window at a time: the batch constants plus flat index
+        arrays that gather the kernel rows and lay the model out as ``G [h*w, 4]``, and the
+        buffers they fill (overwritten by every call)."""
+        key = (h, w, 1)
+        if key in self._shapes:
+            return self._shapes[key]
+        prep = self._prepared(h, w)
+        r_, c_ = np.arange(h)[:, None], np.arange(w)[None, :]
+        if self.epsf.half_width is None:
+            padded, j, sign_j, lead = prep
+            size, n_j = padded.shape[0], len(j)
+            k = np.arange(size)
+            # kappa flat over (axis x/y, kind w/dw, sample): K[kind, c, k] = kappa[lead + k - c m]
+            rows_y = [(2 + kind) * n_j + lead + k - r * self.m for kind in (0, 1) for r in range(h)]
+            rows_x = [kind * n_j + lead + k - c * self.m for kind in (0, 1) for c in range(w)]
+            # out [(a, r), (b, c)] flat, then the constant 1 at the end
+            pos = [(a * h + r_) * 2 * w + b * w + c_ for a, b in ((0, 0), (0, 1), (1, 0))]
+            kap = np.empty((2, 2, n_j))
+            extra = (np.array(rows_y), np.array(rows_x), kap)
+        else:
+            taps = prep[3]
+            t = len(taps)
+            hw = float(self.epsf.half_width)
+            # sin(pi (f - q)) = (-1)^q sin(pi f); sin(pi (f - q) / a) by angle addition
+            sign_q = 1.0 - 2.0 * (np.abs(taps) % 2)
+            cq, sq = np.cos(np.pi * taps / hw), np.sin(np.pi * taps / hw)
+            zero = np.zeros(t)
+            # numerators (sinc, cos, win, cos_win) from (S/pi, C, Sw a/pi, Cw a/pi, Cw, Sw)
+            basis = np.array(
+                [
+                    [sign_q, zero, zero, zero],
+                    [zero, sign_q, zero, zero],
+                    [zero, zero, cq, zero],
+                    [zero, zero, -sq, zero],
+                    [zero, zero, zero, cq],
+                    [zero, zero, zero, sq],
+                ]
+            ).reshape(6, 4 * t)
+            # t2 [(a, r, c), b] flat
+            pos = [((a * h + r_) * w + c_) * 2 + b for a, b in ((0, 0), (0, 1), (1, 0))]
+            extra = (basis, np.empty((2, 2, t)))
+        gidx = np.stack([p.ravel() for p in pos] + [np.full(h * w, 4 * h * w)], axis=1)
+        buf = np.empty(4 * h * w + 1)
+        buf[-1] = 1.0
+        one = (prep, extra, gidx, buf)
+        self._shapes[key] = one
+        return one
+
+    def _design_one(self, ax: float, ay: float, h: int, w: int) -> np.ndarray:
+        """`design` for one window: ``G [h*w, 4]`` at ``(ax, ay)`` (table samples)."""
+        prep, extra, gidx, buf = self._prepared_one(h, w)
+        m = self.m
+        if self.epsf.half_width is None:
+            padded, j, sign_j, _ = prep
+            rows_y, rows_x, kap = extra
+            ix, iy = round(ax), round(ay)
+            fx, fy = ax - ix, ay - iy
+            fx = 1e-9 if abs(fx) < 1e-9 else fx
+            fy = 1e-9 if abs(fy) < 1e-9 else fy
+            px, py = 1.0 - 2.0 * (ix % 2), 1.0 - 2.0 * (iy % 2)
+            coef = np.array(
+                [
+                    [fx, ix, math.sin(math.pi * fx) * px, math.cos(math.pi * fx) * px],
+                    [fy, iy, math.sin(math.pi * fy) * py, math.cos(math.pi * fy) * py],
+                ]
+            )
+            inv = 1.0 / (coef[:, :1] - (j - coef[:, 1:2]))
+            np.multiply(coef[:, 2:3] * sign_j, inv, out=kap[:, 0])
+            kap[:, 0] *= 1.0 / math.pi
+            np.subtract(coef[:, 3:] * sign_j, kap[:, 0], out=kap[:, 1])
+            kap[:, 1] *= inv
+            kap[:, 1] *= -m
+            flat = kap.ravel()
+            np.dot(np.dot(flat[rows_y], padded), flat[rows_x].T, out=buf[:-1].reshape(2 * h, -1))
+        else:
+            expanded, offsets, n_col, taps, lo, hi, shift = prep
+            basis, ker = extra
+            hw = float(self.epsf.half_width)
+            bx, by = math.floor(ax), math.floor(ay)
+            fx, fy = max(ax - bx, 1e-9), max(ay - by, 1e-9)
+            sx_, cx_ = math.sin(math.pi * fx), math.cos(math.pi * fx)
+            sy_, cy_ = math.sin(math.pi * fy), math.cos(math.pi * fy)
+            swx, cwx = math.sin(math.pi * fx / hw), math.cos(math.pi * fx / hw)
+            swy, cwy = math.sin(math.pi * fy / hw), math.cos(math.pi * fy / hw)
+            k = hw / math.pi
+            coef = np.array(
+                [
+                    [fx, sx_ / math.pi, cx_, swx * k, cwx * k, cwx, swx],
+                    [fy, sy_ / math.pi, cy_, swy * k, cwy * k, cwy, swy],
+                ]
+            )
+            t = len(taps)
+            x = coef[:, :1] - taps
+            inv = 1.0 / x
+            num = np.dot(coef[:, 1:], basis).reshape(2, 4, t)  # sinc, cos, win, cos_win numerators
+            sw = num[:, ::2] * inv[:, None]  # sinc, win
+            sinc, win = sw[:, 0], sw[:, 1]
+            np.multiply(sinc, win, out=ker[:, 0])
+            d = (num[:, 1] - sinc) * win
+            d += sinc * (num[:, 3] - win)
+            d *= inv
+            np.multiply(d, -m, out=ker[:, 1])
+            if hw != math.ceil(hw):
+                ker *= (np.abs(x) < hw)[:, None]
+            bx = min(max(bx, lo), int(hi[0])) + shift
+            by = min(max(by, lo), int(hi[1])) + shift
+            block = expanded[by * n_col + bx + offsets]  # [h * T, w * T]
+            t1 = np.dot(ker[1], block.reshape(h, t, w * t))  # [a, r, (c, i)]
+            np.dot(t1.reshape(2 * h * w, t), ker[0].T, out=buf[:-1].reshape(2 * h * w, 2))
+        return buf[gidx]
+
+    def _fit_one(self, d, col0, row0, sx, sy, variance_fn, n_iter, tol_px) -> tuple:
+        """`_fit_chunk` for one window ``d [h, w]``, its scalar parts in Python floats: the same
+        steps, stops and results as the batch (to rounding). Returns ``(sx, sy, flux,
+        background, chi2, converged, iterations)`` as floats and ``cov [4, 4]``."""
+        h, w = d.shape
+        d = d.ravel()
+        m = self.m
+        a0x = (col0 - self.epsf.origin_x_px) * m
+        a0y = (row0 - self.epsf.origin_y_px) * m
+        weighted = variance_fn is not None
+        dof = max(h * w - 4, 1)
+        wts = None  # the first step is unweighted
+        prev_x = prev_y = 0.0
+        n_iter = max(n_iter, 1)
+        for it in range(n_iter):
+            g = self._design_one(a0x - sx * m, a0y - sy * m, h, w)
+            gwt = g.T if wts is None else g.T * wts
+            inv = _inverse4(np.dot(gwt, g))  # np.dot: less overhead than @ for one window
+            b0, b1, b2, b3 = np.dot(gwt, d).tolist()
+            c0, c1, c2, c3 = (i0 * b0 + i1 * b1 + i2 * b2 + i3 * b3 for i0, i1, i2, i3 in inv)
+            rx, ry = _clipped_ratio(c1, c0), _clipped_ratio(c2, c0)
+            if it:
+                back = abs(prev_x)
+                if rx * prev_x < -0.0625 * back * back:
+                    rx = rx * back / (back + abs(rx) + 1e-300)
+                back = abs(prev_y)
+                if ry * prev_y < -0.0625 * back * back:
+                    ry = ry * back / (back + abs(ry) + 1e-300)
+            sx, sy = sx + rx, sy + ry
+            model = np.dot(g, np.array([c0, c0 * rx, c0 * ry, c3]))
+            resid = d - model
+            chi2 = float(np.dot(resid if wts is None else wts * resid, resid))
+            v11, v22 = inv[1][1], inv[2][2]
+            var_s = v11 if v11 >= v22 else v22
+            if not weighted:
+                var_s *= chi2 / dof
+            root = math.sqrt(var_s) if var_s >= 0.0 else math.nan
+            sig = root / abs(c0) if c0 != 0.0 else (math.inf if root > 0 else math.nan)
+            step = max(abs(rx), abs(ry))
+            bound = STOP_SIGMA * sig
+            done = bound == bound and step < max(tol_px * 1e-2, bound)
+            if weighted and wts is None:
+                done = False
+            if done or it == n_iter - 1:
+                break
+            prev_x, prev_y = rx, ry
+            if weighted and it < REWEIGHT_STEPS:
+                # the expected value of a pixel is never below the background
+                wts = 1.0 / variance_fn(np.maximum(model, c3))
+        scale = np.array([1.0, 1.0, c0, c0])
+        cov = np.array(inv)[_COV_ORDER][:, _COV_ORDER] / (scale[:, None] * scale)
+        if not weighted:
+            cov *= chi2 / dof
+        sig0 = 0.0 if sig != sig else min(sig, np.finfo(float).max)
+        converged = step < max(tol_px, 0.1 * sig0)
+        return (sx, sy, c0, c3, chi2, float(converged), float(it + 1)), cov
 
     def fit(
         self,
@@ -317,10 +594,20 @@ class ShiftFitter:
         ``windows [n, h, w]`` ADU; ``col0, row0 [n]``: sensor position of pixel [0, 0].
         A star stops when its step is below ``tol_px / 100`` or `STOP_SIGMA` of its standard
         error, and is ``converged`` when its last step was below ``tol_px`` or 10 % of its
-        standard error. Batches are processed in chunks of ``chunk`` stars.
+        standard error. Batches are processed in chunks of ``chunk`` stars; up to `SMALL_BATCH`
+        windows one at a time (same results to rounding, far fewer numpy calls).
         """
         data = np.asarray(windows, dtype=float)
         n, h, w = data.shape
+        if n <= SMALL_BATCH:
+            args = zip(*(_floats(v, n) for v in (col0, row0, sx0, sy0)), strict=True)
+            one = [
+                self._fit_one(data[i], *a, variance_fn, n_iter, tol_px) for i, a in enumerate(args)
+            ]
+            table = np.array([row for row, _ in one])  # sx, sy, flux, bg, chi2, conv, iter
+            cov = one[0][1][None] if n == 1 else np.array([c for _, c in one])
+            t = table.T
+            return ShiftFit(t[0], t[1], t[2], t[3], cov, t[4], t[5] > 0, t[6].astype(int))
         c0 = np.broadcast_to(np.asarray(col0, float), (n,))
         r0 = np.broadcast_to(np.asarray(row0, float), (n,))
         start = np.stack([np.broadcast_to(sx0, (n,)), np.broadcast_to(sy0, (n,))], axis=1)
@@ -360,8 +647,7 @@ class ShiftFitter:
             g = self.design(a_k - s_k * m, h, w)
             gwt = (g if w_k is None else g * w_k).transpose(0, 2, 1)
             hess = gwt @ g
-            ridge = hess[:, 3:, 3:] * 1e-12  # 1e-12 of the weight sum: an empty window stays finite
-            inv = np.linalg.inv(hess + ridge * _EYE4)
+            inv = _inverse4_batch(hess)  # with a 1e-12 ridge: an empty window stays finite
             c = inv @ (gwt @ d_k)  # [n, 4, 1]: (flux, flux dsx, flux dsy, background)
             raw = np.fmin(np.fmax(c[:, 1:3, 0] / c[:, :1, 0], -0.5), 0.5)  # NaN: -0.5
             if it:
