@@ -29,7 +29,13 @@ from station.errors import AnalysisError
 @dataclass(frozen=True)
 class PupilOptics:
     """Known optics: F-number, pixel pitch (um), wavelengths (nm) with weights, obscuration
-    (fraction of the pupil radius), and the Noll terms to fit (tilts excluded: they are a shift)."""
+    (fraction of the pupil radius), and the Noll terms to fit (tilts excluded: they are a shift).
+
+    Pixel response beyond the square active area, held fixed in a fit (0: none; fitted values
+    come from `station.analysis.epsf_order`): charge diffusion variance (px**2, a Gaussian
+    ``exp(-2 pi**2 var k**2)`` on the transfer function) and a linear intra-pixel sensitivity
+    gradient (relative sensitivity change per px along x and y, ``1 + g_x u + g_y v`` over the
+    active area, u, v in px from the pixel centre)."""
 
     f_number: float
     pitch_um: float
@@ -37,6 +43,9 @@ class PupilOptics:
     weights: tuple[float, ...] = (1.0,)
     obscuration: float = 0.0
     noll: tuple[int, ...] = (4, 5, 6, 7, 8, 11)
+    diffusion_var_px2: float = 0.0
+    gradient_x_per_px: float = 0.0
+    gradient_y_per_px: float = 0.0
 
 
 def noll_to_nm(j: int) -> tuple[int, int]:
@@ -106,9 +115,34 @@ class _Engine:
             psf += wt * inten / inten.sum()
         return np.fft.fft2(psf)
 
-    def epsf(self, coefs, aperture_px, sx, sy) -> np.ndarray:
-        """ePSF (unit sum over the fine grid times q**2) at fine positions, star at (sx, sy)."""
-        spec = self.otf(coefs) * np.sinc(aperture_px * self.kx) * np.sinc(aperture_px * self.ky)
+    def pixel_factors(self, aperture_px, pixel=None) -> tuple[np.ndarray, ...]:
+        """Factors of the pixel response's transfer function (product 1 at k = 0): the square
+        active area of side ``aperture_px`` and, where ``pixel = (diffusion_var_px2,
+        gradient_x_per_px, gradient_y_per_px)`` (default: the optics' values) is not all 0, the
+        diffusion Gaussian and the gradient's first-moment term (the ePSF correlates the PSF with
+        the response, hence the sign)."""
+        if pixel is None:
+            o = self.optics
+            pixel = (o.diffusion_var_px2, o.gradient_x_per_px, o.gradient_y_per_px)
+        var, gx, gy = pixel
+        if var == 0.0 and gx == 0.0 and gy == 0.0:
+            return np.sinc(aperture_px * self.kx), np.sinc(aperture_px * self.ky)
+
+        def axis(k, g):
+            x = aperture_px * k
+            safe = np.where(x == 0.0, 1.0, x)
+            dsinc = np.where(x == 0.0, 0.0, (np.cos(np.pi * x) - np.sinc(x)) / safe)
+            return np.sinc(x) - g * 1j * aperture_px / (2 * np.pi) * dsinc
+
+        diffusion = np.exp(-2 * np.pi**2 * var * (self.kx**2 + self.ky**2))
+        return axis(self.kx, gx), axis(self.ky, gy), diffusion
+
+    def epsf(self, coefs, aperture_px, sx, sy, pixel=None) -> np.ndarray:
+        """ePSF (unit sum over the fine grid times q**2) at fine positions, star at (sx, sy);
+        ``pixel`` as in `pixel_factors`."""
+        spec = self.otf(coefs)
+        for factor in self.pixel_factors(aperture_px, pixel):
+            spec = spec * factor
         spec = spec * np.exp(-2j * np.pi * (self.kx * sx + self.ky * sy))
         img = np.fft.fftshift(np.real(np.fft.ifft2(spec)))
         return img * self.q**2

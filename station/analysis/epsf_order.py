@@ -1,0 +1,268 @@
+"""Model order of the pupil ePSF model chosen from the data (`station.analysis.epsf_model`).
+
+Starting from the fitted base model, terms are added greedily: Zernike terms (Noll index) and
+pixel-response parameters (charge diffusion variance, px**2; a linear intra-pixel sensitivity
+gradient, 1/px along x and y). Each round scores every candidate by the chi2 drop that the
+linearised fit predicts (one extra model evaluation per candidate), refits the model with the
+best one and keeps it if the Bayesian information criterion ``BIC = chi2 + k ln n`` falls.
+It stops when chi2/dof reaches the noise (within 4 sigma of 1: ``1 + 4 sqrt(2 / dof)``), no
+candidate lowers the BIC, or the candidates are used up.
+
+chi2 is computed against a pixel noise model (`NoiseModel`, ADU): the variance of a reference
+sample (unit-normalised ePSF, see `station.analysis.epsf`) is ``var_adu(f * flux) / (flux**2
+n_frames)`` with ``f`` the sample, ``flux`` the reference's mean window flux (ADU) and
+``n_frames`` the frames averaged per grid image.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from station.analysis.centroid import NoiseModel
+from station.analysis.epsf import ReferenceEpsf
+from station.analysis.epsf_model import PupilModel, PupilOptics, _Engine, _sample
+
+CANDIDATE_NOLL = (9, 10, 12, 13, 14, 15, 16, 22)
+PIXEL_TERMS = ("diffusion_var_px2", "gradient_x_per_px", "gradient_y_per_px")
+CANDIDATE_PIXEL = (("diffusion_var_px2",), ("gradient_x_per_px", "gradient_y_per_px"))
+_PIXEL_BOUNDS = {
+    "diffusion_var_px2": (0.0, 0.25),
+    "gradient_x_per_px": (-1.0, 1.0),
+    "gradient_y_per_px": (-1.0, 1.0),
+}
+
+
+def reference_variance(reference: ReferenceEpsf, noise: NoiseModel, n_frames: int) -> np.ndarray:
+    """Noise variance of every reference sample (sample units, ``[rows, cols]``) for grid images
+    that are means of ``n_frames`` frames with pixel noise ``noise`` (dark-subtracted, ADU)."""
+    flux = reference.flux_adu
+    var_adu = noise.variance_adu2(np.maximum(reference.samples, 0.0) * flux)
+    return var_adu / (flux**2 * max(int(n_frames), 1))
+
+
+def noise_reached(chi2_dof: float, dof: int) -> bool:
+    """chi2/dof within 4 sigma of its expectation 1 for pure noise."""
+    return chi2_dof <= 1.0 + 4.0 * math.sqrt(2.0 / max(dof, 1))
+
+
+@dataclass
+class OrderStep:
+    """One accepted model: the term added (None for the base), its chi2, dof and BIC."""
+
+    added: str | None
+    chi2: float
+    dof: int
+    bic: float
+
+    def to_dict(self) -> dict:
+        return {"added": self.added, "chi2": self.chi2, "dof": self.dof, "bic": self.bic}
+
+
+@dataclass
+class OrderSelection:
+    """The chosen model, its fit statistics against the noise and the residual map."""
+
+    model: PupilModel
+    chi2: float
+    dof: int
+    residual: np.ndarray  # reference minus model, sample units [rows, cols]
+    normalised_residual: np.ndarray  # residual / noise sigma
+    steps: list[OrderStep] = field(default_factory=list)
+
+    @property
+    def chi2_dof(self) -> float:
+        return self.chi2 / max(self.dof, 1)
+
+    @property
+    def reached_noise(self) -> bool:
+        return noise_reached(self.chi2_dof, self.dof)
+
+    def terms(self) -> dict:
+        """The model's free terms: Noll indices and fitted pixel-response values."""
+        o = self.model.optics
+        return {
+            "noll": list(o.noll),
+            "pixel_response": {k: getattr(o, k) for k in PIXEL_TERMS if getattr(o, k) != 0.0},
+        }
+
+
+class _Fit:
+    """Weighted fit of Zernike terms, fill factor, shift and free pixel terms to a reference
+    (flux and background solved linearly); parameter vector ``[coefs, aperture, sx, sy,
+    pixel...]``."""
+
+    def __init__(self, reference: ReferenceEpsf, optics: PupilOptics, sigma: np.ndarray):
+        rows, cols = reference.samples.shape
+        self.m = reference.oversampling
+        self.shape = (rows, cols)
+        self.engine = _Engine(optics, max(rows, cols) // self.m, self.m)
+        self.reference = reference
+        self.sigma = sigma.ravel()
+        u0, v0 = reference.origin_x_px, reference.origin_y_px
+        self.fu = (u0 * self.m) % 1.0 / self.m
+        self.fv = (v0 * self.m) % 1.0 / self.m
+
+    def model(self, optics: PupilOptics, params: np.ndarray, free_pixel: tuple[str, ...]):
+        """Model samples (flattened) and the linear (flux, background)."""
+        n_z = len(optics.noll)
+        pixel = {k: getattr(optics, k) for k in PIXEL_TERMS}
+        pixel.update(zip(free_pixel, params[n_z + 3 :], strict=True))
+        engine = self.engine
+        if engine.optics.noll != optics.noll:
+            engine = self.engine = _Engine(optics, max(self.shape) // self.m, self.m)
+        img = engine.epsf(
+            params[:n_z],
+            params[n_z],
+            params[n_z + 1] - self.fu,
+            params[n_z + 2] - self.fv,
+            pixel=tuple(pixel[k] for k in PIXEL_TERMS),
+        )
+        ref = self.reference
+        rows, cols = self.shape
+        s = _sample(
+            engine, img, ref.origin_x_px - self.fu, ref.origin_y_px - self.fv, cols, rows, self.m
+        ).ravel()
+        design = np.stack([s, np.ones_like(s)], axis=1) / self.sigma[:, None]
+        lin, *_ = np.linalg.lstsq(design, ref.samples.ravel() / self.sigma, rcond=None)
+        return s * lin[0] + lin[1], lin
+
+    def residual(self, optics, params, free_pixel) -> np.ndarray:
+        """Normalised residual (model - data) / sigma, flattened."""
+        return (self.model(optics, params, free_pixel)[0] - self.reference.samples.ravel()) / (
+            self.sigma
+        )
+
+    def solve(self, optics: PupilOptics, p0: np.ndarray, free_pixel: tuple[str, ...]):
+        n_z = len(optics.noll)
+        lower = np.r_[np.full(n_z, -3.0), 0.05, -2.0, -2.0, [_PIXEL_BOUNDS[k][0] for k in free_pixel]]
+        upper = np.r_[np.full(n_z, 3.0), 1.0, 2.0, 2.0, [_PIXEL_BOUNDS[k][1] for k in free_pixel]]
+        p0 = np.clip(p0, lower, upper)
+        return least_squares(
+            lambda p: self.residual(optics, p, free_pixel),
+            p0,
+            bounds=(lower, upper),
+            x_scale="jac",
+            xtol=1e-10,
+            ftol=1e-12,
+            diff_step=1e-4,
+        )
+
+
+def _params(model: PupilModel, free_pixel: tuple[str, ...]) -> np.ndarray:
+    o = model.optics
+    return np.r_[
+        [model.zernike_waves_rms.get(j, 0.0) for j in o.noll],
+        math.sqrt(model.fill_factor),
+        model.shift_x_px,
+        model.shift_y_px,
+        [getattr(o, k) for k in free_pixel],
+    ]
+
+
+def _to_model(fit: _Fit, optics, params, free_pixel, rms_peak: float) -> PupilModel:
+    n_z = len(optics.noll)
+    optics = replace(optics, **dict(zip(free_pixel, map(float, params[n_z + 3 :]), strict=True)))
+    _, lin = fit.model(optics, params[: n_z + 3], ())
+    return PupilModel(
+        optics=optics,
+        zernike_waves_rms={j: float(c) for j, c in zip(optics.noll, params[:n_z], strict=True)},
+        fill_factor=float(params[n_z] ** 2),
+        shift_x_px=float(params[n_z + 1]),
+        shift_y_px=float(params[n_z + 2]),
+        flux=float(lin[0]),
+        background=float(lin[1]),
+        rms_residual=rms_peak,
+        info={"fitted_by": "epsf_order (noise-weighted)"},
+    )
+
+
+def select_model_order(
+    reference: ReferenceEpsf,
+    base: PupilModel,
+    variance: np.ndarray,
+    candidates_noll: tuple[int, ...] = CANDIDATE_NOLL,
+    candidates_pixel: tuple[tuple[str, ...], ...] = CANDIDATE_PIXEL,
+    max_rounds: int = 6,
+) -> OrderSelection:
+    """Grow ``base`` (a `PupilModel` fitted to ``reference``) until chi2/dof against
+    ``variance`` (per sample, see `reference_variance`) reaches the noise (module docstring)."""
+    sigma = np.sqrt(np.maximum(variance, np.finfo(float).tiny))
+    data = reference.samples.ravel()
+    n = data.size
+    free: tuple[str, ...] = tuple(k for k in PIXEL_TERMS if getattr(base.optics, k) != 0.0)
+    optics = base.optics
+    fit = _Fit(reference, optics, sigma)
+    sol = fit.solve(optics, _params(base, free), free)
+
+    def stats(sol, optics, free):
+        k = len(optics.noll) + 3 + len(free) + 2
+        chi2 = float(2.0 * sol.cost)
+        return chi2, n - k, chi2 + k * math.log(n)
+
+    chi2, dof, bic = stats(sol, optics, free)
+    steps = [OrderStep(None, chi2, dof, bic)]
+    noll_left = [j for j in candidates_noll if j not in optics.noll]
+    pixel_left = [g for g in candidates_pixel if not set(g) & set(free)]
+    for _ in range(max_rounds):
+        if noise_reached(chi2 / max(dof, 1), dof) or not (noll_left or pixel_left):
+            break
+        best = _score_candidates(fit, optics, sol, free, noll_left, pixel_left)
+        if best is None:
+            break
+        name, new_optics, new_free, p0 = best
+        trial = fit.solve(new_optics, p0, new_free)
+        t_chi2, t_dof, t_bic = stats(trial, new_optics, new_free)
+        if t_bic >= bic:
+            break
+        optics, free, sol = new_optics, new_free, trial
+        chi2, dof, bic = t_chi2, t_dof, t_bic
+        steps.append(OrderStep(name, chi2, dof, bic))
+        noll_left = [j for j in noll_left if f"noll {j}" != name]
+        pixel_left = [g for g in pixel_left if "+".join(g) != name]
+    resid_sigma = -sol.fun.reshape(reference.samples.shape)  # data - model, in sigma
+    residual = resid_sigma * sigma
+    model = _to_model(
+        fit, optics, sol.x, free, float(np.sqrt(np.mean(residual**2)) / data.max())
+    )
+    return OrderSelection(model, chi2, dof, residual, resid_sigma, steps)
+
+
+def _score_candidates(fit, optics, sol, free, noll_left, pixel_left):
+    """The candidate with the largest chi2 drop predicted by the linearised fit (the current
+    Jacobian plus the candidate's column(s) by finite differences at 0); None if none drops."""
+    r = sol.fun
+    jac = sol.jac
+    n_z = len(optics.noll)
+    h = 1e-3
+    best, best_drop = None, 0.0
+    options = [("noll", (j,)) for j in noll_left] + [("pixel", g) for g in pixel_left]
+    for kind, terms in options:
+        if kind == "noll":
+            new_optics = replace(optics, noll=optics.noll + terms)
+            new_free = free
+            base_p = np.r_[sol.x[:n_z], 0.0, sol.x[n_z:]]
+            cols = [n_z]
+        else:
+            new_optics = optics
+            new_free = free + terms
+            base_p = np.r_[sol.x, np.zeros(len(terms))]
+            cols = list(range(len(sol.x), len(base_p)))
+        extra = []
+        for c in cols:
+            p = base_p.copy()
+            p[c] += h
+            extra.append((fit.residual(new_optics, p, new_free) - r) / h)
+        # the fit's Jacobian is for the current parameters: the new column(s) join it
+        a = np.column_stack([jac, *extra])
+        step, *_ = np.linalg.lstsq(a, -r, rcond=None)
+        drop = float(r @ r - np.sum((r + a @ step) ** 2))
+        if drop > best_drop:
+            p0 = base_p.copy()
+            p0[cols] += step[jac.shape[1] :]
+            name = f"noll {terms[0]}" if kind == "noll" else "+".join(terms)
+            best, best_drop = (name, new_optics, new_free, p0), drop
+    return best
