@@ -2,14 +2,17 @@
 
 `epsf_model` fits a pupil-phase + pixel-aperture model to the reference grid and needs the
 optics that are known on any bench (F-number, pitch, wavelengths): they come from the
-config's `[sensor]`, never from the simulator's truth.
+config's `[sensor]`, never from the simulator's truth. Its order (Noll terms, pixel-response
+terms) is chosen from the reference grid against the noise (`epsf_model_order`).
 """
 
 from __future__ import annotations
 
 from station.analysis.centroid import NoiseModel
 from station.analysis.centroiders import make_centroider
-from station.analysis.epsf_model import PupilOptics
+from station.analysis.epsf import ReferenceEpsf
+from station.analysis.epsf_model import PupilOptics, fit_pupil_model
+from station.analysis.epsf_order import OrderSelection, reference_variance, select_model_order
 from station.config import BenchConfig
 
 
@@ -31,3 +34,13 @@ def bench_centroider(
     if name == "epsf_model" and "optics" not in options and "model" not in options:
         options["optics"] = bench_optics(config)
     return make_centroider(name, reference=reference, noise=noise, **options)
+
+
+def epsf_model_order(
+    config: BenchConfig, reference: ReferenceEpsf, noise: NoiseModel, n_frames: int
+) -> OrderSelection:
+    """The pupil model of the bench's known optics fitted to ``reference`` (grid images that
+    are means of ``n_frames`` dark-subtracted frames with pixel noise ``noise``), its order
+    grown until chi2/dof reaches the noise (`station.analysis.epsf_order`)."""
+    base = fit_pupil_model(reference, bench_optics(config))
+    return select_model_order(reference, base, reference_variance(reference, noise, n_frames))

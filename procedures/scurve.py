@@ -19,6 +19,12 @@ measures the stage, and is compared with the stated `[stage] accuracy_um` (`accu
 
 The reference ePSF comes from `--reference RUN` (a reference-psf run) or, by default, is
 built in this run first from its own M x M grid.
+
+Default algorithm: `epsf_model` when its pupil model, its order grown from the data, fits the
+reference grid to the noise (chi2/dof within 4 sigma of 1; `procedures.centroiding.
+epsf_model_order`); otherwise the model-free `resampling`, with a warning. The noise is the
+one stated with `read_noise_adu` and `gain_e_per_adu` where both are given (needed on a
+noise-free simulated bench), otherwise estimated; key ``epsf_model_fit.noise`` says which.
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ import numpy as np
 
 from procedures.base import Param, Procedure
 from procedures.budgets import scurve_uncertainty, temperatures_c
-from procedures.centroiding import bench_centroider, bench_optics
+from procedures.centroiding import bench_centroider, bench_optics, epsf_model_order
 from procedures.reference_psf import (
     ReferencePsf,
     grid_pose,
@@ -51,7 +57,8 @@ from station.report.signoff import SCURVE_RMS_LIMIT
 from station.runfile import Run
 
 ALL_ALGORITHMS = ",".join(ALGORITHMS)
-DEFAULT_ALGORITHM = "epsf_model"
+DEFAULT_ALGORITHM = "epsf_model"  # when its model reaches the noise on the reference grid
+FALLBACK_ALGORITHM = "resampling"  # the model-free algorithm otherwise
 PAPER_RMS_PX = {"cog": 0.040, "resampling": 0.006}  # Cao et al. 2019, simulation, defocus 0.6
 PHASE_ORDER_SEED = 1  # the phase scan's fixed shuffle of its visits
 
@@ -197,8 +204,14 @@ class Scurve(Procedure):
         saturated = raw_max >= saturation
         n_pos, n_frames = len(scan), scan[0].n_frames
         phase_scan = "visit" in scan[0].meta
+        grid_frames = [s.n_frames for s in grid_steps if s.meta.get("role") == "grid"]
+        order = None
+        if DEFAULT_ALGORITHM in names and grid_frames:
+            order = epsf_model_order(config, reference, noise, grid_frames[0])
+        default, choice = _default_choice(names, order)
         section: dict[str, Any] = {
-            "default_algorithm": DEFAULT_ALGORITHM if DEFAULT_ALGORITHM in names else names[0],
+            "default_algorithm": default,
+            "default_choice": choice,
             "algorithms": {},
             "paper": PAPER_RMS_PX,
             "scan": "phase" if phase_scan else "grid",
@@ -212,6 +225,10 @@ class Scurve(Procedure):
             },
         }
         arrays: dict[str, np.ndarray] = {"true_offset_px": commanded}
+        if order is not None:
+            section["epsf_model_fit"] = _order_dict(order, self._noise_source())
+            arrays["reference_residual"] = order.residual
+            arrays["reference_residual_sigma"] = order.normalised_residual
         if truth_px is not None:
             section["truth"] = {}
             arrays["truth_px"] = truth_px
@@ -225,7 +242,8 @@ class Scurve(Procedure):
                 "stage_accuracy_stated_px": stage_px,
             }
         for name in names:
-            centroider = _centroider(name, config, reference, noise, grid_steps, self)
+            options = {"model": order.model} if name == "epsf_model" and order else {}
+            centroider = _centroider(name, config, reference, noise, grid_steps, self, **options)
             result = centroider(windows, col0, row0)
             xy = np.column_stack([result.x_px, result.y_px]).reshape(n_pos, n_frames, 2)
             mean = xy.mean(axis=1)
@@ -272,9 +290,53 @@ class Scurve(Procedure):
             bias_adu=0.0,
         )
 
+    def _noise_source(self) -> str:
+        """'stated' when read noise and gain are both given as Params, 'estimated' when neither,
+        'partly stated' otherwise."""
+        given = (self.read_noise_adu > 0) + (self.gain_e_per_adu > 0)
+        return ("estimated", "partly stated", "stated")[given]
+
     def live_summary(self, record) -> str:
         mean = record.mean_frame()
         return f"{record.label}: peak {mean.max():.0f} ADU"
+
+
+def _order_dict(order, noise_source: str) -> dict[str, Any]:
+    """Results of the pupil model's order selection (key ``epsf_model_fit``)."""
+    return {
+        "chi2": order.chi2,
+        "dof": order.dof,
+        "chi2_dof": order.chi2_dof,
+        "reached_noise": order.reached_noise,
+        "noise": noise_source,
+        "rms_residual_rel_peak": order.model.rms_residual,
+        **order.terms(),
+        "zernike_waves_rms": {str(j): c for j, c in order.model.zernike_waves_rms.items()},
+        "fill_factor": order.model.fill_factor,
+        "steps": [s.to_dict() for s in order.steps],
+    }
+
+
+def _default_choice(names: list[str], order) -> tuple[str, dict[str, Any]]:
+    """The run's default algorithm and why: `DEFAULT_ALGORITHM` when its model reaches the noise
+    on the reference grid, else `FALLBACK_ALGORITHM` (model-free) with a warning."""
+    if order is None:
+        name = DEFAULT_ALGORITHM if DEFAULT_ALGORITHM in names else names[0]
+        return name, {"reason": "epsf_model not run: the first algorithm asked for"}
+    scores = {"epsf_model_chi2_dof": order.chi2_dof, "dof": order.dof}
+    if order.reached_noise:
+        reason = (
+            f"the pupil model fits the reference grid to the noise (chi2/dof "
+            f"{order.chi2_dof:.3g}, {order.dof} dof)"
+        )
+        return DEFAULT_ALGORITHM, {"reason": reason, "scores": scores, "fallback": False}
+    name = FALLBACK_ALGORITHM if FALLBACK_ALGORITHM in names else names[0]
+    warning = (
+        f"the pupil model cannot represent these data: chi2/dof {order.chi2_dof:.3g} at its "
+        f"largest order ({order.dof} dof); the default is the model-free {name}, and "
+        "epsf_model's figures are outside what its model represents"
+    )
+    return name, {"reason": warning, "scores": scores, "fallback": True, "warning": warning}
 
 
 def _stage_accuracy_px(config) -> float | None:
@@ -341,10 +403,11 @@ def _truth_positions(scan) -> np.ndarray | None:
     )
 
 
-def _centroider(name: str, config, reference, noise: NoiseModel, grid_steps, proc):
-    """Build one algorithm; cog_sine is calibrated on the reference grid, never on the scan."""
+def _centroider(name: str, config, reference, noise: NoiseModel, grid_steps, proc, **options):
+    """Build one algorithm (``options`` to `bench_centroider`); cog_sine is calibrated on the
+    reference grid, never on the scan."""
     if name != "cog_sine":
-        return bench_centroider(name, config, reference, noise)
+        return bench_centroider(name, config, reference, noise, **options)
     grid = [s for s in grid_steps if s.meta.get("role") == "grid"]
     if not grid:
         raise AnalysisError("cog_sine needs the reference grid steps to fit its sine model")

@@ -138,8 +138,9 @@ class _Fit:
 
     def solve(self, optics: PupilOptics, p0: np.ndarray, free_pixel: tuple[str, ...]):
         n_z = len(optics.noll)
-        lower = np.r_[np.full(n_z, -3.0), 0.05, -2.0, -2.0, [_PIXEL_BOUNDS[k][0] for k in free_pixel]]
-        upper = np.r_[np.full(n_z, 3.0), 1.0, 2.0, 2.0, [_PIXEL_BOUNDS[k][1] for k in free_pixel]]
+        lo_pixel, hi_pixel = ([_PIXEL_BOUNDS[k][i] for k in free_pixel] for i in (0, 1))
+        lower = np.r_[np.full(n_z, -3.0), 0.05, -2.0, -2.0, lo_pixel]
+        upper = np.r_[np.full(n_z, 3.0), 1.0, 2.0, 2.0, hi_pixel]
         p0 = np.clip(p0, lower, upper)
         return least_squares(
             lambda p: self.residual(optics, p, free_pixel),
@@ -225,9 +226,7 @@ def select_model_order(
         pixel_left = [g for g in pixel_left if "+".join(g) != name]
     resid_sigma = -sol.fun.reshape(reference.samples.shape)  # data - model, in sigma
     residual = resid_sigma * sigma
-    model = _to_model(
-        fit, optics, sol.x, free, float(np.sqrt(np.mean(residual**2)) / data.max())
-    )
+    model = _to_model(fit, optics, sol.x, free, float(np.sqrt(np.mean(residual**2)) / data.max()))
     return OrderSelection(model, chi2, dof, residual, resid_sigma, steps)
 
 
