@@ -227,6 +227,7 @@ class Scurve(Procedure):
         arrays: dict[str, np.ndarray] = {"true_offset_px": commanded}
         if order is not None:
             section["epsf_model_fit"] = _order_dict(order, self._noise_source())
+            section["epsf_model_fit"]["oversampling"] = reference.oversampling
             arrays["reference_residual"] = order.residual
             arrays["reference_residual_sigma"] = order.normalised_residual
         if truth_px is not None:

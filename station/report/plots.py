@@ -92,6 +92,21 @@ def epsf_figure(samples: np.ndarray, oversampling: int) -> Figure:
     return fig
 
 
+def fit_residual_figure(residual_sigma: np.ndarray, oversampling: int, title: str) -> Figure:
+    """Map of a reference fit's residual (data - model) in units of the noise sigma."""
+    m = oversampling
+    n_rows, n_cols = residual_sigma.shape
+    extent = (-0.5, n_cols / m - 0.5, n_rows / m - 0.5, -0.5)
+    finite = residual_sigma[np.isfinite(residual_sigma)]
+    limit = float(np.max(np.abs(finite))) if finite.size and np.any(finite) else 1.0
+    fig = Figure(figsize=(5.5, 4.4), layout="constrained")
+    ax = fig.subplots()
+    image = ax.imshow(residual_sigma, extent=extent, cmap="RdBu_r", vmin=-limit, vmax=limit)
+    ax.set(title=title, xlabel="x [px]", ylabel="y [px]")
+    fig.colorbar(image, ax=ax, label="(data - model) / noise sigma")
+    return fig
+
+
 def _binned(offset: np.ndarray, error: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Mean error at each distinct offset (a 2-D scan repeats each x for every y)."""
     keys = np.round(offset, 6)

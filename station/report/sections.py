@@ -253,6 +253,7 @@ def scurve(run: RunData, prefix: str, content: RunContent) -> None:
         content.sections.append(failed)
         return
     section = Section(title, [_rms_table(raw)], anchor)
+    section.blocks += _default_choice_blocks(raw)
     section.blocks += budget_blocks(raw.get("uncertainty"), algorithm=raw.get("default_algorithm"))
     truth_table = _scurve_truth_table(raw)
     if truth_table:
@@ -266,6 +267,12 @@ def scurve(run: RunData, prefix: str, content: RunContent) -> None:
         fig = plots.scurve_figure(offsets, errors, "S-curves: centroid error vs the spot offset")
         caption = "centroid error vs spot offset (mean over the repeated positions)"
         _figure(content, section, f"{prefix}scurve", fig, caption)
+    resid = _array(arrays, "reference_residual_sigma", 2)
+    if resid is not None and resid.size:
+        m = as_float(_dict(raw.get("epsf_model_fit")).get("oversampling")) or 1
+        fig = plots.fit_residual_figure(resid, int(m), "epsf_model: reference fit residual")
+        caption = "reference ePSF minus the chosen pupil model, in noise sigma per sample"
+        _figure(content, section, f"{prefix}scurve_model_residual", fig, caption)
     truth_errors = _per_algorithm(arrays, "truth_err_", offsets)
     if offsets is not None and truth_errors:
         title = "S-curves against the simulator's true spot position"
@@ -273,6 +280,35 @@ def scurve(run: RunData, prefix: str, content: RunContent) -> None:
         caption = "simulator truth: centroid error against the true spot position"
         _figure(content, section, f"{prefix}scurve_truth", fig, caption)
     content.sections.append(section)
+
+
+def _default_choice_blocks(raw: dict[str, Any]) -> list:
+    """Which algorithm is the default and why; the pupil model's fit against the noise; a
+    warning when the model cannot represent the data."""
+    choice = _dict(raw.get("default_choice"))
+    blocks: list = [
+        Note(
+            f"default algorithm: {raw.get('default_algorithm')} — "
+            f"{choice.get('reason', 'no reason recorded')}"
+        )
+    ]
+    if choice.get("fallback"):
+        blocks.append(Note(str(choice.get("warning")), "warn"))
+    fit = _dict(raw.get("epsf_model_fit"))
+    if fit:
+        steps = [s.get("added") for s in fit.get("steps", []) if isinstance(s, dict)]
+        rows = [
+            ["chi2 / dof", fit.get("chi2_dof")],
+            ["degrees of freedom", fit.get("dof")],
+            ["residual reaches the noise", fit.get("reached_noise")],
+            ["noise model", fit.get("noise")],
+            ["RMS residual / peak", fit.get("rms_residual_rel_peak")],
+            ["Noll terms", ", ".join(str(j) for j in fit.get("noll") or []) or None],
+            ["pixel-response terms", fit.get("pixel_response") or "none"],
+            ["terms added to the base", ", ".join(str(s) for s in steps if s) or "none"],
+        ]
+        blocks.append(Table(["quantity", "value"], rows, "epsf_model: reference fit"))
+    return blocks
 
 
 def _per_algorithm(
