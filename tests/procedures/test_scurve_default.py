@@ -1,0 +1,110 @@
+"""The S-curve's default algorithm is chosen by evidence: `epsf_model` when its pupil model fits
+the reference grid to the noise, otherwise the model-free `resampling` with a warning that the
+results and the report carry.
+
+1. The choice rule on fitted selections: a trefoil grid (Noll 9, outside the base Noll set)
+   with the order grown (reaches the noise) and with the family cut short (does not).
+2. A reduced noise-off run of sim-cao2019 (inside the model family) with the noise stated:
+   the keys, the stated-noise flag, the residual arrays and the report's blocks.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from procedures.scurve import FALLBACK_ALGORITHM, _default_choice
+from sim_backend.optics import OpticsSpec
+from sim_backend.spot import PixelSpec, SpotRenderer
+from station.analysis.centroid import NoiseModel
+from station.analysis.epsf import build_reference_epsf
+from station.analysis.epsf_model import PupilOptics, fit_pupil_model
+from station.analysis.epsf_order import reference_variance, select_model_order
+from station.app.runner import run_single
+from station.config import load_config_dict
+from station.report.html import Note, Table
+from station.report.sections import _default_choice_blocks
+from station.runfile import Run
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+NAMES = ["cog", "resampling", "epsf_model"]
+
+
+@pytest.fixture(scope="module")
+def trefoil_fits():
+    rend = SpotRenderer(OpticsSpec(1.2, (600.0,), (1.0,), {4: 0.6, 9: 0.05}), PixelSpec(10.0, 0.81))
+    offs = -0.5 + np.arange(4) / 4
+    dx, dy = (a.ravel() for a in np.meshgrid(offs, offs))
+    imgs = np.array([rend.render(100 + a, 100 + b, (97, 97, 7, 7), 2e5) for a, b in zip(dx, dy)])
+    ref = build_reference_epsf(imgs, dx, dy)
+    base = fit_pupil_model(ref, PupilOptics(1.2, 10.0))
+    var = reference_variance(ref, NoiseModel(2.5, 2.0, 0.0), 10)
+    grown = select_model_order(ref, base, var, candidates_noll=(9, 12), candidates_pixel=())
+    short = select_model_order(ref, base, var, candidates_noll=(), candidates_pixel=())
+    return grown, short
+
+
+def test_model_at_the_noise_is_the_default(trefoil_fits):
+    grown, _ = trefoil_fits
+    name, choice = _default_choice(NAMES, grown)
+    assert name == "epsf_model"
+    assert choice["fallback"] is False
+    assert choice["scores"]["epsf_model_chi2_dof"] == pytest.approx(grown.chi2_dof)
+
+
+def test_model_off_the_noise_falls_back_with_a_warning(trefoil_fits):
+    _, short = trefoil_fits
+    name, choice = _default_choice(NAMES, short)
+    assert name == FALLBACK_ALGORITHM == "resampling"
+    assert choice["fallback"] is True
+    assert "cannot represent" in choice["warning"]
+    blocks = _default_choice_blocks(
+        {"default_algorithm": name, "default_choice": choice, "epsf_model_fit": {"chi2_dof": 9.0}}
+    )
+    assert any(isinstance(b, Note) and b.kind == "warn" for b in blocks)
+
+
+def test_without_epsf_model_the_first_algorithm():
+    assert _default_choice(["cog", "gauss"], None)[0] == "cog"
+
+
+@pytest.fixture(scope="module")
+def clean_run(tmp_path_factory):
+    data = tomllib.loads((CONFIGS / "sim-cao2019.toml").read_text(encoding="utf-8"))
+    data["sim"]["detector"]["noise"] = False
+    params = {
+        "step_px": 0.25,
+        "span_x_px": 1.0,
+        "span_y_px": 0.5,
+        "frames_per_position": 2,
+        "reference_frames": 2,
+        "dark_frames": 2,
+        "algorithms": "resampling,epsf_model",
+        "read_noise_adu": 2.5,
+        "gain_e_per_adu": 2.0,
+    }
+    out = tmp_path_factory.mktemp("default")
+    config = load_config_dict(data, "sim-cao2019")
+    run_dir = run_single("scurve", config, out, params, progress_mode="quiet", report=False)
+    section = json.loads((run_dir / "results.json").read_text())["scurve"]
+    assert "error" not in section, section
+    return section, Run.open(run_dir).load_array("scurve")
+
+
+def test_in_family_run_keeps_epsf_model(clean_run):
+    section, arrays = clean_run
+    fit = section["epsf_model_fit"]
+    print(f"\nin family: chi2/dof {fit['chi2_dof']:.3g}, terms {fit['noll']}")
+    assert fit["noise"] == "stated"
+    assert fit["reached_noise"] is True
+    assert section["default_algorithm"] == "epsf_model"
+    assert section["default_choice"]["fallback"] is False
+    assert arrays["reference_residual"].shape == (28, 28)
+    assert np.all(np.isfinite(arrays["reference_residual_sigma"]))
+    blocks = _default_choice_blocks(section)
+    assert not any(isinstance(b, Note) and b.kind == "warn" for b in blocks)
+    assert any(isinstance(b, Table) for b in blocks)
