@@ -4,7 +4,8 @@ Starting from the fitted base model, terms are added greedily: Zernike terms (No
 pixel-response parameters (charge diffusion variance, px**2; a linear intra-pixel sensitivity
 gradient, 1/px along x and y). Each round scores every candidate by the chi2 drop that the
 linearised fit predicts (one extra model evaluation per candidate), refits the model with the
-best one and keeps it if the Bayesian information criterion ``BIC = chi2 + k ln n`` falls.
+best one and keeps it if the Bayesian information criterion ``BIC = chi2 + k ln n`` falls (else
+tries the next best, `TRIALS_PER_ROUND` in all).
 It stops when chi2/dof reaches the noise (within 4 sigma of 1: ``1 + 4 sqrt(2 / dof)``), no
 candidate lowers the BIC, or the candidates are used up.
 
@@ -27,6 +28,7 @@ from station.analysis.epsf import ReferenceEpsf
 from station.analysis.epsf_model import PupilModel, PupilOptics, _Engine, _sample
 
 CANDIDATE_NOLL = (9, 10, 12, 13, 14, 15, 16, 22)
+TRIALS_PER_ROUND = 2  # refits tried per round, best predicted first
 PIXEL_TERMS = ("diffusion_var_px2", "gradient_x_per_px", "gradient_y_per_px")
 CANDIDATE_PIXEL = (("diffusion_var_px2",), ("gradient_x_per_px", "gradient_y_per_px"))
 _PIXEL_BOUNDS = {
@@ -95,11 +97,11 @@ class _Fit:
     (flux and background solved linearly); parameter vector ``[coefs, aperture, sx, sy,
     pixel...]``."""
 
-    def __init__(self, reference: ReferenceEpsf, optics: PupilOptics, sigma: np.ndarray):
+    def __init__(self, reference: ReferenceEpsf, sigma: np.ndarray):
         rows, cols = reference.samples.shape
         self.m = reference.oversampling
         self.shape = (rows, cols)
-        self.engine = _Engine(optics, max(rows, cols) // self.m, self.m)
+        self.engines: dict[tuple[int, ...], _Engine] = {}  # per Noll set
         self.reference = reference
         self.sigma = sigma.ravel()
         u0, v0 = reference.origin_x_px, reference.origin_y_px
@@ -111,9 +113,10 @@ class _Fit:
         n_z = len(optics.noll)
         pixel = {k: getattr(optics, k) for k in PIXEL_TERMS}
         pixel.update(zip(free_pixel, params[n_z + 3 :], strict=True))
-        engine = self.engine
-        if engine.optics.noll != optics.noll:
-            engine = self.engine = _Engine(optics, max(self.shape) // self.m, self.m)
+        engine = self.engines.get(optics.noll)
+        if engine is None:
+            engine = _Engine(optics, max(self.shape) // self.m, self.m)
+            self.engines[optics.noll] = engine
         img = engine.epsf(
             params[:n_z],
             params[n_z],
@@ -187,7 +190,7 @@ def select_model_order(
     variance: np.ndarray,
     candidates_noll: tuple[int, ...] = CANDIDATE_NOLL,
     candidates_pixel: tuple[tuple[str, ...], ...] = CANDIDATE_PIXEL,
-    max_rounds: int = 6,
+    max_rounds: int = 10,
 ) -> OrderSelection:
     """Grow ``base`` (a `PupilModel` fitted to ``reference``) until chi2/dof against
     ``variance`` (per sample, see `reference_variance`) reaches the noise (module docstring)."""
@@ -196,7 +199,7 @@ def select_model_order(
     n = data.size
     free: tuple[str, ...] = tuple(k for k in PIXEL_TERMS if getattr(base.optics, k) != 0.0)
     optics = base.optics
-    fit = _Fit(reference, optics, sigma)
+    fit = _Fit(reference, sigma)
     sol = fit.solve(optics, _params(base, free), free)
 
     def stats(sol, optics, free):
@@ -211,14 +214,18 @@ def select_model_order(
     for _ in range(max_rounds):
         if noise_reached(chi2 / max(dof, 1), dof) or not (noll_left or pixel_left):
             break
-        best = _score_candidates(fit, optics, sol, free, noll_left, pixel_left)
-        if best is None:
+        accepted = None
+        for name, new_optics, new_free, p0 in _ranked_candidates(
+            fit, optics, sol, free, noll_left, pixel_left
+        )[:TRIALS_PER_ROUND]:
+            trial = fit.solve(new_optics, p0, new_free)
+            t_chi2, t_dof, t_bic = stats(trial, new_optics, new_free)
+            if t_bic < bic:
+                accepted = name, new_optics, new_free, trial
+                break
+        if accepted is None:
             break
-        name, new_optics, new_free, p0 = best
-        trial = fit.solve(new_optics, p0, new_free)
-        t_chi2, t_dof, t_bic = stats(trial, new_optics, new_free)
-        if t_bic >= bic:
-            break
+        name, new_optics, new_free, trial = accepted
         optics, free, sol = new_optics, new_free, trial
         chi2, dof, bic = t_chi2, t_dof, t_bic
         steps.append(OrderStep(name, chi2, dof, bic))
@@ -230,14 +237,15 @@ def select_model_order(
     return OrderSelection(model, chi2, dof, residual, resid_sigma, steps)
 
 
-def _score_candidates(fit, optics, sol, free, noll_left, pixel_left):
-    """The candidate with the largest chi2 drop predicted by the linearised fit (the current
-    Jacobian plus the candidate's column(s) by finite differences at 0); None if none drops."""
+def _ranked_candidates(fit, optics, sol, free, noll_left, pixel_left) -> list:
+    """Candidates ``(name, optics, free pixel terms, start)`` by the chi2 drop that the
+    linearised fit predicts (the current Jacobian plus the candidate's column(s) by finite
+    differences at 0), largest first; those predicted to drop nothing are left out."""
     r = sol.fun
     jac = sol.jac
     n_z = len(optics.noll)
     h = 1e-3
-    best, best_drop = None, 0.0
+    ranked = []
     options = [("noll", (j,)) for j in noll_left] + [("pixel", g) for g in pixel_left]
     for kind, terms in options:
         if kind == "noll":
@@ -259,9 +267,10 @@ def _score_candidates(fit, optics, sol, free, noll_left, pixel_left):
         a = np.column_stack([jac, *extra])
         step, *_ = np.linalg.lstsq(a, -r, rcond=None)
         drop = float(r @ r - np.sum((r + a @ step) ** 2))
-        if drop > best_drop:
+        if drop > 0.0:
             p0 = base_p.copy()
             p0[cols] += step[jac.shape[1] :]
             name = f"noll {terms[0]}" if kind == "noll" else "+".join(terms)
-            best, best_drop = (name, new_optics, new_free, p0), drop
-    return best
+            ranked.append((drop, (name, new_optics, new_free, p0)))
+    ranked.sort(key=lambda t: -t[0])
+    return [c for _, c in ranked]
