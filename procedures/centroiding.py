@@ -11,7 +11,7 @@ from __future__ import annotations
 from station.analysis.centroid import NoiseModel
 from station.analysis.centroiders import make_centroider
 from station.analysis.epsf import ReferenceEpsf
-from station.analysis.epsf_model import PupilOptics, fit_pupil_model
+from station.analysis.epsf_model import PupilModel, PupilOptics, fit_pupil_model
 from station.analysis.epsf_order import OrderSelection, reference_variance, select_model_order
 from station.config import BenchConfig
 
@@ -37,10 +37,18 @@ def bench_centroider(
 
 
 def epsf_model_order(
-    config: BenchConfig, reference: ReferenceEpsf, noise: NoiseModel, n_frames: int
+    config: BenchConfig,
+    reference: ReferenceEpsf,
+    noise: NoiseModel,
+    n_frames: int,
+    start: PupilModel | None = None,
 ) -> OrderSelection:
-    """The pupil model of the bench's known optics fitted to ``reference`` (grid images that
-    are means of ``n_frames`` dark-subtracted frames with pixel noise ``noise``), its order
-    grown until chi2/dof reaches the noise (`station.analysis.epsf_order`)."""
-    base = fit_pupil_model(reference, bench_optics(config))
+    """The pupil model of the bench's known optics (or of ``start``'s optics, from ``start``)
+    fitted to ``reference`` (grid images that are means of ``n_frames`` dark-subtracted frames
+    with pixel noise ``noise``), its order grown until chi2/dof reaches the noise
+    (`station.analysis.epsf_order`)."""
+    if start is None:
+        base = fit_pupil_model(reference, bench_optics(config))
+    else:
+        base = fit_pupil_model(reference, start.optics, start=start)
     return select_model_order(reference, base, reference_variance(reference, noise, n_frames))

@@ -25,6 +25,9 @@ reference grid to the noise (chi2/dof within 4 sigma of 1; `procedures.centroidi
 epsf_model_order`); otherwise the model-free `resampling`, with a warning. The noise is the
 one stated with `read_noise_adu` and `gain_e_per_adu` where both are given (needed on a
 noise-free simulated bench), otherwise estimated; key ``epsf_model_fit.noise`` says which.
+The grid is registered with the base model (`procedures.reference_psf`); when the grown model
+still misses the noise, the run's own grid is registered once more with it and the second
+reference kept if its fit is closer to the noise (``epsf_model_fit.registered_with``).
 """
 
 from __future__ import annotations
@@ -206,8 +209,16 @@ class Scurve(Procedure):
         phase_scan = "visit" in scan[0].meta
         grid_frames = [s.n_frames for s in grid_steps if s.meta.get("role") == "grid"]
         order = None
+        registration = "base Noll set"
         if DEFAULT_ALGORITHM in names and grid_frames:
             order = epsf_model_order(config, reference, noise, grid_frames[0])
+            if not order.reached_noise and not self.reference and len(order.steps) > 1:
+                # the grid was registered with the base model: once more with the grown one
+                again, _ = reference_from_steps(steps, self.reference_window_px, order.model.optics)
+                second = epsf_model_order(config, again, noise, grid_frames[0], order.model)
+                if second.chi2_dof < order.chi2_dof:
+                    reference, order = again, second
+                    registration = "grown model (second registration)"
         default, choice = _default_choice(names, order)
         section: dict[str, Any] = {
             "default_algorithm": default,
@@ -227,7 +238,9 @@ class Scurve(Procedure):
         arrays: dict[str, np.ndarray] = {"true_offset_px": commanded}
         if order is not None:
             section["epsf_model_fit"] = _order_dict(order, self._noise_source())
-            section["epsf_model_fit"]["oversampling"] = reference.oversampling
+            section["epsf_model_fit"].update(
+                oversampling=reference.oversampling, registered_with=registration
+            )
             arrays["reference_residual"] = order.residual
             arrays["reference_residual_sigma"] = order.normalised_residual
         if truth_px is not None:
