@@ -306,6 +306,7 @@ def _default_choice_blocks(raw: dict[str, Any]) -> list:
             ["Noll terms", ", ".join(str(j) for j in fit.get("noll") or []) or None],
             ["pixel-response terms", fit.get("pixel_response") or "none"],
             ["terms added to the base", ", ".join(str(s) for s in steps if s) or "none"],
+            ["grid registered with", fit.get("registered_with")],
         ]
         blocks.append(Table(["quantity", "value"], rows, "epsf_model: reference fit"))
     return blocks
