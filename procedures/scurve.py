@@ -217,6 +217,7 @@ class Scurve(Procedure):
                 again, _ = reference_from_steps(steps, self.reference_window_px, order.model.optics)
                 second = epsf_model_order(config, again, noise, grid_frames[0], order.model)
                 if second.chi2_dof < order.chi2_dof:
+                    second.steps = order.steps + second.steps  # the terms came from the first
                     reference, order = again, second
                     registration = "grown model (second registration)"
         default, choice = _default_choice(names, order)
