@@ -21,13 +21,14 @@ The reference ePSF comes from `--reference RUN` (a reference-psf run) or, by def
 built in this run first from its own M x M grid.
 
 Default algorithm: `epsf_model`; with `-p model_order=grow`, `epsf_model` when its pupil model,
-its order grown from the data, fits the reference grid to the noise (chi2/dof within 4 sigma
-of 1; `procedures.centroiding.epsf_model_order`); otherwise the model-free `resampling`, with
-a warning. The noise is the one stated with `read_noise_adu` and `gain_e_per_adu` where both
-are given (needed on a noise-free simulated bench), otherwise estimated; key
-``epsf_model_fit.noise`` says which. The grid is registered with the base model (`procedures.reference_psf`); when the grown model
-still misses the noise, the run's own grid is registered once more with it and the second
-reference kept if its fit is closer to the noise (``epsf_model_fit.registered_with``).
+its order grown from the data, fits the reference grid to the noise (chi2/dof within 4 sigma of
+1; `procedures.centroiding.epsf_model_order`); otherwise the model-free `resampling`, with a
+warning. The noise is the one stated with `read_noise_adu` and `gain_e_per_adu` where both are
+given (needed on a noise-free simulated bench), otherwise estimated; key
+``epsf_model_fit.noise`` says which. The grid is registered with the base model
+(`procedures.reference_psf`); when the grown model still misses the noise, the run's own grid is
+registered once more with it and the second reference kept if its fit is closer to the noise
+(``epsf_model_fit.registered_with``).
 """
 
 from __future__ import annotations
