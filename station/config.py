@@ -384,6 +384,15 @@ class SimSection(_Section):
     collimator: SimCollimator = Field(default_factory=SimCollimator)
 
 
+class MountingSection(_Section):
+    """The sensor's mounting attitude on the platform as measured outside the star data (e.g.
+    theodolite on the alignment cube): (u, v, w) deg in the misalignment convention of the camera
+    models, and its standard uncertainty per angle (arcsec). Used as a prior in the joint fit."""
+
+    attitude_deg: tuple[Finite, Finite, Finite]
+    uncertainty_arcsec: Positive
+
+
 class AcceptanceSection(_Section):
     """Pass/fail limits shown in the report's sign-off block (omit a limit to skip it)."""
 
@@ -403,6 +412,7 @@ class BenchConfig(_Section):
     collimator: CollimatorSection
     camera: CameraSection
     sim: SimSection | None = None
+    mounting: MountingSection | None = None
     acceptance: AcceptanceSection = Field(default_factory=AcceptanceSection)
 
     @model_validator(mode="after")

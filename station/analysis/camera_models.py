@@ -21,6 +21,13 @@ Parameters the data do not determine are fixed and listed in `CameraModelFit.fix
 with the reason: the brown p3 multiplies the decentring p1, p2, so when the data show no
 decentring (p1, p2 jointly within 3 sigma of 0 in a fit without p3) p3 is fixed at 0. A model
 that cannot be fitted raises `FitFailed`; `select_model` drops it with the reason and goes on.
+
+Identifiability (`CameraModelFit.identifiability`): the parameter correlations, the condition
+number of the column-equilibrated normal matrix and its near-null direction. The principal point
+and the misalignment image almost alike (a pp shift of d px and a turn of d pitch / f), so the
+split between them is weakly determined by the star data (docs/results.md). An externally
+measured mounting attitude (`MountingPrior`, e.g. theodolite on the alignment cube) enters the
+fit as three prior rows ``(m - m_prior) / sigma`` and separates them.
 """
 
 from __future__ import annotations
@@ -47,6 +54,10 @@ MODEL_NAMES = ("pinhole", "brown", "polynomial", "zernike", "partition")
 # A lens without decentring then has p3 freed in 0.27 % of noise draws, and a decentring under
 # this bound makes the p3 term (p3 r^2 times it) smaller than the noise anyway.
 P3_DECENTRING_CHI2 = 11.8
+DEGENERATE_CORRELATION = 0.99  # |rho| above this between two parameters: flagged as degenerate
+NEAR_NULL_CONDITION = 1e8  # condition number of the equilibrated normal matrix flagged near-null
+NULL_COMPONENT = 0.1  # components of the near-null direction listed (equilibrated units)
+ARCSEC_DEG = 1.0 / 3600.0
 
 
 class FitFailed(AnalysisError):
@@ -88,6 +99,42 @@ def _distortion_for(name: str, norm_mm: float, fit_misalignment: bool, options: 
             norm_mm, int(options.get("n_max", 7)), int(options.get("m_max", 3)), tilt_terms
         )
     raise AnalysisError(f"unknown camera model {name!r}; choose one of {', '.join(MODEL_NAMES)}.")
+
+
+@dataclass(frozen=True)
+class MountingPrior:
+    """Externally measured mounting attitude: (u, v, w) deg in the misalignment convention of the
+    camera models, with a standard uncertainty `sigma_arcsec` per angle."""
+
+    attitude_deg: tuple[float, float, float]
+    sigma_arcsec: float
+
+    def __post_init__(self) -> None:
+        if len(self.attitude_deg) != 3 or not np.all(np.isfinite(self.attitude_deg)):
+            raise AnalysisError(
+                f"mounting prior: the attitude needs 3 finite angles (u, v, w deg); "
+                f"got {self.attitude_deg}."
+            )
+        if not (self.sigma_arcsec > 0 and np.isfinite(self.sigma_arcsec)):
+            raise AnalysisError(
+                f"mounting prior: the uncertainty must be > 0 arcsec; got {self.sigma_arcsec}."
+            )
+
+    @classmethod
+    def parse(cls, text: str) -> MountingPrior:
+        """From ``"u,v,w;sigma_arcsec"`` (deg; arcsec), the form of ``-p mounting_prior=...``."""
+        try:
+            angles, sigma = text.split(";")
+            u, v, w = (float(a) for a in angles.split(","))
+            return cls((u, v, w), float(sigma))
+        except ValueError:
+            raise AnalysisError(
+                f"mounting_prior {text!r}: write it as u,v,w;sigma_arcsec (deg; arcsec), "
+                "e.g. -p mounting_prior='0.05,-0.03,0.2;5'."
+            ) from None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"attitude_deg": list(self.attitude_deg), "sigma_arcsec": self.sigma_arcsec}
 
 
 def _misalignment_matrix(m_rad: np.ndarray) -> np.ndarray:
@@ -133,6 +180,8 @@ class CameraModelFit:
     distortion_params: np.ndarray = field(repr=False)
     partition: PartitionCorrection | None = field(default=None, repr=False)
     fixed_parameters: dict[str, str] = field(default_factory=dict)
+    identifiability: dict[str, Any] = field(default_factory=dict)
+    mounting_prior: MountingPrior | None = None
 
     @property
     def focal_mm(self) -> float:
@@ -240,6 +289,8 @@ class CameraModelFit:
             "height_px": self.height_px,
             "partition": None if self.partition is None else self.partition.to_dict(),
             "fixed_parameters": dict(self.fixed_parameters),
+            "identifiability": dict(self.identifiability),
+            "mounting_prior": self.mounting_prior and self.mounting_prior.to_dict(),
         }
 
     def opencv(self, max_p3_error_px: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
@@ -307,9 +358,11 @@ class _Problem:
     """Residuals and Jacobian of the joint fit, parameter vector
     ``[f_mm, (cx_px, cy_px), (m_u, m_v, m_w rad), distortion...]``."""
 
-    def __init__(self, s_nom, pixels, pitch_mm, distortion, fixed_pp, fit_mis, sigma):
+    def __init__(self, s_nom, pixels, pitch_mm, distortion, fixed_pp, fit_mis, sigma, prior=None):
         self.s_nom, self.pixels, self.pitch_mm = s_nom, pixels, pitch_mm
         self.dist, self.fixed_pp, self.fit_mis, self.sigma = distortion, fixed_pp, fit_mis, sigma
+        # prior: (m_prior rad (3,), weight 1 / rad): rows (m - m_prior) * weight after the pixels
+        self.prior = prior
 
     def split(self, theta: np.ndarray):
         i = 1
@@ -336,7 +389,10 @@ class _Problem:
     def residuals(self, theta):
         f, c, m, d, mat, s, ideal = self._parts(theta)
         pred = c + (ideal + self.dist.delta(ideal, d)) / self.pitch_mm
-        return ((pred - self.pixels) / self.sigma).ravel()
+        rows = ((pred - self.pixels) / self.sigma).ravel()
+        if self.prior is None:
+            return rows
+        return np.concatenate([rows, (m - self.prior[0]) * self.prior[1]])
 
     def jacobian(self, theta):
         f, c, m, d, mat, s, ideal = self._parts(theta)
@@ -360,7 +416,13 @@ class _Problem:
             cols.append(np.einsum("nij,njk,nkp->nip", dmat, dideal_ds, ds))
         cols.append(self.dist.jac_params(ideal, d))
         jac = np.concatenate(cols, axis=2) / self.pitch_mm
-        return jac.reshape(2 * n, -1) / self.sigma
+        jac = jac.reshape(2 * n, -1) / self.sigma
+        if self.prior is None:
+            return jac
+        rows = np.zeros((3, jac.shape[1]))
+        i0 = 1 if self.fixed_pp is not None else 3
+        rows[:, i0 : i0 + 3] = np.diag(np.broadcast_to(self.prior[1], 3))
+        return np.vstack([jac, rows])
 
 
 def _covariance(jac: np.ndarray, scale2: float) -> np.ndarray:
@@ -382,6 +444,7 @@ def fit_camera_model(
     fit_misalignment: bool = True,
     pixel_sigma_px: float | None = None,
     principal_point_px: tuple[float, float] | None = None,
+    mounting_prior: MountingPrior | None = None,
     **options: Any,
 ) -> CameraModelFit:
     """Fit camera model `name` to (reference direction, measured pixel) pairs.
@@ -391,6 +454,9 @@ def fit_camera_model(
     `principal_point_px`: hold the principal point fixed at this absolute pixel (e.g. from the
     rotation method) instead of fitting it. `pixel_sigma_px`: known centroid noise per
     coordinate; without it the covariance is scaled by the residual variance.
+    `mounting_prior`: an externally measured misalignment and its uncertainty, added as three
+    prior rows (weighted by the pixel scatter of the fit without them when `pixel_sigma_px` is
+    not given, so that the prior keeps its stated sigma under the residual-variance scaling).
     Options: brown/partition ``fit_p3`` (True); polynomial ``order`` (3); zernike ``n_max`` (7),
     ``m_max`` (3); partition ``grid`` (4), ``merge_tol_px`` (0.05), ``min_points`` (12),
     ``iterations`` (3: backfitting rounds of global brown fit and regional corrections; the
@@ -408,6 +474,8 @@ def fit_camera_model(
     norm_mm = 0.5 * np.hypot(width_px, height_px) * pitch_mm
     fixed_pp = None if principal_point_px is None else np.asarray(principal_point_px, dtype=float)
     sigma = 1.0 if pixel_sigma_px is None else float(pixel_sigma_px)
+    if mounting_prior is not None and not fit_misalignment:
+        raise AnalysisError("a mounting prior needs fit_misalignment=True (it constrains it).")
 
     def solve(distortion) -> CameraModelFit:
         n_free = 1 + (2 if fixed_pp is None else 0) + (3 if fit_misalignment else 0)
@@ -422,27 +490,20 @@ def fit_camera_model(
         if fixed_pp is None:
             theta0 += list(geometry.array_centre_px(width_px, height_px))
         theta0 += [0.0] * (3 if fit_misalignment else 0) + [0.0] * distortion.n_params
-        sol = least_squares(
-            problem.residuals,
-            np.array(theta0),
-            jac=problem.jacobian,
-            method="lm",
-            x_scale="jac",
-            xtol=1e-15,
-            ftol=1e-15,
-            gtol=1e-15,
-            max_nfev=200,
-        )
-        theta = sol.x
-        if sol.status <= 0 or not np.all(np.isfinite(sol.fun)):
-            raise FitFailed(
-                f"the {name} fit did not converge ({sol.message}); check focal_guess_mm "
-                f"({focal_guess_mm} mm), the pitch and that pixels match the directions."
-            )
+        theta = _solve_lm(problem, np.array(theta0), name, focal_guess_mm)
+        n_rows = 2 * len(s_nom)
+        if mounting_prior is not None:
+            resid = problem.residuals(theta)
+            scatter = np.sqrt(resid @ resid / max(n_rows - len(theta), 1))
+            scatter = 1.0 if pixel_sigma_px is not None else scatter
+            weight = scatter / np.radians(mounting_prior.sigma_arcsec * ARCSEC_DEG)
+            problem.prior = (np.radians(np.asarray(mounting_prior.attitude_deg)), weight)
+            theta = _solve_lm(problem, theta, name, focal_guess_mm)
         jac = problem.jacobian(theta)
         resid = problem.residuals(theta)
+        pixel_resid = resid[:n_rows]
         dof = max(len(resid) - len(theta), 1)
-        scale2 = float(resid @ resid / dof) if pixel_sigma_px is None else 1.0
+        scale2 = float(pixel_resid @ pixel_resid / dof) if pixel_sigma_px is None else 1.0
         cov = _covariance(jac, scale2)
         f, c, m, d = problem.split(theta)
         names = ["focal_mm"] + (["cx_px", "cy_px"] if fixed_pp is None else [])
@@ -463,13 +524,15 @@ def fit_camera_model(
             param_names=names,
             covariance=cov,
             param_sigma=dict(zip(names, sig.tolist(), strict=True)),
-            residuals_px=resid.reshape(-1, 2) * sigma,
+            residuals_px=pixel_resid.reshape(-1, 2) * sigma,
             pitch_um=pitch_um,
             width_px=width_px,
             height_px=height_px,
             options=dict(options, fit_misalignment=fit_misalignment),
             distortion=distortion,
             distortion_params=np.asarray(d, dtype=float),
+            identifiability=identifiability(cov, names, jac),
+            mounting_prior=mounting_prior,
         )
 
     distortion = _distortion_for(name, norm_mm, fit_misalignment, options)
@@ -496,11 +559,68 @@ def fit_camera_model(
                 fit_misalignment,
                 pixel_sigma_px,
                 principal_point_px,
+                mounting_prior,
                 fit_p3=options.get("fit_p3", True),
             )
             glob.name, glob.options = name, fit.options
             fit = _add_partition(glob, s_nom, pixels, sigma, pixel_sigma_px, options)
     return fit
+
+
+def _solve_lm(problem: _Problem, theta0: np.ndarray, name: str, focal_guess_mm: float):
+    """Levenberg-Marquardt solution of `problem` from `theta0`; `FitFailed` if it fails."""
+    sol = least_squares(
+        problem.residuals,
+        theta0,
+        jac=problem.jacobian,
+        method="lm",
+        x_scale="jac",
+        xtol=1e-15,
+        ftol=1e-15,
+        gtol=1e-15,
+        max_nfev=200,
+    )
+    if sol.status <= 0 or not np.all(np.isfinite(sol.fun)):
+        raise FitFailed(
+            f"the {name} fit did not converge ({sol.message}); check focal_guess_mm "
+            f"({focal_guess_mm} mm), the pitch and that pixels match the directions."
+        )
+    return sol.x
+
+
+def identifiability(cov: np.ndarray, names: list[str], jac: np.ndarray) -> dict[str, Any]:
+    """What the data determine of a fit: `correlation` (over `names`), `degenerate_pairs`
+    (|rho| > `DEGENERATE_CORRELATION`), the largest |rho| between the principal point and the
+    misalignment, the `condition_number` of the column-equilibrated normal matrix ``J^T J`` and
+    its `near_null_direction` (unit eigenvector of the smallest eigenvalue, components above
+    `NULL_COMPONENT` by name, in equilibrated units: each column of J scaled to norm 1)."""
+    sig = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    safe = np.where(sig > 0, sig, 1.0)
+    rho = np.clip(cov / np.outer(safe, safe), -1.0, 1.0)
+    pairs = [
+        {"parameters": [names[i], names[j]], "correlation": float(rho[i, j])}
+        for i in range(len(names))
+        for j in range(i + 1, len(names))
+        if abs(rho[i, j]) > DEGENERATE_CORRELATION
+    ]
+    pp = [names.index(k) for k in ("cx_px", "cy_px") if k in names]
+    mis = [names.index(k) for k in ("m_u_deg", "m_v_deg", "m_w_deg") if k in names]
+    pp_mis = float(np.max(np.abs(rho[np.ix_(pp, mis)]))) if pp and mis else None
+    norms = np.linalg.norm(jac, axis=0)
+    norms[norms == 0] = 1.0
+    values, vectors = np.linalg.eigh((jac / norms).T @ (jac / norms))
+    condition = float(values[-1] / values[0]) if values[0] > 0 else float("inf")
+    null = vectors[:, 0] * np.sign(vectors[np.argmax(np.abs(vectors[:, 0])), 0])
+    return {
+        "correlation": rho.tolist(),
+        "degenerate_pairs": pairs,
+        "pp_misalignment_max_abs_correlation": pp_mis,
+        "condition_number": condition,
+        "near_null": condition > NEAR_NULL_CONDITION,
+        "near_null_direction": {
+            names[k]: float(null[k]) for k in np.flatnonzero(np.abs(null) > NULL_COMPONENT)
+        },
+    }
 
 
 def _brown_p3_if_determined(solve) -> CameraModelFit:
@@ -558,6 +678,16 @@ class ModelScore:
     train_rms_px: float
     heldout_rms_px: float
     fixed_parameters: dict[str, str] = field(default_factory=dict)
+    n_values: int = 0  # residual values behind heldout_rms_px (2 per point)
+    focal_mm: float = float("nan")  # of the fit to all points
+    principal_point_px: tuple[float, float] = (float("nan"), float("nan"))
+    misalignment_deg: tuple[float, float, float] = (float("nan"),) * 3
+
+    @property
+    def heldout_sigma_px(self) -> float:
+        """Standard uncertainty of `heldout_rms_px` from its finite sample: ``rms / sqrt(2 n)``
+        for n values (the RMS of n normal values scatters by that much)."""
+        return self.heldout_rms_px / np.sqrt(2.0 * max(self.n_values, 1))
 
 
 @dataclass(frozen=True)
@@ -572,6 +702,32 @@ class ModelSelection:
     @property
     def best(self) -> ModelScore:
         return next(s for s in self.scores if s.label == self.best_label)
+
+    def equally_good(self, label: str | None = None) -> list[ModelScore]:
+        """Candidates whose held-out RMS is within `EQUALLY_GOOD_SIGMAS` standard uncertainties
+        (`ModelScore.heldout_sigma_px`, of the best) of the best one; `label` (the model used)
+        is always among them."""
+        best = self.best
+        limit = best.heldout_rms_px + EQUALLY_GOOD_SIGMAS * best.heldout_sigma_px
+        return [s for s in self.scores if s.heldout_rms_px <= limit or s.label == label]
+
+    def spread(self, label: str) -> dict[str, Any]:
+        """Model-selection spread about candidate `label`: the largest difference of the focal
+        length (mm), principal point (px) and misalignment (deg) of the equally good models from
+        those of `label`, per coordinate, and the labels compared."""
+        ref = next(s for s in self.scores if s.label == label)
+        group = self.equally_good(label)
+
+        def largest(key: str) -> list[float]:
+            values = np.array([np.atleast_1d(getattr(s, key)) for s in group], dtype=float)
+            return np.max(np.abs(values - np.atleast_1d(getattr(ref, key))), axis=0).tolist()
+
+        return {
+            "models": [s.label for s in group],
+            "focal_mm": largest("focal_mm")[0],
+            "principal_point_px": largest("principal_point_px"),
+            "misalignment_deg": largest("misalignment_deg"),
+        }
 
     def table(self) -> list[dict[str, Any]]:
         return [
@@ -594,6 +750,7 @@ DEFAULT_CANDIDATES: tuple[tuple[str, str, dict[str, Any]], ...] = (
     ("zernike", "zernike", {}),
     ("partition", "partition", {}),
 )
+EQUALLY_GOOD_SIGMAS = 2.0  # hold-out RMS within this many of its standard uncertainties: a tie
 
 
 def select_model(
@@ -607,13 +764,14 @@ def select_model(
     folds: int = 5,
     seed: int = 0,
     fit_misalignment: bool = True,
+    mounting_prior: MountingPrior | None = None,
 ) -> ModelSelection:
     """K-fold cross-validation of camera models; the pick has the lowest held-out RMS.
 
     `candidates`: (label, model name, options) triples. Folds are a random split keyed by `seed`;
     the held-out RMS is per coordinate over all points, each predicted by the fit without its fold.
     A candidate whose fit fails on any fold or on all points is dropped with the reason; raises
-    `AnalysisError` only if every candidate is dropped.
+    `AnalysisError` only if every candidate is dropped. Every fit uses `mounting_prior`.
     """
     s_nom = _as_nominal_directions(references)
     pixels = np.atleast_2d(np.asarray(pixels, dtype=float))
@@ -636,6 +794,7 @@ def select_model(
                     height_px,
                     focal_guess_mm,
                     fit_misalignment=fit_misalignment,
+                    mounting_prior=mounting_prior,
                     **opts,
                 )
                 heldout[test] = fit.project_nominal(s_nom[test]) - pixels[test]
@@ -651,6 +810,7 @@ def select_model(
                 height_px,
                 focal_guess_mm,
                 fit_misalignment=fit_misalignment,
+                mounting_prior=mounting_prior,
                 **opts,
             )
         except FitFailed as error:
@@ -666,6 +826,10 @@ def select_model(
                 full.rms_px,
                 heldout_rms_px,
                 dict(full.fixed_parameters),
+                heldout.size,
+                full.focal_mm,
+                tuple(full.principal_point_px.tolist()),
+                tuple(full.misalignment_deg.tolist()),
             )
         )
     if not scores:
