@@ -14,7 +14,10 @@ unexplained. The fit's standard error of a quantity q is ``sigma_q`` for a point
 (independent point errors propagate linearly through the fit). A stated part larger than the
 observed scatter therefore raises u_c above the fit's sigma. Errors common to every point are
 propagated by refitting: the reference ePSF's registration shifts every centroid alike. Stage
-translations do not move the image (sensitivity 0).
+translations do not move the image (sensitivity 0). Model selection (A): the models whose hold-out
+RMS ties with the best one's (`ModelSelection.spread`) give other focal lengths and principal
+points; the largest difference from the model used is the half-width of a rectangular
+distribution, ``u = d_max / sqrt(3)``.
 """
 
 from __future__ import annotations
@@ -175,6 +178,29 @@ def _common_shift_changes(fit, directions, pixels, fit_args, region, shift_px) -
     return changes
 
 
+_SPREAD_KEYS = {
+    "focal_mm": ("focal_mm", None),
+    "principal_point_x_px": ("principal_point_px", 0),
+    "principal_point_y_px": ("principal_point_px", 1),
+}
+
+
+def _model_selection(spread: dict[str, Any], quantity: str) -> Contribution:
+    """Model-selection contribution (module docstring) of `quantity` from `spread`."""
+    key, k = _SPREAD_KEYS[quantity]
+    d_max = float(spread[key] if k is None else spread[key][k])
+    others = [m for m in spread["models"] if m != spread["model"]]
+    source = (
+        f"largest difference from the models whose hold-out RMS ties ({', '.join(others)}): "
+        f"{d_max:.4g}, rectangular half-width"
+        if others
+        else "no other model fits the hold-out equally well"
+    )
+    u = d_max / math.sqrt(3.0)
+    unit = "mm" if k is None else "px"
+    return Contribution("model selection", "A", u, source, 1.0 / math.sqrt(3.0), d_max, unit)
+
+
 def reference_registration_px(reference) -> np.ndarray | None:
     """Standard uncertainty (x, y) px of the reference ePSF's registration: the RMS of the
     estimated minus commanded grid offsets over sqrt(grid images); None if not recorded."""
@@ -202,6 +228,7 @@ def camera_model_uncertainty(
     region: dict[str, list[float]],
     reference_sigma_px: np.ndarray | None,
     temps: np.ndarray | None,
+    model_spread: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Budgets of the camera model's results (module docstring), the equipment and warnings."""
     scale_px_per_rad = fit.focal_mm / fit.pitch_mm
@@ -305,6 +332,8 @@ def camera_model_uncertainty(
                 )
             )
         lines.append(_temperature(temps))
+        if model_spread is not None and quantity in _SPREAD_KEYS:
+            lines.append(_model_selection(model_spread, quantity))
         budgets.append(Budget(quantity, unit, value, tuple(lines)))
     method = (
         "GUM (JCGM 100): per-point parts propagated with c = sigma_fit / point_sigma_px; "

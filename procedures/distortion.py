@@ -156,6 +156,11 @@ class Distortion(Procedure):
     gain_e_per_adu = Param(
         0.0, minimum=0.0, unit="e-/ADU", help="fixed conversion gain; 0: from the field frames"
     )
+    mounting_prior = Param(
+        "",
+        help="measured mounting attitude 'u,v,w;sigma_arcsec' (deg; arcsec, e.g. theodolite on "
+        "the alignment cube), a prior of the joint fit; overrides [mounting]; empty: none",
+    )
 
     def plan(self, bench):
         if bench.mount != "sensor":

@@ -13,10 +13,17 @@ pupil model interpolated across the field (a quadratic in the normalised field p
 Standard errors of the camera model are scaled by the fit's residual variance: the residuals hold
 the stage's pointing errors and the centroid's systematic errors, which the frame-to-frame
 scatter (`centroid_sigma_px`) does not see.
+
+What the run identifies comes first (docs/results.md, "What is identified"): the pixel ->
+direction map, in the sensor frame when the mounting is known (a mounting prior) and otherwise
+in the platform frame, which is gauge-free. The split into principal point + misalignment +
+distortion follows with its identifiability; the principal point is marked not identified when
+the data cannot separate it from the mounting.
 """
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import numpy as np
@@ -25,7 +32,13 @@ from procedures.budgets import camera_model_uncertainty, reference_registration_
 from procedures.centroiding import bench_centroider, bench_optics
 from procedures.reference_psf import load_reference, reference_from_steps
 from station.analysis import geometry
-from station.analysis.camera_models import fit_camera_model, fit_selected_model, select_model
+from station.analysis.camera_models import (
+    DEGENERATE_CORRELATION,
+    MountingPrior,
+    fit_camera_model,
+    fit_selected_model,
+    select_model,
+)
 from station.analysis.centroid import NoiseModel
 from station.analysis.centroid_fit import EpsfModelCentroider, ResamplingCentroider
 from station.analysis.epsf_model import PupilModel, fit_pupil_model
@@ -42,10 +55,11 @@ from station.analysis.principal_point import rotation_method
 from station.analysis.windows import cut_windows
 from station.config import load_config_text
 from station.errors import AnalysisError, StationError
-from station.files import atomic_write_text, dumps
+from station.files import atomic_write_text, to_jsonable
 from station.runfile import Run, software_versions
 
 FIELD_STEP = 0.02  # field quantisation (normalised) of interpolated references
+DIRECTION_GRID_N = 33  # nodes per side of the pixel -> direction grid
 MIN_READ_NOISE_ADU = 0.1  # temporal rms of a dark whose pixels barely change: no noise to measure
 
 
@@ -283,11 +297,13 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     pixels = pixels[valid]
     sigma_px = float(np.nanmedian(pixel_errors[valid])) if np.isfinite(pixel_errors).any() else None
     directions = geometry.star_directions_sensor(poses)
+    prior, prior_source = _mounting_prior(proc, config)
     geometry_args = dict(
         pitch_um=sensor.pixel_pitch_um,
         width_px=sensor.width_px,
         height_px=sensor.height_px,
         focal_guess_mm=sensor.focal_length_mm,
+        mounting_prior=prior,
     )
 
     selection = select_model(directions, pixels, **geometry_args)
@@ -297,6 +313,7 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     # Covariances scaled by the residual variance (see the module docstring).
     fit = fit_selected_model(selection, model_label, directions, pixels, **geometry_args)
     pinhole = fit_camera_model("pinhole", directions, pixels, **geometry_args)
+    spread = selection.spread(model_label) if chosen else None
     dof = max(fit.residuals_px.size - len(fit.param_names), 1)
     point_sigma_px = float(np.sqrt(np.sum(fit.residuals_px**2) / dof))
 
@@ -360,8 +377,22 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     run.save_array("distortion", **arrays)
     grid = fit.lookup_grid(33)
     run.save_array("distortion_lut", **{k: np.asarray(v) for k, v in vars(grid).items()})
+    identified = _principal_point_identification(fit, prior, prior_source)
+    frame = "sensor" if identified["identified"] else "platform"
+    run.save_array("direction_map", **_direction_grid(fit, frame, DIRECTION_GRID_N))
 
     section: dict[str, Any] = {
+        "direction_map": {
+            "frame": frame,
+            "frame_meaning": _FRAMES[frame],
+            "grid": "results/direction_map.npz",
+            "grid_nodes_per_side": DIRECTION_GRID_N,
+        },
+        "principal_point_identified": identified["identified"],
+        "principal_point_identification": identified["reason"],
+        "identifiability": {"param_names": list(fit.param_names), **fit.identifiability},
+        "model_selection_spread": spread,
+        "mounting_prior": None if prior is None else {**prior.to_dict(), "source": prior_source},
         "model": model_label,
         "algorithm": proc.algorithm,
         "focal_mm": fit.focal_mm,
@@ -416,8 +447,20 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         centroid_sigma_px=sigma_px, point_sigma_px=point_sigma_px,
         holdout_rms_px=section["holdout_rms_px"], region=section["validity_region_px"],
         reference_sigma_px=reference_registration_px(library.references[0]),
-        temps=temperatures_c(field),
+        temps=temperatures_c(field), model_spread=spread,
     )  # fmt: skip
+    budgets = section["uncertainty"]["budgets"]
+    section["focal_uncertainty_mm"] = budgets["focal_mm"]["combined_standard_uncertainty"]
+    section["principal_point_uncertainty_px"] = [
+        budgets[f"principal_point_{a}_px"]["combined_standard_uncertainty"] for a in "xy"
+    ]
+    section["direction_map"].update(
+        holdout_rms_px=section["holdout_rms_px"],
+        holdout_angle_rad=None
+        if section["holdout_rms_px"] is None
+        else section["holdout_rms_px"] * sensor.pixel_pitch_um * 1e-3 / fit.focal_mm,
+        validity_region_px=section["validity_region_px"],
+    )
     truth = run.header.get("truth")
     if truth and truth.get("mount") == "sensor":
         true_pp = np.array(truth["principal_point_px"])
@@ -431,6 +474,11 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
             "principal_point_error_sigmas": (
                 (fit.principal_point_px - true_pp) / fit.principal_point_sigma_px
             ).tolist(),
+            "principal_point_error_uncertainties": (
+                (fit.principal_point_px - true_pp) / section["principal_point_uncertainty_px"]
+            ).tolist(),
+            "focal_error_uncertainties": (fit.focal_mm - truth["focal_mm"])
+            / section["focal_uncertainty_mm"],
             "classic_focal_error_um": (classic["focal_mm"] - truth["focal_mm"]) * 1e3,
         }
     _write_calibration(run, config, fit, section)
@@ -470,6 +518,64 @@ def _noise_model(proc, dark, field) -> tuple[NoiseModel, dict[str, str]]:
     return noise, source
 
 
+def _mounting_prior(proc, config) -> tuple[MountingPrior | None, str]:
+    """The mounting prior and where it comes from: ``-p mounting_prior`` (first), the config's
+    operator-side `[mounting]` section, or none."""
+    text = str(getattr(proc, "mounting_prior", "") or "")
+    if text:
+        return MountingPrior.parse(text), "-p mounting_prior"
+    if config.mounting is not None:
+        m = config.mounting
+        return MountingPrior(tuple(m.attitude_deg), m.uncertainty_arcsec), "[mounting]"
+    return None, "none"
+
+
+_FRAMES = {
+    "sensor": "unit vectors in the sensor frame (eq. 1: +Z the optical axis); the mounting is "
+    "identified (mounting prior), so the split into principal point and misalignment holds",
+    "platform": "unit vectors in the platform (stage, nominal) frame: what stage and collimator "
+    "determine, independent of the gauge; the sensor frame needs the mounting, which these data "
+    "do not identify (give -p mounting_prior=... or [mounting])",
+}
+
+
+def _principal_point_identification(fit, prior, prior_source: str) -> dict[str, Any]:
+    """Whether the data separate the principal point from the mounting misalignment, and why."""
+    rho = fit.identifiability.get("pp_misalignment_max_abs_correlation")
+    if prior is not None:
+        return {
+            "identified": True,
+            "reason": f"separated from the mounting by the mounting prior ({prior_source}, "
+            f"{prior.sigma_arcsec:g} arcsec per angle); |rho(pp, misalignment)| = {rho:.6f}",
+        }
+    if rho is None:
+        return {
+            "identified": True,
+            "reason": "the misalignment is not fitted or the principal point is held fixed",
+        }
+    if rho > DEGENERATE_CORRELATION:
+        return {
+            "identified": False,
+            "reason": f"the principal point and the mounting misalignment are correlated at "
+            f"|rho| = {rho:.6f} (> {DEGENERATE_CORRELATION}): the star data separate them only "
+            "through the perspective keystone, which thin-prism, tilt and decentring terms of a "
+            "lens absorb, so the value depends on the camera model and the gauge. A mounting "
+            "attitude measured on the sensor's alignment cube (-p mounting_prior=... or "
+            "[mounting]) identifies it",
+        }
+    return {"identified": True, "reason": f"|rho(pp, misalignment)| = {rho:.6f}"}
+
+
+def _direction_grid(fit, frame: str, n: int) -> dict[str, np.ndarray]:
+    """Pixel -> unit direction on an n x n grid of measured pixels over the whole array:
+    ``directions[j, i]`` at ``(x_px[i], y_px[j])``, in `frame` (sensor or platform)."""
+    xs = np.linspace(0.0, fit.width_px - 1.0, n)
+    ys = np.linspace(0.0, fit.height_px - 1.0, n)
+    gx, gy = np.meshgrid(xs, ys)
+    d = fit.inverse(np.column_stack([gx.ravel(), gy.ravel()]), nominal=frame == "platform")
+    return {"x_px": xs, "y_px": ys, "directions": d.reshape(n, n, 3)}
+
+
 def _model_status(fixed_parameters: dict[str, str]) -> str:
     """Status in the models table: fitted, or fitted with the undetermined terms fixed."""
     return "fitted" + (f"; fixed: {', '.join(fixed_parameters)}" if fixed_parameters else "")
@@ -500,8 +606,28 @@ def _rotation_section(rotation, fit, pitch_um: float) -> dict[str, Any]:
 
 
 def _write_calibration(run: Run, config, fit, section: dict[str, Any]) -> None:
-    """calibration.json: the product a sensor team loads (docs/results.md)."""
+    """calibration.json: the product a sensor team loads (docs/results.md), in this order: the
+    pixel -> direction map (identified), then the parameter split with its identifiability."""
+    lut_frame = (
+        "sensor frame of the fitted split (ideal pixel = pinhole image with the fitted focal "
+        "length and principal point); "
+        + (
+            "identified"
+            if section["principal_point_identified"]
+            else "not identified: use it only together with the fitted misalignment"
+        )
+    )
     calibration = {
+        "direction_map": section["direction_map"],
+        "parameter_split": {
+            "principal_point_identified": section["principal_point_identified"],
+            "principal_point_identification": section["principal_point_identification"],
+            "identifiability": section["identifiability"],
+            "model_selection_spread": section["model_selection_spread"],
+            "mounting_prior": section["mounting_prior"],
+            "focal_uncertainty_mm": section["focal_uncertainty_mm"],
+            "principal_point_uncertainty_px": section["principal_point_uncertainty_px"],
+        },
         "model": fit.to_dict(),
         "focal_mm": fit.focal_mm,
         "focal_sigma_mm": fit.focal_sigma_mm,
@@ -513,6 +639,7 @@ def _write_calibration(run: Run, config, fit, section: dict[str, Any]) -> None:
         "config_hash": config.hash(),
         "software": software_versions(),
         "lookup_grid": "results/distortion_lut.npz",
+        "lookup_grid_frame": lut_frame,
         "uncertainty": section["uncertainty"],
     }
     try:
@@ -520,7 +647,10 @@ def _write_calibration(run: Run, config, fit, section: dict[str, Any]) -> None:
         calibration["opencv"] = {
             "camera_matrix": camera_matrix.tolist(),
             "dist_coeffs": list(map(float, np.ravel(dist))),
+            "frame": f"OpenCV camera frame (x right, y down, z the optical axis) of the "
+            f"fitted split; {lut_frame.split('; ', 1)[1]}",
         }
     except StationError as error:
         calibration["opencv"] = {"unavailable": str(error)}
-    atomic_write_text(run.path / "calibration.json", dumps(calibration, indent=2))
+    text = json.dumps(calibration, indent=2, default=to_jsonable)  # in order: the map leads
+    atomic_write_text(run.path / "calibration.json", text)

@@ -723,6 +723,7 @@ class ModelSelection:
             return np.max(np.abs(values - np.atleast_1d(getattr(ref, key))), axis=0).tolist()
 
         return {
+            "model": label,
             "models": [s.label for s in group],
             "focal_mm": largest("focal_mm")[0],
             "principal_point_px": largest("principal_point_px"),
