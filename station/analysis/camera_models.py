@@ -27,7 +27,9 @@ number of the column-equilibrated normal matrix and its near-null direction. The
 and the misalignment image almost alike (a pp shift of d px and a turn of d pitch / f), so the
 split between them is weakly determined by the star data (docs/results.md). An externally
 measured mounting attitude (`MountingPrior`, e.g. theodolite on the alignment cube) enters the
-fit as three prior rows ``(m - m_prior) / sigma`` and separates them.
+fit as three prior rows ``(m - m_prior) / sigma`` and separates them; the polynomial and Zernike
+models then keep their tilt-like quadratic fields (a tilted detector's keystone), which without
+the prior belong to the misalignment.
 """
 
 from __future__ import annotations
@@ -85,9 +87,10 @@ class _NoDistortion:
         return np.zeros((len(xy_mm), 2, 2))
 
 
-def _distortion_for(name: str, norm_mm: float, fit_misalignment: bool, options: dict):
-    """The distortion field of model `name` (the partition's global part is brown)."""
-    tilt_terms = not fit_misalignment
+def _distortion_for(name: str, norm_mm: float, tilt_terms: bool, options: dict):
+    """The distortion field of model `name` (the partition's global part is brown); `tilt_terms`:
+    the polynomial and Zernike models keep the tilt-like quadratic fields (the misalignment is
+    not fitted, or a mounting prior separates them from it)."""
     if name == "pinhole":
         return _NoDistortion()
     if name in ("brown", "partition"):
@@ -535,7 +538,8 @@ def fit_camera_model(
             mounting_prior=mounting_prior,
         )
 
-    distortion = _distortion_for(name, norm_mm, fit_misalignment, options)
+    tilt_terms = not fit_misalignment or mounting_prior is not None
+    distortion = _distortion_for(name, norm_mm, tilt_terms, options)
     if isinstance(distortion, BrownDistortion) and distortion.fit_p3:
         fit = _brown_p3_if_determined(solve)
     else:

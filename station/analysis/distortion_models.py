@@ -213,7 +213,8 @@ class PolynomialDistortion(_MonomialFieldDistortion):
     """Eq. 9 polynomial distortion of order 3 to 5 on normalised points, coefficients in mm.
 
     `with_tilt_terms` adds the two tilt-like quadratic fields; use it only when the misalignment is
-    not fitted (otherwise they are degenerate with the principal point and the tilt).
+    not fitted or is constrained by a mounting prior (otherwise they are degenerate with the
+    principal point and the tilt).
     """
 
     def __init__(self, order: int, norm_mm: float, with_tilt_terms: bool = False) -> None:

@@ -290,20 +290,98 @@ def _per_algorithm(
     return found
 
 
-def _distortion_tables(raw: dict[str, Any]) -> list[Table]:
+def _direction_map_table(raw: dict[str, Any]) -> Table | None:
+    """The identified product first: the pixel -> direction map, its frame and hold-out error."""
+    dmap = _dict(raw.get("direction_map"))
+    if not dmap:
+        return None
+    angle = as_float(dmap.get("holdout_angle_rad"))
+    region = _dict(dmap.get("validity_region_px"))
+    rows = [
+        ["frame", f"{dmap.get('frame')}: {dmap.get('frame_meaning')}"],
+        ["hold-out residual RMS [px]", dmap.get("holdout_rms_px")],
+        ["hold-out residual RMS [arcsec]", angle * ARCSEC_PER_RAD if angle is not None else None],
+        ["validity region x, y [px]", [region.get("x"), region.get("y")]],
+        ["grid", dmap.get("grid")],
+    ]
+    return Table(["quantity", "value"], rows, "pixel -> direction map (the identified product)")
+
+
+def _identifiability_blocks(raw: dict[str, Any]) -> list[Table | Note]:
+    """Identifiability of the parameter split in numbers and in plain words."""
+    ident = _dict(raw.get("identifiability"))
+    if not ident:
+        return []
+    identified = raw.get("principal_point_identified")
+    spread = _dict(raw.get("model_selection_spread"))
+    pairs = [
+        f"{' / '.join(map(str, _dict(p).get('parameters', [])))}: "
+        f"{as_float(_dict(p).get('correlation')) or 0.0:+.6f}"
+        for p in ident.get("degenerate_pairs") or []
+    ]
+    null = _dict(ident.get("near_null_direction"))
+    rows = [
+        ["principal point identified", identified],
+        ["why", raw.get("principal_point_identification")],
+        ["largest |correlation| principal point / misalignment",
+         ident.get("pp_misalignment_max_abs_correlation")],
+        ["degenerate pairs (|rho| > 0.99)", "; ".join(pairs) or "none"],
+        ["condition number of the normal matrix (equilibrated)", ident.get("condition_number")],
+        ["near-null direction (equilibrated units)",
+         ", ".join(f"{k} {as_float(v) or 0.0:+.2f}" for k, v in null.items()) or "-"],
+        ["models fitting the hold-out equally well", ", ".join(spread.get("models") or [])],
+        ["their largest focal-length difference [mm]", spread.get("focal_mm")],
+        ["their largest principal-point difference [px]", spread.get("principal_point_px")],
+        ["mounting prior", raw.get("mounting_prior") or "none"],
+    ]  # fmt: skip
+    blocks: list[Table | Note] = [Table(["quantity", "value"], rows, "identifiability")]
+    if identified is False:
+        blocks.append(
+            Note(
+                "The principal point is NOT identified by these data. The star positions fix the "
+                "pixel -> direction map (above) but not how it splits into a principal point and "
+                "a mounting misalignment: moving the principal point by d px and turning the "
+                "mounting by d pitch / f images every star alike, and only the perspective "
+                "keystone, which prism, tilt and decentring terms of a lens absorb, tells them "
+                "apart. A principal point delivered without its misalignment would carry a "
+                "boresight error. To identify it, measure the sensor's mounting attitude on its "
+                "alignment cube (theodolite or autocollimator) and rerun the analysis with "
+                "-p mounting_prior='u,v,w;sigma_arcsec' or a [mounting] config section.",
+                "warn",
+            )
+        )
+    return blocks
+
+
+def _distortion_tables(raw: dict[str, Any]) -> list[Table | Note]:
     truth = _dict(raw.get("truth"))
     truth_f = as_float(truth.get("focal_mm"))
+    pp_rows = [
+        ["principal point (x, y) [px]", raw.get("principal_point_px")],
+        ["principal point 1-sigma [px]", raw.get("principal_point_sigma_px")],
+    ]
+    if raw.get("principal_point_identified") is False:
+        pp_rows = [
+            ["principal point", "not identified (see identifiability)"],
+            [
+                "gauge-dependent principal point, valid only with the misalignment below [px]",
+                raw.get("principal_point_px"),
+            ],
+        ]
     rows = [
         ["model", raw.get("model")],
         ["focal length [mm]", raw.get("focal_mm")],
         ["focal length 1-sigma [mm]", raw.get("focal_sigma_mm")],
-        ["principal point (x, y) [px]", raw.get("principal_point_px")],
-        ["principal point 1-sigma [px]", raw.get("principal_point_sigma_px")],
+        *pp_rows,
+        ["misalignment (u, v, w) [deg]", raw.get("misalignment_deg")],
         ["principal point from rotation [px]", raw.get("principal_point_rotation_px")],
         ["residual RMS [px]", raw.get("residual_rms_px")],
         ["hold-out residual RMS [px]", raw.get("holdout_rms_px")],
     ]
-    tables = [Table(["quantity", "value"], rows, "camera model")]
+    direction_map = _direction_map_table(raw)
+    tables: list[Table | Note] = [] if direction_map is None else [direction_map]
+    tables.append(Table(["quantity", "value"], rows, "parameter split (camera model)"))
+    tables += _identifiability_blocks(raw)
     models = _dict(raw.get("models"))
     if models:
         keys = ["holdout_rms_px", "residual_rms_px"]
