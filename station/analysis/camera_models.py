@@ -503,11 +503,14 @@ def fit_camera_model(
             problem.prior = (np.radians(np.asarray(mounting_prior.attitude_deg)), weight)
             theta = _solve_lm(problem, theta, name, focal_guess_mm)
         jac = problem.jacobian(theta)
-        resid = problem.residuals(theta)
-        pixel_resid = resid[:n_rows]
-        dof = max(len(resid) - len(theta), 1)
+        pixel_resid = problem.residuals(theta)[:n_rows]
+        dof = max(n_rows - len(theta), 1)
         scale2 = float(pixel_resid @ pixel_resid / dof) if pixel_sigma_px is None else 1.0
-        cov = _covariance(jac, scale2)
+        # information: pixel rows by the residual variance, prior rows by the prior's own sigma
+        jac[:n_rows] /= np.sqrt(scale2)
+        if mounting_prior is not None:
+            jac[n_rows:] /= scatter
+        cov = _covariance(jac, 1.0)
         f, c, m, d = problem.split(theta)
         names = ["focal_mm"] + (["cx_px", "cy_px"] if fixed_pp is None else [])
         names += ["m_u_deg", "m_v_deg", "m_w_deg"] if fit_misalignment else []
