@@ -8,9 +8,9 @@ import pytest
 
 from station.analysis import geometry
 from station.analysis.camera_models import (
-    MountingPrior,
     ModelScore,
     ModelSelection,
+    MountingPrior,
     fit_camera_model,
 )
 from station.errors import AnalysisError
