@@ -8,9 +8,17 @@ calibrated / classic). The summary per config checks the reported standard error
 error / sigma over seeds and coordinates should be near 1 (with n samples its own scatter is about
 1 / sqrt(2 n)).
 
+The lens benches outside the Brown model (issue 11: ``--configs
+lens-ftheta,lens-radial,lens-decentred,lens-map``) are scored with the stated uncertainty (the
+budget's u_c, model selection included) and the principal point's identification: the summary
+counts the runs whose focal length and principal point lie within 3 u_c of the truth (the axis
+point), and those whose principal point is reported as not identified. ``--prior-arcsec S``
+plays the theodolite: it passes the config's true mounting (``[sim.geometry]
+mounting_misalignment_deg``) with S arcsec as ``-p mounting_prior``.
+
 Run: ``.venv/bin/python bench/distortion_chain.py [--seeds 3] [--configs he2011,wide25,fieldpsf]
-[-p key=value ...]``. About 1 min per run on 2 cores (fieldpsf: about 2.5 min, more with field
-references). Prints the table and one JSON line.
+[--prior-arcsec 5] [-p key=value ...]``. About 1 min per run on 2 cores (fieldpsf: about 2.5 min,
+more with field references). Prints the table and one JSON line.
 """
 
 from __future__ import annotations
@@ -30,10 +38,15 @@ from station.config import load_config_dict
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
-def run_once(config_name: str, seed: int, params: dict, out: Path) -> dict:
+def run_once(
+    config_name: str, seed: int, params: dict, out: Path, prior_arcsec: float | None = None
+) -> dict:
     data = tomllib.loads((CONFIGS / f"sim-{config_name}.toml").read_text())
     data["sim"]["seed"] = seed
-    config = load_config_dict(data, f"sim-{config_name} seed {seed}")
+    config = load_config_dict(data, f"sim-{config_name} seed {seed}", base_dir=CONFIGS)
+    if prior_arcsec is not None:
+        u, v, w = config.sim.geometry.mounting_misalignment_deg
+        params = dict(params, mounting_prior=f"{u},{v},{w};{prior_arcsec}")
     started = time.monotonic()
     run_dir = run_single(
         "distortion",
@@ -56,6 +69,11 @@ def run_once(config_name: str, seed: int, params: dict, out: Path) -> dict:
         "focal_sigma_um": section["focal_sigma_mm"] * 1e3,
         "pp_error_px": truth["principal_point_error_px"],
         "pp_sigma_px": section["principal_point_sigma_px"],
+        "pp_identified": section["principal_point_identified"],
+        "focal_u_um": section["focal_uncertainty_mm"] * 1e3,
+        "pp_u_px": section["principal_point_uncertainty_px"],
+        "focal_z_u": truth["focal_error_uncertainties"],
+        "pp_z_u": truth["principal_point_error_uncertainties"],
         "holdout_rms_px": section["holdout_rms_px"],
         "angular_ratio": section["angular_distance_calibrated_rad"]
         / section["angular_distance_classic_rad"],
@@ -76,6 +94,12 @@ def summary(rows: list[dict]) -> dict:
         "max_pp_sigma_px": float(np.max([r["pp_sigma_px"] for r in rows])),
         "max_holdout_rms_px": float(np.max([r["holdout_rms_px"] for r in rows])),
         "max_angular_ratio": float(np.max([r["angular_ratio"] for r in rows])),
+        "focal_within_3u": int(sum(abs(r["focal_z_u"]) <= 3.0 for r in rows)),
+        "pp_identified": int(sum(r["pp_identified"] for r in rows)),
+        "pp_identified_within_3u": int(
+            sum(r["pp_identified"] and max(np.abs(r["pp_z_u"])) <= 3.0 for r in rows)
+        ),
+        "pp_not_identified": int(sum(not r["pp_identified"] for r in rows)),
     }
 
 
@@ -83,26 +107,34 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--configs", default="he2011,wide25,fieldpsf")
+    parser.add_argument(
+        "--prior-arcsec",
+        type=float,
+        default=None,
+        help="mounting prior: the config's true mounting with this uncertainty (arcsec)",
+    )
     parser.add_argument("-p", action="append", default=[], help="procedure parameter key=value")
     args = parser.parse_args()
     params = dict(item.split("=", 1) for item in args.p)
     rows = []
     header = (
         f"{'config':9s} {'seed':>5s} {'model':12s} {'f err um':>9s} {'f sig':>7s} "
-        f"{'pp err x':>9s} {'pp err y':>9s} {'pp sig':>7s} {'holdout':>8s} {'ang ratio':>10s}"
+        f"{'pp err x':>9s} {'pp err y':>9s} {'pp sig':>7s} {'holdout':>8s} {'ang ratio':>10s} "
+        f"{'f z(u)':>7s} {'pp z(u)':>7s} {'pp id':>5s}"
     )
     print(header)
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.configs.split(","):
             for k in range(args.seeds):
-                row = run_once(name, 1000 + k, params, Path(tmp))
+                row = run_once(name, 1000 + k, params, Path(tmp), args.prior_arcsec)
                 rows.append(row)
                 ex, ey = row["pp_error_px"]
                 print(
                     f"{name:9s} {row['seed']:5d} {row['model']:12s} {row['focal_error_um']:+9.3f} "
                     f"{row['focal_sigma_um']:7.3f} {ex:+9.3f} {ey:+9.3f} "
                     f"{max(row['pp_sigma_px']):7.3f} {row['holdout_rms_px']:8.4f} "
-                    f"{row['angular_ratio']:10.4f}",
+                    f"{row['angular_ratio']:10.4f} {row['focal_z_u']:+7.2f} "
+                    f"{max(np.abs(row['pp_z_u'])):7.2f} {'yes' if row['pp_identified'] else 'no':>5s}",
                     flush=True,
                 )
     per_config = {
@@ -111,11 +143,19 @@ def main() -> None:
     for name, s in per_config.items():
         print(
             f"{name}: focal z RMS {s['focal_z_rms']:.2f}, principal-point z RMS "
-            f"{s['pp_z_rms']:.2f} over {s['runs']} seeds"
+            f"{s['pp_z_rms']:.2f} over {s['runs']} seeds; f within 3 u_c: "
+            f"{s['focal_within_3u']}/{s['runs']}; pp identified {s['pp_identified']} (within "
+            f"3 u_c: {s['pp_identified_within_3u']}), not identified {s['pp_not_identified']}"
         )
     print(
         json.dumps(
-            {"bench": "distortion_chain", "params": params, "rows": rows, "summary": per_config}
+            {
+                "bench": "distortion_chain",
+                "params": params,
+                "prior_arcsec": args.prior_arcsec,
+                "rows": rows,
+                "summary": per_config,
+            }
         )
     )
 
