@@ -129,12 +129,13 @@ def main() -> None:
                 row = run_once(name, 1000 + k, params, Path(tmp), args.prior_arcsec)
                 rows.append(row)
                 ex, ey = row["pp_error_px"]
+                identified = "yes" if row["pp_identified"] else "no"
                 print(
                     f"{name:9s} {row['seed']:5d} {row['model']:12s} {row['focal_error_um']:+9.3f} "
                     f"{row['focal_sigma_um']:7.3f} {ex:+9.3f} {ey:+9.3f} "
                     f"{max(row['pp_sigma_px']):7.3f} {row['holdout_rms_px']:8.4f} "
                     f"{row['angular_ratio']:10.4f} {row['focal_z_u']:+7.2f} "
-                    f"{max(np.abs(row['pp_z_u'])):7.2f} {'yes' if row['pp_identified'] else 'no':>5s}",
+                    f"{max(np.abs(row['pp_z_u'])):7.2f} {identified:>5s}",
                     flush=True,
                 )
     per_config = {
