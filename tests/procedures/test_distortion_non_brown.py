@@ -20,7 +20,9 @@ from station.app.runner import run_single
 from station.config import load_config
 from station.runfile import Run
 
-pytestmark = pytest.mark.slow
+# about 55 s CPU for the f-theta fixture and 30 s per other bench on a quiet 2-core machine; the
+# timeout (wall) leaves room for a loaded one
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 REDUCED = {"grid_n": 7, "frames_per_point": 3, "reference_frames": 3, "roll_steps": 0}
