@@ -20,7 +20,7 @@ from station.app.runner import run_single
 from station.config import load_config
 from station.runfile import Run
 
-# about 55 s CPU for the f-theta fixture and 30 s per other bench on a quiet 2-core machine; the
+# 2.2 min CPU in all (measured on a loaded machine: 131 s user); the
 # timeout (wall) leaves room for a loaded one
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
