@@ -16,7 +16,9 @@ fitted jointly). The plan:
 
 The analysis centroids every point, fits every camera model with held-out points, runs the
 paper's classic LMS/EKF (raw points) and the distortion-first chain, and writes
-`calibration.json`.
+`calibration.json`. An externally measured mounting attitude (``-p mounting_prior`` or the
+config's `[mounting]`) enters the joint fit as a prior: without it the principal point is
+reported as not identified (docs/results.md, "What is identified").
 """
 
 from __future__ import annotations
