@@ -14,7 +14,9 @@ budget's u_c, model selection included) and the principal point's identification
 counts the runs whose focal length and principal point lie within 3 u_c of the truth (the axis
 point), and those whose principal point is reported as not identified. ``--prior-arcsec S``
 plays the theodolite: it passes the config's true mounting (``[sim.geometry]
-mounting_misalignment_deg``) with S arcsec as ``-p mounting_prior``.
+mounting_misalignment_deg``) with S arcsec as ``-p mounting_prior``; with ``--prior-draw`` the
+theodolite also errs, by a normal draw of S arcsec per angle (keyed by the seed), so that the
+principal point's coverage tests the prior's stated sigma too.
 
 Run: ``.venv/bin/python bench/distortion_chain.py [--seeds 3] [--configs he2011,wide25,fieldpsf]
 [--prior-arcsec 5] [-p key=value ...]``. About 1 min per run on 2 cores (fieldpsf: about 2.5 min,
@@ -39,14 +41,22 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
 def run_once(
-    config_name: str, seed: int, params: dict, out: Path, prior_arcsec: float | None = None
+    config_name: str,
+    seed: int,
+    params: dict,
+    out: Path,
+    prior_arcsec: float | None = None,
+    prior_draw: bool = False,
 ) -> dict:
     data = tomllib.loads((CONFIGS / f"sim-{config_name}.toml").read_text())
     data["sim"]["seed"] = seed
     config = load_config_dict(data, f"sim-{config_name} seed {seed}", base_dir=CONFIGS)
     if prior_arcsec is not None:
-        u, v, w = config.sim.geometry.mounting_misalignment_deg
-        params = dict(params, mounting_prior=f"{u},{v},{w};{prior_arcsec}")
+        attitude = np.array(config.sim.geometry.mounting_misalignment_deg)
+        if prior_draw:
+            attitude += np.random.default_rng(seed).normal(0.0, prior_arcsec / 3600.0, 3)
+        u, v, w = attitude
+        params = dict(params, mounting_prior=f"{u!r},{v!r},{w!r};{prior_arcsec}")
     started = time.monotonic()
     run_dir = run_single(
         "distortion",
@@ -113,6 +123,11 @@ def main() -> None:
         default=None,
         help="mounting prior: the config's true mounting with this uncertainty (arcsec)",
     )
+    parser.add_argument(
+        "--prior-draw",
+        action="store_true",
+        help="the prior errs by a normal draw of --prior-arcsec per angle (seeded)",
+    )
     parser.add_argument("-p", action="append", default=[], help="procedure parameter key=value")
     args = parser.parse_args()
     params = dict(item.split("=", 1) for item in args.p)
@@ -126,7 +141,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.configs.split(","):
             for k in range(args.seeds):
-                row = run_once(name, 1000 + k, params, Path(tmp), args.prior_arcsec)
+                row = run_once(
+                    name, 1000 + k, params, Path(tmp), args.prior_arcsec, args.prior_draw
+                )
                 rows.append(row)
                 ex, ey = row["pp_error_px"]
                 identified = "yes" if row["pp_identified"] else "no"
@@ -154,6 +171,7 @@ def main() -> None:
                 "bench": "distortion_chain",
                 "params": params,
                 "prior_arcsec": args.prior_arcsec,
+                "prior_draw": args.prior_draw,
                 "rows": rows,
                 "summary": per_config,
             }
