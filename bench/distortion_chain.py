@@ -55,7 +55,7 @@ def run_once(
         attitude = np.array(config.sim.geometry.mounting_misalignment_deg)
         if prior_draw:
             attitude += np.random.default_rng(seed).normal(0.0, prior_arcsec / 3600.0, 3)
-        u, v, w = attitude
+        u, v, w = (float(a) for a in attitude)
         params = dict(params, mounting_prior=f"{u!r},{v!r},{w!r};{prior_arcsec}")
     started = time.monotonic()
     run_dir = run_single(
