@@ -492,7 +492,10 @@ def fit_camera_model(
         theta0 = [focal_guess_mm]
         if fixed_pp is None:
             theta0 += list(geometry.array_centre_px(width_px, height_px))
-        theta0 += [0.0] * (3 if fit_misalignment else 0) + [0.0] * distortion.n_params
+        if fit_misalignment:  # from the prior: the fit without its rows is degenerate
+            prior_deg = (0.0,) * 3 if mounting_prior is None else mounting_prior.attitude_deg
+            theta0 += np.radians(prior_deg).tolist()
+        theta0 += [0.0] * distortion.n_params
         theta = _solve_lm(problem, np.array(theta0), name, focal_guess_mm)
         n_rows = 2 * len(s_nom)
         if mounting_prior is not None:
