@@ -16,7 +16,9 @@ fitted jointly). The plan:
 
 The analysis centroids every point, fits every camera model with held-out points, runs the
 paper's classic LMS/EKF (raw points) and the distortion-first chain, and writes
-`calibration.json`.
+`calibration.json`. An externally measured mounting attitude (``-p mounting_prior`` or the
+config's `[mounting]`) enters the joint fit as a prior: without it the principal point is
+reported as not identified (docs/results.md, "What is identified").
 """
 
 from __future__ import annotations
@@ -155,6 +157,11 @@ class Distortion(Procedure):
     )
     gain_e_per_adu = Param(
         0.0, minimum=0.0, unit="e-/ADU", help="fixed conversion gain; 0: from the field frames"
+    )
+    mounting_prior = Param(
+        "",
+        help="measured mounting attitude 'u,v,w;sigma_arcsec' (deg; arcsec, e.g. theodolite on "
+        "the alignment cube), a prior of the joint fit; overrides [mounting]; empty: none",
     )
 
     def plan(self, bench):
