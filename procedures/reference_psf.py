@@ -226,11 +226,25 @@ def _pupil_fit_quality(images, dx, dy, offsets: GridOffsets, optics, variance_fn
 
 
 def register_offsets(
-    images, dx, dy, optics, config, dark, grid, read_noise_adu: float, gain_e_per_adu: float
+    images,
+    dx,
+    dy,
+    optics,
+    config,
+    dark,
+    grid,
+    read_noise_adu: float,
+    gain_e_per_adu: float,
+    registration: str = "pupil",
 ) -> tuple[GridOffsets, dict]:
     """The grid offsets from the pupil model or model-free (module docstring), and the record
     of the choice: method, reason, fit quality against the noise, stage prior, and the
-    estimated minus commanded offsets (px) with their 1-sigma uncertainties."""
+    estimated minus commanded offsets (px) with their 1-sigma uncertainties.
+
+    `registration`: ``pupil`` registers with the pupil model (the fit quality and the
+    model-free estimate are recorded beside it, and a fit that misses the noise is flagged);
+    ``auto`` uses the pupil model only when its fit reaches the noise, else the model-free one.
+    """
     noise, noise_source = grid_noise(dark, grid, read_noise_adu, gain_e_per_adu)
     prior_px, prior_source = stage_prior_px(config)
     free = register_grid_offsets(images, dx, dy, prior_px)
@@ -275,8 +289,16 @@ def register_offsets(
                 "(the optics lie outside the fitted model): model-free"
             )
     use_pupil = quality is not None and quality["chi2_per_dof"] <= record["chi2_per_dof_limit"]
+    record["outside_model"] = not use_pupil
+    if registration == "pupil" and not use_pupil:
+        reason = reason.removesuffix(": model-free") + (
+            "; registered with the pupil model all the same (registration = pupil; "
+            "-p registration=auto switches to the model-free registration)"
+        )
+        use_pupil = True
     if use_pupil:
-        chosen, sigma = pupil, quality["sigma_px"]
+        chosen = pupil
+        sigma = quality["sigma_px"] if quality is not None else np.full((len(dx), 2), np.nan)
     else:
         chosen, sigma = free.offsets, np.column_stack([free.sigma_x_px, free.sigma_y_px])
     record.update(
@@ -295,6 +317,7 @@ def reference_from_steps(
     config: BenchConfig | None = None,
     read_noise_adu: float = 0.0,
     gain_e_per_adu: float = 0.0,
+    registration: str = "pupil",
 ) -> tuple[ReferenceEpsf, dict]:
     """Build the reference ePSF from stored dark + grid steps. Returns (reference, truth info).
 
@@ -320,12 +343,12 @@ def reference_from_steps(
     )
     dx = np.array([s.meta["spot_offset_px"][0] for s in grid])
     dy = np.array([s.meta["spot_offset_px"][1] for s in grid])
-    offsets, registration = register_offsets(
-        images, dx, dy, optics, config, dark[-1], grid, read_noise_adu, gain_e_per_adu
+    offsets, record = register_offsets(
+        images, dx, dy, optics, config, dark[-1], grid, read_noise_adu, gain_e_per_adu, registration
     )
     reference = build_reference_epsf(images, dx, dy, actual=offsets)
     reference.provenance.update(
-        offset_registration=registration,
+        offset_registration=record,
         window_origin_px=[roi.col0 + c_lo, roi.row0 + r_lo],
         steps=[s.index for s in grid],
         dark_step=dark[-1].index,
@@ -346,7 +369,7 @@ def reference_from_steps(
             "estimated_offset_error_rms_px": _rms_px(est_dx - true_dx, est_dy - true_dy),
         }
         for method in ("model_free", "pupil_model"):
-            err = np.array(registration[f"{method}_offset_error_px"])
+            err = np.array(record[f"{method}_offset_error_px"])
             truth[f"{method}_offset_error_rms_px"] = _rms_px(
                 err[:, 0] + dx - true_dx, err[:, 1] + dy - true_dy
             )
@@ -375,6 +398,13 @@ class ReferencePsf(Procedure):
         20, minimum=1, maximum=10000, unit="frames", help="frames of the dark (shutter closed)"
     )
     window_px = Param(7, minimum=3, maximum=31, unit="px", help="reference window size")
+    registration = Param(
+        "pupil",
+        choices=("pupil", "auto"),
+        help="grid offsets: pupil (registered with the pupil model; its fit against the noise "
+        "is recorded and flagged) or auto (the pupil model only where its fit reaches the "
+        "noise, else model-free against the grid's own interpolant)",
+    )
     read_noise_adu = Param(
         0.0, minimum=0.0, unit="ADU", help="fixed read noise (e.g. EMVA 1288); 0: from the dark"
     )
@@ -402,6 +432,7 @@ class ReferencePsf(Procedure):
             config,
             self.read_noise_adu,
             self.gain_e_per_adu,
+            self.registration,
         )
         spectrum = epsf_spectrum(reference)
         run.save_array("reference_epsf", **_arrays(reference), spectrum=spectrum.radial_power)

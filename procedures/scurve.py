@@ -106,6 +106,12 @@ class Scurve(Procedure):
     gain_e_per_adu = Param(
         0.0, minimum=0.0, unit="e-/ADU", help="fixed conversion gain; 0: from the scan frames"
     )
+    registration = Param(
+        "pupil",
+        choices=("pupil", "auto"),
+        help="reference grid offsets: pupil (the pupil model; its fit against the noise "
+        "recorded) or auto (model-free where the pupil model does not reach the noise)",
+    )
     model_order = Param(
         "fixed",
         choices=("fixed", "grow"),
@@ -211,6 +217,7 @@ class Scurve(Procedure):
                 config,
                 self.read_noise_adu,
                 self.gain_e_per_adu,
+                self.registration,
             )
             grid_steps = steps
         dark = _dark_step(steps)

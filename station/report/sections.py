@@ -185,9 +185,14 @@ def _registration_blocks(raw: dict[str, Any]) -> list:
         blocks.append(
             Note(
                 f"the pupil model does not represent these data: its fit residual is "
-                f"{math.sqrt(chi2):.2g} x the noise (chi2/dof {chi2:.3g} > {limit:.3g}); the grid "
-                "offsets were registered without it, and epsf_model results rest on a model "
-                "outside the optics",
+                f"{math.sqrt(chi2):.2g} x the noise (chi2/dof {chi2:.3g} > {limit:.3g}); "
+                + (
+                    "the grid offsets were registered with it all the same "
+                    "(registration = pupil; -p registration=auto registers them model-free)"
+                    if reg.get("method") == "pupil-model"
+                    else "the grid offsets were registered without it"
+                )
+                + ", and epsf_model results rest on a model outside the optics",
                 "warn",
             )
         )
@@ -195,7 +200,12 @@ def _registration_blocks(raw: dict[str, Any]) -> list:
         blocks.append(
             Note(
                 "no noise model for the grid frames (none stated, none measurable): the pupil "
-                "model's fit could not be judged; offsets registered without it",
+                "model's fit could not be judged"
+                + (
+                    "; offsets registered with it (registration = pupil)"
+                    if reg.get("method") == "pupil-model"
+                    else "; offsets registered without it"
+                ),
                 "warn",
             )
         )

@@ -26,7 +26,8 @@ from station.config import load_config_dict
 from station.report import write_report
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-STATED = {"read_noise_adu": 2.5, "gain_e_per_adu": 2.0}  # 20 frames per grid position
+# 20 frames per grid position; the choice between the two registrations (registration = auto)
+STATED = {"read_noise_adu": 2.5, "gain_e_per_adu": 2.0, "registration": "auto"}
 
 
 def _run(tmp_path: Path, name: str, trefoil: bool, params: dict) -> tuple[Path, dict]:
@@ -56,7 +57,7 @@ def test_in_family_bench_keeps_the_pupil_model(tmp_path):
     assert reg["method"] == "pupil-model"
     assert reg["noise_source"] == "stated"
     assert reg["pupil_model_chi2_per_dof"] <= reg["chi2_per_dof_limit"]
-    assert not reg["stage_prior_stated"]
+    assert reg["stage_prior_stated"]  # sim-cao2019 states [stage] accuracy_um
     truth = section["truth"]
     assert truth["estimated_offset_error_rms_px"] == truth["pupil_model_offset_error_rms_px"]
     assert truth["estimated_offset_error_rms_px"] < 0.5 * truth["commanded_offset_error_rms_px"]
@@ -87,3 +88,12 @@ def test_report_warns_when_the_pupil_model_does_not_fit(trefoil):
     assert "grid offset registration" in html
     assert "model-free" in html
     assert "the pupil model does not represent these data" in html
+
+
+def test_default_registration_keeps_the_pupil_model_and_flags_the_misfit(tmp_path):
+    params = {k: v for k, v in STATED.items() if k != "registration"}
+    _, section = _run(tmp_path, "trefoil-pupil", True, params)
+    reg = section["offset_registration"]
+    assert reg["method"] == "pupil-model" and reg["outside_model"]
+    assert reg["pupil_model_chi2_per_dof"] > reg["chi2_per_dof_limit"]
+    assert "registration = pupil" in reg["reason"]
