@@ -27,7 +27,7 @@ from station.runfile import Run, new_run_id, run_path
 
 log = logging.getLogger(__name__)
 
-CONFIGS_DIR = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS_DIR = Path(__file__).resolve().parents[2] / "configs"  # the repository's configs/
 
 
 def procedure_class(name_or_file: str) -> type[Procedure]:
