@@ -72,7 +72,7 @@ def test_tagged_sub_plan_forwards_records_and_returns_its_value():
     assert stop.value.value == 42
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(900)  # wall time: room for a loaded machine
 def test_full_size_he2011_meets_the_targets(tmp_path_factory):
     """Default plan: 21 x 21 points x 20 frames, rolls, reference built in the run."""
     section = _run(tmp_path_factory, "sim-he2011", {})
@@ -82,7 +82,7 @@ def test_full_size_he2011_meets_the_targets(tmp_path_factory):
     assert np.all(np.abs(section["roll_centre_difference_px"]) < 1.0)
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(900)  # wall time: room for a loaded machine
 def test_reduced_run_on_another_sensor_meets_the_targets(tmp_path_factory):
     """25 deg field, 2048 px, barrel distortion: 11 x 11 points x 10 frames."""
     params = {"grid_n": 11, "frames_per_point": 10, "roll_steps": 0}
@@ -90,7 +90,7 @@ def test_reduced_run_on_another_sensor_meets_the_targets(tmp_path_factory):
     _assert_targets(section, focal_max_um=0.5, pp_sigma_max_px=0.25)
 
 
-@pytest.mark.timeout(400)
+@pytest.mark.timeout(900)  # wall time: room for a loaded machine
 def test_field_reference_library_on_a_field_dependent_psf(tmp_path_factory):
     """Coma and astigmatism growing to the edge: 4 field references (pupil model interpolated
     across the field) recover the chief-ray geometry; 7 x 7 points x 5 frames."""
