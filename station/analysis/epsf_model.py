@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.fft
 from scipy.optimize import least_squares
 
 from station.analysis.epsf import GridOffsets, ReferenceEpsf, build_reference_epsf
@@ -80,7 +81,12 @@ def zernike(j: int, rho: np.ndarray, theta: np.ndarray) -> np.ndarray:
 
 
 class _Engine:
-    """FFT machinery for one optics and reference grid: ePSF on the fine grid for parameters."""
+    """FFT machinery for one optics and reference grid: ePSF on the fine grid for parameters.
+
+    The pupil is non-zero only in a disc much smaller than the FFT field, so the phase is
+    evaluated on the disc's bounding box only; the PSF and ePSF are real, so their transforms
+    are half spectra (``rfft2``): `kx` and `ky` are the frequencies (cycles/px) of that half
+    spectrum's columns and rows."""
 
     def __init__(self, optics: PupilOptics, window_px: int, m_ref: int) -> None:
         self.optics = optics
@@ -94,26 +100,34 @@ class _Engine:
         self.pupils = []
         for lf, wt in zip(lam_f_px, optics.weights, strict=True):
             half_diam = p / (self.q * lf) / 2.0  # pupil radius in samples
-            yy, xx = np.meshgrid(idx / half_diam, idx / half_diam, indexing="ij")
+            box = np.flatnonzero(np.abs(idx / half_diam) <= 1.0)  # the disc's rows and columns
+            lo, hi = int(box[0]), int(box[-1]) + 1
+            yy, xx = np.meshgrid(idx[lo:hi] / half_diam, idx[lo:hi] / half_diam, indexing="ij")
             rho = np.hypot(xx, yy)
             inside = (rho <= 1.0) & (rho >= optics.obscuration)
             theta = np.arctan2(yy, xx)
-            basis = np.stack([np.where(inside, zernike(j, rho, theta), 0.0) for j in optics.noll])
-            self.pupils.append((inside, basis, wt / sum(optics.weights)))
-        k = np.fft.fftfreq(p, d=1.0 / self.q)  # cycles/px
-        self.kx = k[None, :]
-        self.ky = k[:, None]
+            basis = np.stack([zernike(j, rho[inside], theta[inside]) for j in optics.noll])
+            self.pupils.append((lo, hi, inside, basis, wt / sum(optics.weights)))
+        self.kx = scipy.fft.rfftfreq(p, d=1.0 / self.q)[None, :]
+        self.ky = scipy.fft.fftfreq(p, d=1.0 / self.q)[:, None]
 
     def otf(self, coefs: np.ndarray) -> np.ndarray:
-        """Polychromatic optical transfer function (unnormalised FFT of the PSF, DC = 1)."""
-        psf = np.zeros((self.size, self.size))
-        for inside, basis, wt in self.pupils:
-            phase = np.tensordot(coefs, basis, axes=1)
-            field_ = np.where(inside, np.exp(2j * np.pi * phase), 0.0)
-            amp = np.fft.fft2(np.fft.ifftshift(field_))
-            inten = np.abs(amp) ** 2
+        """Polychromatic optical transfer function, half spectrum (``rfft2`` of the PSF whose
+        sum is 1, so DC = 1)."""
+        p = self.size
+        psf = np.zeros((p, p))
+        for lo, hi, inside, basis, wt in self.pupils:
+            # the pupil field (zero outside the disc) transformed along x on the disc's rows
+            # only, then along y on the whole field; where the disc sits in the field changes
+            # only the phase of the amplitude, not the intensity
+            rows = np.zeros((hi - lo, p), complex)
+            rows[:, lo:hi][inside] = np.exp(2j * np.pi * (coefs @ basis))
+            half = np.zeros((p, p), complex)
+            half[lo:hi] = scipy.fft.fft(rows, axis=1)
+            amp = scipy.fft.fft(half, axis=0)
+            inten = amp.real**2 + amp.imag**2
             psf += wt * inten / inten.sum()
-        return np.fft.fft2(psf)
+        return scipy.fft.rfft2(psf)
 
     def pixel_factors(self, aperture_px, pixel=None) -> tuple[np.ndarray, ...]:
         """Factors of the pixel response's transfer function (product 1 at k = 0): the square
@@ -141,10 +155,17 @@ class _Engine:
         """ePSF (unit sum over the fine grid times q**2) at fine positions, star at (sx, sy);
         ``pixel`` as in `pixel_factors`."""
         spec = self.otf(coefs)
+        row_factor = np.exp(-2j * np.pi * self.ky * sy)
+        col_factor = np.exp(-2j * np.pi * self.kx * sx)
         for factor in self.pixel_factors(aperture_px, pixel):
-            spec = spec * factor
-        spec = spec * np.exp(-2j * np.pi * (self.kx * sx + self.ky * sy))
-        img = np.fft.fftshift(np.real(np.fft.ifft2(spec)))
+            if factor.shape[0] == 1:
+                col_factor = col_factor * factor
+            elif factor.shape[1] == 1:
+                row_factor = row_factor * factor
+            else:
+                spec = spec * factor
+        spec = spec * row_factor * col_factor
+        img = scipy.fft.fftshift(scipy.fft.irfft2(spec, s=(self.size, self.size)))
         return img * self.q**2
 
     def positions_px(self) -> np.ndarray:
