@@ -7,7 +7,7 @@ into one reference sampled every 1/M px. Past the paper, the actual offset and f
 each image are estimated from the data (stage errors and lamp drift are real), and the
 reference's spectrum tells whether M was enough.
 
-Offset registration: with the pupil model (`epsf_model.estimate_grid_offsets`) when that
+Offset registration: with the pupil model (`epsf_model.register_with_pupil_model`) when that
 model's fit to the grid reaches the noise of the grid images (chi2 per degree of freedom at
 most `CHI2_TOLERANCE` above 1, or 4 sigma of the chi2 distribution if larger), otherwise
 model-free (`epsf_register.register_grid_offsets`, the stage's stated accuracy as the prior,
@@ -39,7 +39,7 @@ from station.analysis.epsf import (
     epsf_spectrum,
     interleave,
 )
-from station.analysis.epsf_model import estimate_grid_offsets, fit_pupil_model
+from station.analysis.epsf_model import fit_pupil_model, register_with_pupil_model
 from station.analysis.epsf_register import register_grid_offsets
 from station.analysis.epsf_resample import fit_shift
 from station.analysis.noise import estimate_noise_model
@@ -194,12 +194,15 @@ def _mean_image_variance(images, noise: NoiseModel, n_frames: int, n_dark: int) 
     return (read + shot) / n_frames + read / n_dark
 
 
-def _pupil_fit_quality(images, dx, dy, offsets: GridOffsets, optics, variance_fn) -> dict:
-    """chi2/dof of the pupil model fitted to the reference built at the pupil-model offsets,
-    and the offsets' standard errors (px) from noise-weighted fits of each image against that
-    model. ``variance_fn(adu) -> ADU^2`` is the noise of one mean grid image pixel."""
+def _pupil_fit_quality(
+    images, dx, dy, offsets: GridOffsets, optics, variance_fn, start=None
+) -> dict:
+    """chi2/dof of the pupil model fitted to the reference built at the pupil-model offsets
+    (starting from `start`, the registration's last model), and the offsets' standard errors
+    (px) from noise-weighted fits of each image against that model. ``variance_fn(adu) ->
+    ADU^2`` is the noise of one mean grid image pixel."""
     ref = build_reference_epsf(images, dx, dy, actual=offsets)
-    model = fit_pupil_model(ref, optics)
+    model = fit_pupil_model(ref, optics, start=start)
     m = ref.oversampling
     tab = model.tabulate(ref, oversampling=m, residual_correction=False)
     resid_adu = (ref.samples - tab.samples) * (images.sum() / m**2)
@@ -248,7 +251,7 @@ def register_offsets(
     noise, noise_source = grid_noise(dark, grid, read_noise_adu, gain_e_per_adu)
     prior_px, prior_source = stage_prior_px(config)
     free = register_grid_offsets(images, dx, dy, prior_px)
-    pupil = estimate_grid_offsets(images, dx, dy, optics)
+    pupil, pupil_model = register_with_pupil_model(images, dx, dy, optics)
     record: dict[str, Any] = {
         "noise_source": noise_source,
         "stage_prior_px": free.prior_sigma_px,
@@ -271,7 +274,7 @@ def register_offsets(
         def variance_fn(adu):
             return _mean_image_variance(adu, noise, n_frames, n_dark)
 
-        quality = _pupil_fit_quality(images, dx, dy, pupil, optics, variance_fn)
+        quality = _pupil_fit_quality(images, dx, dy, pupil, optics, variance_fn, pupil_model)
         limit = 1.0 + max(CHI2_TOLERANCE, 4.0 * np.sqrt(2.0 / quality["dof"]))
         chi2 = quality["chi2_per_dof"]
         record.update(

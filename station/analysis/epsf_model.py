@@ -340,7 +340,25 @@ def estimate_grid_offsets(
     half_width: float | None = None,
     n_iter: int = 2,
 ) -> GridOffsets:
-    """Actual offsets and relative fluxes of the M x M grid images ``[M*M, h, w]``.
+    """Actual offsets and relative fluxes of the M x M grid images (`register_with_pupil_model`
+    without the model)."""
+    return register_with_pupil_model(
+        images, dx_px, dy_px, optics, star_x, star_y, half_width, n_iter
+    )[0]
+
+
+def register_with_pupil_model(
+    images: np.ndarray,
+    dx_px: np.ndarray,
+    dy_px: np.ndarray,
+    optics: PupilOptics,
+    star_x: float | None = None,
+    star_y: float | None = None,
+    half_width: float | None = None,
+    n_iter: int = 2,
+) -> tuple[GridOffsets, PupilModel]:
+    """Actual offsets and relative fluxes of the M x M grid images ``[M*M, h, w]``, and the
+    pupil model of the last cycle (fitted to the table built at the previous cycle's offsets).
 
     The pupil model is fitted to the interleaved table, then every image is fitted (shift, flux
     and background free, whole window) against the model tabulated 16 times per px (no residual
@@ -372,4 +390,4 @@ def estimate_grid_offsets(
         at_actual = render(table, cols, rows, shift_x, shift_y, derivatives=False)[0]
         moved = imgs / rel[:, None, None] + fit.flux.mean() * (at_nominal - at_actual)
         actual = GridOffsets(shift_x, shift_y, rel, "pupil-model registration", moved)
-    return actual
+    return actual, model
