@@ -16,8 +16,9 @@ observed scatter therefore raises u_c above the fit's sigma. Errors common to ev
 propagated by refitting: the reference ePSF's registration shifts every centroid alike. Stage
 translations do not move the image (sensitivity 0). Model selection (A): the models whose hold-out
 RMS ties with the best one's (`ModelSelection.spread`) give other focal lengths and principal
-points; the largest difference from the model used is the half-width of a rectangular
-distribution, ``u = d_max / sqrt(3)``.
+points; the largest difference from the model used beyond what the noise explains (an estimate of
+the bias between the models, ``sqrt(max(d**2 - |sigma_a**2 - sigma_b**2|, 0))``) is taken as a
+standard uncertainty. Differences the noise explains add nothing: they are the fit's sigma again.
 """
 
 from __future__ import annotations
@@ -189,16 +190,17 @@ def _model_selection(spread: dict[str, Any], quantity: str) -> Contribution:
     """Model-selection contribution (module docstring) of `quantity` from `spread`."""
     key, k = _SPREAD_KEYS[quantity]
     d_max = float(spread[key] if k is None else spread[key][k])
+    beyond = spread[f"{key}_beyond_noise"]
+    u = float(beyond if k is None else beyond[k])
     others = [m for m in spread["models"] if m != spread["model"]]
     source = (
-        f"largest difference from the models whose hold-out RMS ties ({', '.join(others)}): "
-        f"{d_max:.4g}, rectangular half-width"
+        f"models whose hold-out RMS ties ({', '.join(others)}): largest difference {d_max:.4g}, "
+        f"beyond the noise {u:.4g} (the bias estimate, taken as a standard uncertainty)"
         if others
         else "no other model fits the hold-out equally well"
     )
-    u = d_max / math.sqrt(3.0)
     unit = "mm" if k is None else "px"
-    return Contribution("model selection", "A", u, source, 1.0 / math.sqrt(3.0), d_max, unit)
+    return Contribution("model selection", "A", u, source, 1.0, u, unit)
 
 
 def reference_registration_px(reference) -> np.ndarray | None:

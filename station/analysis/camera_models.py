@@ -692,6 +692,8 @@ class ModelScore:
     focal_mm: float = float("nan")  # of the fit to all points
     principal_point_px: tuple[float, float] = (float("nan"), float("nan"))
     misalignment_deg: tuple[float, float, float] = (float("nan"),) * 3
+    focal_sigma_mm: float = float("nan")  # fit standard errors of the fit to all points
+    principal_point_sigma_px: tuple[float, float] = (float("nan"), float("nan"))
 
     @property
     def heldout_sigma_px(self) -> float:
@@ -722,15 +724,31 @@ class ModelSelection:
         return [s for s in self.scores if s.heldout_rms_px <= limit or s.label == label]
 
     def spread(self, label: str) -> dict[str, Any]:
-        """Model-selection spread about candidate `label`: the largest difference of the focal
-        length (mm), principal point (px) and misalignment (deg) of the equally good models from
-        those of `label`, per coordinate, and the labels compared."""
+        """Model-selection spread about candidate `label`, per coordinate, and the labels
+        compared: the largest difference of the focal length (mm), principal point (px) and
+        misalignment (deg) of the equally good models from those of `label`, and, for the
+        focal length and principal point, the largest difference beyond what the noise makes of
+        it (``*_beyond_noise``).
+
+        Two models fitted to the same points differ by noise alone with a variance of at least
+        ``|sigma_a**2 - sigma_b**2|`` (the difference of their fit variances; equality for nested
+        models when the smaller one holds, as in Hausman's test). So the part of a difference d
+        that the noise does not explain is ``sqrt(max(d**2 - |sigma_a**2 - sigma_b**2|, 0))``: an
+        estimate of the bias between the two models, 0 where they agree within their noise."""
         ref = next(s for s in self.scores if s.label == label)
         group = self.equally_good(label)
 
+        def values(key: str, scores) -> np.ndarray:
+            return np.array([np.atleast_1d(getattr(s, key)) for s in scores], dtype=float)
+
         def largest(key: str) -> list[float]:
-            values = np.array([np.atleast_1d(getattr(s, key)) for s in group], dtype=float)
-            return np.max(np.abs(values - np.atleast_1d(getattr(ref, key))), axis=0).tolist()
+            return np.max(np.abs(values(key, group) - values(key, [ref])), axis=0).tolist()
+
+        def beyond_noise(key: str, sigma_key: str) -> list[float]:
+            d2 = (values(key, group) - values(key, [ref])) ** 2
+            noise_var = np.abs(values(sigma_key, group) ** 2 - values(sigma_key, [ref]) ** 2)
+            excess = np.where(np.isfinite(noise_var), d2 - noise_var, d2)
+            return np.sqrt(np.max(np.maximum(excess, 0.0), axis=0)).tolist()
 
         return {
             "model": label,
@@ -738,6 +756,10 @@ class ModelSelection:
             "focal_mm": largest("focal_mm")[0],
             "principal_point_px": largest("principal_point_px"),
             "misalignment_deg": largest("misalignment_deg"),
+            "focal_mm_beyond_noise": beyond_noise("focal_mm", "focal_sigma_mm")[0],
+            "principal_point_px_beyond_noise": beyond_noise(
+                "principal_point_px", "principal_point_sigma_px"
+            ),
         }
 
     def table(self) -> list[dict[str, Any]]:
@@ -841,6 +863,8 @@ def select_model(
                 full.focal_mm,
                 tuple(full.principal_point_px.tolist()),
                 tuple(full.misalignment_deg.tolist()),
+                full.focal_sigma_mm,
+                tuple(full.principal_point_sigma_px.tolist()),
             )
         )
     if not scores:

@@ -62,11 +62,15 @@ class Quantity:
 
 
 def _distortion_quantities(section: dict[str, Any]) -> list[Quantity]:
+    """Focal length and principal point, each with the run's stated combined standard
+    uncertainty u_c (the budgets', as the report states it; not the fit's sigma)."""
     truth = section["truth"]
     ex, ey = truth["principal_point_error_px"]
-    sx, sy = section["principal_point_sigma_px"]
+    sx, sy = section["principal_point_uncertainty_px"]
     return [
-        Quantity("focal_length", "um", truth["focal_error_um"], section["focal_sigma_mm"] * 1e3),
+        Quantity(
+            "focal_length", "um", truth["focal_error_um"], section["focal_uncertainty_mm"] * 1e3
+        ),
         Quantity("principal_point_x", "px", ex, sx),
         Quantity("principal_point_y", "px", ey, sy),
     ]

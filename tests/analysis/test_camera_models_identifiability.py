@@ -76,8 +76,10 @@ def test_mounting_prior_parse_and_errors():
         MountingPrior((0.0, 0.0, 0.0), 0.0)
 
 
-def _score(label, rms, n_values, pp, f=51.5):
-    return ModelScore(label, label, {}, 10, rms, rms, {}, n_values, f, pp, (0.0, 0.0, 0.0))
+def _score(label, rms, n_values, pp, f=51.5, f_sigma=float("nan"), pp_sigma=(float("nan"),) * 2):
+    return ModelScore(
+        label, label, {}, 10, rms, rms, {}, n_values, f, pp, (0.0, 0.0, 0.0), f_sigma, pp_sigma
+    )
 
 
 def test_model_selection_spread_over_equally_good_models():
@@ -95,3 +97,20 @@ def test_model_selection_spread_over_equally_good_models():
     assert spread["focal_mm"] == pytest.approx(0.001)
     # the model used is always compared, even when it does not tie
     assert selection.spread("c")["principal_point_px"] == pytest.approx([20.0, 20.0])
+
+
+def test_model_selection_spread_beyond_noise():
+    # a (used): f sigma 0.3 um, pp sigma 0.2 px; b: f sigma 0.5 um, pp sigma (0.25, 0.2) px.
+    # f differs by 0.2 um: within the noise of the difference (sqrt(0.5**2 - 0.3**2) = 0.4 um);
+    # pp x differs by 1.0 px: beyond it by sqrt(1 - (0.25**2 - 0.2**2)); pp y by 0.1 px with
+    # equal sigmas: all of it beyond the noise bound (0)
+    scores = [
+        _score("a", 0.0100, 200, (10.0, 20.0), f=51.5, f_sigma=3e-4, pp_sigma=(0.2, 0.2)),
+        _score("b", 0.0101, 200, (11.0, 20.1), f=51.5002, f_sigma=5e-4, pp_sigma=(0.25, 0.2)),
+    ]
+    spread = ModelSelection(scores, "a").spread("a")
+    assert spread["focal_mm"] == pytest.approx(2e-4)
+    assert spread["focal_mm_beyond_noise"] == 0.0
+    assert spread["principal_point_px_beyond_noise"] == pytest.approx(
+        [np.sqrt(1.0 - (0.25**2 - 0.2**2)), 0.1]
+    )
