@@ -225,6 +225,7 @@ def _pupil_fit_quality(
         "rms_residual_adu": float(np.sqrt(np.mean(resid_adu**2))),
         "noise_rms_adu": float(np.sqrt(np.mean(var_table))),
         "sigma_px": np.sqrt(np.maximum(fit.cov[:, [2, 3], [2, 3]], 0.0)),
+        "model": model,
     }
 
 
@@ -283,6 +284,7 @@ def register_offsets(
             pupil_model_rms_residual_adu=quality["rms_residual_adu"],
             noise_rms_adu=quality["noise_rms_adu"],
             chi2_per_dof_limit=float(limit),
+            pupil_model=quality["model"].start_parameters(),
         )
         if chi2 <= limit:
             reason = f"pupil model fit reaches the noise: chi2/dof {chi2:.3g} <= {limit:.3g}"

@@ -199,6 +199,16 @@ class PupilModel:
     rms_residual: float  # of the fit, relative to the reference's peak
     info: dict = field(default_factory=dict)
 
+    def start_parameters(self) -> dict:
+        """What another fit can start from (`start_model`), JSON-ready: Zernike terms (waves
+        RMS, by Noll index), fill factor and shift (px)."""
+        return {
+            "zernike_waves_rms": {str(j): c for j, c in self.zernike_waves_rms.items()},
+            "fill_factor": self.fill_factor,
+            "shift_x_px": self.shift_x_px,
+            "shift_y_px": self.shift_y_px,
+        }
+
     def tabulate(
         self, reference: ReferenceEpsf, oversampling: int = 16, residual_correction: bool = True
     ) -> ReferenceEpsf:
@@ -252,6 +262,23 @@ class PupilModel:
         return ReferenceEpsf(
             samples, oversampling, u0, v0, cx, cy, reference.flux_adu, prov, half_width=4.0
         )
+
+
+def start_model(parameters: dict, optics: PupilOptics) -> PupilModel:
+    """A model to start `fit_pupil_model` from, from `PupilModel.start_parameters` (flux,
+    background and residual unknown: NaN)."""
+    zernike = {int(j): float(c) for j, c in parameters["zernike_waves_rms"].items()}
+    nan = float("nan")
+    return PupilModel(
+        optics=optics,
+        zernike_waves_rms=zernike,
+        fill_factor=float(parameters["fill_factor"]),
+        shift_x_px=float(parameters["shift_x_px"]),
+        shift_y_px=float(parameters["shift_y_px"]),
+        flux=nan,
+        background=nan,
+        rms_residual=nan,
+    )
 
 
 def fit_pupil_model(

@@ -20,7 +20,7 @@ import numpy as np
 from station.analysis import geometry
 from station.analysis.centroid_fit import EpsfModelCentroider, ResamplingCentroider
 from station.analysis.centroiders import make_centroider
-from station.analysis.epsf_model import PupilModel, PupilOptics, fit_pupil_model
+from station.analysis.epsf_model import PupilModel, PupilOptics, fit_pupil_model, start_model
 
 FIELD_STEP = 0.02  # field quantisation (normalised) of interpolated references
 
@@ -64,6 +64,15 @@ def field_h_of_pixels(pixels, width_px: int, height_px: int) -> np.ndarray:
     return (np.atleast_2d(np.asarray(pixels, dtype=float)) - centre) / centre
 
 
+def _registration_model(reference, optics: PupilOptics) -> PupilModel | None:
+    """The pupil model the reference's offset registration fitted (a start for the fit here),
+    if it recorded one with the same Noll terms."""
+    params = reference.provenance.get("offset_registration", {}).get("pupil_model")
+    if params is None or sorted(int(j) for j in params["zernike_waves_rms"]) != sorted(optics.noll):
+        return None
+    return start_model(params, optics)
+
+
 class FieldCentroiders:
     """Centroider for a field position from one or several references (field h, normalised).
 
@@ -91,7 +100,7 @@ class FieldCentroiders:
             if algorithm != "epsf_model":
                 self.centroiders.append(make_centroider(algorithm, reference=ref, noise=noise))
                 continue
-            start = self.models[0] if self.models else None
+            start = self.models[0] if self.models else _registration_model(ref, optics)
             model = fit_pupil_model(ref, optics, start=start)
             self.models.append(model)
             self.centroiders.append(
