@@ -19,6 +19,8 @@ RMS ties with the best one's (`ModelSelection.spread`) give other focal lengths 
 points; the largest difference from the model used beyond what the noise explains (an estimate of
 the bias between the models, ``sqrt(max(d**2 - |sigma_a**2 - sigma_b**2|, 0))``) is taken as a
 standard uncertainty. Differences the noise explains add nothing: they are the fit's sigma again.
+A camera model the operator states (``-p model=...``) is part of the measurand's definition: the
+spread is then reported in the budget and counted as 0.
 """
 
 from __future__ import annotations
@@ -200,6 +202,12 @@ def _model_selection(spread: dict[str, Any], quantity: str) -> Contribution:
         else "no other model fits the hold-out equally well"
     )
     unit = "mm" if k is None else "px"
+    if spread.get("model_stated"):
+        source = (
+            f"the camera model {spread['model']} was stated (-p model=...), not selected: "
+            f"{source}; not counted"
+        )
+        return Contribution("model selection", "A", 0.0, source, 1.0, u, unit, stated=False)
     return Contribution("model selection", "A", u, source, 1.0, u, unit)
 
 

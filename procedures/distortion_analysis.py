@@ -212,6 +212,8 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     fit = fit_selected_model(selection, model_label, directions, pixels, **geometry_args)
     pinhole = fit_camera_model("pinhole", directions, pixels, **geometry_args)
     spread = selection.spread(model_label) if chosen else None
+    if spread is not None:
+        spread["model_stated"] = proc.model != "auto"
     dof = max(fit.residuals_px.size - len(fit.param_names), 1)
     point_sigma_px = float(np.sqrt(np.sum(fit.residuals_px**2) / dof))
 
