@@ -23,7 +23,8 @@ def _initial_guess(data, col0, row0):
     """Border-median background and CoG of the positive remainder (px, sensor)."""
     n, h, w = data.shape
     if n == 1:
-        return _initial_guess_one(data, float(col0[0]), float(row0[0]))
+        x, y, level, signal, total = _initial_guess_one(data[0], float(col0[0]), float(row0[0]))
+        return np.array([x]), np.array([y]), np.array([level]), signal[None], np.array([total])
     ring = np.sort(border_pixels(data), axis=1)
     k = ring.shape[1]
     level = 0.5 * (ring[:, (k - 1) // 2] + ring[:, k // 2])  # the median, exactly
@@ -39,22 +40,30 @@ def _initial_guess(data, col0, row0):
     return x, y, level, signal, total
 
 
-def _initial_guess_one(data, col0, row0):
-    """`_initial_guess` of one window ``data [1, h, w]`` with its scalar parts in Python floats."""
-    _, h, w = data.shape
-    d = data[0]
-    ring = np.sort(np.concatenate([d[0], d[-1], d[1:-1, 0], d[1:-1, -1]]))
+_GUESS_CONSTANTS: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _initial_guess_one(d, col0, row0):
+    """`_initial_guess` of one window ``d [h, w]`` in Python floats (``signal`` an array)."""
+    h, w = d.shape
+    if (h, w) not in _GUESS_CONSTANTS:
+        border = np.ones((h, w), bool)
+        border[1:-1, 1:-1] = False
+        r, c = np.mgrid[:h, :w]
+        moments = np.stack([np.ones(h * w), c.ravel(), r.ravel()], axis=1).astype(float)
+        _GUESS_CONSTANTS[h, w] = (np.flatnonzero(border), moments)
+    ring_idx, moments = _GUESS_CONSTANTS[h, w]
+    ring = np.sort(d.take(ring_idx))
     k = len(ring)
     level = 0.5 * float(ring[(k - 1) // 2] + ring[k // 2])
     signal = np.maximum(d - level, 0.0)
-    total = float(signal.sum())
+    total, sum_x, sum_y = np.dot(signal.ravel(), moments).tolist()
     x = y = math.nan
     if total > 0:
-        x = col0 + float(signal.sum(axis=0) @ np.arange(w, dtype=float)) / total
-        y = row0 + float(signal.sum(axis=1) @ np.arange(h, dtype=float)) / total
+        x, y = col0 + sum_x / total, row0 + sum_y / total
     if not (math.isfinite(x) and math.isfinite(y)):
         x, y = col0 + (w - 1) / 2, row0 + (h - 1) / 2
-    return np.array([x]), np.array([y]), np.array([level]), signal[None], np.array([total])
+    return x, y, level, signal, total
 
 
 class ResamplingCentroider(Centroider):
@@ -74,8 +83,10 @@ class ResamplingCentroider(Centroider):
 
     def _measure(self, data, col0, row0):
         ref = self.reference
-        x0, y0, _, _, _ = _initial_guess(data, col0, row0)
         var_fn = None if self.noise is None else self.noise.variance_adu2
+        if len(data) == 1:
+            return self._measure_one(data[0], float(col0[0]), float(row0[0]), var_fn)
+        x0, y0, _, _, _ = _initial_guess(data, col0, row0)
         fit = self._fitter.fit(
             data,
             col0,
@@ -96,6 +107,25 @@ class ResamplingCentroider(Centroider):
             flux=fit.flux,
             background=fit.background,
             ok=ok,
+        )
+
+    def _measure_one(self, d, col0, row0, var_fn):
+        """`_measure` of one window ``d [h, w]`` in Python floats (`ShiftFitter.fit_one`)."""
+        ref = self.reference
+        x0, y0, _, _, _ = _initial_guess_one(d, col0, row0)
+        (sx, sy, flux, bg, _, converged, _), cov = self._fitter.fit_one(
+            d, col0, row0, x0 - ref.centroid_x_px, y0 - ref.centroid_y_px, var_fn, self.n_iter
+        )
+        values = np.array([sx + ref.centroid_x_px, sy + ref.centroid_y_px, cov[2][2], cov[3][3]])
+        values[2:] = np.sqrt(values[2:])
+        return CentroidResult(
+            values[0:1],
+            values[1:2],
+            values[2:3],
+            values[3:4],
+            flux=np.array([flux]),
+            background=np.array([bg]),
+            ok=np.array([converged > 0 and flux > 0]),
         )
 
 

@@ -163,9 +163,10 @@ def solve_regularised(hess: np.ndarray, grad: np.ndarray | None) -> np.ndarray:
 
 STOP_SIGMA = 0.05  # a star stops when its step is below this fraction of its standard error
 REWEIGHT_STEPS = 3  # IRLS: weights from the model after each of the first steps, then held
-SMALL_BATCH = 4  # batches up to this size are fitted star by star (`ShiftFitter._fit_one`)
+SMALL_BATCH = 4  # batches up to this size are fitted star by star (`ShiftFitter.fit_one`)
 _EYE4 = np.eye(4)
-_COV_ORDER = np.array([0, 3, 1, 2])  # (c0, c1, c2, c3) -> (flux, background, sx, sy)
+_FLOAT_MAX = float(np.finfo(float).max)
+_COV_ORDER = (0, 3, 1, 2)  # (c0, c1, c2, c3) -> (flux, background, sx, sy)
 
 
 def _floats(value, n: int) -> list[float]:
@@ -225,16 +226,17 @@ def _sqrt_or_nan(v: float) -> float:
     return math.sqrt(v) if v > 0 else math.nan
 
 
-def _inverse4(hess: np.ndarray) -> list[list[float]]:
-    """Inverse of a symmetric 4 x 4 normal matrix plus the batch fit's ridge (1e-12 of its
-    [3, 3] element on the diagonal), by Cholesky in Python floats (a LAPACK call costs more for
-    one 4 x 4); `np.linalg.inv` when the matrix is not numerically positive definite."""
-    (a00, a01, a02, a03), (_, a11, a12, a13), (_, _, a22, a23), (_, _, _, a33) = hess.tolist()
+def _inverse4(hess: list[list[float]]) -> list[list[float]]:
+    """Inverse of the symmetric 4 x 4 normal matrix in the first four rows and columns of
+    ``hess`` (nested lists) plus the batch fit's ridge (1e-12 of its [3, 3] element on the
+    diagonal), by Cholesky in Python floats (a LAPACK call costs more for one 4 x 4);
+    `np.linalg.inv` when the matrix is not numerically positive definite."""
+    (a00, a01, a02, a03, *_), (_, a11, a12, a13, *_), (_, _, a22, a23, *_), (*_, a33, _) = hess[:4]
     r = a33 * 1e-12
     a = (a00 + r, a01, a02, a03, a11 + r, a12, a13, a22 + r, a23, a33 + r)
     (i00, i01, i02, i03, i11, i12, i13, i22, i23, i33), piv = _cholesky_inverse4(a, _sqrt_or_nan)
     if not all(p > 0 for p in piv):
-        return np.linalg.inv(hess + (hess[3, 3] * 1e-12) * _EYE4).tolist()
+        return np.linalg.inv(np.array(hess)[:4, :4] + r * _EYE4).tolist()
     return [[i00, i01, i02, i03], [i01, i11, i12, i13], [i02, i12, i22, i23], [i03, i13, i23, i33]]
 
 
@@ -400,9 +402,10 @@ class ShiftFitter:
         return g
 
     def _prepared_one(self, h: int, w: int) -> tuple:
-        """Per window shape, for one window at a time: the batch constants plus flat index
-        arrays that gather the kernel rows and lay the model out as ``G [h*w, 4]``, and the
-        buffers they fill (overwritten by every call)."""
+        """Per window shape, for one window at a time: the batch constants, the products that
+        give the kernels from a few per-axis scalars, and the buffer the model is computed in
+        (``buf``: the model values, then 1, then the window) with the flat indices ``gidx``
+        that lay it out as ``[P, dP/dsx, dP/dsy, 1, d]`` per pixel (overwritten by every call)."""
         key = (h, w, 1)
         if key in self._shapes:
             return self._shapes[key]
@@ -412,71 +415,80 @@ class ShiftFitter:
             padded, j, sign_j, lead = prep
             size, n_j = padded.shape[0], len(j)
             k = np.arange(size)
-            # kappa flat over (axis x/y, kind w/dw, sample): K[kind, c, k] = kappa[lead + k - c m]
-            rows_y = [(2 + kind) * n_j + lead + k - r * self.m for kind in (0, 1) for r in range(h)]
-            rows_x = [kind * n_j + lead + k - c * self.m for kind in (0, 1) for c in range(w)]
-            # out [(a, r), (b, c)] flat, then the constant 1 at the end
+            # kappa flat over (kind w/dw, axis x/y, sample): K[kind, c, k] = kappa[lead + k - c m]
+            rows_y = [(2 * kind + 1) * n_j + lead + k - r * self.m for kind in (0, 1) for r in range(h)]
+            rows_x = [2 * kind * n_j + lead + k - c * self.m for kind in (0, 1) for c in range(w)]
+            # out [(a, r), (b, c)] flat
             pos = [(a * h + r_) * 2 * w + b * w + c_ for a, b in ((0, 0), (0, 1), (1, 0))]
-            kap = np.empty((2, 2, n_j))
-            extra = (np.array(rows_y), np.array(rows_x), kap)
+            extra = (np.array(rows_y), np.array(rows_x), j, sign_j)
         else:
             taps = prep[3]
             t = len(taps)
             hw = float(self.epsf.half_width)
-            # sin(pi (f - q)) = (-1)^q sin(pi f); sin(pi (f - q) / a) by angle addition
+            # sin(pi (f - q)) = (-1)^q sin(pi f); sin(pi (f - q) / a) by angle addition:
+            # (S/pi, C, Sw a/pi, Cw a/pi, Cw, Sw, f, 1) @ basis = (sinc, win, cos, cos_win
+            # numerators, x = f - q)
             sign_q = 1.0 - 2.0 * (np.abs(taps) % 2)
             cq, sq = np.cos(np.pi * taps / hw), np.sin(np.pi * taps / hw)
-            zero = np.zeros(t)
-            # numerators (sinc, cos, win, cos_win) from (S/pi, C, Sw a/pi, Cw a/pi, Cw, Sw)
+            zero, one = np.zeros(t), np.ones(t)
             basis = np.array(
                 [
-                    [sign_q, zero, zero, zero],
-                    [zero, sign_q, zero, zero],
-                    [zero, zero, cq, zero],
-                    [zero, zero, -sq, zero],
-                    [zero, zero, zero, cq],
-                    [zero, zero, zero, sq],
+                    [sign_q, zero, zero, zero, zero],
+                    [zero, zero, sign_q, zero, zero],
+                    [zero, cq, zero, zero, zero],
+                    [zero, -sq, zero, zero, zero],
+                    [zero, zero, zero, cq, zero],
+                    [zero, zero, zero, sq, zero],
+                    [zero, zero, zero, zero, one],
+                    [zero, zero, zero, zero, -taps],
                 ]
-            ).reshape(6, 4 * t)
+            ).reshape(8, 5 * t)
+            # ky [(a, r), (r', i)] block diagonal (a: w, dw), written through `diag`
+            ky = np.zeros((2 * h, h * t))
+            s0, s1 = ky.strides
+            diag = np.lib.stride_tricks.as_strided(
+                ky, shape=(2, h, t), strides=(h * s0, s0 + t * s1, s1)
+            )
             # t2 [(a, r, c), b] flat
             pos = [((a * h + r_) * w + c_) * 2 + b for a, b in ((0, 0), (0, 1), (1, 0))]
-            extra = (basis, np.empty((2, 2, t)))
-        gidx = np.stack([p.ravel() for p in pos] + [np.full(h * w, 4 * h * w)], axis=1)
-        buf = np.empty(4 * h * w + 1)
-        buf[-1] = 1.0
+            extra = (basis, np.empty((2, 2, t)), ky, diag)
+        ones = np.full(h * w, 4 * h * w)
+        data = 4 * h * w + 1 + np.arange(h * w)
+        gidx = np.stack([p.ravel() for p in pos] + [ones, data], axis=1)
+        buf = np.empty(5 * h * w + 1)
+        buf[4 * h * w] = 1.0
         one = (prep, extra, gidx, buf)
         self._shapes[key] = one
         return one
 
     def _design_one(self, ax: float, ay: float, h: int, w: int) -> np.ndarray:
-        """`design` for one window: ``G [h*w, 4]`` at ``(ax, ay)`` (table samples)."""
+        """`design` for one window at ``(ax, ay)`` (table samples), with the window as a fifth
+        column: ``[h*w, 5]`` (the window is the one last put in the buffer by `fit_one`)."""
         prep, extra, gidx, buf = self._prepared_one(h, w)
         m = self.m
+        out = buf[: 4 * h * w]
         if self.epsf.half_width is None:
-            padded, j, sign_j, _ = prep
-            rows_y, rows_x, kap = extra
+            padded = prep[0]
+            rows_y, rows_x, j, sign_j = extra
             ix, iy = round(ax), round(ay)
             fx, fy = ax - ix, ay - iy
             fx = 1e-9 if abs(fx) < 1e-9 else fx
             fy = 1e-9 if abs(fy) < 1e-9 else fy
             px, py = 1.0 - 2.0 * (ix % 2), 1.0 - 2.0 * (iy % 2)
-            coef = np.array(
-                [
-                    [fx, ix, math.sin(math.pi * fx) * px, math.cos(math.pi * fx) * px],
-                    [fy, iy, math.sin(math.pi * fy) * py, math.cos(math.pi * fy) * py],
-                ]
-            )
-            inv = 1.0 / (coef[:, :1] - (j - coef[:, 1:2]))
-            np.multiply(coef[:, 2:3] * sign_j, inv, out=kap[:, 0])
-            kap[:, 0] *= 1.0 / math.pi
-            np.subtract(coef[:, 3:] * sign_j, kap[:, 0], out=kap[:, 1])
-            kap[:, 1] *= inv
-            kap[:, 1] *= -m
+            sx_, cx_ = math.sin(math.pi * fx) * px, math.cos(math.pi * fx) * px
+            sy_, cy_ = math.sin(math.pi * fy) * py, math.cos(math.pi * fy) * py
+            coef = np.array([[fx, ix, sx_ / math.pi, cx_], [fy, iy, sy_ / math.pi, cy_]])
+            inv = 1.0 / (coef[:, :1] - (j - coef[:, 1:2]))  # [axis, sample]
+            kap = coef[:, 2:].T[:, :, None] * sign_j  # [kind, axis, sample]: sin / pi, cos
+            kap[0] *= inv  # w
+            kap[1] -= kap[0]
+            kap[1] *= inv
+            kap[1] *= -m  # dw / dstar
             flat = kap.ravel()
-            np.dot(np.dot(flat[rows_y], padded), flat[rows_x].T, out=buf[:-1].reshape(2 * h, -1))
+            np.dot(np.dot(flat[rows_y], padded), flat[rows_x].T, out=out.reshape(2 * h, -1))
         else:
             expanded, offsets, n_col, taps, lo, hi, shift = prep
-            basis, ker = extra
+            basis, ker, ky, diag = extra
             hw = float(self.epsf.half_width)
             bx, by = math.floor(ax), math.floor(ay)
             fx, fy = max(ax - bx, 1e-9), max(ay - by, 1e-9)
@@ -487,37 +499,40 @@ class ShiftFitter:
             k = hw / math.pi
             coef = np.array(
                 [
-                    [fx, sx_ / math.pi, cx_, swx * k, cwx * k, cwx, swx],
-                    [fy, sy_ / math.pi, cy_, swy * k, cwy * k, cwy, swy],
+                    [sx_ / math.pi, cx_, swx * k, cwx * k, cwx, swx, fx, 1.0],
+                    [sy_ / math.pi, cy_, swy * k, cwy * k, cwy, swy, fy, 1.0],
                 ]
             )
             t = len(taps)
-            x = coef[:, :1] - taps
-            inv = 1.0 / x
-            num = np.dot(coef[:, 1:], basis).reshape(2, 4, t)  # sinc, cos, win, cos_win numerators
-            sw = num[:, ::2] * inv[:, None]  # sinc, win
-            sinc, win = sw[:, 0], sw[:, 1]
-            np.multiply(sinc, win, out=ker[:, 0])
-            d = (num[:, 1] - sinc) * win
-            d += sinc * (num[:, 3] - win)
-            d *= inv
-            np.multiply(d, -m, out=ker[:, 1])
+            num = np.dot(coef, basis).reshape(2, 5, t)  # sinc, win, cos, cos_win numerators; x
+            inv = 1.0 / num[:, 4]
+            sw = num[:, :2] * inv[:, None]  # sinc, win
+            np.multiply(sw[:, 0], sw[:, 1], out=ker[0])
+            d = num[:, 2:4] - sw  # cos - sinc, cos_win - win
+            d *= sw[:, ::-1]
+            np.add(d[:, 0], d[:, 1], out=ker[1])
+            ker[1] *= inv
+            ker[1] *= -m
             if hw != math.ceil(hw):
-                ker *= (np.abs(x) < hw)[:, None]
+                ker *= np.abs(num[:, 4]) < hw
+            diag[...] = ker[:, 1, None]
             bx = min(max(bx, lo), int(hi[0])) + shift
             by = min(max(by, lo), int(hi[1])) + shift
-            block = expanded[by * n_col + bx + offsets]  # [h * T, w * T]
-            t1 = np.dot(ker[1], block.reshape(h, t, w * t))  # [a, r, (c, i)]
-            np.dot(t1.reshape(2 * h * w, t), ker[0].T, out=buf[:-1].reshape(2 * h * w, 2))
-        return buf[gidx]
+            block = expanded.take(offsets + (by * n_col + bx), axis=0)  # [h * T, w * T]
+            t1 = np.dot(ky, block)  # [(a, r), (c, i)]
+            np.dot(t1.reshape(2 * h * w, t), ker[:, 0].T, out=out.reshape(2 * h * w, 2))
+        return buf.take(gidx)
 
-    def _fit_one(self, d, col0, row0, sx, sy, variance_fn, n_iter, tol_px) -> tuple:
-        """`_fit_chunk` for one window ``d [h, w]``, its scalar parts in Python floats: the same
+    def fit_one(
+        self, d, col0, row0, sx, sy, variance_fn=None, n_iter: int = 10, tol_px: float = 1e-4
+    ) -> tuple:
+        """`fit` of one window ``d [h, w]``, its scalar parts in Python floats: the same
         steps, stops and results as the batch (to rounding). Returns ``(sx, sy, flux,
-        background, chi2, converged, iterations)`` as floats and ``cov [4, 4]``."""
+        background, chi2, converged, iterations)`` as floats and ``cov [4, 4]`` as lists."""
         h, w = d.shape
-        d = d.ravel()
         m = self.m
+        buf = self._prepared_one(h, w)[3]
+        buf[4 * h * w + 1 :] = d.ravel()
         a0x = (col0 - self.epsf.origin_x_px) * m
         a0y = (row0 - self.epsf.origin_y_px) * m
         weighted = variance_fn is not None
@@ -526,10 +541,10 @@ class ShiftFitter:
         prev_x = prev_y = 0.0
         n_iter = max(n_iter, 1)
         for it in range(n_iter):
-            g = self._design_one(a0x - sx * m, a0y - sy * m, h, w)
-            gwt = g.T if wts is None else g.T * wts
-            inv = _inverse4(np.dot(gwt, g))  # np.dot: less overhead than @ for one window
-            b0, b1, b2, b3 = np.dot(gwt, d).tolist()
+            g = self._design_one(a0x - sx * m, a0y - sy * m, h, w)  # [P, Px, Py, 1, d]
+            normal = np.dot(g.T if wts is None else g.T * wts, g).tolist()
+            inv = _inverse4(normal)
+            b0, b1, b2, b3 = (row[4] for row in normal[:4])
             c0, c1, c2, c3 = (i0 * b0 + i1 * b1 + i2 * b2 + i3 * b3 for i0, i1, i2, i3 in inv)
             rx, ry = _clipped_ratio(c1, c0), _clipped_ratio(c2, c0)
             if it:
@@ -540,8 +555,7 @@ class ShiftFitter:
                 if ry * prev_y < -0.0625 * back * back:
                     ry = ry * back / (back + abs(ry) + 1e-300)
             sx, sy = sx + rx, sy + ry
-            model = np.dot(g, np.array([c0, c0 * rx, c0 * ry, c3]))
-            resid = d - model
+            resid = np.dot(g, np.array([-c0, -c0 * rx, -c0 * ry, -c3, 1.0]))  # d - model
             chi2 = float(np.dot(resid if wts is None else wts * resid, resid))
             v11, v22 = inv[1][1], inv[2][2]
             var_s = v11 if v11 >= v22 else v22
@@ -559,12 +573,14 @@ class ShiftFitter:
             prev_x, prev_y = rx, ry
             if weighted and it < REWEIGHT_STEPS:
                 # the expected value of a pixel is never below the background
-                wts = 1.0 / variance_fn(np.maximum(model, c3))
-        scale = np.array([1.0, 1.0, c0, c0])
-        cov = np.array(inv)[_COV_ORDER][:, _COV_ORDER] / (scale[:, None] * scale)
-        if not weighted:
-            cov *= chi2 / dof
-        sig0 = 0.0 if sig != sig else min(sig, np.finfo(float).max)
+                wts = 1.0 / variance_fn(np.maximum(g[:, 4] - resid, c3))
+        scale = (1.0, 1.0, c0, c0)
+        resid_var = 1.0 if weighted else chi2 / dof
+        cov = [
+            [inv[i][j] / (scale[a] * scale[b]) * resid_var for b, j in enumerate(_COV_ORDER)]
+            for a, i in enumerate(_COV_ORDER)
+        ]
+        sig0 = 0.0 if sig != sig else min(sig, _FLOAT_MAX)
         converged = step < max(tol_px, 0.1 * sig0)
         return (sx, sy, c0, c3, chi2, float(converged), float(it + 1)), cov
 
@@ -602,10 +618,10 @@ class ShiftFitter:
         if n <= SMALL_BATCH:
             args = zip(*(_floats(v, n) for v in (col0, row0, sx0, sy0)), strict=True)
             one = [
-                self._fit_one(data[i], *a, variance_fn, n_iter, tol_px) for i, a in enumerate(args)
+                self.fit_one(data[i], *a, variance_fn, n_iter, tol_px) for i, a in enumerate(args)
             ]
             table = np.array([row for row, _ in one])  # sx, sy, flux, bg, chi2, conv, iter
-            cov = one[0][1][None] if n == 1 else np.array([c for _, c in one])
+            cov = np.array([c for _, c in one])
             t = table.T
             return ShiftFit(t[0], t[1], t[2], t[3], cov, t[4], t[5] > 0, t[6].astype(int))
         c0 = np.broadcast_to(np.asarray(col0, float), (n,))
