@@ -402,47 +402,65 @@ class ShiftFitter:
         return g
 
     def _prepared_one(self, h: int, w: int) -> tuple:
-        """Per window shape, for one window at a time: the batch constants, the products that
-        give the kernels from a few per-axis scalars, and the buffer the model is computed in
-        (``buf``: the model values, then 1, then the window) with the flat indices ``gidx``
-        that lay it out as ``[P, dP/dsx, dP/dsy, 1, d]`` per pixel (overwritten by every call)."""
+        """Per window shape, for one window at a time: the batch constants, the basis that gives
+        both axes' kernel numerators and offsets from a few per-axis scalars in one product, and
+        the buffers the model is computed in (``buf``: the model values, then 1, then the
+        window) with the flat indices ``gidx`` that lay it out as ``[P, dP/dsx, dP/dsy, 1, d]``
+        per pixel (overwritten by every call)."""
         key = (h, w, 1)
         if key in self._shapes:
             return self._shapes[key]
         prep = self._prepared(h, w)
+        m = self.m
         r_, c_ = np.arange(h)[:, None], np.arange(w)[None, :]
+        buf = np.empty(5 * h * w + 1)
+        buf[4 * h * w] = 1.0
         if self.epsf.half_width is None:
             padded, j, sign_j, lead = prep
             size, n_j = padded.shape[0], len(j)
             k = np.arange(size)
-            # kappa flat over (kind w/dw, axis x/y, sample): K[kind, c, k] = kappa[lead + k - c m]
-            rows_y = [(2 * kind + 1) * n_j + lead + k - r * self.m for kind in (0, 1) for r in range(h)]
-            rows_x = [2 * kind * n_j + lead + k - c * self.m for kind in (0, 1) for c in range(w)]
+            # (S/pi, -m C, a, 1) @ basis = (sin, -m cos) numerators and x = a - j, per axis
+            zero = np.zeros(n_j)
+            basis = np.array(
+                [
+                    [sign_j, zero, zero],
+                    [zero, sign_j, zero],
+                    [zero, zero, zero + 1.0],
+                    [zero, zero, -j],
+                ]
+            ).reshape(4, 3 * n_j)
+            kap = np.empty((2, 2, n_j))  # kind (w, dw/dstar), axis, sample
+            # kappa flat over (kind, axis, sample): K[kind, c, k] = kappa[lead + k - c m]
+            rows_y = [(2 * kind + 1) * n_j + lead + k - r * m for kind in (0, 1) for r in range(h)]
+            rows_x = [2 * kind * n_j + lead + k - c * m for kind in (0, 1) for c in range(w)]
             # out [(a, r), (b, c)] flat
             pos = [(a * h + r_) * 2 * w + b * w + c_ for a, b in ((0, 0), (0, 1), (1, 0))]
-            extra = (np.array(rows_y), np.array(rows_x), j, sign_j)
+            out = buf[: 4 * h * w].reshape(2 * h, 2 * w)
+            extra = (basis, kap, kap.ravel(), np.array(rows_y), np.array(rows_x), out)
         else:
             taps = prep[3]
             t = len(taps)
             hw = float(self.epsf.half_width)
-            # sin(pi (f - q)) = (-1)^q sin(pi f); sin(pi (f - q) / a) by angle addition:
-            # (S/pi, C, Sw a/pi, Cw a/pi, Cw, Sw, f, 1) @ basis = (sinc, win, cos, cos_win
-            # numerators, x = f - q)
+            # sin(pi (f - q)) = (-1)^q sin(pi f); sin(pi (f - q) / a) by angle addition. With
+            # sinc = Ns / x, win = Nw / x, cos(pi x) = Nc, cos(pi x / a) = Ncw: the kernel is
+            # Ns Nw / x^2 and its derivative by the star -m (Nc Nw + Ns Ncw - 2 Ns Nw / x) / x^2;
+            # and these numerators are bilinear in (S, C) x (Sw, Cw):
+            # (S Sw, S Cw, C Sw, C Cw, f, 1) @ basis = (Ns Nw, -m (Nc Nw + Ns Ncw), 2m Ns Nw, x)
             sign_q = 1.0 - 2.0 * (np.abs(taps) % 2)
             cq, sq = np.cos(np.pi * taps / hw), np.sin(np.pi * taps / hw)
-            zero, one = np.zeros(t), np.ones(t)
+            e, s, c = sign_q * hw / np.pi**2, sign_q / np.pi, sign_q * hw / np.pi
+            zero = np.zeros(t)
             basis = np.array(
                 [
-                    [sign_q, zero, zero, zero, zero],
-                    [zero, zero, sign_q, zero, zero],
-                    [zero, cq, zero, zero, zero],
-                    [zero, -sq, zero, zero, zero],
-                    [zero, zero, zero, cq, zero],
-                    [zero, zero, zero, sq, zero],
-                    [zero, zero, zero, zero, one],
-                    [zero, zero, zero, zero, -taps],
+                    [cq * e, -m * sq * s, 2 * m * cq * e, zero],
+                    [-sq * e, -m * cq * s, -2 * m * sq * e, zero],
+                    [zero, -m * cq * c, zero, zero],
+                    [zero, m * sq * c, zero, zero],
+                    [zero, zero, zero, zero + 1.0],
+                    [zero, zero, zero, -taps],
                 ]
-            ).reshape(8, 5 * t)
+            ).reshape(6, 4 * t)
+            ker = np.empty((2, 2, t))  # kind (w, dw/dstar), axis, tap
             # ky [(a, r), (r', i)] block diagonal (a: w, dw), written through `diag`
             ky = np.zeros((2 * h, h * t))
             s0, s1 = ky.strides
@@ -451,12 +469,12 @@ class ShiftFitter:
             )
             # t2 [(a, r, c), b] flat
             pos = [((a * h + r_) * w + c_) * 2 + b for a, b in ((0, 0), (0, 1), (1, 0))]
-            extra = (basis, np.empty((2, 2, t)), ky, diag)
+            out = buf[: 4 * h * w].reshape(2 * h * w, 2)
+            hi = tuple(int(v) for v in prep[5])
+            extra = (basis, ker, ker[:, 1, None], ker[:, 0].T, ky, diag, hi, out)
         ones = np.full(h * w, 4 * h * w)
         data = 4 * h * w + 1 + np.arange(h * w)
         gidx = np.stack([p.ravel() for p in pos] + [ones, data], axis=1)
-        buf = np.empty(5 * h * w + 1)
-        buf[4 * h * w] = 1.0
         one = (prep, extra, gidx, buf)
         self._shapes[key] = one
         return one
@@ -466,29 +484,31 @@ class ShiftFitter:
         column: ``[h*w, 5]`` (the window is the one last put in the buffer by `fit_one`)."""
         prep, extra, gidx, buf = self._prepared_one(h, w)
         m = self.m
-        out = buf[: 4 * h * w]
         if self.epsf.half_width is None:
             padded = prep[0]
-            rows_y, rows_x, j, sign_j = extra
+            basis, kap, flat, rows_y, rows_x, out = extra
             ix, iy = round(ax), round(ay)
+            if abs(ax - ix) < 1e-9:
+                ax = ix + 1e-9
+            if abs(ay - iy) < 1e-9:
+                ay = iy + 1e-9
             fx, fy = ax - ix, ay - iy
-            fx = 1e-9 if abs(fx) < 1e-9 else fx
-            fy = 1e-9 if abs(fy) < 1e-9 else fy
             px, py = 1.0 - 2.0 * (ix % 2), 1.0 - 2.0 * (iy % 2)
             sx_, cx_ = math.sin(math.pi * fx) * px, math.cos(math.pi * fx) * px
             sy_, cy_ = math.sin(math.pi * fy) * py, math.cos(math.pi * fy) * py
-            coef = np.array([[fx, ix, sx_ / math.pi, cx_], [fy, iy, sy_ / math.pi, cy_]])
-            inv = 1.0 / (coef[:, :1] - (j - coef[:, 1:2]))  # [axis, sample]
-            kap = coef[:, 2:].T[:, :, None] * sign_j  # [kind, axis, sample]: sin / pi, cos
-            kap[0] *= inv  # w
-            kap[1] -= kap[0]
-            kap[1] *= inv
-            kap[1] *= -m  # dw / dstar
-            flat = kap.ravel()
-            np.dot(np.dot(flat[rows_y], padded), flat[rows_x].T, out=out.reshape(2 * h, -1))
+            coef = np.array(
+                [[sx_ / math.pi, -m * cx_, ax, 1.0], [sy_ / math.pi, -m * cy_, ay, 1.0]]
+            )
+            num = np.dot(coef, basis).reshape(2, 3, -1)  # axis, (sin, -m cos, x), sample
+            inv = 1.0 / num[:, 2]
+            np.multiply(num[:, 0], inv, out=kap[0])  # w
+            d = kap[0] * m
+            d += num[:, 1]
+            np.multiply(d, inv, out=kap[1])  # dw / dstar = -m (cos - w) / x
+            np.dot(np.dot(flat[rows_y], padded), flat[rows_x].T, out=out)
         else:
-            expanded, offsets, n_col, taps, lo, hi, shift = prep
-            basis, ker, ky, diag = extra
+            expanded, offsets, n_col, taps, lo, _, shift = prep
+            basis, ker, ker_y, ker_x, ky, diag, hi, out = extra
             hw = float(self.epsf.half_width)
             bx, by = math.floor(ax), math.floor(ay)
             fx, fy = max(ax - bx, 1e-9), max(ay - by, 1e-9)
@@ -496,31 +516,28 @@ class ShiftFitter:
             sy_, cy_ = math.sin(math.pi * fy), math.cos(math.pi * fy)
             swx, cwx = math.sin(math.pi * fx / hw), math.cos(math.pi * fx / hw)
             swy, cwy = math.sin(math.pi * fy / hw), math.cos(math.pi * fy / hw)
-            k = hw / math.pi
             coef = np.array(
                 [
-                    [sx_ / math.pi, cx_, swx * k, cwx * k, cwx, swx, fx, 1.0],
-                    [sy_ / math.pi, cy_, swy * k, cwy * k, cwy, swy, fy, 1.0],
+                    [sx_ * swx, sx_ * cwx, cx_ * swx, cx_ * cwx, fx, 1.0],
+                    [sy_ * swy, sy_ * cwy, cy_ * swy, cy_ * cwy, fy, 1.0],
                 ]
             )
-            t = len(taps)
-            num = np.dot(coef, basis).reshape(2, 5, t)  # sinc, win, cos, cos_win numerators; x
-            inv = 1.0 / num[:, 4]
-            sw = num[:, :2] * inv[:, None]  # sinc, win
-            np.multiply(sw[:, 0], sw[:, 1], out=ker[0])
-            d = num[:, 2:4] - sw  # cos - sinc, cos_win - win
-            d *= sw[:, ::-1]
-            np.add(d[:, 0], d[:, 1], out=ker[1])
-            ker[1] *= inv
-            ker[1] *= -m
+            num = np.dot(coef, basis).reshape(2, 4, -1)  # axis, (K x^2, dK x^2 parts, x), tap
+            x = num[:, 3]
+            inv = 1.0 / x
+            inv2 = inv * inv
+            np.multiply(num[:, 0], inv2, out=ker[0])
+            d = num[:, 2] * inv
+            d += num[:, 1]
+            np.multiply(d, inv2, out=ker[1])
             if hw != math.ceil(hw):
-                ker *= np.abs(num[:, 4]) < hw
-            diag[...] = ker[:, 1, None]
-            bx = min(max(bx, lo), int(hi[0])) + shift
-            by = min(max(by, lo), int(hi[1])) + shift
+                ker *= np.abs(x) < hw
+            diag[...] = ker_y
+            bx = min(max(bx, lo), hi[0]) + shift
+            by = min(max(by, lo), hi[1]) + shift
             block = expanded.take(offsets + (by * n_col + bx), axis=0)  # [h * T, w * T]
             t1 = np.dot(ky, block)  # [(a, r), (c, i)]
-            np.dot(t1.reshape(2 * h * w, t), ker[:, 0].T, out=out.reshape(2 * h * w, 2))
+            np.dot(t1.reshape(2 * h * w, len(taps)), ker_x, out=out)
         return buf.take(gidx)
 
     def fit_one(
