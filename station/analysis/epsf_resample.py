@@ -461,17 +461,19 @@ class ShiftFitter:
                 ]
             ).reshape(6, 4 * t)
             ker = np.empty((2, 2, t))  # kind (w, dw/dstar), axis, tap
-            # ky [(a, r), (r', i)] block diagonal (a: w, dw), written through `diag`
-            ky = np.zeros((2 * h, h * t))
+            # ky [(a, r), l]: row r holds the y kernel (a: w, dw) at table rows l = r m + i of
+            # the window's span, written through `band`
+            span = (h - 1) * m + t
+            ky = np.zeros((2 * h, span))
             s0, s1 = ky.strides
-            diag = np.lib.stride_tricks.as_strided(
-                ky, shape=(2, h, t), strides=(h * s0, s0 + t * s1, s1)
+            band = np.lib.stride_tricks.as_strided(
+                ky, shape=(2, h, t), strides=(h * s0, s0 + m * s1, s1)
             )
             # t2 [(a, r, c), b] flat
             pos = [((a * h + r_) * w + c_) * 2 + b for a, b in ((0, 0), (0, 1), (1, 0))]
             out = buf[: 4 * h * w].reshape(2 * h * w, 2)
             hi = tuple(int(v) for v in prep[5])
-            extra = (basis, ker, ker[:, 1, None], ker[:, 0].T, ky, diag, hi, out)
+            extra = (basis, ker, ker[:, 1, None], ker[:, 0].T, ky, band, span, hi, out)
         ones = np.full(h * w, 4 * h * w)
         data = 4 * h * w + 1 + np.arange(h * w)
         gidx = np.stack([p.ravel() for p in pos] + [ones, data], axis=1)
@@ -507,8 +509,8 @@ class ShiftFitter:
             np.multiply(d, inv, out=kap[1])  # dw / dstar = -m (cos - w) / x
             np.dot(np.dot(flat[rows_y], padded), flat[rows_x].T, out=out)
         else:
-            expanded, offsets, n_col, taps, lo, _, shift = prep
-            basis, ker, ker_y, ker_x, ky, diag, hi, out = extra
+            expanded, _, n_col, taps, lo, _, shift = prep
+            basis, ker, ker_y, ker_x, ky, band, span, hi, out = extra
             hw = float(self.epsf.half_width)
             bx, by = math.floor(ax), math.floor(ay)
             fx, fy = max(ax - bx, 1e-9), max(ay - by, 1e-9)
@@ -532,11 +534,12 @@ class ShiftFitter:
             np.multiply(d, inv2, out=ker[1])
             if hw != math.ceil(hw):
                 ker *= np.abs(x) < hw
-            diag[...] = ker_y
+            band[...] = ker_y
             bx = min(max(bx, lo), hi[0]) + shift
             by = min(max(by, lo), hi[1]) + shift
-            block = expanded.take(offsets + (by * n_col + bx), axis=0)  # [h * T, w * T]
-            t1 = np.dot(ky, block)  # [(a, r), (c, i)]
+            start = by * n_col + bx
+            rows = expanded[start : start + span * n_col : n_col]  # [span, (c, i)], a view
+            t1 = np.dot(ky, rows)  # [(a, r), (c, i)]
             np.dot(t1.reshape(2 * h * w, len(taps)), ker_x, out=out)
         return buf.take(gidx)
 
@@ -561,8 +564,12 @@ class ShiftFitter:
             g = self._design_one(a0x - sx * m, a0y - sy * m, h, w)  # [P, Px, Py, 1, d]
             normal = np.dot(g.T if wts is None else g.T * wts, g).tolist()
             inv = _inverse4(normal)
-            b0, b1, b2, b3 = (row[4] for row in normal[:4])
-            c0, c1, c2, c3 = (i0 * b0 + i1 * b1 + i2 * b2 + i3 * b3 for i0, i1, i2, i3 in inv)
+            b0, b1, b2, b3 = normal[0][4], normal[1][4], normal[2][4], normal[3][4]
+            (i00, i01, i02, i03), (i10, i11, i12, i13), (i20, i21, i22, i23), i3 = inv
+            c0 = i00 * b0 + i01 * b1 + i02 * b2 + i03 * b3
+            c1 = i10 * b0 + i11 * b1 + i12 * b2 + i13 * b3
+            c2 = i20 * b0 + i21 * b1 + i22 * b2 + i23 * b3
+            c3 = i3[0] * b0 + i3[1] * b1 + i3[2] * b2 + i3[3] * b3
             rx, ry = _clipped_ratio(c1, c0), _clipped_ratio(c2, c0)
             if it:
                 back = abs(prev_x)
@@ -574,8 +581,7 @@ class ShiftFitter:
             sx, sy = sx + rx, sy + ry
             resid = np.dot(g, np.array([-c0, -c0 * rx, -c0 * ry, -c3, 1.0]))  # d - model
             chi2 = float(np.dot(resid if wts is None else wts * resid, resid))
-            v11, v22 = inv[1][1], inv[2][2]
-            var_s = v11 if v11 >= v22 else v22
+            var_s = i11 if i11 >= i22 else i22
             if not weighted:
                 var_s *= chi2 / dof
             root = math.sqrt(var_s) if var_s >= 0.0 else math.nan
