@@ -272,6 +272,31 @@ def _clipped_ratio(num: float, den: float) -> float:
     return min(max(r, -0.5), 0.5)
 
 
+def _lanczos_basis(taps: np.ndarray, half_width: float, m: int) -> np.ndarray:
+    """``basis [6, 4 T]`` such that ``(S Sw, S Cw, C Sw, C Cw, f, 1) @ basis = (Ns Nw, -m (Nc Nw
+    + Ns Ncw), 2 m Ns Nw, x)`` per tap ``q``, with ``x = f - q``, ``S, C = sin, cos(pi f)``,
+    ``Sw, Cw = sin, cos(pi f / a)``: then the Lanczos kernel is ``Ns Nw / x^2`` and its derivative
+    by the star ``(-m (Nc Nw + Ns Ncw) + 2 m Ns Nw / x) / x^2``. Here ``sinc = Ns / x``, ``win =
+    Nw / x``, ``cos(pi x) = Nc``, ``cos(pi x / a) = Ncw``; ``sin(pi (f - q)) = (-1)^q S`` and the
+    window's terms follow by angle addition, so the numerators are bilinear in (S, C) x (Sw, Cw)."""
+    t = len(taps)
+    hw = float(half_width)
+    sign_q = 1.0 - 2.0 * (np.abs(taps) % 2)
+    cq, sq = np.cos(np.pi * taps / hw), np.sin(np.pi * taps / hw)
+    e, s, c = sign_q * hw / np.pi**2, sign_q / np.pi, sign_q * hw / np.pi
+    zero = np.zeros(t)
+    return np.array(
+        [
+            [cq * e, -m * sq * s, 2 * m * cq * e, zero],
+            [-sq * e, -m * cq * s, -2 * m * sq * e, zero],
+            [zero, -m * cq * c, zero, zero],
+            [zero, m * sq * c, zero, zero],
+            [zero, zero, zero, zero + 1.0],
+            [zero, zero, zero, -taps],
+        ]
+    ).reshape(6, 4 * t)
+
+
 @dataclass(frozen=True)
 class ShiftFit:
     """Batched fit result: star reference positions (sensor px), flux, background, covariance."""
@@ -307,8 +332,8 @@ class ShiftFitter:
         self._shapes: dict[tuple[int, int], tuple] = {}
 
     def _prepared(self, h: int, w: int) -> tuple:
-        """Per window shape: the expanded padded table, row offsets and base bounds (Lanczos), or
-        the square zero-padded table and the sliding kernel's samples (plain sinc)."""
+        """Per window shape: the expanded padded table, row offsets, base bounds and kernel basis
+        (Lanczos), or the square zero-padded table and the sliding kernel's samples (plain sinc)."""
         key = (h, w)
         if key in self._shapes:
             return self._shapes[key]
@@ -343,7 +368,9 @@ class ShiftFitter:
             offsets = (np.arange(h)[:, None] * m + np.arange(2 * r)[None, :]).ravel() * n_col
             lo = r - 1 - pad
             hi = np.array([cols, rows]) + pad - 1 - r - np.array([w - 1, h - 1]) * m
-            prep = (expanded, offsets, n_col, taps.astype(float), lo, hi, pad + 1 - r)
+            taps = taps.astype(float)
+            basis = _lanczos_basis(taps, self.epsf.half_width, m)
+            prep = (expanded, offsets, n_col, taps, lo, hi, pad + 1 - r, basis)
         self._shapes[key] = prep
         return prep
 
@@ -377,19 +404,22 @@ class ShiftFitter:
             out = np.matmul(ky @ padded, kx.transpose(0, 2, 1))  # [n, (a, r), (b, c)]
             g = out.reshape(n, 2, h, 2, w).transpose(0, 2, 4, 1, 3).reshape(n, h * w, 4)
         else:
-            expanded, offsets, n_col, taps, lo, hi, shift = prep
+            expanded, offsets, n_col, taps, lo, hi, shift, basis = prep
             hw = self.epsf.half_width
             base = np.floor(a)  # taps at floor(a) + q: x = a - floor(a) - q
             frac = np.maximum(a - base, 1e-9)
-            x = frac[:, :, None] - taps  # [n, 2, T], exact near 0
-            z = np.exp(x * (1j * np.pi))
-            zw = np.exp(x * (1j * np.pi / hw))
+            ang = np.pi * frac
+            s, c = np.sin(ang), np.cos(ang)
+            ang /= hw
+            sw, cw = np.sin(ang), np.cos(ang)
+            coef = np.stack([s * sw, s * cw, c * sw, c * cw, frac, np.ones_like(frac)], axis=-1)
+            num = (coef @ basis).reshape(n, 2, 4, -1)  # star, axis, (numerators, x), tap
+            x = num[:, :, 3]
             inv = 1.0 / x
-            sinc = z.imag * inv * (1.0 / np.pi)
-            win = zw.imag * inv * (hw / np.pi)
+            inv2 = inv * inv
             ker = np.empty((n, 2, 2, len(taps)))  # axis, (w, dw/dstar), tap
-            ker[:, :, 0] = sinc * win
-            ker[:, :, 1] = ((z.real - sinc) * win + sinc * (zw.real - win)) * inv * -self.m
+            ker[:, :, 0] = num[:, :, 0] * inv2
+            ker[:, :, 1] = (num[:, :, 1] + num[:, :, 2] * inv) * inv2
             if hw != math.ceil(hw):
                 ker *= (np.abs(x) < hw)[:, :, None]
             b = np.minimum(np.maximum(base, lo), hi).astype(np.intp) + shift
@@ -438,28 +468,7 @@ class ShiftFitter:
             out = buf[: 4 * h * w].reshape(2 * h, 2 * w)
             extra = (basis, kap, kap.ravel(), np.array(rows_y), np.array(rows_x), out)
         else:
-            taps = prep[3]
-            t = len(taps)
-            hw = float(self.epsf.half_width)
-            # sin(pi (f - q)) = (-1)^q sin(pi f); sin(pi (f - q) / a) by angle addition. With
-            # sinc = Ns / x, win = Nw / x, cos(pi x) = Nc, cos(pi x / a) = Ncw: the kernel is
-            # Ns Nw / x^2 and its derivative by the star -m (Nc Nw + Ns Ncw - 2 Ns Nw / x) / x^2;
-            # and these numerators are bilinear in (S, C) x (Sw, Cw):
-            # (S Sw, S Cw, C Sw, C Cw, f, 1) @ basis = (Ns Nw, -m (Nc Nw + Ns Ncw), 2m Ns Nw, x)
-            sign_q = 1.0 - 2.0 * (np.abs(taps) % 2)
-            cq, sq = np.cos(np.pi * taps / hw), np.sin(np.pi * taps / hw)
-            e, s, c = sign_q * hw / np.pi**2, sign_q / np.pi, sign_q * hw / np.pi
-            zero = np.zeros(t)
-            basis = np.array(
-                [
-                    [cq * e, -m * sq * s, 2 * m * cq * e, zero],
-                    [-sq * e, -m * cq * s, -2 * m * sq * e, zero],
-                    [zero, -m * cq * c, zero, zero],
-                    [zero, m * sq * c, zero, zero],
-                    [zero, zero, zero, zero + 1.0],
-                    [zero, zero, zero, -taps],
-                ]
-            ).reshape(6, 4 * t)
+            t = len(prep[3])
             ker = np.empty((2, 2, t))  # kind (w, dw/dstar), axis, tap
             # ky [(a, r), l]: row r holds the y kernel (a: w, dw) at table rows l = r m + i of
             # the window's span, written through `band`
@@ -473,7 +482,7 @@ class ShiftFitter:
             pos = [((a * h + r_) * w + c_) * 2 + b for a, b in ((0, 0), (0, 1), (1, 0))]
             out = buf[: 4 * h * w].reshape(2 * h * w, 2)
             hi = tuple(int(v) for v in prep[5])
-            extra = (basis, ker, ker[:, 1, None], ker[:, 0].T, ky, band, span, hi, out)
+            extra = (ker, ker[:, 1, None], ker[:, 0].T, ky, band, span, hi, out)
         ones = np.full(h * w, 4 * h * w)
         data = 4 * h * w + 1 + np.arange(h * w)
         gidx = np.stack([p.ravel() for p in pos] + [ones, data], axis=1)
@@ -509,8 +518,8 @@ class ShiftFitter:
             np.multiply(d, inv, out=kap[1])  # dw / dstar = -m (cos - w) / x
             np.dot(np.dot(flat[rows_y], padded), flat[rows_x].T, out=out)
         else:
-            expanded, _, n_col, taps, lo, _, shift = prep
-            basis, ker, ker_y, ker_x, ky, band, span, hi, out = extra
+            expanded, _, n_col, taps, lo, _, shift, basis = prep
+            ker, ker_y, ker_x, ky, band, span, hi, out = extra
             hw = float(self.epsf.half_width)
             bx, by = math.floor(ax), math.floor(ay)
             fx, fy = max(ax - bx, 1e-9), max(ay - by, 1e-9)
