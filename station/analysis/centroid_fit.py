@@ -53,7 +53,8 @@ def _initial_guess_one(d, col0, row0):
         moments = np.stack([np.ones(h * w), c.ravel(), r.ravel()], axis=1).astype(float)
         _GUESS_CONSTANTS[h, w] = (np.flatnonzero(border), moments)
     ring_idx, moments = _GUESS_CONSTANTS[h, w]
-    ring = np.sort(d.take(ring_idx))
+    ring = d.take(ring_idx)
+    ring.sort()
     k = len(ring)
     level = 0.5 * float(ring[(k - 1) // 2] + ring[k // 2])
     signal = np.maximum(d - level, 0.0)
@@ -116,15 +117,17 @@ class ResamplingCentroider(Centroider):
         (sx, sy, flux, bg, _, converged, _), cov = self._fitter.fit_one(
             d, col0, row0, x0 - ref.centroid_x_px, y0 - ref.centroid_y_px, var_fn, self.n_iter
         )
-        values = np.array([sx + ref.centroid_x_px, sy + ref.centroid_y_px, cov[2][2], cov[3][3]])
-        values[2:] = np.sqrt(values[2:])
+        values = np.array(
+            [sx + ref.centroid_x_px, sy + ref.centroid_y_px, cov[2][2], cov[3][3], flux, bg]
+        )
+        values[2:4] = np.sqrt(values[2:4])
         return CentroidResult(
             values[0:1],
             values[1:2],
             values[2:3],
             values[3:4],
-            flux=np.array([flux]),
-            background=np.array([bg]),
+            flux=values[4:5],
+            background=values[5:6],
             ok=np.array([converged > 0 and flux > 0]),
         )
 

@@ -234,8 +234,10 @@ def _inverse4(hess: list[list[float]]) -> list[list[float]]:
     (a00, a01, a02, a03, *_), (_, a11, a12, a13, *_), (_, _, a22, a23, *_), (*_, a33, _) = hess[:4]
     r = a33 * 1e-12
     a = (a00 + r, a01, a02, a03, a11 + r, a12, a13, a22 + r, a23, a33 + r)
-    (i00, i01, i02, i03, i11, i12, i13, i22, i23, i33), piv = _cholesky_inverse4(a, _sqrt_or_nan)
-    if not all(p > 0 for p in piv):
+    (i00, i01, i02, i03, i11, i12, i13, i22, i23, i33), (p0, p1, p2, p3) = _cholesky_inverse4(
+        a, _sqrt_or_nan
+    )
+    if not (p0 > 0 and p1 > 0 and p2 > 0 and p3 > 0):
         return np.linalg.inv(np.array(hess)[:4, :4] + r * _EYE4).tolist()
     return [[i00, i01, i02, i03], [i01, i11, i12, i13], [i02, i12, i22, i23], [i03, i13, i23, i33]]
 
@@ -469,7 +471,7 @@ class ShiftFitter:
             extra = (basis, kap, kap.ravel(), np.array(rows_y), np.array(rows_x), out)
         else:
             t = len(prep[3])
-            ker = np.empty((2, 2, t))  # kind (w, dw/dstar), axis, tap
+            ker = np.empty((2, 2, t))  # axis, kind (w, dw/dstar), tap
             # ky [(a, r), l]: row r holds the y kernel (a: w, dw) at table rows l = r m + i of
             # the window's span, written through `band`
             span = (h - 1) * m + t
@@ -482,7 +484,7 @@ class ShiftFitter:
             pos = [((a * h + r_) * w + c_) * 2 + b for a, b in ((0, 0), (0, 1), (1, 0))]
             out = buf[: 4 * h * w].reshape(2 * h * w, 2)
             hi = tuple(int(v) for v in prep[5])
-            extra = (ker, ker[:, 1, None], ker[:, 0].T, ky, band, span, hi, out)
+            extra = (ker, ker[1, :, None], ker[0].T, ky, band, span, hi, out)
         ones = np.full(h * w, 4 * h * w)
         data = 4 * h * w + 1 + np.arange(h * w)
         gidx = np.stack([p.ravel() for p in pos] + [ones, data], axis=1)
@@ -533,16 +535,14 @@ class ShiftFitter:
                     [sy_ * swy, sy_ * cwy, cy_ * swy, cy_ * cwy, fy, 1.0],
                 ]
             )
-            num = np.dot(coef, basis).reshape(2, 4, -1)  # axis, (K x^2, dK x^2 parts, x), tap
+            num = np.dot(coef, basis).reshape(2, 4, -1)  # axis, (numerators, x), tap
             x = num[:, 3]
             inv = 1.0 / x
-            inv2 = inv * inv
-            np.multiply(num[:, 0], inv2, out=ker[0])
-            d = num[:, 2] * inv
-            d += num[:, 1]
-            np.multiply(d, inv2, out=ker[1])
+            num[:, 1] += num[:, 2] * inv
+            inv *= inv
+            np.multiply(num[:, :2], inv[:, None], out=ker)  # axis, (w, dw/dstar), tap
             if hw != math.ceil(hw):
-                ker *= np.abs(x) < hw
+                ker *= (np.abs(x) < hw)[:, None]
             band[...] = ker_y
             bx = min(max(bx, lo), hi[0]) + shift
             by = min(max(by, lo), hi[1]) + shift
@@ -560,8 +560,8 @@ class ShiftFitter:
         background, chi2, converged, iterations)`` as floats and ``cov [4, 4]`` as lists."""
         h, w = d.shape
         m = self.m
-        buf = self._prepared_one(h, w)[3]
-        buf[4 * h * w + 1 :] = d.ravel()
+        data = self._prepared_one(h, w)[3][4 * h * w + 1 :]  # the design's fifth column
+        data[:] = d.ravel()
         a0x = (col0 - self.epsf.origin_x_px) * m
         a0y = (row0 - self.epsf.origin_y_px) * m
         weighted = variance_fn is not None
@@ -589,9 +589,9 @@ class ShiftFitter:
                     ry = ry * back / (back + abs(ry) + 1e-300)
             sx, sy = sx + rx, sy + ry
             resid = np.dot(g, np.array([-c0, -c0 * rx, -c0 * ry, -c3, 1.0]))  # d - model
-            chi2 = float(np.dot(resid if wts is None else wts * resid, resid))
             var_s = i11 if i11 >= i22 else i22
             if not weighted:
+                chi2 = float(np.dot(resid, resid))
                 var_s *= chi2 / dof
             root = math.sqrt(var_s) if var_s >= 0.0 else math.nan
             sig = root / abs(c0) if c0 != 0.0 else (math.inf if root > 0 else math.nan)
@@ -605,7 +605,9 @@ class ShiftFitter:
             prev_x, prev_y = rx, ry
             if weighted and it < REWEIGHT_STEPS:
                 # the expected value of a pixel is never below the background
-                wts = 1.0 / variance_fn(np.maximum(g[:, 4] - resid, c3))
+                wts = 1.0 / variance_fn(np.maximum(data - resid, c3))
+        if weighted:
+            chi2 = float(np.dot(resid if wts is None else wts * resid, resid))
         scale = (1.0, 1.0, c0, c0)
         resid_var = 1.0 if weighted else chi2 / dof
         cov = [
