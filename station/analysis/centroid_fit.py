@@ -58,7 +58,7 @@ def _initial_guess_one(d, col0, row0):
     k = len(ring)
     level = 0.5 * float(ring[(k - 1) // 2] + ring[k // 2])
     signal = np.maximum(d - level, 0.0)
-    total, sum_x, sum_y = np.dot(signal.ravel(), moments).tolist()
+    total, sum_x, sum_y = signal.ravel().dot(moments).tolist()
     x = y = math.nan
     if total > 0:
         x, y = col0 + sum_x / total, row0 + sum_y / total

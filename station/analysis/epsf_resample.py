@@ -484,7 +484,9 @@ class ShiftFitter:
             pos = [((a * h + r_) * w + c_) * 2 + b for a, b in ((0, 0), (0, 1), (1, 0))]
             out = buf[: 4 * h * w].reshape(2 * h * w, 2)
             hi = tuple(int(v) for v in prep[5])
-            extra = (ker, ker[1, :, None], ker[0].T, ky, band, span, hi, out)
+            hw = float(self.epsf.half_width)
+            masked = hw != math.ceil(hw)  # taps beyond the half-width are zeroed
+            extra = (ker, ker[1, :, None], ker[0].T, ky, band, span, hi, out, hw, masked)
         ones = np.full(h * w, 4 * h * w)
         data = 4 * h * w + 1 + np.arange(h * w)
         gidx = np.stack([p.ravel() for p in pos] + [ones, data], axis=1)
@@ -492,10 +494,11 @@ class ShiftFitter:
         self._shapes[key] = one
         return one
 
-    def _design_one(self, ax: float, ay: float, h: int, w: int) -> np.ndarray:
+    def _design_one(self, one: tuple, ax: float, ay: float, h: int, w: int) -> np.ndarray:
         """`design` for one window at ``(ax, ay)`` (table samples), with the window as a fifth
-        column: ``[h*w, 5]`` (the window is the one last put in the buffer by `fit_one`)."""
-        prep, extra, gidx, buf = self._prepared_one(h, w)
+        column: ``[h*w, 5]`` (the window is the one last put in the buffer by `fit_one`);
+        ``one`` is `_prepared_one` of the window's shape."""
+        prep, extra, gidx, buf = one
         m = self.m
         if self.epsf.half_width is None:
             padded = prep[0]
@@ -512,17 +515,16 @@ class ShiftFitter:
             coef = np.array(
                 [[sx_ / math.pi, -m * cx_, ax, 1.0], [sy_ / math.pi, -m * cy_, ay, 1.0]]
             )
-            num = np.dot(coef, basis).reshape(2, 3, -1)  # axis, (sin, -m cos, x), sample
+            num = coef.dot(basis).reshape(2, 3, -1)  # axis, (sin, -m cos, x), sample
             inv = 1.0 / num[:, 2]
             np.multiply(num[:, 0], inv, out=kap[0])  # w
             d = kap[0] * m
             d += num[:, 1]
             np.multiply(d, inv, out=kap[1])  # dw / dstar = -m (cos - w) / x
-            np.dot(np.dot(flat[rows_y], padded), flat[rows_x].T, out=out)
+            flat[rows_y].dot(padded).dot(flat[rows_x].T, out=out)
         else:
             expanded, _, n_col, taps, lo, _, shift, basis = prep
-            ker, ker_y, ker_x, ky, band, span, hi, out = extra
-            hw = float(self.epsf.half_width)
+            ker, ker_y, ker_x, ky, band, span, hi, out, hw, masked = extra
             bx, by = math.floor(ax), math.floor(ay)
             fx, fy = max(ax - bx, 1e-9), max(ay - by, 1e-9)
             sx_, cx_ = math.sin(math.pi * fx), math.cos(math.pi * fx)
@@ -535,21 +537,21 @@ class ShiftFitter:
                     [sy_ * swy, sy_ * cwy, cy_ * swy, cy_ * cwy, fy, 1.0],
                 ]
             )
-            num = np.dot(coef, basis).reshape(2, 4, -1)  # axis, (numerators, x), tap
+            num = coef.dot(basis).reshape(2, 4, -1)  # axis, (numerators, x), tap
             x = num[:, 3]
             inv = 1.0 / x
             num[:, 1] += num[:, 2] * inv
             inv *= inv
             np.multiply(num[:, :2], inv[:, None], out=ker)  # axis, (w, dw/dstar), tap
-            if hw != math.ceil(hw):
+            if masked:
                 ker *= (np.abs(x) < hw)[:, None]
             band[...] = ker_y
             bx = min(max(bx, lo), hi[0]) + shift
             by = min(max(by, lo), hi[1]) + shift
             start = by * n_col + bx
             rows = expanded[start : start + span * n_col : n_col]  # [span, (c, i)], a view
-            t1 = np.dot(ky, rows)  # [(a, r), (c, i)]
-            np.dot(t1.reshape(2 * h * w, len(taps)), ker_x, out=out)
+            t1 = ky.dot(rows)  # [(a, r), (c, i)]
+            t1.reshape(2 * h * w, len(taps)).dot(ker_x, out=out)
         return buf.take(gidx)
 
     def fit_one(
@@ -560,7 +562,8 @@ class ShiftFitter:
         background, chi2, converged, iterations)`` as floats and ``cov [4, 4]`` as lists."""
         h, w = d.shape
         m = self.m
-        data = self._prepared_one(h, w)[3][4 * h * w + 1 :]  # the design's fifth column
+        one = self._prepared_one(h, w)
+        data = one[3][4 * h * w + 1 :]  # the design's fifth column
         data[:] = d.ravel()
         a0x = (col0 - self.epsf.origin_x_px) * m
         a0y = (row0 - self.epsf.origin_y_px) * m
@@ -570,8 +573,8 @@ class ShiftFitter:
         prev_x = prev_y = 0.0
         n_iter = max(n_iter, 1)
         for it in range(n_iter):
-            g = self._design_one(a0x - sx * m, a0y - sy * m, h, w)  # [P, Px, Py, 1, d]
-            normal = np.dot(g.T if wts is None else g.T * wts, g).tolist()
+            g = self._design_one(one, a0x - sx * m, a0y - sy * m, h, w)  # [P, Px, Py, 1, d]
+            normal = (g.T if wts is None else g.T * wts).dot(g).tolist()
             inv = _inverse4(normal)
             b0, b1, b2, b3 = normal[0][4], normal[1][4], normal[2][4], normal[3][4]
             (i00, i01, i02, i03), (i10, i11, i12, i13), (i20, i21, i22, i23), i3 = inv
@@ -588,10 +591,10 @@ class ShiftFitter:
                 if ry * prev_y < -0.0625 * back * back:
                     ry = ry * back / (back + abs(ry) + 1e-300)
             sx, sy = sx + rx, sy + ry
-            resid = np.dot(g, np.array([-c0, -c0 * rx, -c0 * ry, -c3, 1.0]))  # d - model
+            resid = g.dot(np.array([-c0, -c0 * rx, -c0 * ry, -c3, 1.0]))  # d - model
             var_s = i11 if i11 >= i22 else i22
             if not weighted:
-                chi2 = float(np.dot(resid, resid))
+                chi2 = float(resid.dot(resid))
                 var_s *= chi2 / dof
             root = math.sqrt(var_s) if var_s >= 0.0 else math.nan
             sig = root / abs(c0) if c0 != 0.0 else (math.inf if root > 0 else math.nan)
@@ -607,7 +610,7 @@ class ShiftFitter:
                 # the expected value of a pixel is never below the background
                 wts = 1.0 / variance_fn(np.maximum(data - resid, c3))
         if weighted:
-            chi2 = float(np.dot(resid if wts is None else wts * resid, resid))
+            chi2 = float((resid if wts is None else wts * resid).dot(resid))
         scale = (1.0, 1.0, c0, c0)
         resid_var = 1.0 if weighted else chi2 / dof
         cov = [
