@@ -190,12 +190,13 @@ def test_single_window_and_scalar_offsets(reference):
     assert one.x_px[0] == pytest.approx(batch.x_px[2], abs=1e-9)
 
 
-@pytest.mark.parametrize("half_width", [None, 3.0, 2.5])
+@pytest.mark.parametrize("half_width, grid", [(None, 4), (3.0, 4), (2.5, 4), (4.0, 16)])
 @pytest.mark.parametrize("weighted", [False, True])
-def test_one_window_path_matches_the_batch(half_width, weighted):
+def test_one_window_path_matches_the_batch(half_width, grid, weighted):
     """Up to SMALL_BATCH windows are fitted one at a time (scalar fast path) and one window's
-    flags are set in Python floats: results and flags equal those of a larger batch."""
-    offs = -0.5 + np.arange(4) / 4
+    flags are set in Python floats: results and flags equal those of a larger batch (also on a
+    16x table with the Lanczos-4 kernel, as `epsf_model` tabulates it)."""
+    offs = -0.5 + np.arange(grid) / grid
     dx, dy = (a.ravel() for a in np.meshgrid(offs, offs))
     imgs = np.array([gauss_pixels(3 + a, 3 + b, 0, 0, 7, 7) for a, b in zip(dx, dy, strict=True)])
     ref = build_reference_epsf(imgs * 1e4, dx, dy, half_width=half_width)
