@@ -183,7 +183,8 @@ def _cholesky_inverse4(a, sqrt):
     """Inverse of a symmetric 4 x 4 matrix from its upper triangle ``a = (a00, a01, a02, a03,
     a11, a12, a13, a22, a23, a33)`` (floats, or arrays over a batch) by Cholesky ``L L^T``:
     the inverse's upper triangle in the same order, and the four pivots (all > 0 when the
-    matrix is numerically positive definite; ``sqrt`` gives NaN, not an error, for the others)."""
+    matrix is numerically positive definite; for the others `np.sqrt` gives NaN and
+    `math.sqrt` raises)."""
     a00, a01, a02, a03, a11, a12, a13, a22, a23, a33 = a
     p0 = a00
     l00 = sqrt(p0)
@@ -222,10 +223,6 @@ def _cholesky_inverse4(a, sqrt):
 _UPPER = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3), (3, 3)]
 
 
-def _sqrt_or_nan(v: float) -> float:
-    return math.sqrt(v) if v > 0 else math.nan
-
-
 def _inverse4(hess: list[list[float]]) -> list[list[float]]:
     """Inverse of the symmetric 4 x 4 normal matrix in the first four rows and columns of
     ``hess`` (nested lists) plus the batch fit's ridge (1e-12 of its [3, 3] element on the
@@ -234,11 +231,13 @@ def _inverse4(hess: list[list[float]]) -> list[list[float]]:
     (a00, a01, a02, a03, *_), (_, a11, a12, a13, *_), (_, _, a22, a23, *_), (*_, a33, _) = hess[:4]
     r = a33 * 1e-12
     a = (a00 + r, a01, a02, a03, a11 + r, a12, a13, a22 + r, a23, a33 + r)
-    (i00, i01, i02, i03, i11, i12, i13, i22, i23, i33), (p0, p1, p2, p3) = _cholesky_inverse4(
-        a, _sqrt_or_nan
-    )
+    try:  # a pivot <= 0 raises, a NaN one fails the test below
+        upper, (p0, p1, p2, p3) = _cholesky_inverse4(a, math.sqrt)
+    except (ValueError, ZeroDivisionError):
+        p0 = math.nan
     if not (p0 > 0 and p1 > 0 and p2 > 0 and p3 > 0):
         return np.linalg.inv(np.array(hess)[:4, :4] + r * _EYE4).tolist()
+    i00, i01, i02, i03, i11, i12, i13, i22, i23, i33 = upper
     return [[i00, i01, i02, i03], [i01, i11, i12, i13], [i02, i12, i22, i23], [i03, i13, i23, i33]]
 
 
