@@ -568,12 +568,12 @@ class ShiftFitter:
         a0y = (row0 - self.epsf.origin_y_px) * m
         weighted = variance_fn is not None
         dof = max(h * w - 4, 1)
-        wts = None  # the first step is unweighted
+        var = None  # pixel variances of the weights; the first step is unweighted
         prev_x = prev_y = 0.0
         n_iter = max(n_iter, 1)
         for it in range(n_iter):
             g = self._design_one(one, a0x - sx * m, a0y - sy * m, h, w)  # [P, Px, Py, 1, d]
-            normal = (g.T if wts is None else g.T * wts).dot(g).tolist()
+            normal = (g.T if var is None else g.T / var).dot(g).tolist()
             inv = _inverse4(normal)
             b0, b1, b2, b3 = normal[0][4], normal[1][4], normal[2][4], normal[3][4]
             (i00, i01, i02, i03), (i10, i11, i12, i13), (i20, i21, i22, i23), i3 = inv
@@ -600,16 +600,16 @@ class ShiftFitter:
             step = max(abs(rx), abs(ry))
             bound = STOP_SIGMA * sig
             done = bound == bound and step < max(tol_px * 1e-2, bound)
-            if weighted and wts is None:
+            if weighted and var is None:
                 done = False
             if done or it == n_iter - 1:
                 break
             prev_x, prev_y = rx, ry
             if weighted and it < REWEIGHT_STEPS:
                 # the expected value of a pixel is never below the background
-                wts = 1.0 / variance_fn(np.maximum(data - resid, c3))
+                var = variance_fn(np.maximum(data - resid, c3))
         if weighted:
-            chi2 = float((resid if wts is None else wts * resid).dot(resid))
+            chi2 = float((resid if var is None else resid / var).dot(resid))
         scale = (1.0, 1.0, c0, c0)
         resid_var = 1.0 if weighted else chi2 / dof
         cov = [
