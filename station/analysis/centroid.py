@@ -79,7 +79,8 @@ class Centroider:
         if n == 1 and saturation_adu is None and not strict:
             # one window, no saturation check: the same flags in Python floats (a sorted
             # window gives max and median at once)
-            s = np.sort(data, axis=None)
+            s = data.flatten()
+            s.sort()
             k = len(s)
             peak, med = float(s[-1]), 0.5 * float(s[(k - 1) // 2] + s[k // 2])
             x, y, c, r = float(result.x_px[0]), float(result.y_px[0]), float(c0[0]), float(r0[0])
