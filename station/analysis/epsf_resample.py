@@ -163,9 +163,10 @@ def solve_regularised(hess: np.ndarray, grad: np.ndarray | None) -> np.ndarray:
 
 STOP_SIGMA = 0.05  # a star stops when its step is below this fraction of its standard error
 REWEIGHT_STEPS = 3  # IRLS: weights from the model after each of the first steps, then held
-SMALL_BATCH = 4  # batches up to this size are fitted star by star (`ShiftFitter._fit_one`)
+SMALL_BATCH = 4  # batches up to this size are fitted star by star (`ShiftFitter.fit_one`)
 _EYE4 = np.eye(4)
-_COV_ORDER = np.array([0, 3, 1, 2])  # (c0, c1, c2, c3) -> (flux, background, sx, sy)
+_FLOAT_MAX = float(np.finfo(float).max)
+_COV_ORDER = (0, 3, 1, 2)  # (c0, c1, c2, c3) -> (flux, background, sx, sy)
 
 
 def _floats(value, n: int) -> list[float]:
@@ -182,7 +183,8 @@ def _cholesky_inverse4(a, sqrt):
     """Inverse of a symmetric 4 x 4 matrix from its upper triangle ``a = (a00, a01, a02, a03,
     a11, a12, a13, a22, a23, a33)`` (floats, or arrays over a batch) by Cholesky ``L L^T``:
     the inverse's upper triangle in the same order, and the four pivots (all > 0 when the
-    matrix is numerically positive definite; ``sqrt`` gives NaN, not an error, for the others)."""
+    matrix is numerically positive definite; for the others `np.sqrt` gives NaN and
+    `math.sqrt` raises)."""
     a00, a01, a02, a03, a11, a12, a13, a22, a23, a33 = a
     p0 = a00
     l00 = sqrt(p0)
@@ -221,20 +223,21 @@ def _cholesky_inverse4(a, sqrt):
 _UPPER = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3), (3, 3)]
 
 
-def _sqrt_or_nan(v: float) -> float:
-    return math.sqrt(v) if v > 0 else math.nan
-
-
-def _inverse4(hess: np.ndarray) -> list[list[float]]:
-    """Inverse of a symmetric 4 x 4 normal matrix plus the batch fit's ridge (1e-12 of its
-    [3, 3] element on the diagonal), by Cholesky in Python floats (a LAPACK call costs more for
-    one 4 x 4); `np.linalg.inv` when the matrix is not numerically positive definite."""
-    (a00, a01, a02, a03), (_, a11, a12, a13), (_, _, a22, a23), (_, _, _, a33) = hess.tolist()
+def _inverse4(hess: list[list[float]]) -> list[list[float]]:
+    """Inverse of the symmetric 4 x 4 normal matrix in the first four rows and columns of
+    ``hess`` (nested lists) plus the batch fit's ridge (1e-12 of its [3, 3] element on the
+    diagonal), by Cholesky in Python floats (a LAPACK call costs more for one 4 x 4);
+    `np.linalg.inv` when the matrix is not numerically positive definite."""
+    (a00, a01, a02, a03, *_), (_, a11, a12, a13, *_), (_, _, a22, a23, *_), (*_, a33, _) = hess[:4]
     r = a33 * 1e-12
     a = (a00 + r, a01, a02, a03, a11 + r, a12, a13, a22 + r, a23, a33 + r)
-    (i00, i01, i02, i03, i11, i12, i13, i22, i23, i33), piv = _cholesky_inverse4(a, _sqrt_or_nan)
-    if not all(p > 0 for p in piv):
-        return np.linalg.inv(hess + (hess[3, 3] * 1e-12) * _EYE4).tolist()
+    try:  # a pivot <= 0 raises, a NaN one fails the test below
+        upper, (p0, p1, p2, p3) = _cholesky_inverse4(a, math.sqrt)
+    except (ValueError, ZeroDivisionError):
+        p0 = math.nan
+    if not (p0 > 0 and p1 > 0 and p2 > 0 and p3 > 0):
+        return np.linalg.inv(np.array(hess)[:4, :4] + r * _EYE4).tolist()
+    i00, i01, i02, i03, i11, i12, i13, i22, i23, i33 = upper
     return [[i00, i01, i02, i03], [i01, i11, i12, i13], [i02, i12, i22, i23], [i03, i13, i23, i33]]
 
 
@@ -268,6 +271,31 @@ def _clipped_ratio(num: float, den: float) -> float:
     if r != r:
         return -0.5
     return min(max(r, -0.5), 0.5)
+
+
+def _lanczos_basis(taps: np.ndarray, half_width: float, m: int) -> np.ndarray:
+    """``basis [6, 4 T]`` such that ``(S Sw, S Cw, C Sw, C Cw, f, 1) @ basis = (Ns Nw, -m (Nc Nw
+    + Ns Ncw), 2 m Ns Nw, x)`` per tap ``q``, with ``x = f - q``, ``S, C = sin, cos(pi f)``,
+    ``Sw, Cw = sin, cos(pi f / a)``: then the Lanczos kernel is ``Ns Nw / x^2`` and its derivative
+    by the star ``(-m (Nc Nw + Ns Ncw) + 2 m Ns Nw / x) / x^2``. Here ``sinc = Ns / x``, ``win =
+    Nw / x``, ``cos(pi x) = Nc``, ``cos(pi x / a) = Ncw``; ``sin(pi (f - q)) = (-1)^q S`` and the
+    window's terms follow by angle addition, so the numerators are bilinear in (S, C) x (Sw, Cw)."""
+    t = len(taps)
+    hw = float(half_width)
+    sign_q = 1.0 - 2.0 * (np.abs(taps) % 2)
+    cq, sq = np.cos(np.pi * taps / hw), np.sin(np.pi * taps / hw)
+    e, s, c = sign_q * hw / np.pi**2, sign_q / np.pi, sign_q * hw / np.pi
+    zero = np.zeros(t)
+    return np.array(
+        [
+            [cq * e, -m * sq * s, 2 * m * cq * e, zero],
+            [-sq * e, -m * cq * s, -2 * m * sq * e, zero],
+            [zero, -m * cq * c, zero, zero],
+            [zero, m * sq * c, zero, zero],
+            [zero, zero, zero, zero + 1.0],
+            [zero, zero, zero, -taps],
+        ]
+    ).reshape(6, 4 * t)
 
 
 @dataclass(frozen=True)
@@ -305,8 +333,8 @@ class ShiftFitter:
         self._shapes: dict[tuple[int, int], tuple] = {}
 
     def _prepared(self, h: int, w: int) -> tuple:
-        """Per window shape: the expanded padded table, row offsets and base bounds (Lanczos), or
-        the square zero-padded table and the sliding kernel's samples (plain sinc)."""
+        """Per window shape: the expanded padded table, row offsets, base bounds and kernel basis
+        (Lanczos), or the square zero-padded table and the sliding kernel's samples (plain sinc)."""
         key = (h, w)
         if key in self._shapes:
             return self._shapes[key]
@@ -341,7 +369,9 @@ class ShiftFitter:
             offsets = (np.arange(h)[:, None] * m + np.arange(2 * r)[None, :]).ravel() * n_col
             lo = r - 1 - pad
             hi = np.array([cols, rows]) + pad - 1 - r - np.array([w - 1, h - 1]) * m
-            prep = (expanded, offsets, n_col, taps.astype(float), lo, hi, pad + 1 - r)
+            taps = taps.astype(float)
+            basis = _lanczos_basis(taps, self.epsf.half_width, m)
+            prep = (expanded, offsets, n_col, taps, lo, hi, pad + 1 - r, basis)
         self._shapes[key] = prep
         return prep
 
@@ -375,19 +405,22 @@ class ShiftFitter:
             out = np.matmul(ky @ padded, kx.transpose(0, 2, 1))  # [n, (a, r), (b, c)]
             g = out.reshape(n, 2, h, 2, w).transpose(0, 2, 4, 1, 3).reshape(n, h * w, 4)
         else:
-            expanded, offsets, n_col, taps, lo, hi, shift = prep
+            expanded, offsets, n_col, taps, lo, hi, shift, basis = prep
             hw = self.epsf.half_width
             base = np.floor(a)  # taps at floor(a) + q: x = a - floor(a) - q
             frac = np.maximum(a - base, 1e-9)
-            x = frac[:, :, None] - taps  # [n, 2, T], exact near 0
-            z = np.exp(x * (1j * np.pi))
-            zw = np.exp(x * (1j * np.pi / hw))
+            ang = np.pi * frac
+            s, c = np.sin(ang), np.cos(ang)
+            ang /= hw
+            sw, cw = np.sin(ang), np.cos(ang)
+            coef = np.stack([s * sw, s * cw, c * sw, c * cw, frac, np.ones_like(frac)], axis=-1)
+            num = (coef @ basis).reshape(n, 2, 4, -1)  # star, axis, (numerators, x), tap
+            x = num[:, :, 3]
             inv = 1.0 / x
-            sinc = z.imag * inv * (1.0 / np.pi)
-            win = zw.imag * inv * (hw / np.pi)
+            inv2 = inv * inv
             ker = np.empty((n, 2, 2, len(taps)))  # axis, (w, dw/dstar), tap
-            ker[:, :, 0] = sinc * win
-            ker[:, :, 1] = ((z.real - sinc) * win + sinc * (zw.real - win)) * inv * -self.m
+            ker[:, :, 0] = num[:, :, 0] * inv2
+            ker[:, :, 1] = (num[:, :, 1] + num[:, :, 2] * inv) * inv2
             if hw != math.ceil(hw):
                 ker *= (np.abs(x) < hw)[:, :, None]
             b = np.minimum(np.maximum(base, lo), hi).astype(np.intp) + shift
@@ -400,137 +433,154 @@ class ShiftFitter:
         return g
 
     def _prepared_one(self, h: int, w: int) -> tuple:
-        """Per window shape, for one window at a time: the batch constants plus flat index
-        arrays that gather the kernel rows and lay the model out as ``G [h*w, 4]``, and the
-        buffers they fill (overwritten by every call)."""
+        """Per window shape, for one window at a time: the batch constants, the basis that gives
+        both axes' kernel numerators and offsets from a few per-axis scalars in one product, and
+        the buffers the model is computed in (``buf``: the model values, then 1, then the
+        window) with the flat indices ``gidx`` that lay it out as ``[P, dP/dsx, dP/dsy, 1, d]``
+        per pixel (overwritten by every call)."""
         key = (h, w, 1)
         if key in self._shapes:
             return self._shapes[key]
         prep = self._prepared(h, w)
+        m = self.m
         r_, c_ = np.arange(h)[:, None], np.arange(w)[None, :]
+        buf = np.empty(5 * h * w + 1)
+        buf[4 * h * w] = 1.0
         if self.epsf.half_width is None:
             padded, j, sign_j, lead = prep
             size, n_j = padded.shape[0], len(j)
             k = np.arange(size)
-            # kappa flat over (axis x/y, kind w/dw, sample): K[kind, c, k] = kappa[lead + k - c m]
-            rows_y = [(2 + kind) * n_j + lead + k - r * self.m for kind in (0, 1) for r in range(h)]
-            rows_x = [kind * n_j + lead + k - c * self.m for kind in (0, 1) for c in range(w)]
-            # out [(a, r), (b, c)] flat, then the constant 1 at the end
-            pos = [(a * h + r_) * 2 * w + b * w + c_ for a, b in ((0, 0), (0, 1), (1, 0))]
-            kap = np.empty((2, 2, n_j))
-            extra = (np.array(rows_y), np.array(rows_x), kap)
-        else:
-            taps = prep[3]
-            t = len(taps)
-            hw = float(self.epsf.half_width)
-            # sin(pi (f - q)) = (-1)^q sin(pi f); sin(pi (f - q) / a) by angle addition
-            sign_q = 1.0 - 2.0 * (np.abs(taps) % 2)
-            cq, sq = np.cos(np.pi * taps / hw), np.sin(np.pi * taps / hw)
-            zero = np.zeros(t)
-            # numerators (sinc, cos, win, cos_win) from (S/pi, C, Sw a/pi, Cw a/pi, Cw, Sw)
+            # (S/pi, -m C, a, 1) @ basis = (sin, -m cos) numerators and x = a - j, per axis
+            zero = np.zeros(n_j)
             basis = np.array(
                 [
-                    [sign_q, zero, zero, zero],
-                    [zero, sign_q, zero, zero],
-                    [zero, zero, cq, zero],
-                    [zero, zero, -sq, zero],
-                    [zero, zero, zero, cq],
-                    [zero, zero, zero, sq],
+                    [sign_j, zero, zero],
+                    [zero, sign_j, zero],
+                    [zero, zero, zero + 1.0],
+                    [zero, zero, -j],
                 ]
-            ).reshape(6, 4 * t)
+            ).reshape(4, 3 * n_j)
+            kap = np.empty((2, 2, n_j))  # kind (w, dw/dstar), axis, sample
+            # kappa flat over (kind, axis, sample): K[kind, c, k] = kappa[lead + k - c m]
+            rows_y = [(2 * kind + 1) * n_j + lead + k - r * m for kind in (0, 1) for r in range(h)]
+            rows_x = [2 * kind * n_j + lead + k - c * m for kind in (0, 1) for c in range(w)]
+            # out [(a, r), (b, c)] flat
+            pos = [(a * h + r_) * 2 * w + b * w + c_ for a, b in ((0, 0), (0, 1), (1, 0))]
+            out = buf[: 4 * h * w].reshape(2 * h, 2 * w)
+            extra = (basis, kap, kap.ravel(), np.array(rows_y), np.array(rows_x), out)
+        else:
+            t = len(prep[3])
+            ker = np.empty((2, 2, t))  # axis, kind (w, dw/dstar), tap
+            # ky [(a, r), l]: row r holds the y kernel (a: w, dw) at table rows l = r m + i of
+            # the window's span, written through `band`
+            span = (h - 1) * m + t
+            ky = np.zeros((2 * h, span))
+            s0, s1 = ky.strides
+            band = np.lib.stride_tricks.as_strided(
+                ky, shape=(2, h, t), strides=(h * s0, s0 + m * s1, s1)
+            )
             # t2 [(a, r, c), b] flat
             pos = [((a * h + r_) * w + c_) * 2 + b for a, b in ((0, 0), (0, 1), (1, 0))]
-            extra = (basis, np.empty((2, 2, t)))
-        gidx = np.stack([p.ravel() for p in pos] + [np.full(h * w, 4 * h * w)], axis=1)
-        buf = np.empty(4 * h * w + 1)
-        buf[-1] = 1.0
+            out = buf[: 4 * h * w].reshape(2 * h * w, 2)
+            hi = tuple(int(v) for v in prep[5])
+            hw = float(self.epsf.half_width)
+            masked = hw != math.ceil(hw)  # taps beyond the half-width are zeroed
+            extra = (ker, ker[1, :, None], ker[0].T, ky, band, span, hi, out, hw, masked)
+        ones = np.full(h * w, 4 * h * w)
+        data = 4 * h * w + 1 + np.arange(h * w)
+        gidx = np.stack([p.ravel() for p in pos] + [ones, data], axis=1)
         one = (prep, extra, gidx, buf)
         self._shapes[key] = one
         return one
 
-    def _design_one(self, ax: float, ay: float, h: int, w: int) -> np.ndarray:
-        """`design` for one window: ``G [h*w, 4]`` at ``(ax, ay)`` (table samples)."""
-        prep, extra, gidx, buf = self._prepared_one(h, w)
+    def _design_one(self, one: tuple, ax: float, ay: float, h: int, w: int) -> np.ndarray:
+        """`design` for one window at ``(ax, ay)`` (table samples), with the window as a fifth
+        column: ``[h*w, 5]`` (the window is the one last put in the buffer by `fit_one`);
+        ``one`` is `_prepared_one` of the window's shape."""
+        prep, extra, gidx, buf = one
         m = self.m
         if self.epsf.half_width is None:
-            padded, j, sign_j, _ = prep
-            rows_y, rows_x, kap = extra
+            padded = prep[0]
+            basis, kap, flat, rows_y, rows_x, out = extra
             ix, iy = round(ax), round(ay)
+            if abs(ax - ix) < 1e-9:
+                ax = ix + 1e-9
+            if abs(ay - iy) < 1e-9:
+                ay = iy + 1e-9
             fx, fy = ax - ix, ay - iy
-            fx = 1e-9 if abs(fx) < 1e-9 else fx
-            fy = 1e-9 if abs(fy) < 1e-9 else fy
             px, py = 1.0 - 2.0 * (ix % 2), 1.0 - 2.0 * (iy % 2)
+            sx_, cx_ = math.sin(math.pi * fx) * px, math.cos(math.pi * fx) * px
+            sy_, cy_ = math.sin(math.pi * fy) * py, math.cos(math.pi * fy) * py
             coef = np.array(
-                [
-                    [fx, ix, math.sin(math.pi * fx) * px, math.cos(math.pi * fx) * px],
-                    [fy, iy, math.sin(math.pi * fy) * py, math.cos(math.pi * fy) * py],
-                ]
+                [[sx_ / math.pi, -m * cx_, ax, 1.0], [sy_ / math.pi, -m * cy_, ay, 1.0]]
             )
-            inv = 1.0 / (coef[:, :1] - (j - coef[:, 1:2]))
-            np.multiply(coef[:, 2:3] * sign_j, inv, out=kap[:, 0])
-            kap[:, 0] *= 1.0 / math.pi
-            np.subtract(coef[:, 3:] * sign_j, kap[:, 0], out=kap[:, 1])
-            kap[:, 1] *= inv
-            kap[:, 1] *= -m
-            flat = kap.ravel()
-            np.dot(np.dot(flat[rows_y], padded), flat[rows_x].T, out=buf[:-1].reshape(2 * h, -1))
+            num = coef.dot(basis).reshape(2, 3, -1)  # axis, (sin, -m cos, x), sample
+            inv = 1.0 / num[:, 2]
+            np.multiply(num[:, 0], inv, out=kap[0])  # w
+            d = kap[0] * m
+            d += num[:, 1]
+            np.multiply(d, inv, out=kap[1])  # dw / dstar = -m (cos - w) / x
+            flat[rows_y].dot(padded).dot(flat[rows_x].T, out=out)
         else:
-            expanded, offsets, n_col, taps, lo, hi, shift = prep
-            basis, ker = extra
-            hw = float(self.epsf.half_width)
+            expanded, _, n_col, taps, lo, _, shift, basis = prep
+            ker, ker_y, ker_x, ky, band, span, hi, out, hw, masked = extra
             bx, by = math.floor(ax), math.floor(ay)
             fx, fy = max(ax - bx, 1e-9), max(ay - by, 1e-9)
             sx_, cx_ = math.sin(math.pi * fx), math.cos(math.pi * fx)
             sy_, cy_ = math.sin(math.pi * fy), math.cos(math.pi * fy)
             swx, cwx = math.sin(math.pi * fx / hw), math.cos(math.pi * fx / hw)
             swy, cwy = math.sin(math.pi * fy / hw), math.cos(math.pi * fy / hw)
-            k = hw / math.pi
             coef = np.array(
                 [
-                    [fx, sx_ / math.pi, cx_, swx * k, cwx * k, cwx, swx],
-                    [fy, sy_ / math.pi, cy_, swy * k, cwy * k, cwy, swy],
+                    [sx_ * swx, sx_ * cwx, cx_ * swx, cx_ * cwx, fx, 1.0],
+                    [sy_ * swy, sy_ * cwy, cy_ * swy, cy_ * cwy, fy, 1.0],
                 ]
             )
-            t = len(taps)
-            x = coef[:, :1] - taps
+            num = coef.dot(basis).reshape(2, 4, -1)  # axis, (numerators, x), tap
+            x = num[:, 3]
             inv = 1.0 / x
-            num = np.dot(coef[:, 1:], basis).reshape(2, 4, t)  # sinc, cos, win, cos_win numerators
-            sw = num[:, ::2] * inv[:, None]  # sinc, win
-            sinc, win = sw[:, 0], sw[:, 1]
-            np.multiply(sinc, win, out=ker[:, 0])
-            d = (num[:, 1] - sinc) * win
-            d += sinc * (num[:, 3] - win)
-            d *= inv
-            np.multiply(d, -m, out=ker[:, 1])
-            if hw != math.ceil(hw):
+            num[:, 1] += num[:, 2] * inv
+            inv *= inv
+            np.multiply(num[:, :2], inv[:, None], out=ker)  # axis, (w, dw/dstar), tap
+            if masked:
                 ker *= (np.abs(x) < hw)[:, None]
-            bx = min(max(bx, lo), int(hi[0])) + shift
-            by = min(max(by, lo), int(hi[1])) + shift
-            block = expanded[by * n_col + bx + offsets]  # [h * T, w * T]
-            t1 = np.dot(ker[1], block.reshape(h, t, w * t))  # [a, r, (c, i)]
-            np.dot(t1.reshape(2 * h * w, t), ker[0].T, out=buf[:-1].reshape(2 * h * w, 2))
-        return buf[gidx]
+            band[...] = ker_y
+            bx = min(max(bx, lo), hi[0]) + shift
+            by = min(max(by, lo), hi[1]) + shift
+            start = by * n_col + bx
+            rows = expanded[start : start + span * n_col : n_col]  # [span, (c, i)], a view
+            t1 = ky.dot(rows)  # [(a, r), (c, i)]
+            t1.reshape(2 * h * w, len(taps)).dot(ker_x, out=out)
+        return buf.take(gidx)
 
-    def _fit_one(self, d, col0, row0, sx, sy, variance_fn, n_iter, tol_px) -> tuple:
-        """`_fit_chunk` for one window ``d [h, w]``, its scalar parts in Python floats: the same
+    def fit_one(
+        self, d, col0, row0, sx, sy, variance_fn=None, n_iter: int = 10, tol_px: float = 1e-4
+    ) -> tuple:
+        """`fit` of one window ``d [h, w]``, its scalar parts in Python floats: the same
         steps, stops and results as the batch (to rounding). Returns ``(sx, sy, flux,
-        background, chi2, converged, iterations)`` as floats and ``cov [4, 4]``."""
+        background, chi2, converged, iterations)`` as floats and ``cov [4, 4]`` as lists."""
         h, w = d.shape
-        d = d.ravel()
         m = self.m
+        one = self._prepared_one(h, w)
+        data = one[3][4 * h * w + 1 :]  # the design's fifth column
+        data[:] = d.ravel()
         a0x = (col0 - self.epsf.origin_x_px) * m
         a0y = (row0 - self.epsf.origin_y_px) * m
         weighted = variance_fn is not None
         dof = max(h * w - 4, 1)
-        wts = None  # the first step is unweighted
+        var = None  # pixel variances of the weights; the first step is unweighted
         prev_x = prev_y = 0.0
         n_iter = max(n_iter, 1)
         for it in range(n_iter):
-            g = self._design_one(a0x - sx * m, a0y - sy * m, h, w)
-            gwt = g.T if wts is None else g.T * wts
-            inv = _inverse4(np.dot(gwt, g))  # np.dot: less overhead than @ for one window
-            b0, b1, b2, b3 = np.dot(gwt, d).tolist()
-            c0, c1, c2, c3 = (i0 * b0 + i1 * b1 + i2 * b2 + i3 * b3 for i0, i1, i2, i3 in inv)
+            g = self._design_one(one, a0x - sx * m, a0y - sy * m, h, w)  # [P, Px, Py, 1, d]
+            normal = (g.T if var is None else g.T / var).dot(g).tolist()
+            inv = _inverse4(normal)
+            b0, b1, b2, b3 = normal[0][4], normal[1][4], normal[2][4], normal[3][4]
+            (i00, i01, i02, i03), (i10, i11, i12, i13), (i20, i21, i22, i23), i3 = inv
+            c0 = i00 * b0 + i01 * b1 + i02 * b2 + i03 * b3
+            c1 = i10 * b0 + i11 * b1 + i12 * b2 + i13 * b3
+            c2 = i20 * b0 + i21 * b1 + i22 * b2 + i23 * b3
+            c3 = i3[0] * b0 + i3[1] * b1 + i3[2] * b2 + i3[3] * b3
             rx, ry = _clipped_ratio(c1, c0), _clipped_ratio(c2, c0)
             if it:
                 back = abs(prev_x)
@@ -540,31 +590,33 @@ class ShiftFitter:
                 if ry * prev_y < -0.0625 * back * back:
                     ry = ry * back / (back + abs(ry) + 1e-300)
             sx, sy = sx + rx, sy + ry
-            model = np.dot(g, np.array([c0, c0 * rx, c0 * ry, c3]))
-            resid = d - model
-            chi2 = float(np.dot(resid if wts is None else wts * resid, resid))
-            v11, v22 = inv[1][1], inv[2][2]
-            var_s = v11 if v11 >= v22 else v22
+            resid = g.dot(np.array([-c0, -c0 * rx, -c0 * ry, -c3, 1.0]))  # d - model
+            var_s = i11 if i11 >= i22 else i22
             if not weighted:
+                chi2 = float(resid.dot(resid))
                 var_s *= chi2 / dof
             root = math.sqrt(var_s) if var_s >= 0.0 else math.nan
             sig = root / abs(c0) if c0 != 0.0 else (math.inf if root > 0 else math.nan)
             step = max(abs(rx), abs(ry))
             bound = STOP_SIGMA * sig
             done = bound == bound and step < max(tol_px * 1e-2, bound)
-            if weighted and wts is None:
+            if weighted and var is None:
                 done = False
             if done or it == n_iter - 1:
                 break
             prev_x, prev_y = rx, ry
             if weighted and it < REWEIGHT_STEPS:
                 # the expected value of a pixel is never below the background
-                wts = 1.0 / variance_fn(np.maximum(model, c3))
-        scale = np.array([1.0, 1.0, c0, c0])
-        cov = np.array(inv)[_COV_ORDER][:, _COV_ORDER] / (scale[:, None] * scale)
-        if not weighted:
-            cov *= chi2 / dof
-        sig0 = 0.0 if sig != sig else min(sig, np.finfo(float).max)
+                var = variance_fn(np.maximum(data - resid, c3))
+        if weighted:
+            chi2 = float((resid if var is None else resid / var).dot(resid))
+        scale = (1.0, 1.0, c0, c0)
+        resid_var = 1.0 if weighted else chi2 / dof
+        cov = [
+            [inv[i][j] / (scale[a] * scale[b]) * resid_var for b, j in enumerate(_COV_ORDER)]
+            for a, i in enumerate(_COV_ORDER)
+        ]
+        sig0 = 0.0 if sig != sig else min(sig, _FLOAT_MAX)
         converged = step < max(tol_px, 0.1 * sig0)
         return (sx, sy, c0, c3, chi2, float(converged), float(it + 1)), cov
 
@@ -602,10 +654,10 @@ class ShiftFitter:
         if n <= SMALL_BATCH:
             args = zip(*(_floats(v, n) for v in (col0, row0, sx0, sy0)), strict=True)
             one = [
-                self._fit_one(data[i], *a, variance_fn, n_iter, tol_px) for i, a in enumerate(args)
+                self.fit_one(data[i], *a, variance_fn, n_iter, tol_px) for i, a in enumerate(args)
             ]
             table = np.array([row for row, _ in one])  # sx, sy, flux, bg, chi2, conv, iter
-            cov = one[0][1][None] if n == 1 else np.array([c for _, c in one])
+            cov = np.array([c for _, c in one])
             t = table.T
             return ShiftFit(t[0], t[1], t[2], t[3], cov, t[4], t[5] > 0, t[6].astype(int))
         c0 = np.broadcast_to(np.asarray(col0, float), (n,))
