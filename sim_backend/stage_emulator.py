@@ -15,6 +15,8 @@ Units: X, Y, Z in mm, U, V, W in degrees, velocities in mm/s and deg/s.
 
 from __future__ import annotations
 
+from typing import Any
+
 from sim_backend.clock import SimClock
 from sim_backend.gcs_interpreter import REPLY_FAULTS, GcsInterpreter
 from sim_backend.stage_motion import AXES, StageMotion
@@ -33,32 +35,12 @@ class StageEmulator:
         self,
         clock: SimClock,
         limits: dict[str, tuple[float, float]],
-        velocity_mm_s: float = 5.0,
-        velocity_deg_s: float = 2.0,
-        settle_s: float = 0.05,
-        resolution_mm: float = 1e-5,
-        resolution_deg: float = 1e-6,
-        accuracy_mm: float = 6e-5,
-        accuracy_deg: float = 6e-5,
-        seed: int = 0,
         idn: str = "(c)2026 Physik Instrumente (PI) GmbH & Co. KG, C-887 (simulated), 0, 1.0",
-        reference_s: float = 1.0,
-        max_velocity_mm_s: float = 25.0,
+        **motion: Any,
     ) -> None:
-        self.motion = StageMotion(
-            clock,
-            limits,
-            velocity_mm_s=velocity_mm_s,
-            velocity_deg_s=velocity_deg_s,
-            settle_s=settle_s,
-            resolution_mm=resolution_mm,
-            resolution_deg=resolution_deg,
-            accuracy_mm=accuracy_mm,
-            accuracy_deg=accuracy_deg,
-            seed=seed,
-            reference_s=reference_s,
-            max_velocity_mm_s=max_velocity_mm_s,
-        )
+        """`motion`: `StageMotion`'s keyword arguments (velocities, settle, resolution,
+        accuracy, seed, referencing time); `idn`: the controller's *IDN? reply."""
+        self.motion = StageMotion(clock, limits, **motion)
         self.gcs = GcsInterpreter(self.motion, idn)
         self._lock = self.gcs.lock
         self._server = StreamServer(self.gcs.feed, name="gcs-stage-emulator", pty_name="ttyGCS")
