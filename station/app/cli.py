@@ -251,6 +251,40 @@ def _parse_params(pairs: tuple[str, ...]) -> dict[str, str]:
     return values
 
 
+def _directory_options(kind: str, default_out: Path, resume_help: str):
+    """The --out, --name and --resume options of a command that makes a `kind` directory."""
+
+    def decorate(command):
+        for option in reversed(
+            (
+                click.option(
+                    "--out",
+                    "out_dir",
+                    type=click.Path(path_type=Path),
+                    default=default_out,
+                    show_default=True,
+                    help=f"folder the {kind} directory is made in",
+                ),
+                click.option(
+                    "--name",
+                    default=None,
+                    help=f"{kind} directory name (default: time + procedure)",
+                ),
+                click.option(
+                    "--resume",
+                    "resume_dir",
+                    type=click.Path(path_type=Path),
+                    default=None,
+                    help=resume_help,
+                ),
+            )
+        ):
+            command = option(command)
+        return command
+
+    return decorate
+
+
 @main.command("run")
 @click.argument("procedure")
 @click.option(
@@ -259,22 +293,7 @@ def _parse_params(pairs: tuple[str, ...]) -> dict[str, str]:
     type=click.Path(path_type=Path),
     help="bench config (not needed with --resume)",
 )
-@click.option(
-    "--out",
-    "out_dir",
-    type=click.Path(path_type=Path),
-    default=Path("runs"),
-    show_default=True,
-    help="folder the run directory is made in",
-)
-@click.option("--name", default=None, help="run directory name (default: time + procedure)")
-@click.option(
-    "--resume",
-    "resume_dir",
-    type=click.Path(path_type=Path),
-    default=None,
-    help="continue this run after its last checkpoint",
-)
+@_directory_options("run", Path("runs"), "continue this run after its last checkpoint")
 @click.option("--dry-run", is_flag=True, help="check the plan (limits, frames, duration) only")
 @click.option("--reference", default=None, help="reference-psf run to use (scurve, distortion)")
 @click.option("-p", "--param", "params", multiple=True, help="procedure parameter KEY=VALUE")
@@ -525,22 +544,7 @@ def import_frames(
 @click.argument("procedure", required=False)
 @click.option("--config", "config_file", type=click.Path(path_type=Path), help="bench config")
 @click.option("--trials", type=click.IntRange(1, 100000), default=None, help="number of trials")
-@click.option(
-    "--out",
-    "out_dir",
-    type=click.Path(path_type=Path),
-    default=Path("studies"),
-    show_default=True,
-    help="folder the study directory is made in",
-)
-@click.option("--name", default=None, help="study directory name (default: time + procedure)")
-@click.option(
-    "--resume",
-    "resume_dir",
-    type=click.Path(path_type=Path),
-    default=None,
-    help="finish the missing trials of this study",
-)
+@_directory_options("study", Path("studies"), "finish the missing trials of this study")
 @click.option("--scheduler", default=None, help="Dask scheduler tcp://HOST:PORT (default: local)")
 @click.option("--workers", type=click.IntRange(1, 256), default=2, show_default=True)
 @click.option("--seed", "base_seed", type=int, default=None, help="base seed (default: [sim] seed)")
