@@ -131,19 +131,27 @@ def perturbed_config(config_data: dict[str, Any], base_seed: int, k: int) -> tup
     return data, record
 
 
+def _scratch_folder() -> str | None:
+    """Where a trial's run is made: a trial run is scratch (only its record is kept), so an
+    in-memory file system (/dev/shm) where the OS has one, which makes the run files' fsyncs
+    free; else the default temporary folder."""
+    shm = Path("/dev/shm")
+    return str(shm) if shm.is_dir() and os.access(shm, os.W_OK) else None
+
+
 def run_trial(spec: dict[str, Any], k: int) -> dict[str, Any]:
     """One trial, on a worker: run the procedure on its replica, return the scored quantities.
 
     Never raises for a failing trial: the record then has ``status = "failed"`` and the error.
-    The run directory is made in a temporary folder and removed unless ``spec["keep_runs"]``
-    names a folder to keep it in.
+    The run directory is made in a scratch folder (`_scratch_folder`) and removed unless
+    ``spec["keep_runs"]`` names a folder to keep it in.
     """
     from station.app.runner import run_single  # noqa: PLC0415  (workers import lazily)
 
     started = time.monotonic()
     record: dict[str, Any] = {"trial": int(k), "worker_pid": os.getpid()}
     data, record["perturbation"] = perturbed_config(spec["config"], spec["base_seed"], k)
-    tmp = Path(tempfile.mkdtemp(prefix=f"study-trial-{k:06d}-"))
+    tmp = Path(tempfile.mkdtemp(prefix=f"study-trial-{k:06d}-", dir=_scratch_folder()))
     try:
         config = load_config_dict(data, f"study trial {k}")
         run_dir = run_single(
