@@ -9,8 +9,13 @@ Two parts, each optional:
 - ``--speedup N``: the same study of N trials with 1 worker and with 2 workers, wall time of
   each, and the ratio (target >= 1.7 on this 2-core machine).
 
-Run on an idle machine: ``.venv/bin/python bench/study_coverage.py --trials 400`` and
-``.venv/bin/python bench/study_coverage.py --trials 0 --speedup 16``.
+Run on an idle machine: ``.venv/bin/python bench/study_coverage.py --trials 400 -p model=brown``
+and ``.venv/bin/python bench/study_coverage.py --trials 0 --speedup 16``.
+
+``-p model=brown`` states the camera model (the bench's lens is of the Brown family): the stated
+u is then the fit's and the stated specifications' (the model-selection spread is reported, not
+counted; docs/results.md). Without it the model is selected per trial and u includes the
+model-selection contribution (docs/study.md gives both figures).
 """
 
 from __future__ import annotations
