@@ -96,7 +96,12 @@ def _distortion_for(name: str, norm_mm: float, tilt_terms: bool, options: dict):
     if name in ("brown", "partition"):
         return BrownDistortion(fit_p3=bool(options.get("fit_p3", True)))
     if name == "polynomial":
-        return PolynomialDistortion(int(options.get("order", 3)), norm_mm, tilt_terms)
+        return PolynomialDistortion(
+            int(options.get("order", 3)),
+            norm_mm,
+            tilt_terms,
+            int(options.get("radial_order", 0)),
+        )
     if name == "zernike":
         return ZernikeDistortion(
             norm_mm, int(options.get("n_max", 7)), int(options.get("m_max", 3)), tilt_terms
@@ -458,9 +463,11 @@ def fit_camera_model(
     rotation method) instead of fitting it. `pixel_sigma_px`: known centroid noise per
     coordinate; without it the covariance is scaled by the residual variance.
     `mounting_prior`: an externally measured misalignment and its uncertainty, added as three
-    prior rows (weighted by the pixel scatter of the fit without them when `pixel_sigma_px` is
-    not given, so that the prior keeps its stated sigma under the residual-variance scaling).
-    Options: brown/partition ``fit_p3`` (True); polynomial ``order`` (3); zernike ``n_max`` (7),
+    prior rows (weighted by the pixel scatter of a first fit with provisional prior rows when
+    `pixel_sigma_px` is not given, so that the prior keeps its stated sigma under the
+    residual-variance scaling).
+    Options: brown/partition ``fit_p3`` (True); polynomial ``order`` (3), ``radial_order`` (0:
+    none; 5: adds the radial field ``(x, y) r^4``, see `PolynomialDistortion`); zernike ``n_max`` (7),
     ``m_max`` (3); partition ``grid`` (4), ``merge_tol_px`` (0.05), ``min_points`` (12),
     ``iterations`` (3: backfitting rounds of global brown fit and regional corrections; the
     regional covariances are conditional on the global model). With ``fit_p3`` the brown p3 is
@@ -496,14 +503,20 @@ def fit_camera_model(
             prior_deg = (0.0,) * 3 if mounting_prior is None else mounting_prior.attitude_deg
             theta0 += np.radians(prior_deg).tolist()
         theta0 += [0.0] * distortion.n_params
-        theta = _solve_lm(problem, np.array(theta0), name, focal_guess_mm)
         n_rows = 2 * len(s_nom)
         if mounting_prior is not None:
-            resid = problem.residuals(theta)
+            # provisional prior rows as if the pixel scatter were 1 (px, or the given sigma):
+            # without them the first solve is degenerate along pp against mounting against the
+            # tilt-like fields and may not converge (polynomial4, zernike)
+            m_prior_rad = np.radians(np.asarray(mounting_prior.attitude_deg))
+            sigma_rad = np.radians(mounting_prior.sigma_arcsec * ARCSEC_DEG)
+            problem.prior = (m_prior_rad, 1.0 / sigma_rad)
+        theta = _solve_lm(problem, np.array(theta0), name, focal_guess_mm)
+        if mounting_prior is not None:
+            resid = problem.residuals(theta)[:n_rows]
             scatter = np.sqrt(resid @ resid / max(n_rows - len(theta), 1))
             scatter = 1.0 if pixel_sigma_px is not None else scatter
-            weight = scatter / np.radians(mounting_prior.sigma_arcsec * ARCSEC_DEG)
-            problem.prior = (np.radians(np.asarray(mounting_prior.attitude_deg)), weight)
+            problem.prior = (m_prior_rad, scatter / sigma_rad)
             theta = _solve_lm(problem, theta, name, focal_guess_mm)
         jac = problem.jacobian(theta)
         pixel_resid = problem.residuals(theta)[:n_rows]
@@ -702,8 +715,8 @@ class ModelScore:
 
 @dataclass(frozen=True)
 class ModelSelection:
-    """Held-out scores of every candidate that could be fitted and the pick (lowest held-out
-    RMS); `dropped`: ``{label: reason}`` of the candidates that could not."""
+    """Held-out scores of every candidate that could be fitted and the pick (`select_model`);
+    `dropped`: ``{label: reason}`` of the candidates that could not."""
 
     scores: list[ModelScore]
     best_label: str
@@ -756,6 +769,7 @@ DEFAULT_CANDIDATES: tuple[tuple[str, str, dict[str, Any]], ...] = (
     ("pinhole", "pinhole", {}),
     ("brown", "brown", {}),
     ("polynomial3", "polynomial", {"order": 3}),
+    ("polynomial3r5", "polynomial", {"order": 3, "radial_order": 5}),
     ("polynomial4", "polynomial", {"order": 4}),
     ("polynomial5", "polynomial", {"order": 5}),
     ("zernike", "zernike", {}),
@@ -777,7 +791,8 @@ def select_model(
     fit_misalignment: bool = True,
     mounting_prior: MountingPrior | None = None,
 ) -> ModelSelection:
-    """K-fold cross-validation of camera models; the pick has the lowest held-out RMS.
+    """K-fold cross-validation of camera models; the pick has the lowest held-out RMS, or is that
+    model plus higher radial terms if they tie (`_with_radial_terms`).
 
     `candidates`: (label, model name, options) triples. Folds are a random split keyed by `seed`;
     the held-out RMS is per coordinate over all points, each predicted by the fit without its fold.
@@ -846,8 +861,30 @@ def select_model(
     if not scores:
         reasons = "; ".join(f"{label}: {reason}" for label, reason in dropped.items())
         raise AnalysisError(f"no camera model could be fitted ({reasons}).")
-    best = min(scores, key=lambda s: s.heldout_rms_px)
+    best = _with_radial_terms(min(scores, key=lambda s: s.heldout_rms_px), scores)
     return ModelSelection(scores, best.label, dropped)
+
+
+def _with_radial_terms(best: ModelScore, scores: list[ModelScore]) -> ModelScore:
+    """`best`, or the candidate that is `best` plus higher radial fields (same model and options
+    but a larger ``radial_order``; the largest such) if its held-out RMS ties with it (within
+    `EQUALLY_GOOD_SIGMAS` of `ModelScore.heldout_sigma_px`). The hold-out cannot tell them apart
+    when the missing radial term is small, yet the focal length takes it (-0.55 um for the
+    f-theta term on sim-lens-ftheta, docs/results.md): the richer model keeps f unbiased."""
+    limit = best.heldout_rms_px + EQUALLY_GOOD_SIGMAS * best.heldout_sigma_px
+
+    def base(score: ModelScore) -> dict[str, Any]:
+        return {k: v for k, v in score.options.items() if k != "radial_order"}
+
+    richer = [
+        s
+        for s in scores
+        if s.name == best.name
+        and base(s) == base(best)
+        and s.options.get("radial_order", 0) > best.options.get("radial_order", 0)
+        and s.heldout_rms_px <= limit
+    ]
+    return max(richer, key=lambda s: s.options["radial_order"], default=best)
 
 
 def fit_selected_model(

@@ -27,7 +27,7 @@ decentring terms (as in eq. 8): expect principal-point standard errors of pixels
 from __future__ import annotations
 
 from dataclasses import dataclass
-from math import factorial
+from math import comb, factorial
 
 import numpy as np
 
@@ -166,9 +166,12 @@ def _field(exponents, terms_u: dict, terms_v: dict) -> np.ndarray:
     return out
 
 
-def _allowed_fields(order: int, with_tilt_terms: bool) -> tuple[list, list[np.ndarray], list[str]]:
-    """Polynomial fields up to `order` kept by the gauge described in the module docstring."""
-    exps = _monomials(order)
+def _allowed_fields(
+    order: int, with_tilt_terms: bool, radial_order: int = 0
+) -> tuple[list, list[np.ndarray], list[str]]:
+    """Polynomial fields up to `order` kept by the gauge described in the module docstring, plus
+    the radial fields ``(x, y) r^(k - 1)`` of odd order k in (`order`, `radial_order`]."""
+    exps = _monomials(max(order, radial_order))
     fields = [
         _field(exps, {(1, 0): 1.0}, {(0, 1): -1.0}),  # aspect (x, -y)
         _field(exps, {(0, 1): 1.0}, {(1, 0): 1.0}),  # shear (y, x)
@@ -185,11 +188,23 @@ def _allowed_fields(order: int, with_tilt_terms: bool) -> tuple[list, list[np.nd
         ]
         names += ["q_tilt_v", "q_tilt_u"]
     for a, b in exps:
-        if a + b >= 3:
+        if 3 <= a + b <= order:
             fields.append(_field(exps, {(a, b): 1.0}, {}))
             names.append(f"u_x{a}y{b}")
             fields.append(_field(exps, {}, {(a, b): 1.0}))
             names.append(f"v_x{a}y{b}")
+    for k in range(order + 1 + order % 2, radial_order + 1, 2):
+        # (x, y) (x^2 + y^2)^j with j = (k - 1) / 2, binomially expanded
+        j = (k - 1) // 2
+        r_pow = {(2 * i, 2 * (j - i)): float(comb(j, i)) for i in range(j + 1)}
+        fields.append(
+            _field(
+                exps,
+                {(a + 1, b): c for (a, b), c in r_pow.items()},
+                {(a, b + 1): c for (a, b), c in r_pow.items()},
+            )
+        )
+        names.append(f"radial_r{k}")
     return exps, fields, names
 
 
@@ -214,17 +229,27 @@ class PolynomialDistortion(_MonomialFieldDistortion):
 
     `with_tilt_terms` adds the two tilt-like quadratic fields; use it only when the misalignment is
     not fitted or is constrained by a mounting prior (otherwise they are degenerate with the
-    principal point and the tilt).
+    principal point and the tilt). `radial_order` (odd, above `order`, at most 9; 0: none) adds
+    the rotationally symmetric fields ``(x, y) r^(k - 1)`` up to that order, one parameter each
+    (``radial_r5``, ...): the higher radial terms of a lens (eq. 8's k2, k3, an f-theta mapping)
+    without the full 2-D polynomial of that order, whose lack otherwise goes into the focal length.
     """
 
-    def __init__(self, order: int, norm_mm: float, with_tilt_terms: bool = False) -> None:
+    def __init__(
+        self, order: int, norm_mm: float, with_tilt_terms: bool = False, radial_order: int = 0
+    ) -> None:
         if not 3 <= order <= 5:
             raise AnalysisError(
                 f"polynomial order must be 3, 4 or 5 (He et al. eq. 9); got {order}."
             )
-        exps, fields, names = _allowed_fields(order, with_tilt_terms)
+        if radial_order and not (order < radial_order <= 9 and radial_order % 2):
+            raise AnalysisError(
+                f"radial_order must be odd, above the order ({order}) and at most 9, or 0; got "
+                f"{radial_order}."
+            )
+        exps, fields, names = _allowed_fields(order, with_tilt_terms, radial_order)
         super().__init__(exps, np.array(fields), names, norm_mm)
-        self.order = order
+        self.order, self.radial_order = order, radial_order
 
 
 def zernike_radial(n: int, m: int, rho: np.ndarray) -> np.ndarray:
