@@ -467,12 +467,12 @@ def fit_camera_model(
     `pixel_sigma_px` is not given, so that the prior keeps its stated sigma under the
     residual-variance scaling).
     Options: brown/partition ``fit_p3`` (True); polynomial ``order`` (3), ``radial_order`` (0:
-    none; 5: adds the radial field ``(x, y) r^4``, see `PolynomialDistortion`); zernike ``n_max`` (7),
-    ``m_max`` (3); partition ``grid`` (4), ``merge_tol_px`` (0.05), ``min_points`` (12),
-    ``iterations`` (3: backfitting rounds of global brown fit and regional corrections; the
-    regional covariances are conditional on the global model). With ``fit_p3`` the brown p3 is
-    still fixed where the data do not determine it (`fixed_parameters`). Raises `FitFailed` if
-    the fit does not converge or there are too few points for the parameters.
+    none; 5: adds the radial field ``(x, y) r^4``, see `PolynomialDistortion`); zernike
+    ``n_max`` (7), ``m_max`` (3); partition ``grid`` (4), ``merge_tol_px`` (0.05),
+    ``min_points`` (12), ``iterations`` (3: backfitting rounds of global brown fit and regional
+    corrections; the regional covariances are conditional on the global model). With ``fit_p3``
+    the brown p3 is still fixed where the data do not determine it (`fixed_parameters`). Raises
+    `FitFailed` if the fit does not converge or there are too few points for the parameters.
     """
     s_nom = _as_nominal_directions(references)
     pixels = np.atleast_2d(np.asarray(pixels, dtype=float))
