@@ -15,8 +15,15 @@ import pytest
 from procedures.distortion import field_points
 from sim_backend.geometry import CameraTruth, DistortionSpec, lens_spec, project
 from station.analysis import geometry
-from station.analysis.camera_models import DEFAULT_CANDIDATES, MountingPrior, fit_camera_model
+from station.analysis.camera_models import (
+    DEFAULT_CANDIDATES,
+    MountingPrior,
+    fit_camera_model,
+    select_model,
+)
+from station.analysis.distortion_models import PolynomialDistortion
 from station.config import load_config
+from station.errors import AnalysisError
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "sim-lens-ftheta.toml"
 # the focal length's fit sigma on the reduced plan at SNR ~100 is 0.2 to 0.4 um
@@ -82,9 +89,6 @@ def test_models_with_the_fifth_order_radial_term_recover_the_focal_length(ftheta
 
 
 def test_polynomial_radial_order_is_checked():
-    from station.analysis.distortion_models import PolynomialDistortion
-    from station.errors import AnalysisError
-
     fields = PolynomialDistortion(3, 10.0, radial_order=7)
     assert fields.names[-2:] == ["radial_r5", "radial_r7"]
     # (x, y) r^4 at (1, 2) normalised: r^4 = 25
@@ -95,3 +99,17 @@ def test_polynomial_radial_order_is_checked():
     for bad in (4, 3, 11):
         with pytest.raises(AnalysisError, match="radial_order"):
             PolynomialDistortion(3, 10.0, radial_order=bad)
+
+
+@pytest.mark.parametrize("seed", [2, 4])
+def test_selection_keeps_the_radial_term_when_the_hold_out_ties(ftheta, seed):
+    # noise of the reduced plan (0.0105 px); seeds 2 and 4 give polynomial3 the lower hold-out,
+    # by less than the tie: the pick is still polynomial3r5, whose focal length is unbiased
+    s_nom, pixels, args, _ = ftheta
+    candidates = [c for c in DEFAULT_CANDIDATES if c[0] in ("polynomial3", "polynomial3r5")]
+    noisy = pixels + np.random.default_rng(seed).normal(0.0, 0.0105, pixels.shape)
+    selection = select_model(s_nom, noisy, candidates=candidates, **args)
+    scores = {s.label: s for s in selection.scores}
+    assert scores["polynomial3"].heldout_rms_px < scores["polynomial3r5"].heldout_rms_px
+    assert selection.best_label == "polynomial3r5"
+    assert "polynomial3" in selection.spread("polynomial3r5")["models"]
