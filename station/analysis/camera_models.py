@@ -791,8 +791,10 @@ def select_model(
     fit_misalignment: bool = True,
     mounting_prior: MountingPrior | None = None,
 ) -> ModelSelection:
-    """K-fold cross-validation of camera models; the pick has the lowest held-out RMS, or is that
-    model plus higher radial terms if they tie (`_with_radial_terms`).
+    """K-fold cross-validation of camera models; the pick has the lowest held-out RMS among the
+    candidates without ``radial_order``, or is that model plus higher radial terms if they tie
+    (`_with_radial_terms`): a radial extension (polynomial3r5) never competes on its own, so a
+    lens that brown describes keeps brown.
 
     `candidates`: (label, model name, options) triples. Folds are a random split keyed by `seed`;
     the held-out RMS is per coordinate over all points, each predicted by the fit without its fold.
@@ -861,7 +863,9 @@ def select_model(
     if not scores:
         reasons = "; ".join(f"{label}: {reason}" for label, reason in dropped.items())
         raise AnalysisError(f"no camera model could be fitted ({reasons}).")
-    best = _with_radial_terms(min(scores, key=lambda s: s.heldout_rms_px), scores)
+    # a candidate with radial_order extends its base model and is picked only as that extension
+    plain = [s for s in scores if not s.options.get("radial_order")] or scores
+    best = _with_radial_terms(min(plain, key=lambda s: s.heldout_rms_px), scores)
     return ModelSelection(scores, best.label, dropped)
 
 
