@@ -76,57 +76,43 @@ def load_calibration(path: str | Path) -> dict[str, Any]:
     return data
 
 
+def stated_uncertainties(cal: dict[str, Any]) -> tuple[float, list[float], str]:
+    """(focal length mm, principal point px (x, y), what they are) of a calibration: the
+    combined standard uncertainty u_c of its budgets, or, in a file written before the budgets,
+    the fit's sigma."""
+    split = cal.get("parameter_split", {})
+    if "focal_uncertainty_mm" in split and "principal_point_uncertainty_px" in split:
+        u_pp = split["principal_point_uncertainty_px"]
+        return split["focal_uncertainty_mm"], u_pp, "combined standard uncertainty u_c"
+    return cal["focal_sigma_mm"], cal["principal_point_sigma_px"], "fit sigma (no u_c stated)"
+
+
 def _pairs(a: dict[str, Any], b: dict[str, Any]) -> list[Change]:
-    changes = [
-        Change(
-            "focal_length",
-            "mm",
-            a["focal_mm"],
-            b["focal_mm"],
-            a["focal_sigma_mm"],
-            b["focal_sigma_mm"],
-        ),
+    """(name, unit, value a, value b, sigma a, sigma b) of every quantity both calibrate."""
+    (fa, ppa, _), (fb, ppb, _) = stated_uncertainties(a), stated_uncertainties(b)
+    rows = [("focal_length", "mm", a["focal_mm"], b["focal_mm"], fa, fb)]
+    rows += [
+        (f"principal_point_{axis}", "px", a["principal_point_px"][i], b["principal_point_px"][i])
+        + (ppa[i], ppb[i])
+        for i, axis in enumerate("xy")
     ]
-    for i, axis in enumerate("xy"):
-        changes.append(
-            Change(
-                f"principal_point_{axis}",
-                "px",
-                a["principal_point_px"][i],
-                b["principal_point_px"][i],
-                a["principal_point_sigma_px"][i],
-                b["principal_point_sigma_px"][i],
-            )
-        )
     ma, mb = a["model"], b["model"]
     if "misalignment_deg" in ma and "misalignment_deg" in mb:
-        for i, axis in enumerate("uvw"):
-            changes.append(
-                Change(
-                    f"misalignment_{axis}",
-                    "deg",
-                    ma["misalignment_deg"][i],
-                    mb["misalignment_deg"][i],
-                    ma["misalignment_sigma_deg"][i],
-                    mb["misalignment_sigma_deg"][i],
-                )
-            )
+        rows += [
+            (f"misalignment_{axis}", "deg", ma["misalignment_deg"][i], mb["misalignment_deg"][i])
+            + (ma["misalignment_sigma_deg"][i], mb["misalignment_sigma_deg"][i])
+            for i, axis in enumerate("uvw")
+        ]
     if ma.get("model") == mb.get("model"):
         shared = [p for p in ma.get("params", {}) if p in mb.get("params", {})]
-        for p in shared:
-            if p in ("focal_mm", "cx_px", "cy_px") or p.startswith("m_"):
-                continue  # already compared above under their own names
-            changes.append(
-                Change(
-                    f"{ma['model']}.{p}",
-                    "model unit",
-                    ma["params"][p],
-                    mb["params"][p],
-                    ma["param_sigma"].get(p, float("nan")),
-                    mb["param_sigma"].get(p, float("nan")),
-                )
-            )
-    return changes
+        rows += [
+            (f"{ma['model']}.{p}", "model unit", ma["params"][p], mb["params"][p])
+            + (ma["param_sigma"].get(p, float("nan")), mb["param_sigma"].get(p, float("nan")))
+            for p in shared
+            # focal length, principal point and misalignment are compared above
+            if p not in ("focal_mm", "cx_px", "cy_px") and not p.startswith("m_")
+        ]
+    return [Change(*row) for row in rows]
 
 
 def compare_calibrations(path_a: str | Path, path_b: str | Path, k: float = 2.0) -> dict[str, Any]:
@@ -145,6 +131,7 @@ def compare_calibrations(path_a: str | Path, path_b: str | Path, k: float = 2.0)
         "a": str(path_a),
         "b": str(path_b),
         "k": k,
+        "uncertainty": {"a": stated_uncertainties(a)[2], "b": stated_uncertainties(b)[2]},
         "changes": changes,
         "changed": [c["name"] for c in changes if c["changed"]],
         "notes": notes,

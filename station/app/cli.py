@@ -650,6 +650,8 @@ def compare(calibration_a: Path, calibration_b: Path, coverage_k: float, as_json
         )
     for note in result["notes"]:
         click.echo(f"note: {note}")
+    stated = result["uncertainty"]
+    click.echo(f"u of focal length and principal point: A {stated['a']}, B {stated['b']}")
     changed = result["changed"]
     click.echo(
         f"{len(changed)} of {len(result['changes'])} quantities changed by more than "

@@ -106,11 +106,13 @@ def test_distortion_run_calibrates_focal_length_and_principal_point(tmp_path):
     assert calibration["focal_mm"] == pytest.approx(section["focal_mm"])
     assert "principal_point_rotation_px" in section
     # `station compare`: a calibration against itself changed nothing; a focal length moved by
-    # 5 combined sigma is flagged, and only that
+    # 5 combined u_c is flagged, and only that
     same = compare_calibrations(run_dir, run_dir / "calibration.json")
     assert same["changed"] == [] and len(same["changes"]) >= 8
+    assert same["uncertainty"]["a"] == "combined standard uncertainty u_c"
     moved = dict(
-        calibration, focal_mm=calibration["focal_mm"] + 5 * 2**0.5 * section["focal_sigma_mm"]
+        calibration,
+        focal_mm=calibration["focal_mm"] + 5 * 2**0.5 * section["focal_uncertainty_mm"],
     )
     (tmp_path / "later.json").write_text(json.dumps(moved))
     later = compare_calibrations(run_dir, tmp_path / "later.json")
