@@ -200,15 +200,14 @@ def _pupil_fit_quality(
     """chi2/dof of the pupil model fitted to the reference built at the pupil-model offsets
     (starting from `start`, the registration's last model), and the offsets' standard errors
     (px) from noise-weighted fits of each image against that model. ``variance_fn(adu) ->
-    ADU^2`` is the noise of one mean grid image pixel."""
+    ADU^2`` is the noise of one mean grid image pixel. A sample's variance is that noise plus
+    what the error of its image's registered offset makes of the image's slope
+    (``(dg/dx sigma_x)^2 + (dg/dy sigma_y)^2``): the reference is built at estimated offsets."""
     ref = build_reference_epsf(images, dx, dy, actual=offsets)
     model = fit_pupil_model(ref, optics, start=start)
     m = ref.oversampling
     tab = model.tabulate(ref, oversampling=m, residual_correction=False)
     resid_adu = (ref.samples - tab.samples) * (images.sum() / m**2)
-    prov = ref.provenance
-    var_table = interleave(variance_fn(images), dx, dy, prov["star_x_px"], prov["star_y_px"])[0]
-    dof = resid_adu.size - (len(optics.noll) + 5)  # Zernike terms, fill, shift, flux, bg
     h, w = images.shape[1:]
     fit = fit_shift(
         model.tabulate(ref, residual_correction=False).sampled(),
@@ -219,12 +218,22 @@ def _pupil_fit_quality(
         np.asarray(offsets.dy_px),
         variance_fn=variance_fn,
     )
+    sigma_px = np.sqrt(np.maximum(fit.cov[:, [2, 3], [2, 3]], 0.0))
+    slope_y, slope_x = np.gradient(np.asarray(images, float), axis=(1, 2))  # ADU / px
+    registration_var = (slope_x * sigma_px[:, 0, None, None]) ** 2 + (
+        slope_y * sigma_px[:, 1, None, None]
+    ) ** 2
+    prov = ref.provenance
+    var_table = interleave(
+        variance_fn(images) + registration_var, dx, dy, prov["star_x_px"], prov["star_y_px"]
+    )[0]
+    dof = resid_adu.size - (len(optics.noll) + 5)  # Zernike terms, fill, shift, flux, bg
     return {
         "chi2_per_dof": float(np.sum(resid_adu**2 / var_table) / dof),
         "dof": int(dof),
         "rms_residual_adu": float(np.sqrt(np.mean(resid_adu**2))),
         "noise_rms_adu": float(np.sqrt(np.mean(var_table))),
-        "sigma_px": np.sqrt(np.maximum(fit.cov[:, [2, 3], [2, 3]], 0.0)),
+        "sigma_px": sigma_px,
         "model": model,
     }
 

@@ -4,13 +4,26 @@ Read noise and bias come from the dark (temporal scatter and mean of each pixel 
 dark frames); the conversion gain from the photon-transfer relation of the lit frames:
 ``var = read_var + (mean - bias) / gain`` fitted over pixels and steps.
 Frames are ``uint16 [n, rows, cols]`` stacks of one position each.
+
+The read variance is the median over pixels of each pixel's sample variance (robust to hot
+pixels) divided by the median of chi2(n - 1) / (n - 1): the sample variance of n normal values
+has that distribution, so its plain median is low (by 16 % for n = 5, 3.5 % for n = 20).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.stats import chi2
 
 from station.analysis.centroid import NoiseModel
+
+
+def median_variance(stack: np.ndarray) -> float:
+    """Unbiased median estimate of a common per-pixel variance (ADU^2) from a stack
+    ``[n, rows, cols]`` of n >= 2 frames (module docstring)."""
+    n = len(stack)
+    per_pixel = np.asarray(stack, dtype=float).var(axis=0, ddof=1)
+    return float(np.median(per_pixel) / (chi2.ppf(0.5, n - 1) / (n - 1)))
 
 
 def estimate_noise_model(
@@ -20,11 +33,11 @@ def estimate_noise_model(
     if dark_frames is not None and len(dark_frames) >= 2:
         dark = np.asarray(dark_frames, dtype=float)
         bias_adu = float(np.median(dark.mean(axis=0)))
-        read_var = float(np.median(dark.var(axis=0, ddof=1)))
+        read_var = median_variance(dark)
     else:
         first = np.asarray(lit_stacks[0], dtype=float)
         bias_adu = float(np.median(first.mean(axis=0)))
-        read_var = float(np.median(first.var(axis=0, ddof=1)))
+        read_var = median_variance(first)
     means, variances = [], []
     for stack in lit_stacks:
         stack = np.asarray(stack, dtype=float)
