@@ -290,6 +290,21 @@ class SimOptics(_Section):
         return {int(k): float(v) for k, v in (self.field_zernike_power or {}).items()}
 
 
+def _existing_file(value: str | None, info: ValidationInfo) -> str | None:
+    """A file named in the config, resolved against the config file's folder (the working
+    directory when the config is not read from a file); it must exist."""
+    if value is None:
+        return None
+    base = Path((info.context or {}).get("base_dir", "."))
+    path = (base / Path(value).expanduser()).resolve()
+    if not path.is_file():
+        raise ValueError(
+            f"no such file {path} (a relative path is taken from the config file's folder, "
+            "or from the working directory when the config is not read from a file)"
+        )
+    return str(path)
+
+
 class SimDetector(_Section):
     quantum_efficiency: Annotated[float, Field(gt=0, le=1)] = 0.6
     read_noise_e: NonNegative = 5.0
@@ -303,9 +318,14 @@ class SimDetector(_Section):
     pixel_pitch_um: Positive | None = None  # overrides [sensor] in the simulation
     fill_factor: Annotated[float, Field(gt=0, le=1)] | None = None  # overrides [sensor]
     response_gradient_per_px: tuple[Finite, Finite] = (0.0, 0.0)
-    response_map_file: str | None = None  # .npy [n, n] intra-pixel response, replaces the square
+    response_map_file: str | None = None  # .npy [n, n] intra-pixel response, path as a map
     diffusion_sigma_px: NonNegative = 0.0
     qe_curve: list[tuple[Positive, NonNegative]] | None = None  # (nm, QE) of a spectrum
+
+    @field_validator("response_map_file")
+    @classmethod
+    def _response_file(cls, value: str | None, info: ValidationInfo) -> str | None:
+        return _existing_file(value, info)
 
     @model_validator(mode="after")
     def _map_or_square(self) -> SimDetector:
@@ -395,17 +415,7 @@ class SimGeometry(_Section):
     @field_validator("distortion_map")
     @classmethod
     def _map_file(cls, value: str | None, info: ValidationInfo) -> str | None:
-        """Resolve against the config file's folder (cwd if unknown); the file must exist."""
-        if value is None:
-            return None
-        base = Path((info.context or {}).get("base_dir", "."))
-        path = (base / Path(value).expanduser()).resolve()
-        if not path.is_file():
-            raise ValueError(
-                f"no such file {path} (a relative path is taken from the config file's folder, "
-                "or from the working directory when the config is not read from a file)"
-            )
-        return str(path)
+        return _existing_file(value, info)
 
     @model_validator(mode="after")
     def _blend_needs_projection(self) -> SimGeometry:

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import tomli_w
 
 from sim_backend.detector import Detector, DetectorSpec
 from sim_backend.optics import (
@@ -298,7 +299,7 @@ def test_background_gradient_about_the_spot_home():
         ),
         ({"source": {"spectrum": "flat"}}, "spectrum_range_nm"),
         ({"detector": {"qe_curve": [[500.0, 0.5]]}}, "qe_curve"),
-        ({"detector": {"response_map_file": "map.npy", "fill_factor": 0.5}}, "replaces"),
+        ({"detector": {"response_map_file": __file__, "fill_factor": 0.5}}, "replaces"),
         (
             {
                 "optics": {"wavelength_nm": 650.0},
@@ -337,5 +338,14 @@ def test_response_map_file_reaches_the_pixel(tmp_path):
     )
     assert world.pixel.fill_factor == 1.0 and np.array_equal(world.pixel.response_map, rmap)
     assert world.truth()["optics"]["spot_centroid_offset_px"][0] == pytest.approx(-0.125, abs=1e-5)
+    with pytest.raises(ConfigError, match="response_map_file.*no such file"):
+        load_config_dict(_cao(detector={"response_map_file": str(tmp_path / "no.npy")}))
+    # a relative path is taken from the config file's folder, whatever the working directory
+    (tmp_path / "bench").mkdir()
+    np.save(tmp_path / "bench" / "map.npy", rmap)
+    data = _cao(detector={"response_map_file": "map.npy"})
+    (tmp_path / "bench" / "bench.toml").write_text(tomli_w.dumps(data))
+    config = load_config(tmp_path / "bench" / "bench.toml")
+    assert config.sim.detector.response_map_file == str((tmp_path / "bench" / "map.npy").resolve())
     with pytest.raises(ConfigError, match="response_map_file"):
-        SimWorld(load_config_dict(_cao(detector={"response_map_file": str(tmp_path / "no.npy")})))
+        SimWorld(load_config_dict(_cao(detector={"response_map_file": __file__})))  # not a .npy
