@@ -174,7 +174,7 @@ def build_reference_epsf(
     ``star_x, star_y``: reference star position in window coordinates (default: window centre).
     ``half_width``: Lanczos half-width (samples) of the interpolation kernel; None = plain sinc.
     ``actual``: each image's actual offset and relative flux, measured rather than trusted from
-    the commanded steps and a steady lamp (e.g. by `epsf_model.estimate_grid_offsets`). With
+    the commanded steps and a steady lamp (e.g. by `epsf_model.register_with_pupil_model`). With
     it, each image is divided by its relative flux and moved to its nominal grid node by a
     first-order Taylor step.
     """

@@ -357,23 +357,6 @@ def fit_pupil_model(
     )
 
 
-def estimate_grid_offsets(
-    images: np.ndarray,
-    dx_px: np.ndarray,
-    dy_px: np.ndarray,
-    optics: PupilOptics,
-    star_x: float | None = None,
-    star_y: float | None = None,
-    half_width: float | None = None,
-    n_iter: int = 2,
-) -> GridOffsets:
-    """Actual offsets and relative fluxes of the M x M grid images (`register_with_pupil_model`
-    without the model)."""
-    return register_with_pupil_model(
-        images, dx_px, dy_px, optics, star_x, star_y, half_width, n_iter
-    )[0]
-
-
 def register_with_pupil_model(
     images: np.ndarray,
     dx_px: np.ndarray,

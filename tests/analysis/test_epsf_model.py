@@ -13,9 +13,9 @@ from station.analysis.centroiders import make_centroider
 from station.analysis.epsf import build_reference_epsf
 from station.analysis.epsf_model import (
     PupilOptics,
-    estimate_grid_offsets,
     fit_pupil_model,
     noll_to_nm,
+    register_with_pupil_model,
     zernike,
 )
 
@@ -80,7 +80,7 @@ def test_offsets_and_fluxes_estimated_from_the_grid(coma_bench):
     ex, ey = rng.normal(0, 0.02, dx.size), rng.normal(0, 0.02, dy.size)
     lamp = 1.0 + rng.normal(0, 0.02, dx.size)
     imgs = grid(rend, dx + ex, dy + ey) * lamp[:, None, None]
-    est = estimate_grid_offsets(imgs, dx, dy, optics, n_iter=2)
+    est, _ = register_with_pupil_model(imgs, dx, dy, optics, n_iter=2)
     err = np.hypot((est.dx_px - dx) - (ex - ex.mean()), (est.dy_px - dy) - (ey - ey.mean()))
     injected = np.hypot(ex - ex.mean(), ey - ey.mean())
     rel = lamp / lamp.mean()
