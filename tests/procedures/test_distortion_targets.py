@@ -105,8 +105,12 @@ def test_field_reference_library_on_a_field_dependent_psf(tmp_path_factory):
     section = _run(tmp_path_factory, "sim-fieldpsf", params)
     assert section["references"]["mode"] == "interpolate"
     assert len(section["references"]["field_h"]) == 5
-    # the off-axis references see the field astigmatism (Noll 5: 0.2 waves x 0.7^2 at 0.7)
-    assert section["references"]["zernike_waves_rms"][1]["5"] == pytest.approx(0.098, abs=0.02)
+    # the off-axis references see the field astigmatism (Noll 5: 0.2 waves x 0.7^2 at 0.7),
+    # relative to the defocus: (Z4, Z5) and (-Z4, -Z5) give the same ePSF (an even pupil phase
+    # and its negative have the same PSF), so the fit's overall sign is a gauge
+    off_axis = section["references"]["zernike_waves_rms"][1]
+    relative = off_axis["5"] * np.sign(off_axis["4"])
+    assert relative == pytest.approx(0.098, abs=0.02)
     truth = section["truth"]
     assert abs(truth["focal_error_sigmas"]) <= 3.0
     assert np.all(np.abs(truth["principal_point_error_sigmas"]) <= 3.0)
