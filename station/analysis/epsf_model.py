@@ -16,7 +16,7 @@ Fourier domain.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.fft
@@ -199,6 +199,35 @@ class PupilModel:
     rms_residual: float  # of the fit, relative to the reference's peak
     info: dict = field(default_factory=dict)
 
+    def parameter_vector(self) -> np.ndarray:
+        """The fit's parameters: Zernike terms (waves RMS, in ``optics.noll`` order), the square
+        root of the fill factor (the aperture side, px) and the shift (px)."""
+        return np.r_[
+            [self.zernike_waves_rms.get(j, 0.0) for j in self.optics.noll],
+            math.sqrt(self.fill_factor),
+            self.shift_x_px,
+            self.shift_y_px,
+        ]
+
+    @classmethod
+    def from_parameters(
+        cls, optics: PupilOptics, params, lin, rms_residual: float, info: dict
+    ) -> PupilModel:
+        """The model of `parameter_vector` ``params`` (its first ``len(optics.noll) + 3``
+        values), with ``lin = (flux, background)`` from the linear solve."""
+        n_z = len(optics.noll)
+        return cls(
+            optics=optics,
+            zernike_waves_rms={j: float(c) for j, c in zip(optics.noll, params[:n_z], strict=True)},
+            fill_factor=float(params[n_z] ** 2),
+            shift_x_px=float(params[n_z + 1]),
+            shift_y_px=float(params[n_z + 2]),
+            flux=float(lin[0]),
+            background=float(lin[1]),
+            rms_residual=rms_residual,
+            info=info,
+        )
+
     def start_parameters(self) -> dict:
         """What another fit can start from (`start_model`), JSON-ready: Zernike terms (waves
         RMS, by Noll index), fill factor and shift (px)."""
@@ -313,13 +342,7 @@ def fit_pupil_model(
     i4 = optics.noll.index(4) if 4 in optics.noll else None
     starts = []
     if start is not None:
-        p = np.r_[
-            [start.zernike_waves_rms.get(j, 0.0) for j in optics.noll],
-            np.sqrt(start.fill_factor),
-            start.shift_x_px,
-            start.shift_y_px,
-        ]
-        starts.append((0.0, p))
+        starts.append((0.0, replace(start, optics=optics).parameter_vector()))
         defocus_guesses_waves = ()
     for d in defocus_guesses_waves:
         p = np.zeros(n_z + 3)
@@ -343,17 +366,12 @@ def fit_pupil_model(
         if best is None or sol.cost < best.cost:
             best = sol
     _, lin = model_and_linear(best.x)
-    p = best.x
-    return PupilModel(
-        optics=optics,
-        zernike_waves_rms={j: float(c) for j, c in zip(optics.noll, p[:n_z], strict=True)},
-        fill_factor=float(p[n_z] ** 2),
-        shift_x_px=float(p[n_z + 1]),
-        shift_y_px=float(p[n_z + 2]),
-        flux=float(lin[0]),
-        background=float(lin[1]),
-        rms_residual=float(np.sqrt(np.mean(best.fun**2)) / data.max()),
-        info={"nfev": int(best.nfev), "fft_size": engine.size, "samples_per_px": engine.q},
+    return PupilModel.from_parameters(
+        optics,
+        best.x,
+        lin,
+        float(np.sqrt(np.mean(best.fun**2)) / data.max()),
+        {"nfev": int(best.nfev), "fft_size": engine.size, "samples_per_px": engine.q},
     )
 
 

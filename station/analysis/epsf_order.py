@@ -157,30 +157,15 @@ class _Fit:
 
 
 def _params(model: PupilModel, free_pixel: tuple[str, ...]) -> np.ndarray:
-    o = model.optics
-    return np.r_[
-        [model.zernike_waves_rms.get(j, 0.0) for j in o.noll],
-        math.sqrt(model.fill_factor),
-        model.shift_x_px,
-        model.shift_y_px,
-        [getattr(o, k) for k in free_pixel],
-    ]
+    return np.r_[model.parameter_vector(), [getattr(model.optics, k) for k in free_pixel]]
 
 
 def _to_model(fit: _Fit, optics, params, free_pixel, rms_peak: float) -> PupilModel:
     n_z = len(optics.noll)
     optics = replace(optics, **dict(zip(free_pixel, map(float, params[n_z + 3 :]), strict=True)))
     _, lin = fit.model(optics, params[: n_z + 3], ())
-    return PupilModel(
-        optics=optics,
-        zernike_waves_rms={j: float(c) for j, c in zip(optics.noll, params[:n_z], strict=True)},
-        fill_factor=float(params[n_z] ** 2),
-        shift_x_px=float(params[n_z + 1]),
-        shift_y_px=float(params[n_z + 2]),
-        flux=float(lin[0]),
-        background=float(lin[1]),
-        rms_residual=rms_peak,
-        info={"fitted_by": "epsf_order (noise-weighted)"},
+    return PupilModel.from_parameters(
+        optics, params, lin, rms_peak, {"fitted_by": "epsf_order (noise-weighted)"}
     )
 
 
