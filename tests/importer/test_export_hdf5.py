@@ -13,31 +13,17 @@ import pytest
 from click.testing import CliRunner
 
 from station.app.cli import main
-from station.app.runner import reanalyze, run_single
-from station.config import load_config
+from station.app.runner import reanalyze
 from station.devices import STAGE_AXES
 from station.errors import RunFileError
 from station.run_hdf5 import HDF5_FORMAT, export_hdf5, restore_hdf5
 from station.runfile import Run
 
-CAO = Path(__file__).resolve().parents[2] / "configs" / "sim-cao2019.toml"
-REFERENCE_PARAMS = {"frames_per_position": 3, "dark_frames": 3, "window_px": 5}
-
 
 @pytest.fixture(scope="module")
-def original(tmp_path_factory) -> Path:
-    """A reduced simulated reference-psf run (18 steps)."""
-    out = tmp_path_factory.mktemp("original")
-    config = load_config(CAO)
-    return run_single(
-        "reference-psf",
-        config,
-        out,
-        REFERENCE_PARAMS,
-        name="ref",
-        progress_mode="quiet",
-        report=False,
-    )
+def original(reference_run) -> Path:
+    """The shared reduced reference-psf run (conftest)."""
+    return reference_run
 
 
 @pytest.fixture(scope="module")

@@ -24,7 +24,6 @@ from station.runfile import Run
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 CAO = CONFIGS / "sim-cao2019.toml"
-REFERENCE_PARAMS = {"frames_per_position": 3, "dark_frames": 3, "window_px": 5}
 SCURVE_PARAMS = {
     "frames_per_position": 3,
     "dark_frames": 3,
@@ -70,33 +69,22 @@ def _without_truth(section: dict) -> dict:
 
 
 @pytest.fixture(scope="module")
-def originals(tmp_path_factory):
-    """A reduced simulated reference-psf run and an scurve run that uses it."""
-    out = tmp_path_factory.mktemp("original")
-    config = load_config(CAO)
-    ref = run_single(
-        "reference-psf",
-        config,
-        out,
-        REFERENCE_PARAMS,
-        name="ref",
-        progress_mode="quiet",
-        report=False,
-    )
+def originals(reference_run, tmp_path_factory):
+    """The shared reduced reference-psf run (conftest) and an scurve run that uses it."""
     scurve = run_single(
         "scurve",
-        config,
-        out,
-        {**SCURVE_PARAMS, "reference": str(ref)},
+        load_config(CAO),
+        tmp_path_factory.mktemp("original"),
+        {**SCURVE_PARAMS, "reference": str(reference_run)},
         name="sc",
         progress_mode="quiet",
         report=False,
     )
-    return {"ref": ref, "scurve": scurve}
+    return {"ref": reference_run, "scurve": scurve}
 
 
 @pytest.fixture(scope="module")
-def imported_reference(originals, tmp_path_factory):
+def imported_reference(originals, reference_params, tmp_path_factory):
     """The original reference run exported (TIFF, FITS and .npy frames) and imported again."""
     base = tmp_path_factory.mktemp("roundtrip")
     formats = ("tiff", "fits", "npy")
@@ -109,7 +97,7 @@ def imported_reference(originals, tmp_path_factory):
         base / "frames" / "config.toml",
         base / "ref-imported",
         "reference-psf",
-        REFERENCE_PARAMS,
+        reference_params,
         report=False,
     )
     return outcome
