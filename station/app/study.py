@@ -292,14 +292,22 @@ def connect(scheduler: str | None, workers: int):
                 "or leave --scheduler out to use a local cluster"
             ) from None
         return client, None
-    cluster = LocalCluster(
-        n_workers=int(workers),
-        threads_per_worker=1,
-        processes=True,
-        host="127.0.0.1",
-        dashboard_address=None,
-        env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
-    )
+    import dask  # noqa: PLC0415
+
+    # Dask sets MALLOC_TRIM_THRESHOLD_ in its workers to hand freed memory back to the OS. That
+    # also fixes glibc's mmap threshold, so every large temporary array (the pupil model's
+    # FFT planes, a full frame) is a fresh mmap with its pages faulted in: a trial then ran
+    # about 1.4x slower on a worker than in a plain process, and two workers slowed each other
+    # down. The workers keep glibc's default allocator instead (docs/study.md).
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        cluster = LocalCluster(
+            n_workers=int(workers),
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+            env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
+        )
     return Client(cluster), cluster
 
 

@@ -77,6 +77,28 @@ def test_unreachable_scheduler_names_the_address():
         studies.connect(address, 1)
 
 
+def _worker_environment() -> dict[str, str | None]:
+    import os  # noqa: PLC0415  (runs on the worker)
+
+    keys = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MALLOC_TRIM_THRESHOLD_")
+    return {key: os.environ.get(key) for key in keys}
+
+
+def test_local_workers_are_single_threaded_with_the_default_allocator(monkeypatch):
+    # Dask's own default MALLOC_TRIM_THRESHOLD_ made every large temporary array a fresh mmap:
+    # trials ran ~1.4x slower on a worker and two workers scaled 1.56x instead of 1.9x
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+    client, cluster = studies.connect(None, 1)
+    try:
+        environments = list(client.run(_worker_environment).values())
+    finally:
+        client.close()
+        cluster.close()
+    assert environments == [
+        {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MALLOC_TRIM_THRESHOLD_": None}
+    ]
+
+
 @pytest.mark.slow
 def test_study_on_a_local_cluster_resumes_after_a_kill(tmp_path):
     config = load_config(CONFIGS / "sim-he2011.toml")
