@@ -1,5 +1,5 @@
-"""Peak memory of `station export` (HDF5 and one-file FITS), `station import --hdf5` and
-`read_fits_run` for runs of 200 and 2,000 steps: flat if they stream step by step (prints,
+"""Peak memory of `station export` (HDF5 and one-file FITS), `station import --hdf5`,
+`read_fits_run` and the restore of `station import --fits-run` (without its re-analysis) for runs of 200 and 2,000 steps: flat if they stream step by step (prints,
 asserts nothing).
 
 .venv/bin/python bench/export_memory.py [--steps 200 2000] [--frames 20] [--window-px 32]
@@ -65,7 +65,7 @@ def synthesise(path: Path, n_steps: int, n_frames: int, window_px: int) -> Run:
 
 def child(task: str, source: str, target: str) -> None:
     """One measurement, in this (fresh) process; prints JSON."""
-    from station.run_fits import export_fits_run, read_fits_run
+    from station.run_fits import export_fits_run, read_fits_run, restore_fits_run
     from station.run_hdf5 import export_hdf5, restore_hdf5
 
     def read_fits(source: str, _target: str) -> None:
@@ -77,6 +77,7 @@ def child(task: str, source: str, target: str) -> None:
         "fits-run": export_fits_run,
         "import --hdf5": restore_hdf5,
         "read fits-run": read_fits,
+        "import --fits-run": restore_fits_run,
     }[task]
     tracemalloc.start()
     t0 = time.perf_counter()
@@ -109,7 +110,7 @@ def main() -> None:
         return
     print(f"{args.frames} frames of {args.window_px}x{args.window_px} px uint16 per step")
     print(
-        f"{'steps':>6} {'run data':>9} {'task':>14} {'peak traced':>12} {'max RSS':>9} {'time':>7}"
+        f"{'steps':>6} {'run data':>9} {'task':>17} {'peak traced':>12} {'max RSS':>9} {'time':>7}"
     )
     with tempfile.TemporaryDirectory() as tmp:
         for n_steps in args.steps:
@@ -121,11 +122,12 @@ def main() -> None:
                 ("fits-run", run.path, base / "run.fits"),
                 ("import --hdf5", base / "run.h5", base / "restored"),
                 ("read fits-run", base / "run.fits", base),
+                ("import --fits-run", base / "run.fits", base / "restored-fits"),
             )
             for task, source, target in tasks:
                 m = measure(task, source, target)
                 print(
-                    f"{n_steps:>6} {data_mb:>6.1f} MB {task:>14} {m['peak_mb']:>9.1f} MB "
+                    f"{n_steps:>6} {data_mb:>6.1f} MB {task:>17} {m['peak_mb']:>9.1f} MB "
                     f"{m['rss_mb']:>6.0f} MB {m['seconds']:>6.1f}s"
                 )
 

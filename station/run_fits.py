@@ -7,8 +7,11 @@ Not to be confused with the *frames* export (`export_run_frames` in station/app/
 input format of `station import`. Cards in docs/run-format.md ("One-file FITS run").
 
 Each step HDU also carries ``STEPJSON``, the step record exactly as stored in the step file
-(with the frame timestamps), so `read_fits_run` gives back the `StepRecord`s. Written one step
-at a time (`astropy.io.fits.StreamingHDU`) into a temp name renamed when complete.
+(with the frame timestamps), so `read_fits_run` gives back the `StepRecord`s. A last binary
+table HDU ``EVENTS`` (format 2 on) holds the event log, one JSON event per row, so that
+`restore_fits_run` (`station import --fits-run`) rebuilds the run directory: raw data, header,
+config and events; results are not in the file and are recomputed from the raw data. Written
+one step at a time (`astropy.io.fits.StreamingHDU`) into a temp name renamed when complete.
 """
 
 from __future__ import annotations
@@ -25,12 +28,13 @@ from astropy.io import fits
 
 from station.devices import STAGE_AXES
 from station.errors import RunFileError
-from station.files import dumps, utc_now_iso
-from station.run_hdf5 import AXIS_UNITS, exportable_run, written_atomically
+from station.files import atomic_write_text, dumps, utc_now_iso
+from station.run_hdf5 import AXIS_UNITS, exportable_run, restored_atomically, written_atomically
 from station.runfile import Run, StepRecord, software_versions
 
 FITS_RUN_FORMAT = "star-calibration-station/fits-run"
-FITS_RUN_FORMAT_VERSION = 1
+FITS_RUN_FORMAT_VERSION = 2  # 2: the EVENTS table HDU after the steps
+EVENTS_EXTNAME = "EVENTS"
 # Cards every step HDU must have for `read_fits_run`.
 STEP_CARDS: tuple[str, ...] = ("STEP", "LABEL", "EXPTIME", "STEPJSON")
 FITS_BLOCK_BYTES = 2880
@@ -45,7 +49,33 @@ def export_fits_run(run_dir: str | Path, out: str | Path) -> Path:
             hdu = fits.StreamingHDU(str(tmp), _step_header(record))
             hdu.write((record.frames ^ np.uint16(0x8000)).view(np.int16))  # BZERO = 32768
             hdu.close()
+        rows = np.array([dumps(event) for event in run.events()], dtype=np.bytes_)
+        hdu = fits.StreamingHDU(str(tmp), _events_header(rows))
+        hdu.write(rows.view(np.uint8))
+        hdu.close()
     return Path(out)
+
+
+def _events_header(rows: np.ndarray) -> fits.Header:
+    """Header of the event table: one row per event, its JSON (ASCII: non-ASCII characters are
+    escaped by `dumps`) in the column ``EVENT``; `rows` is the ``bytes_`` array of the lines."""
+    width = max(rows.dtype.itemsize, 1)
+    cards = fits.Header()
+    for key, value, comment in (
+        ("XTENSION", "BINTABLE", "binary table extension"),
+        ("BITPIX", 8, "bytes"),
+        ("NAXIS", 2, "table"),
+        ("NAXIS1", width, "bytes per row"),
+        ("NAXIS2", rows.size, "events"),
+        ("PCOUNT", 0, ""),
+        ("GCOUNT", 1, ""),
+        ("TFIELDS", 1, ""),
+        ("TTYPE1", "EVENT", "the event as JSON"),
+        ("TFORM1", f"{width}A", ""),
+        ("EXTNAME", EVENTS_EXTNAME, "the run's event log (events.jsonl)"),
+    ):
+        cards[key] = (value, comment)
+    return cards
 
 
 def _primary_header(run: Run) -> fits.Header:
@@ -146,19 +176,75 @@ def read_fits_run(path: str | Path) -> tuple[dict[str, Any], str, Iterator[StepR
     return header, json.loads(primary["CONFIG"]), _steps(path, int(primary["NSTEPS"]))
 
 
+def restore_fits_run(path: str | Path, out: str | Path) -> Run:
+    """Rebuild the run directory `out` from the one-file FITS run `path`: header (gaining
+    ``imported_from``), config, steps and event log (gaining an ``imported`` event). The file
+    holds no results: recompute them with `station analyze` (`station import --fits-run` does).
+    `out` as in `restore_hdf5`; a damaged file leaves nothing behind."""
+    path = Path(path)
+    header, config_text, steps = read_fits_run(path)
+    with restored_atomically(out) as (tmp, run_dir):
+        with open(path, "rb") as stream:
+            primary = fits.Header.fromfile(stream)
+        if int(primary.get("RUNFMTV", 1)) < 2:
+            raise RunFileError(
+                f"{path} is a fits-run of format {primary.get('RUNFMTV', 1)}, which holds no "
+                "event log, so the run cannot be restored from it; export the run again with "
+                "this station (`station export RUN --format fits-run`), or use --format hdf5"
+            )
+        imported_from = {"fits_run": str(path.resolve()), "exported_utc": primary.get("DATE")}
+        run = Run.create(tmp, {**header, "imported_from": imported_from}, config_text)
+        for record in steps:  # one step in memory at a time
+            run.write_step(record)
+        events = read_fits_events(path, int(primary["NSTEPS"]))
+        atomic_write_text(run.events_path, "".join(dumps(event) + "\n" for event in events))
+        with run.open_event_log() as log:
+            log.append("imported", source=str(path.resolve()), n_steps=run.n_steps)
+    return Run.open(run_dir)
+
+
+def read_fits_events(path: str | Path, n_steps: int) -> list[dict[str, Any]]:
+    """The event log from the ``EVENTS`` table after the `n_steps` step HDUs (format 2)."""
+    path = Path(path)
+    with open(path, "rb") as stream:
+        for index in range(n_steps + 1):  # the primary, then each step: headers only
+            cards = _next_header(stream, path, n_steps, index)
+            stream.seek(_padded(_data_bytes(cards)), os.SEEK_CUR)
+        cards = _next_header(stream, path, n_steps, n_steps + 1)
+        where = f"{path}: HDU {n_steps + 1} ({cards.get('EXTNAME', 'no EXTNAME')})"
+        if cards.get("EXTNAME") != EVENTS_EXTNAME or cards.get("TFORM1", "")[-1:] != "A":
+            raise RunFileError(f"{where} is not the {EVENTS_EXTNAME} table of a fits-run")
+        width, rows = int(cards["NAXIS1"]), int(cards["NAXIS2"])
+        data = stream.read(width * rows)
+    if len(data) != width * rows:
+        raise RunFileError(f"{where}: the file ends inside the event table (truncated)")
+    try:
+        return [
+            json.loads(data[k * width : (k + 1) * width].rstrip(b"\0 ").decode("ascii"))
+            for k in range(rows)
+        ]
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RunFileError(f"{where}: an event is not JSON ({exc}); export the run again") from None
+
+
+def _next_header(stream, path: Path, n_steps: int, index: int) -> fits.Header:
+    """The header of HDU `index` (0 = primary) at the stream's position."""
+    try:
+        return fits.Header.fromfile(stream)
+    except (OSError, ValueError, EOFError):
+        raise RunFileError(
+            f"{path}: NSTEPS says {n_steps} steps, the file ends (or is damaged) after HDU "
+            f"{index - 1}: export the run again"
+        ) from None
+
+
 def _steps(path: Path, n_steps: int) -> Iterator[StepRecord]:
     """Step HDUs read from the byte stream one after the other (astropy's HDUList would keep
     every header it has read)."""
     with open(path, "rb") as stream:
         stream.seek(_padded(_data_bytes(fits.Header.fromfile(stream))), os.SEEK_CUR)
         for index in range(1, n_steps + 1):
-            try:
-                cards = fits.Header.fromfile(stream)
-            except (OSError, ValueError, EOFError):
-                raise RunFileError(
-                    f"{path}: NSTEPS says {n_steps} steps, the file ends (or is damaged) after "
-                    f"{index - 1}: export the run again"
-                ) from None
+            cards = _next_header(stream, path, n_steps, index)
             where = f"{path}: HDU {index} ({cards.get('EXTNAME', 'no EXTNAME')})"
             missing = [key for key in STEP_CARDS if key not in cards]
             if missing:
@@ -199,4 +285,11 @@ def _padded(n_bytes: int) -> int:
     return -(-n_bytes // FITS_BLOCK_BYTES) * FITS_BLOCK_BYTES
 
 
-__all__ = ["FITS_RUN_FORMAT", "STEP_CARDS", "export_fits_run", "read_fits_run"]
+__all__ = [
+    "FITS_RUN_FORMAT",
+    "STEP_CARDS",
+    "export_fits_run",
+    "read_fits_events",
+    "read_fits_run",
+    "restore_fits_run",
+]

@@ -76,6 +76,25 @@ def written_atomically(out: str | Path) -> Iterator[Path]:
             tmp.unlink()
 
 
+@contextmanager
+def restored_atomically(out: str | Path) -> Iterator[tuple[Path, Path]]:
+    """Yield ``(temp folder, run directory)`` for a run restored from one file: the run is
+    built in the temp folder beside `out` and renamed to the run directory when complete, so
+    bad input never leaves a half-restored run. `out` may not leave its parent folder and must
+    be new or an empty folder."""
+    out = Path(out)
+    run_dir = run_path(out.parent, out.name)
+    if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
+        raise RunFileError(f"{run_dir} exists and is not an empty folder; choose another --out")
+    tmp = run_dir.with_name(f".{run_dir.name}.tmp-{os.getpid()}")
+    try:
+        yield tmp, run_dir
+        os.replace(tmp, run_dir)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+
+
 def _pose_vector(pose: dict[str, float] | None) -> np.ndarray:
     """Pose as float64 ``[X, Y, Z, U, V, W]`` (mm, deg); NaN for an axis not given."""
     pose = pose or {}
@@ -246,18 +265,9 @@ def restore_hdf5(path: str | Path, out: str | Path) -> Run:
     `out` may not leave its parent folder and must not hold anything. The run is built under a
     temp name and renamed when complete, so a damaged file leaves nothing behind.
     """
-    path, out = Path(path), Path(out)
-    run_dir = run_path(out.parent, out.name)
-    if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
-        raise RunFileError(f"{run_dir} exists and is not an empty folder; choose another --out")
-    tmp = run_dir.with_name(f".{run_dir.name}.tmp-{os.getpid()}")
-    try:
-        with open_hdf5_run(path) as f:
-            _restore_into(f, path, tmp)
-        os.replace(tmp, run_dir)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
+    path = Path(path)
+    with restored_atomically(out) as (tmp, run_dir), open_hdf5_run(path) as f:
+        _restore_into(f, path, tmp)
     return Run.open(run_dir)
 
 

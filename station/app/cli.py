@@ -13,6 +13,7 @@ exit status; tracebacks are only for bugs. Commands:
   station analyze RUN                        recompute results from a run's raw data
   station import --frames --poses --config --out --procedure   recorded frames -> a run
   station import --hdf5 FILE --out RUN       a run exported as HDF5 -> its run directory
+  station import --fits-run FILE --out RUN   a one-file FITS run -> its run dir, re-analysed
   station export RUN --format hdf5|fits-run|frames [--out]   a run -> one file (or frames)
   station report RUN                         write the report of a run
   station demo --out DIR                     the main job on both simulated benches
@@ -485,6 +486,13 @@ def analyze(
     help="a run exported by `station export RUN --format hdf5` (instead of the four above)",
 )
 @click.option(
+    "--fits-run",
+    "fits_run_file",
+    type=click.Path(path_type=Path),
+    help="a run exported by `station export RUN --format fits-run` (instead of the four above; "
+    "its results are recomputed)",
+)
+@click.option(
     "--out", "out_dir", required=True, type=click.Path(path_type=Path), help="run directory"
 )
 @click.option("--procedure", help="procedure whose analysis the data are for")
@@ -495,13 +503,14 @@ def import_frames(
     poses_csv: Path | None,
     config_file: Path | None,
     hdf5_file: Path | None,
+    fits_run_file: Path | None,
     out_dir: Path,
     procedure: str | None,
     params: tuple[str, ...],
     no_report: bool,
 ) -> None:
     """Turn externally recorded frames and their stage poses into a run, and analyse it;
-    or restore a run exported as one HDF5 file (--hdf5 FILE --out RUN)."""
+    or restore a run exported as one file (--hdf5 FILE or --fits-run FILE, --out RUN)."""
     from station.app.importer import import_run
     from station.errors import AnalysisError
 
@@ -512,14 +521,18 @@ def import_frames(
         "--procedure": procedure,
         "-p": params or None,
     }
-    if hdf5_file is not None:
+    if hdf5_file is not None or fits_run_file is not None:
         extra = [key for key, value in frame_options.items() if value is not None]
-        _import_hdf5(hdf5_file, out_dir, extra, report=not no_report)
+        if hdf5_file is not None and fits_run_file is not None:
+            extra.append("--fits-run")
+        _import_run_file(hdf5_file, fits_run_file, out_dir, extra, report=not no_report)
         return
     del frame_options["-p"]
     missing = [key for key, value in frame_options.items() if value is None]
     if missing:
-        raise ConfigError([f"{key}: required (or give --hdf5 FILE)" for key in missing], "cli")
+        raise ConfigError(
+            [f"{key}: required (or give --hdf5 FILE or --fits-run FILE)" for key in missing], "cli"
+        )
     outcome = import_run(
         frames_dir,
         poses_csv,
@@ -659,24 +672,40 @@ def compare(calibration_a: Path, calibration_b: Path, coverage_k: float, as_json
     )
 
 
-def _import_hdf5(hdf5_file: Path, out_dir: Path, extra: list[str], *, report: bool) -> None:
-    """`station import --hdf5`: restore the exported run as it was (results included)."""
-    from station.app.runner import write_report_safely
+def _import_run_file(
+    hdf5_file: Path | None,
+    fits_run_file: Path | None,
+    out_dir: Path,
+    extra: list[str],
+    *,
+    report: bool,
+) -> None:
+    """`station import --hdf5 / --fits-run`: restore the exported run. An HDF5 export comes
+    back as it was, results included; a FITS run holds none, so they are recomputed."""
+    from station.app.runner import reanalyze, write_report_safely
+    from station.run_fits import restore_fits_run
     from station.run_hdf5 import restore_hdf5
 
+    option = "--hdf5" if hdf5_file is not None else "--fits-run"
     if extra:
         raise ConfigError(
             [
-                f"{key}: not used with --hdf5 (the file holds config, procedure and params)"
+                f"{key}: not used with {option} (the file holds config, procedure and params)"
                 for key in extra
             ],
             "cli",
         )
-    run = restore_hdf5(hdf5_file, out_dir)
-    if report:
-        write_report_safely(run.path)
+    if hdf5_file is not None:
+        run = restore_hdf5(hdf5_file, out_dir)
+        if report:
+            write_report_safely(run.path)
+        click.echo(f"restored {run.n_steps} steps of run {run.run_id} into {run.path}")
+        click.echo(f"results as exported; `station analyze {run.path}` recomputes them")
+        return
+    run = restore_fits_run(fits_run_file, out_dir)
     click.echo(f"restored {run.n_steps} steps of run {run.run_id} into {run.path}")
-    click.echo(f"results as exported; `station analyze {run.path}` recomputes them")
+    reanalyze(run.path, report=report)
+    click.echo(f"results recomputed from the raw data into {run.results_path}")
 
 
 @main.command("export")

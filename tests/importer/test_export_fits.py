@@ -1,9 +1,11 @@
-"""`station export --format fits-run`: one FITS file, a primary HDU with the run header and one
-frame-cube HDU per step with pose, exposure and window cards; read back by `read_fits_run`, and
-a FITS file without those cards is refused by name. `--format frames` is the import format."""
+"""`station export --format fits-run`: one FITS file, a primary HDU with the run header, one
+frame-cube HDU per step with pose, exposure and window cards and the event table; read back by
+`read_fits_run`, restored by `station import --fits-run`, and a FITS file without those cards is
+refused by name. `--format frames` is the import format."""
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -15,7 +17,7 @@ from click.testing import CliRunner
 from station.app.cli import main
 from station.devices import Roi
 from station.errors import RunFileError
-from station.run_fits import export_fits_run, read_fits_run
+from station.run_fits import export_fits_run, read_fits_run, restore_fits_run
 from station.runfile import Run, StepRecord
 
 COLLIMATOR = {
@@ -71,7 +73,9 @@ def exported(tmp_path) -> tuple[Run, Path]:
 def test_one_hdu_per_step_with_pose_and_exposure_cards(exported):
     run, out = exported
     with fits.open(out) as hdus:
-        assert len(hdus) == 1 + run.n_steps
+        assert len(hdus) == 1 + run.n_steps + 1
+        assert hdus[-1].name == "EVENTS"
+        assert [json.loads(row) for row in hdus[-1].data["EVENT"]] == run.events()
         primary = hdus[0].header
         assert (primary["RUNID"], primary["NSTEPS"], primary["RUNSTAT"]) == (
             "fits-test",
@@ -79,7 +83,7 @@ def test_one_hdu_per_step_with_pose_and_exposure_cards(exported):
             "success",
         )
         assert primary["OBSERVER"] == "Zo\\xeb"  # FITS cards are ASCII
-        for record, hdu in zip(run.steps(), hdus[1:], strict=True):
+        for record, hdu in zip(run.steps(), hdus[1:-1], strict=True):
             card = hdu.header
             assert hdu.name == f"STEP{record.index:06d}"
             assert hdu.data.dtype == np.uint16 and hdu.data.shape == (3, 7, 9)
@@ -125,12 +129,55 @@ def test_fits_without_the_cards_is_refused_by_name(exported, tmp_path):
 
 def test_truncated_fits_run_is_refused_by_name(exported, tmp_path):
     _, out = exported
+    with fits.open(out) as hdus:
+        last_frames_at = hdus.fileinfo(len(hdus) - 2)["datLoc"]
+        events_at = hdus.fileinfo(len(hdus) - 1)["datLoc"]
     cut = tmp_path / "cut.fits"
     data = out.read_bytes()
-    cut.write_bytes(data[: len(data) - 4000])  # into the last step's header or frames
+    cut.write_bytes(data[: last_frames_at + 100])  # into the last step's frames
     _, _, steps = read_fits_run(cut)
     with pytest.raises(RunFileError, match=r"cut\.fits: .*(ends inside the frames|ends \(or is)"):
         list(steps)
+    cut.write_bytes(data[: events_at + 10])  # into the event table
+    with pytest.raises(RunFileError, match=r"cut\.fits: HDU 5 \(EVENTS\): the file ends inside"):
+        restore_fits_run(cut, tmp_path / "restored")
+    assert not (tmp_path / "restored").exists() and not list(tmp_path.glob(".restored*"))
+
+
+def test_import_restores_the_run_and_recomputes_its_results(reference_run, tmp_path):
+    exported = tmp_path / "ref.fits"
+    export_fits_run(reference_run, exported)
+    out = tmp_path / "restored"
+    result = CliRunner().invoke(main, ["import", "--fits-run", str(exported), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "restored 18 steps" in result.output and "recomputed" in result.output
+    a, b = Run.open(reference_run), Run.open(out)
+    assert {k: v for k, v in b.header.items() if k != "imported_from"} == a.header
+    assert b.header["imported_from"]["fits_run"] == str(exported.resolve())
+    assert b.config_text() == a.config_text()
+    assert b.events()[: len(a.events())] == a.events()
+    assert [e["event"] for e in b.events()[len(a.events()) :]] == ["imported", "analysis"]
+    assert b.status() == a.status() == "success"
+    for step_a, step_b in zip(a.steps(), b.steps(), strict=True):
+        np.testing.assert_array_equal(step_a.frames, step_b.frames)
+        assert step_a.info() == step_b.info()
+    # the file holds no results: the raw data alone give the same ones again
+    assert b.read_results() == a.read_results()
+    assert (out / "report" / "index.html").is_file()
+
+
+def test_import_of_a_format_1_file_or_into_a_used_folder_is_refused(exported, tmp_path):
+    _, out = exported
+    used = tmp_path / "used"
+    used.mkdir()
+    (used / "x").write_text("")
+    result = CliRunner().invoke(main, ["import", "--fits-run", str(out), "--out", str(used)])
+    assert result.exit_code != 0 and "is not an empty folder" in result.output
+    with fits.open(out, mode="update") as hdus:
+        hdus[0].header["RUNFMTV"] = 1
+    with pytest.raises(RunFileError, match=r"format 1, which holds no event log"):
+        restore_fits_run(out, tmp_path / "restored")
+    assert not (tmp_path / "restored").exists()
 
 
 def test_existing_output_is_refused(exported):

@@ -152,5 +152,8 @@ def test_import_refuses_a_non_empty_target_and_frame_options(exported, tmp_path)
     result = CliRunner().invoke(main, [*args, "--procedure", "scurve"])
     assert result.exit_code == 2 and "--procedure: not used with --hdf5" in result.output
     result = CliRunner().invoke(main, ["import", "--out", str(tmp_path / "r")])
-    assert result.exit_code == 2 and "--frames: required (or give --hdf5 FILE)" in result.output
+    assert (
+        result.exit_code == 2
+        and "--frames: required (or give --hdf5 FILE or --fits-run" in result.output
+    )
     assert not (tmp_path / "r").exists()
