@@ -1,6 +1,6 @@
 """Peak memory of `station export` (HDF5 and one-file FITS), `station import --hdf5`,
-`read_fits_run` and the restore of `station import --fits-run` (without its re-analysis) for runs of 200 and 2,000 steps: flat if they stream step by step (prints,
-asserts nothing).
+`read_fits_run` and the restore of `station import --fits-run` (without its re-analysis) for
+runs of 200 and 2,000 steps: flat if they stream step by step (prints, asserts nothing).
 
 .venv/bin/python bench/export_memory.py [--steps 200 2000] [--frames 20] [--window-px 32]
 
