@@ -282,6 +282,10 @@ def connect(scheduler: str | None, workers: int):
     """
     from distributed import Client, LocalCluster  # noqa: PLC0415  (heavy import, only here)
 
+    # Dask logs every connection, worker start and close at INFO on its own handler: dozens of
+    # lines around the study's progress. Warnings and errors still show.
+    logging.getLogger("distributed").setLevel(logging.WARNING)
+
     if scheduler:
         try:
             client = Client(scheduler, timeout="10s")
@@ -351,6 +355,37 @@ def run_trials(
 # 0.011 at 95 %): the nominal probability +- about 2.5 binomial sd
 ONE_SIGMA_BAND = (0.62, 0.74)
 U_BAND = (0.92, 0.98)
+BAND_TRIALS = 400  # below this many trials the bands are too narrow for the binomial spread
+
+
+def coverage_verdict(
+    name: str,
+    label: str,
+    trials: int,
+    value: float,
+    ci: tuple[float, float],
+    nominal: float,
+    band: tuple[float, float],
+) -> dict[str, Any]:
+    """Verdict on one coverage figure: from `BAND_TRIALS` trials on, `value` must lie in `band`;
+    with fewer, the `nominal` probability must lie in the 95 % interval `ci` of `value` (a
+    band that narrow would fail honest sigmas on a small study by the binomial spread alone)."""
+    if trials >= BAND_TRIALS:
+        ok = bool(band[0] <= value <= band[1])
+        rule = f"{'inside' if ok else 'OUTSIDE'} the band {100 * band[0]:.0f}-{100 * band[1]:.0f} %"
+    else:
+        ok = bool(ci[0] <= nominal <= ci[1])
+        rule = (
+            f"95 % CI {100 * ci[0]:.0f}-{100 * ci[1]:.0f} %, nominal {100 * nominal:.1f} %: "
+            f"{'consistent' if ok else 'NOT consistent'}; the band "
+            f"{100 * band[0]:.0f}-{100 * band[1]:.0f} % applies from {BAND_TRIALS} trials"
+        )
+    return {
+        "quantity": name,
+        "interval": label,
+        "ok": ok,
+        "text": f"{name}: {100 * value:.1f} % of {trials} trials within {label} ({rule})",
+    }
 
 
 def summarize(study_dir: Path, header: dict[str, Any], trials: dict[int, dict[str, Any]]):
@@ -370,22 +405,14 @@ def summarize(study_dir: Path, header: dict[str, Any], trials: dict[int, dict[st
         c = scalar_coverage(name, items[0]["unit"], errors, sigmas).to_dict()
         coverage.append(c)
         z_values[name] = errors / sigmas
-        for label, value, band in (
-            ("1 sigma", c["within_1_sigma"], ONE_SIGMA_BAND),
-            ("U (k = 2)", c["within_U"], U_BAND),
+        for label, key, nominal_key, band in (
+            ("1 sigma", "within_1_sigma", "nominal_1_sigma", ONE_SIGMA_BAND),
+            ("U (k = 2)", "within_U", "nominal_U", U_BAND),
         ):
-            ok = bool(band[0] <= value <= band[1])
             verdicts.append(
-                {
-                    "quantity": name,
-                    "interval": label,
-                    "ok": ok,
-                    "text": (
-                        f"{name}: {100 * value:.1f} % of {c['trials']} trials within {label} "
-                        f"({'inside' if ok else 'OUTSIDE'} the band "
-                        f"{100 * band[0]:.0f}-{100 * band[1]:.0f} %)"
-                    ),
-                }
+                coverage_verdict(
+                    name, label, c["trials"], c[key], c[f"{key}_ci95"], c[nominal_key], band
+                )
             )
     regions = []
     for region, (qx, qy) in REGIONS.items():

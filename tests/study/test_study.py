@@ -45,6 +45,29 @@ def test_coverage_of_honest_and_optimistic_sigmas():
     assert abs(region["within"] - 0.6827) < 0.03
 
 
+def test_coverage_verdict_uses_the_band_only_with_enough_trials():
+    nominal = 0.6827
+    small = studies.coverage_verdict(
+        "f", "1 sigma", 2, 1.0, binomial_interval(2, 2), nominal, studies.ONE_SIGMA_BAND
+    )
+    assert small["ok"] and "consistent" in small["text"] and "from 400 trials" in small["text"]
+    none_within = studies.coverage_verdict(
+        "f", "1 sigma", 40, 0.0, binomial_interval(0, 40), nominal, studies.ONE_SIGMA_BAND
+    )
+    assert not none_within["ok"] and "NOT consistent" in none_within["text"]
+    for hits, ok in ((280, True), (320, False)):  # 0.70 inside 0.62-0.74, 0.80 outside
+        verdict = studies.coverage_verdict(
+            "f",
+            "1 sigma",
+            400,
+            hits / 400,
+            binomial_interval(hits, 400),
+            nominal,
+            studies.ONE_SIGMA_BAND,
+        )
+        assert verdict["ok"] is ok and "the band 62-74 %" in verdict["text"]
+
+
 def test_perturbations_follow_the_stated_specifications():
     import tomllib
 
