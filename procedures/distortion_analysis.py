@@ -49,7 +49,7 @@ from station.analysis.metrics import (
     quest_attitude_errors_rad,
 )
 from station.analysis.noise import estimate_noise_model
-from station.analysis.principal_point import rotation_method
+from station.analysis.principal_point import circle_method_bias_px, rotation_method
 from station.analysis.windows import cut_windows
 from station.config import load_config_text
 from station.errors import AnalysisError, StationError
@@ -253,17 +253,19 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     rotation = None
     if rolls:
         roll_px, _ = _centroids(rolls, library, proc.window_px, saturation, field_of(rolls))
-        rings = []
+        roll_directions = geometry.star_directions_sensor([s.pose_readback for s in rolls])
+        rings, ring_directions = [], []
         for ring in sorted({s.meta["ring"] for s in rolls}):
             members = [k for k, s in enumerate(rolls) if s.meta["ring"] == ring]
-            points = roll_px[members]
-            points = points[np.all(np.isfinite(points), axis=1)]
-            if len(points) >= 3:
-                rings.append(points)
+            found = np.all(np.isfinite(roll_px[members]), axis=1)
+            if found.sum() >= 3:
+                rings.append(roll_px[members][found])
+                ring_directions.append(roll_directions[members][found])
         if rings:
             rotation = rotation_method(
                 rings, tuple(fit.misalignment_deg), fit.focal_mm, sensor.pixel_pitch_um
             )
+            circle_bias_px = circle_method_bias_px(fit.project_nominal, ring_directions)
 
     # The distortion map: measured points minus their ideal (undistorted) positions under the
     # selected model, i.e. the displacement eq. 8 describes (3 to 5 px at the he2011 corners).
@@ -341,7 +343,7 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         },
     }
     if rotation is not None:
-        section.update(_rotation_section(rotation, fit, sensor.pixel_pitch_um))
+        section.update(_rotation_section(rotation, fit, sensor.pixel_pitch_um, circle_bias_px))
     section["uncertainty"] = camera_model_uncertainty(
         fit, directions, pixels, (name, options, geometry_args), config, run.header,
         centroid_sigma_px=sigma_px, point_sigma_px=point_sigma_px,
@@ -481,22 +483,26 @@ def _model_status(fixed_parameters: dict[str, str]) -> str:
     return "fitted" + (f"; fixed: {', '.join(fixed_parameters)}" if fixed_parameters else "")
 
 
-def _rotation_section(rotation, fit, pitch_um: float) -> dict[str, Any]:
+def _rotation_section(rotation, fit, pitch_um: float, circle_bias_px) -> dict[str, Any]:
     """Rotation-method keys. The roll centre is the image of the platform Z axis, which the joint
-    fit also predicts (`roll_centre_predicted_px`): their difference checks the mount model. The
-    principal point follows only with the misalignment, from the same joint fit, so its standard
-    error includes the misalignment's (f / pitch times sigma(m_u, m_v)); it is not independent of
-    the joint fit's principal point."""
+    fit also predicts (`roll_centre_predicted_px`): their difference checks the mount model. Its
+    uncertainty holds the circle fit's statistical error and, as a type B contribution, the
+    circle method's bias on this lens (`circle_bias_px`: the centre of circles fitted to the
+    fitted model's own noise-free ring images minus its axis image; tilted rings and asymmetric
+    distortion make it 0.03-0.15 px, docs/results.md). The principal point follows only with the
+    misalignment, from the same joint fit, so its standard error includes the misalignment's
+    (f / pitch times sigma(m_u, m_v)); it is not independent of the joint fit's principal point."""
     scale_px = fit.focal_mm / (pitch_um * 1e-3)
     m_sigma_px = scale_px * np.radians(fit.misalignment_sigma_deg[[1, 0]])
     predicted = fit.project_nominal(np.array([[0.0, 0.0, 1.0]]))[0]
+    centre_u_px = np.hypot(rotation.roll_centre_sigma_px, circle_bias_px)
     return {
         "principal_point_rotation_px": rotation.principal_point_px.tolist(),
-        "principal_point_rotation_sigma_px": np.hypot(
-            rotation.roll_centre_sigma_px, m_sigma_px
-        ).tolist(),
+        "principal_point_rotation_sigma_px": np.hypot(centre_u_px, m_sigma_px).tolist(),
         "roll_centre_px": rotation.roll_centre_px.tolist(),
         "roll_centre_sigma_px": rotation.roll_centre_sigma_px.tolist(),
+        "roll_centre_method_bias_px": np.asarray(circle_bias_px).tolist(),
+        "roll_centre_uncertainty_px": centre_u_px.tolist(),
         "roll_centre_predicted_px": predicted.tolist(),
         "roll_centre_difference_px": (rotation.roll_centre_px - predicted).tolist(),
         "principal_point_difference_px": (

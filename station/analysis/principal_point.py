@@ -16,7 +16,7 @@ standard errors from the Jacobian scaled by the residual variance. Points are (x
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -180,3 +180,20 @@ def rotation_method(
     return RotationMethodResult(
         fit.centre_px, fit.centre_sigma_px, fit.centre_px - offset, offset, fit
     )
+
+
+def circle_method_bias_px(
+    project: Callable[[np.ndarray], np.ndarray], ring_directions: Sequence[np.ndarray]
+) -> np.ndarray:
+    """Systematic error (x, y) px of the roll-circle centre under the projection `project`
+    (nominal platform-frame unit directions [n, 3] -> pixels [n, 2], e.g. a fitted camera
+    model's ``project_nominal``): the common centre of circles fitted to the noise-free images
+    of each ring's star directions [n_k, 3], minus the image of the roll axis (platform +Z).
+
+    The rings are conics, not circles, once the roll axis is not normal to the detector, and
+    asymmetric distortion (prism, tilt, decentring) bends them further; this is the centre's
+    error those effects cause on this plan, as far as `project` describes the lens.
+    """
+    rings = [project(np.asarray(d, dtype=float)) for d in ring_directions]
+    axis_px = project(np.array([[0.0, 0.0, 1.0]]))[0]
+    return fit_concentric_circles(rings).centre_px - axis_px

@@ -16,7 +16,7 @@ from station.analysis.camera_models import (
     fit_selected_model,
     select_model,
 )
-from station.analysis.principal_point import rotation_method
+from station.analysis.principal_point import circle_method_bias_px, rotation_method
 from station.errors import AnalysisError
 
 F_MM, PITCH_UM, N_PX = 51.5, 6.59, 2336
@@ -156,13 +156,32 @@ def _tilted_prism_pixels(s_sensor, prism_per_mm=0.0, tilt_u_deg=0.0, ftheta=0.0)
 def test_circle_centre_bias_on_lenses_outside_brown(lens, low_px, high_px):
     """Noise-free roll circles of the default plan (radii 300, 600, 900 px, +-25 deg, 11 steps):
     the fitted centre misses the roll-axis image by the amounts docs/results.md states."""
-    rings = []
+
+    def true_pixels(s_nominal):
+        return _tilted_prism_pixels(geometry.apply_misalignment(s_nominal, MIS_DEG), **lens)
+
+    rings, ring_directions = [], []
     for radius_px in (300, 600, 900):
         v_deg = -np.degrees(np.arctan(radius_px * PITCH_UM * 1e-3 / F_MM))
         poses = [geometry.body_roll_pose(0.0, v_deg, r) for r in np.linspace(-25, 25, 11)]
         s_nom = geometry.star_directions_sensor([dict(zip("UVW", p)) for p in poses])
-        rings.append(_tilted_prism_pixels(geometry.apply_misalignment(s_nom, MIS_DEG), **lens))
-    axis = geometry.apply_misalignment(np.array([[0.0, 0.0, 1.0]]), MIS_DEG)
-    bias_px = rotation_method(rings).roll_centre_px - _tilted_prism_pixels(axis, **lens)[0]
+        ring_directions.append(s_nom)
+        rings.append(true_pixels(s_nom))
+    bias_px = rotation_method(rings).roll_centre_px - true_pixels(np.array([[0.0, 0.0, 1.0]]))[0]
     print(lens, np.round(bias_px, 3))
     assert low_px <= np.max(np.abs(bias_px)) <= high_px
+
+    # the station estimates that bias itself, from the camera model it fitted to the field
+    # points (selected as in a run, no mounting prior: the pixel map it uses is gauge-free;
+    # 15 x 15 points with 0.03 px noise, about a 20-frame average's)
+    s_grid, _ = _lens_points("pinhole")
+    noise = np.random.default_rng(3).normal(0.0, 0.03, (len(s_grid), 2))
+    grid_px = true_pixels(s_grid) + noise
+    geometry_args = dict(pitch_um=PITCH_UM, width_px=N_PX, height_px=N_PX, focal_guess_mm=51.0)
+    selection = select_model(s_grid, grid_px, **geometry_args)
+    fit = fit_selected_model(selection, selection.best_label, s_grid, grid_px, **geometry_args)
+    estimated_px = circle_method_bias_px(fit.project_nominal, ring_directions)
+    print(selection.best_label, np.round(estimated_px, 3))
+    # the estimate's scatter over noise draws (and the model each draw selects) is at most
+    # 0.018 px (10 seeds, the f-theta + prism + tilt lens): 4 sigma
+    assert np.max(np.abs(estimated_px - bias_px)) < 0.075
