@@ -16,6 +16,11 @@ The noise is the stated one (`read_noise_adu`, `gain_e_per_adu` > 0: a noise-fre
 bench has none to estimate) or else estimated from the dark and grid frames; with none, the
 model-free method is used.
 
+Relative fluxes of the grid images: the collimator's recorded read-back intensity (a steady
+lamp where none is recorded), for both methods; fitting a flux per image against the pupil model
+traded it with the spot's position on a small spot over a low fill factor (sim-cao2019-lab:
+a 1.5 % spread on a steady lamp, chi2/dof 1.38 where the noise alone gives about 1).
+
 Sign convention: grid node (i, j) commands a spot displacement on the detector of
 ``(dx, dy) = (-0.5 + i/M, -0.5 + j/M)`` px; the bench turns it into a stage move (detector
 mount: a translation through `stage.axes`; sensor mount: a small rotation).
@@ -186,6 +191,18 @@ def grid_noise(
     return model, "estimated" + (f" ({', '.join(stated)} stated)" if stated else "")
 
 
+def grid_relative_flux(grid) -> tuple[np.ndarray, str]:
+    """Relative source flux of each grid image (mean 1) and its source: the collimator's
+    read-back intensity recorded with each step (its lamp monitor), or 1 for every image (a
+    steady lamp) where a step records none. Not fitted from the images (see
+    `epsf_model.register_with_pupil_model`)."""
+    levels = [s.collimator.get("intensity") for s in grid]
+    if all(isinstance(v, int | float) and v > 0 for v in levels):
+        levels = np.asarray(levels, float)
+        return levels / levels.mean(), "collimator read-back intensity"
+    return np.ones(len(grid)), "steady lamp assumed (no collimator intensity recorded)"
+
+
 def _mean_image_variance(images, noise: NoiseModel, n_frames: int, n_dark: int) -> np.ndarray:
     """Variance (ADU^2) of dark-subtracted mean images: signal shot noise and read noise of
     the `n_frames` lit frames plus the read noise of the `n_dark` dark frames."""
@@ -260,10 +277,12 @@ def register_offsets(
     """
     noise, noise_source = grid_noise(dark, grid, read_noise_adu, gain_e_per_adu)
     prior_px, prior_source = stage_prior_px(config)
-    free = register_grid_offsets(images, dx, dy, prior_px)
-    pupil, pupil_model = register_with_pupil_model(images, dx, dy, optics)
+    flux, flux_source = grid_relative_flux(grid)
+    free = register_grid_offsets(images, dx, dy, prior_px, relative_flux=flux)
+    pupil, pupil_model = register_with_pupil_model(images, dx, dy, optics, relative_flux=flux)
     record: dict[str, Any] = {
         "noise_source": noise_source,
+        "relative_flux_source": flux_source,
         "stage_prior_px": free.prior_sigma_px,
         "stage_prior_stated": free.prior_stated,
         "stage_prior_source": prior_source,

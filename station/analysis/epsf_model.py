@@ -384,9 +384,14 @@ def register_with_pupil_model(
     star_y: float | None = None,
     half_width: float | None = None,
     n_iter: int = 2,
+    relative_flux: np.ndarray | None = None,
 ) -> tuple[GridOffsets, PupilModel]:
     """Actual offsets and relative fluxes of the M x M grid images ``[M*M, h, w]``, and the
     pupil model of the last cycle (fitted to the table built at the previous cycle's offsets).
+    ``relative_flux``: the images' relative source fluxes when measured apart from the images
+    (e.g. a lamp monitor; held, scaled to mean 1); None: fitted per image. A fitted flux trades
+    with the spot's position and the model's fill factor where a small spot meets a low fill
+    factor, and its error spoils the table (a 1.5 % spread on a steady lamp, Cao et al.'s lab).
 
     The pupil model is fitted to the interleaved table, then every image is fitted (shift, flux
     and background free, whole window) against the model tabulated 16 times per px (no residual
@@ -400,6 +405,9 @@ def register_with_pupil_model(
     dy = np.asarray(dy_px, float)
     sx = (w - 1) / 2.0 if star_x is None else float(star_x)
     sy = (h - 1) / 2.0 if star_y is None else float(star_y)
+    held = None if relative_flux is None else np.asarray(relative_flux, float)
+    if held is not None:
+        held = held / held.mean()
     actual = None
     model = None
     cols = np.full(k_img, -sx)[:, None] + np.arange(w)[None, :]
@@ -412,7 +420,7 @@ def register_with_pupil_model(
         fit = fit_shift(table, imgs, cols[:, 0], rows[:, 0], dx.copy(), dy.copy(), n_iter=8)
         shift_x = fit.sx - np.mean(fit.sx - dx)
         shift_y = fit.sy - np.mean(fit.sy - dy)
-        rel = fit.flux / fit.flux.mean()
+        rel = fit.flux / fit.flux.mean() if held is None else held
         # move each image to its nominal node with the model: g + F (f(nominal) - f(actual))
         at_nominal = render(table, cols, rows, dx, dy, derivatives=False)[0]
         at_actual = render(table, cols, rows, shift_x, shift_y, derivatives=False)[0]

@@ -9,9 +9,9 @@ fit returns ``r = e - W (e - e_est)``, with ``e`` the true offset errors (actual
 ``e_est`` the errors the table was built with and ``W`` the stencil's coupling of each image to
 its neighbours; the errors are solved from ``(I - W) e = r - W e_est`` by weighted least squares
 with a Gaussian prior ``e ~ N(0, prior_sigma_px**2)`` (the stage's stated accuracy, or a width
-estimated from the data when it is not stated), their mean
-set to zero (a common shift is not observable), and the cycle repeated. The relative fluxes are
-taken as 1 (a steady lamp): the left-out fits' fluxes are biased wherever the stencil cannot
+estimated from the data when it is not stated), their mean set to zero (a common shift is not
+observable), and the cycle repeated. The relative fluxes are given (a lamp monitor) or 1 (a
+steady lamp), not fitted: the left-out fits' fluxes are biased wherever the stencil cannot
 predict an image's peak (a sharp ePSF on a coarse grid), by several per cent on Cao et al.'s
 bench, and a flux error spoils the table more than an offset error of the same size.
 
@@ -35,7 +35,7 @@ WIDE_PRIOR_PX = 0.1  # largest prior sigma estimated when the stage accuracy is 
 
 @dataclass
 class RegisteredOffsets:
-    """Model-free estimate: the offsets (px; relative fluxes 1), their 1-sigma uncertainties
+    """Model-free estimate: the offsets (px; relative fluxes as given), their 1-sigma uncertainties
     (px), the prior used (px; `prior_stated` False: estimated from the data) and the RMS residual
     of the images against their left-out predictions (ADU per pixel)."""
 
@@ -144,13 +144,16 @@ def register_grid_offsets(
     star_x: float | None = None,
     star_y: float | None = None,
     n_iter: int = 3,
+    relative_flux: np.ndarray | None = None,
 ) -> RegisteredOffsets:
-    """Actual offsets (relative fluxes 1) and uncertainties of the grid images
+    """Actual offsets (relative fluxes as given) and uncertainties of the grid images
     ``[M*M, h, w]`` (averaged, dark-subtracted) at commanded ``dx_px, dy_px`` (see module
     docstring). ``prior_sigma_px``: 1-sigma stage accuracy in px on the detector; None: not
     stated, the prior's width is estimated from the data (empirical Bayes: the RMS of the
     measured errors beyond their uncertainties, at the commanded offsets, at most
     `WIDE_PRIOR_PX`; near 0 when the data cannot tell the offsets from the commanded ones).
+    ``relative_flux``: the images' relative source fluxes measured apart from the images (e.g.
+    a lamp monitor; scaled to mean 1); None: a steady lamp (all 1).
 
     The stencil's truncation error is estimated by measuring again with the next lower order
     (M >= 3): the RMS difference over images and axes is added in quadrature to each measured
@@ -170,7 +173,8 @@ def register_grid_offsets(
     sy = (h - 1) / 2.0 if star_y is None else float(star_y)
     order = stencil_order(m)
     orders = (order, order - 2) if order > 2 else (order,)
-    rel = np.ones(k_img)
+    rel = np.ones(k_img) if relative_flux is None else np.asarray(relative_flux, float)
+    rel = rel / rel.mean()
     current = GridOffsets(dx.copy(), dy.copy(), rel, "commanded")
     for _ in range(n_iter):
         measured = _measure(imgs, dx, dy, ix, iy, m, sx, sy, current, orders)
