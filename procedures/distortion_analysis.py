@@ -57,10 +57,6 @@ from station.files import atomic_write_text, to_jsonable
 from station.runfile import Run, software_versions
 
 DIRECTION_GRID_N = 33  # nodes per side of the pixel -> direction grid
-# grid-offset registration of the distortion run's references: the pupil model where its fit
-# reaches the noise, else model-free (procedures/reference_psf.py); the S-curve and reference-psf
-# procedures default to the pupil model (their `registration` parameter)
-REGISTRATION = "auto"
 MIN_READ_NOISE_ADU = 0.1  # temporal rms of a dark whose pixels barely change: no noise to measure
 
 
@@ -102,17 +98,13 @@ def _references(proc, steps, config) -> list[tuple[np.ndarray, Any]]:
     if getattr(proc, "reference", ""):
         references = [(np.zeros(2), load_reference(Run.open(proc.reference)))]
     else:
-        reference, _ = reference_from_steps(
-            groups.get(0, []), proc.reference_window_px, optics, registration=REGISTRATION
-        )
+        reference, _ = reference_from_steps(groups.get(0, []), proc.reference_window_px, optics)
         references = [(np.zeros(2), reference)]
     # the field references are used only if asked for (a reanalysis may compare without them)
     extra = sorted(key for key in groups if 0 < key <= proc.reference_field_points)
     for k in extra:
         star = groups[k][-1].meta["star_px"]
-        reference, _ = reference_from_steps(
-            groups[k], proc.reference_window_px, optics, registration=REGISTRATION
-        )
+        reference, _ = reference_from_steps(groups[k], proc.reference_window_px, optics)
         h = field_h_of_pixels(star, sensor.width_px, sensor.height_px)[0]
         references.append((h, reference))
     return references

@@ -12,6 +12,8 @@ model's fit to the grid reaches the noise of the grid images (chi2 per degree of
 most `CHI2_TOLERANCE` above 1, or 4 sigma of the chi2 distribution if larger), otherwise
 model-free (`epsf_register.register_grid_offsets`, the stage's stated accuracy as the prior,
 or a prior width estimated from the data when it is not stated).
+This rule (``registration = auto``) is the default of every procedure that builds a reference;
+``-p registration=pupil`` keeps the pupil model and flags a fit that misses the noise.
 The noise is the stated one (`read_noise_adu`, `gain_e_per_adu` > 0: a noise-free simulated
 bench has none to estimate) or else estimated from the dark and grid frames; with none, the
 model-free method is used.
@@ -265,15 +267,16 @@ def register_offsets(
     grid,
     read_noise_adu: float,
     gain_e_per_adu: float,
-    registration: str = "pupil",
+    registration: str = "auto",
 ) -> tuple[GridOffsets, dict]:
     """The grid offsets from the pupil model or model-free (module docstring), and the record
     of the choice: method, reason, fit quality against the noise, stage prior, and the
     estimated minus commanded offsets (px) with their 1-sigma uncertainties.
 
-    `registration`: ``pupil`` registers with the pupil model (the fit quality and the
-    model-free estimate are recorded beside it, and a fit that misses the noise is flagged);
-    ``auto`` uses the pupil model only when its fit reaches the noise, else the model-free one.
+    `registration`: ``auto`` (the default of every procedure) uses the pupil model only when its
+    fit reaches the noise, else the model-free one; ``pupil`` registers with the pupil model
+    (the fit quality and the model-free estimate are recorded beside it, and a fit that misses
+    the noise is flagged).
     """
     noise, noise_source = grid_noise(dark, grid, read_noise_adu, gain_e_per_adu)
     prior_px, prior_source = stage_prior_px(config)
@@ -350,7 +353,7 @@ def reference_from_steps(
     config: BenchConfig | None = None,
     read_noise_adu: float = 0.0,
     gain_e_per_adu: float = 0.0,
-    registration: str = "pupil",
+    registration: str = "auto",
 ) -> tuple[ReferenceEpsf, dict]:
     """Build the reference ePSF from stored dark + grid steps. Returns (reference, truth info).
 
@@ -432,11 +435,12 @@ class ReferencePsf(Procedure):
     )
     window_px = Param(7, minimum=3, maximum=31, unit="px", help="reference window size")
     registration = Param(
-        "pupil",
+        "auto",
         choices=("pupil", "auto"),
-        help="grid offsets: pupil (registered with the pupil model; its fit against the noise "
-        "is recorded and flagged) or auto (the pupil model only where its fit reaches the "
-        "noise, else model-free against the grid's own interpolant)",
+        help="grid offsets: auto (the pupil model only where its fit reaches the noise, else "
+        "model-free against the grid's own interpolant; the rule of every procedure) or pupil "
+        "(registered with the pupil model always; its fit against the noise is recorded and "
+        "flagged)",
     )
     read_noise_adu = Param(
         0.0, minimum=0.0, unit="ADU", help="fixed read noise (e.g. EMVA 1288); 0: from the dark"

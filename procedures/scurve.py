@@ -107,10 +107,10 @@ class Scurve(Procedure):
         0.0, minimum=0.0, unit="e-/ADU", help="fixed conversion gain; 0: from the scan frames"
     )
     registration = Param(
-        "pupil",
+        "auto",
         choices=("pupil", "auto"),
-        help="reference grid offsets: pupil (the pupil model; its fit against the noise "
-        "recorded) or auto (model-free where the pupil model does not reach the noise)",
+        help="reference grid offsets: auto (the pupil model where its fit reaches the noise, "
+        "else model-free) or pupil (the pupil model always; its fit against the noise recorded)",
     )
     model_order = Param(
         "fixed",
@@ -240,7 +240,9 @@ class Scurve(Procedure):
             order = epsf_model_order(config, reference, noise, grid_frames[0])
             if not order.reached_noise and not self.reference and len(order.steps) > 1:
                 # the grid was registered with the base model: once more with the grown one
-                again, _ = reference_from_steps(steps, self.reference_window_px, order.model.optics)
+                again, _ = reference_from_steps(
+                    steps, self.reference_window_px, order.model.optics, registration="pupil"
+                )
                 second = epsf_model_order(config, again, noise, grid_frames[0], order.model)
                 if second.chi2_dof < order.chi2_dof:
                     second.steps = order.steps + second.steps  # the terms came from the first

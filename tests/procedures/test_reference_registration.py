@@ -26,7 +26,8 @@ from station.config import load_config_dict
 from station.report import write_report
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-# 20 frames per grid position; the choice between the two registrations (registration = auto)
+# 20 frames per grid position; the choice between the two registrations (registration = auto,
+# the default of every procedure, stated here all the same)
 STATED = {"read_noise_adu": 2.5, "gain_e_per_adu": 2.0, "registration": "auto"}
 
 
@@ -90,8 +91,8 @@ def test_report_warns_when_the_pupil_model_does_not_fit(trefoil):
     assert "the pupil model does not represent these data" in html
 
 
-def test_default_registration_keeps_the_pupil_model_and_flags_the_misfit(tmp_path):
-    params = {k: v for k, v in STATED.items() if k != "registration"}
+def test_forced_pupil_registration_keeps_the_pupil_model_and_flags_the_misfit(tmp_path):
+    params = {**STATED, "registration": "pupil"}
     _, section = _run(tmp_path, "trefoil-pupil", True, params)
     reg = section["offset_registration"]
     assert reg["method"] == "pupil-model" and reg["outside_model"]
