@@ -98,3 +98,17 @@ def test_forced_pupil_registration_keeps_the_pupil_model_and_flags_the_misfit(tm
     assert reg["method"] == "pupil-model" and reg["outside_model"]
     assert reg["pupil_model_chi2_per_dof"] > reg["chi2_per_dof_limit"]
     assert "registration = pupil" in reg["reason"]
+
+
+def test_relative_fluxes_come_from_the_collimator_read_back():
+    from types import SimpleNamespace
+
+    from procedures.reference_psf import grid_relative_flux
+
+    steps = [SimpleNamespace(collimator={"intensity": v}) for v in (0.8, 0.82, 0.78)]
+    flux, source = grid_relative_flux(steps)
+    np.testing.assert_allclose(flux, np.array([0.8, 0.82, 0.78]) / 0.8)
+    assert source == "collimator read-back intensity"
+    flux, source = grid_relative_flux(steps + [SimpleNamespace(collimator={})])
+    np.testing.assert_array_equal(flux, np.ones(4))
+    assert source.startswith("steady lamp assumed")
