@@ -16,10 +16,12 @@ from __future__ import annotations
 import json
 import tomllib
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from procedures.reference_psf import grid_relative_flux
 from procedures.registry import BUILT_IN
 from station.app.runner import run_single
 from station.config import load_config_dict
@@ -101,10 +103,6 @@ def test_forced_pupil_registration_keeps_the_pupil_model_and_flags_the_misfit(tm
 
 
 def test_relative_fluxes_come_from_the_collimator_read_back():
-    from types import SimpleNamespace
-
-    from procedures.reference_psf import grid_relative_flux
-
     steps = [SimpleNamespace(collimator={"intensity": v}) for v in (0.8, 0.82, 0.78)]
     flux, source = grid_relative_flux(steps)
     np.testing.assert_allclose(flux, np.array([0.8, 0.82, 0.78]) / 0.8)
