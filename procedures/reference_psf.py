@@ -12,9 +12,16 @@ model's fit to the grid reaches the noise of the grid images (chi2 per degree of
 most `CHI2_TOLERANCE` above 1, or 4 sigma of the chi2 distribution if larger), otherwise
 model-free (`epsf_register.register_grid_offsets`, the stage's stated accuracy as the prior,
 or a prior width estimated from the data when it is not stated).
+This rule (``registration = auto``) is the default of every procedure that builds a reference;
+``-p registration=pupil`` keeps the pupil model and flags a fit that misses the noise.
 The noise is the stated one (`read_noise_adu`, `gain_e_per_adu` > 0: a noise-free simulated
 bench has none to estimate) or else estimated from the dark and grid frames; with none, the
 model-free method is used.
+
+Relative fluxes of the grid images: the collimator's recorded read-back intensity (a steady
+lamp where none is recorded), for both methods; fitting a flux per image against the pupil model
+traded it with the spot's position on a small spot over a low fill factor (sim-cao2019-lab:
+a 1.5 % spread on a steady lamp, chi2/dof 1.38 where the noise alone gives about 1).
 
 Sign convention: grid node (i, j) commands a spot displacement on the detector of
 ``(dx, dy) = (-0.5 + i/M, -0.5 + j/M)`` px; the bench turns it into a stage move (detector
@@ -186,6 +193,18 @@ def grid_noise(
     return model, "estimated" + (f" ({', '.join(stated)} stated)" if stated else "")
 
 
+def grid_relative_flux(grid) -> tuple[np.ndarray, str]:
+    """Relative source flux of each grid image (mean 1) and its source: the collimator's
+    read-back intensity recorded with each step (its lamp monitor), or 1 for every image (a
+    steady lamp) where a step records none. Not fitted from the images (see
+    `epsf_model.register_with_pupil_model`)."""
+    levels = [s.collimator.get("intensity") for s in grid]
+    if all(isinstance(v, int | float) and v > 0 for v in levels):
+        levels = np.asarray(levels, float)
+        return levels / levels.mean(), "collimator read-back intensity"
+    return np.ones(len(grid)), "steady lamp assumed (no collimator intensity recorded)"
+
+
 def _mean_image_variance(images, noise: NoiseModel, n_frames: int, n_dark: int) -> np.ndarray:
     """Variance (ADU^2) of dark-subtracted mean images: signal shot noise and read noise of
     the `n_frames` lit frames plus the read noise of the `n_dark` dark frames."""
@@ -248,22 +267,25 @@ def register_offsets(
     grid,
     read_noise_adu: float,
     gain_e_per_adu: float,
-    registration: str = "pupil",
+    registration: str = "auto",
 ) -> tuple[GridOffsets, dict]:
     """The grid offsets from the pupil model or model-free (module docstring), and the record
     of the choice: method, reason, fit quality against the noise, stage prior, and the
     estimated minus commanded offsets (px) with their 1-sigma uncertainties.
 
-    `registration`: ``pupil`` registers with the pupil model (the fit quality and the
-    model-free estimate are recorded beside it, and a fit that misses the noise is flagged);
-    ``auto`` uses the pupil model only when its fit reaches the noise, else the model-free one.
+    `registration`: ``auto`` (the default of every procedure) uses the pupil model only when its
+    fit reaches the noise, else the model-free one; ``pupil`` registers with the pupil model
+    (the fit quality and the model-free estimate are recorded beside it, and a fit that misses
+    the noise is flagged).
     """
     noise, noise_source = grid_noise(dark, grid, read_noise_adu, gain_e_per_adu)
     prior_px, prior_source = stage_prior_px(config)
-    free = register_grid_offsets(images, dx, dy, prior_px)
-    pupil, pupil_model = register_with_pupil_model(images, dx, dy, optics)
+    flux, flux_source = grid_relative_flux(grid)
+    free = register_grid_offsets(images, dx, dy, prior_px, relative_flux=flux)
+    pupil, pupil_model = register_with_pupil_model(images, dx, dy, optics, relative_flux=flux)
     record: dict[str, Any] = {
         "noise_source": noise_source,
+        "relative_flux_source": flux_source,
         "stage_prior_px": free.prior_sigma_px,
         "stage_prior_stated": free.prior_stated,
         "stage_prior_source": prior_source,
@@ -331,7 +353,7 @@ def reference_from_steps(
     config: BenchConfig | None = None,
     read_noise_adu: float = 0.0,
     gain_e_per_adu: float = 0.0,
-    registration: str = "pupil",
+    registration: str = "auto",
 ) -> tuple[ReferenceEpsf, dict]:
     """Build the reference ePSF from stored dark + grid steps. Returns (reference, truth info).
 
@@ -413,11 +435,12 @@ class ReferencePsf(Procedure):
     )
     window_px = Param(7, minimum=3, maximum=31, unit="px", help="reference window size")
     registration = Param(
-        "pupil",
+        "auto",
         choices=("pupil", "auto"),
-        help="grid offsets: pupil (registered with the pupil model; its fit against the noise "
-        "is recorded and flagged) or auto (the pupil model only where its fit reaches the "
-        "noise, else model-free against the grid's own interpolant)",
+        help="grid offsets: auto (the pupil model only where its fit reaches the noise, else "
+        "model-free against the grid's own interpolant; the rule of every procedure) or pupil "
+        "(registered with the pupil model always; its fit against the noise is recorded and "
+        "flagged)",
     )
     read_noise_adu = Param(
         0.0, minimum=0.0, unit="ADU", help="fixed read noise (e.g. EMVA 1288); 0: from the dark"

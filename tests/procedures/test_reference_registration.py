@@ -16,17 +16,20 @@ from __future__ import annotations
 import json
 import tomllib
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from procedures.reference_psf import grid_relative_flux
 from procedures.registry import BUILT_IN
 from station.app.runner import run_single
 from station.config import load_config_dict
 from station.report import write_report
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-# 20 frames per grid position; the choice between the two registrations (registration = auto)
+# 20 frames per grid position; the choice between the two registrations (registration = auto,
+# the default of every procedure, stated here all the same)
 STATED = {"read_noise_adu": 2.5, "gain_e_per_adu": 2.0, "registration": "auto"}
 
 
@@ -90,10 +93,20 @@ def test_report_warns_when_the_pupil_model_does_not_fit(trefoil):
     assert "the pupil model does not represent these data" in html
 
 
-def test_default_registration_keeps_the_pupil_model_and_flags_the_misfit(tmp_path):
-    params = {k: v for k, v in STATED.items() if k != "registration"}
+def test_forced_pupil_registration_keeps_the_pupil_model_and_flags_the_misfit(tmp_path):
+    params = {**STATED, "registration": "pupil"}
     _, section = _run(tmp_path, "trefoil-pupil", True, params)
     reg = section["offset_registration"]
     assert reg["method"] == "pupil-model" and reg["outside_model"]
     assert reg["pupil_model_chi2_per_dof"] > reg["chi2_per_dof_limit"]
     assert "registration = pupil" in reg["reason"]
+
+
+def test_relative_fluxes_come_from_the_collimator_read_back():
+    steps = [SimpleNamespace(collimator={"intensity": v}) for v in (0.8, 0.82, 0.78)]
+    flux, source = grid_relative_flux(steps)
+    np.testing.assert_allclose(flux, np.array([0.8, 0.82, 0.78]) / 0.8)
+    assert source == "collimator read-back intensity"
+    flux, source = grid_relative_flux(steps + [SimpleNamespace(collimator={})])
+    np.testing.assert_array_equal(flux, np.ones(4))
+    assert source.startswith("steady lamp assumed")
