@@ -166,7 +166,6 @@ REWEIGHT_STEPS = 3  # IRLS: weights from the model after each of the first steps
 SMALL_BATCH = 4  # batches up to this size are fitted star by star (`ShiftFitter.fit_one`)
 _EYE4 = np.eye(4)
 _FLOAT_MAX = float(np.finfo(float).max)
-_COV_ORDER = (0, 3, 1, 2)  # (c0, c1, c2, c3) -> (flux, background, sx, sy)
 
 
 def _floats(value, n: int) -> list[float]:
@@ -179,12 +178,12 @@ def _floats(value, n: int) -> list[float]:
     return a.tolist() if a.shape == (n,) else np.broadcast_to(a, (n,)).tolist()
 
 
-def _cholesky_inverse4(a, sqrt):
-    """Inverse of a symmetric 4 x 4 matrix from its upper triangle ``a = (a00, a01, a02, a03,
-    a11, a12, a13, a22, a23, a33)`` (floats, or arrays over a batch) by Cholesky ``L L^T``:
-    the inverse's upper triangle in the same order, and the four pivots (all > 0 when the
-    matrix is numerically positive definite; for the others `np.sqrt` gives NaN and
-    `math.sqrt` raises)."""
+def _cholesky4(a, sqrt):
+    """Cholesky factor ``L`` (``L L^T = A``) of a symmetric 4 x 4 matrix from its upper triangle
+    ``a = (a00, a01, a02, a03, a11, a12, a13, a22, a23, a33)`` (floats, or arrays over a batch):
+    ``L``'s lower triangle ``(l00, l10, l20, l30, l11, l21, l31, l22, l32, l33)`` and the four
+    pivots (all > 0 when the matrix is numerically positive definite; for the others `np.sqrt`
+    gives NaN and `math.sqrt` raises)."""
     a00, a01, a02, a03, a11, a12, a13, a22, a23, a33 = a
     p0 = a00
     l00 = sqrt(p0)
@@ -197,6 +196,12 @@ def _cholesky_inverse4(a, sqrt):
     l32 = (a23 - l30 * l20 - l31 * l21) / l22
     p3 = a33 - l30 * l30 - l31 * l31 - l32 * l32
     l33 = sqrt(p3)
+    return (l00, l10, l20, l30, l11, l21, l31, l22, l32, l33), (p0, p1, p2, p3)
+
+
+def _cholesky_inverse4(low):
+    """``A^-1`` from `_cholesky4`'s factor ``low``: its upper triangle in the order of ``a``."""
+    l00, l10, l20, l30, l11, l21, l31, l22, l32, l33 = low
     # M = L^-1 (lower triangular), inverse = M^T M
     m00, m11, m22, m33 = 1.0 / l00, 1.0 / l11, 1.0 / l22, 1.0 / l33
     m10 = -l10 * m00 * m11
@@ -205,7 +210,7 @@ def _cholesky_inverse4(a, sqrt):
     m32 = -l32 * m22 * m33
     m31 = -(l31 * m11 + l32 * m21) * m33
     m30 = -(l30 * m00 + l31 * m10 + l32 * m20) * m33
-    upper = (
+    return (
         m00 * m00 + m10 * m10 + m20 * m20 + m30 * m30,
         m10 * m11 + m20 * m21 + m30 * m31,
         m20 * m22 + m30 * m32,
@@ -217,38 +222,58 @@ def _cholesky_inverse4(a, sqrt):
         m32 * m33,
         m33 * m33,
     )
-    return upper, (p0, p1, p2, p3)
 
 
 _UPPER = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3), (3, 3)]
 
 
-def _inverse4(hess: list[list[float]]) -> list[list[float]]:
-    """Inverse of the symmetric 4 x 4 normal matrix in the first four rows and columns of
-    ``hess`` (nested lists) plus the batch fit's ridge (1e-12 of its [3, 3] element on the
-    diagonal), by Cholesky in Python floats (a LAPACK call costs more for one 4 x 4);
-    `np.linalg.inv` when the matrix is not numerically positive definite."""
-    (a00, a01, a02, a03, *_), (_, a11, a12, a13, *_), (_, _, a22, a23, *_), (*_, a33, _) = hess[:4]
+def _solve4(normal: list[float]) -> tuple:
+    """One Gauss-Newton step of `ShiftFitter.fit_one` from its normal matrix ``normal`` (the
+    5 x 5 ``[G d]^T W [G d]`` flattened, Python floats: ``A = G^T W G``, ``b = G^T W d``) with the
+    batch fit's ridge (1e-12 of ``A[3, 3]`` on the diagonal), by Cholesky in Python floats (a
+    LAPACK call costs more for one 4 x 4; `np.linalg.inv` when ``A`` is not numerically positive
+    definite). Returns ``c = A^-1 b`` (4 floats), ``(A^-1)[1, 1]``, ``(A^-1)[2, 2]`` and the
+    upper triangle of ``A^-1`` as a callable (only the last step needs it)."""
+    a00, a01, a02, a03, b0, _, a11, a12, a13, b1, _, _, a22, a23, b2, _, _, _, a33, b3 = normal[:20]
     r = a33 * 1e-12
     a = (a00 + r, a01, a02, a03, a11 + r, a12, a13, a22 + r, a23, a33 + r)
     try:  # a pivot <= 0 raises, a NaN one fails the test below
-        upper, (p0, p1, p2, p3) = _cholesky_inverse4(a, math.sqrt)
+        low, (p0, p1, p2, p3) = _cholesky4(a, math.sqrt)
     except (ValueError, ZeroDivisionError):
         p0 = math.nan
     if not (p0 > 0 and p1 > 0 and p2 > 0 and p3 > 0):
-        return np.linalg.inv(np.array(hess)[:4, :4] + r * _EYE4).tolist()
-    i00, i01, i02, i03, i11, i12, i13, i22, i23, i33 = upper
-    return [[i00, i01, i02, i03], [i01, i11, i12, i13], [i02, i12, i22, i23], [i03, i13, i23, i33]]
+        inv = np.linalg.inv(np.array(normal).reshape(5, 5)[:4, :4] + r * _EYE4)
+        upper = tuple(inv[i, j] for i, j in _UPPER)
+        return inv.dot([b0, b1, b2, b3]).tolist(), upper[4], upper[7], lambda: upper
+    l00, l10, l20, l30, l11, l21, l31, l22, l32, l33 = low
+    m00, m11, m22, m33 = 1.0 / l00, 1.0 / l11, 1.0 / l22, 1.0 / l33
+    # L y = b, then L^T c = y
+    y0 = b0 * m00
+    y1 = (b1 - l10 * y0) * m11
+    y2 = (b2 - l20 * y0 - l21 * y1) * m22
+    y3 = (b3 - l30 * y0 - l31 * y1 - l32 * y2) * m33
+    c3 = y3 * m33
+    c2 = (y2 - l32 * c3) * m22
+    c1 = (y1 - l21 * c2 - l31 * c3) * m11
+    c0 = (y0 - l10 * c1 - l20 * c2 - l30 * c3) * m00
+    # rows 1 and 2 of M = L^-1 give the diagonal of A^-1 = M^T M there
+    m21 = -l21 * m11 * m22
+    m32 = -l32 * m22 * m33
+    m31 = -(l31 * m11 + l32 * m21) * m33
+    i11 = m11 * m11 + m21 * m21 + m31 * m31
+    i22 = m22 * m22 + m32 * m32
+    return (c0, c1, c2, c3), i11, i22, lambda: _cholesky_inverse4(low)
 
 
 def _inverse4_batch(hess: np.ndarray) -> np.ndarray:
-    """`_inverse4` over a batch ``hess [n, 4, 4]``: vectorised Cholesky (a batched LAPACK
-    inverse costs more per 4 x 4), `np.linalg.inv` for the matrices that are not positive
-    definite."""
+    """Inverse of each symmetric 4 x 4 ``hess [n, 4, 4]`` plus a ridge of 1e-12 of its [3, 3]
+    element on the diagonal: vectorised Cholesky (a batched LAPACK inverse costs more per
+    4 x 4), `np.linalg.inv` for the matrices that are not positive definite."""
     ridge = hess[:, 3, 3] * 1e-12
     a = [hess[:, i, j] + ridge if i == j else hess[:, i, j] for i, j in _UPPER]
     with np.errstate(invalid="ignore", divide="ignore"):
-        upper, piv = _cholesky_inverse4(a, np.sqrt)
+        low, piv = _cholesky4(a, np.sqrt)
+        upper = _cholesky_inverse4(low)
     inv = np.empty_like(hess)
     for (i, j), v in zip(_UPPER, upper, strict=True):
         inv[:, i, j] = v
@@ -558,7 +583,8 @@ class ShiftFitter:
     ) -> tuple:
         """`fit` of one window ``d [h, w]``, its scalar parts in Python floats: the same
         steps, stops and results as the batch (to rounding). Returns ``(sx, sy, flux,
-        background, chi2, converged, iterations)`` as floats and ``cov [4, 4]`` as lists."""
+        background, chi2, converged, iterations)`` as floats and ``cov [4, 4]`` as lists
+        (NaN or infinite where the flux is 0, as in the batch)."""
         h, w = d.shape
         m = self.m
         one = self._prepared_one(h, w)
@@ -573,14 +599,8 @@ class ShiftFitter:
         n_iter = max(n_iter, 1)
         for it in range(n_iter):
             g = self._design_one(one, a0x - sx * m, a0y - sy * m, h, w)  # [P, Px, Py, 1, d]
-            normal = (g.T if var is None else g.T / var).dot(g).tolist()
-            inv = _inverse4(normal)
-            b0, b1, b2, b3 = normal[0][4], normal[1][4], normal[2][4], normal[3][4]
-            (i00, i01, i02, i03), (i10, i11, i12, i13), (i20, i21, i22, i23), i3 = inv
-            c0 = i00 * b0 + i01 * b1 + i02 * b2 + i03 * b3
-            c1 = i10 * b0 + i11 * b1 + i12 * b2 + i13 * b3
-            c2 = i20 * b0 + i21 * b1 + i22 * b2 + i23 * b3
-            c3 = i3[0] * b0 + i3[1] * b1 + i3[2] * b2 + i3[3] * b3
+            normal = (g.T if var is None else g.T / var).dot(g).ravel().tolist()
+            (c0, c1, c2, c3), i11, i22, inverse = _solve4(normal)
             rx, ry = _clipped_ratio(c1, c0), _clipped_ratio(c2, c0)
             if it:
                 back = abs(prev_x)
@@ -590,9 +610,11 @@ class ShiftFitter:
                 if ry * prev_y < -0.0625 * back * back:
                     ry = ry * back / (back + abs(ry) + 1e-300)
             sx, sy = sx + rx, sy + ry
-            resid = g.dot(np.array([-c0, -c0 * rx, -c0 * ry, -c3, 1.0]))  # d - model
+            # the linearised model at the new shift, with (P, Px, Py, 1, d) . this = d - model
+            step_coef = [-c0, -c0 * rx, -c0 * ry, -c3, 1.0]
             var_s = i11 if i11 >= i22 else i22
             if not weighted:
+                resid = g.dot(step_coef)
                 chi2 = float(resid.dot(resid))
                 var_s *= chi2 / dof
             root = math.sqrt(var_s) if var_s >= 0.0 else math.nan
@@ -607,14 +629,22 @@ class ShiftFitter:
             prev_x, prev_y = rx, ry
             if weighted and it < REWEIGHT_STEPS:
                 # the expected value of a pixel is never below the background
-                var = variance_fn(np.maximum(data - resid, c3))
+                model = g.dot([c0, c0 * rx, c0 * ry, c3, 0.0])
+                var = variance_fn(np.maximum(model, c3, out=model))
         if weighted:
+            resid = g.dot(step_coef)
             chi2 = float((resid if var is None else resid / var).dot(resid))
-        scale = (1.0, 1.0, c0, c0)
         resid_var = 1.0 if weighted else chi2 / dof
+        # covariance over (flux, background, sx, sy) from that over (c0, c1, c2, c3), c1 and c2
+        # being c0 times the shifts
+        i00, i01, i02, i03, i11, i12, i13, i22, i23, i33 = inverse()
+        f = resid_var / c0 if c0 != 0.0 else math.copysign(math.inf, c0)
+        ff = f / c0 if c0 != 0.0 else math.inf
         cov = [
-            [inv[i][j] / (scale[a] * scale[b]) * resid_var for b, j in enumerate(_COV_ORDER)]
-            for a, i in enumerate(_COV_ORDER)
+            [i00 * resid_var, i03 * resid_var, i01 * f, i02 * f],
+            [i03 * resid_var, i33 * resid_var, i13 * f, i23 * f],
+            [i01 * f, i13 * f, i11 * ff, i12 * ff],
+            [i02 * f, i23 * f, i12 * ff, i22 * ff],
         ]
         sig0 = 0.0 if sig != sig else min(sig, _FLOAT_MAX)
         converged = step < max(tol_px, 0.1 * sig0)
