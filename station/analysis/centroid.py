@@ -72,22 +72,24 @@ class Centroider:
         if data.ndim != 3 or min(data.shape[1:]) < 3:
             raise AnalysisError(f"windows must be [n, h, w] with h, w >= 3, got {data.shape}.")
         n, h, w = data.shape
-        c0 = _offsets(col0, n)
-        r0 = _offsets(row0, n)
-        result = self._measure(data, c0, r0)
         m = self.edge_margin_px
         if n == 1 and saturation_adu is None and not strict:
-            # one window, no saturation check: the same flags in Python floats (a sorted
-            # window gives max and median at once)
+            # one window, no saturation check: `_measure_one`, and the same flags in Python
+            # floats (a sorted window gives max and median at once)
+            c, r = _offset_one(col0), _offset_one(row0)
+            result = self._measure_one(data[0], c, r)
             s = data.flatten()
             s.sort()
             k = len(s)
             peak, med = float(s[-1]), 0.5 * float(s[(k - 1) // 2] + s[k // 2])
-            x, y, c, r = float(result.x_px[0]), float(result.y_px[0]), float(c0[0]), float(r0[0])
+            x, y = float(result.x_px[0]), float(result.y_px[0])
             good = peak - med > 0 and math.isfinite(x) and math.isfinite(y)
             good = good and c + m <= x <= c + w - 1 - m and r + m <= y <= r + h - 1 - m
             result.ok = np.array([good and (result.ok is None or bool(result.ok[0]))])
             return result
+        c0 = _offsets(col0, n)
+        r0 = _offsets(row0, n)
+        result = self._measure(data, c0, r0)
         ok = np.ones(n, bool) if result.ok is None else result.ok.copy()
         span = data.max(axis=(1, 2)) - np.median(data, axis=(1, 2))
         empty = ~(span > 0) | ~np.isfinite(result.x_px) | ~np.isfinite(result.y_px)
@@ -118,6 +120,18 @@ class Centroider:
 
     def _measure(self, data: np.ndarray, col0: np.ndarray, row0: np.ndarray) -> CentroidResult:
         raise NotImplementedError
+
+    def _measure_one(self, d: np.ndarray, col0: float, row0: float) -> CentroidResult:
+        """`_measure` of one window ``d [h, w]`` at ``(col0, row0)`` px; algorithms with a faster
+        one-window path override it."""
+        return self._measure(d[None], np.array([col0]), np.array([row0]))
+
+
+def _offset_one(value: np.ndarray | float) -> float:
+    """The window offset (px) of a one-window call as a float."""
+    if isinstance(value, (int, float)):
+        return float(value)
+    return float(_offsets(value, 1)[0])
 
 
 def _offsets(value: np.ndarray | float, n: int) -> np.ndarray:

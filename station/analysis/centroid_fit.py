@@ -81,12 +81,10 @@ class ResamplingCentroider(Centroider):
         self.reference = reference
         self.n_iter = int(n_iter)
         self._fitter = ShiftFitter(reference.sampled())
+        self._var_fn = None if noise is None else noise.variance_adu2
 
     def _measure(self, data, col0, row0):
         ref = self.reference
-        var_fn = None if self.noise is None else self.noise.variance_adu2
-        if len(data) == 1:
-            return self._measure_one(data[0], float(col0[0]), float(row0[0]), var_fn)
         x0, y0, _, _, _ = _initial_guess(data, col0, row0)
         fit = self._fitter.fit(
             data,
@@ -94,7 +92,7 @@ class ResamplingCentroider(Centroider):
             row0,
             x0 - ref.centroid_x_px,
             y0 - ref.centroid_y_px,
-            variance_fn=var_fn,
+            variance_fn=self._var_fn,
             n_iter=self.n_iter,
         )
         x = fit.sx + ref.centroid_x_px
@@ -110,17 +108,24 @@ class ResamplingCentroider(Centroider):
             ok=ok,
         )
 
-    def _measure_one(self, d, col0, row0, var_fn):
+    def _measure_one(self, d, col0, row0):
         """`_measure` of one window ``d [h, w]`` in Python floats (`ShiftFitter.fit_one`)."""
         ref = self.reference
         x0, y0, _, _, _ = _initial_guess_one(d, col0, row0)
         (sx, sy, flux, bg, _, converged, _), cov = self._fitter.fit_one(
-            d, col0, row0, x0 - ref.centroid_x_px, y0 - ref.centroid_y_px, var_fn, self.n_iter
+            d, col0, row0, x0 - ref.centroid_x_px, y0 - ref.centroid_y_px, self._var_fn, self.n_iter
         )
+        var_x, var_y = cov[2][2], cov[3][3]
         values = np.array(
-            [sx + ref.centroid_x_px, sy + ref.centroid_y_px, cov[2][2], cov[3][3], flux, bg]
+            [
+                sx + ref.centroid_x_px,
+                sy + ref.centroid_y_px,
+                math.sqrt(var_x) if var_x >= 0.0 else math.nan,
+                math.sqrt(var_y) if var_y >= 0.0 else math.nan,
+                flux,
+                bg,
+            ]
         )
-        values[2:4] = np.sqrt(values[2:4])
         return CentroidResult(
             values[0:1],
             values[1:2],

@@ -496,21 +496,35 @@ class ShiftFitter:
         else:
             t = len(prep[3])
             ker = np.empty((2, 2, t))  # axis, kind (w, dw/dstar), tap
-            # ky [(a, r), l]: row r holds the y kernel (a: w, dw) at table rows l = r m + i of
-            # the window's span, written through `band`
-            span = (h - 1) * m + t
-            ky = np.zeros((2 * h, span))
-            s0, s1 = ky.strides
-            band = np.lib.stride_tricks.as_strided(
-                ky, shape=(2, h, t), strides=(h * s0, s0 + m * s1, s1)
+            # block[start] [r, i, (c, j)] = expanded[start + (r m + i) n_col]: the table samples
+            # of window row r, y tap i (x taps j of column c), a view
+            expanded, n_col = prep[0], prep[2]
+            s0, s1 = expanded.strides
+            block = np.lib.stride_tricks.as_strided(
+                expanded,
+                shape=(len(expanded) - ((h - 1) * m + t - 1) * n_col, h, t, w * t),
+                strides=(s0, m * n_col * s0, n_col * s0, s1),
+                writeable=False,
             )
-            # t2 [(a, r, c), b] flat
-            pos = [((a * h + r_) * w + c_) * 2 + b for a, b in ((0, 0), (0, 1), (1, 0))]
+            t1 = np.empty((h, 2, w * t))  # [r, a, (c, j)]
+            # out [(r, a, c), b] flat
+            pos = [((r_ * 2 + a) * w + c_) * 2 + b for a, b in ((0, 0), (0, 1), (1, 0))]
             out = buf[: 4 * h * w].reshape(2 * h * w, 2)
             hi = tuple(int(v) for v in prep[5])
             hw = float(self.epsf.half_width)
             masked = hw != math.ceil(hw)  # taps beyond the half-width are zeroed
-            extra = (ker, ker[1, :, None], ker[0].T, ky, band, span, hi, out, hw, masked)
+            extra = (
+                ker,
+                ker[1],
+                ker[0].T,
+                block,
+                t1,
+                t1.reshape(2 * h * w, t),
+                hi,
+                out,
+                hw,
+                masked,
+            )
         ones = np.full(h * w, 4 * h * w)
         data = 4 * h * w + 1 + np.arange(h * w)
         gidx = np.stack([p.ravel() for p in pos] + [ones, data], axis=1)
@@ -547,8 +561,8 @@ class ShiftFitter:
             np.multiply(d, inv, out=kap[1])  # dw / dstar = -m (cos - w) / x
             flat[rows_y].dot(padded).dot(flat[rows_x].T, out=out)
         else:
-            expanded, _, n_col, taps, lo, _, shift, basis = prep
-            ker, ker_y, ker_x, ky, band, span, hi, out, hw, masked = extra
+            _, _, n_col, _, lo, _, shift, basis = prep
+            ker, ker_y, ker_x, block, t1, t1_flat, hi, out, hw, masked = extra
             bx, by = math.floor(ax), math.floor(ay)
             fx, fy = max(ax - bx, 1e-9), max(ay - by, 1e-9)
             sx_, cx_ = math.sin(math.pi * fx), math.cos(math.pi * fx)
@@ -569,13 +583,11 @@ class ShiftFitter:
             np.multiply(num[:, :2], inv[:, None], out=ker)  # axis, (w, dw/dstar), tap
             if masked:
                 ker *= (np.abs(x) < hw)[:, None]
-            band[...] = ker_y
             bx = min(max(bx, lo), hi[0]) + shift
             by = min(max(by, lo), hi[1]) + shift
             start = by * n_col + bx
-            rows = expanded[start : start + span * n_col : n_col]  # [span, (c, i)], a view
-            t1 = ky.dot(rows)  # [(a, r), (c, i)]
-            t1.reshape(2 * h * w, len(taps)).dot(ker_x, out=out)
+            np.matmul(ker_y, block[start], out=t1)
+            t1_flat.dot(ker_x, out=out)
         return buf.take(gidx)
 
     def fit_one(
