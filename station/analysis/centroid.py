@@ -29,8 +29,13 @@ class NoiseModel:
     bias_adu: float = 0.0
 
     def variance_adu2(self, value_adu: np.ndarray) -> np.ndarray:
-        signal = np.maximum(np.asarray(value_adu, float) - self.bias_adu, 0.0)
-        return self.read_noise_adu**2 + signal / self.gain_e_per_adu
+        """Variance (ADU^2) of pixels whose expected value is ``value_adu`` (ADU, bias included);
+        a fresh array (the fits call this once per reweighting step, on 25 pixels)."""
+        value = np.asarray(value_adu, float)
+        signal = np.maximum(value - self.bias_adu if self.bias_adu else value, 0.0)
+        signal /= self.gain_e_per_adu
+        signal += self.read_noise_adu**2
+        return signal
 
 
 @dataclass

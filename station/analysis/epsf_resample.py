@@ -343,7 +343,10 @@ class ShiftFitter:
     so that the samples a window row needs are contiguous (Lanczos kernel: each pixel needs
     ``2 ceil(a)`` samples per axis; ``w * 2 ceil(a)`` times the padded table's memory, 15 MB for
     5 x 5 windows on a 16x table), or the sliding kernel rows (plain sinc: every sample). Build
-    one per table and reuse it; the model and its derivatives are exactly those of `render`."""
+    one per table and reuse it; the model and its derivatives are exactly those of `render`.
+    One-window fits (`fit_one`) work in buffers kept per window shape: one fitter (and the
+    centroider that holds it) must not fit single windows in several threads at once; build
+    one per thread."""
 
     def __init__(self, epsf: SampledEpsf) -> None:
         m = round(1.0 / epsf.spacing_px)
@@ -458,11 +461,13 @@ class ShiftFitter:
         return g
 
     def _prepared_one(self, h: int, w: int) -> tuple:
-        """Per window shape, for one window at a time: the batch constants, the basis that gives
-        both axes' kernel numerators and offsets from a few per-axis scalars in one product, and
-        the buffers the model is computed in (``buf``: the model values, then 1, then the
-        window) with the flat indices ``gidx`` that lay it out as ``[P, dP/dsx, dP/dsy, 1, d]``
-        per pixel (overwritten by every call)."""
+        """Per window shape, for one window at a time: the design function (`_design_one_sinc` or
+        `_design_one_lanczos`), its constants (the batch constants, the basis that gives both
+        axes' kernel numerators and offsets from a few per-axis scalars in one product, and the
+        buffers the model is computed in: ``buf``, the model values, then 1, then the window,
+        with the flat indices ``gidx`` that lay it out as ``[P, dP/dsx, dP/dsy, 1, d]`` per
+        pixel), and the window's part of ``buf``. The buffers are overwritten by every call: a
+        `ShiftFitter` must not fit single windows in several threads at once."""
         key = (h, w, 1)
         if key in self._shapes:
             return self._shapes[key]
@@ -492,7 +497,8 @@ class ShiftFitter:
             # out [(a, r), (b, c)] flat
             pos = [(a * h + r_) * 2 * w + b * w + c_ for a, b in ((0, 0), (0, 1), (1, 0))]
             out = buf[: 4 * h * w].reshape(2 * h, 2 * w)
-            extra = (basis, kap, kap.ravel(), np.array(rows_y), np.array(rows_x), out)
+            design = self._design_one_sinc
+            consts = (padded, basis, kap, kap.ravel(), np.array(rows_y), np.array(rows_x), out)
         else:
             t = len(prep[3])
             ker = np.empty((2, 2, t))  # axis, kind (w, dw/dstar), tap
@@ -510,85 +516,88 @@ class ShiftFitter:
             # out [(r, a, c), b] flat
             pos = [((r_ * 2 + a) * w + c_) * 2 + b for a, b in ((0, 0), (0, 1), (1, 0))]
             out = buf[: 4 * h * w].reshape(2 * h * w, 2)
-            hi = tuple(int(v) for v in prep[5])
+            _, _, n_col, _, lo, hi, shift, basis = prep
             hw = float(self.epsf.half_width)
             masked = hw != math.ceil(hw)  # taps beyond the half-width are zeroed
-            extra = (
-                ker,
-                ker[1],
-                ker[0].T,
-                block,
-                t1,
-                t1.reshape(2 * h * w, t),
-                hi,
-                out,
-                hw,
-                masked,
-            )
+            design = self._design_one_lanczos
+            consts = (basis, ker, ker[1], ker[0].T, block, t1, t1.reshape(2 * h * w, t), out)
+            consts += (n_col, lo, int(hi[0]), int(hi[1]), shift, hw, masked)
         ones = np.full(h * w, 4 * h * w)
         data = 4 * h * w + 1 + np.arange(h * w)
         gidx = np.stack([p.ravel() for p in pos] + [ones, data], axis=1)
-        one = (prep, extra, gidx, buf)
+        one = (design, (*consts, gidx, buf), buf[4 * h * w + 1 :])
         self._shapes[key] = one
         return one
 
-    def _design_one(self, one: tuple, ax: float, ay: float, h: int, w: int) -> np.ndarray:
-        """`design` for one window at ``(ax, ay)`` (table samples), with the window as a fifth
-        column: ``[h*w, 5]`` (the window is the one last put in the buffer by `fit_one`);
-        ``one`` is `_prepared_one` of the window's shape."""
-        prep, extra, gidx, buf = one
+    def _design_one_sinc(self, consts: tuple, ax: float, ay: float) -> np.ndarray:
+        """`design` for one window at ``(ax, ay)`` (table samples), plain sinc kernel, with the
+        window as a fifth column: ``[h*w, 5]`` (the window is the one last put in the buffer by
+        `fit_one`); ``consts`` from `_prepared_one`."""
+        padded, basis, kap, flat, rows_y, rows_x, out, gidx, buf = consts
         m = self.m
-        if self.epsf.half_width is None:
-            padded = prep[0]
-            basis, kap, flat, rows_y, rows_x, out = extra
-            ix, iy = round(ax), round(ay)
-            if abs(ax - ix) < 1e-9:
-                ax = ix + 1e-9
-            if abs(ay - iy) < 1e-9:
-                ay = iy + 1e-9
-            fx, fy = ax - ix, ay - iy
-            px, py = 1.0 - 2.0 * (ix % 2), 1.0 - 2.0 * (iy % 2)
-            sx_, cx_ = math.sin(math.pi * fx) * px, math.cos(math.pi * fx) * px
-            sy_, cy_ = math.sin(math.pi * fy) * py, math.cos(math.pi * fy) * py
-            coef = np.array(
-                [[sx_ / math.pi, -m * cx_, ax, 1.0], [sy_ / math.pi, -m * cy_, ay, 1.0]]
-            )
-            num = coef.dot(basis).reshape(2, 3, -1)  # axis, (sin, -m cos, x), sample
-            inv = 1.0 / num[:, 2]
-            np.multiply(num[:, 0], inv, out=kap[0])  # w
-            d = kap[0] * m
-            d += num[:, 1]
-            np.multiply(d, inv, out=kap[1])  # dw / dstar = -m (cos - w) / x
-            flat[rows_y].dot(padded).dot(flat[rows_x].T, out=out)
-        else:
-            _, _, n_col, _, lo, _, shift, basis = prep
-            ker, ker_y, ker_x, block, t1, t1_flat, hi, out, hw, masked = extra
-            bx, by = math.floor(ax), math.floor(ay)
-            fx, fy = max(ax - bx, 1e-9), max(ay - by, 1e-9)
-            sx_, cx_ = math.sin(math.pi * fx), math.cos(math.pi * fx)
-            sy_, cy_ = math.sin(math.pi * fy), math.cos(math.pi * fy)
-            swx, cwx = math.sin(math.pi * fx / hw), math.cos(math.pi * fx / hw)
-            swy, cwy = math.sin(math.pi * fy / hw), math.cos(math.pi * fy / hw)
-            coef = np.array(
-                [
-                    [sx_ * swx, sx_ * cwx, cx_ * swx, cx_ * cwx, fx, 1.0],
-                    [sy_ * swy, sy_ * cwy, cy_ * swy, cy_ * cwy, fy, 1.0],
-                ]
-            )
-            num = coef.dot(basis).reshape(2, 4, -1)  # axis, (numerators, x), tap
-            x = num[:, 3]
-            inv = 1.0 / x
-            num[:, 1] += num[:, 2] * inv
-            inv *= inv
-            np.multiply(num[:, :2], inv[:, None], out=ker)  # axis, (w, dw/dstar), tap
-            if masked:
-                ker *= (np.abs(x) < hw)[:, None]
-            bx = min(max(bx, lo), hi[0]) + shift
-            by = min(max(by, lo), hi[1]) + shift
-            start = by * n_col + bx
-            np.matmul(ker_y, block[start], out=t1)
-            t1_flat.dot(ker_x, out=out)
+        ix, iy = round(ax), round(ay)
+        if abs(ax - ix) < 1e-9:
+            ax = ix + 1e-9
+        if abs(ay - iy) < 1e-9:
+            ay = iy + 1e-9
+        fx, fy = ax - ix, ay - iy
+        px, py = 1.0 - 2.0 * (ix % 2), 1.0 - 2.0 * (iy % 2)
+        sx_, cx_ = math.sin(math.pi * fx) * px, math.cos(math.pi * fx) * px
+        sy_, cy_ = math.sin(math.pi * fy) * py, math.cos(math.pi * fy) * py
+        coef = np.array([[sx_ / math.pi, -m * cx_, ax, 1.0], [sy_ / math.pi, -m * cy_, ay, 1.0]])
+        num = coef.dot(basis).reshape(2, 3, -1)  # axis, (sin, -m cos, x), sample
+        inv = 1.0 / num[:, 2]
+        np.multiply(num[:, 0], inv, out=kap[0])  # w
+        d = kap[0] * m
+        d += num[:, 1]
+        np.multiply(d, inv, out=kap[1])  # dw / dstar = -m (cos - w) / x
+        flat[rows_y].dot(padded).dot(flat[rows_x].T, out=out)
         return buf.take(gidx)
+
+    def _design_one_lanczos(self, consts: tuple, ax: float, ay: float) -> np.ndarray:
+        """`_design_one_sinc` for the Lanczos kernel."""
+        (
+            basis,
+            ker,
+            ker_y,
+            ker_x,
+            block,
+            t1,
+            t1_flat,
+            out,
+            n_col,
+            lo,
+            hi_x,
+            hi_y,
+            shift,
+            hw,
+            masked,
+        ) = consts[:-2]
+        bx, by = math.floor(ax), math.floor(ay)
+        fx, fy = max(ax - bx, 1e-9), max(ay - by, 1e-9)
+        sx_, cx_ = math.sin(math.pi * fx), math.cos(math.pi * fx)
+        sy_, cy_ = math.sin(math.pi * fy), math.cos(math.pi * fy)
+        swx, cwx = math.sin(math.pi * fx / hw), math.cos(math.pi * fx / hw)
+        swy, cwy = math.sin(math.pi * fy / hw), math.cos(math.pi * fy / hw)
+        coef = np.array(
+            [
+                [sx_ * swx, sx_ * cwx, cx_ * swx, cx_ * cwx, fx, 1.0],
+                [sy_ * swy, sy_ * cwy, cy_ * swy, cy_ * cwy, fy, 1.0],
+            ]
+        )
+        num = coef.dot(basis).reshape(2, 4, -1)  # axis, (numerators, x), tap
+        x = num[:, 3]
+        inv = 1.0 / x
+        num[:, 1] += num[:, 2] * inv
+        inv *= inv
+        np.multiply(num[:, :2], inv[:, None], out=ker)  # axis, (w, dw/dstar), tap
+        if masked:
+            ker *= (np.abs(x) < hw)[:, None]
+        bx = min(max(bx, lo), hi_x) + shift
+        by = min(max(by, lo), hi_y) + shift
+        np.matmul(ker_y, block[by * n_col + bx], out=t1)
+        t1_flat.dot(ker_x, out=out)
+        return consts[-1].take(consts[-2])
 
     def fit_one(
         self, d, col0, row0, sx, sy, variance_fn=None, n_iter: int = 10, tol_px: float = 1e-4
@@ -599,8 +608,7 @@ class ShiftFitter:
         (NaN or infinite where the flux is 0, as in the batch)."""
         h, w = d.shape
         m = self.m
-        one = self._prepared_one(h, w)
-        data = one[3][4 * h * w + 1 :]  # the design's fifth column
+        design, consts, data = self._prepared_one(h, w)  # data: the design's fifth column
         data[:] = d.ravel()
         a0x = (col0 - self.epsf.origin_x_px) * m
         a0y = (row0 - self.epsf.origin_y_px) * m
@@ -610,7 +618,7 @@ class ShiftFitter:
         prev_x = prev_y = 0.0
         n_iter = max(n_iter, 1)
         for it in range(n_iter):
-            g = self._design_one(one, a0x - sx * m, a0y - sy * m, h, w)  # [P, Px, Py, 1, d]
+            g = design(consts, a0x - sx * m, a0y - sy * m)  # [P, Px, Py, 1, d]
             normal = (g.T if var is None else g.T / var).dot(g).ravel().tolist()
             (c0, c1, c2, c3), i11, i22, inverse = _solve4(normal)
             rx, ry = _clipped_ratio(c1, c0), _clipped_ratio(c2, c0)
