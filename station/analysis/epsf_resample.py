@@ -498,7 +498,14 @@ class ShiftFitter:
             pos = [(a * h + r_) * 2 * w + b * w + c_ for a, b in ((0, 0), (0, 1), (1, 0))]
             out = buf[: 4 * h * w].reshape(2 * h, 2 * w)
             design = self._design_one_sinc
-            consts = (padded, basis, kap, kap.ravel(), np.array(rows_y), np.array(rows_x), out)
+            # scratch: the basis product [axis, (sin, -m cos, x), sample], 1 / x, the kernel
+            # matrices gathered from kappa, and the y kernel times the table
+            num = np.empty((2, 3, n_j))
+            rows_y, rows_x = np.array(rows_y), np.array(rows_x)
+            ky, kx = np.empty(rows_y.shape), np.empty(rows_x.shape)
+            consts = (padded, basis, num.reshape(2, -1), num[:, 0], num[:, 1], num[:, 2])
+            consts += (np.empty((2, n_j)), kap[0], kap[1], kap.ravel(), rows_y, rows_x, ky, kx.T)
+            consts += (kx, np.empty((2 * h, size)), out)
         else:
             t = len(prep[3])
             ker = np.empty((2, 2, t))  # axis, kind (w, dw/dstar), tap
@@ -520,8 +527,13 @@ class ShiftFitter:
             hw = float(self.epsf.half_width)
             masked = hw != math.ceil(hw)  # taps beyond the half-width are zeroed
             design = self._design_one_lanczos
-            consts = (basis, ker, ker[1], ker[0].T, block, t1, t1.reshape(2 * h * w, t), out)
-            consts += (n_col, lo, int(hi[0]), int(hi[1]), shift, hw, masked)
+            # scratch: the basis product [axis, (numerators, x), tap], 1 / x and a temporary
+            num = np.empty((2, 4, t))
+            inv = np.empty((2, t))
+            consts = (basis, num.reshape(2, -1), num[:, :2], num[:, 1], num[:, 2], num[:, 3])
+            consts += (inv, inv[:, None], np.empty((2, t)), ker, ker[1], ker[0].T, block, t1)
+            consts += (t1.reshape(2 * h * w, t), out, n_col, lo, int(hi[0]), int(hi[1]), shift)
+            consts += (hw, masked)
         ones = np.full(h * w, 4 * h * w)
         data = 4 * h * w + 1 + np.arange(h * w)
         gidx = np.stack([p.ravel() for p in pos] + [ones, data], axis=1)
@@ -532,8 +544,10 @@ class ShiftFitter:
     def _design_one_sinc(self, consts: tuple, ax: float, ay: float) -> np.ndarray:
         """`design` for one window at ``(ax, ay)`` (table samples), plain sinc kernel, with the
         window as a fifth column: ``[h*w, 5]`` (the window is the one last put in the buffer by
-        `fit_one`); ``consts`` from `_prepared_one`."""
-        padded, basis, kap, flat, rows_y, rows_x, out, gidx, buf = consts
+        `fit_one`); ``consts`` from `_prepared_one`. Every array is computed into a buffer of
+        ``consts`` (a numpy call with ``out=`` costs less than one that allocates)."""
+        padded, basis, num, n_sin, n_cos, x, inv, w, dw, flat = consts[:10]
+        rows_y, rows_x, ky, kx_t, kx, ky_table, out, gidx, buf = consts[10:]
         m = self.m
         ix, iy = round(ax), round(ay)
         if abs(ax - ix) < 1e-9:
@@ -545,34 +559,21 @@ class ShiftFitter:
         sx_, cx_ = math.sin(math.pi * fx) * px, math.cos(math.pi * fx) * px
         sy_, cy_ = math.sin(math.pi * fy) * py, math.cos(math.pi * fy) * py
         coef = np.array([[sx_ / math.pi, -m * cx_, ax, 1.0], [sy_ / math.pi, -m * cy_, ay, 1.0]])
-        num = coef.dot(basis).reshape(2, 3, -1)  # axis, (sin, -m cos, x), sample
-        inv = 1.0 / num[:, 2]
-        np.multiply(num[:, 0], inv, out=kap[0])  # w
-        d = kap[0] * m
-        d += num[:, 1]
-        np.multiply(d, inv, out=kap[1])  # dw / dstar = -m (cos - w) / x
-        flat[rows_y].dot(padded).dot(flat[rows_x].T, out=out)
+        np.dot(coef, basis, out=num)  # axis, (sin, -m cos, x), sample
+        np.divide(1.0, x, out=inv)
+        np.multiply(n_sin, inv, out=w)
+        np.multiply(w, m, out=dw)
+        np.add(dw, n_cos, out=dw)
+        np.multiply(dw, inv, out=dw)  # dw / dstar = -m (cos - w) / x
+        np.take(flat, rows_y, out=ky)
+        np.take(flat, rows_x, out=kx)
+        np.dot(np.dot(ky, padded, out=ky_table), kx_t, out=out)
         return buf.take(gidx)
 
     def _design_one_lanczos(self, consts: tuple, ax: float, ay: float) -> np.ndarray:
         """`_design_one_sinc` for the Lanczos kernel."""
-        (
-            basis,
-            ker,
-            ker_y,
-            ker_x,
-            block,
-            t1,
-            t1_flat,
-            out,
-            n_col,
-            lo,
-            hi_x,
-            hi_y,
-            shift,
-            hw,
-            masked,
-        ) = consts[:-2]
+        basis, num, num_w, num_dw, num_dx, x, inv, inv_col, tmp, ker, ker_y, ker_x = consts[:12]
+        block, t1, t1_flat, out, n_col, lo, hi_x, hi_y, shift, hw, masked, gidx, buf = consts[12:]
         bx, by = math.floor(ax), math.floor(ay)
         fx, fy = max(ax - bx, 1e-9), max(ay - by, 1e-9)
         sx_, cx_ = math.sin(math.pi * fx), math.cos(math.pi * fx)
@@ -585,19 +586,19 @@ class ShiftFitter:
                 [sy_ * swy, sy_ * cwy, cy_ * swy, cy_ * cwy, fy, 1.0],
             ]
         )
-        num = coef.dot(basis).reshape(2, 4, -1)  # axis, (numerators, x), tap
-        x = num[:, 3]
-        inv = 1.0 / x
-        num[:, 1] += num[:, 2] * inv
-        inv *= inv
-        np.multiply(num[:, :2], inv[:, None], out=ker)  # axis, (w, dw/dstar), tap
+        np.dot(coef, basis, out=num)  # axis, (numerators, x), tap
+        np.divide(1.0, x, out=inv)
+        np.multiply(num_dx, inv, out=tmp)
+        np.add(num_dw, tmp, out=num_dw)
+        np.multiply(inv, inv, out=inv)
+        np.multiply(num_w, inv_col, out=ker)  # axis, (w, dw/dstar), tap
         if masked:
             ker *= (np.abs(x) < hw)[:, None]
         bx = min(max(bx, lo), hi_x) + shift
         by = min(max(by, lo), hi_y) + shift
         np.matmul(ker_y, block[by * n_col + bx], out=t1)
-        t1_flat.dot(ker_x, out=out)
-        return consts[-1].take(consts[-2])
+        np.dot(t1_flat, ker_x, out=out)
+        return buf.take(gidx)
 
     def fit_one(
         self, d, col0, row0, sx, sy, variance_fn=None, n_iter: int = 10, tol_px: float = 1e-4
