@@ -466,8 +466,9 @@ class ShiftFitter:
         axes' kernel numerators and offsets from a few per-axis scalars in one product, and the
         buffers the model is computed in: ``buf``, the model values, then 1, then the window,
         with the flat indices ``gidx`` that lay it out as ``[P, dP/dsx, dP/dsy, 1, d]`` per
-        pixel), and the window's part of ``buf``. The buffers are overwritten by every call: a
-        `ShiftFitter` must not fit single windows in several threads at once."""
+        pixel, and the design itself), the window's part of ``buf`` and a buffer for the weighted
+        transposed design. The buffers are overwritten by every call: a `ShiftFitter` must not
+        fit single windows in several threads at once."""
         key = (h, w, 1)
         if key in self._shapes:
             return self._shapes[key]
@@ -537,7 +538,8 @@ class ShiftFitter:
         ones = np.full(h * w, 4 * h * w)
         data = 4 * h * w + 1 + np.arange(h * w)
         gidx = np.stack([p.ravel() for p in pos] + [ones, data], axis=1)
-        one = (design, (*consts, gidx, buf), buf[4 * h * w + 1 :])
+        g = np.empty((h * w, 5))
+        one = (design, (*consts, gidx, buf, g), buf[4 * h * w + 1 :], np.empty((5, h * w)))
         self._shapes[key] = one
         return one
 
@@ -547,7 +549,7 @@ class ShiftFitter:
         `fit_one`); ``consts`` from `_prepared_one`. Every array is computed into a buffer of
         ``consts`` (a numpy call with ``out=`` costs less than one that allocates)."""
         padded, basis, num, n_sin, n_cos, x, inv, w, dw, flat = consts[:10]
-        rows_y, rows_x, ky, kx_t, kx, ky_table, out, gidx, buf = consts[10:]
+        rows_y, rows_x, ky, kx_t, kx, ky_table, out, gidx, buf, g = consts[10:]
         m = self.m
         ix, iy = round(ax), round(ay)
         if abs(ax - ix) < 1e-9:
@@ -568,12 +570,13 @@ class ShiftFitter:
         np.take(flat, rows_y, out=ky)
         np.take(flat, rows_x, out=kx)
         np.dot(np.dot(ky, padded, out=ky_table), kx_t, out=out)
-        return buf.take(gidx)
+        return np.take(buf, gidx, out=g)
 
     def _design_one_lanczos(self, consts: tuple, ax: float, ay: float) -> np.ndarray:
         """`_design_one_sinc` for the Lanczos kernel."""
         basis, num, num_w, num_dw, num_dx, x, inv, inv_col, tmp, ker, ker_y, ker_x = consts[:12]
-        block, t1, t1_flat, out, n_col, lo, hi_x, hi_y, shift, hw, masked, gidx, buf = consts[12:]
+        block, t1, t1_flat, out, n_col, lo, hi_x, hi_y, shift, hw, masked = consts[12:23]
+        gidx, buf, g = consts[23:]
         bx, by = math.floor(ax), math.floor(ay)
         fx, fy = max(ax - bx, 1e-9), max(ay - by, 1e-9)
         sx_, cx_ = math.sin(math.pi * fx), math.cos(math.pi * fx)
@@ -598,7 +601,7 @@ class ShiftFitter:
         by = min(max(by, lo), hi_y) + shift
         np.matmul(ker_y, block[by * n_col + bx], out=t1)
         np.dot(t1_flat, ker_x, out=out)
-        return buf.take(gidx)
+        return np.take(buf, gidx, out=g)
 
     def fit_one(
         self, d, col0, row0, sx, sy, variance_fn=None, n_iter: int = 10, tol_px: float = 1e-4
@@ -609,7 +612,8 @@ class ShiftFitter:
         (NaN or infinite where the flux is 0, as in the batch)."""
         h, w = d.shape
         m = self.m
-        design, consts, data = self._prepared_one(h, w)  # data: the design's fifth column
+        # data: the design's fifth column; g_w: the design's transpose times the weights
+        design, consts, data, g_w = self._prepared_one(h, w)
         data[:] = d.ravel()
         a0x = (col0 - self.epsf.origin_x_px) * m
         a0y = (row0 - self.epsf.origin_y_px) * m
@@ -620,7 +624,8 @@ class ShiftFitter:
         n_iter = max(n_iter, 1)
         for it in range(n_iter):
             g = design(consts, a0x - sx * m, a0y - sy * m)  # [P, Px, Py, 1, d]
-            normal = (g.T if var is None else g.T / var).dot(g).ravel().tolist()
+            g_t = g.T if var is None else np.divide(g.T, var, out=g_w)
+            normal = g_t.dot(g).ravel().tolist()
             (c0, c1, c2, c3), i11, i22, inverse = _solve4(normal)
             rx, ry = _clipped_ratio(c1, c0), _clipped_ratio(c2, c0)
             if it:
