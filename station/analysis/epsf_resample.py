@@ -298,6 +298,16 @@ def _clipped_ratio(num: float, den: float) -> float:
     return min(max(r, -0.5), 0.5)
 
 
+def _block_diagonal(basis: np.ndarray) -> np.ndarray:
+    """``[[basis, 0], [0, basis]]``: one axis's coefficients-to-kernel map for both axes at once
+    (x coefficients, then y; x kernel, then y)."""
+    k, n = basis.shape
+    out = np.zeros((2 * k, 2 * n))
+    out[:k, :n] = basis
+    out[k:, n:] = basis
+    return out
+
+
 def _lanczos_basis(taps: np.ndarray, half_width: float, m: int) -> np.ndarray:
     """``basis [6, 4 T]`` such that ``(S Sw, S Cw, C Sw, C Cw, f, 1) @ basis = (Ns Nw, -m (Nc Nw
     + Ns Ncw), 2 m Ns Nw, x)`` per tap ``q``, with ``x = f - q``, ``S, C = sin, cos(pi f)``,
@@ -491,6 +501,7 @@ class ShiftFitter:
                     [zero, zero, -j],
                 ]
             ).reshape(4, 3 * n_j)
+            basis = _block_diagonal(basis)  # both axes in one product
             kap = np.empty((2, 2, n_j))  # kind (w, dw/dstar), axis, sample
             # kappa flat over (kind, axis, sample): K[kind, c, k] = kappa[lead + k - c m]
             rows_y = [(2 * kind + 1) * n_j + lead + k - r * m for kind in (0, 1) for r in range(h)]
@@ -499,14 +510,12 @@ class ShiftFitter:
             pos = [(a * h + r_) * 2 * w + b * w + c_ for a, b in ((0, 0), (0, 1), (1, 0))]
             out = buf[: 4 * h * w].reshape(2 * h, 2 * w)
             design = self._design_one_sinc
-            # scratch: the basis product [axis, (sin, -m cos, x), sample], 1 / x, the kernel
-            # matrices gathered from kappa, and the y kernel times the table
+            # scratch: the basis product [axis, (sin, -m cos, x), sample], 1 / x and the y kernel
+            # matrix times the table
             num = np.empty((2, 3, n_j))
-            rows_y, rows_x = np.array(rows_y), np.array(rows_x)
-            ky, kx = np.empty(rows_y.shape), np.empty(rows_x.shape)
-            consts = (padded, basis, num.reshape(2, -1), num[:, 0], num[:, 1], num[:, 2])
-            consts += (np.empty((2, n_j)), kap[0], kap[1], kap.ravel(), rows_y, rows_x, ky, kx.T)
-            consts += (kx, np.empty((2 * h, size)), out)
+            consts = (padded, basis, num.ravel(), num[:, 0], num[:, 1], num[:, 2])
+            consts += (np.empty((2, n_j)), kap[0], kap[1], kap.ravel())
+            consts += (np.array(rows_y), np.array(rows_x), np.empty((2 * h, size)), out)
         else:
             t = len(prep[3])
             ker = np.empty((2, 2, t))  # axis, kind (w, dw/dstar), tap
@@ -531,7 +540,8 @@ class ShiftFitter:
             # scratch: the basis product [axis, (numerators, x), tap], 1 / x and a temporary
             num = np.empty((2, 4, t))
             inv = np.empty((2, t))
-            consts = (basis, num.reshape(2, -1), num[:, :2], num[:, 1], num[:, 2], num[:, 3])
+            basis = _block_diagonal(basis)  # both axes in one product
+            consts = (basis, num.ravel(), num[:, :2], num[:, 1], num[:, 2], num[:, 3])
             consts += (inv, inv[:, None], np.empty((2, t)), ker, ker[1], ker[0].T, block, t1)
             consts += (t1.reshape(2 * h * w, t), out, n_col, lo, int(hi[0]), int(hi[1]), shift)
             consts += (hw, masked)
@@ -549,7 +559,7 @@ class ShiftFitter:
         `fit_one`); ``consts`` from `_prepared_one`. Every array is computed into a buffer of
         ``consts`` (a numpy call with ``out=`` costs less than one that allocates)."""
         padded, basis, num, n_sin, n_cos, x, inv, w, dw, flat = consts[:10]
-        rows_y, rows_x, ky, kx_t, kx, ky_table, out, gidx, buf, g = consts[10:]
+        rows_y, rows_x, ky_table, out, gidx, buf, g = consts[10:]
         m = self.m
         ix, iy = round(ax), round(ay)
         if abs(ax - ix) < 1e-9:
@@ -560,17 +570,15 @@ class ShiftFitter:
         px, py = 1.0 - 2.0 * (ix % 2), 1.0 - 2.0 * (iy % 2)
         sx_, cx_ = math.sin(math.pi * fx) * px, math.cos(math.pi * fx) * px
         sy_, cy_ = math.sin(math.pi * fy) * py, math.cos(math.pi * fy) * py
-        coef = np.array([[sx_ / math.pi, -m * cx_, ax, 1.0], [sy_ / math.pi, -m * cy_, ay, 1.0]])
-        np.dot(coef, basis, out=num)  # axis, (sin, -m cos, x), sample
+        coef = np.array([sx_ / math.pi, -m * cx_, ax, 1.0, sy_ / math.pi, -m * cy_, ay, 1.0])
+        coef.dot(basis, out=num)  # axis, (sin, -m cos, x), sample
         np.divide(1.0, x, out=inv)
         np.multiply(n_sin, inv, out=w)
         np.multiply(w, m, out=dw)
         np.add(dw, n_cos, out=dw)
         np.multiply(dw, inv, out=dw)  # dw / dstar = -m (cos - w) / x
-        np.take(flat, rows_y, out=ky)
-        np.take(flat, rows_x, out=kx)
-        np.dot(np.dot(ky, padded, out=ky_table), kx_t, out=out)
-        return np.take(buf, gidx, out=g)
+        flat[rows_y].dot(padded, out=ky_table).dot(flat[rows_x].T, out=out)
+        return buf.take(gidx, out=g, mode="clip")  # mode "raise" would copy through a buffer
 
     def _design_one_lanczos(self, consts: tuple, ax: float, ay: float) -> np.ndarray:
         """`_design_one_sinc` for the Lanczos kernel."""
@@ -584,12 +592,10 @@ class ShiftFitter:
         swx, cwx = math.sin(math.pi * fx / hw), math.cos(math.pi * fx / hw)
         swy, cwy = math.sin(math.pi * fy / hw), math.cos(math.pi * fy / hw)
         coef = np.array(
-            [
-                [sx_ * swx, sx_ * cwx, cx_ * swx, cx_ * cwx, fx, 1.0],
-                [sy_ * swy, sy_ * cwy, cy_ * swy, cy_ * cwy, fy, 1.0],
-            ]
+            [sx_ * swx, sx_ * cwx, cx_ * swx, cx_ * cwx, fx, 1.0]
+            + [sy_ * swy, sy_ * cwy, cy_ * swy, cy_ * cwy, fy, 1.0]
         )
-        np.dot(coef, basis, out=num)  # axis, (numerators, x), tap
+        coef.dot(basis, out=num)  # axis, (numerators, x), tap
         np.divide(1.0, x, out=inv)
         np.multiply(num_dx, inv, out=tmp)
         np.add(num_dw, tmp, out=num_dw)
@@ -600,8 +606,8 @@ class ShiftFitter:
         bx = min(max(bx, lo), hi_x) + shift
         by = min(max(by, lo), hi_y) + shift
         np.matmul(ker_y, block[by * n_col + bx], out=t1)
-        np.dot(t1_flat, ker_x, out=out)
-        return np.take(buf, gidx, out=g)
+        t1_flat.dot(ker_x, out=out)
+        return buf.take(gidx, out=g, mode="clip")  # mode "raise" would copy through a buffer
 
     def fit_one(
         self, d, col0, row0, sx, sy, variance_fn=None, n_iter: int = 10, tol_px: float = 1e-4
