@@ -215,3 +215,25 @@ def test_one_window_path_matches_the_batch(half_width, grid, weighted):
         for field in ("x_px", "y_px", "sigma_x_px", "sigma_y_px", "flux", "background"):
             a, b = getattr(one, field)[0], getattr(batch, field)[k]
             assert a == pytest.approx(b, rel=1e-9, abs=1e-9, nan_ok=True), (k, field)
+
+
+@pytest.mark.parametrize("half_width, grid", [(None, 4), (4.0, 16)])
+@pytest.mark.parametrize("weighted", [False, True])
+def test_all_zero_window_is_flagged_one_at_a_time_as_in_a_batch(half_width, grid, weighted):
+    """A window of zeros (dark-subtracted, no star) fits to exactly zero flux: one window at a
+    time it is flagged with non-finite sigmas, as in a batch (it used to raise
+    ZeroDivisionError)."""
+    offs = -0.5 + np.arange(grid) / grid
+    dx, dy = (a.ravel() for a in np.meshgrid(offs, offs))
+    imgs = np.array([gauss_pixels(3 + a, 3 + b, 0, 0, 7, 7) for a, b in zip(dx, dy, strict=True)])
+    ref = build_reference_epsf(imgs * 1e4, dx, dy, half_width=half_width)
+    cen = make_centroider("resampling", ref, noise=NoiseModel(4.0, 1.0) if weighted else None)
+    win, c0, r0, _, _ = star_batch(6, seed=5, bg=0.0)
+    win[0] = 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        batch = cen(win, c0, r0)
+    one = cen(win[0], c0[0], r0[0])
+    assert batch.ok.tolist() == [False] + [True] * 5
+    assert not one.ok[0]
+    assert one.flux[0] == batch.flux[0] == 0.0
+    assert not np.isfinite(one.sigma_x_px[0]) and not np.isfinite(batch.sigma_x_px[0])
