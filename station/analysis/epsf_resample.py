@@ -556,8 +556,8 @@ class ShiftFitter:
     def _design_one_sinc(self, consts: tuple, ax: float, ay: float) -> np.ndarray:
         """`design` for one window at ``(ax, ay)`` (table samples), plain sinc kernel, with the
         window as a fifth column: ``[h*w, 5]`` (the window is the one last put in the buffer by
-        `fit_one`); ``consts`` from `_prepared_one`. Every array is computed into a buffer of
-        ``consts`` (a numpy call with ``out=`` costs less than one that allocates)."""
+        `fit_one`); ``consts`` from `_prepared_one`. The arrays are computed into its buffers
+        where numpy allows (a numpy call with ``out=`` costs less than one that allocates)."""
         padded, basis, num, n_sin, n_cos, x, inv, w, dw, flat = consts[:10]
         rows_y, rows_x, ky_table, out, gidx, buf, g = consts[10:]
         m = self.m
