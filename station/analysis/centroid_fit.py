@@ -81,7 +81,10 @@ class ResamplingCentroider(Centroider):
         self.reference = reference
         self.n_iter = int(n_iter)
         self._fitter = ShiftFitter(reference.sampled())
-        self._var_fn = None if noise is None else noise.variance_adu2
+
+    def _variance_fn(self):
+        """The noise model's variance function for the fit's weights, or None (unweighted)."""
+        return None if self.noise is None else self.noise.variance_adu2
 
     def _measure(self, data, col0, row0):
         ref = self.reference
@@ -92,7 +95,7 @@ class ResamplingCentroider(Centroider):
             row0,
             x0 - ref.centroid_x_px,
             y0 - ref.centroid_y_px,
-            variance_fn=self._var_fn,
+            variance_fn=self._variance_fn(),
             n_iter=self.n_iter,
         )
         x = fit.sx + ref.centroid_x_px
@@ -113,7 +116,13 @@ class ResamplingCentroider(Centroider):
         ref = self.reference
         x0, y0, _, _, _ = _initial_guess_one(d, col0, row0)
         (sx, sy, flux, bg, _, converged, _), cov = self._fitter.fit_one(
-            d, col0, row0, x0 - ref.centroid_x_px, y0 - ref.centroid_y_px, self._var_fn, self.n_iter
+            d,
+            col0,
+            row0,
+            x0 - ref.centroid_x_px,
+            y0 - ref.centroid_y_px,
+            self._variance_fn(),
+            self.n_iter,
         )
         var_x, var_y = cov[2][2], cov[3][3]
         values = np.array(
