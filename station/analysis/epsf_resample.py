@@ -520,11 +520,11 @@ class ShiftFitter:
             pos = [(a * h + r_) * 2 * w + b * w + c_ for a, b in ((0, 0), (0, 1), (1, 0))]
             out = buf[: 4 * h * w].reshape(2 * h, 2 * w)
             design = self._design_one_sinc
-            # scratch: the basis product [axis, (sin, -m cos, x), sample], 1 / x and the y kernel
-            # matrix times the table
+            # scratch: the basis product [axis, (sin, -m cos, x), sample] and the y kernel matrix
+            # times the table
             num = np.empty((2, 3, n_j))
             consts = (padded, basis, num.ravel(), num[:, 0], num[:, 1], num[:, 2])
-            consts += (np.empty((2, n_j)), kap[0], kap[1], kap.ravel())
+            consts += (kap[0], kap[1], kap.ravel())
             consts += (np.array(rows_y), np.array(rows_x), np.empty((2 * h, size)), out)
         else:
             t = len(prep[3])
@@ -547,12 +547,12 @@ class ShiftFitter:
             hw = float(self.epsf.half_width)
             masked = hw != math.ceil(hw)  # taps beyond the half-width are zeroed
             design = self._design_one_lanczos
-            # scratch: the basis product [axis, (numerators, x), tap], 1 / x and a temporary
+            # scratch: the basis product [axis, (numerators, x), tap], x^2 and a temporary
             num = np.empty((2, 4, t))
-            inv = np.empty((2, t))
+            x2 = np.empty((2, t))
             basis = _block_diagonal(basis)  # both axes in one product
             consts = (basis, num.ravel(), num[:, :2], num[:, 1], num[:, 2], num[:, 3])
-            consts += (inv, inv[:, None], np.empty((2, t)), ker, ker[1], ker[0].T, block, t1)
+            consts += (x2, x2[:, None], np.empty((2, t)), ker, ker[1], ker[0].T, block, t1)
             consts += (t1.reshape(2 * h * w, t), out, n_col, lo, int(hi[0]), int(hi[1]), shift)
             consts += (hw, masked)
         ones = np.full(h * w, 4 * h * w)
@@ -568,8 +568,8 @@ class ShiftFitter:
         window as a fifth column: ``[h*w, 5]`` (the window is the one last put in the buffer by
         `fit_one`); ``consts`` from `_prepared_one`. The arrays are computed into its buffers
         where numpy allows (a numpy call with ``out=`` costs less than one that allocates)."""
-        padded, basis, num, n_sin, n_cos, x, inv, w, dw, flat = consts[:10]
-        rows_y, rows_x, ky_table, out, gidx, buf, g = consts[10:]
+        padded, basis, num, n_sin, n_cos, x, w, dw, flat = consts[:9]
+        rows_y, rows_x, ky_table, out, gidx, buf, g = consts[9:]
         m = self.m
         ix, iy = round(ax), round(ay)
         if abs(ax - ix) < 1e-9:
@@ -582,17 +582,16 @@ class ShiftFitter:
         sy_, cy_ = math.sin(math.pi * fy) * py, math.cos(math.pi * fy) * py
         coef = np.array([sx_ / math.pi, -m * cx_, ax, 1.0, sy_ / math.pi, -m * cy_, ay, 1.0])
         coef.dot(basis, out=num)  # axis, (sin, -m cos, x), sample
-        np.divide(1.0, x, out=inv)
-        np.multiply(n_sin, inv, out=w)
+        np.divide(n_sin, x, out=w)
         np.multiply(w, m, out=dw)
         np.add(dw, n_cos, out=dw)
-        np.multiply(dw, inv, out=dw)  # dw / dstar = -m (cos - w) / x
+        np.divide(dw, x, out=dw)  # dw / dstar = -m (cos - w) / x
         flat[rows_y].dot(padded, out=ky_table).dot(flat[rows_x].T, out=out)
         return buf.take(gidx, out=g, mode="clip")  # mode "raise" would copy through a buffer
 
     def _design_one_lanczos(self, consts: tuple, ax: float, ay: float) -> np.ndarray:
         """`_design_one_sinc` for the Lanczos kernel."""
-        basis, num, num_w, num_dw, num_dx, x, inv, inv_col, tmp, ker, ker_y, ker_x = consts[:12]
+        basis, num, num_w, num_dw, num_dx, x, x2, x2_col, tmp, ker, ker_y, ker_x = consts[:12]
         block, t1, t1_flat, out, n_col, lo, hi_x, hi_y, shift, hw, masked = consts[12:23]
         gidx, buf, g = consts[23:]
         bx, by = math.floor(ax), math.floor(ay)
@@ -606,11 +605,10 @@ class ShiftFitter:
             + [sy_ * swy, sy_ * cwy, cy_ * swy, cy_ * cwy, fy, 1.0]
         )
         coef.dot(basis, out=num)  # axis, (numerators, x), tap
-        np.divide(1.0, x, out=inv)
-        np.multiply(num_dx, inv, out=tmp)
+        np.divide(num_dx, x, out=tmp)
         np.add(num_dw, tmp, out=num_dw)
-        np.multiply(inv, inv, out=inv)
-        np.multiply(num_w, inv_col, out=ker)  # axis, (w, dw/dstar), tap
+        np.multiply(x, x, out=x2)
+        np.divide(num_w, x2_col, out=ker)  # axis, (w, dw/dstar), tap
         if masked:
             ker *= (np.abs(x) < hw)[:, None]
         bx = min(max(bx, lo), hi_x) + shift
