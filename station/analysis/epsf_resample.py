@@ -678,8 +678,9 @@ class ShiftFitter:
         # covariance over (flux, background, sx, sy) from that over (c0, c1, c2, c3), c1 and c2
         # being c0 times the shifts
         i00, i01, i02, i03, i11, i12, i13, i22, i23, i33 = inverse()
-        f = resid_var / c0 if c0 != 0.0 else math.copysign(math.inf, c0)
-        ff = f / c0 if c0 != 0.0 else math.inf
+        # (x / 0 in IEEE arithmetic where the flux is 0, as in the batch)
+        f = resid_var / c0 if c0 != 0.0 else resid_var * math.copysign(math.inf, c0)
+        ff = f / c0 if c0 != 0.0 else resid_var * math.inf
         cov = [
             [i00 * resid_var, i03 * resid_var, i01 * f, i02 * f],
             [i03 * resid_var, i33 * resid_var, i13 * f, i23 * f],
