@@ -166,7 +166,6 @@ REWEIGHT_STEPS = 3  # IRLS: weights from the model after each of the first steps
 SMALL_BATCH = 4  # batches up to this size are fitted star by star (`ShiftFitter.fit_one`)
 _EYE4 = np.eye(4)
 _FLOAT_MAX = float(np.finfo(float).max)
-_COV_ORDER = (0, 3, 1, 2)  # (c0, c1, c2, c3) -> (flux, background, sx, sy)
 
 
 def _floats(value, n: int) -> list[float]:
@@ -179,12 +178,12 @@ def _floats(value, n: int) -> list[float]:
     return a.tolist() if a.shape == (n,) else np.broadcast_to(a, (n,)).tolist()
 
 
-def _cholesky_inverse4(a, sqrt):
-    """Inverse of a symmetric 4 x 4 matrix from its upper triangle ``a = (a00, a01, a02, a03,
-    a11, a12, a13, a22, a23, a33)`` (floats, or arrays over a batch) by Cholesky ``L L^T``:
-    the inverse's upper triangle in the same order, and the four pivots (all > 0 when the
-    matrix is numerically positive definite; for the others `np.sqrt` gives NaN and
-    `math.sqrt` raises)."""
+def _cholesky4(a, sqrt):
+    """Cholesky factor ``L`` (``L L^T = A``) of a symmetric 4 x 4 matrix from its upper triangle
+    ``a = (a00, a01, a02, a03, a11, a12, a13, a22, a23, a33)`` (floats, or arrays over a batch):
+    ``L``'s lower triangle ``(l00, l10, l20, l30, l11, l21, l31, l22, l32, l33)`` and the four
+    pivots (all > 0 when the matrix is numerically positive definite; for the others `np.sqrt`
+    gives NaN and `math.sqrt` raises)."""
     a00, a01, a02, a03, a11, a12, a13, a22, a23, a33 = a
     p0 = a00
     l00 = sqrt(p0)
@@ -197,6 +196,12 @@ def _cholesky_inverse4(a, sqrt):
     l32 = (a23 - l30 * l20 - l31 * l21) / l22
     p3 = a33 - l30 * l30 - l31 * l31 - l32 * l32
     l33 = sqrt(p3)
+    return (l00, l10, l20, l30, l11, l21, l31, l22, l32, l33), (p0, p1, p2, p3)
+
+
+def _cholesky_inverse4(low):
+    """``A^-1`` from `_cholesky4`'s factor ``low``: its upper triangle in the order of ``a``."""
+    l00, l10, l20, l30, l11, l21, l31, l22, l32, l33 = low
     # M = L^-1 (lower triangular), inverse = M^T M
     m00, m11, m22, m33 = 1.0 / l00, 1.0 / l11, 1.0 / l22, 1.0 / l33
     m10 = -l10 * m00 * m11
@@ -205,7 +210,7 @@ def _cholesky_inverse4(a, sqrt):
     m32 = -l32 * m22 * m33
     m31 = -(l31 * m11 + l32 * m21) * m33
     m30 = -(l30 * m00 + l31 * m10 + l32 * m20) * m33
-    upper = (
+    return (
         m00 * m00 + m10 * m10 + m20 * m20 + m30 * m30,
         m10 * m11 + m20 * m21 + m30 * m31,
         m20 * m22 + m30 * m32,
@@ -217,38 +222,68 @@ def _cholesky_inverse4(a, sqrt):
         m32 * m33,
         m33 * m33,
     )
-    return upper, (p0, p1, p2, p3)
 
 
 _UPPER = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3), (3, 3)]
 
 
-def _inverse4(hess: list[list[float]]) -> list[list[float]]:
-    """Inverse of the symmetric 4 x 4 normal matrix in the first four rows and columns of
-    ``hess`` (nested lists) plus the batch fit's ridge (1e-12 of its [3, 3] element on the
-    diagonal), by Cholesky in Python floats (a LAPACK call costs more for one 4 x 4);
-    `np.linalg.inv` when the matrix is not numerically positive definite."""
-    (a00, a01, a02, a03, *_), (_, a11, a12, a13, *_), (_, _, a22, a23, *_), (*_, a33, _) = hess[:4]
+def _solve4(normal: list[float]) -> tuple:
+    """One Gauss-Newton step of `ShiftFitter.fit_one` from its normal matrix ``normal`` (the
+    5 x 5 ``[G d]^T W [G d]`` flattened, Python floats: ``A = G^T W G``, ``b = G^T W d``) with the
+    batch fit's ridge (1e-12 of ``A[3, 3]`` on the diagonal), by Cholesky in Python floats (a
+    LAPACK call costs more for one 4 x 4; `np.linalg.inv` when ``A`` is not numerically positive
+    definite). Returns ``c = A^-1 b`` (4 floats), ``(A^-1)[1, 1]``, ``(A^-1)[2, 2]`` and the
+    upper triangle of ``A^-1`` as a callable (only the last step needs it). The factorisation is
+    `_cholesky4`'s, written out: its call and tuples cost a third of this function."""
+    a00, a01, a02, a03, b0, _, a11, a12, a13, b1, _, _, a22, a23, b2, _, _, _, a33, b3 = normal[:20]
     r = a33 * 1e-12
-    a = (a00 + r, a01, a02, a03, a11 + r, a12, a13, a22 + r, a23, a33 + r)
-    try:  # a pivot <= 0 raises, a NaN one fails the test below
-        upper, (p0, p1, p2, p3) = _cholesky_inverse4(a, math.sqrt)
-    except (ValueError, ZeroDivisionError):
-        p0 = math.nan
+    p0 = a00 + r
+    if p0 > 0:
+        l00 = math.sqrt(p0)
+        l10, l20, l30 = a01 / l00, a02 / l00, a03 / l00
+        p1 = a11 + r - l10 * l10
+        if p1 > 0:
+            l11 = math.sqrt(p1)
+            l21, l31 = (a12 - l20 * l10) / l11, (a13 - l30 * l10) / l11
+            p2 = a22 + r - l20 * l20 - l21 * l21
+            if p2 > 0:
+                l22 = math.sqrt(p2)
+                l32 = (a23 - l30 * l20 - l31 * l21) / l22
+                p3 = a33 + r - l30 * l30 - l31 * l31 - l32 * l32
     if not (p0 > 0 and p1 > 0 and p2 > 0 and p3 > 0):
-        return np.linalg.inv(np.array(hess)[:4, :4] + r * _EYE4).tolist()
-    i00, i01, i02, i03, i11, i12, i13, i22, i23, i33 = upper
-    return [[i00, i01, i02, i03], [i01, i11, i12, i13], [i02, i12, i22, i23], [i03, i13, i23, i33]]
+        inv = np.linalg.inv(np.array(normal).reshape(5, 5)[:4, :4] + r * _EYE4)
+        upper = tuple(inv[i, j] for i, j in _UPPER)
+        return inv.dot([b0, b1, b2, b3]).tolist(), upper[4], upper[7], lambda: upper
+    l33 = math.sqrt(p3)
+    m00, m11, m22, m33 = 1.0 / l00, 1.0 / l11, 1.0 / l22, 1.0 / l33
+    # L y = b, then L^T c = y
+    y0 = b0 * m00
+    y1 = (b1 - l10 * y0) * m11
+    y2 = (b2 - l20 * y0 - l21 * y1) * m22
+    y3 = (b3 - l30 * y0 - l31 * y1 - l32 * y2) * m33
+    c3 = y3 * m33
+    c2 = (y2 - l32 * c3) * m22
+    c1 = (y1 - l21 * c2 - l31 * c3) * m11
+    c0 = (y0 - l10 * c1 - l20 * c2 - l30 * c3) * m00
+    # rows 1 and 2 of M = L^-1 give the diagonal of A^-1 = M^T M there
+    m21 = -l21 * m11 * m22
+    m32 = -l32 * m22 * m33
+    m31 = -(l31 * m11 + l32 * m21) * m33
+    i11 = m11 * m11 + m21 * m21 + m31 * m31
+    i22 = m22 * m22 + m32 * m32
+    low = (l00, l10, l20, l30, l11, l21, l31, l22, l32, l33)
+    return (c0, c1, c2, c3), i11, i22, lambda: _cholesky_inverse4(low)
 
 
 def _inverse4_batch(hess: np.ndarray) -> np.ndarray:
-    """`_inverse4` over a batch ``hess [n, 4, 4]``: vectorised Cholesky (a batched LAPACK
-    inverse costs more per 4 x 4), `np.linalg.inv` for the matrices that are not positive
-    definite."""
+    """Inverse of each symmetric 4 x 4 ``hess [n, 4, 4]`` plus a ridge of 1e-12 of its [3, 3]
+    element on the diagonal: vectorised Cholesky (a batched LAPACK inverse costs more per
+    4 x 4), `np.linalg.inv` for the matrices that are not positive definite."""
     ridge = hess[:, 3, 3] * 1e-12
     a = [hess[:, i, j] + ridge if i == j else hess[:, i, j] for i, j in _UPPER]
     with np.errstate(invalid="ignore", divide="ignore"):
-        upper, piv = _cholesky_inverse4(a, np.sqrt)
+        low, piv = _cholesky4(a, np.sqrt)
+        upper = _cholesky_inverse4(low)
     inv = np.empty_like(hess)
     for (i, j), v in zip(_UPPER, upper, strict=True):
         inv[:, i, j] = v
@@ -271,6 +306,16 @@ def _clipped_ratio(num: float, den: float) -> float:
     if r != r:
         return -0.5
     return min(max(r, -0.5), 0.5)
+
+
+def _block_diagonal(basis: np.ndarray) -> np.ndarray:
+    """``[[basis, 0], [0, basis]]``: one axis's coefficients-to-kernel map for both axes at once
+    (x coefficients, then y; x kernel, then y)."""
+    k, n = basis.shape
+    out = np.zeros((2 * k, 2 * n))
+    out[:k, :n] = basis
+    out[k:, n:] = basis
+    return out
 
 
 def _lanczos_basis(taps: np.ndarray, half_width: float, m: int) -> np.ndarray:
@@ -318,7 +363,10 @@ class ShiftFitter:
     so that the samples a window row needs are contiguous (Lanczos kernel: each pixel needs
     ``2 ceil(a)`` samples per axis; ``w * 2 ceil(a)`` times the padded table's memory, 15 MB for
     5 x 5 windows on a 16x table), or the sliding kernel rows (plain sinc: every sample). Build
-    one per table and reuse it; the model and its derivatives are exactly those of `render`."""
+    one per table and reuse it; the model and its derivatives are exactly those of `render`.
+    One-window fits (`fit_one`) work in buffers kept per window shape: one fitter (and the
+    centroider that holds it) must not fit single windows in several threads at once; build
+    one per thread."""
 
     def __init__(self, epsf: SampledEpsf) -> None:
         m = round(1.0 / epsf.spacing_px)
@@ -433,11 +481,14 @@ class ShiftFitter:
         return g
 
     def _prepared_one(self, h: int, w: int) -> tuple:
-        """Per window shape, for one window at a time: the batch constants, the basis that gives
-        both axes' kernel numerators and offsets from a few per-axis scalars in one product, and
-        the buffers the model is computed in (``buf``: the model values, then 1, then the
-        window) with the flat indices ``gidx`` that lay it out as ``[P, dP/dsx, dP/dsy, 1, d]``
-        per pixel (overwritten by every call)."""
+        """Per window shape, for one window at a time: the design function (`_design_one_sinc` or
+        `_design_one_lanczos`), its constants (the batch constants, the basis that gives both
+        axes' kernel numerators and offsets from a few per-axis scalars in one product, and the
+        buffers the model is computed in: ``buf``, the model values, then 1, then the window,
+        with the flat indices ``gidx`` that lay it out as ``[P, dP/dsx, dP/dsy, 1, d]`` per
+        pixel, and the design itself), the window's part of ``buf`` and a buffer for the weighted
+        transposed design. The buffers are overwritten by every call: a `ShiftFitter` must not
+        fit single windows in several threads at once."""
         key = (h, w, 1)
         if key in self._shapes:
             return self._shapes[key]
@@ -460,6 +511,7 @@ class ShiftFitter:
                     [zero, zero, -j],
                 ]
             ).reshape(4, 3 * n_j)
+            basis = _block_diagonal(basis)  # both axes in one product
             kap = np.empty((2, 2, n_j))  # kind (w, dw/dstar), axis, sample
             # kappa flat over (kind, axis, sample): K[kind, c, k] = kappa[lead + k - c m]
             rows_y = [(2 * kind + 1) * n_j + lead + k - r * m for kind in (0, 1) for r in range(h)]
@@ -467,102 +519,115 @@ class ShiftFitter:
             # out [(a, r), (b, c)] flat
             pos = [(a * h + r_) * 2 * w + b * w + c_ for a, b in ((0, 0), (0, 1), (1, 0))]
             out = buf[: 4 * h * w].reshape(2 * h, 2 * w)
-            extra = (basis, kap, kap.ravel(), np.array(rows_y), np.array(rows_x), out)
+            design = self._design_one_sinc
+            # scratch: the basis product [axis, (sin, -m cos, x), sample] and the y kernel matrix
+            # times the table
+            num = np.empty((2, 3, n_j))
+            consts = (padded, basis, num.ravel(), num[:, 0], num[:, 1], num[:, 2])
+            consts += (kap[0], kap[1], kap.ravel())
+            consts += (np.array(rows_y), np.array(rows_x), np.empty((2 * h, size)), out)
         else:
             t = len(prep[3])
             ker = np.empty((2, 2, t))  # axis, kind (w, dw/dstar), tap
-            # ky [(a, r), l]: row r holds the y kernel (a: w, dw) at table rows l = r m + i of
-            # the window's span, written through `band`
-            span = (h - 1) * m + t
-            ky = np.zeros((2 * h, span))
-            s0, s1 = ky.strides
-            band = np.lib.stride_tricks.as_strided(
-                ky, shape=(2, h, t), strides=(h * s0, s0 + m * s1, s1)
+            # block[start] [r, i, (c, j)] = expanded[start + (r m + i) n_col]: the table samples
+            # of window row r, y tap i (x taps j of column c), a view
+            expanded, n_col = prep[0], prep[2]
+            s0, s1 = expanded.strides
+            block = np.lib.stride_tricks.as_strided(
+                expanded,
+                shape=(len(expanded) - ((h - 1) * m + t - 1) * n_col, h, t, w * t),
+                strides=(s0, m * n_col * s0, n_col * s0, s1),
+                writeable=False,
             )
-            # t2 [(a, r, c), b] flat
-            pos = [((a * h + r_) * w + c_) * 2 + b for a, b in ((0, 0), (0, 1), (1, 0))]
+            t1 = np.empty((h, 2, w * t))  # [r, a, (c, j)]
+            # out [(r, a, c), b] flat
+            pos = [((r_ * 2 + a) * w + c_) * 2 + b for a, b in ((0, 0), (0, 1), (1, 0))]
             out = buf[: 4 * h * w].reshape(2 * h * w, 2)
-            hi = tuple(int(v) for v in prep[5])
+            _, _, n_col, _, lo, hi, shift, basis = prep
             hw = float(self.epsf.half_width)
             masked = hw != math.ceil(hw)  # taps beyond the half-width are zeroed
-            extra = (ker, ker[1, :, None], ker[0].T, ky, band, span, hi, out, hw, masked)
+            design = self._design_one_lanczos
+            # scratch: the basis product [axis, (numerators, x), tap], x^2 and a temporary
+            num = np.empty((2, 4, t))
+            x2 = np.empty((2, t))
+            basis = _block_diagonal(basis)  # both axes in one product
+            consts = (basis, num.ravel(), num[:, :2], num[:, 1], num[:, 2], num[:, 3])
+            consts += (x2, x2[:, None], np.empty((2, t)), ker, ker[1], ker[0].T, block, t1)
+            consts += (t1.reshape(2 * h * w, t), out, n_col, lo, int(hi[0]), int(hi[1]), shift)
+            consts += (hw, masked)
         ones = np.full(h * w, 4 * h * w)
         data = 4 * h * w + 1 + np.arange(h * w)
         gidx = np.stack([p.ravel() for p in pos] + [ones, data], axis=1)
-        one = (prep, extra, gidx, buf)
+        g = np.empty((h * w, 5))
+        one = (design, (*consts, gidx, buf, g), buf[4 * h * w + 1 :], np.empty((5, h * w)))
         self._shapes[key] = one
         return one
 
-    def _design_one(self, one: tuple, ax: float, ay: float, h: int, w: int) -> np.ndarray:
-        """`design` for one window at ``(ax, ay)`` (table samples), with the window as a fifth
-        column: ``[h*w, 5]`` (the window is the one last put in the buffer by `fit_one`);
-        ``one`` is `_prepared_one` of the window's shape."""
-        prep, extra, gidx, buf = one
+    def _design_one_sinc(self, consts: tuple, ax: float, ay: float) -> np.ndarray:
+        """`design` for one window at ``(ax, ay)`` (table samples), plain sinc kernel, with the
+        window as a fifth column: ``[h*w, 5]`` (the window is the one last put in the buffer by
+        `fit_one`); ``consts`` from `_prepared_one`. The arrays are computed into its buffers
+        where numpy allows (a numpy call with ``out=`` costs less than one that allocates)."""
+        padded, basis, num, n_sin, n_cos, x, w, dw, flat = consts[:9]
+        rows_y, rows_x, ky_table, out, gidx, buf, g = consts[9:]
         m = self.m
-        if self.epsf.half_width is None:
-            padded = prep[0]
-            basis, kap, flat, rows_y, rows_x, out = extra
-            ix, iy = round(ax), round(ay)
-            if abs(ax - ix) < 1e-9:
-                ax = ix + 1e-9
-            if abs(ay - iy) < 1e-9:
-                ay = iy + 1e-9
-            fx, fy = ax - ix, ay - iy
-            px, py = 1.0 - 2.0 * (ix % 2), 1.0 - 2.0 * (iy % 2)
-            sx_, cx_ = math.sin(math.pi * fx) * px, math.cos(math.pi * fx) * px
-            sy_, cy_ = math.sin(math.pi * fy) * py, math.cos(math.pi * fy) * py
-            coef = np.array(
-                [[sx_ / math.pi, -m * cx_, ax, 1.0], [sy_ / math.pi, -m * cy_, ay, 1.0]]
-            )
-            num = coef.dot(basis).reshape(2, 3, -1)  # axis, (sin, -m cos, x), sample
-            inv = 1.0 / num[:, 2]
-            np.multiply(num[:, 0], inv, out=kap[0])  # w
-            d = kap[0] * m
-            d += num[:, 1]
-            np.multiply(d, inv, out=kap[1])  # dw / dstar = -m (cos - w) / x
-            flat[rows_y].dot(padded).dot(flat[rows_x].T, out=out)
-        else:
-            expanded, _, n_col, taps, lo, _, shift, basis = prep
-            ker, ker_y, ker_x, ky, band, span, hi, out, hw, masked = extra
-            bx, by = math.floor(ax), math.floor(ay)
-            fx, fy = max(ax - bx, 1e-9), max(ay - by, 1e-9)
-            sx_, cx_ = math.sin(math.pi * fx), math.cos(math.pi * fx)
-            sy_, cy_ = math.sin(math.pi * fy), math.cos(math.pi * fy)
-            swx, cwx = math.sin(math.pi * fx / hw), math.cos(math.pi * fx / hw)
-            swy, cwy = math.sin(math.pi * fy / hw), math.cos(math.pi * fy / hw)
-            coef = np.array(
-                [
-                    [sx_ * swx, sx_ * cwx, cx_ * swx, cx_ * cwx, fx, 1.0],
-                    [sy_ * swy, sy_ * cwy, cy_ * swy, cy_ * cwy, fy, 1.0],
-                ]
-            )
-            num = coef.dot(basis).reshape(2, 4, -1)  # axis, (numerators, x), tap
-            x = num[:, 3]
-            inv = 1.0 / x
-            num[:, 1] += num[:, 2] * inv
-            inv *= inv
-            np.multiply(num[:, :2], inv[:, None], out=ker)  # axis, (w, dw/dstar), tap
-            if masked:
-                ker *= (np.abs(x) < hw)[:, None]
-            band[...] = ker_y
-            bx = min(max(bx, lo), hi[0]) + shift
-            by = min(max(by, lo), hi[1]) + shift
-            start = by * n_col + bx
-            rows = expanded[start : start + span * n_col : n_col]  # [span, (c, i)], a view
-            t1 = ky.dot(rows)  # [(a, r), (c, i)]
-            t1.reshape(2 * h * w, len(taps)).dot(ker_x, out=out)
-        return buf.take(gidx)
+        ix, iy = round(ax), round(ay)
+        if abs(ax - ix) < 1e-9:
+            ax = ix + 1e-9
+        if abs(ay - iy) < 1e-9:
+            ay = iy + 1e-9
+        fx, fy = ax - ix, ay - iy
+        px, py = 1.0 - 2.0 * (ix % 2), 1.0 - 2.0 * (iy % 2)
+        sx_, cx_ = math.sin(math.pi * fx) * px, math.cos(math.pi * fx) * px
+        sy_, cy_ = math.sin(math.pi * fy) * py, math.cos(math.pi * fy) * py
+        coef = np.array([sx_ / math.pi, -m * cx_, ax, 1.0, sy_ / math.pi, -m * cy_, ay, 1.0])
+        coef.dot(basis, out=num)  # axis, (sin, -m cos, x), sample
+        np.divide(n_sin, x, out=w)
+        np.multiply(w, m, out=dw)
+        np.add(dw, n_cos, out=dw)
+        np.divide(dw, x, out=dw)  # dw / dstar = -m (cos - w) / x
+        flat[rows_y].dot(padded, out=ky_table).dot(flat[rows_x].T, out=out)
+        return buf.take(gidx, out=g, mode="clip")  # mode "raise" would copy through a buffer
+
+    def _design_one_lanczos(self, consts: tuple, ax: float, ay: float) -> np.ndarray:
+        """`_design_one_sinc` for the Lanczos kernel."""
+        basis, num, num_w, num_dw, num_dx, x, x2, x2_col, tmp, ker, ker_y, ker_x = consts[:12]
+        block, t1, t1_flat, out, n_col, lo, hi_x, hi_y, shift, hw, masked = consts[12:23]
+        gidx, buf, g = consts[23:]
+        bx, by = math.floor(ax), math.floor(ay)
+        fx, fy = max(ax - bx, 1e-9), max(ay - by, 1e-9)
+        sx_, cx_ = math.sin(math.pi * fx), math.cos(math.pi * fx)
+        sy_, cy_ = math.sin(math.pi * fy), math.cos(math.pi * fy)
+        swx, cwx = math.sin(math.pi * fx / hw), math.cos(math.pi * fx / hw)
+        swy, cwy = math.sin(math.pi * fy / hw), math.cos(math.pi * fy / hw)
+        coef = np.array(
+            [sx_ * swx, sx_ * cwx, cx_ * swx, cx_ * cwx, fx, 1.0]
+            + [sy_ * swy, sy_ * cwy, cy_ * swy, cy_ * cwy, fy, 1.0]
+        )
+        coef.dot(basis, out=num)  # axis, (numerators, x), tap
+        np.divide(num_dx, x, out=tmp)
+        np.add(num_dw, tmp, out=num_dw)
+        np.multiply(x, x, out=x2)
+        np.divide(num_w, x2_col, out=ker)  # axis, (w, dw/dstar), tap
+        if masked:
+            ker *= (np.abs(x) < hw)[:, None]
+        bx = min(max(bx, lo), hi_x) + shift
+        by = min(max(by, lo), hi_y) + shift
+        np.matmul(ker_y, block[by * n_col + bx], out=t1)
+        t1_flat.dot(ker_x, out=out)
+        return buf.take(gidx, out=g, mode="clip")  # mode "raise" would copy through a buffer
 
     def fit_one(
         self, d, col0, row0, sx, sy, variance_fn=None, n_iter: int = 10, tol_px: float = 1e-4
     ) -> tuple:
         """`fit` of one window ``d [h, w]``, its scalar parts in Python floats: the same
         steps, stops and results as the batch (to rounding). Returns ``(sx, sy, flux,
-        background, chi2, converged, iterations)`` as floats and ``cov [4, 4]`` as lists."""
+        background, chi2, converged, iterations)`` as floats and ``cov [4, 4]`` as lists
+        (NaN or infinite where the flux is 0, as in the batch)."""
         h, w = d.shape
         m = self.m
-        one = self._prepared_one(h, w)
-        data = one[3][4 * h * w + 1 :]  # the design's fifth column
+        # data: the design's fifth column; g_w: the design's transpose times the weights
+        design, consts, data, g_w = self._prepared_one(h, w)
         data[:] = d.ravel()
         a0x = (col0 - self.epsf.origin_x_px) * m
         a0y = (row0 - self.epsf.origin_y_px) * m
@@ -572,15 +637,10 @@ class ShiftFitter:
         prev_x = prev_y = 0.0
         n_iter = max(n_iter, 1)
         for it in range(n_iter):
-            g = self._design_one(one, a0x - sx * m, a0y - sy * m, h, w)  # [P, Px, Py, 1, d]
-            normal = (g.T if var is None else g.T / var).dot(g).tolist()
-            inv = _inverse4(normal)
-            b0, b1, b2, b3 = normal[0][4], normal[1][4], normal[2][4], normal[3][4]
-            (i00, i01, i02, i03), (i10, i11, i12, i13), (i20, i21, i22, i23), i3 = inv
-            c0 = i00 * b0 + i01 * b1 + i02 * b2 + i03 * b3
-            c1 = i10 * b0 + i11 * b1 + i12 * b2 + i13 * b3
-            c2 = i20 * b0 + i21 * b1 + i22 * b2 + i23 * b3
-            c3 = i3[0] * b0 + i3[1] * b1 + i3[2] * b2 + i3[3] * b3
+            g = design(consts, a0x - sx * m, a0y - sy * m)  # [P, Px, Py, 1, d]
+            g_t = g.T if var is None else np.divide(g.T, var, out=g_w)
+            normal = g_t.dot(g).ravel().tolist()
+            (c0, c1, c2, c3), i11, i22, inverse = _solve4(normal)
             rx, ry = _clipped_ratio(c1, c0), _clipped_ratio(c2, c0)
             if it:
                 back = abs(prev_x)
@@ -590,9 +650,11 @@ class ShiftFitter:
                 if ry * prev_y < -0.0625 * back * back:
                     ry = ry * back / (back + abs(ry) + 1e-300)
             sx, sy = sx + rx, sy + ry
-            resid = g.dot(np.array([-c0, -c0 * rx, -c0 * ry, -c3, 1.0]))  # d - model
+            # the linearised model at the new shift, with (P, Px, Py, 1, d) . this = d - model
+            step_coef = [-c0, -c0 * rx, -c0 * ry, -c3, 1.0]
             var_s = i11 if i11 >= i22 else i22
             if not weighted:
+                resid = g.dot(step_coef)
                 chi2 = float(resid.dot(resid))
                 var_s *= chi2 / dof
             root = math.sqrt(var_s) if var_s >= 0.0 else math.nan
@@ -607,14 +669,23 @@ class ShiftFitter:
             prev_x, prev_y = rx, ry
             if weighted and it < REWEIGHT_STEPS:
                 # the expected value of a pixel is never below the background
-                var = variance_fn(np.maximum(data - resid, c3))
+                model = g.dot([c0, c0 * rx, c0 * ry, c3, 0.0])
+                var = variance_fn(np.maximum(model, c3, out=model))
         if weighted:
+            resid = g.dot(step_coef)
             chi2 = float((resid if var is None else resid / var).dot(resid))
-        scale = (1.0, 1.0, c0, c0)
         resid_var = 1.0 if weighted else chi2 / dof
+        # covariance over (flux, background, sx, sy) from that over (c0, c1, c2, c3), c1 and c2
+        # being c0 times the shifts
+        i00, i01, i02, i03, i11, i12, i13, i22, i23, i33 = inverse()
+        # (x / 0 in IEEE arithmetic where the flux is 0, as in the batch)
+        f = resid_var / c0 if c0 != 0.0 else resid_var * math.copysign(math.inf, c0)
+        ff = f / c0 if c0 != 0.0 else resid_var * math.inf
         cov = [
-            [inv[i][j] / (scale[a] * scale[b]) * resid_var for b, j in enumerate(_COV_ORDER)]
-            for a, i in enumerate(_COV_ORDER)
+            [i00 * resid_var, i03 * resid_var, i01 * f, i02 * f],
+            [i03 * resid_var, i33 * resid_var, i13 * f, i23 * f],
+            [i01 * f, i13 * f, i11 * ff, i12 * ff],
+            [i02 * f, i23 * f, i12 * ff, i22 * ff],
         ]
         sig0 = 0.0 if sig != sig else min(sig, _FLOAT_MAX)
         converged = step < max(tol_px, 0.1 * sig0)
