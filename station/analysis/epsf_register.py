@@ -167,6 +167,11 @@ def register_grid_offsets(
     dy = np.asarray(dy_px, float)
     m, ix, _ = _grid_indices(dx, "x")
     _, iy, _ = _grid_indices(dy, "y")
+    if m < 2:
+        raise AnalysisError(
+            f"the grid has {k_img} image(s) at {m} offset(s) per axis: a reference needs an "
+            "M x M grid with M >= 2 (steps_per_pixel); acquire the whole grid"
+        )
     stated = prior_sigma_px is not None and prior_sigma_px > 0
     prior = float(prior_sigma_px) if stated else None
     sx = (w - 1) / 2.0 if star_x is None else float(star_x)

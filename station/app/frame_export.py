@@ -14,7 +14,13 @@ from typing import Any
 import cv2
 import numpy as np
 
-from station.app.importer import FRAME_COLUMNS, META_COLUMNS, META_PAIRS, META_SCALARS
+from station.app.importer import (
+    COLLIMATOR_COLUMNS,
+    FRAME_COLUMNS,
+    META_COLUMNS,
+    META_PAIRS,
+    META_SCALARS,
+)
 from station.devices import STAGE_AXES
 from station.errors import RunFileError
 from station.runfile import Run, StepRecord
@@ -55,6 +61,9 @@ def export_run_frames(
         if fmt not in FRAME_FORMATS:
             raise ValueError(f"file_format {fmt!r}: use one of {sorted(FRAME_FORMATS)}")
         meta_cells = _meta_cells(record)
+        intensity = record.collimator.get("intensity")
+        if isinstance(intensity, int | float) and not isinstance(intensity, bool):
+            meta_cells["intensity"] = repr(float(intensity))
         used.update(meta_cells)
         for k, frame in enumerate(record.frames):
             name = f"step{record.index:06d}_f{k:03d}{FRAME_FORMATS[fmt]}"
@@ -72,7 +81,8 @@ def export_run_frames(
                     **meta_cells,
                 }
             )
-    columns = ["file", *STAGE_AXES, *FRAME_COLUMNS, *(c for c in META_COLUMNS if c in used)]
+    optional = (*META_COLUMNS, *COLLIMATOR_COLUMNS)
+    columns = ["file", *STAGE_AXES, *FRAME_COLUMNS, *(c for c in optional if c in used)]
     with csv_path.open("w", newline="", encoding="utf-8") as stream:
         writer = csv.DictWriter(stream, fieldnames=columns, restval="")
         writer.writeheader()

@@ -54,7 +54,9 @@ META_COLUMNS: tuple[str, ...] = (
     *META_SCALARS,
 )
 FRAME_COLUMNS: tuple[str, ...] = ("role", "label", "col0", "row0", "exposure_ms", "timestamp_s")
-COLUMNS: tuple[str, ...] = ("file", *STAGE_AXES, *FRAME_COLUMNS, *META_COLUMNS)
+# the collimator's lamp monitor: its read-back intensity (any unit, > 0; only ratios are used)
+COLLIMATOR_COLUMNS: tuple[str, ...] = ("intensity",)
+COLUMNS: tuple[str, ...] = ("file", *STAGE_AXES, *FRAME_COLUMNS, *META_COLUMNS, *COLLIMATOR_COLUMNS)
 
 
 @dataclass(frozen=True)
@@ -72,6 +74,7 @@ class FrameRow:
     exposure_ms: float | None
     timestamp_s: float | None
     meta: dict[str, Any]
+    intensity: float | None = None
 
 
 @dataclass
@@ -174,6 +177,9 @@ def _parse_row(cells: Mapping[str, str | None], line: int, frames_dir: Path) -> 
     if exposure_ms is not None and not exposure_ms > 0:
         raise _Problem(f"column exposure_ms: must be > 0, got {exposure_ms}")
     timestamp_s = _float(text("timestamp_s"), "timestamp_s") if text("timestamp_s") else None
+    intensity = _float(text("intensity"), "intensity") if text("intensity") else None
+    if intensity is not None and not intensity > 0:
+        raise _Problem(f"column intensity: must be > 0 (the lamp monitor), got {intensity}")
     col0, row0 = (_int(text(c) or "0", c, minimum=0) for c in ("col0", "row0"))
     meta: dict[str, Any] = {}
     for key, (x_col, y_col, kind) in META_PAIRS.items():
@@ -197,6 +203,7 @@ def _parse_row(cells: Mapping[str, str | None], line: int, frames_dir: Path) -> 
         exposure_ms=exposure_ms,
         timestamp_s=timestamp_s,
         meta=meta,
+        intensity=intensity,
     )
 
 
@@ -257,12 +264,14 @@ def _check_member(group: StepGroup, row: FrameRow, poses_csv: str | Path) -> Non
         ("step metadata", row.meta, first.meta),
         ("window origin (col0, row0)", (row.col0, row.row0), (first.col0, first.row0)),
         ("exposure_ms", row.exposure_ms, first.exposure_ms),
+        ("intensity", row.intensity, first.intensity),
     ):
         if mine != theirs:
             raise RunFileError(
                 f"poses file {poses_csv} line {row.line}: {what} {mine} differs from {theirs} "
                 f"of the step {group.label!r} started at line {first.line}; the frames of one "
-                "step share pose, role, metadata, window and exposure (give them another label)"
+                "step share pose, role, metadata, window, exposure and lamp intensity (give "
+                "them another label)"
             )
 
 
@@ -364,7 +373,8 @@ def import_run(
         load_step_frames(group, config, poses_csv)
 
     config_text = config.to_toml()
-    bench = _describe_source(config, frames_dir, poses_csv)
+    lamp_monitor = any(g.rows[0].intensity is not None for g in groups)
+    bench = _describe_source(config, frames_dir, poses_csv, lamp_monitor)
     imported_from = {
         "frames_dir": str(frames_dir.resolve()),
         "poses_csv": str(poses_csv.resolve()),
@@ -408,14 +418,21 @@ def import_run(
     return ImportOutcome(run_dir, len(groups), n_frames, error)
 
 
-def _describe_source(config: BenchConfig, frames_dir: Path, poses_csv: Path) -> dict[str, Any]:
+def _describe_source(
+    config: BenchConfig, frames_dir: Path, poses_csv: Path, lamp_monitor: bool
+) -> dict[str, Any]:
     """The header's `bench`: where the data came from (no devices were driven)."""
     return {
         "simulated": False,
         "mount": config.bench.mount,
         "imported": True,
         "stage": f"recorded poses ({poses_csv.name})",
-        "collimator": "not recorded (shutter state implied by the role)",
+        "collimator": (
+            f"lamp intensity recorded ({poses_csv.name}, column intensity)"
+            if lamp_monitor
+            else "not recorded"
+        )
+        + "; shutter state implied by the role",
         "camera": f"recorded frames ({frames_dir.name})",
     }
 
@@ -449,7 +466,10 @@ def _record(
         frames=frames,
         timestamps_s=timestamps_s,
         roi=roi,
-        collimator={"shutter_open": shutter_open},
+        collimator={
+            "shutter_open": shutter_open,
+            **({} if first.intensity is None else {"intensity": first.intensity}),
+        },
         exposure_ms=float(exposure_ms),
         t_start_s=float(known.min()) if known.size else math.nan,
         t_end_s=float(known.max()) if known.size else math.nan,

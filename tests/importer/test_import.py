@@ -121,8 +121,13 @@ def test_reference_round_trip_gives_the_same_results(originals, imported_referen
         assert (step_a.label, step_a.meta, step_a.roi) == (step_b.label, step_b.meta, step_b.roi)
         assert step_a.pose_readback == step_b.pose_readback
         assert step_a.exposure_ms == step_b.exposure_ms
+        assert step_b.collimator.get("intensity") == step_a.collimator.get("intensity")
         np.testing.assert_array_equal(step_a.timestamps_s, step_b.timestamps_s)
         assert "truth_x_px" not in step_b.camera_meta
+    lit = [s for s in b.steps() if s.meta["role"] == "grid"]
+    assert all(s.collimator["intensity"] > 0 for s in lit)  # the lamp monitor came along
+    registration = imported["offset_registration"]
+    assert registration["relative_flux_source"] == "collimator read-back intensity"
 
 
 def test_imported_run_header_and_events(imported_reference):
@@ -241,6 +246,22 @@ def test_bad_cells_are_all_reported_with_their_lines(lab):
     assert "line 3: column X: '0,5' is not a number" in message
     assert "line 5: column col0: -3 is below 0" in message
     assert not lab["out"].exists()
+
+
+def test_lamp_intensity_must_be_positive_and_shared_by_a_step(lab):
+    rows = [dict(r) for r in lab["rows"]]
+    columns = [*lab["columns"], "intensity"]
+    rows[3]["intensity"], rows[4]["intensity"] = "0.8", "0.79"
+    with pytest.raises(RunFileError, match=r"line 6: intensity 0.79 differs from 0.8"):
+        _import(lab, rows, columns)
+    rows[4]["intensity"] = "-1"
+    with pytest.raises(RunFileError, match=r"line 6: column intensity: must be > 0"):
+        _import(lab, rows, columns)
+    rows[4]["intensity"] = "0.8"
+    outcome = _import(lab, rows, columns)  # one grid image: imported, not analysable
+    assert "a reference needs an M x M grid with M >= 2" in outcome.analysis_error
+    grid = [s for s in Run.open(lab["out"]).steps() if s.meta["role"] == "grid"]
+    assert grid[0].collimator == {"shutter_open": True, "intensity": 0.8}
 
 
 def test_missing_frame_file_names_file_and_line(lab):
