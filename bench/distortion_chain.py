@@ -19,7 +19,7 @@ theodolite also errs, by a normal draw of S arcsec per angle (keyed by the seed)
 principal point's coverage tests the prior's stated sigma too.
 
 Run: ``.venv/bin/python bench/distortion_chain.py [--seeds 3] [--configs he2011,wide25,fieldpsf]
-[--prior-arcsec 5] [-p key=value ...]``. About 1 min per run on 2 cores (fieldpsf: about 2.5 min,
+[--prior-arcsec 5] [--keep DIR] [-p key=value ...]``. About 1 min per run on 2 cores (fieldpsf: about 2.5 min,
 more with field references). Prints the table and one JSON line.
 """
 
@@ -129,6 +129,9 @@ def main() -> None:
         help="the prior errs by a normal draw of --prior-arcsec per angle (seeded)",
     )
     parser.add_argument("-p", action="append", default=[], help="procedure parameter key=value")
+    parser.add_argument(
+        "--keep", type=Path, default=None, help="keep the run directories here (reanalysis)"
+    )
     args = parser.parse_args()
     params = dict(item.split("=", 1) for item in args.p)
     rows = []
@@ -139,11 +142,11 @@ def main() -> None:
     )
     print(header)
     with tempfile.TemporaryDirectory() as tmp:
+        out = args.keep or Path(tmp)
+        out.mkdir(parents=True, exist_ok=True)
         for name in args.configs.split(","):
             for k in range(args.seeds):
-                row = run_once(
-                    name, 1000 + k, params, Path(tmp), args.prior_arcsec, args.prior_draw
-                )
+                row = run_once(name, 1000 + k, params, out, args.prior_arcsec, args.prior_draw)
                 rows.append(row)
                 ex, ey = row["pp_error_px"]
                 identified = "yes" if row["pp_identified"] else "no"

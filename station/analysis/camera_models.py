@@ -12,7 +12,12 @@ Models (`MODEL_NAMES`): ``pinhole`` (focal length, principal point), ``brown`` (
 ``polynomial`` (eq. 9, ``order`` 3-5), ``zernike`` (eq. 10-11, ``n_max``, ``m_max``) and
 ``partition`` (section 3.2.4: a global brown model plus a grid of regions with their own affine
 correction, similar neighbours merged). In every model the linear part is the pinhole's, so
-`focal_mm` and `principal_point_px` mean the same (see `distortion_models`).
+`focal_mm` and `principal_point_px` mean the same (see `distortion_models`). Option
+``residual_spline`` adds a smoothing spline of the residuals (candidates ``<model>+spline``). The
+partition's regional corrections and the spline are model-free and could take any shift of the
+principal point or change of scale; both are made orthogonal to the parametric model's own fields
+at the fitted points (`residual_correction.OrthogonalCorrection`), so the parameter split and its
+covariance are the parametric fit's and the correction only adds to the pixel -> direction map.
 
 Parameter standard errors come from the Jacobian at the solution, scaled by the residual variance
 or by a given pixel sigma. Residual RMS values are per coordinate: ``sqrt(mean(residuals**2))``.
@@ -49,6 +54,7 @@ from station.analysis.distortion_models import (
     ZernikeDistortion,
     fit_partition_correction,
 )
+from station.analysis.residual_correction import OrthogonalCorrection, fit_smooth_residuals
 from station.errors import AnalysisError
 
 MODEL_NAMES = ("pinhole", "brown", "polynomial", "zernike", "partition")
@@ -186,10 +192,16 @@ class CameraModelFit:
     options: dict[str, Any]
     distortion: Any = field(repr=False)
     distortion_params: np.ndarray = field(repr=False)
-    partition: PartitionCorrection | None = field(default=None, repr=False)
+    correction: OrthogonalCorrection | None = field(default=None, repr=False)
     fixed_parameters: dict[str, str] = field(default_factory=dict)
     identifiability: dict[str, Any] = field(default_factory=dict)
     mounting_prior: MountingPrior | None = None
+
+    @property
+    def partition(self) -> PartitionCorrection | None:
+        """The partition model's regional corrections (before their orthogonalisation)."""
+        inner = None if self.correction is None else self.correction.inner
+        return inner if isinstance(inner, PartitionCorrection) else None
 
     @property
     def focal_mm(self) -> float:
@@ -232,14 +244,14 @@ class CameraModelFit:
         """Distorted points [n, 2] mm of ideal points [n, 2] mm (about the principal point)."""
         ideal_mm = np.atleast_2d(np.asarray(ideal_mm, dtype=float))
         out = ideal_mm + self.distortion.delta(ideal_mm, self.distortion_params)
-        if self.partition is not None:
-            out = out + self.partition.delta_mm(ideal_mm)
+        if self.correction is not None:
+            out = out + self.correction.delta_mm(ideal_mm)
         return out
 
     def _distort_jac_xy(self, ideal_mm: np.ndarray) -> np.ndarray:
         jac = np.eye(2) + self.distortion.jac_xy(ideal_mm, self.distortion_params)
-        if self.partition is not None:
-            jac = jac + self.partition.jac_xy(ideal_mm)
+        if self.correction is not None:
+            jac = jac + self.correction.jac_xy(ideal_mm)
         return jac
 
     def undistort_mm(self, distorted_mm: np.ndarray, iterations: int = 20) -> np.ndarray:
@@ -295,7 +307,7 @@ class CameraModelFit:
             "pitch_um": self.pitch_um,
             "width_px": self.width_px,
             "height_px": self.height_px,
-            "partition": None if self.partition is None else self.partition.to_dict(),
+            "correction": None if self.correction is None else self.correction.to_dict(),
             "fixed_parameters": dict(self.fixed_parameters),
             "identifiability": dict(self.identifiability),
             "mounting_prior": self.mounting_prior and self.mounting_prior.to_dict(),
@@ -311,9 +323,10 @@ class CameraModelFit:
         is dropped, which is allowed only if it moves no point of the array by more than
         `max_p3_error_px`. Other models raise `AnalysisError`: use `lookup_grid` for them.
         """
-        if self.name not in ("pinhole", "brown"):
+        if self.name not in ("pinhole", "brown") or self.correction is not None:
+            label = self.name + (" with a residual correction" if self.correction else "")
             raise AnalysisError(
-                f"the {self.name} model has no OpenCV form; export its lookup_grid() instead."
+                f"the {label} model has no OpenCV form; export its lookup_grid() instead."
             )
         f = self.focal_mm
         cx, cy = self.principal_point_px
@@ -469,8 +482,10 @@ def fit_camera_model(
     Options: brown/partition ``fit_p3`` (True); polynomial ``order`` (3), ``radial_order`` (0:
     none; 5: adds the radial field ``(x, y) r^4``, see `PolynomialDistortion`); zernike
     ``n_max`` (7), ``m_max`` (3); partition ``grid`` (4), ``merge_tol_px`` (0.05),
-    ``min_points`` (12), ``iterations`` (3: backfitting rounds of global brown fit and regional
-    corrections; the regional covariances are conditional on the global model). With ``fit_p3``
+    ``min_points`` (12; the regional corrections are made orthogonal to the brown fit's fields,
+    so f, pp, mount and their covariance are the brown fit's); every model but partition
+    ``residual_spline`` (False: a smoothing spline of the residuals on top, orthogonal to the
+    model's fields, `station.analysis.residual_correction`). With ``fit_p3``
     the brown p3 is still fixed where the data do not determine it (`fixed_parameters`). Raises
     `FitFailed` if the fit does not converge or there are too few points for the parameters.
     """
@@ -565,28 +580,10 @@ def fit_camera_model(
         fit = solve(distortion)
     if name == "partition":
         fit = _add_partition(fit, s_nom, pixels, sigma, pixel_sigma_px, options)
-        for _ in range(int(options.get("iterations", 3)) - 1):
-            # backfitting: refit the global model on pixels minus the regional correction
-            ideal = geometry.direction_to_ideal_mm(
-                geometry.apply_misalignment(s_nom, fit.misalignment_deg), fit.focal_mm
-            )
-            shifted = pixels - fit.partition.delta_mm(ideal) / pitch_mm
-            glob = fit_camera_model(
-                "brown",
-                s_nom,
-                shifted,
-                pitch_um,
-                width_px,
-                height_px,
-                fit.focal_mm,
-                fit_misalignment,
-                pixel_sigma_px,
-                principal_point_px,
-                mounting_prior,
-                fit_p3=options.get("fit_p3", True),
-            )
-            glob.name, glob.options = name, fit.options
-            fit = _add_partition(glob, s_nom, pixels, sigma, pixel_sigma_px, options)
+    elif options.get("residual_spline"):
+        ideal = _ideal_mm(fit, s_nom)
+        spline = fit_smooth_residuals(ideal, fit.residuals_px * -pitch_mm, norm_mm)
+        fit = _with_correction(fit, spline, ideal, s_nom, pixels)
     return fit
 
 
@@ -667,16 +664,51 @@ def _brown_p3_if_determined(solve) -> CameraModelFit:
         return probe
 
 
-def _add_partition(fit, s_nom, pixels, sigma, pixel_sigma_px, options) -> CameraModelFit:
-    """Second stage of the partition model: per-region corrections on the brown residuals."""
-    fit.partition = None
-    fit.residuals_px = fit.project_nominal(s_nom) - pixels
+def _ideal_mm(fit: CameraModelFit, s_nom: np.ndarray) -> np.ndarray:
+    """Ideal image points [n, 2] mm of nominal directions under `fit`'s mount and focal length."""
     s = geometry.apply_misalignment(s_nom, fit.misalignment_deg)
-    ideal = geometry.direction_to_ideal_mm(s, fit.focal_mm)
+    return geometry.direction_to_ideal_mm(s, fit.focal_mm)
+
+
+def _parametric_fields(fit: CameraModelFit):
+    """``fields(ideal_mm) -> [n, 2, p]``: d pixel / d parameter of `fit`'s parametric part at
+    ideal points (mm), over `fit.param_names` in the fit's internal units (mm, px, rad, the
+    distortion terms' units): the columns of its Jacobian, at any point of the field."""
+    fixed_pp = None if "cx_px" in fit.param_names else fit.principal_point_px
+    fit_mis = "m_u_deg" in fit.param_names
+    theta = [fit.focal_mm] + ([] if fixed_pp is not None else fit.principal_point_px.tolist())
+    theta += np.radians(fit.misalignment_deg).tolist() if fit_mis else []
+    theta = np.array(theta + fit.distortion_params.tolist())
+    mat = _misalignment_matrix(np.radians(fit.misalignment_deg))
+
+    def fields(ideal_mm: np.ndarray) -> np.ndarray:
+        s_nom = geometry.ideal_mm_to_direction(ideal_mm, fit.focal_mm) @ mat.T
+        problem = _Problem(s_nom, None, fit.pitch_mm, fit.distortion, fixed_pp, fit_mis, sigma=1.0)
+        return problem.jacobian(theta).reshape(len(s_nom), 2, -1)
+
+    return fields
+
+
+def _with_correction(fit, inner, ideal_mm, s_nom, pixels) -> CameraModelFit:
+    """`fit` with the model-free correction `inner` added, made orthogonal to the fit's own
+    fields at the fitted points (`OrthogonalCorrection`): the parameters and their covariance
+    stay the parametric fit's; the residuals become those of the corrected model."""
+    fit.correction = OrthogonalCorrection.fit(
+        inner, _parametric_fields(fit), ideal_mm, fit.pitch_mm
+    )
+    fit.residuals_px = fit.project_nominal(s_nom) - pixels
+    return fit
+
+
+def _add_partition(fit, s_nom, pixels, sigma, pixel_sigma_px, options) -> CameraModelFit:
+    """Second stage of the partition model: per-region affine corrections of the brown
+    residuals, made orthogonal to the brown fit's fields (so they take no shift of the principal
+    point, change of scale or turn of the mount: f and pp are the brown fit's)."""
+    ideal = _ideal_mm(fit, s_nom)
     half = fit._half_size_mm()
     centre_mm = geometry.array_centre_px(fit.width_px, fit.height_px) - fit.principal_point_px
     centre_mm = centre_mm * fit.pitch_mm
-    correction = fit_partition_correction(
+    regional = fit_partition_correction(
         ideal,
         fit.residuals_px * -fit.pitch_mm,
         bounds_mm=(centre_mm - half, centre_mm + half),
@@ -685,9 +717,7 @@ def _add_partition(fit, s_nom, pixels, sigma, pixel_sigma_px, options) -> Camera
         min_points=int(options.get("min_points", 12)),
         sigma_mm=None if pixel_sigma_px is None else sigma * fit.pitch_mm,
     )
-    fit.partition = correction
-    fit.residuals_px = fit.project_nominal(s_nom) - pixels
-    return fit
+    return _with_correction(fit, regional, ideal, s_nom, pixels)
 
 
 @dataclass(frozen=True)
@@ -730,11 +760,23 @@ class ModelSelection:
 
     def equally_good(self, label: str | None = None) -> list[ModelScore]:
         """Candidates whose held-out RMS is within `EQUALLY_GOOD_SIGMAS` standard uncertainties
-        (`ModelScore.heldout_sigma_px`, of the best) of the best one; `label` (the model used)
-        is always among them."""
+        (`ModelScore.heldout_sigma_px`, of the best) of the best one and of the same kind as
+        `label` (with a residual spline or without: a spline's split is its parametric model's,
+        and a parametric pick is compared with parametric models); `label` (the model used) is
+        always among them."""
         best = self.best
         limit = best.heldout_rms_px + EQUALLY_GOOD_SIGMAS * best.heldout_sigma_px
-        return [s for s in self.scores if s.heldout_rms_px <= limit or s.label == label]
+        kind = bool(
+            next(s for s in self.scores if s.label == (label or best.label)).options.get(
+                "residual_spline"
+            )
+        )
+        return [
+            s
+            for s in self.scores
+            if (s.heldout_rms_px <= limit and bool(s.options.get("residual_spline")) == kind)
+            or s.label == label
+        ]
 
     def spread(self, label: str) -> dict[str, Any]:
         """Model-selection spread about candidate `label`, per coordinate, and the labels
@@ -796,6 +838,14 @@ DEFAULT_CANDIDATES: tuple[tuple[str, str, dict[str, Any]], ...] = (
     ("polynomial5", "polynomial", {"order": 5}),
     ("zernike", "zernike", {}),
     ("partition", "partition", {}),
+    ("brown+spline", "brown", {"residual_spline": True}),
+    (
+        "polynomial3r5+spline",
+        "polynomial",
+        {"order": 3, "radial_order": 5, "residual_spline": True},
+    ),
+    ("polynomial5+spline", "polynomial", {"order": 5, "residual_spline": True}),
+    ("zernike+spline", "zernike", {"residual_spline": True}),
 )
 EQUALLY_GOOD_SIGMAS = 2.0  # hold-out RMS within this many of its standard uncertainties: a tie
 
@@ -849,7 +899,7 @@ def select_model(
                 )
                 heldout[test] = fit.project_nominal(s_nom[test]) - pixels[test]
                 n_params = len(fit.param_names) + (
-                    0 if fit.partition is None else fit.partition.n_params
+                    0 if fit.correction is None else fit.correction.n_params
                 )
             full = fit_camera_model(
                 name,
@@ -887,10 +937,22 @@ def select_model(
     if not scores:
         reasons = "; ".join(f"{label}: {reason}" for label, reason in dropped.items())
         raise AnalysisError(f"no camera model could be fitted ({reasons}).")
-    # a candidate with radial_order extends its base model and is picked only as that extension
-    plain = [s for s in scores if not s.options.get("radial_order")] or scores
-    best = _with_radial_terms(min(plain, key=lambda s: s.heldout_rms_px), scores)
-    return ModelSelection(scores, best.label, dropped)
+    # a candidate with radial_order extends its base model and is picked only as that extension;
+    # one with a residual spline only if it beats the parametric pick beyond a tie
+    parametric = [s for s in scores if not s.options.get("residual_spline")] or scores
+    plain = [s for s in parametric if not s.options.get("radial_order")] or parametric
+    best = _with_radial_terms(min(plain, key=lambda s: s.heldout_rms_px), parametric)
+    return ModelSelection(scores, _with_residual_spline(best, scores).label, dropped)
+
+
+def _with_residual_spline(best: ModelScore, scores: list[ModelScore]) -> ModelScore:
+    """`best` (a parametric pick), or the candidate with a residual spline of lowest held-out RMS
+    if that is below `best`'s by more than a tie (`EQUALLY_GOOD_SIGMAS` of
+    `ModelScore.heldout_sigma_px`): a spline that only follows the noise of a lens the parametric
+    model describes never displaces it (sim-he2011 keeps brown)."""
+    limit = best.heldout_rms_px - EQUALLY_GOOD_SIGMAS * best.heldout_sigma_px
+    splines = [s for s in scores if s.options.get("residual_spline") and s.heldout_rms_px < limit]
+    return min(splines, key=lambda s: s.heldout_rms_px, default=best)
 
 
 def _with_radial_terms(best: ModelScore, scores: list[ModelScore]) -> ModelScore:
