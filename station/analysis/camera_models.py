@@ -838,14 +838,9 @@ DEFAULT_CANDIDATES: tuple[tuple[str, str, dict[str, Any]], ...] = (
     ("polynomial5", "polynomial", {"order": 5}),
     ("zernike", "zernike", {}),
     ("partition", "partition", {}),
+    # the spline on the parametric model with the fewest terms: its covariance, scaled by its
+    # own residual variance, counts the misfit that the spline then holds (docs/results.md)
     ("brown+spline", "brown", {"residual_spline": True}),
-    (
-        "polynomial3r5+spline",
-        "polynomial",
-        {"order": 3, "radial_order": 5, "residual_spline": True},
-    ),
-    ("polynomial5+spline", "polynomial", {"order": 5, "residual_spline": True}),
-    ("zernike+spline", "zernike", {"residual_spline": True}),
 )
 EQUALLY_GOOD_SIGMAS = 2.0  # hold-out RMS within this many of its standard uncertainties: a tie
 
