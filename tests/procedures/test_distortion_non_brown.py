@@ -29,7 +29,8 @@ REDUCED = {"grid_n": 7, "frames_per_point": 3, "reference_frames": 3, "roll_step
 PRIOR_ARCSEC = 5.0
 # Hold-out RMS target (issue 11). The map bench's local bump (sigma 0.2 of the half width, 0.5 px)
 # falls between the 7 x 7 points (360 px apart) and cannot be predicted there; at full size
-# (21 x 21) it misses the target too (0.026 px, no model holds the bump: docs/results.md).
+# (21 x 21) brown+spline meets the target (0.013 px; docs/results.md,
+# tests/analysis/test_residual_correction.py).
 HOLDOUT_MAX_PX = {"lens-ftheta": 0.02, "lens-radial": 0.02, "lens-decentred": 0.02}
 MAP_REDUCED_HOLDOUT_MAX_PX = 0.1
 
