@@ -861,7 +861,8 @@ def select_model(
     """K-fold cross-validation of camera models; the pick has the lowest held-out RMS among the
     candidates without ``radial_order``, or is that model plus higher radial terms if they tie
     (`_with_radial_terms`): a radial extension (polynomial3r5) never competes on its own, so a
-    lens that brown describes keeps brown.
+    lens that brown describes keeps brown. A candidate with ``residual_spline`` replaces that
+    pick only if it beats it beyond a tie (`_with_residual_spline`).
 
     `candidates`: (label, model name, options) triples. Folds are a random split keyed by `seed`;
     the held-out RMS is per coordinate over all points, each predicted by the fit without its fold.

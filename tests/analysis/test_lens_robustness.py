@@ -91,7 +91,7 @@ def test_every_default_candidate_fits_a_radial_lens():
     assert sel.dropped == {}
     assert {s.label for s in sel.scores} == {label for label, _, _ in DEFAULT_CANDIDATES}
     fixed = {s.label for s in sel.scores if s.fixed_parameters}
-    assert fixed == {"brown", "partition"}
+    assert fixed == {"brown", "partition", "brown+spline"}
     assert sel.best.heldout_rms_px < 1.1 * NOISE_PX
     # forcing a model that is not the pick still works
     fit = fit_selected_model(
