@@ -214,8 +214,10 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     spread = selection.spread(model_label) if chosen else None
     if spread is not None:
         spread["model_stated"] = proc.model != "auto"
+    # the scatter the fit's standard errors are scaled by: with a model-free correction (spline,
+    # partition) that of the parametric part, whose parameters the correction leaves alone
     dof = max(fit.residuals_px.size - len(fit.param_names), 1)
-    point_sigma_px = float(np.sqrt(np.sum(fit.residuals_px**2) / dof))
+    point_sigma_px = float(np.sqrt(np.sum(fit.covariance_residuals_px**2) / dof))
 
     centre = geometry.array_centre_px(sensor.width_px, sensor.height_px)
     estimator_args = dict(

@@ -177,7 +177,9 @@ class CameraModelFit:
     ``m_u_deg``, ``m_v_deg``, ``m_w_deg``, then the distortion terms in mm units); `covariance`
     is over `param_names` in the same order and units. A principal point or misalignment held
     fixed appears in `params` but not in `param_names`. `fixed_parameters`: distortion terms
-    held at 0 because the data do not determine them, ``{name: reason}``.
+    held at 0 because the data do not determine them, ``{name: reason}``. With a model-free
+    `correction`, `residuals_px` are the corrected model's and `parametric_residuals_px` those of
+    the parametric part, whose residual variance scales `covariance`.
     """
 
     name: str
@@ -193,6 +195,7 @@ class CameraModelFit:
     distortion: Any = field(repr=False)
     distortion_params: np.ndarray = field(repr=False)
     correction: OrthogonalCorrection | None = field(default=None, repr=False)
+    parametric_residuals_px: np.ndarray | None = field(default=None, repr=False)
     fixed_parameters: dict[str, str] = field(default_factory=dict)
     identifiability: dict[str, Any] = field(default_factory=dict)
     mounting_prior: MountingPrior | None = None
@@ -230,6 +233,13 @@ class CameraModelFit:
     @property
     def rms_px(self) -> float:
         return float(np.sqrt(np.mean(self.residuals_px**2)))
+
+    @property
+    def covariance_residuals_px(self) -> np.ndarray:
+        """The residuals [n, 2] px whose variance scales `covariance` (the parametric part's)."""
+        if self.parametric_residuals_px is None:
+            return self.residuals_px
+        return self.parametric_residuals_px
 
     @property
     def n_points(self) -> int:
@@ -696,6 +706,7 @@ def _with_correction(fit, inner, ideal_mm, s_nom, pixels) -> CameraModelFit:
     fit.correction = OrthogonalCorrection.fit(
         inner, _parametric_fields(fit), ideal_mm, fit.pitch_mm
     )
+    fit.parametric_residuals_px = fit.residuals_px
     fit.residuals_px = fit.project_nominal(s_nom) - pixels
     return fit
 
