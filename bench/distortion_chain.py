@@ -117,6 +117,7 @@ def summary(rows: list[dict]) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--first-seed", type=int, default=1000, help="seeds from this one on")
     parser.add_argument("--configs", default="he2011,wide25,fieldpsf")
     parser.add_argument(
         "--prior-arcsec",
@@ -147,7 +148,9 @@ def main() -> None:
         out.mkdir(parents=True, exist_ok=True)
         for name in args.configs.split(","):
             for k in range(args.seeds):
-                row = run_once(name, 1000 + k, params, out, args.prior_arcsec, args.prior_draw)
+                row = run_once(
+                    name, args.first_seed + k, params, out, args.prior_arcsec, args.prior_draw
+                )
                 rows.append(row)
                 ex, ey = row["pp_error_px"]
                 identified = "yes" if row["pp_identified"] else "no"
