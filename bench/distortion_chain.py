@@ -18,10 +18,11 @@ mounting_misalignment_deg``) with S arcsec as ``-p mounting_prior``; with ``--pr
 theodolite also errs, by a normal draw of S arcsec per angle (keyed by the seed), so that the
 principal point's coverage tests the prior's stated sigma too.
 
-Run: ``.venv/bin/python bench/distortion_chain.py [--seeds 3] [--configs he2011,wide25,fieldpsf]
-[--prior-arcsec 5] [--keep DIR] [-p key=value ...]``. About 1 min per run on 2 cores (fieldpsf:
-about 2.5 min, more with field references). Prints the table and one JSON line. ``--keep DIR``
-keeps the run directories (for `station analyze` or a look at the residuals).
+Run: ``.venv/bin/python bench/distortion_chain.py [--seeds 3] [--first-seed 1000]
+[--configs he2011,wide25,fieldpsf] [--prior-arcsec 5] [--keep DIR] [-p key=value ...]``.
+About 1 min per run on 2 cores (fieldpsf: about 2.5 min, more with field references). Prints the
+table and one JSON line. ``--keep DIR`` keeps the run directories (for `station analyze` or a
+look at the residuals).
 """
 
 from __future__ import annotations
