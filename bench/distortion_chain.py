@@ -18,9 +18,11 @@ mounting_misalignment_deg``) with S arcsec as ``-p mounting_prior``; with ``--pr
 theodolite also errs, by a normal draw of S arcsec per angle (keyed by the seed), so that the
 principal point's coverage tests the prior's stated sigma too.
 
-Run: ``.venv/bin/python bench/distortion_chain.py [--seeds 3] [--configs he2011,wide25,fieldpsf]
-[--prior-arcsec 5] [-p key=value ...]``. About 1 min per run on 2 cores (fieldpsf: about 2.5 min,
-more with field references). Prints the table and one JSON line.
+Run: ``.venv/bin/python bench/distortion_chain.py [--seeds 3] [--first-seed 1000]
+[--configs he2011,wide25,fieldpsf] [--prior-arcsec 5] [--keep DIR] [-p key=value ...]``.
+About 1 min per run on 2 cores (fieldpsf: about 2.5 min, more with field references). Prints the
+table and one JSON line. ``--keep DIR`` keeps the run directories (for `station analyze` or a
+look at the residuals).
 """
 
 from __future__ import annotations
@@ -116,6 +118,7 @@ def summary(rows: list[dict]) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--first-seed", type=int, default=1000, help="seeds from this one on")
     parser.add_argument("--configs", default="he2011,wide25,fieldpsf")
     parser.add_argument(
         "--prior-arcsec",
@@ -129,6 +132,9 @@ def main() -> None:
         help="the prior errs by a normal draw of --prior-arcsec per angle (seeded)",
     )
     parser.add_argument("-p", action="append", default=[], help="procedure parameter key=value")
+    parser.add_argument(
+        "--keep", type=Path, default=None, help="keep the run directories here (reanalysis)"
+    )
     args = parser.parse_args()
     params = dict(item.split("=", 1) for item in args.p)
     rows = []
@@ -139,10 +145,12 @@ def main() -> None:
     )
     print(header)
     with tempfile.TemporaryDirectory() as tmp:
+        out = args.keep or Path(tmp)
+        out.mkdir(parents=True, exist_ok=True)
         for name in args.configs.split(","):
             for k in range(args.seeds):
                 row = run_once(
-                    name, 1000 + k, params, Path(tmp), args.prior_arcsec, args.prior_draw
+                    name, args.first_seed + k, params, out, args.prior_arcsec, args.prior_draw
                 )
                 rows.append(row)
                 ex, ey = row["pp_error_px"]
