@@ -109,7 +109,8 @@ def _finish(budgets: list[Budget], equip: dict[str, Any], method: str) -> dict[s
 def _map_sigma_px(fit, region: dict[str, list[float]], n: int = 9) -> np.ndarray:
     """1-sigma magnitude [n*n] (px) of the distortion displacement on an n x n grid over the
     validity region, from the covariance of the distortion coefficients (finite differences;
-    a partition model's regional corrections are conditional and not included)."""
+    the model-free corrections of the partition and spline models are not included: they are
+    orthogonal to the parametric fields, and their error shows in the hold-out RMS)."""
     names = fit.distortion.names
     if not names:
         return np.zeros(n * n)
