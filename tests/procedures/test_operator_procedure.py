@@ -66,7 +66,12 @@ def test_imported_darks_get_a_run_a_report_section_and_analyze(darks, tmp_path):
     )
     imported = Run.open(out)
     assert imported.status() == "success" and imported.n_steps == 3
-    assert all(step.collimator == {"shutter_open": False} for step in imported.steps())
+    for step, source in zip(imported.steps(), Run.open(darks).steps(), strict=True):
+        # the shutter state comes from the role, the lamp monitor from the exported column
+        assert step.collimator == {
+            "shutter_open": False,
+            "intensity": source.collimator["intensity"],
+        }
     original = json.loads((darks / "results.json").read_text())["dark-stability"]
     section = json.loads((out / "results.json").read_text())["dark-stability"]
     assert section == original  # same frames, same numbers
