@@ -18,11 +18,12 @@ from bench.robustness import BENCHES, REFERENCE_LINE, SMALL, bench_rms, run_benc
 pytestmark = pytest.mark.slow
 
 # measured on this reduced scan: default (epsf_model) vs the reference line, truth-scored x / y px
+# (after the grid fluxes came from the lamp read-back and `auto` became the registration default)
 GAPS: dict[str, str] = {
-    "diffusion": "epsf_model 0.0063 / 0.0061 px vs plain resampling 0.0041 / 0.0046 px",
-    "trefoil": "epsf_model 0.0045 / 0.0157 px vs plain resampling 0.0074 / 0.0061 px (y)",
-    "combined": "epsf_model 0.0069 / 0.0103 px vs plain resampling 0.0041 / 0.0045 px",
-    "everything": "epsf_model 0.0100 / 0.0122 px vs plain resampling 0.0040 / 0.0046 px",
+    "diffusion": "epsf_model 0.0055 / 0.0054 px vs plain resampling 0.0041 / 0.0047 px",
+    "trefoil": "epsf_model 0.0046 / 0.0127 px vs plain resampling 0.0068 / 0.0061 px (y)",
+    "combined": "epsf_model 0.0059 / 0.0094 px vs plain resampling 0.0041 / 0.0046 px",
+    "everything": "epsf_model 0.0076 / 0.0097 px vs plain resampling 0.0040 / 0.0047 px",
 }
 
 
