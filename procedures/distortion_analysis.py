@@ -251,10 +251,10 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         rings, ring_directions = [], []
         for ring in sorted({s.meta["ring"] for s in rolls}):
             members = [k for k, s in enumerate(rolls) if s.meta["ring"] == ring]
-            found = np.all(np.isfinite(roll_px[members]), axis=1)
-            if found.sum() >= 3:
-                rings.append(roll_px[members][found])
-                ring_directions.append(roll_directions[members][found])
+            members = [k for k in members if np.all(np.isfinite(roll_px[k]))]
+            if len(members) >= 3:
+                rings.append(roll_px[members])
+                ring_directions.append(roll_directions[members])
         if rings:
             rotation = rotation_method(
                 rings, tuple(fit.misalignment_deg), fit.focal_mm, sensor.pixel_pitch_um

@@ -158,6 +158,13 @@ def read_fits_run(path: str | Path) -> tuple[dict[str, Any], str, Iterator[StepR
     `RunFileError` naming the file and the HDU.
     """
     path = Path(path)
+    primary = _primary_of(path)
+    header = json.loads(primary["RUNJSON"])
+    return header, json.loads(primary["CONFIG"]), _steps(path, int(primary["NSTEPS"]))
+
+
+def _primary_of(path: Path) -> fits.Header:
+    """The primary header of the one-file FITS run `path`, checked (`read_fits_run`)."""
     try:
         with open(path, "rb") as stream:
             primary = fits.Header.fromfile(stream)
@@ -172,8 +179,7 @@ def read_fits_run(path: str | Path) -> tuple[dict[str, Any], str, Iterator[StepR
     missing = [key for key in ("NSTEPS", "RUNJSON", "CONFIG") if key not in primary]
     if missing:
         raise RunFileError(f"{path}: the primary HDU lacks the cards {', '.join(missing)}")
-    header = json.loads(primary["RUNJSON"])
-    return header, json.loads(primary["CONFIG"]), _steps(path, int(primary["NSTEPS"]))
+    return primary
 
 
 def restore_fits_run(path: str | Path, out: str | Path) -> Run:
@@ -182,21 +188,23 @@ def restore_fits_run(path: str | Path, out: str | Path) -> Run:
     holds no results: recompute them with `station analyze` (`station import --fits-run` does).
     `out` as in `restore_hdf5`; a damaged file leaves nothing behind."""
     path = Path(path)
-    header, config_text, steps = read_fits_run(path)
+    primary = _primary_of(path)
+    if int(primary.get("RUNFMTV", 1)) < 2:
+        raise RunFileError(
+            f"{path} is a fits-run of format {primary.get('RUNFMTV', 1)}, which holds no "
+            "event log, so the run cannot be restored from it; export the run again with "
+            "this station (`station export RUN --format fits-run`), or use --format hdf5"
+        )
+    n_steps = int(primary["NSTEPS"])
+    header = json.loads(primary["RUNJSON"])
+    imported_from = {"fits_run": str(path.resolve()), "exported_utc": primary.get("DATE")}
     with restored_atomically(out) as (tmp, run_dir):
-        with open(path, "rb") as stream:
-            primary = fits.Header.fromfile(stream)
-        if int(primary.get("RUNFMTV", 1)) < 2:
-            raise RunFileError(
-                f"{path} is a fits-run of format {primary.get('RUNFMTV', 1)}, which holds no "
-                "event log, so the run cannot be restored from it; export the run again with "
-                "this station (`station export RUN --format fits-run`), or use --format hdf5"
-            )
-        imported_from = {"fits_run": str(path.resolve()), "exported_utc": primary.get("DATE")}
-        run = Run.create(tmp, {**header, "imported_from": imported_from}, config_text)
-        for record in steps:  # one step in memory at a time
+        run = Run.create(
+            tmp, {**header, "imported_from": imported_from}, json.loads(primary["CONFIG"])
+        )
+        for record in _steps(path, n_steps):  # one step in memory at a time
             run.write_step(record)
-        events = read_fits_events(path, int(primary["NSTEPS"]))
+        events = read_fits_events(path, n_steps)
         atomic_write_text(run.events_path, "".join(dumps(event) + "\n" for event in events))
         with run.open_event_log() as log:
             log.append("imported", source=str(path.resolve()), n_steps=run.n_steps)
