@@ -20,15 +20,17 @@ measures the stage, and is compared with the stated `[stage] accuracy_um` (`accu
 The reference ePSF comes from `--reference RUN` (a reference-psf run) or, by default, is
 built in this run first from its own M x M grid.
 
-Default algorithm: `epsf_model`; with `-p model_order=grow`, `epsf_model` when its pupil model,
-its order grown from the data, fits the reference grid to the noise (chi2/dof within 4 sigma of
-1; `procedures.centroiding.epsf_model_order`); otherwise the model-free `resampling`, with a
-warning. The noise is the one stated with `read_noise_adu` and `gain_e_per_adu` where both are
-given (needed on a noise-free simulated bench), otherwise estimated; key
-``epsf_model_fit.noise`` says which. The grid is registered with the base model
-(`procedures.reference_psf`); when the grown model still misses the noise, the run's own grid is
-registered once more with it and the second reference kept if its fit is closer to the noise
-(``epsf_model_fit.registered_with``).
+Default algorithm, chosen by evidence (``model_order = grow``, the default): `epsf_model` when
+its pupil model, its order grown from the data, fits the reference grid to the noise (chi2/dof
+within 4 sigma of 1; `procedures.centroiding.epsf_model_order`); otherwise the model-free
+`resampling`, with a warning. The noise is the one stated with `read_noise_adu` and
+`gain_e_per_adu` where both are given (needed on a noise-free simulated bench), otherwise
+estimated; key ``epsf_model_fit.noise`` says which. The grid is registered first with the base
+model or model-free (`procedures.reference_psf`); when the model grew and the grid had been
+registered model-free, or the grown model still misses the noise, the run's own grid is
+registered once more with the grown model and that second reference kept if its fit is closer
+to the noise (``epsf_model_fit.registered_with``). ``model_order = fixed`` keeps the base Noll
+set and `epsf_model` as the default, unchecked.
 """
 
 from __future__ import annotations
@@ -113,11 +115,11 @@ class Scurve(Procedure):
         "else model-free) or pupil (the pupil model always; its fit against the noise recorded)",
     )
     model_order = Param(
-        "fixed",
+        "grow",
         choices=("fixed", "grow"),
-        help="epsf_model's pupil model: fixed (the base Noll set) or grow (terms added from the "
-        "data until the fit reaches the noise; the default algorithm then chosen by that "
-        "evidence, resampling when the model cannot represent the data)",
+        help="epsf_model's pupil model: grow (terms added from the data until the fit reaches "
+        "the noise; the default algorithm then chosen by that evidence, resampling when the "
+        "model cannot represent the data) or fixed (the base Noll set, epsf_model unchecked)",
     )
     scan = Param(
         "grid",
@@ -238,8 +240,12 @@ class Scurve(Procedure):
         registration = "base Noll set"
         if DEFAULT_ALGORITHM in names and grid_frames and self.model_order == "grow":
             order = epsf_model_order(config, reference, noise, grid_frames[0])
-            if not order.reached_noise and not self.reference and len(order.steps) > 1:
-                # the grid was registered with the base model: once more with the grown one
+            free = reference.provenance.get("offset_registration", {}).get("method") != (
+                "pupil-model"
+            )
+            if (free or not order.reached_noise) and not self.reference and len(order.steps) > 1:
+                # the grid was registered model-free, or with the base model that the grown one
+                # beats: once more with the grown model
                 again, _ = reference_from_steps(
                     steps, self.reference_window_px, order.model.optics, registration="pupil"
                 )

@@ -3,9 +3,11 @@ issue 10 B), reduced scan, noise off with the noise stated, truth-scored: it mus
 either axis, than plain resampling at the commanded offsets (bench/robustness.py's reference
 line: the grid images at their commanded offsets, no pupil-model registration).
 
-Noise off and the randomness keyed by the seed make each figure deterministic. Benches where
-the default is worse today are strict xfails carrying the measured numbers: they document the
-gap that issue 10 parts C/D close, and turn into failures (to be unmarked) once it is closed.
+Noise off and the randomness keyed by the seed make each figure deterministic.
+On the benches whose effects all lie in the family that the model order can select (Noll terms,
+charge diffusion, a sensitivity gradient) and on the in-family sim-cao2019, the default must
+also reach 0.002 px per axis (issue 10 F); where it does not yet, a strict xfail carries the
+measured figures.
 Full-size figures: ``bench/robustness.py``.
 """
 
@@ -17,20 +19,35 @@ from bench.robustness import BENCHES, REFERENCE_LINE, SMALL, bench_rms, run_benc
 
 pytestmark = pytest.mark.slow
 
-# measured on this reduced scan: default (epsf_model) vs the reference line, truth-scored x / y px
-# (after the grid fluxes came from the lamp read-back and `auto` became the registration default)
-GAPS: dict[str, str] = {
-    "diffusion": "epsf_model 0.0055 / 0.0054 px vs plain resampling 0.0041 / 0.0047 px",
-    "trefoil": "epsf_model 0.0046 / 0.0127 px vs plain resampling 0.0068 / 0.0061 px (y)",
-    "combined": "epsf_model 0.0059 / 0.0094 px vs plain resampling 0.0041 / 0.0046 px",
-    "everything": "epsf_model 0.0076 / 0.0097 px vs plain resampling 0.0040 / 0.0047 px",
+# benches whose every effect the model order can represent (Noll terms, diffusion, gradient)
+IN_FAMILY = ("sim-cao2019", "diffusion", "trefoil", "gradient")
+IN_FAMILY_RMS_MAX_PX = 0.002
+# measured on this reduced scan, truth-scored x / y px
+IN_FAMILY_GAPS: dict[str, str] = {
+    "gradient": "epsf_model 0.0029 / 0.0030 px: the base model reaches the stated noise "
+    "(chi2/dof 0.40), so the gradient term is never tried",
 }
 
 
-def _case(bench: str):
-    if bench in GAPS:
-        return pytest.param(bench, marks=pytest.mark.xfail(strict=True, reason=GAPS[bench]))
+def _in_family_case(bench: str):
+    if bench in IN_FAMILY_GAPS:
+        reason = IN_FAMILY_GAPS[bench]
+        return pytest.param(bench, marks=pytest.mark.xfail(strict=True, reason=reason))
     return bench
+
+
+@pytest.fixture(scope="module")
+def bench_table(tmp_path_factory):
+    """The truth-scored RMS table of one reduced noise-off run per bench, run once a module."""
+    tables: dict[str, dict] = {}
+
+    def table(bench: str) -> dict:
+        if bench not in tables:
+            out = tmp_path_factory.mktemp(bench)
+            tables[bench] = bench_rms(run_bench(bench, False, out, SMALL))
+        return tables[bench]
+
+    return table
 
 
 def test_the_suite_has_the_benches_of_issue_10():
@@ -40,11 +57,21 @@ def test_the_suite_has_the_benches_of_issue_10():
     )
 
 
-@pytest.mark.parametrize("bench", [_case(b) for b in BENCHES])
-def test_default_algorithm_no_worse_than_plain_resampling(bench, tmp_path):
-    table = bench_rms(run_bench(bench, False, tmp_path, SMALL))
+@pytest.mark.parametrize("bench", BENCHES)
+def test_default_algorithm_no_worse_than_plain_resampling(bench, bench_table):
+    table = bench_table(bench)
     (dx, dy), (rx, ry) = table["default"], table[REFERENCE_LINE]
     assert dx <= rx and dy <= ry, (
         f"{bench}: default {dx:.4f} / {dy:.4f} px, plain resampling at the commanded offsets "
         f"{rx:.4f} / {ry:.4f} px (truth-scored S-curve RMS x / y)"
+    )
+
+
+@pytest.mark.parametrize("bench", [_in_family_case(b) for b in IN_FAMILY])
+def test_default_algorithm_in_family_reaches_two_millipixels(bench, bench_table):
+    table = bench_table(bench)
+    dx, dy = table["default"]
+    assert max(dx, dy) <= IN_FAMILY_RMS_MAX_PX, (
+        f"{bench}: default {dx:.4f} / {dy:.4f} px > {IN_FAMILY_RMS_MAX_PX} px "
+        "(truth-scored S-curve RMS x / y, noise off)"
     )
