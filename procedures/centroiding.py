@@ -41,14 +41,17 @@ def epsf_model_order(
     reference: ReferenceEpsf,
     noise: NoiseModel,
     n_frames: int,
+    n_dark: int = 0,
     start: PupilModel | None = None,
+    noise_present: float = 1.0,
 ) -> OrderSelection:
     """The pupil model of the bench's known optics (or of ``start``'s optics, from ``start``)
-    fitted to ``reference`` (grid images that are means of ``n_frames`` dark-subtracted frames
-    with pixel noise ``noise``), its order grown until chi2/dof reaches the noise
-    (`station.analysis.epsf_order`)."""
+    fitted to ``reference`` (grid images that are means of ``n_frames`` frames less the mean of
+    ``n_dark`` dark frames, pixel noise ``noise``), its order grown until chi2/dof reaches the
+    noise (`station.analysis.epsf_order`; ``noise_present`` as in `noise_reached`)."""
     if start is None:
         base = fit_pupil_model(reference, bench_optics(config))
     else:
         base = fit_pupil_model(reference, start.optics, start=start)
-    return select_model_order(reference, base, reference_variance(reference, noise, n_frames))
+    variance = reference_variance(reference, noise, n_frames, n_dark)
+    return select_model_order(reference, base, variance, noise_present=noise_present)

@@ -53,7 +53,7 @@ from procedures.reference_psf import (
 from procedures.steps import Acquire
 from station.analysis.centroid import NoiseModel, fit_sine_compensation
 from station.analysis.centroiders import ALGORITHMS
-from station.analysis.noise import estimate_noise_model
+from station.analysis.noise import estimate_noise_model, noise_present_fraction
 from station.analysis.scurve import (
     error_stats,
     fit_scurve,
@@ -235,11 +235,20 @@ class Scurve(Procedure):
         saturated = raw_max >= saturation
         n_pos, n_frames = len(scan), scan[0].n_frames
         phase_scan = "visit" in scan[0].meta
-        grid_frames = [s.n_frames for s in grid_steps if s.meta.get("role") == "grid"]
+        grid = [s for s in grid_steps if s.meta.get("role") == "grid"]
+        grid_dark = [s for s in grid_steps if s.meta.get("role") == "dark"]
         order = None
         registration = "base Noll set"
-        if DEFAULT_ALGORITHM in names and grid_frames and self.model_order == "grow":
-            order = epsf_model_order(config, reference, noise, grid_frames[0])
+        if DEFAULT_ALGORITHM in names and grid and self.model_order == "grow":
+            n_grid, n_dark = grid[0].n_frames, grid_dark[-1].n_frames if grid_dark else 0
+            present = (
+                noise_present_fraction([s.frames for s in grid], grid_dark[-1].frames, noise)
+                if grid_dark
+                else 1.0
+            )
+            order = epsf_model_order(
+                config, reference, noise, n_grid, n_dark, noise_present=present
+            )
             free = reference.provenance.get("offset_registration", {}).get("method") != (
                 "pupil-model"
             )
@@ -249,7 +258,9 @@ class Scurve(Procedure):
                 again, _ = reference_from_steps(
                     steps, self.reference_window_px, order.model.optics, registration="pupil"
                 )
-                second = epsf_model_order(config, again, noise, grid_frames[0], order.model)
+                second = epsf_model_order(
+                    config, again, noise, n_grid, n_dark, order.model, present
+                )
                 if second.chi2_dof < order.chi2_dof:
                     second.steps = order.steps + second.steps  # the terms came from the first
                     reference, order = again, second
@@ -364,6 +375,7 @@ def _order_dict(order, noise_source: str) -> dict[str, Any]:
         "dof": order.dof,
         "chi2_dof": order.chi2_dof,
         "reached_noise": order.reached_noise,
+        "noise_present": order.noise_present,
         "noise": noise_source,
         "rms_residual_rel_peak": order.model.rms_residual,
         **order.terms(),

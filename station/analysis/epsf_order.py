@@ -6,7 +6,9 @@ gradient, 1/px along x and y). Each round scores every candidate by the chi2 dro
 linearised fit predicts (one extra model evaluation per candidate), refits the model with the
 best one and keeps it if the Bayesian information criterion ``BIC = chi2 + k ln n`` falls (else
 tries the next best, `TRIALS_PER_ROUND` in all).
-It stops when chi2/dof reaches the noise (within 4 sigma of 1: ``1 + 4 sqrt(2 / dof)``), no
+It stops when chi2/dof reaches the noise (within 4 sigma of what the noise alone gives:
+``p + 4 sqrt(2 / dof)``, with ``p`` the fraction of the modelled noise variance that the data
+carry, 1 for real frames, 0 for noise-free simulated frames judged against a stated noise), no
 candidate lowers the BIC, or the candidates are used up.
 
 chi2 is computed against a pixel noise model (`NoiseModel`, ADU): the variance of a reference
@@ -38,17 +40,25 @@ _PIXEL_BOUNDS = {
 }
 
 
-def reference_variance(reference: ReferenceEpsf, noise: NoiseModel, n_frames: int) -> np.ndarray:
+def reference_variance(
+    reference: ReferenceEpsf, noise: NoiseModel, n_frames: int, n_dark: int = 0
+) -> np.ndarray:
     """Noise variance of every reference sample (sample units, ``[rows, cols]``) for grid images
-    that are means of ``n_frames`` frames with pixel noise ``noise`` (dark-subtracted, ADU)."""
+    that are means of ``n_frames`` frames with pixel noise ``noise`` (ADU), less the mean of
+    ``n_dark`` dark frames (their read noise; 0: none subtracted)."""
     flux = reference.flux_adu
-    var_adu = noise.variance_adu2(np.maximum(reference.samples, 0.0) * flux)
-    return var_adu / (flux**2 * max(int(n_frames), 1))
+    var_adu = noise.variance_adu2(np.maximum(reference.samples, 0.0) * flux) / max(int(n_frames), 1)
+    if n_dark > 0:
+        var_adu += noise.read_noise_adu**2 / n_dark
+    return var_adu / flux**2
 
 
-def noise_reached(chi2_dof: float, dof: int) -> bool:
-    """chi2/dof within 4 sigma of its expectation 1 for pure noise."""
-    return chi2_dof <= 1.0 + 4.0 * math.sqrt(2.0 / max(dof, 1))
+def noise_reached(chi2_dof: float, dof: int, noise_present: float = 1.0) -> bool:
+    """chi2/dof within 4 sigma of what the noise alone gives: ``noise_present`` (the fraction of
+    the modelled noise variance that the data carry: 1 for frames with the noise they are
+    judged against, 0 for noise-free simulated frames judged against a stated noise) plus the
+    misfit that noise would hide, ``4 sqrt(2 / dof)``."""
+    return chi2_dof <= noise_present + 4.0 * math.sqrt(2.0 / max(dof, 1))
 
 
 @dataclass
@@ -74,6 +84,7 @@ class OrderSelection:
     residual: np.ndarray  # reference minus model, sample units [rows, cols]
     normalised_residual: np.ndarray  # residual / noise sigma
     steps: list[OrderStep] = field(default_factory=list)
+    noise_present: float = 1.0  # fraction of the modelled noise variance the data carry
 
     @property
     def chi2_dof(self) -> float:
@@ -81,7 +92,7 @@ class OrderSelection:
 
     @property
     def reached_noise(self) -> bool:
-        return noise_reached(self.chi2_dof, self.dof)
+        return noise_reached(self.chi2_dof, self.dof, self.noise_present)
 
     def terms(self) -> dict:
         """The model's free terms: Noll indices and fitted pixel-response values."""
@@ -176,9 +187,11 @@ def select_model_order(
     candidates_noll: tuple[int, ...] = CANDIDATE_NOLL,
     candidates_pixel: tuple[tuple[str, ...], ...] = CANDIDATE_PIXEL,
     max_rounds: int = 10,
+    noise_present: float = 1.0,
 ) -> OrderSelection:
     """Grow ``base`` (a `PupilModel` fitted to ``reference``) until chi2/dof against
-    ``variance`` (per sample, see `reference_variance`) reaches the noise (module docstring)."""
+    ``variance`` (per sample, see `reference_variance`) reaches the noise (module docstring;
+    ``noise_present`` as in `noise_reached`)."""
     sigma = np.sqrt(np.maximum(variance, np.finfo(float).tiny))
     data = reference.samples.ravel()
     n = data.size
@@ -197,7 +210,7 @@ def select_model_order(
     noll_left = [j for j in candidates_noll if j not in optics.noll]
     pixel_left = [g for g in candidates_pixel if not set(g) & set(free)]
     for _ in range(max_rounds):
-        if noise_reached(chi2 / max(dof, 1), dof) or not (noll_left or pixel_left):
+        if noise_reached(chi2 / max(dof, 1), dof, noise_present) or not (noll_left or pixel_left):
             break
         accepted = None
         for name, new_optics, new_free, p0 in _ranked_candidates(
@@ -219,7 +232,7 @@ def select_model_order(
     resid_sigma = -sol.fun.reshape(reference.samples.shape)  # data - model, in sigma
     residual = resid_sigma * sigma
     model = _to_model(fit, optics, sol.x, free, float(np.sqrt(np.mean(residual**2)) / data.max()))
-    return OrderSelection(model, chi2, dof, residual, resid_sigma, steps)
+    return OrderSelection(model, chi2, dof, residual, resid_sigma, steps, noise_present)
 
 
 def _ranked_candidates(fit, optics, sol, free, noll_left, pixel_left) -> list:

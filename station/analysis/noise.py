@@ -56,3 +56,27 @@ def estimate_noise_model(
     return NoiseModel(
         read_noise_adu=float(np.sqrt(max(read_var, 1e-12))), gain_e_per_adu=gain, bias_adu=bias_adu
     )
+
+
+def noise_present_fraction(
+    lit_stacks: list[np.ndarray], dark_stack: np.ndarray, noise: NoiseModel
+) -> float:
+    """Fraction of the modelled noise variance that dark-subtracted mean images carry: the
+    measured variance of each mean (the frame-to-frame scatter of its ``[N, rows, cols]`` lit
+    frames over N, plus that of the ``dark_stack`` over its count) summed over every pixel of
+    every stack, over the same sum modelled by ``noise`` (ADU; signal = lit mean - dark mean).
+    About 1 for frames with the modelled noise, 0 for noise-free simulated frames judged
+    against a stated noise; 1 when a stack has a single frame (nothing to measure)."""
+    dark = np.asarray(dark_stack, float)
+    if dark.shape[0] < 2 or any(len(s) < 2 for s in lit_stacks):
+        return 1.0
+    dark_mean = dark.mean(axis=0)
+    dark_var = dark.var(axis=0, ddof=1).sum() / len(dark)
+    dark_model = noise.read_noise_adu**2 * dark_mean.size / len(dark)
+    measured = modelled = 0.0
+    for stack in lit_stacks:
+        frames = np.asarray(stack, float)
+        measured += frames.var(axis=0, ddof=1).sum() / len(frames) + dark_var
+        signal = np.maximum(frames.mean(axis=0) - dark_mean, 0.0)
+        modelled += noise.variance_adu2(signal).sum() / len(frames) + dark_model
+    return float(measured / modelled)

@@ -371,6 +371,7 @@ def _default_choice_blocks(raw: dict[str, Any]) -> list:
             ["degrees of freedom", fit.get("dof")],
             ["residual reaches the noise", fit.get("reached_noise")],
             ["noise model", fit.get("noise")],
+            ["noise present in the grid frames (of the model's)", fit.get("noise_present")],
             ["RMS residual / peak", fit.get("rms_residual_rel_peak")],
             ["Noll terms", ", ".join(str(j) for j in fit.get("noll") or []) or None],
             ["pixel-response terms", fit.get("pixel_response") or "none"],

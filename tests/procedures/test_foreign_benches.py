@@ -24,8 +24,8 @@ IN_FAMILY = ("sim-cao2019", "diffusion", "trefoil", "gradient")
 IN_FAMILY_RMS_MAX_PX = 0.002
 # measured on this reduced scan, truth-scored x / y px
 IN_FAMILY_GAPS: dict[str, str] = {
-    "gradient": "epsf_model 0.0029 / 0.0030 px: the base model reaches the stated noise "
-    "(chi2/dof 0.40), so the gradient term is never tried",
+    "gradient": "epsf_model 0.0022 / 0.0024 px (full scan 0.0023 / 0.0025): the grown model "
+    "finds the gradient at 0.69 of its true size (0.21 / -0.14 against 0.3 / -0.2 per px)",
 }
 
 
