@@ -12,6 +12,11 @@ scored against the same truth. The noise-off runs state the cao bench's pixel no
         [-p frames_per_position=10 ...] [--out DIR]
 
 ``--small`` runs the reduced scan of the CI test (tests/procedures/test_foreign_benches.py).
+
+Noise on, it also prints each algorithm's random error (single-frame scatter pooled over the scan
+positions) over the Cramer-Rao bound of one frame's position, the bound computed twice: from the
+run's estimated reference ePSF (the results' ``cramer_rao``) and from the true ePSF, the
+simulator's renderer of the run's recorded truth optics (`true_cramer_rao`).
 """
 
 from __future__ import annotations
@@ -26,11 +31,14 @@ from pathlib import Path
 import numpy as np
 
 from station.analysis.centroid import NoiseModel
+from sim_backend.world import SimWorld
 from station.analysis.centroiders import ALGORITHMS, make_centroider
+from station.analysis.cramer_rao import cramer_rao_position, fit_flux_background, pooled_bound_px
 from station.analysis.epsf import build_reference_epsf
-from station.analysis.windows import cut_windows
+from station.analysis.windows import cut_position_windows, cut_windows, dark_over
 from station.app.runner import run_single
-from station.config import load_config_dict
+from station.config import load_config_dict, load_config_text
+from station.errors import ConfigError
 from station.runfile import Run
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -131,6 +139,73 @@ def bench_rms(run_dir: Path) -> dict[str, tuple[float, float]]:
     return table
 
 
+def true_cramer_rao(run_dir: Path) -> tuple[float, float]:
+    """Single-frame Cramer-Rao bound (x, y) px from the TRUE ePSF, pooled over the scan positions
+    as the random error is (root mean square of the per-position bounds).
+
+    Per position: the simulator's renderer (rebuilt from the run's config and checked against the
+    optics truth the run recorded) at the mean true spot position, flux and background
+    least-squares fitted (electrons, the true gain) to the mean dark-subtracted window that the
+    algorithms saw, flux and background free; pixel variance: the signal, the background and
+    the dark current's electrons, the true read noise and the ADC's gain**2 / 12.
+    """
+    run = Run.open(run_dir)
+    world = SimWorld(load_config_text(run.config_text(), f"{run_dir}/config.toml"))
+    recorded = run.header["truth"]["optics"]
+    if json.loads(json.dumps(world.truth()["optics"])) != recorded:
+        raise ConfigError(
+            [f"{run_dir}: the config's simulator optics differ from the truth the run recorded"],
+            "robustness",
+            "Score the run with the config it was taken with.",
+        )
+    spec = world.detector.spec
+    read_e = float(np.hypot(spec.read_noise_e, spec.gain_e_per_adu / np.sqrt(12)))
+    steps = list(run.steps())
+    dark = [s for s in steps if s.meta.get("role") == "dark"][-1]
+    dark_mean = dark.mean_frame()
+    scan = [s for s in steps if s.meta.get("role") == "scan"]
+    dark_e = spec.dark_current_e_per_s * scan[0].camera_meta["exposure_ms"] * 1e-3
+    truth_px = run.load_array("scurve")["truth_px"]
+    window_px = run.params["window_px"]["value"]
+    sigma = np.empty((len(scan), 2))
+    for k, step in enumerate(scan):
+        over = dark_over(dark_mean, dark.roi.col0, dark.roi.row0, step.roi)
+        windows, col0, row0, _ = cut_position_windows(
+            step.frames, step.roi.col0, step.roi.row0, window_px, over
+        )
+        roi = (int(col0[0]), int(row0[0]), window_px, window_px)
+        spot = world.spot_at_pixel(*truth_px[k])
+
+        def model(x, y, roi=roi, field=spot.field):
+            return world.renderer.render(x, y, roi, 1.0, field=field)
+
+        x, y = truth_px[k]
+        flux_e, background_e = fit_flux_background(
+            model(x, y), windows.mean(axis=0) * spec.gain_e_per_adu
+        )
+        bound = cramer_rao_position(model, x, y, flux_e, background_e + dark_e, read_e)
+        sigma[k] = bound.sigma_x_px, bound.sigma_y_px
+    pooled = pooled_bound_px(sigma)
+    return float(pooled[0]), float(pooled[1])
+
+
+def cramer_rao_table(run_dir: Path) -> dict[str, dict]:
+    """Random error (x, y) px per algorithm and its ratio to the bound from the estimated
+    (the results' ``cramer_rao``) and from the true ePSF (`true_cramer_rao`)."""
+    section = json.loads((Path(run_dir) / "results.json").read_text())["scurve"]
+    estimated = (section["cramer_rao"]["sigma_x_px"], section["cramer_rao"]["sigma_y_px"])
+    true = true_cramer_rao(run_dir)
+    table: dict[str, dict] = {"bound": {"estimated": estimated, "true": true}}
+    for name, stats in section["algorithms"].items():
+        random = (stats["random_x_px"], stats["random_y_px"])
+        table[name] = {
+            "random": random,
+            "ratio_estimated": tuple(r / b for r, b in zip(random, estimated, strict=True)),
+            "ratio_true": tuple(r / b for r, b in zip(random, true, strict=True)),
+        }
+    return table
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--benches", default=",".join(("sim-cao2019",) + BENCHES))
@@ -150,13 +225,26 @@ def main() -> None:
         results[bench] = {}
         for noise in [n.strip() == "on" for n in args.noise.split(",")]:
             start = time.perf_counter()
-            table = bench_rms(run_bench(bench, noise, out, params))
+            run_dir = run_bench(bench, noise, out, params)
+            table = bench_rms(run_dir)
             label = "noise on" if noise else "noise off"
             results[bench][label] = table
             print(f"\n{bench}, {label} ({time.perf_counter() - start:.0f} s), truth-scored RMS px")
             for name, (rx, ry) in table.items():
                 if name != "default":
                     print(f"  {name:45s} {rx:.4f} / {ry:.4f}")
+            if noise:
+                crb = cramer_rao_table(run_dir)
+                results[bench]["cramer_rao"] = crb
+                (ex, ey), (tx, ty) = crb["bound"]["estimated"], crb["bound"]["true"]
+                print(
+                    f"  Cramer-Rao bound x / y px: estimated ePSF {ex:.5f} / {ey:.5f}, "
+                    f"true ePSF {tx:.5f} / {ty:.5f}; random / bound (estimated, true):"
+                )
+                for name, row in crb.items():
+                    if name != "bound":
+                        (qx, qy), (rx, ry) = row["ratio_estimated"], row["ratio_true"]
+                        print(f"  {name:45s} {qx:.3f} / {qy:.3f}, {rx:.3f} / {ry:.3f}")
     print(json.dumps(results))
 
 

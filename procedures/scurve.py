@@ -53,6 +53,7 @@ from procedures.reference_psf import (
 from procedures.steps import Acquire
 from station.analysis.centroid import NoiseModel, fit_sine_compensation
 from station.analysis.centroiders import ALGORITHMS
+from station.analysis.cramer_rao import pooled_bound_px, scan_bounds_px
 from station.analysis.noise import estimate_noise_model
 from station.analysis.scurve import (
     error_stats,
@@ -290,6 +291,7 @@ class Scurve(Procedure):
                 "visits_per_node": int(np.bincount(node).min()),
                 "stage_accuracy_stated_px": stage_px,
             }
+        means: dict[str, np.ndarray] = {}  # mean centroid [n_pos, 2] px per algorithm
         for name in names:
             options = {"model": order.model} if name == "epsf_model" and order else {}
             centroider = _centroider(name, config, reference, noise, grid_steps, self, **options)
@@ -325,6 +327,12 @@ class Scurve(Procedure):
                     truth_stats = section["truth"][name]
                     truth_stats.update(_phase_stats(curve, truth_stats, n_frames, None))
                     arrays[f"truth_phase_err_{name}"] = curve.errors_px
+            means[name] = mean
+        section["cramer_rao"] = _cramer_rao(
+            reference, windows, col0, row0, means[default], noise, n_frames
+        )
+        for stats in section["algorithms"].values():
+            stats.update(_crb_ratios(stats, section["cramer_rao"]))
         section["uncertainty"] = scurve_uncertainty(
             section["algorithms"], n_pos, n_frames, config, run.header, temperatures_c(scan)
         )
@@ -355,6 +363,52 @@ class Scurve(Procedure):
     def live_summary(self, record) -> str:
         mean = record.mean_frame()
         return f"{record.label}: peak {mean.max():.0f} ADU"
+
+
+def _cramer_rao(reference, windows, col0, row0, xy_px, noise: NoiseModel, n_frames: int) -> dict:
+    """Cramer-Rao bound (px) of one frame's position from the run's estimated reference ePSF
+    (key ``cramer_rao``): per scan position from its mean dark-subtracted window (flux and
+    background fitted), at the default algorithm's mean position, with the run's noise model and
+    flux and background free; pooled over positions like the random error (root mean square of
+    the per-position bounds). A bound that cannot be computed is recorded as ``error``."""
+    n_pos = len(xy_px)
+    mean_windows = windows.reshape(n_pos, n_frames, *windows.shape[1:]).mean(axis=1)
+    try:
+        per_position = scan_bounds_px(
+            reference,
+            mean_windows,
+            col0[::n_frames],
+            row0[::n_frames],
+            xy_px,
+            noise.read_noise_adu,
+            noise.gain_e_per_adu,
+        )
+    except AnalysisError as exc:
+        return {"error": str(exc), "from": "estimated reference ePSF"}
+    sigma = per_position["sigma_px"]
+    pooled = pooled_bound_px(sigma)
+    return {
+        "sigma_x_px": float(pooled[0]),
+        "sigma_y_px": float(pooled[1]),
+        "from": "estimated reference ePSF",
+        "pooling": "root mean square over positions",
+        "positions": int(np.isfinite(sigma[:, 0]).sum()),
+        "flux_adu": float(np.nanmedian(per_position["flux_adu"])),
+        "background_adu": float(np.nanmedian(per_position["background_adu"])),
+        "read_noise_adu": noise.read_noise_adu,
+        "gain_e_per_adu": noise.gain_e_per_adu,
+    }
+
+
+def _crb_ratios(stats: dict, bound: dict) -> dict[str, float | None]:
+    """Random error over the bound per axis; None where either is missing or the random error is
+    0 (identical frames: a noise-free render)."""
+    out: dict[str, float | None] = {}
+    for axis in "xy":
+        random, sigma = stats.get(f"random_{axis}_px"), bound.get(f"sigma_{axis}_px")
+        ok = random is not None and sigma is not None and np.isfinite(random) and random > 0
+        out[f"crb_ratio_{axis}"] = float(random / sigma) if ok and sigma > 0 else None
+    return out
 
 
 def _order_dict(order, noise_source: str) -> dict[str, Any]:

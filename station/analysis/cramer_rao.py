@@ -80,3 +80,57 @@ def cramer_rao_position(
     fisher = (d / var.ravel()) @ d.T
     cov = np.linalg.inv(fisher)
     return CramerRao(float(np.sqrt(cov[0, 0])), float(np.sqrt(cov[1, 1])), fisher)
+
+
+def fit_flux_background(p: np.ndarray, window: np.ndarray) -> tuple[float, float]:
+    """Least-squares ``(flux, background)`` of ``window ~ flux * p + background`` (same units as
+    ``window``; ``p`` the unit-flux pixel model)."""
+    p = np.asarray(p, float).ravel()
+    design = np.column_stack([p, np.ones_like(p)])
+    (flux, background), *_ = np.linalg.lstsq(design, np.asarray(window, float).ravel(), rcond=None)
+    return float(flux), float(background)
+
+
+def scan_bounds_px(
+    reference: ReferenceEpsf,
+    mean_windows_adu: np.ndarray,
+    col0: np.ndarray,
+    row0: np.ndarray,
+    xy_px: np.ndarray,
+    read_noise_adu: float,
+    gain_e_per_adu: float,
+) -> dict[str, np.ndarray]:
+    """Single-frame CRB (px) of ``(x, y)`` at each scan position from a reference ePSF.
+
+    mean_windows_adu: ``[n, h, w]`` mean dark-subtracted window per position (ADU); col0, row0:
+    ``[n]`` window origins; xy_px: ``[n, 2]`` the star's measured position. Flux and background
+    (ADU) are least-squares fitted to each mean window with the ePSF's pixel model, then the
+    bound takes them, with flux and background free, in electrons (``gain_e_per_adu``; read
+    noise ``read_noise_adu``). Returns ``sigma_px [n, 2]``, ``flux_adu [n]``,
+    ``background_adu [n]``; a position whose position is not finite gets NaN.
+    """
+    n, height, width = mean_windows_adu.shape
+    sigma = np.full((n, 2), np.nan)
+    flux, background = np.full(n, np.nan), np.full(n, np.nan)
+    for k in range(n):
+        if not np.all(np.isfinite(xy_px[k])):
+            continue
+        model = epsf_pixel_model(reference, float(col0[k]), float(row0[k]), height, width)
+        p = model(*xy_px[k])[0]
+        flux[k], background[k] = fit_flux_background(p, mean_windows_adu[k])
+        bound = cramer_rao_position(
+            model,
+            *xy_px[k],
+            flux_e=flux[k] * gain_e_per_adu,
+            background_e=background[k] * gain_e_per_adu,
+            read_noise_e=read_noise_adu * gain_e_per_adu,
+        )
+        sigma[k] = bound.sigma_x_px, bound.sigma_y_px
+    return {"sigma_px": sigma, "flux_adu": flux, "background_adu": background}
+
+
+def pooled_bound_px(sigma_px: np.ndarray) -> np.ndarray:
+    """The bound of a scatter pooled over positions (`station.analysis.scurve.error_stats`:
+    sqrt of the mean per-position variance): sqrt of the mean of the per-position bounds squared
+    (px, per axis), NaN positions left out."""
+    return np.sqrt(np.nanmean(np.asarray(sigma_px, float) ** 2, axis=0))
