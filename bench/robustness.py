@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from station.analysis.centroid import NoiseModel
 from sim_backend.world import SimWorld
+from station.analysis.centroid import NoiseModel
 from station.analysis.centroiders import ALGORITHMS, make_centroider
 from station.analysis.cramer_rao import cramer_rao_position, fit_flux_background, pooled_bound_px
 from station.analysis.epsf import build_reference_epsf

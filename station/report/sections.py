@@ -322,6 +322,7 @@ def scurve(run: RunData, prefix: str, content: RunContent) -> None:
         content.sections.append(failed)
         return
     section = Section(title, [_rms_table(raw)], anchor)
+    section.blocks += _cramer_rao_blocks(raw)
     section.blocks += _default_choice_blocks(raw)
     section.blocks += budget_blocks(raw.get("uncertainty"), algorithm=raw.get("default_algorithm"))
     truth_table = _scurve_truth_table(raw)
@@ -349,6 +350,29 @@ def scurve(run: RunData, prefix: str, content: RunContent) -> None:
         caption = "simulator truth: centroid error against the true spot position"
         _figure(content, section, f"{prefix}scurve_truth", fig, caption)
     content.sections.append(section)
+
+
+def _cramer_rao_blocks(raw: dict[str, Any]) -> list:
+    """Random error over the Cramer-Rao bound of one frame, per algorithm and axis (key
+    ``cramer_rao`` and ``algorithms.<name>.crb_ratio_*``); nothing for runs made before it."""
+    bound = _dict(raw.get("cramer_rao"))
+    if not bound:
+        return []
+    if "error" in bound:
+        return [Note(f"Cramer-Rao bound not computed: {bound['error']}", "warn")]
+    rows = [
+        [name, as_float(_dict(v).get("crb_ratio_x")), as_float(_dict(v).get("crb_ratio_y"))]
+        for name, v in _dict(raw.get("algorithms")).items()
+    ]
+    sx, sy = (
+        "n/a" if v is None else f"{v:.3g}"
+        for v in (as_float(bound.get("sigma_x_px")), as_float(bound.get("sigma_y_px")))
+    )
+    caption = (
+        f"random error / Cramer-Rao bound of one frame (bound {sx} / {sy} px x / y, "
+        f"from the {bound.get('from')}; 1 = efficient; empty where the frames are noise-free)"
+    )
+    return [Table(["algorithm", "random / CRB x", "random / CRB y"], rows, caption)]
 
 
 def _default_choice_blocks(raw: dict[str, Any]) -> list:

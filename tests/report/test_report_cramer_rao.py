@@ -1,0 +1,26 @@
+"""The S-curve section's random error / Cramer-Rao bound table (key ``cramer_rao``)."""
+
+from __future__ import annotations
+
+from station.report.html import Note, Table
+from station.report.sections import _cramer_rao_blocks
+
+
+def test_ratios_per_algorithm_and_the_bound_in_the_caption():
+    raw = {
+        "cramer_rao": {"sigma_x_px": 0.00451, "sigma_y_px": 0.00452, "from": "estimated ePSF"},
+        "algorithms": {
+            "resampling": {"crb_ratio_x": 1.02, "crb_ratio_y": 0.97},
+            "cog": {"crb_ratio_x": None, "crb_ratio_y": None},  # noise-free frames
+        },
+    }
+    (table,) = _cramer_rao_blocks(raw)
+    assert isinstance(table, Table)
+    assert table.rows == [["resampling", 1.02, 0.97], ["cog", None, None]]
+    assert "0.00451 / 0.00452 px" in table.caption and "estimated ePSF" in table.caption
+
+
+def test_older_runs_and_a_failed_bound():
+    assert _cramer_rao_blocks({"algorithms": {}}) == []
+    (note,) = _cramer_rao_blocks({"cramer_rao": {"error": "zero pixel variance"}})
+    assert isinstance(note, Note) and note.kind == "warn" and "zero pixel variance" in note.text
