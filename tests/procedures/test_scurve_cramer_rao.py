@@ -23,6 +23,8 @@ import pytest
 from bench.robustness import config_of, true_cramer_rao
 from station.app.runner import run_single
 
+pytestmark = pytest.mark.slow
+
 WEIGHTED_FITS = ("resampling", "epsf_model")
 SCAN = {"span_x_px": 0.875, "span_y_px": 0.875, "step_px": 0.125, "frames_per_position": 9}
 DOF = 64 * 8
