@@ -7,7 +7,7 @@ distinct positions, independent noise per star), dark-subtracted as the S-curve 
 Errors are RMS over both axes against truth.
 Times are medians of several repeats, wall clock (perf_counter) and, beside it, the process's CPU
 time (process_time), which a shared, loaded machine inflates less. The S-curve line times the
-centroiding of a default S-curve analysis (231 positions x 20 frames = 4,620 windows, the six
+centroiding of a grid-scan S-curve analysis (231 positions x 20 frames = 4,620 windows, the six
 algorithms, noise-weighted as the procedure runs them), not the reference build.
 
     .venv/bin/python bench/centroid_speed.py [--quick]

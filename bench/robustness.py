@@ -40,12 +40,15 @@ BENCHES = tuple(
 REFERENCE_LINE = "plain resampling at the commanded offsets"
 # the cao bench's pixel noise (5 e- read noise, 2 e-/ADU), stated for noise-free runs
 STATED_NOISE = {"read_noise_adu": 2.5, "gain_e_per_adu": 2.0}
-# the CI test's reduced scan: 11 x 11 positions 0.1 px apart (every sub-pixel phase of the
-# default scan; a coarser step lands on the S-curve's zeros), 2 frames a position: with noise
-# off the frames of a step are identical, so the mean is that of the full scan's. The grid and
-# the dark keep the default frame counts: the stated noise of a grid image's mean, which the
-# registration and the model order are judged against, falls with the frames averaged.
+# the CI test's reduced scan, a grid scan (``scan = grid``; the default phase scan visits every
+# phase 16 times, which a truth-scored noise-free comparison does not need): 11 x 11 positions
+# 0.1 px apart (every sub-pixel phase of the full scan; a coarser step lands on the S-curve's
+# zeros), 2 frames a position: with noise off the frames of a step are identical, so the mean
+# is that of the full scan's. The reference grid and the dark keep the default frame counts: the
+# stated noise of a grid image's mean, which the registration and the model order are judged
+# against, falls with the frames averaged.
 SMALL = {
+    "scan": "grid",
     "span_x_px": 1.0,
     "span_y_px": 1.0,
     "step_px": 0.1,

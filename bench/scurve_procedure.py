@@ -1,6 +1,7 @@
-"""The full default S-curve procedure (21 x 11 positions x 20 frames, own 4 x 4 x 20 reference, all
-algorithms) on sim-cao2019 and sim-cao2019-lab, noise on and noise off, through the real device
-channels of the simulated bench. Prints one table per run (RMS against the commanded moves and
+"""The full S-curve procedure on its grid scan (``scan = grid``: 21 x 11 positions x 20 frames, own
+4 x 4 x 20 reference, all algorithms) on sim-cao2019 and sim-cao2019-lab, noise on and noise off,
+through the real device channels of the simulated bench (the default phase scan's figures:
+docs/results.md, "Phase scan"). Prints one table per run (RMS against the commanded moves and
 against the simulator's truth, single-frame random error, peak to valley; px) and a final JSON line.
 
 The noise-off run fixes the pixel noise model to the noisy run's estimate (with no noise there is
@@ -29,14 +30,20 @@ PAPER_PX = {
 
 
 def run_scurve(name: str, noise: bool, out: Path, params: dict) -> tuple[dict, float]:
-    """One default S-curve run; returns (results section, wall seconds)."""
+    """One grid-scan S-curve run (defaults otherwise); returns (results section, wall seconds)."""
     data = tomllib.loads((CONFIGS / f"{name}.toml").read_text(encoding="utf-8"))
     data["sim"]["detector"]["noise"] = noise
     config = load_config_dict(data, name)
     label = f"{name}-{'noisy' if noise else 'clean'}"
     start = time.perf_counter()
     run_dir = run_single(
-        "scurve", config, out, params, name=label, progress_mode="quiet", report=False
+        "scurve",
+        config,
+        out,
+        {"scan": "grid", **params},
+        name=label,
+        progress_mode="quiet",
+        report=False,
     )
     seconds = time.perf_counter() - start
     section = json.loads((run_dir / "results.json").read_text())["scurve"]

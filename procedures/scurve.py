@@ -1,21 +1,23 @@
 """S-curve procedure: systematic centroid error against sub-pixel position, per algorithm.
 
-The spot is scanned over a grid (default 0.1 px steps, 2 px along x and 1 px along y:
-21 x 11 = 231 positions, 20 frames each). Every frame is dark-subtracted (the mean of the run's
-dark frames, bias and dark current included). One centroid window per scan position, centred on
-the brightest pixel of the position's mean frame, serves every frame of that position
+By default (``scan = phase``) the scan reads below the stage's accuracy: sub-pixel phase nodes
+`step_px` apart over one pixel (default 0.1 px: 10 x 10 nodes), each visited by a fresh move on
+every pixel of a `phase_pixels` x `phase_pixels` block (default 4 x 4: 1600 visits, 20 frames
+each), in a shuffled order. A node's error is the mean over its visits, so the stage's error per
+move averages down by sqrt(visits) and an error that depends on the stage position does not line
+up with the phase; the visits' scatter about their node measures the stage, and is compared with
+the stated `[stage] accuracy_um` (`accuracy_urad`). ``scan = grid`` scans the spot once over a
+grid (0.1 px steps, 2 px along x and 1 px along y: 21 x 11 = 231 positions), whose
+commanded-scored figures hold the stage's error of every move.
+
+Every frame is dark-subtracted (the mean of the run's dark frames, bias and dark current
+included). One centroid window per scan position (visit), centred on the brightest pixel of the
+position's mean frame, serves every frame of that position
 (`station.analysis.windows.cut_position_windows`). Every algorithm's error is computed against the
 commanded displacement, fitting the unknown constant offset (and the stage-to-detector
 rotation and scale where the config leaves them open) jointly with pixel-period harmonics
 (`station.analysis.scurve`). On a simulated bench the same figures are also scored against
 the simulator's true spot positions (key ``truth``).
-
-With ``scan = phase`` the scan reads below the stage's accuracy: sub-pixel phase nodes
-`step_px` apart over one pixel, each visited by a fresh move on every pixel of a
-`phase_pixels` x `phase_pixels` block, in a shuffled order. A node's error is the mean over its
-visits, so the stage's error per move averages down by sqrt(visits) and an error that depends
-on the stage position does not line up with the phase; the visits' scatter about their node
-measures the stage, and is compared with the stated `[stage] accuracy_um` (`accuracy_urad`).
 
 The reference ePSF comes from `--reference RUN` (a reference-psf run) or, by default, is
 built in this run first from its own M x M grid.
@@ -86,8 +88,8 @@ class Scurve(Procedure):
     acceptance_limits = {"scurve_rms_max_px": SCURVE_RMS_LIMIT}
 
     step_px = Param(0.1, minimum=0.005, maximum=0.5, unit="px", help="scan step on the detector")
-    span_x_px = Param(2.0, minimum=0.0, maximum=10.0, unit="px", help="scan length along x")
-    span_y_px = Param(1.0, minimum=0.0, maximum=10.0, unit="px", help="scan length along y")
+    span_x_px = Param(2.0, minimum=0.0, maximum=10.0, unit="px", help="grid scan: length along x")
+    span_y_px = Param(1.0, minimum=0.0, maximum=10.0, unit="px", help="grid scan: length along y")
     frames_per_position = Param(
         20, minimum=2, maximum=10000, unit="frames", help="frames at each scan position"
     )
@@ -122,11 +124,11 @@ class Scurve(Procedure):
         "model cannot represent the data) or fixed (the base Noll set, epsf_model unchecked)",
     )
     scan = Param(
-        "grid",
+        "phase",
         choices=("grid", "phase"),
-        help="grid: each position of span_x x span_y once; phase: sub-pixel phases step_px "
-        "apart over one pixel, each visited by a fresh move on every pixel of a "
-        "phase_pixels x phase_pixels block, in a shuffled order (stage errors average out)",
+        help="phase (default): sub-pixel phases step_px apart over one pixel, each visited by a "
+        "fresh move on every pixel of a phase_pixels x phase_pixels block, in a shuffled order "
+        "(stage errors average out); grid: each position of span_x x span_y once",
     )
     phase_pixels = Param(
         4, minimum=2, maximum=6, unit="px", help="phase scan: pixels per axis visited per phase"

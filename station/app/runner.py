@@ -301,8 +301,17 @@ def reanalyze(
     return section
 
 
+# The demo's S-curve: the default phase scan reduced to 2 x 2 pixels a phase and 5 frames a visit
+# (100 nodes x 4 visits; 20 frames a node, as the grid scan's 20 a position; the stage's error
+# averaged by sqrt(4)): its sub-run took 7.5 s against the grid scan's 11 s; the full default
+# (1600 visits x 20 frames, 66 s as a run of its own) would make the demo about twice as slow.
+DEMO_OVERRIDES = {"scurve": {"phase_pixels": 2, "frames_per_position": 5}}
+
+
 def run_demo(out_dir: Path, progress_mode: str = "auto") -> Path:
-    """The main job on both shipped simulated benches, and an index page of the reports."""
+    """The main job on both shipped simulated benches, and an index page of the reports.
+
+    The S-curve runs a reduced phase scan (`DEMO_OVERRIDES`)."""
     from station.report import write_index
 
     out_dir = Path(out_dir)
@@ -313,12 +322,14 @@ def run_demo(out_dir: Path, progress_mode: str = "auto") -> Path:
         config = load_config(CONFIGS_DIR / f"{config_name}.toml")
         target = out_dir / config_name
         started = time.monotonic()
+        order = FULL_RUN_ORDER[config.bench.mount]
         parent = run_full(
             config,
             out_dir,
             name=config_name,
             resume_dir=target if target.exists() else None,
             progress_mode=progress_mode,
+            overrides={k: v for k, v in DEMO_OVERRIDES.items() if k in order},
         )
         timings[config_name] = time.monotonic() - started
         reports.append(parent / "report" / "index.html")

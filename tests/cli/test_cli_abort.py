@@ -27,11 +27,11 @@ def out_dir(tmp_path):
 def test_sigterm_aborts_the_run_and_resume_finishes_it(reference_run, out_dir):
     _, reference = reference_run
     run_dir = out_dir / "sc"
-    # 11 x 6 scan positions + locate + dark = 68 steps (external reference, cog only: quick)
+    # 11 x 6 grid-scan positions + locate + dark = 68 steps (external reference, cog only: quick)
     args = [
         "run", "scurve", "--config", CAO, "--out", out_dir, "--name", "sc",
-        "--reference", reference, "-p", "frames_per_position=2", "-p", "step_px=0.2",
-        "-p", "algorithms=cog", "--progress", "plain", "--no-report",
+        "--reference", reference, "-p", "scan=grid", "-p", "frames_per_position=2",
+        "-p", "step_px=0.2", "-p", "algorithms=cog", "--progress", "plain", "--no-report",
     ]  # fmt: skip
     proc = station_process(*args)
     try:

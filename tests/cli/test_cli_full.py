@@ -12,7 +12,8 @@ from .conftest import CAO, runs_row, station
 def test_full_dry_run_applies_params_per_procedure_and_writes_nothing(tmp_path):
     out = tmp_path / "runs"
     result = station("run", "full", "--config", CAO, "--out", out, "--dry-run",
-                     "-p", "frames_per_position=2", "-p", "scurve.step_px=0.5")  # fmt: skip
+                     "-p", "frames_per_position=2", "-p", "scurve.step_px=0.5",
+                     "-p", "scurve.scan=grid")  # fmt: skip
     assert result.exit_code == 0, result.output
     # reference-psf: 1 locate + 20 dark + 16 x 2; scurve (external reference): 1 + 20 + 15 x 2
     assert "reference-psf: 18 steps, 53 frames" in result.output
@@ -29,7 +30,8 @@ def test_full_resume_starts_the_missing_sub_run_with_the_stored_params(tmp_path)
     result = station(
         "run", "full", "--config", CAO, "--out", out, "--name", "f",
         "-p", "frames_per_position=2", "-p", "dark_frames=2", "-p", "reference_frames=2",
-        "-p", "scurve.step_px=0.5", "-p", "algorithms=cog", "--progress", "quiet", "--no-report",
+        "-p", "scurve.step_px=0.5", "-p", "scurve.scan=grid", "-p", "algorithms=cog",
+        "--progress", "quiet", "--no-report",
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     parent = out / "f"
@@ -44,6 +46,7 @@ def test_full_resume_starts_the_missing_sub_run_with_the_stored_params(tmp_path)
     assert runs_row(listing, "02-scurve")[1:4] == ["scurve", "success", "17"]
     params = json.loads((parent / "02-scurve" / "run.json").read_text())["params"]
     assert params["step_px"]["value"] == 0.5 and params["algorithms"]["value"] == "cog"
+    assert params["scan"]["value"] == "grid"
     assert params["reference"]["value"] == str((parent / "01-reference-psf").resolve())
     # same stored reference, same seeds: the re-made S-curve has the same results
     again = json.loads((parent / "02-scurve" / "results.json").read_text())

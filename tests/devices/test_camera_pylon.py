@@ -251,6 +251,7 @@ def test_camera_destroyed_mid_run_fails_the_run_naming_it_and_keeps_data(tmp_pat
 # ---------------------------------------------------------------- simulated bench via pylon
 
 REDUCED = {
+    "scan": "grid",
     "steps_per_pixel": 2,
     "reference_frames": 2,
     "dark_frames": 2,

@@ -25,6 +25,7 @@ from station.runfile import Run
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 CAO = CONFIGS / "sim-cao2019.toml"
 SCURVE_PARAMS = {
+    "scan": "grid",
     "frames_per_position": 3,
     "dark_frames": 3,
     "step_px": 0.25,

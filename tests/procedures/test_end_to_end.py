@@ -59,6 +59,7 @@ def test_reference_psf_run_holds_raw_data_and_the_reference(reference_run):
 
 def test_scurve_with_external_reference_ranks_algorithms(tmp_path, cao_config, reference_run):
     params = {
+        "scan": "grid",
         "frames_per_position": 4,
         "step_px": 0.2,
         "span_x_px": 1.0,
@@ -124,6 +125,7 @@ def test_full_run_on_the_detector_mount_writes_one_report(tmp_path, cao_config):
     overrides = {
         "reference-psf": {"frames_per_position": 2, "dark_frames": 2},
         "scurve": {
+            "scan": "grid",
             "frames_per_position": 2,
             "step_px": 0.25,
             "span_x_px": 1.25,

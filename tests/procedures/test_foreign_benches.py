@@ -1,7 +1,8 @@
 """The S-curve's default algorithm on the out-of-family benches (configs/sim-foreign-*.toml,
-issue 10 B), reduced scan, noise off with the noise stated, truth-scored: it must be no worse, on
-either axis, than plain resampling at the commanded offsets (bench/robustness.py's reference
-line: the grid images at their commanded offsets, no pupil-model registration).
+issue 10 B), reduced grid scan (`bench.robustness.SMALL`, ``scan = grid``), noise off with the
+noise stated, truth-scored: it must be no worse, on either axis, than plain resampling at the
+commanded offsets (bench/robustness.py's reference line: the grid images at their commanded
+offsets, no pupil-model registration).
 
 Noise off and the randomness keyed by the seed make each figure deterministic.
 On the benches whose effects all lie in the family that the model order can select (Noll terms,

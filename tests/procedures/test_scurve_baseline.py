@@ -16,6 +16,7 @@ from station.config import load_config_dict
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 PARAMS = {
+    "scan": "grid",
     "step_px": 0.2,
     "frames_per_position": 2,
     "reference_frames": 2,

@@ -77,6 +77,7 @@ def clean_run(tmp_path_factory):
     data = tomllib.loads((CONFIGS / "sim-cao2019.toml").read_text(encoding="utf-8"))
     data["sim"]["detector"]["noise"] = False
     params = {
+        "scan": "grid",
         "step_px": 0.25,
         "span_x_px": 1.0,
         "span_y_px": 0.5,

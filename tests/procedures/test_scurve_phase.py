@@ -1,11 +1,13 @@
-"""The phase scan reads the S-curve below the stage's accuracy (sim-cao2019, noise off, reduced:
-5 x 5 phase nodes 0.2 px apart, each visited on the 3 x 3 pixels of a block, 2 frames a visit).
+"""The phase scan, the S-curve's default, reads the S-curve below the stage's accuracy
+(sim-cao2019, noise off, reduced: 5 x 5 phase nodes 0.2 px apart, each visited on the default
+4 x 4 pixels of a block, 2 frames a visit).
 
 A visit's commanded-scored error is its truth-scored error plus the stage's error of that move
-(0.06 um = 0.006 px, independent per move) minus the fitted offset. A node averages 9 visits, so
-per node ``e_commanded = e_truth + s``, ``s ~ N(0, sigma_stage^2 / 9)``: the commanded-scored
-RMS over the m nodes is ``rms_truth^2 + (1 - 1/m) sigma^2 / 9`` in expectation, with a spread from
-the cross term ``2 <e_truth, s>`` and the noise term's own scatter (as in test_scurve_targets)."""
+(0.06 um = 0.006 px, independent per move) minus the fitted offset. A node averages 16 visits, so
+per node ``e_commanded = e_truth + s``, ``s ~ N(0, sigma_stage^2 / 16)``: the commanded-scored
+RMS over the m nodes is ``rms_truth^2 + (1 - 1/m) sigma^2 / 16`` in expectation, with a spread
+from the cross term ``2 <e_truth, s>`` and the noise term's own scatter (as in
+test_scurve_targets)."""
 
 from __future__ import annotations
 
@@ -21,10 +23,8 @@ from station.config import load_config_dict
 from station.runfile import Run
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-PARAMS = {
-    "scan": "phase",
+PARAMS = {  # the default scan (phase, 4 x 4 pixels a node), reduced in nodes and frames
     "step_px": 0.2,
-    "phase_pixels": 3,
     "frames_per_position": 2,
     "reference_frames": 2,
     "dark_frames": 2,
@@ -32,7 +32,11 @@ PARAMS = {
     "read_noise_adu": 2.5,
     "gain_e_per_adu": 2.0,
 }
-VISITS = 9
+VISITS = 16
+# Issue 10 H: scored against the commanded moves, the default algorithm's figure within 1.5x of
+# its truth-scored one. Expected here (truth ~0.0018 / 0.0021 px, 0.006 / 4 px a node):
+# ~1.3 / 1.2; full size (100 nodes): 1.21 / 1.20 measured (docs/results.md).
+COMMANDED_OVER_TRUTH_MAX = 1.5
 NODES = 25
 
 
@@ -105,3 +109,14 @@ def test_visit_scatter_is_the_stated_stage(phase_run):
         assert abs(measured**2 / 0.006**2 - 1) < bound
     # against the truth the visits agree: the scatter is the stage's, not the centroid's
     assert max(truth_scatter["visit_scatter_px"]) < 0.006 / 4
+
+
+def test_commanded_scored_figure_of_the_default_is_within_1p5_of_the_truth(phase_run):
+    section, _, _ = phase_run
+    default = section["default_algorithm"]
+    assert default == "epsf_model"
+    cmd, truth = section["algorithms"][default], section["truth"][default]
+    for axis in ("x", "y"):
+        ratio = cmd[f"rms_{axis}_px"] / truth[f"rms_{axis}_px"]
+        print(f"\n{default} {axis}: commanded / truth {ratio:.2f}")
+        assert ratio <= COMMANDED_OVER_TRUTH_MAX

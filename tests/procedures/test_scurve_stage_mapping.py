@@ -21,6 +21,7 @@ def test_scurve_fits_an_unknown_stage_rotation_and_scale(tmp_path):
     config = load_config_dict(data, "rotated")
     assert config.stage.axes.rotation_deg is None and config.stage.axes.scale is None
     params = {
+        "scan": "grid",
         "frames_per_position": 4,
         "reference_frames": 4,
         "dark_frames": 4,

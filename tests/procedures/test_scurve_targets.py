@@ -1,10 +1,10 @@
 """S-curve procedure targets on the simulated benches, noise on (run with ``-s`` for the figures).
 
-1. sim-cao2019, full default scan (21 x 11 positions x 20 frames, own 4 x 4 x 20 reference), noise
-   on and noise off with the same seed: the randomness is keyed by (seed, step, frame), so both
-   runs see the same stage errors and the same truth. A third analysis takes the noise-free scan
-   with the noisy run's reference (its steps copied over, same indices). Then, per algorithm
-   (truth-scored, errors ``e`` per position):
+1. sim-cao2019, full grid scan (``scan = grid``: 21 x 11 positions x 20 frames, own 4 x 4 x 20
+   reference), noise on and noise off with the same seed: the randomness is keyed by (seed, step,
+   frame), so both runs see the same stage errors and the same truth. A third analysis takes the
+   noise-free scan with the noisy run's reference (its steps copied over, same indices). Then,
+   per algorithm (truth-scored, errors ``e`` per position):
 
        e_noisy = e_mixed + n,   n: mean of 20 single-frame errors, var sigma^2 / 20 per position
        e_mixed = e_clean + r,   r: the reference's own noise (16 images of 20 frames)
@@ -15,7 +15,7 @@
    none to estimate, and the weighted fits' systematic depends on the weights.
 2. Scoring against commanded moves adds the stage's random error (0.06 um = 0.006 px per move):
    ``rms_commanded^2 = rms_truth^2 + rms_stage^2 + 2 cov``.
-3. sim-cao2019-lab (the paper's lab bench), reduced scan: the ranking of the algorithms.
+3. sim-cao2019-lab (the paper's lab bench), reduced grid scan: the ranking of the algorithms.
 """
 
 from __future__ import annotations
@@ -73,9 +73,10 @@ def cao(tmp_path_factory):
     out = tmp_path_factory.mktemp("cao")
     noisy_config, data = _config("sim-cao2019.toml", True)
     clean_config, _ = _config("sim-cao2019.toml", False)
-    noisy = _run(noisy_config, out, "noisy", {"algorithms": ALGORITHMS})
+    noisy = _run(noisy_config, out, "noisy", {"scan": "grid", "algorithms": ALGORITHMS})
     model = _load(noisy)[0]["noise_model"]
     fixed = {
+        "scan": "grid",
         "algorithms": ALGORITHMS,
         "read_noise_adu": model["read_noise_adu"],
         "gain_e_per_adu": model["gain_e_per_adu"],
@@ -205,7 +206,7 @@ def test_commanded_scoring_is_limited_by_the_stage_accuracy(cao):
 def test_lab_bench_ranks_the_algorithms_like_the_paper(tmp_path):
     """Cao et al. 2019 lab: CoG 0.148, CoG + sine 0.024, resampling 0.008 px (reduced scan)."""
     config, _ = _config("sim-cao2019-lab.toml", True)
-    params = {"algorithms": ALGORITHMS, "span_x_px": 1.0, "span_y_px": 0.5}
+    params = {"scan": "grid", "algorithms": ALGORITHMS, "span_x_px": 1.0, "span_y_px": 0.5}
     section, _ = _load(_run(config, tmp_path, "lab", params))
     assert section["positions"] == 66
     worst = {

@@ -93,6 +93,7 @@ def test_distortion_results_and_calibration_carry_the_budget(tmp_path):
 
 def test_scurve_results_carry_the_budget(tmp_path):
     params = {
+        "scan": "grid",
         "frames_per_position": 3,
         "step_px": 0.25,
         "span_x_px": 1.0,
