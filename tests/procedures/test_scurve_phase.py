@@ -1,6 +1,8 @@
 """The phase scan, the S-curve's default, reads the S-curve below the stage's accuracy
-(sim-cao2019, noise off, reduced: 5 x 5 phase nodes 0.2 px apart, each visited on the default
-4 x 4 pixels of a block, 2 frames a visit).
+(sim-cao2019, noise off, the default scan: 10 x 10 phase nodes 0.1 px apart, each visited on the
+4 x 4 pixels of a block; 2 frames a visit instead of 20, which with noise off give the same
+means; the reference grid and the dark keep their default frames, whose stated noise the model
+order is judged against).
 
 A visit's commanded-scored error is its truth-scored error plus the stage's error of that move
 (0.06 um = 0.006 px, independent per move) minus the fitted offset. A node averages 16 visits, so
@@ -23,21 +25,19 @@ from station.config import load_config_dict
 from station.runfile import Run
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-PARAMS = {  # the default scan (phase, 4 x 4 pixels a node), reduced in nodes and frames
-    "step_px": 0.2,
+PARAMS = {
     "frames_per_position": 2,
-    "reference_frames": 2,
-    "dark_frames": 2,
     "algorithms": "epsf_model",
     "read_noise_adu": 2.5,
     "gain_e_per_adu": 2.0,
 }
 VISITS = 16
 # Issue 10 H: scored against the commanded moves, the default algorithm's figure within 1.5x of
-# its truth-scored one. Expected here (truth ~0.0018 / 0.0021 px, 0.006 / 4 px a node):
-# ~1.3 / 1.2; full size (100 nodes): 1.21 / 1.20 measured (docs/results.md).
+# its truth-scored one (20 frames a visit: 1.35 / 1.33, docs/results.md; on 5 x 5 nodes 0.2 px
+# apart the truth-scored figure is smaller and the ratio was 1.55 / 1.72).
 COMMANDED_OVER_TRUTH_MAX = 1.5
-NODES = 25
+PHASES_PER_AXIS = 10
+NODES = PHASES_PER_AXIS**2
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +70,8 @@ def test_scan_visits_every_phase_on_every_pixel_of_the_block(phase_run):
     }
     offsets = arrays["true_offset_px"]
     phases = np.unique(np.round(offsets % 1, 6) % 1)
-    np.testing.assert_allclose(phases, np.arange(5) / 5, atol=1e-9)  # 0 +- k / 5: no half pixel
+    nodes_px = (np.arange(PHASES_PER_AXIS) + 0.5) / PHASES_PER_AXIS - 0.5  # no half pixel
+    np.testing.assert_allclose(phases, np.sort(nodes_px % 1), atol=1e-9)
     # consecutive visits are neither on neighbouring phases nor on one pixel, most of the time
     pixel = np.round(offsets)
     assert np.mean(np.all(pixel[1:] == pixel[:-1], axis=1)) < 0.3
