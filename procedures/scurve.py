@@ -32,7 +32,10 @@ model or model-free (`procedures.reference_psf`); when the model grew and the gr
 registered model-free, or the grown model still misses the noise, the run's own grid is
 registered once more with the grown model and that second reference kept if its fit is closer
 to the noise (``epsf_model_fit.registered_with``). ``model_order = fixed`` keeps the base Noll
-set and `epsf_model` as the default, unchecked.
+set and `epsf_model` as the prior choice, unchecked. Then the scan itself is heard: another
+algorithm whose commanded-scored S-curve is smaller by more than `EVIDENCE_SIGMA` standard
+errors (a paired comparison on the same frames; `_scan_evidence`) becomes the default, and
+``default_choice.scan_evidence`` records the comparison.
 """
 
 from __future__ import annotations
@@ -76,6 +79,7 @@ DEFAULT_ALGORITHM = "epsf_model"  # when its model reaches the noise on the refe
 FALLBACK_ALGORITHM = "resampling"  # the model-free algorithm otherwise
 PAPER_RMS_PX = {"cog": 0.040, "resampling": 0.006}  # Cao et al. 2019, simulation, defocus 0.6
 PHASE_ORDER_SEED = 1  # the phase scan's fixed shuffle of its visits
+EVIDENCE_SIGMA = 4.0  # standard errors by which the scan must favour another default
 
 
 class Scurve(Procedure):
@@ -341,6 +345,9 @@ class Scurve(Procedure):
                     truth_stats.update(_phase_stats(curve, truth_stats, n_frames, None))
                     arrays[f"truth_phase_err_{name}"] = curve.errors_px
             means[name] = mean
+        scurves = {n: arrays[f"phase_err_{n}" if phase_scan else f"err_{n}"] for n in names}
+        default, choice = _scan_evidence(default, choice, scurves)
+        section["default_algorithm"], section["default_choice"] = default, choice
         section["cramer_rao"] = _cramer_rao(
             reference, windows, col0, row0, means[default], noise, n_frames
         )
@@ -461,6 +468,57 @@ def _default_choice(names: list[str], order) -> tuple[str, dict[str, Any]]:
         "epsf_model's figures are outside what its model represents"
     )
     return name, {"reason": warning, "scores": scores, "fallback": True, "warning": warning}
+
+
+def _scan_evidence(
+    prior: str, choice: dict[str, Any], scurves_px: dict[str, np.ndarray]
+) -> tuple[str, dict[str, Any]]:
+    """The scan's own evidence on the default (key ``default_choice.scan_evidence``): another
+    algorithm replaces ``prior`` (the choice by the reference fit) when its commanded-scored
+    S-curve (``[n, 2]`` px per scan position, or per phase node) is significantly smaller: the
+    mean over positions of ``e_prior^2 - e_other^2``, summed over x and y, above
+    `EVIDENCE_SIGMA` standard errors. The comparison is paired on the same frames, so a move's
+    stage error, common to both, enters only through the cross term. Of several, the one with
+    the smallest S-curve."""
+    base = np.asarray(scurves_px[prior], float)
+    mean_square = {
+        n: float(np.nanmean(np.sum(np.asarray(e, float) ** 2, axis=1)))
+        for n, e in scurves_px.items()
+    }
+    sigmas: dict[str, float] = {}
+    for name, errors in scurves_px.items():
+        gain = base**2 - np.asarray(errors, float) ** 2
+        gain = gain[np.all(np.isfinite(gain), axis=1)]
+        if name == prior or len(gain) < 3:
+            continue
+        standard_error = float(np.sqrt(np.sum(gain.var(axis=0, ddof=1)) / len(gain)))
+        total = float(gain.mean(axis=0).sum())
+        sigmas[name] = total / standard_error if standard_error > 0 else 0.0
+    better = [n for n, z in sigmas.items() if z > EVIDENCE_SIGMA]
+    evidence = {
+        "prior": prior,
+        "mean_square_px2": mean_square,
+        "gain_over_prior_sigma": sigmas,
+        "threshold_sigma": EVIDENCE_SIGMA,
+    }
+    if not better:
+        return prior, {**choice, "scan_evidence": evidence}
+    name = min(better, key=lambda n: mean_square[n])
+    reason = (
+        f"the scan's own S-curve: {name} reads {np.sqrt(mean_square[name]):.4f} px RMS (x and y) "
+        f"against {prior}'s {np.sqrt(mean_square[prior]):.4f} px, {sigmas[name]:.1f} standard "
+        f"errors better; by the reference fit alone it was {prior} ({choice.get('reason')})"
+    )
+    chosen = {**choice, "reason": reason, "fallback": False, "scan_evidence": evidence}
+    if "warning" in choice:
+        scores = choice["scores"]
+        chosen["warning"] = (
+            f"the pupil model cannot represent these data: chi2/dof "
+            f"{scores['epsf_model_chi2_dof']:.3g} at its largest order ({scores['dof']} dof); "
+            f"the scan's own S-curve favours {name} by {sigmas[name]:.1f} standard errors, so "
+            f"{name} is the default, but epsf_model's figures are outside what its model represents"
+        )
+    return name, chosen
 
 
 def _stage_accuracy_px(config) -> float | None:

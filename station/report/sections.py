@@ -385,7 +385,7 @@ def _default_choice_blocks(raw: dict[str, Any]) -> list:
             f"{choice.get('reason', 'no reason recorded')}"
         )
     ]
-    if choice.get("fallback"):
+    if choice.get("warning"):
         blocks.append(Note(str(choice.get("warning")), "warn"))
     fit = _dict(raw.get("epsf_model_fit"))
     if fit:

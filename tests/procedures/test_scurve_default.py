@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from procedures.scurve import FALLBACK_ALGORITHM, _default_choice
+from procedures.scurve import EVIDENCE_SIGMA, FALLBACK_ALGORITHM, _default_choice, _scan_evidence
 from sim_backend.optics import OpticsSpec
 from sim_backend.spot import PixelSpec, SpotRenderer
 from station.analysis.centroid import NoiseModel
@@ -66,6 +66,38 @@ def test_model_off_the_noise_falls_back_with_a_warning(trefoil_fits):
         {"default_algorithm": name, "default_choice": choice, "epsf_model_fit": {"chi2_dof": 9.0}}
     )
     assert any(isinstance(b, Note) and b.kind == "warn" for b in blocks)
+
+
+def _scurves(shapes: dict[str, tuple[float, int]], n: int = 121, stage_px: float = 0.006):
+    """Commanded-scored S-curves [n, 2] px: per algorithm ``(amplitude px, harmonic)`` of a sine
+    of the phase, plus one stage error per position common to all (the same frames)."""
+    rng = np.random.default_rng(3)
+    phase = rng.uniform(-0.5, 0.5, (n, 2))
+    stage = rng.normal(0.0, stage_px, (n, 2))
+    return {k: a * np.sin(2 * np.pi * h * phase) + stage for k, (a, h) in shapes.items()}
+
+
+def test_scan_evidence_replaces_a_clearly_worse_prior_and_keeps_the_warning(trefoil_fits):
+    _, short = trefoil_fits
+    prior, choice = _default_choice(NAMES, short)  # resampling, with the model's warning
+    scurves = _scurves({"cog": (0.04, 1), "resampling": (0.012, 1), "epsf_model": (0.003, 2)})
+    name, chosen = _scan_evidence(prior, choice, scurves)
+    evidence = chosen["scan_evidence"]
+    assert name == "epsf_model" and evidence["prior"] == "resampling"
+    assert evidence["gain_over_prior_sigma"]["epsf_model"] > EVIDENCE_SIGMA
+    assert evidence["gain_over_prior_sigma"]["cog"] < 0
+    assert chosen["fallback"] is False and "cannot represent" in chosen["warning"]
+    assert "epsf_model is the default" in chosen["warning"]
+
+
+def test_scan_evidence_keeps_the_prior_when_the_scan_cannot_tell(trefoil_fits):
+    grown, _ = trefoil_fits
+    prior, choice = _default_choice(NAMES, grown)  # epsf_model
+    # S-curves of the same size and different shapes under a 0.006 px stage: a tie
+    scurves = _scurves({"cog": (0.04, 1), "resampling": (0.002, 1), "epsf_model": (0.002, 2)})
+    name, chosen = _scan_evidence(prior, choice, scurves)
+    assert name == "epsf_model" and chosen["reason"] == choice["reason"]
+    assert chosen["scan_evidence"]["gain_over_prior_sigma"]["resampling"] < EVIDENCE_SIGMA
 
 
 def test_without_epsf_model_the_first_algorithm():
