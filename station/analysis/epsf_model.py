@@ -49,6 +49,22 @@ class PupilOptics:
     gradient_y_per_px: float = 0.0
 
 
+PIXEL_TERMS = ("diffusion_var_px2", "gradient_x_per_px", "gradient_y_per_px")
+PIXEL_BOUNDS = {
+    "diffusion_var_px2": (0.0, 0.25),
+    "gradient_x_per_px": (-1.0, 1.0),
+    "gradient_y_per_px": (-1.0, 1.0),
+}
+
+
+PIXEL_CYCLES = 12  # registration cycles with free pixel-response terms
+
+
+def free_pixel_terms(optics: PupilOptics) -> tuple[str, ...]:
+    """The pixel-response terms a fit frees: those the optics set to non-zero (a grown model)."""
+    return tuple(k for k in PIXEL_TERMS if getattr(optics, k) != 0.0)
+
+
 def noll_to_nm(j: int) -> tuple[int, int]:
     """Noll index -> (n, m); m > 0 cosine (even j), m < 0 sine (odd j)."""
     n = 0
@@ -316,9 +332,10 @@ def fit_pupil_model(
     defocus_guesses_waves: tuple[float, ...] = (0.15, 0.35, 0.6, 0.9, 1.3),
     start: PupilModel | None = None,
 ) -> PupilModel:
-    """Fit Zernike terms, fill factor and shift to the reference samples (flux and background
-    solved linearly at each step). Starts from the best of a few defocus values, both signs,
-    or from ``start`` (a model fitted before, e.g. to a nearby reference)."""
+    """Fit Zernike terms, fill factor, shift and the optics' non-zero pixel-response terms
+    (`free_pixel_terms`, started from the optics' values) to the reference samples (flux and
+    background solved linearly at each step). Starts from the best of a few defocus values,
+    both signs, or from ``start`` (a model fitted before, e.g. to a nearby reference)."""
     rows, cols = reference.samples.shape
     m = reference.oversampling
     engine = _Engine(optics, max(rows, cols) // m, m)
@@ -327,10 +344,16 @@ def fit_pupil_model(
     fu = (u0 * m) % 1.0 / m
     fv = (v0 * m) % 1.0 / m
     n_z = len(optics.noll)
+    free = free_pixel_terms(optics)
+    pixel0 = [getattr(optics, k) for k in free]
+
+    def pixel_of(params):
+        values = dict(zip(free, params[n_z + 3 :], strict=True))
+        return tuple(values.get(k, getattr(optics, k)) for k in PIXEL_TERMS)
 
     def model_and_linear(params):
         coefs, aperture, sx, sy = params[:n_z], params[n_z], params[n_z + 1], params[n_z + 2]
-        img = engine.epsf(coefs, aperture, sx - fu, sy - fv)
+        img = engine.epsf(coefs, aperture, sx - fu, sy - fv, pixel_of(params))
         s = _sample(engine, img, u0 - fu, v0 - fv, cols, rows, m).ravel()
         design = np.stack([s, np.ones_like(s)], axis=1)
         lin, *_ = np.linalg.lstsq(design, data.ravel(), rcond=None)
@@ -342,10 +365,10 @@ def fit_pupil_model(
     i4 = optics.noll.index(4) if 4 in optics.noll else None
     starts = []
     if start is not None:
-        starts.append((0.0, replace(start, optics=optics).parameter_vector()))
+        starts.append((0.0, np.r_[replace(start, optics=optics).parameter_vector(), pixel0]))
         defocus_guesses_waves = ()
     for d in defocus_guesses_waves:
-        p = np.zeros(n_z + 3)
+        p = np.r_[np.zeros(n_z + 3), pixel0]
         p[n_z] = 0.9
         p[n_z + 1] = reference.centroid_x_px
         p[n_z + 2] = reference.centroid_y_px
@@ -353,8 +376,8 @@ def fit_pupil_model(
             p[i4] = d
         starts.append((float(np.sum(resid(p) ** 2)), p))
     starts.sort(key=lambda t: t[0])
-    lower = np.r_[np.full(n_z, -3.0), 0.05, -2.0, -2.0]
-    upper = np.r_[np.full(n_z, 3.0), 1.0, 2.0, 2.0]
+    lower = np.r_[np.full(n_z, -3.0), 0.05, -2.0, -2.0, [PIXEL_BOUNDS[k][0] for k in free]]
+    upper = np.r_[np.full(n_z, 3.0), 1.0, 2.0, 2.0, [PIXEL_BOUNDS[k][1] for k in free]]
     best = None
     for sign in (1.0,) if start is not None else (1.0, -1.0):
         p0 = starts[0][1].copy()
@@ -366,8 +389,9 @@ def fit_pupil_model(
         if best is None or sol.cost < best.cost:
             best = sol
     _, lin = model_and_linear(best.x)
+    fitted = dict(zip(free, map(float, best.x[n_z + 3 :]), strict=True))
     return PupilModel.from_parameters(
-        optics,
+        replace(optics, **fitted),
         best.x,
         lin,
         float(np.sqrt(np.mean(best.fun**2)) / data.max()),
@@ -396,8 +420,12 @@ def register_with_pupil_model(
     The pupil model is fitted to the interleaved table, then every image is fitted (shift, flux
     and background free, whole window) against the model tabulated 16 times per px (no residual
     correction, so the table's own errors do not come back); the table is rebuilt from those
-    estimates and the cycle repeated ``n_iter`` times. The mean offset error is set to zero (a
-    common shift is not observable) and the mean relative flux to 1.
+    estimates and the cycle repeated ``n_iter`` times, `PIXEL_CYCLES` times where the optics
+    free pixel-response terms (`free_pixel_terms`): an intra-pixel gradient trades with the
+    offsets (part of its shape passes for a phase-dependent offset error), and the alternating
+    fits close in on the joint solution slowly (from 0.7 of a 0.3 / px gradient to 0.99 in
+    about 12 cycles). The mean offset error is set to zero (a common shift is not observable)
+    and the mean relative flux to 1.
     """
     imgs = np.asarray(images, float)
     k_img, h, w = imgs.shape
@@ -412,7 +440,7 @@ def register_with_pupil_model(
     model = None
     cols = np.full(k_img, -sx)[:, None] + np.arange(w)[None, :]
     rows = np.full(k_img, -sy)[:, None] + np.arange(h)[None, :]
-    for _ in range(n_iter):
+    for _ in range(PIXEL_CYCLES if free_pixel_terms(optics) else n_iter):
         ref = build_reference_epsf(imgs, dx, dy, sx, sy, half_width=half_width, actual=actual)
         model = fit_pupil_model(ref, optics, start=model)
         fine = model.tabulate(ref, residual_correction=False)

@@ -27,17 +27,19 @@ from scipy.optimize import least_squares
 
 from station.analysis.centroid import NoiseModel
 from station.analysis.epsf import ReferenceEpsf
-from station.analysis.epsf_model import PupilModel, PupilOptics, _Engine, _sample
+from station.analysis.epsf_model import (
+    PIXEL_BOUNDS,
+    PIXEL_TERMS,
+    PupilModel,
+    PupilOptics,
+    _Engine,
+    _sample,
+    free_pixel_terms,
+)
 
 CANDIDATE_NOLL = (9, 10, 12, 13, 14, 15, 16, 22)
 TRIALS_PER_ROUND = 2  # refits tried per round, best predicted first
-PIXEL_TERMS = ("diffusion_var_px2", "gradient_x_per_px", "gradient_y_per_px")
 CANDIDATE_PIXEL = (("diffusion_var_px2",), ("gradient_x_per_px", "gradient_y_per_px"))
-_PIXEL_BOUNDS = {
-    "diffusion_var_px2": (0.0, 0.25),
-    "gradient_x_per_px": (-1.0, 1.0),
-    "gradient_y_per_px": (-1.0, 1.0),
-}
 
 
 def reference_variance(
@@ -152,7 +154,7 @@ class _Fit:
 
     def solve(self, optics: PupilOptics, p0: np.ndarray, free_pixel: tuple[str, ...]):
         n_z = len(optics.noll)
-        lo_pixel, hi_pixel = ([_PIXEL_BOUNDS[k][i] for k in free_pixel] for i in (0, 1))
+        lo_pixel, hi_pixel = ([PIXEL_BOUNDS[k][i] for k in free_pixel] for i in (0, 1))
         lower = np.r_[np.full(n_z, -3.0), 0.05, -2.0, -2.0, lo_pixel]
         upper = np.r_[np.full(n_z, 3.0), 1.0, 2.0, 2.0, hi_pixel]
         p0 = np.clip(p0, lower, upper)
@@ -195,7 +197,7 @@ def select_model_order(
     sigma = np.sqrt(np.maximum(variance, np.finfo(float).tiny))
     data = reference.samples.ravel()
     n = data.size
-    free: tuple[str, ...] = tuple(k for k in PIXEL_TERMS if getattr(base.optics, k) != 0.0)
+    free = free_pixel_terms(base.optics)
     optics = base.optics
     fit = _Fit(reference, sigma)
     sol = fit.solve(optics, _params(base, free), free)
