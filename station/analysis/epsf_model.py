@@ -423,7 +423,7 @@ def register_with_pupil_model(
     estimates and the cycle repeated ``n_iter`` times, `PIXEL_CYCLES` times where the optics
     free pixel-response terms (`free_pixel_terms`): an intra-pixel gradient trades with the
     offsets (part of its shape passes for a phase-dependent offset error), and the alternating
-    fits close in on the joint solution slowly (from 0.7 of a 0.3 / px gradient to 0.99 in
+    fits close in on the joint solution slowly (from 0.7 of a 0.3 / px gradient to 0.96-0.99 in
     about 12 cycles). The mean offset error is set to zero (a common shift is not observable)
     and the mean relative flux to 1.
     """
