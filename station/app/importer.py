@@ -47,6 +47,7 @@ META_PAIRS: dict[str, tuple[str, str, type]] = {
     "target_px": ("target_x_px", "target_y_px", float),
     "grid": ("grid_i", "grid_j", int),
     "scan": ("scan_i", "scan_j", int),
+    "visit": ("visit_x_px", "visit_y_px", int),  # phase scan: the pixel of the block (px)
 }
 META_SCALARS: dict[str, type] = {"ring": int, "roll_deg": float, "point": int}
 META_COLUMNS: tuple[str, ...] = (
@@ -191,6 +192,11 @@ def _parse_row(cells: Mapping[str, str | None], line: int, frames_dir: Path) -> 
     for key, kind in META_SCALARS.items():
         if text(key):
             meta[key] = _typed(text(key), key, kind)
+    if "visit" in meta and "scan" not in meta:
+        raise _Problem(
+            "columns visit_x_px, visit_y_px: a phase-scan visit needs its node in scan_i, "
+            "scan_j too (give all four or none)"
+        )
     return FrameRow(
         line=line,
         file=name,
@@ -258,10 +264,16 @@ def _same_step(group: StepGroup, row: FrameRow) -> bool:
 
 def _check_member(group: StepGroup, row: FrameRow, poses_csv: str | Path) -> None:
     first = group.rows[0]
+    differing = [k for k in {**first.meta, **row.meta} if row.meta.get(k) != first.meta.get(k)]
+    columns = ", ".join(c for key in differing for c in _columns_of(key))
     for what, mine, theirs in (
         ("pose", row.pose, first.pose),
         ("role", row.role, first.role),
-        ("step metadata", row.meta, first.meta),
+        (
+            f"step metadata (columns {columns})",
+            {k: row.meta.get(k) for k in differing},
+            {k: first.meta.get(k) for k in differing},
+        ),
         ("window origin (col0, row0)", (row.col0, row.row0), (first.col0, first.row0)),
         ("exposure_ms", row.exposure_ms, first.exposure_ms),
         ("intensity", row.intensity, first.intensity),
@@ -294,6 +306,23 @@ def check_roles(groups: list[StepGroup], cls: type[Procedure], poses_csv: str | 
             raise RunFileError(
                 f"{where}: role {group.role!r} needs the columns {', '.join(columns)}"
             )
+
+
+def check_phase_scan(groups: list[StepGroup], poses_csv: str | Path) -> None:
+    """The scan steps are all phase-scan visits (node and visit given) or none is: the
+    S-curve analysis reads a phase scan from the visits."""
+    scan = [g for g in groups if g.role == "scan"]
+    with_visit = [g for g in scan if "visit" in g.meta]
+    if not with_visit or len(with_visit) == len(scan):
+        return
+    odd = next(g for g in scan if "visit" not in g.meta)
+    example = with_visit[0]
+    raise RunFileError(
+        f"poses file {poses_csv} {odd.lines} (step {odd.label!r}): a scan step without "
+        f"visit_x_px, visit_y_px, but the step {example.label!r} ({example.lines}) has them; "
+        "a phase scan gives scan_i, scan_j, visit_x_px, visit_y_px on every scan row, a grid "
+        "scan gives no visit"
+    )
 
 
 def _columns_of(key: str) -> tuple[str, ...]:
@@ -369,6 +398,7 @@ def import_run(
         raise RunFileError(f"{run_dir} exists and is not an empty folder; choose another --out")
     groups = group_steps(read_poses(poses_csv, frames_dir), poses_csv)
     check_roles(groups, cls, poses_csv)
+    check_phase_scan(groups, poses_csv)
     for group in groups:  # every frame checked before anything is written
         load_step_frames(group, config, poses_csv)
 
@@ -488,6 +518,7 @@ __all__ = [
     "FrameRow",
     "ImportOutcome",
     "StepGroup",
+    "check_phase_scan",
     "check_roles",
     "group_steps",
     "import_run",
