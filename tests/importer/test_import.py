@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import tomllib
 from pathlib import Path
 
 import cv2
@@ -18,7 +19,7 @@ from station.app.cli import main
 from station.app.frame_export import export_run_frames
 from station.app.importer import group_steps, import_run, read_poses
 from station.app.runner import run_single
-from station.config import load_config
+from station.config import load_config, load_config_dict
 from station.errors import ConfigError, RunFileError
 from station.runfile import Run
 
@@ -32,6 +33,19 @@ SCURVE_PARAMS = {
     "span_x_px": 1.0,
     "span_y_px": 0.5,
     "algorithms": "cog,cog_sine,resampling,epsf_model",
+}
+
+# a small phase scan on the noise-free bench: 4 x 4 nodes 0.25 px apart, each on 2 x 2 pixels
+PHASE_PARAMS = {
+    "scan": "phase",
+    "step_px": 0.25,
+    "phase_pixels": 2,
+    "frames_per_position": 2,
+    "reference_frames": 2,
+    "dark_frames": 2,
+    "read_noise_adu": 2.5,
+    "gain_e_per_adu": 2.0,
+    "algorithms": "resampling,epsf_model",
 }
 
 
@@ -169,6 +183,50 @@ def test_scurve_round_trip_through_the_cli(originals, imported_reference, tmp_pa
     result = CliRunner().invoke(main, ["analyze", str(out), "--no-report"])
     assert result.exit_code == 0, result.output
     _assert_close(original, _without_truth(_section(out, "scurve")))
+
+
+@pytest.fixture(scope="module")
+def phase_original(tmp_path_factory):
+    """A phase-scan S-curve run with its own reference grid, noise off, noise stated."""
+    data = tomllib.loads(CAO.read_text(encoding="utf-8"))
+    data["sim"]["detector"]["noise"] = False
+    return run_single(
+        "scurve",
+        load_config_dict(data, "sim-cao2019"),
+        tmp_path_factory.mktemp("phase"),
+        PHASE_PARAMS,
+        name="phase",
+        progress_mode="quiet",
+        report=False,
+    )
+
+
+def test_phase_scan_round_trip_keeps_the_visits_and_the_results(phase_original, tmp_path):
+    poses = export_run_frames(phase_original, tmp_path / "frames")
+    with poses.open(newline="") as stream:
+        header = next(csv.reader(stream))
+    assert {"scan_i", "scan_j", "visit_x_px", "visit_y_px"} <= set(header)
+    out = tmp_path / "phase-imported"
+    args = ["import", "--frames", str(tmp_path / "frames"), "--poses", str(poses), "--config"]
+    args += [str(tmp_path / "frames" / "config.toml"), "--out", str(out), "--procedure", "scurve"]
+    args += ["--no-report"]
+    for key, value in PHASE_PARAMS.items():
+        args += ["-p", f"{key}={value}"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    original, imported = _section(phase_original, "scurve"), _section(out, "scurve")
+    assert original["scan"] == imported["scan"] == "phase"
+    assert imported["phase"] == original["phase"]
+    assert imported["phase"]["nodes"] == 16 and imported["phase"]["visits_per_node"] == 4
+    for name in ("resampling", "epsf_model"):
+        for key in ("rms_x_px", "rms_y_px"):
+            a, b = original["algorithms"][name][key], imported["algorithms"][name][key]
+            assert math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12), (name, key, a, b)
+    _assert_close(_without_truth(original), _without_truth(imported))
+    scan_a = [s for s in Run.open(phase_original).steps() if s.meta["role"] == "scan"]
+    scan_b = [s for s in Run.open(out).steps() if s.meta["role"] == "scan"]
+    assert [s.meta for s in scan_a] == [s.meta for s in scan_b]
+    assert all(isinstance(v, int) for s in scan_b for v in (*s.meta["scan"], *s.meta["visit"]))
 
 
 # ---------------------------------------------------------------- bad input
@@ -361,3 +419,104 @@ def test_a_failure_while_writing_ends_the_run_failed(lab, monkeypatch):
     run = Run.open(lab["out"])
     assert run.status() == "failed"
     assert "No space left" in run.last_stop()["message"]
+
+
+# ---------------------------------------------------------------- phase-scan columns
+VISIT_COLUMNS = ["label", "scan_i", "scan_j", "visit_x_px", "visit_y_px"]
+
+
+def _phase_lab(lab) -> tuple[list[dict], list[str]]:
+    """The lab's recording plus three phase-scan frames: two of one visit, one of another."""
+    cells = [("s0.npy", "0", "0", "0", "0"), ("s1.npy", "0", "0", "0", "0")]
+    cells.append(("s2.npy", "1", "0", "-1", "0"))
+    rows = [dict(r) for r in lab["rows"]]
+    for name, i, j, kx, ky in cells:
+        np.save(lab["dir"] / name, _frame())
+        rows.append(
+            {
+                "file": name,
+                "role": "scan",
+                "label": f"scan {i},{j} on {kx},{ky}",
+                "col0": "124",
+                "row0": "124",
+                "spot_offset_x_px": repr(int(kx) - 0.375 + 0.25 * int(i)),
+                "spot_offset_y_px": repr(int(ky) - 0.375 + 0.25 * int(j)),
+                **dict(zip(VISIT_COLUMNS[1:], (i, j, kx, ky), strict=True)),
+            }
+        )
+    return rows, [*lab["columns"], *VISIT_COLUMNS]
+
+
+def _cli_import(lab, rows, columns) -> str:
+    """`station import --procedure scurve` of `rows`: its output; nothing may be written."""
+    poses = _write_csv(lab["dir"] / "poses.csv", rows, columns)
+    args = ["import", "--frames", str(lab["dir"]), "--poses", str(poses), "--config", str(CAO)]
+    args += ["--out", str(lab["out"]), "--procedure", "scurve", "--no-report"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 1, result.output
+    assert not lab["out"].exists()
+    return result.output.replace(str(poses), "poses.csv")
+
+
+def test_phase_scan_columns_give_the_steps_node_and_visit(lab):
+    rows, columns = _phase_lab(lab)
+    poses = _write_csv(lab["dir"] / "poses.csv", rows, columns)
+    scan = [g for g in group_steps(read_poses(poses, lab["dir"]), poses) if g.role == "scan"]
+    assert [(g.label, len(g.rows), g.meta["scan"], g.meta["visit"]) for g in scan] == [
+        ("scan 0,0 on 0,0", 2, [0, 0], [0, 0]),
+        ("scan 1,0 on -1,0", 1, [1, 0], [-1, 0]),
+    ]
+    assert scan[1].meta["spot_offset_px"] == [-1.125, -0.375]
+
+
+def test_a_visit_column_missing_is_named_with_its_line(lab):
+    rows, columns = _phase_lab(lab)
+    rows[6]["visit_y_px"] = ""
+    assert _cli_import(lab, rows, columns) == (
+        "error: poses file poses.csv: 1 bad row(s):\n"
+        "  - line 8: columns visit_x_px, visit_y_px: give both or neither\n"
+        "Fix these cells (see docs/import.md) and import again.\n"
+    )
+    rows, columns = _phase_lab(lab)
+    for row in rows[5:]:
+        row["scan_i"] = row["scan_j"] = ""
+    output = _cli_import(lab, rows, columns)
+    assert "3 bad row(s)" in output
+    for line in (7, 8, 9):
+        assert (
+            f"  - line {line}: columns visit_x_px, visit_y_px: a phase-scan visit needs its "
+            "node in scan_i, scan_j too (give all four or none)\n"
+        ) in output
+
+
+def test_a_visit_that_is_not_an_integer_is_refused(lab):
+    rows, columns = _phase_lab(lab)
+    rows[5]["visit_x_px"], rows[7]["scan_j"] = "0.5", "one"
+    assert _cli_import(lab, rows, columns) == (
+        "error: poses file poses.csv: 2 bad row(s):\n"
+        "  - line 7: column visit_x_px: '0.5' is not an integer\n"
+        "  - line 9: column scan_j: 'one' is not an integer\n"
+        "Fix these cells (see docs/import.md) and import again.\n"
+    )
+
+
+def test_the_frames_of_one_visit_agree_on_it(lab):
+    rows, columns = _phase_lab(lab)
+    rows[6]["visit_x_px"] = "1"
+    assert _cli_import(lab, rows, columns) == (
+        "error: poses file poses.csv line 8: step metadata (columns visit_x_px, visit_y_px) "
+        "{'visit': [1, 0]} differs from {'visit': [0, 0]} of the step 'scan 0,0 on 0,0' started "
+        "at line 7; the frames of one step share pose, role, metadata, window, exposure and lamp "
+        "intensity (give them another label)\n"
+    )
+
+
+def test_a_scan_is_all_phase_visits_or_none(lab):
+    rows, columns = _phase_lab(lab)
+    rows[7]["visit_x_px"] = rows[7]["visit_y_px"] = ""
+    assert _cli_import(lab, rows, columns) == (
+        "error: poses file poses.csv line 9 (step 'scan 1,0 on -1,0'): a scan step without "
+        "visit_x_px, visit_y_px, but the step 'scan 0,0 on 0,0' (lines 7-8) has them; a phase "
+        "scan gives scan_i, scan_j, visit_x_px, visit_y_px on every scan row, a grid scan gives "
+        "no visit\n"
+    )
