@@ -7,8 +7,7 @@ offsets, no pupil-model registration).
 Noise off and the randomness keyed by the seed make each figure deterministic.
 On the benches whose effects all lie in the family that the model order can select (Noll terms,
 charge diffusion, a sensitivity gradient) and on the in-family sim-cao2019, the default must
-also reach 0.002 px per axis (issue 10 F); where it does not yet, a strict xfail carries the
-measured figures.
+also reach 0.002 px per axis (issue 10 F).
 Full-size figures: ``bench/robustness.py``.
 """
 
@@ -23,18 +22,6 @@ pytestmark = pytest.mark.slow
 # benches whose every effect the model order can represent (Noll terms, diffusion, gradient)
 IN_FAMILY = ("sim-cao2019", "diffusion", "trefoil", "gradient")
 IN_FAMILY_RMS_MAX_PX = 0.002
-# measured on this reduced scan, truth-scored x / y px
-IN_FAMILY_GAPS: dict[str, str] = {
-    "gradient": "epsf_model 0.0022 / 0.0024 px (full scan 0.0023 / 0.0025): the grown model "
-    "finds the gradient at 0.69 of its true size (0.21 / -0.14 against 0.3 / -0.2 per px)",
-}
-
-
-def _in_family_case(bench: str):
-    if bench in IN_FAMILY_GAPS:
-        reason = IN_FAMILY_GAPS[bench]
-        return pytest.param(bench, marks=pytest.mark.xfail(strict=True, reason=reason))
-    return bench
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +55,7 @@ def test_default_algorithm_no_worse_than_plain_resampling(bench, bench_table):
     )
 
 
-@pytest.mark.parametrize("bench", [_in_family_case(b) for b in IN_FAMILY])
+@pytest.mark.parametrize("bench", IN_FAMILY)
 def test_default_algorithm_in_family_reaches_two_millipixels(bench, bench_table):
     table = bench_table(bench)
     dx, dy = table["default"]
