@@ -26,7 +26,13 @@ from station.app.runner import run_single
 pytestmark = pytest.mark.slow
 
 WEIGHTED_FITS = ("resampling", "epsf_model")
-SCAN = {"span_x_px": 0.875, "span_y_px": 0.875, "step_px": 0.125, "frames_per_position": 9}
+SCAN = {
+    "scan": "grid",
+    "span_x_px": 0.875,
+    "span_y_px": 0.875,
+    "step_px": 0.125,
+    "frames_per_position": 9,
+}
 DOF = 64 * 8
 RATIO_MAX = 1.15
 RATIO_MIN = 1 - 4 / np.sqrt(2 * DOF) - 0.03
