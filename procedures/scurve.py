@@ -28,8 +28,7 @@ within 4 sigma of 1; `procedures.centroiding.epsf_model_order`); otherwise the m
 `resampling`, with a warning. The noise is the one stated with `read_noise_adu` and
 `gain_e_per_adu` where both are given (needed on a noise-free simulated bench), otherwise
 estimated; key ``epsf_model_fit.noise`` says which. The grid is registered first with the base
-model or model-free (`procedures.reference_psf`); when the model grew and the grid had been
-registered model-free, or the grown model still misses the noise, the run's own grid is
+model or model-free (`procedures.reference_psf`); when the model grew, the run's own grid is
 registered once more with the grown model and that second reference kept if its fit is closer
 to the noise (``epsf_model_fit.registered_with``). ``model_order = fixed`` keeps the base Noll
 set and `epsf_model` as the prior choice, unchecked. Then the scan itself is heard: another
@@ -256,12 +255,9 @@ class Scurve(Procedure):
             order = epsf_model_order(
                 config, reference, noise, n_grid, n_dark, noise_present=present
             )
-            free = reference.provenance.get("offset_registration", {}).get("method") != (
-                "pupil-model"
-            )
-            if (free or not order.reached_noise) and not self.reference and len(order.steps) > 1:
-                # the grid was registered model-free, or with the base model that the grown one
-                # beats: once more with the grown model
+            if not self.reference and len(order.steps) > 1:
+                # the grid was registered model-free or with the base model, which lacks the
+                # terms the data asked for: once more with the grown model
                 again, _ = reference_from_steps(
                     steps, self.reference_window_px, order.model.optics, registration="pupil"
                 )
