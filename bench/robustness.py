@@ -5,7 +5,8 @@ truth-scored (the `truth` section of the S-curve results), x / y in px.
 Reference line: plain resampling at the commanded offsets, i.e. the `resampling` centroider with
 a reference built by `build_reference_epsf` from the run's own grid images at their commanded
 offsets only (no `actual=`, no pupil-model registration), applied to the same scan windows and
-scored against the same truth. The noise-off runs state the cao bench's pixel noise
+scored against the same truth (on a phase scan, the default, over its phase nodes as the
+procedure scores every algorithm). The noise-off runs state the cao bench's pixel noise
 (`read_noise_adu`, `gain_e_per_adu`), since there is none to estimate.
 
     .venv/bin/python bench/robustness.py [--benches band,...] [--noise off,on] [--small]
@@ -35,6 +36,7 @@ from station.analysis.centroid import NoiseModel
 from station.analysis.centroiders import ALGORITHMS, make_centroider
 from station.analysis.cramer_rao import cramer_rao_position, fit_flux_background, pooled_bound_px
 from station.analysis.epsf import build_reference_epsf
+from station.analysis.scurve import phase_scurve
 from station.analysis.windows import cut_position_windows, cut_windows, dark_over
 from station.app.runner import run_single
 from station.config import load_config_dict, load_config_text
@@ -124,7 +126,13 @@ def reference_line_rms(run_dir: Path) -> tuple[float, float]:
     saturation = 2 ** run_config_bit_depth(run) - 1
     result = centroider(windows, col0, row0, saturation_adu=saturation)
     xy = np.column_stack([result.x_px, result.y_px]).reshape(len(scan), scan[0].n_frames, 2)
-    return _rms(xy.mean(axis=1) - run.load_array("scurve")["truth_px"])
+    errors = xy.mean(axis=1) - run.load_array("scurve")["truth_px"]
+    if "visit" in scan[0].meta:  # a phase scan: over its nodes, as the procedure scores it
+        node = np.unique([s.meta["scan"] for s in scan], axis=0, return_inverse=True)[1].ravel()
+        commanded = np.array([s.meta["spot_offset_px"] for s in scan])
+        curve = phase_scurve(node, (commanded + 0.5) % 1.0 - 0.5, errors)
+        return float(curve.rms_px[0]), float(curve.rms_px[1])
+    return _rms(errors)
 
 
 def run_config_bit_depth(run: Run) -> int:
