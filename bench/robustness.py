@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from procedures.scurve import phase_nodes
 from sim_backend.world import SimWorld
 from station.analysis.centroid import NoiseModel
 from station.analysis.centroiders import ALGORITHMS, make_centroider
@@ -128,9 +129,7 @@ def reference_line_rms(run_dir: Path) -> tuple[float, float]:
     xy = np.column_stack([result.x_px, result.y_px]).reshape(len(scan), scan[0].n_frames, 2)
     errors = xy.mean(axis=1) - run.load_array("scurve")["truth_px"]
     if "visit" in scan[0].meta:  # a phase scan: over its nodes, as the procedure scores it
-        node = np.unique([s.meta["scan"] for s in scan], axis=0, return_inverse=True)[1].ravel()
-        commanded = np.array([s.meta["spot_offset_px"] for s in scan])
-        curve = phase_scurve(node, (commanded + 0.5) % 1.0 - 0.5, errors)
+        curve = phase_scurve(*phase_nodes(scan), errors)
         return float(curve.rms_px[0]), float(curve.rms_px[1])
     return _rms(errors)
 

@@ -246,12 +246,11 @@ class Scurve(Procedure):
         order = None
         registration = "base Noll set"
         if DEFAULT_ALGORITHM in names and grid and self.model_order == "grow":
-            n_grid, n_dark = grid[0].n_frames, grid_dark[-1].n_frames if grid_dark else 0
-            present = (
-                noise_present_fraction([s.frames for s in grid], grid_dark[-1].frames, noise)
-                if grid_dark
-                else 1.0
-            )
+            n_grid, n_dark, present = grid[0].n_frames, 0, 1.0
+            if grid_dark:
+                dark_frames = grid_dark[-1].frames
+                n_dark = len(dark_frames)
+                present = noise_present_fraction([s.frames for s in grid], dark_frames, noise)
             order = epsf_model_order(
                 config, reference, noise, n_grid, n_dark, noise_present=present
             )
@@ -296,8 +295,7 @@ class Scurve(Procedure):
             section["truth"] = {}
             arrays["truth_px"] = truth_px
         if phase_scan:
-            node = np.unique([s.meta["scan"] for s in scan], axis=0, return_inverse=True)[1].ravel()
-            phase = (commanded + 0.5) % 1.0 - 0.5
+            node, phase = phase_nodes(scan)
             stage_px = _stage_accuracy_px(config)
             section["phase"] = {
                 "nodes": int(node.max()) + 1,
@@ -466,6 +464,14 @@ def _default_choice(names: list[str], order) -> tuple[str, dict[str, Any]]:
     return name, {"reason": warning, "scores": scores, "fallback": True, "warning": warning}
 
 
+def phase_nodes(scan) -> tuple[np.ndarray, np.ndarray]:
+    """A phase scan's visits (scan steps): each one's node label ``[n]`` and the sub-pixel phase
+    of its commanded offset ``[n, 2]`` px in [-0.5, 0.5)."""
+    node = np.unique([s.meta["scan"] for s in scan], axis=0, return_inverse=True)[1].ravel()
+    commanded = np.array([s.meta["spot_offset_px"] for s in scan], float)
+    return node, (commanded + 0.5) % 1.0 - 0.5
+
+
 def _scan_evidence(
     prior: str, choice: dict[str, Any], scurves_px: dict[str, np.ndarray]
 ) -> tuple[str, dict[str, Any]]:
@@ -483,9 +489,11 @@ def _scan_evidence(
     }
     sigmas: dict[str, float] = {}
     for name, errors in scurves_px.items():
+        if name == prior:
+            continue
         gain = base**2 - np.asarray(errors, float) ** 2
         gain = gain[np.all(np.isfinite(gain), axis=1)]
-        if name == prior or len(gain) < 3:
+        if len(gain) < 3:
             continue
         standard_error = float(np.sqrt(np.sum(gain.var(axis=0, ddof=1)) / len(gain)))
         total = float(gain.mean(axis=0).sum())
