@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import math
 import tomllib
+from datetime import datetime
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -445,6 +446,49 @@ class SimCollimator(_Section):
     drift_fraction: Annotated[float, Field(ge=0, lt=0.5)] = 0.0  # slow relative output drift
 
 
+class SimSky(_Section):
+    """Night-sky frames of real catalog fields (`station sim sky`, docs/config.md): the star
+    flux zero point (e-/s at Gaia G = 0, quantum efficiency included), the sky background
+    (e-/s/px), exposure (ms), magnitude limit (G) and the margin rendered fainter (mag), the UTC
+    range the frames are spread over, apparent places (annual aberration), the file format and
+    the number of dark frames."""
+
+    zero_point_e_per_s: Positive = 1.0e7
+    background_e_per_s_per_px: NonNegative = 40.0
+    exposure_ms: Positive = 100.0
+    mag_limit: Annotated[float, Field(ge=-2, le=12, allow_inf_nan=False)] = 6.5
+    faint_margin_mag: Annotated[float, Field(ge=0, le=3, allow_inf_nan=False)] = 1.5
+    time_start_utc: str = "2026-01-01T00:00:00Z"  # ISO-8601 with its zone (Z: UTC)
+    time_end_utc: str = "2027-01-01T00:00:00Z"
+    aberration: bool = False
+    format: Literal["fits", "npy"] = "fits"
+    dark_frames: Annotated[int, Field(ge=0, le=100)] = 4
+
+    @field_validator("time_start_utc", "time_end_utc")
+    @classmethod
+    def _iso_time(cls, value: str) -> str:
+        try:
+            parsed = datetime.fromisoformat(value)
+        except ValueError:
+            parsed = None
+        if parsed is None or parsed.tzinfo is None:
+            raise ValueError(
+                f"{value!r} is not an ISO-8601 time with its zone; write e.g. "
+                '"2026-01-01T00:00:00Z"'
+            )
+        return value
+
+    @model_validator(mode="after")
+    def _time_order(self) -> SimSky:
+        start = datetime.fromisoformat(self.time_start_utc)
+        end = datetime.fromisoformat(self.time_end_utc)
+        if end < start:
+            raise ValueError(
+                f"time_end_utc {self.time_end_utc} is before time_start_utc {self.time_start_utc}"
+            )
+        return self
+
+
 class SimSection(_Section):
     seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
     optics: SimOptics = Field(default_factory=SimOptics)
@@ -453,6 +497,7 @@ class SimSection(_Section):
     geometry: SimGeometry = Field(default_factory=SimGeometry)
     stage: SimStage = Field(default_factory=SimStage)
     collimator: SimCollimator = Field(default_factory=SimCollimator)
+    sky: SimSky | None = None  # None: the defaults (absent, so older configs hash as before)
 
     @model_validator(mode="after")
     def _one_light(self) -> SimSection:

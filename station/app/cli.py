@@ -7,6 +7,7 @@ exit status; tracebacks are only for bugs. Commands:
   station check --config FILE                connect to every device, print a status table
   station sim serve --config FILE            run the stage and collimator emulators
   station sim render --config FILE --x --y   write one simulated frame
+  station sim sky --config FILE --images N --out DIR   simulated night-sky frames
   station procedures                         list procedures and their parameters
   station run PROC|FILE.py --config --out    run a procedure (also --resume, --dry-run)
   station runs DIR                           list runs with their status
@@ -214,6 +215,49 @@ def sim_render(
     click.echo(
         f"wrote {out_file} and {out_file.with_suffix('.npy')}: {roi.width}x{roi.height} px at "
         f"({roi.col0}, {roi.row0}), peak {int(image.max())} ADU"
+    )
+
+
+@sim_group.command("sky")
+@click.option("--config", "config_file", required=True, type=click.Path(path_type=Path))
+@click.option("--images", "n_images", required=True, type=int, help="number of sky frames")
+@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="new folder")
+@click.option("--mag", type=float, default=None, help="magnitude limit, Gaia G ([sim.sky])")
+@click.option("--seed", type=int, default=None, help="seed of attitudes and noise ([sim] seed)")
+@click.option("--exposure-ms", type=float, default=None, help="exposure, ms ([sim.sky])")
+def sim_sky(
+    config_file: Path,
+    n_images: int,
+    out_dir: Path,
+    mag: float | None,
+    seed: int | None,
+    exposure_ms: float | None,
+) -> None:
+    """Write night-sky frames of real catalog fields at random attitudes, as the simulated
+    sensor-mount bench sees them, with dark frames, frames.csv and truth.json (docs/config.md,
+    "Sky frames")."""
+    from station.app.sky_frames import write_sky_frames
+
+    config = load_config(config_file)
+
+    def _frame_done(frame, name: str) -> None:
+        if frame.role == "sky":
+            click.echo(f"  {name}  {frame.stars.on_sensor.sum():4d} stars on the array")
+
+    outcome = write_sky_frames(
+        config,
+        n_images,
+        out_dir,
+        mag=mag,
+        seed=seed,
+        exposure_ms=exposure_ms,
+        config_file=str(config_file),
+        on_frame=_frame_done,
+    )
+    click.echo(
+        f"wrote {outcome.n_sky} sky and {outcome.n_dark} dark frames to {outcome.out_dir} "
+        f"({outcome.seconds_per_frame:.2f} s per sky frame; median "
+        f"{outcome.median_stars_within_limit:g} stars within the limit per frame)"
     )
 
 
