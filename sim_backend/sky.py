@@ -353,13 +353,16 @@ class SkySettings:
 @dataclass(frozen=True, eq=False)
 class SkyStars:
     """The stars of one frame (arrays of one length): catalog index and id, ICRS place at the
-    frame's epoch (deg), G, the direction rendered (sensor frame), true pixel (x, y), electrons,
+    frame's epoch (deg), the place rendered (the apparent place with aberration, else the same;
+    deg, axes of ICRS), G, the direction rendered (sensor frame), true pixel (x, y), electrons,
     the peak expected pixel (e-), saturated (the peak reaches the full well or the ADC's top)."""
 
     index: np.ndarray
     ids: np.ndarray
     ra_deg: np.ndarray
     dec_deg: np.ndarray
+    apparent_ra_deg: np.ndarray
+    apparent_dec_deg: np.ndarray
     g_mag: np.ndarray
     direction_sensor: np.ndarray
     x_px: np.ndarray
@@ -379,6 +382,8 @@ class SkyStars:
                 "id": int(self.ids[k]),
                 "ra_deg": float(self.ra_deg[k]),
                 "dec_deg": float(self.dec_deg[k]),
+                "apparent_ra_deg": float(self.apparent_ra_deg[k]),
+                "apparent_dec_deg": float(self.apparent_dec_deg[k]),
                 "g_mag": float(self.g_mag[k]),
                 "x_px": float(self.x_px[k]),
                 "y_px": float(self.y_px[k]),
@@ -478,6 +483,7 @@ class SkySimulator:
         ra, dec = ra_dec_deg(u)
         if s.aberration:
             u = apparent_places(u, time_utc)
+        ra_app, dec_app = ra_dec_deg(u)
         d = u @ rotation_icrs_to_sensor.T
         x, y = project(d, self.truth)
         x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
@@ -500,6 +506,8 @@ class SkySimulator:
             ids=self._catalog.ids[index][keep],
             ra_deg=ra[keep],
             dec_deg=dec[keep],
+            apparent_ra_deg=ra_app[keep],
+            apparent_dec_deg=dec_app[keep],
             g_mag=g,
             direction_sensor=d[keep],
             x_px=xk,

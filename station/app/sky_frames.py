@@ -18,7 +18,8 @@ from __future__ import annotations
 import csv
 import math
 import os
-from collections.abc import Callable, Iterable
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from pathlib import Path
@@ -54,10 +55,11 @@ CONVENTIONS = {
     "attitude": "R_icrs_to_platform uniform on SO(3) (boresight uniform on the sphere, roll "
     "uniform), keyed by (seed, frame number)",
     "places": "ra_deg, dec_deg: ICRS catalog place at the frame's epoch (proper motion applied "
-    "where the catalog has it); with aberration the stars are rendered at their GCRS apparent "
-    "places (annual aberration, light deflection), ra/dec still the catalog place",
+    "where the catalog has it); apparent_ra_deg, apparent_dec_deg: the place rendered, the "
+    "GCRS apparent place (annual aberration, light deflection) with aberration, else the same",
     "time_utc": "mid-exposure, UTC",
     "flux_e": "electrons in the spot: zero_point_e_per_s * 10^(-0.4 G) * exposure_s",
+    "complete": "false if the run stopped early: the frames listed are those on disk",
     "saturated": "the star's peak expected pixel (spot + background + dark) reaches the full "
     "well or the ADC's top",
 }
@@ -133,8 +135,6 @@ def write_sky_frames(
     """Write `n_images` sky frames and ``[sim.sky] dark_frames`` dark frames of the simulated
     sensor-mount bench `config` into `out_dir` (a new or empty folder), one at a time, with
     frames.csv and truth.json. `on_frame(frame, file)` is called after each frame is on disk."""
-    import time
-
     if int(n_images) != n_images or n_images < 1:
         raise ConfigError([f"--images: must be an integer >= 1, got {n_images}"], "sim sky")
     settings, sky = sky_settings(config, mag=mag, seed=seed, exposure_ms=exposure_ms)
@@ -153,34 +153,9 @@ def write_sky_frames(
     suffix = ".npy" if sky.format == "npy" else ".fits"
     truth_frames: list[dict] = []
     counts: list[int] = []
-    started = time.perf_counter()
-    csv_path = out / "frames.csv"
-    with open(csv_path, "w", newline="", encoding="utf-8") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(CSV_COLUMNS)
-        frames: Iterable[SkyFrame] = simulator.sky_frames(int(n_images))
-        for frame in frames:
-            name = f"sky/{frame.number:06d}{suffix}"
-            _write_frame(out / name, frame)
-            writer.writerow([name, "sky", iso_utc(frame.time_utc), f"{frame.exposure_ms:g}"])
-            handle.flush()
-            record = _frame_truth(frame, name, settings.mag_limit)
-            counts.append(record["stars_within_limit"])
-            truth_frames.append(record)
-            if on_frame is not None:
-                on_frame(frame, name)
-            del frame
-        sky_seconds = time.perf_counter() - started
-        for frame in simulator.dark_frames(sky.dark_frames):
-            name = f"dark/{frame.number:06d}{suffix}"
-            _write_frame(out / name, frame)
-            writer.writerow([name, "dark", iso_utc(frame.time_utc), f"{frame.exposure_ms:g}"])
-            handle.flush()
-            if on_frame is not None:
-                on_frame(frame, name)
-        os.fsync(handle.fileno())
     truth = {
         "format": "station sim sky truth, version 1",
+        "complete": False,
         "conventions": CONVENTIONS,
         "config_file": config_file,
         "config_hash": config.hash(),
@@ -201,8 +176,36 @@ def write_sky_frames(
         "camera": world.truth(),
         "frames": truth_frames,
     }
-    atomic_write_text(out / "truth.json", dumps(truth, indent=1))
-    fsync_dir(out)
+    started = time.perf_counter()
+    sky_seconds = math.nan
+    try:
+        with open(out / "frames.csv", "w", newline="", encoding="utf-8") as handle:
+            writer = csv.writer(handle)
+            writer.writerow(CSV_COLUMNS)
+            for frame in simulator.sky_frames(int(n_images)):
+                name = f"sky/{frame.number:06d}{suffix}"
+                _write_frame(out / name, frame)
+                writer.writerow([name, "sky", iso_utc(frame.time_utc), f"{frame.exposure_ms:g}"])
+                handle.flush()
+                record = _frame_truth(frame, name, settings.mag_limit)
+                counts.append(record["stars_within_limit"])
+                truth_frames.append(record)
+                if on_frame is not None:
+                    on_frame(frame, name)
+                del frame
+            sky_seconds = time.perf_counter() - started
+            for frame in simulator.dark_frames(sky.dark_frames):
+                name = f"dark/{frame.number:06d}{suffix}"
+                _write_frame(out / name, frame)
+                writer.writerow([name, "dark", iso_utc(frame.time_utc), f"{frame.exposure_ms:g}"])
+                handle.flush()
+                if on_frame is not None:
+                    on_frame(frame, name)
+            os.fsync(handle.fileno())
+        truth["complete"] = True
+    finally:  # the truth of every frame on disk, however the run ends
+        atomic_write_text(out / "truth.json", dumps(truth, indent=1))
+        fsync_dir(out)
     return SkyOutcome(
         out_dir=out,
         n_sky=int(n_images),

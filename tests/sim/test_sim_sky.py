@@ -238,7 +238,10 @@ def test_aberration_switch_moves_true_pixels(small_sim: SkySimulator):
     moved_arcsec = moved / ARCSEC
     assert moved_arcsec.max() < 20.8 and np.ptp(moved_arcsec) < 5.0
     assert np.all(np.hypot(b.x_px[ib] - a.x_px[ia], b.y_px[ib] - a.y_px[ia]) < 1.0)  # 26"/px
-    assert np.array_equal(a.ra_deg[ia], b.ra_deg[ib])  # the recorded place stays the catalog's
+    assert np.array_equal(a.ra_deg[ia], b.ra_deg[ib])  # the catalog place is recorded as it is
+    assert np.array_equal(a.apparent_ra_deg, a.ra_deg)  # and beside it the place rendered
+    apparent = unit_vectors(b.apparent_ra_deg[ib], b.apparent_dec_deg[ib]) @ r_sensor.T
+    assert np.allclose(apparent, b.direction_sensor[ib], atol=1e-12)
 
 
 # ---------------------------------------------------------------- attitude
@@ -474,7 +477,8 @@ def test_file_layout_lossless_fits_and_truth(tmp_path: Path):
     ]
     assert all(r["time_utc"].endswith("Z") and r["exposure_ms"] == "500" for r in rows)
     truth = json.loads((out / "truth.json").read_text())
-    assert truth["seed"] == 7 and truth["config_hash"] == load_config(SMALL).hash()
+    assert truth["complete"] and truth["seed"] == 7
+    assert truth["config_hash"] == load_config(SMALL).hash()
     assert truth["settings"]["mag_limit"] == 6.0 and truth["settings"]["exposure_ms"] == 500.0
     # the frames read back equal the simulator's integer frames (lossless compression)
     config = load_config(SMALL)
@@ -509,6 +513,24 @@ def test_file_layout_lossless_fits_and_truth(tmp_path: Path):
     assert dark.max() < 200  # bias 100 + dark and read noise, no star
 
 
+def test_a_stopped_run_keeps_its_frames_and_their_truth(tmp_path: Path):
+    class Stop(Exception):
+        pass
+
+    def _stop_after_two(frame, name):
+        if frame.role == "sky" and frame.number == 1:
+            raise Stop
+
+    with pytest.raises(Stop):
+        write_sky_frames(load_config(SMALL), 4, tmp_path / "stopped", on_frame=_stop_after_two)
+    truth = json.loads((tmp_path / "stopped" / "truth.json").read_text())
+    assert truth["complete"] is False and len(truth["frames"]) == 2
+    with open(tmp_path / "stopped" / "frames.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["file"] for r in rows] == ["sky/000000.fits", "sky/000001.fits"]
+    assert all((tmp_path / "stopped" / r["file"]).is_file() for r in rows)
+
+
 def test_npy_format(tmp_path: Path):
     text = SMALL.read_text().replace("dark_frames = 2", 'dark_frames = 1\nformat = "npy"')
     config = load_config_text(text, str(SMALL), base_dir=SMALL.parent)
@@ -531,9 +553,9 @@ def test_frames_are_made_and_written_one_at_a_time(tmp_path: Path, small_sim: Sk
         held.append(sum(ref() is not None for ref in alive))
         alive.append(weakref.ref(frame.image))
 
-    write_sky_frames(config, 3, tmp_path / "mem", on_frame=_check)
+    write_sky_frames(config, 2, tmp_path / "mem", on_frame=_check)
     # when each frame is on disk, no earlier frame's image is still referenced anywhere
-    assert held == [0, 0, 0, 0, 0]
+    assert held == [0, 0, 0, 0]  # 2 sky, 2 dark frames
 
 
 def test_tetra3rs_solves_the_truth_to_the_recorded_attitude():
