@@ -451,13 +451,40 @@ class SkySimulator:
         self.mount = rotation_matrix(*world.misalignment_deg)
         t = self.truth
         half_diag_mm = 0.5 * t.pitch_mm * math.hypot(t.width_px, t.height_px)
-        corner_deg = math.degrees(math.atan(half_diag_mm / t.focal_mm))
-        # stars up to the half diagonal plus a margin (distortion, spot half size, misalignment)
-        margin_mm = (SPOT_HALF_SIZE_PX + 2) * t.pitch_mm + 0.02 * half_diag_mm
-        self.cone_radius_deg = min(
-            89.0, math.degrees(math.atan((half_diag_mm + margin_mm) / t.focal_mm)) + 0.5
+        self.field_half_diagonal_deg = math.degrees(math.atan(half_diag_mm / t.focal_mm))
+        self.cone_radius_deg = self._cone_radius_deg()
+
+    def _cone_radius_deg(self) -> float:
+        """Field angle (deg, about the sensor's +Z) beyond which no spot touches the array: the
+        pinhole's half diagonal plus the spot's box, widened until a ring of 360 directions at
+        that angle images wholly outside the array padded by the box (the lens's distortion and
+        projection, a barrel lens bringing stars in from beyond the pinhole's corner)."""
+        t = self.truth
+        pad = SPOT_HALF_SIZE_PX + 2
+        angle = math.atan(
+            (0.5 * math.hypot(t.width_px, t.height_px) + pad) * t.pitch_mm / t.focal_mm
         )
-        self.field_half_diagonal_deg = corner_deg
+        azimuth = np.radians(np.arange(360.0))
+        while angle < math.radians(89.0):
+            ring = np.stack(
+                [
+                    math.sin(angle) * np.cos(azimuth),
+                    math.sin(angle) * np.sin(azimuth),
+                    np.full(azimuth.size, math.cos(angle)),
+                ],
+                axis=-1,
+            )
+            x, y = project(ring, t)
+            inside = (
+                (x > -pad - 0.5)
+                & (x < t.width_px - 0.5 + pad)
+                & (y > -pad - 0.5)
+                & (y < t.height_px - 0.5 + pad)
+            )
+            if not np.any(inside):
+                return math.degrees(angle) + 0.5
+            angle *= 1.05
+        return 89.0
 
     # ----- time and attitude
     def frame_time(self, k: int, n_frames: int) -> datetime:
