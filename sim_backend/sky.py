@@ -449,9 +449,6 @@ class SkySimulator:
         self._unit = catalog.unit_vectors[self._index]
         self.truth = world.camera_truth
         self.mount = rotation_matrix(*world.misalignment_deg)
-        t = self.truth
-        half_diag_mm = 0.5 * t.pitch_mm * math.hypot(t.width_px, t.height_px)
-        self.field_half_diagonal_deg = math.degrees(math.atan(half_diag_mm / t.focal_mm))
         self.cone_radius_deg = self._cone_radius_deg()
 
     def _cone_radius_deg(self) -> float:
@@ -547,18 +544,21 @@ class SkySimulator:
 
     def render_signal(self, stars: SkyStars) -> np.ndarray:
         """Expected star electrons per pixel, float64 [rows, cols] of the full array; fills
-        each star's `peak_e` (the peak expected pixel: its spot, the background, dark) and
-        `saturated` flag. Each spot is rendered at its
-        own field position (field-dependent PSF), by the simulator's renderer (its box of
-        period_px pixels, the stars of one optical state in one batch: `render_boxes`)."""
+        each star's `peak_e` (the peak expected pixel within 2 px: the spots, the background,
+        dark) and `saturated` flag. Each spot is rendered at its own field position (the
+        field-dependent PSF) by the simulator's renderer, in its box of period_px pixels; the
+        stars of one optical state go in one batch (`render_boxes`)."""
         t, world = self.truth, self.world
         signal = np.zeros((t.height_px, t.width_px))
         if len(stars) == 0:
             return signal
         hx, hy = field_position(stars.direction_sensor, t)
-        keys = [world.renderer.state_key((float(a), float(b)))[:2] for a, b in zip(hx, hy)]
-        for key in sorted(set(keys)):
-            group = np.array([i for i, k in enumerate(keys) if k == key])
+        groups: dict[tuple[float, float], list[int]] = {}
+        for i, (a, b) in enumerate(zip(hx, hy)):
+            key = world.renderer.state_key((float(a), float(b)))[:2]
+            groups.setdefault(key, []).append(i)
+        for key, members in sorted(groups.items()):
+            group = np.array(members)
             x_g, y_g = stars.x_px[group], stars.y_px[group]
             boxes, bx0, by0 = render_boxes(world.renderer, x_g, y_g, key)
             boxes *= stars.flux_e[group][:, None, None]
@@ -578,8 +578,8 @@ class SkySimulator:
         adc_top_e = (spec.adc_max_adu - spec.bias_adu) * spec.gain_e_per_adu
         limit_e = min(spec.full_well_e, adc_top_e)
         for k in range(len(stars)):
-            c = int(np.clip(round(float(stars.x_px[k])), 0, t.width_px - 1))
-            r = int(np.clip(round(float(stars.y_px[k])), 0, t.height_px - 1))
+            c = min(max(round(float(stars.x_px[k])), 0), t.width_px - 1)
+            r = min(max(round(float(stars.y_px[k])), 0), t.height_px - 1)
             r0, c0 = max(0, r - 2), max(0, c - 2)
             stars.peak_e[k] = float(signal[r0 : r + 3, c0 : c + 3].max()) + floor_e
         stars.saturated[:] = stars.peak_e >= limit_e
