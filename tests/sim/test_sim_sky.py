@@ -558,7 +558,64 @@ def test_frames_are_made_and_written_one_at_a_time(tmp_path: Path, small_sim: Sk
     assert held == [0, 0, 0, 0]  # 2 sky, 2 dark frames
 
 
-def test_tetra3rs_solves_the_truth_to_the_recorded_attitude():
+@pytest.fixture(scope="module")
+def solver_db():
+    """A tetra3rs database of the bundled catalog at its own epoch (J2016.0: the places the
+    frames are rendered at), for 14-24 deg fields."""
+    tetra3rs = pytest.importorskip("tetra3rs")
+    return tetra3rs.SolverDatabase.generate_from_gaia(
+        max_fov_deg=24, min_fov_deg=14, star_max_magnitude=6.5, epoch_proper_motion_year=2016.0
+    )
+
+
+def _attitude_error_arcsec(r_solved, r_truth) -> float:
+    """Angle between two attitudes from the antisymmetric part (tetra3rs's matrices are single
+    precision: the trace loses small angles)."""
+    diff = np.asarray(r_solved) @ np.asarray(r_truth).T
+    assert np.allclose(diff, np.eye(3), atol=1e-2)
+    axis = np.array([diff[2, 1] - diff[1, 2], diff[0, 2] - diff[2, 0], diff[1, 0] - diff[0, 1]])
+    return float(np.linalg.norm(axis) / 2 / ARCSEC)
+
+
+def test_tetra3rs_identifies_the_rendered_frames(small_sim: SkySimulator, solver_db):
+    """The small bench's noisy frames, through tetra3rs's own star extraction and lost-in-space
+    solve (pinhole at the nominal focal length, the true principal point): every frame is
+    identified, its stars among the rendered ones, at the recorded attitude to within what the
+    lens's distortion, unmodelled here (-4 px at the corners, 141 arcsec/px), leaves."""
+    tetra3rs = pytest.importorskip("tetra3rs")
+    sim = small_sim
+    t = sim.truth
+    focal_px = t.focal_mm / t.pitch_mm
+    model = tetra3rs.CameraModel(
+        focal_length_px=focal_px,
+        image_width=t.width_px,
+        image_height=t.height_px,
+        crpix=list(t.principal_offset_px),
+    )
+    errors = []
+    for k in (0, 1, 2):
+        frame = sim.sky_frame(k, 3)
+        found = tetra3rs.extract_centroids(frame.image.astype(np.float64), max_centroids=60)
+        solved = solver_db.solve_from_centroids(
+            found.centroids,
+            camera_model=model,
+            image_width=t.width_px,
+            image_height=t.height_px,
+            fov_max_error_deg=1.0,
+        )
+        assert solved, f"frame {k}: not identified"
+        assert set(int(i) for i in solved.matched_catalog_ids) <= set(
+            int(i) for i in frame.stars.ids
+        )
+        error = _attitude_error_arcsec(
+            solved.rotation_matrix_icrs_to_camera, frame.rotation_icrs_to_camera
+        )
+        errors.append(error)
+    assert max(errors) < 200.0  # measured 30-97 arcsec (0.2-0.7 px); the principal point
+    # left out would add 412 arcsec, a wrong axis or sign degrees
+
+
+def test_tetra3rs_solves_the_truth_to_the_recorded_attitude(solver_db):
     """The recorded attitude is the one tetra3rs gives: identify the true stars of a He frame
     (pixels through an ideal pinhole with the true principal point, so the lens's distortion
     does not enter) and compare its rotation and quaternion with truth's."""
@@ -566,9 +623,6 @@ def test_tetra3rs_solves_the_truth_to_the_recorded_attitude():
     config = _config(HE)
     settings, _ = sky_settings(config)
     sim = SkySimulator(SimWorld(config), settings, bundled_catalog(settings.render_mag))
-    db = tetra3rs.SolverDatabase.generate_from_gaia(
-        max_fov_deg=20, min_fov_deg=14, star_max_magnitude=6.5, epoch_proper_motion_year=2016.0
-    )
     t = sim.truth
     focal_px = t.focal_mm / t.pitch_mm
     cx, cy = t.principal_point_px
@@ -590,7 +644,7 @@ def test_tetra3rs_solves_the_truth_to_the_recorded_attitude():
             image_height=t.height_px,
             crpix=[cx - centre[0], cy - centre[1]],
         )
-        solved = db.solve_from_centroids(
+        solved = solver_db.solve_from_centroids(
             centroids,
             camera_model=model,
             fov_estimate_deg=17,
@@ -601,11 +655,7 @@ def test_tetra3rs_solves_the_truth_to_the_recorded_attitude():
         assert solved, f"frame {k}: tetra3rs did not solve"
         r_truth = SENSOR_TO_CAMERA @ r_sensor
         r_t3 = np.array(solved.rotation_matrix_icrs_to_camera)
-        # tetra3rs's matrix is single precision (1e-7): the angle from the antisymmetric part
-        diff = r_t3 @ r_truth.T
-        assert np.allclose(diff, np.eye(3), atol=1e-5)
-        axis = np.array([diff[2, 1] - diff[1, 2], diff[0, 2] - diff[2, 0], diff[1, 0] - diff[0, 1]])
-        assert np.linalg.norm(axis) / 2 / ARCSEC < 0.5  # measured: 0.03 arcsec
+        assert _attitude_error_arcsec(r_t3, r_truth) < 0.5  # measured: 0.03 arcsec
         q_t3 = np.array(solved.quaternion)
         q_truth = quaternion_from_matrix(r_truth)
         assert min(np.abs(q_t3 - q_truth).max(), np.abs(q_t3 + q_truth).max()) < 1e-5
