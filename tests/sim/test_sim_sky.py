@@ -440,6 +440,36 @@ def test_detector_mount_and_bad_input_are_refused(tmp_path: Path):
     assert result.exit_code == 2 and "no such file" in result.output
 
 
+def test_sky_config_keys_are_checked():
+    base = SMALL.read_text()
+    bad = base.replace(
+        "dark_frames = 2",
+        'dark_frames = 2\ntime_start_utc = "2026-05-01T00:00:00Z"\n'
+        'time_end_utc = "2026-04-01T00:00:00Z"\nmag_limt = 6.0',
+    )
+    with pytest.raises(ConfigError) as caught:
+        load_config_text(bad, str(SMALL), base_dir=SMALL.parent)
+    text = str(caught.value)
+    assert "sim.sky.mag_limt: unknown key" in text
+    bad = base.replace("exposure_ms = 800.0", 'exposure_ms = -1\ntime_end_utc = "2027-01-01"')
+    with pytest.raises(ConfigError) as caught:
+        load_config_text(bad, str(SMALL), base_dir=SMALL.parent)
+    text = str(caught.value)
+    assert "sim.sky.exposure_ms: must be > 0" in text and "sim.sky.time_end_utc" in text
+    ordered = base.replace(
+        "dark_frames = 2",
+        'dark_frames = 2\ntime_start_utc = "2026-05-01T00:00:00Z"\n'
+        'time_end_utc = "2026-04-01T00:00:00Z"',
+    )
+    with pytest.raises(ConfigError, match="is before time_start_utc"):
+        load_config_text(ordered, str(SMALL), base_dir=SMALL.parent)
+    # absent, the section takes its defaults (and a config without it hashes as before it)
+    he = load_config(HE)
+    assert he.sim.sky is None and "[sim.sky]" not in he.to_toml()
+    settings, sky = sky_settings(he)
+    assert (settings.mag_limit, settings.exposure_ms, sky.format) == (6.5, 100.0, "fits")
+
+
 # ---------------------------------------------------------------- files
 
 
