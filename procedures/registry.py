@@ -10,8 +10,10 @@ from procedures.base import Procedure
 from procedures.distortion import Distortion
 from procedures.reference_psf import ReferencePsf
 from procedures.scurve import Scurve
+from procedures.sky import Sky
 
-BUILT_IN: tuple[type[Procedure], ...] = (ReferencePsf, Scurve, Distortion)
+# Sky takes its data from sky frames (`station sky`), not from a bench plan.
+BUILT_IN: tuple[type[Procedure], ...] = (ReferencePsf, Scurve, Distortion, Sky)
 PROCEDURES: dict[str, type[Procedure]] = {cls.name: cls for cls in BUILT_IN}
 
 FULL_RUN_ORDER: dict[str, tuple[str, ...]] = {

@@ -16,6 +16,7 @@ exit status; tracebacks are only for bugs. Commands:
   station import --fits-run FILE --out RUN   a one-file FITS run -> its run dir, re-analysed
   station export RUN --format hdf5|fits-run|frames [--out]   a run -> one file (or frames)
   station report RUN                         write the report of a run
+  station sky FRAMES --calibration RUN --out OUT   the calibration checked on sky frames
   station demo --out DIR                     the main job on both simulated benches
 """
 
@@ -767,6 +768,33 @@ def report(run_dir: Path, procedure_file: str | None) -> None:
     extra = [procedure_class(procedure_file)] if procedure_file else []
     paths = write_report(run_dir, procedures=with_built_in(*extra))
     click.echo(f"report: {getattr(paths, 'html', paths)}")
+
+
+@main.command("sky")
+@click.argument("frames_dir", type=click.Path(path_type=Path))
+@click.option("--calibration", "calibration", required=True, type=click.Path(path_type=Path),
+              help="the distortion run whose calibration.json is checked")  # fmt: skip
+@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path))
+@click.option("--truth", "truth", default=None, type=click.Path(path_type=Path),
+              help="truth.json of simulated frames (scored in the section's `truth`)")  # fmt: skip
+@click.option("--site", default="", help="LAT,LON,H_M of a ground site (deg, deg, m)")
+@click.option("--pressure-hpa", "pressure_hpa", default=0.0, type=float)
+@click.option("--temperature-c", "temperature_c", default=10.0, type=float)
+@click.option("--no-report", "no_report", is_flag=True, help="skip the HTML report")
+def sky(frames_dir, calibration, out_dir, truth, site, pressure_hpa, temperature_c, no_report):
+    """Check a calibration on sky frames: identify, fit attitudes, score three camera models."""
+    from station.app.sky_check import run_sky
+
+    if site and not pressure_hpa > 0:
+        raise ConfigError(["--site needs the weather: --pressure-hpa P --temperature-c T"], "cli")
+    outcome = run_sky(frames_dir, calibration, out_dir, truth=truth, site=site,
+                      pressure_hpa=pressure_hpa, temperature_c=temperature_c,
+                      report=not no_report)  # fmt: skip
+    click.echo(f"sky run {outcome.run_dir}: {outcome.sky_frames} sky frames, "
+               f"{outcome.dark_frames} darks")  # fmt: skip
+    if outcome.analysis_error:
+        click.secho(f"analysis failed: {outcome.analysis_error}", fg="red", err=True)
+        sys.exit(1)
 
 
 @main.command("demo")

@@ -1,0 +1,101 @@
+"""Star detection and windows on one dark-subtracted sky frame (pixels: station convention).
+
+A star is a connected group of pixels whose 3 x 3 box mean stands `threshold_sigma` noise
+sigmas above the background (the frame's median; sigma from the median absolute deviation,
+reduced by 3 for the box). Each star gets one `window_px` window centred on its brightest box
+pixel. Stars whose windows leave the frame or overlap another star's window are left out
+(counted), saturated windows are left out of the fits (counted).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Windows of one frame, brightest first.
+
+    `windows` [n, w, w] ADU (dark subtracted), `col0`/`row0` [n] sensor offsets of window pixel
+    [0, 0], `peak_xy` [n, 2] the brightest box pixel, `flux_adu` [n] the window sum,
+    `saturated` [n] whether the raw window reaches saturation; `edge`, `blended`: stars left
+    out (window off the frame, windows overlapping); `noise_adu`: the frame's pixel noise.
+    """
+
+    windows: np.ndarray
+    col0: np.ndarray
+    row0: np.ndarray
+    peak_xy: np.ndarray
+    flux_adu: np.ndarray
+    saturated: np.ndarray
+    edge: int
+    blended: int
+    noise_adu: float
+
+
+def detect_stars(
+    raw: np.ndarray,
+    dark: np.ndarray,
+    window_px: int,
+    saturation_adu: float,
+    threshold_sigma: float = 5.0,
+    max_stars: int = 200,
+) -> Detections:
+    """Detect stars in `raw` [rows, cols] (ADU) minus `dark` (the median dark, ADU)."""
+    image = raw.astype(np.float32) - dark.astype(np.float32)
+    background = float(np.median(image[::4, ::4]))
+    image -= background
+    sample = image[::4, ::4]
+    noise = 1.4826 * float(np.median(np.abs(sample - np.median(sample)))) + 1e-6
+    box = ndimage.uniform_filter(image, 3, mode="nearest")
+    mask = box > threshold_sigma * noise / 3.0
+    labels, count = ndimage.label(mask)
+    rows, cols = image.shape
+    half = window_px // 2
+    if count == 0:
+        empty = np.zeros((0, window_px, window_px))
+        z = np.zeros(0, dtype=int)
+        return Detections(empty, z, z, np.zeros((0, 2)), np.zeros(0), np.zeros(0, bool), 0, 0, noise)
+    index = np.arange(1, count + 1)
+    peaks = ndimage.maximum_position(box, labels, index)
+    sums = np.asarray(ndimage.sum(image, labels, index), dtype=float)
+    order = np.argsort(-sums)[:max_stars]
+    peak_rc = np.array([peaks[k] for k in order], dtype=int).reshape(-1, 2)
+    inside = (
+        (peak_rc[:, 0] - half >= 0)
+        & (peak_rc[:, 1] - half >= 0)
+        & (peak_rc[:, 0] - half + window_px <= rows)
+        & (peak_rc[:, 1] - half + window_px <= cols)
+    )
+    edge = int((~inside).sum())
+    peak_rc = peak_rc[inside]
+    # windows of two stars overlap: both are left out (a neighbour biases the centroid)
+    if len(peak_rc) > 1:
+        gap = np.abs(peak_rc[:, None, :] - peak_rc[None, :, :]).max(axis=2)
+        np.fill_diagonal(gap, window_px)
+        alone = gap.min(axis=1) >= window_px
+    else:
+        alone = np.ones(len(peak_rc), bool)
+    blended = int((~alone).sum())
+    peak_rc = peak_rc[alone]
+    n = len(peak_rc)
+    windows = np.empty((n, window_px, window_px))
+    saturated = np.zeros(n, bool)
+    for k, (r, c) in enumerate(peak_rc):
+        r0, c0 = r - half, c - half
+        windows[k] = image[r0 : r0 + window_px, c0 : c0 + window_px]
+        saturated[k] = raw[r0 : r0 + window_px, c0 : c0 + window_px].max() >= saturation_adu
+    return Detections(
+        windows,
+        peak_rc[:, 1] - half,
+        peak_rc[:, 0] - half,
+        peak_rc[:, ::-1].astype(float),
+        windows.reshape(n, -1).sum(axis=1),
+        saturated,
+        edge,
+        blended,
+        noise,
+    )
