@@ -67,7 +67,10 @@ class Sky(Procedure):
 
     def plan(self, bench: Any) -> Generator:
         raise ConfigError(
-            ["sky: the sky check has no bench plan; run `station sky FRAMES_DIR --calibration RUN`"],
+            [
+                "sky: the sky check has no bench plan; "
+                "run `station sky FRAMES_DIR --calibration RUN`"
+            ],
             source="procedure sky",
         )
         yield  # pragma: no cover - a generator by shape

@@ -91,21 +91,21 @@ def _median_dark(steps: list, shape: tuple[int, int]) -> tuple[np.ndarray, float
 
 
 def _centroids(cal: Calibration, det, noise) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Centroids [n, 2], their sigmas [n, 2] and a validity mask of the unsaturated windows,
-    each with the calibration's centroider at its field position (grouped by centroider)."""
+    """Centroids [n, 2], their sigmas [n, 2] and a validity mask of every window, each with
+    the calibration's centroider at its field position (grouped by centroider). Saturated
+    windows are centroided too: they help the identification, never the fits."""
     n = len(det.windows)
     xy, sigma = np.full((n, 2), np.nan), np.full((n, 2), np.nan)
     ok = np.zeros(n, bool)
-    use = np.flatnonzero(~det.saturated)
-    if use.size == 0:
+    if n == 0:
         return xy, sigma, ok
     groups: dict[int, tuple[Any, list[int]]] = {}
-    for k, centroider in zip(use, cal.centroider_for(det.peak_xy[use]), strict=True):
-        groups.setdefault(id(centroider), (centroider, []))[1].append(int(k))
+    for k, centroider in enumerate(cal.centroider_for(det.peak_xy)):
+        groups.setdefault(id(centroider), (centroider, []))[1].append(k)
     for centroider, members in groups.values():
         centroider.noise = noise
         result = centroider(det.windows[members], det.col0[members], det.row0[members])
-        good = np.asarray(result.ok, bool)
+        good = np.ones(len(members), bool) if result.ok is None else np.asarray(result.ok, bool)
         xy[members] = np.column_stack([result.x_px, result.y_px])
         sigma[members] = np.column_stack([result.sigma_x_px, result.sigma_y_px])
         ok[members] = good & np.isfinite(xy[members]).all(axis=1)
@@ -228,30 +228,32 @@ def _frame_stars(proc, cal, step, index, dark, noise, db, cat, site, held_out) -
     figures.saturated = int(det.saturated.sum())
     figures.left_out_edge, figures.left_out_blended = det.edge, det.blended
     xy, sigma, ok = _centroids(cal, det, noise)
-    figures.centroided = int(ok.sum())
-    stars = FrameStars(figures, xy[ok], sigma[ok], np.zeros(0, np.int64), np.zeros(0),
+    usable = ok & ~det.saturated
+    figures.centroided = int(usable.sum())
+    stars = FrameStars(figures, xy[usable], sigma[usable], np.zeros(0, np.int64), np.zeros(0),
                        np.zeros((0, 3)), np.zeros((0, 3)))  # fmt: skip
-    if ok.sum() < MIN_STARS:
-        figures.reason = f"{int(ok.sum())} usable stars (< {MIN_STARS})"
+    if usable.sum() < MIN_STARS:
+        figures.reason = f"{int(usable.sum())} usable stars (< {MIN_STARS})"
         return stars
     import tetra3rs
 
-    centred = xy[ok] - _centre(cal)
-    flux = det.flux_adu[ok]
+    rows = np.flatnonzero(ok)  # every centroid (saturated ones too) goes to the solver
     stars.centroids = [
         tetra3rs.Centroid(float(x), float(y), brightness=float(b))
-        for (x, y), b in zip(centred, flux, strict=True)
+        for (x, y), b in zip(xy[rows] - _centre(cal), det.flux_adu[rows], strict=True)
     ]
     solve = _solve(db, stars.centroids, tetra3_camera(cal.export))
     if not solve:
         figures.reason = f"tetra3rs could not identify the frame ({solve.status})"
         return stars
-    matched = np.asarray(solve.matched_centroids, dtype=int)
-    ids = np.asarray(solve.matched_catalog_ids, dtype=np.int64)
+    matched_rows = rows[np.asarray(solve.matched_centroids, dtype=int)]
+    ids_all = np.asarray(solve.matched_catalog_ids, dtype=np.int64)
     figures.solver_rmse_arcsec = float(solve.rmse_arcsec)
     figures.solver_matches = int(solve.num_matches)
-    if len(matched) < MIN_STARS:
-        figures.reason = f"{len(matched)} identified stars (< {MIN_STARS})"
+    keep = ~det.saturated[matched_rows]
+    matched_rows, ids = matched_rows[keep], ids_all[keep]
+    if len(matched_rows) < MIN_STARS:
+        figures.reason = f"{len(matched_rows)} identified unsaturated stars (< {MIN_STARS})"
         return stars
     if not held_out:
         pinhole = pinhole_camera(
@@ -264,11 +266,11 @@ def _frame_stars(proc, cal, step, index, dark, noise, db, cat, site, held_out) -
     icrs = cat.directions(ids, epoch)
     aberration = bool(meta.get("aberration", True))
     stars.aberration = aberration
-    stars.xy_px, stars.sigma_px = stars.xy_px[matched], stars.sigma_px[matched]
+    stars.xy_px, stars.sigma_px = xy[matched_rows], sigma[matched_rows]
     stars.ids, stars.mag = ids, cat.mag[cat.index_of(ids)]
     stars.icrs = icrs
     stars.reference = apparent_directions(icrs, figures.time_utc, aberration, site)
-    figures.identified = len(matched)
+    figures.identified = len(matched_rows)
     figures.status = "scored"
     return stars
 
@@ -373,7 +375,15 @@ def _truth_figures(cal, frames: list[FrameStars], truth: dict[str, Any]) -> dict
         entry = _truth_frame(truth, f.figures)
         if entry is None or f.figures.status != "scored":
             continue
-        rotation = np.asarray(entry["rotation_matrix"], float)
+        # the true attitude in each line's frame: the map's (sensor or platform); classic and
+        # self-calibrated directions are in the sensor convention
+        sensor = np.asarray(entry["rotation_icrs_to_sensor"], float)
+        platform = np.asarray(entry.get("rotation_icrs_to_platform", sensor), float)
+        true_rotation = {
+            "calibrated": platform if cal.map_frame == "platform" else sensor,
+            "classic": sensor,
+            "self_calibrated": sensor,
+        }
         stars = entry.get("stars", [])
         true_xy = np.array([[s["x_px"], s["y_px"]] for s in stars], float).reshape(-1, 2)
         if len(true_xy):
@@ -387,6 +397,7 @@ def _truth_figures(cal, frames: list[FrameStars], truth: dict[str, Any]) -> dict
                 floor.append(ang * ARCSEC_PER_RAD)
         row: dict[str, Any] = {}
         for line, fig in f.lines.items():
+            rotation = true_rotation[line]
             predicted = f.icrs @ rotation.T
             body = f.lines_directions[line]
             ang = np.arctan2(
@@ -588,7 +599,9 @@ def _save_stars(run: Run, frames: list[FrameStars]) -> None:
     def line_residual(line: str) -> np.ndarray:
         return cat(
             [
-                f.lines[line]["residual_arcsec"] if line in f.lines else np.full((len(f.xy_px), 2), np.nan)
+                f.lines[line]["residual_arcsec"]
+                if line in f.lines
+                else np.full((len(f.xy_px), 2), np.nan)
                 for f in rows
             ]
         )

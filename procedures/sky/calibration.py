@@ -15,6 +15,7 @@ from scipy.interpolate import RectBivariateSpline
 from procedures.centroiding import bench_optics
 from station.analysis import geometry
 from station.analysis.centroid import NoiseModel
+from station.analysis.centroiders import ALGORITHMS
 from station.analysis.field_epsf import FieldCentroiders, field_h_of_pixels
 from station.analysis.tetra3_export import ARCSEC_PER_RAD, Tetra3Export, fit_tetra3_model
 from station.config import BenchConfig, load_config_text
@@ -171,14 +172,21 @@ def load_calibration(path: str | Path) -> Calibration:
         with np.load(run_dir / MAP_FILE, allow_pickle=False) as npz:
             grid = {k: np.asarray(npz[k]) for k in ("x_px", "y_px", "directions")}
     except (OSError, ValueError, KeyError) as exc:
-        raise RunFileError(f"{cal_file} or {MAP_FILE} unreadable ({exc}); re-analyse the run") from exc
+        raise RunFileError(
+            f"{cal_file} or {MAP_FILE} unreadable ({exc}); re-analyse the run"
+        ) from exc
     section = run.read_results().get("distortion") or {}
     if "error" in section or not section:
         raise RunFileError(f"{run_dir}: its distortion analysis failed; re-run `station analyze`")
     config = load_config_text(run.config_text(), f"{run_dir}/config.toml")
     proc = Distortion.from_param_values(run.params)
-    reference_steps = (s for s in run.steps() if s.meta.get("role") in ("locate", "dark", "grid"))
-    references = _references(proc, list(reference_steps), config)
+    if ALGORITHMS[proc.algorithm].needs_reference:
+        roles = ("locate", "dark", "grid")
+        references = _references(
+            proc, [s for s in run.steps() if s.meta.get("role") in roles], config
+        )
+    else:  # the algorithm needs no reference ePSF (its centroider is the same over the field)
+        references = [(np.zeros(2), None)]
     noise = section.get("noise_model") or {}
     gain = float(noise.get("gain_e_per_adu") or 1.0)
     read = float(noise.get("read_noise_adu") or 1.0)
@@ -236,7 +244,9 @@ def pinhole_camera(focal_px: float, width_px: int, height_px: int):
     """A tetra3rs pinhole at the array centre."""
     import tetra3rs
 
-    return tetra3rs.CameraModel(focal_length_px=focal_px, image_width=width_px, image_height=height_px)
+    return tetra3rs.CameraModel(
+        focal_length_px=focal_px, image_width=width_px, image_height=height_px
+    )
 
 
 def tanplane_directions(camera, centred_xy: np.ndarray) -> np.ndarray:

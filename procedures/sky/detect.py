@@ -19,8 +19,10 @@ from scipy import ndimage
 class Detections:
     """Windows of one frame, brightest first.
 
-    `windows` [n, w, w] ADU (dark subtracted), `col0`/`row0` [n] sensor offsets of window pixel
-    [0, 0], `peak_xy` [n, 2] the brightest box pixel, `flux_adu` [n] the window sum,
+    `windows` [n, w, w] ADU (dark subtracted; the sky background is kept, so that the noise
+    model sees its photon noise and the centroider fits it), `col0`/`row0` [n] sensor offsets
+    of window pixel [0, 0], `peak_xy` [n, 2] the brightest box pixel, `flux_adu` [n] the
+    window sum above the background,
     `saturated` [n] whether the raw window reaches saturation; `edge`, `blended`: stars left
     out (window off the frame, windows overlapping); `noise_adu`: the frame's pixel noise.
     """
@@ -42,12 +44,12 @@ def detect_stars(
     window_px: int,
     saturation_adu: float,
     threshold_sigma: float = 5.0,
-    max_stars: int = 200,
+    max_stars: int = 400,
 ) -> Detections:
     """Detect stars in `raw` [rows, cols] (ADU) minus `dark` (the median dark, ADU)."""
-    image = raw.astype(np.float32) - dark.astype(np.float32)
-    background = float(np.median(image[::4, ::4]))
-    image -= background
+    dark_free = raw.astype(np.float32) - dark.astype(np.float32)
+    background = float(np.median(dark_free[::4, ::4]))
+    image = dark_free - background
     sample = image[::4, ::4]
     noise = 1.4826 * float(np.median(np.abs(sample - np.median(sample)))) + 1e-6
     box = ndimage.uniform_filter(image, 3, mode="nearest")
@@ -58,7 +60,9 @@ def detect_stars(
     if count == 0:
         empty = np.zeros((0, window_px, window_px))
         z = np.zeros(0, dtype=int)
-        return Detections(empty, z, z, np.zeros((0, 2)), np.zeros(0), np.zeros(0, bool), 0, 0, noise)
+        return Detections(
+            empty, z, z, np.zeros((0, 2)), np.zeros(0), np.zeros(0, bool), 0, 0, noise
+        )
     index = np.arange(1, count + 1)
     peaks = ndimage.maximum_position(box, labels, index)
     sums = np.asarray(ndimage.sum(image, labels, index), dtype=float)
@@ -86,14 +90,14 @@ def detect_stars(
     saturated = np.zeros(n, bool)
     for k, (r, c) in enumerate(peak_rc):
         r0, c0 = r - half, c - half
-        windows[k] = image[r0 : r0 + window_px, c0 : c0 + window_px]
+        windows[k] = dark_free[r0 : r0 + window_px, c0 : c0 + window_px]
         saturated[k] = raw[r0 : r0 + window_px, c0 : c0 + window_px].max() >= saturation_adu
     return Detections(
         windows,
         peak_rc[:, 1] - half,
         peak_rc[:, 0] - half,
         peak_rc[:, ::-1].astype(float),
-        windows.reshape(n, -1).sum(axis=1),
+        windows.reshape(n, -1).sum(axis=1) - background * window_px**2,
         saturated,
         edge,
         blended,

@@ -93,7 +93,10 @@ def _summary_table(raw: dict[str, Any]) -> Table:
         ["saturated stars (left out of the fits)", raw.get("saturated_stars")],
         ["attitude sigma, cross-boresight per axis [arcsec]", sigma.get("cross_boresight_arcsec")],
         ["attitude sigma, roll [arcsec]", sigma.get("roll_arcsec")],
-        ["stated direction sigma, median / max [arcsec]", [stated.get("median"), stated.get("max")]],
+        [
+            "stated direction sigma, median / max [arcsec]",
+            [stated.get("median"), stated.get("max")],
+        ],
         ["combined sigma (centroid + map), median [arcsec]", stated.get("combined_median")],
         ["coverage within 1 sigma", raw.get("coverage_within_1_sigma")],
         ["self-calibration model", self_cal.get("model") or self_cal.get("unavailable")],

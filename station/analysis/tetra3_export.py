@@ -170,7 +170,10 @@ def fit_tetra3_model(
     if region_px is not None:
         (x0, x1), (y0, y1) = region_px["x"], region_px["y"]
         inside = (
-            (pixels[:, 0] >= x0) & (pixels[:, 0] <= x1) & (pixels[:, 1] >= y0) & (pixels[:, 1] <= y1)
+            (pixels[:, 0] >= x0)
+            & (pixels[:, 0] <= x1)
+            & (pixels[:, 1] >= y0)
+            & (pixels[:, 1] <= y1)
         )
         pixels, d = pixels[inside], d[inside]
     if len(pixels) < 20:
@@ -186,7 +189,9 @@ def fit_tetra3_model(
 
     design = _poly_design(ideal, scale, POLYNOMIAL_ORDER)
     fwd = _lstsq_scaled(design, (distorted - ideal) / scale)
-    inv = _lstsq_scaled(_poly_design(distorted, scale, POLYNOMIAL_ORDER), (ideal - distorted) / scale)
+    inv = _lstsq_scaled(
+        _poly_design(distorted, scale, POLYNOMIAL_ORDER), (ideal - distorted) / scale
+    )
     polynomial = {
         "model": "polynomial",
         "order": POLYNOMIAL_ORDER,

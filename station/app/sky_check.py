@@ -78,7 +78,9 @@ def read_frames_csv(frames_dir: Path) -> list[SkyFrame]:
     """The rows of ``frames_dir/frames.csv``; `RunFileError` naming the file and line."""
     path = frames_dir / FRAMES_CSV
     if not path.is_file():
-        raise RunFileError(f"{path} not found: a sky folder needs frames.csv ({', '.join(REQUIRED)})")
+        raise RunFileError(
+            f"{path} not found: a sky folder needs frames.csv ({', '.join(REQUIRED)})"
+        )
     try:
         with path.open(newline="", encoding="utf-8") as stream:
             reader = csv.DictReader(stream)
@@ -106,7 +108,9 @@ def _row(path: Path, frames_dir: Path, line: int, row: dict[str, Any]) -> SkyFra
     try:
         exposure = float(cell("exposure_ms"))
     except ValueError:
-        raise RunFileError(f"{where}: exposure_ms {cell('exposure_ms')!r} is not a number") from None
+        raise RunFileError(
+            f"{where}: exposure_ms {cell('exposure_ms')!r} is not a number"
+        ) from None
     time_utc = cell("time_utc")
     if role == "sky":
         from astropy.time import Time
@@ -153,8 +157,11 @@ def _record(index: int, label: str, frames: np.ndarray, rows: list[SkyFrame], me
         t_start_s=math.nan,
         t_end_s=math.nan,
         request={**request, "imported": True},
-        camera_meta={"source": "sky frames", "files": [r.file for r in rows],
-                     "lines": [r.line for r in rows]},  # fmt: skip
+        camera_meta={
+            "source": "sky frames",
+            "files": [r.file for r in rows],
+            "lines": [r.line for r in rows],
+        },  # fmt: skip
     ).normalised()
 
 

@@ -39,7 +39,9 @@ from station.config import BenchConfig, SimSky
 from station.errors import ConfigError
 from station.files import atomic_write_text, dumps, fsync_dir
 
-CSV_COLUMNS = ("file", "role", "time_utc", "exposure_ms")
+# `aberration` (true/false, sky rows): whether the stars were rendered at apparent places; real
+# frames have no such column and `station sky` always corrects their aberration (issue 21, B.4)
+CSV_COLUMNS = ("file", "role", "time_utc", "exposure_ms", "aberration")
 CONVENTIONS = {
     "pixels": "pixel (col=i, row=j) has its centre at x = i, y = j; arrays [row, col]",
     "quaternion": "[w, x, y, z], scalar first, w >= 0, of the rotation matrix beside it "
@@ -161,8 +163,9 @@ def write_sky_frames(
         frames: Iterable[SkyFrame] = simulator.sky_frames(int(n_images))
         for frame in frames:
             name = f"sky/{frame.number:06d}{suffix}"
-            _write_frame(out / name, frame)
-            writer.writerow([name, "sky", iso_utc(frame.time_utc), f"{frame.exposure_ms:g}"])
+            _write_frame(out / name, frame, settings.aberration)
+            writer.writerow([name, "sky", iso_utc(frame.time_utc), f"{frame.exposure_ms:g}",
+                             str(settings.aberration).lower()])  # fmt: skip
             handle.flush()
             record = _frame_truth(frame, name, settings.mag_limit)
             counts.append(record["stars_within_limit"])
@@ -174,7 +177,7 @@ def write_sky_frames(
         for frame in simulator.dark_frames(sky.dark_frames):
             name = f"dark/{frame.number:06d}{suffix}"
             _write_frame(out / name, frame)
-            writer.writerow([name, "dark", iso_utc(frame.time_utc), f"{frame.exposure_ms:g}"])
+            writer.writerow([name, "dark", iso_utc(frame.time_utc), f"{frame.exposure_ms:g}", ""])
             handle.flush()
             if on_frame is not None:
                 on_frame(frame, name)
@@ -243,7 +246,7 @@ def _fits_time(time_utc: datetime) -> str:
     return iso_utc(time_utc)[:-1]
 
 
-def _write_frame(path: Path, frame: SkyFrame) -> None:
+def _write_frame(path: Path, frame: SkyFrame, aberration: bool | None = None) -> None:
     """One frame to `path` (.fits: RICE_1 tile-compressed; .npy), via a temp file + rename."""
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     if path.suffix == ".npy":
@@ -261,6 +264,8 @@ def _write_frame(path: Path, frame: SkyFrame) -> None:
         header["IMAGETYP"] = ("LIGHT" if frame.role == "sky" else "DARK", "frame role")
         header["BUNIT"] = ("ADU", "")
         header["ORIGIN"] = ("station sim sky", "simulated frame")
+        if aberration is not None:
+            header["ABERRAT"] = (aberration, "stars rendered at apparent places (aberration)")
         hdu = fits.CompImageHDU(data=frame.image, header=header, compression_type="RICE_1")
         fits.HDUList([fits.PrimaryHDU(), hdu]).writeto(tmp)
     os.replace(tmp, path)
