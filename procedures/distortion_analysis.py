@@ -50,6 +50,7 @@ from station.analysis.metrics import (
 )
 from station.analysis.noise import estimate_noise_model
 from station.analysis.principal_point import circle_method_bias_px, rotation_method
+from station.analysis.tetra3_export import fit_tetra3_model
 from station.analysis.windows import cut_windows
 from station.config import load_config_text
 from station.errors import AnalysisError, StationError
@@ -505,6 +506,20 @@ def _rotation_section(rotation, fit, pitch_um: float, circle_bias_px) -> dict[st
     }
 
 
+def _tetra3rs_export(fit, region_px) -> dict[str, Any]:
+    """The map as a tetra3rs CameraModel (`station.analysis.tetra3_export`, docs/results.md),
+    fitted to the sensor-frame direction grid over the validity region."""
+    grid = _direction_grid(fit, "sensor", DIRECTION_GRID_N)
+    try:
+        return fit_tetra3_model(
+            grid["x_px"], grid["y_px"], grid["directions"], focal_px=fit.focal_mm / fit.pitch_mm,
+            principal_point_px=fit.principal_point_px, width_px=fit.width_px,
+            height_px=fit.height_px, region_px=region_px,
+        ).to_dict()  # fmt: skip
+    except StationError as error:
+        return {"unavailable": str(error)}
+
+
 def _write_calibration(run: Run, config, fit, section: dict[str, Any]) -> None:
     """calibration.json: the product a sensor team loads (docs/results.md), in this order: the
     pixel -> direction map (identified), then the parameter split with its identifiability."""
@@ -552,5 +567,6 @@ def _write_calibration(run: Run, config, fit, section: dict[str, Any]) -> None:
         }
     except StationError as error:
         calibration["opencv"] = {"unavailable": str(error)}
+    calibration["tetra3rs"] = _tetra3rs_export(fit, section["validity_region_px"])
     text = json.dumps(calibration, indent=2, default=to_jsonable)  # in order: the map leads
     atomic_write_text(run.path / "calibration.json", text)
