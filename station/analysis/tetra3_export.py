@@ -216,7 +216,9 @@ def fit_tetra3_model(
     fit = {
         "nodes": len(pixels),
         "polynomial_forward": stats(poly_fwd),
-        "polynomial_inverse_arcsec_rms": float(
+        # the AP/BP terms alone; tetra3rs's pixel -> tangent plane refines them by iteration
+        # and equals the forward model's exact inverse
+        "polynomial_inverse_terms_arcsec_rms": float(
             np.sqrt(np.mean(np.sum(poly_inv**2, axis=1))) / focal_px * ARCSEC_PER_RAD
         ),
         "radial_forward": stats(rad_fwd),

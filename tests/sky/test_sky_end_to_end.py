@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from drivers.camera_files import load_frame
+from station.analysis.metrics import rotation_angle_rad
 from station.app.sky_check import run_sky
 
 
@@ -124,5 +125,5 @@ def test_exported_camera_model_solves_sky_frames_in_tetra3rs(sky_calibration, sk
         assert solve.rmse_arcsec < 30.0
         true = np.asarray(frame["rotation_matrix"])  # ICRS -> camera (tetra3rs frame)
         delta = np.asarray(solve.rotation_matrix_icrs_to_camera) @ true.T
-        angle_deg = np.degrees(np.arccos(np.clip((np.trace(delta) - 1) / 2, -1, 1)))
+        angle_deg = np.degrees(rotation_angle_rad(delta))
         assert angle_deg < 0.5  # the fitted split's sensor frame, not the true one
