@@ -46,7 +46,6 @@ def step_times(cal_dir: Path, frames_dir: Path, limit: int) -> dict[str, list[fl
     db, _, _ = solver_database(round(fov * 1.1, 2), round(fov * 0.9, 2), 6.5)
     cat = read_catalog(7.0)
     camera = tetra3_camera(cal.export)
-    noise = cal.noise_model(None)
     saturation = 2**cal.config.sensor.bit_depth - 1
     times: dict[str, list[float]] = {k: [] for k in ("read", "detect", "centroid", "identify",
                                                      "attitude")}  # fmt: skip
@@ -56,7 +55,7 @@ def step_times(cal_dir: Path, frames_dir: Path, limit: int) -> dict[str, list[fl
         t1 = time.perf_counter()
         det = detect_stars(raw, dark, cal.window_px, saturation)
         t2 = time.perf_counter()
-        xy, _, ok = _centroids(cal, det, noise)
+        xy, _, ok = _centroids(cal, det)
         t3 = time.perf_counter()
         rows_ok = np.flatnonzero(ok)
         centred, flux = xy[rows_ok] - _centre(cal), det.flux_adu[rows_ok]

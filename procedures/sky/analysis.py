@@ -90,7 +90,7 @@ def _median_dark(steps: list, shape: tuple[int, int]) -> tuple[np.ndarray, float
     return median, read, len(frames)
 
 
-def _centroids(cal: Calibration, det, noise) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _centroids(cal: Calibration, det) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Centroids [n, 2], their sigmas [n, 2] and a validity mask of every window, each with
     the calibration's centroider at its field position (grouped by centroider). Saturated
     windows are centroided too: they help the identification, never the fits."""
@@ -103,7 +103,6 @@ def _centroids(cal: Calibration, det, noise) -> tuple[np.ndarray, np.ndarray, np
     for k, centroider in enumerate(cal.centroider_for(det.peak_xy)):
         groups.setdefault(id(centroider), (centroider, []))[1].append(k)
     for centroider, members in groups.values():
-        centroider.noise = noise
         result = centroider(det.windows[members], det.col0[members], det.row0[members])
         good = np.ones(len(members), bool) if result.ok is None else np.asarray(result.ok, bool)
         xy[members] = np.column_stack([result.x_px, result.y_px])
@@ -217,7 +216,7 @@ def _classic_directions(cal: Calibration, xy: np.ndarray) -> np.ndarray:
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def _frame_stars(proc, cal, step, index, dark, noise, db, cat, site, held_out) -> FrameStars:
+def _frame_stars(proc, cal, step, index, dark, db, cat, site, held_out) -> FrameStars:
     meta = step.meta
     figures = FrameFigures(index, meta.get("file", ""), meta.get("time_utc", ""), "skipped")
     figures.held_out = held_out
@@ -227,7 +226,7 @@ def _frame_stars(proc, cal, step, index, dark, noise, db, cat, site, held_out) -
     figures.detected = len(det.windows) + det.edge + det.blended
     figures.saturated = int(det.saturated.sum())
     figures.left_out_edge, figures.left_out_blended = det.edge, det.blended
-    xy, sigma, ok = _centroids(cal, det, noise)
+    xy, sigma, ok = _centroids(cal, det)
     usable = ok & ~det.saturated
     figures.centroided = int(usable.sum())
     stars = FrameStars(figures, xy[usable], sigma[usable], np.zeros(0, np.int64), np.zeros(0),
@@ -447,12 +446,17 @@ def _rotation_vector(rotation: np.ndarray) -> np.ndarray:
 
 def analyze_sky(proc, run: Run) -> dict[str, Any]:
     """The section ``sky`` of a sky run (see the module docstring)."""
-    cal = load_calibration(proc.calibration)
     steps_dark = [s for s in run.steps() if s.meta.get("role") == "dark"]
+    first_sky = next((s for s in run.steps() if s.meta.get("role") == "sky"), None)
+    if first_sky is None:
+        raise AnalysisError(f"{run.path}: the run holds no sky frame")
+    dark, read_noise, n_darks = _median_dark(steps_dark, first_sky.frames.shape[1:])
+    del steps_dark, first_sky
+    cal = load_calibration(proc.calibration, read_noise)
     shape = (cal.height_px, cal.width_px)
-    dark, read_noise, n_darks = _median_dark(steps_dark, shape)
-    del steps_dark
-    noise = cal.noise_model(read_noise)
+    if dark.shape != shape:
+        raise AnalysisError(f"{run.path}: frames of {dark.shape[::-1]} px, sensor {shape[::-1]}")
+    noise = cal.noise_model()
     fov_deg = math.degrees(2 * math.atan(cal.width_px / 2.0 / cal.export.focal_length_px))
     db, db_path, built = catalog_mod.solver_database(
         max_fov_deg=round(fov_deg * 1.1, 2),
@@ -471,7 +475,7 @@ def analyze_sky(proc, run: Run) -> dict[str, Any]:
         if step.frames.shape[1:] != shape:
             raise AnalysisError(f"{step.meta.get('file')}: frame size differs from the sensor")
         frames.append(
-            _frame_stars(proc, cal, step, sky_index, dark, noise, db, cat, site, sky_index % 2 == 1)
+            _frame_stars(proc, cal, step, sky_index, dark, db, cat, site, sky_index % 2 == 1)
         )
         sky_index += 1
     self_camera, self_info = _self_calibration(db, frames, cal)

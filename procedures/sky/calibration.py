@@ -104,11 +104,9 @@ class Calibration:
         h = field_h_of_pixels(np.atleast_2d(pixels), self.width_px, self.height_px)
         return [self.centroiders(hk) for hk in h]
 
-    def noise_model(self, read_noise_adu: float | None) -> NoiseModel:
-        """Pixel noise of dark-subtracted windows: read noise of the sky darks where known,
-        gain from the calibration (single sky frames have no photon transfer), bias 0."""
-        read = self.read_noise_adu if read_noise_adu is None else read_noise_adu
-        return NoiseModel(read_noise_adu=read, gain_e_per_adu=self.gain_e_per_adu, bias_adu=0.0)
+    def noise_model(self) -> NoiseModel:
+        """Pixel noise of the dark-subtracted windows the centroiders were built with."""
+        return NoiseModel(self.read_noise_adu, self.gain_e_per_adu, 0.0)
 
 
 def _budget_u(data: dict[str, Any], name: str) -> float:
@@ -153,9 +151,11 @@ def export_tetra3(data: dict[str, Any], grid: dict[str, np.ndarray], config) -> 
     )
 
 
-def load_calibration(path: str | Path) -> Calibration:
+def load_calibration(path: str | Path, read_noise_adu: float | None = None) -> Calibration:
     """Read a distortion run for the sky check; `RunFileError` naming the file if it has no
-    calibration.json or direction map."""
+    calibration.json or direction map. The centroiders' pixel noise is that of dark-subtracted
+    sky windows: `read_noise_adu` (the sky darks' temporal scatter; None: the calibration's),
+    the calibration's gain (single sky frames have no photon transfer), bias 0."""
     from procedures.distortion import Distortion
     from procedures.distortion_analysis import _references
 
@@ -189,7 +189,7 @@ def load_calibration(path: str | Path) -> Calibration:
         references = [(np.zeros(2), None)]
     noise = section.get("noise_model") or {}
     gain = float(noise.get("gain_e_per_adu") or 1.0)
-    read = float(noise.get("read_noise_adu") or 1.0)
+    read = float(noise.get("read_noise_adu") or 1.0) if read_noise_adu is None else read_noise_adu
     mode = getattr(proc, "reference_field_mode", "interpolate")
     centroiders = FieldCentroiders(
         proc.algorithm, bench_optics(config), references, NoiseModel(read, gain, 0.0), mode
