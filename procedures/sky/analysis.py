@@ -82,7 +82,9 @@ def _median_dark(steps: list, shape: tuple[int, int]) -> tuple[np.ndarray, float
     if not steps:
         return np.zeros(shape, np.float32), None, 0
     frames = np.concatenate([s.frames for s in steps])
-    median = np.median(frames, axis=0).astype(np.float32)
+    median = np.empty(frames.shape[1:], np.float32)
+    for r in range(0, frames.shape[1], 128):  # in row blocks: no float copy of the whole stack
+        median[r : r + 128] = np.median(frames[:, r : r + 128], axis=0)
     read = None
     if len(frames) >= 2:
         sample = frames[:, ::4, ::4].astype(np.float32)

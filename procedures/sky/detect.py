@@ -47,15 +47,16 @@ def detect_stars(
     max_stars: int = 400,
 ) -> Detections:
     """Detect stars in `raw` [rows, cols] (ADU) minus `dark` (the median dark, ADU)."""
-    dark_free = raw.astype(np.float32) - dark.astype(np.float32)
-    background = float(np.median(dark_free[::4, ::4]))
-    image = dark_free - background
-    sample = image[::4, ::4]
-    noise = 1.4826 * float(np.median(np.abs(sample - np.median(sample)))) + 1e-6
-    box = ndimage.uniform_filter(image, 3, mode="nearest")
+    dark_free = raw.astype(np.float32)
+    dark_free -= dark
+    sample = dark_free[::4, ::4]
+    background = float(np.median(sample))
+    noise = 1.4826 * float(np.median(np.abs(sample - background))) + 1e-6
+    box = ndimage.uniform_filter(dark_free, 3, mode="nearest")
+    box -= background
     mask = box > threshold_sigma * noise / 3.0
     labels, count = ndimage.label(mask)
-    rows, cols = image.shape
+    rows, cols = dark_free.shape
     half = window_px // 2
     if count == 0:
         empty = np.zeros((0, window_px, window_px))
@@ -63,11 +64,19 @@ def detect_stars(
         return Detections(
             empty, z, z, np.zeros((0, 2)), np.zeros(0), np.zeros(0, bool), 0, 0, noise
         )
-    index = np.arange(1, count + 1)
-    peaks = ndimage.maximum_position(box, labels, index)
-    sums = np.asarray(ndimage.sum(image, labels, index), dtype=float)
+    # blob sums over the mask's pixels only (memory: a few full-frame arrays, not per label)
+    members = labels[mask]
+    sums = np.bincount(members, weights=box[mask], minlength=count + 1)[1:]
+    del members
     order = np.argsort(-sums)[:max_stars]
-    peak_rc = np.array([peaks[k] for k in order], dtype=int).reshape(-1, 2)
+    slices = ndimage.find_objects(labels)
+    peak_rc = np.empty((len(order), 2), dtype=int)
+    for n, k in enumerate(order):
+        sl = slices[k]
+        blob = np.where(labels[sl] == k + 1, box[sl], -np.inf)
+        r, c = np.unravel_index(int(np.argmax(blob)), blob.shape)
+        peak_rc[n] = (sl[0].start + r, sl[1].start + c)
+    del labels, mask, box
     inside = (
         (peak_rc[:, 0] - half >= 0)
         & (peak_rc[:, 1] - half >= 0)
