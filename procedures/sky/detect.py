@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from scipy import ndimage
 
@@ -52,7 +53,7 @@ def detect_stars(
     sample = dark_free[::4, ::4]
     background = float(np.median(sample))
     noise = 1.4826 * float(np.median(np.abs(sample - background))) + 1e-6
-    box = ndimage.uniform_filter(dark_free, 3, mode="nearest")
+    box = cv2.blur(dark_free, (3, 3), borderType=cv2.BORDER_REPLICATE)  # 3 x 3 box mean
     box -= background
     mask = box > threshold_sigma * noise / 3.0
     labels, count = ndimage.label(mask)
