@@ -45,12 +45,14 @@ def apparent_directions(
     if not aberration:
         return np.asarray(icrs, float)
     import astropy.units as u
-    from astropy.coordinates import GCRS, ICRS, AltAz, CartesianRepresentation, EarthLocation
+    from astropy.coordinates import GCRS, ICRS, AltAz, EarthLocation
     from astropy.time import Time
 
     t = Time(time_utc, scale="utc")
-    rep = CartesianRepresentation(*np.asarray(icrs, float).T, unit=u.one)
-    coords = ICRS(rep.represent_as("unitspherical"))
+    v = np.asarray(icrs, float)
+    ra = np.degrees(np.arctan2(v[:, 1], v[:, 0])) % 360.0
+    dec = np.degrees(np.arcsin(np.clip(v[:, 2] / np.linalg.norm(v, axis=1), -1.0, 1.0)))
+    coords = ICRS(ra=ra * u.deg, dec=dec * u.deg)
     if site is None:
         out = coords.transform_to(GCRS(obstime=t))
     else:
@@ -64,7 +66,7 @@ def apparent_directions(
             obswl=0.6 * u.um,
         )
         out = coords.transform_to(frame)
-    xyz = out.represent_as("unitspherical").to_cartesian().xyz.value.T
+    xyz = np.asarray(out.cartesian.xyz.value, float).T
     return xyz / np.linalg.norm(xyz, axis=1, keepdims=True)
 
 
