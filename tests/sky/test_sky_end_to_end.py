@@ -127,3 +127,37 @@ def test_exported_camera_model_solves_sky_frames_in_tetra3rs(sky_calibration, sk
         delta = np.asarray(solve.rotation_matrix_icrs_to_camera) @ true.T
         angle_deg = np.degrees(rotation_angle_rad(delta))
         assert angle_deg < 0.5  # the fitted split's sensor frame, not the true one
+
+
+@pytest.mark.timeout(240)
+def test_aberrated_frames_are_corrected_as_real_frames(sky_calibration, db_cache, tmp_path):
+    """Frames rendered at apparent places (`[sim.sky] aberration = true`): corrected (as every
+    real frame is), the calibrated residual stays at the floor; read as catalog places (the
+    marker flipped), the differential aberration across the field adds to it."""
+    from station.app.sky_frames import write_sky_frames
+    from station.config import load_config_text
+
+    config_file = Path(__file__).resolve().parents[2] / "configs" / "sim-sky-small.toml"
+    text = config_file.read_text().replace("[sim.sky]\n", "[sim.sky]\naberration = true\n", 1)
+    frames = tmp_path / "aberrated"
+    write_sky_frames(load_config_text(text, "sim-sky-small-aberrated.toml"), 4, frames)
+    corrected = run_sky(frames, sky_calibration, tmp_path / "corrected", report=False,
+                        truth=frames / "truth.json", cache_dir=db_cache)  # fmt: skip
+    flipped = tmp_path / "flipped"
+    shutil.copytree(frames, flipped)
+    csv_path = flipped / "frames.csv"
+    csv_path.write_text(csv_path.read_text().replace(",true\n", ",false\n"))
+    for fits_file in (flipped / "sky").glob("*.fits"):
+        from astropy.io import fits
+
+        with fits.open(fits_file, mode="update") as hdus:
+            hdus[1].header["ABERRAT"] = False
+    uncorrected = run_sky(flipped, sky_calibration, tmp_path / "uncorrected", report=False,
+                          cache_dir=db_cache)  # fmt: skip
+    good = json.loads((corrected.run_dir / "results.json").read_text())["sky"]
+    bad = json.loads((uncorrected.run_dir / "results.json").read_text())["sky"]
+    assert good["places"]["aberration"].startswith("corrected")
+    assert bad["places"]["aberration"].startswith("not applied")
+    floor = good["truth"]["residual_rms_arcsec"]["true_lens"]
+    assert good["all_frames"]["calibrated"]["rms"] <= 1.2 * floor
+    assert good["all_frames"]["calibrated"]["rms"] < bad["all_frames"]["calibrated"]["rms"]
