@@ -5,9 +5,11 @@
 Times each step of `station sky` per frame on one core (reading the frame, detection and
 windows, centroids, identification by tetra3rs, attitude fits of the calibrated and classic
 lines), prints the median per step, their sum and each step's share; the target is a median
-of at most 1 s per frame on the He bench's 2336 x 2336 frames. With `--memory` it also runs
-`station sky` on the folder in a child process and prints its peak resident memory (target
-500 MB over 100 frames).
+of at most 1 s per frame on the He bench's 2336 x 2336 frames. With `--truth` it scores the
+station's centroids and tetra3rs's own `extract_centroids` on the same frames against the true
+star pixels of truth.json (unsaturated stars both found within 1.5 px). With `--memory` it
+also runs `station sky` on the folder in a child process and prints its peak resident memory
+(target 500 MB over 100 frames).
 """
 
 from __future__ import annotations
@@ -81,6 +83,47 @@ def step_times(cal_dir: Path, frames_dir: Path, limit: int) -> dict[str, list[fl
     return times
 
 
+def peer_centroids(cal_dir: Path, frames_dir: Path, truth_file: Path, limit: int) -> None:
+    """RMS error (px per axis) of the station's and tetra3rs's centroids against the truth, on
+    the stars both find (unsaturated, within 1.5 px of a true pixel)."""
+    import json
+
+    import tetra3rs
+
+    cal = load_calibration(cal_dir)
+    truth = {Path(f["file"]).name: f for f in json.loads(truth_file.read_text())["frames"]}
+    rows = list(csv.DictReader((frames_dir / "frames.csv").open()))
+    darks = [load_frame(frames_dir / r["file"]) for r in rows if r["role"] == "dark"]
+    dark = np.median(np.stack(darks), axis=0).astype(np.float32)
+    saturation = 2**cal.config.sensor.bit_depth - 1
+    errors: dict[str, list[np.ndarray]] = {"station": [], "tetra3rs": []}
+    for row in [r for r in rows if r["role"] == "sky"][:limit]:
+        raw = load_frame(frames_dir / row["file"])
+        det = detect_stars(raw, dark, cal.window_px, saturation)
+        xy, _, ok = _centroids(cal, det)
+        ours = xy[ok & ~det.saturated]
+        found = tetra3rs.extract_centroids(raw.astype(np.float32) - dark, sigma_threshold=5.0)
+        theirs = np.array([[c.x, c.y] for c in found.centroids]).reshape(-1, 2) + _centre(cal)
+        stars = [s for s in truth[Path(row["file"]).name]["stars"]
+                 if s["on_sensor"] and not s["saturated"]]  # fmt: skip
+        true_xy = np.array([[s["x_px"], s["y_px"]] for s in stars])
+
+        def nearest(points, true_xy=true_xy):
+            d = np.linalg.norm(true_xy[:, None] - points[None], axis=2)
+            k = d.argmin(axis=1)
+            return k, d[np.arange(len(d)), k] < 1.5
+
+        k1, m1 = nearest(ours)
+        k2, m2 = nearest(theirs)
+        both = m1 & m2
+        errors["station"].append(ours[k1[both]] - true_xy[both])
+        errors["tetra3rs"].append(theirs[k2[both]] - true_xy[both])
+    for name, err in errors.items():
+        e = np.concatenate(err)
+        rms = np.sqrt(np.mean(e**2, axis=0))
+        print(f"centroids {name:8s}: {len(e)} stars, RMS error x {rms[0]:.4f} y {rms[1]:.4f} px")
+
+
 def peak_memory_mb(cal_dir: Path, frames_dir: Path) -> tuple[float, float]:
     """Peak RSS (MB) and wall time (s) of `station sky` on the folder, in a child process."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -100,6 +143,7 @@ def main() -> None:
     parser.add_argument("--frames", type=Path, required=True)
     parser.add_argument("--limit", type=int, default=20, help="sky frames timed")
     parser.add_argument("--memory", action="store_true", help="peak memory of `station sky`")
+    parser.add_argument("--truth", type=Path, default=None, help="truth.json: peer centroids")
     args = parser.parse_args()
     times = step_times(args.calibration, args.frames, args.limit)
     medians = {k: float(np.median(v)) for k, v in times.items()}
@@ -107,6 +151,8 @@ def main() -> None:
     print(f"median per frame, all steps: {total:.3f} s (target <= 1 s)")
     for key, value in medians.items():
         print(f"  {key:9s} {value:.3f} s  ({100 * value / sum(medians.values()):.0f} %)")
+    if args.truth is not None:
+        peer_centroids(args.calibration, args.frames, args.truth, args.limit)
     if args.memory:
         peak, wall = peak_memory_mb(args.calibration, args.frames)
         print(f"station sky: peak RSS {peak:.0f} MB (target <= 500 MB), {wall:.0f} s wall")
