@@ -30,10 +30,11 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from drivers.camera_files import load_frame  # noqa: E402
-from procedures.sky.analysis import _centre, _centroids, _classic_directions, _line_figures  # noqa: E402
+from procedures.sky.analysis import _centroids  # noqa: E402
 from procedures.sky.calibration import load_calibration, tetra3_camera  # noqa: E402
 from procedures.sky.catalog import read_catalog, solver_database  # noqa: E402
 from procedures.sky.detect import detect_stars  # noqa: E402
+from procedures.sky.lines import classic_directions, image_centre, line_figures  # noqa: E402
 from procedures.sky.places import julian_year  # noqa: E402
 
 
@@ -60,7 +61,7 @@ def step_times(cal_dir: Path, frames_dir: Path, limit: int) -> dict[str, list[fl
         xy, _, ok = _centroids(cal, det)
         t3 = time.perf_counter()
         rows_ok = np.flatnonzero(ok)
-        centred, flux = xy[rows_ok] - _centre(cal), det.flux_adu[rows_ok]
+        centred, flux = xy[rows_ok] - image_centre(cal), det.flux_adu[rows_ok]
         cents = [
             tetra3rs.Centroid(float(x), float(y), brightness=float(b))
             for (x, y), b in zip(centred, flux, strict=True)
@@ -73,8 +74,8 @@ def step_times(cal_dir: Path, frames_dir: Path, limit: int) -> dict[str, list[fl
             matched = matched[keep]
             ids = np.asarray(solve.matched_catalog_ids, dtype=np.int64)[keep]
             reference = cat.directions(ids, julian_year(row["time_utc"]))
-            for body in (cal.direction_map(xy[matched]), _classic_directions(cal, xy[matched])):
-                _line_figures(body, reference)
+            for body in (cal.direction_map(xy[matched]), classic_directions(cal, xy[matched])):
+                line_figures(body, reference)
         t5 = time.perf_counter()
         for key, dt in zip(times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
             times[key].append(dt)
@@ -103,7 +104,7 @@ def peer_centroids(cal_dir: Path, frames_dir: Path, truth_file: Path, limit: int
         xy, _, ok = _centroids(cal, det)
         ours = xy[ok & ~det.saturated]
         found = tetra3rs.extract_centroids(raw.astype(np.float32) - dark, sigma_threshold=5.0)
-        theirs = np.array([[c.x, c.y] for c in found.centroids]).reshape(-1, 2) + _centre(cal)
+        theirs = np.array([[c.x, c.y] for c in found.centroids]).reshape(-1, 2) + image_centre(cal)
         stars = [s for s in truth[Path(row["file"]).name]["stars"]
                  if s["on_sensor"] and not s["saturated"]]  # fmt: skip
         true_xy = np.array([[s["x_px"], s["y_px"]] for s in stars])

@@ -138,6 +138,32 @@ class Tetra3Export:
         return centre + np.asarray(self.crpix) + distorted
 
 
+def _fit_polynomial(ideal: np.ndarray, distorted: np.ndarray, scale: float):
+    """tetra3rs polynomial terms (forward A, B; inverse AP, BP) and both residuals [n, 2] px."""
+    design = _poly_design(ideal, scale, POLYNOMIAL_ORDER)
+    fwd = _lstsq_scaled(design, (distorted - ideal) / scale)
+    inverse_design = _poly_design(distorted, scale, POLYNOMIAL_ORDER)
+    inv = _lstsq_scaled(inverse_design, (ideal - distorted) / scale)
+    polynomial = {
+        "model": "polynomial",
+        "order": POLYNOMIAL_ORDER,
+        "scale": scale,
+        "a": fwd[:, 0].tolist(),
+        "b": fwd[:, 1].tolist(),
+        "ap": inv[:, 0].tolist(),
+        "bp": inv[:, 1].tolist(),
+    }
+    poly_fwd = poly_apply(ideal, fwd[:, 0], fwd[:, 1], scale, POLYNOMIAL_ORDER) - distorted
+    poly_inv = poly_apply(distorted, inv[:, 0], inv[:, 1], scale, POLYNOMIAL_ORDER) - ideal
+    return polynomial, poly_fwd, poly_inv
+
+
+def _fit_radial(ideal: np.ndarray, distorted: np.ndarray) -> np.ndarray:
+    """tetra3rs radial coefficients (k1, k2, k3, p1, p2), pixels about crpix."""
+    dx, dy = _radial_design(ideal)
+    return _lstsq_scaled(np.vstack([dx, dy]), np.concatenate((distorted - ideal).T))
+
+
 def fit_tetra3_model(
     x_px: np.ndarray,
     y_px: np.ndarray,
@@ -187,25 +213,8 @@ def fit_tetra3_model(
     distorted = pixels - centre - crpix
     scale = width_px / 2.0
 
-    design = _poly_design(ideal, scale, POLYNOMIAL_ORDER)
-    fwd = _lstsq_scaled(design, (distorted - ideal) / scale)
-    inv = _lstsq_scaled(
-        _poly_design(distorted, scale, POLYNOMIAL_ORDER), (ideal - distorted) / scale
-    )
-    polynomial = {
-        "model": "polynomial",
-        "order": POLYNOMIAL_ORDER,
-        "scale": scale,
-        "a": fwd[:, 0].tolist(),
-        "b": fwd[:, 1].tolist(),
-        "ap": inv[:, 0].tolist(),
-        "bp": inv[:, 1].tolist(),
-    }
-    poly_fwd = poly_apply(ideal, fwd[:, 0], fwd[:, 1], scale, POLYNOMIAL_ORDER) - distorted
-    poly_inv = poly_apply(distorted, inv[:, 0], inv[:, 1], scale, POLYNOMIAL_ORDER) - ideal
-
-    dx, dy = _radial_design(ideal)
-    rad = _lstsq_scaled(np.vstack([dx, dy]), np.concatenate((distorted - ideal).T))
+    polynomial, poly_fwd, poly_inv = _fit_polynomial(ideal, distorted, scale)
+    rad = _fit_radial(ideal, distorted)
     radial = {"model": "radial", **dict(zip(("k1", "k2", "k3", "p1", "p2"), map(float, rad)))}
     rad_fwd = radial_distort(ideal, rad) - distorted
 

@@ -165,6 +165,27 @@ def _record(index: int, label: str, frames: np.ndarray, rows: list[SkyFrame], me
     ).normalised()
 
 
+def _write_steps(run: Run, log, darks, skies, width: int, height: int) -> None:
+    """One ``dark`` step (every dark) and one ``sky`` step per frame, each read again, checked
+    and written as it comes (one frame in memory at a time, the darks together)."""
+    index = 0
+    if darks:
+        index += 1
+        stack = np.stack([_check_frame(r, width, height) for r in darks])
+        record = _record(index, "dark", stack, darks, {"role": "dark"})
+        log.append("step", index=index, label="dark", pose=None, frames=len(darks))
+        log.append("checkpoint", index=index, file=f"steps/{run.write_step(record).name}")
+        del stack, record
+    for k, row in enumerate(skies):
+        index += 1
+        meta = {"role": "sky", "file": row.file, "time_utc": row.time_utc,
+                "aberration": row.aberration, "sky_index": k}  # fmt: skip
+        frame = _check_frame(row, width, height)[None]
+        record = _record(index, f"sky {k}", frame, [row], meta)
+        log.append("step", index=index, label=f"sky {k}", pose=None, frames=1)
+        log.append("checkpoint", index=index, file=f"steps/{run.write_step(record).name}")
+
+
 def run_sky(
     frames_dir: str | Path,
     calibration: str | Path,
@@ -230,23 +251,8 @@ def run_sky(
         n_steps = len(skies) + (1 if darks else 0)
         log.append("start", **process_identity(), resume=False, first_step=1, bench=bench,
                    planned_steps=n_steps, estimated_s=0.0, imported_from=source)  # fmt: skip
-        index = 0
         try:
-            if darks:
-                index += 1
-                stack = np.stack([_check_frame(r, width, height) for r in darks])
-                record = _record(index, "dark", stack, darks, {"role": "dark"})
-                log.append("step", index=index, label="dark", pose=None, frames=len(darks))
-                log.append("checkpoint", index=index, file=f"steps/{run.write_step(record).name}")
-                del stack, record
-            for k, row in enumerate(skies):
-                index += 1
-                meta = {"role": "sky", "file": row.file, "time_utc": row.time_utc,
-                        "aberration": row.aberration, "sky_index": k}  # fmt: skip
-                frame = _check_frame(row, width, height)[None]
-                record = _record(index, f"sky {k}", frame, [row], meta)
-                log.append("step", index=index, label=f"sky {k}", pose=None, frames=1)
-                log.append("checkpoint", index=index, file=f"steps/{run.write_step(record).name}")
+            _write_steps(run, log, darks, skies, width, height)
         except Exception as exc:  # a frame changed since the check, a full disk
             log.append("stop", status="failed", message=f"sky import stopped: {exc}", device=None)
             raise

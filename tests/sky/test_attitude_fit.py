@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from procedures.sky.analysis import _fit_line, _line_figures
+from procedures.sky.lines import fit_line, line_figures
 from station.analysis.metrics import angle_set_deviation, angular_distance_deviation_rad
 
 ARCSEC = np.radians(1.0 / 3600.0)
@@ -26,7 +26,7 @@ def test_fit_recovers_the_rotation_and_leaves_no_residual():
     body = _field(40, 8.0, 1)
     rotation = Rotation.from_euler("zyx", [40.0, -70.0, 155.0], degrees=True).as_matrix()
     reference = body @ rotation  # body = rotation @ reference
-    attitude, comps, _ = _fit_line(body, reference)
+    attitude, comps, _ = fit_line(body, reference)
     assert np.abs(attitude - rotation).max() < 1e-12
     assert np.abs(comps).max() < 1e-6  # arcsec
 
@@ -47,7 +47,7 @@ def test_eq13_and_eq14_of_one_moved_star_by_hand():
     theta = np.radians([5.0, 3.0])  # the pairs (1, 3), (2, 3)
     assert j.signed == pytest.approx(np.sum(np.sin(theta) - np.sin(theta + e)), rel=1e-6)
     assert j.absolute == pytest.approx(-j.signed, rel=1e-9)
-    figures = _line_figures(measured, reference)
+    figures = line_figures(measured, reference)
     assert figures["eq13_rad"] == pytest.approx(expected, rel=1e-6)
 
 
@@ -62,7 +62,7 @@ def test_stated_attitude_sigma_matches_the_scatter_of_quest():
         noise = rng.normal(0.0, s, reference.shape)
         body = reference + noise - np.sum(noise * reference, axis=1, keepdims=True) * reference
         body /= np.linalg.norm(body, axis=1, keepdims=True)
-        attitude, _, sigma = _fit_line(body, reference)
+        attitude, _, sigma = fit_line(body, reference)
         errors.append(Rotation.from_matrix(attitude).as_rotvec())
         stated.append([sigma.cross_boresight_arcsec, sigma.roll_arcsec])
     errors = np.degrees(np.array(errors)) * 3600
