@@ -31,7 +31,7 @@ from procedures.steps import Acquire
 from station.app.runner import config_header, write_report_safely
 from station.config import load_config_text
 from station.devices import Roi
-from station.errors import RunFileError
+from station.errors import ConfigError, RunFileError
 from station.runfile import Run, StepRecord, process_identity, run_path
 
 FRAMES_CSV = "frames.csv"
@@ -209,6 +209,12 @@ def run_sky(
     cal_run = Run.open(cal_dir)
     config_text = cal_run.config_text()
     config = load_config_text(config_text, f"{cal_dir}/config.toml")
+    if config.bench.mount not in Sky.mounts:
+        raise ConfigError(
+            [f"bench.mount: the calibration is of a {config.bench.mount!r} bench; the sky check "
+             f"needs one of {Sky.mounts} (a star sensor with its lens)"],
+            "station sky",
+        )  # fmt: skip
     if truth is not None and not Path(truth).is_file():
         raise RunFileError(f"{truth}: truth file not found")
     proc = Sky(
