@@ -303,6 +303,7 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         "models": {
             s.label: {
                 "holdout_rms_px": s.heldout_rms_px,
+                "holdout_sigma_px": s.heldout_sigma_px,
                 "residual_rms_px": s.train_rms_px,
                 "n_params": s.n_params,
                 "status": _model_status(s.fixed_parameters),
@@ -311,6 +312,7 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         }
         | {label: {"status": f"dropped: {reason}"} for label, reason in selection.dropped.items()},
         "models_dropped": dict(selection.dropped),
+        "model_selection": {**selection.tie, "model_stated": proc.model != "auto"},
         "fixed_parameters": dict(fit.fixed_parameters),
         "angular_distance_classic_rad": deviation_classic,
         "angular_distance_calibrated_rad": deviation_calibrated,
@@ -524,6 +526,7 @@ def _write_calibration(run: Run, config, fit, section: dict[str, Any]) -> None:
             "principal_point_identification": section["principal_point_identification"],
             "identifiability": section["identifiability"],
             "model_selection_spread": section["model_selection_spread"],
+            "model_selection": section["model_selection"],
             "mounting_prior": section["mounting_prior"],
             "focal_uncertainty_mm": section["focal_uncertainty_mm"],
             "principal_point_uncertainty_px": section["principal_point_uncertainty_px"],

@@ -764,6 +764,7 @@ class ModelSelection:
     scores: list[ModelScore]
     best_label: str
     dropped: dict[str, str] = field(default_factory=dict)
+    tie: dict[str, Any] = field(default_factory=dict)  # `select_model`'s tie, see `tie_record`
 
     @property
     def best(self) -> ModelScore:
@@ -869,11 +870,13 @@ def select_model(
     fit_misalignment: bool = True,
     mounting_prior: MountingPrior | None = None,
 ) -> ModelSelection:
-    """K-fold cross-validation of camera models; the pick has the lowest held-out RMS among the
-    candidates without ``radial_order``, or is that model plus higher radial terms if they tie
-    (`_with_radial_terms`): a radial extension (polynomial3r5) never competes on its own, so a
-    lens that brown describes keeps brown. A candidate with ``residual_spline`` replaces that
-    pick only if it beats it beyond a tie (`_with_residual_spline`).
+    """K-fold cross-validation of camera models; the pick has the fewest parameters among the
+    candidates without ``radial_order`` whose held-out RMS ties with the lowest
+    (`_simplest_of_the_tie`: within `EQUALLY_GOOD_SIGMAS` of its standard uncertainty), or is
+    that model plus higher radial terms if they tie (`_with_radial_terms`): a radial extension
+    (polynomial3r5) never competes on its own, so a lens that brown describes keeps brown. A
+    candidate with ``residual_spline`` replaces that pick only if it beats it beyond a tie
+    (`_with_residual_spline`). `ModelSelection.tie` records the tie (`TIE_RULE`).
 
     `candidates`: (label, model name, options) triples. Folds are a random split keyed by `seed`;
     the held-out RMS is per coordinate over all points, each predicted by the fit without its fold.
@@ -948,8 +951,44 @@ def select_model(
     # one with a residual spline only if it beats the parametric pick beyond a tie
     parametric = [s for s in scores if not s.options.get("residual_spline")] or scores
     plain = [s for s in parametric if not s.options.get("radial_order")] or parametric
-    best = _with_radial_terms(min(plain, key=lambda s: s.heldout_rms_px), parametric)
-    return ModelSelection(scores, _with_residual_spline(best, scores).label, dropped)
+    simplest, tie = _simplest_of_the_tie(plain)
+    best = _with_radial_terms(simplest, parametric)
+    chosen = _with_residual_spline(best, scores)
+    tie["chosen"] = chosen.label
+    return ModelSelection(scores, chosen.label, dropped, tie)
+
+
+TIE_RULE = (
+    "among the candidates without radial extension or residual spline whose hold-out RMS is "
+    "within EQUALLY_GOOD_SIGMAS standard uncertainties (rms / sqrt(2 n)) of the lowest, the one "
+    "with the fewest parameters (then the lower hold-out); a radial extension of it that ties "
+    "replaces it (f unbiased on f-theta lenses); a residual spline replaces that only if it "
+    "beats it beyond a tie"
+)
+
+
+def _simplest_of_the_tie(plain: list[ModelScore]) -> tuple[ModelScore, dict[str, Any]]:
+    """The candidate with the fewest parameters among those whose held-out RMS ties with the
+    lowest (within `EQUALLY_GOOD_SIGMAS` of its `ModelScore.heldout_sigma_px`), the lower
+    held-out RMS breaking a tie of parameter counts; and the record of that tie: the rule, the
+    lowest candidate, the limit (px) and the tied labels, lowest hold-out first."""
+    lowest = min(plain, key=lambda s: s.heldout_rms_px)
+    limit = lowest.heldout_rms_px + EQUALLY_GOOD_SIGMAS * lowest.heldout_sigma_px
+    tied = sorted(
+        (s for s in plain if s.heldout_rms_px <= limit), key=lambda s: s.heldout_rms_px
+    )
+    simplest = min(tied, key=lambda s: (s.n_params, s.heldout_rms_px))
+    record = {
+        "rule": TIE_RULE,
+        "equally_good_sigmas": EQUALLY_GOOD_SIGMAS,
+        "lowest_holdout": lowest.label,
+        "lowest_holdout_rms_px": lowest.heldout_rms_px,
+        "lowest_holdout_sigma_px": lowest.heldout_sigma_px,
+        "tie_limit_px": limit,
+        "tied": [s.label for s in tied],
+        "simplest_of_the_tie": simplest.label,
+    }
+    return simplest, record
 
 
 def _with_residual_spline(best: ModelScore, scores: list[ModelScore]) -> ModelScore:
