@@ -13,11 +13,18 @@ from dataclasses import dataclass, field
 from html import escape
 from typing import Any
 
+import numpy as np
+
 DASH = "—"
+MAX_INLINE_ITEMS = 8  # longer lists and mappings are summarised, not printed
 
 
 def fmt(value: Any, digits: int = 6) -> str:
-    """A number with `digits` significant digits, text as is, missing values as a dash."""
+    """A number with `digits` significant digits, text as is, missing values as a dash; never a
+    Python repr: a short list prints as ``(a, b)``, a long one as ``n values``, a mapping as
+    ``key: value; ...``, a bool as yes/no, numpy scalars as their number."""
+    if isinstance(value, np.generic):
+        value = value.item()
     if value is None or value == "":
         return DASH
     if isinstance(value, bool):
@@ -26,8 +33,16 @@ def fmt(value: Any, digits: int = 6) -> str:
         return str(value)
     if isinstance(value, float):
         return f"{value:.{digits}g}" if math.isfinite(value) else DASH
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
     if isinstance(value, list | tuple):
+        if len(value) > MAX_INLINE_ITEMS or any(isinstance(v, list | tuple | dict) for v in value):
+            return f"{len(value)} values"
         return "(" + ", ".join(fmt(v, digits) for v in value) + ")"
+    if isinstance(value, dict):
+        if len(value) > MAX_INLINE_ITEMS:
+            return f"{len(value)} entries"
+        return "; ".join(f"{k}: {fmt(v, digits)}" for k, v in value.items()) or DASH
     return str(value)
 
 
@@ -61,38 +76,61 @@ class Section:
 
 @dataclass
 class Page:
+    """A certificate: the summary first (`summary` blocks under the verdict), one section per
+    procedure, the diagnostic `appendices` (collapsed ``<details class="appendix">``; expanded
+    in print where the browser supports ``::details-content``, else the PDF writer sets their
+    ``open`` attribute), then the sign-off."""
+
     title: str
     verdict: str
     reasons: list[str]
-    status_rows: list[list[Any]]
-    checks: Table
+    summary: list[Table | Image | Note]
     sections: list[Section]
+    appendices: list[Section]
     signoff_rows: list[tuple[str, Any]]
     signoff_verdict: str
 
 
 STYLE = """
-body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:0 auto;max-width:1400px;
-padding:0 1.5em 3em;color:#1d232a;background:#fff}
-h1{margin:.6em 0 .2em}h2{border-bottom:2px solid #d8dee4;padding-bottom:.2em;margin-top:1.6em}
-.banner{font-size:2.6em;font-weight:800;text-align:center;padding:.35em;border-radius:8px;
-margin:.5em 0;letter-spacing:.08em;color:#fff}
+body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:0 auto;max-width:1200px;
+padding:0 1.5em 3em;color:#1d232a;background:#fff;line-height:1.35}
+h1{margin:.5em 0 .1em;font-size:1.7em}h2{border-bottom:2px solid #d8dee4;padding-bottom:.2em;
+margin-top:1.6em}h3{margin:1em 0 .3em;font-size:1.05em}
+.subtitle{color:#57606a;margin:0 0 .6em}
+.banner{font-size:1.6em;font-weight:800;text-align:center;padding:.2em .6em;border-radius:6px;
+letter-spacing:.08em;color:#fff;display:inline-block;min-width:8em}
 .PASS{background:#1a7f37}.FAIL{background:#cf222e}.INCOMPLETE{background:#9a6700}
-.reasons{margin:.2em 0 1em 1.2em}
-table{border-collapse:collapse;margin:.6em 0 1em;font-size:.92em}
-th,td{border:1px solid #d0d7de;padding:.25em .6em;text-align:left;vertical-align:top}
-th{background:#f6f8fa}td.num{text-align:right;font-variant-numeric:tabular-nums}
+.verdict-row{display:flex;gap:1.2em;align-items:center;flex-wrap:wrap;margin:.4em 0 .6em}
+.reasons{margin:0;padding-left:1.2em;font-size:.92em}
+.summary{border:2px solid #d0d7de;border-radius:8px;padding:.2em 1em .6em;margin:.6em 0 1.2em}
+.summary h2{margin-top:.5em}
+.table-scroll{overflow-x:auto;max-width:100%;margin:.5em 0 .9em}
+table{border-collapse:collapse;font-size:.92em}
+th,td{border:1px solid #d0d7de;padding:.22em .55em;text-align:left;vertical-align:top;
+overflow-wrap:anywhere}
+th{background:#f6f8fa}td.num{text-align:right;font-variant-numeric:tabular-nums;
+white-space:nowrap}
+table.figures td:nth-child(2){font-variant-numeric:tabular-nums;white-space:nowrap;
+font-weight:600}
 caption{caption-side:top;text-align:left;font-weight:600;padding:.2em 0}
 .v-PASS{color:#1a7f37;font-weight:700}.v-FAIL{color:#cf222e;font-weight:700}
 .v-MISSING,.v-INVALID,.v-UNKNOWN{color:#9a6700;font-weight:700}.v-NA{color:#57606a}
-figure{margin:.8em 0}figure img{max-width:100%;border:1px solid #d0d7de}
+figure{margin:.8em 0}figure img{max-width:100%;height:auto;border:1px solid #d0d7de}
 figcaption{font-size:.9em;color:#57606a}
-.note{padding:.5em .8em;border-left:4px solid #0969da;background:#ddf4ff;margin:.6em 0}
+.note{padding:.4em .8em;border-left:4px solid #0969da;background:#ddf4ff;margin:.5em 0}
 .note.warn{border-color:#9a6700;background:#fff8c5}.note.error{border-color:#cf222e;background:#ffebe9}
-nav a{margin-right:1em}pre{white-space:pre-wrap;font-size:.85em}
+nav{font-size:.9em;margin:.4em 0}nav a{margin-right:1em}pre{white-space:pre-wrap;font-size:.85em}
+details.appendix{border:1px solid #d0d7de;border-radius:6px;padding:.3em .8em;margin:.5em 0}
+details.appendix>summary{font-weight:600;cursor:pointer}
 .signoff td{min-width:14em}.sig{margin-top:2.2em;display:flex;gap:3em;flex-wrap:wrap}
-.sig div{border-top:1px solid #1d232a;min-width:22em;padding-top:.3em;font-size:.9em}
-@media print{nav{display:none}h2{page-break-after:avoid}figure{page-break-inside:avoid}}
+.sig div{border-top:1px solid #1d232a;min-width:20em;padding-top:.3em;font-size:.9em}
+@media print{
+nav{display:none}h2,h3{break-after:avoid;page-break-after:avoid}
+figure,tr,.sig,.signoff{break-inside:avoid;page-break-inside:avoid}
+details::details-content{content-visibility:visible;display:block}
+details>summary{list-style:none}
+.table-scroll{overflow:visible}table{font-size:.8em}td.num{white-space:normal}
+body{max-width:none;padding:0}}
 """
 
 
@@ -106,14 +144,16 @@ def _cell(value: Any) -> str:
     return f'<td class="num">{escape(text)}</td>' if numeric else f"<td>{escape(text)}</td>"
 
 
-def table_html(table: Table) -> str:
-    parts = ["<table>"]
+def table_html(table: Table, css: str = "") -> str:
+    """A table in its own horizontal scroll box: a wide table scrolls there, nothing is cut."""
+    klass = f' class="{escape(css)}"' if css else ""
+    parts = [f'<div class="table-scroll"><table{klass}>']
     if table.caption:
         parts.append(f"<caption>{escape(table.caption)}</caption>")
     parts.append("<tr>" + "".join(f"<th>{escape(str(h))}</th>" for h in table.headers) + "</tr>")
     for row in table.rows:
         parts.append("<tr>" + "".join(_cell(value) for value in row) + "</tr>")
-    parts.append("</table>")
+    parts.append("</table></div>")
     return "\n".join(parts)
 
 
@@ -128,7 +168,7 @@ def _image_html(image: Image) -> str:
 
 def _block_html(block: Table | Image | Note) -> str:
     if isinstance(block, Table):
-        return table_html(block)
+        return table_html(block, "figures" if block.headers[:1] == ["figure"] else "")
     if isinstance(block, Image):
         return _image_html(block)
     kind = block.kind if block.kind in ("info", "warn", "error") else "info"
@@ -138,46 +178,56 @@ def _block_html(block: Table | Image | Note) -> str:
     return f'<div class="note {kind}">{escape(block.text)}{detail}</div>'
 
 
+def _section_html(section: Section, level: int = 2) -> list[str]:
+    anchor = f' id="{escape(section.anchor)}"' if section.anchor else ""
+    out = [f"<h{level}{anchor}>{escape(section.title)}</h{level}>"]
+    return out + [_block_html(block) for block in section.blocks]
+
+
 def render_page(page: Page) -> str:
-    """The whole report page as one HTML string."""
+    """The whole certificate as one HTML string (no script, no external resource)."""
     verdict = page.verdict if page.verdict in ("PASS", "FAIL", "INCOMPLETE") else "INCOMPLETE"
     out = [
         "<!DOCTYPE html>",
         '<html lang="en"><head><meta charset="utf-8">',
+        '<meta name="viewport" content="width=device-width, initial-scale=1">',
         f"<title>{escape(page.title)}</title><style>{STYLE}</style></head><body>",
         f"<h1>{escape(page.title)}</h1>",
-        f'<div class="banner {verdict}" id="verdict">{verdict}</div>',
+        '<section class="summary" id="summary"><h2>Summary</h2>',
+        f'<div class="verdict-row"><div class="banner {verdict}" id="verdict">{verdict}</div>',
     ]
     if page.reasons:
         out.append('<ul class="reasons">')
         out += [f"<li>{escape(reason)}</li>" for reason in page.reasons]
         out.append("</ul>")
-    links = [("status", "Run status"), ("acceptance", "Acceptance")]
-    links += [(s.anchor, s.title) for s in page.sections if s.anchor]
+    out.append("</div>")
+    out += [_block_html(block) for block in page.summary]
+    out.append("</section>")
+    links = [(s.anchor, s.title) for s in page.sections if s.anchor]
+    if page.appendices:
+        links.append(("appendices", "Appendices"))
     links.append(("signoff", "Sign-off"))
     out.append(
         "<nav>" + "".join(f'<a href="#{escape(a)}">{escape(t)}</a>' for a, t in links) + "</nav>"
     )
-    status = Table(
-        ["run", "procedure", "status", "modelled lab time", "wall time", "message"],
-        page.status_rows,
-        "modelled lab time: the plan's duration on the lab bench (moves at the configured "
-        "velocities, settling, exposures), the same on a simulated and a real bench",
-    )
-    out += ['<h2 id="status">Run status</h2>', table_html(status)]
-    out += ['<h2 id="acceptance">Acceptance</h2>', table_html(page.checks)]
     for section in page.sections:
-        anchor = f' id="{escape(section.anchor)}"' if section.anchor else ""
-        out.append(f"<h2{anchor}>{escape(section.title)}</h2>")
-        out += [_block_html(block) for block in section.blocks]
-    out.append('<h2 id="signoff">Sign-off</h2>')
+        out += _section_html(section)
+    if page.appendices:
+        out.append('<h2 id="appendices">Appendices (diagnostics)</h2>')
+        for section in page.appendices:
+            anchor = f' id="{escape(section.anchor)}"' if section.anchor else ""
+            out.append(
+                f'<details class="appendix"{anchor}><summary>{escape(section.title)}</summary>'
+            )
+            out += [_block_html(block) for block in section.blocks]
+            out.append("</details>")
+    out.append('<section class="signoff" id="signoff"><h2>Sign-off</h2>')
     rows = [[label, value] for label, value in page.signoff_rows]
     rows.append(["result against the acceptance limits", page.signoff_verdict])
-    out.append('<div class="signoff">' + table_html(Table(["item", "value"], rows)))
-    out.append(table_html(page.checks) + "</div>")
+    out.append(table_html(Table(["item", "value"], rows)))
     out.append(
-        '<div class="sig"><div>Operator: name, signature, date</div>'
-        "<div>Reviewer: name, signature, date</div></div>"
+        '<div class="sig"><div>Operator: name, role, date, signature</div>'
+        "<div>Reviewer: name, role, date, signature</div></div></section>"
     )
     out.append("</body></html>")
     return "\n".join(out)
@@ -192,8 +242,6 @@ def render_document(title: str, sections: list[Section]) -> str:
         f"<h1>{escape(title)}</h1>",
     ]
     for section in sections:
-        anchor = f' id="{escape(section.anchor)}"' if section.anchor else ""
-        out.append(f"<h2{anchor}>{escape(section.title)}</h2>")
-        out += [_block_html(block) for block in section.blocks]
+        out += _section_html(section)
     out.append("</body></html>")
     return "\n".join(out)

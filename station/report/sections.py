@@ -19,7 +19,8 @@ from scipy.spatial import QhullError
 
 from station.report import plots
 from station.report.budget import budget_blocks
-from station.report.html import Image, Note, Section, Table
+from station.report.html import DASH, Image, Note, Section, Table, fmt
+from station.report.numbers import plain, value_with_u
 from station.report.render3d import Surface
 from station.report.rundata import ReportedProcedure, RunData, error_text, error_traceback
 from station.report.signoff import ARCSEC_PER_RAD, UM_PER_MM, as_float
@@ -53,6 +54,27 @@ class RunContent:
     figures: dict[str, bytes] = field(default_factory=dict)
     surfaces: dict[str, Surface] = field(default_factory=dict)
     render_slots: dict[str, Section] = field(default_factory=dict)
+    appendices: list[Section] = field(default_factory=list)  # diagnostics, collapsed
+    truth: list[Table | Image | Note] = field(default_factory=list)  # scored against the sim
+
+
+def _appendix(content: RunContent, title: str, anchor: str, blocks: list) -> None:
+    """A collapsed diagnostic appendix (nothing when `blocks` is empty)."""
+    if blocks:
+        content.appendices.append(Section(title, list(blocks), anchor))
+
+
+def _budgets(raw: dict[str, Any], algorithm: str | None = None) -> dict[str, Any]:
+    unc = _dict(raw.get("uncertainty"))
+    if algorithm is not None:
+        return _dict(_dict(unc.get("algorithms")).get(algorithm))
+    return _dict(unc.get("budgets"))
+
+
+def _vu(budgets: dict[str, Any], key: str, value: Any, unit: str) -> str:
+    """`value` ± the U of budget `key` (GUM 7.2.6 rounding), or the value alone."""
+    budget = _dict(budgets.get(key))
+    return value_with_u(value, budget.get("expanded_uncertainty"), unit)
 
 
 def safe_stem(text: str) -> str:
@@ -220,23 +242,34 @@ def reference_psf(run: RunData, prefix: str, content: RunContent) -> None:
         content.sections.append(failed)
         return
     section = Section(title, [], anchor)
+    centroid = _pair(raw.get("centroid_px"))
     rows = [
-        ["oversampling M", raw.get("oversampling")],
-        ["window [px]", raw.get("window_px")],
-        ["reference centroid (x, y) [px]", raw.get("centroid_px")],
-        ["energy above the grid Nyquist", raw.get("energy_above_nyquist")],
-        ["M sufficient", raw.get("m_sufficient")],
-        ["recommended M", raw.get("recommended_m")],
+        ["oversampling M", plain(raw.get("oversampling"))],
+        ["window", plain(raw.get("window_px"), "px")],
+        [
+            "reference centroid (x, y) in its window",
+            DASH if centroid is None else f"({plain(centroid[0])}, {plain(centroid[1])}) px",
+        ],
+        ["energy above the grid Nyquist", plain(raw.get("energy_above_nyquist"), "", 3)],
+        ["M sufficient", plain(raw.get("m_sufficient"))],
+        ["recommended M", plain(raw.get("recommended_m"))],
     ]
     section.blocks.append(Table(["quantity", "value"], rows, "reference ePSF"))
-    section.blocks.extend(_registration_blocks(raw))
     truth = _dict(raw.get("truth"))
-    offsets_table = _offsets_table(raw, truth)
+    diagnostics = list(_registration_blocks(raw))
+    offsets_table = _offsets_table(raw, {})
     if offsets_table:
-        section.blocks.append(offsets_table)
+        diagnostics.append(offsets_table)
+    true_offsets = _offsets_table(raw, truth) if truth.get("true_offsets_px") else None
+    if true_offsets:
+        true_offsets.caption = f"grid offsets ({run.title}) against the simulator's true offsets"
+        content.truth.append(true_offsets)
+    _appendix(content, f"Grid offsets and their registration — {run.title}", f"{prefix}epsf-grid",
+              diagnostics)  # fmt: skip
     if truth:
         rows = [[key, _short(raw.get(key)), _short(value)] for key, value in truth.items()]
-        section.blocks.append(Table(["quantity", "estimate", "simulator truth"], rows, "vs truth"))
+        caption = f"reference ePSF ({run.title}): estimate vs the simulator's truth"
+        content.truth.append(Table(["quantity", "estimate", "simulator truth"], rows, caption))
     arrays = run.arrays.get("reference_epsf", {})
     samples = _array(arrays, "samples", 2)
     stored_m = arrays.get("oversampling")
@@ -261,39 +294,43 @@ def reference_psf(run: RunData, prefix: str, content: RunContent) -> None:
 
 
 def _rms_table(raw: dict[str, Any]) -> Table:
+    """Per algorithm: systematic RMS and random error ± U (k = 2), peak-to-valley, and Cao et al.
+    2019 beside (the truth-scored figures are in the simulated-bench appendix)."""
     algorithms = _dict(raw.get("algorithms"))
-    truth = _dict(raw.get("truth"))
     paper = _dict(raw.get("paper"))
     default = raw.get("default_algorithm")
-    headers = ["algorithm", "RMS x [px]", "RMS y [px]", "PV x [px]", "PV y [px]"]
-    headers += ["random x [px]", "random y [px]"]
+    headers = ["algorithm", "systematic RMS x", "systematic RMS y", "random x", "random y"]
+    headers += ["PV x [px]", "PV y [px]"]
     with_bad = any("bad_windows" in _dict(v) for v in algorithms.values())
     if with_bad:
         headers.append("rejected windows")
-    if truth:
-        headers += ["truth RMS x [px]", "truth RMS y [px]"]
     headers += ["Cao 2019 simulation [px]", "Cao 2019 lab [px]"]
     if paper:
         headers.append("paper value given by the run [px]")
     rows = []
     for name, value in algorithms.items():
         row_data = _dict(value)
+        budgets = _budgets(raw, str(name))
         label = f"{name} (default)" if name == default else name
-        row = [label] + [as_float(row_data.get(k)) for k in ("rms_x_px", "rms_y_px", "pv_x_px")]
-        row += [as_float(row_data.get(k)) for k in ("pv_y_px", "random_x_px", "random_y_px")]
+        row = [label]
+        for key, budget_key in (
+            ("rms_x_px", "systematic_rms_x_px"),
+            ("rms_y_px", "systematic_rms_y_px"),
+            ("random_x_px", "random_x_px"),
+            ("random_y_px", "random_y_px"),
+        ):
+            row.append(_vu(budgets, budget_key, row_data.get(key), "px"))
+        row += [as_float(row_data.get("pv_x_px")), as_float(row_data.get("pv_y_px"))]
         if with_bad:
             row.append(row_data.get("bad_windows"))
-        if truth:
-            t = _dict(truth.get(name))
-            row += [as_float(t.get("rms_x_px")), as_float(t.get("rms_y_px"))]
         key = _paper_key(str(name))
         row += [CAO_SIMULATION_PX.get(key), CAO_LAB_PX.get(key)]
         if paper:
             row.append(as_float(paper.get(name, paper.get(key))))
         rows.append(row)
     caption = (
-        "S-curve errors per algorithm beside Cao et al. 2019 (systematic RMS, one value per "
-        "algorithm; simulation at defocus 0.6 lambda, lab with 3.75 um pixels)"
+        "S-curve errors per algorithm, value ± U (k = 2), beside Cao et al. 2019 (systematic "
+        "RMS; simulation at defocus 0.6 lambda, lab with 3.75 um pixels); random: one frame"
     )
     return Table(headers, rows, caption)
 
@@ -321,13 +358,22 @@ def scurve(run: RunData, prefix: str, content: RunContent) -> None:
     if failed:
         content.sections.append(failed)
         return
-    section = Section(title, [_rms_table(raw)], anchor)
-    section.blocks += _cramer_rao_blocks(raw)
-    section.blocks += _default_choice_blocks(raw)
-    section.blocks += budget_blocks(raw.get("uncertainty"), algorithm=raw.get("default_algorithm"))
+    choice = _default_choice_blocks(raw)
+    section = Section(title, [_rms_table(raw), *(b for b in choice if isinstance(b, Note))], anchor)
+    fit_blocks = [b for b in choice if not isinstance(b, Note)]
+    _appendix(content, f"S-curve: the pupil model's fit and the Cramer-Rao bound — {run.title}",
+              f"{prefix}scurve-fit", [*fit_blocks, *_cramer_rao_blocks(raw)])  # fmt: skip
+    algorithm = raw.get("default_algorithm")
+    _appendix(
+        content,
+        f"S-curve: uncertainty budgets line by line ({algorithm}) — {run.title}",
+        f"{prefix}scurve-budgets",
+        budget_blocks(raw.get("uncertainty"), algorithm=algorithm),
+    )
     truth_table = _scurve_truth_table(raw)
     if truth_table:
-        section.blocks.append(truth_table)
+        truth_table.caption = f"S-curve figures ({run.title}) vs the simulator's truth"
+        content.truth.append(truth_table)
     arrays = run.arrays.get("scurve", {})
     offsets = _array(arrays, "true_offset_px", 2, 2)
     errors = _per_algorithm(arrays, "err_", offsets)
@@ -338,17 +384,22 @@ def scurve(run: RunData, prefix: str, content: RunContent) -> None:
         caption = "centroid error vs spot offset (mean over the repeated positions)"
         _figure(content, section, f"{prefix}scurve", fig, caption)
     resid = _array(arrays, "reference_residual_sigma", 2)
-    if resid is not None and resid.size:
+    if resid is not None and resid.size and content.appendices:
         m = as_float(_dict(raw.get("epsf_model_fit")).get("oversampling")) or 1
         fig = plots.fit_residual_figure(resid, int(m), "epsf_model: reference fit residual")
         caption = "reference ePSF minus the chosen pupil model, in noise sigma per sample"
-        _figure(content, section, f"{prefix}scurve_model_residual", fig, caption)
+        fit_appendix = next(
+            (a for a in content.appendices if a.anchor == f"{prefix}scurve-fit"), None
+        )
+        _figure(content, fit_appendix or section, f"{prefix}scurve_model_residual", fig, caption)
     truth_errors = _per_algorithm(arrays, "truth_err_", offsets)
     if offsets is not None and truth_errors:
         title = "S-curves against the simulator's true spot position"
         fig = plots.scurve_figure(offsets, truth_errors, title)
-        caption = "simulator truth: centroid error against the true spot position"
-        _figure(content, section, f"{prefix}scurve_truth", fig, caption)
+        png = plots.to_png(fig)
+        content.figures[f"{prefix}scurve_truth"] = png
+        caption = f"simulator truth ({run.title}): centroid error against the true spot position"
+        content.truth.append(Image(png, caption, f"{prefix}scurve_truth.png"))
     content.sections.append(section)
 
 
@@ -428,13 +479,18 @@ def _direction_map_table(raw: dict[str, Any]) -> Table | None:
         return None
     angle = as_float(dmap.get("holdout_angle_rad"))
     region = _dict(dmap.get("validity_region_px"))
+    x, y = _pair(region.get("x")), _pair(region.get("y"))
     rows = [
         ["frame", f"{dmap.get('frame')}: {dmap.get('frame_meaning')}"],
-        ["hold-out residual RMS [px]", dmap.get("holdout_rms_px")],
-        ["hold-out residual RMS [arcsec]", angle * ARCSEC_PER_RAD if angle is not None else None],
-        ["validity region x, y [px]", [region.get("x"), region.get("y")]],
+        ["hold-out residual RMS", plain(dmap.get("holdout_rms_px"), "px")],
+        ["hold-out residual RMS (angle)", plain(angle and angle * ARCSEC_PER_RAD, "arcsec")],
+        [
+            "validity region",
+            DASH if x is None or y is None else
+            f"x {plain(x[0])} – {plain(x[1])} px, y {plain(y[0])} – {plain(y[1])} px",
+        ],
         ["grid", dmap.get("grid")],
-    ]
+    ]  # fmt: skip
     return Table(["quantity", "value"], rows, "pixel -> direction map (the identified product)")
 
 
@@ -484,106 +540,192 @@ def _identifiability_blocks(raw: dict[str, Any]) -> list[Table | Note]:
     return blocks
 
 
-def _distortion_tables(raw: dict[str, Any]) -> list[Table | Note]:
-    truth = _dict(raw.get("truth"))
-    truth_f = as_float(truth.get("focal_mm"))
+def _pair_with_u(values: Any, budgets: dict[str, Any], keys: tuple[str, str]) -> str:
+    """``(x ± U, y ± U) px`` from the budgets `keys`."""
+    pair = _pair(values)
+    if pair is None:
+        return DASH
+    return "(" + ", ".join(_vu(budgets, k, v, "") for k, v in zip(keys, pair)) + ") px"
+
+
+def _split_table(raw: dict[str, Any]) -> Table:
+    """The parameter split (camera model) with U (k = 2) where a budget gives it."""
+    budgets = _budgets(raw)
+    pp_keys = ("principal_point_x_px", "principal_point_y_px")
+    sigma = _pair(raw.get("principal_point_sigma_px"))
     pp_rows = [
-        ["principal point (x, y) [px]", raw.get("principal_point_px")],
-        ["principal point 1-sigma [px]", raw.get("principal_point_sigma_px")],
-    ]
+        ["principal point (x, y)", _pair_with_u(raw.get("principal_point_px"), budgets, pp_keys)],
+        [
+            "principal point 1-sigma (fit)",
+            DASH if sigma is None else f"({plain(sigma[0], '', 2)}, {plain(sigma[1], '', 2)}) px",
+        ],
+    ]  # fmt: skip
     if raw.get("principal_point_identified") is False:
         pp_rows = [
             ["principal point", "not identified (see identifiability)"],
             [
-                "gauge-dependent principal point, valid only with the misalignment below [px]",
-                raw.get("principal_point_px"),
+                "gauge-dependent principal point, valid only with the misalignment below",
+                _pair_with_u(raw.get("principal_point_px"), budgets, pp_keys),
             ],
         ]
+    misalignment = raw.get("misalignment_deg")
+    mis = (
+        "(" + ", ".join(plain(v, "", 4) for v in misalignment) + ") deg"
+        if isinstance(misalignment, list) and all(as_float(v) is not None for v in misalignment)
+        else DASH
+    )
+    rotation = _pair(raw.get("principal_point_rotation_px"))
     rows = [
         ["model", raw.get("model")],
-        ["focal length [mm]", raw.get("focal_mm")],
-        ["focal length 1-sigma [mm]", raw.get("focal_sigma_mm")],
+        ["focal length f", _vu(budgets, "focal_mm", raw.get("focal_mm"), "mm")],
+        ["focal length 1-sigma (fit)", plain(raw.get("focal_sigma_mm"), "mm", 2)],
         *pp_rows,
-        ["misalignment (u, v, w) [deg]", raw.get("misalignment_deg")],
-        ["principal point from rotation [px]", raw.get("principal_point_rotation_px")],
-        ["residual RMS [px]", raw.get("residual_rms_px")],
-        ["hold-out residual RMS [px]", raw.get("holdout_rms_px")],
-    ]
-    direction_map = _direction_map_table(raw)
-    tables: list[Table | Note] = [] if direction_map is None else [direction_map]
-    tables.append(Table(["quantity", "value"], rows, "parameter split (camera model)"))
-    tables += _identifiability_blocks(raw)
+        ["misalignment (u, v, w)", mis],
+        [
+            "principal point from rotation",
+            DASH if rotation is None else f"({plain(rotation[0])}, {plain(rotation[1])}) px",
+        ],
+        ["residual RMS", plain(raw.get("residual_rms_px"), "px")],
+        ["hold-out residual RMS", plain(raw.get("holdout_rms_px"), "px")],
+    ]  # fmt: skip
+    coefficients = [
+        [f"distortion {name}", _vu(budgets, key, b.get("value"), str(b.get("unit") or ""))]
+        for name in ("k1", "k2", "k3", "p1", "p2", "p3")
+        if (b := _dict(budgets.get(key := f"coefficient_{name}")))
+    ]  # fmt: skip
+    return Table(["quantity", "value"], rows + coefficients, "parameter split (camera model)")
+
+
+def _models_table(raw: dict[str, Any]) -> Table | None:
+    """Every candidate's hold-out ± its standard error, its parameters, the tie marked."""
     models = _dict(raw.get("models"))
-    if models:
-        keys = ["holdout_rms_px", "residual_rms_px"]
-        keys += sorted({k for m in models.values() for k in _dict(m)} - set(keys))
-        rows = []
-        for name, value in models.items():
-            data = _dict(value)
-            label = f"{name} (chosen)" if name == raw.get("model") else name
-            rows.append([label] + [data.get(k) for k in keys])
-        tables.append(Table(["model", *keys], rows, "camera models compared"))
+    if not models:
+        return None
+    tie = _dict(raw.get("model_selection"))
+    tied = set(tie.get("tied") or [])
+    rows = []
+    for name, value in models.items():
+        data = _dict(value)
+        sigma = as_float(data.get("holdout_sigma_px"))
+        holdout = as_float(data.get("holdout_rms_px"))
+        if holdout is None:
+            text = DASH
+        elif sigma:
+            text = f"{value_with_u(holdout, sigma, 'px')} (±: 1 standard error)"
+        else:
+            text = plain(holdout, "px")
+        marks = []
+        if name == raw.get("model"):
+            marks.append("chosen")
+        if name == tie.get("lowest_holdout"):
+            marks.append("lowest hold-out")
+        if name in tied:
+            marks.append("tied")
+        rows.append(
+            [
+                name,
+                text,
+                plain(data.get("residual_rms_px"), "px"),
+                data.get("n_params"),
+                ", ".join(marks) or DASH,
+                data.get("status"),
+            ]
+        )
+    limit = as_float(tie.get("tie_limit_px"))
+    caption = "camera models compared (5-fold hold-out)"
+    if limit is not None:
+        caption += (
+            f"; tie: hold-out within {plain(tie.get('equally_good_sigmas'), '', 2)} standard "
+            f"errors of the lowest (≤ {plain(limit, 'px')}); the rule: {tie.get('rule')}"
+        )
+    headers = ["model", "hold-out RMS", "in-sample RMS", "parameters", "selection", "status"]
+    return Table(headers, rows, caption)
+
+
+def _angular_distance_table(raw: dict[str, Any]) -> Table | None:
     classic = as_float(raw.get("angular_distance_classic_rad"))
     calibrated = as_float(raw.get("angular_distance_calibrated_rad"))
-    if classic is not None or calibrated is not None:
-        held = _dict(raw.get("angular_distance_holdout_rad"))
-        h_classic, h_calibrated = as_float(held.get("classic")), as_float(held.get("calibrated"))
+    if classic is None and calibrated is None:
+        return None
+    held = _dict(raw.get("angular_distance_holdout_rad"))
+    h_classic, h_calibrated = as_float(held.get("classic")), as_float(held.get("calibrated"))
 
-        def ratio(a, b):
-            return b / a if a and b is not None else None
+    def ratio(a, b):
+        return plain(b / a, "", 3) if a and b is not None else DASH
 
-        def arcsec(value):
-            return value * ARCSEC_PER_RAD if value is not None else None
+    def arcsec(value):
+        return plain(value * ARCSEC_PER_RAD, "", 4) if value is not None else DASH
 
-        rows = [
-            ["classic (no distortion correction)", arcsec(classic), arcsec(h_classic)],
-            ["calibrated", arcsec(calibrated), arcsec(h_calibrated)],
-            [
-                "calibrated / classic (He et al. 2011: 1/10 to 1/8)",
-                ratio(classic, calibrated),
-                ratio(h_classic, h_calibrated),
-            ],
-        ]
-        headers = ["angular-distance deviation", "in-sample [arcsec]", "5-fold hold-out [arcsec]"]
-        tables.append(Table(headers, rows, "eq. 13 deviation"))
+    rows = [
+        ["classic (no distortion correction)", arcsec(classic), arcsec(h_classic)],
+        ["calibrated", arcsec(calibrated), arcsec(h_calibrated)],
+        [
+            "calibrated / classic (He et al. 2011: 1/10 to 1/8)",
+            ratio(classic, calibrated),
+            ratio(h_classic, h_calibrated),
+        ],
+    ]
+    headers = ["angular-distance deviation", "in-sample [arcsec]", "5-fold hold-out [arcsec]"]
+    return Table(headers, rows, "eq. 13 deviation")
+
+
+def _estimators_table(raw: dict[str, Any]) -> Table | None:
     estimators = _dict(raw.get("estimators"))
-    if estimators:
-        headers = ["estimator", "focal length [mm]", "principal point [px]"]
+    if not estimators:
+        return None
+    truth_f = as_float(_dict(raw.get("truth")).get("focal_mm"))
+    headers = ["estimator", "focal length [mm]", "principal point [px]"]
+    if truth_f is not None:
+        headers.append("focal error vs truth [um]")
+    headers += ["He 2011 focal [mm]", "He 2011 principal point offset [px]"]
+    rows = []
+    for name, value in estimators.items():
+        data = _dict(value)
+        focal = as_float(data.get("focal_mm"))
+        row = [name, focal, data.get("principal_point_px")]
         if truth_f is not None:
-            headers.append("focal error vs truth [um]")
-        headers += ["He 2011 focal [mm]", "He 2011 principal point offset [px]"]
-        rows = []
-        for name, value in estimators.items():
-            data = _dict(value)
-            focal = as_float(data.get("focal_mm"))
-            row = [name, focal, data.get("principal_point_px")]
-            if truth_f is not None:
-                row.append((focal - truth_f) * UM_PER_MM if focal is not None else None)
-            paper_f, paper_pp = HE_ESTIMATORS.get(str(name), (None, None))
-            rows.append(row + [paper_f, paper_pp])
-        caption = "focal length and principal point by estimator (He et al. 2011 simulation beside)"
-        tables.append(Table(headers, rows, caption))
-    if truth:
-        rows = []
-        # quantities the run estimated first, then the errors the analysis computed itself
-        for key, true_value in sorted(truth.items(), key=lambda kv: kv[0] not in raw):
-            estimate = raw.get(key)
-            est, tru = as_float(estimate), as_float(true_value)
-            diff = est - tru if est is not None and tru is not None else None
-            if isinstance(estimate, list) and isinstance(true_value, list):
-                pairs = zip(estimate, true_value)
-                diffs = [
-                    as_float(a) - as_float(b)
-                    for a, b in pairs
-                    if None not in (as_float(a), as_float(b))
-                ]
-                diff = diffs if len(diffs) == len(estimate) else None
-            rows.append([key, estimate, true_value, diff])
-        headers = ["quantity", "estimate", "simulator truth", "estimate - truth"]
-        caption = (
-            "camera model vs the simulator's truth (rows without an estimate: the analysis's own)"
-        )
-        tables.append(Table(headers, rows, caption))
+            row.append((focal - truth_f) * UM_PER_MM if focal is not None else None)
+        paper_f, paper_pp = HE_ESTIMATORS.get(str(name), (None, None))
+        rows.append(row + [paper_f, paper_pp])
+    caption = "focal length and principal point by estimator (He et al. 2011 simulation beside)"
+    return Table(headers, rows, caption)
+
+
+def _distortion_truth_table(raw: dict[str, Any], run_title: str) -> Table | None:
+    truth = _dict(raw.get("truth"))
+    if not truth:
+        return None
+    rows = []
+    # quantities the run estimated first, then the errors the analysis computed itself
+    for key, true_value in sorted(truth.items(), key=lambda kv: kv[0] not in raw):
+        estimate = raw.get(key)
+        est, tru = as_float(estimate), as_float(true_value)
+        diff = est - tru if est is not None and tru is not None else None
+        if isinstance(estimate, list) and isinstance(true_value, list):
+            pairs = zip(estimate, true_value)
+            diffs = [
+                as_float(a) - as_float(b)
+                for a, b in pairs
+                if None not in (as_float(a), as_float(b))
+            ]
+            diff = diffs if len(diffs) == len(estimate) else None
+        rows.append([key, _short(estimate), _short(true_value), _short(diff)])
+    headers = ["quantity", "estimate", "simulator truth", "estimate - truth"]
+    caption = (
+        f"camera model ({run_title}) vs the simulator's truth "
+        "(rows without an estimate: the analysis's own)"
+    )
+    return Table(headers, rows, caption)
+
+
+def _distortion_tables(raw: dict[str, Any]) -> list[Table | Note]:
+    """The distortion section's main tables: the map, the split, the eq. 13 deviation."""
+    direction_map = _direction_map_table(raw)
+    tables: list[Table | Note] = [] if direction_map is None else [direction_map]
+    tables.append(_split_table(raw))
+    angular = _angular_distance_table(raw)
+    if angular is not None:
+        tables.append(angular)
     return tables
 
 
@@ -609,7 +751,25 @@ def distortion(run: RunData, prefix: str, content: RunContent) -> None:
         content.sections.append(failed)
         return
     section = Section(title, _distortion_tables(raw), anchor)
-    section.blocks += budget_blocks(raw.get("uncertainty"), detailed=DETAILED_BUDGETS)
+    models = _models_table(raw)
+    _appendix(
+        content,
+        f"Camera model comparison and identifiability — {run.title}",
+        f"{prefix}models",
+        [*([models] if models else []), *_identifiability_blocks(raw)],
+    )
+    estimators = _estimators_table(raw)
+    _appendix(content, f"Focal length and principal point by estimator — {run.title}",
+              f"{prefix}estimators", [estimators] if estimators else [])  # fmt: skip
+    _appendix(
+        content,
+        f"Distortion: uncertainty budgets line by line — {run.title}",
+        f"{prefix}distortion-budgets",
+        budget_blocks(raw.get("uncertainty"), detailed=DETAILED_BUDGETS),
+    )
+    truth_table = _distortion_truth_table(raw, run.title)
+    if truth_table:
+        content.truth.append(truth_table)
     arrays = run.arrays.get("distortion", {})
     pixels = _array(arrays, "pixels_px", 2, 2)
     displacement = _array(arrays, "displacement_px", 2, 2)
@@ -636,24 +796,111 @@ def distortion(run: RunData, prefix: str, content: RunContent) -> None:
     content.sections.append(section)
 
 
-def _details(run: RunData) -> Section | None:
-    blocks: list[Table | Image | Note] = []
-    params = _dict(run.meta.get("params"))
-    if params:
-        rows = [
-            [name, _dict(p).get("value", p), _dict(p).get("unit")] for name, p in params.items()
-        ]
-        blocks.append(Table(["parameter", "value", "unit"], rows, "procedure parameters"))
-    bench = _dict(run.meta.get("bench"))
-    if bench:
-        blocks.append(Table(["item", "value"], [[k, v] for k, v in bench.items()], "bench"))
-    truth = _dict(run.meta.get("truth"))
-    if truth:
-        rows = [[k, v] for k, v in truth.items()]
-        blocks.append(Table(["quantity", "value"], rows, "simulated bench: the simulator's truth"))
-    if not blocks:
+# A parameter whose default 0 means "estimated from the data": where the estimate is stored
+# (a results section's ``noise_model``) and, when that does not say, where it came from.
+ESTIMATED_PARAMETERS = {
+    "read_noise_adu": ("read_noise", "the dark"),
+    "gain_e_per_adu": ("gain", "the frames (photon transfer)"),
+}
+UNIT_SUFFIXES = (
+    ("_e_per_s_per_px2", "e-/s/px²"), ("_e_per_s", "e-/s"), ("_e_per_adu", "e-/ADU"),
+    ("_waves_rms", "waves RMS"), ("_arcsec", "arcsec"), ("_urad", "µrad"), ("_rad", "rad"),
+    ("_deg", "deg"), ("_mm", "mm"), ("_um", "µm"), ("_nm", "nm"), ("_px", "px"),
+    ("_adu", "ADU"), ("_s", "s"), ("_c", "°C"),
+)  # fmt: skip
+MAX_TRUTH_VECTOR = 4  # longer truth arrays go to the .npz, never into the page
+
+
+def unit_of(key: str) -> str:
+    """The unit a name carries in its suffix (``focal_mm`` -> ``mm``), else ``""``."""
+    return next((unit for suffix, unit in UNIT_SUFFIXES if key.endswith(suffix)), "")
+
+
+def _estimated(run: RunData, name: str, value: Any) -> str | None:
+    """``estimated from the dark: 2.44 ADU`` for a parameter left to the data, else None."""
+    if name not in ESTIMATED_PARAMETERS or as_float(value) not in (0.0,):
         return None
-    return Section(f"Run details — {run.title}", blocks)  # not in the page's navigation
+    source_key, default_source = ESTIMATED_PARAMETERS[name]
+    for section in run.results.values():
+        noise = _dict(_dict(section).get("noise_model"))
+        estimate = as_float(noise.get(name))
+        if estimate is not None:
+            source = _dict(noise.get("source")).get(source_key) or default_source
+            return f"estimated from {source}: {plain(estimate, unit_of(name), 3)}"
+    return "estimated from the data (the estimate is not recorded in results.json)"
+
+
+def _parameter_value(run: RunData, name: str, entry: Any) -> str:
+    value = _dict(entry).get("value", entry)
+    estimated = _estimated(run, name, value)
+    if estimated:
+        return estimated
+    if value == "":
+        return "none (empty)"
+    return fmt(value)
+
+
+def parameters_appendix(run: RunData) -> Section | None:
+    """The procedure's parameters, those left to the data with the value they were given."""
+    params = _dict(run.meta.get("params"))
+    if not params:
+        return None
+    rows = [
+        [name, _parameter_value(run, name, p), _dict(p).get("unit") or DASH]
+        for name, p in params.items()
+    ]
+    table = Table(["parameter", "value", "unit"], rows, f"procedure parameters ({run.procedure})")
+    return Section(f"Parameters — {run.title}", [table], "")
+
+
+def truth_blocks(truth: dict[str, Any], stem: str) -> tuple[list[Table], dict[str, np.ndarray]]:
+    """The simulator's truth as tables of named quantities with units; arrays (longer than
+    `MAX_TRUTH_VECTOR` numbers, or nested) are returned to be saved as ``<stem>.npz``, and
+    the table names their key there."""
+    scalars: list[list[Any]] = []
+    groups: dict[str, list[list[Any]]] = {}
+    arrays: dict[str, np.ndarray] = {}
+
+    def add(rows: list[list[Any]], key: str, label: str, value: Any) -> None:
+        if isinstance(value, dict):
+            for sub, sub_value in value.items():
+                add(groups.setdefault(label, []), f"{key}.{sub}", str(sub), sub_value)
+            if not value:
+                rows.append([label, "none", DASH])
+            return
+        if isinstance(value, list):
+            numeric = np.asarray(value, dtype=object)
+            try:
+                array = np.asarray(value, dtype=float)
+            except (TypeError, ValueError):
+                array = None
+            if array is not None and array.ndim == 1 and array.size <= MAX_TRUTH_VECTOR:
+                text = "(" + ", ".join(plain(v, "", 6) for v in array) + ")"
+                rows.append([label, text, unit_of(label) or DASH])
+            elif array is not None and array.size:
+                arrays[key] = array
+                shape = " × ".join(str(n) for n in array.shape)
+                rows.append(
+                    [label, f"array {shape}: in {stem}.npz, key {key}", unit_of(label) or DASH]
+                )
+            elif not value:
+                rows.append([label, "none", DASH])
+            else:
+                rows.append([label, f"{numeric.size} entries", DASH])
+            return
+        if value is None:
+            rows.append([label, "none", DASH])
+        elif isinstance(value, str | bool):
+            rows.append([label, fmt(value), DASH])
+        else:
+            rows.append([label, plain(value, "", 6), unit_of(label) or DASH])
+
+    for key, value in truth.items():
+        add(scalars, key, key, value)
+    headers = ["quantity", "value", "unit"]
+    tables = [Table(headers, scalars, "simulated bench: named quantities")] if scalars else []
+    tables += [Table(headers, rows, f"simulated bench: {name}") for name, rows in groups.items()]
+    return tables, arrays
 
 
 def run_content(run: RunData, prefix: str, procedures: Sequence[ReportedProcedure]) -> RunContent:
@@ -663,9 +910,6 @@ def run_content(run: RunData, prefix: str, procedures: Sequence[ReportedProcedur
     `report_section`, in the order given; the other sections are listed as not plotted.
     """
     content = RunContent()
-    details = _details(run)
-    if details:
-        content.sections.append(details)
     built = set()
     for procedure in procedures:
         if procedure.name in run.results and procedure.report_section is not None:
@@ -673,9 +917,21 @@ def run_content(run: RunData, prefix: str, procedures: Sequence[ReportedProcedur
             built.add(procedure.name)
     others = [name for name in run.results if name not in built]
     if others:
-        rows = [[name, _dict(run.results[name]).get("error", "present")] for name in others]
+        rows = [
+            [
+                name,
+                error_text(run.results[name]["error"])
+                if "error" in _dict(run.results[name])
+                else "present",
+            ]
+            for name in others
+        ]
         note = Table(["section", "content"], rows, "other results sections (not plotted)")
         content.sections.append(Section(f"Other results — {run.title}", [note]))
+    params = parameters_appendix(run)
+    if params is not None:
+        params.anchor = f"{prefix}parameters"
+        content.appendices.append(params)
     return content
 
 

@@ -7,19 +7,38 @@ import os
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from importlib import metadata
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from station.errors import RunFileError
 from station.report import render3d
 from station.report.html import Image, Note, Page, Section, Table, render_page
 from station.report.rundata import ReportedProcedure, RunData, inside, load_runs
-from station.report.sections import finite_or_none, key_figures, run_content, safe_stem
+from station.report.sections import (
+    finite_or_none,
+    key_figures,
+    run_content,
+    safe_stem,
+    truth_blocks,
+)
 from station.report.signoff import acceptance_limits, evaluate, overall_verdict, sign_off
+from station.report.summary import find_sky_checks, summary_blocks
 
 HTML_FILE = "index.html"
 SUMMARY_FILE = "summary.json"
 DEFAULT_OUT = "report"
+TRUTH_STEM = "sim_truth"
+DEVICES_DIR = "devices"
+TRANSCRIPT_BYTES = 8192
+TRANSCRIPT_LINES = 40
+# the key packages whose installed versions the software appendix lists
+SOFTWARE_PACKAGES = (
+    "star-calibration-station", "numpy", "scipy", "opencv-contrib-python-headless", "pymodbus",
+    "pyserial", "pydantic", "matplotlib", "pyvista", "h5py", "astropy", "dask", "click", "rich",
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -60,13 +79,6 @@ def _do_renders(surfaces: dict, out_dir: Path, enabled: bool) -> dict[str, tuple
     return render3d.render_surfaces(surfaces, out_dir)
 
 
-def _checks_table(checks) -> Table:
-    headers = ["limit", "quantity", "run", "limit value", "measured", "unit", "verdict", "note"]
-    rows = [[c.key, c.name, c.run, c.limit, c.value, c.unit, c.verdict, c.note] for c in checks]
-    caption = "each limit of [acceptance] in config.toml against the measured value (<= passes)"
-    return Table(headers, rows, caption)
-
-
 def _problems_section(runs: list[RunData]) -> Section | None:
     rows = [[run.title, problem] for run in runs for problem in run.problems]
     if not rows:
@@ -75,13 +87,130 @@ def _problems_section(runs: list[RunData]) -> Section | None:
     return Section("Run file problems", [table], "problems")
 
 
-def _software_rows(runs: list[RunData]) -> list[list[Any]]:
+def _status_section(runs: list[RunData]) -> Section:
+    rows = [
+        [
+            r.title,
+            r.procedure,
+            r.status.status,
+            _duration(r.status.modelled_s),
+            _duration(r.status.wall_elapsed_s),
+            r.status.message,
+        ]
+        for r in runs
+    ]
+    table = Table(
+        ["run", "procedure", "status", "modelled lab time", "wall time", "message"],
+        rows,
+        "modelled lab time: the plan's duration on the lab bench (moves at the configured "
+        "velocities, settling, exposures), the same on a simulated and a real bench",
+    )
+    return Section("Run status and duration", [table], "status")
+
+
+def _software_section(runs: list[RunData]) -> Section:
+    """Versions each run recorded, and those installed where this report was written."""
+    blocks: list = []
     rows = []
     for run in runs:
         software = run.meta.get("software")
         if isinstance(software, dict):
             rows += [[run.title, str(k), v] for k, v in software.items()]
+    if rows:
+        blocks.append(Table(["run", "package", "version"], rows, "software recorded by the run"))
+    installed = [["python", sys.version.split()[0]]]
+    for name in SOFTWARE_PACKAGES:
+        try:
+            installed.append([name, metadata.version(name)])
+        except metadata.PackageNotFoundError:
+            installed.append([name, "not installed"])
+    caption = "installed where this report was written (importlib.metadata)"
+    blocks.append(Table(["package", "version"], installed, caption))
+    return Section("Software versions", blocks, "software")
+
+
+def _flatten(table: dict[str, Any], prefix: str = "") -> list[list[Any]]:
+    rows = []
+    for key, value in table.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            rows += _flatten(value, f"{name}.")
+        elif isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+            for i, item in enumerate(value):
+                rows += _flatten(item, f"{name}[{i}].")
+        else:
+            rows.append([name, value])
     return rows
+
+
+def _config_section(runs: list[RunData]) -> Section | None:
+    """The bench config of the first run that has one ([sim.*]: the simulator's, in the
+    simulated-bench appendix as truth, not here)."""
+    config = next((r.config for r in runs if r.config), {})
+    if not config:
+        return None
+    shown = {k: v for k, v in config.items() if k != "sim"}
+    blocks: list = [Table(["key", "value"], _flatten(shown), "config.toml (resolved)")]
+    if "sim" in config:
+        blocks.append(Note("[sim] tables: the simulator's settings (not shown: its truth is in "
+                           "the simulated-bench appendix)"))  # fmt: skip
+    return Section("Configuration", blocks, "config")
+
+
+def _transcripts_section(runs: list[RunData]) -> Section | None:
+    """The first lines of each device's byte log (devices/*.log), folded away."""
+    blocks: list = []
+    for run in runs:
+        folder = run.run_dir / DEVICES_DIR
+        if not folder.is_dir() or not inside(run.run_dir, folder):
+            continue
+        for path in sorted(folder.glob("*.log")):
+            if not path.is_file() or not inside(run.run_dir, path):
+                continue
+            try:
+                with path.open("rb") as handle:
+                    head = handle.read(TRANSCRIPT_BYTES)
+                size = path.stat().st_size
+            except OSError as exc:
+                blocks.append(Note(f"{run.title}/{DEVICES_DIR}/{path.name}: unreadable ({exc})"))
+                continue
+            lines = head.decode("utf-8", errors="replace").splitlines()[:TRANSCRIPT_LINES]
+            text = f"{run.title}: {DEVICES_DIR}/{path.name} ({size} bytes; first lines below)"
+            blocks.append(Note(text, "info", "\n".join(lines)))
+    return Section("Device transcripts", blocks, "transcripts") if blocks else None
+
+
+def _truth_section(
+    runs: list[RunData], scored: list, out: Path
+) -> tuple[Section | None, Path | None]:
+    """The simulator's truth, once: the distinct truths the runs recorded as tables of named
+    quantities (arrays saved to ``sim_truth.npz``), then the figures scored against it."""
+    distinct: dict[str, list[RunData]] = {}
+    for run in runs:
+        truth = run.meta.get("truth")
+        if isinstance(truth, dict) and truth:
+            key = json.dumps(finite_or_none(truth), sort_keys=True, default=str)
+            distinct.setdefault(key, []).append(run)
+    blocks: list = []
+    arrays: dict[str, Any] = {}
+    for i, holders in enumerate(distinct.values()):
+        names = ", ".join(r.title for r in holders)
+        tag = "" if len(distinct) == 1 else f"truth{i + 1}."
+        tables, found = truth_blocks(holders[0].meta["truth"], TRUTH_STEM)
+        blocks.append(Note(f"recorded by the simulated bench in run.json (runs: {names})"))
+        blocks += tables
+        arrays.update({f"{tag}{name}": value for name, value in found.items()})
+    blocks += scored
+    if not blocks:
+        return None, None
+    npz_path = None
+    if arrays:
+        npz_path = _out_file(out, f"{TRUTH_STEM}.npz")
+        tmp = npz_path.with_name(npz_path.name + ".tmp.npz")
+        np.savez(tmp, **arrays)
+        os.replace(tmp, npz_path)
+    title = "Simulated bench: the simulator's truth and the figures scored against it"
+    return Section(title, blocks, "truth"), npz_path
 
 
 def _duration(seconds: float | None) -> str:
@@ -121,6 +250,8 @@ def write_report(
     figures: dict[str, bytes] = {}
     surfaces: dict = {}
     slots: dict[str, Section] = {}
+    appendix_lists: list[list[Section]] = []
+    truth_blocks_scored: list = []
     used_prefixes: set[str] = set()
     for run in runs:
         prefix = ""
@@ -132,6 +263,8 @@ def write_report(
             prefix += "_"
         content = run_content(run, prefix, procedures)
         sections += content.sections
+        appendix_lists.append(content.appendices)
+        truth_blocks_scored += content.truth
         figures.update(content.figures)
         surfaces.update(content.surfaces)
         slots.update(content.render_slots)
@@ -154,34 +287,30 @@ def write_report(
             missing[name] = reason
             section.blocks.append(Note(f"3-D render missing ({title}): {reason}", "warn"))
 
+    appendices = [a for run_appendices in appendix_lists for a in run_appendices]
+    appendices.append(_status_section(runs))
     problems = _problems_section(runs)
     if problems:
-        sections.append(problems)
-    software = _software_rows(runs)
-    if software:
-        table = Table(["run", "package", "version"], software, "software recorded by the run")
-        sections.append(Section("Software", [table], "software"))
+        appendices.append(problems)
+    for extra in (_config_section(runs), _software_section(runs), _transcripts_section(runs)):
+        if extra is not None:
+            appendices.append(extra)
+    truth_section, truth_npz = _truth_section(runs, truth_blocks_scored, out)
+    if truth_section is not None:
+        appendices.append(truth_section)
 
     signoff = sign_off(runs)
     main = runs[0]
     subject = root.resolve().name if len(runs) > 1 else main.title
+    sky = find_sky_checks(runs)
+    known = {procedure.name for procedure in procedures}
     page = Page(
-        title=f"Calibration report — {subject}",
+        title=f"Calibration certificate — {subject}",
         verdict=verdict,
         reasons=reasons,
-        status_rows=[
-            [
-                r.title,
-                r.procedure,
-                r.status.status,
-                _duration(r.status.modelled_s),
-                _duration(r.status.wall_elapsed_s),
-                r.status.message,
-            ]
-            for r in runs
-        ],
-        checks=_checks_table(checks),
+        summary=summary_blocks(runs, checks, sky, known),
         sections=sections,
+        appendices=appendices,
         signoff_rows=[
             ("operator", signoff.operator),
             ("sensor serial number", signoff.sensor_serial),
@@ -216,6 +345,8 @@ def write_report(
         "plots": {name: path.name for name, path in plot_paths.items()},
         "renders": {name: path.name for name, path in render_paths.items()},
         "renders_missing": missing,
+        "sky_checks": [vars(check) for check in sky],
+        "simulator_truth_arrays": truth_npz.name if truth_npz else None,
         "python": sys.version.split()[0],
     }
     summary_path = _out_file(out, SUMMARY_FILE)

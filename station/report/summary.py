@@ -1,0 +1,458 @@
+"""The certificate's summary: what was calibrated, on which sensor and bench, with which result.
+
+Every figure is ``value ± U (k = 2)`` with its unit (`station.report.numbers`); where U is larger
+than the value it qualifies, one line says why. Reads results sections as data, tolerating any
+missing key. Sky checks (procedure ``sky``) are found beside the calibration run: a sky run
+records the calibration run it used (``calibration_run`` in its run.json or its results).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from station.report.html import DASH, Note, Table
+from station.report.numbers import dof, exceeds, finite, plain, value_with_u
+from station.report.rundata import RunData
+from station.report.signoff import ARCSEC_PER_RAD, Check
+from station.runfile import HEADER_FILE, RESULTS_FILE
+
+SKY_SECTION = "sky"
+SKY_KINDS = ("calibrated", "classic", "self_calibrated")
+MAX_SIBLINGS = 500  # directories looked at beside a calibration run
+MAX_JSON_BYTES = 20_000_000
+COEFFICIENTS = ("k1", "k2", "k3", "p1", "p2", "p3")
+FIGURE_HEADERS = ["figure", "value ± U (k = 2)", "note"]
+
+
+def _dict(value: Any) -> dict[str, Any]:
+    return value if isinstance(value, dict) else {}
+
+
+def _ok(section: Any) -> bool:
+    return isinstance(section, dict) and "error" not in section
+
+
+@dataclass(frozen=True)
+class SkyCheck:
+    """One sky run that used a calibration of this report: its pooled star residual RMS."""
+
+    run: str
+    residual_rms_arcsec: dict[str, float | None]
+    calibration_run: str
+
+
+# --- identity --------------------------------------------------------------------------------
+
+
+def _config_table(runs: list[RunData], section: str) -> dict[str, Any]:
+    for run in runs:
+        table = run.config.get(section)
+        if isinstance(table, dict) and table:
+            return table
+    return {}
+
+
+def _first_meta(runs: list[RunData], key: str) -> Any:
+    for run in runs:
+        value = run.meta.get(key)
+        if value not in (None, ""):
+            return value
+    return None
+
+
+def _device_line(runs: list[RunData], name: str) -> str:
+    """Identity as the device reported it, serial number and calibration date (config)."""
+    identity = None
+    for run in runs:
+        identity = identity or _dict(run.meta.get("bench")).get(name)
+    table = _config_table(runs, name)
+    serial = table.get("serial_number") or "serial not stated"
+    date = table.get("calibration_date")
+    date_text = f"calibrated {date}" if date else "calibration date not stated"
+    return f"{identity or 'identity not recorded'}; {serial}; {date_text}"
+
+
+def identity_table(runs: list[RunData]) -> Table:
+    """Sensor, bench, devices, operator and runs: who and what this certificate is about."""
+    sensor = _config_table(runs, "sensor")
+    serial = _first_meta(runs, "sensor_serial") or sensor.get("serial_number") or "not stated"
+    bench = _first_meta(runs, "bench_name") or _config_table(runs, "station").get("name")
+    simulated = any(_dict(r.meta.get("bench")).get("simulated") for r in runs)
+    camera = None
+    for run in runs:
+        camera = camera or _dict(run.meta.get("bench")).get("camera")
+    rows = [
+        ["sensor", f"{sensor.get('name') or 'name not stated'}, serial {serial}"],
+        ["camera", camera or "not recorded"],
+        [
+            "bench",
+            f"{bench or 'not named'}"
+            + (
+                " — SIMULATED (no hardware; figures scored against the simulator)"
+                if simulated
+                else ""
+            ),
+        ],
+        ["stage", _device_line(runs, "stage")],
+        ["collimator", _device_line(runs, "collimator")],
+        ["operator", _first_meta(runs, "operator") or "not recorded"],
+        ["run date", _first_meta(runs, "created_utc") or _first_meta(runs, "created") or DASH],
+        [
+            "runs",
+            ", ".join(f"{r.title} ({r.procedure or '?'}: {r.status.status})" for r in runs),
+        ],
+    ]
+    return Table(["item", "value"], rows, "sensor and bench")
+
+
+# --- figures ---------------------------------------------------------------------------------
+
+
+def _budget_figure(
+    budgets: dict[str, Any], key: str, label: str, notes: list[str], note: str = ""
+) -> list[Any] | None:
+    """A figure row from budget `key`: value ± U unit; a line in `notes` when U > value."""
+    budget = _dict(budgets.get(key))
+    if not budget:
+        return None
+    value, big_u = budget.get("value"), budget.get("expanded_uncertainty")
+    unit = str(budget.get("unit") or "")
+    text = value_with_u(value, big_u, unit)
+    nu = budget.get("effective_dof")
+    row_note = note or f"ν_eff {dof(nu)}"
+    if exceeds(value, big_u):
+        notes.append(_why_u_exceeds(label, budget, unit))
+    return [label, text, row_note]
+
+
+def _why_u_exceeds(label: str, budget: dict[str, Any], unit: str) -> str:
+    """One line: why U is larger than the value (the dominant contribution, what it means)."""
+    value = finite(budget.get("value")) or 0.0
+    big_u = finite(budget.get("expanded_uncertainty")) or 0.0
+    lines = [c for c in budget.get("contributions") or [] if isinstance(c, dict)]
+    top = max(lines, key=lambda c: finite(c.get("standard_uncertainty")) or 0.0, default=None)
+    cause = ""
+    if top is not None:
+        u_top = plain(finite(top.get("standard_uncertainty")), unit, 2)
+        cause = f"U is dominated by {top.get('name')} (u = {u_top})"
+    else:
+        cause = "U is larger than the value"
+    if value >= 0 and ("rms" in str(budget.get("quantity", "")) or "RMS" in label):
+        bound = plain(value + big_u, unit, 2)
+        meaning = f"this value is not resolved from 0: the data bound it below {bound}"
+    else:
+        meaning = "the value is not distinguishable from 0 at k = 2"
+    return f"{label}: {cause}; {meaning}."
+
+
+def _direction_map_rows(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]:
+    dmap = _dict(raw.get("direction_map"))
+    model = str(raw.get("model") or "")
+    score = _dict(_dict(raw.get("models")).get(model))
+    rms = finite(dmap.get("holdout_rms_px", raw.get("holdout_rms_px")))
+    angle = finite(dmap.get("holdout_angle_rad"))
+    sigma = finite(score.get("holdout_sigma_px"))
+    big_u = 2 * sigma if sigma is not None else None
+    rows: list[list[Any]] = []
+    if rms is not None:
+        text = value_with_u(rms, big_u, "px")
+        if angle is not None:
+            u_arcsec = big_u * angle / rms * ARCSEC_PER_RAD if big_u and rms else None
+            text += f" = {value_with_u(angle * ARCSEC_PER_RAD, u_arcsec, 'arcsec')}"
+        note = "5-fold hold-out, per coordinate; U from the finite sample (rms / √(2n))"
+        if dmap.get("frame"):
+            note += f"; {dmap.get('frame')} frame"
+        rows.append(["pixel → direction map: hold-out residual", text, note])
+    region = _dict(dmap.get("validity_region_px") or raw.get("validity_region_px"))
+    x, y = region.get("x"), region.get("y")
+    if isinstance(x, list) and isinstance(y, list) and len(x) == 2 and len(y) == 2:
+        text = (
+            f"x {plain(x[0], '', 4)} – {plain(x[1], '', 4)} px, "
+            f"y {plain(y[0], '', 4)} – {plain(y[1], '', 4)} px"
+        )
+        rows.append(["validity region of the map", text, "the measured field; no extrapolation"])
+    return rows
+
+
+def _model_row(raw: dict[str, Any]) -> list[Any]:
+    model = str(raw.get("model") or DASH)
+    score = _dict(_dict(raw.get("models")).get(model))
+    tie = _dict(raw.get("model_selection"))
+    n_params = score.get("n_params")
+    text = f"{model}" + (f" ({n_params} parameters)" if isinstance(n_params, int) else "")
+    if tie.get("model_stated"):
+        note = "stated by the operator (-p model=...)"
+    elif tie:
+        tied = [str(t) for t in tie.get("tied") or []]
+        note = (
+            f"fewest parameters among the {len(tied)} models tied with the best hold-out "
+            f"({', '.join(tied)}; tie = {plain(tie.get('equally_good_sigmas'), '', 2)} σ)"
+            if len(tied) > 1
+            else "lowest hold-out residual, no tie"
+        )
+    else:
+        note = "lowest hold-out residual"
+    return ["camera model", text, note]
+
+
+def distortion_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]:
+    """Rows of the distortion section: map, model, f, principal point, coefficients, eq. 13."""
+    budgets = _dict(_dict(raw.get("uncertainty")).get("budgets"))
+    rows = _direction_map_rows(raw, notes)
+    rows.append(_model_row(raw))
+    focal = _budget_figure(budgets, "focal_mm", "focal length f", notes)
+    if focal is None and finite(raw.get("focal_mm")) is not None:
+        sigma = finite(raw.get("focal_sigma_mm"))
+        focal = [
+            "focal length f",
+            value_with_u(raw.get("focal_mm"), 2 * sigma if sigma else None, "mm"),
+            "U = 2 × the fit's standard error (no budget)",
+        ]
+    if focal:
+        rows.append(focal)
+    if raw.get("principal_point_identified") is False:
+        rows.append(
+            [
+                "principal point",
+                "not identified",
+                "the star data fix the map, not how it splits into a principal point and a "
+                "mounting misalignment (correlation > 0.99); to identify it, measure the mounting "
+                "on the sensor's alignment cube and rerun with -p mounting_prior=... or a "
+                "[mounting] section",
+            ]
+        )
+    else:
+        for axis in ("x", "y"):
+            row = _budget_figure(
+                budgets, f"principal_point_{axis}_px", f"principal point {axis}", notes
+            )
+            if row:
+                rows.append(row)
+    coefficient_rows = [
+        _budget_figure(budgets, f"coefficient_{name}", f"distortion {name}", notes)
+        for name in COEFFICIENTS
+    ]
+    rows += [row for row in coefficient_rows if row]
+    for key, label in (
+        ("distortion_map_rms_px", "distortion RMS over the field"),
+        ("distortion_map_max_px", "distortion maximum over the field"),
+    ):
+        row = _budget_figure(budgets, key, label, notes)
+        if row:
+            rows.append(row)
+    classic = finite(raw.get("angular_distance_classic_rad"))
+    calibrated = finite(raw.get("angular_distance_calibrated_rad"))
+    if calibrated is not None:
+        text = plain(calibrated * ARCSEC_PER_RAD, "arcsec", 3)
+        note = "He et al. 2011 eq. 13, in-sample"
+        if classic:
+            note += (
+                f"; classic (no distortion) {plain(classic * ARCSEC_PER_RAD, 'arcsec', 3)}, "
+                f"ratio {plain(calibrated / classic, '', 2)}"
+            )
+        rows.append(["angular-distance deviation", text, note])
+    return rows
+
+
+def scurve_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]:
+    """Rows of the S-curve section: the default algorithm's systematic and random error."""
+    algorithm = raw.get("default_algorithm")
+    if not isinstance(algorithm, str):
+        return [["S-curve", "no default algorithm recorded", ""]]
+    budgets = _dict(_dict(_dict(raw.get("uncertainty")).get("algorithms")).get(algorithm))
+    row_data = _dict(_dict(raw.get("algorithms")).get(algorithm))
+    rows = [
+        [
+            "S-curve: default centroid algorithm",
+            algorithm,
+            _dict(raw.get("default_choice")).get("reason") or "",
+        ]
+    ]
+    for key, fallback, label in (
+        ("systematic_rms_x_px", "rms_x_px", "S-curve systematic RMS x"),
+        ("systematic_rms_y_px", "rms_y_px", "S-curve systematic RMS y"),
+        ("random_x_px", "random_x_px", "random error x (1 frame)"),
+        ("random_y_px", "random_y_px", "random error y (1 frame)"),
+    ):
+        row = _budget_figure(budgets, key, f"{label} ({algorithm})", notes)
+        if row is None:
+            value = finite(row_data.get(fallback))
+            row = [f"{label} ({algorithm})", plain(value, "px", 3), "no budget recorded"]
+        rows.append(row)
+    return rows
+
+
+def reference_figures(raw: dict[str, Any]) -> list[list[Any]]:
+    rows = [
+        [
+            "reference ePSF",
+            f"M = {plain(raw.get('oversampling'))}, {plain(raw.get('window_px'))} px window",
+            "sufficient" if raw.get("m_sufficient") else
+            "M below what the spectrum asks for "
+            f"(recommended M = {plain(raw.get('recommended_m'))})",
+        ]
+    ]  # fmt: skip
+    return rows
+
+
+def sky_figures(checks: list[SkyCheck]) -> list[list[Any]]:
+    rows = []
+    for check in checks:
+        rms = check.residual_rms_arcsec
+        parts = [
+            f"{kind.replace('_', '-')} {plain(rms.get(kind), 'arcsec', 3)}"
+            for kind in SKY_KINDS
+            if rms.get(kind) is not None
+        ]
+        rows.append(
+            [
+                "sky check: star residual RMS (pooled)",
+                "; ".join(parts) or DASH,
+                f"sky run {check.run}, with calibration {check.calibration_run}",
+            ]
+        )
+    return rows
+
+
+def figures_table(
+    runs: list[RunData], sky: list[SkyCheck], known: set[str]
+) -> tuple[Table | None, list[str]]:
+    """The calibrated products of every run whose procedure is `known` (the procedures the
+    report was handed), and the one-line notes (U > value)."""
+    rows: list[list[Any]] = []
+    notes: list[str] = []
+    for run in runs:
+        results = run.results
+        if "reference-psf" in known and _ok(results.get("reference-psf")):
+            rows += reference_figures(results["reference-psf"])
+        if "scurve" in known and _ok(results.get("scurve")):
+            rows += scurve_figures(results["scurve"], notes)
+        if "distortion" in known and _ok(results.get("distortion")):
+            rows += distortion_figures(results["distortion"], notes)
+    rows += sky_figures(sky)
+    if not rows:
+        return None, notes
+    caption = "calibrated products: value ± expanded uncertainty U (k = 2, about 95 %)"
+    return Table(FIGURE_HEADERS, rows, caption), notes
+
+
+def acceptance_table(checks: list[Check]) -> Table:
+    rows = [
+        [
+            c.name,
+            c.run,
+            plain(c.value, c.unit) if c.value is not None else DASH,
+            f"≤ {plain(c.limit, c.unit)}" if c.limit is not None else DASH,
+            c.verdict,
+            c.note,
+        ]
+        for c in checks
+    ]
+    caption = "acceptance limits ([acceptance] of config.toml; a value at the limit passes)"
+    return Table(["quantity", "run", "measured", "limit", "verdict", "note"], rows, caption)
+
+
+def summary_blocks(
+    runs: list[RunData], checks: list[Check], sky: list[SkyCheck], known: set[str]
+) -> list:
+    """Blocks of the summary section, in reading order (`known`: the procedures handed in)."""
+    blocks: list = [identity_table(runs)]
+    figures, notes = figures_table(runs, sky, known)
+    if figures is not None:
+        blocks.append(figures)
+    else:
+        blocks.append(Note("no calibrated product in these runs (see the sections below)", "warn"))
+    blocks += [Note(line, "info") for line in notes]
+    if "distortion" in known and any(_ok(r.results.get("distortion")) for r in runs) and not sky:
+        blocks.append(
+            Note("no sky check found beside this calibration (procedure sky, same output folder)")
+        )
+    blocks.append(acceptance_table(checks))
+    return blocks
+
+
+# --- sky runs beside the calibration ---------------------------------------------------------
+
+
+def _read_small_json(path: Path) -> dict[str, Any]:
+    try:
+        if not path.is_file() or path.stat().st_size > MAX_JSON_BYTES:
+            return {}
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def _names_of(run: RunData) -> set[str]:
+    """What a sky run may record as its calibration run: the path, its name, the run id."""
+    names = {str(run.run_dir), run.run_dir.name}
+    try:
+        names.add(str(run.run_dir.resolve()))
+    except OSError:
+        pass
+    if run.meta.get("run_id"):
+        names.add(str(run.meta["run_id"]))
+    return names
+
+
+def _recorded_calibration(meta: dict[str, Any], sky: dict[str, Any], base: Path) -> set[str]:
+    recorded = meta.get("calibration_run") or sky.get("calibration_run")
+    if isinstance(recorded, dict):
+        recorded = recorded.get("path") or recorded.get("run_id") or recorded.get("name")
+    if not isinstance(recorded, str) or not recorded:
+        return set()
+    out = {recorded, Path(recorded).name}
+    for folder in (base, base.parent):  # relative to the sky run, or to its output folder
+        try:
+            out.add(str((folder / recorded).resolve()))
+        except OSError:
+            pass
+    return out
+
+
+def _sky_check(run_dir: Path, label: str, meta, results, calibrations: list[RunData]):
+    sky = _dict(results.get(SKY_SECTION))
+    if not _ok(sky):
+        return None
+    recorded = _recorded_calibration(meta, sky, run_dir)
+    match = next((c for c in calibrations if recorded & _names_of(c)), None)
+    if match is None:
+        return None
+    rms = _dict(sky.get("residual_rms_arcsec"))
+    values = {kind: finite(rms.get(kind)) for kind in SKY_KINDS}
+    return SkyCheck(label, values, match.title)
+
+
+def find_sky_checks(runs: list[RunData]) -> list[SkyCheck]:
+    """Sky runs whose recorded calibration run is one of `runs` (a distortion run): those among
+    `runs` and those beside each calibration run in its output folder. Unreadable or foreign
+    directories are skipped without a word: a sky check is extra evidence, never a failure."""
+    calibrations = [r for r in runs if _ok(r.results.get("distortion"))]
+    if not calibrations:
+        return []
+    found: dict[str, SkyCheck] = {}
+    seen: set[Path] = set()
+    for run in runs:
+        check = _sky_check(run.run_dir, run.title, run.meta, run.results, calibrations)
+        if check:
+            found[check.run] = check
+        seen.add(run.run_dir.resolve())
+    for folder in {c.run_dir.resolve().parent for c in calibrations}:
+        try:
+            children = sorted(p for p in folder.iterdir() if p.is_dir())[:MAX_SIBLINGS]
+        except OSError:
+            continue
+        for child in children:
+            if child.resolve() in seen or not (child / HEADER_FILE).is_file():
+                continue
+            meta = _read_small_json(child / HEADER_FILE)
+            results = _read_small_json(child / RESULTS_FILE)
+            label = str(meta.get("run_id") or child.name)
+            check = _sky_check(child, label, meta, results, calibrations)
+            if check and label not in found:
+                found[label] = check
+    return list(found.values())
