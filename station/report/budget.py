@@ -8,6 +8,7 @@ from __future__ import annotations
 from typing import Any
 
 from station.report.html import Note, Table
+from station.report.numbers import dof, rounded_u, value_with_u
 from station.report.signoff import as_float
 
 
@@ -56,21 +57,20 @@ def budget_table(budget: dict[str, Any]) -> Table:
         [
             "effective degrees of freedom (Welch-Satterthwaite)",
             "",
-            nu if nu is not None else "infinite",
+            dof(nu),
             "",
             "",
             f"k for 95.45 %: {k_95:.3f}" if k_95 is not None else "—",
         ]
     )
-    value = as_float(budget.get("value"))
-    shown = f"{value:.10g}" if value is not None else "—"
-    caption = f"uncertainty budget: {budget.get('quantity')} = {shown} {unit}"
+    shown = value_with_u(budget.get("value"), budget.get("expanded_uncertainty"), unit)
+    caption = f"uncertainty budget: {budget.get('quantity')} = {shown} (k = 2)"
     return Table(headers, rows, caption)
 
 
 def summary_table(budgets: dict[str, Any], caption: str) -> Table:
-    """One row per quantity: value, u_c, U (k = 2), coverage."""
-    headers = ["quantity", "value", "unit", "u_c", "U (k = 2)", "coverage"]
+    """One row per quantity: value ± U (k = 2), u_c, degrees of freedom, coverage."""
+    headers = ["quantity", "value ± U (k = 2)", "u_c", "effective dof", "coverage"]
     rows = []
     for name, raw in budgets.items():
         b = _dict(raw)
@@ -78,10 +78,11 @@ def summary_table(budgets: dict[str, Any], caption: str) -> Table:
         rows.append(
             [
                 name,
-                as_float(b.get("value")),
-                b.get("unit"),
-                as_float(b.get("combined_standard_uncertainty")),
-                as_float(b.get("expanded_uncertainty")),
+                value_with_u(
+                    b.get("value"), b.get("expanded_uncertainty"), str(b.get("unit") or "")
+                ),
+                rounded_u(b.get("combined_standard_uncertainty")),
+                dof(b.get("effective_dof")),
                 f"{coverage * 100:.2f} %" if coverage is not None else "—",
             ]
         )

@@ -48,9 +48,12 @@ def fmt(value: Any, digits: int = 6) -> str:
 
 @dataclass
 class Table:
+    """`headers` empty: no header row; `css`: the table's class (``figures``, ``identity``)."""
+
     headers: list[str]
     rows: list[list[Any]]
     caption: str = ""
+    css: str = ""
 
 
 @dataclass
@@ -84,6 +87,7 @@ class Page:
     title: str
     verdict: str
     reasons: list[str]
+    headline: str
     summary: list[Table | Image | Note]
     sections: list[Section]
     appendices: list[Section]
@@ -107,23 +111,26 @@ letter-spacing:.08em;color:#fff;display:inline-block;min-width:8em}
 .table-scroll{overflow-x:auto;max-width:100%;margin:.5em 0 .9em}
 table{border-collapse:collapse;font-size:.92em}
 th,td{border:1px solid #d0d7de;padding:.22em .55em;text-align:left;vertical-align:top;
-overflow-wrap:anywhere}
+overflow-wrap:break-word}
 th{background:#f6f8fa}td.num{text-align:right;font-variant-numeric:tabular-nums;
 white-space:nowrap}
 table.figures td:nth-child(2){font-variant-numeric:tabular-nums;white-space:nowrap;
-font-weight:600}
+font-weight:600}table.figures td:first-child{min-width:14em}table.figures{width:100%}
+table.identity td:nth-child(odd){font-weight:600;background:#f6f8fa;white-space:nowrap}
+table.identity{width:100%}.headline{font-size:1.05em}
 caption{caption-side:top;text-align:left;font-weight:600;padding:.2em 0}
 .v-PASS{color:#1a7f37;font-weight:700}.v-FAIL{color:#cf222e;font-weight:700}
 .v-MISSING,.v-INVALID,.v-UNKNOWN{color:#9a6700;font-weight:700}.v-NA{color:#57606a}
-figure{margin:.8em 0}figure img{max-width:100%;height:auto;border:1px solid #d0d7de}
+figure{margin:.8em 0}figure img{max-width:100%;max-height:640px;width:auto;height:auto;
+border:1px solid #d0d7de}
 figcaption{font-size:.9em;color:#57606a}
 .note{padding:.4em .8em;border-left:4px solid #0969da;background:#ddf4ff;margin:.5em 0}
 .note.warn{border-color:#9a6700;background:#fff8c5}.note.error{border-color:#cf222e;background:#ffebe9}
 nav{font-size:.9em;margin:.4em 0}nav a{margin-right:1em}pre{white-space:pre-wrap;font-size:.85em}
 details.appendix{border:1px solid #d0d7de;border-radius:6px;padding:.3em .8em;margin:.5em 0}
 details.appendix>summary{font-weight:600;cursor:pointer}
-.signoff td{min-width:14em}.sig{margin-top:2.2em;display:flex;gap:3em;flex-wrap:wrap}
-.sig div{border-top:1px solid #1d232a;min-width:20em;padding-top:.3em;font-size:.9em}
+.signoff td{min-width:14em}table.sig{width:100%;margin-top:1em}
+table.sig td{height:2.6em;vertical-align:bottom}table.sig td:first-child{width:8em;font-weight:600}
 @media print{
 nav{display:none}h2,h3{break-after:avoid;page-break-after:avoid}
 figure,tr,.sig,.signoff{break-inside:avoid;page-break-inside:avoid}
@@ -136,7 +143,7 @@ body{max-width:none;padding:0}}
 
 def _cell(value: Any) -> str:
     text = fmt(value)
-    numeric = isinstance(value, int | float) and not isinstance(value, bool)
+    numeric = isinstance(value, int | float) and not isinstance(value, bool) or " ± " in text
     verdict = text if text in ("PASS", "FAIL", "MISSING", "INVALID", "UNKNOWN", "N/A") else ""
     if verdict:
         css = "NA" if verdict == "N/A" else verdict
@@ -144,13 +151,15 @@ def _cell(value: Any) -> str:
     return f'<td class="num">{escape(text)}</td>' if numeric else f"<td>{escape(text)}</td>"
 
 
-def table_html(table: Table, css: str = "") -> str:
+def table_html(table: Table) -> str:
     """A table in its own horizontal scroll box: a wide table scrolls there, nothing is cut."""
-    klass = f' class="{escape(css)}"' if css else ""
+    klass = f' class="{escape(table.css)}"' if table.css else ""
     parts = [f'<div class="table-scroll"><table{klass}>']
     if table.caption:
         parts.append(f"<caption>{escape(table.caption)}</caption>")
-    parts.append("<tr>" + "".join(f"<th>{escape(str(h))}</th>" for h in table.headers) + "</tr>")
+    if table.headers:
+        headers = "".join(f"<th>{escape(str(h))}</th>" for h in table.headers)
+        parts.append(f"<tr>{headers}</tr>")
     for row in table.rows:
         parts.append("<tr>" + "".join(_cell(value) for value in row) + "</tr>")
     parts.append("</table></div>")
@@ -168,7 +177,7 @@ def _image_html(image: Image) -> str:
 
 def _block_html(block: Table | Image | Note) -> str:
     if isinstance(block, Table):
-        return table_html(block, "figures" if block.headers[:1] == ["figure"] else "")
+        return table_html(block)
     if isinstance(block, Image):
         return _image_html(block)
     kind = block.kind if block.kind in ("info", "warn", "error") else "info"
@@ -196,11 +205,12 @@ def render_page(page: Page) -> str:
         '<section class="summary" id="summary"><h2>Summary</h2>',
         f'<div class="verdict-row"><div class="banner {verdict}" id="verdict">{verdict}</div>',
     ]
+    out.append(f'<div class="headline">{escape(page.headline)}')
     if page.reasons:
         out.append('<ul class="reasons">')
         out += [f"<li>{escape(reason)}</li>" for reason in page.reasons]
         out.append("</ul>")
-    out.append("</div>")
+    out.append("</div></div>")
     out += [_block_html(block) for block in page.summary]
     out.append("</section>")
     links = [(s.anchor, s.title) for s in page.sections if s.anchor]
@@ -225,10 +235,13 @@ def render_page(page: Page) -> str:
     rows = [[label, value] for label, value in page.signoff_rows]
     rows.append(["result against the acceptance limits", page.signoff_verdict])
     out.append(table_html(Table(["item", "value"], rows)))
-    out.append(
-        '<div class="sig"><div>Operator: name, role, date, signature</div>'
-        "<div>Reviewer: name, role, date, signature</div></div></section>"
+    sign = Table(
+        ["", "operator", "reviewer"],
+        [[item, "", ""] for item in ("name", "role", "date", "signature")],
+        "signatures: by signing, the operator and the reviewer confirm this certificate",
+        "sig",
     )
+    out.append(table_html(sign) + "</section>")
     out.append("</body></html>")
     return "\n".join(out)
 

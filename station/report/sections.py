@@ -44,6 +44,8 @@ DETAILED_BUDGETS = (
     "distortion_map_max_px",
 )
 SURFACE_GRID = 80
+# He et al. eq. 8 in mm about the principal point (station/analysis/distortion_models.py)
+BROWN_UNITS = {"k1": "mm⁻²", "k2": "mm⁻⁴", "k3": "mm⁻⁶", "p1": "mm⁻¹", "p2": "mm⁻¹", "p3": "mm⁻²"}
 
 
 @dataclass
@@ -320,7 +322,7 @@ def _rms_table(raw: dict[str, Any]) -> Table:
             ("random_y_px", "random_y_px"),
         ):
             row.append(_vu(budgets, budget_key, row_data.get(key), "px"))
-        row += [as_float(row_data.get("pv_x_px")), as_float(row_data.get("pv_y_px"))]
+        row += [plain(row_data.get("pv_x_px"), "", 3), plain(row_data.get("pv_y_px"), "", 3)]
         if with_bad:
             row.append(row_data.get("bad_windows"))
         key = _paper_key(str(name))
@@ -487,7 +489,7 @@ def _direction_map_table(raw: dict[str, Any]) -> Table | None:
         [
             "validity region",
             DASH if x is None or y is None else
-            f"x {plain(x[0])} – {plain(x[1])} px, y {plain(y[0])} – {plain(y[1])} px",
+            f"x {x[0]:.0f} – {x[1]:.0f} px, y {y[0]:.0f} – {y[1]:.0f} px",
         ],
         ["grid", dmap.get("grid")],
     ]  # fmt: skip
@@ -583,14 +585,14 @@ def _split_table(raw: dict[str, Any]) -> Table:
         ["misalignment (u, v, w)", mis],
         [
             "principal point from rotation",
-            DASH if rotation is None else f"({plain(rotation[0])}, {plain(rotation[1])}) px",
+            DASH if rotation is None else f"({rotation[0]:.1f}, {rotation[1]:.1f}) px",
         ],
         ["residual RMS", plain(raw.get("residual_rms_px"), "px")],
         ["hold-out residual RMS", plain(raw.get("holdout_rms_px"), "px")],
     ]  # fmt: skip
     coefficients = [
-        [f"distortion {name}", _vu(budgets, key, b.get("value"), str(b.get("unit") or ""))]
-        for name in ("k1", "k2", "k3", "p1", "p2", "p3")
+        [f"distortion {name}", _vu(budgets, key, b.get("value"), BROWN_UNITS[name])]
+        for name in BROWN_UNITS
         if (b := _dict(budgets.get(key := f"coefficient_{name}")))
     ]  # fmt: skip
     return Table(["quantity", "value"], rows + coefficients, "parameter split (camera model)")

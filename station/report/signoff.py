@@ -246,6 +246,13 @@ def _software(run: RunData) -> Any:
     return software.get("station") if isinstance(software, dict) else None
 
 
+def _readable_time(iso: str) -> str:
+    """``2026-12-21T23:41:55.93Z`` -> ``2026-12-21 23:41:55 UTC``; other text as it is."""
+    if "T" not in iso:
+        return iso
+    return iso.replace("T", " ").split(".")[0].rstrip("Z") + " UTC"
+
+
 def sign_off(runs: list[RunData]) -> SignOff:
     """Sign-off fields, from run.json first and the config second."""
     return SignOff(
@@ -253,7 +260,9 @@ def sign_off(runs: list[RunData]) -> SignOff:
         or _first(runs, lambda r: _table(r, "station").get("operator")),
         sensor_serial=_first(runs, lambda r: r.meta.get("sensor_serial"))
         or _first(runs, lambda r: _table(r, "sensor").get("serial_number")),
-        run_date=_first(runs, lambda r: r.meta.get("created") or r.meta.get("created_utc")),
+        run_date=_readable_time(
+            _first(runs, lambda r: r.meta.get("created") or r.meta.get("created_utc"))
+        ),
         config_hash=_first(runs, lambda r: r.meta.get("config_hash")),
         software_version=_first(runs, _software),
         report_date=datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S UTC"),

@@ -16,6 +16,7 @@ from typing import Any
 from station.report.html import DASH, Note, Table
 from station.report.numbers import dof, exceeds, finite, plain, value_with_u
 from station.report.rundata import RunData
+from station.report.sections import BROWN_UNITS
 from station.report.signoff import ARCSEC_PER_RAD, Check
 from station.runfile import HEADER_FILE, RESULTS_FILE
 
@@ -23,7 +24,6 @@ SKY_SECTION = "sky"
 SKY_KINDS = ("calibrated", "classic", "self_calibrated")
 MAX_SIBLINGS = 500  # directories looked at beside a calibration run
 MAX_JSON_BYTES = 20_000_000
-COEFFICIENTS = ("k1", "k2", "k3", "p1", "p2", "p3")
 FIGURE_HEADERS = ["figure", "value ± U (k = 2)", "note"]
 
 
@@ -84,28 +84,24 @@ def identity_table(runs: list[RunData]) -> Table:
     camera = None
     for run in runs:
         camera = camera or _dict(run.meta.get("bench")).get("camera")
-    rows = [
-        ["sensor", f"{sensor.get('name') or 'name not stated'}, serial {serial}"],
-        ["camera", camera or "not recorded"],
-        [
-            "bench",
-            f"{bench or 'not named'}"
-            + (
-                " — SIMULATED (no hardware; figures scored against the simulator)"
-                if simulated
-                else ""
-            ),
-        ],
-        ["stage", _device_line(runs, "stage")],
-        ["collimator", _device_line(runs, "collimator")],
-        ["operator", _first_meta(runs, "operator") or "not recorded"],
-        ["run date", _first_meta(runs, "created_utc") or _first_meta(runs, "created") or DASH],
-        [
-            "runs",
-            ", ".join(f"{r.title} ({r.procedure or '?'}: {r.status.status})" for r in runs),
-        ],
+    created = str(_first_meta(runs, "created_utc") or _first_meta(runs, "created") or DASH)
+    if "T" in created:
+        created = created.replace("T", " ").split(".")[0].rstrip("Z") + " UTC"
+    pairs = [
+        ("sensor", f"{sensor.get('name') or 'name not stated'}, serial {serial}"),
+        ("bench", f"{bench or 'not named'}" + (" (SIMULATED: no hardware)" if simulated else "")),
+        ("camera", camera or "not recorded"),
+        ("stage", _device_line(runs, "stage")),
+        ("operator", _first_meta(runs, "operator") or "not recorded"),
+        ("collimator", _device_line(runs, "collimator")),
+        ("run date", created),
+        ("runs", ", ".join(f"{r.title} ({r.status.status})" for r in runs)),
     ]
-    return Table(["item", "value"], rows, "sensor and bench")
+    rows = [
+        [*pairs[i], *(pairs[i + 1] if i + 1 < len(pairs) else ("", ""))]
+        for i in range(0, len(pairs), 2)
+    ]
+    return Table([], rows, "sensor and bench", "identity")
 
 
 # --- figures ---------------------------------------------------------------------------------
@@ -167,14 +163,19 @@ def _direction_map_rows(raw: dict[str, Any], notes: list[str]) -> list[list[Any]
             note += f"; {dmap.get('frame')} frame"
         rows.append(["pixel → direction map: hold-out residual", text, note])
     region = _dict(dmap.get("validity_region_px") or raw.get("validity_region_px"))
-    x, y = region.get("x"), region.get("y")
-    if isinstance(x, list) and isinstance(y, list) and len(x) == 2 and len(y) == 2:
-        text = (
-            f"x {plain(x[0], '', 4)} – {plain(x[1], '', 4)} px, "
-            f"y {plain(y[0], '', 4)} – {plain(y[1], '', 4)} px"
-        )
+    x, y = _span(region.get("x")), _span(region.get("y"))
+    if x is not None and y is not None:
+        text = f"x {x[0]:.0f} – {x[1]:.0f} px, y {y[0]:.0f} – {y[1]:.0f} px"
         rows.append(["validity region of the map", text, "the measured field; no extrapolation"])
     return rows
+
+
+def _span(value: Any) -> tuple[float, float] | None:
+    if isinstance(value, list) and len(value) == 2:
+        low, high = finite(value[0]), finite(value[1])
+        if low is not None and high is not None:
+            return low, high
+    return None
 
 
 def _model_row(raw: dict[str, Any]) -> list[Any]:
@@ -231,11 +232,21 @@ def distortion_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]
             )
             if row:
                 rows.append(row)
-    coefficient_rows = [
-        _budget_figure(budgets, f"coefficient_{name}", f"distortion {name}", notes)
-        for name in COEFFICIENTS
-    ]
-    rows += [row for row in coefficient_rows if row]
+    coefficients = [k[len("coefficient_") :] for k in budgets if k.startswith("coefficient_")]
+    if coefficients and set(coefficients) <= set(BROWN_UNITS):
+        for name in coefficients:
+            budget = dict(_dict(budgets[f"coefficient_{name}"]), unit=BROWN_UNITS[name])
+            row = _budget_figure({name: budget}, name, f"distortion {name}", notes)
+            if row:
+                rows.append(row)
+    elif coefficients:
+        rows.append(
+            [
+                "distortion coefficients",
+                f"{len(coefficients)} coefficients of the {raw.get('model')} model",
+                "each with its U in the distortion budgets appendix and in calibration.json",
+            ]
+        )
     for key, label in (
         ("distortion_map_rms_px", "distortion RMS over the field"),
         ("distortion_map_max_px", "distortion maximum over the field"),
@@ -336,7 +347,17 @@ def figures_table(
     if not rows:
         return None, notes
     caption = "calibrated products: value ± expanded uncertainty U (k = 2, about 95 %)"
-    return Table(FIGURE_HEADERS, rows, caption), notes
+    return Table(FIGURE_HEADERS, rows, caption, "figures"), notes
+
+
+def _merged(notes: list[str]) -> list[str]:
+    """Notes that differ only in their label (``... x (alg): why``, ``... y (alg): why``) as one
+    line naming both labels."""
+    by_reason: dict[str, list[str]] = {}
+    for note in notes:
+        label, _, reason = note.partition(": ")
+        by_reason.setdefault(reason, []).append(label)
+    return [f"{' and '.join(labels)}: {reason}" for reason, labels in by_reason.items()]
 
 
 def acceptance_table(checks: list[Check]) -> Table:
@@ -355,6 +376,17 @@ def acceptance_table(checks: list[Check]) -> Table:
     return Table(["quantity", "run", "measured", "limit", "verdict", "note"], rows, caption)
 
 
+def headline(runs: list[RunData], checks: list[Check]) -> str:
+    """One line beside the verdict: what was calibrated and how many limits pass."""
+    done = sorted({r.procedure for r in runs if r.procedure and r.procedure != "full"})
+    passed = sum(c.verdict == "PASS" for c in checks)
+    ok = sum(r.status.status == "success" for r in runs)
+    return (
+        f"{', '.join(done) or 'no procedure'}: {ok} of {len(runs)} runs ended in success; "
+        f"{passed} of {len(checks)} acceptance checks pass"
+    )
+
+
 def summary_blocks(
     runs: list[RunData], checks: list[Check], sky: list[SkyCheck], known: set[str]
 ) -> list:
@@ -365,7 +397,7 @@ def summary_blocks(
         blocks.append(figures)
     else:
         blocks.append(Note("no calibrated product in these runs (see the sections below)", "warn"))
-    blocks += [Note(line, "info") for line in notes]
+    blocks += [Note(line, "info") for line in _merged(notes)]
     if "distortion" in known and any(_ok(r.results.get("distortion")) for r in runs) and not sky:
         blocks.append(
             Note("no sky check found beside this calibration (procedure sky, same output folder)")

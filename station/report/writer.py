@@ -25,7 +25,7 @@ from station.report.sections import (
     truth_blocks,
 )
 from station.report.signoff import acceptance_limits, evaluate, overall_verdict, sign_off
-from station.report.summary import find_sky_checks, summary_blocks
+from station.report.summary import find_sky_checks, headline, summary_blocks
 
 HTML_FILE = "index.html"
 SUMMARY_FILE = "summary.json"
@@ -308,6 +308,7 @@ def write_report(
         title=f"Calibration certificate — {subject}",
         verdict=verdict,
         reasons=reasons,
+        headline=headline(runs, checks),
         summary=summary_blocks(runs, checks, sky, known),
         sections=sections,
         appendices=appendices,

@@ -22,8 +22,8 @@ def test_budget_table_lists_contributions_then_uc_and_u():
     assert table.rows[2][2] == 3e-4  # u_c
     assert table.rows[3][0] == "expanded uncertainty U (k = 2)" and table.rows[3][2] == 6e-4
     assert "coverage" in table.rows[3][5]
-    assert table.rows[4][2] == 10.0  # nu_eff = u_c^4 / (u^4 / 10)
-    assert "51.5 mm" in table.caption
+    assert table.rows[4][2] == "10"  # nu_eff = u_c^4 / (u^4 / 10), a whole number
+    assert "51.50000 ± 0.00060 mm" in table.caption  # GUM 7.2.6: U to 2 digits, value alike
 
 
 def test_budget_blocks_summary_details_equipment_and_warnings():
