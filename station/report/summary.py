@@ -226,10 +226,20 @@ def distortion_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]
             ]
         )
     else:
-        for axis in ("x", "y"):
+        values = raw.get("principal_point_px")
+        sigmas = raw.get("principal_point_sigma_px")
+        for i, axis in enumerate(("x", "y")):
             row = _budget_figure(
                 budgets, f"principal_point_{axis}_px", f"principal point {axis}", notes
             )
+            if row is None and isinstance(values, list) and len(values) == 2:
+                sigma = finite(sigmas[i]) if isinstance(sigmas, list) and len(sigmas) == 2 else None
+                text = value_with_u(values[i], 2 * sigma if sigma else None, "px")
+                row = [
+                    f"principal point {axis}",
+                    text,
+                    "U = 2 × the fit's standard error (no budget)",
+                ]
             if row:
                 rows.append(row)
     coefficients = [k[len("coefficient_") :] for k in budgets if k.startswith("coefficient_")]
@@ -378,11 +388,11 @@ def acceptance_table(checks: list[Check]) -> Table:
 
 def headline(runs: list[RunData], checks: list[Check]) -> str:
     """One line beside the verdict: what was calibrated and how many limits pass."""
-    done = sorted({r.procedure for r in runs if r.procedure and r.procedure != "full"})
+    done = list(dict.fromkeys(name for r in runs for name in r.results))
     passed = sum(c.verdict == "PASS" for c in checks)
     ok = sum(r.status.status == "success" for r in runs)
     return (
-        f"{', '.join(done) or 'no procedure'}: {ok} of {len(runs)} runs ended in success; "
+        f"{', '.join(done) or 'no results'}: {ok} of {len(runs)} runs ended in success; "
         f"{passed} of {len(checks)} acceptance checks pass"
     )
 

@@ -80,6 +80,7 @@ def results(scurve_rms_px: float = 0.004) -> dict:
                 },
             },
             "truth": {"cog": {"rms_x_px": 0.0400, "rms_y_px": 0.0401}},
+            "noise_model": {"read_noise_adu": 2.4712, "gain_e_per_adu": 2.1587},
         },
         "distortion": {
             "model": "brown",
@@ -107,6 +108,20 @@ def results(scurve_rms_px: float = 0.004) -> dict:
     }
 
 
+# A simulated bench's truth as run.json records it: scalars, nested tables, a long array.
+TRUTH = {
+    "focal_mm": 51.5,
+    "principal_point_px": [1171.0, 1169.5],
+    "projection": "pinhole",
+    "distortion_map": None,
+    "optics": {"apodisation_edge_amplitude": 1.0, "f_number": 1.2, "field_zernike_waves_rms": {}},
+    "distortion": {"k1": 2.1e-5, "k2": 0.0, "p3": 0.0},
+    "platform_direction_grid": {
+        "directions": [[0.04598, 0.04598, 0.99788]] * 60,
+        "pixels_px": [[10.0 * i, 20.0] for i in range(60)],
+    },
+}
+
 ACCEPTANCE = """
 [acceptance]
 scurve_rms_max_px = 0.01
@@ -132,10 +147,16 @@ def make_run(
     meta = {
         "run_id": f"run-{run_dir.name}",
         "procedure": procedure,
-        "params": {"steps_per_pixel": {"value": 4, "unit": ""}},
+        "params": {
+            "steps_per_pixel": {"value": 4, "unit": ""},
+            "read_noise_adu": {"value": 0.0, "unit": "ADU"},
+            "gain_e_per_adu": {"value": 0.0, "unit": "e-/ADU"},
+            "mounting_prior": {"value": "", "unit": ""},
+        },
         "config_hash": "sha256:0123abcd",
         "software": {"station": "0.1.0", "python": "3.11", "numpy": np.__version__},
         "bench": {"simulated": True, "mount": "detector", "seed": 1234},
+        "truth": TRUTH,
         "operator": operator,
         "sensor_serial": "SN-0042",
         "created": "2025-01-01T12:00:00Z",
