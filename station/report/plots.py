@@ -193,5 +193,5 @@ def residuals_figure(pixels_px: np.ndarray, residuals_px: dict[str, np.ndarray])
     axes = np.atleast_1d(fig.subplots(1, n))
     for ax, (name, residual) in zip(axes, residuals_px.items()):
         rms = float(np.sqrt(np.mean(residual**2)))  # per axis, as in the results
-        _quiver(ax, pixels_px, residual, f"{name}: residual RMS per axis {rms:.3g} px")
+        _quiver(ax, pixels_px, residual, f"{name}: RMS per axis {rms:.3g} px")
     return fig

@@ -471,8 +471,9 @@ def _sky_check(run_dir: Path, label: str, meta, results, calibrations: list[RunD
 
 def find_sky_checks(runs: list[RunData]) -> list[SkyCheck]:
     """Sky runs whose recorded calibration run is one of `runs` (a distortion run): those among
-    `runs` and those beside each calibration run in its output folder. Unreadable or foreign
-    directories are skipped without a word: a sky check is extra evidence, never a failure."""
+    `runs` and those beside any of `runs` in its output folder (beside a full run too).
+    Unreadable or foreign directories are skipped without a word: a sky check is extra
+    evidence, never a failure."""
     calibrations = [r for r in runs if _ok(r.results.get("distortion"))]
     if not calibrations:
         return []
@@ -483,7 +484,7 @@ def find_sky_checks(runs: list[RunData]) -> list[SkyCheck]:
         if check:
             found[check.run] = check
         seen.add(run.run_dir.resolve())
-    for folder in {c.run_dir.resolve().parent for c in calibrations}:
+    for folder in {r.run_dir.resolve().parent for r in runs}:  # a full run: its sub-runs too
         try:
             children = sorted(p for p in folder.iterdir() if p.is_dir())[:MAX_SIBLINGS]
         except OSError:
