@@ -107,15 +107,15 @@ letter-spacing:.08em;color:#fff;display:inline-block;min-width:8em}
 .verdict-row{display:flex;gap:1.2em;align-items:center;flex-wrap:wrap;margin:.4em 0 .6em}
 .reasons{margin:0;padding-left:1.2em;font-size:.92em}
 .summary{border:2px solid #d0d7de;border-radius:8px;padding:.2em 1em .6em;margin:.6em 0 1.2em}
-.summary h2{margin-top:.5em}
 .table-scroll{overflow-x:auto;max-width:100%;margin:.5em 0 .9em}
 table{border-collapse:collapse;font-size:.92em}
 th,td{border:1px solid #d0d7de;padding:.22em .55em;text-align:left;vertical-align:top;
 overflow-wrap:break-word}
 th{background:#f6f8fa}td.num{text-align:right;font-variant-numeric:tabular-nums;
 white-space:nowrap}
-table.figures td:nth-child(2){font-variant-numeric:tabular-nums;white-space:nowrap;
-font-weight:600}table.figures td:first-child{min-width:14em}table.figures{width:100%}
+table.figures td:nth-child(2){font-variant-numeric:tabular-nums;font-weight:600;
+text-align:left;white-space:normal;min-width:16em}table.figures td:first-child{min-width:12em}
+table.figures{width:100%}.summary h2{margin:.2em 0 .3em;font-size:1.25em;border:none}
 table.identity td:nth-child(odd){font-weight:600;background:#f6f8fa;white-space:nowrap}
 table.identity{width:100%}.headline{font-size:1.05em}
 caption{caption-side:top;text-align:left;font-weight:600;padding:.2em 0}

@@ -24,6 +24,7 @@ SKY_SECTION = "sky"
 SKY_KINDS = ("calibrated", "classic", "self_calibrated")
 MAX_SIBLINGS = 500  # directories looked at beside a calibration run
 MAX_JSON_BYTES = 20_000_000
+NBSP = "\u00a0"  # keeps one figure on one line where a cell holds several
 FIGURE_HEADERS = ["figure", "value ± U (k = 2)", "note"]
 
 
@@ -219,10 +220,9 @@ def distortion_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]
             [
                 "principal point",
                 "not identified",
-                "the star data fix the map, not how it splits into a principal point and a "
-                "mounting misalignment (correlation > 0.99); to identify it, measure the mounting "
-                "on the sensor's alignment cube and rerun with -p mounting_prior=... or a "
-                "[mounting] section",
+                "the data fix the map, not its split into principal point and mounting "
+                "(correlation > 0.99); to identify it, measure the mounting on the alignment "
+                "cube and rerun with -p mounting_prior=... or [mounting]",
             ]
         )
     else:
@@ -244,11 +244,17 @@ def distortion_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]
                 rows.append(row)
     coefficients = [k[len("coefficient_") :] for k in budgets if k.startswith("coefficient_")]
     if coefficients and set(coefficients) <= set(BROWN_UNITS):
-        for name in coefficients:
-            budget = dict(_dict(budgets[f"coefficient_{name}"]), unit=BROWN_UNITS[name])
-            row = _budget_figure({name: budget}, name, f"distortion {name}", notes)
-            if row:
-                rows.append(row)
+        for kind, names in (("radial", ("k1", "k2", "k3")), ("decentring", ("p1", "p2", "p3"))):
+            parts, dofs = [], set()
+            for name in (n for n in names if n in coefficients):
+                budget = dict(_dict(budgets[f"coefficient_{name}"]), unit=BROWN_UNITS[name])
+                row = _budget_figure({name: budget}, name, f"distortion {name}", notes)
+                if row:
+                    parts.append(f"{name} {row[1]}".replace(" ", NBSP))
+                    dofs.add(row[2])
+            if parts:
+                note = f"{', '.join(sorted(dofs))} each; He et al. 2011 eq. 8, mm about the pp"
+                rows.append([f"distortion, {kind}", ";  ".join(parts), note])
     elif coefficients:
         rows.append(
             [
@@ -257,13 +263,14 @@ def distortion_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]
                 "each with its U in the distortion budgets appendix and in calibration.json",
             ]
         )
-    for key, label in (
-        ("distortion_map_rms_px", "distortion RMS over the field"),
-        ("distortion_map_max_px", "distortion maximum over the field"),
-    ):
-        row = _budget_figure(budgets, key, label, notes)
+    parts, dofs = [], set()
+    for key, label in (("distortion_map_rms_px", "RMS"), ("distortion_map_max_px", "max")):
+        row = _budget_figure(budgets, key, f"distortion {label} over the field", notes)
         if row:
-            rows.append(row)
+            parts.append(f"{label} {row[1]}".replace(" ", NBSP))
+            dofs.add(row[2])
+    if parts:
+        rows.append(["distortion over the field", ";  ".join(parts), ", ".join(sorted(dofs))])
     classic = finite(raw.get("angular_distance_classic_rad"))
     calibrated = finite(raw.get("angular_distance_calibrated_rad"))
     if calibrated is not None:
@@ -376,13 +383,16 @@ def acceptance_table(checks: list[Check]) -> Table:
             c.name,
             c.run,
             plain(c.value, c.unit) if c.value is not None else DASH,
-            f"≤ {plain(c.limit, c.unit)}" if c.limit is not None else DASH,
+            f"≤ {c.limit:g} {c.unit}".strip() if c.limit is not None else DASH,
             c.verdict,
             c.note,
         ]
         for c in checks
     ]
-    caption = "acceptance limits ([acceptance] of config.toml; a value at the limit passes)"
+    caption = (
+        "acceptance limits ([acceptance] of config.toml); decision rule: the measured value "
+        "against the limit, U not subtracted (simple acceptance), a value at the limit passes"
+    )
     return Table(["quantity", "run", "measured", "limit", "verdict", "note"], rows, caption)
 
 
