@@ -100,17 +100,25 @@ def equipment_table(equipment: dict[str, Any]) -> Table | None:
 
 
 def budget_blocks(
-    uncertainty: Any, algorithm: str | None = None, detailed: tuple[str, ...] = ()
+    uncertainty: Any,
+    algorithm: str | None = None,
+    detailed: tuple[str, ...] = (),
+    units: dict[str, str] | None = None,
 ) -> list[Table | Note]:
     """Tables of a results section's ``uncertainty``: a summary, the full budget of each
     quantity in `detailed` (all if empty), the equipment and the warnings. `algorithm`: the
-    S-curve algorithm whose budgets to show (``uncertainty.algorithms.<name>``)."""
+    S-curve algorithm whose budgets to show (``uncertainty.algorithms.<name>``); `units`:
+    ``{quantity: unit}`` shown instead of a budget's own (e.g. for "model unit")."""
     unc = _dict(uncertainty)
     if not unc:
         return [Note("no uncertainty budget in this results section", "warn")]
     budgets = _dict(unc.get("budgets"))
     if algorithm is not None:
         budgets = _dict(_dict(unc.get("algorithms")).get(algorithm))
+    budgets = {
+        name: dict(_dict(b), unit=units[name]) if units and name in units else b
+        for name, b in budgets.items()
+    }
     blocks: list[Table | Note] = []
     if budgets:
         label = f" ({algorithm})" if algorithm else ""

@@ -98,6 +98,21 @@ def plain(value: Any, unit: str = "", digits: int = PLAIN_DIGITS) -> str:
     return f"{_fixed(v, decimals)}{suffix}"
 
 
+def compact(value: Any, digits: int = 6) -> str:
+    """A stated number (a setting, a truth) to `digits` significant digits, no trailing zeros:
+    ``51.5``, ``0.05``, ``2 × 10⁻⁵``."""
+    if isinstance(value, bool | int):
+        return plain(value)
+    v = finite(value)
+    if v is None:
+        return DASH
+    text = f"{v:.{digits}g}"
+    if "e" in text:
+        mantissa, exponent = text.split("e")
+        return f"{mantissa} × {_power_of_ten(int(exponent))}"
+    return text
+
+
 def dof(nu: Any) -> str:
     """Effective degrees of freedom: a whole number, or ``> 1000`` (also for infinite)."""
     if isinstance(nu, float) and math.isinf(nu) and nu > 0:

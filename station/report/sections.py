@@ -20,7 +20,7 @@ from scipy.spatial import QhullError
 from station.report import plots
 from station.report.budget import budget_blocks
 from station.report.html import DASH, Image, Note, Section, Table, fmt
-from station.report.numbers import plain, value_with_u
+from station.report.numbers import compact, plain, value_with_u
 from station.report.render3d import Surface
 from station.report.rundata import ReportedProcedure, RunData, error_text, error_traceback
 from station.report.signoff import ARCSEC_PER_RAD, UM_PER_MM, as_float
@@ -45,6 +45,7 @@ DETAILED_BUDGETS = (
 )
 SURFACE_GRID = 80
 # He et al. eq. 8 in mm about the principal point (station/analysis/distortion_models.py)
+BROWN_MODELS = ("brown", "partition", "brown+spline")  # the models with eq. 8 coefficients
 BROWN_UNITS = {"k1": "mm⁻²", "k2": "mm⁻⁴", "k3": "mm⁻⁶", "p1": "mm⁻¹", "p2": "mm⁻¹", "p3": "mm⁻²"}
 
 
@@ -613,7 +614,7 @@ def _models_table(raw: dict[str, Any]) -> Table | None:
         if holdout is None:
             text = DASH
         elif sigma:
-            text = f"{value_with_u(holdout, sigma, 'px')} (±: 1 standard error)"
+            text = value_with_u(holdout, sigma, "px")
         else:
             text = plain(holdout, "px")
         marks = []
@@ -640,7 +641,8 @@ def _models_table(raw: dict[str, Any]) -> Table | None:
             f"; tie: hold-out within {plain(tie.get('equally_good_sigmas'), '', 2)} standard "
             f"errors of the lowest (≤ {plain(limit, 'px')}); the rule: {tie.get('rule')}"
         )
-    headers = ["model", "hold-out RMS", "in-sample RMS", "parameters", "selection", "status"]
+    headers = ["model", "hold-out RMS ± 1 standard error", "in-sample RMS", "parameters"]
+    headers += ["selection", "status"]
     return Table(headers, rows, caption)
 
 
@@ -767,7 +769,13 @@ def distortion(run: RunData, prefix: str, content: RunContent) -> None:
         content,
         f"Distortion: uncertainty budgets line by line — {run.title}",
         f"{prefix}distortion-budgets",
-        budget_blocks(raw.get("uncertainty"), detailed=DETAILED_BUDGETS),
+        budget_blocks(
+            raw.get("uncertainty"),
+            detailed=DETAILED_BUDGETS,
+            units={f"coefficient_{name}": unit for name, unit in BROWN_UNITS.items()}
+            if raw.get("model") in BROWN_MODELS
+            else None,
+        ),
     )
     truth_table = _distortion_truth_table(raw, run.title)
     if truth_table:
@@ -863,39 +871,40 @@ def truth_blocks(truth: dict[str, Any], stem: str) -> tuple[list[Table], dict[st
     groups: dict[str, list[list[Any]]] = {}
     arrays: dict[str, np.ndarray] = {}
 
-    def add(rows: list[list[Any]], key: str, label: str, value: Any) -> None:
+    def add(rows: list[list[Any]], key: str, label: str, value: Any, unit: str = "") -> None:
+        """One row (or a group table of a mapping); `unit`: the parent's, if `label` has none."""
+        unit = unit_of(label) or unit
+        if key.startswith("distortion.") and label in BROWN_UNITS:
+            unit = BROWN_UNITS[label]
         if isinstance(value, dict):
             for sub, sub_value in value.items():
-                add(groups.setdefault(label, []), f"{key}.{sub}", str(sub), sub_value)
+                add(groups.setdefault(label, []), f"{key}.{sub}", str(sub), sub_value, unit)
             if not value:
                 rows.append([label, "none", DASH])
             return
         if isinstance(value, list):
-            numeric = np.asarray(value, dtype=object)
             try:
                 array = np.asarray(value, dtype=float)
             except (TypeError, ValueError):
                 array = None
-            if array is not None and array.ndim == 1 and array.size <= MAX_TRUTH_VECTOR:
-                text = "(" + ", ".join(plain(v, "", 6) for v in array) + ")"
-                rows.append([label, text, unit_of(label) or DASH])
-            elif array is not None and array.size:
+            if not value:
+                rows.append([label, "none", DASH])
+            elif array is not None and array.ndim == 1 and array.size <= MAX_TRUTH_VECTOR:
+                text = "(" + ", ".join(compact(v) for v in array) + ")"
+                rows.append([label, text, unit or DASH])
+            elif array is not None:
                 arrays[key] = array
                 shape = " × ".join(str(n) for n in array.shape)
-                rows.append(
-                    [label, f"array {shape}: in {stem}.npz, key {key}", unit_of(label) or DASH]
-                )
-            elif not value:
-                rows.append([label, "none", DASH])
+                rows.append([label, f"array {shape}: in {stem}.npz, key {key}", unit or DASH])
             else:
-                rows.append([label, f"{numeric.size} entries", DASH])
+                rows.append([label, f"{len(value)} entries", DASH])
             return
         if value is None:
             rows.append([label, "none", DASH])
         elif isinstance(value, str | bool):
             rows.append([label, fmt(value), DASH])
         else:
-            rows.append([label, plain(value, "", 6), unit_of(label) or DASH])
+            rows.append([label, compact(value), unit or DASH])
 
     for key, value in truth.items():
         add(scalars, key, key, value)

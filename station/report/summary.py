@@ -15,7 +15,7 @@ from typing import Any
 
 from station.report.html import DASH, Note, Table
 from station.report.numbers import dof, exceeds, finite, plain, value_with_u
-from station.report.rundata import RunData
+from station.report.rundata import RunData, error_text
 from station.report.sections import BROWN_UNITS
 from station.report.signoff import ARCSEC_PER_RAD, Check
 from station.runfile import HEADER_FILE, RESULTS_FILE
@@ -360,6 +360,11 @@ def figures_table(
             rows += scurve_figures(results["scurve"], notes)
         if "distortion" in known and _ok(results.get("distortion")):
             rows += distortion_figures(results["distortion"], notes)
+        for name in ("reference-psf", "scurve", "distortion"):
+            section = results.get(name)
+            if name in known and name in results and not _ok(section):
+                error = section.get("error") if isinstance(section, dict) else "not an object"
+                rows.append([f"{name} ({run.title})", "analysis failed", error_text(error)])
     rows += sky_figures(sky)
     if not rows:
         return None, notes
@@ -382,7 +387,7 @@ def acceptance_table(checks: list[Check]) -> Table:
         [
             c.name,
             c.run,
-            plain(c.value, c.unit) if c.value is not None else DASH,
+            f"{c.value:.4g} {c.unit}".strip() if c.value is not None else DASH,
             f"≤ {c.limit:g} {c.unit}".strip() if c.limit is not None else DASH,
             c.verdict,
             c.note,

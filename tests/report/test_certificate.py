@@ -205,7 +205,7 @@ def test_model_comparison_shows_standard_errors_and_the_tie(base_results, tmp_pa
     }
     run = make_run(tmp_path / "r", result_sections=base_results, arrays=False)
     html = html_lib.unescape(write_report(run).html.read_text(encoding="utf-8"))
-    assert "0.0240 ± 0.0012 px (±: 1 standard error)" in html
+    assert "hold-out RMS ± 1 standard error" in html and "0.0240 ± 0.0012 px" in html
     assert "chosen, tied" in html and "lowest hold-out, tied" in html
     assert "fewest parameters among the 2 models tied with the best hold-out" in html
 

@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from station.report.numbers import DASH, dof, exceeds, plain, rounded_u, value_with_u
+from station.report.numbers import DASH, compact, dof, exceeds, plain, rounded_u, value_with_u
 
 
 @pytest.mark.parametrize(
@@ -57,3 +57,9 @@ def test_degrees_of_freedom(nu, text):
 def test_exceeds():
     assert exceeds(0.0034, 0.0107) and exceeds(-0.001, 0.002)
     assert not exceeds(51.5, 0.0014) and not exceeds(None, 1.0)
+
+
+def test_compact_stated_numbers():
+    assert compact(51.5) == "51.5" and compact(0.05) == "0.05" and compact(1171.0) == "1171"
+    assert compact(2.0e-5) == "2 × 10⁻⁵" and compact(-3.6847e-17) == "-3.6847 × 10⁻¹⁷"
+    assert compact(7) == "7" and compact(None) == DASH and compact(True) == "yes"
