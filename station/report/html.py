@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import base64
 import math
+import re
 from dataclasses import dataclass, field
 from html import escape
 from typing import Any
@@ -44,6 +45,21 @@ def fmt(value: Any, digits: int = 6) -> str:
             return f"{len(value)} entries"
         return "; ".join(f"{k}: {fmt(v, digits)}" for k, v in value.items()) or DASH
     return str(value)
+
+
+class Unbroken(str):
+    """Cell text that a narrow column breaks only between figures (at ``; `` and `` = ``),
+    never inside one (``0.0104 ± 0.0015 px``): each figure is a no-wrap span."""
+
+    SEPARATORS = re.compile(r"(;\s+| = )")
+
+    def html(self) -> str:
+        pieces = self.SEPARATORS.split(self)
+        return "".join(
+            escape(p) if i % 2 else f'<span class="nb">{escape(p)}</span>'
+            for i, p in enumerate(pieces)
+            if p
+        )
 
 
 @dataclass
@@ -115,9 +131,9 @@ th{background:#f6f8fa}td.num{text-align:right;font-variant-numeric:tabular-nums;
 white-space:nowrap}
 table.figures td:nth-child(2){font-variant-numeric:tabular-nums;font-weight:600;
 text-align:left;white-space:normal;min-width:16em}table.figures td:first-child{min-width:12em}
-table.figures{width:100%}.summary h2{margin:.2em 0 .3em;font-size:1.25em;border:none}
+table.figures,table.wide{width:100%}.summary h2{margin:.2em 0 .3em;font-size:1.25em;border:none}
 table.identity td:nth-child(odd){font-weight:600;background:#f6f8fa;white-space:nowrap}
-table.identity{width:100%}.headline{font-size:1.05em}
+table.identity{width:100%}.headline{font-size:1.05em}.nb{white-space:nowrap}
 caption{caption-side:top;text-align:left;font-weight:600;padding:.2em 0}
 .v-PASS{color:#1a7f37;font-weight:700}.v-FAIL{color:#cf222e;font-weight:700}
 .v-MISSING,.v-INVALID,.v-UNKNOWN{color:#9a6700;font-weight:700}.v-NA{color:#57606a}
@@ -142,6 +158,8 @@ body{max-width:none;padding:0}}
 
 
 def _cell(value: Any) -> str:
+    if isinstance(value, Unbroken):
+        return f"<td>{value.html()}</td>"
     text = fmt(value)
     numeric = isinstance(value, int | float) and not isinstance(value, bool) or " ± " in text
     verdict = text if text in ("PASS", "FAIL", "MISSING", "INVALID", "UNKNOWN", "N/A") else ""

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from station.report.html import DASH, Note, Table
+from station.report.html import DASH, Note, Table, Unbroken
 from station.report.numbers import dof, exceeds, finite, plain, value_with_u
 from station.report.rundata import RunData, error_text
 from station.report.sections import BROWN_UNITS
@@ -24,7 +24,6 @@ SKY_SECTION = "sky"
 SKY_KINDS = ("calibrated", "classic", "self_calibrated")
 MAX_SIBLINGS = 500  # directories looked at beside a calibration run
 MAX_JSON_BYTES = 20_000_000
-NBSP = "\u00a0"  # keeps one figure on one line where a cell holds several
 FIGURE_HEADERS = ["figure", "value ± U (k = 2)", "note"]
 
 
@@ -250,7 +249,7 @@ def distortion_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]
                 budget = dict(_dict(budgets[f"coefficient_{name}"]), unit=BROWN_UNITS[name])
                 row = _budget_figure({name: budget}, name, f"distortion {name}", notes)
                 if row:
-                    parts.append(f"{name} {row[1]}".replace(" ", NBSP))
+                    parts.append(f"{name} {row[1]}")
                     dofs.add(row[2])
             if parts:
                 note = f"{', '.join(sorted(dofs))} each; He et al. 2011 eq. 8, mm about the pp"
@@ -267,7 +266,7 @@ def distortion_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]
     for key, label in (("distortion_map_rms_px", "RMS"), ("distortion_map_max_px", "max")):
         row = _budget_figure(budgets, key, f"distortion {label} over the field", notes)
         if row:
-            parts.append(f"{label} {row[1]}".replace(" ", NBSP))
+            parts.append(f"{label} {row[1]}")
             dofs.add(row[2])
     if parts:
         rows.append(["distortion over the field", ";  ".join(parts), ", ".join(sorted(dofs))])
@@ -368,6 +367,7 @@ def figures_table(
     rows += sky_figures(sky)
     if not rows:
         return None, notes
+    rows = [[label, Unbroken(str(value)), note] for label, value, note in rows]
     caption = "calibrated products: value ± expanded uncertainty U (k = 2, about 95 %)"
     return Table(FIGURE_HEADERS, rows, caption, "figures"), notes
 
@@ -398,7 +398,8 @@ def acceptance_table(checks: list[Check]) -> Table:
         "acceptance limits ([acceptance] of config.toml); decision rule: the measured value "
         "against the limit, U not subtracted (simple acceptance), a value at the limit passes"
     )
-    return Table(["quantity", "run", "measured", "limit", "verdict", "note"], rows, caption)
+    headers = ["quantity", "run", "measured", "limit", "verdict", "note"]
+    return Table(headers, rows, caption, "wide")
 
 
 def headline(runs: list[RunData], checks: list[Check]) -> str:

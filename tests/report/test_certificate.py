@@ -238,7 +238,7 @@ def test_sky_runs_beside_the_calibration_are_found(base_results, tmp_path):
     (broken / "results.json").write_text("[1, 2")
     paths = write_report(calibration)
     html = html_lib.unescape(paths.html.read_text(encoding="utf-8"))
-    summary = html[html.index('id="summary"') : html.index("</section>")]
+    summary = re.sub("<[^>]+>", "", html[html.index('id="summary"') : html.index("</section>")])
     assert "calibrated 1.23 arcsec; classic 9.87 arcsec; self-calibrated 1.01 arcsec" in summary
     assert "sky run sky-mine" in summary and "sky run sky-relative" in summary
     assert "99" not in summary and "98" not in summary and "sky-failed" not in summary
