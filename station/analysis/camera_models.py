@@ -974,9 +974,7 @@ def _simplest_of_the_tie(plain: list[ModelScore]) -> tuple[ModelScore, dict[str,
     lowest candidate, the limit (px) and the tied labels, lowest hold-out first."""
     lowest = min(plain, key=lambda s: s.heldout_rms_px)
     limit = lowest.heldout_rms_px + EQUALLY_GOOD_SIGMAS * lowest.heldout_sigma_px
-    tied = sorted(
-        (s for s in plain if s.heldout_rms_px <= limit), key=lambda s: s.heldout_rms_px
-    )
+    tied = sorted((s for s in plain if s.heldout_rms_px <= limit), key=lambda s: s.heldout_rms_px)
     simplest = min(tied, key=lambda s: (s.n_params, s.heldout_rms_px))
     record = {
         "rule": TIE_RULE,

@@ -835,7 +835,8 @@ def _estimated(run: RunData, name: str, value: Any) -> str | None:
         noise = _dict(_dict(section).get("noise_model"))
         estimate = as_float(noise.get(name))
         if estimate is not None:
-            source = _dict(noise.get("source")).get(source_key) or default_source
+            source = str(_dict(noise.get("source")).get(source_key) or default_source)
+            source = source if source.startswith("the ") else f"the {source}"
             return f"estimated from {source}: {plain(estimate, unit_of(name), 3)}"
     return "estimated from the data (the estimate is not recorded in results.json)"
 
