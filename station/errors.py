@@ -98,3 +98,7 @@ class SaturatedFrame(AnalysisError):
 
 class RunFileError(StationError):
     """A run directory is missing, incomplete or not a run of this station."""
+
+
+class BrowserMissing(StationError):
+    """A step needs headless Chromium (the report's PDF, the browser tests) and it is absent."""

@@ -758,7 +758,8 @@ def export(run_dir: Path, fmt: str, out: Path | None, frame_format: str) -> None
     default=None,
     help="the operator's FILE.py of a run of an own procedure (for its report section)",
 )
-def report(run_dir: Path, procedure_file: str | None) -> None:
+@click.option("--pdf", is_flag=True, help="also print report/report.pdf (needs Chromium)")
+def report(run_dir: Path, procedure_file: str | None, pdf: bool) -> None:
     """Write the HTML/JSON/PNG report of RUN_DIR (a run, or a folder of runs)."""
     from procedures.registry import with_built_in
     from station.app.runner import procedure_class
@@ -767,6 +768,10 @@ def report(run_dir: Path, procedure_file: str | None) -> None:
     extra = [procedure_class(procedure_file)] if procedure_file else []
     paths = write_report(run_dir, procedures=with_built_in(*extra))
     click.echo(f"report: {getattr(paths, 'html', paths)}")
+    if pdf:
+        from station.report.pdf import write_report_pdf
+
+        click.echo(f"pdf: {write_report_pdf(run_dir)}")
 
 
 @main.command("demo")
@@ -782,4 +787,13 @@ def demo(out_dir: Path, progress_mode: str) -> None:
     from station.app.runner import run_demo
 
     index = run_demo(out_dir, progress_mode=progress_mode)
+    from station.report.pdf import browser_missing, write_report_pdfs
+
+    missing = browser_missing()
+    if missing:
+        click.secho(f"no PDFs written: {missing}", fg="yellow")
+    else:
+        reports = sorted(page.parents[1] for page in out_dir.glob("*/report/index.html"))
+        for pdf in write_report_pdfs(reports):
+            click.echo(f"pdf: {pdf}")
     click.secho(f"demo done: open {index}", fg="green")
