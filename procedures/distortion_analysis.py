@@ -29,6 +29,7 @@ import numpy as np
 
 from procedures.budgets import camera_model_uncertainty, reference_registration_px, temperatures_c
 from procedures.centroiding import bench_optics
+from procedures.progress import report_action
 from procedures.reference_psf import load_reference, reference_from_steps
 from station.analysis import geometry
 from station.analysis.camera_models import (
@@ -179,6 +180,7 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         targets = [s.meta["target_px"] for s in records]
         return field_h_of_pixels(targets, sensor.width_px, sensor.height_px)
 
+    report_action("centroiding the field points")
     pixels, pixel_errors = _centroids(field, library, proc.window_px, saturation, field_of(field))
     valid = np.all(np.isfinite(pixels), axis=1)
     if valid.sum() < 15:
@@ -196,6 +198,7 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         mounting_prior=prior,
     )
 
+    report_action("fitting the camera models")
     selection = select_model(directions, pixels, **geometry_args)
     model_label = selection.best.label if proc.model == "auto" else proc.model
     chosen = next((s for s in selection.scores if s.label == model_label), None)

@@ -44,7 +44,7 @@ from station.runfile import (
 )
 
 from .base import Procedure
-from .progress import Progress, QuietProgress
+from .progress import Progress, QuietProgress, report_action, reporting_actions
 from .steps import Acquire, Step
 
 
@@ -227,21 +227,27 @@ def _walk(procedure: Procedure, bench: Bench, produce) -> Iterator[Step]:
 
 # --------------------------------------------------------------------------- one step
 def execute_step(bench: Bench, step: Acquire, index: int) -> StepRecord:
-    """Run `step` on the devices; return its record (metadata as it will read back)."""
+    """Run `step` on the devices; return its record (metadata as it will read back).
+
+    Each phase is reported (`report_action`): moving, settling, waiting for the collimator,
+    exposing N frames."""
     bench.begin_step(index)
     t_start_s = float(bench.now())
     settle_s = step.settle_s
     if step.pose:
+        report_action("moving")
         bench.stage.move_absolute(step.pose)
         bench.stage.wait_on_target(bench.move_timeout_s)
         settle_s += bench.settle_s
     if settle_s > 0:
+        report_action("settling")
         bench.sleep(settle_s)
     collimator = bench.collimator
     if step.intensity is not None:
         collimator.set_intensity(step.intensity)
     if step.shutter_open:
         collimator.open_shutter()
+        report_action("waiting for the collimator")
         collimator.wait_ready(bench.ready_timeout_s)
     else:
         collimator.close_shutter()
@@ -249,6 +255,7 @@ def execute_step(bench: Bench, step: Acquire, index: int) -> StepRecord:
     camera.set_roi(step.roi)
     if step.exposure_ms is not None:
         camera.set_exposure_ms(step.exposure_ms)
+    report_action(f"exposing {step.frames} frame{'s' if step.frames != 1 else ''}")
     stack = camera.grab(step.frames)
     frames = np.asarray(stack.frames)
     if frames.dtype != np.uint16 or frames.ndim != 3 or frames.shape[0] != step.frames:
@@ -454,8 +461,9 @@ class _Execution:
                 self.progress.start(title, self.report.n_steps, self.report.estimated_s)
                 if self.n_stored:
                     self.progress.message(f"resuming after step {self.n_stored}")
-                for _ in _walk(self.procedure, self.bench, self._produce(log)):
-                    pass
+                with reporting_actions(self.progress.action):
+                    for _ in _walk(self.procedure, self.bench, self._produce(log)):
+                        pass
                 if self._index < self.n_stored:
                     raise RunFileError(
                         f"{self.run_dir} holds {self.n_stored} steps but the plan has only "
@@ -523,7 +531,9 @@ class _Execution:
         try:
             try:
                 self.guard.arm()
-                error = analyze_into(self.run, self.procedure, log, reraise=False)
+                self.progress.action("analysing")
+                with reporting_actions(lambda text: self.progress.action(f"analysing: {text}")):
+                    error = analyze_into(self.run, self.procedure, log, reraise=False)
             finally:
                 self.guard.disarm()
         except ProcedureAborted as exc:

@@ -1,15 +1,22 @@
 """Progress display of a running procedure: rich (terminal), plain lines (CI/logs) or quiet.
 
 The engine calls, in order: `start`, then per step `step_started`/`step_done` (steps replayed
-from disk on a resume come only as ``step_done(..., replayed=True)``), `message` at any time,
-and `finish` once. ETAs use the bench's modelled step durations as weights and the wall clock
-of the live steps as scale, so they are right for real benches and fast simulators alike.
+from disk on a resume come only as ``step_done(..., replayed=True)``), `action` and `message` at
+any time, and `finish` once. `action` names what the run does now: "moving", "settling",
+"exposing 20 frames", "analysing: registering the grid". Code below the engine (a procedure's
+analysis) reports its actions with `report_action`, which reaches the display the engine set
+with `reporting_actions` and does nothing outside a run. ETAs use the bench's modelled step
+durations as weights and the wall clock of the live steps as scale, so they are right for real
+benches and fast simulators alike.
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from typing import Any, Protocol, TextIO
 
 from rich.console import Console, Group, RenderableType
@@ -30,8 +37,29 @@ class Progress(Protocol):
     def start(self, title: str, total_steps: int, estimated_s: float) -> None: ...
     def step_started(self, index: int, label: str, estimated_s: float) -> None: ...
     def step_done(self, index: int, estimated_s: float, summary: str, replayed: bool) -> None: ...
+    def action(self, text: str) -> None: ...
     def message(self, text: str) -> None: ...
     def finish(self, status: str, message: str) -> None: ...
+
+
+_ACTION: ContextVar[Callable[[str], None] | None] = ContextVar("progress_action", default=None)
+
+
+def report_action(text: str) -> None:
+    """Tell the run's progress display what happens now (a no-op outside a run)."""
+    callback = _ACTION.get()
+    if callback is not None:
+        callback(text)
+
+
+@contextmanager
+def reporting_actions(callback: Callable[[str], None]) -> Iterator[None]:
+    """Inside the block, `report_action(text)` calls `callback(text)` (the engine's hook)."""
+    token = _ACTION.set(callback)
+    try:
+        yield
+    finally:
+        _ACTION.reset(token)
 
 
 def format_duration(seconds: float | None) -> str:
@@ -108,6 +136,9 @@ class QuietProgress:
     def step_done(self, index: int, estimated_s: float, summary: str, replayed: bool) -> None:
         pass
 
+    def action(self, text: str) -> None:
+        pass
+
     def message(self, text: str) -> None:
         pass
 
@@ -116,12 +147,14 @@ class QuietProgress:
 
 
 class PlainProgress:
-    """One log line per live step: ``[i/N] elapsed ... eta ... | summary`` (non-terminals)."""
+    """One log line per live step: ``[i/N] elapsed ... eta ... | summary`` (non-terminals),
+    each action on an indented line before it: ``  step i: exposing 20 frames``."""
 
     def __init__(self, stream: TextIO | None = None) -> None:
         self.stream = stream if stream is not None else sys.stdout
         self.eta: EtaTracker | None = None
         self._replayed = 0
+        self._step: int | None = None
 
     def _write(self, line: str) -> None:
         self.stream.write(line + "\n")
@@ -136,10 +169,12 @@ class PlainProgress:
     def step_started(self, index: int, label: str, estimated_s: float) -> None:
         assert self.eta is not None, "start() first"
         self.eta.step_started(estimated_s)
+        self._step = index
 
     def step_done(self, index: int, estimated_s: float, summary: str, replayed: bool) -> None:
         assert self.eta is not None, "start() first"
         self.eta.step_done(estimated_s, replayed)
+        self._step = None
         if replayed:
             self._replayed += 1
             return
@@ -150,6 +185,9 @@ class PlainProgress:
             f"[{index}/{self.eta.total_steps}] elapsed {format_duration(self.eta.elapsed_s())} "
             f"eta {format_duration(self.eta.run_eta_s())} | {summary}"
         )
+
+    def action(self, text: str) -> None:
+        self._write(f"  step {self._step}: {text}" if self._step is not None else f"  {text}")
 
     def message(self, text: str) -> None:
         self._write(text)
@@ -184,12 +222,14 @@ class _BarWithSummary(RichProgressBar):
 
 
 class RichProgress:
-    """Live terminal display: run bar with ETA, current-step line with ETA, latest summary."""
+    """Live terminal display: run bar with ETA, current-step line (its label and current
+    action) with ETA, latest summary."""
 
     def __init__(self, console: Console | None = None) -> None:
         self.console = console or Console()
         self.eta: EtaTracker | None = None
         self.summary = ""
+        self._step_label = ""
         self._bar: _BarWithSummary | None = None
         self._run_task: Any = None
         self._step_task: Any = None
@@ -215,7 +255,8 @@ class RichProgress:
     def step_started(self, index: int, label: str, estimated_s: float) -> None:
         assert self._bar is not None and self.eta is not None, "start() first"
         self.eta.step_started(estimated_s)
-        self._bar.reset(self._step_task, description=f"step {index}: {label}", total=None)
+        self._step_label = f"step {index}: {label}"
+        self._bar.reset(self._step_task, description=self._step_label, total=None)
 
     def step_done(self, index: int, estimated_s: float, summary: str, replayed: bool) -> None:
         assert self._bar is not None and self.eta is not None, "start() first"
@@ -226,6 +267,16 @@ class RichProgress:
         self._bar.update(self._run_task, completed=done, total=total, count=f"{done}/{total}")
         if not replayed:
             self._bar.update(self._step_task, total=1, completed=1)
+        self._step_label = ""
+
+    def action(self, text: str) -> None:
+        """Shown on the step line at once (a simulated step may be over before the next
+        automatic refresh)."""
+        if self._bar is None:
+            return
+        description = f"{self._step_label} · {text}" if self._step_label else text
+        self._bar.update(self._step_task, description=description)
+        self._bar.refresh()
 
     def message(self, text: str) -> None:
         if self._bar is not None:

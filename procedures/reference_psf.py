@@ -37,6 +37,7 @@ import numpy as np
 
 from procedures.base import Param, Procedure
 from procedures.centroiding import bench_optics
+from procedures.progress import report_action
 from procedures.steps import Acquire, StepRecord
 from station.analysis.centroid import NoiseModel
 from station.analysis.epsf import (
@@ -379,6 +380,7 @@ def reference_from_steps(
     )
     dx = np.array([s.meta["spot_offset_px"][0] for s in grid])
     dy = np.array([s.meta["spot_offset_px"][1] for s in grid])
+    report_action("registering the grid")
     offsets, record = register_offsets(
         images, dx, dy, optics, config, dark[-1], grid, read_noise_adu, gain_e_per_adu, registration
     )

@@ -46,6 +46,7 @@ import numpy as np
 from procedures.base import Param, Procedure
 from procedures.budgets import scurve_uncertainty, temperatures_c
 from procedures.centroiding import bench_centroider, bench_optics, epsf_model_order
+from procedures.progress import report_action
 from procedures.reference_psf import (
     ReferencePsf,
     grid_pose,
@@ -251,6 +252,7 @@ class Scurve(Procedure):
                 dark_frames = grid_dark[-1].frames
                 n_dark = len(dark_frames)
                 present = noise_present_fraction([s.frames for s in grid], dark_frames, noise)
+            report_action("fitting the ePSF model")
             order = epsf_model_order(
                 config, reference, noise, n_grid, n_dark, noise_present=present
             )
@@ -304,6 +306,7 @@ class Scurve(Procedure):
             }
         means: dict[str, np.ndarray] = {}  # mean centroid [n_pos, 2] px per algorithm
         for name in names:
+            report_action(f"centroiding: {name}")
             options = {"model": order.model} if name == "epsf_model" and order else {}
             centroider = _centroider(name, config, reference, noise, grid_steps, self, **options)
             result = centroider(windows, col0, row0)
