@@ -57,6 +57,7 @@ td,th{overflow-wrap:break-word}
 pre,code{overflow-wrap:anywhere}
 pre{white-space:pre-wrap!important}
 table{max-width:100%}
+img{max-width:100%;box-sizing:border-box}
 tr,figure,img{break-inside:avoid}
 thead{display:table-header-group}
 #signoff{break-inside:avoid}

@@ -65,7 +65,6 @@ class Report:
 
     name: str
     run_dir: Path
-    status: str  # of the run (a full run: of its sub-runs)
 
     @property
     def html(self) -> Path:
@@ -150,10 +149,10 @@ def reports(tmp_path_factory) -> dict[str, Report]:
     assert result.exit_code == 0, result.output
     assert f"pdf: {failed / 'report' / 'report.pdf'}" in result.output
     return {
-        "scurve": Report("scurve", out / "scurve", "success"),
-        "distortion": Report("distortion", out / "distortion", "success"),
-        "failed": Report("failed", failed, "failed"),
-        "aborted": Report("aborted", aborted, "aborted"),
+        "scurve": Report("scurve", out / "scurve"),
+        "distortion": Report("distortion", out / "distortion"),
+        "failed": Report("failed", failed),
+        "aborted": Report("aborted", aborted),
     }
 
 

@@ -176,16 +176,20 @@ def test_print_opens_the_appendices_and_clips_nothing(browser, report):
         }
         const split = [...document.querySelectorAll('tr')]
             .filter(r => getComputedStyle(r).breakInside !== 'avoid').length;
-        return {closed, clipped, split, scroll: document.documentElement.scrollWidth,
+        const wide = [...document.querySelectorAll('body *')]
+            .filter(e => e.getBoundingClientRect().right > window.innerWidth + 1)
+            .slice(0, 3).map(e => e.tagName + ' ' + e.textContent.trim().slice(0, 60));
+        return {closed, clipped, split, wide, scroll: document.documentElement.scrollWidth,
                 inner: window.innerWidth};
         """
     )
     assert state["closed"] == 0
     assert not state["clipped"], f"{report.name}: boxes clipped in print: {state['clipped'][:5]}"
     assert state["split"] == 0, f"{report.name}: {state['split']} table rows may split"
+    # wider, Chromium shrinks every page of the PDF to fit (and cuts beyond 1/1.33)
     assert state["scroll"] <= state["inner"], (
         f"{report.name}: in print the page is {state['scroll']} px wide on a "
-        f"{state['inner']} px A4 line: its right edge is cut"
+        f"{state['inner']} px A4 line: the PDF is shrunk to fit or cut; widest: {state['wide']}"
     )
 
 
