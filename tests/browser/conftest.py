@@ -28,6 +28,7 @@ from station.config import load_config
 from station.errors import DeviceTimeout, RunFileError
 from station.report import write_report
 from station.report.pdf import browser_missing, chromium, write_report_pdfs
+from station.runfile import Run
 
 REPO = Path(__file__).resolve().parents[2]
 CAO = REPO / "configs" / "sim-cao2019.toml"
@@ -109,14 +110,17 @@ def _sigterm() -> None:
     signal.raise_signal(signal.SIGTERM)
 
 
-def _broken_run(out: Path, name: str, breaks: Callable[[], None]) -> Path:
+def _broken_run(out: Path, name: str, breaks: Callable[[], None], status: str) -> Path:
+    """A reduced reference-psf run whose camera breaks at its 4th step; it ends `status`."""
     config = load_config(CAO)
     params = {"frames_per_position": 2, "dark_frames": 2}
-    with _camera_breaks_at(4, breaks), pytest.raises(RunFileError):
+    with _camera_breaks_at(4, breaks), pytest.raises(RunFileError, match=f"ended {status}"):
         runner.run_single(
             "reference-psf", config, out, params, name=name, progress_mode="quiet", report=False
         )
-    return out / name
+    run = Run.open(out / name)
+    assert run.status() == status and run.n_steps == 3
+    return run.path
 
 
 @pytest.fixture(scope="session")
@@ -137,8 +141,8 @@ def reports(tmp_path_factory) -> dict[str, Report]:
         "-p", "roll_steps=5", "--progress", "quiet", "--no-report",
     )  # fmt: skip
     assert result.exit_code == 0, result.output
-    failed = _broken_run(out, "failed", _camera_timeout)
-    aborted = _broken_run(out, "aborted", _sigterm)
+    failed = _broken_run(out, "failed", _camera_timeout, "failed")
+    aborted = _broken_run(out, "aborted", _sigterm, "aborted")
 
     write_report(out / "scurve", procedures=BUILT_IN)  # with its 3-D render
     for run_dir in (out / "distortion", aborted):
