@@ -24,8 +24,8 @@ def _run_in_pty(args: list[str], timeout_s: float = 120.0) -> tuple[int, str]:
     master, slave = os.openpty()
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "TERM": "xterm-256color"}
-    env.pop("CI", None)  # rich would print no live display on a "CI" terminal
-    env.pop("NO_COLOR", None)
+    for key in ("NO_COLOR", "TTY_INTERACTIVE", "TTY_COMPATIBLE", "COLUMNS", "LINES"):
+        env.pop(key, None)  # rich reads these before the terminal itself
     proc = subprocess.Popen(
         [sys.executable, "-m", "station", *args],
         cwd=REPO,
