@@ -787,13 +787,13 @@ def demo(out_dir: Path, progress_mode: str) -> None:
     from station.app.runner import run_demo
 
     index = run_demo(out_dir, progress_mode=progress_mode)
-    from station.report.pdf import browser_missing, write_report_pdfs
+    from station.errors import BrowserMissing
+    from station.report.pdf import write_report_pdfs
 
-    missing = browser_missing()
-    if missing:
-        click.secho(f"no PDFs written: {missing}", fg="yellow")
-    else:
+    try:  # the runs and their HTML reports are done: a missing browser only costs the PDFs
         reports = sorted(page.parents[1] for page in out_dir.glob("*/report/index.html"))
         for pdf in write_report_pdfs(reports):
             click.echo(f"pdf: {pdf}")
+    except BrowserMissing as missing:
+        click.secho(f"no PDFs written: {missing}", fg="yellow")
     click.secho(f"demo done: open {index}", fg="green")
