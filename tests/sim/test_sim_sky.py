@@ -497,8 +497,9 @@ def test_file_layout_lossless_fits_and_truth(tmp_path: Path):
     assert result.exit_code == 0, result.output
     with open(out / "frames.csv", newline="") as f:
         rows = list(csv.DictReader(f))
-    assert list(rows[0]) == ["file", "role", "time_utc", "exposure_ms"]
+    assert list(rows[0]) == ["file", "role", "time_utc", "exposure_ms", "aberration"]
     assert [r["role"] for r in rows] == ["sky", "sky", "dark", "dark"]
+    assert [r["aberration"] for r in rows] == ["false", "false", "", ""]
     assert [r["file"] for r in rows] == [
         "sky/000000.fits",
         "sky/000001.fits",
