@@ -152,7 +152,7 @@ nav{display:none}h2,h3{break-after:avoid;page-break-after:avoid}
 figure,tr,.sig,.signoff{break-inside:avoid;page-break-inside:avoid}
 details::details-content{content-visibility:visible;display:block}
 details>summary{list-style:none}
-.table-scroll{overflow:visible}table{font-size:.8em}td.num{white-space:normal}
+.table-scroll{overflow:visible}table{font-size:.8em}td,th{white-space:normal;overflow-wrap:anywhere}
 body{max-width:none;padding:0}}
 """
 

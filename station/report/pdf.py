@@ -53,7 +53,7 @@ PRINT_CSS = """
 @page{size:A4;margin:14mm 13mm 20mm 13mm}
 @media print{
 *{overflow:visible!important;max-height:none!important}
-td,th{overflow-wrap:break-word}
+td,th{overflow-wrap:anywhere;white-space:normal!important}
 pre,code{overflow-wrap:anywhere}
 pre{white-space:pre-wrap!important}
 table{max-width:100%}
