@@ -856,7 +856,7 @@ def sky(frames_dir, calibration, out_dir, truth, site, pressure_hpa, temperature
 )
 def demo(out_dir: Path, progress_mode: str) -> None:
     """The main job on both shipped simulated benches, with an index page of the reports."""
-    from station.app.runner import run_demo
+    from station.app.demo import run_demo
 
     index = run_demo(out_dir, progress_mode=progress_mode)
     from station.errors import BrowserMissing

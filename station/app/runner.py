@@ -20,7 +20,7 @@ from procedures.progress import make_progress
 from procedures.registry import FULL_RUN_ORDER, PROCEDURES, with_built_in
 from station.analysis.centroiders import ALGORITHMS
 from station.app.bench import open_bench
-from station.config import BenchConfig, load_config
+from station.config import BenchConfig
 from station.errors import ConfigError, RunFileError
 from station.files import atomic_write_text, dumps
 from station.runfile import Run, new_run_id, run_path
@@ -305,34 +305,3 @@ def reanalyze(
 # (100 nodes x 4 visits; 20 frames a node, as the grid scan's 20 a position; the stage's error
 # averaged by sqrt(4)): its sub-run took 7.5 s against the grid scan's 11 s; the full default
 # (1600 visits x 20 frames, 66 s as a run of its own) would make the demo about twice as slow.
-DEMO_OVERRIDES = {"scurve": {"phase_pixels": 2, "frames_per_position": 5}}
-
-
-def run_demo(out_dir: Path, progress_mode: str = "auto") -> Path:
-    """The main job on both shipped simulated benches, and an index page of the reports.
-
-    The S-curve runs a reduced phase scan (`DEMO_OVERRIDES`)."""
-    from station.report import write_index
-
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    reports = []
-    timings = {}
-    for config_name in ("sim-cao2019", "sim-he2011"):
-        config = load_config(CONFIGS_DIR / f"{config_name}.toml")
-        target = out_dir / config_name
-        started = time.monotonic()
-        order = FULL_RUN_ORDER[config.bench.mount]
-        parent = run_full(
-            config,
-            out_dir,
-            name=config_name,
-            resume_dir=target if target.exists() else None,
-            progress_mode=progress_mode,
-            overrides={k: v for k, v in DEMO_OVERRIDES.items() if k in order},
-        )
-        timings[config_name] = time.monotonic() - started
-        reports.append(parent / "report" / "index.html")
-    index = write_index(reports, out_dir / "index.html")
-    atomic_write_text(out_dir / "demo.json", dumps({"wall_time_s": timings}, indent=2))
-    return Path(index)

@@ -11,10 +11,11 @@ import os
 from html import escape
 from pathlib import Path
 
-from station.report.html import STYLE
+from station.report.html import STYLE, fmt
 from station.report.writer import DEFAULT_OUT, HTML_FILE, SUMMARY_FILE
 
 SKY_PROCEDURE = "sky"
+SKY_LINES = ("calibrated", "self_calibrated", "classic")
 
 
 def _summary(html_path: Path) -> dict:
@@ -88,13 +89,30 @@ def _sky_table(run_dirs: list[Path], index_dir: Path) -> str:
             checked = link(page, text) if page is not None else escape(text)
         verdict = str(_summary(html_path).get("verdict", "—"))
         css = verdict if verdict in ("PASS", "FAIL") else "MISSING"
-        body.append(
-            f'<tr><td>{cell}</td><td>{checked}</td><td class="v-{css}">{escape(verdict)}</td></tr>'
+        residuals = _sky_residuals_arcsec(run_dir)
+        figures = "".join(
+            f'<td class="num">{escape(fmt(residuals.get(line), 3))}</td>' for line in SKY_LINES
         )
-    head = "".join(f"<th>{h}</th>" for h in ("sky check", "calibration checked", "verdict"))
+        body.append(
+            f"<tr><td>{cell}</td><td>{checked}</td>{figures}"
+            f'<td class="v-{css}">{escape(verdict)}</td></tr>'
+        )
+    columns = ("sky check", "calibration checked")
+    columns += tuple(f"residual RMS, {line.replace('_', '-')} [arcsec]" for line in SKY_LINES)
+    head = "".join(f"<th>{h}</th>" for h in (*columns, "verdict"))
     return (
         f'<h2 id="sky">Sky checks</h2>\n<table><tr>{head}</tr>\n' + "\n".join(body) + "\n</table>"
     )
+
+
+def _sky_residuals_arcsec(run_dir: Path) -> dict:
+    """The pooled per-star residual RMS of each line of a sky run ({} when not analysed)."""
+    try:
+        results = json.loads((run_dir / "results.json").read_text(encoding="utf-8"))
+        pooled = results["sky"]["residual_rms_arcsec"]
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError):
+        return {}
+    return pooled if isinstance(pooled, dict) else {}
 
 
 def write_index(paths: list, out: Path | str, title: str = "Calibration reports") -> Path:

@@ -6,7 +6,7 @@ import json
 import subprocess
 from pathlib import Path
 
-from station.app import runner
+from station.app import demo as runner
 
 from .conftest import require_browser, station
 

@@ -1,0 +1,92 @@
+"""`station demo`: the main job on both shipped simulated benches, the sky check of the He
+calibration, and an index page of the reports."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+from procedures.registry import FULL_RUN_ORDER
+from station.app.runner import CONFIGS_DIR, run_full
+from station.config import load_config
+from station.errors import RunFileError
+from station.files import atomic_write_text, dumps
+
+log = logging.getLogger(__name__)
+
+DEMO_OVERRIDES = {"scurve": {"phase_pixels": 2, "frames_per_position": 5}}
+
+
+DEMO_SKY_FRAMES = 20
+
+
+def run_demo_sky_check(out_dir: Path, calibration_dir: Path) -> Path:
+    """The demo's sky check: `DEMO_SKY_FRAMES` sky frames of the He bench at magnitude 6.5
+    (`station sim sky`), checked against the demo's He calibration (`station sky --truth`).
+    Frames and run already complete in `out_dir` are kept (a re-run of the demo resumes)."""
+    from station.app.sky_check import run_sky
+    from station.app.sky_frames import write_sky_frames
+
+    config_file = CONFIGS_DIR / "sim-he2011.toml"
+    frames_dir = out_dir / "sky-frames-he2011"
+    truth_file = frames_dir / "truth.json"
+    try:
+        complete = json.loads(truth_file.read_text(encoding="utf-8")).get("complete") is True
+    except (OSError, ValueError):
+        complete = False
+    if not complete:
+        if frames_dir.exists():
+            raise RunFileError(
+                f"{frames_dir}: an earlier demo stopped while rendering sky frames; move the "
+                "folder away (nothing the station wrote is deleted) and run the demo again"
+            )
+        write_sky_frames(
+            load_config(config_file), DEMO_SKY_FRAMES, frames_dir, config_file=str(config_file)
+        )
+    sky_dir = out_dir / "sim-he2011-sky"
+    if not (sky_dir / "results.json").is_file():
+        if sky_dir.exists():
+            raise RunFileError(
+                f"{sky_dir}: an earlier demo sky check did not finish; move the folder away "
+                "(it is kept as evidence) and run the demo again"
+            )
+        outcome = run_sky(frames_dir, calibration_dir, sky_dir, truth=truth_file)
+        if outcome.analysis_error:
+            log.warning("demo sky check: analysis failed: %s", outcome.analysis_error)
+    return sky_dir
+
+
+def run_demo(out_dir: Path, progress_mode: str = "auto") -> Path:
+    """The main job on both shipped simulated benches, and an index page of the reports.
+
+    The S-curve runs a reduced phase scan (`DEMO_OVERRIDES`); the He calibration is then checked
+    on sky frames (`run_demo_sky_check`)."""
+    from station.report import write_index
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    reports = []
+    timings = {}
+    for config_name in ("sim-cao2019", "sim-he2011"):
+        config = load_config(CONFIGS_DIR / f"{config_name}.toml")
+        target = out_dir / config_name
+        started = time.monotonic()
+        order = FULL_RUN_ORDER[config.bench.mount]
+        parent = run_full(
+            config,
+            out_dir,
+            name=config_name,
+            resume_dir=target if target.exists() else None,
+            progress_mode=progress_mode,
+            overrides={k: v for k, v in DEMO_OVERRIDES.items() if k in order},
+        )
+        timings[config_name] = time.monotonic() - started
+        reports.append(parent / "report" / "index.html")
+    started = time.monotonic()
+    run_demo_sky_check(out_dir, out_dir / "sim-he2011" / "02-distortion")
+    timings["sky-he2011"] = time.monotonic() - started
+    index = write_index(reports, out_dir / "index.html")
+    atomic_write_text(out_dir / "demo.json", dumps({"wall_time_s": timings}, indent=2))
+    return Path(index)
