@@ -290,6 +290,9 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         },
         "principal_point_identified": identified["identified"],
         "principal_point_identification": identified["reason"],
+        "focal_gauge_dependent": not identified["identified"],
+        "focal_identification": _focal_identification(identified["identified"]),
+        "gauge_invariant": list(GAUGE_INVARIANT),
         "identifiability": {"param_names": list(fit.param_names), **fit.identifiability},
         "model_selection_spread": spread,
         "mounting_prior": None if prior is None else {**prior.to_dict(), "source": prior_source},
@@ -441,6 +444,27 @@ _FRAMES = {
 }
 
 
+GAUGE_INVARIANT = (
+    "direction_map: the pixel -> direction map (platform frame without a mounting prior)",
+    "inter-star angles: the angle between the directions of any two pixels (He eq. 13)",
+)
+
+
+def _focal_identification(principal_point_identified: bool) -> str:
+    """Whether the focal length holds in every gauge, in words (issue: the gauge of the
+    principal point and mounting moves f at second order, by 1.5 um at 10.8 stated sigma on a
+    lens outside Brown with a 0.05 deg detector tilt)."""
+    if principal_point_identified:
+        return "the gauge is fixed (principal point identified), so f holds with it"
+    return (
+        "gauge-dependent: the principal point and the mounting are not separated, and in another "
+        "gauge the focal length changes at second order in the gauge turn (on lenses outside "
+        "Brown by more than its stated uncertainty); use f only with this principal point and "
+        "misalignment, or give a mounting prior. The direction map and the angles between stars "
+        "hold in every gauge"
+    )
+
+
 def _principal_point_identification(fit, prior, prior_source: str) -> dict[str, Any]:
     """Whether the data separate the principal point from the mounting misalignment, and why."""
     rho = fit.identifiability.get("pp_misalignment_max_abs_correlation")
@@ -542,6 +566,9 @@ def _write_calibration(run: Run, config, fit, section: dict[str, Any]) -> None:
         "parameter_split": {
             "principal_point_identified": section["principal_point_identified"],
             "principal_point_identification": section["principal_point_identification"],
+            "focal_gauge_dependent": section["focal_gauge_dependent"],
+            "focal_identification": section["focal_identification"],
+            "gauge_invariant": section["gauge_invariant"],
             "identifiability": section["identifiability"],
             "model_selection_spread": section["model_selection_spread"],
             "model_selection": section["model_selection"],

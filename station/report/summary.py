@@ -212,6 +212,13 @@ def distortion_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]
             value_with_u(raw.get("focal_mm"), 2 * sigma if sigma else None, "mm"),
             "U = 2 × the fit's standard error (no budget)",
         ]
+    if focal and raw.get("focal_gauge_dependent") is True:
+        focal[0] = "focal length f (gauge-dependent)"
+        focal[2] = (
+            "holds only with the principal point and misalignment below: the data do not fix "
+            "the gauge (a mounting prior does); the map and the angles between stars hold in "
+            "every gauge"
+        )
     if focal:
         rows.append(focal)
     if raw.get("principal_point_identified") is False:

@@ -80,6 +80,7 @@ def _check_prior_targets(section: dict, calibration: dict, holdout_max_px: float
     assert section["direction_map"]["frame"] == "sensor"
     assert list(calibration)[:2] == ["direction_map", "parameter_split"]
     assert calibration["parameter_split"]["principal_point_identified"] is True
+    assert calibration["parameter_split"]["focal_gauge_dependent"] is False
 
 
 def test_ftheta_without_prior_reports_the_principal_point_not_identified(ftheta):
@@ -95,6 +96,13 @@ def test_ftheta_without_prior_reports_the_principal_point_not_identified(ftheta)
     assert section["direction_map"]["frame"] == "platform"
     split = calibration["parameter_split"]
     assert split["principal_point_identified"] is False
+    # the focal length is flagged gauge-dependent with it; the gauge-free products are named
+    assert section["focal_gauge_dependent"] is True and split["focal_gauge_dependent"] is True
+    assert "gauge-dependent" in split["focal_identification"]
+    assert [q.split(":")[0] for q in split["gauge_invariant"]] == [
+        "direction_map",
+        "inter-star angles",
+    ]
     assert "not identified" in calibration["lookup_grid_frame"]
     assert "not identified" in calibration["opencv"].get("frame", "not identified")
     # the model-selection spread enters the budget of the principal point
