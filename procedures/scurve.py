@@ -58,6 +58,7 @@ from procedures.steps import Acquire
 from station.analysis.centroid import NoiseModel, fit_sine_compensation
 from station.analysis.centroiders import ALGORITHMS
 from station.analysis.cramer_rao import pooled_bound_px, scan_bounds_px
+from station.analysis.linear_solve import require_small
 from station.analysis.noise import estimate_noise_model, noise_present_fraction
 from station.analysis.scurve import (
     error_stats,
@@ -310,6 +311,7 @@ class Scurve(Procedure):
             xy = np.column_stack([result.x_px, result.y_px]).reshape(n_pos, n_frames, 2)
             mean = xy.mean(axis=1)
             fit = fit_scurve(commanded, mean, xy, fixed_matrix=fixed)
+            section["dropped_terms"] = list(fit.dropped_terms)  # the scan's, every algorithm's
             stats = fit.stats.to_dict()
             sigmas = np.column_stack([result.sigma_x_px, result.sigma_y_px])
             sigmas = sigmas.reshape(n_pos, n_frames, 2)
@@ -330,6 +332,7 @@ class Scurve(Procedure):
                 arrays[f"phase_sigma_{name}"] = curve.sigma_px
             if truth_px is not None:
                 errors = mean - truth_px
+                require_small(f"{name}'s S-curve error against the true spot positions", errors)
                 section["truth"][name] = error_stats(errors, xy).to_dict()
                 section["truth"][name]["random_coverage"] = random_error_coverage(xy, sigmas)
                 arrays[f"truth_err_{name}"] = errors
@@ -477,21 +480,20 @@ def _scan_evidence(
 ) -> tuple[str, dict[str, Any]]:
     """The scan's own evidence on the default (key ``default_choice.scan_evidence``): another
     algorithm replaces ``prior`` (the choice by the reference fit) when its commanded-scored
-    S-curve (``[n, 2]`` px per scan position, or per phase node) is significantly smaller: the
-    mean over positions of ``e_prior^2 - e_other^2``, summed over x and y, above
+    S-curve (``[n, 2]`` px per scan position, or per phase node; centred on its mean per axis,
+    like the reported RMS) is significantly smaller: the mean over positions of
+    ``e_prior^2 - e_other^2``, summed over x and y, above
     `EVIDENCE_SIGMA` standard errors. The comparison is paired on the same frames, so a move's
     stage error, common to both, enters only through the cross term. Of several, the one with
     the smallest S-curve."""
-    base = np.asarray(scurves_px[prior], float)
-    mean_square = {
-        n: float(np.nanmean(np.sum(np.asarray(e, float) ** 2, axis=1)))
-        for n, e in scurves_px.items()
-    }
+    centred = {n: _centred(e) for n, e in scurves_px.items()}
+    base = centred[prior]
+    mean_square = {n: float(np.nanmean(np.sum(e**2, axis=1))) for n, e in centred.items()}
     sigmas: dict[str, float] = {}
-    for name, errors in scurves_px.items():
+    for name, errors in centred.items():
         if name == prior:
             continue
-        gain = base**2 - np.asarray(errors, float) ** 2
+        gain = base**2 - errors**2
         gain = gain[np.all(np.isfinite(gain), axis=1)]
         if len(gain) < 3:
             continue
@@ -523,6 +525,13 @@ def _scan_evidence(
             f"{name} is the default, but epsf_model's figures are outside what its model represents"
         )
     return name, chosen
+
+
+def _centred(errors_px) -> np.ndarray:
+    """Errors ``[n, 2]`` px about their mean per axis (finite rows), as `error_stats` reads
+    them: the fitted offset is unknown, so only the deviations are the S-curve."""
+    e = np.asarray(errors_px, float)
+    return e - np.nanmean(e[np.all(np.isfinite(e), axis=1)], axis=0)
 
 
 def _stage_accuracy_px(config) -> float | None:

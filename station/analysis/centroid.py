@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from station.analysis.linear_solve import solve_least_squares
 from station.errors import AnalysisError, SaturatedFrame, StarNotFound
 
 
@@ -275,7 +276,13 @@ def fit_sine_compensation(
         raise AnalysisError(
             f"{len(t)} S-curve points cannot fit {harmonics} harmonic(s); measure more positions."
         )
-    coef, *_ = np.linalg.lstsq(design, err, rcond=None)
+    coef = solve_least_squares(
+        design,
+        err,
+        f"the {harmonics}-harmonic sine S-curve compensation",
+        "measure more distinct sub-pixel positions (at least 2k + 1 phases for harmonic k)",
+        [f"{t}{k}" for k in range(1, harmonics + 1) for t in ("sin", "cos")],
+    ).coef
     return SineCompensation(tuple(coef[0::2].tolist()), tuple(coef[1::2].tolist()))
 
 

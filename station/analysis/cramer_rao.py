@@ -15,6 +15,7 @@ import numpy as np
 
 from station.analysis.epsf import ReferenceEpsf
 from station.analysis.epsf_resample import render
+from station.analysis.linear_solve import require_invertible, solve_least_squares
 from station.errors import AnalysisError
 
 
@@ -78,6 +79,12 @@ def cramer_rao_position(
         derivs += [p, np.ones_like(p)]
     d = np.stack([a.ravel() for a in derivs])
     fisher = (d / var.ravel()) @ d.T
+    require_invertible(
+        fisher,
+        "the Fisher matrix of the star's position"
+        + (", flux and background" if free_flux_background else ""),
+        "the window holds no information on a parameter: centre the star and give it flux",
+    )
     cov = np.linalg.inv(fisher)
     return CramerRao(float(np.sqrt(cov[0, 0])), float(np.sqrt(cov[1, 1])), fisher)
 
@@ -87,7 +94,13 @@ def fit_flux_background(p: np.ndarray, window: np.ndarray) -> tuple[float, float
     ``window``; ``p`` the unit-flux pixel model)."""
     p = np.asarray(p, float).ravel()
     design = np.column_stack([p, np.ones_like(p)])
-    (flux, background), *_ = np.linalg.lstsq(design, np.asarray(window, float).ravel(), rcond=None)
+    flux, background = solve_least_squares(
+        design,
+        np.asarray(window, float).ravel(),
+        "the flux and background of a window",
+        "the model is flat over the window: use a window that holds the star",
+        ["flux", "background"],
+    ).coef
     return float(flux), float(background)
 
 

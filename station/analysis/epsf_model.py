@@ -24,6 +24,7 @@ from scipy.optimize import least_squares
 
 from station.analysis.epsf import GridOffsets, ReferenceEpsf, build_reference_epsf
 from station.analysis.epsf_resample import fit_shift, kernel_weights, render
+from station.analysis.linear_solve import solve_least_squares
 from station.errors import AnalysisError
 
 
@@ -57,6 +58,8 @@ PIXEL_BOUNDS = {
 }
 
 
+_LINEAR_QUANTITY = "the pupil model's flux and background on the reference grid"
+_LINEAR_ACQUIRE = "the model image is flat over the window: check the optics and the reference grid"
 PIXEL_CYCLES = 12  # registration cycles with free pixel-response terms
 
 
@@ -356,7 +359,9 @@ def fit_pupil_model(
         img = engine.epsf(coefs, aperture, sx - fu, sy - fv, pixel_of(params))
         s = _sample(engine, img, u0 - fu, v0 - fv, cols, rows, m).ravel()
         design = np.stack([s, np.ones_like(s)], axis=1)
-        lin, *_ = np.linalg.lstsq(design, data.ravel(), rcond=None)
+        lin = solve_least_squares(
+            design, data.ravel(), _LINEAR_QUANTITY, _LINEAR_ACQUIRE, ["flux", "background"]
+        ).coef
         return design @ lin, lin
 
     def resid(params):

@@ -28,6 +28,8 @@ from scipy.optimize import least_squares
 from station.analysis.centroid import NoiseModel
 from station.analysis.epsf import ReferenceEpsf
 from station.analysis.epsf_model import (
+    _LINEAR_ACQUIRE,
+    _LINEAR_QUANTITY,
     PIXEL_BOUNDS,
     PIXEL_TERMS,
     PupilModel,
@@ -36,6 +38,7 @@ from station.analysis.epsf_model import (
     _sample,
     free_pixel_terms,
 )
+from station.analysis.linear_solve import solve_least_squares
 
 CANDIDATE_NOLL = (9, 10, 12, 13, 14, 15, 16, 22)
 TRIALS_PER_ROUND = 2  # refits tried per round, best predicted first
@@ -143,7 +146,13 @@ class _Fit:
             engine, img, ref.origin_x_px - self.fu, ref.origin_y_px - self.fv, cols, rows, self.m
         ).ravel()
         design = np.stack([s, np.ones_like(s)], axis=1) / self.sigma[:, None]
-        lin, *_ = np.linalg.lstsq(design, ref.samples.ravel() / self.sigma, rcond=None)
+        lin = solve_least_squares(
+            design,
+            ref.samples.ravel() / self.sigma,
+            _LINEAR_QUANTITY,
+            _LINEAR_ACQUIRE,
+            ["flux", "background"],
+        ).coef
         return s * lin[0] + lin[1], lin
 
     def residual(self, optics, params, free_pixel) -> np.ndarray:

@@ -21,6 +21,7 @@ from station.analysis import geometry
 from station.analysis.centroid_fit import EpsfModelCentroider, ResamplingCentroider
 from station.analysis.centroiders import make_centroider
 from station.analysis.epsf_model import PupilModel, PupilOptics, fit_pupil_model, start_model
+from station.analysis.linear_solve import solve_least_squares
 
 FIELD_STEP = 0.02  # field quantisation (normalised) of interpolated references
 
@@ -115,7 +116,12 @@ class FieldCentroiders:
                 ]
             )
             basis = field_basis(self.field_h, len(self.models))
-            self._coef, *_ = np.linalg.lstsq(basis, params, rcond=None)
+            self._coef = solve_least_squares(
+                basis,
+                params,
+                "the field interpolation of the pupil-model parameters",
+                "measure reference PSFs at more, and more widely spread, field positions",
+            ).coef
 
     def nearest(self, h) -> int:
         return int(np.argmin(np.linalg.norm(self.field_h - np.asarray(h), axis=1)))

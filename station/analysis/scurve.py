@@ -13,6 +13,10 @@ which still holds the periodic S-curve: that is what is reported.
 Statistics (px): RMS about the mean, peak-to-valley, and the random error (single-frame
 scatter about each position's mean, pooled over positions).
 Arrays: positions `[n, 2]` as (x, y); frames `[n, n_frames, 2]`.
+
+Harmonic k of an axis is fitted only where the scan resolves it (at least 2k + 1 distinct
+sub-pixel phases on that axis); the others are dropped and listed with the reason
+(``ScurveFit.dropped_terms``), so the linear solve is always determined.
 """
 
 from __future__ import annotations
@@ -21,7 +25,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from station.analysis.linear_solve import require_small, solve_least_squares
 from station.errors import AnalysisError
+
+PHASE_TOLERANCE_PX = 1e-3  # commanded positions (phases) closer than this count as one
 
 
 @dataclass(frozen=True)
@@ -47,6 +54,7 @@ class ScurveFit:
     matrix: np.ndarray  # (2, 2): measured = offset + matrix @ commanded
     errors_px: np.ndarray  # (n, 2) systematic error per position
     stats: ScurveStats
+    dropped_terms: tuple[dict[str, str], ...] = ()  # harmonics the scan cannot resolve, why
 
     @property
     def rotation_deg(self) -> float:
@@ -83,14 +91,69 @@ def error_stats(errors_px: np.ndarray, frames_px: np.ndarray | None = None) -> S
     )
 
 
-def _harmonics(phase_px: np.ndarray, n_harmonics: int) -> np.ndarray:
-    """Design columns sin/cos(2 pi k p) for k = 1..n of each column of `phase_px` [n, 2]."""
-    columns = []
-    for k in range(1, n_harmonics + 1):
+def _harmonics(phase_px: np.ndarray, kept: list[list[int]]) -> tuple[np.ndarray, list[str]]:
+    """Design columns sin/cos(2 pi k p) of each column of `phase_px` [n, 2] for the harmonics
+    ``kept[axis]``, ordered by k then axis, and their names."""
+    columns, names = [], []
+    for k in range(1, max((max(h, default=0) for h in kept), default=0) + 1):
         for axis in range(phase_px.shape[1]):
+            if k not in kept[axis]:
+                continue
             angle = 2 * np.pi * k * phase_px[:, axis]
             columns += [np.sin(angle), np.cos(angle)]
-    return np.stack(columns, axis=1) if columns else np.zeros((len(phase_px), 0))
+            names += [f"sin{k}_{'xy'[axis]}", f"cos{k}_{'xy'[axis]}"]
+    design = np.stack(columns, axis=1) if columns else np.zeros((len(phase_px), 0))
+    return design, names
+
+
+def distinct_count(values_px: np.ndarray, period_px: float | None = None) -> int:
+    """Number of distinct values (px) at `PHASE_TOLERANCE_PX`; with `period_px`, of the values
+    modulo the period (a phase and the same phase one period on count once)."""
+    v = np.asarray(values_px, dtype=float).ravel()
+    if period_px is not None:
+        v = np.mod(v, period_px)
+    v = np.sort(v)
+    if not v.size:
+        return 0
+    count = 1 + int(np.sum(np.diff(v) > PHASE_TOLERANCE_PX))
+    if period_px is not None and count > 1 and v[0] + period_px - v[-1] <= PHASE_TOLERANCE_PX:
+        count -= 1  # the first and last values are the same phase across the wrap
+    return count
+
+
+def resolvable_harmonics(
+    commanded_px: np.ndarray, n_harmonics: int, scale_fitted: bool
+) -> tuple[list[list[int]], list[dict[str, str]]]:
+    """The pixel-period harmonics the scan can resolve, per axis, and the dropped ones.
+
+    Harmonic k of an axis needs at least 2k + 1 distinct phases (modulo 1 px) on that axis (the
+    constant and k sines and cosines), and when the stage scale is fitted 2k + 2 distinct
+    positions (the linear term takes one more). Harmonic k is kept only with every lower one.
+    Returns ``kept[axis]`` (list of k) and ``dropped`` as ``{"term", "reason"}`` dicts.
+    """
+    kept: list[list[int]] = [[], []]
+    dropped: list[dict[str, str]] = []
+    for axis, label in enumerate("xy"):
+        phases = distinct_count(commanded_px[:, axis], 1.0)
+        positions = distinct_count(commanded_px[:, axis])
+        for k in range(1, n_harmonics + 1):
+            short = phases < 2 * k + 1 or (scale_fitted and positions < 2 * k + 2)
+            if short or (k > 1 and k - 1 not in kept[axis]):
+                need = f"at least {2 * k + 1} distinct phases"
+                if scale_fitted:
+                    need += f" and {2 * k + 2} distinct positions (the scale is fitted)"
+                dropped.append(
+                    {
+                        "term": f"harmonic {k} on {label}",
+                        "reason": (
+                            f"the scan has {phases} distinct sub-pixel phases and {positions} "
+                            f"distinct positions on {label}; harmonic {k} needs {need}"
+                        ),
+                    }
+                )
+            else:
+                kept[axis].append(k)
+    return kept, dropped
 
 
 def fit_scurve(
@@ -105,37 +168,53 @@ def fit_scurve(
 
     commanded_px: `[n, 2]` commanded spot displacements (px, detector axes, nominal mapping).
     measured_px: `[n, 2]` mean measured centroids (px).
+    A harmonic the scan cannot resolve (`resolvable_harmonics`) is left out and listed in
+    ``dropped_terms``; every solve is checked determined (`solve_least_squares`), and an error
+    above `ERROR_LIMIT_PX` or not finite is an `AnalysisError` (the sanity guard).
     """
     commanded_px = np.asarray(commanded_px, dtype=float)
     measured_px = np.asarray(measured_px, dtype=float)
     n = len(commanded_px)
+    if fixed_matrix is None:
+        for axis, label in enumerate("xy"):
+            if distinct_count(commanded_px[:, axis]) < 2:
+                raise AnalysisError(
+                    f"the S-curve fit needs at least 2 distinct positions on {label} to fit the "
+                    f"stage scale: scan a grid, or state [stage.axes] rotation_deg and scale"
+                )
+    kept, dropped = resolvable_harmonics(commanded_px, n_harmonics, fixed_matrix is None)
     n_linear = 1 if fixed_matrix is not None else 3
-    n_unknown = n_linear + 4 * n_harmonics
+    n_unknown = n_linear + 2 * sum(len(h) for h in kept)
     if n < n_unknown + 2:
         raise AnalysisError(
             f"S-curve fit needs at least {n_unknown + 2} positions, got {n}: scan a larger grid"
         )
+    require_small("S-curve: measured centroid", measured_px, np.inf, "check the scan's windows")
     matrix = np.eye(2) if fixed_matrix is None else np.asarray(fixed_matrix, dtype=float)
     offset = (measured_px - commanded_px @ matrix.T).mean(axis=0)
+    linear_names = ["offset"] + ([] if fixed_matrix is not None else ["scale_x", "scale_y"])
     for _ in range(iterations):
         phase = offset + commanded_px @ matrix.T
-        periodic = _harmonics(phase, n_harmonics)
-        new_matrix = np.empty((2, 2))
-        new_offset = np.empty(2)
-        for axis in range(2):
-            if fixed_matrix is None:
-                design = np.column_stack([np.ones(n), commanded_px, periodic])
-            else:
-                design = np.column_stack([np.ones(n), periodic])
-            target = measured_px[:, axis]
-            if fixed_matrix is not None:
-                target = target - commanded_px @ matrix[axis]
-            coef, *_ = np.linalg.lstsq(design, target, rcond=None)
-            new_offset[axis] = coef[0]
-            new_matrix[axis] = coef[1:3] if fixed_matrix is None else matrix[axis]
-        offset, matrix = new_offset, new_matrix
+        periodic, names = _harmonics(phase, kept)
+        if fixed_matrix is None:
+            design = np.column_stack([np.ones(n), commanded_px, periodic])
+            target = measured_px
+        else:
+            design = np.column_stack([np.ones(n), periodic])
+            target = measured_px - commanded_px @ matrix.T
+        coef = solve_least_squares(
+            design,
+            target,
+            "the S-curve fit (offset, stage mapping and pixel-period harmonics)",
+            "scan more distinct sub-pixel positions on each axis",
+            linear_names + names,
+        ).coef
+        offset = coef[0].copy()
+        if fixed_matrix is None:
+            matrix = coef[1:3].T.copy()
     errors = measured_px - (offset + commanded_px @ matrix.T)
-    return ScurveFit(offset, matrix, errors, error_stats(errors, frames_px))
+    require_small("S-curve error (measured minus the fitted mapping)", errors)
+    return ScurveFit(offset, matrix, errors, error_stats(errors, frames_px), tuple(dropped))
 
 
 @dataclass(frozen=True)
