@@ -32,8 +32,9 @@ from procedures.base import Param, Procedure
 from procedures.reference_psf import ReferencePsf, readout_window, reference_plan
 from procedures.steps import Acquire
 from station.analysis import geometry
+from station.analysis.linear_solve import solve_least_squares
 from station.analysis.windows import locate_star
-from station.errors import ConfigError
+from station.errors import AnalysisError, ConfigError
 from station.report import sections
 from station.report.signoff import (
     ANGULAR_DISTANCE_LIMIT,
@@ -82,6 +83,10 @@ def _tagged(plan, **meta):
         return stop.value
 
 
+_TRACK = "the tracker's affine map of nominal to measured star positions"
+_TRACK_ADVICE = "measure points off the line of the first ones"
+
+
 class _Tracker:
     """Predicts where the star lands from the points measured so far (affine correction)."""
 
@@ -99,9 +104,26 @@ class _Tracker:
                 return tuple(nominal)
             offset = np.mean(np.subtract(self.measured, self.nominal), axis=0)
             return tuple(np.add(nominal, offset))
-        a = np.column_stack([np.ones(len(self.nominal)), np.array(self.nominal)])
-        coef, *_ = np.linalg.lstsq(a, np.array(self.measured), rcond=None)
-        return tuple(np.array([1.0, *nominal]) @ coef)
+        nominal_px = np.array(self.nominal)
+        measured_px = np.array(self.measured)
+        a = np.column_stack([np.ones(len(nominal_px)), nominal_px])
+        row = np.array([1.0, *nominal])
+        try:
+            coef = solve_least_squares(a, measured_px, _TRACK, _TRACK_ADVICE).coef
+            return tuple(row @ coef)
+        except AnalysisError:
+            # the points so far lie on a line (e.g. the first row): the affine part across it
+            # is not determined, so only the offset and the scale along the line are fitted to
+            # what the nominal mapping leaves, which holds across the line
+            keep = [0] + [1 + k for k in range(2) if np.ptp(nominal_px[:, k]) > 0]
+            try:
+                coef = solve_least_squares(
+                    a[:, keep], measured_px - nominal_px, _TRACK, _TRACK_ADVICE
+                ).coef
+            except AnalysisError:
+                coef = np.zeros((len(keep), 2))
+                coef[0] = np.mean(measured_px - nominal_px, axis=0)
+            return tuple(np.asarray(nominal, float) + row[keep] @ coef)
 
 
 class Distortion(Procedure):

@@ -31,7 +31,11 @@ from math import comb, factorial
 
 import numpy as np
 
+from station.analysis.linear_solve import solve_least_squares
 from station.errors import AnalysisError
+
+_BASIS = "the Zernike field basis in monomials"
+_BASIS_ADVICE = "the basis construction is fixed: report this as a bug"
 
 
 class BrownDistortion:
@@ -299,11 +303,13 @@ class ZernikeDistortion(_MonomialFieldDistortion):
             for m in range(-min(n, m_max), min(n, m_max) + 1):
                 if (n - m) % 2:
                     continue
-                mono = np.linalg.lstsq(vander, zernike(n, m, pts[:, 0], pts[:, 1]), rcond=None)[0]
+                mono = solve_least_squares(
+                    vander, zernike(n, m, pts[:, 0], pts[:, 1]), _BASIS, _BASIS_ADVICE
+                ).coef
                 for comp, label in ((0, "zx"), (1, "zy")):
                     target = np.zeros((2, len(exps)))
                     target[comp] = mono
-                    coef = np.linalg.lstsq(full, target.ravel(), rcond=None)[0]
+                    coef = solve_least_squares(full, target.ravel(), _BASIS, _BASIS_ADVICE).coef
                     kept = np.tensordot(coef[: len(allowed)], np.array(allowed), axes=1)
                     terms.append(kept)
                     names.append(f"{label}_{n}_{m}")
@@ -393,11 +399,18 @@ class PartitionCorrection:
 def _affine_fit(xy_mm, target_mm, origin, scale, sigma_mm):
     """Least-squares affine field [2, 3] and its 6 x 6 covariance."""
     a = np.column_stack([np.ones(len(xy_mm)), (xy_mm - origin) / scale])
-    coef, *_ = np.linalg.lstsq(a, target_mm, rcond=None)
+    fit = solve_least_squares(
+        a,
+        target_mm,
+        "a region's affine correction",
+        "the region's points are collinear: measure more points spread over it",
+        ["offset", "x", "y"],
+    )
+    coef = fit.coef
     resid = target_mm - a @ coef
     dof = max(2 * len(xy_mm) - 6, 1)
     s2 = float(np.sum(resid**2) / dof) if sigma_mm is None else sigma_mm**2
-    cov3 = np.linalg.pinv(a.T @ a) * s2
+    cov3 = fit.normal_inverse * s2
     return coef.T, np.kron(np.eye(2), cov3)
 
 
@@ -412,7 +425,8 @@ def fit_partition_correction(
 ) -> PartitionCorrection:
     """Fit per-cell affine corrections of `target_mm` [n, 2] at `ideal_mm` [n, 2], then merge
     4-neighbour cells whose fields differ by less than `merge_tol_mm` at their corners, and refit
-    each merged group as one region."""
+    each merged group as one region. A cell with fewer than `min_points` points, or whose points
+    do not determine an affine field (collinear), stays uncorrected (group -1)."""
     if grid < 1:
         raise AnalysisError(f"partition grid must be >= 1, got {grid}.")
     lo, hi = (np.asarray(b, dtype=float) for b in bounds_mm)
@@ -433,7 +447,11 @@ def fit_partition_correction(
         sel = cell == c
         if sel.sum() >= min_points:
             origin = lo + (np.array([c % grid, c // grid]) + 0.5) * size
-            fits[c] = (origin, _affine_fit(ideal_mm[sel], target_mm[sel], origin, scale, None)[0])
+            try:
+                coef = _affine_fit(ideal_mm[sel], target_mm[sel], origin, scale, None)[0]
+            except AnalysisError:
+                continue  # its points do not determine an affine field: uncorrected, like too few
+            fits[c] = (origin, coef)
     parent = {c: c for c in fits}
 
     def root(c: int) -> int:

@@ -24,7 +24,7 @@ from scipy.optimize import least_squares
 
 from station.analysis.epsf import GridOffsets, ReferenceEpsf, build_reference_epsf
 from station.analysis.epsf_resample import fit_shift, kernel_weights, render
-from station.analysis.linear_solve import solve_least_squares
+from station.analysis.linear_solve import require_small, solve_least_squares
 from station.errors import AnalysisError
 
 
@@ -459,4 +459,9 @@ def register_with_pupil_model(
         at_actual = render(table, cols, rows, shift_x, shift_y, derivatives=False)[0]
         moved = imgs / rel[:, None, None] + fit.flux.mean() * (at_nominal - at_actual)
         actual = GridOffsets(shift_x, shift_y, rel, "pupil-model registration", moved)
+    require_small(
+        "the pupil-model registration's offset error (estimated minus commanded)",
+        np.stack([actual.dx_px - dx, actual.dy_px - dy]),
+        what="the grid images do not fit the pupil model: check the optics and the reference grid",
+    )
     return actual, model

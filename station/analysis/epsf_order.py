@@ -39,6 +39,7 @@ from station.analysis.epsf_model import (
     free_pixel_terms,
 )
 from station.analysis.linear_solve import solve_least_squares
+from station.errors import AnalysisError
 
 CANDIDATE_NOLL = (9, 10, 12, 13, 14, 15, 16, 22)
 TRIALS_PER_ROUND = 2  # refits tried per round, best predicted first
@@ -90,6 +91,7 @@ class OrderSelection:
     normalised_residual: np.ndarray  # residual / noise sigma
     steps: list[OrderStep] = field(default_factory=list)
     noise_present: float = 1.0  # fraction of the modelled noise variance the data carry
+    dropped_terms: list[dict[str, str]] = field(default_factory=list)  # candidates undetermined
 
     @property
     def chi2_dof(self) -> float:
@@ -105,6 +107,7 @@ class OrderSelection:
         return {
             "noll": list(o.noll),
             "pixel_response": {k: getattr(o, k) for k in PIXEL_TERMS if getattr(o, k) != 0.0},
+            "dropped_terms": list(self.dropped_terms),
         }
 
 
@@ -220,13 +223,14 @@ def select_model_order(
     steps = [OrderStep(None, chi2, dof, bic)]
     noll_left = [j for j in candidates_noll if j not in optics.noll]
     pixel_left = [g for g in candidates_pixel if not set(g) & set(free)]
+    dropped: dict[str, str] = {}
     for _ in range(max_rounds):
         if noise_reached(chi2 / max(dof, 1), dof, noise_present) or not (noll_left or pixel_left):
             break
         accepted = None
-        for name, new_optics, new_free, p0 in _ranked_candidates(
-            fit, optics, sol, free, noll_left, pixel_left
-        )[:TRIALS_PER_ROUND]:
+        ranked, undetermined = _ranked_candidates(fit, optics, sol, free, noll_left, pixel_left)
+        dropped.update(undetermined)
+        for name, new_optics, new_free, p0 in ranked[:TRIALS_PER_ROUND]:
             trial = fit.solve(new_optics, p0, new_free)
             t_chi2, t_dof, t_bic = stats(trial, new_optics, new_free)
             if t_bic < bic:
@@ -238,23 +242,29 @@ def select_model_order(
         optics, free, sol = new_optics, new_free, trial
         chi2, dof, bic = t_chi2, t_dof, t_bic
         steps.append(OrderStep(name, chi2, dof, bic))
+        dropped.pop(name, None)
         noll_left = [j for j in noll_left if f"noll {j}" != name]
         pixel_left = [g for g in pixel_left if "+".join(g) != name]
     resid_sigma = -sol.fun.reshape(reference.samples.shape)  # data - model, in sigma
     residual = resid_sigma * sigma
     model = _to_model(fit, optics, sol.x, free, float(np.sqrt(np.mean(residual**2)) / data.max()))
-    return OrderSelection(model, chi2, dof, residual, resid_sigma, steps, noise_present)
+    dropped_terms = [{"term": k, "reason": v} for k, v in dropped.items()]
+    return OrderSelection(
+        model, chi2, dof, residual, resid_sigma, steps, noise_present, dropped_terms
+    )
 
 
-def _ranked_candidates(fit, optics, sol, free, noll_left, pixel_left) -> list:
+def _ranked_candidates(fit, optics, sol, free, noll_left, pixel_left) -> tuple[list, dict]:
     """Candidates ``(name, optics, free pixel terms, start)`` by the chi2 drop that the
     linearised fit predicts (the current Jacobian plus the candidate's column(s) by finite
-    differences at 0), largest first; those predicted to drop nothing are left out."""
+    differences at 0), largest first; those predicted to drop nothing are left out, and those
+    the linearised fit cannot determine (`solve_least_squares`) are returned apart as
+    ``{name: reason}``."""
     r = sol.fun
     jac = sol.jac
     n_z = len(optics.noll)
     h = 1e-3
-    ranked = []
+    ranked, undetermined = [], {}
     options = [("noll", (j,)) for j in noll_left] + [("pixel", g) for g in pixel_left]
     for kind, terms in options:
         if kind == "noll":
@@ -274,12 +284,18 @@ def _ranked_candidates(fit, optics, sol, free, noll_left, pixel_left) -> list:
             extra.append((fit.residual(new_optics, p, new_free) - r) / h)
         # the fit's Jacobian is for the current parameters: the new column(s) join it
         a = np.column_stack([jac, *extra])
-        step, *_ = np.linalg.lstsq(a, -r, rcond=None)
+        name = f"noll {terms[0]}" if kind == "noll" else "+".join(terms)
+        try:
+            step = solve_least_squares(
+                a, -r, f"the pupil model with {name} added", "the term is not seen by the data"
+            ).coef
+        except AnalysisError as exc:
+            undetermined[name] = str(exc)
+            continue
         drop = float(r @ r - np.sum((r + a @ step) ** 2))
         if drop > 0.0:
             p0 = base_p.copy()
             p0[cols] += step[jac.shape[1] :]
-            name = f"noll {terms[0]}" if kind == "noll" else "+".join(terms)
             ranked.append((drop, (name, new_optics, new_free, p0)))
     ranked.sort(key=lambda t: -t[0])
-    return [c for _, c in ranked]
+    return [c for _, c in ranked], undetermined

@@ -28,6 +28,7 @@ import numpy as np
 
 from station.analysis.epsf import GridOffsets, _grid_indices, build_reference_epsf
 from station.analysis.epsf_resample import SampledEpsf, fit_shift
+from station.analysis.linear_solve import normal_inverse, require_small
 from station.errors import AnalysisError
 
 WIDE_PRIOR_PX = 0.1  # largest prior sigma estimated when the stage accuracy is not stated
@@ -92,7 +93,11 @@ def _solve(a, b, sigma):
     # orthonormal basis of the zero-mean subspace (a's null space is the common shift)
     q = np.linalg.qr(np.eye(k_img) - 1.0 / k_img)[0][:, : k_img - 1]
     aq = (a / sigma[:, None]) @ q
-    cov_z = np.linalg.inv(aq.T @ aq)
+    cov_z = normal_inverse(
+        aq,
+        "the model-free registration of the grid offsets",
+        "the grid's images do not determine their offsets: acquire the whole M x M grid",
+    )
     return q @ (cov_z @ (aq.T @ (b / sigma))), np.diag(q @ cov_z @ q.T)
 
 
@@ -197,6 +202,11 @@ def register_grid_offsets(
         # an estimated prior earns no credit: the measurement's own variance is reported
         var_post = var * shrink if stated else var
         current = GridOffsets(dx + e_post[:, 0], dy + e_post[:, 1], rel, "model-free")
+    require_small(
+        "the model-free registration's offset error (estimated minus commanded)",
+        e_post,
+        what="the grid images do not register against each other: check the reference grid",
+    )
     offsets = GridOffsets(
         current.dx_px, current.dy_px, rel, "model-free registration (left-out interpolant)"
     )

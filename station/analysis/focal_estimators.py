@@ -25,7 +25,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from station.analysis.linear_solve import normal_inverse, solve_least_squares
 from station.errors import AnalysisError
+
+_LMS_ACQUIRE = (
+    "the star pairs do not determine the principal point and focal length: spread the points "
+    "over the field (or hold the principal point)"
+)
 
 
 @dataclass(frozen=True)
@@ -110,7 +116,7 @@ def _lms_covariance(resid, a, dgi, dgj, pairs, n_points, pixel_sigma_px, pitch_m
     np.add.at(at_j, (slice(None), pairs[:, 0]), np.einsum("mk,mc->kmc", a, dgi))
     np.add.at(at_j, (slice(None), pairs[:, 1]), np.einsum("mk,mc->kmc", a, dgj))
     at_j = at_j.reshape(a.shape[1], -1)
-    ata_inv = np.linalg.pinv(a.T @ a)
+    ata_inv = normal_inverse(a, "the LMS focal estimate's covariance", _LMS_ACQUIRE)
     gmat = ata_inv @ at_j
     if pixel_sigma_px is None:
         # E[RSS] = s2 * tr((I - H) J J^T), H the hat matrix of A
@@ -157,7 +163,9 @@ def lms_focal(
     converged = False
     for _ in range(max_steps):
         g, jac = _model(pts, state, pairs)
-        step = np.linalg.lstsq(jac[:, free], target - g, rcond=None)[0]
+        step = solve_least_squares(
+            jac[:, free], target - g, "the LMS focal step", _LMS_ACQUIRE
+        ).coef
         state[free] += step
         history.append(_state_to_output(state, pitch_mm))
         if not np.all(np.isfinite(state)):

@@ -99,6 +99,13 @@ def solve_least_squares(
     )
 
 
+def normal_inverse(design: np.ndarray, quantity: str, acquire: str) -> np.ndarray:
+    """``(A^T A)^-1`` ``[p, p]`` of ``design [n, p]``, checked determined like
+    `solve_least_squares` (the covariance of its solution, per unit target variance)."""
+    a = np.asarray(design, dtype=float)
+    return solve_least_squares(a, np.zeros(len(a)), quantity, acquire).normal_inverse
+
+
 def solve_square_checked(matrix: np.ndarray, rhs: np.ndarray, quantity: str, acquire: str):
     """``matrix [p, p] @ x = rhs`` for a small system of fixed shape, checked like a design:
     the symmetrically scaled matrix's singular values must exceed `RELATIVE_SINGULAR_MIN`."""

@@ -22,7 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from station.analysis.geometry import roll_axis_image_offset_px
+from station.analysis.linear_solve import solve_least_squares
 from station.errors import AnalysisError
+
+_CIRCLE_ACQUIRE = "the points are collinear or coincident: check the rings (roll more widely)"
 
 
 @dataclass(frozen=True)
@@ -75,9 +78,9 @@ def fit_circle_kasa(points: np.ndarray) -> CircleFit:
     p = _points(points)
     a = np.column_stack([p, np.ones(len(p))])
     rhs = -(p**2).sum(axis=1)
-    (d, e, f), _, rank, _ = np.linalg.lstsq(a, rhs, rcond=None)
-    if rank < 3:
-        raise AnalysisError("points are collinear or coincident: no circle; check the rings.")
+    d, e, f = solve_least_squares(
+        a, rhs, "a circle through the points", _CIRCLE_ACQUIRE, ["D", "E", "F"]
+    ).coef
     centre = np.array([-d / 2.0, -e / 2.0])
     r2 = centre @ centre - f
     if r2 <= 0:
@@ -93,7 +96,8 @@ def _geometric_summary(p: np.ndarray, centre: np.ndarray, radius: float) -> Circ
     resid = dist - radius
     jac = np.column_stack([-diff / dist[:, None], -np.ones(len(p))])
     s2 = float(resid @ resid) / max(len(p) - 3, 1)
-    cov = np.linalg.pinv(jac.T @ jac) * s2
+    fit = solve_least_squares(jac, resid, "the circle's covariance", _CIRCLE_ACQUIRE)
+    cov = fit.normal_inverse * s2
     return CircleFit(centre, radius, cov, float(np.sqrt(np.mean(resid**2))), len(p))
 
 
@@ -106,7 +110,9 @@ def fit_circle(points: np.ndarray, max_iter: int = 50) -> CircleFit:
         diff = p - centre
         dist = np.linalg.norm(diff, axis=1)
         jac = np.column_stack([-diff / dist[:, None], -np.ones(len(p))])
-        step = np.linalg.lstsq(jac, -(dist - radius), rcond=None)[0]
+        step = solve_least_squares(
+            jac, -(dist - radius), "the geometric circle fit", _CIRCLE_ACQUIRE
+        ).coef
         centre, radius = centre + step[:2], radius + step[2]
         if np.max(np.abs(step)) < 1e-12 * max(radius, 1.0):
             break
@@ -126,13 +132,18 @@ def fit_concentric_circles(rings: Sequence[np.ndarray], max_iter: int = 50) -> C
     k_rings = len(rings)
     for _ in range(max_iter):
         jac, resid = _concentric_system(pts, ring_of, k_rings, centre, radii)
-        step = np.linalg.lstsq(jac, -resid, rcond=None)[0]
+        step = solve_least_squares(jac, -resid, "the concentric circle fit", _CIRCLE_ACQUIRE).coef
         centre, radii = centre + step[:2], radii + step[2:]
         if np.max(np.abs(step)) < 1e-12 * max(radii.max(), 1.0):
             break
     jac, resid = _concentric_system(pts, ring_of, k_rings, centre, radii)
     s2 = float(resid @ resid) / max(len(pts) - 2 - k_rings, 1)
-    cov = np.linalg.pinv(jac.T @ jac) * s2
+    cov = (
+        solve_least_squares(
+            jac, resid, "the concentric circles' covariance", _CIRCLE_ACQUIRE
+        ).normal_inverse
+        * s2
+    )
     return ConcentricFit(centre, radii, cov, float(np.sqrt(np.mean(resid**2))), len(pts))
 
 
