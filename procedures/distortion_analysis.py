@@ -41,6 +41,7 @@ from station.analysis.camera_models import (
 from station.analysis.centroid import NoiseModel
 from station.analysis.field_epsf import FieldCentroiders, field_h_of_pixels
 from station.analysis.focal_estimators import ekf_focal, lms_focal
+from station.analysis.linear_solve import require_small
 from station.analysis.metrics import (
     angle_set_deviation,
     angular_distance_deviation_rad,
@@ -203,6 +204,15 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     # Covariances scaled by the residual variance (see the module docstring).
     fit = fit_selected_model(selection, model_label, directions, pixels, **geometry_args)
     pinhole = fit_camera_model("pinhole", directions, pixels, **geometry_args)
+    held_out = next((s.heldout_rms_px for s in selection.scores if s.label == model_label), None)
+    for what, value in (("residual RMS", fit.rms_px), ("hold-out RMS", held_out)):
+        if value is not None:
+            require_small(
+                f"the chosen camera model's ({model_label}) {what}",
+                value,
+                what="the model does not describe the measured points: check the points' "
+                "identification (the distortion map) or choose another model",
+            )
     spread = selection.spread(model_label) if chosen else None
     if spread is not None:
         spread["model_stated"] = proc.model != "auto"
@@ -297,9 +307,7 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
         "principal_point_sigma_px": fit.principal_point_sigma_px.tolist(),
         "misalignment_deg": fit.misalignment_deg.tolist(),
         "residual_rms_px": fit.rms_px,
-        "holdout_rms_px": next(s.heldout_rms_px for s in selection.scores if s.label == model_label)
-        if chosen
-        else None,
+        "holdout_rms_px": held_out if chosen else None,
         "models": {
             s.label: {
                 "holdout_rms_px": s.heldout_rms_px,

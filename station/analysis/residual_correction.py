@@ -112,7 +112,10 @@ class OrthogonalCorrection:
         fields = fields_px(ideal_mm).reshape(2 * len(ideal_mm), -1)
         target_px = (inner.delta_mm(ideal_mm) / pitch_mm).ravel()
         # equilibrated columns, near-null combinations (principal point against mount) cut: they
-        # image nothing at the points, and their huge coefficients would not cancel elsewhere
+        # image nothing at the points, and their huge coefficients would not cancel elsewhere.
+        # The one deliberate rcond of the analysis (not `solve_least_squares`): this is a
+        # projection that removes what the model can already image, not an estimate; a cut
+        # direction changes the projection by less than FIELD_RCOND of the fields at the points
         norms = np.linalg.norm(fields, axis=0)
         norms[norms == 0] = 1.0
         scaled = np.linalg.lstsq(fields / norms, target_px, rcond=FIELD_RCOND)[0]

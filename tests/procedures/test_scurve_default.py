@@ -142,3 +142,36 @@ def test_in_family_run_keeps_epsf_model(clean_run):
     blocks = _default_choice_blocks(section)
     assert not any(isinstance(b, Note) and b.kind == "warn" for b in blocks)
     assert any(isinstance(b, Table) for b in blocks)
+
+
+def _figures_px(node, path=""):
+    """Every number under a key ending in ``_px`` (px) or ``_px2`` (px^2), with its path."""
+    if isinstance(node, dict):
+        for key, value in node.items():
+            yield from _figures_px(value, f"{path}.{key}")
+    elif isinstance(node, list):
+        for k, value in enumerate(node):
+            yield from _figures_px(value, f"{path}[{k}]")
+    elif isinstance(node, float | int) and not isinstance(node, bool):
+        leaf = path.rsplit(".", 1)[-1].split("[")[0]
+        if leaf.endswith(("_px", "_px2")):
+            yield path, float(node)
+
+
+def test_reduced_grid_drops_the_unresolved_harmonics_and_holds_no_figure_above_a_pixel(
+    clean_run,
+):
+    """The reduced grid (4 phases on x, 3 on y) cannot resolve harmonics 2 and 3: they are
+    dropped with the reason, and no S-curve figure exceeds 1 px (with them kept, the offset was
+    undetermined, ~2e7 px, and the scan's evidence switched the default on some CPUs)."""
+    section, arrays = clean_run
+    dropped = {d["term"]: d["reason"] for d in section["dropped_terms"]}
+    assert set(dropped) == {f"harmonic {k} on {a}" for k in (2, 3) for a in "xy"}
+    assert "3 distinct sub-pixel phases" in dropped["harmonic 2 on y"]
+    assert "needs at least 5 distinct phases" in dropped["harmonic 2 on y"]
+    figures = list(_figures_px(section))
+    assert len(figures) > 40
+    big = [(p, v) for p, v in figures if not abs(v) <= 1.0]
+    assert not big, big
+    for name in ("resampling", "epsf_model"):
+        assert np.all(np.abs(arrays[f"err_{name}"]) < 1.0)
