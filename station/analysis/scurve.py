@@ -122,9 +122,14 @@ def distinct_count(values_px: np.ndarray, period_px: float | None = None) -> int
 
 
 def resolvable_harmonics(
-    commanded_px: np.ndarray, n_harmonics: int, scale_fitted: bool
+    commanded_px: np.ndarray,
+    n_harmonics: int,
+    scale_fitted: bool,
+    matrix: np.ndarray | None = None,
 ) -> tuple[list[list[int]], list[dict[str, str]]]:
     """The pixel-period harmonics the scan can resolve, per axis, and the dropped ones.
+
+    Phases are those of ``commanded_px @ matrix.T`` (the nominal mapping; default identity).
 
     Harmonic k of an axis needs at least 2k + 1 distinct phases (modulo 1 px) on that axis (the
     constant and k sines and cosines), and when the stage scale is fitted 2k + 2 distinct
@@ -133,8 +138,9 @@ def resolvable_harmonics(
     """
     kept: list[list[int]] = [[], []]
     dropped: list[dict[str, str]] = []
+    mapped = commanded_px if matrix is None else commanded_px @ np.asarray(matrix, float).T
     for axis, label in enumerate("xy"):
-        phases = distinct_count(commanded_px[:, axis], 1.0)
+        phases = distinct_count(mapped[:, axis], 1.0)
         positions = distinct_count(commanded_px[:, axis])
         for k in range(1, n_harmonics + 1):
             short = phases < 2 * k + 1 or (scale_fitted and positions < 2 * k + 2)
@@ -182,7 +188,9 @@ def fit_scurve(
                     f"the S-curve fit needs at least 2 distinct positions on {label} to fit the "
                     f"stage scale: scan a grid, or state [stage.axes] rotation_deg and scale"
                 )
-    kept, dropped = resolvable_harmonics(commanded_px, n_harmonics, fixed_matrix is None)
+    kept, dropped = resolvable_harmonics(
+        commanded_px, n_harmonics, fixed_matrix is None, fixed_matrix
+    )
     n_linear = 1 if fixed_matrix is not None else 3
     n_unknown = n_linear + 2 * sum(len(h) for h in kept)
     if n < n_unknown + 2:
