@@ -106,14 +106,6 @@ def normal_inverse(design: np.ndarray, quantity: str, acquire: str) -> np.ndarra
     return solve_least_squares(a, np.zeros(len(a)), quantity, acquire).normal_inverse
 
 
-def solve_square_checked(matrix: np.ndarray, rhs: np.ndarray, quantity: str, acquire: str):
-    """``matrix [p, p] @ x = rhs`` for a small system of fixed shape, checked like a design:
-    the symmetrically scaled matrix's singular values must exceed `RELATIVE_SINGULAR_MIN`."""
-    m = np.asarray(matrix, dtype=float)
-    require_invertible(m, quantity, acquire)
-    return np.linalg.solve(m, rhs)
-
-
 def require_invertible(matrix: np.ndarray, quantity: str, acquire: str) -> None:
     """`AnalysisError` unless the square ``matrix`` (rows and columns scaled to unit norm) has
     every singular value above `RELATIVE_SINGULAR_MIN` of the largest, and is finite."""
