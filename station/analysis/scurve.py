@@ -129,11 +129,13 @@ def resolvable_harmonics(
 ) -> tuple[list[list[int]], list[dict[str, str]]]:
     """The pixel-period harmonics the scan can resolve, per axis, and the dropped ones.
 
-    Phases are those of ``commanded_px @ matrix.T`` (the nominal mapping; default identity).
+    Phases are those of ``commanded_px @ matrix.T`` (the current mapping; default identity):
+    a fitted rotation or scale spreads the phases of a grid whose nominal phases repeat.
 
     Harmonic k of an axis needs at least 2k + 1 distinct phases (modulo 1 px) on that axis (the
     constant and k sines and cosines), and when the stage scale is fitted 2k + 2 distinct
-    positions (the linear term takes one more). Harmonic k is kept only with every lower one.
+    positions (points of distinct commanded position or phase on that axis: the linear term
+    takes one more). Harmonic k is kept only with every lower one.
     Returns ``kept[axis]`` (list of k) and ``dropped`` as ``{"term", "reason"}`` dicts.
     """
     kept: list[list[int]] = [[], []]
@@ -141,7 +143,9 @@ def resolvable_harmonics(
     mapped = commanded_px if matrix is None else commanded_px @ np.asarray(matrix, float).T
     for axis, label in enumerate("xy"):
         phases = distinct_count(mapped[:, axis], 1.0)
-        positions = distinct_count(commanded_px[:, axis])
+        # the axis's columns (constant, scale, harmonics) live on its (position, phase) points
+        pairs = np.column_stack([commanded_px[:, axis], mapped[:, axis]])
+        positions = len(np.unique(np.round(pairs / PHASE_TOLERANCE_PX), axis=0))
         for k in range(1, n_harmonics + 1):
             short = phases < 2 * k + 1 or (scale_fitted and positions < 2 * k + 2)
             if short or (k > 1 and k - 1 not in kept[axis]):
@@ -174,8 +178,9 @@ def fit_scurve(
 
     commanded_px: `[n, 2]` commanded spot displacements (px, detector axes, nominal mapping).
     measured_px: `[n, 2]` mean measured centroids (px).
-    A harmonic the scan cannot resolve (`resolvable_harmonics`) is left out and listed in
-    ``dropped_terms``; every solve is checked determined (`solve_least_squares`), and an error
+    A harmonic the scan cannot resolve (`resolvable_harmonics`, at each iteration's mapping) is
+    left out and listed in ``dropped_terms`` (those of the last iteration); every solve is
+    checked determined (`solve_least_squares`), and an error
     above `ERROR_LIMIT_PX` or not finite is an `AnalysisError` (the sanity guard).
     """
     commanded_px = np.asarray(commanded_px, dtype=float)
@@ -188,20 +193,21 @@ def fit_scurve(
                     f"the S-curve fit needs at least 2 distinct positions on {label} to fit the "
                     f"stage scale: scan a grid, or state [stage.axes] rotation_deg and scale"
                 )
-    kept, dropped = resolvable_harmonics(
-        commanded_px, n_harmonics, fixed_matrix is None, fixed_matrix
-    )
     n_linear = 1 if fixed_matrix is not None else 3
-    n_unknown = n_linear + 2 * sum(len(h) for h in kept)
-    if n < n_unknown + 2:
-        raise AnalysisError(
-            f"S-curve fit needs at least {n_unknown + 2} positions, got {n}: scan a larger grid"
-        )
     require_small("S-curve: measured centroid", measured_px, np.inf, "check the scan's windows")
     matrix = np.eye(2) if fixed_matrix is None else np.asarray(fixed_matrix, dtype=float)
     offset = (measured_px - commanded_px @ matrix.T).mean(axis=0)
     linear_names = ["offset"] + ([] if fixed_matrix is not None else ["scale_x", "scale_y"])
     for _ in range(iterations):
+        # the phases of the current mapping decide which harmonics they resolve
+        kept, dropped = resolvable_harmonics(
+            commanded_px, n_harmonics, fixed_matrix is None, matrix
+        )
+        n_unknown = n_linear + 2 * sum(len(h) for h in kept)
+        if n < n_unknown + 2:
+            raise AnalysisError(
+                f"S-curve fit needs at least {n_unknown + 2} positions, got {n}: scan a larger grid"
+            )
         phase = offset + commanded_px @ matrix.T
         periodic, names = _harmonics(phase, kept)
         if fixed_matrix is None:
