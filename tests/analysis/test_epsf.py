@@ -74,6 +74,7 @@ def test_dict_round_trip():
     d = ref.to_dict()
     assert all(isinstance(v, (np.ndarray, int, float, dict, type(None))) for v in d.values())
     back = ReferenceEpsf.from_dict(d)
+    # bit-exact: dict round trip: exact
     np.testing.assert_array_equal(back.samples, ref.samples)
     assert back.to_dict()["provenance"] == d["provenance"]
     assert (back.origin_x_px, back.half_width, back.oversampling) == (-3.25, 8.0, 4)

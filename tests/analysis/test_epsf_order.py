@@ -53,6 +53,7 @@ def test_default_pixel_path_is_the_plain_aperture():
     engine = _Engine(OPTICS, 7, 4)
     factors = engine.pixel_factors(0.9)
     assert len(factors) == 2
+    # bit-exact: one machine, the same operations in the same order: exact by design
     assert np.array_equal(
         factors[0] * factors[1], np.sinc(0.9 * engine.kx) * np.sinc(0.9 * engine.ky)
     )

@@ -21,6 +21,7 @@ def test_field_basis_grows_with_the_number_of_references():
     full = field_basis(h, 6)
     np.testing.assert_allclose(full[0], [1.0, 0.5, -0.25, 0.25, 0.0625, -0.125])
     assert field_basis(h, 5).shape == (2, 5)  # no cross term from the centre + 4 axis points
+    # bit-exact: columns of one computation, and a constant: exact
     np.testing.assert_array_equal(field_basis(h, 3), full[:, :3])
     np.testing.assert_array_equal(field_basis(h, 1), np.ones((2, 1)))
     assert field_basis(h, 9).shape == (2, 6)
@@ -31,6 +32,7 @@ def test_chief_ray_centroider_moves_every_position_by_its_offset():
         return SimpleNamespace(x_px=np.asarray(col0, float), y_px=np.asarray(row0, float), kw=kw)
 
     result = ChiefRayCentroider(inner, (0.25, -0.5))(None, [10, 20], [5, 6], saturation_adu=9)
+    # bit-exact: 10 + 0.25 and 5 - 0.5 are exact in binary floating point
     np.testing.assert_array_equal(result.x_px, [10.25, 20.25])
     np.testing.assert_array_equal(result.y_px, [4.5, 5.5])
     assert result.kw == {"saturation_adu": 9}

@@ -30,6 +30,7 @@ def _stars(n=60, seed=0, half_deg=8.0):
 def test_star_pairs_subset_is_reproducible():
     assert len(star_pairs(10)) == 45
     a, b = star_pairs(100, 500, seed=3), star_pairs(100, 500, seed=3)
+    # bit-exact: integer index pairs from a seeded draw: exact
     assert len(a) == 500 and np.array_equal(a, b) and np.all(a[:, 0] < a[:, 1])
 
 
@@ -47,6 +48,7 @@ def test_lms_fixed_principal_point_eq12():
     est = lms_focal(px, v, PITCH_UM, tuple(PP), 51.0, fix_principal_point=True)
     assert est.covariance.shape == (1, 1)
     assert abs(est.focal_mm - F_MM) < 1e-8
+    # bit-exact: a fixed principal point is passed through: exact
     assert np.array_equal(est.principal_point_px, PP)
 
 

@@ -86,6 +86,7 @@ def test_corrections_leave_the_parameter_split_to_the_parametric_fit(bumped):
     for name, options in (("brown", {"residual_spline": True}), ("partition", {})):
         fit = fit_camera_model(name, s_nom, pixels, **args, **options)
         assert fit.rms_px < 0.6 * brown.rms_px
+        # bit-exact: the parametric part is the same computation on one machine: exact by design
         assert fit.params == brown.params and fit.param_names == brown.param_names
         assert np.array_equal(fit.covariance, brown.covariance)
         # the correction is orthogonal to every field of the brown fit at the fitted points

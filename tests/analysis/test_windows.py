@@ -60,6 +60,7 @@ def test_position_windows_do_not_flip_at_a_half_pixel_position():
 def test_dark_over_cuts_the_readout_window_and_refuses_a_smaller_dark():
     dark = np.arange(20 * 30, dtype=float).reshape(20, 30)
     part = dark_over(dark, 100, 200, Roi(105, 203, 10, 8))
+    # bit-exact: a crop: exact
     np.testing.assert_array_equal(part, dark[3:11, 5:15])
     with pytest.raises(AnalysisError, match="does not cover"):
         dark_over(dark, 100, 200, Roi(95, 203, 10, 8))

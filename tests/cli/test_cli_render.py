@@ -72,6 +72,7 @@ def test_render_equals_a_simulated_camera_frame_bit_for_bit(case, tmp_path, monk
     stack = camera.grab(1)  # step 0, frame 0: the render's default noise key
     assert stack.metadata["truth_x_px"] == [spot.x_px]
     assert rendered.dtype == np.uint16 and rendered.shape == (height, width)
+    # bit-exact: the same render and keyed noise (step 0, frame 0) on one machine: exact
     np.testing.assert_array_equal(rendered, stack.frames[0])
     # the aberration or defocus is visible: the same star without it is another frame
     plain = dataclasses.replace(spot, field=(0.0, 0.0), defocus_mm=0.0)

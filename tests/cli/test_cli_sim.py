@@ -66,6 +66,7 @@ def test_sim_render_full_frame_puts_the_star_where_asked(tmp_path):
     frame = np.load(out.with_suffix(".npy"))
     assert png.dtype == np.uint16 and frame.dtype == np.uint16
     assert png.shape == frame.shape == (256, 256)
+    # bit-exact: uint16 PNG round trip: exact
     assert np.array_equal(png, frame)
     x, y = _brightest(out.with_suffix(".npy"))
     assert abs(x - 100) <= 1 and abs(y - 81) <= 1
@@ -80,6 +81,7 @@ def test_sim_render_of_a_large_sensor_writes_a_window_around_the_star(tmp_path):
     width, height, col0, row0 = map(int, match.groups())
     frame = np.load(out.with_suffix(".npy"))
     assert frame.shape == (height, width) == (64, 64)
+    # bit-exact: uint16 PNG round trip: exact
     assert np.array_equal(cv2.imread(str(out), cv2.IMREAD_UNCHANGED), frame)
     x, y = _brightest(out.with_suffix(".npy"))
     assert abs(col0 + x - 1000) <= 1 and abs(row0 + y - 501) <= 1

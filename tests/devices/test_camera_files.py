@@ -49,6 +49,7 @@ def test_load_frame_round_trip(tmp_path, fmt):
     write(path, data, fmt)
     out = load_frame(path)
     assert out.dtype == np.uint16
+    # bit-exact: integer frame file round trip: exact
     np.testing.assert_array_equal(out, data)
 
 
@@ -129,6 +130,7 @@ def test_grab_replays_in_manifest_order(recording):
     stack = cam.grab(4)
     assert stack.frames.shape == (4, 20, 30) and stack.frames.dtype == np.uint16
     for k in range(4):
+        # bit-exact: integer frame files: exact
         np.testing.assert_array_equal(
             stack.frames[k], frames[f"f{k}." + "npy tif fits npy".split()[k]]
         )
@@ -140,6 +142,7 @@ def test_grab_replays_in_manifest_order(recording):
         cam.grab(3)
     cam.grab(2)
     cam.rewind()
+    # bit-exact: integer frame files: exact
     np.testing.assert_array_equal(cam.grab(1).frames[0], frames["f0.npy"])
 
 
@@ -150,6 +153,7 @@ def test_frames_for_pose(recording):
     assert len(cam.poses()) == 3
     stack = cam.frames_for_pose({"X": 1.0, "V": 0.5})
     assert len(stack) == 2
+    # bit-exact: integer frame files: exact
     np.testing.assert_array_equal(stack.frames[0], frames["f4.tif"])
     np.testing.assert_array_equal(stack.frames[1], frames["f5.fits"])
     assert stack.metadata["exposure_ms"] == 12.0
@@ -168,6 +172,7 @@ def test_roi_crops_the_recorded_window(recording):
     cam.set_roi(Roi(105, 52, 10, 6))
     stack = cam.grab(1)
     assert stack.roi == Roi(105, 52, 10, 6)
+    # bit-exact: a crop of integer frames: exact
     np.testing.assert_array_equal(stack.frames[0], frames["f0.npy"][2:8, 5:15])
     cam.set_roi(Roi(0, 0, 10, 10))
     with pytest.raises(RunFileError, match="outside the recorded window"):

@@ -82,6 +82,7 @@ def test_16bit_mono_is_accepted_and_raw_frames_requested():
     t0 = time.time()
     stack = cam.grab(3)
     assert stack.frames.dtype == np.uint16 and stack.frames.shape == (3, 48, 64)
+    # bit-exact: integer frames passed through: exact
     np.testing.assert_array_equal(stack.frames[0], frames[1])  # frame 0 was the connect probe
     assert stack.roi == Roi(0, 0, 64, 48)
     assert np.all(stack.timestamps_s >= t0) and np.all(np.diff(stack.timestamps_s) >= 0)
@@ -97,6 +98,7 @@ def test_software_roi():
     cam.set_roi(roi)
     stack = cam.grab(2)
     assert stack.roi == roi and stack.metadata["software_roi"]
+    # bit-exact: a crop of integer frames: exact
     np.testing.assert_array_equal(stack.frames[1], frames[0][5:13, 10:30])
     with pytest.raises(WindowOutsideSensor, match="not inside the 64x48 px sensor"):
         cam.set_roi(Roi(60, 0, 10, 10))
@@ -115,6 +117,7 @@ def test_raw_y16_byte_buffer_is_decoded_little_endian():
     raw = np.frombuffer(frame.astype("<u2").tobytes(), dtype=np.uint8).reshape(1, -1)
     cam = camera_with(FakeCapture([raw], size=(8, 6)))
     cam.connect()
+    # bit-exact: integer frames decoded: exact
     np.testing.assert_array_equal(cam.grab(1).frames[0], frame)
 
 

@@ -155,6 +155,7 @@ def test_frames_from_an_image_file_are_bit_exact_in_mono16(tmp_path):
         cam.set_feature("ImageFilename", str(tmp_path / "frame.tiff"))
         cam.set_roi(Roi(30, 10, 40, 30))
         stack = cam.grab(2)
+        # bit-exact: integer frames from a file: exact
         assert np.array_equal(stack.frames[0], image[10:40, 30:70])
         assert np.array_equal(stack.frames[1], image[10:40, 30:70])
     finally:
@@ -292,6 +293,7 @@ def test_simulated_bench_through_pylon_gives_the_same_frames_and_results(tmp_pat
     assert sim.n_steps == pylon.n_steps > 5
     for mine, ref in zip(pylon.steps(), sim.steps(), strict=True):
         assert mine.frames.dtype == ref.frames.dtype == np.uint16
+        # bit-exact: the same keyed uint16 frames on one machine, through pylon: exact by design
         assert mine.frames.tobytes() == ref.frames.tobytes(), f"step {mine.index} frames differ"
         assert mine.roi == ref.roi
         assert mine.camera_meta["pixel_format"] == "Mono16"

@@ -100,6 +100,7 @@ def test_positioning_error_is_keyed_to_seed_step_and_move_index() -> None:
         draw = np.random.default_rng(np.random.SeedSequence([3, 2, index])).normal(0.0, 1.0, 6)
         np.testing.assert_allclose(error, draw * accuracy, rtol=1e-9, atol=1e-15)
     again = errors(seed=3, step=2, n_moves=3)
+    # bit-exact: keyed randomness on one machine: exact by design
     np.testing.assert_array_equal(np.array(first), np.array(again))
     other_step = errors(seed=3, step=4, n_moves=1)[0]
     assert not np.allclose(other_step, first[0])
@@ -129,6 +130,7 @@ def test_set_step_restarts_the_move_index() -> None:
     motion.set_step(7)
     motion.move_to(clock.t, pose(Y=1.0))
     clock.t += 10.0
+    # bit-exact: keyed randomness on one machine: exact by design
     np.testing.assert_array_equal(pose_error(motion, clock.t), first)
 
 
@@ -165,6 +167,7 @@ def test_servo_off_halts_and_blocks_moves() -> None:
 
 def test_soft_limits_and_default_workspace() -> None:
     motion = StageMotion(ManualClock(), LIMITS)
+    # bit-exact: configured limits passed through: exact
     np.testing.assert_array_equal(motion.lower_limits, [-10.0, -5.0, -50.0, -30.0, -30.0, -30.0])
     np.testing.assert_array_equal(motion.upper_limits, [10.0, 5.0, 50.0, 30.0, 30.0, 30.0])
     assert motion.inside_limits(pose(X=10.0, Y=-5.0, Z=50.0, W=-30.0))

@@ -38,6 +38,7 @@ def assert_same_run(run: Run, reference: Run) -> None:
     assert run.n_steps == reference.n_steps
     for mine, ref in zip(run.steps(), reference.steps(), strict=True):
         assert mine.frames.dtype == ref.frames.dtype == np.uint16
+        # bit-exact: resume exactness: uint16 frames of keyed noise on one machine
         assert mine.frames.tobytes() == ref.frames.tobytes(), f"step {mine.index} frames differ"
         assert mine.request == ref.request
         assert mine.meta == ref.meta

@@ -34,6 +34,7 @@ def test_sigkill_loses_at_most_the_step_in_progress_and_resume_equals_uninterrup
     assert run.n_steps >= len(done)
     assert len(started) - run.n_steps <= 1
     for record in run.steps():
+        # bit-exact: resume exactness: uint16 frames of keyed noise on one machine
         assert record.frames.tobytes() == reference_run.step(record.index).frames.tobytes()
 
     bench = FakeBench()
@@ -71,5 +72,6 @@ def test_signal_aborts_in_safe_state_with_steps_intact(child_factory, reference_
     assert kinds.index("safe_state") < kinds.index("stop")
     assert 3 <= run.n_steps < N_STEPS
     for record in run.steps():
+        # bit-exact: resume exactness: uint16 frames of keyed noise on one machine
         assert record.frames.tobytes() == reference_run.step(record.index).frames.tobytes()
     assert "aborted" in child.output()

@@ -62,6 +62,7 @@ def test_step_round_trip_and_layout(tmp_path):
     run.write_step(record)
     back = Run.open(tmp_path / "run").step(1)
     assert back.info() == record.info()
+    # bit-exact: write/read round trip: exact
     assert back.frames.dtype == np.uint16 and np.array_equal(back.frames, record.frames)
     assert np.array_equal(back.timestamps_s, record.timestamps_s)
     assert back.mean_frame().dtype == np.float64
@@ -120,6 +121,7 @@ def test_results_and_arrays(tmp_path):
     assert run.read_results() == {"a": {"v": 1.5, "arr": [0, 1, 2]}, "b": {"w": [1, 2]}}
     run.save_array("grid", x=np.arange(4.0), m=np.eye(2))
     arrays = run.load_array("grid")
+    # bit-exact: .npz round trip: exact
     assert np.array_equal(arrays["m"], np.eye(2))
     with pytest.raises(RunFileError):
         run.save_array("../evil", x=np.zeros(1))

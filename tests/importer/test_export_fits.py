@@ -87,6 +87,7 @@ def test_one_hdu_per_step_with_pose_and_exposure_cards(exported):
             card = hdu.header
             assert hdu.name == f"STEP{record.index:06d}"
             assert hdu.data.dtype == np.uint16 and hdu.data.shape == (3, 7, 9)
+            # bit-exact: export round trip of integer frames and stored arrays: exact
             np.testing.assert_array_equal(hdu.data, record.frames)
             assert card["EXPTIME"] == pytest.approx(0.0125, rel=1e-15)
             assert "[s]" in card.comments["EXPTIME"] and card["BUNIT"] == "adu"
@@ -105,6 +106,7 @@ def test_read_back_gives_the_step_records(exported):
     assert header == run.header and config_text == run.config_text()
     for a, b in zip(run.steps(), steps, strict=True):
         assert a.info() == b.info()
+        # bit-exact: export round trip of integer frames and stored arrays: exact
         np.testing.assert_array_equal(a.frames, b.frames)
         np.testing.assert_array_equal(a.timestamps_s, b.timestamps_s)  # NaN included
 
@@ -159,6 +161,7 @@ def test_import_restores_the_run_and_recomputes_its_results(reference_run, tmp_p
     assert [e["event"] for e in b.events()[len(a.events()) :]] == ["imported", "analysis"]
     assert b.status() == a.status() == "success"
     for step_a, step_b in zip(a.steps(), b.steps(), strict=True):
+        # bit-exact: export round trip of integer frames and stored arrays: exact
         np.testing.assert_array_equal(step_a.frames, step_b.frames)
         assert step_a.info() == step_b.info()
     # the file holds no results: the raw data alone give the same ones again

@@ -56,10 +56,12 @@ def test_round_trip_through_one_file_gives_identical_run_and_results(original, e
         arrays_a, arrays_b = a.load_array(name), b.load_array(name)
         assert sorted(arrays_a) == sorted(arrays_b)
         for key in arrays_a:
+            # bit-exact: the re-analysis of identical frames on one machine: exact by design
             np.testing.assert_array_equal(arrays_a[key], arrays_b[key])
     assert a.n_steps == b.n_steps == 18
     for step_a, step_b in zip(a.steps(), b.steps(), strict=True):
         assert step_b.frames.dtype == np.uint16
+        # bit-exact: export round trip of integer frames and stored arrays: exact
         np.testing.assert_array_equal(step_a.frames, step_b.frames)
         np.testing.assert_array_equal(step_a.timestamps_s, step_b.timestamps_s)
         assert step_a.info() == step_b.info()
@@ -82,6 +84,7 @@ def test_layout_carries_units_and_the_step_data(original, exported):
         for record in run.steps():
             group = f["steps"][f"{record.index:06d}"]
             assert group["frames"].dtype == np.uint16 and group["frames"].attrs["unit"] == "adu"
+            # bit-exact: export round trip of integer frames and stored arrays: exact
             np.testing.assert_array_equal(group["frames"][()], record.frames)
             assert group["timestamps_s"].attrs["unit"] == "s"
             readback = group["pose_readback"]

@@ -127,11 +127,13 @@ def test_reference_round_trip_gives_the_same_results(originals, imported_referen
     assert "truth" in original and "truth" not in imported
     _assert_close(_without_truth(original), _without_truth(imported))
     a, b = Run.open(originals["ref"]), Run.open(outcome.run_dir)
+    # bit-exact: the analysis of identical frames on one machine: exact by design
     np.testing.assert_array_equal(
         a.load_array("reference_epsf")["samples"], b.load_array("reference_epsf")["samples"]
     )
     for step_a, step_b in zip(a.steps(), b.steps(), strict=True):
         assert step_b.frames.dtype == np.uint16
+        # bit-exact: import round trip of integer frames and timestamps: exact
         np.testing.assert_array_equal(step_a.frames, step_b.frames)
         assert (step_a.label, step_a.meta, step_a.roi) == (step_b.label, step_b.meta, step_b.roi)
         assert step_a.pose_readback == step_b.pose_readback

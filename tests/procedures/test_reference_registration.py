@@ -108,5 +108,6 @@ def test_relative_fluxes_come_from_the_collimator_read_back():
     np.testing.assert_allclose(flux, np.array([0.8, 0.82, 0.78]) / 0.8)
     assert source == "collimator read-back intensity"
     flux, source = grid_relative_flux(steps + [SimpleNamespace(collimator={})])
+    # bit-exact: the steady-lamp default is a constant: exact
     np.testing.assert_array_equal(flux, np.ones(4))
     assert source.startswith("steady lamp assumed")

@@ -83,5 +83,6 @@ def test_noise_free_run_states_the_bound_but_no_ratio(tmp_path):
     assert 0.001 < bound["sigma_x_px"] < 0.01 and 0.001 < bound["sigma_y_px"] < 0.01
     for name in WEIGHTED_FITS:
         stats = section["algorithms"][name]
+        # bit-exact: (x + x) / 2 == x in IEEE arithmetic: two identical frames, variance exactly 0
         assert stats["random_x_px"] == 0.0
         assert stats["crb_ratio_x"] is None and stats["crb_ratio_y"] is None

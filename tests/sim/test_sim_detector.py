@@ -39,6 +39,7 @@ def test_noise_off_gives_the_rounded_expected_value():
     signal = np.linspace(0.0, 3000.0, ROI[2] * ROI[3]).reshape(ROI[3], ROI[2])
     frame = det.expose(signal, 1.5, ROI, frame_rng(1, 0, 0))
     assert frame.dtype == np.uint16 and frame.shape == (ROI[3], ROI[2])
+    # bit-exact: noise off: rint of elementwise IEEE arithmetic in the code's order, any CPU
     assert np.array_equal(frame, np.rint((signal + 3.0) / 3.0 + 50.0).astype(np.uint16))
 
 
@@ -55,6 +56,7 @@ def test_full_well_and_adc_saturate():
 def test_prnu_is_fixed_per_sensor_pixel_whatever_the_window():
     det = Detector(DetectorSpec(prnu_rms=0.02), 2336, 2336, seed=42)
     big = det.prnu_gain((0, 0, 300, 300))
+    # bit-exact: keyed per-pixel draws on one machine: a window is a crop of them, exact
     assert np.array_equal(det.prnu_gain((120, 40, 7, 9)), big[40:49, 120:127])
     n = big.size
     assert abs(big.mean() - 1.0) < 4.5 * 0.02 / np.sqrt(n)
@@ -68,6 +70,7 @@ def test_prnu_scales_the_signal():
     spec = DetectorSpec(noise=False, prnu_rms=0.05, dark_current_e_per_s=0.0, bias_adu=0.0)
     det = Detector(spec, 1024, 1024, seed=3)
     frame = det.expose(flat(1000.0), 1.0, ROI, frame_rng(1, 0, 0))
+    # bit-exact: rint of one correctly rounded product: exact on any CPU
     assert np.array_equal(frame, np.rint(1000.0 * det.prnu_gain(ROI)).astype(np.uint16))
 
 
@@ -88,6 +91,7 @@ def test_frames_are_reproducible_from_their_key():
     first = det.expose(signal, 0.1, roi, frame_rng(3, 4, 5))
     for k in range(3):  # other draws in between do not matter
         det.expose(signal, 0.1, roi, frame_rng(3, 4, k))
+    # bit-exact: keyed randomness on one machine: exact by design
     assert np.array_equal(det.expose(signal, 0.1, roi, frame_rng(3, 4, 5)), first)
     assert not np.array_equal(det.expose(signal, 0.1, roi, frame_rng(3, 4, 6)), first)
     assert not np.array_equal(det.expose(signal, 0.1, roi, frame_rng(3, 5, 5)), first)

@@ -1,5 +1,6 @@
 """Real-optics effects of the simulator (issue 10 part A) against analytic truth, and the
-promise that a config without the new keys renders exactly what the renderer rendered before.
+promise that a config without the new keys renders what the renderer rendered before (the stored
+references of tests/data/, to rounding).
 
 Moments are taken over the renderer's period box (32 x 32 px about the star) of an F/20 spot
 with a strong Gaussian pupil taper (rim amplitude 0.02): its OTF cut-off (0.83 cycles/px) is below
@@ -10,8 +11,7 @@ Airy pattern's second moment diverges), so what wraps around the box is negligib
 
 from __future__ import annotations
 
-import hashlib
-import json
+import importlib.util
 import tomllib
 from pathlib import Path
 
@@ -27,14 +27,13 @@ from sim_backend.optics import (
     blackbody_photons_per_nm,
     sampled_band,
 )
-from sim_backend.rng import frame_rng
 from sim_backend.spot import PixelSpec, SpotRenderer, pixel_transfer
 from sim_backend.world import SimWorld
 from station.config import load_config, load_config_dict
 from station.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]
-FIXTURE = Path(__file__).parent / "fixtures" / "frame_hashes_main.json"
+REFERENCE_SCRIPT = ROOT / "tests" / "data" / "make_reference_renders.py"
 PITCH_UM = 10.0
 F_NUMBER = 20.0  # well sampled: cut-off 10 um / (600 nm x 20) = 0.83 cycles/px
 DEFOCUS = {4: 0.1}
@@ -43,27 +42,35 @@ BOX = (101, 100, 32, 32)  # the period box of the star at STAR: -16 <= c - x < 1
 STAR = (116.2, 115.7)
 
 
-def _frame_hash(world: SimWorld) -> str:
-    """Hash of 4 renders + 4 digitised frames about the spot home (the fixture's recipe, made
-    with the renderer of the main branch before the effects were added)."""
-    h = hashlib.sha256()
-    x0, y0 = world.spot_home_px
-    cx, cy = int(round(x0)), int(round(y0))
-    roi = (cx - 7, cy - 7, 15, 15)
-    for k, (dx, dy) in enumerate([(0.0, 0.0), (0.13, -0.37), (0.5, 0.25), (-0.41, 0.07)]):
-        signal = world.renderer.render(x0 + dx, y0 + dy, roi, 1e5)
-        h.update(signal.tobytes())
-        frame = world.detector.expose(signal, 0.01, roi, frame_rng(world.seed, 3, k), 50.0)
-        h.update(frame.tobytes())
-    return h.hexdigest()
+def _reference_recipe():
+    """tests/data/make_reference_renders.py, the script that wrote the stored references."""
+    spec = importlib.util.spec_from_file_location("make_reference_renders", REFERENCE_SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
-@pytest.mark.parametrize("name", sorted(json.loads(FIXTURE.read_text())))
-def test_configs_without_new_keys_render_bit_identical_frames(name):
-    world = SimWorld(load_config(ROOT / "configs" / name))
-    assert _frame_hash(world) == json.loads(FIXTURE.read_text())[name]
-    roi = (0, 0, 4, 3)
-    assert world.background_e_per_s(roi) == world.background_e_per_s_per_px  # a scalar, as before
+RECIPE = _reference_recipe()
+
+
+@pytest.mark.parametrize("name", RECIPE.CONFIGS)
+def test_configs_render_their_stored_reference_frames(name):
+    """The renders and frames of the shipped configs are the stored ones (the renderer before
+    the optical effects for the configs without their keys; see the script's provenance):
+    renders within 1e-9 of their peak and frames within 1 ADU, since numpy's SIMD kernels
+    round differently per CPU (measured: 2e-16 of the peak and 0 ADU with dispatch off)."""
+    world = RECIPE.world_of(name)
+    got = RECIPE.render_case(world)
+    with np.load(RECIPE.OUT) as stored:
+        roi, signal, frame = (stored[f"{name}/{k}"] for k in ("roi", "signal_e", "frame_adu"))
+    np.testing.assert_array_equal(got["roi"], roi)  # integer window
+    peak_e = signal.max()
+    assert peak_e > 0.0
+    np.testing.assert_allclose(got["signal_e"], signal, rtol=0, atol=1e-9 * peak_e)
+    assert got["frame_adu"].dtype == frame.dtype == np.uint16
+    assert np.abs(got["frame_adu"].astype(np.int64) - frame).max() <= 1
+    if name in RECIPE.PLAIN_CONFIGS:  # no background gradient: a scalar, as before
+        assert world.background_e_per_s((0, 0, 4, 3)) == world.background_e_per_s_per_px
 
 
 def _moments(img: np.ndarray) -> tuple[float, float, float, float, float]:
@@ -336,6 +343,7 @@ def test_response_map_file_reaches_the_pixel(tmp_path):
     world = SimWorld(
         load_config_dict(_cao(detector={"response_map_file": str(tmp_path / "map.npy")}))
     )
+    # bit-exact: the configured map is passed through, not computed: exact
     assert world.pixel.fill_factor == 1.0 and np.array_equal(world.pixel.response_map, rmap)
     assert world.truth()["optics"]["spot_centroid_offset_px"][0] == pytest.approx(-0.125, abs=1e-5)
     with pytest.raises(ConfigError, match="response_map_file.*no such file"):

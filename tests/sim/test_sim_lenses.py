@@ -116,6 +116,7 @@ def test_defaults_are_the_pinhole_and_eq8_bit_for_bit():
     cx, cy = truth.principal_point_px
     pitch_mm = PITCH_UM * 1e-3
     got_x, got_y = project(d, truth)
+    # bit-exact: one machine, the same elementwise IEEE operations in order: exact by design
     assert np.array_equal(got_x, cx + (x + dx) / pitch_mm)
     assert np.array_equal(got_y, cy + (y + dy) / pitch_mm)
 

@@ -223,6 +223,7 @@ def test_window_far_from_star_is_dark(defocus_renderer):
 def test_large_window_holds_the_spot_and_zero_far_away(defocus_renderer):
     im = defocus_renderer.render(100.2, 100.7, (60, 60, 81, 81), 1.0)
     small = defocus_renderer.render(100.2, 100.7, (95, 95, 11, 11), 1.0)
+    # bit-exact: both windows are cut from one period-box render (one machine): exact
     assert np.array_equal(im[35:46, 35:46], small)
     assert not im[:, :20].any() and not im[:20, :].any()
 
