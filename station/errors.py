@@ -98,3 +98,20 @@ class SaturatedFrame(AnalysisError):
 
 class RunFileError(StationError):
     """A run directory is missing, incomplete or not a run of this station."""
+
+
+class RunFileDamaged(RunFileError):
+    """A file of a run (or of a run export) is missing, truncated, altered or unreadable.
+
+    `path` is the file, `problem` what is wrong with it, `run` the run folder (or export file)
+    to verify. The message names the file and says what to do.
+    """
+
+    def __init__(self, path: object, problem: str, run: object | None = None) -> None:
+        self.path = path
+        self.problem = problem
+        self.run = run if run is not None else path
+        super().__init__(
+            f"{path}: {problem}; run `station verify {self.run}` and restore the file from the "
+            "run's export (`station export`) or a backup"
+        )

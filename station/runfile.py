@@ -9,6 +9,7 @@ RUN/devices/          byte logs of the device links (written by the bench)
 RUN/results.json      {procedure_name: section}, written atomically
 RUN/results/*.npz     result arrays, written atomically
 RUN/report/           report files (station.report)
+RUN/checksums.jsonl   append-only index: the SHA-256 of every file written (station.integrity)
 ```
 
 A step is stored when its file exists under its final name: the content is fsync'd before the
@@ -24,12 +25,16 @@ from __future__ import annotations
 
 import datetime as _dt
 import fcntl
+import io
 import json
 import os
 import platform
 import re
 import secrets
+import shutil
 import socket
+import traceback
+import zipfile
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -39,15 +44,23 @@ from typing import Any
 
 import numpy as np
 
+from station import integrity
 from station.devices import Roi
-from station.errors import RunFileError
+from station.errors import RunFileDamaged, RunFileError
 from station.files import (
+    INDEX_FILE,
+    append_index,
     atomic_write_npz,
     atomic_write_text,
     dumps,
+    fsync_dir,
+    index_time,
     is_tmp_name,
     json_normalise,
     last_byte,
+    record_removed,
+    record_written,
+    sha256_hex,
     utc_now_iso,
 )
 
@@ -65,6 +78,10 @@ STEPS_DIR = "steps"
 DEVICES_DIR = "devices"
 RESULTS_DIR = "results"
 REPORT_DIR = "report"
+PREVIOUS_DIR = "previous"  # results/previous/NNN/: earlier results a re-analysis replaced
+CALIBRATION_FILE = "calibration.json"
+# Files an analysis writes in the run folder itself (not through `Run`): kept on a failure.
+ANALYSIS_FILES_IN_PLACE: tuple[str, ...] = (CALIBRATION_FILE,)
 
 _STEP_NAME = re.compile(r"^(\d{6})\.npz$")
 _SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
@@ -268,7 +285,10 @@ class EventLog:
         return record
 
     def close(self) -> None:
+        """Close the log and record the grown files of its run in the run's checksum index."""
         self._file.close()
+        root = self.path.parent
+        integrity.record_growing(root, integrity.growing_files(root))
 
     def __enter__(self) -> EventLog:
         return self
@@ -285,8 +305,13 @@ def scan_events(path: Path) -> tuple[list[dict[str, Any]], int]:
     """
     if not path.exists():
         return [], 0
+    return parse_events(path.read_bytes())
+
+
+def parse_events(data: bytes) -> tuple[list[dict[str, Any]], int]:
+    """Events of the bytes of a log, and how many non-blank lines are not JSON events."""
     events, torn = [], 0
-    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+    for line in data.decode("utf-8", errors="replace").splitlines():
         if not line.strip():
             continue
         try:
@@ -383,16 +408,23 @@ def _is_number(value: Any) -> bool:
 
 # --------------------------------------------------------------------------- the run
 class Run:
-    """A run directory. Make with `Run.create` (new) or `Run.open` (existing)."""
+    """A run directory. Make with `Run.create` (new) or `Run.open` (existing).
+
+    Every read of a run file is checked against the run's checksum index when the index
+    records the file (`station.integrity`): a missing, truncated or altered file raises
+    `RunFileDamaged` naming it.
+    """
 
     def __init__(self, path: Path, header: dict[str, Any]) -> None:
         self.path = path
         self.header = header
+        self.index = integrity.Index(path)
 
     # ---- construction
     @classmethod
     def create(cls, path: str | Path, header: Mapping[str, Any], config_text: str = "") -> Run:
-        """Make a new run directory with its header and config; refuses an existing run."""
+        """Make a new run directory with its checksum index, header and config; refuses an
+        existing run."""
         path = Path(path)
         if (path / HEADER_FILE).exists():
             raise RunFileError(
@@ -403,31 +435,41 @@ class Run:
             (path / sub).mkdir(exist_ok=True)
         full = {"format": RUN_FORMAT, "format_version": RUN_FORMAT_VERSION, **header}
         json_normalise(full)  # fail before writing anything if the header is not JSON
+        create_index(path)
         atomic_write_text(path / CONFIG_FILE, config_text)
         atomic_write_text(path / HEADER_FILE, dumps(full, indent=2) + "\n")
         return cls(path, full)
 
     @classmethod
     def open(cls, path: str | Path) -> Run:
-        """Open an existing run directory (reads the header only)."""
+        """Open an existing run directory (reads and checks the header only)."""
         path = Path(path)
         header_path = path / HEADER_FILE
-        if not header_path.is_file():
+        index = integrity.Index(path)
+        if not header_path.is_file() and not (index.exists and index.record(HEADER_FILE)):
             raise RunFileError(f"{path} is not a run directory (no {HEADER_FILE}); check the path")
+        data = integrity.read_checked(path, HEADER_FILE, index)
         try:
-            header = json.loads(header_path.read_text(encoding="utf-8"))
+            header = json.loads(data.decode("utf-8"))
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise RunFileError(
-                f"{header_path} is not valid JSON ({exc}); the run is damaged"
-            ) from exc
+            raise RunFileDamaged(header_path, f"not valid JSON ({exc})", path) from None
         if not isinstance(header, dict) or header.get("format") != RUN_FORMAT:
             raise RunFileError(f"{header_path} is not a run header of this station")
+        problems = _header_type_problems(header)
+        if problems:
+            raise RunFileDamaged(header_path, f"wrong types: {'; '.join(problems)}", path)
         if int(header.get("format_version", 0)) > RUN_FORMAT_VERSION:
             raise RunFileError(
                 f"{path} uses run format {header['format_version']}, newer than this station "
                 f"reads ({RUN_FORMAT_VERSION}); update the station software"
             )
-        return cls(path, header)
+        run = cls(path, header)
+        run.index = index
+        return run
+
+    def read_checked(self, rel: str) -> bytes:
+        """The bytes of run file `rel` (relative path), checked against the index."""
+        return integrity.read_checked(self.path, rel, self.index)
 
     # ---- header
     @property
@@ -444,8 +486,13 @@ class Run:
         return dict(self.header.get("params", {}))
 
     def config_text(self) -> str:
-        path = self.path / CONFIG_FILE
-        return path.read_text(encoding="utf-8") if path.exists() else ""
+        """The resolved config text (config.toml); a missing or damaged file raises."""
+        data = self.read_checked(CONFIG_FILE)
+        try:
+            return data.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            problem = f"not UTF-8 text ({exc})"
+            raise RunFileDamaged(self.path / CONFIG_FILE, problem, self.path) from None
 
     @property
     def steps_dir(self) -> Path:
@@ -479,9 +526,19 @@ class Run:
 
     @property
     def n_steps(self) -> int:
-        """Number of stored steps: the unbroken run of step files 1, 2, ... ."""
+        """Number of stored steps: the unbroken run of step files 1, 2, ... .
+
+        With a checksum index, a step file the index records but that is gone still counts
+        (reading it raises `RunFileDamaged`): a deleted step is a damaged run, not a short one.
+        """
+        present = set(self._stored_indices())
+        if self.index.exists:
+            for rel in integrity.recorded_under(self.index, f"{STEPS_DIR}/"):
+                match = _STEP_NAME.match(rel.split("/", 1)[1])
+                if match:
+                    present.add(int(match.group(1)))
         n = 0
-        for index in self._stored_indices():
+        for index in sorted(present):
             if index != n + 1:
                 break
             n = index
@@ -490,16 +547,19 @@ class Run:
     def step(self, index: int) -> StepRecord:
         """Stored step `index` (1-based)."""
         path = self.step_path(index)
-        if not path.is_file():
+        rel = f"{STEPS_DIR}/{path.name}"
+        if not path.is_file() and self.index.record(rel) is None:
             raise RunFileError(f"{self.path}: step {index} is not stored ({path.name} missing)")
+        data = self.read_checked(rel)
         try:
-            with np.load(path, allow_pickle=False) as data:
-                info = json.loads(str(data["info"]))
-                frames = data["frames"]
-                timestamps_s = data["timestamps_s"]
-        except (OSError, ValueError, KeyError) as exc:
-            raise RunFileError(f"{path} is unreadable ({exc}); the step file is damaged") from exc
-        return StepRecord.from_info(info, frames, timestamps_s)
+            with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+                info = json.loads(str(npz["info"]))
+                frames = npz["frames"]
+                timestamps_s = npz["timestamps_s"]
+            return StepRecord.from_info(info, frames, timestamps_s)
+        except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as exc:
+            problem = f"unreadable as a step file ({type(exc).__name__}: {exc})"
+            raise RunFileDamaged(path, problem, self.path) from None
 
     def steps(self) -> Iterator[StepRecord]:
         """Stored steps in order, loaded one at a time."""
@@ -507,7 +567,7 @@ class Run:
             yield self.step(index)
 
     def write_step(self, record: StepRecord) -> Path:
-        """Store `record` atomically as ``steps/NNNNNN.npz``; return the path."""
+        """Store `record` atomically as ``steps/NNNNNN.npz`` (recorded in the index)."""
         if record.frames.dtype != np.uint16 or record.frames.ndim != 3:
             raise RunFileError(
                 f"step {record.index}: frames must be uint16 [n, rows, cols], got "
@@ -525,7 +585,11 @@ class Run:
         return path
 
     def discard_incomplete(self) -> list[Path]:
-        """Remove temp files and step files past the unbroken prefix (before a resume)."""
+        """Remove temp files and step files past the unbroken prefix (before a resume).
+
+        The removals are recorded in the index; a stored step file without its index line (a
+        kill between its rename and the index append) is recorded now.
+        """
         removed = []
         n = self.n_steps
         for folder in (self.path, self.steps_dir, self.results_dir):
@@ -534,9 +598,16 @@ class Run:
             for entry in folder.iterdir():
                 is_tmp = is_tmp_name(entry.name)
                 match = _STEP_NAME.match(entry.name) if folder == self.steps_dir else None
-                if is_tmp or (match and int(match.group(1)) > n):
+                if entry.is_file() and (is_tmp or (match and int(match.group(1)) > n)):
                     entry.unlink()
                     removed.append(entry)
+                    if not is_tmp:
+                        record_removed(entry)
+        if self.index.exists:
+            for index in range(1, n + 1):
+                path = self.step_path(index)
+                if path.is_file() and self.index.record(f"{STEPS_DIR}/{path.name}") is None:
+                    record_written(path)
         return removed
 
     # ---- events and status
@@ -545,7 +616,11 @@ class Run:
         return self.path / EVENTS_FILE
 
     def events(self) -> list[dict[str, Any]]:
-        return read_events(self.events_path)
+        """The events of the log (torn lines skipped); a log that the index records and that
+        is missing or altered raises `RunFileDamaged`."""
+        if not self.events_path.exists() and self.index.record(EVENTS_FILE) is None:
+            return []
+        return parse_events(self.read_checked(EVENTS_FILE))[0]
 
     def open_event_log(self) -> EventLog:
         return EventLog(self.events_path)
@@ -582,21 +657,58 @@ class Run:
     def results_path(self) -> Path:
         return self.path / RESULTS_FILE
 
+    def _staging(self) -> _Staging | None:
+        return _STAGING.get(self.path.resolve())
+
     def read_results(self) -> dict[str, Any]:
-        if not self.results_path.exists():
+        """results.json as a dict ({} if none yet); during `results_update`, the staged one."""
+        staging = self._staging()
+        if staging is not None and (staging.folder / RESULTS_FILE).is_file():
+            return json.loads((staging.folder / RESULTS_FILE).read_text(encoding="utf-8"))
+        if not self.results_path.exists() and self.index.record(RESULTS_FILE) is None:
             return {}
+        data = self.read_checked(RESULTS_FILE)
         try:
-            return json.loads(self.results_path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise RunFileError(
-                f"{self.results_path} is not valid JSON ({exc}); rerun analysis"
-            ) from exc
+            results = json.loads(data.decode("utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise RunFileDamaged(self.results_path, f"not valid JSON ({exc})", self.path) from None
+        if not isinstance(results, dict) or not all(isinstance(v, dict) for v in results.values()):
+            raise RunFileDamaged(
+                self.results_path,
+                "wrong types: results.json maps each procedure name to a JSON object",
+                self.path,
+            )
+        return results
 
     def write_results(self, name: str, section: Mapping[str, Any]) -> None:
-        """Set ``results.json[name] = section`` (atomic rewrite of the whole file)."""
-        results = self.read_results()
-        results[name] = json_normalise(dict(section))
-        atomic_write_text(self.results_path, dumps(results, indent=2) + "\n")
+        """Set ``results.json[name] = section`` (atomic rewrite of the whole file).
+
+        Inside `results_update` the new file is staged. An error section never replaces a
+        valid section: it goes to ``results/failed-<utc>.json`` instead.
+        """
+        # a results.json that is gone holds nothing to keep; a damaged one raises
+        results = self.read_results() if self.results_path.exists() or self._staging() else {}
+        clean = json_normalise(dict(section))
+        staging = self._staging()
+        is_error = set(clean) == {"error"}
+        if staging is not None and is_error:
+            staging.error = clean["error"]
+        previous = results.get(name)
+        if staging is None and is_error and previous and "error" not in previous:
+            self.write_failure(name, clean["error"])
+            return
+        results[name] = clean
+        folder = staging.folder if staging is not None else self.path
+        atomic_write_text(folder / RESULTS_FILE, dumps(results, indent=2) + "\n")
+
+    def write_failure(self, name: str, error: Mapping[str, Any]) -> Path:
+        """Record a failed analysis as ``results/failed-<utc>.json`` (beside the results)."""
+        self.results_dir.mkdir(exist_ok=True)
+        stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%S%fZ")
+        path = self.results_dir / f"failed-{stamp}.json"
+        record = {"procedure": name, "failed_utc": utc_now_iso(), "error": dict(error)}
+        atomic_write_text(path, dumps(record, indent=2) + "\n")
+        return path
 
     def save_array(self, name: str, **arrays: np.ndarray) -> Path:
         """Store result arrays as ``results/<name>.npz`` (atomic); numeric arrays only."""
@@ -607,22 +719,221 @@ class Run:
         for key, value in clean.items():
             if value.dtype == object:
                 raise RunFileError(f"result array {name}.{key} has dtype object; runs hold data")
-        path = self.results_dir / f"{name}.npz"
+        staging = self._staging()
+        folder = staging.folder if staging is not None else self.results_dir
+        path = folder / f"{name}.npz"
         atomic_write_npz(path, clean)
         return path
 
     def load_array(self, name: str) -> dict[str, np.ndarray]:
-        path = self.results_dir / f"{name}.npz"
-        if not path.is_file():
+        """Result arrays ``results/<name>.npz`` (staged ones first during `results_update`)."""
+        staging = self._staging()
+        if staging is not None and (staging.folder / f"{name}.npz").is_file():
+            with np.load(staging.folder / f"{name}.npz", allow_pickle=False) as npz:
+                return {key: npz[key] for key in npz.files}
+        rel = f"{RESULTS_DIR}/{name}.npz"
+        path = self.path / rel
+        if not path.is_file() and self.index.record(rel) is None:
             raise RunFileError(f"{self.path}: no result arrays {name!r}; run `station analyze`")
-        with np.load(path, allow_pickle=False) as data:
-            return {key: data[key] for key in data.files}
+        data = self.read_checked(rel)
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+                return {key: npz[key] for key in npz.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            problem = f"unreadable as result arrays ({type(exc).__name__}: {exc})"
+            raise RunFileDamaged(path, problem, self.path) from None
+
+    def result_array_names(self) -> list[str]:
+        """Names of the stored result arrays (``results/<name>.npz``; recorded ones included)."""
+        names = (
+            {p.stem for p in self.results_dir.glob("*.npz")} if self.results_dir.is_dir() else set()
+        )
+        for rel in integrity.recorded_under(self.index, f"{RESULTS_DIR}/"):
+            parts = rel.split("/")
+            if len(parts) == 2 and parts[1].endswith(".npz"):
+                names.add(parts[1][: -len(".npz")])
+        return sorted(names)
+
+    @contextmanager
+    def results_update(self, name: str) -> Iterator[None]:
+        """Re-analysis that never destroys a valid result (`station analyze`).
+
+        Inside the block, `write_results` and `save_array` (of any `Run` of this folder in
+        this process) write to a hidden staging folder. When the block ends well and no error
+        section was written, the replaced results (results.json, results/*.npz and the files
+        an analysis writes in place, `ANALYSIS_FILES_IN_PLACE`) move to
+        ``results/previous/NNN/`` and the staged ones take their place. When it raises (or
+        wrote an error section), the staged files are dropped, files written in place are put
+        back, and the failure is recorded as ``results/failed-<utc>.json``; the exception
+        propagates.
+        """
+        key = self.path.resolve()
+        if key in _STAGING:
+            raise RunFileError(f"{self.path}: a results update is already in progress")
+        folder = self.results_dir / f".staging-{os.getpid()}"
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir(parents=True)
+        staging = _Staging(folder)
+        kept = {
+            rel: ((self.path / rel).read_bytes(), self.index.record(rel))
+            for rel in ANALYSIS_FILES_IN_PLACE
+            if (self.path / rel).is_file()
+        }
+        _STAGING[key] = staging
+        try:
+            yield
+        except BaseException as exc:
+            del _STAGING[key]
+            error = staging.error or {
+                "type": type(exc).__name__,
+                "message": str(exc),
+                "traceback": traceback.format_exc(),
+            }
+            self._roll_back(folder, kept)
+            self.write_failure(name, error)
+            raise
+        del _STAGING[key]
+        if staging.error is not None:
+            self._roll_back(folder, kept)
+            self.write_failure(name, staging.error)
+            return
+        self._commit(folder, kept)
+
+    def _roll_back(self, folder: Path, kept: Mapping[str, _Kept]) -> None:
+        shutil.rmtree(folder, ignore_errors=True)
+        for rel in ANALYSIS_FILES_IN_PLACE:
+            path = self.path / rel
+            if rel in kept:
+                data, record = kept[rel]
+                if not path.is_file() or path.read_bytes() != data:
+                    atomic_write_bytes_unrecorded(path, data)
+                    _record_copy(self, rel, record, data)
+            elif path.is_file():  # written by the failed analysis where there was none
+                path.unlink()
+                record_removed(path)
+
+    def _commit(self, folder: Path, kept: Mapping[str, _Kept]) -> None:
+        """Move the replaced results to results/previous/NNN/, the staged ones into place."""
+        old = [RESULTS_FILE] if self.results_path.is_file() else []
+        old += [f"{RESULTS_DIR}/{p.name}" for p in sorted(self.results_dir.glob("*.npz"))]
+        rewritten = [
+            rel
+            for rel, (data, _) in kept.items()
+            if not (self.path / rel).is_file() or (self.path / rel).read_bytes() != data
+        ]
+        if old or rewritten:
+            number = _next_previous(self.results_dir / PREVIOUS_DIR)
+            target = f"{RESULTS_DIR}/{PREVIOUS_DIR}/{number:03d}"
+            for rel in old:
+                integrity.move_recorded(self.path, rel, f"{target}/{rel}", self.index)
+            for rel in rewritten:
+                data, record = kept[rel]
+                dst = self.path / target / rel
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                atomic_write_bytes_unrecorded(dst, data)
+                _record_copy(self, f"{target}/{rel}", record, data)
+        for path in sorted(folder.iterdir()):
+            dst = (
+                self.path / RESULTS_FILE
+                if path.name == RESULTS_FILE
+                else self.results_dir / path.name
+            )
+            os.replace(path, dst)
+            record_written(dst)
+        fsync_dir(self.results_dir)
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+_Kept = tuple[bytes, "integrity.Record | None"]  # a file's bytes and record before an analysis
+
+
+@dataclass
+class _Staging:
+    """A results update in progress: its staging folder and the error section, if any."""
+
+    folder: Path
+    error: dict[str, Any] | None = None
+
+
+_STAGING: dict[Path, _Staging] = {}
+
+
+def _next_previous(folder: Path) -> int:
+    """The next free number of ``results/previous/NNN``."""
+    numbers = [int(p.name) for p in folder.glob("[0-9][0-9][0-9]")] if folder.is_dir() else []
+    return max(numbers, default=0) + 1
+
+
+def atomic_write_bytes_unrecorded(path: Path, data: bytes) -> None:
+    """Write `data` atomically without an index record (the caller records it)."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    fsync_dir(path.parent)
+
+
+def _record_copy(run: Run, rel: str, previous: integrity.Record | None, data: bytes) -> None:
+    """Record `rel`, a copy of an earlier file's bytes `data`: with the earlier file's record
+    when it had one (so a damaged file stays damaged in the index), else by its hash."""
+    if not run.index.exists:
+        return
+    if previous is not None:
+        record = {**previous.as_json(), "path": rel}
+    else:
+        digest = sha256_hex(data)
+        record = {"path": rel, "sha256": digest, "size_bytes": len(data)}
+        record["written_utc"] = index_time()
+    append_index(run.path, record)
+
+
+def create_index(path: Path) -> None:
+    """Start the (empty) checksum index of a new run folder, durably."""
+    index = Path(path) / INDEX_FILE
+    if not index.exists():
+        with open(index, "a", encoding="utf-8") as f:
+            f.flush()
+            os.fsync(f.fileno())
+        fsync_dir(Path(path))
+
+
+def _header_type_problems(header: Mapping[str, Any]) -> list[str]:
+    """Keys of a run header whose JSON type is wrong (readers rely on these)."""
+    expected = {
+        "run_id": str,
+        "procedure": dict,
+        "params": dict,
+        "created_utc": str,
+        "format_version": int,
+    }
+    problems = [
+        f"{key} is {type(header[key]).__name__}, expected {kind.__name__}"
+        for key, kind in expected.items()
+        if key in header and not isinstance(header[key], kind)
+    ]
+    procedure = header.get("procedure")
+    if isinstance(procedure, dict) and not isinstance(procedure.get("name", ""), str):
+        problems.append("procedure.name is not a string")
+    params = header.get("params")
+    if isinstance(params, dict):
+        problems += [
+            f"params.{key} is not an object with a value"
+            for key, entry in params.items()
+            if not isinstance(entry, dict) or "value" not in entry
+        ]
+    return problems
 
 
 # --------------------------------------------------------------------------- listing
 @dataclass(frozen=True)
 class RunInfo:
-    """One line of `station runs DIR`; `status` is one of STATUSES or "invalid"."""
+    """One line of `station runs DIR`; `status` is one of STATUSES or "invalid".
+
+    `folder` is the run's folder name (two copies of a run differ by it), `run_id` the id
+    its header records (the folder name when the header cannot be read).
+    """
 
     run_id: str
     path: Path
@@ -634,25 +945,45 @@ class RunInfo:
     reanalysis: dict[str, Any] | None = None
 
     @property
+    def folder(self) -> str:
+        return self.path.name
+
+    @property
     def crashed(self) -> bool:
         return self.status == "crashed"
 
 
+# Any of these marks a folder as a run (one whose run.json is gone is listed as such).
+_RUN_MARKS = (HEADER_FILE, CONFIG_FILE, EVENTS_FILE, INDEX_FILE, STEPS_DIR)
+
+
 def list_runs(directory: str | Path) -> list[RunInfo]:
-    """Run directories directly under `directory`, oldest first (by start time, then name)."""
+    """Run folders directly under `directory`, oldest first (by start time, then folder).
+
+    A folder with some run files but no run.json or no config.toml is listed as
+    ``invalid`` with the missing file named.
+    """
     base = Path(directory)
     if not base.is_dir():
         raise RunFileError(f"{base} is not a folder of runs")
     infos = []
     for entry in sorted(base.iterdir()):
-        if not (entry / HEADER_FILE).is_file():
+        if not entry.is_dir() or not any((entry / mark).exists() for mark in _RUN_MARKS):
+            continue
+        missing = [name for name in (HEADER_FILE, CONFIG_FILE) if not (entry / name).is_file()]
+        if missing:
+            text = " and ".join(missing)
+            message = (
+                f"{text} {'is' if len(missing) == 1 else 'are'} missing; restore from a backup"
+            )
+            infos.append(RunInfo(entry.name, entry, "?", "invalid", 0, "", message))
             continue
         try:
             run = Run.open(entry)
+            state = run.state()
         except RunFileError as exc:
             infos.append(RunInfo(entry.name, entry, "?", "invalid", 0, "", str(exc)))
             continue
-        state = run.state()
         infos.append(
             RunInfo(
                 run_id=run.run_id,
@@ -665,20 +996,23 @@ def list_runs(directory: str | Path) -> list[RunInfo]:
                 reanalysis=state.reanalysis,
             )
         )
-    return sorted(infos, key=lambda info: (info.started_utc, info.run_id))
+    return sorted(infos, key=lambda info: (info.started_utc, info.folder))
 
 
 __all__ = [
+    "CALIBRATION_FILE",
     "EventLog",
     "Run",
     "RunInfo",
     "RunState",
     "StepRecord",
+    "create_index",
     "list_runs",
     "new_run_id",
     "process_identity",
     "read_events",
     "run_path",
+    "parse_events",
     "run_state",
     "safe_run_name",
     "scan_events",

@@ -18,6 +18,7 @@ from procedures.engine import analyze_run, run_procedure
 from procedures.registry import BUILT_IN
 from station.app.cli import main
 from station.errors import RunFileError
+from station.files import atomic_write_text
 from station.report import write_report
 from station.runfile import Run, list_runs, process_identity
 
@@ -36,7 +37,8 @@ def _events(run_dir: Path) -> list[dict]:
 
 
 def _rewrite_events(run_dir: Path, events: list[dict]) -> None:
-    (run_dir / "events.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
+    # rewritten on purpose, through the station's writer: recorded in checksums.jsonl
+    atomic_write_text(run_dir / "events.jsonl", "".join(json.dumps(e) + "\n" for e in events))
 
 
 def _report_status(run_dir: Path) -> tuple[str, str]:
@@ -114,6 +116,8 @@ def test_run_read_while_its_writer_is_at_work(finished_run):
     live = {**events[0], **process_identity()}  # this test process is the "writer"
     steps = [e for e in events[1:] if e["event"] in ("step", "checkpoint")][:4]
     text = "".join(json.dumps(e) + "\n" for e in [live, *steps])
+    # rewinding a finished run by hand: its checksum index would (rightly) call that damage
+    (finished_run / "checksums.jsonl").unlink()
     (finished_run / "events.jsonl").write_text(text + '{"event": "step", "index": 3, "lab')
     for name in ("000003.npz",):  # step 3 not durable yet: only its temp file exists
         path = finished_run / "steps" / name
