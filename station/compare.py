@@ -15,7 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from station.errors import RunFileError
+from station import integrity
+from station.errors import RunFileDamaged, RunFileError
+from station.files import index_path_of, index_root
 
 CALIBRATION_FILE = "calibration.json"
 
@@ -63,16 +65,29 @@ def load_calibration(path: str | Path) -> dict[str, Any]:
     """A calibration.json, given as the file or as the run directory holding it."""
     path = Path(path)
     file = path / CALIBRATION_FILE if path.is_dir() else path
-    try:
-        data = json.loads(file.read_text())
-    except FileNotFoundError:
+    root = index_root(file)
+    rel = index_path_of(root, file) if root is not None else None
+    recorded = root is not None and rel is not None and integrity.Index(root).record(rel)
+    if not file.exists() and not recorded:
         raise RunFileError(
             f"{file}: no such file; give a calibration.json or a distortion run directory"
-        ) from None
-    except (OSError, ValueError) as error:
-        raise RunFileError(f"{file}: not a readable calibration ({error})") from None
+        )
+    try:
+        raw = integrity.read_checked(root, rel) if recorded else file.read_bytes()
+        data = json.loads(raw.decode("utf-8"))
+    except OSError as error:
+        raise RunFileDamaged(file, f"unreadable ({error})", root) from None
+    except (UnicodeDecodeError, ValueError) as error:
+        raise RunFileDamaged(file, f"not a readable calibration ({error})", root) from None
     if not isinstance(data, dict) or "focal_mm" not in data or "model" not in data:
         raise RunFileError(f"{file}: not a calibration.json (no focal_mm / model)")
+    try:  # every quantity compare reads has the JSON type it needs
+        for change in _pairs(data, data):
+            change.to_dict(2.0)
+        data["model"].get("model")
+    except (KeyError, TypeError, IndexError, ValueError, AttributeError) as error:
+        problem = f"wrong types in a calibration ({type(error).__name__}: {error})"
+        raise RunFileDamaged(file, problem, root) from None
     return data
 
 

@@ -142,6 +142,11 @@ class Index:
         self._size = size
         return self
 
+    @staticmethod
+    def parse_line(line: str) -> Record | None:
+        """The record of one index line, None if it is not a well-formed record."""
+        return _parse_line(line.encode("utf-8"), 0)
+
     def record(self, rel: str) -> Record | None:
         """The latest record of `rel` (None if the path has none or was removed)."""
         self.refresh()
@@ -354,6 +359,7 @@ class VerifyReport:
     n_files: int = 0
     problems: list[tuple[str, str]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    unit: str = "files"
 
     @property
     def ok(self) -> bool:
@@ -371,8 +377,8 @@ class VerifyReport:
         if not self.indexed:
             return [f"{self.target}: {NOT_INDEXED}", *self.notes]
         if self.ok:
-            return [f"{self.target}: OK ({self.n_files} files)", *self.notes]
-        head = f"{self.target}: {len(self.problems)} problem(s) in {self.n_files} files"
+            return [f"{self.target}: OK ({self.n_files} {self.unit})", *self.notes]
+        head = f"{self.target}: {len(self.problems)} problem(s) in {self.n_files} {self.unit}"
         return [head, *(f"  {rel}: {text}" for rel, text in self.problems), *self.notes]
 
 

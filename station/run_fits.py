@@ -12,6 +12,12 @@ table HDU ``EVENTS`` (format 2 on) holds the event log, one JSON event per row, 
 `restore_fits_run` (`station import --fits-run`) rebuilds the run directory: raw data, header,
 config and events; results are not in the file and are recomputed from the raw data. Written
 one step at a time (`astropy.io.fits.StreamingHDU`) into a temp name renamed when complete.
+
+Hashes (format 2 on): the primary's ``HIERARCH RUN_SHA256`` is the SHA-256 of the ``RUNJSON``
+and ``CONFIG`` card values, each step's ``HIERARCH SHA256`` that of its ``STEPJSON`` value
+followed by its data bytes as stored, the event table's ``HIERARCH SHA256`` that of its rows;
+the sidecar ``FILE.sha256`` holds the hash of the whole file. `verify_fits_run` (`station
+verify FILE`) checks them; `read_fits_run` and `restore_fits_run` refuse a mismatch.
 """
 
 from __future__ import annotations
@@ -27,9 +33,18 @@ import numpy as np
 from astropy.io import fits
 
 from station.devices import STAGE_AXES
-from station.errors import RunFileError
-from station.files import atomic_write_text, dumps, utc_now_iso
-from station.run_hdf5 import AXIS_UNITS, exportable_run, restored_atomically, written_atomically
+from station.errors import RunFileDamaged, RunFileError
+from station.files import atomic_write_text, dumps, sha256_hex, utc_now_iso
+from station.integrity import VerifyReport
+from station.run_hdf5 import (
+    AXIS_UNITS,
+    exportable_run,
+    restored_atomically,
+    sidecar_path,
+    sidecar_problem,
+    write_sidecar,
+    written_atomically,
+)
 from station.runfile import Run, StepRecord, software_versions
 
 FITS_RUN_FORMAT = "star-calibration-station/fits-run"
@@ -53,7 +68,17 @@ def export_fits_run(run_dir: str | Path, out: str | Path) -> Path:
         hdu = fits.StreamingHDU(str(tmp), _events_header(rows))
         hdu.write(rows.view(np.uint8))
         hdu.close()
+    write_sidecar(out)
     return Path(out)
+
+
+def _stored_bytes(frames: np.ndarray) -> bytes:
+    """The data bytes of a step HDU: big-endian 16-bit, offset by BZERO = 32768."""
+    return (frames ^ np.uint16(0x8000)).astype(">u2").tobytes()
+
+
+def _step_sha256(stepjson: str, data: bytes) -> str:
+    return sha256_hex(stepjson.encode("utf-8") + data)
 
 
 def _events_header(rows: np.ndarray) -> fits.Header:
@@ -75,6 +100,7 @@ def _events_header(rows: np.ndarray) -> fits.Header:
         ("EXTNAME", EVENTS_EXTNAME, "the run's event log (events.jsonl)"),
     ):
         cards[key] = (value, comment)
+    cards["HIERARCH SHA256"] = (sha256_hex(rows.tobytes()), "of the rows")
     return cards
 
 
@@ -97,7 +123,12 @@ def _primary_header(run: Run) -> fits.Header:
     cards["SOFTWARE"] = (dumps(software_versions()), "JSON: versions of the exporter")
     cards["RUNJSON"] = (dumps(header), "JSON: run.json")
     cards["CONFIG"] = (json.dumps(run.config_text()), "JSON string: config.toml")
+    cards["HIERARCH RUN_SHA256"] = (_primary_sha256(cards), "of RUNJSON and CONFIG")
     return cards
+
+
+def _primary_sha256(cards: fits.Header) -> str:
+    return sha256_hex((str(cards["RUNJSON"]) + str(cards["CONFIG"])).encode("utf-8"))
 
 
 def _step_header(record: StepRecord) -> fits.Header:
@@ -139,6 +170,8 @@ def _step_header(record: StepRecord) -> fits.Header:
             cards[f"HIERARCH COLLIMATOR {key.upper()}"] = (_card_value(value), "read back")
     step = {"info": record.info(), "timestamps_s": record.timestamps_s}
     cards["STEPJSON"] = (dumps(step), "JSON: the step record and frame timestamps [s]")
+    digest = _step_sha256(str(cards["STEPJSON"]), _stored_bytes(record.frames))
+    cards["HIERARCH SHA256"] = (digest, "of STEPJSON and the data")
     return cards
 
 
@@ -159,8 +192,12 @@ def read_fits_run(path: str | Path) -> tuple[dict[str, Any], str, Iterator[StepR
     """
     path = Path(path)
     primary = _primary_of(path)
-    header = json.loads(primary["RUNJSON"])
-    return header, json.loads(primary["CONFIG"]), _steps(path, int(primary["NSTEPS"]))
+    try:
+        header = json.loads(primary["RUNJSON"])
+        config_text = json.loads(primary["CONFIG"])
+    except json.JSONDecodeError as exc:
+        raise RunFileDamaged(path, f"primary HDU: RUNJSON/CONFIG not JSON ({exc})", path) from None
+    return header, config_text, _steps(path, int(primary["NSTEPS"]))
 
 
 def _primary_of(path: Path) -> fits.Header:
@@ -179,6 +216,9 @@ def _primary_of(path: Path) -> fits.Header:
     missing = [key for key in ("NSTEPS", "RUNJSON", "CONFIG") if key not in primary]
     if missing:
         raise RunFileError(f"{path}: the primary HDU lacks the cards {', '.join(missing)}")
+    recorded = primary.get("RUN_SHA256")
+    if recorded is not None and recorded != _primary_sha256(primary):
+        raise RunFileDamaged(path, "primary HDU: RUNJSON/CONFIG SHA-256 mismatch", path)
     return primary
 
 
@@ -188,6 +228,9 @@ def restore_fits_run(path: str | Path, out: str | Path) -> Run:
     holds no results: recompute them with `station analyze` (`station import --fits-run` does).
     `out` as in `restore_hdf5`; a damaged file leaves nothing behind."""
     path = Path(path)
+    problem = sidecar_problem(path) if path.is_file() else None
+    if problem:
+        raise RunFileDamaged(path, problem, path)
     primary = _primary_of(path)
     if int(primary.get("RUNFMTV", 1)) < 2:
         raise RunFileError(
@@ -219,13 +262,17 @@ def read_fits_events(path: str | Path, n_steps: int) -> list[dict[str, Any]]:
             cards = _next_header(stream, path, n_steps, index)
             stream.seek(_padded(_data_bytes(cards)), os.SEEK_CUR)
         cards = _next_header(stream, path, n_steps, n_steps + 1)
-        where = f"{path}: HDU {n_steps + 1} ({cards.get('EXTNAME', 'no EXTNAME')})"
+        hdu = f"HDU {n_steps + 1} ({cards.get('EXTNAME', 'no EXTNAME')})"
+        where = f"{path}: {hdu}"
         if cards.get("EXTNAME") != EVENTS_EXTNAME or cards.get("TFORM1", "")[-1:] != "A":
             raise RunFileError(f"{where} is not the {EVENTS_EXTNAME} table of a fits-run")
         width, rows = int(cards["NAXIS1"]), int(cards["NAXIS2"])
         data = stream.read(width * rows)
     if len(data) != width * rows:
-        raise RunFileError(f"{where}: the file ends inside the event table (truncated)")
+        raise RunFileDamaged(path, f"{hdu}: the file ends inside the event table (truncated)")
+    recorded = cards.get("SHA256")
+    if recorded is not None and sha256_hex(data) != recorded:
+        raise RunFileDamaged(path, f"HDU {n_steps + 1} ({EVENTS_EXTNAME}): SHA-256 mismatch", path)
     try:
         return [
             json.loads(data[k * width : (k + 1) * width].rstrip(b"\0 ").decode("ascii"))
@@ -253,7 +300,8 @@ def _steps(path: Path, n_steps: int) -> Iterator[StepRecord]:
         stream.seek(_padded(_data_bytes(fits.Header.fromfile(stream))), os.SEEK_CUR)
         for index in range(1, n_steps + 1):
             cards = _next_header(stream, path, n_steps, index)
-            where = f"{path}: HDU {index} ({cards.get('EXTNAME', 'no EXTNAME')})"
+            hdu = f"HDU {index} ({cards.get('EXTNAME', 'no EXTNAME')})"
+            where = f"{path}: {hdu}"
             missing = [key for key in STEP_CARDS if key not in cards]
             if missing:
                 raise RunFileError(
@@ -270,15 +318,21 @@ def _steps(path: Path, n_steps: int) -> Iterator[StepRecord]:
             n_bytes = _data_bytes(cards)
             data = stream.read(n_bytes)
             if len(data) != n_bytes:
-                raise RunFileError(f"{where}: the file ends inside the frames (truncated)")
+                raise RunFileDamaged(path, f"{hdu}: the file ends inside the frames (truncated)")
+            recorded = cards.get("SHA256")
+            if recorded is not None and _step_sha256(str(cards["STEPJSON"]), data) != recorded:
+                raise RunFileDamaged(path, f"{hdu}: SHA-256 mismatch (altered since export)")
             stream.seek(_padded(n_bytes) - n_bytes, os.SEEK_CUR)
             frames = (np.frombuffer(data, ">u2") ^ np.uint16(0x8000)).astype(np.uint16)
-            step = json.loads(cards["STEPJSON"])
-            yield StepRecord.from_info(
-                step["info"],
-                frames.reshape(shape),
-                np.asarray(step["timestamps_s"], dtype=np.float64),
-            )
+            try:
+                step = json.loads(cards["STEPJSON"])
+                yield StepRecord.from_info(
+                    step["info"],
+                    frames.reshape(shape),
+                    np.asarray(step["timestamps_s"], dtype=np.float64),
+                )
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+                raise RunFileDamaged(path, f"{hdu}: STEPJSON unreadable ({exc})") from None
 
 
 def _data_bytes(cards: fits.Header) -> int:
@@ -293,6 +347,44 @@ def _padded(n_bytes: int) -> int:
     return -(-n_bytes // FITS_BLOCK_BYTES) * FITS_BLOCK_BYTES
 
 
+# --------------------------------------------------------------------------- verify
+def is_fits(path: str | Path) -> bool:
+    """Whether `path` starts as a FITS file does (``SIMPLE  =``)."""
+    try:
+        with open(path, "rb") as stream:
+            return stream.read(9) == b"SIMPLE  ="
+    except OSError:
+        return False
+
+
+def verify_fits_run(path: str | Path) -> VerifyReport:
+    """`station verify FILE.fits`: the sidecar's whole-file hash, then the primary, every step
+    HDU and the event table against their SHA-256 cards (the first damaged HDU is named)."""
+    path = Path(path)
+    report = VerifyReport(path, unit="HDUs")
+    problem = sidecar_problem(path)
+    if problem:
+        report.problems.append((path.name, problem))
+    try:
+        primary = _primary_of(path)
+        if "RUN_SHA256" not in primary:
+            report.indexed = False
+        n_steps = int(primary["NSTEPS"])
+        for _ in _steps(path, n_steps):
+            report.n_files += 1
+        if int(primary.get("RUNFMTV", 1)) >= 2:
+            read_fits_events(path, n_steps)
+        report.n_files += 2
+    except RunFileError as error:
+        text = str(error).removeprefix(f"{path}: ").removeprefix(str(path)).strip()
+        report.problems.append((path.name, getattr(error, "problem", text)))
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        report.problems.append((path.name, f"damaged FITS ({type(exc).__name__}: {exc})"))
+    if sidecar_path(path).is_file():
+        report.n_files += 1
+    return report
+
+
 __all__ = [
     "FITS_RUN_FORMAT",
     "STEP_CARDS",
@@ -300,4 +392,5 @@ __all__ = [
     "read_fits_events",
     "read_fits_run",
     "restore_fits_run",
+    "verify_fits_run",
 ]

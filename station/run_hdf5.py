@@ -12,6 +12,12 @@ Export reads and writes one step at a time (memory holds one step's frames, what
 number of steps; HDF5's metadata cache is capped), into a temp name renamed when complete: a
 file under its final name is whole. Restore checks signature, format and every step before the
 run directory gets its final name, so bad input never leaves a half-restored run.
+
+Every dataset carries the SHA-256 of its content (attribute ``sha256``: of the UTF-8 text, or of
+the array's bytes in C order), ``/checksums.jsonl`` is the run's own index as exported, and a
+sidecar ``FILE.sha256`` (sha256sum format) holds the hash of the whole file.
+`verify_hdf5` (`station verify FILE`) checks them all; `restore_hdf5` refuses a file that
+fails them.
 """
 
 from __future__ import annotations
@@ -28,9 +34,19 @@ import h5py
 import numpy as np
 
 from station.devices import STAGE_AXES
-from station.errors import RunFileError
-from station.files import atomic_write_text, dumps, utc_now_iso
+from station.errors import RunFileDamaged, RunFileError
+from station.files import (
+    INDEX_FILE,
+    atomic_write_bytes,
+    atomic_write_text,
+    dumps,
+    file_sha256,
+    sha256_hex,
+    utc_now_iso,
+)
+from station.integrity import Index, VerifyReport
 from station.runfile import (
+    CALIBRATION_FILE,
     CONFIG_FILE,
     EVENTS_FILE,
     HEADER_FILE,
@@ -47,6 +63,58 @@ HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 AXIS_UNITS: dict[str, str] = {"X": "mm", "Y": "mm", "Z": "mm", "U": "deg", "V": "deg", "W": "deg"}
 METADATA_CACHE_BYTES = 4 << 20  # HDF5's metadata cache grows to 32 MB by default: kept flat
 _FILE_NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-")
+SIDECAR_SUFFIX = ".sha256"
+# What h5py raises on a damaged file (a corrupt B-tree, heap or chunk), besides OSError.
+H5_READ_ERRORS = (OSError, KeyError, RuntimeError, ValueError, TypeError, IndexError)
+
+
+def content_sha256(value: Any) -> str:
+    """SHA-256 of what an export holds: UTF-8 text, bytes, or an array's bytes in C order."""
+    if isinstance(value, str):
+        return sha256_hex(value.encode("utf-8"))
+    if isinstance(value, bytes):
+        return sha256_hex(value)
+    return sha256_hex(np.ascontiguousarray(value).tobytes())
+
+
+def sidecar_path(path: str | Path) -> Path:
+    """The whole-file hash beside an export: ``FILE.sha256``."""
+    path = Path(path)
+    return path.with_name(path.name + SIDECAR_SUFFIX)
+
+
+def write_sidecar(path: str | Path) -> Path:
+    """Write ``FILE.sha256`` (sha256sum format) for the export `path`."""
+    digest, _ = file_sha256(Path(path))
+    side = sidecar_path(path)
+    atomic_write_text(side, f"{digest}  {Path(path).name}\n")
+    return side
+
+
+def sidecar_problem(path: str | Path) -> str | None:
+    """What the sidecar says is wrong with the whole file (None: matches, or no sidecar)."""
+    side = sidecar_path(path)
+    if not side.is_file():
+        return None
+    try:
+        recorded = side.read_text(encoding="utf-8").split()[0]
+    except (OSError, UnicodeDecodeError, IndexError):
+        return f"its sidecar {side.name} is unreadable"
+    digest, size = file_sha256(Path(path))
+    if digest != recorded:
+        return f"SHA-256 mismatch against {side.name} ({size} bytes now)"
+    return None
+
+
+def _run_text(run: Run, rel: str) -> str:
+    """Text of run file `rel` checked against the index ("" if the run has none)."""
+    if not (run.path / rel).exists() and run.index.record(rel) is None:
+        return ""
+    data = run.read_checked(rel)
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise RunFileDamaged(run.path / rel, f"not UTF-8 text ({exc})", run.path) from None
 
 
 # --------------------------------------------------------------------------- shared by exports
@@ -125,21 +193,30 @@ def export_hdf5(run_dir: str | Path, out: str | Path) -> Path:
         f.attrs["exported_utc"] = utc_now_iso()
         f.attrs["exported_by"] = dumps(software_versions())
         f.attrs["source_dir"] = str(run.path.resolve())
-        _text(f, HEADER_FILE, (run.path / HEADER_FILE).read_text(encoding="utf-8"))
+        _text(f, HEADER_FILE, _run_text(run, HEADER_FILE))
         _text(f, CONFIG_FILE, run.config_text())
-        events = run.events_path
-        _text(f, EVENTS_FILE, events.read_text(encoding="utf-8") if events.exists() else "")
-        results = run.results_path
-        _text(f, RESULTS_FILE, results.read_text(encoding="utf-8") if results.exists() else "")
+        _text(f, EVENTS_FILE, _run_text(run, EVENTS_FILE))
+        _text(f, RESULTS_FILE, _run_text(run, RESULTS_FILE))
+        calibration = _run_text(run, CALIBRATION_FILE)
+        if calibration:
+            _text(f, CALIBRATION_FILE, calibration)
+        if run.index.exists:  # the run's own index, as it was (provenance of every file)
+            index_text = (run.path / INDEX_FILE).read_text(encoding="utf-8", errors="replace")
+            _text(f, INDEX_FILE, index_text)
+            f.attrs["index_lines"] = index_text.count("\n")
         arrays = f.create_group("results")
-        for path in sorted(run.results_dir.glob("*.npz")):
-            group = arrays.create_group(path.stem)
-            for key, value in run.load_array(path.stem).items():
+        for name in run.result_array_names():
+            group = arrays.create_group(name)
+            for key, value in run.load_array(name).items():
                 _write_array(group, key, value)
         devices = f.create_group("devices")
-        for path in sorted(p for p in run.devices_dir.glob("*") if p.is_file()):
-            data = devices.create_dataset(path.name, data=np.frombuffer(path.read_bytes(), "u1"))
+        names = {p.name for p in run.devices_dir.glob("*") if p.is_file()}
+        names |= {r.split("/", 1)[1] for r in _recorded(run, "devices/")}
+        for name in sorted(names):
+            raw = run.read_checked(f"devices/{name}")
+            data = devices.create_dataset(name, data=np.frombuffer(raw, "u1"))
             data.attrs["content"] = "bytes of the device log file (UTF-8 text)"
+            data.attrs["sha256"] = content_sha256(raw)
         steps = f.create_group("steps")
         n_steps = n_frames = 0
         for record in run.steps():  # one step in memory at a time
@@ -147,7 +224,14 @@ def export_hdf5(run_dir: str | Path, out: str | Path) -> Path:
             n_steps, n_frames = n_steps + 1, n_frames + record.n_frames
         f.attrs["n_steps"] = n_steps
         f.attrs["n_frames"] = n_frames
+    write_sidecar(out)
     return Path(out)
+
+
+def _recorded(run: Run, prefix: str) -> list[str]:
+    from station.integrity import recorded_under
+
+    return recorded_under(run.index, prefix) if run.index.exists else []
 
 
 def _write_array(group: h5py.Group, key: str, value: np.ndarray) -> None:
@@ -156,19 +240,27 @@ def _write_array(group: h5py.Group, key: str, value: np.ndarray) -> None:
         data = group.create_dataset(key, data=value.astype(object), dtype=h5py.string_dtype())
         data.attrs["numpy_dtype"] = value.dtype.str
     else:
-        group.create_dataset(key, data=value)
+        data = group.create_dataset(key, data=value)
+    data.attrs["sha256"] = content_sha256(value)
 
 
 def _read_array(data: h5py.Dataset, path: Path) -> np.ndarray:
-    raw = _read(data, path)
     if "numpy_dtype" in data.attrs:  # UTF-8 bytes back to a numpy text array
+        try:
+            raw = data[()]
+        except H5_READ_ERRORS as exc:
+            raise RunFileDamaged(path, f"{data.name} is unreadable ({exc})", path) from None
         text = np.char.decode(np.asarray(raw, dtype=bytes), "utf-8")
-        return text.astype(str(data.attrs["numpy_dtype"]))
-    return raw
+        value = text.astype(str(data.attrs["numpy_dtype"]))
+        _check_hash(data, value, path)
+        return value
+    return _read(data, path)
 
 
-def _text(group: h5py.Group, name: str, text: str) -> None:
-    group.create_dataset(name, data=text, dtype=h5py.string_dtype("utf-8"))
+def _text(group: h5py.Group, name: str, text: str) -> h5py.Dataset:
+    data = group.create_dataset(name, data=text, dtype=h5py.string_dtype("utf-8"))
+    data.attrs["sha256"] = content_sha256(text)
+    return data
 
 
 def _write_step(steps: h5py.Group, record: StepRecord) -> None:
@@ -188,10 +280,12 @@ def _write_step(steps: h5py.Group, record: StepRecord) -> None:
     )
     frames.attrs["unit"] = "adu"
     frames.attrs["axes"] = ["frame", "row", "col"]
+    frames.attrs["sha256"] = content_sha256(record.frames)
     timestamps = group.create_dataset(
         "timestamps_s", data=np.asarray(record.timestamps_s, dtype=np.float64)
     )
     timestamps.attrs["unit"] = "s"
+    timestamps.attrs["sha256"] = content_sha256(timestamps[()])
     for name, pose in (
         ("pose_commanded", record.pose_commanded),
         ("pose_readback", record.pose_readback),
@@ -266,8 +360,15 @@ def restore_hdf5(path: str | Path, out: str | Path) -> Run:
     temp name and renamed when complete, so a damaged file leaves nothing behind.
     """
     path = Path(path)
+    problem = sidecar_problem(path) if path.is_file() else None
+    if problem:
+        raise RunFileDamaged(path, problem, path)
     with restored_atomically(out) as (tmp, run_dir), open_hdf5_run(path) as f:
-        _restore_into(f, path, tmp)
+        try:
+            _restore_into(f, path, tmp)
+        except H5_READ_ERRORS as exc:
+            problem = f"damaged HDF5 ({type(exc).__name__}: {exc})"
+            raise RunFileDamaged(path, problem, path) from None
     return Run.open(run_dir)
 
 
@@ -284,12 +385,14 @@ def _restore_into(f: h5py.File, path: Path, tmp: Path) -> None:
     results = _read_text(f, path, RESULTS_FILE)
     if results:
         atomic_write_text(run.results_path, results)
+    if CALIBRATION_FILE in f:
+        atomic_write_text(run.path / CALIBRATION_FILE, _read_text(f, path, CALIBRATION_FILE))
     for name, group in _member(f, path, "results").items():
         run.save_array(name, **{key: _read_array(data, path) for key, data in group.items()})
     for name, data in _member(f, path, "devices").items():
         if not set(name) <= _FILE_NAME_CHARS or name.startswith("."):
             raise RunFileError(f"{path}: device log name {name!r} is not a plain file name")
-        (run.devices_dir / name).write_bytes(_read(data, path).tobytes())
+        atomic_write_bytes(run.devices_dir / name, _read(data, path).tobytes())
     steps = _member(f, path, "steps")
     n_steps = int(f.attrs.get("n_steps", -1))
     names = sorted(steps)
@@ -316,21 +419,31 @@ def _member(group: h5py.Group, path: Path, name: str) -> Any:
 
 
 def _read(data: h5py.Dataset, path: Path) -> Any:
-    """All of dataset `data`; a damaged dataset raises `RunFileError`."""
+    """All of dataset `data`, checked against its ``sha256``; a damaged dataset raises."""
     try:
-        return data[()]
-    except OSError as exc:
-        raise RunFileError(
-            f"{path}: {data.name} is unreadable ({exc}); the file is damaged: export it again"
+        value = data[()]
+    except H5_READ_ERRORS as exc:
+        raise RunFileDamaged(
+            path, f"{data.name} is unreadable ({exc}); the file is damaged: export it again", path
         ) from None
+    _check_hash(data, value, path)
+    return value
+
+
+def _check_hash(data: h5py.Dataset, value: Any, path: Path) -> None:
+    recorded = data.attrs.get("sha256")
+    if recorded is not None and content_sha256(value) != str(recorded):
+        raise RunFileDamaged(path, f"{data.name}: SHA-256 mismatch (altered since export)", path)
 
 
 def _read_text(group: h5py.Group, path: Path, name: str) -> str:
     data = _member(group, path, name)
     try:
-        return data.asstr()[()]
-    except (OSError, TypeError) as exc:
-        raise RunFileError(f"{path}: {data.name} is not readable text ({exc})") from None
+        text = data.asstr()[()]
+    except H5_READ_ERRORS as exc:
+        raise RunFileDamaged(path, f"{data.name} is not readable text ({exc})", path) from None
+    _check_hash(data, text, path)
+    return text
 
 
 def _read_step(group: h5py.Group, path: Path) -> StepRecord:
@@ -352,6 +465,69 @@ def _read_step(group: h5py.Group, path: Path) -> StepRecord:
         raise RunFileError(f"{where}: info_json lacks {exc}; the export is damaged") from None
 
 
+# --------------------------------------------------------------------------- verify
+def verify_hdf5(path: str | Path) -> VerifyReport:
+    """`station verify FILE.h5`: the sidecar's whole-file hash, every dataset against its
+    ``sha256``, the step groups against ``n_steps`` and the exported index line by line."""
+    path = Path(path)
+    report = VerifyReport(path, unit="parts")
+    problem = sidecar_problem(path)
+    if problem:
+        report.problems.append((path.name, problem))
+    try:
+        with open_hdf5_run(path) as f:
+            _verify_datasets(f, path, report)
+    except RunFileError as error:
+        text = str(error).removeprefix(f"{path}: ").removeprefix(str(path)).strip()
+        report.problems.append((path.name, text or "unreadable"))
+    except H5_READ_ERRORS as exc:
+        report.problems.append((path.name, f"damaged HDF5 ({type(exc).__name__}: {exc})"))
+    if sidecar_path(path).is_file():
+        report.n_files += 1
+    return report
+
+
+def _verify_datasets(f: h5py.File, path: Path, report: VerifyReport) -> None:
+    names: list[str] = []
+    f.visit(names.append)
+    hashed = 0
+    for name in names:
+        item = f[name]
+        if not isinstance(item, h5py.Dataset) or "sha256" not in item.attrs:
+            continue
+        hashed += 1
+        try:
+            if "numpy_dtype" in item.attrs:
+                _read_array(item, path)
+            elif item.dtype.kind == "O":
+                _read_text(f, path, name)
+            else:
+                _read(item, path)
+        except RunFileDamaged as error:
+            report.problems.append((path.name, error.problem))
+    report.n_files += hashed
+    if not hashed:
+        report.indexed = False
+        return
+    steps = f.get("steps")
+    n_steps = int(f.attrs.get("n_steps", -1))
+    found = sorted(steps) if steps is not None else []
+    if found != [f"{k:06d}" for k in range(1, n_steps + 1)]:
+        report.problems.append((path.name, f"{len(found)} step groups where n_steps = {n_steps}"))
+    if INDEX_FILE in f:
+        lines = _read_text(f, path, INDEX_FILE).splitlines()
+        bad = [k + 1 for k, line in enumerate(lines) if Index.parse_line(line) is None]
+        if bad:
+            report.problems.append((f"{path.name}:/{INDEX_FILE}", f"line {bad[0]} malformed"))
+        if len(lines) < int(f.attrs.get("index_lines", 0)):
+            report.problems.append(
+                (
+                    f"{path.name}:/{INDEX_FILE}",
+                    f"{len(lines)} lines, {f.attrs['index_lines']} exported",
+                )
+            )
+
+
 __all__ = [
     "HDF5_FORMAT",
     "HDF5_FORMAT_VERSION",
@@ -360,5 +536,7 @@ __all__ = [
     "is_hdf5",
     "open_hdf5_run",
     "restore_hdf5",
+    "verify_hdf5",
+    "write_sidecar",
     "written_atomically",
 ]

@@ -33,6 +33,7 @@ import re
 import secrets
 import shutil
 import socket
+import tomllib
 import traceback
 import zipfile
 from collections.abc import Iterator, Mapping, Sequence
@@ -753,6 +754,23 @@ class Run:
             if len(parts) == 2 and parts[1].endswith(".npz"):
                 names.add(parts[1][: -len(".npz")])
         return sorted(names)
+
+    def check_readable(self, steps: bool = False) -> None:
+        """Read every file a reader of this run's results reads: config.toml (as TOML), the
+        event log, results.json, each result array (and every step with `steps`). The first
+        that is missing, altered or unreadable raises `RunFileDamaged` naming it."""
+        try:
+            tomllib.loads(self.config_text())
+        except tomllib.TOMLDecodeError as exc:
+            problem = f"not valid TOML ({exc})"
+            raise RunFileDamaged(self.path / CONFIG_FILE, problem, self.path) from None
+        self.events()
+        self.read_results()
+        for name in self.result_array_names():
+            self.load_array(name)
+        if steps:
+            for index in range(1, self.n_steps + 1):
+                self.step(index)
 
     @contextmanager
     def results_update(self, name: str) -> Iterator[None]:

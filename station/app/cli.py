@@ -9,7 +9,8 @@ exit status; tracebacks are only for bugs. Commands:
   station sim render --config FILE --x --y   write one simulated frame
   station procedures                         list procedures and their parameters
   station run PROC|FILE.py --config --out    run a procedure (also --resume, --dry-run)
-  station runs DIR                           list runs with their status
+  station runs DIR [--verify]                list runs with their status (and their checksums)
+  station verify RUN|FILE...                 check a run's files (or an export) against its hashes
   station analyze RUN                        recompute results from a run's raw data
   station import --frames --poses --config --out --procedure   recorded frames -> a run
   station import --hdf5 FILE --out RUN       a run exported as HDF5 -> its run directory
@@ -37,14 +38,49 @@ log = logging.getLogger("station")
 
 
 class StationGroup(click.Group):
-    """Click group that prints `StationError`s as messages, not tracebacks."""
+    """Click group that prints `StationError`s as messages, not tracebacks.
+
+    The traceback of an error about a run's files goes to that run's events.jsonl (an
+    ``error`` event), never to the terminal.
+    """
 
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
         except StationError as error:
+            _log_traceback(error, ctx.invoked_subcommand or "")
             click.secho(f"error: {error}", fg="red", err=True)
             sys.exit(2 if isinstance(error, ConfigError) else 1)
+
+
+def _log_traceback(error: StationError, command: str) -> None:
+    """Append an ``error`` event with the traceback to the run a `RunFileDamaged` names.
+
+    Only appended to a log that exists (a deleted log is not recreated); nothing is written
+    when the run folder is not a run.
+    """
+    import traceback
+
+    from station.runfile import EVENTS_FILE, HEADER_FILE, EventLog
+
+    run_dir = getattr(error, "run", None)
+    if run_dir is None:
+        return
+    run_dir = Path(run_dir)
+    events = run_dir / EVENTS_FILE
+    if not run_dir.is_dir() or not events.is_file() or not (run_dir / HEADER_FILE).exists():
+        return
+    try:
+        with EventLog(events) as events_log:
+            events_log.append(
+                "error",
+                device=None,
+                command=f"station {command}",
+                message=str(error),
+                traceback="".join(traceback.format_exception(error)),
+            )
+    except OSError as exc:  # the message on the terminal matters more
+        log.warning("could not record the error in %s: %s", events, exc)
 
 
 @click.group(cls=StationGroup)
@@ -401,32 +437,120 @@ def _message_with_analysis(info) -> str:
 
 @main.command("runs")
 @click.argument("directory", type=click.Path(path_type=Path))
-def runs(directory: Path) -> None:
-    """List the runs in DIRECTORY with their status; crashed runs are flagged."""
+@click.option("--verify", "verify_files", is_flag=True, help="check every run's checksums too")
+def runs(directory: Path, verify_files: bool) -> None:
+    """List the runs in DIRECTORY (by folder, with their run id) and their status; crashed
+    runs are flagged. With --verify, a column says whether each run's files match the
+    checksums recorded when they were written (`station verify`)."""
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
+    from station.integrity import verify_run
     from station.runfile import list_runs
 
     infos = list_runs(directory)
     table = Table(title=f"runs in {directory}")
-    for column in ("run", "procedure", "status", "steps", "started (UTC)", "message"):
+    columns = ["run (folder)", "run id", "procedure", "status", "steps", "started (UTC)"]
+    for column in [*columns, *(["verify"] if verify_files else []), "message"]:
         table.add_column(column)
     for info in infos:
         status = info.status
         if info.crashed:
             status = "[bold red]CRASHED[/] (resume with --resume)"
-        table.add_row(
-            info.run_id,
+        row = [
+            escape(info.folder),
+            escape(info.run_id),
             info.procedure,
             status,
             str(info.n_steps),
             info.started_utc,
-            _message_with_analysis(info)[:90],
-        )
-    Console(width=160).print(table)
+        ]
+        if verify_files:
+            row.append(_verify_column(verify_run(info.path)))
+        table.add_row(*row, escape(_message_with_analysis(info)[:90]))
+    Console(width=200).print(table)
     if not infos:
         click.echo("no runs found")
+
+
+def _verify_column(reports) -> str:
+    """One cell of `station runs --verify`: OK (n files), BROKEN: first problem, not indexed."""
+    from rich.markup import escape
+
+    broken = [r for r in reports if not r.ok and r.indexed]
+    if broken:
+        rel, text = broken[0].problems[0]
+        n = sum(len(r.problems) for r in broken)
+        return f"[bold red]BROKEN[/] ({n}): {escape(rel)}: {escape(text[:40])}"
+    if not any(r.indexed for r in reports):
+        return "not indexed"
+    return f"OK ({sum(r.n_files for r in reports if r.indexed)} files)"
+
+
+@main.command("verify")
+@click.argument("targets", nargs=-1, required=True, type=click.Path(path_type=Path))
+def verify(targets: tuple[Path, ...]) -> None:
+    """Check the files of each run folder (or run export file: .h5, .fits) against the
+    SHA-256 recorded when they were written; name each missing, truncated or altered file.
+    Exits 1 if any file is damaged. A run written before the index existed is "not indexed"."""
+    from station.errors import RunFileDamaged
+    from station.integrity import VerifyReport, verify_run
+
+    broken = 0
+    for target in targets:
+        try:
+            if target.is_dir():
+                reports = verify_run(target)
+            else:
+                reports = [_verify_export(target)]
+        except RunFileDamaged as error:
+            reports = [VerifyReport(target, problems=[(str(target), error.problem)])]
+        for report in reports:
+            for line in report.lines():
+                if report.ok:
+                    click.echo(line)
+                else:
+                    click.secho(line, fg="red")
+            broken += 0 if report.ok else 1
+    if broken:
+        click.secho(
+            f"{broken} damaged; restore the files named above from the run's export or a "
+            "backup (`station import --hdf5 FILE --out RUN` rebuilds a run from its export)",
+            fg="red",
+            err=True,
+        )
+        sys.exit(1)
+
+
+def _check_run_files(run_dir: Path, steps: bool = False) -> None:
+    """Before a command writes anything: read every file of the run (and of its sub-runs)
+    that the command reads (`Run.check_readable`); a damaged one raises `RunFileDamaged`."""
+    from station.integrity import sub_runs
+    from station.runfile import HEADER_FILE, Run
+
+    run_dir = Path(run_dir)
+    own = (run_dir / HEADER_FILE).exists() or (run_dir / "checksums.jsonl").is_file()
+    folders = [child for child in sub_runs(run_dir) if (child / HEADER_FILE).exists()]
+    if own and (run_dir / HEADER_FILE).exists() or not folders:
+        folders.insert(0, run_dir)
+    for folder in folders:
+        Run.open(folder).check_readable(steps=steps)
+
+
+def _verify_export(path: Path):
+    """`station verify FILE`: an HDF5 or one-file FITS run export."""
+    from station.errors import RunFileDamaged
+    from station.run_fits import is_fits, verify_fits_run
+    from station.run_hdf5 import is_hdf5, verify_hdf5
+
+    if not path.exists():
+        raise RunFileDamaged(path, "no such run folder or export file")
+    if is_hdf5(path) or path.suffix.lower() in (".h5", ".hdf5"):
+        return verify_hdf5(path)
+    if is_fits(path) or path.suffix.lower() in (".fits", ".fit"):
+        return verify_fits_run(path)
+    raise RunFileDamaged(path, "neither a run folder nor an HDF5 or FITS run export")
 
 
 @main.command("analyze")
@@ -760,12 +884,11 @@ def export(run_dir: Path, fmt: str, out: Path | None, frame_format: str) -> None
 )
 def report(run_dir: Path, procedure_file: str | None) -> None:
     """Write the HTML/JSON/PNG report of RUN_DIR (a run, or a folder of runs)."""
-    from procedures.registry import with_built_in
-    from station.app.runner import procedure_class
-    from station.report import write_report
+    from station.app.runner import procedure_class, write_report_recorded
 
+    _check_run_files(run_dir)
     extra = [procedure_class(procedure_file)] if procedure_file else []
-    paths = write_report(run_dir, procedures=with_built_in(*extra))
+    paths = write_report_recorded(run_dir, *extra)
     click.echo(f"report: {getattr(paths, 'html', paths)}")
 
 

@@ -18,12 +18,13 @@ from procedures.engine import analyze_run, run_procedure
 from procedures.loader import load_procedure_file
 from procedures.progress import make_progress
 from procedures.registry import FULL_RUN_ORDER, PROCEDURES, with_built_in
+from station import integrity
 from station.analysis.centroiders import ALGORITHMS
 from station.app.bench import open_bench
 from station.config import BenchConfig, load_config
 from station.errors import ConfigError, RunFileError
 from station.files import atomic_write_text, dumps
-from station.runfile import Run, new_run_id, run_path
+from station.runfile import Run, create_index, new_run_id, run_path
 
 log = logging.getLogger(__name__)
 
@@ -134,6 +135,8 @@ def run_single(
             header=None if dry_run or resume_dir else config_header(config, bench.truth()),
             config_text=config_text,
         )
+    if not dry_run:  # the device logs are closed now: record what they grew to
+        integrity.record_growing(run_dir, integrity.growing_files(run_dir))
     if dry_run:
         print(f"{proc.name}: {outcome.message}")
         if outcome.dry_run.problems:
@@ -174,6 +177,7 @@ def run_full(
     overrides = {key: dict(value) for key, value in (overrides or {}).items()}
     if not dry_run:
         parent.mkdir(parents=True, exist_ok=True)
+        create_index(parent)  # full.json and the parent's report are recorded in it
         atomic_write_text(
             parent / "full.json",
             dumps(
@@ -249,15 +253,24 @@ def write_report_safely(run_dir: Path, procedure: type[Procedure] | None = None)
 
     A failure is logged and never loses the run.
     """
-    from station.report import write_report
-
     try:
-        return write_report(run_dir, procedures=with_built_in(*[procedure] if procedure else []))
+        return write_report_recorded(run_dir, procedure)
     except Exception as error:  # noqa: BLE001 - the run on disk matters more than its report
         log.error(
             "report of %s failed: %s (run `station report %s` again)", run_dir, error, run_dir
         )
         return None
+
+
+def write_report_recorded(run_dir: Path, procedure: type[Procedure] | None = None):
+    """Write the report of `run_dir` and record its files in the run's checksum index (the
+    report writer does not go through `station.files`)."""
+    from station.report import write_report
+
+    started = time.time()
+    paths = write_report(run_dir, procedures=with_built_in(*[procedure] if procedure else []))
+    integrity.sync_written(Path(run_dir), "report", started)
+    return paths
 
 
 def reanalyze(
@@ -270,7 +283,9 @@ def reanalyze(
     """Recompute a run's results from its raw data alone (no devices).
 
     A run of an operator's own procedure needs its file again (`procedure_file`): a run
-    directory is data and never names code to run.
+    directory is data and never names code to run. The results it replaces are kept as
+    ``results/previous/NNN/``; a failure leaves them in place and is recorded as
+    ``results/failed-<utc>.json`` (`Run.results_update`), then raised.
     """
     run = Run.open(run_dir)
     cls = procedure_class(procedure_file or run.procedure_name)
@@ -295,7 +310,8 @@ def reanalyze(
         values["model"] = model
     procedure = cls(**values)
     check_params(procedure)
-    section = analyze_run(run_dir, procedure)
+    with run.results_update(cls.name):
+        section = analyze_run(run_dir, procedure)
     if report:
         write_report_safely(Path(run_dir), cls)
     return section

@@ -34,9 +34,11 @@ from typing import Any
 
 import numpy as np
 
+from station import integrity
 from station.config import BenchConfig, load_config_dict, load_config_text
-from station.errors import ConfigError, RunFileError, StationError
+from station.errors import ConfigError, RunFileDamaged, RunFileError, StationError
 from station.files import atomic_write_text, dumps, utc_now_iso
+from station.runfile import create_index
 
 log = logging.getLogger(__name__)
 
@@ -198,15 +200,32 @@ def trial_path(study_dir: Path, k: int) -> Path:
 
 
 def read_trials(study_dir: Path) -> dict[int, dict[str, Any]]:
-    """Every finished trial record, by trial number (unreadable files are skipped: they are
-    the ones a crash cut short, and a resume runs them again)."""
+    """Every finished trial record, by trial number.
+
+    In a study with a checksum index (``checksums.jsonl``, every study since it exists) a
+    trial file is written atomically and recorded, so a missing, altered or unreadable one is
+    damage: `RunFileDamaged` names it. In an older study an unreadable file is skipped (and a
+    resume runs that trial again).
+    """
+    study_dir = Path(study_dir)
+    index = integrity.Index(study_dir)
+    names = {p.name for p in (study_dir / TRIALS_DIR).glob("*.json")}
+    if index.exists:
+        prefix = f"{TRIALS_DIR}/"
+        names |= {rel[len(prefix) :] for rel in integrity.recorded_under(index, prefix)}
     trials: dict[int, dict[str, Any]] = {}
-    for path in sorted((Path(study_dir) / TRIALS_DIR).glob("*.json")):
+    for name in sorted(names):
+        rel = f"{TRIALS_DIR}/{name}"
         try:
-            record = json.loads(path.read_text())
+            record = json.loads(integrity.read_checked(study_dir, rel, index).decode("utf-8"))
             trials[int(record["trial"])] = record
-        except (OSError, ValueError, KeyError, TypeError):
-            log.warning("skipping unreadable trial file %s", path)
+        except (RunFileDamaged, UnicodeDecodeError, ValueError, KeyError, TypeError) as exc:
+            if index.exists:
+                if isinstance(exc, RunFileDamaged):
+                    raise
+                problem = f"not a trial record ({type(exc).__name__}: {exc})"
+                raise RunFileDamaged(study_dir / rel, problem, study_dir) from None
+            log.warning("skipping unreadable trial file %s", study_dir / rel)
     return trials
 
 
@@ -234,6 +253,7 @@ def create_study(
             f"{study_dir} exists and is not empty: give a new --out/--name, or --resume it"
         )
     (study_dir / TRIALS_DIR).mkdir(parents=True, exist_ok=True)
+    create_index(study_dir)  # every file the study writes is recorded (station verify)
     header = {
         "format": STUDY_FORMAT,
         "format_version": 1,
@@ -251,12 +271,16 @@ def create_study(
 def open_study(study_dir: Path) -> dict[str, Any]:
     """The header of an existing study directory."""
     path = Path(study_dir) / STUDY_FILE
+    index = integrity.Index(Path(study_dir))
+    if not path.exists() and not (index.exists and index.record(STUDY_FILE)):
+        raise StudyError(f"{study_dir} is not a study: no {STUDY_FILE}")
+    data = integrity.read_checked(Path(study_dir), STUDY_FILE, index)
     try:
-        header = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise StudyError(f"{study_dir} is not a study: no {STUDY_FILE}") from None
-    except (OSError, ValueError) as error:
-        raise StudyError(f"{path}: unreadable study header ({error})") from None
+        header = json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as error:
+        raise RunFileDamaged(path, f"unreadable study header ({error})", study_dir) from None
+    if not isinstance(header, dict):
+        raise RunFileDamaged(path, "wrong types: a study header is a JSON object", study_dir)
     if header.get("format") != STUDY_FORMAT:
         raise StudyError(f"{path}: not a study header (format {header.get('format')!r})")
     return header

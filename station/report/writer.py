@@ -16,6 +16,7 @@ from station.report.html import Image, Note, Page, Section, Table, render_page
 from station.report.rundata import ReportedProcedure, RunData, inside, load_runs
 from station.report.sections import finite_or_none, key_figures, run_content, safe_stem
 from station.report.signoff import acceptance_limits, evaluate, overall_verdict, sign_off
+from station.runfile import HEADER_FILE
 
 HTML_FILE = "index.html"
 SUMMARY_FILE = "summary.json"
@@ -39,6 +40,18 @@ def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, path)
+
+
+def _refuse_invalid_headers(runs: list[RunData]) -> None:
+    """A run whose run.json cannot be read gets no report (a certificate of unknown origin)."""
+    for run in runs:
+        bad = [p for p in run.problems if p.startswith(f"{HEADER_FILE}:")]
+        if bad or ((run.run_dir / HEADER_FILE).exists() and not run.meta):
+            reason = bad[0] if bad else f"{HEADER_FILE}: empty"
+            raise RunFileError(
+                f"{run.run_dir}: {reason}; no report written: run `station verify "
+                f"{run.run_dir}` and restore run.json from the run's export or a backup"
+            )
 
 
 def _out_file(out_dir: Path, name: str) -> Path:
@@ -110,6 +123,7 @@ def write_report(
     """
     root = Path(run_dir)
     runs = load_runs(root, procedures)
+    _refuse_invalid_headers(runs)
     out = Path(out_dir) if out_dir is not None else root / DEFAULT_OUT
     out.mkdir(parents=True, exist_ok=True)
 
