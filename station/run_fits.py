@@ -228,9 +228,6 @@ def restore_fits_run(path: str | Path, out: str | Path) -> Run:
     holds no results: recompute them with `station analyze` (`station import --fits-run` does).
     `out` as in `restore_hdf5`; a damaged file leaves nothing behind."""
     path = Path(path)
-    problem = sidecar_problem(path) if path.is_file() else None
-    if problem:
-        raise RunFileDamaged(path, problem, path)
     primary = _primary_of(path)
     if int(primary.get("RUNFMTV", 1)) < 2:
         raise RunFileError(
@@ -238,6 +235,9 @@ def restore_fits_run(path: str | Path, out: str | Path) -> Run:
             "event log, so the run cannot be restored from it; export the run again with "
             "this station (`station export RUN --format fits-run`), or use --format hdf5"
         )
+    problem = sidecar_problem(path)
+    if problem:
+        raise RunFileDamaged(path, problem, path)
     n_steps = int(primary["NSTEPS"])
     header = json.loads(primary["RUNJSON"])
     imported_from = {"fits_run": str(path.resolve()), "exported_utc": primary.get("DATE")}

@@ -688,9 +688,10 @@ class Run:
         valid section: it goes to ``results/failed-<utc>.json`` instead.
         """
         # a results.json that is gone holds nothing to keep; a damaged one raises
-        results = self.read_results() if self.results_path.exists() or self._staging() else {}
-        clean = json_normalise(dict(section))
         staging = self._staging()
+        staged = staging is not None and (staging.folder / RESULTS_FILE).is_file()
+        results = self.read_results() if self.results_path.exists() or staged else {}
+        clean = json_normalise(dict(section))
         is_error = set(clean) == {"error"}
         if staging is not None and is_error:
             staging.error = clean["error"]

@@ -61,14 +61,16 @@ def _log_traceback(error: StationError, command: str) -> None:
     """
     import traceback
 
+    from station.files import INDEX_FILE
     from station.runfile import EVENTS_FILE, HEADER_FILE, EventLog
 
     run_dir = getattr(error, "run", None)
-    if run_dir is None:
+    if run_dir is None or getattr(error, "logged", False):  # logged: the engine wrote it
         return
     run_dir = Path(run_dir)
     events = run_dir / EVENTS_FILE
-    if not run_dir.is_dir() or not events.is_file() or not (run_dir / HEADER_FILE).exists():
+    is_run = (run_dir / HEADER_FILE).exists() or (run_dir / INDEX_FILE).is_file()
+    if not run_dir.is_dir() or not events.is_file() or not is_run:
         return
     try:
         with EventLog(events) as events_log:

@@ -22,7 +22,7 @@ from station import integrity
 from station.analysis.centroiders import ALGORITHMS
 from station.app.bench import open_bench
 from station.config import BenchConfig, load_config
-from station.errors import ConfigError, RunFileError
+from station.errors import ConfigError, RunFileError, StationError
 from station.files import atomic_write_text, dumps
 from station.runfile import Run, create_index, new_run_id, run_path
 
@@ -310,11 +310,28 @@ def reanalyze(
         values["model"] = model
     procedure = cls(**values)
     check_params(procedure)
-    with run.results_update(cls.name):
-        section = analyze_run(run_dir, procedure)
+    run.config_text()  # fail fast on the files every analysis reads: config, log, results
+    run.events()
+    run.read_results()
+    logged = _analysis_events(run)
+    try:
+        with run.results_update(cls.name):
+            section = analyze_run(run_dir, procedure)
+    except StationError as error:
+        # the engine logged the failure (an `analysis` event with its traceback): say so
+        error.logged = _analysis_events(run) > logged
+        raise
     if report:
         write_report_safely(Path(run_dir), cls)
     return section
+
+
+def _analysis_events(run: Run) -> int:
+    """Number of ``analysis`` events in the run's log (0 if it cannot be read)."""
+    try:
+        return sum(1 for event in run.events() if event.get("event") == "analysis")
+    except RunFileError:
+        return 0
 
 
 # The demo's S-curve: the default phase scan reduced to 2 x 2 pixels a phase and 5 frames a visit

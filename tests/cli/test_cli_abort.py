@@ -59,7 +59,7 @@ def test_sigterm_aborts_the_run_and_resume_finishes_it(reference_run, out_dir):
 
     listing = station("runs", out_dir)
     assert listing.exit_code == 0
-    assert runs_row(listing.output, "sc")[1:4] == ["scurve", "aborted", str(stored)]
+    assert runs_row(listing.output, "sc")[2:5] == ["scurve", "aborted", str(stored)]
 
     # a resumed run keeps its params and its config
     result = station("run", "scurve", "--resume", run_dir, "-p", "frames_per_position=3")
@@ -74,6 +74,6 @@ def test_sigterm_aborts_the_run_and_resume_finishes_it(reference_run, out_dir):
                      "--progress", "quiet", "--no-report")  # fmt: skip
     assert result.exit_code == 0, result.output
     assert f"run directory: {run_dir}" in result.output
-    assert runs_row(station("runs", out_dir).output, "sc")[1:4] == ["scurve", "success", "68"]
+    assert runs_row(station("runs", out_dir).output, "sc")[2:5] == ["scurve", "success", "68"]
     results = json.loads((run_dir / "results.json").read_text())["scurve"]
     assert "error" not in results and "cog" in results["algorithms"]

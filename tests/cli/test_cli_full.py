@@ -42,8 +42,8 @@ def test_full_resume_starts_the_missing_sub_run_with_the_stored_params(tmp_path)
     result = station("run", "full", "--resume", parent, "--progress", "quiet", "--no-report")
     assert result.exit_code == 0, result.output
     listing = station("runs", parent).output
-    assert runs_row(listing, "01-reference-psf")[1:4] == ["reference-psf", "success", "18"]
-    assert runs_row(listing, "02-scurve")[1:4] == ["scurve", "success", "17"]
+    assert runs_row(listing, "01-reference-psf")[2:5] == ["reference-psf", "success", "18"]
+    assert runs_row(listing, "02-scurve")[2:5] == ["scurve", "success", "17"]
     params = json.loads((parent / "02-scurve" / "run.json").read_text())["params"]
     assert params["step_px"]["value"] == 0.5 and params["algorithms"]["value"] == "cog"
     assert params["scan"]["value"] == "grid"

@@ -102,7 +102,7 @@ def test_runs_lists_the_run_as_success(reference_run):
     result = station("runs", run_dir.parent)
     assert result.exit_code == 0, result.output
     cells = runs_row(result.output, run_dir.name)
-    assert cells[1:4] == ["reference-psf", "success", "18"]
+    assert cells[2:5] == ["reference-psf", "success", "18"]
 
 
 def test_analyze_logs_its_outcome_and_runs_shows_it_over_the_stop_record(reference_run, tmp_path):
@@ -120,8 +120,11 @@ def test_analyze_logs_its_outcome_and_runs_shows_it_over_the_stop_record(referen
     assert "Traceback" not in result.output
     last = _events(run_dir)[-1]
     assert last["event"] == "analysis" and last["ok"] is False
-    assert "error" in json.loads(results_file.read_text())["reference-psf"]
-    message = runs_row(station("runs", runs_dir).output, original.name)[5]
+    # the valid results stay; the failure is recorded beside them
+    assert json.loads(results_file.read_text()) == before
+    (failure,) = (run_dir / "results").glob("failed-*.json")
+    assert "000010.npz" in json.loads(failure.read_text())["error"]["message"]
+    message = runs_row(station("runs", runs_dir).output, original.name)[6]
     assert message.startswith("18 steps done; re-analysed ") and ": failed: " in message
 
     shutil.copy(original / "steps" / "000010.npz", run_dir / "steps" / "000010.npz")
@@ -131,7 +134,7 @@ def test_analyze_logs_its_outcome_and_runs_shows_it_over_the_stop_record(referen
     assert json.loads(results_file.read_text()) == before  # same raw data, same results
     last = _events(run_dir)[-1]
     assert last["event"] == "analysis" and last["ok"] is True
-    message = runs_row(station("runs", runs_dir).output, original.name)[5]
+    message = runs_row(station("runs", runs_dir).output, original.name)[6]
     assert message.startswith("18 steps done; re-analysed ") and message.endswith(": ok")
     assert "failed" not in message
 
@@ -189,7 +192,7 @@ def test_a_run_that_fails_exits_1_with_its_message(tmp_path):
     assert "ended failed" in result.stderr
     assert "RuntimeError: deliberate failure after step 1" in result.stderr
     cells = runs_row(station("runs", out).output, "b")
-    assert cells[1:4] == ["breaks", "failed", "1"]
+    assert cells[2:5] == ["breaks", "failed", "1"]
 
 
 # ------------------------------------------------------------------ procedures

@@ -1,0 +1,65 @@
+"""Finished reduced runs, one per procedure kind, built once per session, and their exports.
+
+The fault-injection tests copy them (`shutil.copytree`) and damage the copy, never the original.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from station.app.runner import run_single, write_report_recorded
+from station.config import load_config
+from station.run_fits import export_fits_run
+from station.run_hdf5 import export_hdf5
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CAO = CONFIGS / "sim-cao2019.toml"
+HE = CONFIGS / "sim-he2011.toml"
+
+# reduced parameters (as in tests/importer/conftest.py, tests/study/test_study.py and
+# tests/cli/test_cli_full.py): 18 reference steps, a 0.5 px S-curve grid, 7 x 7 field points
+REFERENCE = {"frames_per_position": 3, "dark_frames": 3, "window_px": 5}
+SCURVE = {"step_px": 0.5, "scan": "grid", "algorithms": "cog", "frames_per_position": 2}
+DISTORTION = {
+    "grid_n": "7",
+    "model": "brown",
+    "frames_per_point": "4",
+    "roll_steps": "0",
+    "reference_frames": "4",
+    "dark_frames": "4",
+}
+
+
+@pytest.fixture(scope="session")
+def runs(tmp_path_factory) -> dict[str, Path]:
+    """{"reference-psf", "scurve", "distortion"}: finished runs with results (the reference
+    run also with its report), each written by `station.app.runner` as `station run` does."""
+    out = tmp_path_factory.mktemp("integrity-runs")
+    quiet = {"progress_mode": "quiet", "report": False}
+    reference = run_single("reference-psf", load_config(CAO), out, REFERENCE, name="ref", **quiet)
+    write_report_recorded(reference)
+    scurve = run_single(
+        "scurve", load_config(CAO), out, {**SCURVE, "reference": str(reference)}, name="sc", **quiet
+    )
+    distortion = run_single("distortion", load_config(HE), out, DISTORTION, name="dist", **quiet)
+    return {"reference-psf": reference, "scurve": scurve, "distortion": distortion}
+
+
+@pytest.fixture(scope="session")
+def exports(runs, tmp_path_factory) -> dict[str, Path]:
+    """{"hdf5", "fits"}: the reference run exported (each with its FILE.sha256 sidecar)."""
+    out = tmp_path_factory.mktemp("integrity-exports")
+    return {
+        "hdf5": export_hdf5(runs["reference-psf"], out / "ref.h5"),
+        "fits": export_fits_run(runs["reference-psf"], out / "ref.fits"),
+    }
+
+
+def copy_run(source: Path, target_parent: Path) -> Path:
+    """A copy of run folder `source` under `target_parent` (same folder name)."""
+    target = target_parent / source.name
+    shutil.copytree(source, target)
+    return target
