@@ -537,7 +537,24 @@ def _check_run_files(run_dir: Path, steps: bool = False) -> None:
     if own and (run_dir / HEADER_FILE).exists() or not folders:
         folders.insert(0, run_dir)
     for folder in folders:
+        if _foreign_header(folder):
+            continue  # not written by this station (no format key): the report reads it as is
         Run.open(folder).check_readable(steps=steps)
+
+
+def _foreign_header(folder: Path) -> bool:
+    """A readable run.json of another writer, in a folder without a checksum index."""
+    import json
+
+    from station.runfile import HEADER_FILE
+
+    if (folder / "checksums.jsonl").is_file():
+        return False
+    try:
+        header = json.loads((folder / HEADER_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(header, dict) and "format" not in header and header != {}
 
 
 def _verify_export(path: Path):

@@ -310,12 +310,12 @@ def reanalyze(
         values["model"] = model
     procedure = cls(**values)
     check_params(procedure)
-    run.config_text()  # fail fast on the files every analysis reads: config, log, results
-    run.events()
-    run.read_results()
     logged = _analysis_events(run)
     try:
         with run.results_update(cls.name):
+            run.config_text()  # fail fast on what every analysis reads: config, log, results
+            run.events()
+            run.read_results()
             section = analyze_run(run_dir, procedure)
     except StationError as error:
         # the engine logged the failure (an `analysis` event with its traceback): say so

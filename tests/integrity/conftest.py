@@ -10,8 +10,10 @@ from pathlib import Path
 
 import pytest
 
+from station.app import study as studies
 from station.app.runner import run_single, write_report_recorded
 from station.config import load_config
+from station.files import atomic_write_text, dumps
 from station.run_fits import export_fits_run
 from station.run_hdf5 import export_hdf5
 
@@ -56,6 +58,18 @@ def exports(runs, tmp_path_factory) -> dict[str, Path]:
         "hdf5": export_hdf5(runs["reference-psf"], out / "ref.h5"),
         "fits": export_fits_run(runs["reference-psf"], out / "ref.fits"),
     }
+
+
+@pytest.fixture(scope="session")
+def study_dir(tmp_path_factory) -> Path:
+    """A study of two trials whose records are written (both failed: the summary needs no
+    quantities), as `station study` leaves it; `station study --resume` reads it."""
+    folder = tmp_path_factory.mktemp("integrity-study") / "st"
+    header = studies.create_study(folder, "distortion", load_config(HE), 2, {}, None)
+    for k in range(header["trials"]):
+        record = {"trial": k, "status": "failed", "seconds": 0.1, "error": {"type": "X"}}
+        atomic_write_text(studies.trial_path(folder, k), dumps(record, indent=1))
+    return folder
 
 
 def copy_run(source: Path, target_parent: Path) -> Path:

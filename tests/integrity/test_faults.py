@@ -51,6 +51,8 @@ TARGETS: list[tuple[str, str, tuple[str, ...]]] = [
     ("distortion", "calibration.json", ("compare", "export-hdf5")),
     ("export", "hdf5", ("import-hdf5",)),
     ("export", "fits", ("import-fits",)),
+    ("study", "study.json", ("study-resume",)),
+    ("study", "trials/000001.json", ("study-resume",)),
 ]
 
 
@@ -73,7 +75,7 @@ CASES = [
 
 def test_the_case_count_is_what_the_report_states():
     """The number of fault-injection cases (docs/run-format.md and the report quote it)."""
-    assert len(CASES) == 181
+    assert len(CASES) == 195
 
 
 # --------------------------------------------------------------------------- faults
@@ -106,9 +108,11 @@ def inject(path: Path, rel: str, fault: str) -> None:
         "truncate-tail": lambda: data[:-7],
         "truncate-to-1": lambda: data[:1],
         "zero-length": lambda: b"",
-        "flip-byte": lambda: data[: len(data) // 2]
-        + bytes([data[len(data) // 2] ^ 0x01])
-        + data[len(data) // 2 + 1 :],
+        "flip-byte": lambda: (
+            data[: len(data) // 2]
+            + bytes([data[len(data) // 2] ^ 0x01])
+            + data[len(data) // 2 + 1 :]
+        ),
         "wrong-types": lambda: _wrong_types(rel, data),
     }[fault]()
     assert damaged != data
@@ -149,19 +153,30 @@ def _reader_args(reader: str, target: Path, tmp_path: Path, good: Path | None) -
         "report": ["report", str(target)],
         "export-hdf5": ["export", str(target), "--format", "hdf5", "--out", str(tmp_path / "x.h5")],
         "export-fits": [
-            "export", str(target), "--format", "fits-run", "--out", str(tmp_path / "x.fits"),
+            "export",
+            str(target),
+            "--format",
+            "fits-run",
+            "--out",
+            str(tmp_path / "x.fits"),
         ],  # fmt: skip
         "compare": ["compare", str(target), str(good)],
+        "study-resume": ["study", "--resume", str(target)],
         "import-hdf5": ["import", "--hdf5", str(target), "--out", str(tmp_path / "restored")],
         "import-fits": [
-            "import", "--fits-run", str(target), "--out", str(tmp_path / "restored"), "--no-report",
+            "import",
+            "--fits-run",
+            str(target),
+            "--out",
+            str(tmp_path / "restored"),
+            "--no-report",
         ],  # fmt: skip
     }[reader]
 
 
 @pytest.mark.parametrize("kind, rel, fault, reader", CASES)
 def test_damaged_file_is_named_flagged_and_destroys_nothing(
-    runs, exports, tmp_path, kind, rel, fault, reader
+    runs, exports, study_dir, tmp_path, kind, rel, fault, reader
 ):
     work = tmp_path / "work"
     work.mkdir()
@@ -173,7 +188,7 @@ def test_damaged_file_is_named_flagged_and_destroys_nothing(
             (work / path.name).write_bytes(path.read_bytes())
         damaged, watched, name = target, work, source.name
     else:
-        target = copy_run(runs[kind], work)
+        target = copy_run(study_dir if kind == "study" else runs[kind], work)
         damaged, watched, name = target / rel, target, rel
         if reader == "compare":
             good = runs[kind]
@@ -195,6 +210,6 @@ def test_damaged_file_is_named_flagged_and_destroys_nothing(
     assert_nothing_valid_changed(before, after)
     assert not (tmp_path / "x.h5").exists() and not (tmp_path / "x.fits").exists()
     assert not (tmp_path / "restored").exists()
-    if kind != "export" and rel != "events.jsonl":
+    if kind not in ("export", "study") and rel != "events.jsonl":
         new_lines = after["events.jsonl"][len(before["events.jsonl"]) :].decode()
         assert "traceback" in new_lines, "the traceback did not go to events.jsonl"
