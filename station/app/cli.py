@@ -722,6 +722,7 @@ def study(
     """Monte-Carlo study of PROCEDURE: N simulated replicas and the coverage of the stated
     uncertainties (docs/study.md)."""
     from station.app import study as studies
+    from station.integrity import sync_written
     from station.report.study import write_study_report
     from station.runfile import new_run_id, run_path
 
@@ -768,7 +769,9 @@ def study(
         on_trial=_progress,
     )
     summary, z_values = studies.summarize(study_dir, header, results)
+    started = time.time()
     page = write_study_report(study_dir, summary, z_values)
+    sync_written(study_dir, "report", started)  # its files, in the study's checksum index
     for verdict in summary["verdicts"]:
         click.echo(("  " if verdict["ok"] else "! ") + verdict["text"])
     click.echo(f"report: {page}")

@@ -262,13 +262,16 @@ def write_report_safely(run_dir: Path, procedure: type[Procedure] | None = None)
         return None
 
 
-def write_report_recorded(run_dir: Path, procedure: type[Procedure] | None = None):
+def write_report_recorded(
+    run_dir: Path, procedure: type[Procedure] | None = None, *, renders: bool = True
+):
     """Write the report of `run_dir` and record its files in the run's checksum index (the
     report writer does not go through `station.files`)."""
     from station.report import write_report
 
     started = time.time()
-    paths = write_report(run_dir, procedures=with_built_in(*[procedure] if procedure else []))
+    extra = [procedure] if procedure else []
+    paths = write_report(run_dir, procedures=with_built_in(*extra), renders=renders)
     integrity.sync_written(Path(run_dir), "report", started)
     return paths
 

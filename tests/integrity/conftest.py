@@ -22,27 +22,29 @@ CAO = CONFIGS / "sim-cao2019.toml"
 HE = CONFIGS / "sim-he2011.toml"
 
 # reduced parameters (as in tests/importer/conftest.py, tests/study/test_study.py and
-# tests/cli/test_cli_full.py): 18 reference steps, a 0.5 px S-curve grid, 7 x 7 field points
+# tests/cli/test_cli_full.py, smaller): 18 reference steps, a 0.5 px S-curve grid, 5 x 5 field
+# points
 REFERENCE = {"frames_per_position": 3, "dark_frames": 3, "window_px": 5}
 SCURVE = {"step_px": 0.5, "scan": "grid", "algorithms": "cog", "frames_per_position": 2}
 DISTORTION = {
-    "grid_n": "7",
+    "grid_n": "5",
     "model": "brown",
-    "frames_per_point": "4",
+    "frames_per_point": "2",
     "roll_steps": "0",
-    "reference_frames": "4",
-    "dark_frames": "4",
+    "reference_frames": "2",
+    "dark_frames": "2",
 }
 
 
 @pytest.fixture(scope="session")
 def runs(tmp_path_factory) -> dict[str, Path]:
     """{"reference-psf", "scurve", "distortion"}: finished runs with results (the reference
-    run also with its report), each written by `station.app.runner` as `station run` does."""
+    run also with its report), each written by `station.app.runner` as `station run` does
+    (about 30 s together)."""
     out = tmp_path_factory.mktemp("integrity-runs")
     quiet = {"progress_mode": "quiet", "report": False}
     reference = run_single("reference-psf", load_config(CAO), out, REFERENCE, name="ref", **quiet)
-    write_report_recorded(reference)
+    write_report_recorded(reference, renders=False)  # the 3-D render probe alone takes ~15 s
     scurve = run_single(
         "scurve", load_config(CAO), out, {**SCURVE, "reference": str(reference)}, name="sc", **quiet
     )
