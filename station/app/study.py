@@ -203,9 +203,10 @@ def read_trials(study_dir: Path) -> dict[int, dict[str, Any]]:
     """Every finished trial record, by trial number.
 
     In a study with a checksum index (``checksums.jsonl``, every study since it exists) a
-    trial file is written atomically and recorded, so a missing, altered or unreadable one is
-    damage: `RunFileDamaged` names it. In an older study an unreadable file is skipped (and a
-    resume runs that trial again).
+    trial file is written atomically and recorded, so a recorded one that is missing, altered
+    or unreadable is damage: `RunFileDamaged` names it. An unreadable file without a record
+    (an older study, or one not written by the station) is skipped, and a resume runs that
+    trial again.
     """
     study_dir = Path(study_dir)
     index = integrity.Index(study_dir)
@@ -220,7 +221,7 @@ def read_trials(study_dir: Path) -> dict[int, dict[str, Any]]:
             record = json.loads(integrity.read_checked(study_dir, rel, index).decode("utf-8"))
             trials[int(record["trial"])] = record
         except (RunFileDamaged, UnicodeDecodeError, ValueError, KeyError, TypeError) as exc:
-            if index.exists:
+            if index.exists and index.record(rel) is not None:
                 if isinstance(exc, RunFileDamaged):
                     raise
                 problem = f"not a trial record ({type(exc).__name__}: {exc})"
