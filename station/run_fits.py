@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 from astropy.io import fits
+from astropy.io.fits.verify import VerifyError
 
 from station.devices import STAGE_AXES
 from station.errors import RunFileDamaged, RunFileError
@@ -205,7 +206,7 @@ def _primary_of(path: Path) -> fits.Header:
     try:
         with open(path, "rb") as stream:
             primary = fits.Header.fromfile(stream)
-    except (OSError, ValueError, EOFError) as exc:
+    except (OSError, ValueError, EOFError, VerifyError) as exc:
         raise RunFileError(f"{path} is not a readable FITS file ({exc})") from None
     if primary.get("RUNFMT") != FITS_RUN_FORMAT:
         raise RunFileError(
@@ -286,7 +287,7 @@ def _next_header(stream, path: Path, n_steps: int, index: int) -> fits.Header:
     """The header of HDU `index` (0 = primary) at the stream's position."""
     try:
         return fits.Header.fromfile(stream)
-    except (OSError, ValueError, EOFError):
+    except (OSError, ValueError, EOFError, VerifyError):
         raise RunFileError(
             f"{path}: NSTEPS says {n_steps} steps, the file ends (or is damaged) after HDU "
             f"{index - 1}: export the run again"
@@ -378,7 +379,7 @@ def verify_fits_run(path: str | Path) -> VerifyReport:
     except RunFileError as error:
         text = str(error).removeprefix(f"{path}: ").removeprefix(str(path)).strip()
         report.problems.append((path.name, getattr(error, "problem", text)))
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+    except (OSError, ValueError, KeyError, TypeError, VerifyError) as exc:
         report.problems.append((path.name, f"damaged FITS ({type(exc).__name__}: {exc})"))
     if sidecar_path(path).is_file():
         report.n_files += 1

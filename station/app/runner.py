@@ -318,7 +318,8 @@ def reanalyze(
         with run.results_update(cls.name):
             run.config_text()  # fail fast on what every analysis reads: config, log, results
             run.events()
-            run.read_results()
+            if run.results_path.exists():  # one that is gone is recomputed
+                run.read_results()
             section = analyze_run(run_dir, procedure)
     except StationError as error:
         # the engine logged the failure (an `analysis` event with its traceback): say so
