@@ -972,8 +972,9 @@ class RunInfo:
         return self.status == "crashed"
 
 
-# Any of these marks a folder as a run (one whose run.json is gone is listed as such).
-_RUN_MARKS = (HEADER_FILE, CONFIG_FILE, EVENTS_FILE, INDEX_FILE, STEPS_DIR)
+# Any of these marks a folder as a run (one whose run.json is gone is listed as such); a
+# `full` run's parent (full.json, sub-runs) and a study folder have none of them.
+_RUN_MARKS = (HEADER_FILE, CONFIG_FILE, EVENTS_FILE, STEPS_DIR)
 
 
 def list_runs(directory: str | Path) -> list[RunInfo]:

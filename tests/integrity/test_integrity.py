@@ -15,9 +15,10 @@ from click.testing import CliRunner
 from procedures.registry import BUILT_IN
 from station.app.cli import main
 from station.errors import RunFileError
-from station.files import INDEX_FILE
+from station.files import INDEX_FILE, atomic_write_text
 from station.integrity import Index, verify_run
 from station.report import write_report
+from station.runfile import create_index, list_runs
 
 from .conftest import copy_run
 
@@ -224,3 +225,22 @@ def test_exports_carry_the_hashes_and_verify(exports, tmp_path):
         f["/steps/000002/frames"][0, 0, 0] += 1
     result = station("verify", copy)
     assert result.exit_code == 1 and "/steps/000002/frames: SHA-256 mismatch" in result.output
+
+
+def test_a_full_run_parent_is_verified_with_its_sub_runs(runs, tmp_path):
+    parent = tmp_path / "full"
+    parent.mkdir()
+    create_index(parent)  # as `run_full` does: full.json and the parent's report are recorded
+    atomic_write_text(parent / "full.json", '{"procedures": ["reference-psf"]}\n')
+    copy_run(runs["reference-psf"], parent)
+    result = station("verify", parent)
+    assert result.exit_code == 0, result.output
+    n_sub = len(_recorded(runs["reference-psf"])) + 1
+    assert result.output.splitlines() == [
+        f"{parent}: OK (2 files)",
+        f"{parent / runs['reference-psf'].name}: OK ({n_sub} files)",
+    ]
+    assert [info.folder for info in list_runs(tmp_path)] == []  # the parent is not a run
+    (parent / "full.json").write_text("{}")
+    result = station("verify", parent)
+    assert result.exit_code == 1 and "  full.json: truncated: 2 of " in result.output
