@@ -432,7 +432,11 @@ def verify_folder(root: Path) -> VerifyReport:
         if rel is None or rel.split("/")[0] in nested:
             continue
         found = index.latest.get(rel)
-        if found is None or found.removed:
+        if found is None and is_growing(rel):  # recorded when its writer closes it
+            report.notes.append(
+                f"  {rel}: not recorded yet (its writer never closed it: running or crashed)"
+            )
+        elif found is None or found.removed:
             report.problems.append(
                 (rel, f"not in {INDEX_FILE} (written outside the station, or its record lost)")
             )

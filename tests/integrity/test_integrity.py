@@ -18,7 +18,7 @@ from station.errors import RunFileError
 from station.files import INDEX_FILE, atomic_write_text
 from station.integrity import Index, verify_run
 from station.report import write_report
-from station.runfile import create_index, list_runs
+from station.runfile import Run, create_index, list_runs
 
 from .conftest import copy_run
 
@@ -244,3 +244,17 @@ def test_a_full_run_parent_is_verified_with_its_sub_runs(runs, tmp_path):
     (parent / "full.json").write_text("{}")
     result = station("verify", parent)
     assert result.exit_code == 1 and "  full.json: truncated: 2 of " in result.output
+
+
+def test_logs_of_a_run_that_crashed_before_closing_them_are_not_broken(tmp_path):
+    run = Run.create(tmp_path / "crashed", {"run_id": "c", "procedure": {"name": "x"}}, "a = 1\n")
+    log = run.open_event_log()
+    log.append("start", pid=1)  # the writer is killed: the log is never closed
+    (run.devices_dir / "stage.log").write_text("> MOV X 1\n")
+    (report,) = verify_run(run.path)
+    assert report.ok and report.n_files == 3  # config.toml, run.json, the index
+    assert any("events.jsonl: not recorded yet" in note for note in report.notes)
+    log.close()  # closing records it: from now on it is checked
+    (run.path / "events.jsonl").write_text("")
+    (report,) = verify_run(run.path)
+    assert [rel for rel, _ in report.problems] == ["events.jsonl"]
