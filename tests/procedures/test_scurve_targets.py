@@ -32,6 +32,7 @@ from procedures.engine import analyze_run
 from procedures.scurve import Scurve
 from station.app.runner import run_single
 from station.config import load_config_dict
+from station.files import record_written
 from station.runfile import Run
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
@@ -65,6 +66,7 @@ def _noisy_reference_clean_scan(noisy: Path, clean: Path, out: Path) -> Path:
         if step.meta.get("role") != "scan":
             name = f"{step.index:06d}.npz"
             shutil.copyfile(noisy / "steps" / name, out / "steps" / name)
+            record_written(out / "steps" / name)  # replaced on purpose: in the run's index
     return out
 
 
