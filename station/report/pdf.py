@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from station.errors import BrowserMissing, RunFileError
+from station.files import atomic_write_bytes
 from station.report.writer import DEFAULT_OUT, HTML_FILE
 
 PDF_FILE = "report.pdf"
@@ -215,9 +216,8 @@ def print_pdf(driver: Any, html_path: Path, pdf_path: Path, footer: Footer) -> P
         },
     )
     pdf_path = Path(pdf_path)
-    tmp = pdf_path.with_name(pdf_path.name + ".tmp")
-    tmp.write_bytes(base64.b64decode(printed["data"]))
-    os.replace(tmp, pdf_path)
+    # atomic, and recorded in the run's checksum index like every file the station writes
+    atomic_write_bytes(pdf_path, base64.b64decode(printed["data"]))
     return pdf_path
 
 

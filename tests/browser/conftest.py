@@ -152,6 +152,9 @@ def reports(tmp_path_factory) -> dict[str, Report]:
     result = station("report", failed, "--pdf")
     assert result.exit_code == 0, result.output
     assert f"pdf: {failed / 'report' / 'report.pdf'}" in result.output
+    # the report and its PDF are recorded in the run's checksum index like every station file
+    verified = station("verify", failed)
+    assert verified.exit_code == 0, verified.output
     return {
         "scurve": Report("scurve", out / "scurve"),
         "distortion": Report("distortion", out / "distortion"),
