@@ -38,9 +38,9 @@ from station.analysis.uncertainty import (
     Contribution,
     budgets_dict,
     propagated,
-    rms_uncertainty_from_noise,
     std_uncertainty,
 )
+from station.errors import AnalysisError
 
 ARCSEC_RAD = math.pi / (180.0 * 3600.0)
 DEVICES = ("stage", "collimator", "camera")
@@ -356,30 +356,65 @@ def camera_model_uncertainty(
 # ---------------------------------------------------------------- S-curve
 
 
+def _scan_nodes(stats: dict[str, Any], n_positions: int) -> tuple[int, float]:
+    """(nodes, visits per node) of the S-curve's RMS: a phase scan's RMS is over its nodes,
+    each the mean of its visits (nodes = visits - the visit scatter's degrees of freedom); a
+    grid scan's over its positions, visited once each."""
+    dof = (stats.get("scatter") or {}).get("visit_scatter_dof")
+    if not dof:
+        return n_positions, 1.0
+    nodes = n_positions - int(dof)
+    return nodes, n_positions / nodes
+
+
+def _noisy_rms_uncertainty(rms: float, sigma: float, n: int) -> float:
+    """Standard uncertainty of an RMS about the mean over `n` values, each carrying an
+    independent error of standard deviation `sigma`, as an estimate of the error-free RMS: the
+    upward bias ``rms - sqrt(rms^2 - (1 - 1/n) sigma^2)`` (exact in the squares: E[rms^2] =
+    true^2 + (1 - 1/n) sigma^2; the whole rms where the errors explain all of it) and the scatter
+    ``sigma / sqrt(n)`` in quadrature."""
+    if n < 1:
+        raise AnalysisError(f"need at least one value for an RMS, got {n}")
+    bias = rms - math.sqrt(max(rms**2 - (1.0 - 1.0 / n) * sigma**2, 0.0))
+    return float(math.hypot(bias, sigma / math.sqrt(n)))
+
+
 def _scurve_budgets(
     stats: dict[str, Any], n_positions: int, n_frames: int, config, temps: np.ndarray | None
 ) -> list[Budget]:
     """Budgets of one algorithm's S-curve systematic RMS and single-frame random error per axis
-    (detector mount: stage translations move the spot by ``accuracy_um / pitch_um`` px)."""
+    (detector mount: stage translations move the spot by ``accuracy_um * scale / pitch_um`` px).
+
+    The RMS is over the scan's nodes (`_scan_nodes`: m nodes of V visits; a grid scan: V = 1),
+    and each node's mean carries the noise of V x frames frames and the mean of V independent
+    stage errors: ``sigma^2 = (random^2 / frames + stage^2) / V``. That biases the RMS up and
+    scatters it (`_noisy_rms_uncertainty`); the two inputs share the result in proportion to
+    their variance, so their lines add up in quadrature to it."""
     pitch_um = config.sensor.pixel_pitch_um
     stage, collimator = config.stage, config.collimator
     dof = n_positions * (n_frames - 1)
+    nodes, visits = _scan_nodes(stats, n_positions)
     budgets = []
     for axis in ("x", "y"):
         rms, random = stats[f"rms_{axis}_px"], stats[f"random_{axis}_px"]
-        noise_mean = random / math.sqrt(n_frames) if math.isfinite(random) else 0.0
-        stage_c = 0.0  # d u(RMS) / d accuracy_um, from rms_uncertainty_from_noise
+        noise_node = random / math.sqrt(n_frames * visits) if math.isfinite(random) else 0.0
+        stage_node = 0.0
         if stage.accuracy_um:
-            stage_px = stage.accuracy_um / pitch_um
-            stage_c = rms_uncertainty_from_noise(rms, stage_px, n_positions) / stage.accuracy_um
+            stage_node = stage.accuracy_um * (stage.axes.scale or 1.0) / pitch_um
+            stage_node /= math.sqrt(visits)
+        sigma = math.hypot(noise_node, stage_node)
+        total = _noisy_rms_uncertainty(rms, sigma, nodes) if sigma > 0 else 0.0
+        share = total / sigma if sigma > 0 else 0.0  # u of each input: share * its sigma
+        per_node = f"over {nodes} nodes" + (f" of {visits:g} visits" if visits > 1 else "")
         lines = (
             Contribution(
                 "centroid noise",
                 "A",
-                rms_uncertainty_from_noise(rms, noise_mean, n_positions),
-                f"single-frame scatter / sqrt({n_frames}) in each position's mean",
+                share * noise_node,
+                f"single-frame scatter / sqrt({n_frames} frames x {visits:g} visits) in each "
+                f"node's mean, {per_node}: its share of the RMS's bias and scatter",
                 None,
-                noise_mean,
+                noise_node,
                 "px",
                 float(dof),
             ),
@@ -387,9 +422,11 @@ def _scurve_budgets(
                 "stage accuracy",
                 "B",
                 stage.accuracy_um,
-                stage_c,
+                share * stage_node / stage.accuracy_um if stage.accuracy_um else 0.0,
                 "um",
-                "[stage] accuracy_um: an independent error of each commanded displacement",
+                "[stage] accuracy_um: an independent error of each commanded displacement, "
+                f"averaged over the {visits:g} visit(s) of a node, {per_node}: its share of the "
+                "RMS's bias and scatter",
             ),
             propagated(
                 "stage repeatability (angular)",

@@ -562,6 +562,12 @@ def import_frames(
 @click.option("--workers", type=click.IntRange(1, 256), default=2, show_default=True)
 @click.option("--seed", "base_seed", type=int, default=None, help="base seed (default: [sim] seed)")
 @click.option("--keep-runs", type=click.Path(path_type=Path), default=None, help="keep trial runs")
+@click.option(
+    "--stage-error-factor",
+    type=click.FloatRange(0.0, 1000.0),
+    default=None,
+    help="the simulated stage's errors are F times what [stage] states (default 1)",
+)
 @click.option("-p", "--param", "params", multiple=True, help="procedure parameter KEY=VALUE")
 def study(
     procedure: str | None,
@@ -574,6 +580,7 @@ def study(
     workers: int,
     base_seed: int | None,
     keep_runs: Path | None,
+    stage_error_factor: float | None,
     params: tuple[str, ...],
 ) -> None:
     """Monte-Carlo study of PROCEDURE: N simulated replicas and the coverage of the stated
@@ -583,9 +590,12 @@ def study(
     from station.runfile import new_run_id, run_path
 
     if resume_dir is not None:
-        if procedure or config_file or trials or params:
+        if procedure or config_file or trials or params or stage_error_factor is not None:
             raise ConfigError(
-                ["--resume: a resumed study keeps its procedure, config, trials and parameters"],
+                [
+                    "--resume: a resumed study keeps its procedure, config, trials, parameters "
+                    "and stage error factor"
+                ],
                 "command line",
             )
         study_dir = Path(resume_dir)
@@ -605,7 +615,13 @@ def study(
         config = load_config(config_file)
         study_dir = run_path(out_dir, name or new_run_id(f"study-{procedure}"))
         header = studies.create_study(
-            study_dir, procedure, config, trials, _parse_params(params), base_seed
+            study_dir,
+            procedure,
+            config,
+            trials,
+            _parse_params(params),
+            base_seed,
+            1.0 if stage_error_factor is None else stage_error_factor,
         )
     click.echo(f"study {study_dir}: {header['trials']} trials of {header['procedure']}")
 

@@ -53,12 +53,19 @@ class StudyError(StationError):
 
 @dataclass(frozen=True)
 class Quantity:
-    """One scored scalar of a trial: estimate - truth and its stated standard uncertainty."""
+    """One scored scalar of a trial: estimate - truth and its stated standard uncertainty.
+
+    ``truth = "run"``: `error` is the estimate minus the truth the run itself records. ``truth =
+    "study mean"``: the run records no truth for it (its truth-scored figure is the estimate
+    itself); `value` is the estimate and `summarize` scores it against the mean of the values
+    over the study's trials (the population value; `error` is then None in the trial file)."""
 
     name: str
     unit: str
-    error: float
+    error: float | None
     sigma: float
+    value: float | None = None
+    truth: str = "run"
 
 
 def _distortion_quantities(section: dict[str, Any]) -> list[Quantity]:
@@ -76,9 +83,77 @@ def _distortion_quantities(section: dict[str, Any]) -> list[Quantity]:
     ]
 
 
+def _scurve_quantities(section: dict[str, Any]) -> list[Quantity]:
+    """Every algorithm's systematic RMS x / y and single-frame random error x / y (px), each with
+    its budget's combined standard uncertainty u_c (``uncertainty.algorithms``).
+
+    The systematic RMS is the commanded-scored figure the run reports, scored against the same
+    run's truth-scored figure (``truth.<name>``: the same frames against the simulator's true
+    spot positions, so the stage's positioning errors are out of it). The random error reads
+    the same frames' scatter either way, so the run holds no independent truth of it: it is
+    scored against its mean over the study's trials (``truth = "study mean"``)."""
+    budgets = section["uncertainty"]["algorithms"]
+    out: list[Quantity] = []
+    for name, stats in section["algorithms"].items():
+        truth = section["truth"][name]
+        for axis in "xy":
+            budget = budgets[name][f"systematic_rms_{axis}_px"]
+            out.append(
+                Quantity(
+                    f"{name}_systematic_rms_{axis}",
+                    "px",
+                    stats[f"rms_{axis}_px"] - truth[f"rms_{axis}_px"],
+                    budget["combined_standard_uncertainty"],
+                    stats[f"rms_{axis}_px"],
+                )
+            )
+        for axis in "xy":
+            budget = budgets[name].get(f"random_{axis}_px")
+            if budget is None:  # no random error (a single frame per position)
+                continue
+            out.append(
+                Quantity(
+                    f"{name}_random_{axis}",
+                    "px",
+                    None,
+                    budget["combined_standard_uncertainty"],
+                    stats[f"random_{axis}_px"],
+                    "study mean",
+                )
+            )
+    return out
+
+
+def _scurve_checks(section: dict[str, Any]) -> dict[str, Any]:
+    """The run's own consistency checks, per algorithm: ``<name>.stage_consistent`` of the phase
+    scan's scatter check (does the visits' scatter agree with the stated stage + noise; None on
+    a grid scan or without a stated stage accuracy), which algorithm was the default, and the
+    inputs of the S-curve budgets (``budget_inputs``: each algorithm's figures and the scan
+    size), so a budget can be evaluated again on the same trials."""
+    checks: dict[str, Any] = {"default_algorithm": section.get("default_algorithm")}
+    for name, stats in section["algorithms"].items():
+        checks[f"{name}.stage_consistent"] = (stats.get("scatter") or {}).get("stage_consistent")
+
+    def numbers(stats: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in stats.items() if isinstance(v, (int, float, dict))}
+
+    checks["budget_inputs"] = {
+        "positions": section.get("positions"),
+        "frames_per_position": section.get("frames_per_position"),
+        "algorithms": {name: numbers(stats) for name, stats in section["algorithms"].items()},
+        "truth": {name: numbers(stats) for name, stats in (section.get("truth") or {}).items()},
+    }
+    return checks
+
+
 # procedure name -> the scored quantities of its results section (truth-scored, simulated only)
 SCORED: dict[str, Callable[[dict[str, Any]], list[Quantity]]] = {
     "distortion": _distortion_quantities,
+    "scurve": _scurve_quantities,
+}
+# procedure name -> the run's own checks recorded with each trial (flag rates in the summary)
+CHECKS: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
+    "scurve": _scurve_checks,
 }
 # pairs of quantities whose joint 2-D region coverage the study reports
 REGIONS: dict[str, tuple[str, str]] = {
@@ -89,13 +164,16 @@ REGIONS: dict[str, tuple[str, str]] = {
 # ---------------------------------------------------------------- the replicas
 
 
-def perturbed_config(config_data: dict[str, Any], base_seed: int, k: int) -> tuple[dict, dict]:
+def perturbed_config(
+    config_data: dict[str, Any], base_seed: int, k: int, stage_error_factor: float = 1.0
+) -> tuple[dict, dict]:
     """Trial ``k``'s config (a new dict) and the record of what was perturbed.
 
     - noise: ``[sim] seed = base_seed + k``;
-    - stage: the simulated stage's errors are the stated ``[stage] accuracy_um`` and
-      ``accuracy_urad`` (else ``repeatability_urad``) where given (each trial draws its own
-      errors from its seed);
+    - stage: the simulated stage's errors are `stage_error_factor` times the stated ``[stage]
+      accuracy_um`` and ``accuracy_urad`` (else ``repeatability_urad``) where given (each trial
+      draws its own errors from its seed); a factor other than 1 builds a stage worse (or
+      better) than its data sheet, which the procedures, reading only ``[stage]``, do not know;
     - mounting: the true misalignment is drawn about the configured one with the stated
       ``[bench] mounting_tolerance_deg`` (1 sigma per axis);
     - lamp drift: the simulated collimator drifts with the stated
@@ -109,14 +187,19 @@ def perturbed_config(config_data: dict[str, Any], base_seed: int, k: int) -> tup
     sim["seed"] = seed
     rng = np.random.default_rng([int(base_seed), int(k), 7919])
     record: dict[str, Any] = {"seed": seed}
+    factor = float(stage_error_factor)
+    if not (np.isfinite(factor) and factor >= 0):
+        raise StudyError(f"stage error factor must be finite and >= 0, got {stage_error_factor}")
+    if factor != 1.0:
+        record["stage_error_factor"] = factor
     stage = data.get("stage", {})
     if stage.get("accuracy_um") is not None:
-        sim.setdefault("stage", {})["accuracy_um"] = float(stage["accuracy_um"])
-        record["stage_accuracy_um"] = float(stage["accuracy_um"])
+        sim.setdefault("stage", {})["accuracy_um"] = factor * float(stage["accuracy_um"])
+        record["stage_accuracy_um"] = factor * float(stage["accuracy_um"])
     angular = stage.get("accuracy_urad", stage.get("repeatability_urad"))
     if angular is not None:
-        sim.setdefault("stage", {})["accuracy_urad"] = float(angular)
-        record["stage_angular_error_urad"] = float(angular)
+        sim.setdefault("stage", {})["accuracy_urad"] = factor * float(angular)
+        record["stage_angular_error_urad"] = factor * float(angular)
     tolerance = data.get("bench", {}).get("mounting_tolerance_deg")
     if tolerance:
         geometry = sim.setdefault("geometry", {})
@@ -150,7 +233,9 @@ def run_trial(spec: dict[str, Any], k: int) -> dict[str, Any]:
 
     started = time.monotonic()
     record: dict[str, Any] = {"trial": int(k), "worker_pid": os.getpid()}
-    data, record["perturbation"] = perturbed_config(spec["config"], spec["base_seed"], k)
+    data, record["perturbation"] = perturbed_config(
+        spec["config"], spec["base_seed"], k, spec.get("stage_error_factor", 1.0)
+    )
     tmp = Path(tempfile.mkdtemp(prefix=f"study-trial-{k:06d}-", dir=_scratch_folder()))
     try:
         config = load_config_dict(data, f"study trial {k}")
@@ -171,6 +256,8 @@ def run_trial(spec: dict[str, Any], k: int) -> dict[str, Any]:
             status="done",
             quantities=[q.__dict__ for q in quantities],
         )
+        if spec["procedure"] in CHECKS:
+            record["checks"] = CHECKS[spec["procedure"]](section)
         if spec.get("keep_runs"):
             keep = Path(spec["keep_runs"])
             keep.mkdir(parents=True, exist_ok=True)
@@ -217,8 +304,11 @@ def create_study(
     trials: int,
     params: dict[str, Any],
     base_seed: int | None = None,
+    stage_error_factor: float = 1.0,
 ) -> dict[str, Any]:
-    """Write ``study.json`` in a new directory; returns the study header."""
+    """Write ``study.json`` in a new directory; returns the study header. `stage_error_factor`:
+    the simulated stage's errors are that many times what ``[stage]`` states
+    (`perturbed_config`)."""
     if procedure not in SCORED:
         raise StudyError(
             f"procedure {procedure!r} has no scored quantities for a study; choose one of "
@@ -229,6 +319,9 @@ def create_study(
             ["camera.backend: a study needs the simulated bench (backend = 'sim' everywhere)"],
             "study config",
         )
+    factor = float(stage_error_factor)
+    if not (np.isfinite(factor) and factor >= 0):
+        raise StudyError(f"--stage-error-factor must be finite and >= 0, got {stage_error_factor}")
     if study_dir.exists() and any(study_dir.iterdir()):
         raise StudyError(
             f"{study_dir} exists and is not empty: give a new --out/--name, or --resume it"
@@ -241,6 +334,7 @@ def create_study(
         "trials": int(trials),
         "params": {k: str(v) for k, v in params.items()},
         "base_seed": int(config.sim.seed if base_seed is None else base_seed),
+        "stage_error_factor": factor,
         "config_toml": config.to_toml(),
         "created_utc": utc_now_iso(),
     }
@@ -268,6 +362,7 @@ def _spec(header: dict[str, Any], keep_runs: Path | None) -> dict[str, Any]:
         "procedure": header["procedure"],
         "params": header["params"],
         "base_seed": header["base_seed"],
+        "stage_error_factor": float(header.get("stage_error_factor", 1.0)),
         "config": tomllib.loads(config.to_toml()),
         "keep_runs": str(keep_runs) if keep_runs else None,
     }
@@ -388,6 +483,53 @@ def coverage_verdict(
     }
 
 
+def _errors(items: list[dict[str, Any]]) -> np.ndarray:
+    """Estimate - truth of one quantity over the trials. A quantity scored against the study
+    mean (`Quantity`) gets ``(value - mean) * sqrt(n / (n - 1))``: the deviation from the mean of
+    the n values has the variance (1 - 1/n) sigma^2, the factor makes it sigma^2, as a deviation
+    from the population value would have."""
+    if items[0].get("truth", "run") != "study mean":
+        return np.array([q["error"] for q in items], float)
+    values = np.array([q["value"] for q in items], float)
+    finite = np.isfinite(values)
+    n = int(finite.sum())
+    if n < 2:
+        return np.full(len(values), np.nan)
+    return (values - values[finite].mean()) * np.sqrt(n / (n - 1))
+
+
+def flag_rates(done: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """How often each of the run's own consistency checks (trial ``checks``, boolean, True =
+    consistent) flagged its trial, with the 95 % Clopper-Pearson interval; ``default
+    algorithm.<check>`` pools each trial's check of its own default algorithm."""
+    from station.analysis.coverage import binomial_interval  # noqa: PLC0415
+
+    outcomes: dict[str, list[bool]] = {}
+    for t in done:
+        checks = t.get("checks") or {}
+        for key, value in checks.items():
+            if isinstance(value, bool):
+                outcomes.setdefault(key, []).append(value)
+        default = checks.get("default_algorithm")
+        for key, value in checks.items():
+            if default and key.startswith(f"{default}.") and isinstance(value, bool):
+                check = key.split(".", 1)[1]
+                outcomes.setdefault(f"default algorithm.{check}", []).append(value)
+    rates = []
+    for key, values in sorted(outcomes.items()):
+        flagged = sum(not v for v in values)
+        rates.append(
+            {
+                "check": key,
+                "trials": len(values),
+                "flagged": flagged,
+                "rate": flagged / len(values),
+                "rate_ci95": list(binomial_interval(flagged, len(values))),
+            }
+        )
+    return rates
+
+
 def summarize(study_dir: Path, header: dict[str, Any], trials: dict[int, dict[str, Any]]):
     """Coverage of every scored quantity over the finished trials; returns (summary, z by name)."""
     from station.analysis.coverage import ONE_SIGMA_PROBABILITY, region_coverage, scalar_coverage
@@ -400,9 +542,10 @@ def summarize(study_dir: Path, header: dict[str, Any], trials: dict[int, dict[st
             by_name.setdefault(q["name"], []).append(q)
     coverage, z_values, verdicts = [], {}, []
     for name, items in by_name.items():
-        errors = np.array([q["error"] for q in items], float)
+        errors = _errors(items)
         sigmas = np.array([q["sigma"] for q in items], float)
         c = scalar_coverage(name, items[0]["unit"], errors, sigmas).to_dict()
+        c["truth"] = items[0].get("truth", "run")
         coverage.append(c)
         z_values[name] = errors / sigmas
         for label, key, nominal_key, band in (
@@ -439,6 +582,7 @@ def summarize(study_dir: Path, header: dict[str, Any], trials: dict[int, dict[st
         "median_trial_s": float(np.median(seconds)) if seconds else None,
         "coverage": coverage,
         "regions": regions,
+        "flags": flag_rates(done),
         "verdicts": verdicts,
         "written_utc": utc_now_iso(),
     }

@@ -54,6 +54,7 @@ def write_study_report(study_dir: Path, summary: dict[str, Any], z_values: dict[
             ["trials done", summary["trials_done"]],
             ["trials failed", summary["trials_failed"]],
             ["base seed", header["base_seed"]],
+            ["simulated stage errors / stated [stage]", header.get("stage_error_factor", 1.0)],
             ["parameters", ", ".join(f"{k}={v}" for k, v in header["params"].items()) or "—"],
             ["median trial time (s)", summary["median_trial_s"]],
         ],
@@ -64,6 +65,7 @@ def write_study_report(study_dir: Path, summary: dict[str, Any], z_values: dict[
             [
                 c["name"],
                 c["unit"],
+                c.get("truth", "run"),
                 c["trials"],
                 c["bias"],
                 c["spread"],
@@ -77,6 +79,7 @@ def write_study_report(study_dir: Path, summary: dict[str, Any], z_values: dict[
         [
             "quantity",
             "unit",
+            "truth",
             "trials",
             "bias",
             "spread (1 sd)",
@@ -86,8 +89,9 @@ def write_study_report(study_dir: Path, summary: dict[str, Any], z_values: dict[
             "within U, k = 2 (nominal 95.4 %) [95 % CI]",
         ],
         rows,
-        "error = estimate - simulator truth; a stated sigma is honest when the coverage matches "
-        "the nominal probability within its binomial confidence interval",
+        "error = estimate - truth: the truth the run records (run) or, where the run holds none, "
+        "the mean over the study's trials (study mean); a stated sigma is honest when the "
+        "coverage matches the nominal probability within its binomial confidence interval",
     )
     region_rows = [
         [r["name"], r["trials"], _pct(r["nominal"]), f"{_pct(r['within'])} {_ci(r['ci95'])}"]
@@ -104,6 +108,19 @@ def write_study_report(study_dir: Path, summary: dict[str, Any], z_values: dict[
         )
     for verdict in summary["verdicts"]:
         blocks.append(Note(verdict["text"], "info" if verdict["ok"] else "warn"))
+    flag_rows = [
+        [f["check"], f["trials"], f["flagged"], f"{_pct(f['rate'])} {_ci(f['rate_ci95'])}"]
+        for f in summary.get("flags", [])
+    ]
+    if flag_rows:
+        blocks.append(
+            Table(
+                ["the run's own check", "trials", "flagged", "flag rate [95 % CI]"],
+                flag_rows,
+                "how often each trial's own consistency check flagged it (e.g. stage_consistent: "
+                "the phase scan's visit scatter against the stated stage accuracy and the noise)",
+            )
+        )
     figures = []
     for name, z in z_values.items():
         png = to_png(z_histogram(name, z))
