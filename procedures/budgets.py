@@ -379,6 +379,88 @@ def _noisy_rms_uncertainty(rms: float, sigma: float, n: int) -> float:
     return float(math.hypot(bias, sigma / math.sqrt(n)))
 
 
+def corrected_rms(rms: float, sigma: float, n: int) -> tuple[float, float]:
+    """(value, standard uncertainty) of the error-free RMS from an RMS about the mean over `n`
+    values, each carrying an independent error of standard deviation `sigma`: the bias removed in
+    the squares, ``sqrt(max(rms^2 - (1 - 1/n) sigma^2, 0))``, and the scatter of rms^2,
+    ``sqrt((4 value^2 sigma^2 + 2 sigma^4) / n)`` (normal errors), through d value = d rms^2 / (2
+    value); at most `rms` (the true RMS lies between 0 and about the measured one)."""
+    if n < 1:
+        raise AnalysisError(f"need at least one value for an RMS, got {n}")
+    value = math.sqrt(max(rms**2 - (1.0 - 1.0 / n) * sigma**2, 0.0))
+    sd_square = math.sqrt((4 * value**2 * sigma**2 + 2 * sigma**4) / n)
+    u = min(sd_square / (2 * value), rms) if value > 0 else rms
+    return float(value), float(u)
+
+
+def _systematic_lines(
+    total: float,
+    noise_node: float,
+    stage_node: float,
+    what: str,
+    n_frames: int,
+    visits: float,
+    nodes: int,
+    dof: int,
+    config,
+    temps: np.ndarray | None,
+) -> tuple[Contribution, ...]:
+    """The lines of a systematic-RMS budget whose combined uncertainty is `total`: the centroid
+    noise and the stated stage accuracy (each node's error sd, px) share it in proportion to
+    their variance, so the lines add up in quadrature to `total`; `what` names the share."""
+    stage, collimator = config.stage, config.collimator
+    sigma = math.hypot(noise_node, stage_node)
+    share = total / sigma if sigma > 0 else 0.0  # u of each input: share * its sigma
+    per_node = f"over {nodes} nodes" + (f" of {visits:g} visits" if visits > 1 else "")
+    return (
+        Contribution(
+            "centroid noise",
+            "A",
+            share * noise_node,
+            f"single-frame scatter / sqrt({n_frames} frames x {visits:g} visits) in each "
+            f"node's mean, {per_node}: its share of {what}",
+            None,
+            noise_node,
+            "px",
+            float(dof),
+        ),
+        propagated(
+            "stage accuracy",
+            "B",
+            stage.accuracy_um,
+            share * stage_node / stage.accuracy_um if stage.accuracy_um else 0.0,
+            "um",
+            "[stage] accuracy_um: an independent error of each commanded displacement, "
+            f"averaged over the {visits:g} visit(s) of a node, {per_node}: its share of {what}",
+        ),
+        propagated(
+            "stage repeatability (angular)",
+            "B",
+            stage.repeatability_urad,
+            0.0,
+            "urad",
+            "[stage] repeatability_urad: the scan uses translations only",
+        ),
+        propagated(
+            "collimation error",
+            "B",
+            collimator.collimation_error_arcsec,
+            0.0,
+            "arcsec",
+            "[collimator] collimation_error_arcsec: a constant spot shift, absorbed by the "
+            "fitted offset",
+        ),
+        Contribution(
+            "reference ePSF",
+            "B",
+            0.0,
+            "part of the measurand: the algorithm is scored with this run's reference",
+            sensitivity=0.0,
+        ),
+        _temperature(temps),
+    )
+
+
 def _scurve_budgets(
     stats: dict[str, Any], n_positions: int, n_frames: int, config, temps: np.ndarray | None
 ) -> list[Budget]:
@@ -387,14 +469,18 @@ def _scurve_budgets(
 
     The RMS is over the scan's nodes (`_scan_nodes`: m nodes of V visits; a grid scan: V = 1),
     and each node's mean carries the noise of V x frames frames and the mean of V independent
-    stage errors: ``sigma^2 = (random^2 / frames + stage^2) / V``. That biases the RMS up and
-    scatters it (`_noisy_rms_uncertainty`); the two inputs share the result in proportion to
-    their variance, so their lines add up in quadrature to it."""
+    stage errors: ``sigma^2 = (random^2 / frames + stage^2) / V``. That biases the reported RMS
+    up and scatters it (`_noisy_rms_uncertainty`: the bias is counted as an uncertainty, so ±U
+    about the reported RMS holds the error-free RMS more often than 95 % where the bias
+    dominates). ``systematic_rms_corrected_*_px`` is the same RMS with that bias removed
+    (`corrected_rms`), whose uncertainty is its scatter alone (docs/study.md)."""
     pitch_um = config.sensor.pixel_pitch_um
     stage, collimator = config.stage, config.collimator
     dof = n_positions * (n_frames - 1)
     nodes, visits = _scan_nodes(stats, n_positions)
+    scan = (n_frames, visits, nodes, dof, config, temps)
     budgets = []
+    corrected = []
     for axis in ("x", "y"):
         rms, random = stats[f"rms_{axis}_px"], stats[f"random_{axis}_px"]
         noise_node = random / math.sqrt(n_frames * visits) if math.isfinite(random) else 0.0
@@ -404,57 +490,13 @@ def _scurve_budgets(
             stage_node /= math.sqrt(visits)
         sigma = math.hypot(noise_node, stage_node)
         total = _noisy_rms_uncertainty(rms, sigma, nodes) if sigma > 0 else 0.0
-        share = total / sigma if sigma > 0 else 0.0  # u of each input: share * its sigma
-        per_node = f"over {nodes} nodes" + (f" of {visits:g} visits" if visits > 1 else "")
-        lines = (
-            Contribution(
-                "centroid noise",
-                "A",
-                share * noise_node,
-                f"single-frame scatter / sqrt({n_frames} frames x {visits:g} visits) in each "
-                f"node's mean, {per_node}: its share of the RMS's bias and scatter",
-                None,
-                noise_node,
-                "px",
-                float(dof),
-            ),
-            propagated(
-                "stage accuracy",
-                "B",
-                stage.accuracy_um,
-                share * stage_node / stage.accuracy_um if stage.accuracy_um else 0.0,
-                "um",
-                "[stage] accuracy_um: an independent error of each commanded displacement, "
-                f"averaged over the {visits:g} visit(s) of a node, {per_node}: its share of the "
-                "RMS's bias and scatter",
-            ),
-            propagated(
-                "stage repeatability (angular)",
-                "B",
-                stage.repeatability_urad,
-                0.0,
-                "urad",
-                "[stage] repeatability_urad: the scan uses translations only",
-            ),
-            propagated(
-                "collimation error",
-                "B",
-                collimator.collimation_error_arcsec,
-                0.0,
-                "arcsec",
-                "[collimator] collimation_error_arcsec: a constant spot shift, absorbed by the "
-                "fitted offset",
-            ),
-            Contribution(
-                "reference ePSF",
-                "B",
-                0.0,
-                "part of the measurand: the algorithm is scored with this run's reference",
-                sensitivity=0.0,
-            ),
-            _temperature(temps),
+        lines = _systematic_lines(
+            total, noise_node, stage_node, "the RMS's bias and scatter", *scan
         )
         budgets.append(Budget(f"systematic_rms_{axis}_px", "px", rms, lines))
+        value, u = corrected_rms(rms, sigma, nodes) if sigma > 0 else (rms, 0.0)
+        lines = _systematic_lines(u, noise_node, stage_node, "the corrected RMS's scatter", *scan)
+        corrected.append(Budget(f"systematic_rms_corrected_{axis}_px", "px", value, lines))
         if not math.isfinite(random):
             continue
         lines = (
@@ -476,7 +518,7 @@ def _scurve_budgets(
             _temperature(temps),
         )
         budgets.append(Budget(f"random_{axis}_px", "px", random, lines))
-    return budgets
+    return budgets + corrected
 
 
 def scurve_uncertainty(

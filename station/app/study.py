@@ -89,7 +89,10 @@ def _scurve_quantities(section: dict[str, Any]) -> list[Quantity]:
 
     The systematic RMS is the commanded-scored figure the run reports, scored against the same
     run's truth-scored figure (``truth.<name>``: the same frames against the simulator's true
-    spot positions, so the stage's positioning errors are out of it). The random error reads
+    spot positions, so the stage's positioning errors are out of it). The corrected RMS (the
+    budget's ``systematic_rms_corrected_*``: the nodes' stated variance removed) is scored
+    against the truth-scored RMS with the nodes' own variance removed (``rms_debiased``; on a
+    grid scan, which has none, the truth-scored RMS). The random error reads
     the same frames' scatter either way, so the run holds no independent truth of it: it is
     scored against its mean over the study's trials (``truth = "study mean"``)."""
     budgets = section["uncertainty"]["algorithms"]
@@ -105,6 +108,20 @@ def _scurve_quantities(section: dict[str, Any]) -> list[Quantity]:
                     stats[f"rms_{axis}_px"] - truth[f"rms_{axis}_px"],
                     budget["combined_standard_uncertainty"],
                     stats[f"rms_{axis}_px"],
+                )
+            )
+        for axis in "xy":
+            budget = budgets[name].get(f"systematic_rms_corrected_{axis}_px")
+            if budget is None:  # a run analysed before the corrected RMS had a budget
+                continue
+            true_rms = truth.get(f"rms_debiased_{axis}_px", truth[f"rms_{axis}_px"])
+            out.append(
+                Quantity(
+                    f"{name}_systematic_rms_corrected_{axis}",
+                    "px",
+                    budget["value"] - true_rms,
+                    budget["combined_standard_uncertainty"],
+                    budget["value"],
                 )
             )
         for axis in "xy":

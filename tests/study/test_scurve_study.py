@@ -97,7 +97,7 @@ def test_station_study_scurve_scores_every_algorithm(tmp_path):
         assert names == {
             f"{a}_{kind}_{axis}"
             for a in ("cog", "gauss")
-            for kind in ("systematic_rms", "random")
+            for kind in ("systematic_rms", "systematic_rms_corrected", "random")
             for axis in "xy"
         }
         for q in record["quantities"]:
@@ -127,3 +127,28 @@ def test_a_stage_four_times_worse_is_flagged_by_the_scatter_check(tmp_path):
     scatter = record["checks"]["budget_inputs"]["algorithms"]["gauss"]["scatter"]
     measured = np.array(scatter["stage_measured_px"])
     assert np.all(measured > 2 * scatter["stage_stated_px"])  # about 4x
+
+
+def test_corrected_rms_removes_the_noise_bias():
+    from procedures.budgets import corrected_rms  # noqa: PLC0415
+
+    rng = np.random.default_rng(11)
+    m, sigma = 49, 0.003
+    true = np.sqrt(2) * 0.0025 * np.sin(2 * np.pi * (np.arange(m) + 0.5) / m)
+    true_rms = np.sqrt(np.mean((true - true.mean()) ** 2))
+    values, us, raw = [], [], []
+    for _ in range(2000):
+        e = true + rng.normal(0, sigma, m)
+        rms = float(np.sqrt(np.mean((e - e.mean()) ** 2)))
+        value, u = corrected_rms(rms, sigma, m)
+        raw.append(rms)
+        values.append(value)
+        us.append(u)
+    values, us = np.array(values), np.array(us)
+    # the raw RMS is biased up by about sigma^2 / (2 rms); the corrected one is not (its mean
+    # within 4 standard errors plus the small low bias of a square root, 0.1 u)
+    assert np.mean(raw) - true_rms > 0.001
+    tolerance = 4 * values.std() / np.sqrt(len(values)) + 0.1 * np.mean(us)
+    assert abs(values.mean() - true_rms) < tolerance
+    # and its stated u matches its scatter within 25 %
+    assert 0.75 < values.std() / np.mean(us) < 1.25
