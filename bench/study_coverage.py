@@ -12,6 +12,12 @@ Two parts, each optional:
 Run on an idle machine: ``.venv/bin/python bench/study_coverage.py --trials 400 -p model=brown``
 and ``.venv/bin/python bench/study_coverage.py --trials 0 --speedup 16``.
 
+``--rescore STUDY_DIR`` (with ``--trials 0``): the S-curve budgets of the installed
+`procedures.budgets` evaluated again on the budget inputs an existing `station study scurve`
+recorded with each trial (``checks.budget_inputs``), scored as the study scores them
+(`station.app.study.SCORED`), and the coverage table printed: a budget changed after a study
+ran is checked on the same trials without running them again (docs/study.md).
+
 ``-p model=brown`` states the camera model (the bench's lens is of the Brown family): the stated
 u is then the fit's and the stated specifications' (the model-selection spread is reported, not
 counted; docs/results.md). Without it the model is selected per trial and u includes the
@@ -57,6 +63,56 @@ def one_study(out: Path, trials: int, workers: int, params: dict, seed: int) -> 
     return summary, wall_s
 
 
+def rescore(study_dir: Path) -> dict:
+    """The coverage summary of a finished S-curve study with its budgets evaluated again by the
+    installed `procedures.budgets` on each trial's recorded budget inputs."""
+    from procedures.budgets import _scurve_budgets  # noqa: PLC0415
+    from station.analysis.uncertainty import budgets_dict  # noqa: PLC0415
+    from station.config import load_config_text  # noqa: PLC0415
+
+    header = studies.open_study(study_dir)
+    config = load_config_text(header["config_toml"], f"{study_dir}/study.json")
+    trials = {}
+    for k, record in studies.read_trials(study_dir).items():
+        if record.get("status") != "done":
+            trials[k] = record
+            continue
+        inputs = record["checks"]["budget_inputs"]
+        n_pos, n_frames = inputs["positions"], inputs["frames_per_position"]
+        section = {
+            "algorithms": inputs["algorithms"],
+            "truth": inputs["truth"],
+            "uncertainty": {
+                "algorithms": {
+                    name: budgets_dict(_scurve_budgets(stats, n_pos, n_frames, config, None))
+                    for name, stats in inputs["algorithms"].items()
+                }
+            },
+        }
+        quantities = studies.SCORED["scurve"](section)
+        trials[k] = {**record, "quantities": [q.__dict__ for q in quantities]}
+    with tempfile.TemporaryDirectory() as tmp:
+        summary, _ = studies.summarize(Path(tmp), header, trials)
+    return summary
+
+
+def print_summary(summary: dict) -> None:
+    print(
+        f"{'quantity':36s} {'bias':>9s} {'spread':>8s} {'mean u':>8s} {'z rms':>5s} "
+        f"{'within u (95 % CI)':>20s} {'within U (95 % CI)':>20s}"
+    )
+    for c in summary["coverage"]:
+        one, big = c["within_1_sigma_ci95"], c["within_U_ci95"]
+        print(
+            f"{c['name']:36s} {c['bias']:+9.5f} {c['spread']:8.5f} {c['mean_sigma']:8.5f} "
+            f"{c['z_rms']:5.2f} {c['within_1_sigma']:6.3f} ({one[0]:.3f}-{one[1]:.3f}) "
+            f"{c['within_U']:6.3f} ({big[0]:.3f}-{big[1]:.3f})"
+        )
+    for f in summary.get("flags", []):
+        lo, hi = f["rate_ci95"]
+        print(f"flagged by {f['check']}: {f['flagged']}/{f['trials']} ({lo:.3f}-{hi:.3f})")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=400)
@@ -64,7 +120,13 @@ def main() -> None:
     parser.add_argument("--speedup", type=int, default=0, help="trials of the speed-up test")
     parser.add_argument("--seed", type=int, default=5000)
     parser.add_argument("-p", action="append", default=[], help="procedure parameter key=value")
+    parser.add_argument("--rescore", type=Path, default=None, help="S-curve study directory")
     args = parser.parse_args()
+    if args.rescore is not None:
+        summary = rescore(args.rescore)
+        print(f"{summary['trials_done']} trials of {args.rescore}, budgets re-evaluated")
+        print_summary(summary)
+        return
     params = {**REDUCED, **dict(item.split("=", 1) for item in args.p)}
     report: dict = {"bench": "study_coverage", "params": params}
     with tempfile.TemporaryDirectory() as tmp:
