@@ -38,7 +38,6 @@ from station.analysis.uncertainty import (
     Contribution,
     budgets_dict,
     propagated,
-    std_uncertainty,
 )
 from station.errors import AnalysisError
 
@@ -461,6 +460,29 @@ def _systematic_lines(
     )
 
 
+def heavy_tailed(kurtosis: float | None, n_values: int) -> bool:
+    """Whether a kurtosis measured on `n_values` deviations is above the normal 3 by more than 4
+    of its standard errors under normality (sqrt(24 / n)): only then is it used."""
+    return kurtosis is not None and kurtosis - 3.0 > 4.0 * math.sqrt(24.0 / max(n_values, 1))
+
+
+def pooled_std_uncertainty(
+    std: float, kurtosis: float | None, n_frames: int, n_positions: int
+) -> float:
+    """Standard uncertainty of a single-frame standard deviation pooled over `n_positions`
+    groups of `n_frames` frames (deviations from each group's mean) whose errors need not be
+    normal: ``Var(s^2) = sigma^4 ((kappa - 3) / f + 2 / (f - 1)) / n`` (kappa: the frame
+    errors' kurtosis), so ``u(s) = s sqrt(...) / 2``. `kurtosis` is that of the deviations from
+    the group means, whose excess is the errors' times ``((f - 1)^3 + 1) / (f^2 (f - 1))``; it
+    counts where it is significantly heavy-tailed (`heavy_tailed`), else the errors are taken
+    as normal: ``s / sqrt(2 n (f - 1))``."""
+    f = float(n_frames)
+    excess = 0.0
+    if heavy_tailed(kurtosis, n_frames * n_positions):
+        excess = (float(kurtosis) - 3.0) * f**2 * (f - 1) / ((f - 1) ** 3 + 1)
+    return float(std * math.sqrt((excess / f + 2.0 / (f - 1)) / n_positions) / 2.0)
+
+
 def _scurve_budgets(
     stats: dict[str, Any], n_positions: int, n_frames: int, config, temps: np.ndarray | None
 ) -> list[Budget]:
@@ -499,12 +521,19 @@ def _scurve_budgets(
         corrected.append(Budget(f"systematic_rms_corrected_{axis}_px", "px", value, lines))
         if not math.isfinite(random):
             continue
+        kurtosis = stats.get(f"random_kurtosis_{axis}")
         lines = (
             Contribution(
                 "sampling of the scatter",
                 "A",
-                std_uncertainty(random, dof),
-                f"pooled single-frame standard deviation, {dof} degrees of freedom",
+                pooled_std_uncertainty(random, kurtosis, n_frames, n_positions),
+                f"pooled single-frame standard deviation, {dof} degrees of freedom; "
+                + (
+                    f"the frames' deviations have kurtosis {kurtosis:.2f} (normal 3): heavier "
+                    "tails spread a standard deviation more"
+                    if heavy_tailed(kurtosis, n_frames * n_positions)
+                    else "frame errors normal (kurtosis consistent with 3 or not recorded)"
+                ),
                 dof=float(dof),
             ),
             propagated(

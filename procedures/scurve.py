@@ -319,6 +319,7 @@ class Scurve(Procedure):
                 bad_windows=int((~result.ok | saturated).sum()),
                 stated_random_x_px=_nanmedian(sigmas[..., 0]),
                 stated_random_y_px=_nanmedian(sigmas[..., 1]),
+                **_frame_kurtosis(xy),
             )
             section["algorithms"][name] = stats
             arrays[f"err_{name}"] = fit.errors_px
@@ -587,6 +588,19 @@ def _truth_positions(scan) -> np.ndarray | None:
     return np.array(
         [[np.mean(s.camera_meta["truth_x_px"]), np.mean(s.camera_meta["truth_y_px"])] for s in scan]
     )
+
+
+def _frame_kurtosis(frames_px: np.ndarray) -> dict[str, float | None]:
+    """Kurtosis (normal: 3) per axis of the frames' deviations from their position's mean,
+    pooled over positions (``[n, f, 2]`` px); the random error's budget needs it. None without
+    two frames or a finite scatter."""
+    deviation = frames_px - frames_px.mean(axis=1, keepdims=True)
+    out: dict[str, float | None] = {}
+    for k, axis in enumerate("xy"):
+        d = deviation[..., k][np.isfinite(deviation[..., k])]
+        m2 = float(np.mean(d**2)) if frames_px.shape[1] > 1 and d.size else 0.0
+        out[f"random_kurtosis_{axis}"] = float(np.mean(d**4) / m2**2) if m2 > 0 else None
+    return out
 
 
 def _nanmedian(values: np.ndarray) -> float | None:

@@ -152,3 +152,26 @@ def test_corrected_rms_removes_the_noise_bias():
     assert abs(values.mean() - true_rms) < tolerance
     # and its stated u matches its scatter within 25 %
     assert 0.75 < values.std() / np.mean(us) < 1.25
+
+
+@pytest.mark.parametrize("df", [None, 6.0])  # normal, and Student's t (kurtosis 6)
+def test_pooled_std_uncertainty_follows_the_tails(df):
+    from procedures.budgets import pooled_std_uncertainty  # noqa: PLC0415
+
+    rng = np.random.default_rng(17)
+    n_pos, n_frames, trials = 196, 5, 1500
+    stds, us = [], []
+    for _ in range(trials):
+        shape = (n_pos, n_frames)
+        e = rng.normal(0, 1, shape) if df is None else rng.standard_t(df, shape)
+        d = e - e.mean(axis=1, keepdims=True)
+        s = float(np.sqrt(np.sum(d**2) / (n_pos * (n_frames - 1))))
+        kurtosis = float(np.mean(d**4) / np.mean(d**2) ** 2)
+        stds.append(s)
+        us.append(pooled_std_uncertainty(s, kurtosis, n_frames, n_positions=n_pos))
+    ratio = np.std(stds) / np.mean(us)
+    # the spread of the 1500 standard deviations is known to about 1.8 % (4 sigma: 0.08, plus
+    # the kurtosis estimate's own scatter for the t errors)
+    assert abs(ratio - 1.0) < (0.08 if df is None else 0.15), ratio
+    if df is None:  # normal errors: the textbook s / sqrt(2 dof)
+        assert np.mean(us) == pytest.approx(np.mean(stds) / np.sqrt(2 * n_pos * 4), rel=0.02)
