@@ -528,6 +528,8 @@ class AcceptanceSection(_Section):
     focal_error_max_um: Positive | None = None
     holdout_rms_max_px: Positive | None = None
     angular_distance_max_arcsec: Positive | None = None
+    sky_residual_rms_max_arcsec: Positive | None = None
+    sky_calibrated_over_self_max: Positive | None = None
 
 
 class BenchConfig(_Section):
