@@ -69,11 +69,14 @@ def equipment(header: dict[str, Any], config) -> dict[str, Any]:
 
 
 def temperatures_c(steps) -> np.ndarray | None:
-    """Camera temperatures (deg C) recorded with the steps (`camera_meta["temperature_c"]`)."""
+    """Camera temperatures (deg C) recorded with the steps (`camera_meta["temperature_c"]`);
+    None when no step recorded a finite one (a camera without a sensor reports NaN)."""
     values = [
         np.ravel(s.camera_meta["temperature_c"]) for s in steps if "temperature_c" in s.camera_meta
     ]
-    return np.concatenate(values).astype(float) if values else None
+    temps = np.concatenate(values).astype(float) if values else np.empty(0)
+    temps = temps[np.isfinite(temps)]
+    return temps if temps.size else None
 
 
 def _temperature(temps: np.ndarray | None) -> Contribution:

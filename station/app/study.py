@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from procedures.registry import FULL_RUN_ORDER
 from station import integrity
 from station.config import BenchConfig, load_config_dict, load_config_text
 from station.errors import ConfigError, RunFileDamaged, RunFileError, StationError
@@ -355,6 +356,12 @@ def create_study(
         raise ConfigError(
             ["camera.backend: a study needs the simulated bench (backend = 'sim' everywhere)"],
             "study config",
+        )
+    if procedure not in FULL_RUN_ORDER[config.bench.mount]:
+        supported = [m for m, order in FULL_RUN_ORDER.items() if procedure in order]
+        raise StudyError(
+            f"procedure {procedure!r} does not run on a {config.bench.mount!r}-mount bench; "
+            f"give a config with [bench] mount = one of {supported}"
         )
     factor = float(stage_error_factor)
     if not (np.isfinite(factor) and factor >= 0):

@@ -40,8 +40,11 @@ def test_study_needs_its_arguments_and_a_study_to_resume(tmp_path):
     assert "--config" in result.output and "--trials" in result.output
     result = station("study", "--resume", tmp_path)
     assert result.exit_code == 1 and "is not a study" in result.output
-    result = station("study", "scurve", "--config", HE, "--trials", "2", "--out", tmp_path)
+    result = station("study", "reference-psf", "--config", HE, "--trials", "2", "--out", tmp_path)
     assert result.exit_code == 1 and "no scored quantities" in result.output
+    result = station("study", "scurve", "--config", HE, "--trials", "2", "--out", tmp_path)
+    assert result.exit_code == 1 and "does not run on a 'sensor'-mount bench" in result.output
+    assert not any(tmp_path.iterdir())  # refused before anything is written
 
 
 def test_compare_of_files_that_are_not_calibrations(tmp_path):

@@ -298,7 +298,13 @@ def test_simulated_bench_through_pylon_gives_the_same_frames_and_results(tmp_pat
         assert mine.roi == ref.roi
         assert mine.camera_meta["pixel_format"] == "Mono16"
         assert mine.camera_meta["truth_x_px"] == ref.camera_meta["truth_x_px"]
-    assert pylon.read_results() == sim.read_results()
+    results = {"sim": sim.read_results(), "pylon": pylon.read_results()}
+    # the equipment list names the camera each run used: pylon's emulator is another device
+    equipment = {k: r["scurve"]["uncertainty"].pop("equipment") for k, r in results.items()}
+    cameras = {k: e["devices"][2]["identity"] for k, e in equipment.items()}
+    assert cameras["pylon"] == f"{pylon.header['bench']['camera']}"
+    assert "Basler Emulation" in cameras["pylon"] and cameras["pylon"].endswith(cameras["sim"])
+    assert results["pylon"] == results["sim"]
     assert "Basler Emulation" in pylon.header["bench"]["camera"]
 
 

@@ -407,6 +407,9 @@ def test_cli_reports_a_bad_csv_as_an_error(lab):
 def test_every_built_in_procedure_declares_its_roles():
     for cls in PROCEDURES.values():
         assert cls.roles, cls.name
+        if cls.name == "sky":  # sky frames are made a run by `station sky`, not by an import
+            assert set(cls.roles) == {"sky", "dark"}
+            continue
         assert {"locate", "dark", "grid"} <= set(cls.roles)
         assert set(cls.roles["grid"]) == {"spot_offset_px", "star_px"}
 
