@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from procedures.registry import FULL_RUN_ORDER
-from station.app.runner import CONFIGS_DIR, run_full
+from station.app.runner import CONFIGS_DIR, run_full, write_report_safely
 from station.config import load_config
 from station.errors import RunFileError
 from station.files import atomic_write_text, dumps
@@ -55,6 +55,8 @@ def run_demo_sky_check(out_dir: Path, calibration_dir: Path) -> Path:
         outcome = run_sky(frames_dir, calibration_dir, sky_dir, truth=truth_file)
         if outcome.analysis_error:
             log.warning("demo sky check: analysis failed: %s", outcome.analysis_error)
+        # the calibration's certificate lists the sky checks beside it: written again now
+        write_report_safely(calibration_dir.parent)
     return sky_dir
 
 
