@@ -465,7 +465,13 @@ def _names_of(run: RunData) -> set[str]:
 
 
 def _recorded_calibration(meta: dict[str, Any], sky: dict[str, Any], base: Path) -> set[str]:
-    recorded = meta.get("calibration_run") or sky.get("calibration_run")
+    params = _dict(meta.get("params"))
+    recorded = (
+        meta.get("calibration_run")
+        or sky.get("calibration_run")
+        or _dict(sky.get("calibration")).get("run")  # what `station sky` records
+        or _dict(params.get("calibration")).get("value")  # its parameter in run.json
+    )
     if isinstance(recorded, dict):
         recorded = recorded.get("path") or recorded.get("run_id") or recorded.get("name")
     if not isinstance(recorded, str) or not recorded:
@@ -492,6 +498,9 @@ def _sky_check(run_dir: Path, label: str, meta, results, calibrations: list[RunD
     return SkyCheck(label, values, match.title)
 
 
+FULL_RUN_FILE = "full.json"  # the parent folder of a `station run full`
+
+
 def find_sky_checks(runs: list[RunData]) -> list[SkyCheck]:
     """Sky runs whose recorded calibration run is one of `runs` (a distortion run): those among
     `runs` and those beside any of `runs` in its output folder (beside a full run too).
@@ -507,7 +516,10 @@ def find_sky_checks(runs: list[RunData]) -> list[SkyCheck]:
         if check:
             found[check.run] = check
         seen.add(run.run_dir.resolve())
-    for folder in {r.run_dir.resolve().parent for r in runs}:  # a full run: its sub-runs too
+    folders = {r.run_dir.resolve().parent for r in runs}  # a full run: its sub-runs too
+    # the parts of a full run sit in its folder: the sky checks sit beside that folder
+    folders |= {f.parent for f in folders if (f / FULL_RUN_FILE).is_file()}
+    for folder in sorted(folders):
         try:
             children = sorted(p for p in folder.iterdir() if p.is_dir())[:MAX_SIBLINGS]
         except OSError:

@@ -246,6 +246,30 @@ def test_sky_runs_beside_the_calibration_are_found(base_results, tmp_path):
     assert sorted(c["run"] for c in found) == ["sky-mine", "sky-relative"]
 
 
+def test_sky_run_beside_a_full_run_is_found_by_its_parameter(base_results, tmp_path):
+    # `station sky` records the calibration as its parameter and in results.sky.calibration;
+    # the calibration is the distortion part of a full run, the sky run sits beside the full run
+    out = tmp_path / "demo"
+    full = out / "he"
+    full.mkdir(parents=True)
+    (full / "full.json").write_text("{}")
+    sections = {"distortion": base_results["distortion"]}
+    calibration = make_run(full / "02-distortion", result_sections=sections, procedure="distortion")
+    sky = out / "he-sky"
+    sky.mkdir()
+    meta = {
+        "run_id": "he-sky",
+        "procedure": "sky",
+        "params": {"calibration": {"value": str(calibration)}},
+    }
+    (sky / "run.json").write_text(json.dumps(meta))
+    rms = {"calibrated": 0.625, "classic": 27.1, "self_calibrated": 0.673}
+    results = {"sky": {"residual_rms_arcsec": rms, "calibration": {"run": str(calibration)}}}
+    (sky / "results.json").write_text(json.dumps(results))
+    found = json.loads(write_report(calibration).summary.read_text())["sky_checks"]
+    assert [c["run"] for c in found] == ["he-sky"]
+
+
 def test_no_sky_run_is_said_so(good_run):
     html = write_report(good_run).html.read_text(encoding="utf-8")
     assert "no sky check found beside this calibration" in html
