@@ -28,7 +28,7 @@ from station.errors import ConfigError
 from .steps import Step, StepRecord
 
 if TYPE_CHECKING:
-    from station.report.rundata import SectionBuilder
+    from station.report.rundata import SectionBuilder, SummaryFigures
     from station.report.signoff import LimitSpec
     from station.runfile import Run
 
@@ -147,6 +147,9 @@ class Procedure(ABC):
     # ``report_section(run_data, prefix, content)`` adds this procedure's report section (a
     # `station.report` builder, wrapped in staticmethod); None: listed as "other results".
     report_section: ClassVar[SectionBuilder | None] = None
+    # ``summary_figures(section, notes)``: this procedure's rows of the certificate summary
+    # (value ± U, wrapped in staticmethod); None: it calibrates nothing the summary lists.
+    summary_figures: ClassVar[SummaryFigures | None] = None
     # ``[acceptance]`` keys this procedure's results are checked against, with how.
     acceptance_limits: ClassVar[Mapping[str, LimitSpec]] = {}
 

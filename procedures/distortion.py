@@ -35,7 +35,7 @@ from station.analysis import geometry
 from station.analysis.linear_solve import solve_least_squares
 from station.analysis.windows import locate_star
 from station.errors import AnalysisError, ConfigError
-from station.report import sections
+from station.report import sections, summary
 from station.report.signoff import (
     ANGULAR_DISTANCE_LIMIT,
     FOCAL_ERROR_LIMIT,
@@ -134,6 +134,7 @@ class Distortion(Procedure):
     roles = {**ReferencePsf.roles, "field": (), "roll": ("ring",)}
     report_arrays = ("distortion",)
     report_section = staticmethod(sections.distortion)
+    summary_figures = staticmethod(summary.distortion_figures)
     acceptance_limits = {
         "focal_error_max_um": FOCAL_ERROR_LIMIT,
         "holdout_rms_max_px": HOLDOUT_RMS_LIMIT,

@@ -56,7 +56,7 @@ from station.config import BenchConfig, load_config_text
 from station.devices import Roi
 from station.errors import AnalysisError
 from station.files import dumps
-from station.report import sections
+from station.report import sections, summary
 
 
 def subpixel_grid(steps_per_pixel: int) -> list[tuple[int, int, float, float]]:
@@ -427,6 +427,7 @@ class ReferencePsf(Procedure):
     roles = {"locate": (), "dark": (), "grid": ("spot_offset_px", "star_px")}
     report_arrays = ("reference_epsf",)
     report_section = staticmethod(sections.reference_psf)
+    summary_figures = staticmethod(summary.reference_figures)
 
     steps_per_pixel = Param(4, minimum=2, maximum=16, help="M: grid steps per pixel")
     frames_per_position = Param(

@@ -71,7 +71,7 @@ from station.analysis.scurve import (
 from station.analysis.windows import cut_position_windows, dark_over
 from station.config import load_config_text
 from station.errors import AnalysisError
-from station.report import sections
+from station.report import sections, summary
 from station.report.signoff import SCURVE_RMS_LIMIT
 from station.runfile import Run
 
@@ -91,6 +91,7 @@ class Scurve(Procedure):
     roles = {**ReferencePsf.roles, "scan": ("spot_offset_px",)}
     report_arrays = ("scurve",)
     report_section = staticmethod(sections.scurve)
+    summary_figures = staticmethod(summary.scurve_figures)
     acceptance_limits = {"scurve_rms_max_px": SCURVE_RMS_LIMIT}
 
     step_px = Param(0.1, minimum=0.005, maximum=0.5, unit="px", help="scan step on the detector")

@@ -31,6 +31,9 @@ from station.runfile import (
 
 # ``builder(run_data, prefix, content)``: appends a section to a `sections.RunContent`.
 SectionBuilder = Callable[["RunData", str, Any], None]
+# ``figures(section, notes)``: the certificate summary's rows ``[label, value ± U, note]`` of a
+# procedure's results section; appends one-line notes (why a U exceeds its value) to `notes`.
+SummaryFigures = Callable[[dict[str, Any], list[str]], list[list[Any]]]
 
 
 class ReportedProcedure(Protocol):
@@ -38,13 +41,15 @@ class ReportedProcedure(Protocol):
 
     `name` keys its results section; `report_arrays` names its ``results/<name>.npz`` files
     the builder plots; `report_section(run, prefix, content)` adds its section (None: the
-    section is listed under "other results"); `acceptance_limits` maps an ``[acceptance]`` key
+    section is listed under "other results"); `summary_figures(section, notes)` gives its rows
+    of the certificate summary (None: none); `acceptance_limits` maps an ``[acceptance]`` key
     to the check of that section (a `signoff.LimitSpec`).
     """
 
     name: str
     report_arrays: tuple[str, ...]
     report_section: SectionBuilder | None
+    summary_figures: SummaryFigures | None
     acceptance_limits: Mapping[str, Any]
 
 

@@ -9,13 +9,14 @@ records the calibration run it used (``calibration_run`` in its run.json or its 
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from station.report.html import DASH, Note, Table, Unbroken
 from station.report.numbers import dof, exceeds, finite, plain, value_with_u
-from station.report.rundata import RunData, error_text
+from station.report.rundata import ReportedProcedure, RunData, error_text
 from station.report.sections import BROWN_UNITS
 from station.report.signoff import ARCSEC_PER_RAD, Check
 from station.runfile import HEADER_FILE, RESULTS_FILE
@@ -319,7 +320,7 @@ def scurve_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]:
     return rows
 
 
-def reference_figures(raw: dict[str, Any]) -> list[list[Any]]:
+def reference_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]:
     rows = [
         [
             "reference ePSF",
@@ -352,25 +353,23 @@ def sky_figures(checks: list[SkyCheck]) -> list[list[Any]]:
 
 
 def figures_table(
-    runs: list[RunData], sky: list[SkyCheck], known: set[str]
+    runs: list[RunData], sky: list[SkyCheck], procedures: Sequence[ReportedProcedure]
 ) -> tuple[Table | None, list[str]]:
-    """The calibrated products of every run whose procedure is `known` (the procedures the
-    report was handed), and the one-line notes (U > value)."""
+    """The calibrated products of every run, from each handed-in procedure's
+    `summary_figures`, and the one-line notes (U > value)."""
     rows: list[list[Any]] = []
     notes: list[str] = []
     for run in runs:
-        results = run.results
-        if "reference-psf" in known and _ok(results.get("reference-psf")):
-            rows += reference_figures(results["reference-psf"])
-        if "scurve" in known and _ok(results.get("scurve")):
-            rows += scurve_figures(results["scurve"], notes)
-        if "distortion" in known and _ok(results.get("distortion")):
-            rows += distortion_figures(results["distortion"], notes)
-        for name in ("reference-psf", "scurve", "distortion"):
-            section = results.get(name)
-            if name in known and name in results and not _ok(section):
+        for procedure in procedures:
+            section = run.results.get(procedure.name)
+            if procedure.summary_figures is None or section is None:
+                continue
+            if _ok(section):
+                rows += procedure.summary_figures(section, notes)
+            else:
                 error = section.get("error") if isinstance(section, dict) else "not an object"
-                rows.append([f"{name} ({run.title})", "analysis failed", error_text(error)])
+                label = f"{procedure.name} ({run.title})"
+                rows.append([label, "analysis failed", error_text(error)])
     rows += sky_figures(sky)
     if not rows:
         return None, notes
@@ -421,11 +420,15 @@ def headline(runs: list[RunData], checks: list[Check]) -> str:
 
 
 def summary_blocks(
-    runs: list[RunData], checks: list[Check], sky: list[SkyCheck], known: set[str]
+    runs: list[RunData],
+    checks: list[Check],
+    sky: list[SkyCheck],
+    procedures: Sequence[ReportedProcedure],
 ) -> list:
-    """Blocks of the summary section, in reading order (`known`: the procedures handed in)."""
+    """Blocks of the summary section, in reading order (`procedures`: those handed in)."""
     blocks: list = [identity_table(runs)]
-    figures, notes = figures_table(runs, sky, known)
+    known = {procedure.name for procedure in procedures}
+    figures, notes = figures_table(runs, sky, procedures)
     if figures is not None:
         blocks.append(figures)
     else:

@@ -317,13 +317,12 @@ def write_report(
     main = runs[0]
     subject = root.resolve().name if len(runs) > 1 else main.title
     sky = find_sky_checks(runs)
-    known = {procedure.name for procedure in procedures}
     page = Page(
         title=f"Calibration certificate — {subject}",
         verdict=verdict,
         reasons=reasons,
         headline=headline(runs, checks),
-        summary=summary_blocks(runs, checks, sky, known),
+        summary=summary_blocks(runs, checks, sky, procedures),
         sections=sections,
         appendices=appendices,
         signoff_rows=[
