@@ -15,7 +15,7 @@ and ``.venv/bin/python bench/study_coverage.py --trials 0 --speedup 16``.
 ``--rescore STUDY_DIR`` (with ``--trials 0``): the S-curve budgets of the installed
 `procedures.budgets` evaluated again on the budget inputs an existing `station study scurve`
 recorded with each trial (``checks.budget_inputs``), scored as the study scores them
-(`station.app.study.SCORED`), and the coverage table printed: a budget changed after a study
+(each procedure's `study_scored`), and the coverage table printed: a budget changed after a study
 ran is checked on the same trials without running them again (docs/study.md).
 
 ``-p model=brown`` states the camera model (the bench's lens is of the Brown family): the stated

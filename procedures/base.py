@@ -19,9 +19,10 @@ sign-off read them from the class; the registry only lists the classes.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Generator, Mapping, Sequence
+from collections.abc import Callable, Generator, Mapping, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar
 
+from station.analysis.coverage import Quantity
 from station.analysis.windows import quick_centroid
 from station.errors import ConfigError
 
@@ -150,6 +151,11 @@ class Procedure(ABC):
     # ``summary_figures(section, notes)``: this procedure's rows of the certificate summary
     # (value ± U, wrapped in staticmethod); None: it calibrates nothing the summary lists.
     summary_figures: ClassVar[SummaryFigures | None] = None
+    # ``study_scored(section)``: the truth-scored quantities a study (`station study`) checks
+    # the stated uncertainties with (`station.analysis.coverage.Quantity`); None: no study.
+    study_scored: ClassVar[Callable[[dict[str, Any]], list[Quantity]] | None] = None
+    # ``study_checks(section)``: the run's own checks a study records with each trial.
+    study_checks: ClassVar[Callable[[dict[str, Any]], dict[str, Any]] | None] = None
     # ``[acceptance]`` keys this procedure's results are checked against, with how.
     acceptance_limits: ClassVar[Mapping[str, LimitSpec]] = {}
 

@@ -32,6 +32,7 @@ from procedures.base import Param, Procedure
 from procedures.reference_psf import ReferencePsf, readout_window, reference_plan
 from procedures.steps import Acquire
 from station.analysis import geometry
+from station.analysis.coverage import Quantity
 from station.analysis.linear_solve import solve_least_squares
 from station.analysis.windows import locate_star
 from station.errors import AnalysisError, ConfigError
@@ -126,6 +127,21 @@ class _Tracker:
             return tuple(np.asarray(nominal, float) + row[keep] @ coef)
 
 
+def scored_quantities(section: dict[str, Any]) -> list[Quantity]:
+    """Focal length and principal point, each with the run's stated combined standard
+    uncertainty u_c (the budgets', as the report states it; not the fit's sigma)."""
+    truth = section["truth"]
+    ex, ey = truth["principal_point_error_px"]
+    sx, sy = section["principal_point_uncertainty_px"]
+    return [
+        Quantity(
+            "focal_length", "um", truth["focal_error_um"], section["focal_uncertainty_mm"] * 1e3
+        ),
+        Quantity("principal_point_x", "px", ex, sx),
+        Quantity("principal_point_y", "px", ey, sy),
+    ]
+
+
 class Distortion(Procedure):
     """Distortion map, principal point, focal length and camera models (He et al. 2011)."""
 
@@ -135,6 +151,7 @@ class Distortion(Procedure):
     report_arrays = ("distortion",)
     report_section = staticmethod(sections.distortion)
     summary_figures = staticmethod(summary.distortion_figures)
+    study_scored = staticmethod(scored_quantities)
     acceptance_limits = {
         "focal_error_max_um": FOCAL_ERROR_LIMIT,
         "holdout_rms_max_px": HOLDOUT_RMS_LIMIT,

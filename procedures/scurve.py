@@ -58,6 +58,7 @@ from procedures.reference_psf import (
 from procedures.steps import Acquire
 from station.analysis.centroid import NoiseModel, fit_sine_compensation
 from station.analysis.centroiders import ALGORITHMS
+from station.analysis.coverage import Quantity
 from station.analysis.cramer_rao import pooled_bound_px, scan_bounds_px
 from station.analysis.linear_solve import require_small
 from station.analysis.noise import estimate_noise_model, noise_present_fraction
@@ -83,6 +84,86 @@ PHASE_ORDER_SEED = 1  # the phase scan's fixed shuffle of its visits
 EVIDENCE_SIGMA = 4.0  # standard errors by which the scan must favour another default
 
 
+def scored_quantities(section: dict[str, Any]) -> list[Quantity]:
+    """Every algorithm's systematic RMS x / y and single-frame random error x / y (px), each with
+    its budget's combined standard uncertainty u_c (``uncertainty.algorithms``).
+
+    The systematic RMS is the commanded-scored figure the run reports, scored against the same
+    run's truth-scored figure (``truth.<name>``: the same frames against the simulator's true
+    spot positions, so the stage's positioning errors are out of it). The corrected RMS (the
+    budget's ``systematic_rms_corrected_*``: the nodes' stated variance removed) is scored
+    against the truth-scored RMS with the nodes' own variance removed (``rms_debiased``; on a
+    grid scan, which has none, the truth-scored RMS). The random error reads
+    the same frames' scatter either way, so the run holds no independent truth of it: it is
+    scored against its mean over the study's trials (``truth = "study mean"``)."""
+    budgets = section["uncertainty"]["algorithms"]
+    out: list[Quantity] = []
+    for name, stats in section["algorithms"].items():
+        truth = section["truth"][name]
+        for axis in "xy":
+            budget = budgets[name][f"systematic_rms_{axis}_px"]
+            out.append(
+                Quantity(
+                    f"{name}_systematic_rms_{axis}",
+                    "px",
+                    stats[f"rms_{axis}_px"] - truth[f"rms_{axis}_px"],
+                    budget["combined_standard_uncertainty"],
+                    stats[f"rms_{axis}_px"],
+                )
+            )
+        for axis in "xy":
+            budget = budgets[name].get(f"systematic_rms_corrected_{axis}_px")
+            if budget is None:  # a run analysed before the corrected RMS had a budget
+                continue
+            true_rms = truth.get(f"rms_debiased_{axis}_px", truth[f"rms_{axis}_px"])
+            out.append(
+                Quantity(
+                    f"{name}_systematic_rms_corrected_{axis}",
+                    "px",
+                    budget["value"] - true_rms,
+                    budget["combined_standard_uncertainty"],
+                    budget["value"],
+                )
+            )
+        for axis in "xy":
+            budget = budgets[name].get(f"random_{axis}_px")
+            if budget is None:  # no random error (a single frame per position)
+                continue
+            out.append(
+                Quantity(
+                    f"{name}_random_{axis}",
+                    "px",
+                    None,
+                    budget["combined_standard_uncertainty"],
+                    stats[f"random_{axis}_px"],
+                    "study mean",
+                )
+            )
+    return out
+
+
+def trial_checks(section: dict[str, Any]) -> dict[str, Any]:
+    """The run's own consistency checks, per algorithm: ``<name>.stage_consistent`` of the phase
+    scan's scatter check (does the visits' scatter agree with the stated stage + noise; None on
+    a grid scan or without a stated stage accuracy), which algorithm was the default, and the
+    inputs of the S-curve budgets (``budget_inputs``: each algorithm's figures and the scan
+    size), so a budget can be evaluated again on the same trials."""
+    checks: dict[str, Any] = {"default_algorithm": section.get("default_algorithm")}
+    for name, stats in section["algorithms"].items():
+        checks[f"{name}.stage_consistent"] = (stats.get("scatter") or {}).get("stage_consistent")
+
+    def numbers(stats: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in stats.items() if isinstance(v, (int, float, dict))}
+
+    checks["budget_inputs"] = {
+        "positions": section.get("positions"),
+        "frames_per_position": section.get("frames_per_position"),
+        "algorithms": {name: numbers(stats) for name, stats in section["algorithms"].items()},
+        "truth": {name: numbers(stats) for name, stats in (section.get("truth") or {}).items()},
+    }
+    return checks
+
+
 class Scurve(Procedure):
     """Centroid S-curves for several algorithms (Cao et al. 2019, section 4)."""
 
@@ -92,6 +173,8 @@ class Scurve(Procedure):
     report_arrays = ("scurve",)
     report_section = staticmethod(sections.scurve)
     summary_figures = staticmethod(summary.scurve_figures)
+    study_scored = staticmethod(scored_quantities)
+    study_checks = staticmethod(trial_checks)
     acceptance_limits = {"scurve_rms_max_px": SCURVE_RMS_LIMIT}
 
     step_px = Param(0.1, minimum=0.005, maximum=0.5, unit="px", help="scan step on the detector")

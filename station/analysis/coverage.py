@@ -18,6 +18,23 @@ from scipy import stats
 ONE_SIGMA_PROBABILITY = float(stats.norm.cdf(1.0) - stats.norm.cdf(-1.0))  # 0.6827
 
 
+@dataclass(frozen=True)
+class Quantity:
+    """One scored scalar of a trial: estimate - truth and its stated standard uncertainty.
+
+    ``truth = "run"``: `error` is the estimate minus the truth the run itself records. ``truth =
+    "study mean"``: the run records no truth for it (its truth-scored figure is the estimate
+    itself); `value` is the estimate and `summarize` scores it against the mean of the values
+    over the study's trials (the population value; `error` is then None in the trial file)."""
+
+    name: str
+    unit: str
+    error: float | None
+    sigma: float
+    value: float | None = None
+    truth: str = "run"
+
+
 def coverage_probability(k: float) -> float:
     """Probability that a normal error lies within +-k standard deviations."""
     return float(stats.norm.cdf(k) - stats.norm.cdf(-k))

@@ -28,13 +28,12 @@ import time
 import tomllib
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from procedures.registry import FULL_RUN_ORDER
+from procedures.registry import FULL_RUN_ORDER, PROCEDURES
 from station import integrity
 from station.config import BenchConfig, load_config_dict, load_config_text
 from station.errors import ConfigError, RunFileDamaged, RunFileError, StationError
@@ -54,127 +53,8 @@ class StudyError(StationError):
     """A study cannot start or go on (bad directory, unreachable scheduler, unknown procedure)."""
 
 
-@dataclass(frozen=True)
-class Quantity:
-    """One scored scalar of a trial: estimate - truth and its stated standard uncertainty.
-
-    ``truth = "run"``: `error` is the estimate minus the truth the run itself records. ``truth =
-    "study mean"``: the run records no truth for it (its truth-scored figure is the estimate
-    itself); `value` is the estimate and `summarize` scores it against the mean of the values
-    over the study's trials (the population value; `error` is then None in the trial file)."""
-
-    name: str
-    unit: str
-    error: float | None
-    sigma: float
-    value: float | None = None
-    truth: str = "run"
-
-
-def _distortion_quantities(section: dict[str, Any]) -> list[Quantity]:
-    """Focal length and principal point, each with the run's stated combined standard
-    uncertainty u_c (the budgets', as the report states it; not the fit's sigma)."""
-    truth = section["truth"]
-    ex, ey = truth["principal_point_error_px"]
-    sx, sy = section["principal_point_uncertainty_px"]
-    return [
-        Quantity(
-            "focal_length", "um", truth["focal_error_um"], section["focal_uncertainty_mm"] * 1e3
-        ),
-        Quantity("principal_point_x", "px", ex, sx),
-        Quantity("principal_point_y", "px", ey, sy),
-    ]
-
-
-def _scurve_quantities(section: dict[str, Any]) -> list[Quantity]:
-    """Every algorithm's systematic RMS x / y and single-frame random error x / y (px), each with
-    its budget's combined standard uncertainty u_c (``uncertainty.algorithms``).
-
-    The systematic RMS is the commanded-scored figure the run reports, scored against the same
-    run's truth-scored figure (``truth.<name>``: the same frames against the simulator's true
-    spot positions, so the stage's positioning errors are out of it). The corrected RMS (the
-    budget's ``systematic_rms_corrected_*``: the nodes' stated variance removed) is scored
-    against the truth-scored RMS with the nodes' own variance removed (``rms_debiased``; on a
-    grid scan, which has none, the truth-scored RMS). The random error reads
-    the same frames' scatter either way, so the run holds no independent truth of it: it is
-    scored against its mean over the study's trials (``truth = "study mean"``)."""
-    budgets = section["uncertainty"]["algorithms"]
-    out: list[Quantity] = []
-    for name, stats in section["algorithms"].items():
-        truth = section["truth"][name]
-        for axis in "xy":
-            budget = budgets[name][f"systematic_rms_{axis}_px"]
-            out.append(
-                Quantity(
-                    f"{name}_systematic_rms_{axis}",
-                    "px",
-                    stats[f"rms_{axis}_px"] - truth[f"rms_{axis}_px"],
-                    budget["combined_standard_uncertainty"],
-                    stats[f"rms_{axis}_px"],
-                )
-            )
-        for axis in "xy":
-            budget = budgets[name].get(f"systematic_rms_corrected_{axis}_px")
-            if budget is None:  # a run analysed before the corrected RMS had a budget
-                continue
-            true_rms = truth.get(f"rms_debiased_{axis}_px", truth[f"rms_{axis}_px"])
-            out.append(
-                Quantity(
-                    f"{name}_systematic_rms_corrected_{axis}",
-                    "px",
-                    budget["value"] - true_rms,
-                    budget["combined_standard_uncertainty"],
-                    budget["value"],
-                )
-            )
-        for axis in "xy":
-            budget = budgets[name].get(f"random_{axis}_px")
-            if budget is None:  # no random error (a single frame per position)
-                continue
-            out.append(
-                Quantity(
-                    f"{name}_random_{axis}",
-                    "px",
-                    None,
-                    budget["combined_standard_uncertainty"],
-                    stats[f"random_{axis}_px"],
-                    "study mean",
-                )
-            )
-    return out
-
-
-def _scurve_checks(section: dict[str, Any]) -> dict[str, Any]:
-    """The run's own consistency checks, per algorithm: ``<name>.stage_consistent`` of the phase
-    scan's scatter check (does the visits' scatter agree with the stated stage + noise; None on
-    a grid scan or without a stated stage accuracy), which algorithm was the default, and the
-    inputs of the S-curve budgets (``budget_inputs``: each algorithm's figures and the scan
-    size), so a budget can be evaluated again on the same trials."""
-    checks: dict[str, Any] = {"default_algorithm": section.get("default_algorithm")}
-    for name, stats in section["algorithms"].items():
-        checks[f"{name}.stage_consistent"] = (stats.get("scatter") or {}).get("stage_consistent")
-
-    def numbers(stats: dict[str, Any]) -> dict[str, Any]:
-        return {k: v for k, v in stats.items() if isinstance(v, (int, float, dict))}
-
-    checks["budget_inputs"] = {
-        "positions": section.get("positions"),
-        "frames_per_position": section.get("frames_per_position"),
-        "algorithms": {name: numbers(stats) for name, stats in section["algorithms"].items()},
-        "truth": {name: numbers(stats) for name, stats in (section.get("truth") or {}).items()},
-    }
-    return checks
-
-
-# procedure name -> the scored quantities of its results section (truth-scored, simulated only)
-SCORED: dict[str, Callable[[dict[str, Any]], list[Quantity]]] = {
-    "distortion": _distortion_quantities,
-    "scurve": _scurve_quantities,
-}
-# procedure name -> the run's own checks recorded with each trial (flag rates in the summary)
-CHECKS: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
-    "scurve": _scurve_checks,
-}
+# the procedures a study can score (those that declare `study_scored`)
+STUDIED = tuple(name for name, cls in PROCEDURES.items() if cls.study_scored is not None)
 # pairs of quantities whose joint 2-D region coverage the study reports
 REGIONS: dict[str, tuple[str, str]] = {
     "principal_point": ("principal_point_x", "principal_point_y")
@@ -271,13 +151,14 @@ def run_trial(spec: dict[str, Any], k: int) -> dict[str, Any]:
         section = json.loads((run_dir / "results.json").read_text())[spec["procedure"]]
         if "error" in section:
             raise RunFileError(section["error"]["message"])
-        quantities = SCORED[spec["procedure"]](section)
+        cls = PROCEDURES[spec["procedure"]]
+        quantities = cls.study_scored(section)
         record.update(
             status="done",
             quantities=[q.__dict__ for q in quantities],
         )
-        if spec["procedure"] in CHECKS:
-            record["checks"] = CHECKS[spec["procedure"]](section)
+        if cls.study_checks is not None:
+            record["checks"] = cls.study_checks(section)
         if spec.get("keep_runs"):
             keep = Path(spec["keep_runs"])
             keep.mkdir(parents=True, exist_ok=True)
@@ -347,10 +228,10 @@ def create_study(
     """Write ``study.json`` in a new directory; returns the study header. `stage_error_factor`:
     the simulated stage's errors are that many times what ``[stage]`` states
     (`perturbed_config`)."""
-    if procedure not in SCORED:
+    if procedure not in STUDIED:
         raise StudyError(
             f"procedure {procedure!r} has no scored quantities for a study; choose one of "
-            f"{sorted(SCORED)}"
+            f"{sorted(STUDIED)}"
         )
     if not config.is_simulated:
         raise ConfigError(
