@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import math
 import tomllib
+from collections.abc import Mapping, Sequence
 from datetime import datetime
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -521,17 +522,6 @@ class MountingSection(_Section):
     uncertainty_arcsec: Positive
 
 
-class AcceptanceSection(_Section):
-    """Pass/fail limits shown in the report's sign-off block (omit a limit to skip it)."""
-
-    scurve_rms_max_px: Positive | None = None
-    focal_error_max_um: Positive | None = None
-    holdout_rms_max_px: Positive | None = None
-    angular_distance_max_arcsec: Positive | None = None
-    sky_residual_rms_max_arcsec: Positive | None = None
-    sky_calibrated_over_self_max: Positive | None = None
-
-
 class BenchConfig(_Section):
     """A whole bench: sensor under test, mount, devices and (for `sim`) the simulator's truth."""
 
@@ -543,7 +533,10 @@ class BenchConfig(_Section):
     camera: CameraSection
     sim: SimSection | None = None
     mounting: MountingSection | None = None
-    acceptance: AcceptanceSection = Field(default_factory=AcceptanceSection)
+    # pass/fail limits of the sign-off: key -> limit (> 0). The keys are those the installed
+    # procedures declare (`acceptance_limits`); the core does not know them, so the application
+    # hands them in (`load_config(..., acceptance_keys=...)`, `check_acceptance`).
+    acceptance: dict[str, Positive] = Field(default_factory=dict)
 
     @model_validator(mode="after")
     def _sim_truth_for_sim_devices(self) -> BenchConfig:
@@ -624,37 +617,75 @@ def _describe(error: dict[str, Any]) -> str:
     return f"{path or '<top>'}: {message}"
 
 
+def check_acceptance(
+    config: BenchConfig, acceptance_keys: Mapping[str, Sequence[str]], source: str = "<config>"
+) -> BenchConfig:
+    """`config` with its ``[acceptance]`` checked against the declared limit keys.
+
+    `acceptance_keys` maps each limit key the installed procedures declare to the names of the
+    procedures that declare it, in the order they declare them. A key none declares is refused
+    (`ConfigError` naming the known keys and their procedures). The table comes back in the
+    declared order, so the resolved TOML (and its hash) does not depend on the file's order.
+    """
+    unknown = [key for key in config.acceptance if key not in acceptance_keys]
+    if unknown:
+        known = "; ".join(f"{key} ({', '.join(names)})" for key, names in acceptance_keys.items())
+        raise ConfigError(
+            [
+                f"acceptance.{key}: no installed procedure declares this limit; "
+                f"known limits: {known or 'none'}"
+                for key in unknown
+            ],
+            source,
+        )
+    ordered = {key: config.acceptance[key] for key in acceptance_keys if key in config.acceptance}
+    return config.model_copy(update={"acceptance": ordered})
+
+
 def load_config_dict(
-    data: Any, source: str = "<config>", base_dir: str | Path | None = None
+    data: Any,
+    source: str = "<config>",
+    base_dir: str | Path | None = None,
+    acceptance_keys: Mapping[str, Sequence[str]] | None = None,
 ) -> BenchConfig:
     """Validate an already-parsed config mapping; relative file paths in it (the simulator's
-    `distortion_map`) resolve against `base_dir` (default: the working directory)."""
+    `distortion_map`) resolve against `base_dir` (default: the working directory).
+
+    With `acceptance_keys` (see `check_acceptance`) the ``[acceptance]`` keys are checked too;
+    without, they are taken as written (a stored run's config, read back as it was).
+    """
     if not isinstance(data, dict):
         raise ConfigError(
             [f"<top>: must be a table of sections, got {type(data).__name__}"], source
         )
     context = {"base_dir": str(base_dir)} if base_dir is not None else None
     try:
-        return BenchConfig.model_validate(data, context=context)
+        config = BenchConfig.model_validate(data, context=context)
     except ValidationError as exc:
         raise ConfigError([_describe(e) for e in exc.errors()], source) from None
     except (ValueError, TypeError, OverflowError) as exc:  # validator edge cases
         raise ConfigError([f"<top>: {exc}"], source) from None
+    return config if acceptance_keys is None else check_acceptance(config, acceptance_keys, source)
 
 
 def load_config_text(
-    text: str, source: str = "<config>", base_dir: str | Path | None = None
+    text: str,
+    source: str = "<config>",
+    base_dir: str | Path | None = None,
+    acceptance_keys: Mapping[str, Sequence[str]] | None = None,
 ) -> BenchConfig:
     """Parse and validate TOML text (relative paths against `base_dir`, default the cwd)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError([f"<toml>: not valid TOML: {exc}"], source) from None
-    return load_config_dict(data, source, base_dir)
+    return load_config_dict(data, source, base_dir, acceptance_keys)
 
 
-def load_config(path: str | Path) -> BenchConfig:
-    """Read, parse and validate a bench config file."""
+def load_config(
+    path: str | Path, acceptance_keys: Mapping[str, Sequence[str]] | None = None
+) -> BenchConfig:
+    """Read, parse and validate a bench config file (`acceptance_keys`: see `check_acceptance`)."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -662,4 +693,4 @@ def load_config(path: str | Path) -> BenchConfig:
         raise ConfigError([f"<file>: no such file {path}"], str(path)) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError([f"<file>: cannot read {path}: {exc}"], str(path)) from None
-    return load_config_text(text, str(path), base_dir=path.parent)
+    return load_config_text(text, str(path), path.parent, acceptance_keys)

@@ -33,7 +33,8 @@ from pathlib import Path
 import click
 import numpy as np
 
-from station.config import BenchConfig, load_config, load_config_text
+from station.app.bench_config import load_bench_config
+from station.config import BenchConfig, load_config_text
 from station.errors import ConfigError, StationError
 
 log = logging.getLogger("station")
@@ -105,9 +106,26 @@ def config_group() -> None:
 
 @config_group.command("check")
 @click.argument("config_file", type=click.Path(path_type=Path))
-def config_check(config_file: Path) -> None:
-    """Validate CONFIG_FILE and print the resolved config (defaults filled in)."""
-    config = load_config(config_file)
+@click.option(
+    "--procedure",
+    "procedure_files",
+    multiple=True,
+    type=click.Path(path_type=Path),
+    help="an operator's procedure FILE.py whose declared limits [acceptance] may name",
+)
+def config_check(config_file: Path, procedure_files: tuple[Path, ...]) -> None:
+    """Validate CONFIG_FILE and print the resolved config (defaults filled in).
+
+    Its ``[acceptance]`` may name the limits the built-in procedures declare, and those of each
+    operator procedure file given with ``--procedure``.
+    """
+    not_files = [str(p) for p in procedure_files if p.suffix != ".py"]
+    if not_files:
+        raise ConfigError(
+            [f"--procedure {name}: give an operator's procedure FILE.py" for name in not_files],
+            "command line",
+        )
+    config = load_bench_config(config_file, *procedure_files)
     click.echo(f"# {config_file}: valid, config hash {config.hash()}")
     click.echo(config.to_toml())
 
@@ -124,7 +142,7 @@ def check(config_file: Path) -> None:
 
     from station.app.bench import open_bench
 
-    config = load_config(config_file)
+    config = load_bench_config(config_file)
     with open_bench(config, prepare=False) as bench:
         table = Table(title=f"bench {config.station.name} ({config.bench.mount} mount)")
         table.add_column("device")
@@ -171,7 +189,7 @@ def sim_serve(config_file: Path, duration_s: float | None) -> None:
     """Run the stage and collimator emulators until Ctrl-C, for any external client."""
     from sim_backend.world import SimWorld
 
-    config = _simulated(load_config(config_file))
+    config = _simulated(load_bench_config(config_file))
     world = SimWorld(config)
     stage_path, modbus_port = world.start()
     stage_tcp = world.stage.serve_tcp(0)
@@ -234,7 +252,7 @@ def sim_render(
 
     if out_file.suffix.lower() not in (".png", ".tif", ".tiff"):
         raise ConfigError([f"--out: use a .png or .tif file name, got {out_file.name}"], "cli")
-    config = _simulated(load_config(config_file))
+    config = _simulated(load_bench_config(config_file))
     world = SimWorld(config)
     sensor = config.sensor
     if sensor.width_px * sensor.height_px <= 1024 * 1024:
@@ -277,7 +295,7 @@ def sim_sky(
     "Sky frames")."""
     from station.app.sky_frames import write_sky_frames
 
-    config = load_config(config_file)
+    config = load_bench_config(config_file)
 
     def _frame_done(frame, name: str) -> None:
         if frame.role == "sky":
@@ -415,7 +433,8 @@ def run(
             "command line",
         )
     if config_file is not None:
-        config = load_config(config_file)  # with --resume the engine refuses another config
+        # with --resume the engine refuses another config
+        config = load_bench_config(config_file, procedure)
     elif resume_dir is not None:
         config = _stored_config(resume_dir)
     else:
@@ -801,7 +820,7 @@ def study(
         ]
         if problems:
             raise ConfigError(problems, "command line")
-        config = load_config(config_file)
+        config = load_bench_config(config_file, procedure)
         study_dir = run_path(out_dir, name or new_run_id(f"study-{procedure}"))
         header = studies.create_study(
             study_dir,

@@ -9,8 +9,8 @@ import time
 from pathlib import Path
 
 from procedures.registry import FULL_RUN_ORDER
+from station.app.bench_config import load_bench_config
 from station.app.runner import CONFIGS_DIR, run_full, write_report_safely
-from station.config import load_config
 from station.errors import RunFileError
 from station.files import atomic_write_text, dumps
 
@@ -43,7 +43,10 @@ def run_demo_sky_check(out_dir: Path, calibration_dir: Path) -> Path:
                 "folder away (nothing the station wrote is deleted) and run the demo again"
             )
         write_sky_frames(
-            load_config(config_file), DEMO_SKY_FRAMES, frames_dir, config_file=str(config_file)
+            load_bench_config(config_file),
+            DEMO_SKY_FRAMES,
+            frames_dir,
+            config_file=str(config_file),
         )
     sky_dir = out_dir / "sim-he2011-sky"
     if not (sky_dir / "results.json").is_file():
@@ -72,7 +75,7 @@ def run_demo(out_dir: Path, progress_mode: str = "auto") -> Path:
     reports = []
     timings = {}
     for config_name in ("sim-cao2019", "sim-he2011"):
-        config = load_config(CONFIGS_DIR / f"{config_name}.toml")
+        config = load_bench_config(CONFIGS_DIR / f"{config_name}.toml")
         target = out_dir / config_name
         started = time.monotonic()
         order = FULL_RUN_ORDER[config.bench.mount]

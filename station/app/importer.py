@@ -26,6 +26,7 @@ import numpy as np
 from drivers.camera_files import load_frame
 from procedures.base import Procedure
 from procedures.engine import analyze_into, build_header
+from procedures.registry import acceptance_keys
 from procedures.steps import Acquire
 from station.app.runner import (
     check_params,
@@ -391,7 +392,7 @@ def import_run(
         values["reference"] = str(Path(values["reference"]).resolve())
     proc = cls(**values)
     check_params(proc)  # algorithm names, and that a `reference` run holds a reference ePSF
-    config = load_config(config_path)
+    config = load_config(config_path, acceptance_keys=acceptance_keys(cls))
     out = Path(out)
     run_dir = run_path(out.parent, out.name)
     if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):

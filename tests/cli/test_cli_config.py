@@ -6,7 +6,7 @@ import re
 
 import pytest
 
-from station.config import load_config
+from station.app.bench_config import load_bench_config
 
 from .conftest import CAO, CONFIGS, station
 
@@ -23,7 +23,7 @@ def test_config_check_accepts_every_shipped_config_and_prints_its_hash(path):
     assert result.exit_code == 0, result.output
     match = re.search(r"valid, config hash ([0-9a-f]{16})", result.output)
     assert match, result.output
-    assert match.group(1) == load_config(path).hash()
+    assert match.group(1) == load_bench_config(path).hash()
     assert "[sensor]" in result.output  # the resolved config follows
 
 

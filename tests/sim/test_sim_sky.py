@@ -40,6 +40,7 @@ from sim_backend.sky import (
 )
 from sim_backend.sky_render import render_boxes
 from sim_backend.world import SimWorld
+from station.app.bench_config import load_bench_config
 from station.app.cli import main
 from station.app.sky_frames import sky_settings, write_sky_frames
 from station.config import load_config, load_config_text
@@ -509,7 +510,7 @@ def test_file_layout_lossless_fits_and_truth(tmp_path: Path):
     assert all(r["time_utc"].endswith("Z") and r["exposure_ms"] == "500" for r in rows)
     truth = json.loads((out / "truth.json").read_text())
     assert truth["complete"] and truth["seed"] == 7
-    assert truth["config_hash"] == load_config(SMALL).hash()
+    assert truth["config_hash"] == load_bench_config(SMALL).hash()
     assert truth["settings"]["mag_limit"] == 6.0 and truth["settings"]["exposure_ms"] == 500.0
     # the frames read back equal the simulator's integer frames (lossless compression)
     config = load_config(SMALL)
