@@ -16,17 +16,29 @@ run, or rewrite its report, naming the file again (a run is data and never names
 A procedure is a class with typed parameters (`Param`: default, unit, limits, help), a `plan`
 that yields acquisition steps (`Acquire`: move, expose, grab, stored as one step), and an
 `analyze` that computes results from the stored run alone. It declares itself once, on the
-class: the step `roles` its analysis reads (checked by `station import`) and the
-`report_section` that shows its results.
+class: the step `roles` its analysis reads (checked by `station import`), the
+`report_section` that shows its results, the `acceptance_limits` a config's ``[acceptance]`` may
+set for it (checked by `station config check C --procedure examples/dark_stability.py`, and by
+`station run` of this file), and the `study_scored` quantities with their stated uncertainties,
+as the built-in procedures declare them (procedures/sky/__init__.py, procedures/scurve.py):
+
+    [acceptance]
+    dark_drift_max_adu = 2.0
+    read_noise_max_adu = 5.0
 """
 
 from __future__ import annotations
+
+import math
+from typing import Any
 
 import numpy as np
 
 from procedures.base import Param, Procedure
 from procedures.steps import Acquire
+from station.analysis.coverage import Quantity
 from station.report.html import Note, Section, Table
+from station.report.signoff import Extracted, LimitSpec, as_float
 
 
 def dark_section(run, prefix: str, content) -> None:
@@ -46,6 +58,32 @@ def dark_section(run, prefix: str, content) -> None:
     content.sections.append(Section(title, blocks, f"{prefix}dark_stability"))
 
 
+def _dark_drift(section: dict[str, Any]) -> Extracted:
+    """The `dark_drift_max_adu` limit's value: the spread of the block dark levels (ADU)."""
+    yield "dark drift (max - min block level)", as_float(section.get("dark_drift_adu")), ""
+
+
+def _read_noise(section: dict[str, Any]) -> Extracted:
+    """The `read_noise_max_adu` limit's values: each block's read noise (ADU)."""
+    for block, noise in enumerate(section.get("read_noise_adu", [])):
+        yield f"read noise, block {block}", as_float(noise), ""
+
+
+def scored_quantities(section: dict[str, Any]) -> list[Quantity]:
+    """The mean read noise (ADU) with its standard error from the blocks' scatter. The run records
+    no truth of it, so a study scores it against its mean over the trials ("study mean")."""
+    return [
+        Quantity(
+            "read_noise_adu",
+            "ADU",
+            None,
+            section["read_noise_standard_error_adu"],
+            section["read_noise_mean_adu"],
+            truth="study mean",
+        )
+    ]
+
+
 class DarkStability(Procedure):
     """Repeated darks with the shutter closed: bias drift and read noise per block."""
 
@@ -53,8 +91,13 @@ class DarkStability(Procedure):
     title = "Dark level and read noise stability"
     roles = {"dark": ()}  # every step is a dark; no step metadata needed
     report_section = staticmethod(dark_section)
+    acceptance_limits = {
+        "dark_drift_max_adu": LimitSpec("ADU", _dark_drift),
+        "read_noise_max_adu": LimitSpec("ADU", _read_noise),
+    }
+    study_scored = staticmethod(scored_quantities)
 
-    blocks = Param(5, minimum=1, maximum=1000, help="number of dark blocks")
+    blocks = Param(5, minimum=2, maximum=1000, help="number of dark blocks (a drift needs two)")
     frames_per_block = Param(10, minimum=2, maximum=1000, unit="frames")
     window_px = Param(32, minimum=4, maximum=512, unit="px", help="readout window size")
 
@@ -81,8 +124,11 @@ class DarkStability(Procedure):
             frames = step.frames.astype(float)
             levels.append(float(frames.mean()))
             noise.append(float(np.median(frames.std(axis=0, ddof=1))))
+        spread = float(np.std(noise, ddof=1))  # blocks >= 2
         return {
             "dark_level_adu": levels,
             "read_noise_adu": noise,
             "dark_drift_adu": float(max(levels) - min(levels)),
+            "read_noise_mean_adu": float(np.mean(noise)),
+            "read_noise_standard_error_adu": spread / math.sqrt(len(noise)),
         }

@@ -47,3 +47,49 @@ def test_config_check_of_a_missing_file_exits_2(tmp_path):
     result = station("config", "check", tmp_path / "nothere.toml")
     assert result.exit_code == 2
     assert "no such file" in result.stderr
+
+
+EXAMPLE = CONFIGS.parent / "examples" / "dark_stability.py"
+OWN_LIMITS = "[acceptance]\nscurve_rms_max_px = 0.01\ndark_drift_max_adu = 2.0\n"
+
+
+def _with_acceptance(tmp_path, table: str):
+    text = CAO.read_text()
+    start = text.index("[acceptance]")
+    end = text.find("\n[", start + 1)
+    path = tmp_path / "own.toml"
+    path.write_text(text[:start] + table + ("" if end < 0 else text[end:]))
+    return path
+
+
+def test_config_check_accepts_the_limits_an_operator_procedure_declares(tmp_path):
+    own = _with_acceptance(tmp_path, OWN_LIMITS)
+    result = station("config", "check", own, "--procedure", EXAMPLE)
+    assert result.exit_code == 0, result.output
+    assert "dark_drift_max_adu = 2.0" in result.output
+    assert "scurve_rms_max_px = 0.01" in result.output
+
+
+def test_config_check_refuses_an_operator_limit_without_its_procedure(tmp_path):
+    own = _with_acceptance(tmp_path, OWN_LIMITS)
+    result = station("config", "check", own)
+    assert result.exit_code == 2
+    assert "acceptance.dark_drift_max_adu: no installed procedure declares" in result.stderr
+    assert "scurve_rms_max_px (scurve)" in result.stderr
+    assert "Traceback" not in result.output
+
+
+def test_config_check_with_the_procedure_still_refuses_an_unknown_limit(tmp_path):
+    own = _with_acceptance(tmp_path, OWN_LIMITS + "dark_drift_max_um = 1.0\n")
+    result = station("config", "check", own, "--procedure", EXAMPLE)
+    assert result.exit_code == 2
+    assert "1 problem(s)" in result.stderr
+    assert "acceptance.dark_drift_max_um: no installed procedure declares" in result.stderr
+    assert "dark_drift_max_adu (dark-stability)" in result.stderr
+    assert "read_noise_max_adu (dark-stability)" in result.stderr
+
+
+def test_config_check_procedure_must_be_a_python_file(tmp_path):
+    result = station("config", "check", CAO, "--procedure", "scurve")
+    assert result.exit_code == 2
+    assert "--procedure scurve: give an operator's procedure FILE.py" in result.stderr

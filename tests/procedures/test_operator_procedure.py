@@ -8,10 +8,10 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
+from station.app.bench_config import load_bench_config
 from station.app.cli import main
 from station.app.frame_export import export_run_frames
 from station.app.runner import reanalyze, run_single
-from station.config import load_config
 from station.errors import ConfigError
 from station.runfile import Run
 
@@ -25,9 +25,20 @@ def _station(*args) -> str:
     return result.output
 
 
+# the example's own limits, beside a built-in one (scurve: N/A on a dark-stability run)
+OWN_LIMITS = {"scurve_rms_max_px": 0.01, "dark_drift_max_adu": 2.0, "read_noise_max_adu": 3.2}
+
+
 @pytest.fixture(scope="module")
 def darks(tmp_path_factory) -> Path:
-    config = load_config(ROOT / "configs" / "sim-cao2019.toml")
+    text = (ROOT / "configs" / "sim-cao2019.toml").read_text()
+    start = text.index("[acceptance]")
+    end = text.find("\n[", start + 1)
+    table = "[acceptance]\n" + "".join(f"{key} = {value}\n" for key, value in OWN_LIMITS.items())
+    path = tmp_path_factory.mktemp("config") / "darks.toml"
+    path.write_text(text[:start] + table + ("" if end < 0 else text[end:]))
+    config = load_bench_config(path, EXAMPLE)
+    assert config.acceptance == OWN_LIMITS
     return run_single(
         str(EXAMPLE),
         config,
@@ -54,6 +65,30 @@ def test_example_procedure_runs_with_run_file_and_results(darks):
         reanalyze(darks, report=False)
     again = reanalyze(darks, report=False, procedure_file=str(EXAMPLE))
     assert again["dark_level_adu"] == section["dark_level_adu"]
+
+
+def test_the_examples_declared_limits_are_checked_in_its_sign_off(darks):
+    summary = json.loads((darks / "report" / "summary.json").read_text())
+    checks = {(c["key"], c["name"]): c for c in summary["checks"]}
+    drift = checks["dark_drift_max_adu", "dark drift (max - min block level)"]
+    section = json.loads((darks / "results.json").read_text())["dark-stability"]
+    assert drift["value"] == pytest.approx(section["dark_drift_adu"], rel=1e-12)
+    assert drift["verdict"] == ("PASS" if section["dark_drift_adu"] <= 2.0 else "FAIL")
+    noise = [c for c in summary["checks"] if c["key"] == "read_noise_max_adu"]
+    assert [c["verdict"] for c in noise] == ["PASS"] * 3  # 2.0 < read noise < 3.2 ADU (above)
+    assert checks["scurve_rms_max_px", "scurve"]["verdict"] == "N/A"
+    assert not any(c["verdict"] == "UNKNOWN" for c in summary["checks"])
+
+
+def test_the_examples_study_quantity_states_the_block_scatter(darks):
+    from procedures.loader import load_procedure_file
+
+    section = json.loads((darks / "results.json").read_text())["dark-stability"]
+    (quantity,) = load_procedure_file(EXAMPLE).study_scored(section)
+    noise = section["read_noise_adu"]
+    assert quantity.truth == "study mean" and quantity.error is None
+    assert quantity.value == pytest.approx(sum(noise) / len(noise), rel=1e-12)
+    assert 0.0 < quantity.sigma < max(noise) - min(noise) + 1e-12
 
 
 def test_imported_darks_get_a_run_a_report_section_and_analyze(darks, tmp_path):
