@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from procedures.base import Param, Procedure
+from procedures.bench_protocol import Bench
 from procedures.steps import Acquire
 from station.analysis.coverage import Quantity
 from station.report.html import Note, Section, Table
@@ -101,7 +102,7 @@ class DarkStability(Procedure):
     frames_per_block = Param(10, minimum=2, maximum=1000, unit="frames")
     window_px = Param(32, minimum=4, maximum=512, unit="px", help="readout window size")
 
-    def plan(self, bench):
+    def plan(self, bench: Bench):
         from station.devices import Roi
 
         camera = bench.camera

@@ -29,6 +29,7 @@ from station.errors import ConfigError
 from .steps import Step, StepRecord
 
 if TYPE_CHECKING:
+    from procedures.bench_protocol import Bench
     from station.report.rundata import SectionBuilder, SummaryFigures
     from station.report.signoff import LimitSpec
     from station.runfile import Run
@@ -207,7 +208,7 @@ class Procedure(ABC):
         return cls(**{key: entry["value"] for key, entry in stored.items()})
 
     @abstractmethod
-    def plan(self, bench: Any) -> Generator[Step, StepRecord | None, None]:
+    def plan(self, bench: Bench) -> Generator[Step, StepRecord | None, None]:
         """Yield steps; receive each finished step's `StepRecord` back.
 
         Must be deterministic given the records it receives. In a dry run the engine sends

@@ -20,11 +20,10 @@ from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from station.devices import Camera, Collimator, Stage
 from station.errors import (
     AnalysisError,
     ConfigError,
@@ -44,48 +43,9 @@ from station.runfile import (
 )
 
 from .base import Procedure
+from .bench_protocol import Bench
 from .progress import Progress, QuietProgress, report_action, reporting_actions
 from .steps import Acquire, Step
-
-
-class Bench(Protocol):
-    """What the engine drives (implemented by `station.app.bench`; tests use fakes).
-
-    Times are seconds on the bench clock. `move_timeout_s` bounds `wait_on_target`,
-    `ready_timeout_s` bounds the collimator's `wait_ready`, `settle_s` is waited after every
-    move (on top of the step's own `settle_s`).
-    """
-
-    stage: Stage
-    collimator: Collimator
-    camera: Camera
-    move_timeout_s: float
-    ready_timeout_s: float
-    settle_s: float
-
-    def begin_step(self, index: int) -> None:
-        """Called before step `index` (1-based) executes; keys simulator randomness."""
-
-    def safe_state(self) -> None:
-        """Halt the stage, close the shutter. Never raises."""
-
-    def check_pose(self, pose: Mapping[str, float]) -> list[str]:
-        """Problems of `pose` against the workspace limits; empty if fine."""
-
-    def estimate_step_s(self, step: Step) -> float:
-        """Modelled duration of `step` (s)."""
-
-    def now(self) -> float:
-        """Bench clock (s)."""
-
-    def sleep(self, seconds: float) -> None:
-        """Wait `seconds` on the bench clock (settling)."""
-
-    def describe(self) -> dict[str, Any]:
-        """Identity of the devices (sim or real, models, serials): JSON data."""
-
-    def attach_logs(self, devices_dir: Path) -> None:
-        """Append the bytes of every device link to ``devices_dir/<device>.log`` from now on."""
 
 
 @dataclass(frozen=True)

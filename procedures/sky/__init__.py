@@ -12,6 +12,7 @@ from collections.abc import Generator
 from typing import Any, ClassVar
 
 from procedures.base import Param, Procedure
+from procedures.bench_protocol import Bench
 from station.errors import ConfigError
 from station.report.signoff import LimitSpec, as_float
 
@@ -65,7 +66,7 @@ class Sky(Procedure):
     temperature_c = Param(10.0, minimum=-80.0, maximum=60.0, unit="degC")
     cache_dir = Param("", help="solver database cache; empty: ~/.cache/star-calibration-station")
 
-    def plan(self, bench: Any) -> Generator:
+    def plan(self, bench: Bench) -> Generator:
         raise ConfigError(
             [
                 "sky: the sky check has no bench plan; "

@@ -15,6 +15,7 @@ import math
 import time
 from collections.abc import Iterator, Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -24,11 +25,17 @@ from station.device_log import DeviceLog
 from station.devices import STAGE_AXES, Camera, Collimator, Stage
 from station.errors import DeviceError
 
+if TYPE_CHECKING:
+    from procedures.bench_protocol import Bench as BenchProtocol
+
 log = logging.getLogger(__name__)
 
 
 class Bench:
     """Open devices of one bench plus the nominal geometry that plans need.
+
+    Implements `procedures.bench_protocol.Bench`, the Protocol plans and the engine are typed
+    against (checked in tests/engine/test_bench_protocol.py and statically below the class).
 
     `stage`, `collimator`, `camera` follow `station.devices`. `world` is the
     simulated world for a simulated bench, else None (used only to score results
@@ -207,6 +214,10 @@ class Bench:
             geometry.direction_to_ideal_mm(direction, focal_mm), centre, pitch_um
         )[0]
         return float(pixel[0]), float(pixel[1])
+
+
+if TYPE_CHECKING:  # a static check: the assembly satisfies the Protocol plans are typed against
+    _IMPLEMENTS: type[BenchProtocol] = Bench
 
 
 # ---------------------------------------------------------------- assembly
