@@ -83,9 +83,10 @@ def _tmp_name(path: Path) -> Path:
     return path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}")
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
+def atomic_write_bytes(path: Path, data: bytes, record: bool = True) -> None:
     """Write `data` to `path` via a temp file, fsync, rename, fsync of the folder; recorded
-    in the folder's checksum index if it has one (`record_written`)."""
+    in the folder's checksum index if it has one (`record_written`), unless `record` is False
+    (the caller records it, e.g. a copy that keeps an earlier file's record)."""
     path = Path(path)
     tmp = _tmp_name(path)
     with open(tmp, "wb") as f:
@@ -94,7 +95,8 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         os.fsync(f.fileno())
     os.replace(tmp, path)
     fsync_dir(path.parent)
-    record_written(path, data)
+    if record:
+        record_written(path, data)
 
 
 def atomic_write_text(path: Path, text: str) -> None:

@@ -41,8 +41,8 @@ from station.run_hdf5 import (
     AXIS_UNITS,
     exportable_run,
     restored_atomically,
-    sidecar_path,
     sidecar_problem,
+    verify_export,
     write_sidecar,
     written_atomically,
 )
@@ -361,29 +361,20 @@ def is_fits(path: str | Path) -> bool:
 def verify_fits_run(path: str | Path) -> VerifyReport:
     """`station verify FILE.fits`: the sidecar's whole-file hash, then the primary, every step
     HDU and the event table against their SHA-256 cards (the first damaged HDU is named)."""
-    path = Path(path)
-    report = VerifyReport(path, unit="HDUs")
-    problem = sidecar_problem(path)
-    if problem:
-        report.problems.append((path.name, problem))
-    try:
-        primary = _primary_of(path)
-        if "RUN_SHA256" not in primary:
-            report.indexed = False
-        n_steps = int(primary["NSTEPS"])
-        for _ in _steps(path, n_steps):
-            report.n_files += 1
-        if int(primary.get("RUNFMTV", 1)) >= 2:
-            read_fits_events(path, n_steps)
-        report.n_files += 2
-    except RunFileError as error:
-        text = str(error).removeprefix(f"{path}: ").removeprefix(str(path)).strip()
-        report.problems.append((path.name, getattr(error, "problem", text)))
-    except (OSError, ValueError, KeyError, TypeError, VerifyError) as exc:
-        report.problems.append((path.name, f"damaged FITS ({type(exc).__name__}: {exc})"))
-    if sidecar_path(path).is_file():
+    read_errors = (OSError, ValueError, KeyError, TypeError, VerifyError)
+    return verify_export(path, "HDUs", "FITS", read_errors, _verify_hdus)
+
+
+def _verify_hdus(path: Path, report: VerifyReport) -> None:
+    primary = _primary_of(path)
+    if "RUN_SHA256" not in primary:
+        report.indexed = False
+    n_steps = int(primary["NSTEPS"])
+    for _ in _steps(path, n_steps):
         report.n_files += 1
-    return report
+    if int(primary.get("RUNFMTV", 1)) >= 2:
+        read_fits_events(path, n_steps)
+    report.n_files += 2
 
 
 __all__ = [

@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -104,6 +104,33 @@ def sidecar_problem(path: str | Path) -> str | None:
     if digest != recorded:
         return f"SHA-256 mismatch against {side.name} ({size} bytes now)"
     return None
+
+
+def verify_export(
+    path: str | Path,
+    unit: str,
+    kind: str,
+    read_errors: tuple[type[Exception], ...],
+    check: Callable[[Path, VerifyReport], None],
+) -> VerifyReport:
+    """`station verify` of one export file (`kind`: "HDF5", "FITS"): the sidecar's whole-file
+    hash, then `check(path, report)` of its parts (counted in `unit`). A `RunFileError` or one of
+    `read_errors` it raises becomes the report's problem; the sidecar counts as one part."""
+    path = Path(path)
+    report = VerifyReport(path, unit=unit)
+    problem = sidecar_problem(path)
+    if problem:
+        report.problems.append((path.name, problem))
+    try:
+        check(path, report)
+    except RunFileError as error:
+        text = str(error).removeprefix(f"{path}: ").removeprefix(str(path)).strip()
+        report.problems.append((path.name, getattr(error, "problem", None) or text or "unreadable"))
+    except read_errors as exc:
+        report.problems.append((path.name, f"damaged {kind} ({type(exc).__name__}: {exc})"))
+    if sidecar_path(path).is_file():
+        report.n_files += 1
+    return report
 
 
 def _run_text(run: Run, rel: str) -> str:
@@ -469,22 +496,12 @@ def _read_step(group: h5py.Group, path: Path) -> StepRecord:
 def verify_hdf5(path: str | Path) -> VerifyReport:
     """`station verify FILE.h5`: the sidecar's whole-file hash, every dataset against its
     ``sha256``, the step groups against ``n_steps`` and the exported index line by line."""
-    path = Path(path)
-    report = VerifyReport(path, unit="parts")
-    problem = sidecar_problem(path)
-    if problem:
-        report.problems.append((path.name, problem))
-    try:
-        with open_hdf5_run(path) as f:
-            _verify_datasets(f, path, report)
-    except RunFileError as error:
-        text = str(error).removeprefix(f"{path}: ").removeprefix(str(path)).strip()
-        report.problems.append((path.name, text or "unreadable"))
-    except H5_READ_ERRORS as exc:
-        report.problems.append((path.name, f"damaged HDF5 ({type(exc).__name__}: {exc})"))
-    if sidecar_path(path).is_file():
-        report.n_files += 1
-    return report
+    return verify_export(path, "parts", "HDF5", H5_READ_ERRORS, _verify_file)
+
+
+def _verify_file(path: Path, report: VerifyReport) -> None:
+    with open_hdf5_run(path) as f:
+        _verify_datasets(f, path, report)
 
 
 def _verify_datasets(f: h5py.File, path: Path, report: VerifyReport) -> None:

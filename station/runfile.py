@@ -51,6 +51,7 @@ from station.errors import RunFileDamaged, RunFileError
 from station.files import (
     INDEX_FILE,
     append_index,
+    atomic_write_bytes,
     atomic_write_npz,
     atomic_write_text,
     dumps,
@@ -825,7 +826,7 @@ class Run:
             if rel in kept:
                 data, record = kept[rel]
                 if not path.is_file() or path.read_bytes() != data:
-                    atomic_write_bytes_unrecorded(path, data)
+                    atomic_write_bytes(path, data, record=False)
                     _record_copy(self, rel, record, data)
             elif path.is_file():  # written by the failed analysis where there was none
                 path.unlink()
@@ -849,7 +850,7 @@ class Run:
                 data, record = kept[rel]
                 dst = self.path / target / rel
                 dst.parent.mkdir(parents=True, exist_ok=True)
-                atomic_write_bytes_unrecorded(dst, data)
+                atomic_write_bytes(dst, data, record=False)
                 _record_copy(self, f"{target}/{rel}", record, data)
         for path in sorted(folder.iterdir()):
             dst = (
@@ -881,17 +882,6 @@ def _next_previous(folder: Path) -> int:
     """The next free number of ``results/previous/NNN``."""
     numbers = [int(p.name) for p in folder.glob("[0-9][0-9][0-9]")] if folder.is_dir() else []
     return max(numbers, default=0) + 1
-
-
-def atomic_write_bytes_unrecorded(path: Path, data: bytes) -> None:
-    """Write `data` atomically without an index record (the caller records it)."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    fsync_dir(path.parent)
 
 
 def _record_copy(run: Run, rel: str, previous: integrity.Record | None, data: bytes) -> None:
