@@ -30,7 +30,7 @@ from .steps import Step, StepRecord
 
 if TYPE_CHECKING:
     from procedures.bench_protocol import Bench
-    from station.report.rundata import SectionBuilder, SummaryFigures
+    from station.report.rundata import CheckReader, SectionBuilder, SummaryFigures
     from station.report.signoff import LimitSpec
     from station.runfile import Run
 
@@ -159,6 +159,9 @@ class Procedure(ABC):
     study_checks: ClassVar[Callable[[dict[str, Any]], dict[str, Any]] | None] = None
     # ``[acceptance]`` keys this procedure's results are checked against, with how.
     acceptance_limits: ClassVar[Mapping[str, LimitSpec]] = {}
+    # ``calibration_check(section)``: a run of this procedure read as a check of another run's
+    # calibration (`station.report.rundata.CalibrationCheck`, the sky check); None: checks none.
+    calibration_check: ClassVar[CheckReader | None] = None
 
     def __init__(self, **values: Any) -> None:
         cls = type(self)

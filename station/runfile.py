@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from station import integrity
+from station.config import BenchConfig, load_config_text
 from station.devices import Roi
 from station.errors import RunFileDamaged, RunFileError
 from station.files import (
@@ -495,6 +496,11 @@ class Run:
         except UnicodeDecodeError as exc:
             problem = f"not UTF-8 text ({exc})"
             raise RunFileDamaged(self.path / CONFIG_FILE, problem, self.path) from None
+
+    def bench_config(self) -> BenchConfig:
+        """The bench config this run was made with (config.toml), read back as it was written:
+        runs are data, so its ``[acceptance]`` is not checked against today's procedures."""
+        return load_config_text(self.config_text(), f"{self.path}/{CONFIG_FILE}")
 
     @property
     def steps_dir(self) -> Path:

@@ -16,7 +16,7 @@ from procedures.bench_protocol import Bench
 from station.errors import ConfigError
 from station.report.signoff import LimitSpec, as_float
 
-from . import report
+from . import report, results
 from .analysis import analyze_sky
 
 
@@ -41,6 +41,7 @@ class Sky(Procedure):
     roles = {"sky": ("file", "time_utc"), "dark": ()}
     report_arrays = ("sky_stars",)
     report_section = staticmethod(report.sky_section)
+    calibration_check = staticmethod(results.calibration_check)
     acceptance_limits = {
         "sky_residual_rms_max_arcsec": LimitSpec("arcsec", _calibrated_rms),
         "sky_calibrated_over_self_max": LimitSpec("", _versus_self),

@@ -18,7 +18,7 @@ from station.analysis.centroid import NoiseModel
 from station.analysis.centroiders import ALGORITHMS
 from station.analysis.field_epsf import FieldCentroiders, field_h_of_pixels
 from station.analysis.tetra3_export import ARCSEC_PER_RAD, Tetra3Export, fit_tetra3_model
-from station.config import BenchConfig, load_config_text
+from station.config import BenchConfig
 from station.errors import AnalysisError, RunFileError
 from station.runfile import Run
 
@@ -178,7 +178,7 @@ def load_calibration(path: str | Path, read_noise_adu: float | None = None) -> C
     section = run.read_results().get("distortion") or {}
     if "error" in section or not section:
         raise RunFileError(f"{run_dir}: its distortion analysis failed; re-run `station analyze`")
-    config = load_config_text(run.config_text(), f"{run_dir}/config.toml")
+    config = run.bench_config()
     proc = Distortion.from_param_values(run.params)
     if ALGORITHMS[proc.algorithm].needs_reference:
         roles = ("locate", "dark", "grid")

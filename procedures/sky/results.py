@@ -12,6 +12,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
+from station.report.rundata import CalibrationCheck
+
 SCHEMA_VERSION = 1
 LINES = ("calibrated", "classic", "self_calibrated")
 
@@ -95,3 +97,14 @@ class SkyResults:
 
 def _sigmas(table: dict[str, Any]) -> dict[str, AttitudeSigma]:
     return {k: AttitudeSigma(**v) for k, v in table.items()}
+
+
+def calibration_check(section: dict[str, Any]) -> CalibrationCheck | None:
+    """The section read as the check of its calibration run, which the report of that run lists
+    beside it: the run the calibration came from and the pooled residual RMS of each line
+    (arcsec). None when the section is not this schema (a sky check is extra evidence)."""
+    try:
+        results = SkyResults.from_json(section)
+    except (ValueError, KeyError, TypeError):
+        return None
+    return CalibrationCheck(str(results.calibration.get("run") or ""), results.residual_rms_arcsec)

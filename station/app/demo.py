@@ -8,7 +8,7 @@ import logging
 import time
 from pathlib import Path
 
-from procedures.registry import FULL_RUN_ORDER
+from procedures.registry import BUILT_IN, FULL_RUN_ORDER
 from station.app.bench_config import load_bench_config
 from station.app.runner import CONFIGS_DIR, run_full, write_report_safely
 from station.errors import RunFileError
@@ -92,6 +92,6 @@ def run_demo(out_dir: Path, progress_mode: str = "auto") -> Path:
     started = time.monotonic()
     run_demo_sky_check(out_dir, out_dir / "sim-he2011" / "02-distortion")
     timings["sky-he2011"] = time.monotonic() - started
-    index = write_index(reports, out_dir / "index.html")
+    index = write_index(reports, out_dir / "index.html", procedures=BUILT_IN)
     atomic_write_text(out_dir / "demo.json", dumps({"wall_time_s": timings}, indent=2))
     return Path(index)

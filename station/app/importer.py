@@ -16,7 +16,8 @@ from __future__ import annotations
 import csv
 import hashlib
 import math
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,7 +38,7 @@ from station.app.runner import (
 from station.config import BenchConfig, load_config
 from station.devices import STAGE_AXES, Roi
 from station.errors import RunFileError
-from station.runfile import Run, StepRecord, process_identity, run_path
+from station.runfile import EventLog, Run, StepRecord, process_identity, run_path
 
 MAX_PROBLEMS_SHOWN = 20
 
@@ -412,38 +413,18 @@ def import_run(
         "poses_sha256": hashlib.sha256(poses_csv.read_bytes()).hexdigest(),
         "config_path": str(config_path.resolve()),
     }
-    extra = {**config_header(config), "imported_from": imported_from}
-    header = build_header(proc, bench, run_dir.name, config_text, extra)
-    run = Run.create(run_dir, header, config_text)
     n_frames = sum(len(g.rows) for g in groups)
-    with run.writer_lock(), run.open_event_log() as log:
-        log.append(
-            "start",
-            **process_identity(),
-            resume=False,
-            first_step=1,
-            bench=bench,
-            planned_steps=len(groups),
-            estimated_s=0.0,
-            imported_from=imported_from,
-        )
-        try:
-            for index, group in enumerate(groups, start=1):
-                frames, roi = load_step_frames(group, config, poses_csv)
-                record = _record(index, group, frames, roi, config)
-                log.append(
-                    "step", index=index, label=group.label, pose=group.pose, frames=len(frames)
-                )
-                path = run.write_step(record)
-                log.append("checkpoint", index=index, file=f"steps/{path.name}")
-        except Exception as exc:  # e.g. a frame file changed since the check, a full disk
-            message = f"import stopped: {type(exc).__name__}: {exc}"
-            log.append("stop", status="failed", message=message, device=None)
-            raise
-        error = analyze_into(run, proc, log, reraise=False)
-        message = f"{len(groups)} steps imported"
-        message += f"; analysis failed: {error}" if error else "; analysis written"
-        log.append("stop", status="success", message=message, device=None)
+    source = ("imported_from", imported_from)
+    with importing_run(
+        run_dir, proc, bench, config, config_text, source, len(groups), "import"
+    ) as (run, log):
+        for index, group in enumerate(groups, start=1):
+            frames, roi = load_step_frames(group, config, poses_csv)
+            record = _record(index, group, frames, roi, config)
+            log.append("step", index=index, label=group.label, pose=group.pose, frames=len(frames))
+            path = run.write_step(record)
+            log.append("checkpoint", index=index, file=f"steps/{path.name}")
+        error = finish_import(run, proc, log, f"{len(groups)} steps imported")
     if report:
         write_report_safely(run_dir, cls)
     return ImportOutcome(run_dir, len(groups), n_frames, error)
@@ -453,19 +434,73 @@ def _describe_source(
     config: BenchConfig, frames_dir: Path, poses_csv: Path, lamp_monitor: bool
 ) -> dict[str, Any]:
     """The header's `bench`: where the data came from (no devices were driven)."""
+    lamp = (
+        f"lamp intensity recorded ({poses_csv.name}, column intensity)"
+        if lamp_monitor
+        else "not recorded"
+    )
+    return imported_bench(
+        config,
+        stage=f"recorded poses ({poses_csv.name})",
+        collimator=lamp + "; shutter state implied by the role",
+        camera=f"recorded frames ({frames_dir.name})",
+    )
+
+
+def imported_bench(config: BenchConfig, *, stage: str, collimator: str, camera: str) -> dict:
+    """The header's `bench` of a run made from recorded files: what stood for each device (no
+    device was driven)."""
     return {
         "simulated": False,
         "mount": config.bench.mount,
         "imported": True,
-        "stage": f"recorded poses ({poses_csv.name})",
-        "collimator": (
-            f"lamp intensity recorded ({poses_csv.name}, column intensity)"
-            if lamp_monitor
-            else "not recorded"
-        )
-        + "; shutter state implied by the role",
-        "camera": f"recorded frames ({frames_dir.name})",
+        "stage": stage,
+        "collimator": collimator,
+        "camera": camera,
     }
+
+
+@contextmanager
+def importing_run(
+    run_dir: Path,
+    proc: Procedure,
+    bench: dict[str, Any],
+    config: BenchConfig,
+    config_text: str,
+    source: tuple[str, dict[str, Any]],
+    n_steps: int,
+    what: str,
+) -> Iterator[tuple[Run, EventLog]]:
+    """Create run `run_dir` of recorded data (its config.toml `config_text`) and hold its writer
+    lock and event log open for the block that writes its steps, then calls `finish_import`.
+
+    `source` is ``(header key, where the data came from)``; the ``start`` event records it as
+    `imported_from`. An exception from the block (a frame changed since the check, a full disk)
+    is logged as a failed stop (``{what} stopped: ...``) and raised again.
+    """
+    key, origin = source
+    header = build_header(
+        proc, bench, run_dir.name, config_text, {**config_header(config), key: origin}
+    )
+    run = Run.create(run_dir, header, config_text)
+    with run.writer_lock(), run.open_event_log() as log:
+        log.append("start", **process_identity(), resume=False, first_step=1, bench=bench,
+                   planned_steps=n_steps, estimated_s=0.0, imported_from=origin)  # fmt: skip
+        try:
+            yield run, log
+        except Exception as exc:
+            message = f"{what} stopped: {type(exc).__name__}: {exc}"
+            log.append("stop", status="failed", message=message, device=None)
+            raise
+
+
+def finish_import(run: Run, proc: Procedure, log: EventLog, summary: str) -> str | None:
+    """Analyse the imported run into results.json and log its successful stop (`summary`, then
+    whether the analysis was written); the analysis error, or None."""
+    error = analyze_into(run, proc, log, reraise=False)
+    message = summary + (f"; analysis failed: {error}" if error else "; analysis written")
+    log.append("stop", status="success", message=message, device=None)
+    return error
 
 
 def _record(

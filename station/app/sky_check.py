@@ -24,15 +24,14 @@ from typing import Any
 import numpy as np
 
 from drivers.camera_files import load_frame
-from procedures.engine import analyze_into, build_header
 from procedures.sky import Sky
 from procedures.sky.calibration import CALIBRATION_FILE
 from procedures.steps import Acquire
-from station.app.runner import config_header, write_report_safely
-from station.config import load_config_text
+from station.app.importer import finish_import, imported_bench, importing_run
+from station.app.runner import write_report_safely
 from station.devices import Roi
 from station.errors import ConfigError, RunFileError
-from station.runfile import Run, StepRecord, process_identity, run_path
+from station.runfile import Run, StepRecord, run_path
 
 FRAMES_CSV = "frames.csv"
 REQUIRED = ("file", "role", "time_utc", "exposure_ms")
@@ -208,7 +207,7 @@ def run_sky(
         )
     cal_run = Run.open(cal_dir)
     config_text = cal_run.config_text()
-    config = load_config_text(config_text, f"{cal_dir}/config.toml")
+    config = cal_run.bench_config()
     if config.bench.mount not in Sky.mounts:
         raise ConfigError(
             [f"bench.mount: the calibration is of a {config.bench.mount!r} bench; the sky check "
@@ -241,31 +240,18 @@ def run_sky(
         "frames_csv_sha256": hashlib.sha256(csv_bytes).hexdigest(),
         "calibration": str(cal_dir),
     }
-    bench = {
-        "simulated": False,
-        "mount": config.bench.mount,
-        "imported": True,
-        "camera": f"sky frames ({frames_dir.name}/{FRAMES_CSV})",
-        "stage": "none (sky frames)",
-        "collimator": "none (the sky)",
-    }
-    header = build_header(
-        proc, bench, run_dir.name, config_text, {**config_header(config), "sky_frames": source}
+    bench = imported_bench(
+        config,
+        stage="none (sky frames)",
+        collimator="none (the sky)",
+        camera=f"sky frames ({frames_dir.name}/{FRAMES_CSV})",
     )
-    run = Run.create(run_dir, header, config_text)
-    with run.writer_lock(), run.open_event_log() as log:
-        n_steps = len(skies) + (1 if darks else 0)
-        log.append("start", **process_identity(), resume=False, first_step=1, bench=bench,
-                   planned_steps=n_steps, estimated_s=0.0, imported_from=source)  # fmt: skip
-        try:
-            _write_steps(run, log, darks, skies, width, height)
-        except Exception as exc:  # a frame changed since the check, a full disk
-            log.append("stop", status="failed", message=f"sky import stopped: {exc}", device=None)
-            raise
-        error = analyze_into(run, proc, log, reraise=False)
-        message = f"{len(skies)} sky frames, {len(darks)} darks"
-        message += f"; analysis failed: {error}" if error else "; analysis written"
-        log.append("stop", status="success", message=message, device=None)
+    n_steps = len(skies) + (1 if darks else 0)
+    with importing_run(
+        run_dir, proc, bench, config, config_text, ("sky_frames", source), n_steps, "sky import"
+    ) as (run, log):
+        _write_steps(run, log, darks, skies, width, height)
+        error = finish_import(run, proc, log, f"{len(skies)} sky frames, {len(darks)} darks")
     if report:
         write_report_safely(run_dir, Sky)
     return SkyOutcome(run_dir, len(skies), len(darks), error)

@@ -1,20 +1,23 @@
 """`write_index`: one HTML page linking several reports, with each report's verdict.
 
-Sky checks (runs of the `sky` procedure) get a table of their own, naming the calibration run
-each one checked: those passed in and those found directly in the index's folder.
+Sky checks (runs of a procedure that checks a calibration: `calibration_check`, the sky check)
+get a table of their own, naming the calibration run each one checked: those passed in and those
+found directly in the index's folder. What such a run shows is read by its procedure's own
+reader (its results dataclass), handed in by the application with the procedures.
 """
 
 from __future__ import annotations
 
 import json
 import os
+from collections.abc import Mapping, Sequence
 from html import escape
 from pathlib import Path
 
 from station.report.html import STYLE, fmt
+from station.report.rundata import CheckReader, ReportedProcedure, calibration_checkers
 from station.report.writer import DEFAULT_OUT, HTML_FILE, SUMMARY_FILE
 
-SKY_PROCEDURE = "sky"
 SKY_LINES = ("calibrated", "self_calibrated", "classic")
 
 
@@ -42,21 +45,22 @@ def _header(run_dir: Path) -> dict:
     return data if isinstance(data, dict) else {}
 
 
-def _is_sky(run_dir: Path) -> bool:
+def _procedure_of(run_dir: Path) -> str | None:
     procedure = _header(run_dir).get("procedure")
     name = procedure.get("name") if isinstance(procedure, dict) else procedure
-    return name == SKY_PROCEDURE
+    return name if isinstance(name, str) else None
 
 
-def sky_runs(folder: Path | str) -> list[Path]:
-    """The run directories directly in `folder` whose procedure is `sky`, by name."""
+def sky_runs(folder: Path | str, checkers: Mapping[str, CheckReader]) -> list[Path]:
+    """The run directories directly in `folder` whose procedure checks a calibration (one of
+    `checkers`, by name), sorted."""
     folder = Path(folder)
     if not folder.is_dir():
         return []
-    return sorted(p for p in folder.iterdir() if p.is_dir() and _is_sky(p))
+    return sorted(p for p in folder.iterdir() if p.is_dir() and _procedure_of(p) in checkers)
 
 
-def _sky_table(run_dirs: list[Path], index_dir: Path) -> str:
+def _sky_table(run_dirs: list[Path], index_dir: Path, checkers: Mapping[str, CheckReader]) -> str:
     """The sky checks: link to each report, the calibration run it checked, its verdict."""
 
     def link(target: Path, text: str) -> str:
@@ -89,7 +93,7 @@ def _sky_table(run_dirs: list[Path], index_dir: Path) -> str:
             checked = link(page, text) if page is not None else escape(text)
         verdict = str(_summary(html_path).get("verdict", "—"))
         css = verdict if verdict in ("PASS", "FAIL") else "MISSING"
-        residuals = _sky_residuals_arcsec(run_dir)
+        residuals = _sky_residuals_arcsec(run_dir, checkers)
         figures = "".join(
             f'<td class="num">{escape(fmt(residuals.get(line), 3))}</td>' for line in SKY_LINES
         )
@@ -105,30 +109,43 @@ def _sky_table(run_dirs: list[Path], index_dir: Path) -> str:
     )
 
 
-def _sky_residuals_arcsec(run_dir: Path) -> dict:
-    """The pooled per-star residual RMS of each line of a sky run ({} when not analysed)."""
+def _sky_residuals_arcsec(run_dir: Path, checkers: Mapping[str, CheckReader]) -> Mapping:
+    """The pooled per-star residual RMS of each line of a sky run, read by its procedure's
+    reader ({} when not analysed, or not readable)."""
+    name = _procedure_of(run_dir) or ""
+    read = checkers.get(name)
+    if read is None:
+        return {}
     try:
         results = json.loads((run_dir / "results.json").read_text(encoding="utf-8"))
-        pooled = results["sky"]["residual_rms_arcsec"]
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError):
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return {}
-    return pooled if isinstance(pooled, dict) else {}
+    section = results.get(name) if isinstance(results, dict) else None
+    check = read(section) if isinstance(section, dict) else None
+    return check.residual_rms_arcsec if check is not None else {}
 
 
-def write_index(paths: list, out: Path | str, title: str = "Calibration reports") -> Path:
+def write_index(
+    paths: list,
+    out: Path | str,
+    title: str = "Calibration reports",
+    procedures: Sequence[ReportedProcedure] = (),
+) -> Path:
     """Write an index page at `out` linking each report (`ReportPaths`, its HTML or its folder).
 
-    Links are relative to the index, so the folder can be moved as a whole. Sky checks (in
-    `paths` or run directories directly beside the index) are listed in a table of their own.
+    Links are relative to the index, so the folder can be moved as a whole. Sky checks (runs of
+    those `procedures` that declare a `calibration_check`, in `paths` or directly beside the
+    index) are listed in a table of their own.
     """
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     rows = []
-    sky = sky_runs(out.parent)
+    checkers = calibration_checkers(procedures)
+    sky = sky_runs(out.parent, checkers)
     for item in paths:
         html_path = _html_path(item)
         run_dir = html_path.parent.parent
-        if _is_sky(run_dir):
+        if _procedure_of(run_dir) in checkers:
             if run_dir.resolve() not in {p.resolve() for p in sky}:
                 sky.append(run_dir)
             continue
@@ -155,7 +172,7 @@ def write_index(paths: list, out: Path | str, title: str = "Calibration reports"
     head = "".join(f"<th>{h}</th>" for h in ("report", "procedure", "verdict", "runs"))
     table = f"<table><tr>{head}</tr>\n" + "\n".join(body) + "\n</table>"
     if sky:
-        table += "\n" + _sky_table(sky, out.parent)
+        table += "\n" + _sky_table(sky, out.parent, checkers)
     page = (
         '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
         f"<title>{escape(title)}</title><style>{STYLE}</style></head><body>"

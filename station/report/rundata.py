@@ -36,6 +36,23 @@ SectionBuilder = Callable[["RunData", str, Any], None]
 SummaryFigures = Callable[[dict[str, Any], list[str]], list[list[Any]]]
 
 
+@dataclass(frozen=True)
+class CalibrationCheck:
+    """What a run that checks another run's calibration (the sky check) shows beside it.
+
+    `calibration_run` is the calibration run its results record (a path or run id; "" when
+    none); `residual_rms_arcsec` its pooled residual RMS per line (arcsec; None: not scored).
+    """
+
+    calibration_run: str
+    residual_rms_arcsec: Mapping[str, float | None]
+
+
+# ``check(section)``: a procedure's own reading of its results section as a `CalibrationCheck`
+# (through its results dataclass); None when the section is not one it can read.
+CheckReader = Callable[[dict[str, Any]], CalibrationCheck | None]
+
+
 class ReportedProcedure(Protocol):
     """What the report reads from a procedure class (declared on `procedures.base.Procedure`).
 
@@ -43,7 +60,8 @@ class ReportedProcedure(Protocol):
     the builder plots; `report_section(run, prefix, content)` adds its section (None: the
     section is listed under "other results"); `summary_figures(section, notes)` gives its rows
     of the certificate summary (None: none); `acceptance_limits` maps an ``[acceptance]`` key
-    to the check of that section (a `signoff.LimitSpec`).
+    to the check of that section (a `signoff.LimitSpec`); `calibration_check(section)` reads a
+    run of it as a check of another run's calibration (None: it checks none).
     """
 
     name: str
@@ -51,6 +69,12 @@ class ReportedProcedure(Protocol):
     report_section: SectionBuilder | None
     summary_figures: SummaryFigures | None
     acceptance_limits: Mapping[str, Any]
+    calibration_check: CheckReader | None
+
+
+def calibration_checkers(procedures: Sequence[ReportedProcedure]) -> dict[str, CheckReader]:
+    """``{results section: reader}`` of the handed-in procedures that check a calibration."""
+    return {p.name: p.calibration_check for p in procedures if p.calibration_check is not None}
 
 
 @dataclass

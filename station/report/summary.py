@@ -3,25 +3,31 @@
 Every figure is ``value ± U (k = 2)`` with its unit (`station.report.numbers`); where U is larger
 than the value it qualifies, one line says why. Reads results sections as data, tolerating any
 missing key. Sky checks (procedure ``sky``) are found beside the calibration run: a sky run
-records the calibration run it used (``calibration_run`` in its run.json or its results).
+records the calibration run it used (``calibration_run`` in its run.json, or its results, read
+by the procedure's own `calibration_check`, handed in by the application).
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from station.report.html import DASH, Note, Table, Unbroken
 from station.report.numbers import dof, exceeds, finite, plain, value_with_u
-from station.report.rundata import ReportedProcedure, RunData, error_text
+from station.report.rundata import (
+    CheckReader,
+    ReportedProcedure,
+    RunData,
+    calibration_checkers,
+    error_text,
+)
 from station.report.sections import BROWN_UNITS
 from station.report.signoff import ARCSEC_PER_RAD, Check
 from station.runfile import HEADER_FILE, RESULTS_FILE
 
-SKY_SECTION = "sky"
 SKY_KINDS = ("calibrated", "classic", "self_calibrated")
 MAX_SIBLINGS = 500  # directories looked at beside a calibration run
 MAX_JSON_BYTES = 20_000_000
@@ -467,12 +473,11 @@ def _names_of(run: RunData) -> set[str]:
     return names
 
 
-def _recorded_calibration(meta: dict[str, Any], sky: dict[str, Any], base: Path) -> set[str]:
+def _recorded_calibration(meta: dict[str, Any], recorded_in_results: str, base: Path) -> set[str]:
     params = _dict(meta.get("params"))
     recorded = (
         meta.get("calibration_run")
-        or sky.get("calibration_run")
-        or _dict(sky.get("calibration")).get("run")  # what `station sky` records
+        or recorded_in_results  # what `station sky` records in its results
         or _dict(params.get("calibration")).get("value")  # its parameter in run.json
     )
     if isinstance(recorded, dict):
@@ -488,34 +493,44 @@ def _recorded_calibration(meta: dict[str, Any], sky: dict[str, Any], base: Path)
     return out
 
 
-def _sky_check(run_dir: Path, label: str, meta, results, calibrations: list[RunData]):
-    sky = _dict(results.get(SKY_SECTION))
-    if not _ok(sky):
-        return None
-    recorded = _recorded_calibration(meta, sky, run_dir)
-    match = next((c for c in calibrations if recorded & _names_of(c)), None)
-    if match is None:
-        return None
-    rms = _dict(sky.get("residual_rms_arcsec"))
-    values = {kind: finite(rms.get(kind)) for kind in SKY_KINDS}
-    return SkyCheck(label, values, match.title)
+def _sky_check(
+    run_dir: Path,
+    label: str,
+    meta: dict[str, Any],
+    results: dict[str, Any],
+    calibrations: list[RunData],
+    checkers: Mapping[str, CheckReader],
+) -> SkyCheck | None:
+    """The run's check of one of `calibrations`, read by its procedure's own reader."""
+    for section_name, read in checkers.items():
+        section = results.get(section_name)
+        figures = read(section) if _ok(section) else None
+        if figures is None:
+            continue
+        recorded = _recorded_calibration(meta, figures.calibration_run, run_dir)
+        match = next((c for c in calibrations if recorded & _names_of(c)), None)
+        if match is not None:
+            rms = figures.residual_rms_arcsec
+            return SkyCheck(label, {kind: finite(rms.get(kind)) for kind in SKY_KINDS}, match.title)
+    return None
 
 
 FULL_RUN_FILE = "full.json"  # the parent folder of a `station run full`
 
 
-def find_sky_checks(runs: list[RunData]) -> list[SkyCheck]:
+def find_sky_checks(runs: list[RunData], procedures: Sequence[ReportedProcedure]) -> list[SkyCheck]:
     """Sky runs whose recorded calibration run is one of `runs` (a distortion run): those among
-    `runs` and those beside any of `runs` in its output folder (beside a full run too).
-    Unreadable or foreign directories are skipped without a word: a sky check is extra
-    evidence, never a failure."""
+    `runs` and those beside any of `runs` in its output folder (beside a full run too), read by
+    the `calibration_check` of the handed-in `procedures`. Unreadable or foreign directories are
+    skipped without a word: a sky check is extra evidence, never a failure."""
     calibrations = [r for r in runs if _ok(r.results.get("distortion"))]
-    if not calibrations:
+    checkers = calibration_checkers(procedures)
+    if not calibrations or not checkers:
         return []
     found: dict[str, SkyCheck] = {}
     seen: set[Path] = set()
     for run in runs:
-        check = _sky_check(run.run_dir, run.title, run.meta, run.results, calibrations)
+        check = _sky_check(run.run_dir, run.title, run.meta, run.results, calibrations, checkers)
         if check:
             found[check.run] = check
         seen.add(run.run_dir.resolve())
@@ -533,7 +548,7 @@ def find_sky_checks(runs: list[RunData]) -> list[SkyCheck]:
             meta = _read_small_json(child / HEADER_FILE)
             results = _read_small_json(child / RESULTS_FILE)
             label = str(meta.get("run_id") or child.name)
-            check = _sky_check(child, label, meta, results, calibrations)
+            check = _sky_check(child, label, meta, results, calibrations, checkers)
             if check and label not in found:
                 found[label] = check
     return list(found.values())

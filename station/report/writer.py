@@ -316,7 +316,7 @@ def write_report(
     signoff = sign_off(runs)
     main = runs[0]
     subject = root.resolve().name if len(runs) > 1 else main.title
-    sky = find_sky_checks(runs)
+    sky = find_sky_checks(runs, procedures)
     page = Page(
         title=f"Calibration certificate — {subject}",
         verdict=verdict,

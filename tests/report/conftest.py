@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from procedures.sky.results import SkyResults
+
 OVERSAMPLING = 4
 WINDOW_PX = 7
 
@@ -194,3 +196,28 @@ def run_factory():
 def base_results() -> dict:
     """A fresh copy of the complete results.json sections."""
     return results()
+
+
+def sky_section(rms: dict, calibration_run: str = "") -> dict:
+    """A sky results section as `station sky` writes it (procedures/sky/results.py): the pooled
+    residual RMS per line (arcsec) and the calibration run it checked; the rest empty."""
+    return SkyResults(
+        images=2,
+        identified=2,
+        skipped=[],
+        saturated_stars=0,
+        residual_rms_arcsec=rms,
+        eq13_rad={},
+        eq14_j={},
+        attitude_sigma_arcsec={},
+        stated_direction_sigma_arcsec={},
+        coverage_within_1_sigma=None,
+        scoring={},
+        all_frames={},
+        places={},
+        radial_trend={},
+        camera_export={},
+        calibration={"run": calibration_run} if calibration_run else {},
+        database={},
+        frames=[],
+    ).to_json()

@@ -15,7 +15,7 @@ import pytest
 
 from procedures.registry import BUILT_IN
 from station.report import write_report as _write_report
-from tests.report.conftest import make_run, results
+from tests.report.conftest import make_run, results, sky_section
 
 
 def write_report(run_dir, out_dir=None, **options):
@@ -217,7 +217,7 @@ def _sky_run(folder: Path, name: str, calibration: str | None, rms: dict | None)
     if calibration is not None:
         meta["calibration_run"] = calibration
     (run / "run.json").write_text(json.dumps(meta))
-    sky = {"residual_rms_arcsec": rms} if rms is not None else {"error": "no stars"}
+    sky = sky_section(rms) if rms is not None else {"error": "no stars"}
     (run / "results.json").write_text(json.dumps({"sky": sky}))
     return run
 
@@ -232,6 +232,9 @@ def test_sky_runs_beside_the_calibration_are_found(base_results, tmp_path):
     _sky_run(out, "sky-other", str(out / "another-cal"), {"calibrated": 99.0})
     _sky_run(out, "sky-failed", str(calibration), None)
     _sky_run(out, "sky-unrecorded", None, {"calibrated": 98.0})
+    # a section not of the sky results' schema (no schema_version) is not read
+    foreign = _sky_run(out, "sky-foreign", str(calibration), {"calibrated": 97.0})
+    (foreign / "results.json").write_text(json.dumps({"sky": {"residual_rms_arcsec": {}}}))
     broken = out / "sky-broken"
     broken.mkdir()
     (broken / "run.json").write_text("{not json")
@@ -242,6 +245,7 @@ def test_sky_runs_beside_the_calibration_are_found(base_results, tmp_path):
     assert "calibrated 1.23 arcsec; classic 9.87 arcsec; self-calibrated 1.01 arcsec" in summary
     assert "sky run sky-mine" in summary and "sky run sky-relative" in summary
     assert "99" not in summary and "98" not in summary and "sky-failed" not in summary
+    assert "sky-foreign" not in summary
     found = json.loads(paths.summary.read_text())["sky_checks"]
     assert sorted(c["run"] for c in found) == ["sky-mine", "sky-relative"]
 
@@ -264,7 +268,7 @@ def test_sky_run_beside_a_full_run_is_found_by_its_parameter(base_results, tmp_p
     }
     (sky / "run.json").write_text(json.dumps(meta))
     rms = {"calibrated": 0.625, "classic": 27.1, "self_calibrated": 0.673}
-    results = {"sky": {"residual_rms_arcsec": rms, "calibration": {"run": str(calibration)}}}
+    results = {"sky": sky_section(rms, str(calibration))}
     (sky / "results.json").write_text(json.dumps(results))
     found = json.loads(write_report(calibration).summary.read_text())["sky_checks"]
     assert [c["run"] for c in found] == ["he-sky"]

@@ -10,6 +10,8 @@ from procedures.registry import BUILT_IN
 from station.report import write_index
 from station.report import write_report as _write_report
 from station.report.index import sky_runs
+from station.report.rundata import calibration_checkers
+from tests.report.conftest import sky_section
 
 
 def write_report(run_dir: Path):
@@ -39,10 +41,15 @@ def test_index_links_the_sky_check_and_the_calibration_it_checked(tmp_path, run_
     calibration = out / "sim-he2011" / "03-distortion"
     calibration.mkdir()  # a sub-run: reported in its parent's report
     sky = _sky_run(out / "sky-he", str(calibration), "PASS")
+    rms = {"calibrated": 0.625, "classic": 27.1, "self_calibrated": 0.673}
+    results = {"sky": sky_section(rms, str(calibration))}
+    (sky / "results.json").write_text(json.dumps(results), encoding="utf-8")
     unreported = _sky_run(out / "sky-late", str(out / "elsewhere"), None)
-    assert sky_runs(out) == [sky, unreported]
+    assert sky_runs(out, calibration_checkers(BUILT_IN)) == [sky, unreported]
+    assert sky_runs(out, {}) == []  # no procedure handed in that checks a calibration
 
-    index = write_index([full], out / "index.html")  # the sky runs are found beside it
+    # the sky runs are found beside it
+    index = write_index([full], out / "index.html", procedures=BUILT_IN)
     html = index.read_text(encoding="utf-8")
     hrefs = re.findall(r'href="([^"]+)"', html)
     # the calibration's report (report table); the sky check and the calibration it checked
@@ -57,9 +64,15 @@ def test_index_links_the_sky_check_and_the_calibration_it_checked(tmp_path, run_
     assert '<a href="sky-he/report/index.html">sky-he</a>' in rows[1]
     assert '<a href="sim-he2011/report/index.html">sim-he2011/03-distortion</a>' in rows[1]
     assert ">PASS<" in rows[1]
+    # the pooled residuals, read through the sky results' dataclass: calibrated, self, classic
+    assert re.findall(r'<td class="num">([^<]*)</td>', rows[1]) == ["0.625", "0.673", "27.1"]
     assert "sky-late" in rows[2] and "no report yet" in rows[2] and "elsewhere" in rows[2]
     # a sky run passed in is listed once, in the sky table only
-    again = write_index([full, sky / "report" / "index.html"], out / "index.html")
+    again = write_index([full, sky / "report" / "index.html"], out / "index.html", procedures=())
+    assert 'id="sky"' not in again.read_text(encoding="utf-8")  # without the sky procedure
+    again = write_index(
+        [full, sky / "report" / "index.html"], out / "index.html", procedures=BUILT_IN
+    )
     assert again.read_text(encoding="utf-8").count('href="sky-he/report/index.html"') == 1
 
 
