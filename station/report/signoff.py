@@ -1,6 +1,8 @@
 """Acceptance checks, the overall verdict and the sign-off fields of a report.
 
-Limits come from the ``[acceptance]`` table of the run's config.toml. Each limit is checked against
+Limits come from the ``[acceptance]`` table of the run's config.toml (whose keys the application
+checked against the procedures' declared `acceptance_limits` when it loaded the config; a stored
+run is read as it is). Each limit is checked against
 every run whose results hold the section it needs. Verdicts of a check:
 ``PASS`` / ``FAIL`` (value <= limit or not), ``N/A`` (needs the simulator's truth, which a real
 bench has not), ``MISSING`` (section absent or its analysis failed), ``INVALID`` (limit or value is
