@@ -93,3 +93,13 @@ def test_config_check_procedure_must_be_a_python_file(tmp_path):
     result = station("config", "check", CAO, "--procedure", "scurve")
     assert result.exit_code == 2
     assert "--procedure scurve: give an operator's procedure FILE.py" in result.stderr
+
+
+def test_station_run_takes_the_limits_of_the_procedure_file_it_runs(tmp_path):
+    own = _with_acceptance(tmp_path, OWN_LIMITS)
+    out = tmp_path / "runs"
+    result = station("run", EXAMPLE, "--config", own, "--out", out, "--dry-run")
+    assert result.exit_code == 0, result.output
+    refused = station("run", "scurve", "--config", own, "--out", out, "--dry-run")
+    assert refused.exit_code == 2
+    assert "acceptance.dark_drift_max_adu: no installed procedure declares" in refused.stderr
