@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from station.analysis import geometry
-from station.analysis.camera_models import fit_camera_model
+from station.analysis.camera_fit import fit_camera_model
 from station.analysis.uncertainty import (
     Budget,
     Contribution,

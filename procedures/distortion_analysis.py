@@ -32,13 +32,10 @@ from procedures.centroiding import bench_optics
 from procedures.progress import report_action
 from procedures.reference_psf import load_reference, reference_from_steps
 from station.analysis import geometry
-from station.analysis.camera_models import (
-    DEGENERATE_CORRELATION,
-    MountingPrior,
-    fit_camera_model,
-    fit_selected_model,
-    select_model,
-)
+from station.analysis.camera_fit import fit_camera_model
+from station.analysis.camera_identifiability import DEGENERATE_CORRELATION
+from station.analysis.camera_prior import MountingPrior
+from station.analysis.camera_selection import fit_selected_model, select_model
 from station.analysis.centroid import NoiseModel
 from station.analysis.field_epsf import FieldCentroiders, field_h_of_pixels
 from station.analysis.focal_estimators import ekf_focal, lms_focal

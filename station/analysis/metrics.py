@@ -163,7 +163,7 @@ def out_of_fold_vectors(
 
     `fit(directions_train, pixels_train)` returns a function pixels -> unit vectors (in one
     frame common to all folds, e.g. the nominal stage frame). Folds are a random split keyed by
-    `seed` (the split of `camera_models.select_model`). Metrics on these vectors are hold-out
+    `seed` (the split of `camera_selection.select_model`). Metrics on these vectors are hold-out
     figures: the points they score did not shape the model.
     """
     d = np.atleast_2d(np.asarray(directions, dtype=float))

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from station.analysis import geometry
-from station.analysis.camera_models import fit_camera_model
+from station.analysis.camera_fit import fit_camera_model
 from station.analysis.distortion_models import (
     BrownDistortion,
     PolynomialDistortion,

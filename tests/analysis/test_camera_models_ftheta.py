@@ -15,12 +15,9 @@ import pytest
 from procedures.distortion import field_points
 from sim_backend.geometry import CameraTruth, DistortionSpec, lens_spec, project
 from station.analysis import geometry
-from station.analysis.camera_models import (
-    DEFAULT_CANDIDATES,
-    MountingPrior,
-    fit_camera_model,
-    select_model,
-)
+from station.analysis.camera_fit import fit_camera_model
+from station.analysis.camera_prior import MountingPrior
+from station.analysis.camera_selection import DEFAULT_CANDIDATES, select_model
 from station.analysis.distortion_models import PolynomialDistortion
 from station.config import load_config
 from station.errors import AnalysisError

@@ -7,12 +7,9 @@ import numpy as np
 import pytest
 
 from station.analysis import geometry
-from station.analysis.camera_models import (
-    ModelScore,
-    ModelSelection,
-    MountingPrior,
-    fit_camera_model,
-)
+from station.analysis.camera_fit import fit_camera_model
+from station.analysis.camera_prior import MountingPrior
+from station.analysis.camera_selection import ModelScore, ModelSelection
 from station.errors import AnalysisError
 from tests.analysis.test_camera_models import MIS, N_PX, PITCH_UM, PP, _directions, _forward
 

@@ -10,12 +10,8 @@ import numpy as np
 import pytest
 
 from station.analysis import geometry
-from station.analysis.camera_models import (
-    DEFAULT_CANDIDATES,
-    fit_camera_model,
-    fit_selected_model,
-    select_model,
-)
+from station.analysis.camera_fit import fit_camera_model
+from station.analysis.camera_selection import DEFAULT_CANDIDATES, fit_selected_model, select_model
 from station.analysis.principal_point import circle_method_bias_px, rotation_method
 from station.errors import AnalysisError
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from station.analysis.camera_models import (
+from station.analysis.camera_selection import (
     EQUALLY_GOOD_SIGMAS,
     ModelScore,
     _simplest_of_the_tie,

@@ -10,13 +10,9 @@ import numpy as np
 import pytest
 
 from station.analysis import geometry
-from station.analysis.camera_models import (
-    MountingPrior,
-    _ideal_mm,
-    _parametric_fields,
-    fit_camera_model,
-    select_model,
-)
+from station.analysis.camera_fit import _ideal_mm, _parametric_fields, fit_camera_model
+from station.analysis.camera_prior import MountingPrior
+from station.analysis.camera_selection import select_model
 from station.errors import AnalysisError
 
 F_MM, PITCH_UM, N_PX = 51.5, 6.59, 2336

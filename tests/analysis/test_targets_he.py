@@ -11,7 +11,8 @@ import pytest
 
 from sim_backend.geometry import CameraTruth, DistortionSpec, project, star_direction_sensor
 from station.analysis import geometry
-from station.analysis.camera_models import fit_camera_model, select_model
+from station.analysis.camera_fit import fit_camera_model
+from station.analysis.camera_selection import select_model
 from station.analysis.focal_estimators import ekf_focal, lms_focal
 from station.analysis.principal_point import fit_concentric_circles, rotation_method
 
