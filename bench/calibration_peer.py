@@ -34,6 +34,7 @@ import numpy as np
 from sim_backend.geometry import CameraTruth, DistortionSpec, project, star_direction_sensor
 from station.analysis import geometry
 from station.analysis.camera_fit import fit_camera_model
+from station.analysis.camera_models import SensorGeometry
 from station.analysis.focal_estimators import ekf_focal, lms_focal
 from station.analysis.principal_point import fit_concentric_circles
 
@@ -117,7 +118,11 @@ def run_peer(seeds: int) -> list[dict]:
             train = ~test
             for label, name, opts in STATION_MODELS:
                 fit = fit_camera_model(
-                    name, s_nom[train], meas[train], PITCH_UM, N_PX, N_PX, 51.0, **opts
+                    name,
+                    s_nom[train],
+                    meas[train],
+                    SensorGeometry(PITCH_UM, N_PX, N_PX, 51.0),
+                    **opts,
                 )
                 res = fit.project_nominal(s_nom[test]) - meas[test]
                 results.setdefault(label, []).append(
@@ -162,7 +167,7 @@ def run_he_targets(seeds: int) -> dict:
     errs = []
     for seed in range(seeds):
         meas = pixels + np.random.default_rng(seed).normal(0.0, SIGMA_PX, pixels.shape)
-        fit = fit_camera_model("brown", s_nom, meas, PITCH_UM, N_PX, N_PX, 51.0)
+        fit = fit_camera_model("brown", s_nom, meas, SensorGeometry(PITCH_UM, N_PX, N_PX, 51.0))
         corr = fit.undistort(meas)
         pp = fit.principal_point_px
         row = [(fit.focal_mm - F_MM) * 1e3]

@@ -34,6 +34,7 @@ from procedures.reference_psf import load_reference, reference_from_steps
 from station.analysis import geometry
 from station.analysis.camera_fit import fit_camera_model
 from station.analysis.camera_identifiability import DEGENERATE_CORRELATION
+from station.analysis.camera_models import SensorGeometry
 from station.analysis.camera_prior import MountingPrior
 from station.analysis.camera_selection import fit_selected_model, select_model
 from station.analysis.centroid import NoiseModel
@@ -133,7 +134,7 @@ def _holdout_quality(directions, pixels, fit_args, estimator_args) -> dict[str, 
     the fitted misalignment, or for the classic model the QUEST attitude of its training
     points), so that vectors of different folds share one frame."""
     name, options, geometry_args = fit_args
-    pitch_um = geometry_args["pitch_um"]
+    pitch_um = geometry_args["sensor"].pixel_pitch_um
 
     def classic(d, p):  # camera frame -> nominal frame by the training points' QUEST attitude
         e = lms_focal(p, d, **estimator_args)
@@ -190,10 +191,9 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     directions = geometry.star_directions_sensor(poses)
     prior, prior_source = _mounting_prior(proc, config)
     geometry_args = dict(
-        pitch_um=sensor.pixel_pitch_um,
-        width_px=sensor.width_px,
-        height_px=sensor.height_px,
-        focal_guess_mm=sensor.focal_length_mm,
+        sensor=SensorGeometry(
+            sensor.pixel_pitch_um, sensor.width_px, sensor.height_px, sensor.focal_length_mm
+        ),
         mounting_prior=prior,
     )
 

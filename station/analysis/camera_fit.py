@@ -24,6 +24,7 @@ enters as three prior rows.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -31,7 +32,7 @@ from scipy.optimize import least_squares
 
 from station.analysis import geometry
 from station.analysis.camera_identifiability import identifiability
-from station.analysis.camera_models import MODEL_NAMES, CameraModelFit, FitFailed
+from station.analysis.camera_models import MODEL_NAMES, CameraModelFit, FitFailed, SensorGeometry
 from station.analysis.camera_prior import ARCSEC_DEG, MountingPrior
 from station.analysis.distortion_models import (
     BrownDistortion,
@@ -191,14 +192,36 @@ def _covariance(jac: np.ndarray, scale2: float) -> np.ndarray:
     return scale2 * np.linalg.pinv(jn.T @ jn, rcond=1e-13) / np.outer(norms, norms)
 
 
+@dataclass(frozen=True)
+class _FitSetup:
+    """What every parametric solve of one `fit_camera_model` call shares (its arguments, checked:
+    nominal directions [n, 3], pixels [n, 2], the principal point held fixed or None)."""
+
+    name: str
+    s_nom: np.ndarray
+    pixels: np.ndarray
+    sensor: SensorGeometry
+    fit_misalignment: bool
+    pixel_sigma_px: float | None
+    fixed_pp: np.ndarray | None
+    mounting_prior: MountingPrior | None
+    options: dict[str, Any]
+
+    @property
+    def sigma(self) -> float:
+        """The pixel rows' scale: the given centroid noise (px), else 1."""
+        return 1.0 if self.pixel_sigma_px is None else float(self.pixel_sigma_px)
+
+    @property
+    def n_rows(self) -> int:
+        return 2 * len(self.s_nom)
+
+
 def fit_camera_model(
     name: str,
     references: Any,
     pixels: np.ndarray,
-    pitch_um: float,
-    width_px: int,
-    height_px: int,
-    focal_guess_mm: float,
+    sensor: SensorGeometry,
     fit_misalignment: bool = True,
     pixel_sigma_px: float | None = None,
     principal_point_px: tuple[float, float] | None = None,
@@ -207,24 +230,44 @@ def fit_camera_model(
 ) -> CameraModelFit:
     """Fit camera model `name` to (reference direction, measured pixel) pairs.
 
-    `references`: nominal directions [n, 3] (unit vectors in the sensor frame for M = I) or a
-    sequence of stage poses (dicts with U, V, W deg). `pixels`: measured centroids [n, 2].
-    `principal_point_px`: hold the principal point fixed at this absolute pixel (e.g. from the
-    rotation method) instead of fitting it. `pixel_sigma_px`: known centroid noise per
-    coordinate; without it the covariance is scaled by the residual variance.
-    `mounting_prior`: an externally measured misalignment and its uncertainty, added as three
-    prior rows (weighted by the pixel scatter of a first fit with provisional prior rows when
-    `pixel_sigma_px` is not given, so that the prior keeps its stated sigma under the
-    residual-variance scaling).
-    Options: brown/partition ``fit_p3`` (True); polynomial ``order`` (3), ``radial_order`` (0:
-    none; 5: adds the radial field ``(x, y) r^4``, see `PolynomialDistortion`); zernike
-    ``n_max`` (7), ``m_max`` (3); partition ``grid`` (4), ``merge_tol_px`` (0.05),
-    ``min_points`` (12; the regional corrections are made orthogonal to the brown fit's fields,
-    so f, pp, mount and their covariance are the brown fit's); every model but partition
-    ``residual_spline`` (False: a smoothing spline of the residuals on top, orthogonal to the
-    model's fields, `station.analysis.residual_correction`). With ``fit_p3``
-    the brown p3 is still fixed where the data do not determine it (`fixed_parameters`). Raises
-    `FitFailed` if the fit does not converge or there are too few points for the parameters.
+    Parameters
+    ----------
+    name : str
+        One of `MODEL_NAMES`.
+    references : array [n, 3] or sequence of dict
+        Nominal directions (unit vectors in the sensor frame for M = I), or stage poses (dicts
+        with U, V, W in deg).
+    pixels : array [n, 2]
+        Measured centroids (x, y) in px.
+    sensor : SensorGeometry
+        Pixel pitch, array size and the nominal focal length the fit starts from.
+    fit_misalignment : bool
+        Fit the mounting rotation (3 angles); False holds it at 0.
+    pixel_sigma_px : float or None
+        Known centroid noise per coordinate (px); None scales the covariance by the residual
+        variance.
+    principal_point_px : (float, float) or None
+        Hold the principal point fixed at this absolute pixel (e.g. from the rotation method)
+        instead of fitting it.
+    mounting_prior : MountingPrior or None
+        An externally measured misalignment and its uncertainty: three prior rows, weighted by
+        the pixel scatter of a first fit when `pixel_sigma_px` is not given (so that the prior
+        keeps its stated sigma under the residual-variance scaling).
+    **options
+        brown/partition ``fit_p3`` (True); polynomial ``order`` (3), ``radial_order`` (0: none;
+        5: adds the radial field ``(x, y) r^4``, see `PolynomialDistortion`); zernike ``n_max``
+        (7), ``m_max`` (3); partition ``grid`` (4), ``merge_tol_px`` (0.05), ``min_points`` (12;
+        the regional corrections are made orthogonal to the brown fit's fields, so f, pp, mount
+        and their covariance are the brown fit's); every model but partition
+        ``residual_spline`` (False: a smoothing spline of the residuals on top, orthogonal to the
+        model's fields, `station.analysis.residual_correction`). With ``fit_p3`` the brown p3 is
+        still fixed where the data do not determine it (`fixed_parameters`).
+
+    Returns
+    -------
+    CameraModelFit
+        Parameters (mm, px, deg), covariance, residuals [n, 2] px, identifiability. Raises
+        `FitFailed` if the fit does not converge or there are too few points for the parameters.
     """
     s_nom = as_nominal_directions(references)
     pixels = np.atleast_2d(np.asarray(pixels, dtype=float))
@@ -232,99 +275,136 @@ def fit_camera_model(
         raise AnalysisError(
             f"pixels must be [n, 2] with one row per direction ({len(s_nom)}); got {pixels.shape}."
         )
-    pitch_mm = pitch_um * 1e-3
-    norm_mm = 0.5 * np.hypot(width_px, height_px) * pitch_mm
     fixed_pp = None if principal_point_px is None else np.asarray(principal_point_px, dtype=float)
-    sigma = 1.0 if pixel_sigma_px is None else float(pixel_sigma_px)
     if mounting_prior is not None and not fit_misalignment:
         raise AnalysisError("a mounting prior needs fit_misalignment=True (it constrains it).")
-
-    def solve(distortion) -> CameraModelFit:
-        n_free = 1 + (2 if fixed_pp is None else 0) + (3 if fit_misalignment else 0)
-        n_free += distortion.n_params
-        if 2 * len(s_nom) <= n_free:
-            raise FitFailed(
-                f"{name} needs more than {n_free / 2:.0f} control points ({n_free} parameters); "
-                f"got {len(s_nom)}. Add poses to the plan."
-            )
-        problem = _Problem(s_nom, pixels, pitch_mm, distortion, fixed_pp, fit_misalignment, sigma)
-        theta0 = [focal_guess_mm]
-        if fixed_pp is None:
-            theta0 += list(geometry.array_centre_px(width_px, height_px))
-        if fit_misalignment:  # from the prior: the fit without its rows is degenerate
-            prior_deg = (0.0,) * 3 if mounting_prior is None else mounting_prior.attitude_deg
-            theta0 += np.radians(prior_deg).tolist()
-        theta0 += [0.0] * distortion.n_params
-        n_rows = 2 * len(s_nom)
-        if mounting_prior is not None:
-            # provisional prior rows as if the pixel scatter were 1 (px, or the given sigma):
-            # without them the first solve is degenerate along pp against mounting against the
-            # tilt-like fields and may not converge (polynomial4, zernike)
-            m_prior_rad = np.radians(np.asarray(mounting_prior.attitude_deg))
-            sigma_rad = np.radians(mounting_prior.sigma_arcsec * ARCSEC_DEG)
-            problem.prior = (m_prior_rad, 1.0 / sigma_rad)
-        theta = _solve_lm(problem, np.array(theta0), name, focal_guess_mm)
-        if mounting_prior is not None:
-            resid = problem.residuals(theta)[:n_rows]
-            scatter = np.sqrt(resid @ resid / max(n_rows - len(theta), 1))
-            scatter = 1.0 if pixel_sigma_px is not None else scatter
-            problem.prior = (m_prior_rad, scatter / sigma_rad)
-            theta = _solve_lm(problem, theta, name, focal_guess_mm)
-        jac = problem.jacobian(theta)
-        pixel_resid = problem.residuals(theta)[:n_rows]
-        dof = max(n_rows - len(theta), 1)
-        scale2 = float(pixel_resid @ pixel_resid / dof) if pixel_sigma_px is None else 1.0
-        # information: pixel rows by the residual variance, prior rows by the prior's own sigma
-        jac[:n_rows] /= np.sqrt(scale2)
-        if mounting_prior is not None:
-            jac[n_rows:] /= scatter
-        cov = _covariance(jac, 1.0)
-        f, c, m, d = problem.split(theta)
-        names = ["focal_mm"] + (["cx_px", "cy_px"] if fixed_pp is None else [])
-        names += ["m_u_deg", "m_v_deg", "m_w_deg"] if fit_misalignment else []
-        names += distortion.names
-        units = np.ones(len(theta))
-        if fit_misalignment:
-            i0 = names.index("m_u_deg")
-            units[i0 : i0 + 3] = np.degrees(1.0)
-        cov = cov * np.outer(units, units)
-        params = {"focal_mm": float(f), "cx_px": float(c[0]), "cy_px": float(c[1])}
-        params.update(zip(("m_u_deg", "m_v_deg", "m_w_deg"), np.degrees(m).tolist(), strict=True))
-        params.update(zip(distortion.names, np.asarray(d, dtype=float).tolist(), strict=True))
-        sig = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-        return CameraModelFit(
-            name=name,
-            params=params,
-            param_names=names,
-            covariance=cov,
-            param_sigma=dict(zip(names, sig.tolist(), strict=True)),
-            residuals_px=pixel_resid.reshape(-1, 2) * sigma,
-            pitch_um=pitch_um,
-            width_px=width_px,
-            height_px=height_px,
-            options=dict(options, fit_misalignment=fit_misalignment),
-            distortion=distortion,
-            distortion_params=np.asarray(d, dtype=float),
-            identifiability=identifiability(cov, names, jac),
-            mounting_prior=mounting_prior,
-        )
-
+    setup = _FitSetup(
+        name, s_nom, pixels, sensor, fit_misalignment, pixel_sigma_px, fixed_pp, mounting_prior,
+        options,
+    )  # fmt: skip
     tilt_terms = not fit_misalignment or mounting_prior is not None
-    distortion = _distortion_for(name, norm_mm, tilt_terms, options)
+    distortion = _distortion_for(name, sensor.half_diagonal_mm, tilt_terms, options)
     if isinstance(distortion, BrownDistortion) and distortion.fit_p3:
-        fit = _brown_p3_if_determined(solve)
+        fit = _brown_p3_if_determined(lambda d: _solve(setup, d))
     else:
-        fit = solve(distortion)
+        fit = _solve(setup, distortion)
     if name == "partition":
-        fit = _add_partition(fit, s_nom, pixels, sigma, pixel_sigma_px, options)
-    elif options.get("residual_spline"):
+        return _add_partition(fit, setup)
+    if options.get("residual_spline"):
         ideal = _ideal_mm(fit, s_nom)
-        spline = fit_smooth_residuals(ideal, fit.residuals_px * -pitch_mm, norm_mm)
-        fit = _with_correction(fit, spline, ideal, s_nom, pixels)
+        spline = fit_smooth_residuals(
+            ideal, fit.residuals_px * -sensor.pitch_mm, sensor.half_diagonal_mm
+        )
+        return _with_correction(fit, spline, ideal, s_nom, pixels)
     return fit
 
 
-def _solve_lm(problem: _Problem, theta0: np.ndarray, name: str, focal_guess_mm: float):
+def _solve(setup: _FitSetup, distortion) -> CameraModelFit:
+    """The parametric fit of `setup` with the distortion field `distortion`."""
+    _require_points(setup, distortion)
+    problem = _Problem(
+        setup.s_nom,
+        setup.pixels,
+        setup.sensor.pitch_mm,
+        distortion,
+        setup.fixed_pp,
+        setup.fit_misalignment,
+        setup.sigma,
+    )
+    theta, prior_scatter = _solve_with_prior(setup, problem, _start(setup, distortion))
+    return _fit_result(setup, problem, distortion, theta, prior_scatter)
+
+
+def _require_points(setup: _FitSetup, distortion) -> None:
+    """`FitFailed` unless the points outnumber the free parameters (two rows per point)."""
+    n_free = 1 + (2 if setup.fixed_pp is None else 0) + (3 if setup.fit_misalignment else 0)
+    n_free += distortion.n_params
+    if setup.n_rows <= n_free:
+        raise FitFailed(
+            f"{setup.name} needs more than {n_free / 2:.0f} control points ({n_free} parameters); "
+            f"got {len(setup.s_nom)}. Add poses to the plan."
+        )
+
+
+def _start(setup: _FitSetup, distortion) -> np.ndarray:
+    """The starting parameter vector: the nominal focal length, the array centre, the prior's
+    mounting (the fit without its rows is degenerate) or none, no distortion."""
+    theta0 = [setup.sensor.focal_length_mm]
+    if setup.fixed_pp is None:
+        theta0 += list(geometry.array_centre_px(setup.sensor.width_px, setup.sensor.height_px))
+    if setup.fit_misalignment:
+        prior = setup.mounting_prior
+        prior_deg = (0.0,) * 3 if prior is None else prior.attitude_deg
+        theta0 += np.radians(prior_deg).tolist()
+    theta0 += [0.0] * distortion.n_params
+    return np.array(theta0)
+
+
+def _solve_with_prior(setup: _FitSetup, problem: _Problem, theta0: np.ndarray):
+    """Solution of `problem` and the pixel scatter its prior rows are weighted by (None without a
+    prior). With a prior: first with provisional prior rows as if the pixel scatter were 1 (px,
+    or the given sigma): without them the first solve is degenerate along pp against mounting
+    against the tilt-like fields and may not converge (polynomial4, zernike); then with the
+    rows weighted by that solution's scatter."""
+    prior, focal_mm = setup.mounting_prior, setup.sensor.focal_length_mm
+    if prior is None:
+        return _solve_lm(problem, theta0, setup.name, focal_mm), None
+    m_prior_rad = np.radians(np.asarray(prior.attitude_deg))
+    sigma_rad = np.radians(prior.sigma_arcsec * ARCSEC_DEG)
+    problem.prior = (m_prior_rad, 1.0 / sigma_rad)
+    theta = _solve_lm(problem, theta0, setup.name, focal_mm)
+    resid = problem.residuals(theta)[: setup.n_rows]
+    scatter = np.sqrt(resid @ resid / max(setup.n_rows - len(theta), 1))
+    scatter = 1.0 if setup.pixel_sigma_px is not None else scatter
+    problem.prior = (m_prior_rad, scatter / sigma_rad)
+    return _solve_lm(problem, theta, setup.name, focal_mm), scatter
+
+
+def _fit_result(setup: _FitSetup, problem: _Problem, distortion, theta, prior_scatter):
+    """The `CameraModelFit` of the solution `theta`: covariance from the information of the pixel
+    rows (by the residual variance, or the given sigma) and of the prior rows (by the prior's own
+    sigma), in the parameters' units (mm, px, deg, the distortion terms' units)."""
+    n_rows = setup.n_rows
+    jac = problem.jacobian(theta)
+    pixel_resid = problem.residuals(theta)[:n_rows]
+    dof = max(n_rows - len(theta), 1)
+    scale2 = float(pixel_resid @ pixel_resid / dof) if setup.pixel_sigma_px is None else 1.0
+    jac[:n_rows] /= np.sqrt(scale2)
+    if prior_scatter is not None:
+        jac[n_rows:] /= prior_scatter
+    cov = _covariance(jac, 1.0)
+    f, c, m, d = problem.split(theta)
+    names = ["focal_mm"] + (["cx_px", "cy_px"] if setup.fixed_pp is None else [])
+    names += ["m_u_deg", "m_v_deg", "m_w_deg"] if setup.fit_misalignment else []
+    names += distortion.names
+    units = np.ones(len(theta))
+    if setup.fit_misalignment:
+        i0 = names.index("m_u_deg")
+        units[i0 : i0 + 3] = np.degrees(1.0)
+    cov = cov * np.outer(units, units)
+    params = {"focal_mm": float(f), "cx_px": float(c[0]), "cy_px": float(c[1])}
+    params.update(zip(("m_u_deg", "m_v_deg", "m_w_deg"), np.degrees(m).tolist(), strict=True))
+    params.update(zip(distortion.names, np.asarray(d, dtype=float).tolist(), strict=True))
+    sig = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    return CameraModelFit(
+        name=setup.name,
+        params=params,
+        param_names=names,
+        covariance=cov,
+        param_sigma=dict(zip(names, sig.tolist(), strict=True)),
+        residuals_px=pixel_resid.reshape(-1, 2) * setup.sigma,
+        pitch_um=setup.sensor.pixel_pitch_um,
+        width_px=setup.sensor.width_px,
+        height_px=setup.sensor.height_px,
+        options=dict(setup.options, fit_misalignment=setup.fit_misalignment),
+        distortion=distortion,
+        distortion_params=np.asarray(d, dtype=float),
+        identifiability=identifiability(cov, names, jac),
+        mounting_prior=setup.mounting_prior,
+    )
+
+
+def _solve_lm(problem: _Problem, theta0: np.ndarray, name: str, focal_mm: float):
     """Levenberg-Marquardt solution of `problem` from `theta0`; `FitFailed` if it fails."""
     sol = least_squares(
         problem.residuals,
@@ -339,8 +419,8 @@ def _solve_lm(problem: _Problem, theta0: np.ndarray, name: str, focal_guess_mm: 
     )
     if sol.status <= 0 or not np.all(np.isfinite(sol.fun)):
         raise FitFailed(
-            f"the {name} fit did not converge ({sol.message}); check focal_guess_mm "
-            f"({focal_guess_mm} mm), the pitch and that pixels match the directions."
+            f"the {name} fit did not converge ({sol.message}); check the nominal focal length "
+            f"({focal_mm} mm), the pitch and that pixels match the directions."
         )
     return sol.x
 
@@ -403,10 +483,11 @@ def _with_correction(fit, inner, ideal_mm, s_nom, pixels) -> CameraModelFit:
     return fit
 
 
-def _add_partition(fit, s_nom, pixels, sigma, pixel_sigma_px, options) -> CameraModelFit:
+def _add_partition(fit: CameraModelFit, setup: _FitSetup) -> CameraModelFit:
     """Second stage of the partition model: per-region affine corrections of the brown
     residuals, made orthogonal to the brown fit's fields (so they take no shift of the principal
     point, change of scale or turn of the mount: f and pp are the brown fit's)."""
+    s_nom, options = setup.s_nom, setup.options
     ideal = _ideal_mm(fit, s_nom)
     half = fit._half_size_mm()
     centre_mm = geometry.array_centre_px(fit.width_px, fit.height_px) - fit.principal_point_px
@@ -418,6 +499,6 @@ def _add_partition(fit, s_nom, pixels, sigma, pixel_sigma_px, options) -> Camera
         grid=int(options.get("grid", 4)),
         merge_tol_mm=float(options.get("merge_tol_px", 0.05)) * fit.pitch_mm,
         min_points=int(options.get("min_points", 12)),
-        sigma_mm=None if pixel_sigma_px is None else sigma * fit.pitch_mm,
+        sigma_mm=None if setup.pixel_sigma_px is None else setup.sigma * fit.pitch_mm,
     )
-    return _with_correction(fit, regional, ideal, s_nom, pixels)
+    return _with_correction(fit, regional, ideal, s_nom, setup.pixels)

@@ -39,6 +39,35 @@ class FitFailed(AnalysisError):
 
 
 @dataclass(frozen=True)
+class SensorGeometry:
+    """The image sensor a camera model maps onto, and the focal length a fit starts from.
+
+    Attributes
+    ----------
+    pixel_pitch_um : float
+        Pixel pitch (um, square pixels).
+    width_px, height_px : int
+        Size of the pixel array (px).
+    focal_length_mm : float
+        Nominal focal length (mm): the fits' starting value, not a result.
+    """
+
+    pixel_pitch_um: float
+    width_px: int
+    height_px: int
+    focal_length_mm: float
+
+    @property
+    def pitch_mm(self) -> float:
+        return self.pixel_pitch_um * 1e-3
+
+    @property
+    def half_diagonal_mm(self) -> float:
+        """Half the array's diagonal (mm): the distortion fields' normalisation radius."""
+        return 0.5 * np.hypot(self.width_px, self.height_px) * self.pitch_mm
+
+
+@dataclass(frozen=True)
 class DistortionGrid:
     """Distortion look-up table on a grid of measured pixel positions.
 

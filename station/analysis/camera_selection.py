@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from station.analysis.camera_fit import as_nominal_directions, fit_camera_model
-from station.analysis.camera_models import CameraModelFit, FitFailed
+from station.analysis.camera_models import CameraModelFit, FitFailed, SensorGeometry
 from station.analysis.camera_prior import MountingPrior
 from station.errors import AnalysisError
 
@@ -144,102 +144,108 @@ EQUALLY_GOOD_SIGMAS = 2.0  # hold-out RMS within this many of its standard uncer
 def select_model(
     references: Any,
     pixels: np.ndarray,
-    pitch_um: float,
-    width_px: int,
-    height_px: int,
-    focal_guess_mm: float,
+    sensor: SensorGeometry,
     candidates: Sequence[tuple[str, str, dict[str, Any]]] = DEFAULT_CANDIDATES,
     folds: int = 5,
     seed: int = 0,
     fit_misalignment: bool = True,
     mounting_prior: MountingPrior | None = None,
 ) -> ModelSelection:
-    """K-fold cross-validation of camera models; the pick has the fewest parameters among the
-    candidates without ``radial_order`` whose held-out RMS ties with the lowest
-    (`_simplest_of_the_tie`: within `EQUALLY_GOOD_SIGMAS` of its standard uncertainty), or is
-    that model plus higher radial terms if they tie (`_with_radial_terms`): a radial extension
-    (polynomial3r5) never competes on its own, so a lens that brown describes keeps brown. A
-    candidate with ``residual_spline`` replaces that pick only if it beats it beyond a tie
-    (`_with_residual_spline`). `ModelSelection.tie` records the tie (`TIE_RULE`).
+    """K-fold cross-validation of camera models and the pick.
 
-    `candidates`: (label, model name, options) triples. Folds are a random split keyed by `seed`;
-    the held-out RMS is per coordinate over all points, each predicted by the fit without its fold.
-    A candidate whose fit fails on any fold or on all points is dropped with the reason; raises
-    `AnalysisError` only if every candidate is dropped. Every fit uses `mounting_prior`.
+    The pick has the fewest parameters among the candidates without ``radial_order`` whose
+    held-out RMS ties with the lowest (`_simplest_of_the_tie`: within `EQUALLY_GOOD_SIGMAS` of
+    its standard uncertainty), or is that model plus higher radial terms if they tie
+    (`_with_radial_terms`): a radial extension (polynomial3r5) never competes on its own, so a
+    lens that brown describes keeps brown. A candidate with ``residual_spline`` replaces that
+    pick only if it beats it beyond a tie (`_with_residual_spline`). `ModelSelection.tie`
+    records the tie (`TIE_RULE`).
+
+    Parameters
+    ----------
+    references : array [n, 3] or sequence of dict
+        Nominal directions or stage poses, as `fit_camera_model` takes them.
+    pixels : array [n, 2]
+        Measured centroids (x, y) in px.
+    sensor : SensorGeometry
+        Pixel pitch, array size and nominal focal length.
+    candidates : sequence of (str, str, dict)
+        (label, model name, options) triples.
+    folds : int
+        Number of folds (2 to n); folds are a random split keyed by `seed`.
+    seed : int
+        Seed of the split.
+    fit_misalignment : bool
+        Fit the mounting rotation in every fit.
+    mounting_prior : MountingPrior or None
+        Used by every fit.
+
+    Returns
+    -------
+    ModelSelection
+        The held-out RMS (per coordinate over all points, each predicted by the fit without its
+        fold, px) of every candidate, the pick and the tie. A candidate whose fit fails on any
+        fold or on all points is dropped with the reason; raises `AnalysisError` only if every
+        candidate is dropped.
     """
     s_nom = as_nominal_directions(references)
     pixels = np.atleast_2d(np.asarray(pixels, dtype=float))
     if folds < 2 or folds > len(s_nom):
         raise AnalysisError(f"folds must be between 2 and the number of points; got {folds}.")
     fold_of = np.random.default_rng(seed).permutation(len(s_nom)) % folds
+    fit_args = dict(sensor=sensor, fit_misalignment=fit_misalignment, mounting_prior=mounting_prior)
     scores, dropped = [], {}
     for label, name, opts in candidates:
-        heldout = np.empty_like(pixels)
-        n_params = 0
         try:
-            for k in range(folds):
-                train, test = fold_of != k, fold_of == k
-                fit = fit_camera_model(
-                    name,
-                    s_nom[train],
-                    pixels[train],
-                    pitch_um,
-                    width_px,
-                    height_px,
-                    focal_guess_mm,
-                    fit_misalignment=fit_misalignment,
-                    mounting_prior=mounting_prior,
-                    **opts,
-                )
-                heldout[test] = fit.project_nominal(s_nom[test]) - pixels[test]
-                n_params = len(fit.param_names) + (
-                    0 if fit.correction is None else fit.correction.n_params
-                )
-            full = fit_camera_model(
-                name,
-                s_nom,
-                pixels,
-                pitch_um,
-                width_px,
-                height_px,
-                focal_guess_mm,
-                fit_misalignment=fit_misalignment,
-                mounting_prior=mounting_prior,
-                **opts,
-            )
+            scores.append(_scored(label, name, opts, s_nom, pixels, fold_of, fit_args))
         except FitFailed as error:
             dropped[label] = str(error)
-            continue
-        heldout_rms_px = float(np.sqrt(np.mean(heldout**2)))
-        scores.append(
-            ModelScore(
-                label,
-                name,
-                dict(opts),
-                n_params,
-                full.rms_px,
-                heldout_rms_px,
-                dict(full.fixed_parameters),
-                heldout.size,
-                full.focal_mm,
-                tuple(full.principal_point_px.tolist()),
-                tuple(full.misalignment_deg.tolist()),
-                full.focal_sigma_mm,
-                tuple(full.principal_point_sigma_px.tolist()),
-            )
-        )
     if not scores:
         reasons = "; ".join(f"{label}: {reason}" for label, reason in dropped.items())
         raise AnalysisError(f"no camera model could be fitted ({reasons}).")
-    # a candidate with radial_order extends its base model and is picked only as that extension;
-    # one with a residual spline only if it beats the parametric pick beyond a tie
+    chosen, tie = _pick(scores)
+    return ModelSelection(scores, chosen.label, dropped, tie)
+
+
+def _scored(label, name, opts, s_nom, pixels, fold_of, fit_args) -> ModelScore:
+    """The `ModelScore` of one candidate: each fold predicted by the fit without it, then the fit
+    to all points (`FitFailed` from any of them)."""
+    heldout = np.empty_like(pixels)
+    n_params = 0
+    for k in range(int(fold_of.max()) + 1):
+        train, test = fold_of != k, fold_of == k
+        fit = fit_camera_model(name, s_nom[train], pixels[train], **fit_args, **opts)
+        heldout[test] = fit.project_nominal(s_nom[test]) - pixels[test]
+        n_params = len(fit.param_names) + (0 if fit.correction is None else fit.correction.n_params)
+    full = fit_camera_model(name, s_nom, pixels, **fit_args, **opts)
+    return ModelScore(
+        label,
+        name,
+        dict(opts),
+        n_params,
+        full.rms_px,
+        float(np.sqrt(np.mean(heldout**2))),
+        dict(full.fixed_parameters),
+        heldout.size,
+        full.focal_mm,
+        tuple(full.principal_point_px.tolist()),
+        tuple(full.misalignment_deg.tolist()),
+        full.focal_sigma_mm,
+        tuple(full.principal_point_sigma_px.tolist()),
+    )
+
+
+def _pick(scores: list[ModelScore]) -> tuple[ModelScore, dict[str, Any]]:
+    """The chosen candidate and the record of its tie (`TIE_RULE`): a candidate with
+    radial_order extends its base model and is picked only as that extension; one with a
+    residual spline only if it beats the parametric pick beyond a tie."""
     parametric = [s for s in scores if not s.options.get("residual_spline")] or scores
     plain = [s for s in parametric if not s.options.get("radial_order")] or parametric
     simplest, tie = _simplest_of_the_tie(plain)
     best = _with_radial_terms(simplest, parametric)
     chosen = _with_residual_spline(best, scores)
     tie["chosen"] = chosen.label
-    return ModelSelection(scores, chosen.label, dropped, tie)
+    return chosen, tie
 
 
 TIE_RULE = (
@@ -306,11 +312,33 @@ def _with_radial_terms(best: ModelScore, scores: list[ModelScore]) -> ModelScore
 
 
 def fit_selected_model(
-    selection: ModelSelection, label: str, references: Any, pixels: np.ndarray, **geometry: Any
+    selection: ModelSelection,
+    label: str,
+    references: Any,
+    pixels: np.ndarray,
+    sensor: SensorGeometry,
+    **fit_args: Any,
 ) -> CameraModelFit:
     """Fit of candidate `label` of `selection` (or of a model name not among the candidates)
-    to all points; `geometry`: the keyword arguments of `fit_camera_model`. A dropped candidate
-    or a failed fit raises `AnalysisError` naming the model and the reason."""
+    to all points.
+
+    Parameters
+    ----------
+    selection : ModelSelection
+        The candidates scored by `select_model`.
+    label : str
+        A candidate's label, or a model name (fitted with its default options).
+    references, pixels, sensor
+        As `fit_camera_model` takes them ([n, 3] directions or poses, [n, 2] px).
+    **fit_args
+        Further keyword arguments of `fit_camera_model` (e.g. ``mounting_prior``).
+
+    Returns
+    -------
+    CameraModelFit
+        The fit; a dropped candidate or a failed fit raises `AnalysisError` naming the model and
+        the reason.
+    """
     others = ", ".join(s.label for s in selection.scores)
     advice = f"choose another model with -p model=... (fitted: {others}) or -p model=auto"
     if label in selection.dropped:
@@ -321,7 +349,7 @@ def fit_selected_model(
     chosen = next((s for s in selection.scores if s.label == label), None)
     name, options = (chosen.name, chosen.options) if chosen else (label, {})
     try:
-        return fit_camera_model(name, references, pixels, **geometry, **options)
+        return fit_camera_model(name, references, pixels, sensor, **fit_args, **options)
     except FitFailed as error:
         raise AnalysisError(
             f"camera model {label!r} cannot be fitted to this run: {error} To go on, {advice}."

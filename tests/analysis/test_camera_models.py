@@ -8,6 +8,7 @@ import pytest
 
 from station.analysis import geometry
 from station.analysis.camera_fit import fit_camera_model
+from station.analysis.camera_models import SensorGeometry
 from station.analysis.distortion_models import (
     BrownDistortion,
     PolynomialDistortion,
@@ -18,6 +19,7 @@ from station.errors import AnalysisError
 F_MM, PITCH_UM, N_PX = 51.5, 6.59, 2336
 BROWN = np.array([2.0e-5, 2.9e-9, 1.0e-14, -1.2e-5, -1.0e-5, -1.0e-3])
 MIS = (0.05, -0.03, 0.2)
+SENSOR = SensorGeometry(PITCH_UM, N_PX, N_PX, 51.0)
 
 
 def _forward(s_true, pp, dist=BROWN):
@@ -132,14 +134,14 @@ def test_polynomial_and_zernike_leave_out_pinhole_and_mount_fields():
 
 def test_noise_free_fits_recover_truth(brown_data):
     _, s_nom, pixels = brown_data
-    fit = fit_camera_model("brown", s_nom, pixels, PITCH_UM, N_PX, N_PX, 51.0)
+    fit = fit_camera_model("brown", s_nom, pixels, SENSOR)
     assert fit.rms_px < 1e-6
     assert abs(fit.focal_mm - F_MM) < 1e-7
     assert np.allclose(fit.principal_point_px, PP, atol=1e-5)
     assert np.allclose(fit.misalignment_deg, MIS, atol=1e-8)
     assert np.allclose([fit.params[k] for k in ("k1", "p1", "p2")], BROWN[[0, 3, 4]], rtol=1e-4)
     for name, opts in (("polynomial", {"order": 5}), ("zernike", {}), ("partition", {})):
-        other = fit_camera_model(name, s_nom, pixels, PITCH_UM, N_PX, N_PX, 51.0, **opts)
+        other = fit_camera_model(name, s_nom, pixels, SENSOR, **opts)
         assert other.rms_px < 0.01
         assert abs(other.focal_mm - F_MM) < 2e-4
 
@@ -147,7 +149,7 @@ def test_noise_free_fits_recover_truth(brown_data):
 def test_poses_input_and_forward_inverse(brown_data):
     s_true, s_nom, pixels = brown_data
     poses = [dict(zip("UVW", p, strict=True)) for p in geometry.pose_for_direction(s_nom)]
-    fit = fit_camera_model("brown", poses, pixels, PITCH_UM, N_PX, N_PX, 51.0)
+    fit = fit_camera_model("brown", poses, pixels, SENSOR)
     assert np.allclose(fit.project(s_true), pixels, atol=1e-5)
     assert np.allclose(fit.project_nominal(s_nom), pixels, atol=1e-5)
     assert np.allclose(fit.inverse(pixels), s_true, atol=1e-9)
@@ -174,12 +176,12 @@ def test_opencv_export_matches_projectpoints(brown_data):
     dist = BROWN.copy()
     dist[5] = 0.0
     pixels = _forward(s_true, PP, dist)
-    fit = fit_camera_model("brown", s_nom, pixels, PITCH_UM, N_PX, N_PX, 51.0, fit_p3=False)
+    fit = fit_camera_model("brown", s_nom, pixels, SENSOR, fit_p3=False)
     k, d = fit.opencv()
     rvec = cv2.Rodrigues(np.eye(3))[0]
     pred, _ = cv2.projectPoints(geometry.to_opencv_frame(s_true), rvec, np.zeros(3), k, d)
     assert np.allclose(pred.reshape(-1, 2), pixels, atol=1e-4)
-    poly = fit_camera_model("polynomial", s_nom, pixels, PITCH_UM, N_PX, N_PX, 51.0)
+    poly = fit_camera_model("polynomial", s_nom, pixels, SENSOR)
     with pytest.raises(AnalysisError):
         poly.opencv()
 
@@ -189,16 +191,14 @@ def test_standard_errors_match_scatter(brown_data):
     pulls, sigmas = [], []
     for seed in range(30):
         meas = pixels + np.random.default_rng(seed).normal(0, 0.2, pixels.shape)
-        fit = fit_camera_model("brown", s_nom, meas, PITCH_UM, N_PX, N_PX, 51.0, fit_p3=False)
+        fit = fit_camera_model("brown", s_nom, meas, SENSOR, fit_p3=False)
         pulls.append((fit.focal_mm - F_MM) / fit.focal_sigma_mm)
         sigmas.append(fit.focal_sigma_mm)
         assert abs(fit.rms_px - 0.2) < 0.03
     # 30 samples: the std of unit-normal pulls lies in [0.48, 1.52] at 4 sigma
     assert 0.48 < np.std(pulls) < 1.52
     assert abs(np.mean(pulls)) < 4 / np.sqrt(30)
-    known = fit_camera_model(
-        "brown", s_nom, meas, PITCH_UM, N_PX, N_PX, 51.0, fit_p3=False, pixel_sigma_px=0.2
-    )
+    known = fit_camera_model("brown", s_nom, meas, SENSOR, fit_p3=False, pixel_sigma_px=0.2)
     assert abs(known.focal_sigma_mm / sigmas[-1] - 0.2 / fit.rms_px) < 0.05
 
 
@@ -208,10 +208,7 @@ def test_fixed_principal_point_and_no_misalignment(brown_data):
         "brown",
         s_true,
         pixels,
-        PITCH_UM,
-        N_PX,
-        N_PX,
-        51.0,
+        SENSOR,
         fit_misalignment=False,
         principal_point_px=tuple(PP),
     )
@@ -224,27 +221,23 @@ def test_partition_corrects_a_local_bump(brown_data):
     bumped = pixels.copy()
     local = (pixels[:, 0] > 1762) & (pixels[:, 1] > 1762)  # one cell of the 4 x 4 grid
     bumped[local] += [0.8, -0.5]
-    brown = fit_camera_model("brown", s_nom, bumped, PITCH_UM, N_PX, N_PX, 51.0)
-    part = fit_camera_model(
-        "partition", s_nom, bumped, PITCH_UM, N_PX, N_PX, 51.0, merge_tol_px=0.3
-    )
+    brown = fit_camera_model("brown", s_nom, bumped, SENSOR)
+    part = fit_camera_model("partition", s_nom, bumped, SENSOR, merge_tol_px=0.3)
     assert part.rms_px < 0.5 * brown.rms_px
     assert 1 < part.partition.n_groups < 16  # similar neighbours merged, the bump kept apart
-    merged_all = fit_camera_model(
-        "partition", s_nom, pixels, PITCH_UM, N_PX, N_PX, 51.0, merge_tol_px=1.0
-    )
+    merged_all = fit_camera_model("partition", s_nom, pixels, SENSOR, merge_tol_px=1.0)
     assert merged_all.partition.n_groups == 1
 
 
 def test_bad_inputs_raise_typed_errors(brown_data):
     _, s_nom, pixels = brown_data
     with pytest.raises(AnalysisError, match="unknown camera model"):
-        fit_camera_model("fisheye", s_nom, pixels, PITCH_UM, N_PX, N_PX, 51.0)
+        fit_camera_model("fisheye", s_nom, pixels, SENSOR)
     with pytest.raises(AnalysisError, match="pixels must be"):
-        fit_camera_model("brown", s_nom, pixels[:-1], PITCH_UM, N_PX, N_PX, 51.0)
+        fit_camera_model("brown", s_nom, pixels[:-1], SENSOR)
     with pytest.raises(AnalysisError, match="unit vectors"):
-        fit_camera_model("brown", s_nom * 2, pixels, PITCH_UM, N_PX, N_PX, 51.0)
+        fit_camera_model("brown", s_nom * 2, pixels, SENSOR)
     with pytest.raises(AnalysisError, match="control points"):
-        fit_camera_model("zernike", s_nom[:10], pixels[:10], PITCH_UM, N_PX, N_PX, 51.0)
+        fit_camera_model("zernike", s_nom[:10], pixels[:10], SENSOR)
     with pytest.raises(AnalysisError, match="order"):
-        fit_camera_model("polynomial", s_nom, pixels, PITCH_UM, N_PX, N_PX, 51.0, order=7)
+        fit_camera_model("polynomial", s_nom, pixels, SENSOR, order=7)

@@ -16,6 +16,7 @@ from procedures.distortion import field_points
 from sim_backend.geometry import CameraTruth, DistortionSpec, lens_spec, project
 from station.analysis import geometry
 from station.analysis.camera_fit import fit_camera_model
+from station.analysis.camera_models import SensorGeometry
 from station.analysis.camera_prior import MountingPrior
 from station.analysis.camera_selection import DEFAULT_CANDIDATES, select_model
 from station.analysis.distortion_models import PolynomialDistortion
@@ -52,10 +53,9 @@ def ftheta():
     mis = tuple(geo.mounting_misalignment_deg)
     pixels = np.column_stack(project(geometry.apply_misalignment(s_nom, mis), truth))
     args = dict(
-        pitch_um=sensor.pixel_pitch_um,
-        width_px=sensor.width_px,
-        height_px=sensor.height_px,
-        focal_guess_mm=sensor.focal_length_mm,
+        sensor=SensorGeometry(
+            sensor.pixel_pitch_um, sensor.width_px, sensor.height_px, sensor.focal_length_mm
+        ),
         mounting_prior=MountingPrior(mis, 5.0),
     )
     return s_nom, pixels, args, truth

@@ -11,7 +11,7 @@ from station.analysis.camera_fit import fit_camera_model
 from station.analysis.camera_prior import MountingPrior
 from station.analysis.camera_selection import ModelScore, ModelSelection
 from station.errors import AnalysisError
-from tests.analysis.test_camera_models import MIS, N_PX, PITCH_UM, PP, _directions, _forward
+from tests.analysis.test_camera_models import MIS, PITCH_UM, PP, SENSOR, _directions, _forward
 
 NOISE_PX = 0.01
 ARCSEC_PX = 51.5 * np.radians(1 / 3600) / (PITCH_UM * 1e-3)  # 0.038 px per arcsec
@@ -27,7 +27,7 @@ def noisy():
 
 def _fit(noisy, name="brown", **kw):
     s_nom, pixels = noisy
-    return fit_camera_model(name, s_nom, pixels, PITCH_UM, N_PX, N_PX, 51.0, **kw)
+    return fit_camera_model(name, s_nom, pixels, SENSOR, **kw)
 
 
 def test_principal_point_and_mounting_are_flagged_degenerate(noisy):

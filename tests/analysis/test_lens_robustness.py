@@ -11,11 +11,13 @@ import pytest
 
 from station.analysis import geometry
 from station.analysis.camera_fit import fit_camera_model
+from station.analysis.camera_models import SensorGeometry
 from station.analysis.camera_selection import DEFAULT_CANDIDATES, fit_selected_model, select_model
 from station.analysis.principal_point import circle_method_bias_px, rotation_method
 from station.errors import AnalysisError
 
 F_MM, PITCH_UM, N_PX = 51.5, 6.59, 2336
+SENSOR = SensorGeometry(PITCH_UM, N_PX, N_PX, 51.0)
 MIS_DEG = (0.05, -0.03, 0.2)
 PP_PX = np.array([(N_PX - 1) / 2 + 3.5, (N_PX - 1) / 2 + 2.0])
 NOISE_PX = 0.1
@@ -52,7 +54,7 @@ def test_brown_fit_never_raises_and_fixes_p3_only_without_decentring(lens):
     s_nom, pixels = _lens_points(lens)
     fixed, pulls = 0, []
     for seed in range(20):
-        fit = fit_camera_model("brown", s_nom, _noisy(pixels, seed), PITCH_UM, N_PX, N_PX, 51.0)
+        fit = fit_camera_model("brown", s_nom, _noisy(pixels, seed), SENSOR)
         if "p3" in fit.fixed_parameters:
             fixed += 1
             assert (
@@ -76,14 +78,14 @@ def test_brown_fit_never_raises_and_fixes_p3_only_without_decentring(lens):
 
 def test_partition_on_a_radial_lens_fixes_p3_in_its_global_fit():
     s_nom, pixels = _lens_points("radial")
-    fit = fit_camera_model("partition", s_nom, _noisy(pixels, 0), PITCH_UM, N_PX, N_PX, 51.0)
+    fit = fit_camera_model("partition", s_nom, _noisy(pixels, 0), SENSOR)
     assert "p3" in fit.fixed_parameters and fit.partition is not None
     assert fit.rms_px < 1.1 * NOISE_PX
 
 
 def test_every_default_candidate_fits_a_radial_lens():
     s_nom, pixels = _lens_points("radial")
-    sel = select_model(s_nom, _noisy(pixels, 1), PITCH_UM, N_PX, N_PX, 51.0, folds=3)
+    sel = select_model(s_nom, _noisy(pixels, 1), SENSOR, folds=3)
     assert sel.dropped == {}
     assert {s.label for s in sel.scores} == {label for label, _, _ in DEFAULT_CANDIDATES}
     fixed = {s.label for s in sel.scores if s.fixed_parameters}
@@ -95,10 +97,7 @@ def test_every_default_candidate_fits_a_radial_lens():
         "polynomial3",
         s_nom,
         _noisy(pixels, 1),
-        pitch_um=PITCH_UM,
-        width_px=N_PX,
-        height_px=N_PX,
-        focal_guess_mm=51.0,
+        SENSOR,
     )
     assert fit.name == "polynomial" and fit.rms_px < 1.1 * NOISE_PX
 
@@ -106,7 +105,7 @@ def test_every_default_candidate_fits_a_radial_lens():
 def test_a_candidate_that_cannot_be_fitted_is_dropped_with_its_reason():
     s_nom, pixels = _lens_points("radial", n_side=4)  # 16 points: too few for polynomial5
     meas = _noisy(pixels, 2)
-    geometry_args = dict(pitch_um=PITCH_UM, width_px=N_PX, height_px=N_PX, focal_guess_mm=51.0)
+    geometry_args = dict(sensor=SENSOR)
     candidates = (
         ("pinhole", "pinhole", {}),
         ("brown", "brown", {}),
@@ -173,7 +172,7 @@ def test_circle_centre_bias_on_lenses_outside_brown(lens, low_px, high_px):
     s_grid, _ = _lens_points("pinhole")
     noise = np.random.default_rng(3).normal(0.0, 0.03, (len(s_grid), 2))
     grid_px = true_pixels(s_grid) + noise
-    geometry_args = dict(pitch_um=PITCH_UM, width_px=N_PX, height_px=N_PX, focal_guess_mm=51.0)
+    geometry_args = dict(sensor=SENSOR)
     selection = select_model(s_grid, grid_px, **geometry_args)
     fit = fit_selected_model(selection, selection.best_label, s_grid, grid_px, **geometry_args)
     estimated_px = circle_method_bias_px(fit.project_nominal, ring_directions)

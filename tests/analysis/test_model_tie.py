@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from station.analysis.camera_models import SensorGeometry
 from station.analysis.camera_selection import (
     EQUALLY_GOOD_SIGMAS,
     ModelScore,
@@ -66,7 +67,11 @@ def test_select_model_on_a_brown_lens_records_the_tie():
         ("polynomial4", "polynomial", {"order": 4}),
     )
     selection = select_model(
-        s_nom, noisy(pixels, 3, 0.05), PITCH_UM, N_PX, N_PX, 51.0, candidates, folds=4
+        s_nom,
+        noisy(pixels, 3, 0.05),
+        SensorGeometry(PITCH_UM, N_PX, N_PX, 51.0),
+        candidates,
+        folds=4,
     )
     tie = selection.tie
     assert selection.best_label == tie["chosen"] == "brown"

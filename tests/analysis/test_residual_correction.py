@@ -11,6 +11,7 @@ import pytest
 
 from station.analysis import geometry
 from station.analysis.camera_fit import _ideal_mm, _parametric_fields, fit_camera_model
+from station.analysis.camera_models import SensorGeometry
 from station.analysis.camera_prior import MountingPrior
 from station.analysis.camera_selection import select_model
 from station.errors import AnalysisError
@@ -26,7 +27,7 @@ CANDIDATES = (
     ("partition", "partition", {}),
     ("brown+spline", "brown", {"residual_spline": True}),
 )
-GEOMETRY = dict(pitch_um=PITCH_UM, width_px=N_PX, height_px=N_PX, focal_guess_mm=51.0)
+GEOMETRY = dict(sensor=SensorGeometry(PITCH_UM, N_PX, N_PX, 51.0))
 
 
 def _pixels(s_true: np.ndarray, bump_px: float) -> np.ndarray:

@@ -12,6 +12,7 @@ import pytest
 from sim_backend.geometry import CameraTruth, DistortionSpec, project, star_direction_sensor
 from station.analysis import geometry
 from station.analysis.camera_fit import fit_camera_model
+from station.analysis.camera_models import SensorGeometry
 from station.analysis.camera_selection import select_model
 from station.analysis.focal_estimators import ekf_focal, lms_focal
 from station.analysis.principal_point import fit_concentric_circles, rotation_method
@@ -80,7 +81,10 @@ def test_classic_pinhole_estimate_is_biased_by_distortion(he_points):
 def _distortion_first_errors_um(s_nom, pixels, seed, truth, focal_guess_mm=51.0):
     meas = noisy(pixels, seed)
     fit = fit_camera_model(
-        "brown", s_nom, meas, truth.pitch_um, truth.width_px, truth.height_px, focal_guess_mm
+        "brown",
+        s_nom,
+        meas,
+        SensorGeometry(truth.pitch_um, truth.width_px, truth.height_px, focal_guess_mm),
     )
     corrected = fit.undistort(meas)
     pp = fit.principal_point_px
@@ -130,7 +134,9 @@ def test_other_sensor_25deg_1024px_opposite_distortion():
     errs = np.array([_distortion_first_errors_um(s_nom, pixels, s, truth, 19.5) for s in range(8)])
     assert np.median(np.abs(errs)) < 0.5 * abs(classic.focal_mm - f_mm) * 1e3
     assert np.median(np.abs(errs)) < 3.0
-    fit = fit_camera_model("brown", s_nom, noisy(pixels, 4), pitch_um, 1024, 1024, 19.5)
+    fit = fit_camera_model(
+        "brown", s_nom, noisy(pixels, 4), SensorGeometry(pitch_um, 1024, 1024, 19.5)
+    )
     assert np.all(
         np.abs(fit.principal_point_px - truth.principal_point_px)
         < 4 * fit.principal_point_sigma_px + 0.05
@@ -149,7 +155,9 @@ CANDIDATES = (
 
 def test_model_selection_brown_truth_picks_brown_or_richer(he_points):
     s_nom, pixels, _ = he_points
-    sel = select_model(s_nom, noisy(pixels, 5), PITCH_UM, N_PX, N_PX, 51.0, CANDIDATES, folds=4)
+    sel = select_model(
+        s_nom, noisy(pixels, 5), SensorGeometry(PITCH_UM, N_PX, N_PX, 51.0), CANDIDATES, folds=4
+    )
     table = {row["model"]: row["heldout_rms_px"] for row in sel.table()}
     assert sel.best_label != "pinhole"
     assert table["pinhole"] > 1.5 * table["brown"]
@@ -167,7 +175,9 @@ def test_model_selection_outside_brown_picks_polynomial_or_zernike(he_points):
     pixels = HE_TRUTH.principal_point_px + np.column_stack(
         [xd + trefoil.real / HE_TRUTH.pitch_mm, yd + trefoil.imag / HE_TRUTH.pitch_mm]
     )
-    sel = select_model(s_nom, noisy(pixels, 6), PITCH_UM, N_PX, N_PX, 51.0, CANDIDATES, folds=4)
+    sel = select_model(
+        s_nom, noisy(pixels, 6), SensorGeometry(PITCH_UM, N_PX, N_PX, 51.0), CANDIDATES, folds=4
+    )
     table = {row["model"]: row["heldout_rms_px"] for row in sel.table()}
     assert sel.best_label in ("polynomial3", "polynomial5", "zernike")
     assert table["brown"] > 1.2 * sel.best.heldout_rms_px
