@@ -414,6 +414,52 @@ def _affine_fit(xy_mm, target_mm, origin, scale, sigma_mm):
     return coef.T, np.kron(np.eye(2), cov3)
 
 
+def _cell_fits(ideal_mm, target_mm, cell, layout, min_points):
+    """``{cell: (origin_mm, coef [2, 3])}``: the affine field of each grid cell with at least
+    `min_points` points that determine one; ``layout = (lo_mm, size_mm, scale_mm, grid)``."""
+    lo, size, scale, grid = layout
+    fits: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for c in range(grid * grid):
+        sel = cell == c
+        if sel.sum() >= min_points:
+            origin = lo + (np.array([c % grid, c // grid]) + 0.5) * size
+            try:
+                coef = _affine_fit(ideal_mm[sel], target_mm[sel], origin, scale, None)[0]
+            except AnalysisError:
+                continue  # its points do not determine an affine field: uncorrected, like too few
+            fits[c] = (origin, coef)
+    return fits
+
+
+def _merged_cells(fits, layout, merge_tol_mm):
+    """``root(cell) -> cell``: the group of each fitted cell after merging 4-neighbours whose
+    fields differ by less than `merge_tol_mm` at their corners (union-find in cell order)."""
+    lo, size, scale, grid = layout
+    parent = {c: c for c in fits}
+
+    def root(c: int) -> int:
+        while parent[c] != c:
+            c = parent[c]
+        return c
+
+    def field_at(c: int, pts: np.ndarray) -> np.ndarray:
+        origin, coef = fits[c]
+        return np.column_stack([np.ones(len(pts)), (pts - origin) / scale]) @ coef.T
+
+    for c in fits:
+        for nb in (c + 1 if (c + 1) % grid else -1, c + grid):
+            if nb not in fits:
+                continue
+            corners = []
+            for k in (c, nb):
+                x0 = lo + np.array([k % grid, k // grid]) * size
+                corners += [x0, x0 + [size[0], 0], x0 + [0, size[1]], x0 + size]
+            pts = np.array(corners)
+            if np.max(np.linalg.norm(field_at(c, pts) - field_at(nb, pts), axis=1)) < merge_tol_mm:
+                parent[root(nb)] = root(c)
+    return root
+
+
 def fit_partition_correction(
     ideal_mm: np.ndarray,
     target_mm: np.ndarray,
@@ -442,38 +488,8 @@ def fit_partition_correction(
     )
     cell = shell.cells(ideal_mm)
     size = (hi - lo) / grid
-    fits: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    for c in range(grid * grid):
-        sel = cell == c
-        if sel.sum() >= min_points:
-            origin = lo + (np.array([c % grid, c // grid]) + 0.5) * size
-            try:
-                coef = _affine_fit(ideal_mm[sel], target_mm[sel], origin, scale, None)[0]
-            except AnalysisError:
-                continue  # its points do not determine an affine field: uncorrected, like too few
-            fits[c] = (origin, coef)
-    parent = {c: c for c in fits}
-
-    def root(c: int) -> int:
-        while parent[c] != c:
-            c = parent[c]
-        return c
-
-    def field_at(c: int, pts: np.ndarray) -> np.ndarray:
-        origin, coef = fits[c]
-        return np.column_stack([np.ones(len(pts)), (pts - origin) / scale]) @ coef.T
-
-    for c in fits:
-        for nb in (c + 1 if (c + 1) % grid else -1, c + grid):
-            if nb not in fits:
-                continue
-            corners = []
-            for k in (c, nb):
-                x0 = lo + np.array([k % grid, k // grid]) * size
-                corners += [x0, x0 + [size[0], 0], x0 + [0, size[1]], x0 + size]
-            pts = np.array(corners)
-            if np.max(np.linalg.norm(field_at(c, pts) - field_at(nb, pts), axis=1)) < merge_tol_mm:
-                parent[root(nb)] = root(c)
+    fits = _cell_fits(ideal_mm, target_mm, cell, (lo, size, scale, grid), min_points)
+    root = _merged_cells(fits, (lo, size, scale, grid), merge_tol_mm)
     roots = sorted({root(c) for c in fits})
     group_of_cell = -np.ones(grid * grid, dtype=int)
     origins, coefs, covs = [], [], []
