@@ -49,8 +49,8 @@ from station.analysis.epsf import (
 )
 from station.analysis.epsf_model import fit_pupil_model, register_with_pupil_model
 from station.analysis.epsf_register import register_grid_offsets
-from station.analysis.epsf_resample import fit_shift
 from station.analysis.noise import estimate_noise_model
+from station.analysis.shift_fit import fit_shift
 from station.analysis.windows import locate_star
 from station.config import BenchConfig, load_config_text
 from station.devices import Roi

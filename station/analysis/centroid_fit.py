@@ -16,7 +16,8 @@ from station.analysis.centroid import (
 )
 from station.analysis.epsf import ReferenceEpsf
 from station.analysis.epsf_model import PupilOptics, fit_pupil_model
-from station.analysis.epsf_resample import ShiftFitter, solve_regularised
+from station.analysis.epsf_resample import solve_regularised
+from station.analysis.shift_fit import ShiftFitter
 
 
 def _initial_guess(data, col0, row0):

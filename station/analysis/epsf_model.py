@@ -23,8 +23,9 @@ import scipy.fft
 from scipy.optimize import least_squares
 
 from station.analysis.epsf import GridOffsets, ReferenceEpsf, build_reference_epsf
-from station.analysis.epsf_resample import fit_shift, kernel_weights, render
+from station.analysis.epsf_resample import kernel_weights, render
 from station.analysis.linear_solve import require_small, solve_least_squares
+from station.analysis.shift_fit import fit_shift
 from station.errors import AnalysisError
 
 

@@ -4,7 +4,7 @@ Each image's actual spot offset is measured against the grid's own interpolant w
 left out: its sub-lattice of the interleaved table (`station.analysis.epsf`) is replaced by a
 prediction from the neighbouring samples (4-point Lagrange stencil at +-1, +-2 samples of
 ``1 / M`` px along x and along y, averaged; a 2-point stencil for M = 2), and the image is fitted
-(shift, flux, background free; `epsf_resample.fit_shift`) against that table. To first order the
+(shift, flux, background free; `shift_fit.fit_shift`) against that table. To first order the
 fit returns ``r = e - W (e - e_est)``, with ``e`` the true offset errors (actual minus commanded),
 ``e_est`` the errors the table was built with and ``W`` the stencil's coupling of each image to
 its neighbours; the errors are solved from ``(I - W) e = r - W e_est`` by weighted least squares
@@ -27,8 +27,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from station.analysis.epsf import GridOffsets, _grid_indices, build_reference_epsf
-from station.analysis.epsf_resample import SampledEpsf, fit_shift
+from station.analysis.epsf_resample import SampledEpsf
 from station.analysis.linear_solve import normal_inverse, require_small
+from station.analysis.shift_fit import fit_shift
 from station.errors import AnalysisError
 
 WIDE_PRIOR_PX = 0.1  # largest prior sigma estimated when the stage accuracy is not stated
