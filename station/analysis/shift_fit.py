@@ -81,31 +81,23 @@ _UPPER = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3)
 def _solve4(normal: list[float]) -> tuple:
     """One Gauss-Newton step of `ShiftFitter.fit_one` from its normal matrix ``normal`` (the
     5 x 5 ``[G d]^T W [G d]`` flattened, Python floats: ``A = G^T W G``, ``b = G^T W d``) with the
-    batch fit's ridge (1e-12 of ``A[3, 3]`` on the diagonal), by Cholesky in Python floats (a
+    batch fit's ridge (1e-12 of ``A[3, 3]`` on the diagonal), by `_cholesky4` in Python floats (a
     LAPACK call costs more for one 4 x 4; `np.linalg.inv` when ``A`` is not numerically positive
     definite). Returns ``c = A^-1 b`` (4 floats), ``(A^-1)[1, 1]``, ``(A^-1)[2, 2]`` and the
-    upper triangle of ``A^-1`` as a callable (only the last step needs it). The factorisation is
-    `_cholesky4`'s, written out: its call and tuples cost a third of this function."""
+    upper triangle of ``A^-1`` as a callable (only the last step needs it)."""
     a00, a01, a02, a03, b0, _, a11, a12, a13, b1, _, _, a22, a23, b2, _, _, _, a33, b3 = normal[:20]
     r = a33 * 1e-12
-    p0 = a00 + r
-    if p0 > 0:
-        l00 = math.sqrt(p0)
-        l10, l20, l30 = a01 / l00, a02 / l00, a03 / l00
-        p1 = a11 + r - l10 * l10
-        if p1 > 0:
-            l11 = math.sqrt(p1)
-            l21, l31 = (a12 - l20 * l10) / l11, (a13 - l30 * l10) / l11
-            p2 = a22 + r - l20 * l20 - l21 * l21
-            if p2 > 0:
-                l22 = math.sqrt(p2)
-                l32 = (a23 - l30 * l20 - l31 * l21) / l22
-                p3 = a33 + r - l30 * l30 - l31 * l31 - l32 * l32
-    if not (p0 > 0 and p1 > 0 and p2 > 0 and p3 > 0):
+    ridged = (a00 + r, a01, a02, a03, a11 + r, a12, a13, a22 + r, a23, a33 + r)
+    try:
+        low, (p0, p1, p2, p3) = _cholesky4(ridged, math.sqrt)
+        definite = p0 > 0 and p1 > 0 and p2 > 0 and p3 > 0
+    except (ValueError, ZeroDivisionError):  # a pivot <= 0 (math.sqrt raises, or 1 / 0)
+        definite = False
+    if not definite:
         inv = np.linalg.inv(np.array(normal).reshape(5, 5)[:4, :4] + r * _EYE4)
         upper = tuple(inv[i, j] for i, j in _UPPER)
         return inv.dot([b0, b1, b2, b3]).tolist(), upper[4], upper[7], lambda: upper
-    l33 = math.sqrt(p3)
+    l00, l10, l20, l30, l11, l21, l31, l22, l32, l33 = low
     m00, m11, m22, m33 = 1.0 / l00, 1.0 / l11, 1.0 / l22, 1.0 / l33
     # L y = b, then L^T c = y
     y0 = b0 * m00
@@ -122,7 +114,6 @@ def _solve4(normal: list[float]) -> tuple:
     m31 = -(l31 * m11 + l32 * m21) * m33
     i11 = m11 * m11 + m21 * m21 + m31 * m31
     i22 = m22 * m22 + m32 * m32
-    low = (l00, l10, l20, l30, l11, l21, l31, l22, l32, l33)
     return (c0, c1, c2, c3), i11, i22, lambda: _cholesky_inverse4(low)
 
 

@@ -182,69 +182,10 @@ class WindowModel:
         key = (h, w, 1)
         if key in self._shapes:
             return self._shapes[key]
-        prep = self._prepared(h, w)
-        m = self.m
-        r_, c_ = np.arange(h)[:, None], np.arange(w)[None, :]
         buf = np.empty(5 * h * w + 1)
         buf[4 * h * w] = 1.0
-        if self.epsf.half_width is None:
-            padded, j, sign_j, lead = prep
-            size, n_j = padded.shape[0], len(j)
-            k = np.arange(size)
-            # (S/pi, -m C, a, 1) @ basis = (sin, -m cos) numerators and x = a - j, per axis
-            zero = np.zeros(n_j)
-            basis = np.array(
-                [
-                    [sign_j, zero, zero],
-                    [zero, sign_j, zero],
-                    [zero, zero, zero + 1.0],
-                    [zero, zero, -j],
-                ]
-            ).reshape(4, 3 * n_j)
-            basis = _block_diagonal(basis)  # both axes in one product
-            kap = np.empty((2, 2, n_j))  # kind (w, dw/dstar), axis, sample
-            # kappa flat over (kind, axis, sample): K[kind, c, k] = kappa[lead + k - c m]
-            rows_y = [(2 * kind + 1) * n_j + lead + k - r * m for kind in (0, 1) for r in range(h)]
-            rows_x = [2 * kind * n_j + lead + k - c * m for kind in (0, 1) for c in range(w)]
-            # out [(a, r), (b, c)] flat
-            pos = [(a * h + r_) * 2 * w + b * w + c_ for a, b in ((0, 0), (0, 1), (1, 0))]
-            out = buf[: 4 * h * w].reshape(2 * h, 2 * w)
-            design = self._design_one_sinc
-            # scratch: the basis product [axis, (sin, -m cos, x), sample] and the y kernel matrix
-            # times the table
-            num = np.empty((2, 3, n_j))
-            consts = (padded, basis, num.ravel(), num[:, 0], num[:, 1], num[:, 2])
-            consts += (kap[0], kap[1], kap.ravel())
-            consts += (np.array(rows_y), np.array(rows_x), np.empty((2 * h, size)), out)
-        else:
-            t = len(prep[3])
-            ker = np.empty((2, 2, t))  # axis, kind (w, dw/dstar), tap
-            # block[start] [r, i, (c, j)] = expanded[start + (r m + i) n_col]: the table samples
-            # of window row r, y tap i (x taps j of column c), a view
-            expanded, n_col = prep[0], prep[2]
-            s0, s1 = expanded.strides
-            block = np.lib.stride_tricks.as_strided(
-                expanded,
-                shape=(len(expanded) - ((h - 1) * m + t - 1) * n_col, h, t, w * t),
-                strides=(s0, m * n_col * s0, n_col * s0, s1),
-                writeable=False,
-            )
-            t1 = np.empty((h, 2, w * t))  # [r, a, (c, j)]
-            # out [(r, a, c), b] flat
-            pos = [((r_ * 2 + a) * w + c_) * 2 + b for a, b in ((0, 0), (0, 1), (1, 0))]
-            out = buf[: 4 * h * w].reshape(2 * h * w, 2)
-            _, _, n_col, _, lo, hi, shift, basis = prep
-            hw = float(self.epsf.half_width)
-            masked = hw != math.ceil(hw)  # taps beyond the half-width are zeroed
-            design = self._design_one_lanczos
-            # scratch: the basis product [axis, (numerators, x), tap], x^2 and a temporary
-            num = np.empty((2, 4, t))
-            x2 = np.empty((2, t))
-            basis = _block_diagonal(basis)  # both axes in one product
-            consts = (basis, num.ravel(), num[:, :2], num[:, 1], num[:, 2], num[:, 3])
-            consts += (x2, x2[:, None], np.empty((2, t)), ker, ker[1], ker[0].T, block, t1)
-            consts += (t1.reshape(2 * h * w, t), out, n_col, lo, int(hi[0]), int(hi[1]), shift)
-            consts += (hw, masked)
+        layout = self._one_sinc if self.epsf.half_width is None else self._one_lanczos
+        design, consts, pos = layout(self._prepared(h, w), h, w, buf[: 4 * h * w])
         ones = np.full(h * w, 4 * h * w)
         data = 4 * h * w + 1 + np.arange(h * w)
         gidx = np.stack([p.ravel() for p in pos] + [ones, data], axis=1)
@@ -252,6 +193,75 @@ class WindowModel:
         one = (design, (*consts, gidx, buf, g), buf[4 * h * w + 1 :], np.empty((5, h * w)))
         self._shapes[key] = one
         return one
+
+    def _one_sinc(self, prep: tuple, h: int, w: int, model_buf: np.ndarray) -> tuple:
+        """`prepared_one`'s design, constants and flat positions of ``(P, dP/dsx, dP/dsy)`` in
+        ``model_buf`` (plain sinc kernel)."""
+        m = self.m
+        r_, c_ = np.arange(h)[:, None], np.arange(w)[None, :]
+        padded, j, sign_j, lead = prep
+        size, n_j = padded.shape[0], len(j)
+        k = np.arange(size)
+        # (S/pi, -m C, a, 1) @ basis = (sin, -m cos) numerators and x = a - j, per axis
+        zero = np.zeros(n_j)
+        basis = np.array(
+            [
+                [sign_j, zero, zero],
+                [zero, sign_j, zero],
+                [zero, zero, zero + 1.0],
+                [zero, zero, -j],
+            ]
+        ).reshape(4, 3 * n_j)
+        basis = _block_diagonal(basis)  # both axes in one product
+        kap = np.empty((2, 2, n_j))  # kind (w, dw/dstar), axis, sample
+        # kappa flat over (kind, axis, sample): K[kind, c, k] = kappa[lead + k - c m]
+        rows_y = [(2 * kind + 1) * n_j + lead + k - r * m for kind in (0, 1) for r in range(h)]
+        rows_x = [2 * kind * n_j + lead + k - c * m for kind in (0, 1) for c in range(w)]
+        # out [(a, r), (b, c)] flat
+        pos = [(a * h + r_) * 2 * w + b * w + c_ for a, b in ((0, 0), (0, 1), (1, 0))]
+        out = model_buf.reshape(2 * h, 2 * w)
+        design = self._design_one_sinc
+        # scratch: the basis product [axis, (sin, -m cos, x), sample] and the y kernel matrix
+        # times the table
+        num = np.empty((2, 3, n_j))
+        consts = (padded, basis, num.ravel(), num[:, 0], num[:, 1], num[:, 2])
+        consts += (kap[0], kap[1], kap.ravel())
+        consts += (np.array(rows_y), np.array(rows_x), np.empty((2 * h, size)), out)
+        return design, consts, pos
+
+    def _one_lanczos(self, prep: tuple, h: int, w: int, model_buf: np.ndarray) -> tuple:
+        """`_one_sinc` for the Lanczos kernel."""
+        m = self.m
+        r_, c_ = np.arange(h)[:, None], np.arange(w)[None, :]
+        t = len(prep[3])
+        ker = np.empty((2, 2, t))  # axis, kind (w, dw/dstar), tap
+        # block[start] [r, i, (c, j)] = expanded[start + (r m + i) n_col]: the table samples
+        # of window row r, y tap i (x taps j of column c), a view
+        expanded, n_col = prep[0], prep[2]
+        s0, s1 = expanded.strides
+        block = np.lib.stride_tricks.as_strided(
+            expanded,
+            shape=(len(expanded) - ((h - 1) * m + t - 1) * n_col, h, t, w * t),
+            strides=(s0, m * n_col * s0, n_col * s0, s1),
+            writeable=False,
+        )
+        t1 = np.empty((h, 2, w * t))  # [r, a, (c, j)]
+        # out [(r, a, c), b] flat
+        pos = [((r_ * 2 + a) * w + c_) * 2 + b for a, b in ((0, 0), (0, 1), (1, 0))]
+        out = model_buf.reshape(2 * h * w, 2)
+        _, _, n_col, _, lo, hi, shift, basis = prep
+        hw = float(self.epsf.half_width)
+        masked = hw != math.ceil(hw)  # taps beyond the half-width are zeroed
+        design = self._design_one_lanczos
+        # scratch: the basis product [axis, (numerators, x), tap], x^2 and a temporary
+        num = np.empty((2, 4, t))
+        x2 = np.empty((2, t))
+        basis = _block_diagonal(basis)  # both axes in one product
+        consts = (basis, num.ravel(), num[:, :2], num[:, 1], num[:, 2], num[:, 3])
+        consts += (x2, x2[:, None], np.empty((2, t)), ker, ker[1], ker[0].T, block, t1)
+        consts += (t1.reshape(2 * h * w, t), out, n_col, lo, int(hi[0]), int(hi[1]), shift)
+        consts += (hw, masked)
+        return design, consts, pos
 
     def _design_one_sinc(self, consts: tuple, ax: float, ay: float) -> np.ndarray:
         """`design` for one window at ``(ax, ay)`` (table samples), plain sinc kernel, with the
