@@ -96,7 +96,18 @@ def _misalignment_matrix(m_rad: np.ndarray) -> np.ndarray:
 
 
 def as_nominal_directions(references: Any) -> np.ndarray:
-    """Nominal directions [n, 3] from an array of unit vectors or a sequence of pose dicts."""
+    """Nominal directions of the fit's references.
+
+    Parameters
+    ----------
+    references : array [n, 3] or sequence of dict
+        Unit vectors (sensor frame for M = I), or stage poses (dicts with U, V, W in deg).
+
+    Returns
+    -------
+    array [n, 3]
+        Unit directions; `AnalysisError` for a wrong shape or vectors that are not unit.
+    """
     if isinstance(references, np.ndarray) or (
         isinstance(references, Sequence) and references and not isinstance(references[0], Mapping)
     ):

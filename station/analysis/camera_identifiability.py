@@ -14,11 +14,26 @@ NULL_COMPONENT = 0.1  # components of the near-null direction listed (equilibrat
 
 
 def identifiability(cov: np.ndarray, names: list[str], jac: np.ndarray) -> dict[str, Any]:
-    """What the data determine of a fit: `correlation` (over `names`), `degenerate_pairs`
-    (|rho| > `DEGENERATE_CORRELATION`), the largest |rho| between the principal point and the
-    misalignment, the `condition_number` of the column-equilibrated normal matrix ``J^T J`` and
-    its `near_null_direction` (unit eigenvector of the smallest eigenvalue, components above
-    `NULL_COMPONENT` by name, in equilibrated units: each column of J scaled to norm 1)."""
+    """What the data determine of a fit.
+
+    Parameters
+    ----------
+    cov : array [p, p]
+        Parameter covariance, in the units of `names`.
+    names : list of str
+        The p parameter names (``cx_px``, ``cy_px`` and ``m_u_deg``... are looked up).
+    jac : array [rows, p]
+        Jacobian of the weighted residuals at the solution.
+
+    Returns
+    -------
+    dict
+        `correlation` ([p, p] list), `degenerate_pairs` (|rho| > `DEGENERATE_CORRELATION`),
+        `pp_misalignment_max_abs_correlation` (None without both), `condition_number` of the
+        column-equilibrated normal matrix ``J^T J``, `near_null` (above `NEAR_NULL_CONDITION`)
+        and `near_null_direction` (unit eigenvector of the smallest eigenvalue, components above
+        `NULL_COMPONENT` by name, in equilibrated units: each column of J scaled to norm 1).
+    """
     sig = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     safe = np.where(sig > 0, sig, 1.0)
     rho = np.clip(cov / np.outer(safe, safe), -1.0, 1.0)

@@ -469,10 +469,33 @@ def fit_partition_correction(
     min_points: int = 12,
     sigma_mm: float | None = None,
 ) -> PartitionCorrection:
-    """Fit per-cell affine corrections of `target_mm` [n, 2] at `ideal_mm` [n, 2], then merge
-    4-neighbour cells whose fields differ by less than `merge_tol_mm` at their corners, and refit
-    each merged group as one region. A cell with fewer than `min_points` points, or whose points
-    do not determine an affine field (collinear), stays uncorrected (group -1)."""
+    """Fit per-cell affine corrections, merge 4-neighbour cells whose fields differ by less than
+    `merge_tol_mm` at their corners, and refit each merged group as one region. A cell with
+    fewer than `min_points` points, or whose points do not determine an affine field
+    (collinear), stays uncorrected (group -1).
+
+    Parameters
+    ----------
+    ideal_mm : array [n, 2]
+        Ideal image points (mm, about the principal point).
+    target_mm : array [n, 2]
+        The correction wanted at each point (mm).
+    bounds_mm : (array [2], array [2])
+        Lower and upper corner (x, y) of the gridded area (mm).
+    grid : int
+        Cells per side.
+    merge_tol_mm : float
+        Largest corner difference (mm) of two neighbours' fields that are merged.
+    min_points : int
+        Fewest points of a corrected cell.
+    sigma_mm : float or None
+        Known point noise (mm); None scales the covariances by the residual variance.
+
+    Returns
+    -------
+    PartitionCorrection
+        The regions, their affine fields [g, 2, 3] and covariances [g, 6, 6].
+    """
     if grid < 1:
         raise AnalysisError(f"partition grid must be >= 1, got {grid}.")
     lo, hi = (np.asarray(b, dtype=float) for b in bounds_mm)

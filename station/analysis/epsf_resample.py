@@ -42,7 +42,22 @@ def _sinc_and_derivative(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def kernel_weights(
     t_px: np.ndarray, spacing_px: float, half_width: float | None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Kernel ``w(t)`` and ``dw/dt`` (per px) at offsets ``t_px`` (px), grid of ``spacing_px``."""
+    """The interpolation kernel and its derivative.
+
+    Parameters
+    ----------
+    t_px : array, any shape
+        Offsets from a sample (px).
+    spacing_px : float
+        Sample spacing of the table (px).
+    half_width : float or None
+        Lanczos half-width in samples; None: the plain sinc.
+
+    Returns
+    -------
+    w, dw_dt : arrays, shape of `t_px`
+        ``w(t)`` (unitless) and ``dw/dt`` (per px).
+    """
     x = t_px / spacing_px
     s, ds = _sinc_and_derivative(x)
     if half_width is None:
@@ -127,9 +142,26 @@ def render(
     sy: np.ndarray,
     derivatives: bool = True,
 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """Unit-flux model ``P[n, rows, cols]`` and ``dP/dsx``, ``dP/dsy`` for stars at ``(sx, sy)``.
+    """Unit-flux model of stars in windows, and its derivatives by the star position.
 
-    ``x_pix [n, cols]``, ``y_pix [n, rows]``: sensor coordinates of each window's pixel centres.
+    Parameters
+    ----------
+    epsf : SampledEpsf
+        The table.
+    x_pix : array [n, cols]
+        Sensor x (px) of each window's pixel centres.
+    y_pix : array [n, rows]
+        Sensor y (px) of each window's pixel centres.
+    sx, sy : arrays [n]
+        Star reference positions (sensor px).
+    derivatives : bool
+        Also return ``dP/dsx`` and ``dP/dsy``.
+
+    Returns
+    -------
+    P, dP_dsx, dP_dsy : arrays [n, rows, cols]
+        The model (table units per unit flux) and its derivatives (per px); None for the
+        derivatives when `derivatives` is False.
     """
     rows_t, cols_t = epsf.samples.shape
     kx, dkx = kernel_matrices(x_pix, sx, epsf.origin_x_px, epsf.spacing_px, cols_t, epsf.half_width)
@@ -147,8 +179,21 @@ def render(
 
 
 def solve_regularised(hess: np.ndarray, grad: np.ndarray | None) -> np.ndarray:
-    """Batched ``hess^-1 grad`` (or ``hess^-1`` when ``grad`` is None) with a 1e-12 relative
-    ridge so that an empty window (singular normal matrix) gives a finite, flagged result."""
+    """Batched ``hess^-1 grad`` with a 1e-12 relative ridge, so that an empty window (singular
+    normal matrix) gives a finite, flagged result.
+
+    Parameters
+    ----------
+    hess : array [n, k, k]
+        Normal matrices.
+    grad : array [n, k] or None
+        Right-hand sides; None returns the inverses.
+
+    Returns
+    -------
+    array [n, k] or [n, k, k]
+        The solutions, or the (ridged) inverses when `grad` is None.
+    """
     k = hess.shape[-1]
     scale = np.trace(hess, axis1=1, axis2=2) / k
     ridge = np.where(np.isfinite(scale) & (scale > 0), scale, 1.0) * 1e-12

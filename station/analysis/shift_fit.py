@@ -272,13 +272,35 @@ class ShiftFitter:
         ``variance_fn(model_adu) -> variance_adu2`` gives weights from the model, floored at the
         fitted background (a pixel's expected value is never below it), after each of the first
         `REWEIGHT_STEPS` steps (the first step is unweighted), then held: iteratively reweighted
-        least squares that cannot oscillate when the table is inexact at high SNR. None means
-        unweighted, and the covariance is then scaled by the residual variance.
-        ``windows [n, h, w]`` ADU; ``col0, row0 [n]``: sensor position of pixel [0, 0].
-        A star stops when its step is below ``tol_px / 100`` or `STOP_SIGMA` of its standard
-        error, and is ``converged`` when its last step was below ``tol_px`` or 10 % of its
-        standard error. Batches are processed in chunks of ``chunk`` stars; up to `SMALL_BATCH`
-        windows one at a time (same results to rounding, far fewer numpy calls).
+        least squares that cannot oscillate when the table is inexact at high SNR. A star stops
+        when its step is below ``tol_px / 100`` or `STOP_SIGMA` of its standard error, and is
+        ``converged`` when its last step was below ``tol_px`` or 10 % of its standard error. Up
+        to `SMALL_BATCH` windows are fitted one at a time (`fit_one`: same results to rounding,
+        far fewer numpy calls).
+
+        Parameters
+        ----------
+        windows : array [n, h, w]
+            Pixel values (ADU).
+        col0, row0 : arrays [n] or scalars
+            Sensor position (px) of each window's pixel [0, 0].
+        sx0, sy0 : arrays [n] or scalars
+            Starting star positions (sensor px).
+        variance_fn : callable or None
+            ``variance_fn(model_adu) -> variance_adu2``; None: unweighted, the covariance
+            scaled by the residual variance.
+        n_iter : int
+            Most Gauss-Newton steps.
+        tol_px : float
+            Convergence step (px).
+        chunk : int
+            Stars per vectorised chunk.
+
+        Returns
+        -------
+        ShiftFit
+            sx, sy (px), flux (table units), background (ADU per pixel), covariance
+            [n, 4, 4] over (flux, background, sx, sy), chi2, converged, iterations.
         """
         data = np.asarray(windows, dtype=float)
         n, h, w = data.shape
@@ -387,5 +409,18 @@ class ShiftFitter:
 
 def fit_shift(epsf: SampledEpsf, windows, col0, row0, sx0, sy0, **options) -> ShiftFit:
     """`ShiftFitter.fit` with a fitter built for this call (build one and keep it to fit many
-    batches against the same table)."""
+    batches against the same table).
+
+    Parameters
+    ----------
+    epsf : SampledEpsf
+        The table.
+    windows, col0, row0, sx0, sy0, **options
+        As `ShiftFitter.fit` takes them (windows [n, h, w] ADU, positions in sensor px).
+
+    Returns
+    -------
+    ShiftFit
+        Positions (px), flux, background (ADU), covariance [n, 4, 4], flags.
+    """
     return ShiftFitter(epsf).fit(windows, col0, row0, sx0, sy0, **options)
