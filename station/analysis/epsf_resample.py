@@ -78,12 +78,30 @@ def kernel_matrices(
     n_samples: int,
     half_width: float | None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Kernel matrix ``K[n, p, k] = w(pix[n, p] - star[n] - u_k)`` and ``dK/dstar`` (per px).
+    """Kernel matrix ``K[n, p, k] = w(pix[n, p] - star[n] - u_k)`` along one axis.
 
-    ``pix_px [n, p]``: sensor coordinates of the window's pixel centres along one axis, one px
-    apart (``1 / spacing_px`` must be an integer); ``star_px [n]``: star reference position.
-    Fast form: with ``x = t / h = a - j`` (``a`` per star, ``j`` integer), ``sin(pi x) =
-    (-1)^j sin(pi a)``, so one sine and cosine per star give the whole matrix.
+    Fast form (pixels one px apart, ``1 / spacing_px`` an integer): with ``x = t / h = a - j``
+    (``a`` per star, ``j`` integer), ``sin(pi x) = (-1)^j sin(pi a)``, so one sine and cosine per
+    star give the whole matrix; otherwise the kernel is evaluated at every offset.
+
+    Parameters
+    ----------
+    pix_px : array [n, p]
+        Sensor coordinates (px) of each window's pixel centres along the axis.
+    star_px : array [n]
+        Star reference positions (px).
+    origin_px, spacing_px : float
+        The table's first sample and sample spacing along the axis (px).
+    n_samples : int
+        Table samples along the axis.
+    half_width : float or None
+        Lanczos half-width in samples; None: the plain sinc.
+
+    Returns
+    -------
+    K, dK_dstar : arrays [n, p, n_samples]
+        The kernel (unitless) and its derivative by the star position (per px); may be
+        read-only strided views.
     """
     m = round(1.0 / spacing_px)
     n, n_pix = pix_px.shape

@@ -146,11 +146,31 @@ def lms_focal(
 ) -> FocalEstimate:
     """LMS estimate of (cx, cy, f) (eq. 6) or of f alone with the principal point held (eq. 12).
 
-    `points_px`: image points [n, 2] (raw or distortion-corrected); `reference_vectors` [n, 3].
-    `max_pairs`: use a random subset of the n(n-1)/2 pairs (keyed by `seed`) to bound the cost.
     The covariance propagates independent centroid noise of `pixel_sigma_px` per coordinate
     through the pairs (so pairs sharing a star are correlated, as they are); without it the
     pixel sigma is estimated from the pair residuals. Distortion left in the points is not in it.
+
+    Parameters
+    ----------
+    points_px : array [n, 2]
+        Image points (px), raw or distortion-corrected.
+    reference_vectors : array [n, 3]
+        Unit directions of the same stars (any one frame: only angles between them count).
+    pitch_um : float
+        Pixel pitch (um).
+    principal_point_guess_px, focal_guess_mm : (float, float), float
+        Start of the principal point (px; held with `fix_principal_point`: eq. 12) and f (mm).
+    max_steps, tol_mm : int, float
+        Most Gauss-Newton steps; stop when every step is below `tol_mm` (mm).
+    max_pairs, seed : int or None, int
+        Use a random subset of the n(n-1)/2 pairs (keyed by `seed`) to bound the cost.
+    pixel_sigma_px : float or None
+        Centroid noise per coordinate (px); None: estimated from the pair residuals.
+
+    Returns
+    -------
+    FocalEstimate
+        Focal length (mm), principal point (px), their covariance and standard errors.
     """
     p, v = _check(points_px, reference_vectors)
     pitch_mm = pitch_um * 1e-3
@@ -232,9 +252,19 @@ def ekf_focal(
     default ``sqrt(2) * pixel_sigma_px * pitch / f * sin(median pair angle)``. Without
     `pixel_sigma_px` the filter runs twice: first with the RMS of the residuals at the start as
     `cos_sigma`, then with the pixel sigma estimated from that pass's residuals (as in LMS).
-    `initial_sigma` = (principal point px, focal length mm) of the initial covariance P_0.
-    The reported covariance propagates the pixel sigma (given, or estimated from the final
-    residuals) through the pairs at the final state, as `lms_focal` does (module docstring).
+
+    Parameters
+    ----------
+    points_px, reference_vectors, pitch_um, principal_point_guess_px, focal_guess_mm
+        As `lms_focal` takes them ([n, 2] px, [n, 3] unit vectors, um, px, mm), and so are
+        fix_principal_point, max_pairs, seed, pixel_sigma_px (without it: two passes, above).
+    n_steps, cos_sigma, initial_sigma : int, float or None, (float, float)
+        Filter updates; sigma of one dot product (default above); sigmas of P_0 (px, mm).
+
+    Returns
+    -------
+    FocalEstimate
+        As `lms_focal`; its covariance propagates the pixel sigma at the final state.
     """
     p, v = _check(points_px, reference_vectors)
     pitch_mm = pitch_um * 1e-3

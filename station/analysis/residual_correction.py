@@ -66,9 +66,25 @@ class SmoothResidualField:
 def fit_smooth_residuals(
     ideal_mm: np.ndarray, residual_mm: np.ndarray, norm_mm: float, seed: int = 0
 ) -> SmoothResidualField:
-    """Smoothing spline of `residual_mm` [n, 2] at `ideal_mm` [n, 2]: the smoothing of
-    `SMOOTHING_GRID` with the lowest `SMOOTHING_FOLDS`-fold cross-validated RMS (folds keyed by
-    `seed`), then refitted to all points."""
+    """Smoothing spline of the residuals: the smoothing of `SMOOTHING_GRID` with the lowest
+    `SMOOTHING_FOLDS`-fold cross-validated RMS (folds keyed by `seed`), refitted to all points.
+
+    Parameters
+    ----------
+    ideal_mm : array [n, 2]
+        Ideal image points (mm, about the principal point).
+    residual_mm : array [n, 2]
+        The correction wanted at each point (mm).
+    norm_mm : float
+        Normalisation radius of the coordinates (mm, the array's half diagonal).
+    seed : int
+        Seed of the folds.
+
+    Returns
+    -------
+    SmoothResidualField
+        The spline field (mm) of the chosen smoothing.
+    """
     xy = np.asarray(ideal_mm, dtype=float) / norm_mm
     values = np.asarray(residual_mm, dtype=float)
     fold_of = np.random.default_rng(seed).permutation(len(xy)) % SMOOTHING_FOLDS
