@@ -50,7 +50,24 @@ ALGORITHMS: dict[str, Algorithm] = {
 def make_centroider(
     name: str, reference: Any = None, noise: NoiseModel | None = None, **options: Any
 ) -> Centroider:
-    """Build the centroider ``name`` (one of `ALGORITHMS`) with its options."""
+    """Build a centroider.
+
+    Parameters
+    ----------
+    name : str
+        One of `ALGORITHMS`.
+    reference : ReferenceEpsf or None
+        The reference ePSF of the algorithms that need one (resampling, epsf_model).
+    noise : NoiseModel or None
+        Pixel noise model (ADU) for weighted fits; None: unweighted.
+    **options
+        The algorithm's own options.
+
+    Returns
+    -------
+    Centroider
+        A callable ``(windows [n, h, w] or [h, w] ADU, col0, row0) -> CentroidResult`` (px).
+    """
     if name not in ALGORITHMS:
         raise AnalysisError(
             f"unknown centroid algorithm {name!r}; choose one of {list(ALGORITHMS)}."

@@ -168,15 +168,28 @@ def build_reference_epsf(
     half_width: float | None = None,
     actual: GridOffsets | None = None,
 ) -> ReferenceEpsf:
-    """Reference ePSF from ``images [M*M, h, w]`` (averaged, dark-subtracted) and their commanded
-    spot displacements ``dx_px, dy_px [M*M]`` (px on the detector).
+    """Reference ePSF (eq. 4) from the images of an M x M grid of sub-pixel spot positions.
 
-    ``star_x, star_y``: reference star position in window coordinates (default: window centre).
-    ``half_width``: Lanczos half-width (samples) of the interpolation kernel; None = plain sinc.
-    ``actual``: each image's actual offset and relative flux, measured rather than trusted from
-    the commanded steps and a steady lamp (e.g. by `epsf_model.register_with_pupil_model`). With
-    it, each image is divided by its relative flux and moved to its nominal grid node by a
-    first-order Taylor step.
+    Parameters
+    ----------
+    images : array [M*M, h, w]
+        Averaged, dark-subtracted grid images (ADU).
+    dx_px, dy_px : arrays [M*M]
+        Their commanded spot displacements (px on the detector).
+    star_x, star_y : float or None
+        Reference star position in window coordinates (px; default: the window centre).
+    half_width : float or None
+        Lanczos half-width (samples) of the interpolation kernel; None: the plain sinc.
+    actual : GridOffsets or None
+        Each image's actual offset and relative flux, measured rather than trusted from the
+        commanded steps and a steady lamp (e.g. by `epsf_model.register_with_pupil_model`):
+        each image is then divided by its relative flux and moved to its nominal grid node by a
+        first-order Taylor step.
+
+    Returns
+    -------
+    ReferenceEpsf
+        The interleaved table (1/M px spacing) and its provenance.
     """
     imgs = np.asarray(images, dtype=float)
     if imgs.ndim != 3:

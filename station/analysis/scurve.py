@@ -176,12 +176,29 @@ def fit_scurve(
 ) -> ScurveFit:
     """Fit offset (+ matrix unless `fixed_matrix`) jointly with pixel-period harmonics.
 
-    commanded_px: `[n, 2]` commanded spot displacements (px, detector axes, nominal mapping).
-    measured_px: `[n, 2]` mean measured centroids (px).
     A harmonic the scan cannot resolve (`resolvable_harmonics`, at each iteration's mapping) is
     left out and listed in ``dropped_terms`` (those of the last iteration); every solve is
-    checked determined (`solve_least_squares`), and an error
-    above `ERROR_LIMIT_PX` or not finite is an `AnalysisError` (the sanity guard).
+    checked determined (`solve_least_squares`), and an error above `ERROR_LIMIT_PX` or not
+    finite is an `AnalysisError` (the sanity guard).
+
+    Parameters
+    ----------
+    commanded_px : array [n, 2]
+        Commanded spot displacements (px, detector axes, nominal mapping).
+    measured_px : array [n, 2]
+        Mean measured centroids (px).
+    frames_px : array [n, f, 2] or None
+        Single-frame centroids (px), for the random-error statistics.
+    fixed_matrix : array [2, 2] or None
+        Hold the stage-to-detector matrix (``measured = offset + matrix @ commanded``) fixed.
+    n_harmonics, iterations : int
+        Pixel-period harmonics per axis; refits of them at the updated mapping.
+
+    Returns
+    -------
+    ScurveFit
+        Offset (2,) px, matrix [2, 2], systematic errors [n, 2] px, their statistics and the
+        dropped terms.
     """
     commanded_px = np.asarray(commanded_px, dtype=float)
     measured_px = np.asarray(measured_px, dtype=float)
