@@ -56,12 +56,27 @@ def cramer_rao_position(
     free_flux_background: bool = True,
     step_px: float = 1e-3,
 ) -> CramerRao:
-    """CRB of ``(x, y)`` for a pixel model at a star position.
+    """Cramer-Rao bound of ``(x, y)`` for a pixel model at a star position.
 
-    ``model(x, y)`` returns unit-flux expected pixel values ``p [h, w]`` (fraction of the star's
-    electrons), or a tuple ``(p, dp/dx, dp/dy)``; without derivatives they are taken by central
-    differences of ``step_px``. Flux and background are nuisance parameters unless
-    ``free_flux_background`` is False.
+    Parameters
+    ----------
+    model : callable
+        ``model(x, y)`` returns unit-flux expected pixel values ``p [h, w]`` (fraction of the
+        star's electrons), or a tuple ``(p, dp/dx, dp/dy)``; without derivatives they are taken
+        by central differences of `step_px`.
+    x_px, y_px : float
+        Star position (px).
+    flux_e, background_e, read_noise_e : float
+        Star flux, background per pixel and read noise (electrons).
+    free_flux_background : bool
+        Flux and background are nuisance parameters (False: known).
+    step_px : float
+        Difference step (px).
+
+    Returns
+    -------
+    CramerRao
+        Bounds sigma_x, sigma_y (px) and the Fisher matrix over (x, y[, flux, background]).
     """
     out = model(x_px, y_px)
     if isinstance(out, tuple):

@@ -203,9 +203,28 @@ def select_model_order(
     max_rounds: int = 10,
     noise_present: float = 1.0,
 ) -> OrderSelection:
-    """Grow ``base`` (a `PupilModel` fitted to ``reference``) until chi2/dof against
-    ``variance`` (per sample, see `reference_variance`) reaches the noise (module docstring;
-    ``noise_present`` as in `noise_reached`)."""
+    """Grow the pupil model's order until its chi2/dof reaches the noise (module docstring).
+
+    Parameters
+    ----------
+    reference : ReferenceEpsf
+        The reference ePSF.
+    base : PupilModel
+        A model fitted to `reference`, the start.
+    variance : array, shape of the reference's samples
+        Variance of each sample (`reference_variance`).
+    candidates_noll, candidates_pixel : tuples
+        Zernike terms (Noll index) and pixel-response term groups that may be added.
+    max_rounds : int
+        Most growth rounds.
+    noise_present : float
+        As in `noise_reached`.
+
+    Returns
+    -------
+    OrderSelection
+        The grown model, its chi2 and dof against the noise, the residual maps and the steps.
+    """
     sigma = np.sqrt(np.maximum(variance, np.finfo(float).tiny))
     data = reference.samples.ravel()
     n = data.size

@@ -29,7 +29,23 @@ def median_variance(stack: np.ndarray) -> float:
 def estimate_noise_model(
     dark_frames: np.ndarray | None, lit_stacks: list[np.ndarray]
 ) -> NoiseModel:
-    """NoiseModel (ADU) from a dark stack and stacks of lit frames (>= 2 frames each)."""
+    """Pixel noise model from a dark stack and stacks of lit frames.
+
+    Parameters
+    ----------
+    dark_frames : array [f, h, w] or None
+        Dark frames (ADU): bias and read noise; None or fewer than 2 frames: taken from the
+        first lit stack.
+    lit_stacks : list of arrays [f_k, h_k, w_k]
+        Repeated frames of one scene each (ADU; stacks of fewer than 2 frames are skipped): the
+        gain from their variance beyond the read noise on pixels well above it (1 when fewer
+        than 10 such pixels).
+
+    Returns
+    -------
+    NoiseModel
+        Read noise (ADU), gain (e-/ADU), bias (ADU).
+    """
     if dark_frames is not None and len(dark_frames) >= 2:
         dark = np.asarray(dark_frames, dtype=float)
         bias_adu = float(np.median(dark.mean(axis=0)))
