@@ -159,12 +159,26 @@ def quest_attitude_errors_rad(
 def out_of_fold_vectors(
     directions: np.ndarray, pixels: np.ndarray, fit, folds: int = 5, seed: int = 0
 ) -> np.ndarray:
-    """Unit vectors [n, 3] of `pixels` [n, 2], each from a model fitted without its fold.
+    """Unit vectors of the pixels, each from a model fitted without its fold. Metrics on these
+    vectors are hold-out figures: the points they score did not shape the model.
 
-    `fit(directions_train, pixels_train)` returns a function pixels -> unit vectors (in one
-    frame common to all folds, e.g. the nominal stage frame). Folds are a random split keyed by
-    `seed` (the split of `camera_selection.select_model`). Metrics on these vectors are hold-out
-    figures: the points they score did not shape the model.
+    Parameters
+    ----------
+    directions : array [n, 3]
+        Reference unit directions.
+    pixels : array [n, 2]
+        Measured points (px).
+    fit : callable
+        ``fit(directions_train, pixels_train)`` returns a function pixels -> unit vectors (in
+        one frame common to all folds, e.g. the nominal stage frame).
+    folds, seed : int
+        Number of folds; a random split keyed by `seed` (that of
+        `camera_selection.select_model`).
+
+    Returns
+    -------
+    array [n, 3]
+        The out-of-fold unit vectors.
     """
     d = np.atleast_2d(np.asarray(directions, dtype=float))
     p = np.atleast_2d(np.asarray(pixels, dtype=float))

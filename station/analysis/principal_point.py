@@ -120,7 +120,20 @@ def fit_circle(points: np.ndarray, max_iter: int = 50) -> CircleFit:
 
 
 def fit_concentric_circles(rings: Sequence[np.ndarray], max_iter: int = 50) -> ConcentricFit:
-    """Joint geometric fit of one common centre and one radius per ring (rings of [n_k, 2] px)."""
+    """Joint geometric fit of one common centre and one radius per ring.
+
+    Parameters
+    ----------
+    rings : sequence of arrays [n_k, 2]
+        The points (px) of each ring.
+    max_iter : int
+        Most Gauss-Newton steps.
+
+    Returns
+    -------
+    ConcentricFit
+        Centre (2,) px, radii [K] px, covariance over (cx, cy, r_1..r_K), RMS residual (px).
+    """
     rings = [_points(r) for r in rings]
     if not rings:
         raise AnalysisError("no rings given; acquire at least one roll sequence.")
@@ -176,9 +189,21 @@ def rotation_method(
 ) -> RotationMethodResult:
     """Principal point from star rings traced by rolling the sensor about the platform Z axis.
 
-    Without a misalignment estimate the principal point is taken as the roll centre (an error of
-    about f times the misalignment); with `misalignment_deg`, `focal_mm` and `pitch_um` the
-    centre is moved back by `geometry.roll_axis_image_offset_px`.
+    Parameters
+    ----------
+    rings : sequence of arrays [n_k, 2]
+        The star's image points (px) of each roll ring.
+    misalignment_deg : (float, float, float) or None
+        Mounting misalignment (u, v, w deg); with `focal_mm` (mm) and `pitch_um` (um) the centre
+        is moved back by `geometry.roll_axis_image_offset_px`.
+    focal_mm, pitch_um : float or None
+        Focal length (mm) and pixel pitch (um), with `misalignment_deg`.
+
+    Returns
+    -------
+    RotationMethodResult
+        Roll centre and its sigma (px), principal point (px; the roll centre itself without a
+        misalignment estimate, an error of about f times the misalignment), axis offset (px).
     """
     fit = fit_concentric_circles(rings)
     offset = np.zeros(2)
