@@ -41,6 +41,7 @@ from station.analysis.principal_point import fit_concentric_circles
 F_MM, N_PX = 51.5, 2336
 PITCH_UM = 2 * F_MM * np.tan(np.radians(8.5)) / N_PX * 1e3
 MISALIGNMENT_DEG = (0.05, -0.03, 0.2)
+SENSOR = SensorGeometry(PITCH_UM, N_PX, N_PX, 51.0)  # focal length: the fits' start
 SIGMA_PX = 0.2
 BROWN = DistortionSpec(k1=2.0e-5, k2=2.9e-9, k3=1.0e-14, p1=-1.2e-5, p2=-1.0e-5, p3=0.0)
 HE = DistortionSpec(k1=2.0e-5, k2=2.9e-9, k3=1.0e-14, p1=-1.2e-5, p2=-1.0e-5, p3=-1.0e-8)
@@ -121,7 +122,7 @@ def run_peer(seeds: int) -> list[dict]:
                     name,
                     s_nom[train],
                     meas[train],
-                    SensorGeometry(PITCH_UM, N_PX, N_PX, 51.0),
+                    SENSOR,
                     **opts,
                 )
                 res = fit.project_nominal(s_nom[test]) - meas[test]
@@ -167,7 +168,7 @@ def run_he_targets(seeds: int) -> dict:
     errs = []
     for seed in range(seeds):
         meas = pixels + np.random.default_rng(seed).normal(0.0, SIGMA_PX, pixels.shape)
-        fit = fit_camera_model("brown", s_nom, meas, SensorGeometry(PITCH_UM, N_PX, N_PX, 51.0))
+        fit = fit_camera_model("brown", s_nom, meas, SENSOR)
         corr = fit.undistort(meas)
         pp = fit.principal_point_px
         row = [(fit.focal_mm - F_MM) * 1e3]

@@ -6,14 +6,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from station.analysis.camera_models import SensorGeometry
 from station.analysis.camera_selection import (
     EQUALLY_GOOD_SIGMAS,
     ModelScore,
     _simplest_of_the_tie,
     select_model,
 )
-from tests.analysis.test_targets_he import HE_TRUTH, N_PX, PITCH_UM, control_points, noisy
+from tests.analysis.test_targets_he import HE_TRUTH, SENSOR, control_points, noisy
 
 N_VALUES = 2 * 441  # a 21 x 21 grid, x and y
 
@@ -69,7 +68,7 @@ def test_select_model_on_a_brown_lens_records_the_tie():
     selection = select_model(
         s_nom,
         noisy(pixels, 3, 0.05),
-        SensorGeometry(PITCH_UM, N_PX, N_PX, 51.0),
+        SENSOR,
         candidates,
         folds=4,
     )

@@ -23,6 +23,7 @@ PITCH_UM = 2 * F_MM * np.tan(np.radians(8.5)) / N_PX * 1e3
 HE_DISTORTION = DistortionSpec(k1=2.0e-5, k2=2.9e-9, k3=1.0e-14, p1=-1.2e-5, p2=-1.0e-5, p3=-1.0e-8)
 HE_TRUTH = CameraTruth(F_MM, PITCH_UM, N_PX, N_PX, (3.5, 2.0), HE_DISTORTION)
 MISALIGNMENT_DEG = (0.05, -0.03, 0.2)
+SENSOR = SensorGeometry(PITCH_UM, N_PX, N_PX, 51.0)  # focal length: the fits' start
 MAX_PAIRS = 30000
 
 
@@ -155,9 +156,7 @@ CANDIDATES = (
 
 def test_model_selection_brown_truth_picks_brown_or_richer(he_points):
     s_nom, pixels, _ = he_points
-    sel = select_model(
-        s_nom, noisy(pixels, 5), SensorGeometry(PITCH_UM, N_PX, N_PX, 51.0), CANDIDATES, folds=4
-    )
+    sel = select_model(s_nom, noisy(pixels, 5), SENSOR, CANDIDATES, folds=4)
     table = {row["model"]: row["heldout_rms_px"] for row in sel.table()}
     assert sel.best_label != "pinhole"
     assert table["pinhole"] > 1.5 * table["brown"]
@@ -175,9 +174,7 @@ def test_model_selection_outside_brown_picks_polynomial_or_zernike(he_points):
     pixels = HE_TRUTH.principal_point_px + np.column_stack(
         [xd + trefoil.real / HE_TRUTH.pitch_mm, yd + trefoil.imag / HE_TRUTH.pitch_mm]
     )
-    sel = select_model(
-        s_nom, noisy(pixels, 6), SensorGeometry(PITCH_UM, N_PX, N_PX, 51.0), CANDIDATES, folds=4
-    )
+    sel = select_model(s_nom, noisy(pixels, 6), SENSOR, CANDIDATES, folds=4)
     table = {row["model"]: row["heldout_rms_px"] for row in sel.table()}
     assert sel.best_label in ("polynomial3", "polynomial5", "zernike")
     assert table["brown"] > 1.2 * sel.best.heldout_rms_px
