@@ -39,11 +39,21 @@ def _checked(measured: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, n
 def angular_distance_deviation_rad(
     measured: np.ndarray, reference: np.ndarray, pairs: str = "ordered"
 ) -> float:
-    """Statistical deviation of inter-star angular distance, eq. 13 (rad).
+    """Statistical deviation of inter-star angular distance, eq. 13:
+    ``dr = (1 / sqrt(N)) sqrt(2 / (N (N + 1)) sum [theta_w - theta_v]^2)``.
 
-    ``dr = (1 / sqrt(N)) sqrt(2 / (N (N + 1)) sum [theta_w - theta_v]^2)``. ``pairs="ordered"``
-    sums over all ordered pairs (i, j) as printed (the diagonal is zero); ``pairs="upper"`` sums
-    over i < j only, a factor sqrt(2) smaller.
+    Parameters
+    ----------
+    measured, reference : arrays [N, 3]
+        Unit vectors of the same stars (each set in its own frame: only angles count).
+    pairs : {"ordered", "upper"}
+        Sum over all ordered pairs (i, j) as printed (the diagonal is zero), or over i < j
+        only (a factor sqrt(2) smaller).
+
+    Returns
+    -------
+    float
+        The deviation (rad).
     """
     w, v = _checked(measured, reference)
     diff2 = (_pair_angles(w) - _pair_angles(v)) ** 2
@@ -78,12 +88,26 @@ def angle_set_deviation(measured: np.ndarray, reference: np.ndarray) -> AngleSet
 def quest(
     body: np.ndarray, reference: np.ndarray, weights: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """QUEST attitude (Shuster): quaternion ``(x, y, z, w)`` and matrix A with ``body ~ A @ ref``.
+    """QUEST attitude (Shuster).
 
     Newton iteration on the characteristic equation from ``lambda = sum(weights)``. Near a half
     turn the QUEST formula is singular (gamma ~ 0): when the QUEST quaternion does not reach the
     eigenvalue ``q^T K q = lambda`` of Davenport's K, the q-method eigenvector is used instead (the
     exact solution QUEST approximates).
+
+    Parameters
+    ----------
+    body, reference : arrays [n, 3]
+        Unit vectors of the same stars in the body and the reference frame.
+    weights : array [n] or None
+        Weights of the pairs (default 1 each).
+
+    Returns
+    -------
+    q : array [4]
+        Quaternion ``(x, y, z, w)``.
+    A : array [3, 3]
+        Attitude matrix with ``body ~ A @ reference``.
     """
     b, r = _checked(body, reference)
     a = np.full(len(b), 1.0 / len(b)) if weights is None else np.asarray(weights, dtype=float)
