@@ -130,12 +130,27 @@ def scan_bounds_px(
 ) -> dict[str, np.ndarray]:
     """Single-frame CRB (px) of ``(x, y)`` at each scan position from a reference ePSF.
 
-    mean_windows_adu: ``[n, h, w]`` mean dark-subtracted window per position (ADU); col0, row0:
-    ``[n]`` window origins; xy_px: ``[n, 2]`` the star's measured position. Flux and background
-    (ADU) are least-squares fitted to each mean window with the ePSF's pixel model, then the
-    bound takes them, with flux and background free, in electrons (``gain_e_per_adu``; read
-    noise ``read_noise_adu``). Returns ``sigma_px [n, 2]``, ``flux_adu [n]``,
-    ``background_adu [n]``; a position whose position is not finite gets NaN.
+    Flux and background (ADU) are least-squares fitted to each mean window with the ePSF's pixel
+    model, then the bound takes them, with flux and background free, in electrons.
+
+    Parameters
+    ----------
+    reference : ReferenceEpsf
+        The reference ePSF.
+    mean_windows_adu : array [n, h, w]
+        Mean dark-subtracted window per position (ADU).
+    col0, row0 : arrays [n]
+        Window origins (sensor px).
+    xy_px : array [n, 2]
+        The star's measured position (sensor px).
+    read_noise_adu, gain_e_per_adu : float
+        Read noise (ADU) and gain (e-/ADU).
+
+    Returns
+    -------
+    dict
+        ``sigma_px [n, 2]``, ``flux_adu [n]``, ``background_adu [n]``; NaN where the position
+        is not finite.
     """
     n, height, width = mean_windows_adu.shape
     sigma = np.full((n, 2), np.nan)

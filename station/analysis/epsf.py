@@ -114,9 +114,25 @@ def _grid_indices(d_px: np.ndarray, name: str) -> tuple[int, np.ndarray, float]:
 def interleave(
     images: np.ndarray, dx_px: np.ndarray, dy_px: np.ndarray, star_x: float, star_y: float
 ) -> tuple[np.ndarray, int, float, float]:
-    """Eq. 4: interleave ``images [M*M, h, w]`` displaced by commanded ``(dx, dy)`` into one table.
+    """Eq. 4: interleave grid images displaced by the commanded steps into one table.
 
-    Returns the table, M and the origin ``(u_0, v_0)`` in px relative to the reference position.
+    Parameters
+    ----------
+    images : array [M*M, h, w]
+        Grid images (ADU).
+    dx_px, dy_px : arrays [M*M]
+        Commanded spot displacements (px).
+    star_x, star_y : float
+        Reference star position in window coordinates (px).
+
+    Returns
+    -------
+    table : array [M*h, M*w]
+        The interleaved samples.
+    m : int
+        Oversampling M.
+    u0_px, v0_px : float
+        Origin of the table (px) relative to the reference position.
     """
     k_img, h, w = images.shape
     mx, ix, dx0 = _grid_indices(np.asarray(dx_px, float), "x")
@@ -233,8 +249,23 @@ def corrected_table(
 ) -> np.ndarray:
     """Interleaved table at the nominal grid from images at ``actual`` offsets and fluxes:
     ``f(nominal) = f(actual + e) ~ g + e . grad f`` with ``e = actual - commanded``, the
-    gradient taken from the table itself (iterated ``n_iter`` times). If ``actual`` carries
-    ``images_at_nominal`` (moved with a model), those are interleaved instead."""
+    gradient taken from the table itself. If ``actual`` carries ``images_at_nominal`` (moved
+    with a model), those are interleaved instead.
+
+    Parameters
+    ----------
+    images, dx_px, dy_px, star_x, star_y
+        As `interleave` takes them ([M*M, h, w] ADU; [M*M] px; px).
+    actual : GridOffsets
+        Each image's actual offset (px) and relative flux.
+    n_iter : int
+        Iterations of the gradient step.
+
+    Returns
+    -------
+    array [M*h, M*w]
+        The corrected table.
+    """
     if actual.images_at_nominal is not None:
         return interleave(
             np.asarray(actual.images_at_nominal, float), dx_px, dy_px, star_x, star_y
