@@ -432,6 +432,24 @@ def register_with_pupil_model(
     fits close in on the joint solution slowly (from 0.7 of a 0.3 / px gradient to 0.96-0.99 in
     about 12 cycles). The mean offset error is set to zero (a common shift is not observable)
     and the mean relative flux to 1.
+
+    Parameters
+    ----------
+    images : array [M*M, h, w]
+        Averaged, dark-subtracted grid images (ADU).
+    dx_px, dy_px : arrays [M*M]
+        Commanded spot displacements (px).
+    optics : PupilOptics
+        The known optics.
+    star_x, star_y, half_width
+        As `epsf.build_reference_epsf` takes them (px; samples).
+    n_iter, relative_flux : int, array [M*M] or None
+        Cycles (see above); measured relative source fluxes, or None (fitted per image).
+
+    Returns
+    -------
+    offsets, model : GridOffsets, PupilModel
+        Actual offsets (px) and relative fluxes (mean 1); the pupil model of the last cycle.
     """
     imgs = np.asarray(images, float)
     k_img, h, w = imgs.shape
