@@ -414,34 +414,10 @@ def _affine_fit(xy_mm, target_mm, origin, scale, sigma_mm):
     return coef.T, np.kron(np.eye(2), cov3)
 
 
-def fit_partition_correction(
-    ideal_mm: np.ndarray,
-    target_mm: np.ndarray,
-    bounds_mm: tuple[np.ndarray, np.ndarray],
-    grid: int = 4,
-    merge_tol_mm: float = 0.0,
-    min_points: int = 12,
-    sigma_mm: float | None = None,
-) -> PartitionCorrection:
-    """Fit per-cell affine corrections of `target_mm` [n, 2] at `ideal_mm` [n, 2], then merge
-    4-neighbour cells whose fields differ by less than `merge_tol_mm` at their corners, and refit
-    each merged group as one region. A cell with fewer than `min_points` points, or whose points
-    do not determine an affine field (collinear), stays uncorrected (group -1)."""
-    if grid < 1:
-        raise AnalysisError(f"partition grid must be >= 1, got {grid}.")
-    lo, hi = (np.asarray(b, dtype=float) for b in bounds_mm)
-    scale = float(np.max(hi - lo) / grid)
-    shell = PartitionCorrection(
-        (lo, hi),
-        grid,
-        np.zeros((grid, grid), int),
-        np.zeros((0, 2)),
-        np.zeros((0, 2, 3)),
-        np.zeros((0, 6, 6)),
-        scale,
-    )
-    cell = shell.cells(ideal_mm)
-    size = (hi - lo) / grid
+def _cell_fits(ideal_mm, target_mm, cell, layout, min_points):
+    """``{cell: (origin_mm, coef [2, 3])}``: the affine field of each grid cell with at least
+    `min_points` points that determine one; ``layout = (lo_mm, size_mm, scale_mm, grid)``."""
+    lo, size, scale, grid = layout
     fits: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for c in range(grid * grid):
         sel = cell == c
@@ -452,6 +428,13 @@ def fit_partition_correction(
             except AnalysisError:
                 continue  # its points do not determine an affine field: uncorrected, like too few
             fits[c] = (origin, coef)
+    return fits
+
+
+def _merged_cells(fits, layout, merge_tol_mm):
+    """``root(cell) -> cell``: the group of each fitted cell after merging 4-neighbours whose
+    fields differ by less than `merge_tol_mm` at their corners (union-find in cell order)."""
+    lo, size, scale, grid = layout
     parent = {c: c for c in fits}
 
     def root(c: int) -> int:
@@ -474,6 +457,62 @@ def fit_partition_correction(
             pts = np.array(corners)
             if np.max(np.linalg.norm(field_at(c, pts) - field_at(nb, pts), axis=1)) < merge_tol_mm:
                 parent[root(nb)] = root(c)
+    return root
+
+
+def fit_partition_correction(
+    ideal_mm: np.ndarray,
+    target_mm: np.ndarray,
+    bounds_mm: tuple[np.ndarray, np.ndarray],
+    grid: int = 4,
+    merge_tol_mm: float = 0.0,
+    min_points: int = 12,
+    sigma_mm: float | None = None,
+) -> PartitionCorrection:
+    """Fit per-cell affine corrections, merge 4-neighbour cells whose fields differ by less than
+    `merge_tol_mm` at their corners, and refit each merged group as one region. A cell with
+    fewer than `min_points` points, or whose points do not determine an affine field
+    (collinear), stays uncorrected (group -1).
+
+    Parameters
+    ----------
+    ideal_mm : array [n, 2]
+        Ideal image points (mm, about the principal point).
+    target_mm : array [n, 2]
+        The correction wanted at each point (mm).
+    bounds_mm : (array [2], array [2])
+        Lower and upper corner (x, y) of the gridded area (mm).
+    grid : int
+        Cells per side.
+    merge_tol_mm : float
+        Largest corner difference (mm) of two neighbours' fields that are merged.
+    min_points : int
+        Fewest points of a corrected cell.
+    sigma_mm : float or None
+        Known point noise (mm); None scales the covariances by the residual variance.
+
+    Returns
+    -------
+    PartitionCorrection
+        The regions, their affine fields [g, 2, 3] and covariances [g, 6, 6].
+    """
+    if grid < 1:
+        raise AnalysisError(f"partition grid must be >= 1, got {grid}.")
+    lo, hi = (np.asarray(b, dtype=float) for b in bounds_mm)
+    scale = float(np.max(hi - lo) / grid)
+    shell = PartitionCorrection(
+        (lo, hi),
+        grid,
+        np.zeros((grid, grid), int),
+        np.zeros((0, 2)),
+        np.zeros((0, 2, 3)),
+        np.zeros((0, 6, 6)),
+        scale,
+    )
+    cell = shell.cells(ideal_mm)
+    size = (hi - lo) / grid
+    fits = _cell_fits(ideal_mm, target_mm, cell, (lo, size, scale, grid), min_points)
+    root = _merged_cells(fits, (lo, size, scale, grid), merge_tol_mm)
     roots = sorted({root(c) for c in fits})
     group_of_cell = -np.ones(grid * grid, dtype=int)
     origins, coefs, covs = [], [], []
