@@ -53,19 +53,6 @@ def as_float(value: Any) -> float | None:
 Extracted = Iterator[tuple[str, float | None, str]]
 
 
-def _scurve_rms(section: dict[str, Any]) -> Extracted:
-    algorithm = section.get("default_algorithm")
-    table = section.get("algorithms")
-    row = table.get(algorithm) if isinstance(table, dict) and isinstance(algorithm, str) else None
-    if not isinstance(row, dict):
-        note = "no default_algorithm in the S-curve results" if row is None else "bad S-curve row"
-        yield "S-curve RMS x", None, note
-        yield "S-curve RMS y", None, note
-        return
-    yield f"S-curve RMS x ({algorithm})", as_float(row.get("rms_x_px")), ""
-    yield f"S-curve RMS y ({algorithm})", as_float(row.get("rms_y_px")), ""
-
-
 def _focal_error(section: dict[str, Any]) -> Extracted:
     truth = section.get("truth")
     truth_mm = as_float(truth.get("focal_mm")) if isinstance(truth, dict) else None
@@ -97,7 +84,6 @@ class LimitSpec:
     extract: Callable[[dict[str, Any]], Extracted]
 
 
-SCURVE_RMS_LIMIT = LimitSpec("px", _scurve_rms)
 FOCAL_ERROR_LIMIT = LimitSpec("um", _focal_error)
 HOLDOUT_RMS_LIMIT = LimitSpec("px", _holdout_rms)
 ANGULAR_DISTANCE_LIMIT = LimitSpec("arcsec", _angular_distance)

@@ -292,47 +292,6 @@ def distortion_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]
     return rows
 
 
-def scurve_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]:
-    """Rows of the S-curve section: the default algorithm's systematic and random error."""
-    algorithm = raw.get("default_algorithm")
-    if not isinstance(algorithm, str):
-        return [["S-curve", "no default algorithm recorded", ""]]
-    budgets = _dict(_dict(_dict(raw.get("uncertainty")).get("algorithms")).get(algorithm))
-    row_data = _dict(_dict(raw.get("algorithms")).get(algorithm))
-    rows = [
-        [
-            "S-curve: default centroid algorithm",
-            algorithm,
-            _dict(raw.get("default_choice")).get("reason") or "",
-        ]
-    ]
-    for key, fallback, label in (
-        ("systematic_rms_x_px", "rms_x_px", "S-curve systematic RMS x"),
-        ("systematic_rms_y_px", "rms_y_px", "S-curve systematic RMS y"),
-        ("random_x_px", "random_x_px", "random error x (1 frame)"),
-        ("random_y_px", "random_y_px", "random error y (1 frame)"),
-    ):
-        row = _budget_figure(budgets, key, f"{label} ({algorithm})", notes)
-        if row is None:
-            value = finite(row_data.get(fallback))
-            row = [f"{label} ({algorithm})", plain(value, "px", 3), "no budget recorded"]
-        rows.append(row)
-    return rows
-
-
-def reference_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]:
-    rows = [
-        [
-            "reference ePSF",
-            f"M = {plain(raw.get('oversampling'))}, {plain(raw.get('window_px'))} px window",
-            "sufficient" if raw.get("m_sufficient") else
-            "M below what the spectrum asks for "
-            f"(recommended M = {plain(raw.get('recommended_m'))})",
-        ]
-    ]  # fmt: skip
-    return rows
-
-
 def sky_figures(checks: list[SkyCheck]) -> list[list[Any]]:
     rows = []
     for check in checks:

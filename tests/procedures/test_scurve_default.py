@@ -17,7 +17,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from procedures.scurve import EVIDENCE_SIGMA, FALLBACK_ALGORITHM, _default_choice, _scan_evidence
+from procedures.scurve.choice import (
+    EVIDENCE_SIGMA,
+    FALLBACK_ALGORITHM,
+    default_choice,
+    scan_evidence,
+)
+from procedures.scurve.report import default_choice_blocks
 from sim_backend.optics import OpticsSpec
 from sim_backend.spot import PixelSpec, SpotRenderer
 from station.analysis.centroid import NoiseModel
@@ -27,7 +33,6 @@ from station.analysis.epsf_order import reference_variance, select_model_order
 from station.app.runner import run_single
 from station.config import load_config_dict
 from station.report.html import Note, Table
-from station.report.sections import _default_choice_blocks
 from station.runfile import Run
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
@@ -50,7 +55,7 @@ def trefoil_fits():
 
 def test_model_at_the_noise_is_the_default(trefoil_fits):
     grown, _ = trefoil_fits
-    name, choice = _default_choice(NAMES, grown)
+    name, choice = default_choice(NAMES, grown)
     assert name == "epsf_model"
     assert choice["fallback"] is False
     assert choice["scores"]["epsf_model_chi2_dof"] == pytest.approx(grown.chi2_dof)
@@ -58,11 +63,11 @@ def test_model_at_the_noise_is_the_default(trefoil_fits):
 
 def test_model_off_the_noise_falls_back_with_a_warning(trefoil_fits):
     _, short = trefoil_fits
-    name, choice = _default_choice(NAMES, short)
+    name, choice = default_choice(NAMES, short)
     assert name == FALLBACK_ALGORITHM == "resampling"
     assert choice["fallback"] is True
     assert "cannot represent" in choice["warning"]
-    blocks = _default_choice_blocks(
+    blocks = default_choice_blocks(
         {"default_algorithm": name, "default_choice": choice, "epsf_model_fit": {"chi2_dof": 9.0}}
     )
     assert any(isinstance(b, Note) and b.kind == "warn" for b in blocks)
@@ -79,9 +84,9 @@ def _scurves(shapes: dict[str, tuple[float, int]], n: int = 121, stage_px: float
 
 def test_scan_evidence_replaces_a_clearly_worse_prior_and_keeps_the_warning(trefoil_fits):
     _, short = trefoil_fits
-    prior, choice = _default_choice(NAMES, short)  # resampling, with the model's warning
+    prior, choice = default_choice(NAMES, short)  # resampling, with the model's warning
     scurves = _scurves({"cog": (0.04, 1), "resampling": (0.012, 1), "epsf_model": (0.003, 2)})
-    name, chosen = _scan_evidence(prior, choice, scurves)
+    name, chosen = scan_evidence(prior, choice, scurves)
     evidence = chosen["scan_evidence"]
     assert name == "epsf_model" and evidence["prior"] == "resampling"
     assert evidence["gain_over_prior_sigma"]["epsf_model"] > EVIDENCE_SIGMA
@@ -92,16 +97,16 @@ def test_scan_evidence_replaces_a_clearly_worse_prior_and_keeps_the_warning(tref
 
 def test_scan_evidence_keeps_the_prior_when_the_scan_cannot_tell(trefoil_fits):
     grown, _ = trefoil_fits
-    prior, choice = _default_choice(NAMES, grown)  # epsf_model
+    prior, choice = default_choice(NAMES, grown)  # epsf_model
     # S-curves of the same size and different shapes under a 0.006 px stage: a tie
     scurves = _scurves({"cog": (0.04, 1), "resampling": (0.002, 1), "epsf_model": (0.002, 2)})
-    name, chosen = _scan_evidence(prior, choice, scurves)
+    name, chosen = scan_evidence(prior, choice, scurves)
     assert name == "epsf_model" and chosen["reason"] == choice["reason"]
     assert chosen["scan_evidence"]["gain_over_prior_sigma"]["resampling"] < EVIDENCE_SIGMA
 
 
 def test_without_epsf_model_the_first_algorithm():
-    assert _default_choice(["cog", "gauss"], None)[0] == "cog"
+    assert default_choice(["cog", "gauss"], None)[0] == "cog"
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +144,7 @@ def test_in_family_run_keeps_epsf_model(clean_run):
     assert section["default_choice"]["fallback"] is False
     assert arrays["reference_residual"].shape == (28, 28)
     assert np.all(np.isfinite(arrays["reference_residual_sigma"]))
-    blocks = _default_choice_blocks(section)
+    blocks = default_choice_blocks(section)
     assert not any(isinstance(b, Note) and b.kind == "warn" for b in blocks)
     assert any(isinstance(b, Table) for b in blocks)
 

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from procedures.scurve.report import cramer_rao_blocks
 from station.report.html import Note, Table
-from station.report.sections import _cramer_rao_blocks
 
 
 def test_ratios_per_algorithm_and_the_bound_in_the_caption():
@@ -14,13 +14,13 @@ def test_ratios_per_algorithm_and_the_bound_in_the_caption():
             "cog": {"crb_ratio_x": None, "crb_ratio_y": None},  # noise-free frames
         },
     }
-    (table,) = _cramer_rao_blocks(raw)
+    (table,) = cramer_rao_blocks(raw)
     assert isinstance(table, Table)
     assert table.rows == [["resampling", 1.02, 0.97], ["cog", None, None]]
     assert "0.00451 / 0.00452 px" in table.caption and "estimated ePSF" in table.caption
 
 
 def test_older_runs_and_a_failed_bound():
-    assert _cramer_rao_blocks({"algorithms": {}}) == []
-    (note,) = _cramer_rao_blocks({"cramer_rao": {"error": "zero pixel variance"}})
+    assert cramer_rao_blocks({"algorithms": {}}) == []
+    (note,) = cramer_rao_blocks({"cramer_rao": {"error": "zero pixel variance"}})
     assert isinstance(note, Note) and note.kind == "warn" and "zero pixel variance" in note.text

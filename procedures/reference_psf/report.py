@@ -1,0 +1,196 @@
+"""The reference-psf report section: the reference ePSF, how its grid offsets were registered,
+its figure and 3-D surface; and its row of the certificate summary."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from station.report import plots
+from station.report.html import DASH, Note, Section, Table
+from station.report.numbers import plain
+from station.report.render3d import Surface
+from station.report.rundata import RunData
+from station.report.sections import (
+    RunContent,
+    _appendix,
+    _array,
+    _dict,
+    _error_section,
+    _figure,
+    _pair,
+    _short,
+)
+from station.report.signoff import as_float
+
+MAX_TABLE_ROWS = 64
+
+
+def _offsets_table(raw: dict[str, Any], truth: dict[str, Any]) -> Table | None:
+    offsets = raw.get("estimated_offsets_px")
+    if not isinstance(offsets, list) or not offsets:
+        return None
+    flux = raw.get("flux_relative")
+    flux = flux if isinstance(flux, list) else []
+    commanded = raw.get("commanded_offsets_px")
+    commanded = commanded if isinstance(commanded, list) else []
+    true = truth.get("true_offsets_px")
+    true = true if isinstance(true, list) and len(true) == len(offsets) else []
+    headers = ["image", "commanded (dx, dy) [px]", "estimated (dx, dy) [px]", "relative flux"]
+    sigma = _dict(raw.get("offset_registration")).get("offset_uncertainty_px")
+    sigma = sigma if isinstance(sigma, list) and len(sigma) == len(offsets) else []
+    if sigma:
+        headers.append("uncertainty (x, y) [px, 1 sigma]")
+    if true:
+        headers += ["true (dx, dy) [px]", "estimated - true [px]"]
+    rows = []
+    for i, offset in enumerate(offsets[:MAX_TABLE_ROWS]):
+        row = [i, commanded[i] if i < len(commanded) else None, offset]
+        row.append(flux[i] if i < len(flux) else None)
+        if sigma:
+            row.append(sigma[i])
+        if true:
+            est, tru = _pair(offset), _pair(true[i])
+            diff = [est[0] - tru[0], est[1] - tru[1]] if est and tru else None
+            row += [true[i], diff]
+        rows.append(row)
+    caption = "sub-pixel offsets of the grid images"
+    if len(offsets) > MAX_TABLE_ROWS:
+        caption += f" (first {MAX_TABLE_ROWS} of {len(offsets)})"
+    return Table(headers, rows, caption)
+
+
+def _registration_blocks(raw: dict[str, Any]) -> list:
+    """How the grid offsets were registered, why, and the pupil model's fit against the noise;
+    a warning when the data lie outside what the pupil model represents."""
+    reg = _dict(raw.get("offset_registration"))
+    if not reg:
+        return []
+    chi2, limit = (
+        as_float(reg.get("pupil_model_chi2_per_dof")),
+        as_float(reg.get("chi2_per_dof_limit")),
+    )
+    prior = as_float(reg.get("stage_prior_px"))
+    rows = [
+        ["offset method", reg.get("method")],
+        ["why", reg.get("reason")],
+        ["noise of the grid frames", reg.get("noise_source")],
+        [
+            "pupil model fit chi2 / dof (limit)",
+            None if chi2 is None or limit is None else f"{chi2:.3g} ({limit:.3g})",
+        ],
+        ["pupil model RMS residual [ADU]", as_float(reg.get("pupil_model_rms_residual_adu"))],
+        ["noise RMS of the grid samples [ADU]", as_float(reg.get("noise_rms_adu"))],
+        [
+            "stage prior [px, 1 sigma]",
+            None if prior is None else f"{prior:.3g} ({reg.get('stage_prior_source')})",
+        ],
+        [
+            "model-free truncation estimate [px RMS]",
+            as_float(reg.get("model_free_truncation_rms_px")),
+        ],
+    ]
+    blocks: list = [Table(["quantity", "value"], rows, "grid offset registration")]
+    if chi2 is not None and limit is not None and chi2 > limit:
+        blocks.append(
+            Note(
+                f"the pupil model does not represent these data: its fit residual is "
+                f"{math.sqrt(chi2):.2g} x the noise (chi2/dof {chi2:.3g} > {limit:.3g}); "
+                + (
+                    "the grid offsets were registered with it all the same "
+                    "(registration = pupil; -p registration=auto registers them model-free)"
+                    if reg.get("method") == "pupil-model"
+                    else "the grid offsets were registered without it"
+                )
+                + ", and epsf_model results rest on a model outside the optics",
+                "warn",
+            )
+        )
+    elif chi2 is None:
+        blocks.append(
+            Note(
+                "no noise model for the grid frames (none stated, none measurable): the pupil "
+                "model's fit could not be judged"
+                + (
+                    "; offsets registered with it (registration = pupil)"
+                    if reg.get("method") == "pupil-model"
+                    else "; offsets registered without it"
+                ),
+                "warn",
+            )
+        )
+    return blocks
+
+
+def reference_psf_section(run: RunData, prefix: str, content: RunContent) -> None:
+    title, anchor = f"Reference ePSF — {run.title}", f"{prefix}epsf"
+    raw = run.results["reference-psf"]
+    failed = _error_section(title, anchor, raw)
+    if failed:
+        content.sections.append(failed)
+        return
+    section = Section(title, [], anchor)
+    centroid = _pair(raw.get("centroid_px"))
+    rows = [
+        ["oversampling M", plain(raw.get("oversampling"))],
+        ["window", plain(raw.get("window_px"), "px")],
+        [
+            "reference centroid (x, y) in its window",
+            DASH if centroid is None else f"({plain(centroid[0])}, {plain(centroid[1])}) px",
+        ],
+        ["energy above the grid Nyquist", plain(raw.get("energy_above_nyquist"), "", 3)],
+        ["M sufficient", plain(raw.get("m_sufficient"))],
+        ["recommended M", plain(raw.get("recommended_m"))],
+    ]
+    section.blocks.append(Table(["quantity", "value"], rows, "reference ePSF"))
+    truth = _dict(raw.get("truth"))
+    diagnostics = list(_registration_blocks(raw))
+    offsets_table = _offsets_table(raw, {})
+    if offsets_table:
+        diagnostics.append(offsets_table)
+    true_offsets = _offsets_table(raw, truth) if truth.get("true_offsets_px") else None
+    if true_offsets:
+        true_offsets.caption = f"grid offsets ({run.title}) against the simulator's true offsets"
+        content.truth.append(true_offsets)
+    _appendix(content, f"Grid offsets and their registration — {run.title}", f"{prefix}epsf-grid",
+              diagnostics)  # fmt: skip
+    if truth:
+        rows = [[key, _short(raw.get(key)), _short(value)] for key, value in truth.items()]
+        caption = f"reference ePSF ({run.title}): estimate vs the simulator's truth"
+        content.truth.append(Table(["quantity", "estimate", "simulator truth"], rows, caption))
+    arrays = run.arrays.get("reference_epsf", {})
+    samples = _array(arrays, "samples", 2)
+    stored_m = arrays.get("oversampling")
+    m = as_float(stored_m.item()) if stored_m is not None and stored_m.size == 1 else None
+    m = m or as_float(raw.get("oversampling"))
+    if samples is None or m is None or m < 1 or not np.isfinite(samples).all():
+        section.blocks.append(Note("no usable ePSF samples (results/reference_epsf.npz)", "warn"))
+    else:
+        m_int = int(round(m))
+        fig = plots.epsf_figure(samples, m_int)
+        caption = "reference ePSF: image, radial profile, spectrum (computed from the samples)"
+        _figure(content, section, f"{prefix}epsf", fig, caption)
+        rows_px = np.arange(samples.shape[0]) / m_int
+        cols_px = np.arange(samples.shape[1]) / m_int
+        x, y = np.meshgrid(cols_px, rows_px)
+        peak = float(samples.max()) or 1.0
+        content.surfaces[f"{prefix}epsf_3d"] = Surface(
+            x, y, samples / peak, "reference ePSF surface (x, y in px)", "relative intensity"
+        )
+        content.render_slots[f"{prefix}epsf_3d"] = section
+    content.sections.append(section)
+
+
+def reference_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]:
+    rows = [
+        [
+            "reference ePSF",
+            f"M = {plain(raw.get('oversampling'))}, {plain(raw.get('window_px'))} px window",
+            "sufficient" if raw.get("m_sufficient") else
+            "M below what the spectrum asks for "
+            f"(recommended M = {plain(raw.get('recommended_m'))})",
+        ]
+    ]  # fmt: skip
+    return rows

@@ -1,0 +1,262 @@
+"""The scurve report section: per-algorithm S-curve errors beside Cao et al. 2019, the default
+algorithm and why, the pupil model's fit and the Cramer-Rao bound, the uncertainty budgets and
+the figures; its rows of the certificate summary and its acceptance check."""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+import numpy as np
+
+from station.report import plots
+from station.report.budget import budget_blocks
+from station.report.html import Image, Note, Section, Table
+from station.report.numbers import finite, plain
+from station.report.rundata import RunData
+from station.report.sections import (
+    RunContent,
+    _appendix,
+    _array,
+    _budgets,
+    _dict,
+    _error_section,
+    _figure,
+    _vu,
+)
+from station.report.signoff import Extracted, LimitSpec, as_float
+from station.report.summary import _budget_figure
+
+from .results import CAO_LAB_PX, CAO_SIMULATION_PX
+
+
+def _paper_key(name: str) -> str:
+    key = re.sub(r"[^a-z]", "", name.lower())
+    if "sine" in key or "sin" == key:
+        return "cog+sine"
+    if key.startswith("resampl") or key == "epsf":
+        return "resampling"
+    return key
+
+
+def _rms_table(raw: dict[str, Any]) -> Table:
+    """Per algorithm: systematic RMS and random error ± U (k = 2), peak-to-valley, and Cao et al.
+    2019 beside (the truth-scored figures are in the simulated-bench appendix)."""
+    algorithms = _dict(raw.get("algorithms"))
+    paper = _dict(raw.get("paper"))
+    default = raw.get("default_algorithm")
+    headers = ["algorithm", "systematic RMS x", "systematic RMS y", "random x", "random y"]
+    headers += ["PV x [px]", "PV y [px]"]
+    with_bad = any("bad_windows" in _dict(v) for v in algorithms.values())
+    if with_bad:
+        headers.append("rejected windows")
+    headers += ["Cao 2019 simulation [px]", "Cao 2019 lab [px]"]
+    if paper:
+        headers.append("paper value given by the run [px]")
+    rows = []
+    for name, value in algorithms.items():
+        row_data = _dict(value)
+        budgets = _budgets(raw, str(name))
+        label = f"{name} (default)" if name == default else name
+        row = [label]
+        for key, budget_key in (
+            ("rms_x_px", "systematic_rms_x_px"),
+            ("rms_y_px", "systematic_rms_y_px"),
+            ("random_x_px", "random_x_px"),
+            ("random_y_px", "random_y_px"),
+        ):
+            row.append(_vu(budgets, budget_key, row_data.get(key), "px"))
+        row += [plain(row_data.get("pv_x_px"), "", 3), plain(row_data.get("pv_y_px"), "", 3)]
+        if with_bad:
+            row.append(row_data.get("bad_windows"))
+        key = _paper_key(str(name))
+        row += [CAO_SIMULATION_PX.get(key), CAO_LAB_PX.get(key)]
+        if paper:
+            row.append(as_float(paper.get(name, paper.get(key))))
+        rows.append(row)
+    caption = (
+        "S-curve errors per algorithm, value ± U (k = 2), beside Cao et al. 2019 (systematic "
+        "RMS; simulation at defocus 0.6 lambda, lab with 3.75 um pixels); random: one frame"
+    )
+    return Table(headers, rows, caption)
+
+
+def _scurve_truth_table(raw: dict[str, Any]) -> Table | None:
+    truth = _dict(raw.get("truth"))
+    algorithms = _dict(raw.get("algorithms"))
+    rows = []
+    for name, true_row in truth.items():
+        measured = _dict(algorithms.get(name))
+        for key, true_value in _dict(true_row).items():
+            est, tru = as_float(measured.get(key)), as_float(true_value)
+            diff = est - tru if est is not None and tru is not None else None
+            rows.append([name, key, est, tru, diff])
+    if not rows:
+        return None
+    headers = ["algorithm", "quantity", "measured", "simulator truth", "measured - truth"]
+    return Table(headers, rows, "S-curve figures vs the simulator's truth")
+
+
+def scurve_section(run: RunData, prefix: str, content: RunContent) -> None:
+    title, anchor = f"Centroid S-curves — {run.title}", f"{prefix}scurve"
+    raw = run.results["scurve"]
+    failed = _error_section(title, anchor, raw)
+    if failed:
+        content.sections.append(failed)
+        return
+    choice = default_choice_blocks(raw)
+    section = Section(title, [_rms_table(raw), *(b for b in choice if isinstance(b, Note))], anchor)
+    fit_blocks = [b for b in choice if not isinstance(b, Note)]
+    _appendix(content, f"S-curve: the pupil model's fit and the Cramer-Rao bound — {run.title}",
+              f"{prefix}scurve-fit", [*fit_blocks, *cramer_rao_blocks(raw)])  # fmt: skip
+    algorithm = raw.get("default_algorithm")
+    _appendix(
+        content,
+        f"S-curve: uncertainty budgets line by line ({algorithm}) — {run.title}",
+        f"{prefix}scurve-budgets",
+        budget_blocks(raw.get("uncertainty"), algorithm=algorithm),
+    )
+    truth_table = _scurve_truth_table(raw)
+    if truth_table:
+        truth_table.caption = f"S-curve figures ({run.title}) vs the simulator's truth"
+        content.truth.append(truth_table)
+    arrays = run.arrays.get("scurve", {})
+    offsets = _array(arrays, "true_offset_px", 2, 2)
+    errors = _per_algorithm(arrays, "err_", offsets)
+    if offsets is None or not errors:
+        section.blocks.append(Note("no usable S-curve arrays (results/scurve.npz)", "warn"))
+    else:
+        fig = plots.scurve_figure(offsets, errors, "S-curves: centroid error vs the spot offset")
+        caption = "centroid error vs spot offset (mean over the repeated positions)"
+        _figure(content, section, f"{prefix}scurve", fig, caption)
+    resid = _array(arrays, "reference_residual_sigma", 2)
+    if resid is not None and resid.size and content.appendices:
+        m = as_float(_dict(raw.get("epsf_model_fit")).get("oversampling")) or 1
+        fig = plots.fit_residual_figure(resid, int(m), "epsf_model: reference fit residual")
+        caption = "reference ePSF minus the chosen pupil model, in noise sigma per sample"
+        fit_appendix = next(
+            (a for a in content.appendices if a.anchor == f"{prefix}scurve-fit"), None
+        )
+        _figure(content, fit_appendix or section, f"{prefix}scurve_model_residual", fig, caption)
+    truth_errors = _per_algorithm(arrays, "truth_err_", offsets)
+    if offsets is not None and truth_errors:
+        title = "S-curves against the simulator's true spot position"
+        fig = plots.scurve_figure(offsets, truth_errors, title)
+        png = plots.to_png(fig)
+        content.figures[f"{prefix}scurve_truth"] = png
+        caption = f"simulator truth ({run.title}): centroid error against the true spot position"
+        content.truth.append(Image(png, caption, f"{prefix}scurve_truth.png"))
+    content.sections.append(section)
+
+
+def cramer_rao_blocks(raw: dict[str, Any]) -> list:
+    """Random error over the Cramer-Rao bound of one frame, per algorithm and axis (key
+    ``cramer_rao`` and ``algorithms.<name>.crb_ratio_*``); nothing for runs made before it."""
+    bound = _dict(raw.get("cramer_rao"))
+    if not bound:
+        return []
+    if "error" in bound:
+        return [Note(f"Cramer-Rao bound not computed: {bound['error']}", "warn")]
+    rows = [
+        [name, as_float(_dict(v).get("crb_ratio_x")), as_float(_dict(v).get("crb_ratio_y"))]
+        for name, v in _dict(raw.get("algorithms")).items()
+    ]
+    sx, sy = (
+        "n/a" if v is None else f"{v:.3g}"
+        for v in (as_float(bound.get("sigma_x_px")), as_float(bound.get("sigma_y_px")))
+    )
+    caption = (
+        f"random error / Cramer-Rao bound of one frame (bound {sx} / {sy} px x / y, "
+        f"from the {bound.get('from')}; 1 = efficient; empty where the frames are noise-free)"
+    )
+    return [Table(["algorithm", "random / CRB x", "random / CRB y"], rows, caption)]
+
+
+def default_choice_blocks(raw: dict[str, Any]) -> list:
+    """Which algorithm is the default and why; the pupil model's fit against the noise; a
+    warning when the model cannot represent the data."""
+    choice = _dict(raw.get("default_choice"))
+    blocks: list = [
+        Note(
+            f"default algorithm: {raw.get('default_algorithm')} — "
+            f"{choice.get('reason', 'no reason recorded')}"
+        )
+    ]
+    if choice.get("warning"):
+        blocks.append(Note(str(choice.get("warning")), "warn"))
+    fit = _dict(raw.get("epsf_model_fit"))
+    if fit:
+        steps = [s.get("added") for s in fit.get("steps", []) if isinstance(s, dict)]
+        rows = [
+            ["chi2 / dof", fit.get("chi2_dof")],
+            ["degrees of freedom", fit.get("dof")],
+            ["residual reaches the noise", fit.get("reached_noise")],
+            ["noise model", fit.get("noise")],
+            ["noise present in the grid frames (of the model's)", fit.get("noise_present")],
+            ["RMS residual / peak", fit.get("rms_residual_rel_peak")],
+            ["Noll terms", ", ".join(str(j) for j in fit.get("noll") or []) or None],
+            ["pixel-response terms", fit.get("pixel_response") or "none"],
+            ["terms added to the base", ", ".join(str(s) for s in steps if s) or "none"],
+            ["grid registered with", fit.get("registered_with")],
+        ]
+        blocks.append(Table(["quantity", "value"], rows, "epsf_model: reference fit"))
+    return blocks
+
+
+def _per_algorithm(
+    arrays: dict[str, np.ndarray], key_prefix: str, offsets: np.ndarray | None
+) -> dict[str, np.ndarray]:
+    """``{algorithm: [n, 2] error}`` from the arrays named ``<key_prefix><algorithm>``."""
+    if offsets is None:
+        return {}
+    found = {}
+    for key in sorted(arrays):
+        if key.startswith(key_prefix):
+            error = _array(arrays, key, 2, 2)
+            if error is not None and len(error) == len(offsets):
+                found[key[len(key_prefix) :]] = error
+    return found
+
+
+def scurve_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]:
+    """Rows of the S-curve section: the default algorithm's systematic and random error."""
+    algorithm = raw.get("default_algorithm")
+    if not isinstance(algorithm, str):
+        return [["S-curve", "no default algorithm recorded", ""]]
+    budgets = _dict(_dict(_dict(raw.get("uncertainty")).get("algorithms")).get(algorithm))
+    row_data = _dict(_dict(raw.get("algorithms")).get(algorithm))
+    rows = [
+        [
+            "S-curve: default centroid algorithm",
+            algorithm,
+            _dict(raw.get("default_choice")).get("reason") or "",
+        ]
+    ]
+    for key, fallback, label in (
+        ("systematic_rms_x_px", "rms_x_px", "S-curve systematic RMS x"),
+        ("systematic_rms_y_px", "rms_y_px", "S-curve systematic RMS y"),
+        ("random_x_px", "random_x_px", "random error x (1 frame)"),
+        ("random_y_px", "random_y_px", "random error y (1 frame)"),
+    ):
+        row = _budget_figure(budgets, key, f"{label} ({algorithm})", notes)
+        if row is None:
+            value = finite(row_data.get(fallback))
+            row = [f"{label} ({algorithm})", plain(value, "px", 3), "no budget recorded"]
+        rows.append(row)
+    return rows
+
+
+def _scurve_rms(section: dict[str, Any]) -> Extracted:
+    algorithm = section.get("default_algorithm")
+    table = section.get("algorithms")
+    row = table.get(algorithm) if isinstance(table, dict) and isinstance(algorithm, str) else None
+    if not isinstance(row, dict):
+        note = "no default_algorithm in the S-curve results" if row is None else "bad S-curve row"
+        yield "S-curve RMS x", None, note
+        yield "S-curve RMS y", None, note
+        return
+    yield f"S-curve RMS x ({algorithm})", as_float(row.get("rms_x_px")), ""
+    yield f"S-curve RMS y ({algorithm})", as_float(row.get("rms_y_px")), ""
+
+
+SCURVE_RMS_LIMIT = LimitSpec("px", _scurve_rms)
