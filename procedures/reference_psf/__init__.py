@@ -37,10 +37,13 @@ from procedures.base import Param, Procedure
 from . import report
 from .analysis import (
     CHI2_TOLERANCE,
+    GridInputs,
     analyze_reference,
+    grid_inputs,
     grid_noise,
     grid_relative_flux,
     load_reference,
+    reference_from_grid,
     reference_from_steps,
     register_offsets,
     stage_prior_px,
@@ -49,6 +52,9 @@ from .plan import grid_pose, home_pose, readout_window, reference_plan, subpixel
 
 __all__ = [
     "CHI2_TOLERANCE",
+    "GridInputs",
+    "grid_inputs",
+    "reference_from_grid",
     "ReferencePsf",
     "grid_noise",
     "grid_pose",

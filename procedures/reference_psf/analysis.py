@@ -4,11 +4,13 @@ reference's spectrum (see the package docstring)."""
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from procedures.centroiding import bench_optics
+from procedures.noise_rule import NoiseStatement, resolve_noise
 from procedures.progress import report_action
 from procedures.steps import StepRecord
 from station.analysis.centroid import NoiseModel
@@ -19,13 +21,18 @@ from station.analysis.epsf import (
     epsf_spectrum,
     interleave,
 )
-from station.analysis.epsf_model import fit_pupil_model, register_with_pupil_model
+from station.analysis.epsf_model import (
+    PupilOptics,
+    fit_pupil_model,
+    register_with_pupil_model,
+)
 from station.analysis.epsf_register import register_grid_offsets
 from station.analysis.epsf_resample import fit_shift
-from station.analysis.noise import estimate_noise_model
 from station.config import BenchConfig, load_config_text
 from station.errors import AnalysisError
 from station.files import dumps
+
+from .results import ReferencePsfResults, ReferenceTruth
 
 CHI2_TOLERANCE = 0.25  # pupil model accepted while chi2/dof <= 1 + max(this, 4 sqrt(2/dof))
 
@@ -54,18 +61,17 @@ def stage_prior_px(config: BenchConfig | None) -> tuple[float | None, str]:
 def grid_noise(
     dark, grid, read_noise_adu: float, gain_e_per_adu: float
 ) -> tuple[NoiseModel | None, str]:
-    """Pixel noise of the grid frames (ADU) and its source: ``stated`` (both values > 0),
-    ``estimated`` from the dark and grid frames (stated parts substituted), or None when the
-    frames hold no noise to estimate (a noise-free simulation) and none is stated."""
-    if read_noise_adu > 0 and gain_e_per_adu > 0:
-        return NoiseModel(read_noise_adu, gain_e_per_adu), "stated"
-    stacks = [np.asarray(dark.frames)] + [np.asarray(s.frames) for s in grid]
-    if not any(len(f) > 1 and np.ptp(f, axis=0).max() > 0 for f in stacks):
-        return None, "none: the frames hold no noise and read_noise_adu / gain_e_per_adu unset"
-    est = estimate_noise_model(dark.frames, [s.frames for s in grid])
-    model = NoiseModel(read_noise_adu or est.read_noise_adu, gain_e_per_adu or est.gain_e_per_adu)
-    stated = [n for n, v in (("read noise", read_noise_adu), ("gain", gain_e_per_adu)) if v > 0]
-    return model, "estimated" + (f" ({', '.join(stated)} stated)" if stated else "")
+    """Pixel noise of the dark-subtracted grid frames (ADU, bias 0) and its source label, by
+    the one noise rule (`procedures.noise_rule`): None and ``none`` when the frames hold no
+    noise to estimate (a noise-free simulation) and it is not stated in full."""
+    resolved = resolve_noise(
+        NoiseStatement(read_noise_adu, gain_e_per_adu),
+        dark.frames,
+        [s.frames for s in grid],
+        "grid frames",
+        bias_adu=0.0,
+    )
+    return resolved.model, resolved.source
 
 
 def grid_relative_flux(grid) -> tuple[np.ndarray, str]:
@@ -132,38 +138,59 @@ def _pupil_fit_quality(
     }
 
 
-def register_offsets(
-    images,
-    dx,
-    dy,
-    optics,
-    config,
-    dark,
-    grid,
-    read_noise_adu: float,
-    gain_e_per_adu: float,
-    registration: str = "auto",
-) -> tuple[GridOffsets, dict]:
-    """The grid offsets from the pupil model or model-free (module docstring), and the record
-    of the choice: method, reason, fit quality against the noise, stage prior, and the
-    estimated minus commanded offsets (px) with their 1-sigma uncertainties.
+@dataclass(frozen=True)
+class GridInputs:
+    """What the reference grid's analysis needs from the config and the procedure, read once
+    (`grid_inputs`) and handed down: the reference window (px), the optics the config states
+    (`procedures.centroiding.bench_optics`), the stage prior (1 sigma, px; None: estimated from
+    the data) and its source, the stated noise, and the registration rule (``auto`` or
+    ``pupil``)."""
 
-    `registration`: ``auto`` (the default of every procedure) uses the pupil model only when its
-    fit reaches the noise, else the model-free one; ``pupil`` registers with the pupil model
-    (the fit quality and the model-free estimate are recorded beside it, and a fit that misses
-    the noise is flagged).
-    """
-    noise, noise_source = grid_noise(dark, grid, read_noise_adu, gain_e_per_adu)
+    window_px: int
+    optics: PupilOptics
+    stage_prior_px: float | None = None
+    stage_prior_source: str = "no bench configuration given: prior width estimated from the data"
+    noise: NoiseStatement = NoiseStatement()
+    registration: str = "auto"
+
+
+def grid_inputs(
+    config: BenchConfig | None,
+    window_px: int,
+    optics: PupilOptics,
+    noise: NoiseStatement | None = None,
+    registration: str = "auto",
+) -> GridInputs:
+    """`GridInputs` of a bench `config` (None: no stage prior stated)."""
     prior_px, prior_source = stage_prior_px(config)
+    statement = noise or NoiseStatement()
+    return GridInputs(window_px, optics, prior_px, prior_source, statement, registration)
+
+
+@dataclass
+class _Registrations:
+    """Both registrations of the grid: model-free and with the pupil model (px offsets), with
+    the pupil model's fit, and the record of both (``offset_registration``)."""
+
+    free: Any
+    pupil: GridOffsets
+    pupil_model: Any
+    record: dict[str, Any]
+
+
+def _both_registrations(images, dx, dy, grid, inputs: GridInputs, noise_source: str):
+    """The model-free and the pupil-model offsets of the grid images, and their record."""
     flux, flux_source = grid_relative_flux(grid)
-    free = register_grid_offsets(images, dx, dy, prior_px, relative_flux=flux)
-    pupil, pupil_model = register_with_pupil_model(images, dx, dy, optics, relative_flux=flux)
+    free = register_grid_offsets(images, dx, dy, inputs.stage_prior_px, relative_flux=flux)
+    pupil, pupil_model = register_with_pupil_model(
+        images, dx, dy, inputs.optics, relative_flux=flux
+    )
     record: dict[str, Any] = {
         "noise_source": noise_source,
         "relative_flux_source": flux_source,
         "stage_prior_px": free.prior_sigma_px,
         "stage_prior_stated": free.prior_stated,
-        "stage_prior_source": prior_source,
+        "stage_prior_source": inputs.stage_prior_source,
         "model_free_truncation_rms_px": free.truncation_rms_px,
         "model_free_offset_error_px": np.column_stack(
             [free.offsets.dx_px - dx, free.offsets.dy_px - dy]
@@ -172,45 +199,85 @@ def register_offsets(
             [pupil.dx_px - dx, pupil.dy_px - dy]
         ).tolist(),
     }
-    quality = None
+    return _Registrations(free, pupil, pupil_model, record)
+
+
+def _judge_pupil_fit(images, dx, dy, regs: _Registrations, noise, n_frames, n_dark, optics):
+    """The pupil model's fit against the noise of the grid images (recorded in `regs.record`)
+    and the reason of the ``auto`` rule's choice; (quality, reason), quality None without a
+    noise model."""
     if noise is None:
-        reason = "no noise model (none stated, none in the frames): model-free"
-    else:
-        n_frames, n_dark = grid[0].n_frames, dark.n_frames
+        return None, "no noise model (none stated, none in the frames): model-free"
 
-        def variance_fn(adu):
-            return _mean_image_variance(adu, noise, n_frames, n_dark)
+    def variance_fn(adu):
+        return _mean_image_variance(adu, noise, n_frames, n_dark)
 
-        quality = _pupil_fit_quality(images, dx, dy, pupil, optics, variance_fn, pupil_model)
-        limit = 1.0 + max(CHI2_TOLERANCE, 4.0 * np.sqrt(2.0 / quality["dof"]))
-        chi2 = quality["chi2_per_dof"]
-        record.update(
-            pupil_model_chi2_per_dof=chi2,
-            pupil_model_dof=quality["dof"],
-            pupil_model_rms_residual_adu=quality["rms_residual_adu"],
-            noise_rms_adu=quality["noise_rms_adu"],
-            chi2_per_dof_limit=float(limit),
-            pupil_model=quality["model"].start_parameters(),
-        )
-        if chi2 <= limit:
-            reason = f"pupil model fit reaches the noise: chi2/dof {chi2:.3g} <= {limit:.3g}"
-        else:
-            reason = (
-                f"pupil model fit does not reach the noise: chi2/dof {chi2:.3g} > {limit:.3g} "
-                "(the optics lie outside the fitted model): model-free"
-            )
+    quality = _pupil_fit_quality(images, dx, dy, regs.pupil, optics, variance_fn, regs.pupil_model)
+    limit = 1.0 + max(CHI2_TOLERANCE, 4.0 * np.sqrt(2.0 / quality["dof"]))
+    chi2 = quality["chi2_per_dof"]
+    regs.record.update(
+        pupil_model_chi2_per_dof=chi2,
+        pupil_model_dof=quality["dof"],
+        pupil_model_rms_residual_adu=quality["rms_residual_adu"],
+        noise_rms_adu=quality["noise_rms_adu"],
+        chi2_per_dof_limit=float(limit),
+        pupil_model=quality["model"].start_parameters(),
+    )
+    if chi2 <= limit:
+        return quality, f"pupil model fit reaches the noise: chi2/dof {chi2:.3g} <= {limit:.3g}"
+    return quality, (
+        f"pupil model fit does not reach the noise: chi2/dof {chi2:.3g} > {limit:.3g} "
+        "(the optics lie outside the fitted model): model-free"
+    )
+
+
+def register_offsets(images, dx, dy, dark, grid, inputs: GridInputs) -> tuple[GridOffsets, dict]:
+    """The grid offsets from the pupil model or model-free (module docstring), and the record
+    of the choice: method, reason, fit quality against the noise, stage prior, and the
+    estimated minus commanded offsets (px) with their 1-sigma uncertainties.
+
+    Parameters
+    ----------
+    images : ndarray, shape (M*M, h, w)
+        The dark-subtracted mean grid images (ADU).
+    dx, dy : ndarray, shape (M*M,)
+        The commanded spot offsets (px).
+    dark, grid : StepRecord, list of StepRecord
+        The dark step and the grid steps (for the noise and the lamp's read-back).
+    inputs : GridInputs
+        ``registration``: ``auto`` (the default of every procedure) uses the pupil model only
+        when its fit reaches the noise, else the model-free one; ``pupil`` registers with the
+        pupil model (the fit quality and the model-free estimate are recorded beside it, and a
+        fit that misses the noise is flagged).
+
+    Returns
+    -------
+    offsets : GridOffsets
+        The registered offsets (px).
+    record : dict
+        The section's ``offset_registration``.
+    """
+    noise, noise_source = grid_noise(
+        dark, grid, inputs.noise.read_noise_adu, inputs.noise.gain_e_per_adu
+    )
+    regs = _both_registrations(images, dx, dy, grid, inputs, noise_source)
+    quality, reason = _judge_pupil_fit(
+        images, dx, dy, regs, noise, grid[0].n_frames, dark.n_frames, inputs.optics
+    )
+    record = regs.record
     use_pupil = quality is not None and quality["chi2_per_dof"] <= record["chi2_per_dof_limit"]
     record["outside_model"] = not use_pupil
-    if registration == "pupil" and not use_pupil:
+    if inputs.registration == "pupil" and not use_pupil:
         reason = reason.removesuffix(": model-free") + (
             "; registered with the pupil model all the same (registration = pupil; "
             "-p registration=auto switches to the model-free registration)"
         )
         use_pupil = True
     if use_pupil:
-        chosen = pupil
+        chosen = regs.pupil
         sigma = quality["sigma_px"] if quality is not None else np.full((len(dx), 2), np.nan)
     else:
+        free = regs.free
         chosen, sigma = free.offsets, np.column_stack([free.sigma_x_px, free.sigma_y_px])
     record.update(
         method="pupil-model" if use_pupil else "model-free",
@@ -221,20 +288,10 @@ def register_offsets(
     return chosen, record
 
 
-def reference_from_steps(
-    steps: list[StepRecord],
-    window_px: int,
-    optics,
-    config: BenchConfig | None = None,
-    read_noise_adu: float = 0.0,
-    gain_e_per_adu: float = 0.0,
-    registration: str = "auto",
-) -> tuple[ReferenceEpsf, dict]:
-    """Build the reference ePSF from stored dark + grid steps. Returns (reference, truth info).
-
-    The offset registration (see the module docstring) is recorded in the reference's
-    provenance (``offset_registration``); `config` gives the stage prior, `read_noise_adu` and
-    `gain_e_per_adu` (> 0) state the noise."""
+def _grid_images(steps: list[StepRecord], window_px: int):
+    """The dark and grid steps of `steps`, the dark-subtracted mean grid images
+    ``[M*M, window, window]`` (ADU) in a window centred on the located star, the commanded
+    offsets dx, dy (px) and the window's sensor origin (col, row)."""
     dark = [s for s in steps if s.meta.get("role") == "dark"]
     grid = [s for s in steps if s.meta.get("role") == "grid"]
     if not dark or not grid:
@@ -254,38 +311,81 @@ def reference_from_steps(
     )
     dx = np.array([s.meta["spot_offset_px"][0] for s in grid])
     dy = np.array([s.meta["spot_offset_px"][1] for s in grid])
+    return dark[-1], grid, images, dx, dy, [roi.col0 + c_lo, roi.row0 + r_lo]
+
+
+def _grid_truth(grid, dx, dy, reference: ReferenceEpsf, record: dict) -> dict[str, Any]:
+    """The grid offsets against the simulator's true ones (``truth``; {} on a real bench)."""
+    if "truth_x_px" not in grid[0].camera_meta:
+        return {}
+    tx = np.array([np.mean(s.camera_meta["truth_x_px"]) for s in grid])
+    ty = np.array([np.mean(s.camera_meta["truth_y_px"]) for s in grid])
+    true_dx = tx - tx.mean() + dx.mean()
+    true_dy = ty - ty.mean() + dy.mean()
+    est_dx = np.array(reference.provenance["dx_estimated_px"])
+    est_dy = np.array(reference.provenance["dy_estimated_px"])
+    truth = {
+        "true_offsets_px": np.column_stack([true_dx, true_dy]).tolist(),
+        "commanded_offset_error_rms_px": float(
+            np.sqrt(np.mean((dx - true_dx) ** 2 + (dy - true_dy) ** 2) / 2)
+        ),
+        "estimated_offset_error_rms_px": _rms_px(est_dx - true_dx, est_dy - true_dy),
+    }
+    for method in ("model_free", "pupil_model"):
+        err = np.array(record[f"{method}_offset_error_px"])
+        truth[f"{method}_offset_error_rms_px"] = _rms_px(
+            err[:, 0] + dx - true_dx, err[:, 1] + dy - true_dy
+        )
+    return truth
+
+
+def reference_from_grid(
+    steps: list[StepRecord], inputs: GridInputs
+) -> tuple[ReferenceEpsf, dict[str, Any]]:
+    """The reference ePSF from stored dark + grid steps.
+
+    Parameters
+    ----------
+    steps : list of StepRecord
+        The run's steps; those of role ``dark`` (the last one is used) and ``grid``.
+    inputs : GridInputs
+        Window, optics, stage prior, stated noise and registration rule.
+
+    Returns
+    -------
+    reference : ReferenceEpsf
+        Sampled every 1/M px; the offset registration (module docstring) is recorded in its
+        provenance (``offset_registration``).
+    truth : dict
+        The offsets against the simulator's truth (px; {} on a real bench).
+    """
+    dark, grid, images, dx, dy, origin = _grid_images(steps, inputs.window_px)
     report_action("registering the grid")
-    offsets, record = register_offsets(
-        images, dx, dy, optics, config, dark[-1], grid, read_noise_adu, gain_e_per_adu, registration
-    )
+    offsets, record = register_offsets(images, dx, dy, dark, grid, inputs)
     reference = build_reference_epsf(images, dx, dy, actual=offsets)
     reference.provenance.update(
         offset_registration=record,
-        window_origin_px=[roi.col0 + c_lo, roi.row0 + r_lo],
+        window_origin_px=origin,
         steps=[s.index for s in grid],
-        dark_step=dark[-1].index,
+        dark_step=dark.index,
     )
-    truth: dict[str, Any] = {}
-    if "truth_x_px" in grid[0].camera_meta:
-        tx = np.array([np.mean(s.camera_meta["truth_x_px"]) for s in grid])
-        ty = np.array([np.mean(s.camera_meta["truth_y_px"]) for s in grid])
-        true_dx = tx - tx.mean() + dx.mean()
-        true_dy = ty - ty.mean() + dy.mean()
-        est_dx = np.array(reference.provenance["dx_estimated_px"])
-        est_dy = np.array(reference.provenance["dy_estimated_px"])
-        truth = {
-            "true_offsets_px": np.column_stack([true_dx, true_dy]).tolist(),
-            "commanded_offset_error_rms_px": float(
-                np.sqrt(np.mean((dx - true_dx) ** 2 + (dy - true_dy) ** 2) / 2)
-            ),
-            "estimated_offset_error_rms_px": _rms_px(est_dx - true_dx, est_dy - true_dy),
-        }
-        for method in ("model_free", "pupil_model"):
-            err = np.array(record[f"{method}_offset_error_px"])
-            truth[f"{method}_offset_error_rms_px"] = _rms_px(
-                err[:, 0] + dx - true_dx, err[:, 1] + dy - true_dy
-            )
-    return reference, truth
+    return reference, _grid_truth(grid, dx, dy, reference, record)
+
+
+def reference_from_steps(
+    steps: list[StepRecord],
+    window_px: int,
+    optics: PupilOptics,
+    config: BenchConfig | None = None,
+    read_noise_adu: float = 0.0,
+    gain_e_per_adu: float = 0.0,
+    registration: str = "auto",
+) -> tuple[ReferenceEpsf, dict]:
+    """`reference_from_grid` with its inputs given one by one (`config` for the stage prior;
+    `read_noise_adu`, `gain_e_per_adu` > 0 state the noise): (reference, truth info)."""
+    statement = NoiseStatement(read_noise_adu, gain_e_per_adu)
+    inputs = grid_inputs(config, window_px, optics, statement, registration)
+    return reference_from_grid(steps, inputs)
 
 
 def _rms_px(ex: np.ndarray, ey: np.ndarray) -> float:
@@ -297,40 +397,32 @@ def analyze_reference(proc, run) -> dict[str, Any]:
     """The results section ``reference-psf`` of `run` (parameters of `proc`)."""
     steps = list(run.steps())
     config = load_config_text(run.config_text(), f"{run.path}/config.toml")
-    reference, truth = reference_from_steps(
-        steps,
-        proc.window_px,
-        bench_optics(config),
-        config,
-        proc.read_noise_adu,
-        proc.gain_e_per_adu,
-        proc.registration,
-    )
+    statement = NoiseStatement(proc.read_noise_adu, proc.gain_e_per_adu)
+    inputs = grid_inputs(config, proc.window_px, bench_optics(config), statement, proc.registration)
+    reference, truth = reference_from_grid(steps, inputs)
     spectrum = epsf_spectrum(reference)
     run.save_array("reference_epsf", **_arrays(reference), spectrum=spectrum.radial_power)
     prov = reference.provenance
-    section = {
-        "oversampling": reference.oversampling,
-        "window_px": proc.window_px,
-        "centroid_px": [reference.centroid_x_px, reference.centroid_y_px],
-        "window_origin_px": prov["window_origin_px"],
-        "energy_above_nyquist": spectrum.fraction_above_nyquist,
-        "m_sufficient": spectrum.enough,
-        "recommended_m": spectrum.recommended_m,
-        "spectrum_slope": spectrum.slope,
-        "estimated_offsets_px": np.column_stack(
+    return ReferencePsfResults(
+        oversampling=reference.oversampling,
+        window_px=proc.window_px,
+        centroid_px=[reference.centroid_x_px, reference.centroid_y_px],
+        window_origin_px=prov["window_origin_px"],
+        energy_above_nyquist=spectrum.fraction_above_nyquist,
+        m_sufficient=spectrum.enough,
+        recommended_m=spectrum.recommended_m,
+        spectrum_slope=spectrum.slope,
+        estimated_offsets_px=np.column_stack(
             [prov["dx_estimated_px"], prov["dy_estimated_px"]]
         ).tolist(),
-        "commanded_offsets_px": np.column_stack(
+        commanded_offsets_px=np.column_stack(
             [prov["dx_commanded_px"], prov["dy_commanded_px"]]
         ).tolist(),
-        "flux_relative": prov["relative_flux"],
-        "flux_adu": reference.flux_adu,
-        "offset_registration": prov["offset_registration"],
-    }
-    if truth:
-        section["truth"] = truth
-    return section
+        flux_relative=prov["relative_flux"],
+        flux_adu=reference.flux_adu,
+        offset_registration=prov["offset_registration"],
+        truth=ReferenceTruth(**truth) if truth else None,
+    ).to_json()
 
 
 def _arrays(reference: ReferenceEpsf) -> dict[str, np.ndarray]:

@@ -4,6 +4,7 @@ its figure and 3-D surface; and its row of the certificate summary."""
 from __future__ import annotations
 
 import math
+from dataclasses import fields
 from typing import Any
 
 import numpy as np
@@ -25,21 +26,23 @@ from station.report.sections import (
 )
 from station.report.signoff import as_float
 
+from .results import SECTION, ReferencePsfResults
+
 MAX_TABLE_ROWS = 64
 
 
-def _offsets_table(raw: dict[str, Any], truth: dict[str, Any]) -> Table | None:
-    offsets = raw.get("estimated_offsets_px")
+def _offsets_table(res: ReferencePsfResults, with_truth: bool) -> Table | None:
+    offsets = res.estimated_offsets_px
     if not isinstance(offsets, list) or not offsets:
         return None
-    flux = raw.get("flux_relative")
+    flux = res.flux_relative
     flux = flux if isinstance(flux, list) else []
-    commanded = raw.get("commanded_offsets_px")
+    commanded = res.commanded_offsets_px
     commanded = commanded if isinstance(commanded, list) else []
-    true = truth.get("true_offsets_px")
+    true = res.truth.true_offsets_px if with_truth and res.truth else None
     true = true if isinstance(true, list) and len(true) == len(offsets) else []
     headers = ["image", "commanded (dx, dy) [px]", "estimated (dx, dy) [px]", "relative flux"]
-    sigma = _dict(raw.get("offset_registration")).get("offset_uncertainty_px")
+    sigma = res.offset_registration.get("offset_uncertainty_px")
     sigma = sigma if isinstance(sigma, list) and len(sigma) == len(offsets) else []
     if sigma:
         headers.append("uncertainty (x, y) [px, 1 sigma]")
@@ -62,10 +65,10 @@ def _offsets_table(raw: dict[str, Any], truth: dict[str, Any]) -> Table | None:
     return Table(headers, rows, caption)
 
 
-def _registration_blocks(raw: dict[str, Any]) -> list:
+def _registration_blocks(res: ReferencePsfResults) -> list:
     """How the grid offsets were registered, why, and the pupil model's fit against the noise;
     a warning when the data lie outside what the pupil model represents."""
-    reg = _dict(raw.get("offset_registration"))
+    reg = res.offset_registration
     if not reg:
         return []
     chi2, limit = (
@@ -126,45 +129,50 @@ def _registration_blocks(raw: dict[str, Any]) -> list:
 
 def reference_psf_section(run: RunData, prefix: str, content: RunContent) -> None:
     title, anchor = f"Reference ePSF — {run.title}", f"{prefix}epsf"
-    raw = run.results["reference-psf"]
+    raw = run.results[SECTION]
     failed = _error_section(title, anchor, raw)
     if failed:
         content.sections.append(failed)
         return
+    res = ReferencePsfResults.from_json(raw)
     section = Section(title, [], anchor)
-    centroid = _pair(raw.get("centroid_px"))
+    centroid = _pair(res.centroid_px)
     rows = [
-        ["oversampling M", plain(raw.get("oversampling"))],
-        ["window", plain(raw.get("window_px"), "px")],
+        ["oversampling M", plain(res.oversampling)],
+        ["window", plain(res.window_px, "px")],
         [
             "reference centroid (x, y) in its window",
             DASH if centroid is None else f"({plain(centroid[0])}, {plain(centroid[1])}) px",
         ],
-        ["energy above the grid Nyquist", plain(raw.get("energy_above_nyquist"), "", 3)],
-        ["M sufficient", plain(raw.get("m_sufficient"))],
-        ["recommended M", plain(raw.get("recommended_m"))],
+        ["energy above the grid Nyquist", plain(res.energy_above_nyquist, "", 3)],
+        ["M sufficient", plain(res.m_sufficient)],
+        ["recommended M", plain(res.recommended_m)],
     ]
     section.blocks.append(Table(["quantity", "value"], rows, "reference ePSF"))
-    truth = _dict(raw.get("truth"))
-    diagnostics = list(_registration_blocks(raw))
-    offsets_table = _offsets_table(raw, {})
+    diagnostics = list(_registration_blocks(res))
+    offsets_table = _offsets_table(res, with_truth=False)
     if offsets_table:
         diagnostics.append(offsets_table)
-    true_offsets = _offsets_table(raw, truth) if truth.get("true_offsets_px") else None
+    truth = res.truth
+    true_offsets = _offsets_table(res, with_truth=True) if truth and truth.true_offsets_px else None
     if true_offsets:
         true_offsets.caption = f"grid offsets ({run.title}) against the simulator's true offsets"
         content.truth.append(true_offsets)
     _appendix(content, f"Grid offsets and their registration — {run.title}", f"{prefix}epsf-grid",
               diagnostics)  # fmt: skip
     if truth:
-        rows = [[key, _short(raw.get(key)), _short(value)] for key, value in truth.items()]
+        names = {f.name for f in fields(truth)}
+        rows = [  # in the stored (sorted) order of the section's truth
+            [name, _short(getattr(res, name, None)), _short(getattr(truth, name))]
+            for name in sorted(stored_truth_keys(raw) & names)
+        ]
         caption = f"reference ePSF ({run.title}): estimate vs the simulator's truth"
         content.truth.append(Table(["quantity", "estimate", "simulator truth"], rows, caption))
     arrays = run.arrays.get("reference_epsf", {})
     samples = _array(arrays, "samples", 2)
     stored_m = arrays.get("oversampling")
     m = as_float(stored_m.item()) if stored_m is not None and stored_m.size == 1 else None
-    m = m or as_float(raw.get("oversampling"))
+    m = m or as_float(res.oversampling)
     if samples is None or m is None or m < 1 or not np.isfinite(samples).all():
         section.blocks.append(Note("no usable ePSF samples (results/reference_epsf.npz)", "warn"))
     else:
@@ -183,14 +191,21 @@ def reference_psf_section(run: RunData, prefix: str, content: RunContent) -> Non
     content.sections.append(section)
 
 
+def stored_truth_keys(raw: dict[str, Any]) -> set[str]:
+    """The keys of a stored section's ``truth`` (a run written before one of them holds fewer)."""
+    return set(_dict(raw.get("truth")))
+
+
 def reference_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]:
+    """The certificate summary's row of the section: M, the window, and whether M sufficed."""
+    res = ReferencePsfResults.from_json(raw)
     rows = [
         [
             "reference ePSF",
-            f"M = {plain(raw.get('oversampling'))}, {plain(raw.get('window_px'))} px window",
-            "sufficient" if raw.get("m_sufficient") else
+            f"M = {plain(res.oversampling)}, {plain(res.window_px)} px window",
+            "sufficient" if res.m_sufficient else
             "M below what the spectrum asks for "
-            f"(recommended M = {plain(raw.get('recommended_m'))})",
+            f"(recommended M = {plain(res.recommended_m)})",
         ]
     ]  # fmt: skip
     return rows

@@ -51,6 +51,7 @@ from . import report
 from .analysis import analyze_scurve, phase_nodes
 from .choice import DEFAULT_ALGORITHM, EVIDENCE_SIGMA, FALLBACK_ALGORITHM
 from .plan import PHASE_ORDER_SEED, phase_visits, scan_offsets, scurve_plan
+from .results import AlgorithmFigures, ScurveResults, TruthFigures
 
 ALL_ALGORITHMS = ",".join(ALGORITHMS)
 
@@ -69,6 +70,22 @@ __all__ = [
 ]
 
 
+def _axes(figures) -> tuple[tuple[str, Any, Any], ...]:
+    """``(axis, systematic RMS px, random error px)`` of a row, x then y."""
+    return (
+        ("x", figures.rms_x_px, figures.random_x_px),
+        ("y", figures.rms_y_px, figures.random_y_px),
+    )
+
+
+def _debiased(truth: TruthFigures) -> tuple[Any, Any]:
+    """The truth-scored RMS (x, y) px with the nodes' own variance removed (a phase scan), else
+    the truth-scored RMS (a grid scan has no node variance)."""
+    if truth.phase is None:
+        return truth.rms_x_px, truth.rms_y_px
+    return truth.phase.rms_debiased_x_px, truth.phase.rms_debiased_y_px
+
+
 def scored_quantities(section: dict[str, Any]) -> list[Quantity]:
     """Every algorithm's systematic RMS x / y and single-frame random error x / y (px), each with
     its budget's combined standard uncertainty u_c (``uncertainty.algorithms``).
@@ -81,26 +98,19 @@ def scored_quantities(section: dict[str, Any]) -> list[Quantity]:
     grid scan, which has none, the truth-scored RMS). The random error reads
     the same frames' scatter either way, so the run holds no independent truth of it: it is
     scored against its mean over the study's trials (``truth = "study mean"``)."""
-    budgets = section["uncertainty"]["algorithms"]
+    res = ScurveResults.from_json(section)
+    truth_rows = res.truth or {}
     out: list[Quantity] = []
-    for name, stats in section["algorithms"].items():
-        truth = section["truth"][name]
-        for axis in "xy":
-            budget = budgets[name][f"systematic_rms_{axis}_px"]
-            out.append(
-                Quantity(
-                    f"{name}_systematic_rms_{axis}",
-                    "px",
-                    stats[f"rms_{axis}_px"] - truth[f"rms_{axis}_px"],
-                    budget["combined_standard_uncertainty"],
-                    stats[f"rms_{axis}_px"],
-                )
-            )
-        for axis in "xy":
-            budget = budgets[name].get(f"systematic_rms_corrected_{axis}_px")
+    for name, fig in res.algorithms.items():
+        truth, budgets = truth_rows[name], res.budgets(name)
+        for (axis, rms, _), (_, true_rms, _) in zip(_axes(fig), _axes(truth)):
+            budget = budgets[f"systematic_rms_{axis}_px"]
+            u_c = budget["combined_standard_uncertainty"]
+            out.append(Quantity(f"{name}_systematic_rms_{axis}", "px", rms - true_rms, u_c, rms))
+        for axis, true_rms in zip("xy", _debiased(truth)):
+            budget = budgets.get(f"systematic_rms_corrected_{axis}_px")
             if budget is None:  # a run analysed before the corrected RMS had a budget
                 continue
-            true_rms = truth.get(f"rms_debiased_{axis}_px", truth[f"rms_{axis}_px"])
             out.append(
                 Quantity(
                     f"{name}_systematic_rms_corrected_{axis}",
@@ -110,21 +120,18 @@ def scored_quantities(section: dict[str, Any]) -> list[Quantity]:
                     budget["value"],
                 )
             )
-        for axis in "xy":
-            budget = budgets[name].get(f"random_{axis}_px")
+        for axis, _, random in _axes(fig):
+            budget = budgets.get(f"random_{axis}_px")
             if budget is None:  # no random error (a single frame per position)
                 continue
-            out.append(
-                Quantity(
-                    f"{name}_random_{axis}",
-                    "px",
-                    None,
-                    budget["combined_standard_uncertainty"],
-                    stats[f"random_{axis}_px"],
-                    "study mean",
-                )
-            )
+            u_c = budget["combined_standard_uncertainty"]
+            out.append(Quantity(f"{name}_random_{axis}", "px", None, u_c, random, "study mean"))
     return out
+
+
+def _numbers(row: AlgorithmFigures | TruthFigures) -> dict[str, Any]:
+    """A row's numbers and tables (what a budget reads), without the missing ones."""
+    return {k: v for k, v in row.to_json().items() if isinstance(v, (int, float, dict))}
 
 
 def trial_checks(section: dict[str, Any]) -> dict[str, Any]:
@@ -133,18 +140,15 @@ def trial_checks(section: dict[str, Any]) -> dict[str, Any]:
     a grid scan or without a stated stage accuracy), which algorithm was the default, and the
     inputs of the S-curve budgets (``budget_inputs``: each algorithm's figures and the scan
     size), so a budget can be evaluated again on the same trials."""
-    checks: dict[str, Any] = {"default_algorithm": section.get("default_algorithm")}
-    for name, stats in section["algorithms"].items():
-        checks[f"{name}.stage_consistent"] = (stats.get("scatter") or {}).get("stage_consistent")
-
-    def numbers(stats: dict[str, Any]) -> dict[str, Any]:
-        return {k: v for k, v in stats.items() if isinstance(v, (int, float, dict))}
-
+    res = ScurveResults.from_json(section)
+    checks: dict[str, Any] = {"default_algorithm": res.default_algorithm}
+    for name, fig in res.algorithms.items():
+        checks[f"{name}.stage_consistent"] = fig.stage_consistent
     checks["budget_inputs"] = {
-        "positions": section.get("positions"),
-        "frames_per_position": section.get("frames_per_position"),
-        "algorithms": {name: numbers(stats) for name, stats in section["algorithms"].items()},
-        "truth": {name: numbers(stats) for name, stats in (section.get("truth") or {}).items()},
+        "positions": res.positions,
+        "frames_per_position": res.frames_per_position,
+        "algorithms": {name: _numbers(fig) for name, fig in res.algorithms.items()},
+        "truth": {name: _numbers(row) for name, row in (res.truth or {}).items()},
     }
     return checks
 

@@ -10,12 +10,13 @@ import numpy as np
 
 from procedures.budgets import scurve_uncertainty, temperatures_c
 from procedures.centroiding import bench_centroider, bench_optics, epsf_model_order
+from procedures.noise_rule import NoiseStatement, ResolvedNoise, resolve_noise
 from procedures.progress import report_action
 from procedures.reference_psf import load_reference, reference_from_steps
 from station.analysis.centroid import NoiseModel, fit_sine_compensation
 from station.analysis.cramer_rao import pooled_bound_px, scan_bounds_px
 from station.analysis.linear_solve import require_small
-from station.analysis.noise import estimate_noise_model, noise_present_fraction
+from station.analysis.noise import noise_present_fraction
 from station.analysis.scurve import (
     error_stats,
     fit_scurve,
@@ -55,7 +56,8 @@ def analyze_scurve(proc, run: Run) -> dict[str, Any]:
         )
         grid_steps = steps
     dark = _dark_step(steps)
-    noise = _noise_model(proc, dark, scan)
+    resolved = _noise_model(proc, dark, scan)
+    noise = resolved.require()
     saturation = 2**config.sensor.bit_depth - 1
     names = [a.strip() for a in proc.algorithms.split(",") if a.strip()]
     commanded = np.array([s.meta["spot_offset_px"] for s in scan])
@@ -108,7 +110,7 @@ def analyze_scurve(proc, run: Run) -> dict[str, Any]:
     }
     arrays: dict[str, np.ndarray] = {"true_offset_px": commanded}
     if order is not None:
-        section["epsf_model_fit"] = _order_dict(order, _noise_source(proc))
+        section["epsf_model_fit"] = _order_dict(order, resolved.source)
         section["epsf_model_fit"].update(
             oversampling=reference.oversampling, registered_with=registration
         )
@@ -183,25 +185,19 @@ def analyze_scurve(proc, run: Run) -> dict[str, Any]:
     return section
 
 
-def _noise_model(proc, dark, scan) -> NoiseModel:
-    """Pixel noise (ADU) of the dark-subtracted scan frames: read noise and gain estimated
-    from the raw dark and scan frames, replaced by the fixed values where given (> 0), and
-    bias 0 (the dark's mean, bias and dark current, is subtracted from every frame). A
-    noise-free simulated bench has no noise to estimate: fix both to compare it with a
-    noisy run."""
-    noise = estimate_noise_model(dark.frames, [s.frames for s in scan])
-    return NoiseModel(
-        read_noise_adu=proc.read_noise_adu or noise.read_noise_adu,
-        gain_e_per_adu=proc.gain_e_per_adu or noise.gain_e_per_adu,
+def _noise_model(proc, dark, scan) -> ResolvedNoise:
+    """Pixel noise (ADU) of the dark-subtracted scan frames by the one noise rule
+    (`procedures.noise_rule`): read noise and gain stated (`proc.read_noise_adu`,
+    `proc.gain_e_per_adu` > 0) or estimated from the raw dark and scan frames, bias 0 (the
+    dark's mean, bias and dark current, is subtracted from every frame). A noise-free
+    simulated bench has no noise to estimate: state both to compare it with a noisy run."""
+    return resolve_noise(
+        NoiseStatement(proc.read_noise_adu, proc.gain_e_per_adu),
+        dark.frames,
+        [s.frames for s in scan],
+        "scan frames",
         bias_adu=0.0,
     )
-
-
-def _noise_source(proc) -> str:
-    """'stated' when read noise and gain are both given as Params, 'estimated' when neither,
-    'partly stated' otherwise."""
-    given = (proc.read_noise_adu > 0) + (proc.gain_e_per_adu > 0)
-    return ("estimated", "partly stated", "stated")[given]
 
 
 def _cramer_rao(reference, windows, col0, row0, xy_px, noise: NoiseModel, n_frames: int) -> dict:

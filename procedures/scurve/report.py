@@ -18,7 +18,6 @@ from station.report.sections import (
     RunContent,
     _appendix,
     _array,
-    _budgets,
     _dict,
     _error_section,
     _figure,
@@ -27,7 +26,7 @@ from station.report.sections import (
 from station.report.signoff import Extracted, LimitSpec, as_float
 from station.report.summary import _budget_figure
 
-from .results import CAO_LAB_PX, CAO_SIMULATION_PX
+from .results import CAO_LAB_PX, CAO_SIMULATION_PX, SECTION, AlgorithmFigures, ScurveResults
 
 
 def _paper_key(name: str) -> str:
@@ -39,40 +38,36 @@ def _paper_key(name: str) -> str:
     return key
 
 
-def _rms_table(raw: dict[str, Any]) -> Table:
+def _rms_table(res: ScurveResults) -> Table:
     """Per algorithm: systematic RMS and random error ± U (k = 2), peak-to-valley, and Cao et al.
     2019 beside (the truth-scored figures are in the simulated-bench appendix)."""
-    algorithms = _dict(raw.get("algorithms"))
-    paper = _dict(raw.get("paper"))
-    default = raw.get("default_algorithm")
     headers = ["algorithm", "systematic RMS x", "systematic RMS y", "random x", "random y"]
     headers += ["PV x [px]", "PV y [px]"]
-    with_bad = any("bad_windows" in _dict(v) for v in algorithms.values())
+    with_bad = any(v.bad_windows is not None for v in res.algorithms.values())
     if with_bad:
         headers.append("rejected windows")
     headers += ["Cao 2019 simulation [px]", "Cao 2019 lab [px]"]
-    if paper:
+    if res.paper:
         headers.append("paper value given by the run [px]")
     rows = []
-    for name, value in algorithms.items():
-        row_data = _dict(value)
-        budgets = _budgets(raw, str(name))
-        label = f"{name} (default)" if name == default else name
+    for name, fig in res.algorithms.items():
+        budgets = res.budgets(name)
+        label = f"{name} (default)" if name == res.default_algorithm else name
         row = [label]
-        for key, budget_key in (
-            ("rms_x_px", "systematic_rms_x_px"),
-            ("rms_y_px", "systematic_rms_y_px"),
-            ("random_x_px", "random_x_px"),
-            ("random_y_px", "random_y_px"),
+        for value, budget_key in (
+            (fig.rms_x_px, "systematic_rms_x_px"),
+            (fig.rms_y_px, "systematic_rms_y_px"),
+            (fig.random_x_px, "random_x_px"),
+            (fig.random_y_px, "random_y_px"),
         ):
-            row.append(_vu(budgets, budget_key, row_data.get(key), "px"))
-        row += [plain(row_data.get("pv_x_px"), "", 3), plain(row_data.get("pv_y_px"), "", 3)]
+            row.append(_vu(budgets, budget_key, value, "px"))
+        row += [plain(fig.pv_x_px, "", 3), plain(fig.pv_y_px, "", 3)]
         if with_bad:
-            row.append(row_data.get("bad_windows"))
-        key = _paper_key(str(name))
+            row.append(fig.bad_windows)
+        key = _paper_key(name)
         row += [CAO_SIMULATION_PX.get(key), CAO_LAB_PX.get(key)]
-        if paper:
-            row.append(as_float(paper.get(name, paper.get(key))))
+        if res.paper:
+            row.append(as_float(res.paper.get(name, res.paper.get(key))))
         rows.append(row)
     caption = (
         "S-curve errors per algorithm, value ± U (k = 2), beside Cao et al. 2019 (systematic "
@@ -81,13 +76,14 @@ def _rms_table(raw: dict[str, Any]) -> Table:
     return Table(headers, rows, caption)
 
 
-def _scurve_truth_table(raw: dict[str, Any]) -> Table | None:
-    truth = _dict(raw.get("truth"))
-    algorithms = _dict(raw.get("algorithms"))
+def _scurve_truth_table(res: ScurveResults) -> Table | None:
+    """Every truth-scored figure beside the commanded-scored one of the same name."""
     rows = []
-    for name, true_row in truth.items():
-        measured = _dict(algorithms.get(name))
-        for key, true_value in _dict(true_row).items():
+    for name, true_row in (res.truth or {}).items():
+        measured = res.algorithms.get(name, AlgorithmFigures()).to_json()
+        for key, true_value in sorted(true_row.to_json().items()):
+            if true_value is None:  # not stored (a run made before that figure)
+                continue
             est, tru = as_float(measured.get(key)), as_float(true_value)
             diff = est - tru if est is not None and tru is not None else None
             rows.append([name, key, est, tru, diff])
@@ -99,24 +95,25 @@ def _scurve_truth_table(raw: dict[str, Any]) -> Table | None:
 
 def scurve_section(run: RunData, prefix: str, content: RunContent) -> None:
     title, anchor = f"Centroid S-curves — {run.title}", f"{prefix}scurve"
-    raw = run.results["scurve"]
+    raw = run.results[SECTION]
     failed = _error_section(title, anchor, raw)
     if failed:
         content.sections.append(failed)
         return
-    choice = default_choice_blocks(raw)
-    section = Section(title, [_rms_table(raw), *(b for b in choice if isinstance(b, Note))], anchor)
+    res = ScurveResults.from_json(raw)
+    choice = default_choice_blocks(res)
+    section = Section(title, [_rms_table(res), *(b for b in choice if isinstance(b, Note))], anchor)
     fit_blocks = [b for b in choice if not isinstance(b, Note)]
     _appendix(content, f"S-curve: the pupil model's fit and the Cramer-Rao bound — {run.title}",
-              f"{prefix}scurve-fit", [*fit_blocks, *cramer_rao_blocks(raw)])  # fmt: skip
-    algorithm = raw.get("default_algorithm")
+              f"{prefix}scurve-fit", [*fit_blocks, *cramer_rao_blocks(res)])  # fmt: skip
+    algorithm = res.default_algorithm
     _appendix(
         content,
         f"S-curve: uncertainty budgets line by line ({algorithm}) — {run.title}",
         f"{prefix}scurve-budgets",
-        budget_blocks(raw.get("uncertainty"), algorithm=algorithm),
+        budget_blocks(res.uncertainty, algorithm=algorithm),
     )
-    truth_table = _scurve_truth_table(raw)
+    truth_table = _scurve_truth_table(res)
     if truth_table:
         truth_table.caption = f"S-curve figures ({run.title}) vs the simulator's truth"
         content.truth.append(truth_table)
@@ -131,7 +128,7 @@ def scurve_section(run: RunData, prefix: str, content: RunContent) -> None:
         _figure(content, section, f"{prefix}scurve", fig, caption)
     resid = _array(arrays, "reference_residual_sigma", 2)
     if resid is not None and resid.size and content.appendices:
-        m = as_float(_dict(raw.get("epsf_model_fit")).get("oversampling")) or 1
+        m = as_float(_dict(res.epsf_model_fit).get("oversampling")) or 1
         fig = plots.fit_residual_figure(resid, int(m), "epsf_model: reference fit residual")
         caption = "reference ePSF minus the chosen pupil model, in noise sigma per sample"
         fit_appendix = next(
@@ -149,17 +146,17 @@ def scurve_section(run: RunData, prefix: str, content: RunContent) -> None:
     content.sections.append(section)
 
 
-def cramer_rao_blocks(raw: dict[str, Any]) -> list:
+def cramer_rao_blocks(res: ScurveResults) -> list:
     """Random error over the Cramer-Rao bound of one frame, per algorithm and axis (key
     ``cramer_rao`` and ``algorithms.<name>.crb_ratio_*``); nothing for runs made before it."""
-    bound = _dict(raw.get("cramer_rao"))
+    bound = res.cramer_rao
     if not bound:
         return []
     if "error" in bound:
         return [Note(f"Cramer-Rao bound not computed: {bound['error']}", "warn")]
     rows = [
-        [name, as_float(_dict(v).get("crb_ratio_x")), as_float(_dict(v).get("crb_ratio_y"))]
-        for name, v in _dict(raw.get("algorithms")).items()
+        [name, as_float(fig.crb_ratio_x), as_float(fig.crb_ratio_y)]
+        for name, fig in res.algorithms.items()
     ]
     sx, sy = (
         "n/a" if v is None else f"{v:.3g}"
@@ -172,19 +169,19 @@ def cramer_rao_blocks(raw: dict[str, Any]) -> list:
     return [Table(["algorithm", "random / CRB x", "random / CRB y"], rows, caption)]
 
 
-def default_choice_blocks(raw: dict[str, Any]) -> list:
+def default_choice_blocks(res: ScurveResults) -> list:
     """Which algorithm is the default and why; the pupil model's fit against the noise; a
     warning when the model cannot represent the data."""
-    choice = _dict(raw.get("default_choice"))
+    choice = res.default_choice
     blocks: list = [
         Note(
-            f"default algorithm: {raw.get('default_algorithm')} — "
+            f"default algorithm: {res.default_algorithm} — "
             f"{choice.get('reason', 'no reason recorded')}"
         )
     ]
     if choice.get("warning"):
         blocks.append(Note(str(choice.get("warning")), "warn"))
-    fit = _dict(raw.get("epsf_model_fit"))
+    fit = _dict(res.epsf_model_fit)
     if fit:
         steps = [s.get("added") for s in fit.get("steps", []) if isinstance(s, dict)]
         rows = [
@@ -220,43 +217,43 @@ def _per_algorithm(
 
 def scurve_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]:
     """Rows of the S-curve section: the default algorithm's systematic and random error."""
-    algorithm = raw.get("default_algorithm")
+    res = ScurveResults.from_json(raw)
+    algorithm = res.default_algorithm
     if not isinstance(algorithm, str):
         return [["S-curve", "no default algorithm recorded", ""]]
-    budgets = _dict(_dict(_dict(raw.get("uncertainty")).get("algorithms")).get(algorithm))
-    row_data = _dict(_dict(raw.get("algorithms")).get(algorithm))
+    budgets = res.budgets(algorithm)
+    fig = res.default or AlgorithmFigures()
     rows = [
         [
             "S-curve: default centroid algorithm",
             algorithm,
-            _dict(raw.get("default_choice")).get("reason") or "",
+            res.default_choice.get("reason") or "",
         ]
     ]
     for key, fallback, label in (
-        ("systematic_rms_x_px", "rms_x_px", "S-curve systematic RMS x"),
-        ("systematic_rms_y_px", "rms_y_px", "S-curve systematic RMS y"),
-        ("random_x_px", "random_x_px", "random error x (1 frame)"),
-        ("random_y_px", "random_y_px", "random error y (1 frame)"),
+        ("systematic_rms_x_px", fig.rms_x_px, "S-curve systematic RMS x"),
+        ("systematic_rms_y_px", fig.rms_y_px, "S-curve systematic RMS y"),
+        ("random_x_px", fig.random_x_px, "random error x (1 frame)"),
+        ("random_y_px", fig.random_y_px, "random error y (1 frame)"),
     ):
         row = _budget_figure(budgets, key, f"{label} ({algorithm})", notes)
         if row is None:
-            value = finite(row_data.get(fallback))
-            row = [f"{label} ({algorithm})", plain(value, "px", 3), "no budget recorded"]
+            row = [f"{label} ({algorithm})", plain(finite(fallback), "px", 3), "no budget recorded"]
         rows.append(row)
     return rows
 
 
 def _scurve_rms(section: dict[str, Any]) -> Extracted:
-    algorithm = section.get("default_algorithm")
-    table = section.get("algorithms")
-    row = table.get(algorithm) if isinstance(table, dict) and isinstance(algorithm, str) else None
-    if not isinstance(row, dict):
-        note = "no default_algorithm in the S-curve results" if row is None else "bad S-curve row"
+    """The acceptance values of ``scurve_rms_max_px``: the default algorithm's RMS x and y."""
+    res = ScurveResults.from_json(section)
+    row = res.default
+    if row is None:
+        note = "no default_algorithm in the S-curve results"
         yield "S-curve RMS x", None, note
         yield "S-curve RMS y", None, note
         return
-    yield f"S-curve RMS x ({algorithm})", as_float(row.get("rms_x_px")), ""
-    yield f"S-curve RMS y ({algorithm})", as_float(row.get("rms_y_px")), ""
+    yield f"S-curve RMS x ({res.default_algorithm})", as_float(row.rms_x_px), ""
+    yield f"S-curve RMS y ({res.default_algorithm})", as_float(row.rms_y_px), ""
 
 
 SCURVE_RMS_LIMIT = LimitSpec("px", _scurve_rms)

@@ -24,6 +24,7 @@ from procedures.scurve.choice import (
     scan_evidence,
 )
 from procedures.scurve.report import default_choice_blocks
+from procedures.scurve.results import ScurveResults
 from sim_backend.optics import OpticsSpec
 from sim_backend.spot import PixelSpec, SpotRenderer
 from station.analysis.centroid import NoiseModel
@@ -67,9 +68,12 @@ def test_model_off_the_noise_falls_back_with_a_warning(trefoil_fits):
     assert name == FALLBACK_ALGORITHM == "resampling"
     assert choice["fallback"] is True
     assert "cannot represent" in choice["warning"]
-    blocks = default_choice_blocks(
-        {"default_algorithm": name, "default_choice": choice, "epsf_model_fit": {"chi2_dof": 9.0}}
-    )
+    section = {
+        "default_algorithm": name,
+        "default_choice": choice,
+        "epsf_model_fit": {"chi2_dof": 9.0},
+    }
+    blocks = default_choice_blocks(ScurveResults.from_json(section))
     assert any(isinstance(b, Note) and b.kind == "warn" for b in blocks)
 
 
@@ -144,7 +148,7 @@ def test_in_family_run_keeps_epsf_model(clean_run):
     assert section["default_choice"]["fallback"] is False
     assert arrays["reference_residual"].shape == (28, 28)
     assert np.all(np.isfinite(arrays["reference_residual_sigma"]))
-    blocks = default_choice_blocks(section)
+    blocks = default_choice_blocks(ScurveResults.from_json(section))
     assert not any(isinstance(b, Note) and b.kind == "warn" for b in blocks)
     assert any(isinstance(b, Table) for b in blocks)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from procedures.scurve.report import cramer_rao_blocks
+from procedures.scurve.results import ScurveResults
 from station.report.html import Note, Table
 
 
@@ -14,13 +15,15 @@ def test_ratios_per_algorithm_and_the_bound_in_the_caption():
             "cog": {"crb_ratio_x": None, "crb_ratio_y": None},  # noise-free frames
         },
     }
-    (table,) = cramer_rao_blocks(raw)
+    (table,) = cramer_rao_blocks(ScurveResults.from_json(raw))
     assert isinstance(table, Table)
     assert table.rows == [["resampling", 1.02, 0.97], ["cog", None, None]]
     assert "0.00451 / 0.00452 px" in table.caption and "estimated ePSF" in table.caption
 
 
 def test_older_runs_and_a_failed_bound():
-    assert cramer_rao_blocks({"algorithms": {}}) == []
-    (note,) = cramer_rao_blocks({"cramer_rao": {"error": "zero pixel variance"}})
+    assert cramer_rao_blocks(ScurveResults.from_json({"algorithms": {}})) == []
+    (note,) = cramer_rao_blocks(
+        ScurveResults.from_json({"cramer_rao": {"error": "zero pixel variance"}})
+    )
     assert isinstance(note, Note) and note.kind == "warn" and "zero pixel variance" in note.text
