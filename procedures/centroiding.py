@@ -28,16 +28,21 @@ def bench_optics(config: BenchConfig) -> PupilOptics:
 
 
 def bench_centroider(
-    name: str, config: BenchConfig, reference=None, noise: NoiseModel | None = None, **options
+    name: str,
+    optics: PupilOptics,
+    reference: ReferenceEpsf | None = None,
+    noise: NoiseModel | None = None,
+    **options,
 ):
-    """`make_centroider` with the bench's known optics for model-based algorithms."""
+    """`make_centroider` with the bench's known `optics` (`bench_optics`) for model-based
+    algorithms (``epsf_model`` without its own ``optics`` or ``model`` option)."""
     if name == "epsf_model" and "optics" not in options and "model" not in options:
-        options["optics"] = bench_optics(config)
+        options["optics"] = optics
     return make_centroider(name, reference=reference, noise=noise, **options)
 
 
 def epsf_model_order(
-    config: BenchConfig,
+    optics: PupilOptics,
     reference: ReferenceEpsf,
     noise: NoiseModel,
     n_frames: int,
@@ -45,12 +50,12 @@ def epsf_model_order(
     start: PupilModel | None = None,
     noise_present: float = 1.0,
 ) -> OrderSelection:
-    """The pupil model of the bench's known optics (or of ``start``'s optics, from ``start``)
+    """The pupil model of the bench's known `optics` (or of ``start``'s optics, from ``start``)
     fitted to ``reference`` (grid images that are means of ``n_frames`` frames less the mean of
     ``n_dark`` dark frames, pixel noise ``noise``), its order grown until chi2/dof reaches the
     noise (`station.analysis.epsf_order`; ``noise_present`` as in `noise_reached`)."""
     if start is None:
-        base = fit_pupil_model(reference, bench_optics(config))
+        base = fit_pupil_model(reference, optics)
     else:
         base = fit_pupil_model(reference, start.optics, start=start)
     variance = reference_variance(reference, noise, n_frames, n_dark)
