@@ -53,7 +53,28 @@ def epsf_model_order(
     """The pupil model of the bench's known `optics` (or of ``start``'s optics, from ``start``)
     fitted to ``reference`` (grid images that are means of ``n_frames`` frames less the mean of
     ``n_dark`` dark frames, pixel noise ``noise``), its order grown until chi2/dof reaches the
-    noise (`station.analysis.epsf_order`; ``noise_present`` as in `noise_reached`)."""
+    noise (`station.analysis.epsf_order`; ``noise_present`` as in `noise_reached`).
+
+    Parameters
+    ----------
+    optics : PupilOptics
+        The optics the config states (`bench_optics`).
+    reference : ReferenceEpsf
+        The reference ePSF of the grid.
+    noise : NoiseModel
+        Pixel noise of one frame (ADU).
+    n_frames, n_dark : int
+        Frames averaged per grid image, and dark frames subtracted (0: none).
+    start : PupilModel or None
+        A model to start from (its optics and terms); None: the base Noll set of `optics`.
+    noise_present : float
+        The fraction of the modelled noise the grid images carry (1: as modelled).
+
+    Returns
+    -------
+    OrderSelection
+        The chosen order, its fit and chi2/dof, and the steps that grew it.
+    """
     if start is None:
         base = fit_pupil_model(reference, optics)
     else:

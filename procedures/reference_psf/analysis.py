@@ -42,7 +42,20 @@ def stage_prior_px(config: BenchConfig | None) -> tuple[float | None, str]:
 
     Detector mount: ``[stage] accuracy_um * scale / pitch_um`` (the spot moves by
     ``move_mm * 1000 / pitch_um`` px per unit of the stage-axis scale). Sensor mount:
-    ``[stage] repeatability_urad * 1e-6 * focal_length_mm * 1000 / pitch_um``."""
+    ``[stage] repeatability_urad * 1e-6 * focal_length_mm * 1000 / pitch_um``.
+
+    Parameters
+    ----------
+    config : BenchConfig or None
+        The bench config; None: no prior stated.
+
+    Returns
+    -------
+    prior_px : float or None
+        The 1-sigma prior (px); None: the registration estimates its width from the data.
+    source : str
+        Which config key it came from, or why there is none.
+    """
     if config is None:
         return None, "no bench configuration given: prior width estimated from the data"
     pitch_um = config.sensor.pixel_pitch_um
@@ -78,7 +91,20 @@ def grid_relative_flux(grid) -> tuple[np.ndarray, str]:
     """Relative source flux of each grid image (mean 1) and its source: the collimator's
     read-back intensity recorded with each step (its lamp monitor), or 1 for every image (a
     steady lamp) where a step records none. Not fitted from the images (see
-    `epsf_model.register_with_pupil_model`)."""
+    `epsf_model.register_with_pupil_model`).
+
+    Parameters
+    ----------
+    grid : list of StepRecord
+        The grid steps, with the collimator state recorded at each.
+
+    Returns
+    -------
+    flux : ndarray, shape (len(grid),)
+        Relative flux of each image, mean 1.
+    source : str
+        Where it came from.
+    """
     levels = [s.collimator.get("intensity") for s in grid]
     if all(isinstance(v, int | float) and v > 0 for v in levels):
         levels = np.asarray(levels, float)
@@ -394,7 +420,21 @@ def _rms_px(ex: np.ndarray, ey: np.ndarray) -> float:
 
 
 def analyze_reference(proc, run) -> dict[str, Any]:
-    """The results section ``reference-psf`` of `run` (parameters of `proc`)."""
+    """The results section ``reference-psf`` of `run`; the reference ePSF and its spectrum go
+    to ``results/reference_epsf.npz``.
+
+    Parameters
+    ----------
+    proc : ReferencePsf
+        The procedure whose parameters the analysis uses (window, noise, registration).
+    run : Run
+        The stored run (its dark and grid steps).
+
+    Returns
+    -------
+    dict
+        The section as results.json holds it (`ReferencePsfResults`).
+    """
     steps = list(run.steps())
     config = load_config_text(run.config_text(), f"{run.path}/config.toml")
     statement = NoiseStatement(proc.read_noise_adu, proc.gain_e_per_adu)

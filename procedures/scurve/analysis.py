@@ -70,7 +70,19 @@ class ScurveInputs:
 
 
 def scurve_inputs(proc, config: BenchConfig) -> ScurveInputs:
-    """The `ScurveInputs` of procedure `proc` (its parameters) on the bench `config`."""
+    """The analysis inputs, read once from the procedure's parameters and the bench config.
+
+    Parameters
+    ----------
+    proc : Scurve
+        The procedure (its parameters: algorithms, windows, noise, registration, model order).
+    config : BenchConfig
+        The run's bench config (sensor optics and bit depth, stage axes and accuracy).
+
+    Returns
+    -------
+    ScurveInputs
+    """
     axes = config.stage.axes
     fixed = axes.rotation_deg is not None and axes.scale is not None
     statement = NoiseStatement(proc.read_noise_adu, proc.gain_e_per_adu)
@@ -247,7 +259,21 @@ def _results_frame(data: ScanData, noise: NoiseModel, dark, fit: ModelFit, sourc
 
 
 def analyze_scurve(proc, run: Run) -> dict[str, Any]:
-    """The results section ``scurve`` of `run` (parameters of `proc`; package docstring)."""
+    """The results section ``scurve`` of `run` (package docstring).
+
+    Parameters
+    ----------
+    proc : Scurve
+        The procedure whose parameters the analysis uses.
+    run : Run
+        The stored run (its scan, dark and, without an external reference, grid steps); the
+        arrays go to ``results/scurve.npz``.
+
+    Returns
+    -------
+    dict
+        The section as results.json holds it (`procedures.scurve.results.ScurveResults`).
+    """
     inputs = scurve_inputs(proc, load_config_text(run.config_text(), f"{run.path}/config.toml"))
     steps = list(run.steps())
     scan = [s for s in steps if s.meta.get("role") == "scan"]
@@ -389,8 +415,20 @@ def _order_dict(order, noise_source: str) -> dict[str, Any]:
 
 
 def phase_nodes(scan) -> tuple[np.ndarray, np.ndarray]:
-    """A phase scan's visits (scan steps): each one's node label ``[n]`` and the sub-pixel phase
-    of its commanded offset ``[n, 2]`` px in [-0.5, 0.5)."""
+    """A phase scan's visits: each one's node and the sub-pixel phase of its commanded offset.
+
+    Parameters
+    ----------
+    scan : list of StepRecord
+        The scan steps (role ``scan``, with ``meta["scan"]`` and ``meta["spot_offset_px"]``).
+
+    Returns
+    -------
+    node : ndarray of int, shape (n,)
+        The node label of each visit (0 .. nodes - 1).
+    phase_px : ndarray, shape (n, 2)
+        The sub-pixel phase (x, y) of each visit's commanded offset, px in [-0.5, 0.5).
+    """
     node = np.unique([s.meta["scan"] for s in scan], axis=0, return_inverse=True)[1].ravel()
     commanded = np.array([s.meta["spot_offset_px"] for s in scan], float)
     return node, (commanded + 0.5) % 1.0 - 0.5

@@ -14,7 +14,22 @@ EVIDENCE_SIGMA = 4.0  # standard errors by which the scan must favour another de
 
 def default_choice(names: list[str], order) -> tuple[str, dict[str, Any]]:
     """The run's default algorithm and why: `DEFAULT_ALGORITHM` when its model reaches the noise
-    on the reference grid, else `FALLBACK_ALGORITHM` (model-free) with a warning."""
+    on the reference grid, else `FALLBACK_ALGORITHM` (model-free) with a warning.
+
+    Parameters
+    ----------
+    names : list of str
+        The algorithms the run scores.
+    order : OrderSelection or None
+        The pupil model's order selection on the reference grid; None: epsf_model not fitted.
+
+    Returns
+    -------
+    name : str
+        The default algorithm.
+    choice : dict
+        The section's ``default_choice`` (``reason``, ``scores``, ``fallback``, ``warning``).
+    """
     if order is None:
         name = DEFAULT_ALGORITHM if DEFAULT_ALGORITHM in names else names[0]
         return name, {"reason": "epsf_model not run: the first algorithm asked for"}
