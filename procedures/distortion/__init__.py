@@ -23,108 +23,22 @@ reported as not identified (docs/results.md, "What is identified").
 
 from __future__ import annotations
 
-from dataclasses import replace
-from typing import Any
-
-import numpy as np
+from typing import Any, ClassVar
 
 from procedures.base import Param, Procedure
-from procedures.reference_psf import ReferencePsf, readout_window, reference_plan
-from procedures.steps import Acquire
-from station.analysis import geometry
+from procedures.reference_psf import ReferencePsf
 from station.analysis.coverage import Quantity
-from station.analysis.linear_solve import solve_least_squares
-from station.analysis.windows import locate_star
-from station.errors import AnalysisError, ConfigError
-from station.report import sections, summary
 from station.report.signoff import (
     ANGULAR_DISTANCE_LIMIT,
     FOCAL_ERROR_LIMIT,
     HOLDOUT_RMS_LIMIT,
 )
 
+from . import report
+from .analysis import analyze_distortion
+from .plan import distortion_plan
+
 DEFAULT_ALGORITHM = "epsf_model"
-
-
-def field_points(layout: str, n: int, width: int, height: int, margin: float, seed: int = 0):
-    """Target pixels (x, y) [k, 2] of a layout over the field minus `margin` (fraction)."""
-    cx, cy = (width - 1) / 2, (height - 1) / 2
-    hx, hy = (1 - margin) * (width - 1) / 2, (1 - margin) * (height - 1) / 2
-    if layout == "grid":
-        gx, gy = np.meshgrid(np.linspace(-hx, hx, n), np.linspace(-hy, hy, n))
-        return np.column_stack([cx + gx.ravel(), cy + gy.ravel()])
-    if layout == "rings":
-        points = [[cx, cy]]
-        for r in np.linspace(0, 1, n)[1:]:
-            k = max(6, int(round(2 * np.pi * r * n / 2)))
-            a = np.linspace(0, 2 * np.pi, k, endpoint=False)
-            points += np.column_stack([cx + r * hx * np.cos(a), cy + r * hy * np.sin(a)]).tolist()
-        return np.array(points)
-    rng = np.random.default_rng(seed)
-    return np.column_stack([cx + rng.uniform(-hx, hx, n * n), cy + rng.uniform(-hy, hy, n * n)])
-
-
-def reference_field_pixels(count: int, radius: float, width: int, height: int) -> np.ndarray:
-    """Pixels (x, y) [count, 2] of the field-reference grids: `count` (4 or 8) points at
-    `radius` of the half field, on the axes first (x, y, -x, -y), then on the diagonals."""
-    cx, cy = (width - 1) / 2, (height - 1) / 2
-    hx, hy = radius * (width - 1) / 2, radius * (height - 1) / 2
-    angles = np.radians([0, 90, 180, 270, 45, 135, 225, 315][:count])
-    return np.column_stack([cx + hx * np.cos(angles), cy + hy * np.sin(angles)])
-
-
-def _tagged(plan, **meta):
-    """Forward the steps of sub-plan `plan`, adding `meta` to each; returns its value."""
-    try:
-        step = next(plan)
-        while True:
-            record = yield replace(step, meta={**step.meta, **meta})
-            step = plan.send(record)
-    except StopIteration as stop:
-        return stop.value
-
-
-_TRACK = "the tracker's affine map of nominal to measured star positions"
-_TRACK_ADVICE = "measure points off the line of the first ones"
-
-
-class _Tracker:
-    """Predicts where the star lands from the points measured so far (affine correction)."""
-
-    def __init__(self) -> None:
-        self.nominal: list[tuple[float, float]] = []
-        self.measured: list[tuple[float, float]] = []
-
-    def add(self, nominal, measured) -> None:
-        self.nominal.append(tuple(nominal))
-        self.measured.append(tuple(measured))
-
-    def predict(self, nominal) -> tuple[float, float]:
-        if len(self.nominal) < 6:
-            if not self.nominal:
-                return tuple(nominal)
-            offset = np.mean(np.subtract(self.measured, self.nominal), axis=0)
-            return tuple(np.add(nominal, offset))
-        nominal_px = np.array(self.nominal)
-        measured_px = np.array(self.measured)
-        a = np.column_stack([np.ones(len(nominal_px)), nominal_px])
-        row = np.array([1.0, *nominal])
-        try:
-            coef = solve_least_squares(a, measured_px, _TRACK, _TRACK_ADVICE).coef
-            return tuple(row @ coef)
-        except AnalysisError:
-            # the points so far lie on a line (e.g. the first row): the affine part across it
-            # is not determined, so only the offset and the scale along the line are fitted to
-            # what the nominal mapping leaves, which holds across the line
-            keep = [0] + [1 + k for k in range(2) if np.ptp(nominal_px[:, k]) > 0]
-            try:
-                coef = solve_least_squares(
-                    a[:, keep], measured_px - nominal_px, _TRACK, _TRACK_ADVICE
-                ).coef
-            except AnalysisError:
-                coef = np.zeros((len(keep), 2))
-                coef[0] = np.mean(measured_px - nominal_px, axis=0)
-            return tuple(np.asarray(nominal, float) + row[keep] @ coef)
 
 
 def scored_quantities(section: dict[str, Any]) -> list[Quantity]:
@@ -149,8 +63,9 @@ class Distortion(Procedure):
     title = "Distortion map and camera-model calibration"
     roles = {**ReferencePsf.roles, "field": (), "roll": ("ring",)}
     report_arrays = ("distortion",)
-    report_section = staticmethod(sections.distortion)
-    summary_figures = staticmethod(summary.distortion_figures)
+    mounts: ClassVar[tuple[str, ...]] = ("sensor",)
+    report_section = staticmethod(report.distortion_section)
+    summary_figures = staticmethod(report.distortion_figures)
     study_scored = staticmethod(scored_quantities)
     acceptance_limits = {
         "focal_error_max_um": FOCAL_ERROR_LIMIT,
@@ -204,105 +119,8 @@ class Distortion(Procedure):
         "the alignment cube), a prior of the joint fit; overrides [mounting]; empty: none",
     )
 
-    def plan(self, bench):
-        if bench.mount != "sensor":
-            raise ConfigError(
-                [
-                    f"bench.mount: the distortion procedure needs the sensor mount, "
-                    f"got {bench.mount!r}"
-                ],
-                "procedure distortion",
-                hint='Mount the whole star sensor on the stage and set bench.mount = "sensor".',
-            )
-        camera = bench.camera
-        centre = bench.nominal_principal_point_px()
-        base = {"X": 0.0, "Y": 0.0, "Z": 0.0, **bench.pose_for_pixel(*centre)}
-        roi, star = yield from reference_plan(
-            bench,
-            base,
-            self.steps_per_pixel,
-            self.reference_frames,
-            self.dark_frames,
-            self.reference_window_px,
-            label_prefix="reference ",
-            grid=not self.reference,
-        )
-        field_refs = reference_field_pixels(
-            self.reference_field_points,
-            self.reference_field_radius,
-            camera.width_px,
-            camera.height_px,
-        )
-        for k, (x, y) in enumerate(field_refs):
-            yield from _tagged(
-                reference_plan(
-                    bench,
-                    {"X": 0.0, "Y": 0.0, "Z": 0.0, **bench.pose_for_pixel(x, y)},
-                    self.steps_per_pixel,
-                    self.reference_frames,
-                    self.dark_frames,
-                    self.reference_window_px,
-                    label_prefix=f"reference {k + 1} ",
-                ),
-                field_reference=k + 1,
-            )
-        tracker = _Tracker()
-        tracker.add(centre, star)
-        targets = field_points(
-            self.layout, self.grid_n, camera.width_px, camera.height_px, self.margin, self.seed
-        )
-        for k, (x, y) in enumerate(targets):
-            pose = {"X": 0.0, "Y": 0.0, "Z": 0.0, **bench.pose_for_pixel(x, y)}
-            record = yield self._point(
-                bench,
-                tracker,
-                f"field {k}",
-                pose,
-                (x, y),
-                {"role": "field", "point": k, "target_px": [x, y]},
-            )
-            _track(tracker, (x, y), record)
-        radii = [float(r) for r in self.roll_radii_px.split(",") if r.strip()]
-        rolls = np.linspace(-self.roll_span_deg, self.roll_span_deg, self.roll_steps)
-        for ring, radius in enumerate(radii if self.roll_steps else []):
-            target = (centre[0] + radius, centre[1])
-            tilt = bench.pose_for_pixel(*target)
-            for k, roll in enumerate(rolls):
-                u, v, w = geometry.body_roll_pose(tilt["U"], tilt["V"], float(roll))
-                pose = {"X": 0.0, "Y": 0.0, "Z": 0.0, "U": u, "V": v, "W": w}
-                nominal = bench.predicted_pixel(pose)
-                record = yield self._point(
-                    bench,
-                    tracker,
-                    f"roll {ring},{k}",
-                    pose,
-                    nominal,
-                    {
-                        "role": "roll",
-                        "ring": ring,
-                        "roll_deg": float(roll),
-                        "target_px": list(nominal),
-                    },
-                )
-                _track(tracker, nominal, record)
-
-    def _point(self, bench, tracker, label, pose, nominal, meta) -> Acquire:
-        x, y = tracker.predict(nominal)
-        roi = readout_window(bench, x, y, self.readout_px)
-        return Acquire(label, pose=pose, frames=self.frames_per_point, roi=roi, meta=meta)
+    def plan(self, bench: Any):
+        return distortion_plan(self, bench)
 
     def analyze(self, run) -> dict[str, Any]:
-        from procedures.distortion_analysis import analyze_distortion
-
         return analyze_distortion(self, run)
-
-
-def _track(tracker: _Tracker, nominal, record) -> None:
-    """Feed the tracker with where the star really was (skipped in dry runs)."""
-    if record is None:
-        return
-    try:
-        col, row = locate_star(record.frames[0])
-    except Exception:  # noqa: BLE001 - a missed point is reported by the analysis
-        return
-    tracker.add(nominal, (record.roi.col0 + col, record.roi.row0 + row))

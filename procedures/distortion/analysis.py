@@ -1,6 +1,6 @@
 """Analysis of a distortion run: centroids -> camera models -> focal length -> calibration.
 
-Kept apart from the plan (`procedures.distortion`) because it is long. Reads only the run.
+Reads only the run.
 Writes `results.json["distortion"]`, `results/distortion.npz`, `results/distortion_lut.npz`
 and `calibration.json` (docs/results.md).
 
@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from procedures.budgets import camera_model_uncertainty, reference_registration_px, temperatures_c
+from procedures.budgets import temperatures_c
 from procedures.centroiding import bench_optics
 from procedures.progress import report_action
 from procedures.reference_psf import load_reference, reference_from_steps
@@ -58,6 +58,8 @@ from station.config import load_config_text
 from station.errors import AnalysisError, StationError
 from station.files import atomic_write_text, to_jsonable
 from station.runfile import Run, software_versions
+
+from .budget import camera_model_uncertainty, reference_registration_px
 
 DIRECTION_GRID_N = 33  # nodes per side of the pixel -> direction grid
 MIN_READ_NOISE_ADU = 0.1  # temporal rms of a dark whose pixels barely change: no noise to measure

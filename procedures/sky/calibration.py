@@ -157,7 +157,7 @@ def load_calibration(path: str | Path, read_noise_adu: float | None = None) -> C
     sky windows: `read_noise_adu` (the sky darks' temporal scatter; None: the calibration's),
     the calibration's gain (single sky frames have no photon transfer), bias 0."""
     from procedures.distortion import Distortion
-    from procedures.distortion_analysis import _references
+    from procedures.distortion.analysis import _references
 
     run_dir = Path(path)
     cal_file = run_dir / CALIBRATION_FILE

@@ -77,6 +77,19 @@ def check_params(procedure: Procedure, check_reference: bool = True) -> None:
         raise ConfigError(problems, f"procedure {procedure.name} parameters")
 
 
+def check_mount(cls: type[Procedure], mount: str) -> None:
+    """Refuse, before the bench opens, a procedure whose declared `mounts` exclude `mount`."""
+    mounts = getattr(cls, "mounts", None)
+    if mounts and mount not in mounts:
+        raise ConfigError(
+            [f"bench.mount: the {cls.name} procedure needs the {' or '.join(mounts)} mount, "
+             f"got {mount!r}"],
+            f"procedure {cls.name}",
+            hint=f"Set bench.mount to one of {', '.join(map(repr, mounts))} and mount the "
+            "device accordingly (the sensor mount: the whole star sensor on the stage).",
+        )  # fmt: skip
+
+
 def config_header(config: BenchConfig, truth: dict[str, Any] | None = None) -> dict[str, Any]:
     """The header keys a run takes from its config (and the simulator's truth, if any)."""
     header = {
@@ -122,6 +135,7 @@ def run_single(
         proc = cls(**values)
         run_dir = run_path(out_dir, name or new_run_id(cls.name))
     check_params(proc, check_reference=check_reference)
+    check_mount(cls, config.bench.mount)
     config_text = config.to_toml()
     progress = make_progress(progress_mode)
     with open_bench(config, connect=not dry_run) as bench:

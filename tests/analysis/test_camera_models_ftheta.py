@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from procedures.distortion import field_points
+from procedures.distortion.plan import field_points
 from sim_backend.geometry import CameraTruth, DistortionSpec, lens_spec, project
 from station.analysis import geometry
 from station.analysis.camera_models import (

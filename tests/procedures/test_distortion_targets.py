@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from procedures.distortion import _tagged, reference_field_pixels
+from procedures.distortion.plan import reference_field_pixels, tagged
 from procedures.steps import Acquire
 from station.app.runner import run_single
 from station.config import load_config
@@ -64,7 +64,7 @@ def test_tagged_sub_plan_forwards_records_and_returns_its_value():
         got = yield Acquire("a", pose=None, frames=1, meta={"role": "grid"})
         return got * 2
 
-    outer = _tagged(plan(), field_reference=3)
+    outer = tagged(plan(), field_reference=3)
     step = next(outer)
     assert dict(step.meta) == {"role": "grid", "field_reference": 3}
     with pytest.raises(StopIteration) as stop:
