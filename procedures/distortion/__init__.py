@@ -23,34 +23,63 @@ reported as not identified (docs/results.md, "What is identified").
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar
 
 from procedures.base import Param, Procedure
 from procedures.reference_psf import ReferencePsf
 from station.analysis.coverage import Quantity
-from station.report.signoff import (
-    ANGULAR_DISTANCE_LIMIT,
-    FOCAL_ERROR_LIMIT,
-    HOLDOUT_RMS_LIMIT,
-)
+from station.report.signoff import ARCSEC_PER_RAD, UM_PER_MM, Extracted, LimitSpec
 
 from . import report
 from .analysis import analyze_distortion
 from .plan import distortion_plan
+from .results import DistortionResults, Truth, finite
 
 DEFAULT_ALGORITHM = "epsf_model"
 
 
+def _focal_error(section: dict[str, Any]) -> Extracted:
+    r = DistortionResults.from_json(section)
+    truth_mm = finite(r.truth.focal_mm) if r.truth else None
+    if truth_mm is None:
+        yield "focal length error vs truth", math.nan, "needs the simulator's truth (not recorded)"
+        return
+    focal_mm = finite(r.focal_mm)
+    error_um = None if focal_mm is None else abs(focal_mm - truth_mm) * UM_PER_MM
+    yield "focal length error vs truth", error_um, f"truth {truth_mm:.6f} mm"
+
+
+def _holdout_rms(section: dict[str, Any]) -> Extracted:
+    yield "hold-out residual RMS", finite(DistortionResults.from_json(section).holdout_rms_px), ""
+
+
+def _angular_distance(section: dict[str, Any]) -> Extracted:
+    rad = finite(DistortionResults.from_json(section).angular_distance_calibrated_rad)
+    yield "angular-distance deviation", None if rad is None else rad * ARCSEC_PER_RAD, ""
+
+
 def scored_quantities(section: dict[str, Any]) -> list[Quantity]:
-    """Focal length and principal point, each with the run's stated combined standard
-    uncertainty u_c (the budgets', as the report states it; not the fit's sigma)."""
-    truth = section["truth"]
-    ex, ey = truth["principal_point_error_px"]
-    sx, sy = section["principal_point_uncertainty_px"]
+    """The truth-scored quantities of a study.
+
+    Parameters
+    ----------
+    section : dict
+        A ``distortion`` results section with the simulator's truth.
+
+    Returns
+    -------
+    list of Quantity
+        Focal length (error um) and principal point x, y (error px), each with the run's
+        stated combined standard uncertainty u_c (the budgets', as the report states it; not
+        the fit's sigma).
+    """
+    r = DistortionResults.from_json(section)
+    truth = r.truth or Truth()
+    ex, ey = truth.principal_point_error_px
+    sx, sy = r.principal_point_uncertainty_px
     return [
-        Quantity(
-            "focal_length", "um", truth["focal_error_um"], section["focal_uncertainty_mm"] * 1e3
-        ),
+        Quantity("focal_length", "um", truth.focal_error_um, r.focal_uncertainty_mm * UM_PER_MM),
         Quantity("principal_point_x", "px", ex, sx),
         Quantity("principal_point_y", "px", ey, sy),
     ]
@@ -68,9 +97,9 @@ class Distortion(Procedure):
     summary_figures = staticmethod(report.distortion_figures)
     study_scored = staticmethod(scored_quantities)
     acceptance_limits = {
-        "focal_error_max_um": FOCAL_ERROR_LIMIT,
-        "holdout_rms_max_px": HOLDOUT_RMS_LIMIT,
-        "angular_distance_max_arcsec": ANGULAR_DISTANCE_LIMIT,
+        "focal_error_max_um": LimitSpec("um", _focal_error),
+        "holdout_rms_max_px": LimitSpec("px", _holdout_rms),
+        "angular_distance_max_arcsec": LimitSpec("arcsec", _angular_distance),
     }
 
     grid_n = Param(21, minimum=3, maximum=101, help="points per side (grid) or rings")

@@ -1,8 +1,14 @@
 """Analysis of a distortion run: centroids -> camera models -> focal length -> calibration.
 
 Reads only the run.
-Writes `results.json["distortion"]`, `results/distortion.npz`, `results/distortion_lut.npz`
-and `calibration.json` (docs/results.md).
+Writes `results.json["distortion"]` (`DistortionResults`), `results/distortion.npz`,
+`results/distortion_lut.npz`, `results/direction_map.npz` and `calibration.json`
+(docs/results.md).
+
+The analysis flows one way: `analysis_inputs` reads the run once (config, steps, references,
+noise model, mounting prior) into `DistortionInputs`; each step after it takes what the one
+before it made: the field points (`measure_field`), the camera models (`fit_models`), the
+classic estimators and the vector metrics, the rotation method, the budgets, the section.
 
 Centroids of the `epsf_model` algorithm are chief-ray positions (`station.analysis.field_epsf`),
 so a field-dependent coma that moves the spot's centroid does not enter the camera model. With
@@ -22,7 +28,7 @@ the data cannot separate it from the mounting.
 
 from __future__ import annotations
 
-import json
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -52,17 +58,32 @@ from station.analysis.metrics import (
 )
 from station.analysis.noise import estimate_noise_model
 from station.analysis.principal_point import circle_method_bias_px, rotation_method
-from station.analysis.tetra3_export import fit_tetra3_model
 from station.analysis.windows import cut_windows
 from station.config import load_config_text
 from station.errors import AnalysisError, StationError
-from station.files import atomic_write_text, to_jsonable
-from station.runfile import Run, software_versions
+from station.runfile import Run
 
-from .budget import camera_model_uncertainty, reference_registration_px
+from .budget import (
+    BenchSpecs,
+    ModelUncertaintyInputs,
+    camera_model_uncertainty,
+    reference_registration_px,
+)
+from .calibration_file import DIRECTION_GRID_N, direction_grid, write_calibration
+from .results import (
+    AngleSet,
+    DirectionMap,
+    DistortionResults,
+    Estimate,
+    ModelScore,
+    NoiseRecord,
+    Region,
+    Truth,
+    Uncertainty,
+)
 
-DIRECTION_GRID_N = 33  # nodes per side of the pixel -> direction grid
 MIN_READ_NOISE_ADU = 0.1  # temporal rms of a dark whose pixels barely change: no noise to measure
+MIN_FIELD_POINTS = 15  # fewest field points a camera model is fitted to
 
 
 def _centroids(steps, centroider_for, window_px: int, saturation: float, field_h):
@@ -91,11 +112,26 @@ def _vectors_from_pixels(pixels, principal_point_px, focal_mm, pitch_um):
     return geometry.ideal_mm_to_direction(mm, focal_mm)
 
 
-def _references(proc, steps, config) -> list[tuple[np.ndarray, Any]]:
-    """[(field h, ReferenceEpsf)]: the centre reference (this run's or `proc.reference`), then
-    the field references of this run (steps tagged ``field_reference``)."""
-    optics = bench_optics(config)
-    sensor = config.sensor
+def load_references(proc, steps, optics, width_px: int, height_px: int) -> list[tuple[Any, Any]]:
+    """The reference ePSFs a distortion run's centroids use.
+
+    Parameters
+    ----------
+    proc : Distortion
+        The procedure (its `reference`, `reference_window_px`, `reference_field_points`).
+    steps : list of StepRecord
+        The run's steps; those of roles ``locate``, ``dark`` and ``grid`` are used.
+    optics : PupilOptics
+        The bench's optics as the config states them (`bench_optics`).
+    width_px, height_px : int
+        Array size, px.
+
+    Returns
+    -------
+    list of (numpy.ndarray, ReferenceEpsf)
+        (field h [2], reference): the centre reference (this run's or `proc.reference`'s),
+        then the field references of this run (steps tagged ``field_reference``).
+    """
     groups: dict[int, list] = {}
     for step in steps:
         if step.meta.get("role") in ("locate", "dark", "grid"):
@@ -110,7 +146,7 @@ def _references(proc, steps, config) -> list[tuple[np.ndarray, Any]]:
     for k in extra:
         star = groups[k][-1].meta["star_px"]
         reference, _ = reference_from_steps(groups[k], proc.reference_window_px, optics)
-        h = field_h_of_pixels(star, sensor.width_px, sensor.height_px)[0]
+        h = field_h_of_pixels(star, width_px, height_px)[0]
         references.append((h, reference))
     return references
 
@@ -165,239 +201,443 @@ def _holdout_quality(directions, pixels, fit_args, estimator_args) -> dict[str, 
     }
 
 
-def analyze_distortion(proc, run: Run) -> dict[str, Any]:
+@dataclass(frozen=True)
+class DistortionInputs:
+    """What the analysis takes from the run, read once (`analysis_inputs`); no step after it
+    goes back to the config. Optics and sensor as the config states them (`[sensor]`); the
+    stage and collimator specifications as the budgets use them (type B, never `[sim.*]`)."""
+
+    proc: Any  # the Distortion procedure: its analysis parameters
+    field: list  # StepRecords of role "field"
+    rolls: list  # StepRecords of role "roll"
+    library: FieldCentroiders  # the centroider of each field point
+    noise: NoiseModel
+    noise_source: dict[str, str]
+    prior: MountingPrior | None
+    prior_source: str
+    pitch_um: float
+    width_px: int
+    height_px: int
+    focal_guess_mm: float
+    saturation_adu: float
+    specs: BenchSpecs
+    config_hash: str
+    truth: dict[str, Any] | None  # the simulator's truth (sensor mount), None on a real bench
+
+    @property
+    def geometry_args(self) -> dict[str, Any]:
+        """The sensor geometry and prior every camera-model fit takes."""
+        return dict(
+            pitch_um=self.pitch_um,
+            width_px=self.width_px,
+            height_px=self.height_px,
+            focal_guess_mm=self.focal_guess_mm,
+            mounting_prior=self.prior,
+        )
+
+    @property
+    def estimator_args(self) -> dict[str, Any]:
+        """The sensor geometry the classic LMS / EKF estimators take."""
+        centre = geometry.array_centre_px(self.width_px, self.height_px)
+        return dict(
+            pitch_um=self.pitch_um,
+            principal_point_guess_px=tuple(centre),
+            focal_guess_mm=self.focal_guess_mm,
+            max_pairs=20000,
+        )
+
+    def field_h(self, steps) -> np.ndarray:
+        """Field position h [n, 2] of each step's target pixel."""
+        targets = [s.meta["target_px"] for s in steps]
+        return field_h_of_pixels(targets, self.width_px, self.height_px)
+
+    def centroids(self, steps) -> tuple[np.ndarray, np.ndarray]:
+        """Mean centroid and its standard error [n, 2] px of each step (`_centroids`)."""
+        window_px = self.proc.window_px
+        return _centroids(steps, self.library, window_px, self.saturation_adu, self.field_h(steps))
+
+
+def analysis_inputs(proc, run: Run) -> DistortionInputs:
+    """Read what the analysis needs from `run`, once.
+
+    Parameters
+    ----------
+    proc : Distortion
+        The procedure with the run's (or the reanalysis's) parameters.
+    run : Run
+        The stored run.
+
+    Returns
+    -------
+    DistortionInputs
+        Steps by role, the centroiders, the noise model and the mounting prior with their
+        sources, the sensor geometry, the bench specifications and the truth.
+    """
     config = load_config_text(run.config_text(), f"{run.path}/config.toml")
     sensor = config.sensor
     steps = list(run.steps())
     field = [s for s in steps if s.meta.get("role") == "field"]
     rolls = [s for s in steps if s.meta.get("role") == "roll"]
-    if len(field) < 15:
+    if len(field) < MIN_FIELD_POINTS:
         raise AnalysisError(f"{len(field)} field points: at least 15 are needed for a model")
-    references = _references(proc, steps, config)
+    optics = bench_optics(config)
+    references = load_references(proc, steps, optics, sensor.width_px, sensor.height_px)
     dark = [s for s in steps if s.meta.get("role") == "dark" and not s.meta.get("field_reference")]
     noise, noise_source = _noise_model(proc, dark, field[:20])
     mode = getattr(proc, "reference_field_mode", "interpolate")
-    library = FieldCentroiders(proc.algorithm, bench_optics(config), references, noise, mode)
-    saturation = 2**sensor.bit_depth - 1
-
-    def field_of(records):
-        targets = [s.meta["target_px"] for s in records]
-        return field_h_of_pixels(targets, sensor.width_px, sensor.height_px)
-
-    report_action("centroiding the field points")
-    pixels, pixel_errors = _centroids(field, library, proc.window_px, saturation, field_of(field))
-    valid = np.all(np.isfinite(pixels), axis=1)
-    if valid.sum() < 15:
-        raise AnalysisError(f"only {valid.sum()} field points gave a centroid; check the run")
-    poses = [s.pose_readback for s, ok in zip(field, valid, strict=True) if ok]
-    pixels = pixels[valid]
-    sigma_px = float(np.nanmedian(pixel_errors[valid])) if np.isfinite(pixel_errors).any() else None
-    directions = geometry.star_directions_sensor(poses)
-    prior, prior_source = _mounting_prior(proc, config)
-    geometry_args = dict(
+    prior, prior_source = _mounting_prior(proc, config.mounting)
+    truth = run.header.get("truth")
+    return DistortionInputs(
+        proc=proc,
+        field=field,
+        rolls=rolls,
+        library=FieldCentroiders(proc.algorithm, optics, references, noise, mode),
+        noise=noise,
+        noise_source=noise_source,
+        prior=prior,
+        prior_source=prior_source,
         pitch_um=sensor.pixel_pitch_um,
         width_px=sensor.width_px,
         height_px=sensor.height_px,
         focal_guess_mm=sensor.focal_length_mm,
-        mounting_prior=prior,
+        saturation_adu=2**sensor.bit_depth - 1,
+        specs=BenchSpecs.of(config, run.header),
+        config_hash=config.hash(),
+        truth=truth if truth and truth.get("mount") == "sensor" else None,
     )
 
+
+@dataclass(frozen=True)
+class FieldPoints:
+    """The field points that gave a centroid: pixels [n, 2] px, unit star directions [n, 3] in
+    the platform frame (from the read-back poses), and the centroid noise."""
+
+    pixels: np.ndarray
+    directions: np.ndarray
+    valid: np.ndarray  # [all field points] bool: gave a centroid
+    centroid_sigma_px: float | None  # median standard error of a point's mean centroid
+
+
+def measure_field(inputs: DistortionInputs) -> FieldPoints:
+    """Centroid every field point; refuses (`AnalysisError`) fewer than 15 valid ones."""
+    report_action("centroiding the field points")
+    pixels, pixel_errors = inputs.centroids(inputs.field)
+    valid = np.all(np.isfinite(pixels), axis=1)
+    if valid.sum() < MIN_FIELD_POINTS:
+        raise AnalysisError(f"only {valid.sum()} field points gave a centroid; check the run")
+    poses = [s.pose_readback for s, ok in zip(inputs.field, valid, strict=True) if ok]
+    sigma_px = float(np.nanmedian(pixel_errors[valid])) if np.isfinite(pixel_errors).any() else None
+    return FieldPoints(pixels[valid], geometry.star_directions_sensor(poses), valid, sigma_px)
+
+
+@dataclass(frozen=True)
+class ModelFits:
+    """The model selection and the chosen model's fit (covariances scaled by the residual
+    variance, module docstring), with the pinhole fit beside it."""
+
+    selection: Any  # ModelSelection
+    label: str  # the chosen model's label
+    chosen: Any  # its ModelScore, None if `label` is not among the candidates
+    refit: tuple[str, dict[str, Any], dict[str, Any]]  # (name, options, geometry args)
+    fit: Any  # CameraModelFit to all points
+    pinhole: Any
+    holdout_rms_px: float | None
+    spread: dict[str, Any] | None  # ModelSelection.spread of the chosen model
+    point_sigma_px: float  # the scatter the fit's standard errors are scaled by
+
+
+def fit_models(inputs: DistortionInputs, points: FieldPoints) -> ModelFits:
+    """Select and fit the camera model (`proc.model`, or the best hold-out for ``auto``)."""
+    proc, geometry_args = inputs.proc, inputs.geometry_args
+    directions, pixels = points.directions, points.pixels
     report_action("fitting the camera models")
     selection = select_model(directions, pixels, **geometry_args)
-    model_label = selection.best.label if proc.model == "auto" else proc.model
-    chosen = next((s for s in selection.scores if s.label == model_label), None)
-    name, options = (chosen.name, chosen.options) if chosen else (model_label, {})
-    # Covariances scaled by the residual variance (see the module docstring).
-    fit = fit_selected_model(selection, model_label, directions, pixels, **geometry_args)
+    label = selection.best.label if proc.model == "auto" else proc.model
+    chosen = next((s for s in selection.scores if s.label == label), None)
+    name, options = (chosen.name, chosen.options) if chosen else (label, {})
+    fit = fit_selected_model(selection, label, directions, pixels, **geometry_args)
     pinhole = fit_camera_model("pinhole", directions, pixels, **geometry_args)
-    held_out = next((s.heldout_rms_px for s in selection.scores if s.label == model_label), None)
+    held_out = next((s.heldout_rms_px for s in selection.scores if s.label == label), None)
     for what, value in (("residual RMS", fit.rms_px), ("hold-out RMS", held_out)):
         if value is not None:
             require_small(
-                f"the chosen camera model's ({model_label}) {what}",
+                f"the chosen camera model's ({label}) {what}",
                 value,
                 what="the model does not describe the measured points: check the points' "
                 "identification (the distortion map) or choose another model",
             )
-    spread = selection.spread(model_label) if chosen else None
+    spread = selection.spread(label) if chosen else None
     if spread is not None:
         spread["model_stated"] = proc.model != "auto"
     # the scatter the fit's standard errors are scaled by: with a model-free correction (spline,
     # partition) that of the parametric part, whose parameters the correction leaves alone
     dof = max(fit.residuals_px.size - len(fit.param_names), 1)
     point_sigma_px = float(np.sqrt(np.sum(fit.covariance_residuals_px**2) / dof))
+    holdout = held_out if chosen else None
+    refit = (name, options, geometry_args)
+    return ModelFits(selection, label, chosen, refit, fit, pinhole, holdout, spread, point_sigma_px)
 
-    centre = geometry.array_centre_px(sensor.width_px, sensor.height_px)
-    estimator_args = dict(
-        pitch_um=sensor.pixel_pitch_um,
-        principal_point_guess_px=tuple(centre),
-        focal_guess_mm=sensor.focal_length_mm,
-        max_pairs=20000,
-    )
-    corrected = fit.undistort(pixels)
+
+def classic_estimators(inputs: DistortionInputs, points: FieldPoints, fit) -> dict[str, Estimate]:
+    """He et al.'s LMS and EKF focal-length / principal-point estimators on the raw points and
+    on the points corrected by the fitted distortion."""
+    corrected = fit.undistort(points.pixels)
     estimators = {}
-    for label, points in (("raw", pixels), ("corrected", corrected)):
+    for label, pixels in (("raw", points.pixels), ("corrected", corrected)):
         for method, estimator in (("lms", lms_focal), ("ekf", ekf_focal)):
-            estimate = estimator(points, directions, **estimator_args)
-            estimators[f"{method}_{label}"] = {
-                "focal_mm": estimate.focal_mm,
-                "focal_sigma_mm": estimate.focal_sigma_mm,
-                "principal_point_px": estimate.principal_point_px.tolist(),
-                "converged": bool(estimate.converged),
-                "pixel_sigma_px": estimate.pixel_sigma_px,
-            }
-    classic = estimators["lms_raw"]
+            estimate = estimator(pixels, points.directions, **inputs.estimator_args)
+            estimators[f"{method}_{label}"] = Estimate(
+                focal_mm=estimate.focal_mm,
+                focal_sigma_mm=estimate.focal_sigma_mm,
+                principal_point_px=estimate.principal_point_px.tolist(),
+                converged=bool(estimate.converged),
+                pixel_sigma_px=estimate.pixel_sigma_px,
+            )
+    return estimators
+
+
+def vector_metrics(
+    inputs: DistortionInputs, points: FieldPoints, models: ModelFits, classic: Estimate
+) -> dict[str, Any]:
+    """Eq. 13, eq. 14 and the QUEST scatter of the classic and the calibrated vectors, in
+    sample and on 5-fold hold-out (`_holdout_quality`); the results fields by name."""
+    directions, pixels = points.directions, points.pixels
     classic_vectors = _vectors_from_pixels(
-        pixels, classic["principal_point_px"], classic["focal_mm"], sensor.pixel_pitch_um
+        pixels, classic.principal_point_px, classic.focal_mm, inputs.pitch_um
     )
-    calibrated_vectors = fit.inverse(pixels)
-    # Angular distances are invariant to the (unknown) mounting rotation.
-    deviation_classic = angular_distance_deviation_rad(classic_vectors, directions)
-    deviation_calibrated = angular_distance_deviation_rad(calibrated_vectors, directions)
+    calibrated_vectors = models.fit.inverse(pixels)
     quality = {
         label: _vector_set_quality(vectors, directions)
         for label, vectors in (("classic", classic_vectors), ("calibrated", calibrated_vectors))
     }
-    holdout = _holdout_quality(directions, pixels, (name, options, geometry_args), estimator_args)
+    holdout = _holdout_quality(directions, pixels, models.refit, inputs.estimator_args)
+    return {
+        # Angular distances are invariant to the (unknown) mounting rotation.
+        "angular_distance_classic_rad": angular_distance_deviation_rad(classic_vectors, directions),
+        "angular_distance_calibrated_rad": angular_distance_deviation_rad(
+            calibrated_vectors, directions
+        ),
+        "angle_set_deviation": {k: v["angle_set"] for k, v in quality.items()},
+        "quest_attitude_scatter_rad": {k: v["quest_rms_rad"] for k, v in quality.items()},
+        "angular_distance_pairs": "ordered (eq. 13 as printed)",
+        "vector_metrics_points": "in-sample (the fitted points); *_holdout: 5-fold hold-out",
+        "angular_distance_holdout_rad": holdout["angular_distance_holdout_rad"],
+        "angle_set_deviation_holdout": holdout["angle_set_deviation_holdout"],
+        "quest_attitude_scatter_holdout_rad": holdout["quest_attitude_scatter_holdout_rad"],
+    }
 
-    rotation = None
-    if rolls:
-        roll_px, _ = _centroids(rolls, library, proc.window_px, saturation, field_of(rolls))
-        roll_directions = geometry.star_directions_sensor([s.pose_readback for s in rolls])
-        rings, ring_directions = [], []
-        for ring in sorted({s.meta["ring"] for s in rolls}):
-            members = [k for k, s in enumerate(rolls) if s.meta["ring"] == ring]
-            members = [k for k in members if np.all(np.isfinite(roll_px[k]))]
-            if len(members) >= 3:
-                rings.append(roll_px[members])
-                ring_directions.append(roll_directions[members])
-        if rings:
-            rotation = rotation_method(
-                rings, tuple(fit.misalignment_deg), fit.focal_mm, sensor.pixel_pitch_um
-            )
-            circle_bias_px = circle_method_bias_px(fit.project_nominal, ring_directions)
 
-    # The distortion map: measured points minus their ideal (undistorted) positions under the
-    # selected model, i.e. the displacement eq. 8 describes (3 to 5 px at the he2011 corners).
+def rotation_fields(inputs: DistortionInputs, fit) -> dict[str, Any]:
+    """The rotation method on the roll circles (`_rotation_section`), {} without rolls."""
+    rolls = inputs.rolls
+    if not rolls:
+        return {}
+    roll_px, _ = inputs.centroids(rolls)
+    roll_directions = geometry.star_directions_sensor([s.pose_readback for s in rolls])
+    rings, ring_directions = [], []
+    for ring in sorted({s.meta["ring"] for s in rolls}):
+        members = [k for k, s in enumerate(rolls) if s.meta["ring"] == ring]
+        members = [k for k in members if np.all(np.isfinite(roll_px[k]))]
+        if len(members) >= 3:
+            rings.append(roll_px[members])
+            ring_directions.append(roll_directions[members])
+    if not rings:
+        return {}
+    rotation = rotation_method(rings, tuple(fit.misalignment_deg), fit.focal_mm, inputs.pitch_um)
+    circle_bias_px = circle_method_bias_px(fit.project_nominal, ring_directions)
+    return _rotation_section(rotation, fit, inputs.pitch_um, circle_bias_px)
+
+
+def save_arrays(run: Run, points: FieldPoints, models: ModelFits, frame: str) -> None:
+    """The distortion map, the residuals, the lookup grid and the direction map (npz).
+
+    The distortion map: measured points minus their ideal (undistorted) positions under the
+    selected model, i.e. the displacement eq. 8 describes (3 to 5 px at the he2011 corners)."""
+    fit, pinhole, pixels = models.fit, models.pinhole, points.pixels
     arrays = {
         "pixels_px": pixels,
-        "displacement_px": pixels - corrected,
-        "pinhole_displacement_px": pixels - pinhole.project_nominal(directions),
-        f"residual_{model_label}": fit.residuals_px,
+        "displacement_px": pixels - fit.undistort(pixels),
+        "pinhole_displacement_px": pixels - pinhole.project_nominal(points.directions),
+        f"residual_{models.label}": fit.residuals_px,
         "residual_pinhole": pinhole.residuals_px,
     }
     run.save_array("distortion", **arrays)
     grid = fit.lookup_grid(33)
     run.save_array("distortion_lut", **{k: np.asarray(v) for k, v in vars(grid).items()})
-    identified = _principal_point_identification(fit, prior, prior_source)
-    frame = "sensor" if identified["identified"] else "platform"
-    run.save_array("direction_map", **_direction_grid(fit, frame, DIRECTION_GRID_N))
+    run.save_array("direction_map", **direction_grid(fit, frame, DIRECTION_GRID_N))
 
-    section: dict[str, Any] = {
-        "direction_map": {
-            "frame": frame,
-            "frame_meaning": _FRAMES[frame],
-            "grid": "results/direction_map.npz",
-            "grid_nodes_per_side": DIRECTION_GRID_N,
-        },
-        "principal_point_identified": identified["identified"],
-        "principal_point_identification": identified["reason"],
-        "focal_gauge_dependent": not identified["identified"],
-        "focal_identification": _focal_identification(identified["identified"]),
-        "gauge_invariant": list(GAUGE_INVARIANT),
-        "identifiability": {"param_names": list(fit.param_names), **fit.identifiability},
-        "model_selection_spread": spread,
-        "mounting_prior": None if prior is None else {**prior.to_dict(), "source": prior_source},
-        "model": model_label,
-        "algorithm": proc.algorithm,
-        "focal_mm": fit.focal_mm,
-        "focal_sigma_mm": fit.focal_sigma_mm,
-        "principal_point_px": fit.principal_point_px.tolist(),
-        "principal_point_sigma_px": fit.principal_point_sigma_px.tolist(),
-        "misalignment_deg": fit.misalignment_deg.tolist(),
-        "residual_rms_px": fit.rms_px,
-        "holdout_rms_px": held_out if chosen else None,
-        "models": {
-            s.label: {
-                "holdout_rms_px": s.heldout_rms_px,
-                "holdout_sigma_px": s.heldout_sigma_px,
-                "residual_rms_px": s.train_rms_px,
-                "n_params": s.n_params,
-                "status": _model_status(s.fixed_parameters),
-            }
-            for s in selection.scores
-        }
-        | {label: {"status": f"dropped: {reason}"} for label, reason in selection.dropped.items()},
-        "models_dropped": dict(selection.dropped),
-        "model_selection": {**selection.tie, "model_stated": proc.model != "auto"},
-        "fixed_parameters": dict(fit.fixed_parameters),
-        "angular_distance_classic_rad": deviation_classic,
-        "angular_distance_calibrated_rad": deviation_calibrated,
-        "angle_set_deviation": {k: v["angle_set"] for k, v in quality.items()},
-        "quest_attitude_scatter_rad": {k: v["quest_rms_rad"] for k, v in quality.items()},
-        "angular_distance_pairs": "ordered (eq. 13 as printed)",
-        "vector_metrics_points": "in-sample (the fitted points); *_holdout: 5-fold hold-out",
-        **holdout,
-        "estimators": estimators,
-        "validity_region_px": {
-            "x": [float(pixels[:, 0].min()), float(pixels[:, 0].max())],
-            "y": [float(pixels[:, 1].min()), float(pixels[:, 1].max())],
-        },
-        "points": int(valid.sum()),
-        "points_rejected": int((~valid).sum()),
-        "centroid_sigma_px": sigma_px,
-        "point_sigma_px": point_sigma_px,
-        "references": library.summary(),
-        "noise_model": {
-            "read_noise_adu": noise.read_noise_adu,
-            "gain_e_per_adu": noise.gain_e_per_adu,
-            "bias_adu": noise.bias_adu,
-            "source": noise_source,
-        },
-    }
-    if rotation is not None:
-        section.update(_rotation_section(rotation, fit, sensor.pixel_pitch_um, circle_bias_px))
-    section["uncertainty"] = camera_model_uncertainty(
-        fit, directions, pixels, (name, options, geometry_args), config, run.header,
-        centroid_sigma_px=sigma_px, point_sigma_px=point_sigma_px,
-        holdout_rms_px=section["holdout_rms_px"], region=section["validity_region_px"],
-        reference_sigma_px=reference_registration_px(library.references[0]),
-        temps=temperatures_c(field), model_spread=spread,
-    )  # fmt: skip
-    budgets = section["uncertainty"]["budgets"]
-    section["focal_uncertainty_mm"] = budgets["focal_mm"]["combined_standard_uncertainty"]
-    section["principal_point_uncertainty_px"] = [
-        budgets[f"principal_point_{a}_px"]["combined_standard_uncertainty"] for a in "xy"
-    ]
-    section["direction_map"].update(
-        holdout_rms_px=section["holdout_rms_px"],
-        holdout_angle_rad=None
-        if section["holdout_rms_px"] is None
-        else section["holdout_rms_px"] * sensor.pixel_pitch_um * 1e-3 / fit.focal_mm,
-        validity_region_px=section["validity_region_px"],
+
+def _model_table(selection) -> dict[str, ModelScore]:
+    """Every candidate's scores, and the dropped ones with why."""
+    return {
+        s.label: ModelScore(
+            holdout_rms_px=s.heldout_rms_px,
+            holdout_sigma_px=s.heldout_sigma_px,
+            residual_rms_px=s.train_rms_px,
+            n_params=s.n_params,
+            status=_model_status(s.fixed_parameters),
+        )
+        for s in selection.scores
+    } | {label: ModelScore(status=f"dropped: {why}") for label, why in selection.dropped.items()}
+
+
+def _region(pixels: np.ndarray) -> Region:
+    """The measured field (the map's validity region), px."""
+    return Region(
+        x_px=[float(pixels[:, 0].min()), float(pixels[:, 0].max())],
+        y_px=[float(pixels[:, 1].min()), float(pixels[:, 1].max())],
     )
-    truth = run.header.get("truth")
-    if truth and truth.get("mount") == "sensor":
-        true_pp = np.array(truth["principal_point_px"])
-        section["truth"] = {
-            "focal_mm": truth["focal_mm"],
-            "principal_point_px": truth["principal_point_px"],
-            "mounting_misalignment_deg": truth["mounting_misalignment_deg"],
-            "focal_error_um": (fit.focal_mm - truth["focal_mm"]) * 1e3,
-            "focal_error_sigmas": (fit.focal_mm - truth["focal_mm"]) / fit.focal_sigma_mm,
-            "principal_point_error_px": (fit.principal_point_px - true_pp).tolist(),
-            "principal_point_error_sigmas": (
-                (fit.principal_point_px - true_pp) / fit.principal_point_sigma_px
-            ).tolist(),
-            "principal_point_error_uncertainties": (
-                (fit.principal_point_px - true_pp) / section["principal_point_uncertainty_px"]
-            ).tolist(),
-            "focal_error_uncertainties": (fit.focal_mm - truth["focal_mm"])
-            / section["focal_uncertainty_mm"],
-            "classic_focal_error_um": (classic["focal_mm"] - truth["focal_mm"]) * 1e3,
-        }
-    _write_calibration(run, config, fit, section)
-    return section
+
+
+def fit_results(
+    inputs: DistortionInputs, points: FieldPoints, models: ModelFits, identified: dict[str, Any]
+) -> DistortionResults:
+    """The section's fields that the fit, the selection and the identification give."""
+    fit, selection, prior, proc = models.fit, models.selection, inputs.prior, inputs.proc
+    frame = "sensor" if identified["identified"] else "platform"
+    noise = inputs.noise
+    return DistortionResults(
+        direction_map=DirectionMap(
+            frame=frame,
+            frame_meaning=_FRAMES[frame],
+            grid="results/direction_map.npz",
+            grid_nodes_per_side=DIRECTION_GRID_N,
+        ),
+        principal_point_identified=identified["identified"],
+        principal_point_identification=identified["reason"],
+        focal_gauge_dependent=not identified["identified"],
+        focal_identification=_focal_identification(identified["identified"]),
+        gauge_invariant=list(GAUGE_INVARIANT),
+        identifiability={"param_names": list(fit.param_names), **fit.identifiability},
+        model_selection_spread=models.spread,
+        mounting_prior=None
+        if prior is None
+        else {**prior.to_dict(), "source": inputs.prior_source},
+        model=models.label,
+        algorithm=proc.algorithm,
+        focal_mm=fit.focal_mm,
+        focal_sigma_mm=fit.focal_sigma_mm,
+        principal_point_px=fit.principal_point_px.tolist(),
+        principal_point_sigma_px=fit.principal_point_sigma_px.tolist(),
+        misalignment_deg=fit.misalignment_deg.tolist(),
+        residual_rms_px=fit.rms_px,
+        holdout_rms_px=models.holdout_rms_px,
+        models=_model_table(selection),
+        models_dropped=dict(selection.dropped),
+        model_selection={**selection.tie, "model_stated": proc.model != "auto"},
+        fixed_parameters=dict(fit.fixed_parameters),
+        validity_region_px=_region(points.pixels),
+        points=int(points.valid.sum()),
+        points_rejected=int((~points.valid).sum()),
+        centroid_sigma_px=points.centroid_sigma_px,
+        point_sigma_px=models.point_sigma_px,
+        references=inputs.library.summary(),
+        noise_model=NoiseRecord(
+            read_noise_adu=noise.read_noise_adu,
+            gain_e_per_adu=noise.gain_e_per_adu,
+            bias_adu=noise.bias_adu,
+            source=inputs.noise_source,
+        ),
+    )
+
+
+def _vector_fields(results: DistortionResults, metrics: dict[str, Any]) -> None:
+    """Set the eq. 13 / eq. 14 / QUEST fields of `results` from `vector_metrics`."""
+    for key in ("angle_set_deviation", "angle_set_deviation_holdout"):
+        metrics[key] = {k: AngleSet(**v) for k, v in metrics[key].items()}
+    for key, value in metrics.items():
+        setattr(results, key, value)
+
+
+def uncertainty(
+    inputs: DistortionInputs, points: FieldPoints, models: ModelFits, results: DistortionResults
+) -> Uncertainty:
+    """The camera model's budgets (`procedures.distortion.budget`)."""
+    budget_inputs = ModelUncertaintyInputs(
+        fit=models.fit,
+        directions=points.directions,
+        pixels=points.pixels,
+        refit=models.refit,
+        specs=inputs.specs,
+        centroid_sigma_px=points.centroid_sigma_px,
+        point_sigma_px=models.point_sigma_px,
+        holdout_rms_px=results.holdout_rms_px,
+        region=results.validity_region_px.to_json(),
+        reference_sigma_px=reference_registration_px(inputs.library.references[0]),
+        temps=temperatures_c(inputs.field),
+        model_spread=models.spread,
+    )
+    return Uncertainty.from_json(camera_model_uncertainty(budget_inputs))
+
+
+def _stated_uncertainty(results: DistortionResults, fit, pitch_um: float) -> None:
+    """u_c of f and the principal point from the budgets; the map's hold-out and region."""
+    budgets = results.uncertainty
+    results.focal_uncertainty_mm = budgets.combined_u("focal_mm")
+    results.principal_point_uncertainty_px = [
+        budgets.combined_u(f"principal_point_{a}_px") for a in "xy"
+    ]
+    dmap, holdout = results.direction_map, results.holdout_rms_px
+    dmap.holdout_rms_px = holdout
+    dmap.holdout_angle_rad = None if holdout is None else holdout * pitch_um * 1e-3 / fit.focal_mm
+    dmap.validity_region_px = results.validity_region_px
+
+
+def truth_scores(truth: dict[str, Any], fit, results: DistortionResults, classic: Estimate):
+    """The estimate's errors against the simulator's `truth` (sensor mount)."""
+    true_pp = np.array(truth["principal_point_px"])
+    return Truth(
+        focal_mm=truth["focal_mm"],
+        principal_point_px=truth["principal_point_px"],
+        mounting_misalignment_deg=truth["mounting_misalignment_deg"],
+        focal_error_um=(fit.focal_mm - truth["focal_mm"]) * 1e3,
+        focal_error_sigmas=(fit.focal_mm - truth["focal_mm"]) / fit.focal_sigma_mm,
+        principal_point_error_px=(fit.principal_point_px - true_pp).tolist(),
+        principal_point_error_sigmas=(
+            (fit.principal_point_px - true_pp) / fit.principal_point_sigma_px
+        ).tolist(),
+        principal_point_error_uncertainties=(
+            (fit.principal_point_px - true_pp) / results.principal_point_uncertainty_px
+        ).tolist(),
+        focal_error_uncertainties=(fit.focal_mm - truth["focal_mm"]) / results.focal_uncertainty_mm,
+        classic_focal_error_um=(classic.focal_mm - truth["focal_mm"]) * 1e3,
+    )
+
+
+def analyze_distortion(proc, run: Run) -> dict[str, Any]:
+    """The analysis of a distortion run (module docstring).
+
+    Parameters
+    ----------
+    proc : Distortion
+        The procedure with the run's (or the reanalysis's) parameters.
+    run : Run
+        The stored run; the arrays and ``calibration.json`` are written into it.
+
+    Returns
+    -------
+    dict
+        The ``distortion`` results section (`DistortionResults.to_json`).
+    """
+    inputs = analysis_inputs(proc, run)
+    points = measure_field(inputs)
+    models = fit_models(inputs, points)
+    estimators = classic_estimators(inputs, points, models.fit)
+    metrics = vector_metrics(inputs, points, models, estimators["lms_raw"])
+    rotation = rotation_fields(inputs, models.fit)
+    identified = _principal_point_identification(models.fit, inputs.prior, inputs.prior_source)
+    save_arrays(run, points, models, "sensor" if identified["identified"] else "platform")
+    results = fit_results(inputs, points, models, identified)
+    _vector_fields(results, metrics)
+    results.estimators = estimators
+    for key, value in rotation.items():
+        setattr(results, key, value)
+    results.uncertainty = uncertainty(inputs, points, models, results)
+    _stated_uncertainty(results, models.fit, inputs.pitch_um)
+    if inputs.truth is not None:
+        results.truth = truth_scores(inputs.truth, models.fit, results, estimators["lms_raw"])
+    write_calibration(run, inputs.config_hash, models.fit, results)
+    return results.to_json()
 
 
 def _noise_model(proc, dark, field) -> tuple[NoiseModel, dict[str, str]]:
@@ -433,15 +673,15 @@ def _noise_model(proc, dark, field) -> tuple[NoiseModel, dict[str, str]]:
     return noise, source
 
 
-def _mounting_prior(proc, config) -> tuple[MountingPrior | None, str]:
+def _mounting_prior(proc, mounting) -> tuple[MountingPrior | None, str]:
     """The mounting prior and where it comes from: ``-p mounting_prior`` (first), the config's
-    operator-side `[mounting]` section, or none."""
+    operator-side `[mounting]` section (`mounting`, None if absent), or none."""
     text = str(getattr(proc, "mounting_prior", "") or "")
     if text:
         return MountingPrior.parse(text), "-p mounting_prior"
-    if config.mounting is not None:
-        m = config.mounting
-        return MountingPrior(tuple(m.attitude_deg), m.uncertainty_arcsec), "[mounting]"
+    if mounting is not None:
+        prior = MountingPrior(tuple(mounting.attitude_deg), mounting.uncertainty_arcsec)
+        return prior, "[mounting]"
     return None, "none"
 
 
@@ -502,16 +742,6 @@ def _principal_point_identification(fit, prior, prior_source: str) -> dict[str, 
     return {"identified": True, "reason": f"|rho(pp, misalignment)| = {rho:.6f}"}
 
 
-def _direction_grid(fit, frame: str, n: int) -> dict[str, np.ndarray]:
-    """Pixel -> unit direction on an n x n grid of measured pixels over the whole array:
-    ``directions[j, i]`` at ``(x_px[i], y_px[j])``, in `frame` (sensor or platform)."""
-    xs = np.linspace(0.0, fit.width_px - 1.0, n)
-    ys = np.linspace(0.0, fit.height_px - 1.0, n)
-    gx, gy = np.meshgrid(xs, ys)
-    d = fit.inverse(np.column_stack([gx.ravel(), gy.ravel()]), nominal=frame == "platform")
-    return {"x_px": xs, "y_px": ys, "directions": d.reshape(n, n, 3)}
-
-
 def _model_status(fixed_parameters: dict[str, str]) -> str:
     """Status in the models table: fitted, or fitted with the undetermined terms fixed."""
     return "fitted" + (f"; fixed: {', '.join(fixed_parameters)}" if fixed_parameters else "")
@@ -543,73 +773,3 @@ def _rotation_section(rotation, fit, pitch_um: float, circle_bias_px) -> dict[st
             rotation.principal_point_px - fit.principal_point_px
         ).tolist(),
     }
-
-
-def _tetra3rs_export(fit, region_px) -> dict[str, Any]:
-    """The map as a tetra3rs CameraModel (`station.analysis.tetra3_export`, docs/results.md),
-    fitted to the sensor-frame direction grid over the validity region."""
-    grid = _direction_grid(fit, "sensor", DIRECTION_GRID_N)
-    try:
-        return fit_tetra3_model(
-            grid["x_px"], grid["y_px"], grid["directions"], focal_px=fit.focal_mm / fit.pitch_mm,
-            principal_point_px=fit.principal_point_px, width_px=fit.width_px,
-            height_px=fit.height_px, region_px=region_px,
-        ).to_dict()  # fmt: skip
-    except StationError as error:
-        return {"unavailable": str(error)}
-
-
-def _write_calibration(run: Run, config, fit, section: dict[str, Any]) -> None:
-    """calibration.json: the product a sensor team loads (docs/results.md), in this order: the
-    pixel -> direction map (identified), then the parameter split with its identifiability."""
-    lut_frame = (
-        "sensor frame of the fitted split (ideal pixel = pinhole image with the fitted focal "
-        "length and principal point); "
-        + (
-            "identified"
-            if section["principal_point_identified"]
-            else "not identified: use it only together with the fitted misalignment"
-        )
-    )
-    calibration = {
-        "direction_map": section["direction_map"],
-        "parameter_split": {
-            "principal_point_identified": section["principal_point_identified"],
-            "principal_point_identification": section["principal_point_identification"],
-            "focal_gauge_dependent": section["focal_gauge_dependent"],
-            "focal_identification": section["focal_identification"],
-            "gauge_invariant": section["gauge_invariant"],
-            "identifiability": section["identifiability"],
-            "model_selection_spread": section["model_selection_spread"],
-            "model_selection": section["model_selection"],
-            "mounting_prior": section["mounting_prior"],
-            "focal_uncertainty_mm": section["focal_uncertainty_mm"],
-            "principal_point_uncertainty_px": section["principal_point_uncertainty_px"],
-        },
-        "model": fit.to_dict(),
-        "focal_mm": fit.focal_mm,
-        "focal_sigma_mm": fit.focal_sigma_mm,
-        "principal_point_px": fit.principal_point_px.tolist(),
-        "principal_point_sigma_px": fit.principal_point_sigma_px.tolist(),
-        "validity_region_px": section["validity_region_px"],
-        "residual_rms_px": section["residual_rms_px"],
-        "holdout_rms_px": section["holdout_rms_px"],
-        "config_hash": config.hash(),
-        "software": software_versions(),
-        "lookup_grid": "results/distortion_lut.npz",
-        "lookup_grid_frame": lut_frame,
-        "uncertainty": section["uncertainty"],
-    }
-    try:
-        camera_matrix, dist = fit.opencv()
-        calibration["opencv"] = {
-            "camera_matrix": camera_matrix.tolist(),
-            "dist_coeffs": list(map(float, np.ravel(dist))),
-            "frame": f"OpenCV camera frame (x right, y down, z the optical axis) of the "
-            f"fitted split; {lut_frame.split('; ', 1)[1]}",
-        }
-    except StationError as error:
-        calibration["opencv"] = {"unavailable": str(error)}
-    calibration["tetra3rs"] = _tetra3rs_export(fit, section["validity_region_px"])
-    text = json.dumps(calibration, indent=2, default=to_jsonable)  # in order: the map leads
-    atomic_write_text(run.path / "calibration.json", text)

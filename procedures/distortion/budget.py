@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -153,33 +154,66 @@ def reference_registration_px(reference) -> np.ndarray | None:
     return np.array([np.sqrt(np.mean(dx**2) / n), np.sqrt(np.mean(dy**2) / n)])
 
 
-def camera_model_uncertainty(
-    fit,
-    directions: np.ndarray,
-    pixels: np.ndarray,
-    fit_args: tuple[str, dict[str, Any], dict[str, Any]],
-    config,
-    header: dict[str, Any],
-    *,
-    centroid_sigma_px: float | None,
-    point_sigma_px: float,
-    holdout_rms_px: float | None,
-    region: dict[str, list[float]],
-    reference_sigma_px: np.ndarray | None,
-    temps: np.ndarray | None,
-    model_spread: dict[str, Any] | None = None,
-) -> dict[str, Any]:
-    """Budgets of the camera model's results (module docstring), the equipment and warnings."""
+@dataclass(frozen=True)
+class BenchSpecs:
+    """The operator-side specifications the budgets use (type B, from the config's device
+    sections, never `[sim.*]`; None: not stated) and the equipment (`procedures.budgets.equipment`).
+    """
+
+    stage_repeatability_urad: float | None
+    stage_accuracy_um: float | None
+    collimation_error_arcsec: float | None
+    equipment: dict[str, Any]
+
+    @classmethod
+    def of(cls, config, header: dict[str, Any]) -> BenchSpecs:
+        """The specifications of `config` and the device identities of the run `header`."""
+        return cls(
+            config.stage.repeatability_urad,
+            config.stage.accuracy_um,
+            config.collimator.collimation_error_arcsec,
+            equipment(header, config),
+        )
+
+
+@dataclass(frozen=True)
+class ModelUncertaintyInputs:
+    """What the camera model's budgets are built from.
+
+    `fit` is the chosen model fitted to the points (`directions` [n, 3] unit vectors, `pixels`
+    [n, 2] px); `refit` = (model name, options, geometry args) refits it for the common shifts.
+    `centroid_sigma_px` (None: not measured), `point_sigma_px` and `holdout_rms_px` are per
+    coordinate, px; `region` the validity region ``{"x": [lo, hi], "y": [lo, hi]}`` px;
+    `reference_sigma_px` the reference ePSF's registration (x, y) px (None: not recorded);
+    `temps` the camera temperatures deg C (None: not recorded); `model_spread` the tied models'
+    spread (`ModelSelection.spread`, None: no selection)."""
+
+    fit: Any
+    directions: np.ndarray
+    pixels: np.ndarray
+    refit: tuple[str, dict[str, Any], dict[str, Any]]
+    specs: BenchSpecs
+    centroid_sigma_px: float | None
+    point_sigma_px: float
+    holdout_rms_px: float | None
+    region: dict[str, list[float]]
+    reference_sigma_px: np.ndarray | None
+    temps: np.ndarray | None
+    model_spread: dict[str, Any] | None = None
+
+
+def _per_point_parts(inputs: ModelUncertaintyInputs) -> list[Contribution]:
+    """The parts of one point's scatter (px per coordinate): centroid noise, stage
+    repeatability, collimation, and the model residual the others leave unexplained."""
+    fit, specs = inputs.fit, inputs.specs
     scale_px_per_rad = fit.focal_mm / fit.pitch_mm
-    stage, collimator = config.stage, config.collimator
     dof = max(fit.residuals_px.size - len(fit.param_names), 1)
-    rep = stage.repeatability_urad
-    col = collimator.collimation_error_arcsec
+    point_sigma_px, holdout_rms_px = inputs.point_sigma_px, inputs.holdout_rms_px
     parts_px = [
         propagated(
             "centroid noise",
             "A",
-            centroid_sigma_px,
+            inputs.centroid_sigma_px,
             1.0,
             "px",
             "frame-to-frame scatter of each point's mean centroid (median standard error)",
@@ -187,7 +221,7 @@ def camera_model_uncertainty(
         propagated(
             "stage repeatability",
             "B",
-            rep,
+            specs.stage_repeatability_urad,
             scale_px_per_rad * 1e-6,
             "urad",
             "[stage] repeatability_urad: moves the star by f r / pitch",
@@ -195,7 +229,7 @@ def camera_model_uncertainty(
         propagated(
             "collimation error",
             "B",
-            col,
+            specs.collimation_error_arcsec,
             scale_px_per_rad * ARCSEC_RAD,
             "arcsec",
             "[collimator] collimation_error_arcsec: acts like a stage angular error "
@@ -218,64 +252,109 @@ def camera_model_uncertainty(
             float(dof),
         )
     )
-    common = None
-    if reference_sigma_px is not None:
-        common = {
-            axis: _common_shift_changes(fit, directions, pixels, fit_args, region, shift)
-            for axis, shift in (("x", (1.0, 0.0)), ("y", (0.0, 1.0)))
-        }
-    budgets = []
-    for quantity, (unit, value, sigma) in _quantities(fit, region).items():
-        c = sigma / point_sigma_px if point_sigma_px > 0 else 0.0
-        lines = [
-            dataclasses.replace(
-                p,
-                standard_uncertainty=c * p.standard_uncertainty,
-                sensitivity=None if p.sensitivity is None else c * p.sensitivity,
-            )
-            for p in parts_px
-        ]
-        lines.append(
-            propagated(
-                "stage accuracy (linear)",
-                "B",
-                stage.accuracy_um,
-                0.0,
-                "um",
-                "[stage] accuracy_um: translations do not move the image of a collimated star",
-            )
-        )
-        for axis in ("x", "y"):
-            if common is None:
-                lines.append(
-                    propagated(
-                        f"reference ePSF registration {axis}",
-                        "A",
-                        None,
-                        0.0,
-                        "px",
-                        "the reference records no estimated grid offsets",
-                    )
-                )
-                continue
-            k = 0 if axis == "x" else 1
+    return parts_px
+
+
+def _registration_lines(
+    inputs: ModelUncertaintyInputs, common: dict[str, dict[str, float]] | None, quantity: str
+) -> list[Contribution]:
+    """The reference ePSF's registration, x and y: a shift common to every centroid."""
+    lines = []
+    for axis in ("x", "y"):
+        if common is None:
             lines.append(
                 propagated(
                     f"reference ePSF registration {axis}",
                     "A",
-                    float(reference_sigma_px[k]),
-                    common[axis].get(quantity, 0.0),
+                    None,
+                    0.0,
                     "px",
-                    "RMS of estimated minus commanded grid offsets / sqrt(n): shifts every "
-                    "centroid alike (sensitivity by refitting)",
+                    "the reference records no estimated grid offsets",
                 )
             )
-        lines.append(temperature_contribution(temps))
-        if model_spread is not None and quantity in _SPREAD_KEYS:
-            lines.append(_model_selection(model_spread, quantity))
-        budgets.append(Budget(quantity, unit, value, tuple(lines)))
+            continue
+        k = 0 if axis == "x" else 1
+        lines.append(
+            propagated(
+                f"reference ePSF registration {axis}",
+                "A",
+                float(inputs.reference_sigma_px[k]),
+                common[axis].get(quantity, 0.0),
+                "px",
+                "RMS of estimated minus commanded grid offsets / sqrt(n): shifts every "
+                "centroid alike (sensitivity by refitting)",
+            )
+        )
+    return lines
+
+
+def _quantity_lines(
+    inputs: ModelUncertaintyInputs,
+    parts_px: list[Contribution],
+    common: dict[str, dict[str, float]] | None,
+    quantity: str,
+    sigma: float,
+) -> tuple[Contribution, ...]:
+    """The budget lines of one quantity whose fit sigma is `sigma` (module docstring)."""
+    point_sigma_px = inputs.point_sigma_px
+    c = sigma / point_sigma_px if point_sigma_px > 0 else 0.0
+    lines = [
+        dataclasses.replace(
+            p,
+            standard_uncertainty=c * p.standard_uncertainty,
+            sensitivity=None if p.sensitivity is None else c * p.sensitivity,
+        )
+        for p in parts_px
+    ]
+    lines.append(
+        propagated(
+            "stage accuracy (linear)",
+            "B",
+            inputs.specs.stage_accuracy_um,
+            0.0,
+            "um",
+            "[stage] accuracy_um: translations do not move the image of a collimated star",
+        )
+    )
+    lines += _registration_lines(inputs, common, quantity)
+    lines.append(temperature_contribution(inputs.temps))
+    if inputs.model_spread is not None and quantity in _SPREAD_KEYS:
+        lines.append(_model_selection(inputs.model_spread, quantity))
+    return tuple(lines)
+
+
+def camera_model_uncertainty(inputs: ModelUncertaintyInputs) -> dict[str, Any]:
+    """Budgets of the camera model's results (module docstring).
+
+    Parameters
+    ----------
+    inputs : ModelUncertaintyInputs
+        The fit, its points and what the budgets are built from.
+
+    Returns
+    -------
+    dict
+        ``{"method", "budgets", "equipment", "warnings"}``: a budget (value, u_c, U, each
+        contribution) per quantity in its unit: ``focal_mm`` (mm), ``principal_point_x_px``,
+        ``principal_point_y_px``, ``distortion_map_rms_px``, ``distortion_map_max_px`` (px) and
+        ``coefficient_<name>`` (model unit) per distortion coefficient.
+    """
+    fit, region = inputs.fit, inputs.region
+    parts_px = _per_point_parts(inputs)
+    common = None
+    if inputs.reference_sigma_px is not None:
+        common = {
+            axis: _common_shift_changes(
+                fit, inputs.directions, inputs.pixels, inputs.refit, region, shift
+            )
+            for axis, shift in (("x", (1.0, 0.0)), ("y", (0.0, 1.0)))
+        }
+    budgets = [
+        Budget(quantity, unit, value, _quantity_lines(inputs, parts_px, common, quantity, sigma))
+        for quantity, (unit, value, sigma) in _quantities(fit, region).items()
+    ]
     method = (
         "GUM (JCGM 100): per-point parts propagated with c = sigma_fit / point_sigma_px; "
         "common shifts by refitting; root sum of squares; U = 2 u_c"
     )
-    return budget_summary(budgets, equipment(header, config), method)
+    return budget_summary(budgets, inputs.specs.equipment, method)

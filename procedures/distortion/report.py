@@ -13,7 +13,7 @@ from scipy.spatial import QhullError
 from station.report import plots
 from station.report.budget import budget_blocks
 from station.report.html import DASH, Note, Section, Table
-from station.report.numbers import finite, plain, value_with_u
+from station.report.numbers import plain, value_with_u
 from station.report.render3d import Surface
 from station.report.rundata import RunData
 from station.report.sections import (
@@ -21,7 +21,6 @@ from station.report.sections import (
     RunContent,
     _appendix,
     _array,
-    _budgets,
     _dict,
     _error_section,
     _figure,
@@ -31,6 +30,8 @@ from station.report.sections import (
 )
 from station.report.signoff import ARCSEC_PER_RAD, UM_PER_MM, as_float
 from station.report.summary import _budget_figure
+
+from .results import DirectionMap, DistortionResults, Estimate, ModelScore, Region, finite
 
 # He et al. 2011, simulation section 5: focal length (mm) and principal point (px) per estimator.
 HE_ESTIMATORS = {
@@ -50,35 +51,41 @@ SURFACE_GRID = 80
 BROWN_MODELS = ("brown", "partition", "brown+spline")  # the models with eq. 8 coefficients
 
 
-def _direction_map_table(raw: dict[str, Any]) -> Table | None:
+def _direction_map_table(r: DistortionResults) -> Table | None:
     """The identified product first: the pixel -> direction map, its frame and hold-out error."""
-    dmap = _dict(raw.get("direction_map"))
-    if not dmap:
+    dmap = r.direction_map
+    if dmap is None:
         return None
-    angle = as_float(dmap.get("holdout_angle_rad"))
-    region = _dict(dmap.get("validity_region_px"))
-    x, y = _pair(region.get("x")), _pair(region.get("y"))
+    angle = dmap.holdout_angle_rad
+    x, y = _region_spans(dmap.validity_region_px)
     rows = [
-        ["frame", f"{dmap.get('frame')}: {dmap.get('frame_meaning')}"],
-        ["hold-out residual RMS", plain(dmap.get("holdout_rms_px"), "px")],
+        ["frame", f"{dmap.frame}: {dmap.frame_meaning}"],
+        ["hold-out residual RMS", plain(dmap.holdout_rms_px, "px")],
         ["hold-out residual RMS (angle)", plain(angle and angle * ARCSEC_PER_RAD, "arcsec")],
         [
             "validity region",
             DASH if x is None or y is None else
             f"x {x[0]:.0f} – {x[1]:.0f} px, y {y[0]:.0f} – {y[1]:.0f} px",
         ],
-        ["grid", dmap.get("grid")],
+        ["grid", dmap.grid],
     ]  # fmt: skip
     return Table(["quantity", "value"], rows, "pixel -> direction map (the identified product)")
 
 
-def _identifiability_blocks(raw: dict[str, Any]) -> list[Table | Note]:
+def _region_spans(region: Region | None) -> tuple[Any, Any]:
+    """(x, y) spans (low, high) px of `region`, None where not a finite pair."""
+    if region is None:
+        return None, None
+    return _pair(region.x_px), _pair(region.y_px)
+
+
+def _identifiability_blocks(r: DistortionResults) -> list[Table | Note]:
     """Identifiability of the parameter split in numbers and in plain words."""
-    ident = _dict(raw.get("identifiability"))
+    ident = r.identifiability or {}
     if not ident:
         return []
-    identified = raw.get("principal_point_identified")
-    spread = _dict(raw.get("model_selection_spread"))
+    identified = r.principal_point_identified
+    spread = r.model_selection_spread or {}
     pairs = [
         f"{' / '.join(map(str, _dict(p).get('parameters', [])))}: "
         f"{as_float(_dict(p).get('correlation')) or 0.0:+.6f}"
@@ -87,7 +94,7 @@ def _identifiability_blocks(raw: dict[str, Any]) -> list[Table | Note]:
     null = _dict(ident.get("near_null_direction"))
     rows = [
         ["principal point identified", identified],
-        ["why", raw.get("principal_point_identification")],
+        ["why", r.principal_point_identification],
         ["largest |correlation| principal point / misalignment",
          ident.get("pp_misalignment_max_abs_correlation")],
         ["degenerate pairs (|rho| > 0.99)", "; ".join(pairs) or "none"],
@@ -97,25 +104,25 @@ def _identifiability_blocks(raw: dict[str, Any]) -> list[Table | Note]:
         ["models fitting the hold-out equally well", ", ".join(spread.get("models") or [])],
         ["their largest focal-length difference [mm]", spread.get("focal_mm")],
         ["their largest principal-point difference [px]", spread.get("principal_point_px")],
-        ["mounting prior", raw.get("mounting_prior") or "none"],
+        ["mounting prior", r.mounting_prior or "none"],
     ]  # fmt: skip
     blocks: list[Table | Note] = [Table(["quantity", "value"], rows, "identifiability")]
     if identified is False:
-        blocks.append(
-            Note(
-                "The principal point is NOT identified by these data. The star positions fix the "
-                "pixel -> direction map (above) but not how it splits into a principal point and "
-                "a mounting misalignment: moving the principal point by d px and turning the "
-                "mounting by d pitch / f images every star alike, and only the perspective "
-                "keystone, which prism, tilt and decentring terms of a lens absorb, tells them "
-                "apart. A principal point delivered without its misalignment would carry a "
-                "boresight error. To identify it, measure the sensor's mounting attitude on its "
-                "alignment cube (theodolite or autocollimator) and rerun the analysis with "
-                "-p mounting_prior='u,v,w;sigma_arcsec' or a [mounting] config section.",
-                "warn",
-            )
-        )
+        blocks.append(Note(NOT_IDENTIFIED, "warn"))
     return blocks
+
+
+NOT_IDENTIFIED = (
+    "The principal point is NOT identified by these data. The star positions fix the "
+    "pixel -> direction map (above) but not how it splits into a principal point and "
+    "a mounting misalignment: moving the principal point by d px and turning the "
+    "mounting by d pitch / f images every star alike, and only the perspective "
+    "keystone, which prism, tilt and decentring terms of a lens absorb, tells them "
+    "apart. A principal point delivered without its misalignment would carry a "
+    "boresight error. To identify it, measure the sensor's mounting attitude on its "
+    "alignment cube (theodolite or autocollimator) and rerun the analysis with "
+    "-p mounting_prior='u,v,w;sigma_arcsec' or a [mounting] config section."
+)
 
 
 def _pair_with_u(values: Any, budgets: dict[str, Any], keys: tuple[str, str]) -> str:
@@ -126,87 +133,93 @@ def _pair_with_u(values: Any, budgets: dict[str, Any], keys: tuple[str, str]) ->
     return "(" + ", ".join(_vu(budgets, k, v, "") for k, v in zip(keys, pair)) + ") px"
 
 
-def _split_table(raw: dict[str, Any]) -> Table:
-    """The parameter split (camera model) with U (k = 2) where a budget gives it."""
-    budgets = _budgets(raw)
+def _principal_point_rows(r: DistortionResults, budgets: dict[str, Any]) -> list[list[Any]]:
+    """The principal point with U, or "not identified" and the gauge-dependent value."""
     pp_keys = ("principal_point_x_px", "principal_point_y_px")
-    sigma = _pair(raw.get("principal_point_sigma_px"))
-    pp_rows = [
-        ["principal point (x, y)", _pair_with_u(raw.get("principal_point_px"), budgets, pp_keys)],
+    if r.principal_point_identified is False:
+        return [
+            ["principal point", "not identified (see identifiability)"],
+            [
+                "gauge-dependent principal point, valid only with the misalignment below",
+                _pair_with_u(r.principal_point_px, budgets, pp_keys),
+            ],
+        ]
+    sigma = _pair(r.principal_point_sigma_px)
+    return [
+        ["principal point (x, y)", _pair_with_u(r.principal_point_px, budgets, pp_keys)],
         [
             "principal point 1-sigma (fit)",
             DASH if sigma is None else f"({plain(sigma[0], '', 2)}, {plain(sigma[1], '', 2)}) px",
         ],
     ]  # fmt: skip
-    if raw.get("principal_point_identified") is False:
-        pp_rows = [
-            ["principal point", "not identified (see identifiability)"],
-            [
-                "gauge-dependent principal point, valid only with the misalignment below",
-                _pair_with_u(raw.get("principal_point_px"), budgets, pp_keys),
-            ],
-        ]
-    misalignment = raw.get("misalignment_deg")
+
+
+def _split_table(r: DistortionResults) -> Table:
+    """The parameter split (camera model) with U (k = 2) where a budget gives it."""
+    budgets = r.budgets.budgets or {}
+    misalignment = r.misalignment_deg
     mis = (
         "(" + ", ".join(plain(v, "", 4) for v in misalignment) + ") deg"
         if isinstance(misalignment, list) and all(as_float(v) is not None for v in misalignment)
         else DASH
     )
-    rotation = _pair(raw.get("principal_point_rotation_px"))
+    rotation = _pair(r.principal_point_rotation_px)
     rows = [
-        ["model", raw.get("model")],
-        ["focal length f", _vu(budgets, "focal_mm", raw.get("focal_mm"), "mm")],
-        ["focal length 1-sigma (fit)", plain(raw.get("focal_sigma_mm"), "mm", 2)],
-        *pp_rows,
+        ["model", r.model],
+        ["focal length f", _vu(budgets, "focal_mm", r.focal_mm, "mm")],
+        ["focal length 1-sigma (fit)", plain(r.focal_sigma_mm, "mm", 2)],
+        *_principal_point_rows(r, budgets),
         ["misalignment (u, v, w)", mis],
         [
             "principal point from rotation",
             DASH if rotation is None else f"({rotation[0]:.1f}, {rotation[1]:.1f}) px",
         ],
-        ["residual RMS", plain(raw.get("residual_rms_px"), "px")],
-        ["hold-out residual RMS", plain(raw.get("holdout_rms_px"), "px")],
+        ["residual RMS", plain(r.residual_rms_px, "px")],
+        ["hold-out residual RMS", plain(r.holdout_rms_px, "px")],
     ]  # fmt: skip
     coefficients = [
         [f"distortion {name}", _vu(budgets, key, b.get("value"), BROWN_UNITS[name])]
         for name in BROWN_UNITS
-        if (b := _dict(budgets.get(key := f"coefficient_{name}")))
+        if (b := r.budgets.budget(key := f"coefficient_{name}"))
     ]  # fmt: skip
     return Table(["quantity", "value"], rows + coefficients, "parameter split (camera model)")
 
 
-def _models_table(raw: dict[str, Any]) -> Table | None:
+def _model_marks(name: str, r: DistortionResults, tie: dict[str, Any]) -> str:
+    """Chosen, lowest hold-out, tied: how model `name` stands in the selection."""
+    marks = []
+    if name == r.model:
+        marks.append("chosen")
+    if name == tie.get("lowest_holdout"):
+        marks.append("lowest hold-out")
+    if name in set(tie.get("tied") or []):
+        marks.append("tied")
+    return ", ".join(marks) or DASH
+
+
+def _models_table(r: DistortionResults) -> Table | None:
     """Every candidate's hold-out ± its standard error, its parameters, the tie marked."""
-    models = _dict(raw.get("models"))
-    if not models:
+    if not r.models:
         return None
-    tie = _dict(raw.get("model_selection"))
-    tied = set(tie.get("tied") or [])
+    tie = r.model_selection or {}
     rows = []
-    for name, value in models.items():
-        data = _dict(value)
-        sigma = as_float(data.get("holdout_sigma_px"))
-        holdout = as_float(data.get("holdout_rms_px"))
+    for name, score in r.models.items():
+        score = score or ModelScore()
+        sigma, holdout = finite(score.holdout_sigma_px), finite(score.holdout_rms_px)
         if holdout is None:
             text = DASH
         elif sigma:
             text = value_with_u(holdout, sigma, "px")
         else:
             text = plain(holdout, "px")
-        marks = []
-        if name == raw.get("model"):
-            marks.append("chosen")
-        if name == tie.get("lowest_holdout"):
-            marks.append("lowest hold-out")
-        if name in tied:
-            marks.append("tied")
         rows.append(
             [
                 name,
                 text,
-                plain(data.get("residual_rms_px"), "px"),
-                data.get("n_params"),
-                ", ".join(marks) or DASH,
-                data.get("status"),
+                plain(score.residual_rms_px, "px"),
+                score.n_params,
+                _model_marks(name, r, tie),
+                score.status,
             ]
         )
     limit = as_float(tie.get("tie_limit_px"))
@@ -221,13 +234,13 @@ def _models_table(raw: dict[str, Any]) -> Table | None:
     return Table(headers, rows, caption)
 
 
-def _angular_distance_table(raw: dict[str, Any]) -> Table | None:
-    classic = as_float(raw.get("angular_distance_classic_rad"))
-    calibrated = as_float(raw.get("angular_distance_calibrated_rad"))
+def _angular_distance_table(r: DistortionResults) -> Table | None:
+    classic = finite(r.angular_distance_classic_rad)
+    calibrated = finite(r.angular_distance_calibrated_rad)
     if classic is None and calibrated is None:
         return None
-    held = _dict(raw.get("angular_distance_holdout_rad"))
-    h_classic, h_calibrated = as_float(held.get("classic")), as_float(held.get("calibrated"))
+    held = r.angular_distance_holdout_rad or {}
+    h_classic, h_calibrated = finite(held.get("classic")), finite(held.get("calibrated"))
 
     def ratio(a, b):
         return plain(b / a, "", 3) if a and b is not None else DASH
@@ -248,20 +261,19 @@ def _angular_distance_table(raw: dict[str, Any]) -> Table | None:
     return Table(headers, rows, "eq. 13 deviation")
 
 
-def _estimators_table(raw: dict[str, Any]) -> Table | None:
-    estimators = _dict(raw.get("estimators"))
-    if not estimators:
+def _estimators_table(r: DistortionResults) -> Table | None:
+    if not r.estimators:
         return None
-    truth_f = as_float(_dict(raw.get("truth")).get("focal_mm"))
+    truth_f = finite(r.truth.focal_mm) if r.truth else None
     headers = ["estimator", "focal length [mm]", "principal point [px]"]
     if truth_f is not None:
         headers.append("focal error vs truth [um]")
     headers += ["He 2011 focal [mm]", "He 2011 principal point offset [px]"]
     rows = []
-    for name, value in estimators.items():
-        data = _dict(value)
-        focal = as_float(data.get("focal_mm"))
-        row = [name, focal, data.get("principal_point_px")]
+    for name, estimate in r.estimators.items():
+        estimate = estimate or Estimate()
+        focal = finite(estimate.focal_mm)
+        row = [name, focal, estimate.principal_point_px]
         if truth_f is not None:
             row.append((focal - truth_f) * UM_PER_MM if focal is not None else None)
         paper_f, paper_pp = HE_ESTIMATORS.get(str(name), (None, None))
@@ -270,24 +282,30 @@ def _estimators_table(raw: dict[str, Any]) -> Table | None:
     return Table(headers, rows, caption)
 
 
-def _distortion_truth_table(raw: dict[str, Any], run_title: str) -> Table | None:
-    truth = _dict(raw.get("truth"))
+def _difference(estimate: Any, true_value: Any) -> Any:
+    """estimate - truth: a number, a list of numbers (all finite), else None."""
+    est, tru = as_float(estimate), as_float(true_value)
+    diff = est - tru if est is not None and tru is not None else None
+    if isinstance(estimate, list) and isinstance(true_value, list):
+        pairs = zip(estimate, true_value)
+        diffs = [
+            as_float(a) - as_float(b) for a, b in pairs if None not in (as_float(a), as_float(b))
+        ]
+        diff = diffs if len(diffs) == len(estimate) else None
+    return diff
+
+
+def _distortion_truth_table(r: DistortionResults, run_title: str) -> Table | None:
+    truth = {k: v for k, v in (r.truth.to_json() if r.truth else {}).items() if v is not None}
     if not truth:
         return None
+    estimated = {"focal_mm": r.focal_mm, "principal_point_px": r.principal_point_px}
+    estimated = {k: v for k, v in estimated.items() if v is not None}
     rows = []
     # quantities the run estimated first, then the errors the analysis computed itself
-    for key, true_value in sorted(truth.items(), key=lambda kv: kv[0] not in raw):
-        estimate = raw.get(key)
-        est, tru = as_float(estimate), as_float(true_value)
-        diff = est - tru if est is not None and tru is not None else None
-        if isinstance(estimate, list) and isinstance(true_value, list):
-            pairs = zip(estimate, true_value)
-            diffs = [
-                as_float(a) - as_float(b)
-                for a, b in pairs
-                if None not in (as_float(a), as_float(b))
-            ]
-            diff = diffs if len(diffs) == len(estimate) else None
+    for key, true_value in sorted(sorted(truth.items()), key=lambda kv: kv[0] not in estimated):
+        estimate = estimated.get(key)
+        diff = _difference(estimate, true_value)
         rows.append([key, _short(estimate), _short(true_value), _short(diff)])
     headers = ["quantity", "estimate", "simulator truth", "estimate - truth"]
     caption = (
@@ -297,12 +315,12 @@ def _distortion_truth_table(raw: dict[str, Any], run_title: str) -> Table | None
     return Table(headers, rows, caption)
 
 
-def _distortion_tables(raw: dict[str, Any]) -> list[Table | Note]:
+def _distortion_tables(r: DistortionResults) -> list[Table | Note]:
     """The distortion section's main tables: the map, the split, the eq. 13 deviation."""
-    direction_map = _direction_map_table(raw)
+    direction_map = _direction_map_table(r)
     tables: list[Table | Note] = [] if direction_map is None else [direction_map]
-    tables.append(_split_table(raw))
-    angular = _angular_distance_table(raw)
+    tables.append(_split_table(r))
+    angular = _angular_distance_table(r)
     if angular is not None:
         tables.append(angular)
     return tables
@@ -322,22 +340,16 @@ def _magnitude_surface(pixels_px: np.ndarray, magnitude_px: np.ndarray) -> Surfa
     return Surface(x, y, z, title, "distortion [px]")
 
 
-def distortion_section(run: RunData, prefix: str, content: RunContent) -> None:
-    title, anchor = f"Distortion and camera model — {run.title}", f"{prefix}distortion"
-    raw = run.results["distortion"]
-    failed = _error_section(title, anchor, raw)
-    if failed:
-        content.sections.append(failed)
-        return
-    section = Section(title, _distortion_tables(raw), anchor)
-    models = _models_table(raw)
+def _appendices(r: DistortionResults, run: RunData, prefix: str, content: RunContent) -> None:
+    """The collapsed appendices: models and identifiability, estimators, budgets; the truth."""
+    models = _models_table(r)
     _appendix(
         content,
         f"Camera model comparison and identifiability — {run.title}",
         f"{prefix}models",
-        [*([models] if models else []), *_identifiability_blocks(raw)],
+        [*([models] if models else []), *_identifiability_blocks(r)],
     )
-    estimators = _estimators_table(raw)
+    estimators = _estimators_table(r)
     _appendix(content, f"Focal length and principal point by estimator — {run.title}",
               f"{prefix}estimators", [estimators] if estimators else [])  # fmt: skip
     _appendix(
@@ -345,52 +357,78 @@ def distortion_section(run: RunData, prefix: str, content: RunContent) -> None:
         f"Distortion: uncertainty budgets line by line — {run.title}",
         f"{prefix}distortion-budgets",
         budget_blocks(
-            raw.get("uncertainty"),
+            r.uncertainty.to_json() if r.uncertainty else None,
             detailed=DETAILED_BUDGETS,
             units={f"coefficient_{name}": unit for name, unit in BROWN_UNITS.items()}
-            if raw.get("model") in BROWN_MODELS
+            if r.model in BROWN_MODELS
             else None,
         ),
     )
-    truth_table = _distortion_truth_table(raw, run.title)
+    truth_table = _distortion_truth_table(r, run.title)
     if truth_table:
         content.truth.append(truth_table)
+
+
+def _figures(run: RunData, prefix: str, content: RunContent, section: Section) -> None:
+    """The distortion map and residual figures and the 3-D magnitude surface."""
     arrays = run.arrays.get("distortion", {})
     pixels = _array(arrays, "pixels_px", 2, 2)
     displacement = _array(arrays, "displacement_px", 2, 2)
     usable = pixels is not None and displacement is not None and len(pixels) == len(displacement)
-    if usable and np.isfinite(pixels).all() and np.isfinite(displacement).all():
-        fig = plots.distortion_figure(pixels, displacement)
-        _figure(content, section, f"{prefix}distortion", fig, "distortion map: measured - pinhole")
-        residuals = {}
-        for key in sorted(arrays):
-            if key.startswith("residual_"):
-                residual = _array(arrays, key, 2, 2)
-                if residual is not None and len(residual) == len(pixels):
-                    residuals[key[len("residual_") :]] = residual
-        if residuals:
-            fig = plots.residuals_figure(pixels, residuals)
-            _figure(content, section, f"{prefix}residuals", fig, "residual maps per camera model")
-        magnitude = np.hypot(displacement[:, 0], displacement[:, 1])
-        surface = _magnitude_surface(pixels, magnitude) if len(pixels) >= 3 else None
-        if surface is not None:
-            content.surfaces[f"{prefix}distortion_3d"] = surface
-            content.render_slots[f"{prefix}distortion_3d"] = section
-    else:
+    if not (usable and np.isfinite(pixels).all() and np.isfinite(displacement).all()):
         section.blocks.append(Note("no usable distortion arrays (results/distortion.npz)", "warn"))
+        return
+    fig = plots.distortion_figure(pixels, displacement)
+    _figure(content, section, f"{prefix}distortion", fig, "distortion map: measured - pinhole")
+    residuals = {}
+    for key in sorted(arrays):
+        if key.startswith("residual_"):
+            residual = _array(arrays, key, 2, 2)
+            if residual is not None and len(residual) == len(pixels):
+                residuals[key[len("residual_") :]] = residual
+    if residuals:
+        fig = plots.residuals_figure(pixels, residuals)
+        _figure(content, section, f"{prefix}residuals", fig, "residual maps per camera model")
+    magnitude = np.hypot(displacement[:, 0], displacement[:, 1])
+    surface = _magnitude_surface(pixels, magnitude) if len(pixels) >= 3 else None
+    if surface is not None:
+        content.surfaces[f"{prefix}distortion_3d"] = surface
+        content.render_slots[f"{prefix}distortion_3d"] = section
+
+
+def distortion_section(run: RunData, prefix: str, content: RunContent) -> None:
+    """Add the distortion section of `run` (its tables, appendices and figures) to `content`.
+
+    Parameters
+    ----------
+    run : RunData
+        The run; its ``distortion`` results section is read through `DistortionResults`.
+    prefix : str
+        Keeps anchors and figure names unique in a report of several runs.
+    content : RunContent
+        What the run adds to the report; appended to.
+    """
+    title, anchor = f"Distortion and camera model — {run.title}", f"{prefix}distortion"
+    raw = run.results["distortion"]
+    failed = _error_section(title, anchor, raw)
+    if failed:
+        content.sections.append(failed)
+        return
+    r = DistortionResults.from_json(raw)
+    section = Section(title, _distortion_tables(r), anchor)
+    _appendices(r, run, prefix, content)
+    _figures(run, prefix, content, section)
     content.sections.append(section)
 
 
 # --- the certificate summary's rows -------------------------------------------------------
 
 
-def _direction_map_rows(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]:
-    dmap = _dict(raw.get("direction_map"))
-    model = str(raw.get("model") or "")
-    score = _dict(_dict(raw.get("models")).get(model))
-    rms = finite(dmap.get("holdout_rms_px", raw.get("holdout_rms_px")))
-    angle = finite(dmap.get("holdout_angle_rad"))
-    sigma = finite(score.get("holdout_sigma_px"))
+def _direction_map_rows(r: DistortionResults, notes: list[str]) -> list[list[Any]]:
+    dmap = r.direction_map or DirectionMap()
+    rms = finite(dmap.holdout_rms_px if dmap.holdout_rms_px is not None else r.holdout_rms_px)
+    angle = finite(dmap.holdout_angle_rad)
+    sigma = finite(r.model_score().holdout_sigma_px)
     big_u = 2 * sigma if sigma is not None else None
     rows: list[list[Any]] = []
     if rms is not None:
@@ -399,30 +437,20 @@ def _direction_map_rows(raw: dict[str, Any], notes: list[str]) -> list[list[Any]
             u_arcsec = big_u * angle / rms * ARCSEC_PER_RAD if big_u and rms else None
             text += f" = {value_with_u(angle * ARCSEC_PER_RAD, u_arcsec, 'arcsec')}"
         note = "5-fold hold-out, per coordinate; U from the finite sample (rms / √(2n))"
-        if dmap.get("frame"):
-            note += f"; {dmap.get('frame')} frame"
+        if dmap.frame:
+            note += f"; {dmap.frame} frame"
         rows.append(["pixel → direction map: hold-out residual", text, note])
-    region = _dict(dmap.get("validity_region_px") or raw.get("validity_region_px"))
-    x, y = _span(region.get("x")), _span(region.get("y"))
+    x, y = _region_spans(dmap.validity_region_px or r.validity_region_px)
     if x is not None and y is not None:
         text = f"x {x[0]:.0f} – {x[1]:.0f} px, y {y[0]:.0f} – {y[1]:.0f} px"
         rows.append(["validity region of the map", text, "the measured field; no extrapolation"])
     return rows
 
 
-def _span(value: Any) -> tuple[float, float] | None:
-    if isinstance(value, list) and len(value) == 2:
-        low, high = finite(value[0]), finite(value[1])
-        if low is not None and high is not None:
-            return low, high
-    return None
-
-
-def _model_row(raw: dict[str, Any]) -> list[Any]:
-    model = str(raw.get("model") or DASH)
-    score = _dict(_dict(raw.get("models")).get(model))
-    tie = _dict(raw.get("model_selection"))
-    n_params = score.get("n_params")
+def _model_row(r: DistortionResults) -> list[Any]:
+    model = str(r.model or DASH)
+    n_params = ((r.models or {}).get(model) or ModelScore()).n_params
+    tie = r.model_selection or {}
     text = f"{model}" + (f" ({n_params} parameters)" if isinstance(n_params, int) else "")
     if tie.get("model_stated"):
         note = "stated by the operator (-p model=...)"
@@ -439,30 +467,32 @@ def _model_row(raw: dict[str, Any]) -> list[Any]:
     return ["camera model", text, note]
 
 
-def distortion_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]:
-    """Rows of the distortion section: map, model, f, principal point, coefficients, eq. 13."""
-    budgets = _dict(_dict(raw.get("uncertainty")).get("budgets"))
-    rows = _direction_map_rows(raw, notes)
-    rows.append(_model_row(raw))
+def _focal_row(r: DistortionResults, budgets: dict[str, Any], notes: list[str]) -> list[Any]:
+    """f ± U from its budget, else ± 2 fit sigma; marked where the gauge is not fixed."""
     focal = _budget_figure(budgets, "focal_mm", "focal length f", notes)
-    if focal is None and finite(raw.get("focal_mm")) is not None:
-        sigma = finite(raw.get("focal_sigma_mm"))
+    if focal is None and finite(r.focal_mm) is not None:
+        sigma = finite(r.focal_sigma_mm)
         focal = [
             "focal length f",
-            value_with_u(raw.get("focal_mm"), 2 * sigma if sigma else None, "mm"),
+            value_with_u(r.focal_mm, 2 * sigma if sigma else None, "mm"),
             "U = 2 × the fit's standard error (no budget)",
         ]
-    if focal and raw.get("focal_gauge_dependent") is True:
+    if focal and r.focal_gauge_dependent is True:
         focal[0] = "focal length f (gauge-dependent)"
         focal[2] = (
             "holds only with the principal point and misalignment below: the data do not fix "
             "the gauge (a mounting prior does); the map and the angles between stars hold in "
             "every gauge"
         )
-    if focal:
-        rows.append(focal)
-    if raw.get("principal_point_identified") is False:
-        rows.append(
+    return focal
+
+
+def _principal_point_figures(
+    r: DistortionResults, budgets: dict[str, Any], notes: list[str]
+) -> list[list[Any]]:
+    """The principal point x, y ± U, or that it is not identified."""
+    if r.principal_point_identified is False:
+        return [
             [
                 "principal point",
                 "not identified",
@@ -470,26 +500,28 @@ def distortion_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]
                 "(correlation > 0.99); to identify it, measure the mounting on the alignment "
                 "cube and rerun with -p mounting_prior=... or [mounting]",
             ]
-        )
-    else:
-        values = raw.get("principal_point_px")
-        sigmas = raw.get("principal_point_sigma_px")
-        for i, axis in enumerate(("x", "y")):
-            row = _budget_figure(
-                budgets, f"principal_point_{axis}_px", f"principal point {axis}", notes
-            )
-            if row is None and isinstance(values, list) and len(values) == 2:
-                sigma = finite(sigmas[i]) if isinstance(sigmas, list) and len(sigmas) == 2 else None
-                text = value_with_u(values[i], 2 * sigma if sigma else None, "px")
-                row = [
-                    f"principal point {axis}",
-                    text,
-                    "U = 2 × the fit's standard error (no budget)",
-                ]
-            if row:
-                rows.append(row)
+        ]
+    rows = []
+    values, sigmas = r.principal_point_px, r.principal_point_sigma_px
+    for i, axis in enumerate(("x", "y")):
+        label = f"principal point {axis}"
+        row = _budget_figure(budgets, f"principal_point_{axis}_px", label, notes)
+        if row is None and isinstance(values, list) and len(values) == 2:
+            sigma = finite(sigmas[i]) if isinstance(sigmas, list) and len(sigmas) == 2 else None
+            text = value_with_u(values[i], 2 * sigma if sigma else None, "px")
+            row = [f"principal point {axis}", text, "U = 2 × the fit's standard error (no budget)"]
+        if row:
+            rows.append(row)
+    return rows
+
+
+def _coefficient_rows(
+    r: DistortionResults, budgets: dict[str, Any], notes: list[str]
+) -> list[list[Any]]:
+    """The Brown coefficients ± U (radial, decentring), or how many another model has."""
     coefficients = [k[len("coefficient_") :] for k in budgets if k.startswith("coefficient_")]
     if coefficients and set(coefficients) <= set(BROWN_UNITS):
+        rows = []
         for kind, names in (("radial", ("k1", "k2", "k3")), ("decentring", ("p1", "p2", "p3"))):
             parts, dofs = [], set()
             for name in (n for n in names if n in coefficients):
@@ -501,14 +533,21 @@ def distortion_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]
             if parts:
                 note = f"{', '.join(sorted(dofs))} each; He et al. 2011 eq. 8, mm about the pp"
                 rows.append([f"distortion, {kind}", ";  ".join(parts), note])
-    elif coefficients:
-        rows.append(
+        return rows
+    if coefficients:
+        return [
             [
                 "distortion coefficients",
-                f"{len(coefficients)} coefficients of the {raw.get('model')} model",
+                f"{len(coefficients)} coefficients of the {r.model} model",
                 "each with its U in the distortion budgets appendix and in calibration.json",
             ]
-        )
+        ]
+    return []
+
+
+def _field_rows(r: DistortionResults, budgets: dict[str, Any], notes: list[str]) -> list[list]:
+    """The distortion's RMS and maximum over the field ± U, and the eq. 13 deviation."""
+    rows = []
     parts, dofs = [], set()
     for key, label in (("distortion_map_rms_px", "RMS"), ("distortion_map_max_px", "max")):
         row = _budget_figure(budgets, key, f"distortion {label} over the field", notes)
@@ -517,8 +556,8 @@ def distortion_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]
             dofs.add(row[2])
     if parts:
         rows.append(["distortion over the field", ";  ".join(parts), ", ".join(sorted(dofs))])
-    classic = finite(raw.get("angular_distance_classic_rad"))
-    calibrated = finite(raw.get("angular_distance_calibrated_rad"))
+    classic = finite(r.angular_distance_classic_rad)
+    calibrated = finite(r.angular_distance_calibrated_rad)
     if calibrated is not None:
         text = plain(calibrated * ARCSEC_PER_RAD, "arcsec", 3)
         note = "He et al. 2011 eq. 13, in-sample"
@@ -529,3 +568,30 @@ def distortion_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]
             )
         rows.append(["angular-distance deviation", text, note])
     return rows
+
+
+def distortion_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]:
+    """The certificate summary's rows of a distortion section.
+
+    Parameters
+    ----------
+    raw : dict
+        The ``distortion`` results section (read through `DistortionResults`).
+    notes : list of str
+        Appended to: one line for each figure whose U exceeds its value, saying why.
+
+    Returns
+    -------
+    list of [label, value ± U (k = 2), note]
+        The map, the model, f, the principal point, the coefficients, the field, eq. 13.
+    """
+    r = DistortionResults.from_json(raw)
+    budgets = r.budgets.budgets or {}
+    rows = _direction_map_rows(r, notes)
+    rows.append(_model_row(r))
+    focal = _focal_row(r, budgets, notes)
+    if focal:
+        rows.append(focal)
+    rows += _principal_point_figures(r, budgets, notes)
+    rows += _coefficient_rows(r, budgets, notes)
+    return rows + _field_rows(r, budgets, notes)

@@ -66,26 +66,6 @@ def _scurve_rms(section: dict[str, Any]) -> Extracted:
     yield f"S-curve RMS y ({algorithm})", as_float(row.get("rms_y_px")), ""
 
 
-def _focal_error(section: dict[str, Any]) -> Extracted:
-    truth = section.get("truth")
-    truth_mm = as_float(truth.get("focal_mm")) if isinstance(truth, dict) else None
-    if truth_mm is None:
-        yield "focal length error vs truth", math.nan, "needs the simulator's truth (not recorded)"
-        return
-    focal_mm = as_float(section.get("focal_mm"))
-    error_um = None if focal_mm is None else abs(focal_mm - truth_mm) * UM_PER_MM
-    yield "focal length error vs truth", error_um, f"truth {truth_mm:.6f} mm"
-
-
-def _holdout_rms(section: dict[str, Any]) -> Extracted:
-    yield "hold-out residual RMS", as_float(section.get("holdout_rms_px")), ""
-
-
-def _angular_distance(section: dict[str, Any]) -> Extracted:
-    rad = as_float(section.get("angular_distance_calibrated_rad"))
-    yield "angular-distance deviation", None if rad is None else rad * ARCSEC_PER_RAD, ""
-
-
 @dataclass(frozen=True)
 class LimitSpec:
     """How an ``[acceptance]`` limit reads its values (in `unit`) from a results section.
@@ -98,9 +78,6 @@ class LimitSpec:
 
 
 SCURVE_RMS_LIMIT = LimitSpec("px", _scurve_rms)
-FOCAL_ERROR_LIMIT = LimitSpec("um", _focal_error)
-HOLDOUT_RMS_LIMIT = LimitSpec("px", _holdout_rms)
-ANGULAR_DISTANCE_LIMIT = LimitSpec("arcsec", _angular_distance)
 
 
 def known_limits(procedures: Sequence[ReportedProcedure]) -> dict[str, tuple[str, LimitSpec]]:

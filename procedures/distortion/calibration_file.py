@@ -1,0 +1,111 @@
+"""calibration.json: the product a sensor team loads (docs/results.md), written from the camera
+model fit and the results section; the pixel -> direction grid it names; the tetra3rs export."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+
+from station.analysis.tetra3_export import fit_tetra3_model
+from station.errors import StationError
+from station.files import atomic_write_text, to_jsonable
+from station.runfile import Run, software_versions
+
+from .results import DistortionResults
+
+DIRECTION_GRID_N = 33  # nodes per side of the pixel -> direction grid
+
+
+def direction_grid(fit, frame: str, n: int) -> dict[str, np.ndarray]:
+    """Pixel -> unit direction on an n x n grid of measured pixels over the whole array:
+    ``directions[j, i]`` at ``(x_px[i], y_px[j])``, in `frame` (sensor or platform)."""
+    xs = np.linspace(0.0, fit.width_px - 1.0, n)
+    ys = np.linspace(0.0, fit.height_px - 1.0, n)
+    gx, gy = np.meshgrid(xs, ys)
+    d = fit.inverse(np.column_stack([gx.ravel(), gy.ravel()]), nominal=frame == "platform")
+    return {"x_px": xs, "y_px": ys, "directions": d.reshape(n, n, 3)}
+
+
+def _tetra3rs_export(fit, region_px) -> dict[str, Any]:
+    """The map as a tetra3rs CameraModel (`station.analysis.tetra3_export`, docs/results.md),
+    fitted to the sensor-frame direction grid over the validity region."""
+    grid = direction_grid(fit, "sensor", DIRECTION_GRID_N)
+    try:
+        return fit_tetra3_model(
+            grid["x_px"], grid["y_px"], grid["directions"], focal_px=fit.focal_mm / fit.pitch_mm,
+            principal_point_px=fit.principal_point_px, width_px=fit.width_px,
+            height_px=fit.height_px, region_px=region_px,
+        ).to_dict()  # fmt: skip
+    except StationError as error:
+        return {"unavailable": str(error)}
+
+
+def write_calibration(run: Run, config_hash: str, fit, results: DistortionResults) -> None:
+    """calibration.json: the product a sensor team loads (docs/results.md), in this order: the
+    pixel -> direction map (identified), then the parameter split with its identifiability.
+
+    Parameters
+    ----------
+    run : Run
+        The run; ``calibration.json`` is written into its folder.
+    config_hash : str
+        The hash of the run's bench config.
+    fit : CameraModelFit
+        The selected camera model, fitted to every point.
+    results : DistortionResults
+        The finished results section.
+    """
+    region = results.validity_region_px.to_json()
+    lut_frame = (
+        "sensor frame of the fitted split (ideal pixel = pinhole image with the fitted focal "
+        "length and principal point); "
+        + (
+            "identified"
+            if results.principal_point_identified
+            else "not identified: use it only together with the fitted misalignment"
+        )
+    )
+    calibration = {
+        "direction_map": results.direction_map.to_json(),
+        "parameter_split": {
+            "principal_point_identified": results.principal_point_identified,
+            "principal_point_identification": results.principal_point_identification,
+            "focal_gauge_dependent": results.focal_gauge_dependent,
+            "focal_identification": results.focal_identification,
+            "gauge_invariant": results.gauge_invariant,
+            "identifiability": results.identifiability,
+            "model_selection_spread": results.model_selection_spread,
+            "model_selection": results.model_selection,
+            "mounting_prior": results.mounting_prior,
+            "focal_uncertainty_mm": results.focal_uncertainty_mm,
+            "principal_point_uncertainty_px": results.principal_point_uncertainty_px,
+        },
+        "model": fit.to_dict(),
+        "focal_mm": fit.focal_mm,
+        "focal_sigma_mm": fit.focal_sigma_mm,
+        "principal_point_px": fit.principal_point_px.tolist(),
+        "principal_point_sigma_px": fit.principal_point_sigma_px.tolist(),
+        "validity_region_px": region,
+        "residual_rms_px": results.residual_rms_px,
+        "holdout_rms_px": results.holdout_rms_px,
+        "config_hash": config_hash,
+        "software": software_versions(),
+        "lookup_grid": "results/distortion_lut.npz",
+        "lookup_grid_frame": lut_frame,
+        "uncertainty": results.uncertainty.to_json(),
+    }
+    try:
+        camera_matrix, dist = fit.opencv()
+        calibration["opencv"] = {
+            "camera_matrix": camera_matrix.tolist(),
+            "dist_coeffs": list(map(float, np.ravel(dist))),
+            "frame": f"OpenCV camera frame (x right, y down, z the optical axis) of the "
+            f"fitted split; {lut_frame.split('; ', 1)[1]}",
+        }
+    except StationError as error:
+        calibration["opencv"] = {"unavailable": str(error)}
+    calibration["tetra3rs"] = _tetra3rs_export(fit, region)
+    text = json.dumps(calibration, indent=2, default=to_jsonable)  # in order: the map leads
+    atomic_write_text(run.path / "calibration.json", text)
