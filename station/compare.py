@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -61,8 +62,35 @@ class Change:
         }
 
 
-def load_calibration(path: str | Path) -> dict[str, Any]:
-    """A calibration.json, given as the file or as the run directory holding it."""
+@dataclass(frozen=True)
+class Calibrated:
+    """One calibrated quantity of a calibration file: value and standard uncertainty in `unit`."""
+
+    name: str
+    unit: str
+    value: float
+    sigma: float
+
+
+@dataclass(frozen=True)
+class CalibrationFigures:
+    """What a procedure reads from its calibration file for a comparison: the quantities, what
+    their sigmas are (`uncertainty`), the model they belong to and the bench config's hash."""
+
+    quantities: list[Calibrated]
+    uncertainty: str
+    model: str | None
+    config_hash: str | None
+
+
+# ``read(calibration)``: a procedure's reader of its calibration.json (handed in by station.app);
+# raises KeyError, TypeError, IndexError, ValueError or AttributeError on a file of wrong types.
+CalibrationReader = Callable[[dict[str, Any]], CalibrationFigures]
+
+
+def load_calibration(path: str | Path, read: CalibrationReader) -> CalibrationFigures:
+    """The figures `read` takes from a calibration.json, given as the file or as the run
+    directory holding it."""
     path = Path(path)
     file = path / CALIBRATION_FILE if path.is_dir() else path
     root = index_root(file)
@@ -82,71 +110,47 @@ def load_calibration(path: str | Path) -> dict[str, Any]:
     if not isinstance(data, dict) or "focal_mm" not in data or "model" not in data:
         raise RunFileError(f"{file}: not a calibration.json (no focal_mm / model)")
     try:  # every quantity compare reads has the JSON type it needs
-        for change in _pairs(data, data):
+        figures = read(data)
+        for change in _pairs(figures, figures):
             change.to_dict(2.0)
-        data["model"].get("model")
     except (KeyError, TypeError, IndexError, ValueError, AttributeError) as error:
         problem = f"wrong types in a calibration ({type(error).__name__}: {error})"
         raise RunFileDamaged(file, problem, root) from None
-    return data
+    return figures
 
 
-def stated_uncertainties(cal: dict[str, Any]) -> tuple[float, list[float], str]:
-    """(focal length mm, principal point px (x, y), what they are) of a calibration: the
-    combined standard uncertainty u_c of its budgets, or, in a file written before the budgets,
-    the fit's sigma."""
-    split = cal.get("parameter_split", {})
-    if "focal_uncertainty_mm" in split and "principal_point_uncertainty_px" in split:
-        u_pp = split["principal_point_uncertainty_px"]
-        return split["focal_uncertainty_mm"], u_pp, "combined standard uncertainty u_c"
-    return cal["focal_sigma_mm"], cal["principal_point_sigma_px"], "fit sigma (no u_c stated)"
-
-
-def _pairs(a: dict[str, Any], b: dict[str, Any]) -> list[Change]:
-    """(name, unit, value a, value b, sigma a, sigma b) of every quantity both calibrate."""
-    (fa, ppa, _), (fb, ppb, _) = stated_uncertainties(a), stated_uncertainties(b)
-    rows = [("focal_length", "mm", a["focal_mm"], b["focal_mm"], fa, fb)]
-    rows += [
-        (f"principal_point_{axis}", "px", a["principal_point_px"][i], b["principal_point_px"][i])
-        + (ppa[i], ppb[i])
-        for i, axis in enumerate("xy")
+def _pairs(a: CalibrationFigures, b: CalibrationFigures) -> list[Change]:
+    """Every quantity both calibrate, in A's order."""
+    in_b = {q.name: q for q in b.quantities}
+    return [
+        Change(q.name, q.unit, q.value, in_b[q.name].value, q.sigma, in_b[q.name].sigma)
+        for q in a.quantities
+        if q.name in in_b
     ]
-    ma, mb = a["model"], b["model"]
-    if "misalignment_deg" in ma and "misalignment_deg" in mb:
-        rows += [
-            (f"misalignment_{axis}", "deg", ma["misalignment_deg"][i], mb["misalignment_deg"][i])
-            + (ma["misalignment_sigma_deg"][i], mb["misalignment_sigma_deg"][i])
-            for i, axis in enumerate("uvw")
-        ]
-    if ma.get("model") == mb.get("model"):
-        shared = [p for p in ma.get("params", {}) if p in mb.get("params", {})]
-        rows += [
-            (f"{ma['model']}.{p}", "model unit", ma["params"][p], mb["params"][p])
-            + (ma["param_sigma"].get(p, float("nan")), mb["param_sigma"].get(p, float("nan")))
-            for p in shared
-            # focal length, principal point and misalignment are compared above
-            if p not in ("focal_mm", "cx_px", "cy_px") and not p.startswith("m_")
-        ]
-    return [Change(*row) for row in rows]
 
 
-def compare_calibrations(path_a: str | Path, path_b: str | Path, k: float = 2.0) -> dict[str, Any]:
-    """Every calibrated quantity of A and B, its change and whether it exceeds ``k u_c``."""
-    a, b = load_calibration(path_a), load_calibration(path_b)
+def compare_calibrations(
+    path_a: str | Path, path_b: str | Path, read: CalibrationReader, k: float = 2.0
+) -> dict[str, Any]:
+    """Every calibrated quantity of A and B, its change and whether it exceeds ``k u_c``.
+
+    `read` is the calibrating procedure's reader of its calibration file (from station.app).
+    """
+    a, b = load_calibration(path_a, read), load_calibration(path_b, read)
     changes = [c.to_dict(k) for c in _pairs(a, b)]
     notes = []
-    if a["model"].get("model") != b["model"].get("model"):
+    if a.model != b.model:
         notes.append(
-            f"the camera models differ ({a['model'].get('model')} vs "
-            f"{b['model'].get('model')}): their coefficients are not compared"
+            f"the camera models differ ({a.model} vs {b.model}): their coefficients are not "
+            "compared"
         )
-    if a.get("config_hash") != b.get("config_hash"):
+    if a.config_hash != b.config_hash:
         notes.append("the bench configs differ (config_hash): check what changed on the bench")
     return {
         "a": str(path_a),
         "b": str(path_b),
         "k": k,
-        "uncertainty": {"a": stated_uncertainties(a)[2], "b": stated_uncertainties(b)[2]},
+        "uncertainty": {"a": a.uncertainty, "b": b.uncertainty},
         "changes": changes,
         "changed": [c["name"] for c in changes if c["changed"]],
         "notes": notes,

@@ -31,7 +31,7 @@ from procedures.reference_psf import ReferencePsf
 from station.analysis.coverage import Quantity
 from station.report.signoff import ARCSEC_PER_RAD, UM_PER_MM, Extracted, LimitSpec
 
-from . import report
+from . import calibration_file, report
 from .analysis import analyze_distortion
 from .plan import distortion_plan
 from .results import DistortionResults, Truth, finite
@@ -96,6 +96,8 @@ class Distortion(Procedure):
     report_section = staticmethod(report.distortion_section)
     summary_figures = staticmethod(report.distortion_figures)
     study_scored = staticmethod(scored_quantities)
+    # what `station compare` reads from calibration.json (`station.compare.CalibrationFigures`)
+    calibration_figures = staticmethod(calibration_file.calibration_figures)
     acceptance_limits = {
         "focal_error_max_um": LimitSpec("um", _focal_error),
         "holdout_rms_max_px": LimitSpec("px", _holdout_rms),

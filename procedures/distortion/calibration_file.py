@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from station.analysis.tetra3_export import fit_tetra3_model
+from station.compare import Calibrated, CalibrationFigures
 from station.errors import StationError
 from station.files import atomic_write_text, to_jsonable
 from station.runfile import Run, software_versions
@@ -109,3 +110,54 @@ def write_calibration(run: Run, config_hash: str, fit, results: DistortionResult
     calibration["tetra3rs"] = _tetra3rs_export(fit, region)
     text = json.dumps(calibration, indent=2, default=to_jsonable)  # in order: the map leads
     atomic_write_text(run.path / "calibration.json", text)
+
+
+def _stated_uncertainties(cal: dict[str, Any]) -> tuple[float, list[float], str]:
+    """(focal length mm, principal point px (x, y), what they are) of a calibration: the
+    combined standard uncertainty u_c of its budgets, or, in a file written before the budgets,
+    the fit's sigma."""
+    split = cal.get("parameter_split", {})
+    if "focal_uncertainty_mm" in split and "principal_point_uncertainty_px" in split:
+        u_pp = split["principal_point_uncertainty_px"]
+        return split["focal_uncertainty_mm"], u_pp, "combined standard uncertainty u_c"
+    return cal["focal_sigma_mm"], cal["principal_point_sigma_px"], "fit sigma (no u_c stated)"
+
+
+def calibration_figures(cal: dict[str, Any]) -> CalibrationFigures:
+    """What `station compare` compares in a calibration.json.
+
+    Parameters
+    ----------
+    cal : dict
+        A parsed calibration.json.
+
+    Returns
+    -------
+    CalibrationFigures
+        Focal length (mm) and principal point (px) with their u_c (or fit sigma in an older
+        file), the misalignment (deg) and the model's own parameters (model unit, named
+        ``<model>.<parameter>``) with their fit sigma; the model name and the config hash.
+        Raises KeyError, TypeError or IndexError on a file of wrong types.
+    """
+    u_focal, u_pp, what = _stated_uncertainties(cal)
+    rows = [("focal_length", "mm", cal["focal_mm"], u_focal)]
+    rows += [
+        (f"principal_point_{axis}", "px", cal["principal_point_px"][i], u_pp[i])
+        for i, axis in enumerate("xy")
+    ]
+    model = cal["model"]
+    if "misalignment_deg" in model:
+        rows += [
+            (f"misalignment_{axis}", "deg", model["misalignment_deg"][i])
+            + (model["misalignment_sigma_deg"][i],)
+            for i, axis in enumerate("uvw")
+        ]
+    rows += [
+        (f"{model['model']}.{p}", "model unit", value, model["param_sigma"].get(p, float("nan")))
+        for p, value in model.get("params", {}).items()
+        # focal length, principal point and misalignment are compared above
+        if p not in ("focal_mm", "cx_px", "cy_px") and not p.startswith("m_")
+    ]
+    return CalibrationFigures(
+        [Calibrated(*row) for row in rows], what, model.get("model"), cal.get("config_hash")
+    )

@@ -157,7 +157,8 @@ def load_calibration(path: str | Path, read_noise_adu: float | None = None) -> C
     sky windows: `read_noise_adu` (the sky darks' temporal scatter; None: the calibration's),
     the calibration's gain (single sky frames have no photon transfer), bias 0."""
     from procedures.distortion import Distortion
-    from procedures.distortion.analysis import _references
+    from procedures.distortion.analysis import load_references
+    from procedures.distortion.results import NoiseRecord, read_section
 
     run_dir = Path(path)
     cal_file = run_dir / CALIBRATION_FILE
@@ -175,21 +176,25 @@ def load_calibration(path: str | Path, read_noise_adu: float | None = None) -> C
         raise RunFileError(
             f"{cal_file} or {MAP_FILE} unreadable ({exc}); re-analyse the run"
         ) from exc
-    section = run.read_results().get("distortion") or {}
-    if "error" in section or not section:
+    section = read_section(run.read_results())
+    if section is None:
         raise RunFileError(f"{run_dir}: its distortion analysis failed; re-run `station analyze`")
     config = load_config_text(run.config_text(), f"{run_dir}/config.toml")
     proc = Distortion.from_param_values(run.params)
     if ALGORITHMS[proc.algorithm].needs_reference:
         roles = ("locate", "dark", "grid")
-        references = _references(
-            proc, [s for s in run.steps() if s.meta.get("role") in roles], config
+        references = load_references(
+            proc,
+            [s for s in run.steps() if s.meta.get("role") in roles],
+            bench_optics(config),
+            config.sensor.width_px,
+            config.sensor.height_px,
         )
     else:  # the algorithm needs no reference ePSF (its centroider is the same over the field)
         references = [(np.zeros(2), None)]
-    noise = section.get("noise_model") or {}
-    gain = float(noise.get("gain_e_per_adu") or 1.0)
-    read = float(noise.get("read_noise_adu") or 1.0) if read_noise_adu is None else read_noise_adu
+    noise = section.noise_model or NoiseRecord()
+    gain = float(noise.gain_e_per_adu or 1.0)
+    read = float(noise.read_noise_adu or 1.0) if read_noise_adu is None else read_noise_adu
     mode = getattr(proc, "reference_field_mode", "interpolate")
     centroiders = FieldCentroiders(
         proc.algorithm, bench_optics(config), references, NoiseModel(read, gain, 0.0), mode

@@ -855,9 +855,10 @@ def compare(calibration_a: Path, calibration_b: Path, coverage_k: float, as_json
     files or distortion runs) against their combined uncertainty."""
     import json
 
+    from station.app.runner import calibration_reader
     from station.compare import compare_calibrations
 
-    result = compare_calibrations(calibration_a, calibration_b, coverage_k)
+    result = compare_calibrations(calibration_a, calibration_b, calibration_reader(), coverage_k)
     if as_json:
         click.echo(json.dumps(result, indent=2))
         return

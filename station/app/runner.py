@@ -77,6 +77,16 @@ def check_params(procedure: Procedure, check_reference: bool = True) -> None:
         raise ConfigError(problems, f"procedure {procedure.name} parameters")
 
 
+def calibration_reader():
+    """The reader of calibration.json (`station.compare.CalibrationReader`) of the built-in
+    procedure that writes it (the one declaring `calibration_figures`)."""
+    return next(
+        cls.calibration_figures
+        for cls in PROCEDURES.values()
+        if getattr(cls, "calibration_figures", None) is not None
+    )
+
+
 def check_mount(cls: type[Procedure], mount: str) -> None:
     """Refuse, before the bench opens, a procedure whose declared `mounts` exclude `mount`."""
     mounts = getattr(cls, "mounts", None)

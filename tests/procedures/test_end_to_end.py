@@ -9,12 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from procedures.distortion import Distortion
 from station.app.runner import run_full, run_single
 from station.compare import compare_calibrations
 from station.config import load_config
 from station.runfile import Run
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+
+READ = Distortion.calibration_figures  # the reader of calibration.json
 
 
 def _results(run_dir: Path) -> dict:
@@ -108,7 +111,7 @@ def test_distortion_run_calibrates_focal_length_and_principal_point(tmp_path):
     assert "principal_point_rotation_px" in section
     # `station compare`: a calibration against itself changed nothing; a focal length moved by
     # 5 combined u_c is flagged, and only that
-    same = compare_calibrations(run_dir, run_dir / "calibration.json")
+    same = compare_calibrations(run_dir, run_dir / "calibration.json", READ)
     assert same["changed"] == [] and len(same["changes"]) >= 8
     assert same["uncertainty"]["a"] == "combined standard uncertainty u_c"
     moved = dict(
@@ -116,7 +119,7 @@ def test_distortion_run_calibrates_focal_length_and_principal_point(tmp_path):
         focal_mm=calibration["focal_mm"] + 5 * 2**0.5 * section["focal_uncertainty_mm"],
     )
     (tmp_path / "later.json").write_text(json.dumps(moved))
-    later = compare_calibrations(run_dir, tmp_path / "later.json")
+    later = compare_calibrations(run_dir, tmp_path / "later.json", READ)
     assert later["changed"] == ["focal_length"]
     assert later["changes"][0]["change_over_sigma"] == pytest.approx(5.0)
 
