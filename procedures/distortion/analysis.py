@@ -167,7 +167,24 @@ def analysis_inputs(proc, run: Run) -> DistortionInputs:
 
 
 def measure_field(inputs: DistortionInputs) -> FieldPoints:
-    """Centroid every field point; refuses (`AnalysisError`) fewer than 15 valid ones."""
+    """Centroid every field point.
+
+    Parameters
+    ----------
+    inputs : DistortionInputs
+        The run's field steps and centroiders.
+
+    Returns
+    -------
+    FieldPoints
+        The points that gave a centroid: pixels [n, 2] px, star directions [n, 3] (platform
+        frame), the mask over all field points, the median centroid standard error px.
+
+    Raises
+    ------
+    AnalysisError
+        Fewer than 15 points gave a centroid.
+    """
     report_action("centroiding the field points")
     pixels, pixel_errors = inputs.centroids(inputs.field)
     valid = np.all(np.isfinite(pixels), axis=1)
@@ -179,7 +196,27 @@ def measure_field(inputs: DistortionInputs) -> FieldPoints:
 
 
 def fit_models(inputs: DistortionInputs, points: FieldPoints) -> ModelFits:
-    """Select and fit the camera model (`proc.model`, or the best hold-out for ``auto``)."""
+    """Select and fit the camera model (`proc.model`, or the best hold-out for ``auto``).
+
+    Parameters
+    ----------
+    inputs : DistortionInputs
+        The sensor geometry, the mounting prior and the procedure's `model`.
+    points : FieldPoints
+        The measured field points.
+
+    Returns
+    -------
+    ModelFits
+        The selection, the chosen model's fit to all points (covariances scaled by the residual
+        variance), the pinhole fit, the hold-out RMS px, the tied models' spread and the point
+        scatter px the standard errors are scaled by.
+
+    Raises
+    ------
+    AnalysisError
+        The chosen model's residual or hold-out RMS is too large to describe the points.
+    """
     proc, geometry_args = inputs.proc, inputs.geometry_args
     directions, pixels = points.directions, points.pixels
     report_action("fitting the camera models")
@@ -211,8 +248,23 @@ def fit_models(inputs: DistortionInputs, points: FieldPoints) -> ModelFits:
 
 
 def classic_estimators(inputs: DistortionInputs, points: FieldPoints, fit) -> dict[str, Estimate]:
-    """He et al.'s LMS and EKF focal-length / principal-point estimators on the raw points and
-    on the points corrected by the fitted distortion."""
+    """He et al.'s LMS and EKF focal-length / principal-point estimators.
+
+    Parameters
+    ----------
+    inputs : DistortionInputs
+        The sensor geometry (`estimator_args`).
+    points : FieldPoints
+        The measured field points.
+    fit : CameraModelFit
+        The chosen model: its distortion corrects the points for the ``*_corrected`` estimates.
+
+    Returns
+    -------
+    dict of str to Estimate
+        ``lms_raw``, ``ekf_raw``, ``lms_corrected``, ``ekf_corrected``: focal length mm,
+        principal point px, their sigmas, convergence.
+    """
     corrected = fit.undistort(points.pixels)
     estimators = {}
     for label, pixels in (("raw", points.pixels), ("corrected", corrected)):
@@ -229,7 +281,22 @@ def classic_estimators(inputs: DistortionInputs, points: FieldPoints, fit) -> di
 
 
 def rotation_fields(inputs: DistortionInputs, fit) -> dict[str, Any]:
-    """The rotation method on the roll circles (`_rotation_section`), {} without rolls."""
+    """The rotation method on the roll circles (`rotation_section`).
+
+    Parameters
+    ----------
+    inputs : DistortionInputs
+        The run's roll steps and centroiders.
+    fit : CameraModelFit
+        The chosen model (its misalignment and focal length; its own ring images for the
+        circle method's bias).
+
+    Returns
+    -------
+    dict
+        The results fields of the rotation method by name (px); empty without rolls or without a
+        ring of at least 3 centroided points.
+    """
     rolls = inputs.rolls
     if not rolls:
         return {}
@@ -250,10 +317,23 @@ def rotation_fields(inputs: DistortionInputs, fit) -> dict[str, Any]:
 
 
 def save_arrays(run: Run, points: FieldPoints, models: ModelFits, frame: str) -> None:
-    """The distortion map, the residuals, the lookup grid and the direction map (npz).
+    """Save the distortion map, the residuals, the lookup grid and the direction map.
 
     The distortion map: measured points minus their ideal (undistorted) positions under the
-    selected model, i.e. the displacement eq. 8 describes (3 to 5 px at the he2011 corners)."""
+    selected model, i.e. the displacement eq. 8 describes (3 to 5 px at the he2011 corners).
+
+    Parameters
+    ----------
+    run : Run
+        The run; ``results/distortion.npz``, ``distortion_lut.npz`` and ``direction_map.npz``
+        are written into it.
+    points : FieldPoints
+        The measured field points.
+    models : ModelFits
+        The chosen model's and the pinhole fits.
+    frame : str
+        ``sensor`` or ``platform``: the frame of the direction map.
+    """
     fit, pinhole, pixels = models.fit, models.pinhole, points.pixels
     arrays = {
         "pixels_px": pixels,
@@ -271,7 +351,24 @@ def save_arrays(run: Run, points: FieldPoints, models: ModelFits, frame: str) ->
 def uncertainty(
     inputs: DistortionInputs, points: FieldPoints, models: ModelFits, results: DistortionResults
 ) -> Uncertainty:
-    """The camera model's budgets (`procedures.distortion.budget`)."""
+    """The camera model's budgets (`procedures.distortion.budget`).
+
+    Parameters
+    ----------
+    inputs : DistortionInputs
+        The bench specifications, the reference and the field steps (temperatures).
+    points : FieldPoints
+        The measured field points.
+    models : ModelFits
+        The chosen model's fit, its refit arguments, spread and point scatter.
+    results : DistortionResults
+        The section so far (its hold-out RMS px and validity region px).
+
+    Returns
+    -------
+    Uncertainty
+        The budgets by quantity, the equipment, the warnings.
+    """
     budget_inputs = ModelUncertaintyInputs(
         fit=models.fit,
         directions=points.directions,

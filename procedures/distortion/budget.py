@@ -142,8 +142,19 @@ def _model_selection(spread: dict[str, Any], quantity: str) -> Contribution:
 
 
 def reference_registration_px(reference) -> np.ndarray | None:
-    """Standard uncertainty (x, y) px of the reference ePSF's registration: the RMS of the
-    estimated minus commanded grid offsets over sqrt(grid images); None if not recorded."""
+    """Standard uncertainty of the reference ePSF's registration.
+
+    Parameters
+    ----------
+    reference : ReferenceEpsf
+        The reference; its provenance holds the estimated and commanded grid offsets.
+
+    Returns
+    -------
+    numpy.ndarray or None
+        (x, y) px: the RMS of the estimated minus commanded grid offsets over sqrt(grid
+        images); None if the offsets are not recorded.
+    """
     prov = reference.provenance
     keys = ("dx_estimated_px", "dx_commanded_px", "dy_estimated_px", "dy_commanded_px")
     if not all(k in prov for k in keys):

@@ -20,8 +20,23 @@ DIRECTION_GRID_N = 33  # nodes per side of the pixel -> direction grid
 
 
 def direction_grid(fit, frame: str, n: int) -> dict[str, np.ndarray]:
-    """Pixel -> unit direction on an n x n grid of measured pixels over the whole array:
-    ``directions[j, i]`` at ``(x_px[i], y_px[j])``, in `frame` (sensor or platform)."""
+    """Pixel -> unit direction on an n x n grid over the whole array.
+
+    Parameters
+    ----------
+    fit : CameraModelFit
+        The camera model.
+    frame : str
+        ``sensor`` or ``platform`` (the nominal stage frame, by the fitted misalignment).
+    n : int
+        Nodes per side.
+
+    Returns
+    -------
+    dict of str to numpy.ndarray
+        ``x_px`` [n], ``y_px`` [n] (px) and ``directions`` [n, n, 3] (unit vectors),
+        ``directions[j, i]`` at ``(x_px[i], y_px[j])``.
+    """
     xs = np.linspace(0.0, fit.width_px - 1.0, n)
     ys = np.linspace(0.0, fit.height_px - 1.0, n)
     gx, gy = np.meshgrid(xs, ys)

@@ -41,7 +41,23 @@ def focal_identification(principal_point_identified: bool) -> str:
 
 
 def principal_point_identification(fit, prior, prior_source: str) -> dict[str, Any]:
-    """Whether the data separate the principal point from the mounting misalignment, and why."""
+    """Whether the data separate the principal point from the mounting misalignment, and why.
+
+    Parameters
+    ----------
+    fit : CameraModelFit
+        The chosen model (its identifiability: the largest |correlation| principal point /
+        misalignment).
+    prior : MountingPrior or None
+        The mounting prior, if any.
+    prior_source : str
+        Where the prior comes from (``-p mounting_prior``, ``[mounting]``).
+
+    Returns
+    -------
+    dict
+        ``identified`` (bool) and ``reason`` (text).
+    """
     rho = fit.identifiability.get("pp_misalignment_max_abs_correlation")
     if prior is not None:
         return {

@@ -19,8 +19,27 @@ from .budget import BenchSpecs
 
 
 def centroids(steps, centroider_for, window_px: int, saturation: float, field_h):
-    """Mean centroid [n, 2] and its standard error [n, 2] per step (centroider
-    `centroider_for(h)` at the step's field `field_h[k]`); NaN where none is valid."""
+    """Mean centroid and its standard error per step.
+
+    Parameters
+    ----------
+    steps : list of StepRecord
+        The steps (frames and readout window).
+    centroider_for : callable
+        ``centroider_for(h)``: the centroider at field position h.
+    window_px : int
+        Centroid window size, px.
+    saturation : float
+        Saturation level, ADU.
+    field_h : numpy.ndarray
+        Field position [n, 2] of each step.
+
+    Returns
+    -------
+    (numpy.ndarray, numpy.ndarray)
+        Mean centroid [n, 2] px and its standard error [n, 2] px; NaN where no frame gave a
+        valid centroid (the standard error also where only one did).
+    """
     means = np.full((len(steps), 2), np.nan)
     errors = np.full((len(steps), 2), np.nan)
     for k, step in enumerate(steps):

@@ -53,7 +53,25 @@ def _region(pixels: np.ndarray) -> Region:
 def fit_results(
     inputs: DistortionInputs, points: FieldPoints, models: ModelFits, identified: dict[str, Any]
 ) -> DistortionResults:
-    """The section's fields that the fit, the selection and the identification give."""
+    """The section's fields that the fit, the selection and the identification give.
+
+    Parameters
+    ----------
+    inputs : DistortionInputs
+        The procedure, the noise model and the mounting prior with their sources, the references.
+    points : FieldPoints
+        The measured field points.
+    models : ModelFits
+        The selection and the chosen model's fit.
+    identified : dict
+        `principal_point_identification`'s answer.
+
+    Returns
+    -------
+    DistortionResults
+        The section without the vector metrics, the estimators, the rotation method, the budgets
+        and the truth (set by the analysis's later steps).
+    """
     fit, selection, prior, proc = models.fit, models.selection, inputs.prior, inputs.proc
     frame = "sensor" if identified["identified"] else "platform"
     noise = inputs.noise
@@ -124,7 +142,25 @@ def set_stated_uncertainty(results: DistortionResults, fit, pitch_um: float) -> 
 
 
 def truth_scores(truth: dict[str, Any], fit, results: DistortionResults, classic: Estimate):
-    """The estimate's errors against the simulator's `truth` (sensor mount)."""
+    """The estimate's errors against the simulator's truth (sensor mount).
+
+    Parameters
+    ----------
+    truth : dict
+        The truth the simulated bench recorded in the run header.
+    fit : CameraModelFit
+        The chosen model.
+    results : DistortionResults
+        The section with its stated uncertainties (u_c of f mm and of the principal point px).
+    classic : Estimate
+        The LMS estimate on the raw points.
+
+    Returns
+    -------
+    Truth
+        Errors in um (focal length) and px (principal point), and in units of the fit's sigma
+        and of the stated u_c.
+    """
     true_pp = np.array(truth["principal_point_px"])
     return Truth(
         focal_mm=truth["focal_mm"],
