@@ -612,13 +612,14 @@ def _scalars(section: Any) -> dict[str, Any]:
 
 
 def key_figures(run: RunData) -> dict[str, Any]:
-    """The scalar results of each section (no arrays), for summary.json."""
+    """The scalar results of each section (no arrays), for summary.json; each angle in rad
+    (a top-level ``*_rad`` number) also in arcsec (``*_arcsec``)."""
     figures = {name: _scalars(section) for name, section in run.results.items()}
-    distortion_data = figures.get("distortion", {})
-    for key in ("angular_distance_classic_rad", "angular_distance_calibrated_rad"):
-        rad = as_float(distortion_data.get(key))
-        if rad is not None:
-            distortion_data[key.replace("_rad", "_arcsec")] = rad * ARCSEC_PER_RAD
+    for section in figures.values():
+        for key, value in list(section.items()):
+            rad = as_float(value) if key.endswith("_rad") else None
+            if rad is not None:
+                section[key.removesuffix("_rad") + "_arcsec"] = rad * ARCSEC_PER_RAD
     return figures
 
 
