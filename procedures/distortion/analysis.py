@@ -34,6 +34,7 @@ import numpy as np
 
 from procedures.budgets import temperatures_c
 from procedures.centroiding import bench_optics
+from procedures.noise_rule import NoiseStatement, resolve_noise
 from procedures.progress import report_action
 from procedures.reference_psf import load_reference, reference_from_steps
 from station.analysis import geometry
@@ -44,7 +45,6 @@ from station.analysis.centroid import NoiseModel
 from station.analysis.field_epsf import FieldCentroiders, field_h_of_pixels
 from station.analysis.focal_estimators import ekf_focal, lms_focal
 from station.analysis.linear_solve import require_small
-from station.analysis.noise import estimate_noise_model
 from station.analysis.principal_point import circle_method_bias_px, rotation_method
 from station.config import load_config_text
 from station.errors import AnalysisError
@@ -70,7 +70,6 @@ from .results import (
 )
 from .section import fit_results, set_stated_uncertainty, set_vector_fields, truth_scores
 
-MIN_READ_NOISE_ADU = 0.1  # temporal rms of a dark whose pixels barely change: no noise to measure
 MIN_FIELD_POINTS = 15  # fewest field points a camera model is fitted to
 
 
@@ -427,36 +426,20 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
 
 
 def _noise_model(proc, dark, field) -> tuple[NoiseModel, dict[str, str]]:
-    """Pixel noise (ADU) and where each term comes from: bias and read noise from the dark (never
-    from lit frames), gain from the photon transfer of the field frames; `proc.read_noise_adu`
-    and `proc.gain_e_per_adu` replace them where > 0. Refuses (`AnalysisError`) a run with no
-    dark, and a dark with no temporal noise (noise-free data) unless both are stated."""
+    """Pixel noise (ADU) and where each term comes from, by the one noise rule
+    (`procedures.noise_rule`): bias and read noise from the dark (never from lit frames), gain
+    from the photon transfer of the field frames; `proc.read_noise_adu` and
+    `proc.gain_e_per_adu` replace them where > 0. Refuses (`AnalysisError`) a run with no dark,
+    and a dark with no temporal noise (noise-free data) unless both are stated."""
     frames = dark[-1].frames if dark else None
     if frames is None or len(frames) < 2:
         raise AnalysisError(
             "the run holds no dark of at least 2 frames, so the bias and the read noise cannot "
             "be estimated (they are not taken from lit frames); rerun with dark_frames >= 2."
         )
-    noise = estimate_noise_model(frames, [s.frames for s in field])
-    stated = proc.read_noise_adu > 0 and proc.gain_e_per_adu > 0
-    if noise.read_noise_adu < MIN_READ_NOISE_ADU and not stated:
-        raise AnalysisError(
-            f"the dark shows no temporal noise (read noise {noise.read_noise_adu:.2g} ADU < "
-            f"{MIN_READ_NOISE_ADU} ADU): noise-free frames have no noise model to estimate, and "
-            "the centroid weights would be wrong. State it with -p read_noise_adu=... "
-            "-p gain_e_per_adu=... (e.g. from an EMVA 1288 test)."
-        )
-    source = {
-        "bias": "dark",
-        "read_noise": "stated" if proc.read_noise_adu > 0 else "dark",
-        "gain": "stated" if proc.gain_e_per_adu > 0 else "photon transfer of the field frames",
-    }
-    noise = NoiseModel(
-        read_noise_adu=proc.read_noise_adu or noise.read_noise_adu,
-        gain_e_per_adu=proc.gain_e_per_adu or noise.gain_e_per_adu,
-        bias_adu=noise.bias_adu,
-    )
-    return noise, source
+    statement = NoiseStatement(proc.read_noise_adu, proc.gain_e_per_adu)
+    resolved = resolve_noise(statement, frames, [s.frames for s in field], "field frames")
+    return resolved.require(), resolved.terms
 
 
 def _mounting_prior(proc, mounting) -> tuple[MountingPrior | None, str]:
