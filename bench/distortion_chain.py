@@ -39,7 +39,7 @@ import numpy as np
 from station.app.runner import run_single
 from station.config import load_config_dict
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = Path(__file__).resolve().parents[1] / "station" / "configs"
 
 
 def run_once(

@@ -1,5 +1,5 @@
 """Out-of-family robustness (issue 10 B): the S-curve RMS of every centroid algorithm on the
-benches of configs/sim-foreign-*.toml (and the in-family sim-cao2019), noise off and on,
+benches of station/configs/sim-foreign-*.toml (and the in-family sim-cao2019), noise off and on,
 truth-scored (the `truth` section of the S-curve results), x / y in px.
 
 Reference line: plain resampling at the commanded offsets, i.e. the `resampling` centroider with
@@ -44,7 +44,7 @@ from station.config import load_config_dict, load_config_text
 from station.errors import ConfigError
 from station.runfile import Run
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = Path(__file__).resolve().parents[1] / "station" / "configs"
 BENCHES = tuple(
     sorted(p.stem.removeprefix("sim-foreign-") for p in CONFIGS.glob("sim-foreign-*.toml"))
 )

@@ -22,7 +22,7 @@ from pathlib import Path
 from station.app.runner import run_single
 from station.config import load_config_dict
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = Path(__file__).resolve().parents[1] / "station" / "configs"
 PAPER_PX = {
     "sim-cao2019": {"cog_threshold": 0.040, "resampling": 0.006},  # simulation (bg-free CoG)
     "sim-cao2019-lab": {"cog": 0.148, "cog_sine": 0.024, "resampling": 0.008},  # lab

@@ -3,7 +3,7 @@ and the speed-up of the study with 2 workers against 1.
 
 Two parts, each optional:
 - ``--trials N`` (default 400): one `station study` of the distortion procedure on
-  `configs/sim-he2011.toml` at a reduced size (``REDUCED`` below, documented in the output), on a
+  `station/configs/sim-he2011.toml` at a reduced size (``REDUCED`` below, documented in the output), on a
   local cluster of ``--workers`` workers; prints the coverage table, the 2-D region coverage, the
   wall time and the median trial time, and one JSON line.
 - ``--speedup N``: the same study of N trials with 1 worker and with 2 workers, wall time of
@@ -35,7 +35,7 @@ from pathlib import Path
 from station.app import study as studies
 from station.config import load_config
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = Path(__file__).resolve().parents[1] / "station" / "configs"
 # reduced size: 11 x 11 field points, 5 frames per point, a 5-frame reference per trial, roll
 # circles off (the principal point then comes from the joint fit alone)
 REDUCED = {

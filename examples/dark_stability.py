@@ -3,7 +3,7 @@
 This one file is all it takes; no station code changes. Run it like a built-in one, with the
 same safety, run file, progress and report:
 
-    station run examples/dark_stability.py --config configs/sim-cao2019.toml --out runs
+    station run examples/dark_stability.py --config sim-cao2019 --out runs
 
 import recorded darks into a run (poses CSV with `role` = `dark`, docs/import.md), re-analyse a
 run, or rewrite its report, naming the file again (a run is data and never names code to run):

@@ -418,7 +418,7 @@ class SkySimulator:
                     f"{world.mount!r} (a bare detector behind a fixed lens never sees the sky)"
                 ],
                 "sim sky",
-                'Use a config with [bench] mount = "sensor" (e.g. configs/sim-sky-small.toml).',
+                'Use a config with [bench] mount = "sensor" (e.g. --config sim-sky-small).',
             )
         self.world = world
         self.settings = settings

@@ -29,6 +29,7 @@ from pydantic import (
     model_validator,
 )
 
+from station.configs import resolve_config_path, shipped_names
 from station.errors import ConfigError
 
 AXIS = Literal["X", "Y", "Z", "U", "V", "W"]
@@ -654,12 +655,14 @@ def load_config_text(
 
 
 def load_config(path: str | Path) -> BenchConfig:
-    """Read, parse and validate a bench config file."""
-    path = Path(path)
+    """Read, parse and validate a bench config file (or a shipped config by name)."""
+    path = resolve_config_path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ConfigError([f"<file>: no such file {path}"], str(path)) from None
+        shipped = ", ".join(shipped_names())
+        problem = f"<file>: no such file {path} (or name a shipped config: {shipped})"
+        raise ConfigError([problem], str(path)) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError([f"<file>: cannot read {path}: {exc}"], str(path)) from None
     return load_config_text(text, str(path), base_dir=path.parent)

@@ -9,8 +9,9 @@ import time
 from pathlib import Path
 
 from procedures.registry import FULL_RUN_ORDER
-from station.app.runner import CONFIGS_DIR, run_full, write_report_safely
+from station.app.runner import run_full, write_report_safely
 from station.config import load_config
+from station.configs import shipped_config
 from station.errors import RunFileError
 from station.files import atomic_write_text, dumps
 
@@ -29,7 +30,7 @@ def run_demo_sky_check(out_dir: Path, calibration_dir: Path) -> Path:
     from station.app.sky_check import run_sky
     from station.app.sky_frames import write_sky_frames
 
-    config_file = CONFIGS_DIR / "sim-he2011.toml"
+    config_file = shipped_config("sim-he2011")
     frames_dir = out_dir / "sky-frames-he2011"
     truth_file = frames_dir / "truth.json"
     try:
@@ -72,7 +73,7 @@ def run_demo(out_dir: Path, progress_mode: str = "auto") -> Path:
     reports = []
     timings = {}
     for config_name in ("sim-cao2019", "sim-he2011"):
-        config = load_config(CONFIGS_DIR / f"{config_name}.toml")
+        config = load_config(shipped_config(config_name))
         target = out_dir / config_name
         started = time.monotonic()
         order = FULL_RUN_ORDER[config.bench.mount]

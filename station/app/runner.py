@@ -28,8 +28,6 @@ from station.runfile import Run, create_index, new_run_id, run_path
 
 log = logging.getLogger(__name__)
 
-CONFIGS_DIR = Path(__file__).resolve().parents[2] / "configs"  # the repository's configs/
-
 
 def procedure_class(name_or_file: str) -> type[Procedure]:
     """A built-in procedure by name, or the one defined in an operator's FILE.py."""

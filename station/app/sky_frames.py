@@ -97,7 +97,7 @@ def sky_settings(
                 f"{config.bench.mount!r} (a bare detector behind a fixed lens never sees the sky)"
             ],
             "sim sky",
-            'Use a config with [bench] mount = "sensor" (e.g. configs/sim-sky-small.toml).',
+            'Use a config with [bench] mount = "sensor" (e.g. --config sim-sky-small).',
         )
     sky = config.sim.sky or SimSky()
     problems = []

@@ -15,6 +15,7 @@ import argparse
 import json
 import os
 import signal
+import site
 import subprocess
 import sys
 import tempfile
@@ -26,7 +27,10 @@ import numpy as np
 PROBE_TIMEOUT_S = 60.0
 RENDER_TIMEOUT_S = 180.0
 WINDOW_PX = (900, 650)
-PROJECT_ROOT = Path(__file__).resolve().parents[2]
+# the folder the running `station` package was imported from: a checkout (handed to the render
+# child, so it imports the same code whatever its working directory) or an installed site-packages
+# (already on the child's path: not put in front of the standard library)
+IMPORT_ROOT = Path(__file__).resolve().parents[2]
 HELP_GL = (
     "VTK needs Mesa EGL for off-screen rendering (apt install libegl1 libegl-mesa0 "
     "libgl1-mesa-dri), or OSMesa (libosmesa6 with "
@@ -53,7 +57,10 @@ def child_command(args: list[str]) -> list[str]:
 def _child_env() -> dict[str, str]:
     env = dict(os.environ)
     env.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(PROJECT_ROOT), env.get("PYTHONPATH")) if p)
+    installed = {Path(p).resolve() for p in (*site.getsitepackages(), site.getusersitepackages())}
+    if IMPORT_ROOT not in installed:
+        paths = (str(IMPORT_ROOT), env.get("PYTHONPATH"))
+        env["PYTHONPATH"] = os.pathsep.join(p for p in paths if p)
     return env
 
 

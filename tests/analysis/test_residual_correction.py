@@ -2,7 +2,7 @@
 they hold a local bump that no global model holds, are scored by the same k-fold hold-out, enter
 the pixel -> direction map, and leave the parameter split (f, pp, mount) and its covariance to the
 parametric fit. Synthetic data from an independent forward model (pinhole + eq. 8 written out +
-a Gaussian bump like configs/sim-lens-map.npz), fixed noise seed."""
+a Gaussian bump like station/configs/sim-lens-map.npz), fixed noise seed."""
 
 from __future__ import annotations
 

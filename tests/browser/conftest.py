@@ -31,8 +31,8 @@ from station.report.pdf import browser_missing, chromium, write_report_pdfs
 from station.runfile import Run
 
 REPO = Path(__file__).resolve().parents[2]
-CAO = REPO / "configs" / "sim-cao2019.toml"
-HE = REPO / "configs" / "sim-he2011.toml"
+CAO = REPO / "station" / "configs" / "sim-cao2019.toml"
+HE = REPO / "station" / "configs" / "sim-he2011.toml"
 POPPLER = ("pdfinfo", "pdftotext", "pdffonts")
 
 

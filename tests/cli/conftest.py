@@ -15,9 +15,10 @@ import pytest
 from click.testing import CliRunner, Result
 
 from station.app.cli import main
+from station.configs import CONFIGS_DIR
 
 REPO = Path(__file__).resolve().parents[2]
-CONFIGS = REPO / "configs"
+CONFIGS = CONFIGS_DIR  # the shipped configs, package data
 CAO = CONFIGS / "sim-cao2019.toml"
 HE = CONFIGS / "sim-he2011.toml"
 

@@ -227,10 +227,3 @@ def test_a_procedure_on_the_wrong_mount_is_refused_before_anything_moves(tmp_pat
     assert result.exit_code == 2
     assert "needs the sensor mount" in result.stderr
     assert "Traceback" not in result.output
-
-
-def test_the_demo_finds_its_bench_configs():
-    from station.app.runner import CONFIGS_DIR
-
-    assert (CONFIGS_DIR / "sim-cao2019.toml").is_file()
-    assert (CONFIGS_DIR / "sim-he2011.toml").is_file()

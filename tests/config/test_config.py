@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from station.config import load_config, load_config_dict, load_config_text
 from station.errors import ConfigError
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 SHIPPED = sorted(CONFIGS.glob("*.toml"))
 
 

@@ -10,7 +10,7 @@ import pytest
 from station.config import load_config_dict
 from station.errors import ConfigError
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 
 
 def _config(camera: dict, **sections: dict):

@@ -10,7 +10,7 @@ import pytest
 from station.config import load_config_dict
 from station.errors import ConfigError
 
-CONFIG = Path(__file__).resolve().parents[2] / "configs" / "sim-he2011.toml"
+CONFIG = Path(__file__).resolve().parents[2] / "station" / "configs" / "sim-he2011.toml"
 
 
 def _data() -> dict:

@@ -55,7 +55,7 @@ NOISE_STEP = 3
 
 def world_of(name: str) -> SimWorld:
     """The simulated bench of the shipped config `name`."""
-    return SimWorld(load_config(ROOT / "configs" / name))
+    return SimWorld(load_config(ROOT / "station" / "configs" / name))
 
 
 def render_case(world: SimWorld) -> dict[str, np.ndarray]:

@@ -22,7 +22,7 @@ from station.config import load_config
 from station.devices import Camera, Roi
 from station.errors import WindowOutsideSensor
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 SHAPE = (48, 64)  # rows, cols of the OpenCV and frame-file sensors
 
 

@@ -265,7 +265,7 @@ REDUCED = {
 
 
 def _cao_config(backend: str):
-    text = (REPO / "configs/sim-cao2019.toml").read_text()
+    text = (REPO / "station/configs/sim-cao2019.toml").read_text()
     assert '[camera]\nbackend = "sim"' in text
     return load_config_text(
         text.replace('[camera]\nbackend = "sim"', f'[camera]\nbackend = "{backend}"')
@@ -309,7 +309,7 @@ def test_simulated_bench_through_pylon_gives_the_same_frames_and_results(tmp_pat
 
 
 def test_station_check_reports_model_serial_and_firmware(tmp_path):
-    text = (REPO / "configs/sim-cao2019.toml").read_text()
+    text = (REPO / "station/configs/sim-cao2019.toml").read_text()
     path = tmp_path / "bench.toml"
     path.write_text(text.replace('[camera]\nbackend = "sim"', '[camera]\nbackend = "pylon"'))
     result = CliRunner().invoke(main, ["check", "--config", str(path)])

@@ -10,7 +10,7 @@ import pytest
 from station.app.runner import run_single
 from station.config import load_config
 
-CAO = Path(__file__).resolve().parents[2] / "configs" / "sim-cao2019.toml"
+CAO = Path(__file__).resolve().parents[2] / "station" / "configs" / "sim-cao2019.toml"
 
 
 @pytest.fixture(scope="session")

@@ -23,7 +23,7 @@ from station.config import load_config, load_config_dict
 from station.errors import ConfigError, RunFileError
 from station.runfile import Run
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 CAO = CONFIGS / "sim-cao2019.toml"
 SCURVE_PARAMS = {
     "scan": "grid",

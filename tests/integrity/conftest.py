@@ -17,7 +17,7 @@ from station.files import atomic_write_text, dumps
 from station.run_fits import export_fits_run
 from station.run_hdf5 import export_hdf5
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 CAO = CONFIGS / "sim-cao2019.toml"
 HE = CONFIGS / "sim-he2011.toml"
 

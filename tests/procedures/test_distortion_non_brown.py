@@ -1,4 +1,4 @@
-"""Targets of issue 11 on the lens benches outside the Brown model (configs/sim-lens-*.toml), on
+"""Targets of issue 11 on the lens benches outside the Brown model (station/configs/sim-lens-*.toml), on
 reduced runs (7 x 7 points, 3 frames, no roll circles; fixed seeds, the configs' `[sim] seed`):
 hold-out RMS, focal length within 3 stated sigma (the budget's u_c), and the principal point
 either reported as not identified or, with a mounting prior of 5 arcsec on the true mounting,
@@ -24,7 +24,7 @@ from station.runfile import Run
 # timeout (wall) leaves room for a loaded one
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 REDUCED = {"grid_n": 7, "frames_per_point": 3, "reference_frames": 3, "roll_steps": 0}
 PRIOR_ARCSEC = 5.0
 # Hold-out RMS target (issue 11). The map bench's local bump (sigma 0.2 of the half width, 0.5 px)

@@ -14,7 +14,7 @@ import pytest
 from station.app.runner import run_single
 from station.config import load_config_text
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 
 
 @pytest.mark.timeout(300)

@@ -16,7 +16,7 @@ from procedures.steps import Acquire
 from station.app.runner import run_single
 from station.config import load_config
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 
 
 def _section(run_dir: Path) -> dict:

@@ -14,7 +14,7 @@ from station.compare import compare_calibrations
 from station.config import load_config
 from station.runfile import Run
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 
 
 def _results(run_dir: Path) -> dict:

@@ -1,4 +1,4 @@
-"""Model choice on the He bench (configs/sim-he2011.toml, a Brown lens), on a reduced run: the
+"""Model choice on the He bench (station/configs/sim-he2011.toml, a Brown lens), on a reduced run: the
 tie rule of `select_model` picks brown, and results.json and calibration.json record the rule
 and the tie (issue 22)."""
 
@@ -10,7 +10,7 @@ from pathlib import Path
 from station.app.runner import run_single
 from station.config import load_config
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 REDUCED = {"grid_n": 7, "frames_per_point": 3, "reference_frames": 3, "roll_steps": 0}
 
 

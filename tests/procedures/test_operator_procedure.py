@@ -27,7 +27,7 @@ def _station(*args) -> str:
 
 @pytest.fixture(scope="module")
 def darks(tmp_path_factory) -> Path:
-    config = load_config(ROOT / "configs" / "sim-cao2019.toml")
+    config = load_config(ROOT / "station" / "configs" / "sim-cao2019.toml")
     return run_single(
         str(EXAMPLE),
         config,

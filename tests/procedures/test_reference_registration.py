@@ -27,7 +27,7 @@ from station.app.runner import run_single
 from station.config import load_config_dict
 from station.report import write_report
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 # 20 frames per grid position; the choice between the two registrations (registration = auto,
 # the default of every procedure, stated here all the same)
 STATED = {"read_noise_adu": 2.5, "gain_e_per_adu": 2.0, "registration": "auto"}

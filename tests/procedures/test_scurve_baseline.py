@@ -14,7 +14,7 @@ import pytest
 from station.app.runner import run_single
 from station.config import load_config_dict
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 PARAMS = {
     "scan": "grid",
     "step_px": 0.2,

@@ -30,7 +30,7 @@ from station.report.html import Note, Table
 from station.report.sections import _default_choice_blocks
 from station.runfile import Run
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 NAMES = ["cog", "resampling", "epsf_model"]
 
 

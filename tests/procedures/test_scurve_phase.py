@@ -24,7 +24,7 @@ from station.app.runner import run_single
 from station.config import load_config_dict
 from station.runfile import Run
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 PARAMS = {
     "frames_per_position": 2,
     "algorithms": "epsf_model",

@@ -10,7 +10,7 @@ import pytest
 from station.app.runner import run_single
 from station.config import load_config_dict
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 
 
 def test_scurve_fits_an_unknown_stage_rotation_and_scale(tmp_path):

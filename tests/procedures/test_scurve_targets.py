@@ -35,7 +35,7 @@ from station.config import load_config_dict
 from station.files import record_written
 from station.runfile import Run
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 ALGORITHMS = "cog,cog_sine,resampling,epsf_model"
 UNBIASED = ("resampling", "epsf_model")  # fits whose mean over noisy frames is the noise-free fit
 FRAMES = 20

@@ -12,7 +12,7 @@ import pytest
 from station.app.runner import run_single
 from station.config import load_config_dict
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 SPECS = {
     "stage": {
         "accuracy_um": 0.06,

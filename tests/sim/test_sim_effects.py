@@ -243,7 +243,7 @@ def test_nonlinearity_is_quadratic_in_the_collected_charge():
 
 
 def _cao(**sim: dict) -> dict:
-    data = tomllib.loads((ROOT / "configs" / "sim-cao2019.toml").read_text())
+    data = tomllib.loads((ROOT / "station" / "configs" / "sim-cao2019.toml").read_text())
     for section, values in sim.items():
         data["sim"].setdefault(section, {}).update(values)
     return data

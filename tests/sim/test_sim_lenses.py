@@ -30,7 +30,7 @@ from station.config import load_config, load_config_text
 from station.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]
-CONFIGS = ROOT / "configs"
+CONFIGS = ROOT / "station" / "configs"
 FOCAL_MM = 51.5
 PITCH_UM = 6.58966
 SIZE_PX = 2336

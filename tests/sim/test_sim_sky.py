@@ -45,7 +45,7 @@ from station.app.sky_frames import sky_settings, write_sky_frames
 from station.config import load_config, load_config_text
 from station.errors import ConfigError
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 SMALL = CONFIGS / "sim-sky-small.toml"
 HE = CONFIGS / "sim-he2011.toml"
 ARCSEC = math.radians(1.0 / 3600.0)

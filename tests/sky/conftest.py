@@ -1,5 +1,5 @@
 """Session fixtures of the sky-check tests: one reduced distortion calibration of the small
-sky bench (configs/sim-sky-small.toml: 9 x 9 points x 3 frames, Gaussian centroids, no rolls),
+sky bench (station/configs/sim-sky-small.toml: 9 x 9 points x 3 frames, Gaussian centroids, no rolls),
 four simulated sky frames of it, and one `station sky` run on them with the truth, shared by
 every test that reads them. The solver database is cached in the session's tmp folder."""
 
@@ -13,7 +13,7 @@ from station.app.runner import run_single
 from station.app.sky_frames import write_sky_frames
 from station.config import load_config
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 SKY_CONFIG = CONFIGS / "sim-sky-small.toml"
 CALIBRATION_PARAMS = {
     "grid_n": 9,

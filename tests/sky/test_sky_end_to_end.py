@@ -137,7 +137,7 @@ def test_aberrated_frames_are_corrected_as_real_frames(sky_calibration, db_cache
     from station.app.sky_frames import write_sky_frames
     from station.config import load_config_text
 
-    config_file = Path(__file__).resolve().parents[2] / "configs" / "sim-sky-small.toml"
+    config_file = Path(__file__).resolve().parents[2] / "station" / "configs" / "sim-sky-small.toml"
     text = config_file.read_text().replace("[sim.sky]\n", "[sim.sky]\naberration = true\n", 1)
     frames = tmp_path / "aberrated"
     write_sky_frames(load_config_text(text, "sim-sky-small-aberrated.toml"), 4, frames)

@@ -17,7 +17,7 @@ from station.app import study as studies
 from station.app.cli import main
 from station.config import load_config, load_config_dict
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 CAO = CONFIGS / "sim-cao2019.toml"
 # a tiny phase scan: 7 x 7 phase nodes (enough for the fit's 3 harmonics), 2 x 2 pixels a
 # phase, 2 frames a visit; a 2 x 2 reference grid of 2 frames; two algorithms

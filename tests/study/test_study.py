@@ -17,7 +17,7 @@ from station.app.runner import run_single
 from station.config import load_config
 from station.report.study import write_study_report
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 # reduced distortion run: 7 x 7 field points, Brown model, few frames, no roll circles
 REDUCED = {
     "grid_n": "7",
