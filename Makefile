@@ -4,8 +4,11 @@
 #   make test   the same venv (its locked test extras included), lint, the whole test suite.
 #               CI (.ci/run) first runs `make browser-deps` (Debian's chromium, chromium-driver
 #               and poppler-utils for the report's browser tests, installed with apt-get when
-#               missing; needs root), then `make test`, then `make test-nosimd`.
+#               missing; needs root), then `make test`, `make test-nosimd` and `make test-wheel`.
 # Other targets:
+#   make test-wheel    the station's wheel in a fresh venv (the locked runtime, hashes checked), run
+#                      from a temporary folder outside the checkout: `station demo --quick`
+#                      (.ci/test-wheel; the third CI pass)
 #   make test-nosimd   the numerics-heavy tests again with numpy's SIMD dispatch switched off down
 #                      to the baseline (another CPU's rounding; docs/architecture.md says why)
 #   make test-latest   the suite in .venv-latest on the newest releases of every dependency
@@ -36,7 +39,7 @@ BROWSER_PACKAGES := chromium chromium-driver poppler-utils
 NUMPY_DISPATCH = $$($(BIN)/python -c \
 	"from numpy._core._multiarray_umath import __cpu_dispatch__; print(' '.join(__cpu_dispatch__))")
 
-.PHONY: demo test test-nosimd test-latest browser-deps lock lock-upgrade lint format bench clean
+.PHONY: demo demo-quick test test-wheel test-nosimd test-latest browser-deps lock lock-upgrade lint format bench clean
 
 # Everything from the lock, hashes checked; the station itself is built without isolation by the
 # locked setuptools, so nothing unhashed is downloaded.
@@ -49,12 +52,19 @@ $(STAMP): pyproject.toml $(LOCK)
 demo: $(STAMP)
 	$(BIN)/station demo --out $(OUT)
 
+demo-quick: $(STAMP)
+	$(BIN)/station demo --quick --out $(OUT)-quick
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
 test: lint
 	$(BIN)/python -m pytest -q
+
+# The third CI pass: the wheel, built by the locked setuptools of $(VENV), installed as a lab does.
+test-wheel: $(STAMP)
+	BUILD_PYTHON=$(BIN)/python PYTHON=$(PYTHON) .ci/test-wheel
 
 # The second CI pass. STATION_EXPECT_NO_SIMD=1 makes tests/conftest.py refuse to start unless
 # every dispatch target is off. OpenBLAS keeps its own kernels (OPENBLAS_CORETYPE untouched).
@@ -113,4 +123,4 @@ bench: $(BENCH_STAMP)
 	$(BIN)/python bench/study_coverage.py --trials 400 --speedup 16
 
 clean:
-	rm -rf $(VENV) $(LATEST_VENV) $(LOCK_VENV) $(OUT) .pytest_cache
+	rm -rf $(VENV) $(LATEST_VENV) $(LOCK_VENV) $(OUT) $(OUT)-quick .pytest_cache

@@ -19,7 +19,7 @@ exit status; tracebacks are only for bugs. Commands:
   station export RUN --format hdf5|fits-run|frames [--out]   a run -> one file (or frames)
   station report RUN                         write the report of a run
   station sky FRAMES --calibration RUN --out OUT   the calibration checked on sky frames
-  station demo --out DIR                     the main job on both simulated benches
+  station demo --out DIR [--quick]           the main job on both simulated benches
 """
 
 from __future__ import annotations
@@ -1015,11 +1015,12 @@ def sky(frames_dir, calibration, out_dir, truth, site, pressure_hpa, temperature
     default="auto",
     type=click.Choice(["auto", "rich", "plain", "quiet"]),
 )
-def demo(out_dir: Path, progress_mode: str) -> None:
+@click.option("--quick", is_flag=True, help="the test presets' reduced scans, under a minute")
+def demo(out_dir: Path, progress_mode: str, quick: bool) -> None:
     """The main job on both shipped simulated benches, with an index page of the reports."""
     from station.app.demo import run_demo
 
-    index = run_demo(out_dir, progress_mode=progress_mode)
+    index = run_demo(out_dir, progress_mode=progress_mode, quick=quick)
     from station.errors import BrowserMissing
     from station.report.pdf import write_report_pdfs
 

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from procedures.registry import FULL_RUN_ORDER
+from station.app.presets import DEMO, DEMO_SKY_FRAMES, QUICK, QUICK_SKY_FRAMES, full_run_overrides
 from station.app.runner import run_full, write_report_safely
 from station.config import load_config
 from station.configs import shipped_config
@@ -17,16 +18,11 @@ from station.files import atomic_write_text, dumps
 
 log = logging.getLogger(__name__)
 
-DEMO_OVERRIDES = {"scurve": {"phase_pixels": 2, "frames_per_position": 5}}
 
-
-DEMO_SKY_FRAMES = 20
-
-
-def run_demo_sky_check(out_dir: Path, calibration_dir: Path) -> Path:
-    """The demo's sky check: `DEMO_SKY_FRAMES` sky frames of the He bench at magnitude 6.5
-    (`station sim sky`), checked against the demo's He calibration (`station sky --truth`).
-    Frames and run already complete in `out_dir` are kept (a re-run of the demo resumes)."""
+def run_demo_sky_check(out_dir: Path, calibration_dir: Path, frames: int = DEMO_SKY_FRAMES) -> Path:
+    """The demo's sky check: `frames` sky frames of the He bench at magnitude 6.5 (`station sim
+    sky`), checked against the demo's He calibration (`station sky --truth`). Frames and run
+    already complete in `out_dir` are kept (a re-run of the demo resumes)."""
     from station.app.sky_check import run_sky
     from station.app.sky_frames import write_sky_frames
 
@@ -43,9 +39,7 @@ def run_demo_sky_check(out_dir: Path, calibration_dir: Path) -> Path:
                 f"{frames_dir}: an earlier demo stopped while rendering sky frames; move the "
                 "folder away (nothing the station wrote is deleted) and run the demo again"
             )
-        write_sky_frames(
-            load_config(config_file), DEMO_SKY_FRAMES, frames_dir, config_file=str(config_file)
-        )
+        write_sky_frames(load_config(config_file), frames, frames_dir, config_file=str(config_file))
     sky_dir = out_dir / "sim-he2011-sky"
     if not (sky_dir / "results.json").is_file():
         if sky_dir.exists():
@@ -61,11 +55,12 @@ def run_demo_sky_check(out_dir: Path, calibration_dir: Path) -> Path:
     return sky_dir
 
 
-def run_demo(out_dir: Path, progress_mode: str = "auto") -> Path:
+def run_demo(out_dir: Path, progress_mode: str = "auto", quick: bool = False) -> Path:
     """The main job on both shipped simulated benches, and an index page of the reports.
 
-    The S-curve runs a reduced phase scan (`DEMO_OVERRIDES`); the He calibration is then checked
-    on sky frames (`run_demo_sky_check`)."""
+    The S-curve runs a reduced phase scan (preset `DEMO`); the He calibration is then checked
+    on sky frames (`run_demo_sky_check`). `quick`: every procedure on the test presets' reduced
+    scans (`QUICK`) and `QUICK_SKY_FRAMES` sky frames, in well under a minute."""
     from station.report import write_index
 
     out_dir = Path(out_dir)
@@ -83,12 +78,13 @@ def run_demo(out_dir: Path, progress_mode: str = "auto") -> Path:
             name=config_name,
             resume_dir=target if target.exists() else None,
             progress_mode=progress_mode,
-            overrides={k: v for k, v in DEMO_OVERRIDES.items() if k in order},
+            overrides=full_run_overrides(QUICK if quick else DEMO, order),
         )
         timings[config_name] = time.monotonic() - started
         reports.append(parent / "report" / "index.html")
     started = time.monotonic()
-    run_demo_sky_check(out_dir, out_dir / "sim-he2011" / "02-distortion")
+    sky_frames = QUICK_SKY_FRAMES if quick else DEMO_SKY_FRAMES
+    run_demo_sky_check(out_dir, out_dir / "sim-he2011" / "02-distortion", sky_frames)
     timings["sky-he2011"] = time.monotonic() - started
     index = write_index(reports, out_dir / "index.html")
     atomic_write_text(out_dir / "demo.json", dumps({"wall_time_s": timings}, indent=2))

@@ -50,7 +50,7 @@ def test_report_pdf_without_chromium_writes_the_html_and_says_how_to_install(tmp
 def _fake_demo(monkeypatch) -> None:
     """`station demo` without its runs: two reports written by hand, and an index."""
 
-    def run_demo(out_dir: Path, progress_mode: str = "auto") -> Path:
+    def run_demo(out_dir: Path, progress_mode: str = "auto", quick: bool = False) -> Path:
         for name in ("sim-a", "sim-b"):
             (out_dir / name / "report").mkdir(parents=True)
             page = f"<!DOCTYPE html><html><head><title>{name}</title></head><body>{name}</body>"
