@@ -4,11 +4,18 @@ With STATION_EXPECT_NO_SIMD=1 (`make test-nosimd`, the second pass of .ci/run) t
 refuses to start unless every one of numpy's SIMD dispatch targets is switched off: that pass
 stands for another CPU, so it must not silently run on this one's kernels (docs/architecture.md,
 "The same numbers on any CPU").
+
+The `sim_run` fixture: finished simulated runs of the shipped configs on the named reduced
+presets (`station/app/presets.py`), one per set of arguments, shared by the whole session.
 """
 
 from __future__ import annotations
 
+import json
 import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -38,3 +45,33 @@ def pytest_report_header(config: pytest.Config) -> str | None:
 
     off = " ".join(_dispatch_state()) or "none"
     return f"numpy SIMD dispatch off: {off} (baseline {' '.join(umath.__cpu_baseline__)})"
+
+
+@pytest.fixture(scope="session")
+def sim_run(tmp_path_factory) -> Callable[..., Path]:
+    """`sim_run(config, procedure, preset=None, **overrides)`: the run directory of a finished
+    simulated run of a shipped config (`sim-cao2019`, ...), its parameters the named reduced
+    preset of `station/app/presets.py` with `overrides` on top (a `Path` value, such as a
+    reference run, is passed as its string). Written by `station.app.runner.run_single` as
+    `station run` does, quietly and without a report; the same arguments give the same run,
+    shared by every test of the session (read only: a test that changes a run copies it)."""
+    from station.app.presets import preset as named_preset
+    from station.app.runner import run_single
+    from station.config import load_config
+    from station.configs import shipped_config
+
+    runs: dict[str, Path] = {}
+
+    def run(config: str, procedure: str, preset: str | None = None, **overrides: Any) -> Path:
+        overrides = {k: str(v) if isinstance(v, Path) else v for k, v in overrides.items()}
+        values = named_preset(procedure, preset, **overrides) if preset else overrides
+        key = json.dumps([config, procedure, values], sort_keys=True)
+        if key not in runs:
+            out = tmp_path_factory.mktemp(f"sim-run-{procedure}")
+            bench = load_config(shipped_config(config))
+            runs[key] = run_single(
+                procedure, bench, out, values, name=procedure, progress_mode="quiet", report=False
+            )
+        return runs[key]
+
+    return run

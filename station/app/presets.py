@@ -35,6 +35,29 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         },
         # a plain 0.5 px grid, plain centre of gravity, 2 frames a position
         "grid-cog": {"step_px": 0.5, "scan": "grid", "algorithms": "cog", "frames_per_position": 2},
+        # a plain 0.25 px grid over 1 x 0.5 px, four algorithms, 3 frames a position
+        "grid-four": {
+            "scan": "grid",
+            "frames_per_position": 3,
+            "dark_frames": 3,
+            "step_px": 0.25,
+            "span_x_px": 1.0,
+            "span_y_px": 0.5,
+            "algorithms": "cog,cog_sine,resampling,epsf_model",
+        },
+        # a small phase scan: 4 x 4 nodes 0.25 px apart, each on 2 x 2 pixels, the noise model
+        # stated (read noise 2.5 ADU, gain 2.0 e-/ADU), the two ePSF-based algorithms
+        "phase-noise-stated": {
+            "scan": "phase",
+            "step_px": 0.25,
+            "phase_pixels": 2,
+            "frames_per_position": 2,
+            "reference_frames": 2,
+            "dark_frames": 2,
+            "read_noise_adu": 2.5,
+            "gain_e_per_adu": 2.0,
+            "algorithms": "resampling,epsf_model",
+        },
     },
     "distortion": {
         # 7 x 7 field points of 3 frames, 5 roll steps, a reference grid of 3 frames

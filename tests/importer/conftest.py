@@ -7,26 +7,15 @@ from pathlib import Path
 
 import pytest
 
-from station.app.runner import run_single
-from station.config import load_config
-
-CAO = Path(__file__).resolve().parents[2] / "station" / "configs" / "sim-cao2019.toml"
+from station.app.presets import preset
 
 
 @pytest.fixture(scope="session")
 def reference_params() -> dict:
-    return {"frames_per_position": 3, "dark_frames": 3, "window_px": 5}
+    return preset("reference-psf", "small")
 
 
 @pytest.fixture(scope="session")
-def reference_run(tmp_path_factory, reference_params) -> Path:
-    """The reduced reference-psf run of sim-cao2019 (18 steps)."""
-    return run_single(
-        "reference-psf",
-        load_config(CAO),
-        tmp_path_factory.mktemp("original"),
-        reference_params,
-        name="ref",
-        progress_mode="quiet",
-        report=False,
-    )
+def reference_run(sim_run) -> Path:
+    """The reduced reference-psf run of sim-cao2019 (18 steps), shared by the session."""
+    return sim_run("sim-cao2019", "reference-psf", "small")

@@ -18,6 +18,7 @@ from procedures.registry import PROCEDURES
 from station.app.cli import main
 from station.app.frame_export import export_run_frames
 from station.app.importer import group_steps, import_run, read_poses
+from station.app.presets import preset
 from station.app.runner import run_single
 from station.config import load_config, load_config_dict
 from station.errors import ConfigError, RunFileError
@@ -25,28 +26,9 @@ from station.runfile import Run
 
 CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 CAO = CONFIGS / "sim-cao2019.toml"
-SCURVE_PARAMS = {
-    "scan": "grid",
-    "frames_per_position": 3,
-    "dark_frames": 3,
-    "step_px": 0.25,
-    "span_x_px": 1.0,
-    "span_y_px": 0.5,
-    "algorithms": "cog,cog_sine,resampling,epsf_model",
-}
-
-# a small phase scan on the noise-free bench: 4 x 4 nodes 0.25 px apart, each on 2 x 2 pixels
-PHASE_PARAMS = {
-    "scan": "phase",
-    "step_px": 0.25,
-    "phase_pixels": 2,
-    "frames_per_position": 2,
-    "reference_frames": 2,
-    "dark_frames": 2,
-    "read_noise_adu": 2.5,
-    "gain_e_per_adu": 2.0,
-    "algorithms": "resampling,epsf_model",
-}
+SCURVE_PARAMS = preset("scurve", "grid-four")
+# a small phase scan on the noise-free bench, the noise model stated
+PHASE_PARAMS = preset("scurve", "phase-noise-stated")
 
 
 def _section(run_dir: Path, name: str) -> dict:
@@ -84,17 +66,9 @@ def _without_truth(section: dict) -> dict:
 
 
 @pytest.fixture(scope="module")
-def originals(reference_run, tmp_path_factory):
+def originals(reference_run, sim_run):
     """The shared reduced reference-psf run (conftest) and an scurve run that uses it."""
-    scurve = run_single(
-        "scurve",
-        load_config(CAO),
-        tmp_path_factory.mktemp("original"),
-        {**SCURVE_PARAMS, "reference": str(reference_run)},
-        name="sc",
-        progress_mode="quiet",
-        report=False,
-    )
+    scurve = sim_run("sim-cao2019", "scurve", "grid-four", reference=reference_run)
     return {"ref": reference_run, "scurve": scurve}
 
 
