@@ -3,7 +3,7 @@ and the speed-up of the study with 2 workers against 1.
 
 Two parts, each optional:
 - ``--trials N`` (default 400): one `station study` of the distortion procedure on
-  `station/configs/sim-he2011.toml` at a reduced size (``REDUCED`` below, documented in the output), on a
+  the shipped `sim-he2011` at a reduced size (``REDUCED`` below, documented in the output), on a
   local cluster of ``--workers`` workers; prints the coverage table, the 2-D region coverage, the
   wall time and the median trial time, and one JSON line.
 - ``--speedup N``: the same study of N trials with 1 worker and with 2 workers, wall time of
@@ -33,18 +33,13 @@ import time
 from pathlib import Path
 
 from station.app import study as studies
+from station.app.presets import preset
 from station.config import load_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "station" / "configs"
 # reduced size: 11 x 11 field points, 5 frames per point, a 5-frame reference per trial, roll
 # circles off (the principal point then comes from the joint fit alone)
-REDUCED = {
-    "grid_n": "11",
-    "frames_per_point": "5",
-    "reference_frames": "5",
-    "dark_frames": "5",
-    "roll_steps": "0",
-}
+REDUCED = preset("distortion", "study-grid11")
 
 
 def one_study(out: Path, trials: int, workers: int, params: dict, seed: int) -> tuple[dict, float]:

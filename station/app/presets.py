@@ -71,6 +71,24 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "reference_frames": 2,
             "dark_frames": 2,
         },
+        # a study's trial: 7 x 7 field points of 4 frames, the Brown model, no rolls
+        "study-grid7": {
+            "grid_n": 7,
+            "model": "brown",
+            "frames_per_point": 4,
+            "roll_steps": 0,
+            "reference_frames": 4,
+            "dark_frames": 4,
+        },
+        # the coverage benchmark's trial: 11 x 11 field points of 5 frames, no rolls (the
+        # principal point then comes from the joint fit alone)
+        "study-grid11": {
+            "grid_n": 11,
+            "frames_per_point": 5,
+            "reference_frames": 5,
+            "dark_frames": 5,
+            "roll_steps": 0,
+        },
         # the small sky bench's calibration: 9 x 9 points of 3 frames, Gaussian centroids
         "sky-small": {
             "grid_n": 9,
@@ -85,7 +103,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 
 # the demo's full runs: per procedure, the preset its sub-run starts from
 DEMO = {"scurve": "demo"}
-QUICK = {"reference-psf": "tiny", "scurve": "phase-tiny", "distortion": "grid7"}
+QUICK = {"reference-psf": "tiny", "scurve": "phase-tiny", "distortion": "grid5-brown"}
 DEMO_SKY_FRAMES = 20  # sky frames of the demo's sky check
 QUICK_SKY_FRAMES = 4  # ... of `station demo --quick`
 
@@ -105,3 +123,9 @@ def preset(procedure: str, name: str, **overrides: Any) -> dict[str, Any]:
 def full_run_overrides(choice: dict[str, str], order: tuple[str, ...]) -> dict[str, dict]:
     """The per-procedure overrides of a full run of `order`: each procedure's chosen preset."""
     return {proc: preset(proc, choice[proc]) for proc in order if proc in choice}
+
+
+def cli_args(values: dict[str, Any], prefix: str = "") -> list[str]:
+    """`values` as `station run` options: ["-p", "PREFIXNAME=VALUE", ...] (`prefix` such as
+    "scurve." names one procedure of a full run)."""
+    return [arg for name, value in values.items() for arg in ("-p", f"{prefix}{name}={value}")]

@@ -14,13 +14,14 @@ from station.analysis import geometry
 from station.analysis.camera_models import fit_camera_model, select_model
 from station.analysis.focal_estimators import ekf_focal, lms_focal
 from station.analysis.principal_point import fit_concentric_circles, rotation_method
+from tests import shipped
+from tests.shipped import HE_FOCAL_MM, HE_MISALIGNMENT_DEG, HE_PRINCIPAL_OFFSET_PX, HE_WIDTH_PX
 
-F_MM = 51.5
-N_PX = 2336
-PITCH_UM = 2 * F_MM * np.tan(np.radians(8.5)) / N_PX * 1e3
-HE_DISTORTION = DistortionSpec(k1=2.0e-5, k2=2.9e-9, k3=1.0e-14, p1=-1.2e-5, p2=-1.0e-5, p3=-1.0e-8)
-HE_TRUTH = CameraTruth(F_MM, PITCH_UM, N_PX, N_PX, (3.5, 2.0), HE_DISTORTION)
-MISALIGNMENT_DEG = (0.05, -0.03, 0.2)
+F_MM, N_PX = HE_FOCAL_MM, HE_WIDTH_PX  # the He sensor
+PITCH_UM = 2 * F_MM * np.tan(np.radians(8.5)) / N_PX * 1e3  # the paper's 17 deg field
+HE_DISTORTION = DistortionSpec(**shipped.HE_DISTORTION)
+HE_TRUTH = CameraTruth(F_MM, PITCH_UM, N_PX, N_PX, HE_PRINCIPAL_OFFSET_PX, HE_DISTORTION)
+MISALIGNMENT_DEG = HE_MISALIGNMENT_DEG
 MAX_PAIRS = 30000
 
 

@@ -24,6 +24,7 @@ from click.testing import CliRunner
 from procedures.registry import BUILT_IN
 from station.app import runner
 from station.app.cli import main
+from station.app.presets import cli_args, preset
 from station.config import load_config
 from station.errors import DeviceTimeout, RunFileError
 from station.report import write_report
@@ -113,7 +114,7 @@ def _sigterm() -> None:
 def _broken_run(out: Path, name: str, breaks: Callable[[], None], status: str) -> Path:
     """A reduced reference-psf run whose camera breaks at its 4th step; it ends `status`."""
     config = load_config(CAO)
-    params = {"frames_per_position": 2, "dark_frames": 2}
+    params = preset("reference-psf", "tiny")
     with _camera_breaks_at(4, breaks), pytest.raises(RunFileError, match=f"ended {status}"):
         runner.run_single(
             "reference-psf", config, out, params, name=name, progress_mode="quiet", report=False
@@ -137,8 +138,7 @@ def reports(tmp_path_factory) -> dict[str, Report]:
     assert result.exit_code == 0, result.output
     result = station(
         "run", "distortion", "--config", HE, "--out", out, "--name", "distortion",
-        "-p", "grid_n=7", "-p", "frames_per_point=3", "-p", "reference_frames=3",
-        "-p", "roll_steps=5", "--progress", "quiet", "--no-report",
+        *cli_args(preset("distortion", "grid7")), "--progress", "quiet", "--no-report",
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     failed = _broken_run(out, "failed", _camera_timeout, "failed")

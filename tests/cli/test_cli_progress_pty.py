@@ -12,6 +12,9 @@ import subprocess
 import sys
 import termios
 import time
+from pathlib import Path
+
+from station.app.presets import cli_args, preset
 
 from .conftest import CAO, REPO
 
@@ -63,26 +66,16 @@ def _run_in_pty(args: list[str], timeout_s: float = 120.0) -> tuple[int, str]:
     return code, ANSI.sub("\n", b"".join(chunks).decode("utf-8", "replace"))
 
 
+def _reference_run_args(out: Path, name: str, progress: str) -> list[str]:
+    """`station run reference-psf` on the tiny preset, as an operator types it."""
+    return [
+        "run", "reference-psf", "--config", str(CAO), "--out", str(out), "--name", name,
+        *cli_args(preset("reference-psf", "tiny")), "--progress", progress, "--no-report",
+    ]  # fmt: skip
+
+
 def test_rich_progress_shows_each_action_on_a_terminal(tmp_path):
-    code, text = _run_in_pty(
-        [
-            "run",
-            "reference-psf",
-            "--config",
-            str(CAO),
-            "--out",
-            str(tmp_path),
-            "--name",
-            "r",
-            "-p",
-            "frames_per_position=2",
-            "-p",
-            "dark_frames=2",
-            "--progress",
-            "rich",
-            "--no-report",
-        ]  # fmt: skip
-    )
+    code, text = _run_in_pty(_reference_run_args(tmp_path, "r", "rich"))
     assert code == 0, text[-3000:]
     assert "Traceback" not in text
     for action in ("moving", "settling", "exposing 2 frames", "analysing: registering the grid"):
@@ -94,26 +87,7 @@ def test_rich_progress_shows_each_action_on_a_terminal(tmp_path):
 
 def test_plain_progress_prints_each_action(tmp_path):
     result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "station",
-            "run",
-            "reference-psf",
-            "--config",
-            str(CAO),
-            "--out",
-            str(tmp_path),
-            "--name",
-            "p",
-            "-p",
-            "frames_per_position=2",
-            "-p",
-            "dark_frames=2",
-            "--progress",
-            "plain",
-            "--no-report",
-        ],  # fmt: skip
+        [sys.executable, "-m", "station", *_reference_run_args(tmp_path, "p", "plain")],
         cwd=REPO,
         capture_output=True,
         text=True,

@@ -15,12 +15,12 @@ from sim_backend.geometry import (
     rotation_matrix,
     star_direction_sensor,
 )
+from tests.shipped import HE_DISTORTION, HE_FOCAL_MM, HE_HEIGHT_PX, HE_MISALIGNMENT_DEG, HE_WIDTH_PX
 
-FOCAL_MM = 51.5
-WIDTH_PX = HEIGHT_PX = 2336
-PITCH_UM = 2 * FOCAL_MM * np.tan(np.radians(8.5)) / WIDTH_PX * 1e3
-COEFFS = dict(k1=2.0e-5, k2=2.9e-9, k3=1.0e-14, p1=-1.2e-5, p2=-1.0e-5, p3=-1.0e-8)
-MISALIGNMENT_DEG = (0.05, -0.03, 0.2)
+FOCAL_MM, WIDTH_PX, HEIGHT_PX = HE_FOCAL_MM, HE_WIDTH_PX, HE_HEIGHT_PX  # the He sensor
+PITCH_UM = 2 * FOCAL_MM * np.tan(np.radians(8.5)) / WIDTH_PX * 1e3  # the paper's 17 deg field
+COEFFS = dict(HE_DISTORTION)
+MISALIGNMENT_DEG = HE_MISALIGNMENT_DEG
 
 
 @pytest.fixture(scope="module")

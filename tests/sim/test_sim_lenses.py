@@ -28,13 +28,12 @@ from sim_backend.optics import OpticsSpec
 from sim_backend.world import SimWorld
 from station.config import load_config, load_config_text
 from station.errors import ConfigError
+from tests.shipped import HE_DISTORTION, HE_FOCAL_MM, HE_PITCH_UM, HE_WIDTH_PX
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = ROOT / "station" / "configs"
-FOCAL_MM = 51.5
-PITCH_UM = 6.58966
-SIZE_PX = 2336
-BROWN = DistortionSpec(k1=2.0e-5, k2=2.9e-9, k3=1.0e-14, p1=-1.2e-5, p2=-1.0e-5, p3=-1.0e-8)
+FOCAL_MM, PITCH_UM, SIZE_PX = HE_FOCAL_MM, HE_PITCH_UM, HE_WIDTH_PX  # the He sensor
+BROWN = DistortionSpec(**HE_DISTORTION)
 # the [sim.geometry] keys of a resolved config before the lens terms existed: absent lens keys
 # must not appear in the resolved config
 GEOMETRY_KEYS = {

@@ -1,5 +1,6 @@
 """Session fixtures of the sky-check tests: one reduced distortion calibration of the small
-sky bench (station/configs/sim-sky-small.toml: 9 x 9 points x 3 frames, Gaussian centroids, no rolls),
+sky bench (shipped config sim-sky-small, preset sky-small: 9 x 9 points x 3 frames, Gaussian
+centroids, no rolls),
 four simulated sky frames of it, and one `station sky` run on them with the truth, shared by
 every test that reads them. The solver database is cached in the session's tmp folder."""
 
@@ -9,20 +10,11 @@ from pathlib import Path
 
 import pytest
 
-from station.app.runner import run_single
 from station.app.sky_frames import write_sky_frames
 from station.config import load_config
 
 CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 SKY_CONFIG = CONFIGS / "sim-sky-small.toml"
-CALIBRATION_PARAMS = {
-    "grid_n": 9,
-    "frames_per_point": 3,
-    "reference_frames": 3,
-    "dark_frames": 3,
-    "roll_steps": 0,
-    "algorithm": "gauss",
-}
 SKY_IMAGES = 4
 
 
@@ -32,18 +24,9 @@ def db_cache(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def sky_calibration(tmp_path_factory) -> Path:
+def sky_calibration(sim_run) -> Path:
     """A finished reduced distortion run of the small sky bench."""
-    out = tmp_path_factory.mktemp("sky-calibration")
-    return run_single(
-        "distortion",
-        load_config(SKY_CONFIG),
-        out,
-        CALIBRATION_PARAMS,
-        name="calibration",
-        progress_mode="quiet",
-        report=False,
-    )
+    return sim_run("sim-sky-small", "distortion", "sky-small")
 
 
 @pytest.fixture(scope="session")

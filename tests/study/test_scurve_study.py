@@ -15,21 +15,14 @@ from click.testing import CliRunner
 
 from station.app import study as studies
 from station.app.cli import main
+from station.app.presets import preset
 from station.config import load_config, load_config_dict
 
 CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 CAO = CONFIGS / "sim-cao2019.toml"
 # a tiny phase scan: 7 x 7 phase nodes (enough for the fit's 3 harmonics), 2 x 2 pixels a
 # phase, 2 frames a visit; a 2 x 2 reference grid of 2 frames; two algorithms
-TINY = {
-    "phase_pixels": "2",
-    "step_px": "0.142857",
-    "frames_per_position": "2",
-    "steps_per_pixel": "2",
-    "reference_frames": "2",
-    "dark_frames": "2",
-    "algorithms": "cog,gauss",
-}
+TINY = preset("scurve", "phase-tiny", algorithms="cog,gauss")
 
 
 def test_stage_error_factor_reaches_the_simulated_stage():

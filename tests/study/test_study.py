@@ -13,20 +13,13 @@ import pytest
 
 from station.analysis.coverage import binomial_interval, region_coverage, scalar_coverage
 from station.app import study as studies
-from station.app.runner import run_single
+from station.app.presets import preset
 from station.config import load_config
 from station.report.study import write_study_report
 
 CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 # reduced distortion run: 7 x 7 field points, Brown model, few frames, no roll circles
-REDUCED = {
-    "grid_n": "7",
-    "model": "brown",
-    "frames_per_point": "4",
-    "roll_steps": "0",
-    "reference_frames": "4",
-    "dark_frames": "4",
-}
+REDUCED = preset("distortion", "study-grid7")
 
 
 def test_coverage_of_honest_and_optimistic_sigmas():
@@ -123,19 +116,11 @@ def test_local_workers_are_single_threaded_with_the_default_allocator(monkeypatc
 
 
 @pytest.mark.slow
-def test_study_on_a_local_cluster_resumes_after_a_kill(tmp_path):
+def test_study_on_a_local_cluster_resumes_after_a_kill(tmp_path, sim_run):
     config = load_config(CONFIGS / "sim-he2011.toml")
     # one shared reference and the resampling centroid keep the trials short (the Dask
     # machinery is under test here, not the accuracy)
-    reference = run_single(
-        "reference-psf",
-        config,
-        tmp_path,
-        {"frames_per_position": 2, "dark_frames": 2},
-        name="ref",
-        progress_mode="quiet",
-        report=False,
-    )
+    reference = sim_run("sim-he2011", "reference-psf", "tiny")
     params = {**REDUCED, "algorithm": "resampling", "reference": str(reference)}
     study_dir = tmp_path / "study"
     header = studies.create_study(study_dir, "distortion", config, 3, params, base_seed=40)
