@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from station.app.runner import run_full, run_single
+from station.app.presets import preset
+from station.app.runner import run_full
 from station.compare import compare_calibrations
 from station.config import load_config
 from station.runfile import Run
@@ -27,17 +28,8 @@ def cao_config():
 
 
 @pytest.fixture(scope="module")
-def reference_run(tmp_path_factory, cao_config):
-    out = tmp_path_factory.mktemp("runs")
-    return run_single(
-        "reference-psf",
-        cao_config,
-        out,
-        {"frames_per_position": 4},
-        name="ref",
-        progress_mode="quiet",
-        report=False,
-    )
+def reference_run(sim_run):
+    return sim_run("sim-cao2019", "reference-psf", frames_per_position=4)
 
 
 def test_reference_psf_run_holds_raw_data_and_the_reference(reference_run):
@@ -57,18 +49,17 @@ def test_reference_psf_run_holds_raw_data_and_the_reference(reference_run):
     assert (reference_run / "devices" / "stage.log").stat().st_size > 0
 
 
-def test_scurve_with_external_reference_ranks_algorithms(tmp_path, cao_config, reference_run):
-    params = {
-        "scan": "grid",
-        "frames_per_position": 4,
-        "step_px": 0.2,
-        "span_x_px": 1.0,
-        "span_y_px": 0.6,
-        "algorithms": "cog,cog_threshold,gauss,resampling",
-    }
-    params["reference"] = str(reference_run)
-    run_dir = run_single(
-        "scurve", cao_config, tmp_path, params, name="sc", progress_mode="quiet", report=False
+def test_scurve_with_external_reference_ranks_algorithms(sim_run, reference_run):
+    run_dir = sim_run(
+        "sim-cao2019",
+        "scurve",
+        scan="grid",
+        frames_per_position=4,
+        step_px=0.2,
+        span_x_px=1.0,
+        span_y_px=0.6,
+        algorithms="cog,cog_threshold,gauss,resampling",
+        reference=reference_run,
     )
     section = _results(run_dir)["scurve"]
     assert "error" not in section, section
@@ -83,12 +74,8 @@ def test_scurve_with_external_reference_ranks_algorithms(tmp_path, cao_config, r
     assert abs(algorithms["cog"]["rms_x_px"] - truth["cog"]["rms_x_px"]) < 0.01
 
 
-def test_distortion_run_calibrates_focal_length_and_principal_point(tmp_path):
-    config = load_config(CONFIGS / "sim-he2011.toml")
-    params = {"grid_n": 7, "frames_per_point": 3, "reference_frames": 3, "roll_steps": 5}
-    run_dir = run_single(
-        "distortion", config, tmp_path, params, name="dist", progress_mode="quiet", report=False
-    )
+def test_distortion_run_calibrates_focal_length_and_principal_point(tmp_path, sim_run):
+    run_dir = sim_run("sim-he2011", "distortion", "grid7")
     section = _results(run_dir)["distortion"]
     assert "error" not in section, section
     truth = section["truth"]
@@ -123,7 +110,7 @@ def test_distortion_run_calibrates_focal_length_and_principal_point(tmp_path):
 
 def test_full_run_on_the_detector_mount_writes_one_report(tmp_path, cao_config):
     overrides = {
-        "reference-psf": {"frames_per_position": 2, "dark_frames": 2},
+        "reference-psf": preset("reference-psf", "tiny"),
         "scurve": {
             "scan": "grid",
             "frames_per_position": 2,

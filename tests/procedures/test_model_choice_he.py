@@ -1,24 +1,13 @@
-"""Model choice on the He bench (station/configs/sim-he2011.toml, a Brown lens), on a reduced run: the
+"""Model choice on the He bench (shipped config sim-he2011, a Brown lens), on a reduced run: the
 tie rule of `select_model` picks brown, and results.json and calibration.json record the rule
 and the tie (issue 22)."""
 
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
-from station.app.runner import run_single
-from station.config import load_config
-
-CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
-REDUCED = {"grid_n": 7, "frames_per_point": 3, "reference_frames": 3, "roll_steps": 0}
-
-
-def test_he_bench_chooses_brown_and_records_the_tie(tmp_path):
-    config = load_config(CONFIGS / "sim-he2011.toml")
-    run_dir = run_single(
-        "distortion", config, tmp_path, REDUCED, name="he", progress_mode="quiet", report=False
-    )
+def test_he_bench_chooses_brown_and_records_the_tie(sim_run):
+    run_dir = sim_run("sim-he2011", "distortion", "grid7", roll_steps=0)
     section = json.loads((run_dir / "results.json").read_text())["distortion"]
     assert "error" not in section, section
     assert section["model"] == "brown"
