@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 
+
 def test_he_bench_chooses_brown_and_records_the_tie(sim_run):
     run_dir = sim_run("sim-he2011", "distortion", "grid7", roll_steps=0)
     section = json.loads((run_dir / "results.json").read_text())["distortion"]
