@@ -1,5 +1,5 @@
 """Focal length on a lens of the f-theta kind with a mounting prior (issue 11, part 5): the
-noise-free true pixels of station/configs/sim-lens-ftheta.toml on the reduced 7 x 7 plan, fitted with the
+noise-free true pixels of the shipped sim-lens-ftheta on the reduced 7 x 7 plan, fitted with the
 true mounting as prior. The f-theta mapping has a fifth-order radial term (0.09 px at the
 corner) that the 2-D polynomial of order 3 lacks; fitted without it, it goes into the focal
 length (-0.55 um, 2.7 times the focal length's noise sigma of the reduced plan). The radial field

@@ -1,4 +1,4 @@
-"""Targets of issue 11 on the lens benches outside the Brown model (station/configs/sim-lens-*.toml), on
+"""Targets of issue 11 on the lens benches outside the Brown model (configs/sim-lens-*.toml), on
 reduced runs (7 x 7 points, 3 frames, no roll circles; fixed seeds, the configs' `[sim] seed`):
 hold-out RMS, focal length within 3 stated sigma (the budget's u_c), and the principal point
 either reported as not identified or, with a mounting prior of 5 arcsec on the true mounting,

@@ -1,4 +1,4 @@
-"""The S-curve's default algorithm on the out-of-family benches (station/configs/sim-foreign-*.toml,
+"""The S-curve's default algorithm on the out-of-family benches (configs/sim-foreign-*.toml,
 issue 10 B), reduced grid scan (`bench.robustness.SMALL`, ``scan = grid``), noise off with the
 noise stated, truth-scored: it must be no worse, on either axis, than plain resampling at the
 commanded offsets (bench/robustness.py's reference line: the grid images at their commanded

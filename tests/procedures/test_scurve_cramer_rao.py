@@ -1,5 +1,5 @@
 """The S-curve's random error against the Cramer-Rao bound (issue 10 F, noise on), in-family
-bench station/configs/sim-cao2019.toml (seed 2019), reduced scan: 10 x 10 positions 0.1 px apart (every
+bench configs/sim-cao2019.toml (seed 2019), reduced scan: 10 x 10 positions 0.1 px apart (every
 sub-pixel phase of one pixel period), 6 frames each, the default reference grid.
 
 The random error is the single-frame scatter pooled over positions, 100 x 5 = 500 degrees of
