@@ -30,6 +30,7 @@ from pydantic import (
     model_validator,
 )
 
+from station.configs import resolve_config_path, shipped_names
 from station.errors import ConfigError
 
 AXIS = Literal["X", "Y", "Z", "U", "V", "W"]
@@ -685,12 +686,15 @@ def load_config_text(
 def load_config(
     path: str | Path, acceptance_keys: Mapping[str, Sequence[str]] | None = None
 ) -> BenchConfig:
-    """Read, parse and validate a bench config file (`acceptance_keys`: see `check_acceptance`)."""
-    path = Path(path)
+    """Read, parse and validate a bench config file, or a shipped config by name
+    (`acceptance_keys`: see `check_acceptance`)."""
+    path = resolve_config_path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ConfigError([f"<file>: no such file {path}"], str(path)) from None
+        shipped = ", ".join(shipped_names())
+        problem = f"<file>: no such file {path} (or name a shipped config: {shipped})"
+        raise ConfigError([problem], str(path)) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError([f"<file>: cannot read {path}: {exc}"], str(path)) from None
     return load_config_text(text, str(path), path.parent, acceptance_keys)

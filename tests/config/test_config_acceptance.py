@@ -12,7 +12,7 @@ from station.app.bench_config import load_bench_config
 from station.config import check_acceptance, load_config_dict, load_config_text
 from station.errors import ConfigError
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 SHIPPED = sorted(CONFIGS.glob("*.toml"))
 HE = CONFIGS / "sim-he2011.toml"
 

@@ -24,7 +24,7 @@ PROTOCOL_METHODS = [
 
 @pytest.mark.parametrize("config_name", ["sim-cao2019", "sim-he2011"])
 def test_an_opened_simulated_bench_is_a_bench(config_name):
-    config = load_bench_config(ROOT / "configs" / f"{config_name}.toml")
+    config = load_bench_config(ROOT / "station" / "configs" / f"{config_name}.toml")
     with open_bench(config, connect=False) as bench:
         assert isinstance(bench, Bench)
         assert bench.mount == config.bench.mount

@@ -24,7 +24,7 @@ from station.runfile import Run
 # timeout (wall) leaves room for a loaded one
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 REDUCED = {"grid_n": 7, "frames_per_point": 3, "reference_frames": 3, "roll_steps": 0}
 PRIOR_ARCSEC = 5.0
 # Hold-out RMS target (issue 11). The map bench's local bump (sigma 0.2 of the half width, 0.5 px)

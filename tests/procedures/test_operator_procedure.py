@@ -31,7 +31,7 @@ OWN_LIMITS = {"scurve_rms_max_px": 0.01, "dark_drift_max_adu": 2.0, "read_noise_
 
 @pytest.fixture(scope="module")
 def darks(tmp_path_factory) -> Path:
-    text = (ROOT / "configs" / "sim-cao2019.toml").read_text()
+    text = (ROOT / "station" / "configs" / "sim-cao2019.toml").read_text()
     start = text.index("[acceptance]")
     end = text.find("\n[", start + 1)
     table = "[acceptance]\n" + "".join(f"{key} = {value}\n" for key, value in OWN_LIMITS.items())

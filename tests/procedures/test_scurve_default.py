@@ -36,7 +36,7 @@ from station.config import load_config_dict
 from station.report.html import Note, Table
 from station.runfile import Run
 
-CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 NAMES = ["cog", "resampling", "epsf_model"]
 
 
