@@ -338,8 +338,14 @@ def _open_for_resume(procedure: Procedure, run_dir: Path, config_text: str | Non
             f"{run_dir} is a run of {run.procedure_name!r}, not {procedure.name!r}; "
             "resume it with its own procedure"
         )
-    stored = run.params
     wanted = procedure.param_values()
+    try:  # a run written before the parameter names changed: read through the mapping
+        stored = type(procedure).from_param_values(run.params).param_values()
+    except ConfigError as error:
+        raise RunFileError(
+            f"{run_dir} was run with params {run.params} that {procedure.name} refuses now "
+            f"({'; '.join(error.problems)}); start a new run"
+        ) from None
     if json_normalise(stored) != json_normalise(wanted):
         raise RunFileError(
             f"{run_dir} was run with params {stored}, not {wanted}; resume with the stored "

@@ -321,7 +321,12 @@ def procedures_list() -> None:
             if param.minimum is not None or param.maximum is not None:
                 limits = f" [{param.minimum}, {param.maximum}]"
             unit = f" {param.unit}" if param.unit else ""
-            click.echo(f"  {key} = {param.default!r}{unit}{limits}  {param.help}")
+            default = param.stored(param.default)
+            stage = " (analysis)" if param.stage == "analysis" else ""
+            click.echo(f"  {key} = {default!r}{unit}{limits}{stage}  {param.help}")
+    click.echo(
+        "(analysis): `station analyze RUN -p KEY=VALUE` may change it; the others need a new run"
+    )
     click.echo("full: every procedure the configured mount supports, in order, one report")
 
 
@@ -379,7 +384,9 @@ def _directory_options(kind: str, default_out: Path, resume_help: str):
 )
 @_directory_options("run", Path("runs"), "continue this run after its last checkpoint")
 @click.option("--dry-run", is_flag=True, help="check the plan (limits, frames, duration) only")
-@click.option("--reference", default=None, help="reference-psf run to use (scurve, distortion)")
+@click.option(
+    "--reference", default=None, help="reference-psf run to use (-p reference.run=RUN)"
+)
 @click.option("-p", "--param", "params", multiple=True, help="procedure parameter KEY=VALUE")
 @click.option(
     "--progress",
@@ -405,7 +412,7 @@ def run(
 
     values = _parse_params(params)
     if reference:
-        values["reference"] = reference
+        values["reference.run"] = reference
     if resume_dir is not None and values:
         raise ConfigError(
             [
@@ -449,17 +456,22 @@ def _stored_config(resume_dir: Path) -> BenchConfig:
 
 
 def _full_overrides(config: BenchConfig, values: dict[str, str]) -> dict[str, dict[str, str]]:
-    """`-p` of a `full` run: `PROC.KEY=V` sets one procedure, `KEY=V` each one that has KEY."""
+    """`-p` of a `full` run: `PROC.KEY=V` sets one procedure, `KEY=V` each one that has KEY
+    (KEY may be a group's, ``reference.frames_per_position``); an old name is refused with its
+    new one."""
     from procedures.registry import FULL_RUN_ORDER, PROCEDURES
 
     order = FULL_RUN_ORDER[config.bench.mount]
     overrides: dict[str, dict[str, str]] = {}
     problems = []
     for key, value in values.items():
-        proc_name, dot, param = key.rpartition(".")
-        targets = [proc_name] if dot else [n for n in order if param in PROCEDURES[n].params()]
-        if dot and proc_name not in order:
+        proc_name, param = _full_target(key)
+        targets = [proc_name] if proc_name else [n for n in order if key in PROCEDURES[n].params()]
+        renamed = {PROCEDURES[n].current_names({param: None}).popitem()[0] for n in order}
+        if proc_name not in (None, *order):
             problems.append(f"{key}: full runs {', '.join(order)} on this mount")
+        elif not targets and renamed - {param}:
+            problems.append(f"{key}: renamed to {' / '.join(sorted(renamed - {param}))}")
         elif not targets:
             problems.append(f"{key}: no procedure of this full run has that parameter")
         else:
@@ -468,6 +480,17 @@ def _full_overrides(config: BenchConfig, values: dict[str, str]) -> dict[str, di
     if problems:
         raise ConfigError(problems, "command line")
     return overrides
+
+
+def _full_target(key: str) -> tuple[str | None, str]:
+    """(procedure, parameter) of a `full` run's `-p` key: ``scurve.window_px`` names the
+    procedure (``reference_psf.window_px`` for reference-psf: the CLI writes ``-`` as ``_``);
+    any other key (``window_px``, a group's ``reference.window_px``) names none."""
+    from procedures.registry import PROCEDURES
+
+    head, dot, rest = key.partition(".")
+    names = {name.replace("-", "_"): name for name in PROCEDURES}
+    return (names[head], rest) if dot and head in names else (None, key)
 
 
 def _message_with_analysis(info) -> str:
@@ -619,8 +642,14 @@ def _verify_export(path: Path):
 
 @main.command("analyze")
 @click.argument("run_dir", type=click.Path(path_type=Path))
-@click.option("--algorithm", default=None, help="centroid algorithm(s) to use")
-@click.option("--model", default=None, help="camera model (distortion runs)")
+@click.option(
+    "-p",
+    "--param",
+    "params",
+    multiple=True,
+    help="analysis parameter KEY=VALUE (e.g. algorithms=cog,gauss or model=brown; "
+    "`station procedures` marks them), recorded in the results",
+)
 @click.option(
     "--procedure",
     "procedure_file",
@@ -630,8 +659,7 @@ def _verify_export(path: Path):
 @click.option("--no-report", is_flag=True)
 def analyze(
     run_dir: Path,
-    algorithm: str | None,
-    model: str | None,
+    params: tuple[str, ...],
     procedure_file: str | None,
     no_report: bool,
 ) -> None:
@@ -640,8 +668,7 @@ def analyze(
 
     section = reanalyze(
         run_dir,
-        algorithm=algorithm,
-        model=model,
+        _parse_params(params),
         report=not no_report,
         procedure_file=procedure_file,
     )

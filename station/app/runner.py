@@ -19,7 +19,6 @@ from procedures.loader import load_procedure_file
 from procedures.progress import make_progress
 from procedures.registry import FULL_RUN_ORDER, PROCEDURES, with_built_in
 from station import integrity
-from station.analysis.centroiders import ALGORITHMS
 from station.app.bench import open_bench
 from station.config import BenchConfig
 from station.errors import ConfigError, RunFileError, StationError
@@ -46,33 +45,15 @@ def procedure_class(name_or_file: str) -> type[Procedure]:
     return PROCEDURES[name_or_file]
 
 
-def check_params(procedure: Procedure, check_reference: bool = True) -> None:
+def check_params(procedure: Procedure, check_files: bool = True) -> None:
     """Refuse, before the bench opens, values that would only fail in the analysis.
 
-    Checks centroid algorithm names (`algorithm`, `algorithms`) and, with `check_reference`,
-    that a `reference` run exists and holds a reference ePSF. Raises `ConfigError`.
+    The values themselves were checked when the procedure was made (each `Param`'s limits,
+    choices and `check`); with `check_files`, the files they name are checked too
+    (`Procedure.preflight`, e.g. that a reference run holds a reference ePSF). Raises
+    `ConfigError`.
     """
-    values = procedure.param_values()
-    problems = []
-    for key in ("algorithm", "algorithms"):
-        if key in values:
-            names = [n.strip() for n in str(values[key]["value"]).split(",") if n.strip()]
-            problems += [
-                f"{key}: unknown centroid algorithm {n!r}; choose from {', '.join(ALGORITHMS)}"
-                for n in names
-                if n not in ALGORITHMS
-            ]
-            if not names:
-                problems.append(f"{key}: name at least one of {', '.join(ALGORITHMS)}")
-    reference = str(values.get("reference", {}).get("value", ""))
-    if check_reference and reference:
-        try:
-            Run.open(reference).load_array("reference_epsf")
-        except RunFileError as error:
-            problems.append(
-                f"reference: {error} (give a finished reference-psf run, or leave it empty "
-                "to build the reference in this run)"
-            )
+    problems = procedure.preflight() if check_files else []
     if problems:
         raise ConfigError(problems, f"procedure {procedure.name} parameters")
 
@@ -102,7 +83,7 @@ def run_single(
     progress_mode: str = "auto",
     report: bool = True,
     dry_run: bool = False,
-    check_reference: bool = True,
+    check_files: bool = True,
 ) -> Path | None:
     """Run one procedure; returns its run directory (None for a dry run).
 
@@ -116,12 +97,9 @@ def run_single(
         proc = cls.from_param_values(stored.params)
         run_dir = Path(resume_dir)
     else:
-        values = dict(values or {})
-        if values.get("reference"):  # stored in the header: make it independent of the cwd
-            values["reference"] = str(Path(values["reference"]).resolve())
-        proc = cls(**values)
+        proc = cls(**dict(values or {}))
         run_dir = run_path(out_dir, name or new_run_id(cls.name))
-    check_params(proc, check_reference=check_reference)
+    check_params(proc, check_files=check_files)
     config_text = config.to_toml()
     progress = make_progress(progress_mode)
     with open_bench(config, connect=not dry_run) as bench:
@@ -164,7 +142,8 @@ def run_full(
 ) -> Path | None:
     """Every procedure the mount supports, in order, as sub-runs of one parent directory.
 
-    A later procedure uses the reference ePSF of the reference-psf sub-run. `overrides` maps
+    A later procedure's parameter that takes a run of an earlier one (`Param.run_of`, e.g.
+    ``reference.run``) is that sub-run, unless given. `overrides` maps
     a procedure name to its parameter values; they are kept in ``full.json``. With
     `resume_dir` (the parent), finished sub-runs are kept, the first unfinished resumed and the
     later ones started with the stored overrides; another config is refused (`RunFileError`).
@@ -186,13 +165,14 @@ def run_full(
             ),
         )
     started = time.monotonic()
-    reference_run = None
+    finished: dict[str, Path] = {}  # procedure name -> its sub-run
     for position, proc_name in enumerate(order, start=1):
         sub_name = f"{position:02d}-{proc_name}"
         sub_dir = parent / sub_name
         values = dict(overrides.get(proc_name, {}))
-        if reference_run is not None and "reference" in PROCEDURES[proc_name].params():
-            values.setdefault("reference", str(reference_run))
+        for key, param in PROCEDURES[proc_name].params().items():
+            if param.run_of in finished:
+                values.setdefault(key, str(finished[param.run_of]))
         resume = sub_dir.exists() and (sub_dir / "run.json").exists()
         if resume and Run.open(sub_dir).status() == "success":
             log.info("%s already finished", sub_dir)
@@ -207,10 +187,9 @@ def run_full(
                 progress_mode=progress_mode,
                 report=False,
                 dry_run=dry_run,
-                check_reference=not dry_run,
+                check_files=not dry_run,
             )
-        if proc_name == "reference-psf":
-            reference_run = sub_dir
+        finished[proc_name] = sub_dir
     if dry_run:
         return None
     atomic_write_text(
@@ -245,7 +224,12 @@ def _stored_full_overrides(
         )
     if overrides and overrides != stored.get("overrides", overrides):
         raise RunFileError(f"{parent} was started with parameters {stored.get('overrides')}")
-    return overrides or stored.get("overrides")
+    if overrides:
+        return overrides
+    return {  # a run started before the parameter names changed: today's names
+        proc_name: PROCEDURES[proc_name].current_names(values) if proc_name in PROCEDURES else values
+        for proc_name, values in (stored.get("overrides") or {}).items()
+    }
 
 
 def write_report_safely(run_dir: Path, procedure: type[Procedure] | None = None):
@@ -278,17 +262,19 @@ def write_report_recorded(
 
 def reanalyze(
     run_dir: Path,
-    algorithm: str | None = None,
-    model: str | None = None,
+    overrides: dict[str, Any] | None = None,
     report: bool = True,
     procedure_file: str | None = None,
 ) -> dict[str, Any]:
     """Recompute a run's results from its raw data alone (no devices).
 
-    A run of an operator's own procedure needs its file again (`procedure_file`): a run
-    directory is data and never names code to run. The results it replaces are kept as
-    ``results/previous/NNN/``; a failure leaves them in place and is recorded as
-    ``results/failed-<utc>.json`` (`Run.results_update`), then raised.
+    `overrides` sets analysis parameters (`Param.stage` ``analysis``; a plan parameter is
+    refused: it needs a new run); the results section records them under
+    ``analysis_overrides`` (``{name: {"value": new, "run_value": stored}}``). A run of an
+    operator's own procedure needs its file again (`procedure_file`): a run directory is data
+    and never names code to run. The results it replaces are kept as ``results/previous/NNN/``;
+    a failure leaves them in place and is recorded as ``results/failed-<utc>.json``
+    (`Run.results_update`), then raised.
     """
     run = Run.open(run_dir)
     cls = procedure_class(procedure_file or run.procedure_name)
@@ -300,18 +286,8 @@ def reanalyze(
             ],
             "cli",
         )
-    values = {key: entry["value"] for key, entry in run.params.items()}
-    params = cls.params()
-    if algorithm is not None:
-        key = "algorithms" if "algorithms" in params else "algorithm"
-        if key not in params:
-            raise ConfigError([f"--algorithm: {cls.name} runs have no algorithm choice"], "cli")
-        values[key] = algorithm
-    if model is not None:
-        if "model" not in params:
-            raise ConfigError([f"--model: {cls.name} runs have no camera model"], "cli")
-        values["model"] = model
-    procedure = cls(**values)
+    stored = cls.from_param_values(run.params)
+    procedure, given = _with_analysis_overrides(stored, dict(overrides or {}))
     check_params(procedure)
     logged = _analysis_events(run)
     try:
@@ -321,6 +297,9 @@ def reanalyze(
             if run.results_path.exists():  # one that is gone is recomputed
                 run.read_results()
             section = analyze_run(run_dir, procedure)
+            if given:
+                section = {**section, "analysis_overrides": given}
+                run.write_results(cls.name, section)
     except StationError as error:
         # the engine logged the failure (an `analysis` event with its traceback): say so
         error.logged = _analysis_events(run) > logged
@@ -328,6 +307,35 @@ def reanalyze(
     if report:
         write_report_safely(Path(run_dir), cls)
     return section
+
+
+def _with_analysis_overrides(
+    stored: Procedure, overrides: dict[str, Any]
+) -> tuple[Procedure, dict[str, dict[str, Any]]]:
+    """The run's procedure with `overrides` applied, and what they set
+    (``{name: {"value": new, "run_value": stored}}``).
+
+    Raises `ConfigError` for a plan parameter (it changes what is acquired: a new run) and for
+    a name or value the procedure refuses (old names with their new key)."""
+    cls = type(stored)
+    params = cls.params()
+    plan = [
+        f"{key}: a plan parameter of {cls.name} (it changes what is acquired); start a new run "
+        f"with -p {key}=VALUE, or override an analysis parameter "
+        f"({', '.join(k for k, p in params.items() if p.stage == 'analysis') or 'none'})"
+        for key in overrides
+        if key in params and params[key].stage != "analysis"
+    ]
+    if plan:
+        raise ConfigError(plan, f"station analyze: {cls.name} parameters")
+    procedure = cls(**{**stored.values(), **overrides})
+    before, after = stored.param_values(), procedure.param_values()
+    given = {
+        key: {"value": after[key]["value"], "run_value": before[key]["value"]}
+        for key in overrides
+        if key in after
+    }
+    return procedure, given
 
 
 def _analysis_events(run: Run) -> int:

@@ -73,7 +73,7 @@ def test_params_are_fixed_and_defaults_validated():
     with pytest.raises(TypeError):
         Param(0, minimum=1)
     with pytest.raises(TypeError):
-        Param([1, 2])
+        Param({"a": 1})
 
 
 def test_header_holds_params_with_units(tmp_path):
