@@ -226,9 +226,10 @@ def _stored_full_overrides(
         raise RunFileError(f"{parent} was started with parameters {stored.get('overrides')}")
     if overrides:
         return overrides
-    return {  # a run started before the parameter names changed: today's names
-        proc_name: PROCEDURES[proc_name].current_names(values) if proc_name in PROCEDURES else values
-        for proc_name, values in (stored.get("overrides") or {}).items()
+    known = PROCEDURES  # a run started before the parameter names changed: today's names
+    return {
+        name: known[name].current_names(values) if name in known else values
+        for name, values in (stored.get("overrides") or {}).items()
     }
 
 

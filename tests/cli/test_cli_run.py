@@ -66,12 +66,13 @@ def test_bad_parameters_are_refused_before_the_bench_opens(tmp_path):
                      "-p", "frames_per_position=0", "-p", "nope=1")  # fmt: skip
     assert result.exit_code == 2
     assert "frames_per_position" in result.stderr
-    result = station(
-        "run", "scurve", "--config", CAO, "--out", out, "--reference", tmp_path / "no-such-run",
-        "-p", "algorithms=cog,bogus",
-    )  # fmt: skip
+    result = station("run", "scurve", "--config", CAO, "--out", out, "-p", "algorithms=cog,bogus")
     assert result.exit_code == 2
     assert "unknown centroid algorithm 'bogus'" in result.stderr
+    result = station(
+        "run", "scurve", "--config", CAO, "--out", out, "--reference", tmp_path / "no-such-run"
+    )
+    assert result.exit_code == 2
     assert "no-such-run is not a run directory" in result.stderr
     assert not out.exists()
     result = station("run", "nonesuch", "--config", CAO, "--out", out)
@@ -145,13 +146,14 @@ def test_analyze_logs_its_outcome_and_runs_shows_it_over_the_stop_record(referen
     assert html.stat().st_size > 0
 
 
-def test_analyze_refuses_an_unknown_algorithm_without_touching_the_results(reference_run, tmp_path):
+def test_analyze_refuses_an_unknown_parameter_without_touching_the_results(reference_run, tmp_path):
     _, original = reference_run
     run_dir = tmp_path / original.name
     shutil.copytree(original, run_dir)
     before = (run_dir / "results.json").read_text()
-    result = station("analyze", run_dir, "--algorithm", "cog")
-    assert result.exit_code == 2 and "no algorithm choice" in result.stderr
+    result = station("analyze", run_dir, "-p", "algorithm=cog")
+    assert result.exit_code == 2
+    assert "algorithm: unknown parameter of reference-psf" in result.stderr
     assert (run_dir / "results.json").read_text() == before
     assert _events(run_dir)[-1]["event"] == "stop"
 

@@ -8,7 +8,7 @@ import json
 import pytest
 
 from procedures import renamed_params
-from procedures.base import Group, Param, ParamGroup, Procedure, split_list_text
+from procedures.base import Group, Param, ParamGroup, split_list_text
 from procedures.engine import run_procedure
 from station.errors import ConfigError, DeviceTimeout, RunFileError
 from station.files import atomic_write_text
