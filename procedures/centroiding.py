@@ -9,7 +9,7 @@ terms) is chosen from the reference grid against the noise (`epsf_model_order`).
 from __future__ import annotations
 
 from station.analysis.centroid import NoiseModel
-from station.analysis.centroiders import make_centroider
+from station.analysis.centroiders import ALGORITHMS, make_centroider
 from station.analysis.epsf import ReferenceEpsf
 from station.analysis.epsf_model import PupilModel, PupilOptics, fit_pupil_model
 from station.analysis.epsf_order import OrderSelection, reference_variance, select_model_order
@@ -55,3 +55,14 @@ def epsf_model_order(
         base = fit_pupil_model(reference, start.optics, start=start)
     variance = reference_variance(reference, noise, n_frames, n_dark)
     return select_model_order(reference, base, variance, noise_present=noise_present)
+
+
+def algorithm_problems(names: str | tuple[str, ...]) -> list[str]:
+    """The names in `names` (one, or a list parameter's tuple) that are no centroid algorithm
+    (`station.analysis.centroiders.ALGORITHMS`): a procedure's `Param(check=...)`."""
+    listed = (names,) if isinstance(names, str) else names
+    return [
+        f"unknown centroid algorithm {name!r}; choose from {', '.join(ALGORITHMS)}"
+        for name in listed
+        if name not in ALGORITHMS
+    ]

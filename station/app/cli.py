@@ -384,9 +384,7 @@ def _directory_options(kind: str, default_out: Path, resume_help: str):
 )
 @_directory_options("run", Path("runs"), "continue this run after its last checkpoint")
 @click.option("--dry-run", is_flag=True, help="check the plan (limits, frames, duration) only")
-@click.option(
-    "--reference", default=None, help="reference-psf run to use (-p reference.run=RUN)"
-)
+@click.option("--reference", default=None, help="reference-psf run to use (-p reference.run=RUN)")
 @click.option("-p", "--param", "params", multiple=True, help="procedure parameter KEY=VALUE")
 @click.option(
     "--progress",
@@ -463,6 +461,7 @@ def _full_overrides(config: BenchConfig, values: dict[str, str]) -> dict[str, di
 
     order = FULL_RUN_ORDER[config.bench.mount]
     overrides: dict[str, dict[str, str]] = {}
+    linked: list[tuple[str, str, str]] = []  # (procedure, parameter, value)
     problems = []
     for key, value in values.items():
         proc_name, param = _full_target(key)
@@ -477,9 +476,34 @@ def _full_overrides(config: BenchConfig, values: dict[str, str]) -> dict[str, di
         else:
             for name in targets:
                 overrides.setdefault(name, {})[param] = value
+            if not proc_name:
+                linked += [(name, sub, value) for name, sub in _run_of_targets(key, order)]
+    for name, param, value in linked:  # a key given for that procedure itself wins
+        overrides.setdefault(name, {}).setdefault(param, value)
     if problems:
         raise ConfigError(problems, "command line")
     return overrides
+
+
+def _run_of_targets(key: str, order: tuple[str, ...]) -> list[tuple[str, str]]:
+    """(procedure, parameter) pairs a group key (``reference.frames_per_position``) also sets
+    in a `full` run: the group takes the run of an earlier procedure of the order
+    (`Param.run_of`, ``reference.run``), and that procedure has the parameter under its own
+    name (reference-psf's ``frames_per_position``)."""
+    from procedures.registry import PROCEDURES
+
+    prefix, _, sub = key.partition(".")
+    found = []
+    for name in order:
+        group = {k: p for k, p in PROCEDURES[name].params().items() if k.startswith(prefix + ".")}
+        if key not in group:
+            continue
+        found += [
+            (p.run_of, sub)
+            for p in group.values()
+            if p.run_of in order and sub in PROCEDURES[p.run_of].params()
+        ]
+    return found
 
 
 def _full_target(key: str) -> tuple[str | None, str]:
