@@ -19,7 +19,6 @@ _REFERENCE_GRID = {
     "reference": "reference.run",
     "steps_per_pixel": "reference.steps_per_pixel",
     "reference_frames": "reference.frames_per_position",
-    "dark_frames": "reference.dark_frames",
     "reference_window_px": "reference.window_px",
 }
 

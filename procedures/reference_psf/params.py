@@ -30,8 +30,10 @@ def reference_run_problems(path: str) -> list[str]:
 
 
 class ReferenceGrid(ParamGroup):
-    """The M x M sub-pixel grid of the reference ePSF (Cao et al. 2019, eq. 4) and its dark:
-    what `reference_plan` acquires and `reference_from_steps` builds the reference from."""
+    """The M x M sub-pixel grid of the reference ePSF (Cao et al. 2019, eq. 4): what
+    `reference_plan` acquires and `reference_from_steps` builds the reference from. The dark
+    beside it is the procedure's own (``dark_frames``: a run with an external reference takes
+    one too)."""
 
     run = Param(
         "",
@@ -42,9 +44,6 @@ class ReferenceGrid(ParamGroup):
     steps_per_pixel = Param(4, minimum=2, maximum=16, help="M: grid steps per pixel")
     frames_per_position = Param(
         20, minimum=1, maximum=10000, unit="frames", help="frames averaged at each grid position"
-    )
-    dark_frames = Param(
-        20, minimum=1, maximum=10000, unit="frames", help="frames of the dark (shutter closed)"
     )
     window_px = Param(
         7, minimum=3, maximum=31, unit="px", help="reference window size (sizes the readout)"

@@ -258,7 +258,7 @@ def create_study(
         "format_version": 1,
         "procedure": procedure,
         "trials": int(trials),
-        "params": {k: str(v) for k, v in params.items()},
+        "params": _checked_params(procedure, params),
         "base_seed": int(config.sim.seed if base_seed is None else base_seed),
         "stage_error_factor": factor,
         "config_toml": config.to_toml(),
@@ -266,6 +266,13 @@ def create_study(
     }
     atomic_write_text(study_dir / STUDY_FILE, dumps(header, indent=2))
     return header
+
+
+def _checked_params(procedure: str, params: dict[str, Any]) -> dict[str, Any]:
+    """`params` as study.json keeps them (lists as JSON arrays), refused here (`ConfigError`,
+    an old name with its new one) rather than in every trial."""
+    PROCEDURES[procedure](**params)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in params.items()}
 
 
 def open_study(study_dir: Path) -> dict[str, Any]:
@@ -290,7 +297,8 @@ def _spec(header: dict[str, Any], keep_runs: Path | None) -> dict[str, Any]:
     config = load_config_text(header["config_toml"], "study.json config")
     return {
         "procedure": header["procedure"],
-        "params": header["params"],
+        # a study begun before the parameter names changed: today's names (the one mapping)
+        "params": PROCEDURES[header["procedure"]].current_names(header["params"]),
         "base_seed": header["base_seed"],
         "stage_error_factor": float(header.get("stage_error_factor", 1.0)),
         "config": tomllib.loads(config.to_toml()),
