@@ -106,7 +106,7 @@ def reference_line_rms(run_dir: Path) -> tuple[float, float]:
     dark = [s for s in steps if s.meta.get("role") == "dark"][-1].mean_frame()
     grid = [s for s in steps if s.meta.get("role") == "grid"]
     scan = [s for s in steps if s.meta.get("role") == "scan"]
-    size = run.params["reference_window_px"]["value"]
+    size = run.params["reference.window_px"]["value"]
     star_col, star_row = grid[0].meta["star_px"]
     c_lo = int(round(star_col)) - grid[0].roi.col0 - size // 2
     r_lo = int(round(star_row)) - grid[0].roi.row0 - size // 2

@@ -41,7 +41,7 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 REDUCED = {
     "grid_n": "11",
     "frames_per_point": "5",
-    "reference_frames": "5",
+    "reference.frames_per_position": "5",
     "dark_frames": "5",
     "roll_steps": "0",
 }

@@ -130,14 +130,15 @@ def reports(tmp_path_factory) -> dict[str, Report]:
     out = tmp_path_factory.mktemp("browser-runs")
     result = station(
         "run", "full", "--config", CAO, "--out", out, "--name", "scurve",
-        "-p", "frames_per_position=2", "-p", "dark_frames=2", "-p", "reference_frames=2",
-        "-p", "scurve.step_px=0.5", "-p", "scurve.scan=grid",
+        "-p", "frames_per_position=2", "-p", "dark_frames=2",
+        "-p", "reference.frames_per_position=2", "-p", "scurve.step_px=0.5",
+        "-p", "scurve.scan=grid",
         "--progress", "quiet", "--no-report",
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     result = station(
         "run", "distortion", "--config", HE, "--out", out, "--name", "distortion",
-        "-p", "grid_n=7", "-p", "frames_per_point=3", "-p", "reference_frames=3",
+        "-p", "grid_n=7", "-p", "frames_per_point=3", "-p", "reference.frames_per_position=3",
         "-p", "roll_steps=5", "--progress", "quiet", "--no-report",
     )  # fmt: skip
     assert result.exit_code == 0, result.output

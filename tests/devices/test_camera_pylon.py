@@ -253,8 +253,8 @@ def test_camera_destroyed_mid_run_fails_the_run_naming_it_and_keeps_data(tmp_pat
 
 REDUCED = {
     "scan": "grid",
-    "steps_per_pixel": 2,
-    "reference_frames": 2,
+    "reference.steps_per_pixel": 2,
+    "reference.frames_per_position": 2,
     "dark_frames": 2,
     "frames_per_position": 2,
     "step_px": 0.5,

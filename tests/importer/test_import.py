@@ -41,7 +41,7 @@ PHASE_PARAMS = {
     "step_px": 0.25,
     "phase_pixels": 2,
     "frames_per_position": 2,
-    "reference_frames": 2,
+    "reference.frames_per_position": 2,
     "dark_frames": 2,
     "read_noise_adu": 2.5,
     "gain_e_per_adu": 2.0,
@@ -90,7 +90,7 @@ def originals(reference_run, tmp_path_factory):
         "scurve",
         load_config(CAO),
         tmp_path_factory.mktemp("original"),
-        {**SCURVE_PARAMS, "reference": str(reference_run)},
+        {**SCURVE_PARAMS, "reference.run": str(reference_run)},
         name="sc",
         progress_mode="quiet",
         report=False,
@@ -172,7 +172,7 @@ def test_scurve_round_trip_through_the_cli(originals, imported_reference, tmp_pa
     out = tmp_path / "sc-imported"
     args = ["import", "--frames", str(tmp_path / "frames"), "--poses", str(poses)]
     args += ["--config", str(CAO), "--out", str(out), "--procedure", "scurve"]
-    for key, value in {**SCURVE_PARAMS, "reference": imported_reference.run_dir}.items():
+    for key, value in {**SCURVE_PARAMS, "reference.run": imported_reference.run_dir}.items():
         args += ["-p", f"{key}={value}"]
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
@@ -382,8 +382,8 @@ def test_unknown_procedure_and_bad_params(lab):
         _import(lab, values={"frames_per_position": "0"})
     with pytest.raises(ConfigError, match="unknown centroid algorithm 'cgo'"):
         _import(lab, procedure="scurve", values={"algorithms": "cog,cgo"})
-    with pytest.raises(ConfigError, match="reference: .* is not a run directory"):
-        _import(lab, procedure="scurve", values={"reference": str(lab["dir"])})
+    with pytest.raises(ConfigError, match=r"reference\.run: .* is not a run directory"):
+        _import(lab, procedure="scurve", values={"reference.run": str(lab["dir"])})
     assert not lab["out"].exists()
 
 

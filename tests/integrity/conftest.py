@@ -31,7 +31,7 @@ DISTORTION = {
     "model": "brown",
     "frames_per_point": "2",
     "roll_steps": "0",
-    "reference_frames": "2",
+    "reference.frames_per_position": "2",
     "dark_frames": "2",
 }
 
@@ -45,9 +45,8 @@ def runs(tmp_path_factory) -> dict[str, Path]:
     quiet = {"progress_mode": "quiet", "report": False}
     reference = run_single("reference-psf", load_config(CAO), out, REFERENCE, name="ref", **quiet)
     write_report_recorded(reference, renders=False)  # the 3-D render probe alone takes ~15 s
-    scurve = run_single(
-        "scurve", load_config(CAO), out, {**SCURVE, "reference": str(reference)}, name="sc", **quiet
-    )
+    values = {**SCURVE, "reference.run": str(reference)}
+    scurve = run_single("scurve", load_config(CAO), out, values, name="sc", **quiet)
     distortion = run_single("distortion", load_config(HE), out, DISTORTION, name="dist", **quiet)
     return {"reference-psf": reference, "scurve": scurve, "distortion": distortion}
 

@@ -25,7 +25,7 @@ from station.runfile import Run
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-REDUCED = {"grid_n": 7, "frames_per_point": 3, "reference_frames": 3, "roll_steps": 0}
+REDUCED = {"grid_n": 7, "frames_per_point": 3, "reference.frames_per_position": 3, "roll_steps": 0}
 PRIOR_ARCSEC = 5.0
 # Hold-out RMS target (issue 11). The map bench's local bump (sigma 0.2 of the half width, 0.5 px)
 # falls between the 7 x 7 points (360 px apart) and cannot be predicted there; at full size

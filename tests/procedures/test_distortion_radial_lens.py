@@ -26,7 +26,7 @@ def test_radial_only_lens_is_calibrated_with_p3_fixed(tmp_path):
     params = {
         "grid_n": 9,
         "frames_per_point": 3,
-        "reference_frames": 3,
+        "reference.frames_per_position": 3,
         "dark_frames": 3,
         "roll_steps": 0,
         "algorithm": "gauss",

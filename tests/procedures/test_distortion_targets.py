@@ -97,10 +97,10 @@ def test_field_reference_library_on_a_field_dependent_psf(tmp_path_factory):
     params = {
         "grid_n": 7,
         "frames_per_point": 5,
-        "reference_frames": 5,
+        "reference.frames_per_position": 5,
         "dark_frames": 5,
         "roll_steps": 0,
-        "reference_field_points": 4,
+        "reference.field_points": 4,
     }
     section = _run(tmp_path_factory, "sim-fieldpsf", params)
     assert section["references"]["mode"] == "interpolate"

@@ -66,7 +66,7 @@ def test_scurve_with_external_reference_ranks_algorithms(tmp_path, cao_config, r
         "span_y_px": 0.6,
         "algorithms": "cog,cog_threshold,gauss,resampling",
     }
-    params["reference"] = str(reference_run)
+    params["reference.run"] = str(reference_run)
     run_dir = run_single(
         "scurve", cao_config, tmp_path, params, name="sc", progress_mode="quiet", report=False
     )
@@ -85,7 +85,12 @@ def test_scurve_with_external_reference_ranks_algorithms(tmp_path, cao_config, r
 
 def test_distortion_run_calibrates_focal_length_and_principal_point(tmp_path):
     config = load_config(CONFIGS / "sim-he2011.toml")
-    params = {"grid_n": 7, "frames_per_point": 3, "reference_frames": 3, "roll_steps": 5}
+    params = {
+        "grid_n": 7,
+        "frames_per_point": 3,
+        "reference.frames_per_position": 3,
+        "roll_steps": 5,
+    }
     run_dir = run_single(
         "distortion", config, tmp_path, params, name="dist", progress_mode="quiet", report=False
     )

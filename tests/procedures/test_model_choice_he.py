@@ -11,7 +11,7 @@ from station.app.runner import run_single
 from station.config import load_config
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-REDUCED = {"grid_n": 7, "frames_per_point": 3, "reference_frames": 3, "roll_steps": 0}
+REDUCED = {"grid_n": 7, "frames_per_point": 3, "reference.frames_per_position": 3, "roll_steps": 0}
 
 
 def test_he_bench_chooses_brown_and_records_the_tie(tmp_path):

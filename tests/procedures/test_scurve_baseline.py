@@ -19,7 +19,7 @@ PARAMS = {
     "scan": "grid",
     "step_px": 0.2,
     "frames_per_position": 2,
-    "reference_frames": 2,
+    "reference.frames_per_position": 2,
     "dark_frames": 2,
     "read_noise_adu": 2.5,
     "gain_e_per_adu": 2.0,

@@ -114,7 +114,7 @@ def clean_run(tmp_path_factory):
         "span_x_px": 1.0,
         "span_y_px": 0.5,
         "frames_per_position": 2,
-        "reference_frames": 2,
+        "reference.frames_per_position": 2,
         "dark_frames": 2,
         "algorithms": "resampling,epsf_model",
         "model_order": "grow",

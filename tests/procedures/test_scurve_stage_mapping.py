@@ -23,7 +23,7 @@ def test_scurve_fits_an_unknown_stage_rotation_and_scale(tmp_path):
     params = {
         "scan": "grid",
         "frames_per_position": 4,
-        "reference_frames": 4,
+        "reference.frames_per_position": 4,
         "dark_frames": 4,
         "step_px": 0.2,
         "span_x_px": 2.0,

@@ -44,7 +44,7 @@ def test_distortion_results_and_calibration_carry_the_budget(tmp_path):
     params = {
         "grid_n": 6,
         "frames_per_point": 2,
-        "reference_frames": 2,
+        "reference.frames_per_position": 2,
         "dark_frames": 2,
         "roll_steps": 0,
         "model": "brown",
@@ -99,8 +99,8 @@ def test_scurve_results_carry_the_budget(tmp_path):
         "span_x_px": 1.0,
         "span_y_px": 0.5,
         "algorithms": "cog",
-        "steps_per_pixel": 2,
-        "reference_frames": 2,
+        "reference.steps_per_pixel": 2,
+        "reference.frames_per_position": 2,
         "dark_frames": 2,
     }
     config = _with_specs("sim-cao2019.toml")

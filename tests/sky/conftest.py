@@ -18,7 +18,7 @@ SKY_CONFIG = CONFIGS / "sim-sky-small.toml"
 CALIBRATION_PARAMS = {
     "grid_n": 9,
     "frames_per_point": 3,
-    "reference_frames": 3,
+    "reference.frames_per_position": 3,
     "dark_frames": 3,
     "roll_steps": 0,
     "algorithm": "gauss",

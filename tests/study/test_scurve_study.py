@@ -25,8 +25,8 @@ TINY = {
     "phase_pixels": "2",
     "step_px": "0.142857",
     "frames_per_position": "2",
-    "steps_per_pixel": "2",
-    "reference_frames": "2",
+    "reference.steps_per_pixel": "2",
+    "reference.frames_per_position": "2",
     "dark_frames": "2",
     "algorithms": "cog,gauss",
 }

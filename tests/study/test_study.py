@@ -24,7 +24,7 @@ REDUCED = {
     "model": "brown",
     "frames_per_point": "4",
     "roll_steps": "0",
-    "reference_frames": "4",
+    "reference.frames_per_position": "4",
     "dark_frames": "4",
 }
 
@@ -136,7 +136,7 @@ def test_study_on_a_local_cluster_resumes_after_a_kill(tmp_path):
         progress_mode="quiet",
         report=False,
     )
-    params = {**REDUCED, "algorithm": "resampling", "reference": str(reference)}
+    params = {**REDUCED, "algorithm": "resampling", "reference.run": str(reference)}
     study_dir = tmp_path / "study"
     header = studies.create_study(study_dir, "distortion", config, 3, params, base_seed=40)
     with pytest.raises(studies.StudyError, match="not empty"):
