@@ -289,7 +289,7 @@ def _unknown_problem(cls: type[Procedure], key: str, known: Mapping[str, Param])
     renamed = RENAMED_PARAMS.get(cls.name, {})
     if key in renamed:
         return (
-            f"{key}: renamed to {renamed[key]} (docs/run-format.md, \"Parameter names\"); "
+            f'{key}: renamed to {renamed[key]} (docs/run-format.md, "Parameter names"); '
             f"write {renamed[key]}=VALUE"
         )
     return f"{key}: unknown parameter of {cls.name}; known: {', '.join(known) or 'none'}"

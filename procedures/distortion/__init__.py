@@ -28,8 +28,10 @@ from typing import Any
 
 import numpy as np
 
-from procedures.base import Param, Procedure
+from procedures.base import Group, Param, Procedure
+from procedures.centroiding import algorithm_problems
 from procedures.reference_psf import ReferencePsf, readout_window, reference_plan
+from procedures.reference_psf.params import ReferenceGrid
 from procedures.steps import Acquire
 from station.analysis import geometry
 from station.analysis.coverage import Quantity
@@ -142,6 +144,23 @@ def scored_quantities(section: dict[str, Any]) -> list[Quantity]:
     ]
 
 
+class FieldReferenceGrid(ReferenceGrid):
+    """The reference grid, and the extra grids across the field (``reference.field_points``)."""
+
+    field_points = Param(
+        0, choices=(0, 4, 8), help="extra reference grids across the field (0: centre only)"
+    )
+    field_radius = Param(
+        0.7, minimum=0.1, maximum=0.95, help="field radius of those grids, fraction of half size"
+    )
+    field_mode = Param(
+        "interpolate",
+        choices=("interpolate", "nearest"),
+        stage="analysis",
+        help="field references: interpolate the pupil model across the field, or nearest",
+    )
+
+
 class Distortion(Procedure):
     """Distortion map, principal point, focal length and camera models (He et al. 2011)."""
 
@@ -162,11 +181,17 @@ class Distortion(Procedure):
     layout = Param("grid", choices=("grid", "rings", "random"), help="control-point layout")
     margin = Param(0.08, minimum=0.0, maximum=0.5, help="field margin, fraction of half size")
     frames_per_point = Param(20, minimum=1, maximum=10000, unit="frames")
-    window_px = Param(5, minimum=3, maximum=15, unit="px", help="centroid window size")
+    window_px = Param(
+        5, minimum=3, maximum=15, unit="px", stage="analysis", help="centroid window size"
+    )
     readout_px = Param(31, minimum=9, maximum=255, unit="px", help="readout window size")
-    algorithm = Param(DEFAULT_ALGORITHM, help="centroid algorithm")
-    model = Param("auto", help="camera model, or auto (best held-out RMS)")
-    roll_radii_px = Param("300,600,900", help="field radii of the roll circles, px")
+    algorithm = Param(
+        DEFAULT_ALGORITHM, check=algorithm_problems, stage="analysis", help="centroid algorithm"
+    )
+    model = Param("auto", stage="analysis", help="camera model, or auto (best held-out RMS)")
+    roll_radii_px = Param(
+        (300.0, 600.0, 900.0), minimum=0.0, unit="px", help="field radii of the roll circles"
+    )
     roll_span_deg = Param(
         25.0,
         minimum=1.0,
@@ -175,31 +200,26 @@ class Distortion(Procedure):
         help="half span of the roll about the boresight",
     )
     roll_steps = Param(11, minimum=0, maximum=361, help="roll positions per circle (0: none)")
-    reference = Param("", help="reference-psf run directory; empty: build it in this run")
-    steps_per_pixel = Param(4, minimum=2, maximum=16, help="M of the reference grid")
-    reference_frames = Param(20, minimum=1, maximum=10000, unit="frames")
+    reference = Group(FieldReferenceGrid, help="the reference grid(s), or reference.run to use one")
     dark_frames = Param(20, minimum=1, maximum=10000, unit="frames")
-    reference_window_px = Param(7, minimum=3, maximum=31, unit="px")
-    reference_field_points = Param(
-        0, choices=(0, 4, 8), help="extra reference grids across the field (0: centre only)"
-    )
-    reference_field_radius = Param(
-        0.7, minimum=0.1, maximum=0.95, help="field radius of those grids, fraction of half size"
-    )
-    reference_field_mode = Param(
-        "interpolate",
-        choices=("interpolate", "nearest"),
-        help="field references: interpolate the pupil model across the field, or nearest",
-    )
     seed = Param(0, minimum=0, help="seed of the random layout")
     read_noise_adu = Param(
-        0.0, minimum=0.0, unit="ADU", help="fixed read noise (e.g. EMVA 1288); 0: from the dark"
+        0.0,
+        minimum=0.0,
+        unit="ADU",
+        stage="analysis",
+        help="fixed read noise (e.g. EMVA 1288); 0: from the dark",
     )
     gain_e_per_adu = Param(
-        0.0, minimum=0.0, unit="e-/ADU", help="fixed conversion gain; 0: from the field frames"
+        0.0,
+        minimum=0.0,
+        unit="e-/ADU",
+        stage="analysis",
+        help="fixed conversion gain; 0: from the field frames",
     )
     mounting_prior = Param(
         "",
+        stage="analysis",
         help="measured mounting attitude 'u,v,w;sigma_arcsec' (deg; arcsec, e.g. theodolite on "
         "the alignment cube), a prior of the joint fit; overrides [mounting]; empty: none",
     )
@@ -220,16 +240,16 @@ class Distortion(Procedure):
         roi, star = yield from reference_plan(
             bench,
             base,
-            self.steps_per_pixel,
-            self.reference_frames,
+            self.reference.steps_per_pixel,
+            self.reference.frames_per_position,
             self.dark_frames,
-            self.reference_window_px,
+            self.reference.window_px,
             label_prefix="reference ",
-            grid=not self.reference,
+            grid=not self.reference.run,
         )
         field_refs = reference_field_pixels(
-            self.reference_field_points,
-            self.reference_field_radius,
+            self.reference.field_points,
+            self.reference.field_radius,
             camera.width_px,
             camera.height_px,
         )
@@ -238,10 +258,10 @@ class Distortion(Procedure):
                 reference_plan(
                     bench,
                     {"X": 0.0, "Y": 0.0, "Z": 0.0, **bench.pose_for_pixel(x, y)},
-                    self.steps_per_pixel,
-                    self.reference_frames,
+                    self.reference.steps_per_pixel,
+                    self.reference.frames_per_position,
                     self.dark_frames,
-                    self.reference_window_px,
+                    self.reference.window_px,
                     label_prefix=f"reference {k + 1} ",
                 ),
                 field_reference=k + 1,
@@ -262,7 +282,7 @@ class Distortion(Procedure):
                 {"role": "field", "point": k, "target_px": [x, y]},
             )
             _track(tracker, (x, y), record)
-        radii = [float(r) for r in self.roll_radii_px.split(",") if r.strip()]
+        radii = list(self.roll_radii_px)
         rolls = np.linspace(-self.roll_span_deg, self.roll_span_deg, self.roll_steps)
         for ring, radius in enumerate(radii if self.roll_steps else []):
             target = (centre[0] + radius, centre[1])
@@ -292,7 +312,7 @@ class Distortion(Procedure):
         return Acquire(label, pose=pose, frames=self.frames_per_point, roi=roi, meta=meta)
 
     def analyze(self, run) -> dict[str, Any]:
-        from procedures.distortion_analysis import analyze_distortion
+        from procedures.distortion.analysis import analyze_distortion
 
         return analyze_distortion(self, run)
 

@@ -90,7 +90,7 @@ def _vectors_from_pixels(pixels, principal_point_px, focal_mm, pitch_um):
 
 
 def _references(proc, steps, config) -> list[tuple[np.ndarray, Any]]:
-    """[(field h, ReferenceEpsf)]: the centre reference (this run's or `proc.reference`), then
+    """[(field h, ReferenceEpsf)]: the centre reference (this run's or `proc.reference.run`), then
     the field references of this run (steps tagged ``field_reference``)."""
     optics = bench_optics(config)
     sensor = config.sensor
@@ -98,16 +98,21 @@ def _references(proc, steps, config) -> list[tuple[np.ndarray, Any]]:
     for step in steps:
         if step.meta.get("role") in ("locate", "dark", "grid"):
             groups.setdefault(int(step.meta.get("field_reference", 0)), []).append(step)
-    if getattr(proc, "reference", ""):
-        references = [(np.zeros(2), load_reference(Run.open(proc.reference)))]
+    grid = proc.reference
+    if grid.run:
+        references = [(np.zeros(2), load_reference(Run.open(grid.run)))]
     else:
-        reference, _ = reference_from_steps(groups.get(0, []), proc.reference_window_px, optics)
+        reference, _ = reference_from_steps(
+            groups.get(0, []), grid.window_px, optics, registration=grid.registration
+        )
         references = [(np.zeros(2), reference)]
     # the field references are used only if asked for (a reanalysis may compare without them)
-    extra = sorted(key for key in groups if 0 < key <= proc.reference_field_points)
+    extra = sorted(key for key in groups if 0 < key <= grid.field_points)
     for k in extra:
         star = groups[k][-1].meta["star_px"]
-        reference, _ = reference_from_steps(groups[k], proc.reference_window_px, optics)
+        reference, _ = reference_from_steps(
+            groups[k], grid.window_px, optics, registration=grid.registration
+        )
         h = field_h_of_pixels(star, sensor.width_px, sensor.height_px)[0]
         references.append((h, reference))
     return references
@@ -174,7 +179,7 @@ def analyze_distortion(proc, run: Run) -> dict[str, Any]:
     references = _references(proc, steps, config)
     dark = [s for s in steps if s.meta.get("role") == "dark" and not s.meta.get("field_reference")]
     noise, noise_source = _noise_model(proc, dark, field[:20])
-    mode = getattr(proc, "reference_field_mode", "interpolate")
+    mode = proc.reference.field_mode
     library = FieldCentroiders(proc.algorithm, bench_optics(config), references, noise, mode)
     saturation = 2**sensor.bit_depth - 1
 

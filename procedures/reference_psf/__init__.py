@@ -58,6 +58,8 @@ from station.errors import AnalysisError
 from station.files import dumps
 from station.report import sections, summary
 
+from .params import ReferenceGrid
+
 
 def subpixel_grid(steps_per_pixel: int) -> list[tuple[int, int, float, float]]:
     """Grid nodes (i, j, dx_px, dy_px), x fastest, offsets -0.5 + k / M."""
@@ -429,27 +431,28 @@ class ReferencePsf(Procedure):
     report_section = staticmethod(sections.reference_psf)
     summary_figures = staticmethod(summary.reference_figures)
 
-    steps_per_pixel = Param(4, minimum=2, maximum=16, help="M: grid steps per pixel")
-    frames_per_position = Param(
-        20, minimum=1, maximum=10000, unit="frames", help="frames averaged at each grid position"
-    )
+    # the reference grid's parameters (`params.ReferenceGrid`), under their own names: this
+    # procedure is the grid
+    steps_per_pixel = ReferenceGrid.steps_per_pixel
+    frames_per_position = ReferenceGrid.frames_per_position
     dark_frames = Param(
         20, minimum=1, maximum=10000, unit="frames", help="frames of the dark (shutter closed)"
     )
-    window_px = Param(7, minimum=3, maximum=31, unit="px", help="reference window size")
-    registration = Param(
-        "auto",
-        choices=("pupil", "auto"),
-        help="grid offsets: auto (the pupil model only where its fit reaches the noise, else "
-        "model-free against the grid's own interpolant; the rule of every procedure) or pupil "
-        "(registered with the pupil model always; its fit against the noise is recorded and "
-        "flagged)",
-    )
+    window_px = ReferenceGrid.window_px
+    registration = ReferenceGrid.registration
     read_noise_adu = Param(
-        0.0, minimum=0.0, unit="ADU", help="fixed read noise (e.g. EMVA 1288); 0: from the dark"
+        0.0,
+        minimum=0.0,
+        unit="ADU",
+        stage="analysis",
+        help="fixed read noise (e.g. EMVA 1288); 0: from the dark",
     )
     gain_e_per_adu = Param(
-        0.0, minimum=0.0, unit="e-/ADU", help="fixed conversion gain; 0: from the grid frames"
+        0.0,
+        minimum=0.0,
+        unit="e-/ADU",
+        stage="analysis",
+        help="fixed conversion gain; 0: from the grid frames",
     )
 
     def plan(self, bench):

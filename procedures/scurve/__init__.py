@@ -19,8 +19,9 @@ rotation and scale where the config leaves them open) jointly with pixel-period 
 (`station.analysis.scurve`). On a simulated bench the same figures are also scored against
 the simulator's true spot positions (key ``truth``).
 
-The reference ePSF comes from `--reference RUN` (a reference-psf run) or, by default, is
-built in this run first from its own M x M grid.
+The reference ePSF comes from ``reference.run`` (a reference-psf run; `--reference RUN`) or, by
+default, is built in this run first from its own M x M grid (the ``reference.*`` parameters,
+`procedures.reference_psf.params.ReferenceGrid`).
 
 Default algorithm, chosen by evidence (``model_order = grow``, the default): `epsf_model` when
 its pupil model, its order grown from the data, fits the reference grid to the noise (chi2/dof
@@ -43,9 +44,14 @@ from typing import Any
 
 import numpy as np
 
-from procedures.base import Param, Procedure
+from procedures.base import Group, Param, Procedure
 from procedures.budgets import scurve_uncertainty, temperatures_c
-from procedures.centroiding import bench_centroider, bench_optics, epsf_model_order
+from procedures.centroiding import (
+    algorithm_problems,
+    bench_centroider,
+    bench_optics,
+    epsf_model_order,
+)
 from procedures.progress import report_action
 from procedures.reference_psf import (
     ReferencePsf,
@@ -55,6 +61,7 @@ from procedures.reference_psf import (
     reference_from_steps,
     reference_plan,
 )
+from procedures.reference_psf.params import ReferenceGrid
 from procedures.steps import Acquire
 from station.analysis.centroid import NoiseModel, fit_sine_compensation
 from station.analysis.centroiders import ALGORITHMS
@@ -76,7 +83,7 @@ from station.report import sections, summary
 from station.report.signoff import SCURVE_RMS_LIMIT
 from station.runfile import Run
 
-ALL_ALGORITHMS = ",".join(ALGORITHMS)
+ALL_ALGORITHMS = tuple(ALGORITHMS)
 DEFAULT_ALGORITHM = "epsf_model"  # when its model reaches the noise on the reference grid
 FALLBACK_ALGORITHM = "resampling"  # the model-free algorithm otherwise
 PAPER_RMS_PX = {"cog": 0.040, "resampling": 0.006}  # Cao et al. 2019, simulation, defocus 0.6
@@ -183,32 +190,36 @@ class Scurve(Procedure):
     frames_per_position = Param(
         20, minimum=2, maximum=10000, unit="frames", help="frames at each scan position"
     )
-    window_px = Param(5, minimum=3, maximum=15, unit="px", help="centroid window size")
-    algorithms = Param(ALL_ALGORITHMS, help="comma-separated centroid algorithms")
-    reference = Param("", help="reference-psf run directory; empty: build it in this run")
-    steps_per_pixel = Param(4, minimum=2, maximum=16, help="M of the reference grid")
-    reference_frames = Param(
-        20, minimum=1, maximum=10000, unit="frames", help="frames per reference grid position"
+    window_px = Param(
+        5, minimum=3, maximum=15, unit="px", stage="analysis", help="centroid window size"
     )
+    algorithms = Param(
+        ALL_ALGORITHMS,
+        min_items=1,
+        check=algorithm_problems,
+        stage="analysis",
+        help="centroid algorithms (a list: TOML array or comma list)",
+    )
+    reference = Group(ReferenceGrid, help="the reference grid, or reference.run to use one")
     dark_frames = Param(20, minimum=1, maximum=10000, unit="frames", help="dark frames")
-    reference_window_px = Param(
-        7, minimum=3, maximum=31, unit="px", help="reference ePSF window size"
-    )
     read_noise_adu = Param(
-        0.0, minimum=0.0, unit="ADU", help="fixed read noise (e.g. EMVA 1288); 0: from the dark"
+        0.0,
+        minimum=0.0,
+        unit="ADU",
+        stage="analysis",
+        help="fixed read noise (e.g. EMVA 1288); 0: from the dark",
     )
     gain_e_per_adu = Param(
-        0.0, minimum=0.0, unit="e-/ADU", help="fixed conversion gain; 0: from the scan frames"
-    )
-    registration = Param(
-        "auto",
-        choices=("pupil", "auto"),
-        help="reference grid offsets: auto (the pupil model where its fit reaches the noise, "
-        "else model-free) or pupil (the pupil model always; its fit against the noise recorded)",
+        0.0,
+        minimum=0.0,
+        unit="e-/ADU",
+        stage="analysis",
+        help="fixed conversion gain; 0: from the scan frames",
     )
     model_order = Param(
         "grow",
         choices=("fixed", "grow"),
+        stage="analysis",
         help="epsf_model's pupil model: grow (terms added from the data until the fit reaches "
         "the noise; the default algorithm then chosen by that evidence, resampling when the "
         "model cannot represent the data) or fixed (the base Noll set, epsf_model unchecked)",
@@ -270,12 +281,12 @@ class Scurve(Procedure):
         roi, star = yield from reference_plan(
             bench,
             base,
-            self.steps_per_pixel,
-            self.reference_frames,
+            self.reference.steps_per_pixel,
+            self.reference.frames_per_position,
             self.dark_frames,
-            self.reference_window_px,
-            label_prefix="" if self.reference else "reference ",
-            grid=not self.reference,
+            self.reference.window_px,
+            label_prefix="" if self.reference.run else "reference ",
+            grid=not self.reference.run,
         )
         if self.scan == "phase":
             nodes = [(i, j, [kx, ky], dx, dy) for i, j, kx, ky, dx, dy in self.phase_visits()]
@@ -299,25 +310,25 @@ class Scurve(Procedure):
         scan = [s for s in steps if s.meta.get("role") == "scan"]
         if not scan:
             raise AnalysisError("the run holds no scan steps")
-        if self.reference:
-            reference_run = Run.open(self.reference)
+        if self.reference.run:
+            reference_run = Run.open(self.reference.run)
             reference = load_reference(reference_run)
             grid_steps = list(reference_run.steps())
         else:
             reference, _ = reference_from_steps(
                 steps,
-                self.reference_window_px,
+                self.reference.window_px,
                 bench_optics(config),
                 config,
                 self.read_noise_adu,
                 self.gain_e_per_adu,
-                self.registration,
+                self.reference.registration,
             )
             grid_steps = steps
         dark = _dark_step(steps)
         noise = self._noise_model(dark, scan)
         saturation = 2**config.sensor.bit_depth - 1
-        names = [a.strip() for a in self.algorithms.split(",") if a.strip()]
+        names = list(self.algorithms)
         commanded = np.array([s.meta["spot_offset_px"] for s in scan])
         axes = config.stage.axes
         fixed = np.eye(2) if axes.rotation_deg is not None and axes.scale is not None else None
@@ -341,11 +352,11 @@ class Scurve(Procedure):
             order = epsf_model_order(
                 config, reference, noise, n_grid, n_dark, noise_present=present
             )
-            if not self.reference and len(order.steps) > 1:
+            if not self.reference.run and len(order.steps) > 1:
                 # the grid was registered model-free or with the base model, which lacks the
                 # terms the data asked for: once more with the grown model
                 again, _ = reference_from_steps(
-                    steps, self.reference_window_px, order.model.optics, registration="pupil"
+                    steps, self.reference.window_px, order.model.optics, registration="pupil"
                 )
                 second = epsf_model_order(
                     config, again, noise, n_grid, n_dark, order.model, present

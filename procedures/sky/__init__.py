@@ -56,14 +56,28 @@ class Sky(Procedure):
         "coverage_within_1_sigma": (("coverage_within_1_sigma",), ""),
     }
 
-    calibration = Param("", help="distortion run directory whose calibration.json is checked")
-    truth = Param("", help="truth.json of simulated frames (scored in `truth`); empty: none")
-    max_magnitude = Param(6.5, minimum=2.0, maximum=9.0, unit="mag", help="catalog limit (G)")
-    threshold_sigma = Param(5.0, minimum=2.0, maximum=50.0, help="detection threshold, sigma")
-    site = Param("", help="LAT,LON,H_M (deg, deg, m) of a ground site; empty: no refraction")
-    pressure_hpa = Param(0.0, minimum=0.0, maximum=1100.0, unit="hPa")
-    temperature_c = Param(10.0, minimum=-80.0, maximum=60.0, unit="degC")
-    cache_dir = Param("", help="solver database cache; empty: ~/.cache/star-calibration-station")
+    calibration = Param(
+        "", help="distortion run directory whose calibration.json is checked", stage="analysis"
+    )
+    truth = Param(
+        "", help="truth.json of simulated frames (scored in `truth`); empty: none", stage="analysis"
+    )
+    max_magnitude = Param(
+        6.5, minimum=2.0, maximum=9.0, unit="mag", help="catalog limit (G)", stage="analysis"
+    )
+    threshold_sigma = Param(
+        5.0, minimum=2.0, maximum=50.0, help="detection threshold, sigma", stage="analysis"
+    )
+    site = Param(
+        "",
+        help="LAT,LON,H_M (deg, deg, m) of a ground site; empty: no refraction",
+        stage="analysis",
+    )
+    pressure_hpa = Param(0.0, minimum=0.0, maximum=1100.0, unit="hPa", stage="analysis")
+    temperature_c = Param(10.0, minimum=-80.0, maximum=60.0, unit="degC", stage="analysis")
+    cache_dir = Param(
+        "", help="solver database cache; empty: ~/.cache/star-calibration-station", stage="analysis"
+    )
 
     def plan(self, bench: Any) -> Generator:
         raise ConfigError(

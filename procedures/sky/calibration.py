@@ -157,7 +157,7 @@ def load_calibration(path: str | Path, read_noise_adu: float | None = None) -> C
     sky windows: `read_noise_adu` (the sky darks' temporal scatter; None: the calibration's),
     the calibration's gain (single sky frames have no photon transfer), bias 0."""
     from procedures.distortion import Distortion
-    from procedures.distortion_analysis import _references
+    from procedures.distortion.analysis import _references
 
     run_dir = Path(path)
     cal_file = run_dir / CALIBRATION_FILE
@@ -190,7 +190,7 @@ def load_calibration(path: str | Path, read_noise_adu: float | None = None) -> C
     noise = section.get("noise_model") or {}
     gain = float(noise.get("gain_e_per_adu") or 1.0)
     read = float(noise.get("read_noise_adu") or 1.0) if read_noise_adu is None else read_noise_adu
-    mode = getattr(proc, "reference_field_mode", "interpolate")
+    mode = proc.reference.field_mode
     centroiders = FieldCentroiders(
         proc.algorithm, bench_optics(config), references, NoiseModel(read, gain, 0.0), mode
     )

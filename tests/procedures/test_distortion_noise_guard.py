@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from procedures.distortion import Distortion
-from procedures.distortion_analysis import _noise_model
+from procedures.distortion.analysis import _noise_model
 from station.errors import AnalysisError
 
 BIAS_ADU, READ_ADU, GAIN = 100.0, 5.0, 2.0
