@@ -119,3 +119,28 @@ def test_procedures_marks_the_analysis_parameters():
     result = station("procedures")
     assert result.exit_code == 0, result.output
     assert "(analysis): `station analyze RUN -p KEY=VALUE` may change it" in result.output
+
+
+def test_toml_params_of_a_built_in_procedure_are_lists_and_tables():
+    """A config's parameters (TOML): arrays for lists, a `[reference]` table or dotted keys for
+    the group; the same procedure as the CLI's text values; an old name is refused."""
+    import tomllib
+
+    from procedures.registry import PROCEDURES
+    from station.errors import ConfigError
+
+    scurve = PROCEDURES["scurve"]
+    text = 'algorithms = ["cog", "gauss"]\ndark_frames = 2\n[reference]\nframes_per_position = 3\n'
+    from_toml = scurve(**tomllib.loads(text))
+    dotted = scurve(**tomllib.loads('reference.frames_per_position = 3\ndark_frames = 2\n'
+                                    'algorithms = ["cog", "gauss"]\n'))  # fmt: skip
+    from_cli = scurve(
+        **{"algorithms": "cog, gauss", "dark_frames": "2", "reference.frames_per_position": "3"}
+    )
+    assert from_toml.values() == dotted.values() == from_cli.values()
+    assert from_toml.algorithms == ("cog", "gauss")
+    assert from_toml.reference.frames_per_position == 3
+    with pytest.raises(ConfigError, match="reference_frames: renamed to reference.frames_per_po"):
+        scurve(**tomllib.loads("reference_frames = 3\n"))
+    with pytest.raises(ConfigError, match="unknown centroid algorithm 'cgo'"):
+        scurve(**tomllib.loads('algorithms = ["cog", "cgo"]\n'))
