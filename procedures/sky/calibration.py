@@ -157,7 +157,7 @@ def load_calibration(path: str | Path, read_noise_adu: float | None = None) -> C
     sky windows: `read_noise_adu` (the sky darks' temporal scatter; None: the calibration's),
     the calibration's gain (single sky frames have no photon transfer), bias 0."""
     from procedures.distortion import Distortion
-    from procedures.distortion.analysis import _references
+    from procedures.distortion.analysis import load_references
 
     run_dir = Path(path)
     cal_file = run_dir / CALIBRATION_FILE
@@ -182,8 +182,10 @@ def load_calibration(path: str | Path, read_noise_adu: float | None = None) -> C
     proc = Distortion.from_param_values(run.params)
     if ALGORITHMS[proc.algorithm].needs_reference:
         roles = ("locate", "dark", "grid")
-        references = _references(
-            proc, [s for s in run.steps() if s.meta.get("role") in roles], config
+        steps = [s for s in run.steps() if s.meta.get("role") in roles]
+        sensor = config.sensor
+        references = load_references(
+            proc, steps, bench_optics(config), sensor.width_px, sensor.height_px
         )
     else:  # the algorithm needs no reference ePSF (its centroider is the same over the field)
         references = [(np.zeros(2), None)]
