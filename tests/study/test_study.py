@@ -15,6 +15,7 @@ from station.analysis.coverage import binomial_interval, region_coverage, scalar
 from station.app import study as studies
 from station.app.runner import run_single
 from station.config import load_config
+from station.errors import ConfigError
 from station.report.study import write_study_report
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
@@ -165,9 +166,11 @@ def test_study_on_a_local_cluster_resumes_after_a_kill(tmp_path):
 
 def test_failing_trial_is_recorded_not_fatal(tmp_path):
     config = load_config(CONFIGS / "sim-he2011.toml")
-    header = studies.create_study(
-        tmp_path / "s", "distortion", config, 1, {**REDUCED, "algorithm": "nope"}
-    )
-    record = studies.run_trial(studies._spec(header, None), 0)
+    with pytest.raises(ConfigError, match="algorithm: unknown centroid algorithm 'nope'"):
+        studies.create_study(tmp_path / "bad", "distortion", config, 1, {"algorithm": "nope"})
+    header = studies.create_study(tmp_path / "s", "distortion", config, 1, dict(REDUCED))
+    spec = studies._spec(header, None)
+    spec["params"]["algorithm"] = "nope"  # a trial that fails on its worker
+    record = studies.run_trial(spec, 0)
     assert record["status"] == "failed"
     assert "nope" in record["error"]["message"]
