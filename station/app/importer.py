@@ -386,11 +386,8 @@ def import_run(
     """
     frames_dir, poses_csv, config_path = Path(frames_dir), Path(poses_csv), Path(config_path)
     cls = procedure_class(procedure)
-    values = dict(values or {})
-    if values.get("reference"):  # stored in the header: make it independent of the cwd
-        values["reference"] = str(Path(values["reference"]).resolve())
-    proc = cls(**values)
-    check_params(proc)  # algorithm names, and that a `reference` run holds a reference ePSF
+    proc = cls(**dict(values or {}))  # a run directory parameter is resolved (`Param.run_of`)
+    check_params(proc)  # the files the parameters name, e.g. that reference.run is a reference
     config = load_config(config_path)
     out = Path(out)
     run_dir = run_path(out.parent, out.name)
