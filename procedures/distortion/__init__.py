@@ -6,8 +6,8 @@ fitted jointly). The plan:
 
 1. locate the star at the field centre with one full frame, take a dark;
 2. a reference ePSF grid there (small sub-pixel rotations), for the default centroid; past the
-   paper, optionally more reference grids at `reference_field_points` field points (at
-   `reference_field_radius` of the half field) for a field-dependent reference library;
+   paper, optionally more reference grids at `reference.field_points` field points (at
+   `reference.field_radius` of the half field) for a field-dependent reference library;
 3. the field grid (default 21 x 21 over the field minus a margin; also `rings`, `random`),
    each point read through a small window around the spot predicted by the nominal model,
    corrected on the fly by an affine fit of the points already measured (no full frames);
@@ -26,8 +26,9 @@ from __future__ import annotations
 import math
 from typing import Any, ClassVar
 
-from procedures.base import Param, Procedure
-from procedures.reference_psf import ReferencePsf
+from procedures.base import Group, Param, Procedure
+from procedures.centroiding import algorithm_problems
+from procedures.reference_psf import ReferenceGrid, ReferencePsf
 from station.analysis.coverage import Quantity
 from station.report.signoff import ARCSEC_PER_RAD, UM_PER_MM, Extracted, LimitSpec
 
@@ -85,6 +86,23 @@ def scored_quantities(section: dict[str, Any]) -> list[Quantity]:
     ]
 
 
+class FieldReferenceGrid(ReferenceGrid):
+    """The reference grid, and the extra grids across the field (``reference.field_points``)."""
+
+    field_points = Param(
+        0, choices=(0, 4, 8), help="extra reference grids across the field (0: centre only)"
+    )
+    field_radius = Param(
+        0.7, minimum=0.1, maximum=0.95, help="field radius of those grids, fraction of half size"
+    )
+    field_mode = Param(
+        "interpolate",
+        choices=("interpolate", "nearest"),
+        stage="analysis",
+        help="field references: interpolate the pupil model across the field, or nearest",
+    )
+
+
 class Distortion(Procedure):
     """Distortion map, principal point, focal length and camera models (He et al. 2011)."""
 
@@ -108,11 +126,17 @@ class Distortion(Procedure):
     layout = Param("grid", choices=("grid", "rings", "random"), help="control-point layout")
     margin = Param(0.08, minimum=0.0, maximum=0.5, help="field margin, fraction of half size")
     frames_per_point = Param(20, minimum=1, maximum=10000, unit="frames")
-    window_px = Param(5, minimum=3, maximum=15, unit="px", help="centroid window size")
+    window_px = Param(
+        5, minimum=3, maximum=15, unit="px", stage="analysis", help="centroid window size"
+    )
     readout_px = Param(31, minimum=9, maximum=255, unit="px", help="readout window size")
-    algorithm = Param(DEFAULT_ALGORITHM, help="centroid algorithm")
-    model = Param("auto", help="camera model, or auto (best held-out RMS)")
-    roll_radii_px = Param("300,600,900", help="field radii of the roll circles, px")
+    algorithm = Param(
+        DEFAULT_ALGORITHM, check=algorithm_problems, stage="analysis", help="centroid algorithm"
+    )
+    model = Param("auto", stage="analysis", help="camera model, or auto (best held-out RMS)")
+    roll_radii_px = Param(
+        (300.0, 600.0, 900.0), minimum=0.0, unit="px", help="field radii of the roll circles"
+    )
     roll_span_deg = Param(
         25.0,
         minimum=1.0,
@@ -121,31 +145,26 @@ class Distortion(Procedure):
         help="half span of the roll about the boresight",
     )
     roll_steps = Param(11, minimum=0, maximum=361, help="roll positions per circle (0: none)")
-    reference = Param("", help="reference-psf run directory; empty: build it in this run")
-    steps_per_pixel = Param(4, minimum=2, maximum=16, help="M of the reference grid")
-    reference_frames = Param(20, minimum=1, maximum=10000, unit="frames")
+    reference = Group(FieldReferenceGrid, help="the reference grid(s), or reference.run to use one")
     dark_frames = Param(20, minimum=1, maximum=10000, unit="frames")
-    reference_window_px = Param(7, minimum=3, maximum=31, unit="px")
-    reference_field_points = Param(
-        0, choices=(0, 4, 8), help="extra reference grids across the field (0: centre only)"
-    )
-    reference_field_radius = Param(
-        0.7, minimum=0.1, maximum=0.95, help="field radius of those grids, fraction of half size"
-    )
-    reference_field_mode = Param(
-        "interpolate",
-        choices=("interpolate", "nearest"),
-        help="field references: interpolate the pupil model across the field, or nearest",
-    )
     seed = Param(0, minimum=0, help="seed of the random layout")
     read_noise_adu = Param(
-        0.0, minimum=0.0, unit="ADU", help="fixed read noise (e.g. EMVA 1288); 0: from the dark"
+        0.0,
+        minimum=0.0,
+        unit="ADU",
+        stage="analysis",
+        help="fixed read noise (e.g. EMVA 1288); 0: from the dark",
     )
     gain_e_per_adu = Param(
-        0.0, minimum=0.0, unit="e-/ADU", help="fixed conversion gain; 0: from the field frames"
+        0.0,
+        minimum=0.0,
+        unit="e-/ADU",
+        stage="analysis",
+        help="fixed conversion gain; 0: from the field frames",
     )
     mounting_prior = Param(
         "",
+        stage="analysis",
         help="measured mounting attitude 'u,v,w;sigma_arcsec' (deg; arcsec, e.g. theodolite on "
         "the alignment cube), a prior of the joint fit; overrides [mounting]; empty: none",
     )

@@ -12,7 +12,7 @@ classic estimators and the vector metrics, the rotation method, the budgets, the
 
 Centroids of the `epsf_model` algorithm are chief-ray positions (`station.analysis.field_epsf`),
 so a field-dependent coma that moves the spot's centroid does not enter the camera model. With
-field references (`reference_field_points`) each point is centroided with the nearest reference,
+field references (`reference.field_points`) each point is centroided with the nearest reference,
 or with the pupil model interpolated across the field (`FieldCentroiders`).
 
 Standard errors of the camera model are scaled by the fit's residual variance: the residuals hold
@@ -79,7 +79,8 @@ def load_references(proc, steps, optics, width_px: int, height_px: int) -> list[
     Parameters
     ----------
     proc : Distortion
-        The procedure (its `reference`, `reference_window_px`, `reference_field_points`).
+        The procedure (its `reference` group: `run`, `window_px`, `registration`,
+        `field_points`).
     steps : list of StepRecord
         The run's steps; those of roles ``locate``, ``dark`` and ``grid`` are used.
     optics : PupilOptics
@@ -90,23 +91,28 @@ def load_references(proc, steps, optics, width_px: int, height_px: int) -> list[
     Returns
     -------
     list of (numpy.ndarray, ReferenceEpsf)
-        (field h [2], reference): the centre reference (this run's or `proc.reference`'s),
+        (field h [2], reference): the centre reference (this run's or `proc.reference.run`'s),
         then the field references of this run (steps tagged ``field_reference``).
     """
     groups: dict[int, list] = {}
     for step in steps:
         if step.meta.get("role") in ("locate", "dark", "grid"):
             groups.setdefault(int(step.meta.get("field_reference", 0)), []).append(step)
-    if getattr(proc, "reference", ""):
-        references = [(np.zeros(2), load_reference(Run.open(proc.reference)))]
+    grid = proc.reference
+    if grid.run:
+        references = [(np.zeros(2), load_reference(Run.open(grid.run)))]
     else:
-        reference, _ = reference_from_steps(groups.get(0, []), proc.reference_window_px, optics)
+        reference, _ = reference_from_steps(
+            groups.get(0, []), grid.window_px, optics, registration=grid.registration
+        )
         references = [(np.zeros(2), reference)]
     # the field references are used only if asked for (a reanalysis may compare without them)
-    extra = sorted(key for key in groups if 0 < key <= proc.reference_field_points)
+    extra = sorted(key for key in groups if 0 < key <= grid.field_points)
     for k in extra:
         star = groups[k][-1].meta["star_px"]
-        reference, _ = reference_from_steps(groups[k], proc.reference_window_px, optics)
+        reference, _ = reference_from_steps(
+            groups[k], grid.window_px, optics, registration=grid.registration
+        )
         h = field_h_of_pixels(star, width_px, height_px)[0]
         references.append((h, reference))
     return references
@@ -139,7 +145,7 @@ def analysis_inputs(proc, run: Run) -> DistortionInputs:
     references = load_references(proc, steps, optics, sensor.width_px, sensor.height_px)
     dark = [s for s in steps if s.meta.get("role") == "dark" and not s.meta.get("field_reference")]
     noise, noise_source = _noise_model(proc, dark, field[:20])
-    mode = getattr(proc, "reference_field_mode", "interpolate")
+    mode = proc.reference.field_mode
     prior, prior_source = _mounting_prior(proc, config.mounting)
     truth = run.header.get("truth")
     return DistortionInputs(

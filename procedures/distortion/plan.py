@@ -150,31 +150,31 @@ def _tilt_pose(bench: Any, x: float, y: float) -> dict[str, float]:
 
 
 def _reference_grids(proc: Any, bench: Any, centre) -> Plan:
-    """The centre reference grid (a locate frame and a dark only if `proc.reference` is given),
+    """The centre reference grid (a locate frame and a dark only if `proc.reference.run` is given),
     then the field-reference grids; returns the star pixel found at the centre."""
     _, star = yield from reference_plan(
         bench,
         _tilt_pose(bench, *centre),
-        proc.steps_per_pixel,
-        proc.reference_frames,
+        proc.reference.steps_per_pixel,
+        proc.reference.frames_per_position,
         proc.dark_frames,
-        proc.reference_window_px,
+        proc.reference.window_px,
         label_prefix="reference ",
-        grid=not proc.reference,
+        grid=not proc.reference.run,
     )
     camera = bench.camera
     field_refs = reference_field_pixels(
-        proc.reference_field_points, proc.reference_field_radius, camera.width_px, camera.height_px
+        proc.reference.field_points, proc.reference.field_radius, camera.width_px, camera.height_px
     )
     for k, (x, y) in enumerate(field_refs):
         yield from tagged(
             reference_plan(
                 bench,
                 _tilt_pose(bench, x, y),
-                proc.steps_per_pixel,
-                proc.reference_frames,
+                proc.reference.steps_per_pixel,
+                proc.reference.frames_per_position,
                 proc.dark_frames,
-                proc.reference_window_px,
+                proc.reference.window_px,
                 label_prefix=f"reference {k + 1} ",
             ),
             field_reference=k + 1,
@@ -204,7 +204,7 @@ def _field_grid(proc: Any, bench: Any, tracker: Tracker) -> Plan:
 
 def _roll_circles(proc: Any, bench: Any, tracker: Tracker, centre) -> Plan:
     """Roll steps about the boresight at the field radii `proc.roll_radii_px`."""
-    radii = [float(r) for r in proc.roll_radii_px.split(",") if r.strip()]
+    radii = list(proc.roll_radii_px)
     rolls = np.linspace(-proc.roll_span_deg, proc.roll_span_deg, proc.roll_steps)
     for ring, radius in enumerate(radii if proc.roll_steps else []):
         tilt = bench.pose_for_pixel(centre[0] + radius, centre[1])

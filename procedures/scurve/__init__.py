@@ -19,8 +19,9 @@ rotation and scale where the config leaves them open) jointly with pixel-period 
 (`station.analysis.scurve`). On a simulated bench the same figures are also scored against
 the simulator's true spot positions (key ``truth``).
 
-The reference ePSF comes from `--reference RUN` (a reference-psf run) or, by default, is
-built in this run first from its own M x M grid.
+The reference ePSF comes from ``reference.run`` (a reference-psf run; `--reference RUN`) or, by
+default, is built in this run first from its own M x M grid (the ``reference.*`` parameters,
+`procedures.reference_psf.params.ReferenceGrid`).
 
 Default algorithm, chosen by evidence (``model_order = grow``, the default): `epsf_model` when
 its pupil model, its order grown from the data, fits the reference grid to the noise (chi2/dof
@@ -41,8 +42,9 @@ from __future__ import annotations
 
 from typing import Any, ClassVar
 
-from procedures.base import Param, Procedure
-from procedures.reference_psf import ReferencePsf
+from procedures.base import Group, Param, Procedure
+from procedures.centroiding import algorithm_problems
+from procedures.reference_psf import ReferenceGrid, ReferencePsf
 from station.analysis.centroiders import ALGORITHMS
 from station.analysis.coverage import Quantity
 from station.runfile import Run
@@ -53,7 +55,7 @@ from .choice import DEFAULT_ALGORITHM, EVIDENCE_SIGMA, FALLBACK_ALGORITHM
 from .plan import PHASE_ORDER_SEED, phase_visits, scan_offsets, scurve_plan
 from .results import AlgorithmFigures, ScurveResults, TruthFigures
 
-ALL_ALGORITHMS = ",".join(ALGORITHMS)
+ALL_ALGORITHMS = tuple(ALGORITHMS)
 
 __all__ = [
     "ALL_ALGORITHMS",
@@ -173,32 +175,36 @@ class Scurve(Procedure):
     frames_per_position = Param(
         20, minimum=2, maximum=10000, unit="frames", help="frames at each scan position"
     )
-    window_px = Param(5, minimum=3, maximum=15, unit="px", help="centroid window size")
-    algorithms = Param(ALL_ALGORITHMS, help="comma-separated centroid algorithms")
-    reference = Param("", help="reference-psf run directory; empty: build it in this run")
-    steps_per_pixel = Param(4, minimum=2, maximum=16, help="M of the reference grid")
-    reference_frames = Param(
-        20, minimum=1, maximum=10000, unit="frames", help="frames per reference grid position"
+    window_px = Param(
+        5, minimum=3, maximum=15, unit="px", stage="analysis", help="centroid window size"
     )
+    algorithms = Param(
+        ALL_ALGORITHMS,
+        min_items=1,
+        check=algorithm_problems,
+        stage="analysis",
+        help="centroid algorithms (a list: TOML array or comma list)",
+    )
+    reference = Group(ReferenceGrid, help="the reference grid, or reference.run to use one")
     dark_frames = Param(20, minimum=1, maximum=10000, unit="frames", help="dark frames")
-    reference_window_px = Param(
-        7, minimum=3, maximum=31, unit="px", help="reference ePSF window size"
-    )
     read_noise_adu = Param(
-        0.0, minimum=0.0, unit="ADU", help="fixed read noise (e.g. EMVA 1288); 0: from the dark"
+        0.0,
+        minimum=0.0,
+        unit="ADU",
+        stage="analysis",
+        help="fixed read noise (e.g. EMVA 1288); 0: from the dark",
     )
     gain_e_per_adu = Param(
-        0.0, minimum=0.0, unit="e-/ADU", help="fixed conversion gain; 0: from the scan frames"
-    )
-    registration = Param(
-        "auto",
-        choices=("pupil", "auto"),
-        help="reference grid offsets: auto (the pupil model where its fit reaches the noise, "
-        "else model-free) or pupil (the pupil model always; its fit against the noise recorded)",
+        0.0,
+        minimum=0.0,
+        unit="e-/ADU",
+        stage="analysis",
+        help="fixed conversion gain; 0: from the scan frames",
     )
     model_order = Param(
         "grow",
         choices=("fixed", "grow"),
+        stage="analysis",
         help="epsf_model's pupil model: grow (terms added from the data until the fit reaches "
         "the noise; the default algorithm then chosen by that evidence, resampling when the "
         "model cannot represent the data) or fixed (the base Noll set, epsf_model unchecked)",

@@ -88,15 +88,17 @@ def scurve_inputs(proc, config: BenchConfig) -> ScurveInputs:
     statement = NoiseStatement(proc.read_noise_adu, proc.gain_e_per_adu)
     optics = bench_optics(config)
     return ScurveInputs(
-        algorithms=tuple(a.strip() for a in proc.algorithms.split(",") if a.strip()),
+        algorithms=tuple(proc.algorithms),
         window_px=proc.window_px,
-        grid=grid_inputs(config, proc.reference_window_px, optics, statement, proc.registration),
+        grid=grid_inputs(
+            config, proc.reference.window_px, optics, statement, proc.reference.registration
+        ),
         noise=statement,
         saturation_adu=2**config.sensor.bit_depth - 1,
         fixed_mapping=np.eye(2) if fixed else None,
         stage_accuracy_px=_stage_accuracy_px(config),
         grow_model=proc.model_order == "grow",
-        external_reference=proc.reference,
+        external_reference=proc.reference.run,
         budget_config=config,
     )
 

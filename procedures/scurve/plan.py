@@ -65,12 +65,12 @@ def scurve_plan(proc, bench):
     roi, star = yield from reference_plan(
         bench,
         base,
-        proc.steps_per_pixel,
-        proc.reference_frames,
+        proc.reference.steps_per_pixel,
+        proc.reference.frames_per_position,
         proc.dark_frames,
-        proc.reference_window_px,
-        label_prefix="" if proc.reference else "reference ",
-        grid=not proc.reference,
+        proc.reference.window_px,
+        label_prefix="" if proc.reference.run else "reference ",
+        grid=not proc.reference.run,
     )
     if proc.scan == "phase":
         nodes = [

@@ -195,7 +195,7 @@ def load_calibration(path: str | Path, read_noise_adu: float | None = None) -> C
     noise = section.noise_model or NoiseRecord()
     gain = float(noise.gain_e_per_adu or 1.0)
     read = float(noise.read_noise_adu or 1.0) if read_noise_adu is None else read_noise_adu
-    mode = getattr(proc, "reference_field_mode", "interpolate")
+    mode = proc.reference.field_mode
     centroiders = FieldCentroiders(
         proc.algorithm, bench_optics(config), references, NoiseModel(read, gain, 0.0), mode
     )

@@ -29,8 +29,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "phase_pixels": 2,
             "step_px": 0.142857,
             "frames_per_position": 2,
-            "steps_per_pixel": 2,
-            "reference_frames": 2,
+            "reference.steps_per_pixel": 2,
+            "reference.frames_per_position": 2,
             "dark_frames": 2,
         },
         # a plain 0.5 px grid, plain centre of gravity, 2 frames a position
@@ -52,7 +52,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "step_px": 0.25,
             "phase_pixels": 2,
             "frames_per_position": 2,
-            "reference_frames": 2,
+            "reference.frames_per_position": 2,
             "dark_frames": 2,
             "read_noise_adu": 2.5,
             "gain_e_per_adu": 2.0,
@@ -61,14 +61,19 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     },
     "distortion": {
         # 7 x 7 field points of 3 frames, 5 roll steps, a reference grid of 3 frames
-        "grid7": {"grid_n": 7, "frames_per_point": 3, "reference_frames": 3, "roll_steps": 5},
+        "grid7": {
+            "grid_n": 7,
+            "frames_per_point": 3,
+            "reference.frames_per_position": 3,
+            "roll_steps": 5,
+        },
         # 5 x 5 field points of 2 frames, no rolls, the Brown model
         "grid5-brown": {
             "grid_n": 5,
             "model": "brown",
             "frames_per_point": 2,
             "roll_steps": 0,
-            "reference_frames": 2,
+            "reference.frames_per_position": 2,
             "dark_frames": 2,
         },
         # a study's trial: 7 x 7 field points of 4 frames, the Brown model, no rolls
@@ -77,7 +82,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "model": "brown",
             "frames_per_point": 4,
             "roll_steps": 0,
-            "reference_frames": 4,
+            "reference.frames_per_position": 4,
             "dark_frames": 4,
         },
         # the coverage benchmark's trial: 11 x 11 field points of 5 frames, no rolls (the
@@ -85,7 +90,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "study-grid11": {
             "grid_n": 11,
             "frames_per_point": 5,
-            "reference_frames": 5,
+            "reference.frames_per_position": 5,
             "dark_frames": 5,
             "roll_steps": 0,
         },
@@ -93,7 +98,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "sky-small": {
             "grid_n": 9,
             "frames_per_point": 3,
-            "reference_frames": 3,
+            "reference.frames_per_position": 3,
             "dark_frames": 3,
             "roll_steps": 0,
             "algorithm": "gauss",

@@ -68,7 +68,7 @@ def _without_truth(section: dict) -> dict:
 @pytest.fixture(scope="module")
 def originals(reference_run, sim_run):
     """The shared reduced reference-psf run (conftest) and an scurve run that uses it."""
-    scurve = sim_run("sim-cao2019", "scurve", "grid-four", reference=reference_run)
+    scurve = sim_run("sim-cao2019", "scurve", "grid-four", **{"reference.run": reference_run})
     return {"ref": reference_run, "scurve": scurve}
 
 
@@ -146,7 +146,7 @@ def test_scurve_round_trip_through_the_cli(originals, imported_reference, tmp_pa
     out = tmp_path / "sc-imported"
     args = ["import", "--frames", str(tmp_path / "frames"), "--poses", str(poses)]
     args += ["--config", str(CAO), "--out", str(out), "--procedure", "scurve"]
-    for key, value in {**SCURVE_PARAMS, "reference": imported_reference.run_dir}.items():
+    for key, value in {**SCURVE_PARAMS, "reference.run": imported_reference.run_dir}.items():
         args += ["-p", f"{key}={value}"]
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
@@ -356,8 +356,8 @@ def test_unknown_procedure_and_bad_params(lab):
         _import(lab, values={"frames_per_position": "0"})
     with pytest.raises(ConfigError, match="unknown centroid algorithm 'cgo'"):
         _import(lab, procedure="scurve", values={"algorithms": "cog,cgo"})
-    with pytest.raises(ConfigError, match="reference: .* is not a run directory"):
-        _import(lab, procedure="scurve", values={"reference": str(lab["dir"])})
+    with pytest.raises(ConfigError, match=r"reference\.run: .* is not a run directory"):
+        _import(lab, procedure="scurve", values={"reference.run": str(lab["dir"])})
     assert not lab["out"].exists()
 
 

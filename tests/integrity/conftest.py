@@ -29,7 +29,7 @@ def runs(sim_run, tmp_path_factory) -> dict[str, Path]:
     write_report_recorded(reference, renders=False)  # the 3-D render probe alone takes ~15 s
     return {
         "reference-psf": reference,
-        "scurve": sim_run("sim-cao2019", "scurve", "grid-cog", reference=shared),
+        "scurve": sim_run("sim-cao2019", "scurve", "grid-cog", **{"reference.run": shared}),
         "distortion": sim_run("sim-he2011", "distortion", "grid5-brown"),
     }
 

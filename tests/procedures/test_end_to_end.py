@@ -62,7 +62,7 @@ def test_scurve_with_external_reference_ranks_algorithms(sim_run, reference_run)
         span_x_px=1.0,
         span_y_px=0.6,
         algorithms="cog,cog_threshold,gauss,resampling",
-        reference=reference_run,
+        **{"reference.run": reference_run},
     )
     section = _results(run_dir)["scurve"]
     assert "error" not in section, section

@@ -15,6 +15,7 @@ from station.analysis.coverage import binomial_interval, region_coverage, scalar
 from station.app import study as studies
 from station.app.presets import preset
 from station.config import load_config
+from station.errors import ConfigError
 from station.report.study import write_study_report
 
 CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
@@ -121,7 +122,7 @@ def test_study_on_a_local_cluster_resumes_after_a_kill(tmp_path, sim_run):
     # one shared reference and the resampling centroid keep the trials short (the Dask
     # machinery is under test here, not the accuracy)
     reference = sim_run("sim-he2011", "reference-psf", "tiny")
-    params = {**REDUCED, "algorithm": "resampling", "reference": str(reference)}
+    params = {**REDUCED, "algorithm": "resampling", "reference.run": str(reference)}
     study_dir = tmp_path / "study"
     header = studies.create_study(study_dir, "distortion", config, 3, params, base_seed=40)
     with pytest.raises(studies.StudyError, match="not empty"):
@@ -150,9 +151,11 @@ def test_study_on_a_local_cluster_resumes_after_a_kill(tmp_path, sim_run):
 
 def test_failing_trial_is_recorded_not_fatal(tmp_path):
     config = load_config(CONFIGS / "sim-he2011.toml")
-    header = studies.create_study(
-        tmp_path / "s", "distortion", config, 1, {**REDUCED, "algorithm": "nope"}
-    )
-    record = studies.run_trial(studies._spec(header, None), 0)
+    with pytest.raises(ConfigError, match="algorithm: unknown centroid algorithm 'nope'"):
+        studies.create_study(tmp_path / "bad", "distortion", config, 1, {"algorithm": "nope"})
+    header = studies.create_study(tmp_path / "s", "distortion", config, 1, dict(REDUCED))
+    spec = studies._spec(header, None)
+    spec["params"]["algorithm"] = "nope"  # a trial that fails on its worker
+    record = studies.run_trial(spec, 0)
     assert record["status"] == "failed"
     assert "nope" in record["error"]["message"]
