@@ -34,7 +34,12 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "dark_frames": 2,
         },
         # a plain 0.5 px grid, plain centre of gravity, 2 frames a position
-        "grid-cog": {"step_px": 0.5, "scan": "grid", "algorithms": "cog", "frames_per_position": 2},
+        "grid-cog": {
+            "step_px": 0.5,
+            "scan": "grid",
+            "algorithms": ["cog"],
+            "frames_per_position": 2,
+        },
         # a plain 0.25 px grid over 1 x 0.5 px, four algorithms, 3 frames a position
         "grid-four": {
             "scan": "grid",
@@ -43,7 +48,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "step_px": 0.25,
             "span_x_px": 1.0,
             "span_y_px": 0.5,
-            "algorithms": "cog,cog_sine,resampling,epsf_model",
+            "algorithms": ["cog", "cog_sine", "resampling", "epsf_model"],
         },
         # a small phase scan: 4 x 4 nodes 0.25 px apart, each on 2 x 2 pixels, the noise model
         # stated (read noise 2.5 ADU, gain 2.0 e-/ADU), the two ePSF-based algorithms
@@ -56,7 +61,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             "dark_frames": 2,
             "read_noise_adu": 2.5,
             "gain_e_per_adu": 2.0,
-            "algorithms": "resampling,epsf_model",
+            "algorithms": ["resampling", "epsf_model"],
         },
     },
     "distortion": {
@@ -132,5 +137,9 @@ def full_run_overrides(choice: dict[str, str], order: tuple[str, ...]) -> dict[s
 
 def cli_args(values: dict[str, Any], prefix: str = "") -> list[str]:
     """`values` as `station run` options: ["-p", "PREFIXNAME=VALUE", ...] (`prefix` such as
-    "scurve." names one procedure of a full run)."""
-    return [arg for name, value in values.items() for arg in ("-p", f"{prefix}{name}={value}")]
+    "scurve." names one procedure of a full run); a list is given as its comma list."""
+
+    def text(value: Any) -> str:
+        return ",".join(map(str, value)) if isinstance(value, list) else str(value)
+
+    return [arg for name, v in values.items() for arg in ("-p", f"{prefix}{name}={text(v)}")]
