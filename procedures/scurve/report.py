@@ -12,7 +12,7 @@ import numpy as np
 from station.report import plots
 from station.report.budget import budget_blocks
 from station.report.html import Image, Note, Section, Table
-from station.report.numbers import finite, plain
+from station.report.numbers import finite, plain, value_with_u
 from station.report.rundata import RunData
 from station.report.sections import (
     RunContent,
@@ -230,9 +230,9 @@ def scurve_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]:
             res.default_choice.get("reason") or "",
         ]
     ]
+    for axis, fallback in (("x", fig.rms_x_px), ("y", fig.rms_y_px)):
+        rows.append(_systematic_row(budgets, axis, fallback, algorithm, notes))
     for key, fallback, label in (
-        ("systematic_rms_x_px", fig.rms_x_px, "S-curve systematic RMS x"),
-        ("systematic_rms_y_px", fig.rms_y_px, "S-curve systematic RMS y"),
         ("random_x_px", fig.random_x_px, "random error x (1 frame)"),
         ("random_y_px", fig.random_y_px, "random error y (1 frame)"),
     ):
@@ -241,6 +241,27 @@ def scurve_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]:
             row = [f"{label} ({algorithm})", plain(finite(fallback), "px", 3), "no budget recorded"]
         rows.append(row)
     return rows
+
+
+def _systematic_row(
+    budgets: dict[str, Any], axis: str, fallback: Any, algorithm: str, notes: list[str]
+) -> list[Any]:
+    """The certificate's systematic RMS on `axis`: the RMS with the nodes' stated noise removed
+    (``systematic_rms_corrected_*``, the figure whose U the S-curve study validated,
+    docs/study.md), the reported RMS beside it; the reported RMS alone where a run has no
+    corrected budget."""
+    label = f"S-curve systematic RMS {axis} ({algorithm})"
+    reported = budgets.get(f"systematic_rms_{axis}_px")
+    if isinstance(reported, dict):
+        text = value_with_u(reported.get("value"), reported.get("expanded_uncertainty"), "px")
+        note = f"node noise removed; as measured {text}"
+        row = _budget_figure(budgets, f"systematic_rms_corrected_{axis}_px", label, notes, note)
+        if row is not None:
+            return row
+        row = _budget_figure(budgets, f"systematic_rms_{axis}_px", label, notes)
+        if row is not None:
+            return row
+    return [label, plain(finite(fallback), "px", 3), "no budget recorded"]
 
 
 def _scurve_rms(section: dict[str, Any]) -> Extracted:

@@ -116,7 +116,7 @@ def evaluate(
             if _expected(section_name, runs):
                 verdict, note = "MISSING", f"no {section_name} results in this run"
             else:
-                verdict, note = "N/A", f"no {section_name} in a {runs[0].procedure} run"
+                verdict, note = "N/A", _not_applicable(section_name, runs)
             checks.append(Check(key, section_name, "—", limit, None, spec.unit, verdict, note))
             continue
         for run in holders:
@@ -137,6 +137,13 @@ def evaluate(
                     verdict = _verdict(limit, value)
                 checks.append(Check(key, name, run.title, limit, value, spec.unit, verdict, note))
     return checks
+
+
+def _not_applicable(section: str, runs: list[RunData]) -> str:
+    """Why a limit on `section` is not applied: none of these runs' procedures makes it."""
+    procedures = list(dict.fromkeys(run.procedure for run in runs if run.procedure))
+    made_by = " + ".join(procedures) or "these"
+    return f"not measured here: {made_by} runs make no {section} results (its own run checks it)"
 
 
 def _expected(section: str, runs: list[RunData]) -> bool:

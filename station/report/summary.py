@@ -229,11 +229,15 @@ def headline(runs: list[RunData], checks: list[Check]) -> str:
     """One line beside the verdict: what was calibrated and how many limits pass."""
     done = list(dict.fromkeys(name for r in runs for name in r.results))
     passed = sum(c.verdict == "PASS" for c in checks)
+    applicable = [c for c in checks if c.verdict != "N/A"]
     ok = sum(r.status.status == "success" for r in runs)
-    return (
+    line = (
         f"{', '.join(done) or 'no results'}: {ok} of {len(runs)} runs ended in success; "
-        f"{passed} of {len(checks)} acceptance checks pass"
+        f"{passed} of {len(applicable)} acceptance checks pass"
     )
+    if len(applicable) < len(checks):
+        line += f" ({len(checks) - len(applicable)} not applicable to these runs)"
+    return line
 
 
 def summary_blocks(

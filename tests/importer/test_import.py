@@ -18,7 +18,7 @@ from procedures.registry import PROCEDURES
 from station.app.cli import main
 from station.app.frame_export import export_run_frames
 from station.app.importer import group_steps, import_run, read_poses
-from station.app.presets import preset
+from station.app.presets import cli_args, preset
 from station.app.runner import run_single
 from station.config import load_config, load_config_dict
 from station.errors import ConfigError, RunFileError
@@ -146,8 +146,7 @@ def test_scurve_round_trip_through_the_cli(originals, imported_reference, tmp_pa
     out = tmp_path / "sc-imported"
     args = ["import", "--frames", str(tmp_path / "frames"), "--poses", str(poses)]
     args += ["--config", str(CAO), "--out", str(out), "--procedure", "scurve"]
-    for key, value in {**SCURVE_PARAMS, "reference.run": imported_reference.run_dir}.items():
-        args += ["-p", f"{key}={value}"]
+    args += cli_args({**SCURVE_PARAMS, "reference.run": imported_reference.run_dir})
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
     assert "results written" in result.output
@@ -186,8 +185,7 @@ def test_phase_scan_round_trip_keeps_the_visits_and_the_results(phase_original, 
     args = ["import", "--frames", str(tmp_path / "frames"), "--poses", str(poses), "--config"]
     args += [str(tmp_path / "frames" / "config.toml"), "--out", str(out), "--procedure", "scurve"]
     args += ["--no-report"]
-    for key, value in PHASE_PARAMS.items():
-        args += ["-p", f"{key}={value}"]
+    args += cli_args(PHASE_PARAMS)
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
     original, imported = _section(phase_original, "scurve"), _section(out, "scurve")

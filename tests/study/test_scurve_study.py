@@ -15,7 +15,7 @@ from click.testing import CliRunner
 
 from station.app import study as studies
 from station.app.cli import main
-from station.app.presets import preset
+from station.app.presets import cli_args, preset
 from station.config import load_config, load_config_dict
 
 CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
@@ -77,8 +77,7 @@ def test_flag_rates_count_each_check_and_the_default_algorithm():
 def test_station_study_scurve_scores_every_algorithm(tmp_path):
     args = ["study", "scurve", "--config", CAO, "--trials", 2, "--seed", 900, "--workers", 1]
     args += ["--out", tmp_path, "--name", "s"]
-    for key, value in TINY.items():
-        args += ["-p", f"{key}={value}"]
+    args += cli_args(TINY)
     result = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
     assert result.exit_code == 0, result.output
     study_dir = tmp_path / "s"
