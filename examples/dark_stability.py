@@ -3,7 +3,7 @@
 This one file is all it takes; no station code changes. Run it like a built-in one, with the
 same safety, run file, progress and report:
 
-    station run examples/dark_stability.py --config sim-cao2019 --out runs
+    station run examples/dark_stability.py --config sim-cao2019 --out runs [-p blocks=3]
 
 import recorded darks into a run (poses CSV with `role` = `dark`, docs/import.md), re-analyse a
 run, or rewrite its report, naming the file again (a run is data and never names code to run):
@@ -13,14 +13,15 @@ run, or rewrite its report, naming the file again (a run is data and never names
     station analyze R --procedure examples/dark_stability.py
     station report R --procedure examples/dark_stability.py
 
-A procedure is a class with typed parameters (`Param`: default, unit, limits, help), a `plan`
-that yields acquisition steps (`Acquire`: move, expose, grab, stored as one step), and an
-`analyze` that computes results from the stored run alone. It declares itself once, on the
-class: the step `roles` its analysis reads (checked by `station import`), the
-`report_section` that shows its results, the `acceptance_limits` a config's ``[acceptance]`` may
+A procedure is a class with typed parameters (`Param`: default, unit, limits, help; set with
+`-p NAME=VALUE`), a `plan` that yields acquisition steps (`Acquire`: move, expose, grab, stored
+as one step), and an `analyze` that computes results from the stored run alone. It declares
+itself once, on the class: the step `roles` its analysis reads (checked by `station import`),
+the `report_section` that shows its results, the `acceptance_limits` a config's ``[acceptance]`` may
 set for it (checked by `station config check C --procedure examples/dark_stability.py`, and by
 `station run` of this file), and the `study_scored` quantities with their stated uncertainties,
-as the built-in procedures declare them (procedures/sky/__init__.py, procedures/scurve.py):
+as the built-in procedures declare them (procedures/sky/__init__.py,
+procedures/scurve/__init__.py; docs/architecture.md, "Writing your own procedure"):
 
     [acceptance]
     dark_drift_max_adu = 2.0
