@@ -322,6 +322,9 @@ class Procedure(ABC):
     # ``calibration_check(section)``: a run of this procedure read as a check of another run's
     # calibration (`station.report.rundata.CalibrationCheck`, the sky check); None: checks none.
     calibration_check: ClassVar[CheckReader | None] = None
+    # True: a successful run of this procedure is a calibration that such a check may score
+    # (the certificate looks for sky checks beside it, and says when it finds none).
+    calibrates: ClassVar[bool] = False
 
     def __init__(self, **values: Any) -> None:
         """Validate `values` (dotted names for a group's parameters, or its table); every

@@ -111,6 +111,7 @@ class Distortion(Procedure):
     roles = {**ReferencePsf.roles, "field": (), "roll": ("ring",)}
     report_arrays = ("distortion",)
     mounts: ClassVar[tuple[str, ...]] = ("sensor",)
+    calibrates = True  # its calibration.json is what a sky check scores
     report_section = staticmethod(report.distortion_section)
     summary_figures = staticmethod(report.distortion_figures)
     study_scored = staticmethod(scored_quantities)

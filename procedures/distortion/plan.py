@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from procedures.bench_protocol import Bench
 from procedures.reference_psf import readout_window, reference_plan
 from procedures.steps import Acquire, Step, StepRecord
 from station.analysis import geometry
@@ -144,12 +145,12 @@ class Tracker:
         self.add(nominal, (record.roi.col0 + col, record.roi.row0 + row))
 
 
-def _tilt_pose(bench: Any, x: float, y: float) -> dict[str, float]:
+def _tilt_pose(bench: Bench, x: float, y: float) -> dict[str, float]:
     """The stage pose that puts the star at pixel (x, y), no translation."""
     return {"X": 0.0, "Y": 0.0, "Z": 0.0, **bench.pose_for_pixel(x, y)}
 
 
-def _reference_grids(proc: Any, bench: Any, centre) -> Plan:
+def _reference_grids(proc: Any, bench: Bench, centre) -> Plan:
     """The centre reference grid (a locate frame and a dark only if `proc.reference.run` is given),
     then the field-reference grids; returns the star pixel found at the centre."""
     _, star = yield from reference_plan(
@@ -182,14 +183,14 @@ def _reference_grids(proc: Any, bench: Any, centre) -> Plan:
     return star
 
 
-def _point(proc: Any, bench: Any, tracker: Tracker, label, pose, nominal, meta) -> Acquire:
+def _point(proc: Any, bench: Bench, tracker: Tracker, label, pose, nominal, meta) -> Acquire:
     """One control point, read through a window about where the tracker expects the star."""
     x, y = tracker.predict(nominal)
     roi = readout_window(bench, x, y, proc.readout_px)
     return Acquire(label, pose=pose, frames=proc.frames_per_point, roi=roi, meta=meta)
 
 
-def _field_grid(proc: Any, bench: Any, tracker: Tracker) -> Plan:
+def _field_grid(proc: Any, bench: Bench, tracker: Tracker) -> Plan:
     """The field control points of `proc.layout`, each tracked."""
     camera = bench.camera
     targets = field_points(
@@ -202,7 +203,7 @@ def _field_grid(proc: Any, bench: Any, tracker: Tracker) -> Plan:
         tracker.track((x, y), record)
 
 
-def _roll_circles(proc: Any, bench: Any, tracker: Tracker, centre) -> Plan:
+def _roll_circles(proc: Any, bench: Bench, tracker: Tracker, centre) -> Plan:
     """Roll steps about the boresight at the field radii `proc.roll_radii_px`."""
     radii = list(proc.roll_radii_px)
     rolls = np.linspace(-proc.roll_span_deg, proc.roll_span_deg, proc.roll_steps)
@@ -222,7 +223,7 @@ def _roll_circles(proc: Any, bench: Any, tracker: Tracker, centre) -> Plan:
             tracker.track(nominal, record)
 
 
-def distortion_plan(proc: Any, bench: Any) -> Plan:
+def distortion_plan(proc: Any, bench: Bench) -> Plan:
     """The steps of a distortion run (`procedures.distortion`, module docstring)."""
     centre = bench.nominal_principal_point_px()
     star = yield from _reference_grids(proc, bench, centre)

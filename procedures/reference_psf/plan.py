@@ -8,6 +8,7 @@ mount: a translation through `stage.axes`; sensor mount: a small rotation).
 
 from __future__ import annotations
 
+from procedures.bench_protocol import Bench
 from procedures.steps import Acquire
 from station.analysis.windows import locate_star
 from station.devices import Roi
@@ -19,7 +20,7 @@ def subpixel_grid(steps_per_pixel: int) -> list[tuple[int, int, float, float]]:
     return [(i, j, -0.5 + i / m, -0.5 + j / m) for j in range(m) for i in range(m)]
 
 
-def readout_window(bench, col: float, row: float, size_px: int) -> Roi:
+def readout_window(bench: Bench, col: float, row: float, size_px: int) -> Roi:
     """A `size_px` square readout window centred on sensor pixel (col, row), inside the sensor."""
     camera = bench.camera
     half = size_px // 2
@@ -28,7 +29,7 @@ def readout_window(bench, col: float, row: float, size_px: int) -> Roi:
     return Roi(col0, row0, size_px, size_px)
 
 
-def home_pose(bench, x_px: float | None, y_px: float | None) -> dict[str, float]:
+def home_pose(bench: Bench, x_px: float | None, y_px: float | None) -> dict[str, float]:
     """Stage pose where the grid is built: detector mount at the origin; sensor mount aimed at
     pixel (x, y) (default the array centre)."""
     if bench.mount == "detector":
@@ -42,7 +43,9 @@ def home_pose(bench, x_px: float | None, y_px: float | None) -> dict[str, float]
     }
 
 
-def grid_pose(bench, base: dict[str, float], star_px: tuple[float, float], dx: float, dy: float):
+def grid_pose(
+    bench: Bench, base: dict[str, float], star_px: tuple[float, float], dx: float, dy: float
+):
     """Stage pose that moves the spot by (dx, dy) px from `star_px` (where `base` puts it)."""
     if bench.mount == "detector":
         return bench.spot_offset_pose(dx, dy, base)
@@ -56,7 +59,7 @@ def grid_pose(bench, base: dict[str, float], star_px: tuple[float, float], dx: f
 
 
 def reference_plan(
-    bench,
+    bench: Bench,
     base: dict[str, float],
     steps_per_pixel: int,
     frames_per_position: int,

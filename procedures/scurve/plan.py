@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from procedures.bench_protocol import Bench
 from procedures.reference_psf import grid_pose, home_pose, reference_plan
 from procedures.steps import Acquire
 
@@ -57,7 +58,7 @@ def phase_visits(
     return [visits[k] for k in order]
 
 
-def scurve_plan(proc, bench):
+def scurve_plan(proc, bench: Bench):
     """The S-curve plan of `proc`: the reference grid (or, with an external reference, only
     the locate and dark steps), then the scan steps (role ``scan``)."""
     base = home_pose(bench, None, None)

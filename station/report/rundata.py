@@ -61,7 +61,8 @@ class ReportedProcedure(Protocol):
     section is listed under "other results"); `summary_figures(section, notes)` gives its rows
     of the certificate summary (None: none); `acceptance_limits` maps an ``[acceptance]`` key
     to the check of that section (a `signoff.LimitSpec`); `calibration_check(section)` reads a
-    run of it as a check of another run's calibration (None: it checks none).
+    run of it as a check of another run's calibration (None: it checks none); `calibrates`:
+    its successful runs are calibrations such a check may score.
     """
 
     name: str
@@ -70,6 +71,17 @@ class ReportedProcedure(Protocol):
     summary_figures: SummaryFigures | None
     acceptance_limits: Mapping[str, Any]
     calibration_check: CheckReader | None
+    calibrates: bool
+
+
+def calibration_runs(runs: list[RunData], procedures: Sequence[ReportedProcedure]) -> list[RunData]:
+    """The runs holding a successful section of a procedure that `calibrates`."""
+    names = [p.name for p in procedures if p.calibrates]
+    return [r for r in runs if any(_succeeded(r.results.get(name)) for name in names)]
+
+
+def _succeeded(section: Any) -> bool:
+    return isinstance(section, dict) and "error" not in section
 
 
 def calibration_checkers(procedures: Sequence[ReportedProcedure]) -> dict[str, CheckReader]:

@@ -22,6 +22,7 @@ from station.report.rundata import (
     ReportedProcedure,
     RunData,
     calibration_checkers,
+    calibration_runs,
     error_text,
 )
 from station.report.signoff import Check
@@ -248,14 +249,13 @@ def summary_blocks(
 ) -> list:
     """Blocks of the summary section, in reading order (`procedures`: those handed in)."""
     blocks: list = [identity_table(runs)]
-    known = {procedure.name for procedure in procedures}
     figures, notes = figures_table(runs, sky, procedures)
     if figures is not None:
         blocks.append(figures)
     else:
         blocks.append(Note("no calibrated product in these runs (see the sections below)", "warn"))
     blocks += [Note(line, "info") for line in _merged(notes)]
-    if "distortion" in known and any(_ok(r.results.get("distortion")) for r in runs) and not sky:
+    if calibration_runs(runs, procedures) and not sky:
         blocks.append(
             Note("no sky check found beside this calibration (procedure sky, same output folder)")
         )
@@ -338,7 +338,7 @@ def find_sky_checks(runs: list[RunData], procedures: Sequence[ReportedProcedure]
     `runs` and those beside any of `runs` in its output folder (beside a full run too), read by
     the `calibration_check` of the handed-in `procedures`. Unreadable or foreign directories are
     skipped without a word: a sky check is extra evidence, never a failure."""
-    calibrations = [r for r in runs if _ok(r.results.get("distortion"))]
+    calibrations = calibration_runs(runs, procedures)
     checkers = calibration_checkers(procedures)
     if not calibrations or not checkers:
         return []
