@@ -161,7 +161,8 @@ def _cell(value: Any) -> str:
     if isinstance(value, Unbroken):
         return f"<td>{value.html()}</td>"
     text = fmt(value)
-    numeric = isinstance(value, int | float) and not isinstance(value, bool) or " ± " in text
+    number = isinstance(value, int | float) and not isinstance(value, bool)
+    numeric = number or (" ± " in text and text[:1] in "0123456789+-−.")  # not a sentence
     verdict = text if text in ("PASS", "FAIL", "MISSING", "INVALID", "UNKNOWN", "N/A") else ""
     if verdict:
         css = "NA" if verdict == "N/A" else verdict

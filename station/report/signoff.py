@@ -117,7 +117,7 @@ def evaluate(
                 verdict, note = "MISSING", f"no {section_name} results in this run"
             else:
                 verdict, note = "N/A", _not_applicable(section_name, runs)
-            checks.append(Check(key, section_name, "—", limit, None, spec.unit, verdict, note))
+            checks.append(Check(key, key, "—", limit, None, spec.unit, verdict, note))
             continue
         for run in holders:
             section = run.results[section_name]
