@@ -62,6 +62,7 @@ def rescore(study_dir: Path) -> dict:
     """The coverage summary of a finished S-curve study with its budgets evaluated again by the
     installed `procedures.budgets` on each trial's recorded budget inputs."""
     from procedures.budgets import _scurve_budgets  # noqa: PLC0415
+    from procedures.scurve import Scurve  # noqa: PLC0415
     from station.analysis.uncertainty import budgets_dict  # noqa: PLC0415
     from station.config import load_config_text  # noqa: PLC0415
 
@@ -84,7 +85,7 @@ def rescore(study_dir: Path) -> dict:
                 }
             },
         }
-        quantities = studies.SCORED["scurve"](section)
+        quantities = Scurve.study_scored(section)
         trials[k] = {**record, "quantities": [q.__dict__ for q in quantities]}
     with tempfile.TemporaryDirectory() as tmp:
         summary, _ = studies.summarize(Path(tmp), header, trials)
