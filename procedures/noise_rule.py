@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from procedures.base import Param
 from station.analysis.centroid import NoiseModel
 from station.analysis.noise import estimate_noise_model
 from station.errors import AnalysisError
@@ -24,6 +25,29 @@ from station.errors import AnalysisError
 MIN_READ_NOISE_ADU = 0.1  # temporal rms of a dark whose pixels barely change: no noise to measure
 STATED, PARTLY_STATED, ESTIMATED, NONE = "stated", "partly stated", "estimated", "none"
 SOURCES = (STATED, PARTLY_STATED, ESTIMATED, NONE)
+
+
+def read_noise_param() -> Param:
+    """A procedure's ``read_noise_adu`` parameter: the stated read noise (ADU), 0: from the dark."""
+    return Param(
+        0.0,
+        minimum=0.0,
+        unit="ADU",
+        stage="analysis",
+        help="fixed read noise (e.g. EMVA 1288); 0: from the dark",
+    )
+
+
+def gain_param(lit_frames: str) -> Param:
+    """A procedure's ``gain_e_per_adu`` parameter: the stated conversion gain (e-/ADU), 0: from
+    the photon transfer of `lit_frames` (named in the help, e.g. ``scan``)."""
+    return Param(
+        0.0,
+        minimum=0.0,
+        unit="e-/ADU",
+        stage="analysis",
+        help=f"fixed conversion gain; 0: from the {lit_frames} frames",
+    )
 
 
 @dataclass(frozen=True)

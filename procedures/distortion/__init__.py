@@ -28,6 +28,7 @@ from typing import Any, ClassVar
 
 from procedures.base import Group, Param, Procedure
 from procedures.centroiding import algorithm_problems
+from procedures.noise_rule import gain_param, read_noise_param
 from procedures.reference_psf import ReferenceGrid, ReferencePsf
 from station.analysis.coverage import Quantity
 from station.report.signoff import ARCSEC_PER_RAD, UM_PER_MM, Extracted, LimitSpec
@@ -148,20 +149,8 @@ class Distortion(Procedure):
     reference = Group(FieldReferenceGrid, help="the reference grid(s), or reference.run to use one")
     dark_frames = Param(20, minimum=1, maximum=10000, unit="frames")
     seed = Param(0, minimum=0, help="seed of the random layout")
-    read_noise_adu = Param(
-        0.0,
-        minimum=0.0,
-        unit="ADU",
-        stage="analysis",
-        help="fixed read noise (e.g. EMVA 1288); 0: from the dark",
-    )
-    gain_e_per_adu = Param(
-        0.0,
-        minimum=0.0,
-        unit="e-/ADU",
-        stage="analysis",
-        help="fixed conversion gain; 0: from the field frames",
-    )
+    read_noise_adu = read_noise_param()
+    gain_e_per_adu = gain_param("field")
     mounting_prior = Param(
         "",
         stage="analysis",

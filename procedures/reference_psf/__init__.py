@@ -33,6 +33,7 @@ from __future__ import annotations
 from typing import Any, ClassVar
 
 from procedures.base import Param, Procedure
+from procedures.noise_rule import gain_param, read_noise_param
 
 from . import report
 from .analysis import (
@@ -92,20 +93,8 @@ class ReferencePsf(Procedure):
     )
     window_px = ReferenceGrid.window_px
     registration = ReferenceGrid.registration
-    read_noise_adu = Param(
-        0.0,
-        minimum=0.0,
-        unit="ADU",
-        stage="analysis",
-        help="fixed read noise (e.g. EMVA 1288); 0: from the dark",
-    )
-    gain_e_per_adu = Param(
-        0.0,
-        minimum=0.0,
-        unit="e-/ADU",
-        stage="analysis",
-        help="fixed conversion gain; 0: from the grid frames",
-    )
+    read_noise_adu = read_noise_param()
+    gain_e_per_adu = gain_param("grid")
 
     def plan(self, bench):
         yield from reference_plan(

@@ -44,6 +44,7 @@ from typing import Any, ClassVar
 
 from procedures.base import Group, Param, Procedure
 from procedures.centroiding import algorithm_problems
+from procedures.noise_rule import gain_param, read_noise_param
 from procedures.reference_psf import ReferenceGrid, ReferencePsf
 from station.analysis.centroiders import ALGORITHMS
 from station.analysis.coverage import Quantity
@@ -187,20 +188,8 @@ class Scurve(Procedure):
     )
     reference = Group(ReferenceGrid, help="the reference grid, or reference.run to use one")
     dark_frames = Param(20, minimum=1, maximum=10000, unit="frames", help="dark frames")
-    read_noise_adu = Param(
-        0.0,
-        minimum=0.0,
-        unit="ADU",
-        stage="analysis",
-        help="fixed read noise (e.g. EMVA 1288); 0: from the dark",
-    )
-    gain_e_per_adu = Param(
-        0.0,
-        minimum=0.0,
-        unit="e-/ADU",
-        stage="analysis",
-        help="fixed conversion gain; 0: from the scan frames",
-    )
+    read_noise_adu = read_noise_param()
+    gain_e_per_adu = gain_param("scan")
     model_order = Param(
         "grow",
         choices=("fixed", "grow"),
