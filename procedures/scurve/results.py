@@ -15,7 +15,7 @@ stored section holds no version key (the runs written before this module are ver
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import Any, TypeVar
 
 SCHEMA_VERSION = 1
 SECTION = "scurve"
@@ -59,6 +59,26 @@ class PhaseFigures:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
+class _PhaseRow:
+    """A stored row of plain fields with the `PhaseFigures` of a phase scan (field ``phase``)
+    stored flat among them: how such a row is read and written."""
+
+    phase: PhaseFigures | None  # declared by each dataclass row, after its plain fields
+
+    @classmethod
+    def from_json(cls: type[_RowT], row: Any) -> _RowT:
+        row = _dict(row)
+        plain = {k: v for k, v in _take(cls, row).items() if k != "phase"}
+        return cls(**plain, phase=PhaseFigures.from_row(row))
+
+    def to_json(self) -> dict[str, Any]:
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "phase"}
+        return {**out, **(self.phase.to_json() if self.phase else {})}
+
+
+_RowT = TypeVar("_RowT", bound=_PhaseRow)
+
+
 @dataclass
 class ErrorFigures:
     """S-curve statistics per axis (px): the systematic RMS and peak-to-valley over the scan
@@ -73,7 +93,7 @@ class ErrorFigures:
 
 
 @dataclass
-class AlgorithmFigures(ErrorFigures):
+class AlgorithmFigures(_PhaseRow, ErrorFigures):
     """One algorithm's row of ``algorithms``, scored against the commanded spot positions.
 
     `rotation_deg` / `scale`: the fitted stage-to-detector mapping (0 / 1 where the config
@@ -93,16 +113,6 @@ class AlgorithmFigures(ErrorFigures):
     crb_ratio_y: Any = None
     phase: PhaseFigures | None = None
 
-    @classmethod
-    def from_json(cls, row: Any) -> AlgorithmFigures:
-        row = _dict(row)
-        plain = {k: v for k, v in _take(cls, row).items() if k != "phase"}
-        return cls(**plain, phase=PhaseFigures.from_row(row))
-
-    def to_json(self) -> dict[str, Any]:
-        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "phase"}
-        return {**out, **(self.phase.to_json() if self.phase else {})}
-
     @property
     def stage_consistent(self) -> bool | None:
         """The phase scan's scatter check (None on a grid scan or without a stated stage)."""
@@ -110,22 +120,12 @@ class AlgorithmFigures(ErrorFigures):
 
 
 @dataclass
-class TruthFigures(ErrorFigures):
+class TruthFigures(_PhaseRow, ErrorFigures):
     """One algorithm's row of ``truth``: the same frames scored against the simulator's true
     spot positions, and how often its stated sigmas cover the frames' scatter."""
 
     random_coverage: Any = None
     phase: PhaseFigures | None = None
-
-    @classmethod
-    def from_json(cls, row: Any) -> TruthFigures:
-        row = _dict(row)
-        plain = {k: v for k, v in _take(cls, row).items() if k != "phase"}
-        return cls(**plain, phase=PhaseFigures.from_row(row))
-
-    def to_json(self) -> dict[str, Any]:
-        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "phase"}
-        return {**out, **(self.phase.to_json() if self.phase else {})}
 
 
 @dataclass
