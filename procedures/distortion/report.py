@@ -410,9 +410,7 @@ def distortion_section(run: RunData, prefix: str, content: RunContent) -> None:
     """
     title, anchor = f"Distortion and camera model — {run.title}", f"{prefix}distortion"
     raw = run.results["distortion"]
-    failed = _error_section(title, anchor, raw)
-    if failed:
-        content.sections.append(failed)
+    if _error_section(content, title, anchor, raw):
         return
     r = DistortionResults.from_json(raw)
     section = Section(title, _distortion_tables(r), anchor)

@@ -130,9 +130,7 @@ def _registration_blocks(res: ReferencePsfResults) -> list:
 def reference_psf_section(run: RunData, prefix: str, content: RunContent) -> None:
     title, anchor = f"Reference ePSF — {run.title}", f"{prefix}epsf"
     raw = run.results[SECTION]
-    failed = _error_section(title, anchor, raw)
-    if failed:
-        content.sections.append(failed)
+    if _error_section(content, title, anchor, raw):
         return
     res = ReferencePsfResults.from_json(raw)
     section = Section(title, [], anchor)

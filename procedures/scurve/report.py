@@ -96,9 +96,7 @@ def _scurve_truth_table(res: ScurveResults) -> Table | None:
 def scurve_section(run: RunData, prefix: str, content: RunContent) -> None:
     title, anchor = f"Centroid S-curves — {run.title}", f"{prefix}scurve"
     raw = run.results[SECTION]
-    failed = _error_section(title, anchor, raw)
-    if failed:
-        content.sections.append(failed)
+    if _error_section(content, title, anchor, raw):
         return
     res = ScurveResults.from_json(raw)
     choice = default_choice_blocks(res)

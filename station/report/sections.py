@@ -78,14 +78,18 @@ def _array(arrays: dict[str, np.ndarray], key: str, ndim: int, cols: int | None 
     return value
 
 
-def _error_section(title: str, anchor: str, section: Any) -> Section | None:
+def _error_section(content: RunContent, title: str, anchor: str, section: Any) -> bool:
+    """Append to `content` the section that says why the results `section` cannot be shown (not
+    a JSON object, or the analysis failed); True if it did (the caller shows nothing else)."""
     if not isinstance(section, dict):
-        return Section(title, [Note("results section is not a JSON object", "error")], anchor)
-    if "error" in section:
+        notes = [Note("results section is not a JSON object", "error")]
+    elif "error" in section:
         error = section["error"]
-        note = Note(f"analysis failed: {error_text(error)}", "error", error_traceback(error))
-        return Section(title, [note], anchor)
-    return None
+        notes = [Note(f"analysis failed: {error_text(error)}", "error", error_traceback(error))]
+    else:
+        return False
+    content.sections.append(Section(title, notes, anchor))
+    return True
 
 
 def _figure(content: RunContent, section: Section, name: str, fig, caption: str) -> None:
