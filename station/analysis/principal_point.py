@@ -28,8 +28,18 @@ from station.errors import AnalysisError
 _CIRCLE_ACQUIRE = "the points are collinear or coincident: check the rings (roll more widely)"
 
 
+class _CentreSigma:
+    """The centre's standard uncertainty (x, y) px of a fit whose covariance starts (cx, cy)."""
+
+    covariance: np.ndarray
+
+    @property
+    def centre_sigma_px(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.covariance)[:2])
+
+
 @dataclass(frozen=True)
-class CircleFit:
+class CircleFit(_CentreSigma):
     """A fitted circle: centre (x, y) px, radius px, covariance over (cx, cy, r), residual RMS."""
 
     centre_px: np.ndarray
@@ -39,16 +49,12 @@ class CircleFit:
     n_points: int
 
     @property
-    def centre_sigma_px(self) -> np.ndarray:
-        return np.sqrt(np.diag(self.covariance)[:2])
-
-    @property
     def radius_sigma_px(self) -> float:
         return float(np.sqrt(self.covariance[2, 2]))
 
 
 @dataclass(frozen=True)
-class ConcentricFit:
+class ConcentricFit(_CentreSigma):
     """Common centre of several rings, one radius per ring; covariance over (cx, cy, r_1..r_K)."""
 
     centre_px: np.ndarray
@@ -56,10 +62,6 @@ class ConcentricFit:
     covariance: np.ndarray
     rms_px: float
     n_points: int
-
-    @property
-    def centre_sigma_px(self) -> np.ndarray:
-        return np.sqrt(np.diag(self.covariance)[:2])
 
 
 def _points(points: np.ndarray) -> np.ndarray:
