@@ -90,25 +90,18 @@ def _distortion_first_errors_um(s_nom, pixels, seed, truth, focal_guess_mm=51.0)
     )
     corrected = fit.undistort(meas)
     pp = fit.principal_point_px
-    lms = lms_focal(
-        corrected,
-        s_nom,
-        truth.pitch_um,
-        pp,
-        focal_guess_mm,
-        fix_principal_point=True,
-        max_pairs=MAX_PAIRS,
-        seed=seed,
-    )
-    ekf = ekf_focal(
-        corrected,
-        s_nom,
-        truth.pitch_um,
-        pp,
-        focal_guess_mm,
-        fix_principal_point=True,
-        max_pairs=MAX_PAIRS,
-        seed=seed,
+    lms, ekf = (
+        estimator(
+            corrected,
+            s_nom,
+            truth.pitch_um,
+            pp,
+            focal_guess_mm,
+            fix_principal_point=True,
+            max_pairs=MAX_PAIRS,
+            seed=seed,
+        )
+        for estimator in (lms_focal, ekf_focal)
     )
     return (lms.focal_mm - truth.focal_mm) * 1e3, (ekf.focal_mm - truth.focal_mm) * 1e3
 
