@@ -448,13 +448,20 @@ def test_phase_scan_columns_give_the_steps_node_and_visit(lab):
     assert scan[1].meta["spot_offset_px"] == [-1.125, -0.375]
 
 
+def _bad_rows(*problems: str) -> str:
+    """The importer's message for bad rows of poses.csv, one problem a row."""
+    listed = "".join(f"  - {p}\n" for p in problems)
+    return (
+        f"error: poses file poses.csv: {len(problems)} bad row(s):\n{listed}"
+        "Fix these cells (see docs/import.md) and import again.\n"
+    )
+
+
 def test_a_visit_column_missing_is_named_with_its_line(lab):
     rows, columns = _phase_lab(lab)
     rows[6]["visit_y_px"] = ""
-    assert _cli_import(lab, rows, columns) == (
-        "error: poses file poses.csv: 1 bad row(s):\n"
-        "  - line 8: columns visit_x_px, visit_y_px: give both or neither\n"
-        "Fix these cells (see docs/import.md) and import again.\n"
+    assert _cli_import(lab, rows, columns) == _bad_rows(
+        "line 8: columns visit_x_px, visit_y_px: give both or neither"
     )
     rows, columns = _phase_lab(lab)
     for row in rows[5:]:
@@ -471,11 +478,9 @@ def test_a_visit_column_missing_is_named_with_its_line(lab):
 def test_a_visit_that_is_not_an_integer_is_refused(lab):
     rows, columns = _phase_lab(lab)
     rows[5]["visit_x_px"], rows[7]["scan_j"] = "0.5", "one"
-    assert _cli_import(lab, rows, columns) == (
-        "error: poses file poses.csv: 2 bad row(s):\n"
-        "  - line 7: column visit_x_px: '0.5' is not an integer\n"
-        "  - line 9: column scan_j: 'one' is not an integer\n"
-        "Fix these cells (see docs/import.md) and import again.\n"
+    assert _cli_import(lab, rows, columns) == _bad_rows(
+        "line 7: column visit_x_px: '0.5' is not an integer",
+        "line 9: column scan_j: 'one' is not an integer",
     )
 
 
