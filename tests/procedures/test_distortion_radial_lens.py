@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from station.app.presets import preset
 from station.app.runner import run_single
 from station.config import load_config_text
 
@@ -23,14 +24,7 @@ def test_radial_only_lens_is_calibrated_with_p3_fixed(tmp_path):
     text, n = re.subn(r"(?m)^(p[123]) = .*$", r"\1 = 0.0", text)
     assert n == 3 and "seed = 2011" in text
     text = text.replace("seed = 2011", "seed = 1")  # a draw on which the brown fit used to fail
-    params = {
-        "grid_n": 9,
-        "frames_per_point": 3,
-        "reference.frames_per_position": 3,
-        "dark_frames": 3,
-        "roll_steps": 0,
-        "algorithm": "gauss",
-    }
+    params = preset("distortion", "sky-small")  # 9 x 9 points x 3 frames, gauss, no rolls
     run_dir = run_single(
         "distortion",
         load_config_text(text, "sim-he2011-radial.toml"),
