@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
-from station.config import load_config
+import json
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from station.config import load_config, load_config_dict
 from station.configs import shipped_config
 
 _HE = load_config(shipped_config("sim-he2011"))  # He et al. 2011 wide-field sensor
@@ -15,3 +20,20 @@ HE_FOCAL_MM = _HE.sensor.focal_length_mm  # nominal (design) focal length
 HE_DISTORTION = _HE.sim.geometry.distortion.model_dump()
 HE_PRINCIPAL_OFFSET_PX = _HE.sim.geometry.principal_offset_px
 HE_MISALIGNMENT_DEG = _HE.sim.geometry.mounting_misalignment_deg
+
+
+def noise_free_scurve(out: Path, params: dict[str, Any], name: str) -> tuple[Path, dict, dict]:
+    """A finished S-curve run of sim-cao2019 with the detector noise off, its `params`, written
+    under `out` quietly and without a report: (run directory, its ``scurve`` section, the bench's
+    TOML data as run). The section must hold no error."""
+    from station.app.runner import run_single
+
+    data = tomllib.loads(shipped_config("sim-cao2019").read_text(encoding="utf-8"))
+    data["sim"]["detector"]["noise"] = False
+    config = load_config_dict(data, "sim-cao2019")
+    run_dir = run_single(
+        "scurve", config, out, params, name=name, progress_mode="quiet", report=False
+    )
+    section = json.loads((run_dir / "results.json").read_text())["scurve"]
+    assert "error" not in section, section
+    return run_dir, section, data

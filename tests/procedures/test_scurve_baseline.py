@@ -5,16 +5,10 @@ each scan position has one window. Reduced scan: 0.2 px steps over 2 x 1 px (11 
 
 from __future__ import annotations
 
-import json
-import tomllib
-from pathlib import Path
-
 import pytest
 
-from station.app.runner import run_single
-from station.config import load_config_dict
+from tests.shipped import noise_free_scurve
 
-CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 PARAMS = {
     "scan": "grid",
     "step_px": 0.2,
@@ -41,15 +35,7 @@ BEFORE_PX = {
 
 @pytest.fixture(scope="module")
 def section(tmp_path_factory):
-    data = tomllib.loads((CONFIGS / "sim-cao2019.toml").read_text(encoding="utf-8"))
-    data["sim"]["detector"]["noise"] = False
-    config = load_config_dict(data, "sim-cao2019")
-    out = tmp_path_factory.mktemp("baseline")
-    run_dir = run_single(
-        "scurve", config, out, PARAMS, name="clean", progress_mode="quiet", report=False
-    )
-    section = json.loads((run_dir / "results.json").read_text())["scurve"]
-    assert "error" not in section, section
+    _, section, _ = noise_free_scurve(tmp_path_factory.mktemp("baseline"), PARAMS, "clean")
     return section
 
 

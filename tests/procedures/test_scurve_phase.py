@@ -13,18 +13,12 @@ test_scurve_targets)."""
 
 from __future__ import annotations
 
-import json
-import tomllib
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-from station.app.runner import run_single
-from station.config import load_config_dict
 from station.runfile import Run
+from tests.shipped import noise_free_scurve
 
-CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 PARAMS = {
     "frames_per_position": 2,
     "algorithms": "epsf_model",
@@ -42,15 +36,7 @@ NODES = PHASES_PER_AXIS**2
 
 @pytest.fixture(scope="module")
 def phase_run(tmp_path_factory):
-    data = tomllib.loads((CONFIGS / "sim-cao2019.toml").read_text(encoding="utf-8"))
-    data["sim"]["detector"]["noise"] = False
-    config = load_config_dict(data, "sim-cao2019")
-    out = tmp_path_factory.mktemp("phase")
-    run_dir = run_single(
-        "scurve", config, out, PARAMS, name="phase", progress_mode="quiet", report=False
-    )
-    section = json.loads((run_dir / "results.json").read_text())["scurve"]
-    assert "error" not in section, section
+    run_dir, section, data = noise_free_scurve(tmp_path_factory.mktemp("phase"), PARAMS, "phase")
     return section, Run.open(run_dir).load_array("scurve"), data
 
 
