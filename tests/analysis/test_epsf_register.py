@@ -68,10 +68,13 @@ def diffraction_images(offsets_px, defocus_waves=0.6, trefoil_waves=0.04, flux=4
 
 
 def score(result, dx, dy, true):
+    """(x, y) RMS px of the estimated offsets' errors, their largest pull, and the (x, y) RMS px
+    of the commanded offsets' errors (the stage's `true` errors) to beat."""
     est = np.stack([result.offsets.dx_px - dx, result.offsets.dy_px - dy])
     sigma = np.stack([result.sigma_x_px, result.sigma_y_px])
     error = est - true
-    return np.sqrt(np.mean(error**2, axis=1)), np.abs(error / sigma).max()
+    commanded = np.sqrt(np.mean(true**2, axis=1))
+    return np.sqrt(np.mean(error**2, axis=1)), np.abs(error / sigma).max(), commanded
 
 
 @pytest.mark.parametrize("sigma_psf_px", [0.8, 1.2])
@@ -85,8 +88,7 @@ def test_gaussian_grid_offsets_recovered(sigma_psf_px):
         ]
     )
     result = register_grid_offsets(imgs, dx, dy, STAGE_PX)
-    rms, pull = score(result, dx, dy, true)
-    commanded = np.sqrt(np.mean(true**2, axis=1))
+    rms, pull, commanded = score(result, dx, dy, true)
     print(f"\nGaussian {sigma_psf_px}: estimate {rms} commanded {commanded} max pull {pull:.2f}")
     assert np.all(rms < 0.25 * commanded)
     assert pull < 4.0
@@ -111,8 +113,7 @@ def test_trefoil_noisy_grid_within_uncertainty(trefoil_bench):
     rng = np.random.default_rng(11)
     noisy = clean + rng.normal(0.0, 1.0, clean.shape) * np.sqrt((clean + 25.0) / 20.0)
     result = register_grid_offsets(noisy, dx, dy, STAGE_PX)
-    rms, pull = score(result, dx, dy, true)
-    commanded = np.sqrt(np.mean(true**2, axis=1))
+    rms, pull, commanded = score(result, dx, dy, true)
     print(
         f"\ntrefoil, defocus {defocus}, noise: estimate {rms} commanded {commanded} "
         f"max pull {pull:.2f} truncation {result.truncation_rms_px:.4f}"
@@ -131,8 +132,7 @@ def test_prior_decides_without_data_and_is_estimated_when_unstated(trefoil_bench
     assert np.all(tight.sigma_x_px < 1e-7)
     unstated = register_grid_offsets(clean, dx, dy, None)
     assert not unstated.prior_stated and unstated.prior_sigma_px <= WIDE_PRIOR_PX
-    rms, pull = score(unstated, dx, dy, true)
-    commanded = np.sqrt(np.mean(true**2, axis=1))
+    rms, pull, commanded = score(unstated, dx, dy, true)
     print(
         f"\ntrefoil, defocus {defocus}, noise-free, prior not stated: estimate {rms} "
         f"prior {unstated.prior_sigma_px:.4f} px, max pull {pull:.2f}"
