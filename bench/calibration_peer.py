@@ -31,7 +31,13 @@ import json
 import cv2
 import numpy as np
 
-from sim_backend.geometry import CameraTruth, DistortionSpec, project, star_direction_sensor
+from sim_backend.geometry import (
+    CameraTruth,
+    DistortionSpec,
+    project,
+    ring_images_px,
+    star_direction_sensor,
+)
 from station.analysis import geometry
 from station.analysis.camera_fit import fit_camera_model
 from station.analysis.camera_models import SensorGeometry
@@ -182,13 +188,8 @@ def run_he_targets(seeds: int) -> dict:
     out["median_abs_focal_error_um_lms"] = float(np.median(errs[:, 1]))
     out["median_abs_focal_error_um_ekf"] = float(np.median(errs[:, 2]))
     rng = np.random.default_rng(7)
-    rings = []
-    for radius_px in np.arange(10.0, 201.0, 10.0):
-        phi = np.linspace(0.0, 2 * np.pi, 72, endpoint=False)
-        ideal_mm = radius_px * truth.pitch_mm * np.column_stack([np.cos(phi), np.sin(phi)])
-        s = np.column_stack([-ideal_mm, np.full(len(phi), F_MM)])
-        px = np.column_stack(project(s / np.linalg.norm(s, axis=1, keepdims=True), truth))
-        rings.append(px + rng.normal(0.0, SIGMA_PX, px.shape))
+    ideal = ring_images_px(truth, F_MM, np.arange(10.0, 201.0, 10.0), 72)
+    rings = [px + rng.normal(0.0, SIGMA_PX, px.shape) for px in ideal]
     ring = fit_concentric_circles(rings)
     out["ring_pp_offset_px"] = (ring.centre_px - centre).tolist()
     out["ring_pp_sigma_px"] = ring.centre_sigma_px.tolist()

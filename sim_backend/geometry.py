@@ -345,6 +345,22 @@ def project(direction_sensor: np.ndarray, truth: CameraTruth) -> tuple[np.ndarra
     return x_px, y_px
 
 
+def ring_images_px(
+    truth: CameraTruth, focal_mm: float, radii_px: np.ndarray, n_per_ring: int
+) -> list[np.ndarray]:
+    """Star images [n_per_ring, 2] px of concentric rings of directions about the boresight (He
+    et al. 2011's principal-point target): ring k's directions point at the ideal image points
+    at `radii_px[k]` (px of `truth`'s pitch) from the axis for a lens of `focal_mm`, at
+    `n_per_ring` equal angles from 0; imaged through `truth` (`project`)."""
+    phi = np.linspace(0.0, 2 * np.pi, n_per_ring, endpoint=False)
+    rings = []
+    for radius_px in radii_px:
+        ideal_mm = radius_px * truth.pitch_mm * np.column_stack([np.cos(phi), np.sin(phi)])
+        s = np.column_stack([-ideal_mm, np.full(len(phi), focal_mm)])
+        rings.append(np.column_stack(project(s / np.linalg.norm(s, axis=1, keepdims=True), truth)))
+    return rings
+
+
 def field_position(
     direction_sensor: np.ndarray, truth: CameraTruth
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -9,7 +9,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim_backend.geometry import CameraTruth, DistortionSpec, project, star_direction_sensor
+from sim_backend.geometry import (
+    CameraTruth,
+    DistortionSpec,
+    project,
+    ring_images_px,
+    star_direction_sensor,
+)
 from station.analysis import geometry
 from station.analysis.camera_fit import fit_camera_model
 from station.analysis.camera_models import SensorGeometry
@@ -180,13 +186,8 @@ def test_paper_ring_simulation_principal_point():
     nearest the centre give the principal point (paper: (3.4939, 1.9970) for (3.5, 2.0))."""
     rng = np.random.default_rng(7)
     cx, cy = HE_TRUTH.principal_point_px
-    rings = []
-    for radius_px in np.arange(10.0, 201.0, 10.0):
-        phi = np.linspace(0.0, 2 * np.pi, 72, endpoint=False)
-        ideal_mm = radius_px * HE_TRUTH.pitch_mm * np.column_stack([np.cos(phi), np.sin(phi)])
-        s = np.column_stack([-ideal_mm, np.full(len(phi), F_MM)])
-        px = np.column_stack(project(s / np.linalg.norm(s, axis=1, keepdims=True), HE_TRUTH))
-        rings.append(px + rng.normal(0.0, 0.2, px.shape))
+    ideal = ring_images_px(HE_TRUTH, F_MM, np.arange(10.0, 201.0, 10.0), 72)
+    rings = [px + rng.normal(0.0, 0.2, px.shape) for px in ideal]
     fit = fit_concentric_circles(rings)
     offset = fit.centre_px - geometry.array_centre_px(N_PX, N_PX)
     assert np.all(np.abs(offset - (3.5, 2.0)) < 0.05)
