@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 from sim_backend.detector import Detector, DetectorSpec  # noqa: E402
 from sim_backend.optics import OpticsSpec  # noqa: E402
 from sim_backend.rng import frame_rng  # noqa: E402
-from sim_backend.spot import PixelSpec, SpotRenderer  # noqa: E402
+from sim_backend.spot import PixelSpec, SpotRenderer, grid_images  # noqa: E402
 from station.analysis.centroid import NoiseModel, fit_sine_compensation  # noqa: E402
 from station.analysis.centroiders import make_centroider  # noqa: E402
 from station.analysis.epsf import build_reference_epsf  # noqa: E402
@@ -163,14 +163,7 @@ def main() -> None:
     n_peer = 100 if args.quick else 200
 
     rend = SpotRenderer(OpticsSpec(1.2, (600.0,), (1.0,), {4: 0.6}), PixelSpec(10.0, 0.81))
-    offs = -0.5 + np.arange(4) / 4
-    dx, dy = (a.ravel() for a in np.meshgrid(offs, offs))
-    imgs = np.array(
-        [
-            rend.render(X0 + a, Y0 + b, (X0 - 3, Y0 - 3, 7, 7), 1e5)
-            for a, b in zip(dx, dy, strict=True)
-        ]
-    )
+    imgs, dx, dy = grid_images(rend, X0, Y0, (X0 - 3, Y0 - 3, 7, 7), 1e5)
     ref = build_reference_epsf(imgs, dx, dy)
     noise = NoiseModel(READ_E / GAIN, GAIN)  # dark-subtracted frames: bias 0
     win, tx, ty = make_stars(rend, n, 200, snr=100.0, seed=11)

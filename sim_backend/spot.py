@@ -314,3 +314,20 @@ class SpotRenderer:
             return float(coeff @ disc) - fraction
 
         return float(scipy.optimize.brentq(energy, 1e-4, 0.45 * lp, xtol=1e-6))
+
+
+def grid_images(
+    renderer: SpotRenderer,
+    x_px: float,
+    y_px: float,
+    roi: tuple[int, int, int, int],
+    flux_e: float,
+    steps_per_pixel: int = 4,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A reference grid's images, noise free: the star at (x_px + dx, y_px + dy) for the M x M
+    sub-pixel offsets dx, dy = -0.5 + k / M px (x fastest), each rendered in `roi` with
+    `flux_e` electrons (`SpotRenderer.render`). Returns (images [M*M, rows, cols], dx, dy)."""
+    offs = -0.5 + np.arange(steps_per_pixel) / steps_per_pixel
+    dx, dy = (a.ravel() for a in np.meshgrid(offs, offs))
+    imgs = np.array([renderer.render(x_px + a, y_px + b, roi, flux_e) for a, b in zip(dx, dy)])
+    return imgs, dx, dy

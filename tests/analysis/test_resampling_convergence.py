@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from sim_backend.optics import OpticsSpec
-from sim_backend.spot import PixelSpec, SpotRenderer
+from sim_backend.spot import PixelSpec, SpotRenderer, grid_images
 from station.analysis.centroid import NoiseModel
 from station.analysis.centroiders import make_centroider
 from station.analysis.epsf import build_reference_epsf
@@ -26,14 +26,7 @@ READ_E, BG_E, BIAS_ADU = 5.0, 20.0, 100.0  # gain 1 e-/ADU, no saturation
 @pytest.fixture(scope="module")
 def bench():
     rend = SpotRenderer(OpticsSpec(1.2, (600.0,), (1.0,), {4: 0.6}), PixelSpec(10.0, 0.81))
-    offs = -0.5 + np.arange(4) / 4
-    dx, dy = (a.ravel() for a in np.meshgrid(offs, offs))
-    imgs = np.array(
-        [
-            rend.render(X0 + a, Y0 + b, (X0 - 3, Y0 - 3, 7, 7), 1e5)
-            for a, b in zip(dx, dy, strict=True)
-        ]
-    )
+    imgs, dx, dy = grid_images(rend, X0, Y0, (X0 - 3, Y0 - 3, 7, 7), 1e5)
     pos = np.random.default_rng(5).uniform(-0.5, 0.5, (200, 2))
     units = np.array([rend.render(X0 + a, Y0 + b, (X0 - 2, Y0 - 2, 5, 5), 1.0) for a, b in pos])
     return build_reference_epsf(imgs, dx, dy), units / units.sum(axis=(1, 2))[:, None, None], pos

@@ -26,7 +26,7 @@ from procedures.scurve.choice import (
 from procedures.scurve.report import default_choice_blocks
 from procedures.scurve.results import ScurveResults
 from sim_backend.optics import OpticsSpec
-from sim_backend.spot import PixelSpec, SpotRenderer
+from sim_backend.spot import PixelSpec, SpotRenderer, grid_images
 from station.analysis.centroid import NoiseModel
 from station.analysis.epsf import build_reference_epsf
 from station.analysis.epsf_model import PupilOptics, fit_pupil_model
@@ -43,9 +43,7 @@ NAMES = ["cog", "resampling", "epsf_model"]
 @pytest.fixture(scope="module")
 def trefoil_fits():
     rend = SpotRenderer(OpticsSpec(1.2, (600.0,), (1.0,), {4: 0.6, 9: 0.05}), PixelSpec(10.0, 0.81))
-    offs = -0.5 + np.arange(4) / 4
-    dx, dy = (a.ravel() for a in np.meshgrid(offs, offs))
-    imgs = np.array([rend.render(100 + a, 100 + b, (97, 97, 7, 7), 2e5) for a, b in zip(dx, dy)])
+    imgs, dx, dy = grid_images(rend, 100, 100, (97, 97, 7, 7), 2e5)
     ref = build_reference_epsf(imgs, dx, dy)
     base = fit_pupil_model(ref, PupilOptics(1.2, 10.0))
     var = reference_variance(ref, NoiseModel(2.5, 2.0, 0.0), 10)
