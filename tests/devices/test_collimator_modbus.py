@@ -61,15 +61,21 @@ def test_is_a_collimator(collimator):
     assert isinstance(collimator, Collimator)
 
 
+def _identified_and_lit(col, intensity: float):
+    """Check the emulator's identity, set `intensity` (0..1), wait until ready and open the
+    shutter; the status then."""
+    assert col.identify() == "SimOptics COL-SIM-1 serial SIM-0001 firmware 1.0.0"
+    col.set_intensity(intensity)
+    col.wait_ready(timeout_s=2.0)
+    col.open_shutter()
+    return col.status()
+
+
 def test_transcript_session(emulator, link):
     lines: list[str] = []
     col = make_collimator(emulator, link, transcript=lines.append)
     with col:
-        assert col.identify() == "SimOptics COL-SIM-1 serial SIM-0001 firmware 1.0.0"
-        col.set_intensity(0.25)
-        col.wait_ready(timeout_s=2.0)
-        col.open_shutter()
-        status = col.status()
+        status = _identified_and_lit(col, 0.25)
         assert status.ready and status.shutter_open and not status.warming_up
         assert status.intensity == pytest.approx(0.25, abs=2e-3)
         assert 20.0 < status.temperature_c < 40.0
@@ -157,11 +163,7 @@ def test_remapped_register_map_end_to_end(link):
     with emu:
         col = make_collimator(emu, link, register_map=regs)
         with col:
-            assert col.identify() == "SimOptics COL-SIM-1 serial SIM-0001 firmware 1.0.0"
-            col.set_intensity(0.4)
-            col.wait_ready(timeout_s=2.0)
-            col.open_shutter()
-            status = col.status()
+            status = _identified_and_lit(col, 0.4)
             assert status.shutter_open and status.ready
             assert status.intensity == pytest.approx(0.4, abs=2e-3)
             assert status.lamp_hours == pytest.approx(70000.0, abs=1.0)  # > 65535 counts
