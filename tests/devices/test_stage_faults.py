@@ -31,29 +31,31 @@ def rig(request):
     emu.stop()
 
 
-def _assert_halted(emu: StageEmulator, halts_before: int) -> None:
+def _safe_state_halts(emu: StageEmulator, stage) -> None:
+    """`stage.safe_state()` halts the stage: a new HLT, nothing moving, X short of 9.0."""
+    halts_before = emu.halt_count
+    stage.safe_state()
     assert emu.halt_count > halts_before
     assert not emu.is_moving()
     assert emu.commanded_pose()["X"] < 9.0
 
 
-def _timed(call):
+def _raised(call, error_type: type[DeviceError]) -> DeviceError:
+    """The error `call` raises: of type `error_type` exactly, within the timeout (+ margin)."""
     start = time.monotonic()
     with pytest.raises(DeviceError) as info:
         call()
-    return info.value, time.monotonic() - start
+    assert type(info.value) is error_type
+    assert time.monotonic() - start <= TIMEOUT_S + MARGIN_S
+    return info.value
 
 
 def test_no_reply(rig) -> None:
     emu, stage = rig
     emu.inject("no_reply")
-    error, elapsed = _timed(stage.position)
-    assert type(error) is DeviceTimeout
-    assert elapsed <= TIMEOUT_S + MARGIN_S
+    error = _raised(stage.position, DeviceTimeout)
     assert "check the cable" in str(error).lower()
-    halts = emu.halt_count
-    stage.safe_state()  # HLT is executed, its ERR? is not answered: logged, not raised
-    _assert_halted(emu, halts)
+    _safe_state_halts(emu, stage)  # HLT is executed, its ERR? is not answered: logged, not raised
     emu.clear_faults()
     # the emulator executed the unanswered ERR? (clearing error 10); answers again now
     assert stage.last_error() == 0
@@ -63,40 +65,28 @@ def test_no_reply(rig) -> None:
 def test_bad_reply(rig, fault: str) -> None:
     emu, stage = rig
     emu.inject(fault)
-    error, elapsed = _timed(stage.position)
-    assert type(error) is ProtocolError
-    assert elapsed <= TIMEOUT_S + MARGIN_S
+    error = _raised(stage.position, ProtocolError)
     assert "baud rate" in str(error)
-    halts = emu.halt_count
-    stage.safe_state()
-    _assert_halted(emu, halts)
+    _safe_state_halts(emu, stage)
     assert stage.position()["X"] == pytest.approx(emu.commanded_pose()["X"], abs=1e-9)
 
 
 def test_error_code(rig) -> None:
     emu, stage = rig
     emu.inject("error_code", code=17)
-    error, elapsed = _timed(lambda: stage.move_relative({"X": -1.0}))
-    assert type(error) is DeviceFault
+    error = _raised(lambda: stage.move_relative({"X": -1.0}), DeviceFault)
     assert error.code == 17 and error.meaning == "Parameter out of range"
-    assert elapsed <= TIMEOUT_S + MARGIN_S
     assert emu.commanded_pose()["X"] == pytest.approx(9.0)  # the refused move did nothing
-    halts = emu.halt_count
-    stage.safe_state()
-    _assert_halted(emu, halts)
+    _safe_state_halts(emu, stage)
 
 
 def test_drop_connection(rig) -> None:
     emu, stage = rig
     emu.inject("drop_connection")
-    error, elapsed = _timed(stage.position)
-    assert type(error) is DeviceError
-    assert elapsed <= TIMEOUT_S + MARGIN_S
+    error = _raised(stage.position, DeviceError)
     assert "lost" in str(error) and "reconnect" in str(error)
     assert not stage.connected
-    halts = emu.halt_count
-    stage.safe_state()  # reconnects once, then halts
-    _assert_halted(emu, halts)
+    _safe_state_halts(emu, stage)  # reconnects once, then halts
     assert stage.connected
 
 
@@ -106,9 +96,7 @@ def test_stuck_axis(rig) -> None:
     stage.set_velocity(5.0)
     emu.inject("stuck_axis", axis="X")
     stage.move_absolute({"X": 2.0})
-    error, elapsed = _timed(lambda: stage.wait_on_target(TIMEOUT_S))
-    assert type(error) is DeviceTimeout
-    assert elapsed <= TIMEOUT_S + MARGIN_S
+    error = _raised(lambda: stage.wait_on_target(TIMEOUT_S), DeviceTimeout)
     assert "axes X not on target" in str(error)
     halts = emu.halt_count
     stage.safe_state()
