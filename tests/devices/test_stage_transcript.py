@@ -112,17 +112,16 @@ def test_axis_subset_stage_asks_only_its_axes(make_stage) -> None:
         stage.move_absolute({"Z": 1.0})
 
 
+def _acknowledged(*commands: bytes) -> list[tuple[bytes, bytes]]:
+    """The exchanges of set `commands` (no reply), each followed by its ERR? query answered 0."""
+    return [pair for command in commands for pair in ((command, b""), (b"ERR?\n", b"0\n"))]
+
+
 def test_set_commands_are_followed_by_err_query(make_stage) -> None:
     stage, port, _ = make_stage(
         [
-            (b"MOV X 1.5 Y -0.25\n", b""),
-            (b"ERR?\n", b"0\n"),
-            (b"MVR U 0.001\n", b""),
-            (b"ERR?\n", b"0\n"),
-            (b"SVO X 1 Y 1 Z 1 U 1 V 1 W 1\n", b""),
-            (b"ERR?\n", b"0\n"),
-            (b"VEL 2.5\n", b""),
-            (b"ERR?\n", b"0\n"),
+            *_acknowledged(b"MOV X 1.5 Y -0.25\n", b"MVR U 0.001\n"),
+            *_acknowledged(b"SVO X 1 Y 1 Z 1 U 1 V 1 W 1\n", b"VEL 2.5\n"),
             (b"VEL?\n", b"2.5000000\n"),
         ]
     )
@@ -176,10 +175,7 @@ def test_halt_reads_and_clears_error_10(make_stage) -> None:
 def test_reference_sequence(make_stage) -> None:
     stage, port, _ = make_stage(
         [
-            (b"SVO X 1 Y 1 Z 1 U 1 V 1 W 1\n", b""),
-            (b"ERR?\n", b"0\n"),
-            (b"FRF\n", b""),
-            (b"ERR?\n", b"0\n"),
+            *_acknowledged(b"SVO X 1 Y 1 Z 1 U 1 V 1 W 1\n", b"FRF\n"),
             (b"\x07", b"\xb0\n"),
             (b"\x07", b"\xb1\n"),
             (b"FRF? " + ALL_AXES + b"\n", b"X=1 \nY=1 \nZ=1 \nU=1 \nV=1 \nW=1\n"),
