@@ -316,6 +316,13 @@ class SpotRenderer:
         return float(scipy.optimize.brentq(energy, 1e-4, 0.45 * lp, xtol=1e-6))
 
 
+def grid_offsets_px(steps_per_pixel: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """A reference grid's M x M sub-pixel offsets (dx, dy) px, -0.5 + k / M, x fastest."""
+    offs = -0.5 + np.arange(steps_per_pixel) / steps_per_pixel
+    dx, dy = np.meshgrid(offs, offs)
+    return dx.ravel(), dy.ravel()
+
+
 def grid_images(
     renderer: SpotRenderer,
     x_px: float,
@@ -327,7 +334,6 @@ def grid_images(
     """A reference grid's images, noise free: the star at (x_px + dx, y_px + dy) for the M x M
     sub-pixel offsets dx, dy = -0.5 + k / M px (x fastest), each rendered in `roi` with
     `flux_e` electrons (`SpotRenderer.render`). Returns (images [M*M, rows, cols], dx, dy)."""
-    offs = -0.5 + np.arange(steps_per_pixel) / steps_per_pixel
-    dx, dy = (a.ravel() for a in np.meshgrid(offs, offs))
+    dx, dy = grid_offsets_px(steps_per_pixel)
     imgs = np.array([renderer.render(x_px + a, y_px + b, roi, flux_e) for a, b in zip(dx, dy)])
     return imgs, dx, dy

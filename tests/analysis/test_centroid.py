@@ -7,6 +7,7 @@ import analytic_star
 import numpy as np
 import pytest
 
+from sim_backend.spot import grid_offsets_px
 from station.analysis.centroid import (
     NoiseModel,
     SineCompensation,
@@ -24,12 +25,17 @@ def gauss_pixels(x, y, col0, row0, h, w, sigma=SIGMA, flux=1.0):
     return analytic_star.gauss_pixels(x, y, col0, row0, h, w, sigma, flux)
 
 
+def gauss_reference(steps_per_pixel: int = 4, flux: float = 1.0, **options):
+    """The reference ePSF of the Gaussian star (`flux`, 7 x 7 windows) on an M x M grid;
+    `options` go to `build_reference_epsf`."""
+    dx, dy = grid_offsets_px(steps_per_pixel)
+    imgs = np.array([gauss_pixels(3 + a, 3 + b, 0, 0, 7, 7) for a, b in zip(dx, dy, strict=True)])
+    return build_reference_epsf(imgs * flux, dx, dy, **options)
+
+
 @pytest.fixture(scope="module")
 def reference():
-    offs = -0.5 + np.arange(4) / 4
-    dx, dy = (a.ravel() for a in np.meshgrid(offs, offs))
-    imgs = np.array([gauss_pixels(3 + a, 3 + b, 0, 0, 7, 7) for a, b in zip(dx, dy, strict=True)])
-    return build_reference_epsf(imgs, dx, dy)
+    return gauss_reference()
 
 
 def star_batch(n, seed=0, flux=2e4, bg=100.0, size=5, spread=0.5, sigma=SIGMA):
@@ -196,10 +202,7 @@ def test_one_window_path_matches_the_batch(half_width, grid, weighted):
     """Up to SMALL_BATCH windows are fitted one at a time (scalar fast path) and one window's
     flags are set in Python floats: results and flags equal those of a larger batch (also on a
     16x table with the Lanczos-4 kernel, as `epsf_model` tabulates it)."""
-    offs = -0.5 + np.arange(grid) / grid
-    dx, dy = (a.ravel() for a in np.meshgrid(offs, offs))
-    imgs = np.array([gauss_pixels(3 + a, 3 + b, 0, 0, 7, 7) for a, b in zip(dx, dy, strict=True)])
-    ref = build_reference_epsf(imgs * 1e4, dx, dy, half_width=half_width)
+    ref = gauss_reference(grid, 1e4, half_width=half_width)
     win, c0, r0, _, _ = star_batch(12, seed=3)
     win[1] = 100.0  # empty window
     win[2] = gauss_pixels(c0[2] + 4.3, r0[2] + 2, c0[2], r0[2], 5, 5, flux=2e4) + 100.0
@@ -223,10 +226,7 @@ def test_all_zero_window_is_flagged_one_at_a_time_as_in_a_batch(half_width, grid
     """A window of zeros (dark-subtracted, no star) fits to exactly zero flux: one window at a
     time it is flagged with non-finite sigmas, as in a batch (it used to raise
     ZeroDivisionError)."""
-    offs = -0.5 + np.arange(grid) / grid
-    dx, dy = (a.ravel() for a in np.meshgrid(offs, offs))
-    imgs = np.array([gauss_pixels(3 + a, 3 + b, 0, 0, 7, 7) for a, b in zip(dx, dy, strict=True)])
-    ref = build_reference_epsf(imgs * 1e4, dx, dy, half_width=half_width)
+    ref = gauss_reference(grid, 1e4, half_width=half_width)
     cen = make_centroider("resampling", ref, noise=NoiseModel(4.0, 1.0) if weighted else None)
     win, c0, r0, _, _ = star_batch(6, seed=5, bg=0.0)
     win[0] = 0.0

@@ -8,6 +8,7 @@ import analytic_star
 import numpy as np
 import pytest
 
+from sim_backend.spot import grid_offsets_px
 from station.analysis.epsf import (
     GridOffsets,
     ReferenceEpsf,
@@ -23,12 +24,6 @@ def gauss_pixels(x, y, col0, row0, h, w, sigma=SIGMA, flux=1.0):
     return analytic_star.gauss_pixels(x, y, col0, row0, h, w, sigma, flux)
 
 
-def grid(m=4):
-    offs = -0.5 + np.arange(m) / m
-    dx, dy = np.meshgrid(offs, offs)
-    return dx.ravel(), dy.ravel()
-
-
 def grid_images(dx, dy, star=(3.0, 3.0), size=7, flux=1000.0, sigma=SIGMA):
     return np.array(
         [
@@ -39,7 +34,7 @@ def grid_images(dx, dy, star=(3.0, 3.0), size=7, flux=1000.0, sigma=SIGMA):
 
 
 def test_interleave_geometry_and_sign_convention():
-    dx, dy = grid(4)
+    dx, dy = grid_offsets_px(4)
     ref = build_reference_epsf(grid_images(dx, dy), dx, dy)
     assert ref.samples.shape == (28, 28)
     assert ref.oversampling == 4 and ref.spacing_px == 0.25
@@ -58,7 +53,7 @@ def test_interleave_geometry_and_sign_convention():
 
 
 def test_reference_position_and_centroid_follow_star():
-    dx, dy = grid(4)
+    dx, dy = grid_offsets_px(4)
     imgs = grid_images(dx, dy, star=(3.2, 2.9))
     ref = build_reference_epsf(imgs, dx, dy)  # reference position assumed at the centre
     assert ref.centroid_x_px == pytest.approx(0.2, abs=1e-6)
@@ -69,7 +64,7 @@ def test_reference_position_and_centroid_follow_star():
 
 
 def test_dict_round_trip():
-    dx, dy = grid(4)
+    dx, dy = grid_offsets_px(4)
     ref = build_reference_epsf(grid_images(dx, dy), dx, dy, half_width=8.0)
     d = ref.to_dict()
     assert all(isinstance(v, (np.ndarray, int, float, dict, type(None))) for v in d.values())
@@ -81,7 +76,7 @@ def test_dict_round_trip():
 
 
 def test_bad_grid_raises():
-    dx, dy = grid(4)
+    dx, dy = grid_offsets_px(4)
     with pytest.raises(AnalysisError, match="M equal steps"):
         build_reference_epsf(grid_images(dx, dy), dx * 1.1 + 0.013, dy)
     with pytest.raises(AnalysisError, match="one image per grid node"):
@@ -92,7 +87,7 @@ def test_bad_grid_raises():
 
 def test_known_offsets_and_flux_correct_stage_and_lamp_errors():
     """With the actual offsets and lamp fluxes, the table is moved back to the nominal grid."""
-    dx, dy = grid(4)
+    dx, dy = grid_offsets_px(4)
     rng = np.random.default_rng(3)
     ex = rng.normal(0, 0.02, dx.size)
     ey = rng.normal(0, 0.02, dy.size)
@@ -109,7 +104,7 @@ def test_known_offsets_and_flux_correct_stage_and_lamp_errors():
 
 
 def test_spectrum_diagnostics_flag_undersampled_grid():
-    dx, dy = grid(4)
+    dx, dy = grid_offsets_px(4)
     wide = epsf_spectrum(build_reference_epsf(grid_images(dx, dy, sigma=0.8), dx, dy))
     sharp = epsf_spectrum(build_reference_epsf(grid_images(dx, dy, sigma=0.25), dx, dy))
     assert wide.power.shape == (28, 28) and wide.nyquist_cpp == 2.0
