@@ -27,6 +27,7 @@ import math
 from typing import Any, ClassVar
 
 from procedures.base import Group, Param, Procedure
+from procedures.bench_protocol import Bench
 from procedures.centroiding import algorithm_problems
 from procedures.noise_rule import gain_param, read_noise_param
 from procedures.reference_psf import ReferenceGrid, ReferencePsf
@@ -159,7 +160,7 @@ class Distortion(Procedure):
         "the alignment cube), a prior of the joint fit; overrides [mounting]; empty: none",
     )
 
-    def plan(self, bench: Any):
+    def plan(self, bench: Bench):
         return distortion_plan(self, bench)
 
     def analyze(self, run) -> dict[str, Any]:

@@ -33,6 +33,7 @@ from __future__ import annotations
 from typing import Any, ClassVar
 
 from procedures.base import Param, Procedure
+from procedures.bench_protocol import Bench
 from procedures.noise_rule import gain_param, read_noise_param
 
 from . import report
@@ -96,7 +97,7 @@ class ReferencePsf(Procedure):
     read_noise_adu = read_noise_param()
     gain_e_per_adu = gain_param("grid")
 
-    def plan(self, bench):
+    def plan(self, bench: Bench):
         yield from reference_plan(
             bench,
             home_pose(bench, None, None),

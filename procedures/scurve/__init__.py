@@ -43,6 +43,7 @@ from __future__ import annotations
 from typing import Any, ClassVar
 
 from procedures.base import Group, Param, Procedure
+from procedures.bench_protocol import Bench
 from procedures.centroiding import algorithm_problems
 from procedures.noise_rule import gain_param, read_noise_param
 from procedures.reference_psf import ReferenceGrid, ReferencePsf
@@ -209,7 +210,7 @@ class Scurve(Procedure):
         4, minimum=2, maximum=6, unit="px", help="phase scan: pixels per axis visited per phase"
     )
 
-    def plan(self, bench):
+    def plan(self, bench: Bench):
         yield from scurve_plan(self, bench)
 
     def analyze(self, run: Run) -> dict[str, Any]:
