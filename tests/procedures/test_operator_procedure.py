@@ -76,7 +76,7 @@ def test_the_examples_declared_limits_are_checked_in_its_sign_off(darks):
     assert drift["verdict"] == ("PASS" if section["dark_drift_adu"] <= 2.0 else "FAIL")
     noise = [c for c in summary["checks"] if c["key"] == "read_noise_max_adu"]
     assert [c["verdict"] for c in noise] == ["PASS"] * 3  # 2.0 < read noise < 3.2 ADU (above)
-    assert checks["scurve_rms_max_px", "scurve"]["verdict"] == "N/A"
+    assert checks["scurve_rms_max_px", "scurve_rms_max_px"]["verdict"] == "N/A"  # named by its key
     assert not any(c["verdict"] == "UNKNOWN" for c in summary["checks"])
 
 
