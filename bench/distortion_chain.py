@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from procedures.distortion.results import read_section
 from station.app.runner import run_single
 from station.config import load_config_dict
 
@@ -69,26 +70,30 @@ def run_once(
         progress_mode="quiet",
         report=False,
     )
-    section = json.loads((run_dir / "results.json").read_text())["distortion"]
-    if "error" in section:
-        raise RuntimeError(section["error"]["message"])
-    truth = section["truth"]
+    results = json.loads((run_dir / "results.json").read_text())
+    section = read_section(results)
+    if section is None or section.truth is None:
+        raise RuntimeError(
+            f"{run_dir}: no distortion results with the simulator's truth "
+            "(the analysis failed: see its results.json)"
+        )
+    truth = section.truth
     return {
         "config": config_name,
         "seed": seed,
-        "model": section["model"],
-        "focal_error_um": truth["focal_error_um"],
-        "focal_sigma_um": section["focal_sigma_mm"] * 1e3,
-        "pp_error_px": truth["principal_point_error_px"],
-        "pp_sigma_px": section["principal_point_sigma_px"],
-        "pp_identified": section["principal_point_identified"],
-        "focal_u_um": section["focal_uncertainty_mm"] * 1e3,
-        "pp_u_px": section["principal_point_uncertainty_px"],
-        "focal_z_u": truth["focal_error_uncertainties"],
-        "pp_z_u": truth["principal_point_error_uncertainties"],
-        "holdout_rms_px": section["holdout_rms_px"],
-        "angular_ratio": section["angular_distance_calibrated_rad"]
-        / section["angular_distance_classic_rad"],
+        "model": section.model,
+        "focal_error_um": truth.focal_error_um,
+        "focal_sigma_um": section.focal_sigma_mm * 1e3,
+        "pp_error_px": truth.principal_point_error_px,
+        "pp_sigma_px": section.principal_point_sigma_px,
+        "pp_identified": section.principal_point_identified,
+        "focal_u_um": section.focal_uncertainty_mm * 1e3,
+        "pp_u_px": section.principal_point_uncertainty_px,
+        "focal_z_u": truth.focal_error_uncertainties,
+        "pp_z_u": truth.principal_point_error_uncertainties,
+        "holdout_rms_px": section.holdout_rms_px,
+        "angular_ratio": section.angular_distance_calibrated_rad
+        / section.angular_distance_classic_rad,
         "seconds": time.monotonic() - started,
     }
 

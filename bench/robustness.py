@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from procedures.scurve import phase_nodes
+from procedures.scurve.results import SECTION, ScurveResults
 from sim_backend.world import SimWorld
 from station.analysis.centroid import NoiseModel
 from station.analysis.centroiders import ALGORITHMS, make_centroider
@@ -98,10 +99,16 @@ def _rms(errors_px: np.ndarray) -> tuple[float, float]:
     return float(rms[0]), float(rms[1])
 
 
+def _scurve_results(run_dir: Path) -> ScurveResults:
+    """The run's S-curve section, read through the procedure's typed results."""
+    results = json.loads((Path(run_dir) / "results.json").read_text())
+    return ScurveResults.from_json(results.get(SECTION))
+
+
 def reference_line_rms(run_dir: Path) -> tuple[float, float]:
     """Truth-scored S-curve RMS (x, y) px of plain resampling at the commanded grid offsets."""
     run = Run.open(run_dir)
-    section = json.loads((Path(run_dir) / "results.json").read_text())["scurve"]
+    section = _scurve_results(run_dir)
     steps = list(run.steps())
     dark = [s for s in steps if s.meta.get("role") == "dark"][-1].mean_frame()
     grid = [s for s in steps if s.meta.get("role") == "grid"]
@@ -116,8 +123,8 @@ def reference_line_rms(run_dir: Path) -> tuple[float, float]:
     dx = np.array([s.meta["spot_offset_px"][0] for s in grid])
     dy = np.array([s.meta["spot_offset_px"][1] for s in grid])
     reference = build_reference_epsf(images, dx, dy)
-    model = section["noise_model"]
-    noise = NoiseModel(model["read_noise_adu"], model["gain_e_per_adu"], model["bias_adu"])
+    model = section.noise_model
+    noise = NoiseModel(model.read_noise_adu, model.gain_e_per_adu, model.bias_adu)
     centroider = make_centroider("resampling", reference=reference, noise=noise)
     window_px = run.params["window_px"]["value"]
     parts = [cut_windows(s.frames, s.roi.col0, s.roi.row0, window_px) for s in scan]
@@ -140,12 +147,10 @@ def run_config_bit_depth(run: Run) -> int:
 
 def bench_rms(run_dir: Path) -> dict[str, tuple[float, float]]:
     """Truth-scored RMS (x, y) px per algorithm, and the reference line, of one run."""
-    section = json.loads((Path(run_dir) / "results.json").read_text())["scurve"]
-    table = {
-        name: (stats["rms_x_px"], stats["rms_y_px"]) for name, stats in section["truth"].items()
-    }
+    section = _scurve_results(run_dir)
+    table = {name: (row.rms_x_px, row.rms_y_px) for name, row in (section.truth or {}).items()}
     table[REFERENCE_LINE] = reference_line_rms(run_dir)
-    table["default"] = table[section["default_algorithm"]]
+    table["default"] = table[section.default_algorithm]
     return table
 
 
@@ -202,12 +207,12 @@ def true_cramer_rao(run_dir: Path) -> tuple[float, float]:
 def cramer_rao_table(run_dir: Path) -> dict[str, dict]:
     """Random error (x, y) px per algorithm and its ratio to the bound from the estimated
     (the results' ``cramer_rao``) and from the true ePSF (`true_cramer_rao`)."""
-    section = json.loads((Path(run_dir) / "results.json").read_text())["scurve"]
-    estimated = (section["cramer_rao"]["sigma_x_px"], section["cramer_rao"]["sigma_y_px"])
+    section = _scurve_results(run_dir)
+    estimated = (section.cramer_rao["sigma_x_px"], section.cramer_rao["sigma_y_px"])
     true = true_cramer_rao(run_dir)
     table: dict[str, dict] = {"bound": {"estimated": estimated, "true": true}}
-    for name, stats in section["algorithms"].items():
-        random = (stats["random_x_px"], stats["random_y_px"])
+    for name, row in section.algorithms.items():
+        random = (row.random_x_px, row.random_y_px)
         table[name] = {
             "random": random,
             "ratio_estimated": tuple(r / b for r, b in zip(random, estimated, strict=True)),

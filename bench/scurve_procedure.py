@@ -19,6 +19,7 @@ import time
 import tomllib
 from pathlib import Path
 
+from procedures.scurve.results import SECTION, ScurveResults
 from station.app.runner import run_single
 from station.config import load_config_dict
 
@@ -29,7 +30,7 @@ PAPER_PX = {
 }
 
 
-def run_scurve(name: str, noise: bool, out: Path, params: dict) -> tuple[dict, float]:
+def run_scurve(name: str, noise: bool, out: Path, params: dict) -> tuple[ScurveResults, float]:
     """One grid-scan S-curve run (defaults otherwise); returns (results section, wall seconds)."""
     data = tomllib.loads((CONFIGS / f"{name}.toml").read_text(encoding="utf-8"))
     data["sim"]["detector"]["noise"] = noise
@@ -46,38 +47,39 @@ def run_scurve(name: str, noise: bool, out: Path, params: dict) -> tuple[dict, f
         report=False,
     )
     seconds = time.perf_counter() - start
-    section = json.loads((run_dir / "results.json").read_text())["scurve"]
-    if "error" in section:
-        raise SystemExit(f"{label}: analysis failed: {section['error']['message']}")
-    return section, seconds
+    stored = json.loads((run_dir / "results.json").read_text()).get(SECTION)
+    if not isinstance(stored, dict) or "error" in stored:
+        raise SystemExit(f"{label}: the S-curve analysis failed (see {run_dir}/results.json)")
+    return ScurveResults.from_json(stored), seconds
 
 
-def table(title: str, section: dict, paper: dict) -> str:
+def table(title: str, section: ScurveResults, paper: dict) -> str:
     head = (
         f"{'algorithm':14s} {'cmd rms x':>9s} {'cmd rms y':>9s} {'true rms x':>10s} "
         f"{'true rms y':>10s} {'random x':>8s} {'random y':>8s} {'true pv x':>9s} "
         f"{'true pv y':>9s} {'paper':>6s}"
     )
     lines = [title, head, "-" * len(head)]
-    for name, cmd in section["algorithms"].items():
-        true = section["truth"][name]
+    for name, cmd in section.algorithms.items():
+        true = (section.truth or {})[name]
         ref = f"{paper[name]:.3f}" if name in paper else ""
         lines.append(
-            f"{name:14s} {cmd['rms_x_px']:9.4f} {cmd['rms_y_px']:9.4f} {true['rms_x_px']:10.4f} "
-            f"{true['rms_y_px']:10.4f} {true['random_x_px']:8.4f} {true['random_y_px']:8.4f} "
-            f"{true['pv_x_px']:9.4f} {true['pv_y_px']:9.4f} {ref:>6s}"
+            f"{name:14s} {cmd.rms_x_px:9.4f} {cmd.rms_y_px:9.4f} {true.rms_x_px:10.4f} "
+            f"{true.rms_y_px:10.4f} {true.random_x_px:8.4f} {true.random_y_px:8.4f} "
+            f"{true.pv_x_px:9.4f} {true.pv_y_px:9.4f} {ref:>6s}"
         )
     return "\n".join(lines)
 
 
-def summary(section: dict) -> dict:
+def summary(section: ScurveResults) -> dict:
     keys = ("rms_x_px", "rms_y_px", "random_x_px", "random_y_px", "pv_x_px", "pv_y_px")
+    truth = section.truth or {}
     return {
         name: {
-            "commanded": {k: round(cmd[k], 5) for k in keys},
-            "truth": {k: round(section["truth"][name][k], 5) for k in keys},
+            "commanded": {k: round(getattr(cmd, k), 5) for k in keys},
+            "truth": {k: round(getattr(truth[name], k), 5) for k in keys},
         }
-        for name, cmd in section["algorithms"].items()
+        for name, cmd in section.algorithms.items()
     }
 
 
