@@ -10,26 +10,14 @@ import numpy as np
 from scipy.interpolate import griddata
 from scipy.spatial import QhullError
 
-from station.report import plots
+from station.report import plots, sections, summary
 from station.report.budget import budget_blocks
 from station.report.html import DASH, Note, Section, Table
 from station.report.numbers import plain, value_with_u
 from station.report.render3d import Surface
 from station.report.rundata import RunData
-from station.report.sections import (
-    BROWN_UNITS,
-    RunContent,
-    _appendix,
-    _array,
-    _dict,
-    _error_section,
-    _figure,
-    _pair,
-    _short,
-    _vu,
-)
+from station.report.sections import BROWN_UNITS, RunContent
 from station.report.signoff import ARCSEC_PER_RAD, UM_PER_MM, as_float
-from station.report.summary import _budget_figure
 
 from .results import DirectionMap, DistortionResults, Estimate, ModelScore, Region, finite
 
@@ -76,7 +64,7 @@ def _region_spans(region: Region | None) -> tuple[Any, Any]:
     """(x, y) spans (low, high) px of `region`, None where not a finite pair."""
     if region is None:
         return None, None
-    return _pair(region.x_px), _pair(region.y_px)
+    return sections.as_pair(region.x_px), sections.as_pair(region.y_px)
 
 
 def _identifiability_blocks(r: DistortionResults) -> list[Table | Note]:
@@ -87,11 +75,11 @@ def _identifiability_blocks(r: DistortionResults) -> list[Table | Note]:
     identified = r.principal_point_identified
     spread = r.model_selection_spread or {}
     pairs = [
-        f"{' / '.join(map(str, _dict(p).get('parameters', [])))}: "
-        f"{as_float(_dict(p).get('correlation')) or 0.0:+.6f}"
+        f"{' / '.join(map(str, sections.as_dict(p).get('parameters', [])))}: "
+        f"{as_float(sections.as_dict(p).get('correlation')) or 0.0:+.6f}"
         for p in ident.get("degenerate_pairs") or []
     ]
-    null = _dict(ident.get("near_null_direction"))
+    null = sections.as_dict(ident.get("near_null_direction"))
     rows = [
         ["principal point identified", identified],
         ["why", r.principal_point_identification],
@@ -127,10 +115,14 @@ NOT_IDENTIFIED = (
 
 def _pair_with_u(values: Any, budgets: dict[str, Any], keys: tuple[str, str]) -> str:
     """``(x ± U, y ± U) px`` from the budgets `keys`."""
-    pair = _pair(values)
+    pair = sections.as_pair(values)
     if pair is None:
         return DASH
-    return "(" + ", ".join(_vu(budgets, k, v, "") for k, v in zip(keys, pair)) + ") px"
+    return (
+        "("
+        + ", ".join(sections.value_with_budget_u(budgets, k, v, "") for k, v in zip(keys, pair))
+        + ") px"
+    )
 
 
 def _principal_point_rows(r: DistortionResults, budgets: dict[str, Any]) -> list[list[Any]]:
@@ -144,7 +136,7 @@ def _principal_point_rows(r: DistortionResults, budgets: dict[str, Any]) -> list
                 _pair_with_u(r.principal_point_px, budgets, pp_keys),
             ],
         ]
-    sigma = _pair(r.principal_point_sigma_px)
+    sigma = sections.as_pair(r.principal_point_sigma_px)
     return [
         ["principal point (x, y)", _pair_with_u(r.principal_point_px, budgets, pp_keys)],
         [
@@ -163,10 +155,10 @@ def _split_table(r: DistortionResults) -> Table:
         if isinstance(misalignment, list) and all(as_float(v) is not None for v in misalignment)
         else DASH
     )
-    rotation = _pair(r.principal_point_rotation_px)
+    rotation = sections.as_pair(r.principal_point_rotation_px)
     rows = [
         ["model", r.model],
-        ["focal length f", _vu(budgets, "focal_mm", r.focal_mm, "mm")],
+        ["focal length f", sections.value_with_budget_u(budgets, "focal_mm", r.focal_mm, "mm")],
         ["focal length 1-sigma (fit)", plain(r.focal_sigma_mm, "mm", 2)],
         *_principal_point_rows(r, budgets),
         ["misalignment (u, v, w)", mis],
@@ -178,10 +170,10 @@ def _split_table(r: DistortionResults) -> Table:
         ["hold-out residual RMS", plain(r.holdout_rms_px, "px")],
     ]  # fmt: skip
     coefficients = [
-        [f"distortion {name}", _vu(budgets, key, b.get("value"), BROWN_UNITS[name])]
-        for name in BROWN_UNITS
+        [f"distortion {name}", sections.value_with_budget_u(budgets, key, b.get("value"), unit)]
+        for name, unit in BROWN_UNITS.items()
         if (b := r.budgets.budget(key := f"coefficient_{name}"))
-    ]  # fmt: skip
+    ]
     return Table(["quantity", "value"], rows + coefficients, "parameter split (camera model)")
 
 
@@ -306,7 +298,14 @@ def _distortion_truth_table(r: DistortionResults, run_title: str) -> Table | Non
     for key, true_value in sorted(sorted(truth.items()), key=lambda kv: kv[0] not in estimated):
         estimate = estimated.get(key)
         diff = _difference(estimate, true_value)
-        rows.append([key, _short(estimate), _short(true_value), _short(diff)])
+        rows.append(
+            [
+                key,
+                sections.short_value(estimate),
+                sections.short_value(true_value),
+                sections.short_value(diff),
+            ]
+        )
     headers = ["quantity", "estimate", "simulator truth", "estimate - truth"]
     caption = (
         f"camera model ({run_title}) vs the simulator's truth "
@@ -343,16 +342,16 @@ def _magnitude_surface(pixels_px: np.ndarray, magnitude_px: np.ndarray) -> Surfa
 def _appendices(r: DistortionResults, run: RunData, prefix: str, content: RunContent) -> None:
     """The collapsed appendices: models and identifiability, estimators, budgets; the truth."""
     models = _models_table(r)
-    _appendix(
+    sections.add_appendix(
         content,
         f"Camera model comparison and identifiability — {run.title}",
         f"{prefix}models",
         [*([models] if models else []), *_identifiability_blocks(r)],
     )
     estimators = _estimators_table(r)
-    _appendix(content, f"Focal length and principal point by estimator — {run.title}",
+    sections.add_appendix(content, f"Focal length and principal point by estimator — {run.title}",
               f"{prefix}estimators", [estimators] if estimators else [])  # fmt: skip
-    _appendix(
+    sections.add_appendix(
         content,
         f"Distortion: uncertainty budgets line by line — {run.title}",
         f"{prefix}distortion-budgets",
@@ -372,23 +371,27 @@ def _appendices(r: DistortionResults, run: RunData, prefix: str, content: RunCon
 def _figures(run: RunData, prefix: str, content: RunContent, section: Section) -> None:
     """The distortion map and residual figures and the 3-D magnitude surface."""
     arrays = run.arrays.get("distortion", {})
-    pixels = _array(arrays, "pixels_px", 2, 2)
-    displacement = _array(arrays, "displacement_px", 2, 2)
+    pixels = sections.float_array(arrays, "pixels_px", 2, 2)
+    displacement = sections.float_array(arrays, "displacement_px", 2, 2)
     usable = pixels is not None and displacement is not None and len(pixels) == len(displacement)
     if not (usable and np.isfinite(pixels).all() and np.isfinite(displacement).all()):
         section.blocks.append(Note("no usable distortion arrays (results/distortion.npz)", "warn"))
         return
     fig = plots.distortion_figure(pixels, displacement)
-    _figure(content, section, f"{prefix}distortion", fig, "distortion map: measured - pinhole")
+    sections.add_figure(
+        content, section, f"{prefix}distortion", fig, "distortion map: measured - pinhole"
+    )
     residuals = {}
     for key in sorted(arrays):
         if key.startswith("residual_"):
-            residual = _array(arrays, key, 2, 2)
+            residual = sections.float_array(arrays, key, 2, 2)
             if residual is not None and len(residual) == len(pixels):
                 residuals[key[len("residual_") :]] = residual
     if residuals:
         fig = plots.residuals_figure(pixels, residuals)
-        _figure(content, section, f"{prefix}residuals", fig, "residual maps per camera model")
+        sections.add_figure(
+            content, section, f"{prefix}residuals", fig, "residual maps per camera model"
+        )
     magnitude = np.hypot(displacement[:, 0], displacement[:, 1])
     surface = _magnitude_surface(pixels, magnitude) if len(pixels) >= 3 else None
     if surface is not None:
@@ -409,10 +412,11 @@ def distortion_section(run: RunData, prefix: str, content: RunContent) -> None:
         What the run adds to the report; appended to.
     """
     title, anchor = f"Distortion and camera model — {run.title}", f"{prefix}distortion"
-    raw = run.results["distortion"]
-    if _error_section(content, title, anchor, raw):
+    r = sections.read_results(
+        run, "distortion", content, title, anchor, DistortionResults.from_json
+    )
+    if r is None:
         return
-    r = DistortionResults.from_json(raw)
     section = Section(title, _distortion_tables(r), anchor)
     _appendices(r, run, prefix, content)
     _figures(run, prefix, content, section)
@@ -467,7 +471,7 @@ def _model_row(r: DistortionResults) -> list[Any]:
 
 def _focal_row(r: DistortionResults, budgets: dict[str, Any], notes: list[str]) -> list[Any]:
     """f ± U from its budget, else ± 2 fit sigma; marked where the gauge is not fixed."""
-    focal = _budget_figure(budgets, "focal_mm", "focal length f", notes)
+    focal = summary.budget_figure(budgets, "focal_mm", "focal length f", notes)
     if focal is None and finite(r.focal_mm) is not None:
         sigma = finite(r.focal_sigma_mm)
         focal = [
@@ -503,7 +507,7 @@ def _principal_point_figures(
     values, sigmas = r.principal_point_px, r.principal_point_sigma_px
     for i, axis in enumerate(("x", "y")):
         label = f"principal point {axis}"
-        row = _budget_figure(budgets, f"principal_point_{axis}_px", label, notes)
+        row = summary.budget_figure(budgets, f"principal_point_{axis}_px", label, notes)
         if row is None and isinstance(values, list) and len(values) == 2:
             sigma = finite(sigmas[i]) if isinstance(sigmas, list) and len(sigmas) == 2 else None
             text = value_with_u(values[i], 2 * sigma if sigma else None, "px")
@@ -523,8 +527,11 @@ def _coefficient_rows(
         for kind, names in (("radial", ("k1", "k2", "k3")), ("decentring", ("p1", "p2", "p3"))):
             parts, dofs = [], set()
             for name in (n for n in names if n in coefficients):
-                budget = dict(_dict(budgets[f"coefficient_{name}"]), unit=BROWN_UNITS[name])
-                row = _budget_figure({name: budget}, name, f"distortion {name}", notes)
+                budget = dict(
+                    sections.as_dict(budgets[f"coefficient_{name}"]),
+                    unit=BROWN_UNITS[name],
+                )
+                row = summary.budget_figure({name: budget}, name, f"distortion {name}", notes)
                 if row:
                     parts.append(f"{name} {row[1]}")
                     dofs.add(row[2])
@@ -548,7 +555,7 @@ def _field_rows(r: DistortionResults, budgets: dict[str, Any], notes: list[str])
     rows = []
     parts, dofs = [], set()
     for key, label in (("distortion_map_rms_px", "RMS"), ("distortion_map_max_px", "max")):
-        row = _budget_figure(budgets, key, f"distortion {label} over the field", notes)
+        row = summary.budget_figure(budgets, key, f"distortion {label} over the field", notes)
         if row:
             parts.append(f"{label} {row[1]}")
             dofs.add(row[2])

@@ -9,21 +9,12 @@ from typing import Any
 
 import numpy as np
 
-from station.report import plots
+from station.report import plots, sections
 from station.report.html import DASH, Note, Section, Table
 from station.report.numbers import plain
 from station.report.render3d import Surface
 from station.report.rundata import RunData
-from station.report.sections import (
-    RunContent,
-    _appendix,
-    _array,
-    _dict,
-    _error_section,
-    _figure,
-    _pair,
-    _short,
-)
+from station.report.sections import RunContent
 from station.report.signoff import as_float
 
 from .results import SECTION, ReferencePsfResults
@@ -55,7 +46,7 @@ def _offsets_table(res: ReferencePsfResults, with_truth: bool) -> Table | None:
         if sigma:
             row.append(sigma[i])
         if true:
-            est, tru = _pair(offset), _pair(true[i])
+            est, tru = sections.as_pair(offset), sections.as_pair(true[i])
             diff = [est[0] - tru[0], est[1] - tru[1]] if est and tru else None
             row += [true[i], diff]
         rows.append(row)
@@ -129,12 +120,12 @@ def _registration_blocks(res: ReferencePsfResults) -> list:
 
 def reference_psf_section(run: RunData, prefix: str, content: RunContent) -> None:
     title, anchor = f"Reference ePSF — {run.title}", f"{prefix}epsf"
-    raw = run.results[SECTION]
-    if _error_section(content, title, anchor, raw):
+    parse = ReferencePsfResults.from_json
+    res = sections.read_results(run, SECTION, content, title, anchor, parse)
+    if res is None:
         return
-    res = ReferencePsfResults.from_json(raw)
     section = Section(title, [], anchor)
-    centroid = _pair(res.centroid_px)
+    centroid = sections.as_pair(res.centroid_px)
     rows = [
         ["oversampling M", plain(res.oversampling)],
         ["window", plain(res.window_px, "px")],
@@ -156,18 +147,22 @@ def reference_psf_section(run: RunData, prefix: str, content: RunContent) -> Non
     if true_offsets:
         true_offsets.caption = f"grid offsets ({run.title}) against the simulator's true offsets"
         content.truth.append(true_offsets)
-    _appendix(content, f"Grid offsets and their registration — {run.title}", f"{prefix}epsf-grid",
-              diagnostics)  # fmt: skip
+    grid_title = f"Grid offsets and their registration — {run.title}"
+    sections.add_appendix(content, grid_title, f"{prefix}epsf-grid", diagnostics)
     if truth:
         names = {f.name for f in fields(truth)}
         rows = [  # in the stored (sorted) order of the section's truth
-            [name, _short(getattr(res, name, None)), _short(getattr(truth, name))]
-            for name in sorted(stored_truth_keys(raw) & names)
+            [
+                name,
+                sections.short_value(getattr(res, name, None)),
+                sections.short_value(getattr(truth, name)),
+            ]
+            for name in sorted(stored_truth_keys(run.results[SECTION]) & names)
         ]
         caption = f"reference ePSF ({run.title}): estimate vs the simulator's truth"
         content.truth.append(Table(["quantity", "estimate", "simulator truth"], rows, caption))
     arrays = run.arrays.get("reference_epsf", {})
-    samples = _array(arrays, "samples", 2)
+    samples = sections.float_array(arrays, "samples", 2)
     stored_m = arrays.get("oversampling")
     m = as_float(stored_m.item()) if stored_m is not None and stored_m.size == 1 else None
     m = m or as_float(res.oversampling)
@@ -177,7 +172,7 @@ def reference_psf_section(run: RunData, prefix: str, content: RunContent) -> Non
         m_int = int(round(m))
         fig = plots.epsf_figure(samples, m_int)
         caption = "reference ePSF: image, radial profile, spectrum (computed from the samples)"
-        _figure(content, section, f"{prefix}epsf", fig, caption)
+        sections.add_figure(content, section, f"{prefix}epsf", fig, caption)
         rows_px = np.arange(samples.shape[0]) / m_int
         cols_px = np.arange(samples.shape[1]) / m_int
         x, y = np.meshgrid(cols_px, rows_px)
@@ -191,7 +186,7 @@ def reference_psf_section(run: RunData, prefix: str, content: RunContent) -> Non
 
 def stored_truth_keys(raw: dict[str, Any]) -> set[str]:
     """The keys of a stored section's ``truth`` (a run written before one of them holds fewer)."""
-    return set(_dict(raw.get("truth")))
+    return set(sections.as_dict(raw.get("truth")))
 
 
 def reference_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]:

@@ -9,22 +9,13 @@ from typing import Any
 
 import numpy as np
 
-from station.report import plots
+from station.report import plots, sections, summary
 from station.report.budget import budget_blocks
 from station.report.html import Image, Note, Section, Table
 from station.report.numbers import finite, plain, value_with_u
 from station.report.rundata import RunData
-from station.report.sections import (
-    RunContent,
-    _appendix,
-    _array,
-    _dict,
-    _error_section,
-    _figure,
-    _vu,
-)
+from station.report.sections import RunContent
 from station.report.signoff import Extracted, LimitSpec, as_float
-from station.report.summary import _budget_figure
 
 from .results import CAO_LAB_PX, CAO_SIMULATION_PX, SECTION, AlgorithmFigures, ScurveResults
 
@@ -60,7 +51,7 @@ def _rms_table(res: ScurveResults) -> Table:
             (fig.random_x_px, "random_x_px"),
             (fig.random_y_px, "random_y_px"),
         ):
-            row.append(_vu(budgets, budget_key, value, "px"))
+            row.append(sections.value_with_budget_u(budgets, budget_key, value, "px"))
         row += [plain(fig.pv_x_px, "", 3), plain(fig.pv_y_px, "", 3)]
         if with_bad:
             row.append(fig.bad_windows)
@@ -95,17 +86,18 @@ def _scurve_truth_table(res: ScurveResults) -> Table | None:
 
 def scurve_section(run: RunData, prefix: str, content: RunContent) -> None:
     title, anchor = f"Centroid S-curves — {run.title}", f"{prefix}scurve"
-    raw = run.results[SECTION]
-    if _error_section(content, title, anchor, raw):
+    res = sections.read_results(run, SECTION, content, title, anchor, ScurveResults.from_json)
+    if res is None:
         return
-    res = ScurveResults.from_json(raw)
     choice = default_choice_blocks(res)
     section = Section(title, [_rms_table(res), *(b for b in choice if isinstance(b, Note))], anchor)
     fit_blocks = [b for b in choice if not isinstance(b, Note)]
-    _appendix(content, f"S-curve: the pupil model's fit and the Cramer-Rao bound — {run.title}",
-              f"{prefix}scurve-fit", [*fit_blocks, *cramer_rao_blocks(res)])  # fmt: skip
+    fit_title = f"S-curve: the pupil model's fit and the Cramer-Rao bound — {run.title}"
+    sections.add_appendix(
+        content, fit_title, f"{prefix}scurve-fit", [*fit_blocks, *cramer_rao_blocks(res)]
+    )
     algorithm = res.default_algorithm
-    _appendix(
+    sections.add_appendix(
         content,
         f"S-curve: uncertainty budgets line by line ({algorithm}) — {run.title}",
         f"{prefix}scurve-budgets",
@@ -116,23 +108,25 @@ def scurve_section(run: RunData, prefix: str, content: RunContent) -> None:
         truth_table.caption = f"S-curve figures ({run.title}) vs the simulator's truth"
         content.truth.append(truth_table)
     arrays = run.arrays.get("scurve", {})
-    offsets = _array(arrays, "true_offset_px", 2, 2)
+    offsets = sections.float_array(arrays, "true_offset_px", 2, 2)
     errors = _per_algorithm(arrays, "err_", offsets)
     if offsets is None or not errors:
         section.blocks.append(Note("no usable S-curve arrays (results/scurve.npz)", "warn"))
     else:
         fig = plots.scurve_figure(offsets, errors, "S-curves: centroid error vs the spot offset")
         caption = "centroid error vs spot offset (mean over the repeated positions)"
-        _figure(content, section, f"{prefix}scurve", fig, caption)
-    resid = _array(arrays, "reference_residual_sigma", 2)
+        sections.add_figure(content, section, f"{prefix}scurve", fig, caption)
+    resid = sections.float_array(arrays, "reference_residual_sigma", 2)
     if resid is not None and resid.size and content.appendices:
-        m = as_float(_dict(res.epsf_model_fit).get("oversampling")) or 1
+        m = as_float(sections.as_dict(res.epsf_model_fit).get("oversampling")) or 1
         fig = plots.fit_residual_figure(resid, int(m), "epsf_model: reference fit residual")
         caption = "reference ePSF minus the chosen pupil model, in noise sigma per sample"
         fit_appendix = next(
             (a for a in content.appendices if a.anchor == f"{prefix}scurve-fit"), None
         )
-        _figure(content, fit_appendix or section, f"{prefix}scurve_model_residual", fig, caption)
+        sections.add_figure(
+            content, fit_appendix or section, f"{prefix}scurve_model_residual", fig, caption
+        )
     truth_errors = _per_algorithm(arrays, "truth_err_", offsets)
     if offsets is not None and truth_errors:
         title = "S-curves against the simulator's true spot position"
@@ -179,7 +173,7 @@ def default_choice_blocks(res: ScurveResults) -> list:
     ]
     if choice.get("warning"):
         blocks.append(Note(str(choice.get("warning")), "warn"))
-    fit = _dict(res.epsf_model_fit)
+    fit = sections.as_dict(res.epsf_model_fit)
     if fit:
         steps = [s.get("added") for s in fit.get("steps", []) if isinstance(s, dict)]
         rows = [
@@ -207,7 +201,7 @@ def _per_algorithm(
     found = {}
     for key in sorted(arrays):
         if key.startswith(key_prefix):
-            error = _array(arrays, key, 2, 2)
+            error = sections.float_array(arrays, key, 2, 2)
             if error is not None and len(error) == len(offsets):
                 found[key[len(key_prefix) :]] = error
     return found
@@ -234,7 +228,7 @@ def scurve_figures(raw: dict[str, Any], notes: list[str]) -> list[list[Any]]:
         ("random_x_px", fig.random_x_px, "random error x (1 frame)"),
         ("random_y_px", fig.random_y_px, "random error y (1 frame)"),
     ):
-        row = _budget_figure(budgets, key, f"{label} ({algorithm})", notes)
+        row = summary.budget_figure(budgets, key, f"{label} ({algorithm})", notes)
         if row is None:
             row = [f"{label} ({algorithm})", plain(finite(fallback), "px", 3), "no budget recorded"]
         rows.append(row)
@@ -253,10 +247,12 @@ def _systematic_row(
     if isinstance(reported, dict):
         text = value_with_u(reported.get("value"), reported.get("expanded_uncertainty"), "px")
         note = f"node noise removed; as measured {text}"
-        row = _budget_figure(budgets, f"systematic_rms_corrected_{axis}_px", label, notes, note)
+        row = summary.budget_figure(
+            budgets, f"systematic_rms_corrected_{axis}_px", label, notes, note
+        )
         if row is not None:
             return row
-        row = _budget_figure(budgets, f"systematic_rms_{axis}_px", label, notes)
+        row = summary.budget_figure(budgets, f"systematic_rms_{axis}_px", label, notes)
         if row is not None:
             return row
     return [label, plain(finite(fallback), "px", 3), "no budget recorded"]

@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from station.report import plots
-from station.report.html import Image, Note, Section, Table
+from station.report import sections
+from station.report.html import Note, Section, Table
 
 LINE_LABELS = {
     "calibrated": "calibrated (this station)",
@@ -107,12 +107,6 @@ def _summary_table(raw: dict[str, Any]) -> Table:
     return Table(["quantity", "value"], rows, "sky check")
 
 
-def _figure(content, section: Section, name: str, fig: Figure, caption: str) -> None:
-    png = plots.to_png(fig)
-    content.figures[name] = png
-    section.blocks.append(Image(png, caption, f"{name}.png"))
-
-
 def _star_figures(content, section: Section, prefix: str, stars: dict, width: int, height: int):
     xy = np.asarray(stars["xy_px"], float)
     res = np.asarray(stars["residual_calibrated_arcsec"], float)
@@ -129,7 +123,9 @@ def _star_figures(content, section: Section, prefix: str, stars: dict, width: in
     ax.set_xlabel("x [px]")
     ax.set_ylabel("y [px]")
     ax.set_title(f"calibrated residuals (arrow of {scale:.2g} arcsec = 5 % of the frame)")
-    _figure(content, section, f"{prefix}sky_residual_field", fig, "residual vector field")
+    sections.add_figure(
+        content, section, f"{prefix}sky_residual_field", fig, "residual vector field"
+    )
 
     centre = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
     radius = np.linalg.norm(xy - centre, axis=1)
@@ -142,7 +138,7 @@ def _star_figures(content, section: Section, prefix: str, stars: dict, width: in
     ax2.set_xlabel("field radius [px]")
     ax2.set_ylabel("residual [arcsec]")
     fig.tight_layout()
-    _figure(content, section, f"{prefix}sky_residual_mag_radius", fig,
+    sections.add_figure(content, section, f"{prefix}sky_residual_mag_radius", fig,
             "calibrated residual against magnitude and field radius")  # fmt: skip
 
     fig = Figure(figsize=(6.4, 3.8))
@@ -157,7 +153,7 @@ def _star_figures(content, section: Section, prefix: str, stars: dict, width: in
     ax.set_xlabel("per-star residual [arcsec] (held-out frames)")
     ax.set_ylabel("stars")
     ax.legend(fontsize=7)
-    _figure(content, section, f"{prefix}sky_residual_histogram", fig,
+    sections.add_figure(content, section, f"{prefix}sky_residual_histogram", fig,
             "histogram of per-star residuals, the three lines")  # fmt: skip
 
 

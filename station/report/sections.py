@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -23,6 +23,8 @@ from station.report.rundata import ReportedProcedure, RunData, error_text, error
 from station.report.signoff import ARCSEC_PER_RAD, as_float
 
 # He et al. eq. 8 in mm about the principal point (station/analysis/distortion_models.py)
+ResultsT = TypeVar("ResultsT")
+
 BROWN_UNITS = {"k1": "mm⁻²", "k2": "mm⁻⁴", "k3": "mm⁻⁶", "p1": "mm⁻¹", "p2": "mm⁻¹", "p3": "mm⁻²"}
 
 
@@ -38,22 +40,22 @@ class RunContent:
     truth: list[Table | Image | Note] = field(default_factory=list)  # scored against the sim
 
 
-def _appendix(content: RunContent, title: str, anchor: str, blocks: list) -> None:
+def add_appendix(content: RunContent, title: str, anchor: str, blocks: list) -> None:
     """A collapsed diagnostic appendix (nothing when `blocks` is empty)."""
     if blocks:
         content.appendices.append(Section(title, list(blocks), anchor))
 
 
 def _budgets(raw: dict[str, Any], algorithm: str | None = None) -> dict[str, Any]:
-    unc = _dict(raw.get("uncertainty"))
+    unc = as_dict(raw.get("uncertainty"))
     if algorithm is not None:
-        return _dict(_dict(unc.get("algorithms")).get(algorithm))
-    return _dict(unc.get("budgets"))
+        return as_dict(as_dict(unc.get("algorithms")).get(algorithm))
+    return as_dict(unc.get("budgets"))
 
 
-def _vu(budgets: dict[str, Any], key: str, value: Any, unit: str) -> str:
+def value_with_budget_u(budgets: dict[str, Any], key: str, value: Any, unit: str) -> str:
     """`value` ± the U of budget `key` (GUM 7.2.6 rounding), or the value alone."""
-    budget = _dict(budgets.get(key))
+    budget = as_dict(budgets.get(key))
     return value_with_u(value, budget.get("expanded_uncertainty"), unit)
 
 
@@ -63,11 +65,11 @@ def safe_stem(text: str) -> str:
     return stem or "x"
 
 
-def _dict(value: Any) -> dict[str, Any]:
+def as_dict(value: Any) -> dict[str, Any]:
     return value if isinstance(value, dict) else {}
 
 
-def _array(arrays: dict[str, np.ndarray], key: str, ndim: int, cols: int | None = None):
+def float_array(arrays: dict[str, np.ndarray], key: str, ndim: int, cols: int | None = None):
     """A finite float array of `ndim` dims (and `cols` columns), else None."""
     value = arrays.get(key)
     if value is None or value.dtype.kind not in "iuf":
@@ -78,7 +80,7 @@ def _array(arrays: dict[str, np.ndarray], key: str, ndim: int, cols: int | None 
     return value
 
 
-def _error_section(content: RunContent, title: str, anchor: str, section: Any) -> bool:
+def add_error_section(content: RunContent, title: str, anchor: str, section: Any) -> bool:
     """Append to `content` the section that says why the results `section` cannot be shown (not
     a JSON object, or the analysis failed); True if it did (the caller shows nothing else)."""
     if not isinstance(section, dict):
@@ -92,20 +94,36 @@ def _error_section(content: RunContent, title: str, anchor: str, section: Any) -
     return True
 
 
-def _figure(content: RunContent, section: Section, name: str, fig, caption: str) -> None:
+def read_results(
+    run: RunData,
+    key: str,
+    content: RunContent,
+    title: str,
+    anchor: str,
+    parse: Callable[[dict[str, Any]], ResultsT],
+) -> ResultsT | None:
+    """The results section `key` of `run` read by `parse` (a procedure's ``from_json``); None
+    after appending to `content` the section that says why it cannot be shown."""
+    raw = run.results[key]
+    if add_error_section(content, title, anchor, raw):
+        return None
+    return parse(raw)
+
+
+def add_figure(content: RunContent, section: Section, name: str, fig, caption: str) -> None:
     png = plots.to_png(fig)
     content.figures[name] = png
     section.blocks.append(Image(png, caption, f"{name}.png"))
 
 
-def _short(value: Any) -> Any:
+def short_value(value: Any) -> Any:
     """Long lists are summarised (their elements are tabulated elsewhere)."""
     if isinstance(value, list) and len(value) > 3:
         return f"{len(value)} values"
     return value
 
 
-def _pair(value: Any) -> tuple[float, float] | None:
+def as_pair(value: Any) -> tuple[float, float] | None:
     if isinstance(value, list) and len(value) == 2:
         x, y = as_float(value[0]), as_float(value[1])
         if x is not None and y is not None:
@@ -139,17 +157,17 @@ def _estimated(run: RunData, name: str, value: Any) -> str | None:
         return None
     source_key, default_source = ESTIMATED_PARAMETERS[name]
     for section in run.results.values():
-        noise = _dict(_dict(section).get("noise_model"))
+        noise = as_dict(as_dict(section).get("noise_model"))
         estimate = as_float(noise.get(name))
         if estimate is not None:
-            source = str(_dict(noise.get("source")).get(source_key) or default_source)
+            source = str(as_dict(noise.get("source")).get(source_key) or default_source)
             source = source if source.startswith("the ") else f"the {source}"
             return f"estimated from {source}: {plain(estimate, unit_of(name), 3)}"
     return "estimated from the data (the estimate is not recorded in results.json)"
 
 
 def _parameter_value(run: RunData, name: str, entry: Any) -> str:
-    value = _dict(entry).get("value", entry)
+    value = as_dict(entry).get("value", entry)
     estimated = _estimated(run, name, value)
     if estimated:
         return estimated
@@ -160,11 +178,11 @@ def _parameter_value(run: RunData, name: str, entry: Any) -> str:
 
 def parameters_appendix(run: RunData) -> Section | None:
     """The procedure's parameters, those left to the data with the value they were given."""
-    params = _dict(run.meta.get("params"))
+    params = as_dict(run.meta.get("params"))
     if not params:
         return None
     rows = [
-        [name, _parameter_value(run, name, p), _dict(p).get("unit") or DASH]
+        [name, _parameter_value(run, name, p), as_dict(p).get("unit") or DASH]
         for name, p in params.items()
     ]
     table = Table(["parameter", "value", "unit"], rows, f"procedure parameters ({run.procedure})")
@@ -240,7 +258,7 @@ def run_content(run: RunData, prefix: str, procedures: Sequence[ReportedProcedur
             [
                 name,
                 error_text(run.results[name]["error"])
-                if "error" in _dict(run.results[name])
+                if "error" in as_dict(run.results[name])
                 else "present",
             ]
             for name in others
@@ -257,7 +275,7 @@ def run_content(run: RunData, prefix: str, procedures: Sequence[ReportedProcedur
 def _scalars(section: Any) -> dict[str, Any]:
     """Numbers, text, short number lists and the per-name tables of a section (no long lists)."""
     out: dict[str, Any] = {}
-    for key, value in _dict(section).items():
+    for key, value in as_dict(section).items():
         if isinstance(value, bool | str | int | float):
             out[key] = value
         elif isinstance(value, list) and len(value) <= 3:

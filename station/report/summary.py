@@ -114,7 +114,7 @@ def identity_table(runs: list[RunData]) -> Table:
 # --- figures ---------------------------------------------------------------------------------
 
 
-def _budget_figure(
+def budget_figure(
     budgets: dict[str, Any], key: str, label: str, notes: list[str], note: str = ""
 ) -> list[Any] | None:
     """A figure row from budget `key`: value ± U unit; a line in `notes` when U > value."""
