@@ -39,6 +39,30 @@ from station.errors import ConfigError, StationError
 
 log = logging.getLogger("station")
 
+PATH = click.Path(path_type=Path)  # every file or folder named on the command line is a `Path`
+
+
+def _path_option(*names: str, **options):
+    """A click option whose value is a `Path` (`options` as for `click.option`)."""
+    return click.option(*names, type=PATH, **options)
+
+
+# the operator's procedure file that a run of an own procedure is read with (`analyze`, `report`)
+_procedure_file_option = click.option(
+    "--procedure",
+    "procedure_file",
+    default=None,
+    help="the operator's FILE.py of a run of an own procedure",
+)
+
+# how a run shows its progress on the terminal (`station run`, `station demo`)
+_progress_option = click.option(
+    "--progress",
+    "progress_mode",
+    default="auto",
+    type=click.Choice(["auto", "rich", "plain", "quiet"]),
+)
+
 
 class StationGroup(click.Group):
     """Click group that prints `StationError`s as messages, not tracebacks.
@@ -105,12 +129,11 @@ def config_group() -> None:
 
 
 @config_group.command("check")
-@click.argument("config_file", type=click.Path(path_type=Path))
-@click.option(
+@click.argument("config_file", type=PATH)
+@_path_option(
     "--procedure",
     "procedure_files",
     multiple=True,
-    type=click.Path(path_type=Path),
     help="an operator's procedure FILE.py whose declared limits [acceptance] may name",
 )
 def config_check(config_file: Path, procedure_files: tuple[Path, ...]) -> None:
@@ -134,7 +157,7 @@ def config_check(config_file: Path, procedure_files: tuple[Path, ...]) -> None:
 
 
 @main.command("check")
-@click.option("--config", "config_file", required=True, type=click.Path(path_type=Path))
+@_path_option("--config", "config_file", required=True)
 def check(config_file: Path) -> None:
     """Connect to every device and print identity, status and position."""
     from rich.console import Console
@@ -183,7 +206,7 @@ def sim_group() -> None:
 
 
 @sim_group.command("serve")
-@click.option("--config", "config_file", required=True, type=click.Path(path_type=Path))
+@_path_option("--config", "config_file", required=True)
 @click.option("--duration-s", type=float, default=None, help="stop after this many seconds")
 def sim_serve(config_file: Path, duration_s: float | None) -> None:
     """Run the stage and collimator emulators until Ctrl-C, for any external client."""
@@ -216,14 +239,13 @@ def sim_serve(config_file: Path, duration_s: float | None) -> None:
 
 
 @sim_group.command("render")
-@click.option("--config", "config_file", required=True, type=click.Path(path_type=Path))
+@_path_option("--config", "config_file", required=True)
 @click.option("--x", "x_px", required=True, type=float, help="star x on the sensor, px")
 @click.option("--y", "y_px", required=True, type=float, help="star y on the sensor, px")
-@click.option(
+@_path_option(
     "--out",
     "out_file",
     required=True,
-    type=click.Path(path_type=Path),
     help="output image (.png or .tif, 16 bit); a .npy is written beside it",
 )
 @click.option("--window-px", type=int, default=64, help="window size for large sensors")
@@ -276,9 +298,9 @@ def sim_render(
 
 
 @sim_group.command("sky")
-@click.option("--config", "config_file", required=True, type=click.Path(path_type=Path))
+@_path_option("--config", "config_file", required=True)
 @click.option("--images", "n_images", required=True, type=int, help="number of sky frames")
-@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="new folder")
+@_path_option("--out", "out_dir", required=True, help="new folder")
 @click.option("--mag", type=float, default=None, help="magnitude limit, Gaia G ([sim.sky])")
 @click.option("--seed", type=int, default=None, help="seed of attitudes and noise ([sim] seed)")
 @click.option("--exposure-ms", type=float, default=None, help="exposure, ms ([sim.sky])")
@@ -364,10 +386,9 @@ def _directory_options(kind: str, default_out: Path, resume_help: str):
     def decorate(command):
         for option in reversed(
             (
-                click.option(
+                _path_option(
                     "--out",
                     "out_dir",
-                    type=click.Path(path_type=Path),
                     default=default_out,
                     show_default=True,
                     help=f"folder the {kind} directory is made in",
@@ -377,13 +398,7 @@ def _directory_options(kind: str, default_out: Path, resume_help: str):
                     default=None,
                     help=f"{kind} directory name (default: time + procedure)",
                 ),
-                click.option(
-                    "--resume",
-                    "resume_dir",
-                    type=click.Path(path_type=Path),
-                    default=None,
-                    help=resume_help,
-                ),
+                _path_option("--resume", "resume_dir", default=None, help=resume_help),
             )
         ):
             command = option(command)
@@ -394,22 +409,12 @@ def _directory_options(kind: str, default_out: Path, resume_help: str):
 
 @main.command("run")
 @click.argument("procedure")
-@click.option(
-    "--config",
-    "config_file",
-    type=click.Path(path_type=Path),
-    help="bench config (not needed with --resume)",
-)
+@_path_option("--config", "config_file", help="bench config (not needed with --resume)")
 @_directory_options("run", Path("runs"), "continue this run after its last checkpoint")
 @click.option("--dry-run", is_flag=True, help="check the plan (limits, frames, duration) only")
 @click.option("--reference", default=None, help="reference-psf run to use (-p reference.run=RUN)")
 @click.option("-p", "--param", "params", multiple=True, help="procedure parameter KEY=VALUE")
-@click.option(
-    "--progress",
-    "progress_mode",
-    default="auto",
-    type=click.Choice(["auto", "rich", "plain", "quiet"]),
-)
+@_progress_option
 @click.option("--no-report", is_flag=True, help="do not write the report at the end")
 def run(
     procedure: str,
@@ -549,7 +554,7 @@ def _message_with_analysis(info) -> str:
 
 
 @main.command("runs")
-@click.argument("directory", type=click.Path(path_type=Path))
+@click.argument("directory", type=PATH)
 @click.option("--verify", "verify_files", is_flag=True, help="check every run's checksums too")
 def runs(directory: Path, verify_files: bool) -> None:
     """List the runs in DIRECTORY (by folder, with their run id) and their status; crashed
@@ -602,7 +607,7 @@ def _verify_column(reports) -> str:
 
 
 @main.command("verify")
-@click.argument("targets", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.argument("targets", nargs=-1, required=True, type=PATH)
 def verify(targets: tuple[Path, ...]) -> None:
     """Check the files of each run folder (or run export file: .h5, .fits) against the
     SHA-256 recorded when they were written; name each missing, truncated or altered file.
@@ -684,7 +689,7 @@ def _verify_export(path: Path):
 
 
 @main.command("analyze")
-@click.argument("run_dir", type=click.Path(path_type=Path))
+@click.argument("run_dir", type=PATH)
 @click.option(
     "-p",
     "--param",
@@ -693,12 +698,7 @@ def _verify_export(path: Path):
     help="analysis parameter KEY=VALUE (e.g. algorithms=cog,gauss or model=brown; "
     "`station procedures` marks them), recorded in the results",
 )
-@click.option(
-    "--procedure",
-    "procedure_file",
-    default=None,
-    help="the operator's FILE.py of a run of an own procedure",
-)
+@_procedure_file_option
 @click.option("--no-report", is_flag=True)
 def analyze(
     run_dir: Path,
@@ -719,40 +719,23 @@ def analyze(
 
 
 @main.command("import")
-@click.option(
-    "--frames",
-    "frames_dir",
-    type=click.Path(path_type=Path),
-    help="folder of the recorded frames (16-bit TIFF, FITS or .npy)",
+@_path_option(
+    "--frames", "frames_dir", help="folder of the recorded frames (16-bit TIFF, FITS or .npy)"
 )
-@click.option(
-    "--poses",
-    "poses_csv",
-    type=click.Path(path_type=Path),
-    help="CSV of stage poses, one row per frame (docs/import.md)",
-)
-@click.option(
-    "--config",
-    "config_file",
-    type=click.Path(path_type=Path),
-    help="bench config the frames were taken with",
-)
-@click.option(
+@_path_option("--poses", "poses_csv", help="CSV of stage poses, one row per frame (docs/import.md)")
+@_path_option("--config", "config_file", help="bench config the frames were taken with")
+@_path_option(
     "--hdf5",
     "hdf5_file",
-    type=click.Path(path_type=Path),
     help="a run exported by `station export RUN --format hdf5` (instead of the four above)",
 )
-@click.option(
+@_path_option(
     "--fits-run",
     "fits_run_file",
-    type=click.Path(path_type=Path),
     help="a run exported by `station export RUN --format fits-run` (instead of the four above; "
     "its results are recomputed)",
 )
-@click.option(
-    "--out", "out_dir", required=True, type=click.Path(path_type=Path), help="run directory"
-)
+@_path_option("--out", "out_dir", required=True, help="run directory")
 @click.option("--procedure", help="procedure whose analysis the data are for")
 @click.option("-p", "--param", "params", multiple=True, help="procedure parameter KEY=VALUE")
 @click.option("--no-report", is_flag=True, help="do not write the report at the end")
@@ -813,13 +796,13 @@ def import_frames(
 
 @main.command("study")
 @click.argument("procedure", required=False)
-@click.option("--config", "config_file", type=click.Path(path_type=Path), help="bench config")
+@_path_option("--config", "config_file", help="bench config")
 @click.option("--trials", type=click.IntRange(1, 100000), default=None, help="number of trials")
 @_directory_options("study", Path("studies"), "finish the missing trials of this study")
 @click.option("--scheduler", default=None, help="Dask scheduler tcp://HOST:PORT (default: local)")
 @click.option("--workers", type=click.IntRange(1, 256), default=2, show_default=True)
 @click.option("--seed", "base_seed", type=int, default=None, help="base seed (default: [sim] seed)")
-@click.option("--keep-runs", type=click.Path(path_type=Path), default=None, help="keep trial runs")
+@_path_option("--keep-runs", default=None, help="keep trial runs")
 @click.option(
     "--stage-error-factor",
     type=click.FloatRange(0.0, 1000.0),
@@ -909,8 +892,8 @@ def study(
 
 
 @main.command("compare")
-@click.argument("calibration_a", type=click.Path(path_type=Path))
-@click.argument("calibration_b", type=click.Path(path_type=Path))
+@click.argument("calibration_a", type=PATH)
+@click.argument("calibration_b", type=PATH)
 @click.option(
     "--k",
     "coverage_k",
@@ -987,7 +970,7 @@ def _import_run_file(
 
 
 @main.command("export")
-@click.argument("run_dir", type=click.Path(path_type=Path))
+@click.argument("run_dir", type=PATH)
 @click.option(
     "--format",
     "fmt",
@@ -996,9 +979,8 @@ def _import_run_file(
     help="hdf5: the whole run in one file; fits-run: one FITS file, one HDU per step; "
     "frames: one file per frame + poses.csv (the input of `station import`)",
 )
-@click.option(
+@_path_option(
     "--out",
-    type=click.Path(path_type=Path),
     default=None,
     help="output file (a folder for frames); default RUN.h5, RUN.fits or RUN-frames beside RUN",
 )
@@ -1029,13 +1011,8 @@ def export(run_dir: Path, fmt: str, out: Path | None, frame_format: str) -> None
 
 
 @main.command("report")
-@click.argument("run_dir", type=click.Path(path_type=Path))
-@click.option(
-    "--procedure",
-    "procedure_file",
-    default=None,
-    help="the operator's FILE.py of a run of an own procedure (for its report section)",
-)
+@click.argument("run_dir", type=PATH)
+@_procedure_file_option
 @click.option("--pdf", is_flag=True, help="also print report/report.pdf (needs Chromium)")
 def report(run_dir: Path, procedure_file: str | None, pdf: bool) -> None:
     """Write the HTML/JSON/PNG report of RUN_DIR (a run, or a folder of runs)."""
@@ -1052,12 +1029,14 @@ def report(run_dir: Path, procedure_file: str | None, pdf: bool) -> None:
 
 
 @main.command("sky")
-@click.argument("frames_dir", type=click.Path(path_type=Path))
-@click.option("--calibration", "calibration", required=True, type=click.Path(path_type=Path),
-              help="the distortion run whose calibration.json is checked")  # fmt: skip
-@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path))
-@click.option("--truth", "truth", default=None, type=click.Path(path_type=Path),
-              help="truth.json of simulated frames (scored in the section's `truth`)")  # fmt: skip
+@click.argument("frames_dir", type=PATH)
+@_path_option(
+    "--calibration", required=True, help="the distortion run whose calibration.json is checked"
+)
+@_path_option("--out", "out_dir", required=True)
+@_path_option(
+    "--truth", default=None, help="truth.json of simulated frames (scored in the section's `truth`)"
+)
 @click.option("--site", default="", help="LAT,LON,H_M of a ground site (deg, deg, m)")
 @click.option("--pressure-hpa", "pressure_hpa", default=0.0, type=float)
 @click.option("--temperature-c", "temperature_c", default=10.0, type=float)
@@ -1079,13 +1058,8 @@ def sky(frames_dir, calibration, out_dir, truth, site, pressure_hpa, temperature
 
 
 @main.command("demo")
-@click.option("--out", "out_dir", type=click.Path(path_type=Path), default=Path("demo-output"))
-@click.option(
-    "--progress",
-    "progress_mode",
-    default="auto",
-    type=click.Choice(["auto", "rich", "plain", "quiet"]),
-)
+@_path_option("--out", "out_dir", default=Path("demo-output"))
+@_progress_option
 @click.option("--quick", is_flag=True, help="the test presets' reduced scans, under a minute")
 def demo(out_dir: Path, progress_mode: str, quick: bool) -> None:
     """The main job on both shipped simulated benches, with an index page of the reports."""
