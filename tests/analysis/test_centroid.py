@@ -8,11 +8,7 @@ import numpy as np
 import pytest
 
 from sim_backend.spot import grid_offsets_px
-from station.analysis.centroid import (
-    NoiseModel,
-    SineCompensation,
-    fit_sine_compensation,
-)
+from station.analysis.centroid import NoiseModel, SineCompensation, fit_sine_compensation
 from station.analysis.centroiders import ALGORITHMS, make_centroider
 from station.analysis.cramer_rao import cramer_rao_position, epsf_pixel_model
 from station.analysis.epsf import build_reference_epsf

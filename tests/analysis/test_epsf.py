@@ -9,25 +9,16 @@ import numpy as np
 import pytest
 
 from sim_backend.spot import grid_offsets_px
-from station.analysis.epsf import (
-    GridOffsets,
-    ReferenceEpsf,
-    build_reference_epsf,
-    epsf_spectrum,
-)
+from station.analysis.epsf import GridOffsets, ReferenceEpsf, build_reference_epsf, epsf_spectrum
 from station.errors import AnalysisError
 
 SIGMA = 0.45
 
 
-def gauss_pixels(x, y, col0, row0, h, w, sigma=SIGMA, flux=1.0):
-    return analytic_star.gauss_pixels(x, y, col0, row0, h, w, sigma, flux)
-
-
 def grid_images(dx, dy, star=(3.0, 3.0), size=7, flux=1000.0, sigma=SIGMA):
     return np.array(
         [
-            gauss_pixels(star[0] + a, star[1] + b, 0, 0, size, size, sigma, flux)
+            analytic_star.gauss_pixels(star[0] + a, star[1] + b, 0, 0, size, size, sigma, flux)
             for a, b in zip(dx, dy, strict=True)
         ]
     )
@@ -43,7 +34,9 @@ def test_interleave_geometry_and_sign_convention():
     assert u[-1] == pytest.approx(3.5)
     # each sample is the ePSF at (pixel centre - star - d): compare with the analytic ePSF
     # (a pixel-integrated Gaussian centred on the star), the star being at the window centre
-    truth = np.array([[gauss_pixels(-uu, -vv, 0, 0, 1, 1)[0, 0] for uu in u] for vv in v])
+    truth = np.array(
+        [[analytic_star.gauss_pixels(-uu, -vv, 0, 0, 1, 1, SIGMA)[0, 0] for uu in u] for vv in v]
+    )
     scale = ref.samples.sum() / truth.sum()
     np.testing.assert_allclose(ref.samples, truth * scale, atol=1e-12)
     assert ref.samples.sum() == pytest.approx(16.0)
