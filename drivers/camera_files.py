@@ -25,7 +25,14 @@ from typing import Any
 import cv2
 import numpy as np
 
-from station.devices import LINEAR_AXES, STAGE_AXES, FrameStack, Roi, check_window
+from station.devices import (
+    LINEAR_AXES,
+    STAGE_AXES,
+    FrameStack,
+    Roi,
+    check_exposure_ms,
+    check_window,
+)
 from station.errors import DeviceError, DeviceNotConnected, RunFileError
 
 DEVICE = "camera"
@@ -220,9 +227,7 @@ class FrameFileCamera:
     # ---------------------------------------------------------------- settings
     def set_exposure_ms(self, exposure_ms: float) -> None:
         """Recorded frames keep their exposure; the request is only remembered."""
-        if not exposure_ms > 0:
-            raise ValueError(f"exposure must be > 0 ms, got {exposure_ms}")
-        self._exposure_ms = float(exposure_ms)
+        self._exposure_ms = check_exposure_ms(exposure_ms)
 
     def exposure_ms(self) -> float:
         """Recorded exposure of the next frame if the manifest has it, else the last one set."""

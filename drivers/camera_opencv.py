@@ -21,7 +21,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from station.devices import FrameStack, Roi, check_window
+from station.devices import FrameStack, Roi, check_exposure_ms, check_window
 from station.errors import DeviceError, DeviceNotConnected, DeviceTimeout, ProtocolError
 
 DEVICE = "camera"
@@ -103,10 +103,9 @@ class OpenCvCamera:
 
     # ---------------------------------------------------------------- settings
     def set_exposure_ms(self, exposure_ms: float) -> None:
-        if not exposure_ms > 0:
-            raise ValueError(f"exposure must be > 0 ms, got {exposure_ms}")
+        exposure_ms = check_exposure_ms(exposure_ms)
         self._set(cv2.CAP_PROP_EXPOSURE, exposure_ms / self.exposure_unit_ms, "exposure")
-        self._exposure_ms = float(exposure_ms)
+        self._exposure_ms = exposure_ms
 
     def exposure_ms(self) -> float:
         """Exposure read back from the device (ms), else the last one set (NaN if never)."""

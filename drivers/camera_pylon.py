@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from station.devices import FrameStack, Roi, check_window
+from station.devices import FrameStack, Roi, check_exposure_ms, check_window
 from station.errors import DeviceError, DeviceNotConnected, DeviceTimeout
 
 DEVICE = "camera"
@@ -183,9 +183,8 @@ class PylonCamera:
 
     # ---------------------------------------------------------------- settings
     def set_exposure_ms(self, exposure_ms: float) -> None:
-        if not exposure_ms > 0:
-            raise ValueError(f"exposure must be > 0 ms, got {exposure_ms}")
-        self._set_in_range(self._exposure_feature(), exposure_ms * 1e3, "exposure_ms", "us")
+        exposure_us = check_exposure_ms(exposure_ms) * 1e3
+        self._set_in_range(self._exposure_feature(), exposure_us, "exposure_ms", "us")
 
     def exposure_ms(self) -> float:
         """Exposure read back from the camera (ms)."""

@@ -31,7 +31,7 @@ from typing import Any
 import serial
 
 from drivers import gcs_protocol as gcs
-from station.devices import STAGE_AXES
+from station.devices import STAGE_AXES, DeviceLink
 from station.errors import (
     DeviceError,
     DeviceFault,
@@ -57,7 +57,7 @@ def _disable_nagle(port: Any) -> None:
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
 
-class GcsStage:
+class GcsStage(DeviceLink):
     """A PI GCS 2.0 hexapod stage (see module docstring)."""
 
     def __init__(
@@ -121,13 +121,6 @@ class GcsStage:
     @property
     def connected(self) -> bool:
         return self._port is not None
-
-    def __enter__(self) -> GcsStage:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
 
     def _close_port(self) -> None:
         port, self._port = self._port, None

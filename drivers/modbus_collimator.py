@@ -33,7 +33,7 @@ from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOEx
 from pymodbus.pdu import ExceptionResponse
 
 from drivers.collimator_registers import MODBUS_EXCEPTIONS, RegisterMap, decode_string
-from station.devices import CollimatorStatus
+from station.devices import CollimatorStatus, DeviceLink
 from station.errors import (
     DeviceError,
     DeviceFault,
@@ -53,7 +53,7 @@ MAX_READ_REGS = 125  # Modbus limit of one read request
 Transcript = Callable[[str], None] | IO[str] | str | os.PathLike[str]
 
 
-class ModbusCollimator:
+class ModbusCollimator(DeviceLink):
     """A collimator lamp and shutter on a Modbus TCP or RTU link. Thread-safe.
 
     Build with `ModbusCollimator.tcp(...)` or `ModbusCollimator.rtu(...)`. `timeout_s` is the
@@ -88,33 +88,19 @@ class ModbusCollimator:
 
     @classmethod
     def tcp(
-        cls,
-        host: str = "127.0.0.1",
-        port: int = 502,
-        unit_id: int = 1,
-        timeout_s: float = 1.0,
-        register_map: RegisterMap | None = None,
-        name: str = "collimator",
-        transcript: Transcript | None = None,
-        **options: Any,
+        cls, host: str = "127.0.0.1", port: int = 502, timeout_s: float = 1.0, **options: Any
     ) -> ModbusCollimator:
-        """Collimator on Modbus TCP at `host`:`port`; `options` (settle_tolerance,
-        poll_interval_s) go to the constructor."""
+        """Collimator on Modbus TCP at `host`:`port`; `options` (unit_id, register_map, name,
+        transcript, settle_tolerance, poll_interval_s) go to the constructor."""
         client = ModbusTcpClient(host, port=port, timeout=timeout_s, retries=0)
-        return cls(
-            client, f"{host}:{port}", unit_id, timeout_s, register_map, name, transcript, **options
-        )
+        return cls(client, f"{host}:{port}", timeout_s=timeout_s, **options)
 
     @classmethod
     def rtu(
         cls,
         port: str = "/dev/ttyUSB0",
         baudrate: int = 19200,
-        unit_id: int = 1,
         timeout_s: float = 1.0,
-        register_map: RegisterMap | None = None,
-        name: str = "collimator",
-        transcript: Transcript | None = None,
         parity: str = "N",
         stopbits: int = 1,
         **options: Any,
@@ -123,7 +109,7 @@ class ModbusCollimator:
         client = ModbusSerialClient(
             port, baudrate=baudrate, parity=parity, stopbits=stopbits, timeout=timeout_s, retries=0
         )
-        return cls(client, port, unit_id, timeout_s, register_map, name, transcript, **options)
+        return cls(client, port, timeout_s=timeout_s, **options)
 
     # ---------------------------------------------------------------- lifecycle
     def connect(self) -> None:
@@ -143,13 +129,6 @@ class ModbusCollimator:
         with self._lock:
             self._client.close()
             self._connected = False
-
-    def __enter__(self) -> ModbusCollimator:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # ---------------------------------------------------------------- Collimator API
     def identify(self) -> str:

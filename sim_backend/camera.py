@@ -16,7 +16,7 @@ import numpy as np
 
 from sim_backend.rng import frame_rng
 from sim_backend.world import SimWorld, SpotState
-from station.devices import FrameStack, Roi, check_window
+from station.devices import FrameStack, Roi, check_exposure_ms, check_window
 from station.errors import DeviceError
 
 READOUT_S_PER_MPIX = 0.02  # modelled readout time per million pixels
@@ -52,9 +52,7 @@ class SimCamera:
         return f"simulated camera {s.width_px}x{s.height_px} px, {s.pixel_pitch_um} um, {s.name}"
 
     def set_exposure_ms(self, exposure_ms: float) -> None:
-        if not exposure_ms > 0:
-            raise ValueError(f"exposure must be > 0 ms, got {exposure_ms}")
-        self._exposure_ms = float(exposure_ms)
+        self._exposure_ms = check_exposure_ms(exposure_ms)
 
     def exposure_ms(self) -> float:
         return self._exposure_ms

@@ -37,6 +37,7 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 from drivers.collimator_registers import RegisterMap, encode_string
 from sim_backend.clock import SimClock
 from sim_backend.pty_link import PtyNullModem
+from sim_backend.served import Served
 
 logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
 
@@ -58,7 +59,7 @@ class EmulatorIdentity:
     firmware: str = "1.0.0"
 
 
-class CollimatorEmulator:
+class CollimatorEmulator(Served):
     """A Modbus collimator light source on simulated time. Thread-safe; context manager.
 
     `warmup_s` and `settle_time_constant_s` are simulated seconds (0: no lag); `drift_fraction` is
@@ -148,13 +149,6 @@ class CollimatorEmulator:
         for modem in self._modems:
             modem.close()
         self._modems.clear()
-
-    def __enter__(self) -> CollimatorEmulator:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     def serve_tcp(self, port: int = 0) -> int:
         """Serve Modbus TCP on 127.0.0.1:`port` (0: a free port); returns the real port."""

@@ -19,13 +19,14 @@ from typing import Any
 
 from sim_backend.clock import SimClock
 from sim_backend.gcs_interpreter import REPLY_FAULTS, GcsInterpreter
+from sim_backend.served import Served
 from sim_backend.stage_motion import AXES, StageMotion
 from sim_backend.stream_server import CHANNELS, StreamServer
 
 FAULTS = (*REPLY_FAULTS, "drop_connection", "stuck_axis")
 
 
-class StageEmulator:
+class StageEmulator(Served):
     """A simulated GCS 2.0 hexapod controller on a pty and a loopback TCP port.
 
     Its parts are `motion` (`StageMotion`) and `gcs` (`GcsInterpreter`, whose lock guards both).
@@ -54,13 +55,6 @@ class StageEmulator:
     def stop(self) -> None:
         """Stop the thread, close every client, socket, pty and pipe fd. Idempotent."""
         self._server.stop()
-
-    def __enter__(self) -> StageEmulator:
-        self.start()
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.stop()
 
     def serve_pty(self) -> str:
         """Serve on a raw pseudo-terminal; returns the path a client opens (kept over hang-ups)."""

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, Self, runtime_checkable
 
 import numpy as np
 
@@ -26,6 +26,24 @@ from station.errors import WindowOutsideSensor
 STAGE_AXES: tuple[str, ...] = ("X", "Y", "Z", "U", "V", "W")
 LINEAR_AXES: tuple[str, ...] = ("X", "Y", "Z")
 ROTARY_AXES: tuple[str, ...] = ("U", "V", "W")
+
+
+class DeviceLink:
+    """Base of a driver used as a context manager: ``with Driver(...) as device:`` opens the
+    link on entry (`connect`) and closes it on exit (`close`), however the block ends."""
+
+    def connect(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
 
 
 @runtime_checkable
@@ -111,6 +129,14 @@ class Roi:
             self.col0 - 0.5 + margin_px <= x_px <= self.col0 + self.width - 0.5 - margin_px
             and self.row0 - 0.5 + margin_px <= y_px <= self.row0 + self.height - 0.5 - margin_px
         )
+
+
+def check_exposure_ms(exposure_ms: float) -> float:
+    """The one exposure check of every camera: `exposure_ms` (ms) as a float; `ValueError`
+    unless it is > 0."""
+    if not exposure_ms > 0:
+        raise ValueError(f"exposure must be > 0 ms, got {exposure_ms}")
+    return float(exposure_ms)
 
 
 def check_window(roi: Roi, sensor_width_px: int, sensor_height_px: int, camera_name: str) -> None:
