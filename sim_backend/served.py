@@ -7,13 +7,8 @@ from typing import Self
 
 class Served:
     """Base of an emulator used as a context manager: ``with Emulator(...) as emu:`` starts its
-    server thread on entry (`start`) and stops it, closing every channel, on exit (`stop`)."""
-
-    def start(self) -> None:
-        raise NotImplementedError
-
-    def stop(self) -> None:
-        raise NotImplementedError
+    server thread on entry and stops it, closing every channel, on exit, however the block ends.
+    The emulator defines `start` and `stop` (both idempotent)."""
 
     def __enter__(self) -> Self:
         self.start()
