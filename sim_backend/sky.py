@@ -329,6 +329,14 @@ class SkySettings:
         return self.zero_point_e_per_s * 10.0 ** (-0.4 * np.asarray(g_mag)) * self.exposure_s
 
 
+# the columns of `SkyStars` that truth.json records per star (after its id), in this order
+TRUTH_FLOAT_COLUMNS = (
+    "ra_deg", "dec_deg", "apparent_ra_deg", "apparent_dec_deg", "g_mag", "x_px", "y_px",
+    "flux_e", "peak_e",
+)  # fmt: skip
+TRUTH_FLAG_COLUMNS = ("saturated", "on_sensor")
+
+
 @dataclass(frozen=True, eq=False)
 class SkyStars:
     """The stars of one frame (arrays of one length): catalog index and id, ICRS place at the
@@ -355,21 +363,15 @@ class SkyStars:
         return int(self.ids.size)
 
     def records(self, mag_limit: float) -> list[dict]:
-        """One dict per star, for truth.json."""
+        """One dict per star, for truth.json: its id, the truth columns and whether it is within
+        `mag_limit`."""
+        floats = {name: getattr(self, name) for name in TRUTH_FLOAT_COLUMNS}
+        flags = {name: getattr(self, name) for name in TRUTH_FLAG_COLUMNS}
         return [
             {
                 "id": int(self.ids[k]),
-                "ra_deg": float(self.ra_deg[k]),
-                "dec_deg": float(self.dec_deg[k]),
-                "apparent_ra_deg": float(self.apparent_ra_deg[k]),
-                "apparent_dec_deg": float(self.apparent_dec_deg[k]),
-                "g_mag": float(self.g_mag[k]),
-                "x_px": float(self.x_px[k]),
-                "y_px": float(self.y_px[k]),
-                "flux_e": float(self.flux_e[k]),
-                "peak_e": float(self.peak_e[k]),
-                "saturated": bool(self.saturated[k]),
-                "on_sensor": bool(self.on_sensor[k]),
+                **{name: float(values[k]) for name, values in floats.items()},
+                **{name: bool(values[k]) for name, values in flags.items()},
                 "within_limit": bool(self.g_mag[k] <= mag_limit),
             }
             for k in range(len(self))
