@@ -82,19 +82,38 @@ def _step_sha256(stepjson: str, data: bytes) -> str:
     return sha256_hex(stepjson.encode("utf-8") + data)
 
 
+def _extension_cards(
+    xtension: tuple[str, str],
+    bitpix: tuple[int, str],
+    naxis_comment: str,
+    axes: list[tuple[int, str]],
+) -> list[tuple[str, Any, str]]:
+    """The mandatory cards that open an extension HDU, in the standard's order: XTENSION and
+    BITPIX (value, comment), NAXIS and one NAXISn per axis of `axes` ((length, comment), fastest
+    first), PCOUNT 0 and GCOUNT 1."""
+    return [
+        ("XTENSION", *xtension),
+        ("BITPIX", *bitpix),
+        ("NAXIS", len(axes), naxis_comment),
+        *((f"NAXIS{i}", length, comment) for i, (length, comment) in enumerate(axes, 1)),
+        ("PCOUNT", 0, ""),
+        ("GCOUNT", 1, ""),
+    ]
+
+
 def _events_header(rows: np.ndarray) -> fits.Header:
     """Header of the event table: one row per event, its JSON (ASCII: non-ASCII characters are
     escaped by `dumps`) in the column ``EVENT``; `rows` is the ``bytes_`` array of the lines."""
     width = max(rows.dtype.itemsize, 1)
     cards = fits.Header()
+    structure = _extension_cards(
+        ("BINTABLE", "binary table extension"),
+        (8, "bytes"),
+        "table",
+        [(width, "bytes per row"), (rows.size, "events")],
+    )
     for key, value, comment in (
-        ("XTENSION", "BINTABLE", "binary table extension"),
-        ("BITPIX", 8, "bytes"),
-        ("NAXIS", 2, "table"),
-        ("NAXIS1", width, "bytes per row"),
-        ("NAXIS2", rows.size, "events"),
-        ("PCOUNT", 0, ""),
-        ("GCOUNT", 1, ""),
+        *structure,
         ("TFIELDS", 1, ""),
         ("TTYPE1", "EVENT", "the event as JSON"),
         ("TFORM1", f"{width}A", ""),
@@ -135,15 +154,14 @@ def _primary_sha256(cards: fits.Header) -> str:
 def _step_header(record: StepRecord) -> fits.Header:
     n, rows, cols = record.frames.shape
     cards = fits.Header()
+    structure = _extension_cards(
+        ("IMAGE", "image extension"),
+        (16, "16-bit integers"),
+        "frame cube",
+        [(cols, "[px] window width (columns)"), (rows, "[px] window height (rows)"), (n, "frames")],
+    )
     for key, value, comment in (
-        ("XTENSION", "IMAGE", "image extension"),
-        ("BITPIX", 16, "16-bit integers"),
-        ("NAXIS", 3, "frame cube"),
-        ("NAXIS1", cols, "[px] window width (columns)"),
-        ("NAXIS2", rows, "[px] window height (rows)"),
-        ("NAXIS3", n, "frames"),
-        ("PCOUNT", 0, ""),
-        ("GCOUNT", 1, ""),
+        *structure,
         ("BSCALE", 1, ""),
         ("BZERO", 32768, "unsigned 16-bit counts"),
         ("EXTNAME", f"STEP{record.index:06d}", "step HDU"),
