@@ -409,6 +409,11 @@ def _is_number(value: Any) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool)
 
 
+def _in_run(name: str) -> property:
+    """A read-only `Run` property: the `Path` of its file or folder `name`."""
+    return property(lambda run: run.path / name, doc=f"the run's ``{name}`` (a Path)")
+
+
 # --------------------------------------------------------------------------- the run
 class Run:
     """A run directory. Make with `Run.create` (new) or `Run.open` (existing).
@@ -502,21 +507,10 @@ class Run:
         runs are data, so its ``[acceptance]`` is not checked against today's procedures."""
         return load_config_text(self.config_text(), f"{self.path}/{CONFIG_FILE}")
 
-    @property
-    def steps_dir(self) -> Path:
-        return self.path / STEPS_DIR
-
-    @property
-    def devices_dir(self) -> Path:
-        return self.path / DEVICES_DIR
-
-    @property
-    def results_dir(self) -> Path:
-        return self.path / RESULTS_DIR
-
-    @property
-    def report_dir(self) -> Path:
-        return self.path / REPORT_DIR
+    steps_dir = _in_run(STEPS_DIR)
+    devices_dir = _in_run(DEVICES_DIR)
+    results_dir = _in_run(RESULTS_DIR)
+    report_dir = _in_run(REPORT_DIR)
 
     # ---- steps
     def step_path(self, index: int) -> Path:
@@ -619,9 +613,7 @@ class Run:
         return removed
 
     # ---- events and status
-    @property
-    def events_path(self) -> Path:
-        return self.path / EVENTS_FILE
+    events_path = _in_run(EVENTS_FILE)
 
     def events(self) -> list[dict[str, Any]]:
         """The events of the log (torn lines skipped); a log that the index records and that
@@ -661,9 +653,7 @@ class Run:
         return self.state().status
 
     # ---- results
-    @property
-    def results_path(self) -> Path:
-        return self.path / RESULTS_FILE
+    results_path = _in_run(RESULTS_FILE)
 
     def _staging(self) -> _Staging | None:
         return _STAGING.get(self.path.resolve())
