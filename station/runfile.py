@@ -38,7 +38,7 @@ import traceback
 import zipfile
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -191,6 +191,9 @@ def run_path(output_dir: str | Path, name: str) -> Path:
 
 
 # --------------------------------------------------------------------------- step records
+_ARRAYS = ("frames", "timestamps_s")  # the fields of a StepRecord stored beside its info
+
+
 @dataclass
 class StepRecord:
     """One stored acquisition step.
@@ -225,21 +228,11 @@ class StepRecord:
         return self.frames.astype(np.float64).mean(axis=0)
 
     def info(self) -> dict[str, Any]:
-        """Everything but the arrays, JSON-ready."""
-        return {
-            "index": self.index,
-            "label": self.label,
-            "meta": self.meta,
-            "pose_commanded": self.pose_commanded,
-            "pose_readback": self.pose_readback,
-            "roi": [self.roi.col0, self.roi.row0, self.roi.width, self.roi.height],
-            "collimator": self.collimator,
-            "exposure_ms": self.exposure_ms,
-            "t_start_s": self.t_start_s,
-            "t_end_s": self.t_end_s,
-            "request": self.request,
-            "camera_meta": self.camera_meta,
-        }
+        """Every field but the arrays (`frames`, `timestamps_s`), in field order, JSON-ready
+        (the window as ``[col0, row0, width, height]``)."""
+        info = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in _ARRAYS}
+        info["roi"] = [self.roi.col0, self.roi.row0, self.roi.width, self.roi.height]
+        return info
 
     @classmethod
     def from_info(
