@@ -53,8 +53,21 @@ class _State:
         os.replace(tmp, self.path)
 
 
-class FakeStage:
+class _FakeDevice:
+    """What the fakes share: a link with nothing to open or close, and an identity."""
+
+    kind = ""
+
+    def connect(self) -> None: ...
+    def close(self) -> None: ...
+
+    def identify(self) -> str:
+        return f"fake {self.kind}"
+
+
+class FakeStage(_FakeDevice):
     name = "stage"
+    kind = "hexapod"
 
     def __init__(self, state: _State, move_sleep_s: float) -> None:
         self._state = state
@@ -62,12 +75,6 @@ class FakeStage:
         self.pose = dict.fromkeys(STAGE_AXES, 0.0)
         self.step_index = 0  # set by the bench
         self.fail_at_step: dict[int, DeviceError] = {}  # wait_on_target of that step raises
-
-    def connect(self) -> None: ...
-    def close(self) -> None: ...
-
-    def identify(self) -> str:
-        return "fake hexapod"
 
     def reference(self, timeout_s: float = 60.0) -> None: ...
 
@@ -107,18 +114,12 @@ class FakeStage:
         self.halt()
 
 
-class FakeCollimator:
-    name = "collimator"
+class FakeCollimator(_FakeDevice):
+    name = kind = "collimator"
 
     def __init__(self, state: _State) -> None:
         self._state = state
         self._intensity = 0.5
-
-    def connect(self) -> None: ...
-    def close(self) -> None: ...
-
-    def identify(self) -> str:
-        return "fake collimator"
 
     def set_intensity(self, fraction: float) -> None:
         self._intensity = float(fraction)
@@ -150,8 +151,8 @@ class FakeCollimator:
         self.close_shutter()
 
 
-class FakeCamera:
-    name = "camera"
+class FakeCamera(_FakeDevice):
+    name = kind = "camera"
     width_px = SENSOR_W_PX
     height_px = SENSOR_H_PX
     bit_depth = 12
@@ -162,12 +163,6 @@ class FakeCamera:
         self._roi: Roi | None = None
         self._exposure_ms = 10.0
         self.fail_at_step: dict[int, DeviceError] = {}
-
-    def connect(self) -> None: ...
-    def close(self) -> None: ...
-
-    def identify(self) -> str:
-        return "fake camera"
 
     def set_exposure_ms(self, exposure_ms: float) -> None:
         self._exposure_ms = float(exposure_ms)
