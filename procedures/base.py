@@ -58,7 +58,26 @@ def split_list_text(text: str) -> list[str]:
     return [item.strip() for item in text.split(",") if item.strip()]
 
 
-class Param:
+class _Fixed:
+    """A procedure's class attribute whose value is fixed when the procedure is made: read from
+    the instance's table `_TABLE` under the attribute's `name`, never set."""
+
+    _TABLE = ""  # the instance attribute holding the values by name
+    _KIND = ""  # what the attribute is, in the error of a set
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    def __get__(self, obj: Any, objtype: type | None = None) -> Any:
+        if obj is None:
+            return self
+        return getattr(obj, self._TABLE)[self.name]
+
+    def __set__(self, obj: Any, value: Any) -> None:
+        raise AttributeError(f"{self._KIND} {self.name!r} is fixed when the procedure is made")
+
+
+class Param(_Fixed):
     """A typed procedure parameter with unit, limits, choices, stage and help text.
 
     The type is the type of `default` (bool, int, float or str); a list or tuple default makes
@@ -75,6 +94,9 @@ class Param:
     the parameter takes: a relative path is resolved against the working directory, and
     ``station run full`` fills it with that procedure's sub-run.
     """
+
+    _TABLE = "_param_values"
+    _KIND = "parameter"
 
     def __init__(
         self,
@@ -118,17 +140,6 @@ class Param:
         problems = self.problems(self.default)
         if problems:
             raise TypeError(f"Param default {default!r} is invalid: {'; '.join(problems)}")
-
-    def __set_name__(self, owner: type, name: str) -> None:
-        self.name = name
-
-    def __get__(self, obj: Any, objtype: type | None = None) -> Any:
-        if obj is None:
-            return self
-        return obj._param_values[self.name]
-
-    def __set__(self, obj: Any, value: Any) -> None:
-        raise AttributeError(f"parameter {self.name!r} is fixed when the procedure is made")
 
     def coerce(self, raw: Any) -> Any:
         """`raw` converted to this parameter's type (a tuple for a list); ValueError says why
@@ -253,24 +264,16 @@ class ParamGroup:
         return dict(self._param_values)
 
 
-class Group:
-    """A `ParamGroup` taken by a procedure under the attribute's name as its prefix."""
+class Group(_Fixed):
+    """A `ParamGroup` taken by a procedure under the attribute's name (`name`) as its prefix."""
+
+    _TABLE = "_groups"
+    _KIND = "parameter group"
 
     def __init__(self, group: type[ParamGroup], help: str = "") -> None:
         self.group = group
         self.help = help
-        self.prefix = ""
-
-    def __set_name__(self, owner: type, name: str) -> None:
-        self.prefix = name
-
-    def __get__(self, obj: Any, objtype: type | None = None) -> Any:
-        if obj is None:
-            return self
-        return obj._groups[self.prefix]
-
-    def __set__(self, obj: Any, value: Any) -> None:
-        raise AttributeError(f"parameter group {self.prefix!r} is fixed when the procedure is made")
+        self.name = ""
 
 
 def _flat_values(values: Mapping[str, Any], groups: Mapping[str, Group]) -> dict[str, Any]:
