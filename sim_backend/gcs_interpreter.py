@@ -41,11 +41,11 @@ class GcsInterpreter:
 
     def __init__(self, motion: StageMotion, idn: str) -> None:
         self.motion = motion
-        self.idn = idn
+        self.idn = idn  # the *IDN? answer
         self.lock = threading.RLock()
         self.error = 0
-        self.command_count = 0
-        self.halt_count = 0
+        self.command_count = 0  # commands received (lines and single bytes, every channel)
+        self.halt_count = 0  # HLT, STP and 0x18 commands executed
         self._no_reply = False
         self._garble_n = 0
         self._truncate_n = 0

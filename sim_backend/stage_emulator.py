@@ -70,21 +70,6 @@ class StageEmulator(Served):
     def clock(self) -> SimClock:
         return self.motion.clock
 
-    @property
-    def idn(self) -> str:
-        """The *IDN? answer."""
-        return self.gcs.idn
-
-    @property
-    def command_count(self) -> int:
-        """Commands received so far (lines and single bytes, over every channel)."""
-        return self.gcs.command_count
-
-    @property
-    def halt_count(self) -> int:
-        """HLT, STP and 0x18 commands executed so far."""
-        return self.gcs.halt_count
-
     def set_step(self, step: int) -> None:
         """Key the random positioning errors to procedure step `step`; restarts move_index."""
         with self._lock:

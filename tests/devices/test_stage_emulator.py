@@ -113,7 +113,7 @@ def test_halt_stops_a_long_move_and_clears_error_10(ready_stage, emulator) -> No
     assert not ready_stage.on_target()["X"]
     ready_stage.halt()
     assert ready_stage.last_error() == 0
-    assert not emulator.is_moving() and emulator.halt_count == 1
+    assert not emulator.is_moving() and emulator.gcs.halt_count == 1
     stopped = ready_stage.position()["X"]
     assert 0.0 < stopped < 9.0
     assert emulator.commanded_pose()["X"] == pytest.approx(stopped, abs=1e-9)

@@ -33,9 +33,9 @@ def rig(request):
 
 def _safe_state_halts(emu: StageEmulator, stage) -> None:
     """`stage.safe_state()` halts the stage: a new HLT, nothing moving, X short of 9.0."""
-    halts_before = emu.halt_count
+    halts_before = emu.gcs.halt_count
     stage.safe_state()
-    assert emu.halt_count > halts_before
+    assert emu.gcs.halt_count > halts_before
     assert not emu.is_moving()
     assert emu.commanded_pose()["X"] < 9.0
 
@@ -98,7 +98,7 @@ def test_stuck_axis(rig) -> None:
     stage.move_absolute({"X": 2.0})
     error = _raised(lambda: stage.wait_on_target(TIMEOUT_S), DeviceTimeout)
     assert "axes X not on target" in str(error)
-    halts = emu.halt_count
+    halts = emu.gcs.halt_count
     stage.safe_state()
-    assert emu.halt_count > halts and not emu.is_moving()
+    assert emu.gcs.halt_count > halts and not emu.is_moving()
     assert all(stage.on_target().values())

@@ -46,8 +46,8 @@ def _soak(channel: str, n_commands: int) -> float:
         rng = np.random.default_rng(5)
         target = dict.fromkeys("XYZUVW", 0.0)
         velocity = 5.0
-        start_count, start = emu.command_count, time.perf_counter()
-        while emu.command_count - start_count < n_commands:
+        start_count, start = emu.gcs.command_count, time.perf_counter()
+        while emu.gcs.command_count - start_count < n_commands:
             op = int(rng.integers(10))
             if op == 0:
                 target["X"] = _grid(float(rng.uniform(-4.0, 4.0)))
@@ -75,12 +75,12 @@ def _soak(channel: str, n_commands: int) -> float:
                 stage.set_velocity(velocity)
                 assert stage.velocity() == velocity
             elif op == 7:
-                assert stage.identify() == emu.idn
+                assert stage.identify() == emu.gcs.idn
             elif op == 8:
                 assert stage.can_move({"Y": 1.0}) and not stage.can_move({"Y": 5.5})
             else:
                 assert stage.last_error() == 0
-        rate = (emu.command_count - start_count) / (time.perf_counter() - start)
+        rate = (emu.gcs.command_count - start_count) / (time.perf_counter() - start)
         stage.safe_state()
         stage.close()
     finally:
