@@ -162,13 +162,13 @@ def run_he_targets(seeds: int) -> dict:
     centre = geometry.array_centre_px(N_PX, N_PX)
     s_id, px_id = control_points(ideal_truth)
     out = {
-        "ideal_lms_f_mm": lms_focal(px_id, s_id, PITCH_UM, centre, 51.0).focal_mm,
-        "ideal_ekf_f_mm": ekf_focal(px_id, s_id, PITCH_UM, centre, 51.0).focal_mm,
+        "ideal_lms_f_mm": lms_focal(px_id, s_id, SENSOR).focal_mm,
+        "ideal_ekf_f_mm": ekf_focal(px_id, s_id, SENSOR).focal_mm,
     }
     s_nom, pixels = control_points(truth)
     meas = pixels + np.random.default_rng(0).normal(0.0, SIGMA_PX, pixels.shape)
     for label, fn in (("lms", lms_focal), ("ekf", ekf_focal)):
-        est = fn(meas, s_nom, PITCH_UM, centre, 51.0)
+        est = fn(meas, s_nom, SENSOR)
         out[f"classic_{label}_f_mm"] = est.focal_mm
         out[f"classic_{label}_pp_offset_px"] = (est.principal_point_px - centre).tolist()
     errs = []
@@ -179,7 +179,7 @@ def run_he_targets(seeds: int) -> dict:
         pp = fit.principal_point_px
         row = [(fit.focal_mm - F_MM) * 1e3]
         for fn in (lms_focal, ekf_focal):
-            est = fn(corr, s_nom, PITCH_UM, pp, 51.0, fix_principal_point=True, max_pairs=100000)
+            est = fn(corr, s_nom, SENSOR, pp, fix_principal_point=True, max_pairs=100000)
             row.append((est.focal_mm - F_MM) * 1e3)
         errs.append(row)
     errs = np.abs(np.array(errs))

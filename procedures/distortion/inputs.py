@@ -8,7 +8,6 @@ from typing import Any
 
 import numpy as np
 
-from station.analysis import geometry
 from station.analysis.camera_models import SensorGeometry
 from station.analysis.camera_prior import MountingPrior
 from station.analysis.centroid import NoiseModel
@@ -83,21 +82,20 @@ class DistortionInputs:
     truth: dict[str, Any] | None  # the simulator's truth (sensor mount), None on a real bench
 
     @property
+    def sensor(self) -> SensorGeometry:
+        """The sensor as the config states it; its focal length is the fits' start."""
+        return SensorGeometry(self.pitch_um, self.width_px, self.height_px, self.focal_guess_mm)
+
+    @property
     def geometry_args(self) -> dict[str, Any]:
         """The sensor geometry and prior every camera-model fit takes."""
-        sensor = SensorGeometry(self.pitch_um, self.width_px, self.height_px, self.focal_guess_mm)
-        return dict(sensor=sensor, mounting_prior=self.prior)
+        return dict(sensor=self.sensor, mounting_prior=self.prior)
 
     @property
     def estimator_args(self) -> dict[str, Any]:
-        """The sensor geometry the classic LMS / EKF estimators take."""
-        centre = geometry.array_centre_px(self.width_px, self.height_px)
-        return dict(
-            pitch_um=self.pitch_um,
-            principal_point_guess_px=tuple(centre),
-            focal_guess_mm=self.focal_guess_mm,
-            max_pairs=20000,
-        )
+        """What the classic LMS / EKF estimators take: the sensor geometry (they start at the
+        array centre and its nominal focal length) and the number of star pairs."""
+        return dict(sensor=self.sensor, max_pairs=20000)
 
     def field_h(self, steps) -> np.ndarray:
         """Field position h [n, 2] of each step's target pixel."""

@@ -100,7 +100,7 @@ def vector_metrics(
     classic : Estimate
         The LMS estimate on the raw points (the classic pinhole vectors).
     estimator_args : dict
-        The LMS estimator's sensor geometry (``pitch_um`` in um, guesses).
+        The LMS estimator's arguments (``sensor``: its SensorGeometry, ``max_pairs``).
 
     Returns
     -------
@@ -108,7 +108,7 @@ def vector_metrics(
         The results fields by name: in sample and on 5-fold hold-out (`_holdout_quality`);
         angular distances in rad, QUEST scatter in rad.
     """
-    pitch_um = estimator_args["pitch_um"]
+    pitch_um = estimator_args["sensor"].pixel_pitch_um
     classic_vectors = _vectors_from_pixels(
         pixels, classic.principal_point_px, classic.focal_mm, pitch_um
     )

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from station.analysis import geometry
+from station.analysis.camera_models import SensorGeometry
 from station.analysis.linear_solve import normal_inverse, solve_least_squares
 from station.errors import AnalysisError
 
@@ -131,12 +133,70 @@ def _state_to_output(state_mm: np.ndarray, pitch_mm: float) -> np.ndarray:
     return np.array([state_mm[0] / pitch_mm, state_mm[1] / pitch_mm, state_mm[2]])
 
 
+@dataclass(frozen=True)
+class _PairProblem:
+    """What both estimators work on: points [n, 2] mm, the star pairs [m, 2] and their reference
+    dot products [m], the start state (cx_mm, cy_mm, f_mm) and the pitch (mm)."""
+
+    points_mm: np.ndarray
+    pairs: np.ndarray
+    target: np.ndarray
+    start_mm: np.ndarray
+    pitch_mm: float
+
+    def propagated(self, state, free, pixel_sigma_px):
+        """`_lms_covariance` at `state` over the `free` parameters (mm units)."""
+        g, jac, dgi, dgj = _model(self.points_mm, state, self.pairs, with_points=True)
+        return _lms_covariance(
+            self.target - g,
+            jac[:, free],
+            dgi,
+            dgj,
+            self.pairs,
+            len(self.points_mm),
+            pixel_sigma_px,
+            self.pitch_mm,
+        )
+
+    def estimate(self, method, state, cov, free, history, n_steps, converged, sigma_px):
+        """The `FocalEstimate` of a final `state` (mm) and its covariance (mm units)."""
+        out_scale = np.array([1 / self.pitch_mm, 1 / self.pitch_mm, 1.0])[free]
+        return FocalEstimate(
+            method=method,
+            focal_mm=float(state[2]),
+            principal_point_px=state[:2] / self.pitch_mm,
+            covariance=cov * np.outer(out_scale, out_scale),
+            history=history,
+            n_pairs=len(self.pairs),
+            n_steps=n_steps,
+            converged=converged,
+            pixel_sigma_px=sigma_px,
+        )
+
+
+def _pair_problem(
+    points_px, reference_vectors, sensor, principal_point_guess_px, max_pairs, seed, shuffle
+) -> _PairProblem:
+    """Checked inputs in mm, the pairs (shuffled, keyed by `seed`, with `shuffle`) and the start:
+    the principal point guess (px; None: the array centre) and the sensor's focal length."""
+    p, v = _check(points_px, reference_vectors)
+    pitch_mm = sensor.pitch_mm
+    pairs = star_pairs(len(p), max_pairs, seed)
+    if shuffle:
+        pairs = pairs[np.random.default_rng(seed).permutation(len(pairs))]
+    target = np.sum(v[pairs[:, 0]] * v[pairs[:, 1]], axis=1)
+    if principal_point_guess_px is None:
+        principal_point_guess_px = geometry.array_centre_px(sensor.width_px, sensor.height_px)
+    pp_mm = np.asarray(principal_point_guess_px, float) * pitch_mm
+    start = np.array([*pp_mm, sensor.focal_length_mm])
+    return _PairProblem(p * pitch_mm, pairs, target, start, pitch_mm)
+
+
 def lms_focal(
     points_px: np.ndarray,
     reference_vectors: np.ndarray,
-    pitch_um: float,
-    principal_point_guess_px: tuple[float, float],
-    focal_guess_mm: float = 51.0,
+    sensor: SensorGeometry,
+    principal_point_guess_px: tuple[float, float] | None = None,
     fix_principal_point: bool = False,
     max_steps: int = 70,
     tol_mm: float = 1e-10,
@@ -153,13 +213,17 @@ def lms_focal(
     Parameters
     ----------
     points_px : array [n, 2]
-        Image points (px), raw or distortion-corrected.
+        Image points (x, y) in px (pixel centres at integers), raw or distortion-corrected.
     reference_vectors : array [n, 3]
         Unit directions of the same stars (any one frame: only angles between them count).
-    pitch_um : float
-        Pixel pitch (um).
-    principal_point_guess_px, focal_guess_mm : (float, float), float
-        Start of the principal point (px; held with `fix_principal_point`: eq. 12) and f (mm).
+    sensor : SensorGeometry
+        Pixel pitch (um), array size (px; its centre is the default principal point guess) and
+        the nominal focal length (mm) the estimate starts from.
+    principal_point_guess_px : (float, float) or None
+        Start of the principal point (px; held with `fix_principal_point`: eq. 12); None: the
+        array centre ``((W - 1) / 2, (H - 1) / 2)``.
+    fix_principal_point : bool
+        Estimate f alone (eq. 12), the principal point held at its guess.
     max_steps, tol_mm : int, float
         Most Gauss-Newton steps; stop when every step is below `tol_mm` (mm).
     max_pairs, seed : int or None, int
@@ -172,44 +236,32 @@ def lms_focal(
     FocalEstimate
         Focal length (mm), principal point (px), their covariance and standard errors.
     """
-    p, v = _check(points_px, reference_vectors)
-    pitch_mm = pitch_um * 1e-3
-    pairs = star_pairs(len(p), max_pairs, seed)
-    target = np.sum(v[pairs[:, 0]] * v[pairs[:, 1]], axis=1)
-    pts = p * pitch_mm
-    state = np.array([*np.asarray(principal_point_guess_px, float) * pitch_mm, focal_guess_mm])
+    prob = _pair_problem(
+        points_px, reference_vectors, sensor, principal_point_guess_px, max_pairs, seed, False
+    )
+    state = prob.start_mm.copy()
     free = [2] if fix_principal_point else [0, 1, 2]
-    history = [_state_to_output(state, pitch_mm)]
+    history = [_state_to_output(state, prob.pitch_mm)]
     converged = False
     for _ in range(max_steps):
-        g, jac = _model(pts, state, pairs)
+        g, jac = _model(prob.points_mm, state, prob.pairs)
         step = solve_least_squares(
-            jac[:, free], target - g, "the LMS focal step", _LMS_ACQUIRE
+            jac[:, free], prob.target - g, "the LMS focal step", _LMS_ACQUIRE
         ).coef
         state[free] += step
-        history.append(_state_to_output(state, pitch_mm))
+        history.append(_state_to_output(state, prob.pitch_mm))
         if not np.all(np.isfinite(state)):
             raise AnalysisError(
-                "LMS diverged; check focal_guess_mm, the principal point guess and the pitch."
+                "LMS diverged; check the sensor's focal_length_mm, the principal point guess and "
+                "the pitch."
             )
         if np.all(np.abs(step) < tol_mm):
             converged = True
             break
-    g, jac, dgi, dgj = _model(pts, state, pairs, with_points=True)
-    cov, sigma_px = _lms_covariance(
-        target - g, jac[:, free], dgi, dgj, pairs, len(p), pixel_sigma_px, pitch_mm
-    )
-    out_scale = np.array([1 / pitch_mm, 1 / pitch_mm, 1.0])[free]
-    return FocalEstimate(
-        method="lms-f" if fix_principal_point else "lms",
-        focal_mm=float(state[2]),
-        principal_point_px=state[:2] / pitch_mm,
-        covariance=cov * np.outer(out_scale, out_scale),
-        history=np.array(history),
-        n_pairs=len(pairs),
-        n_steps=len(history) - 1,
-        converged=converged,
-        pixel_sigma_px=sigma_px,
+    cov, sigma_px = prob.propagated(state, free, pixel_sigma_px)
+    method = "lms-f" if fix_principal_point else "lms"
+    return prob.estimate(
+        method, state, cov, free, np.array(history), len(history) - 1, converged, sigma_px
     )
 
 
@@ -233,9 +285,8 @@ def _filter(pts, target, pairs, state, cov, free, n_steps, cos_sigma):
 def ekf_focal(
     points_px: np.ndarray,
     reference_vectors: np.ndarray,
-    pitch_um: float,
-    principal_point_guess_px: tuple[float, float],
-    focal_guess_mm: float = 51.0,
+    sensor: SensorGeometry,
+    principal_point_guess_px: tuple[float, float] | None = None,
     fix_principal_point: bool = False,
     n_steps: int = 200,
     cos_sigma: float | None = None,
@@ -249,15 +300,17 @@ def ekf_focal(
     The state is static (no process noise). Star pairs are shuffled (keyed by `seed`) and split into
     `n_steps` batches; each step linearises ``g_ij`` at the current state (H_k) and updates with the
     residuals ``v_i.v_j - g_ij``. `cos_sigma` is the standard deviation of one dot product; by
-    default ``sqrt(2) * pixel_sigma_px * pitch / f * sin(median pair angle)``. Without
-    `pixel_sigma_px` the filter runs twice: first with the RMS of the residuals at the start as
-    `cos_sigma`, then with the pixel sigma estimated from that pass's residuals (as in LMS).
+    default ``sqrt(2) * pixel_sigma_px * pitch / f * sin(median pair angle)`` (f: the sensor's
+    nominal focal length). Without `pixel_sigma_px` the filter runs twice: first with the RMS of
+    the residuals at the start as `cos_sigma`, then with the pixel sigma estimated from that
+    pass's residuals (as in LMS).
 
     Parameters
     ----------
-    points_px, reference_vectors, pitch_um, principal_point_guess_px, focal_guess_mm
-        As `lms_focal` takes them ([n, 2] px, [n, 3] unit vectors, um, px, mm), and so are
-        fix_principal_point, max_pairs, seed, pixel_sigma_px (without it: two passes, above).
+    points_px, reference_vectors, sensor, principal_point_guess_px
+        As `lms_focal` takes them ([n, 2] px, [n, 3] unit vectors, SensorGeometry, px or None),
+        and so are fix_principal_point, max_pairs, seed, pixel_sigma_px (without it: two
+        passes, above).
     n_steps, cos_sigma, initial_sigma : int, float or None, (float, float)
         Filter updates; sigma of one dot product (default above); sigmas of P_0 (px, mm).
 
@@ -266,47 +319,28 @@ def ekf_focal(
     FocalEstimate
         As `lms_focal`; its covariance propagates the pixel sigma at the final state.
     """
-    p, v = _check(points_px, reference_vectors)
-    pitch_mm = pitch_um * 1e-3
-    pairs = star_pairs(len(p), max_pairs, seed)
-    pairs = pairs[np.random.default_rng(seed).permutation(len(pairs))]
-    target = np.sum(v[pairs[:, 0]] * v[pairs[:, 1]], axis=1)
-    pts = p * pitch_mm
-    start = np.array([*np.asarray(principal_point_guess_px, float) * pitch_mm, focal_guess_mm])
+    prob = _pair_problem(
+        points_px, reference_vectors, sensor, principal_point_guess_px, max_pairs, seed, True
+    )
+    pts, target, pairs, pitch_mm = prob.points_mm, prob.target, prob.pairs, prob.pitch_mm
     free = np.array([2] if fix_principal_point else [0, 1, 2])
     sig0 = np.array([initial_sigma[0] * pitch_mm, initial_sigma[0] * pitch_mm, initial_sigma[1]])
     cov0 = np.diag(sig0[free] ** 2)
-
-    def propagated(state, sigma_px):
-        g, jac, dgi, dgj = _model(pts, state, pairs, with_points=True)
-        return _lms_covariance(
-            target - g, jac[:, free], dgi, dgj, pairs, len(p), sigma_px, pitch_mm
-        )
-
     if cos_sigma is None:
         sigma_px = pixel_sigma_px
         if sigma_px is None:
-            first = start.copy()
+            first = prob.start_mm.copy()
             g0, _ = _model(pts, first, pairs)
             _filter(
                 pts, target, pairs, first, cov0, free, n_steps, np.sqrt(np.mean((target - g0) ** 2))
             )
-            _, sigma_px = propagated(first, None)
+            _, sigma_px = prob.propagated(first, free, None)
         angle = np.median(np.arccos(np.clip(target, -1.0, 1.0)))
-        cos_sigma = np.sqrt(2.0) * sigma_px * pitch_mm / focal_guess_mm * np.sin(angle)
-    state = start.copy()
-    history = [start.copy(), *_filter(pts, target, pairs, state, cov0, free, n_steps, cos_sigma)]
-    cov, sigma_px = propagated(state, pixel_sigma_px)
-    out_scale = np.array([1 / pitch_mm, 1 / pitch_mm, 1.0])[free]
-    history = np.array([_state_to_output(h, pitch_mm) for h in history])
-    return FocalEstimate(
-        method="ekf-f" if fix_principal_point else "ekf",
-        focal_mm=float(state[2]),
-        principal_point_px=state[:2] / pitch_mm,
-        covariance=cov * np.outer(out_scale, out_scale),
-        history=history,
-        n_pairs=len(pairs),
-        n_steps=n_steps,
-        converged=bool(abs(history[-1][2] - history[-2][2]) < 1e-6),
-        pixel_sigma_px=sigma_px,
-    )
+        cos_sigma = np.sqrt(2.0) * sigma_px * pitch_mm / sensor.focal_length_mm * np.sin(angle)
+    state = prob.start_mm.copy()
+    steps = _filter(pts, target, pairs, state, cov0, free, n_steps, cos_sigma)
+    history = np.array([_state_to_output(h, pitch_mm) for h in [prob.start_mm, *steps]])
+    cov, sigma_px = prob.propagated(state, free, pixel_sigma_px)
+    converged = bool(abs(history[-1][2] - history[-2][2]) < 1e-6)
+    method = "ekf-f" if fix_principal_point else "ekf"
+    return prob.estimate(method, state, cov, free, history, n_steps, converged, sigma_px)

@@ -5,11 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from station.analysis.camera_models import SensorGeometry
 from station.analysis.focal_estimators import ekf_focal, lms_focal, star_pairs
 from station.errors import AnalysisError
 
 F_MM, PITCH_UM = 51.5, 6.59
 PP = np.array([1171.0, 1169.5])
+SENSOR = SensorGeometry(PITCH_UM, 2336, 2336, 51.0)  # centre (1167.5, 1167.5): the start
 
 
 def _stars(n=60, seed=0, half_deg=8.0):
@@ -36,7 +38,7 @@ def test_star_pairs_subset_is_reproducible():
 
 def test_lms_recovers_noise_free_camera_and_converges_fast():
     px, v = _stars()
-    est = lms_focal(px, v, PITCH_UM, (1167.5, 1167.5), 51.0)
+    est = lms_focal(px, v, SENSOR)
     assert est.converged and est.n_steps < 10
     assert abs(est.focal_mm - F_MM) < 1e-8
     assert np.allclose(est.principal_point_px, PP, atol=1e-5)
@@ -45,7 +47,7 @@ def test_lms_recovers_noise_free_camera_and_converges_fast():
 
 def test_lms_fixed_principal_point_eq12():
     px, v = _stars()
-    est = lms_focal(px, v, PITCH_UM, tuple(PP), 51.0, fix_principal_point=True)
+    est = lms_focal(px, v, SENSOR, tuple(PP), fix_principal_point=True)
     assert est.covariance.shape == (1, 1)
     assert abs(est.focal_mm - F_MM) < 1e-8
     # bit-exact: a fixed principal point is passed through: exact
@@ -54,7 +56,7 @@ def test_lms_fixed_principal_point_eq12():
 
 def test_ekf_converges_within_200_steps():
     px, v = _stars(80)
-    est = ekf_focal(px, v, PITCH_UM, (1167.5, 1167.5), 51.0, n_steps=200)
+    est = ekf_focal(px, v, SENSOR, n_steps=200)
     assert len(est.history) == 201
     assert abs(est.focal_mm - F_MM) < 2e-4  # paper (ideal): 2.5 um
     assert np.allclose(est.principal_point_px, PP, atol=0.05)
@@ -68,7 +70,7 @@ def test_lms_sigma_matches_noise_scatter():
     for seed in range(30):
         px, v = _stars(60, seed=seed)
         noisy = px + np.random.default_rng(100 + seed).normal(0, 0.2, px.shape)
-        est = lms_focal(noisy, v, PITCH_UM, tuple(PP), 51.0, fix_principal_point=True)
+        est = lms_focal(noisy, v, SENSOR, tuple(PP), fix_principal_point=True)
         errs.append(est.focal_mm - F_MM)
         sig.append(est.focal_sigma_mm)
     # unbiased within 4 standard errors of the mean; the propagated sigma matches the scatter
@@ -80,9 +82,9 @@ def test_lms_sigma_matches_noise_scatter():
 def test_bad_inputs():
     px, v = _stars(10)
     with pytest.raises(AnalysisError):
-        lms_focal(px[:2], v[:2], PITCH_UM, (0, 0))
+        lms_focal(px[:2], v[:2], SENSOR, (0, 0))
     with pytest.raises(AnalysisError):
-        ekf_focal(px, v[:-1], PITCH_UM, (0, 0))
+        ekf_focal(px, v[:-1], SENSOR, (0, 0))
 
 
 @pytest.mark.parametrize("noise_px", [0.2, 0.05])
@@ -94,7 +96,7 @@ def test_ekf_sigma_matches_noise_scatter_over_seeds(noise_px):
     for seed in range(30):
         px, v = _stars(60, seed=seed)
         noisy = px + np.random.default_rng(100 + seed).normal(0, noise_px, px.shape)
-        est = ekf_focal(noisy, v, PITCH_UM, (1167.5, 1167.5), 51.0)
+        est = ekf_focal(noisy, v, SENSOR)
         errs.append([est.focal_mm - F_MM, *(est.principal_point_px - PP)])
         sig.append([est.focal_sigma_mm, *est.principal_point_sigma_px])
         pixel.append(est.pixel_sigma_px)

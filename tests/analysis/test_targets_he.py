@@ -65,9 +65,8 @@ def noisy(pixels: np.ndarray, seed: int, sigma_px: float = 0.2) -> np.ndarray:
 def test_ideal_pinhole_no_noise_recovers_focal(he_points):
     truth = CameraTruth(F_MM, PITCH_UM, N_PX, N_PX, (3.5, 2.0))
     s_nom, pixels, _ = control_points(truth)
-    centre = geometry.array_centre_px(N_PX, N_PX)
-    lms = lms_focal(pixels, s_nom, PITCH_UM, centre, 51.0, max_pairs=MAX_PAIRS)
-    ekf = ekf_focal(pixels, s_nom, PITCH_UM, centre, 51.0, max_pairs=MAX_PAIRS)
+    lms = lms_focal(pixels, s_nom, SENSOR, max_pairs=MAX_PAIRS)
+    ekf = ekf_focal(pixels, s_nom, SENSOR, max_pairs=MAX_PAIRS)
     # paper: 51.4928 (LMS) and 51.4975 (EKF), i.e. 7.2 and 2.5 um off
     assert abs(lms.focal_mm - F_MM) < 1e-6
     assert np.allclose(lms.principal_point_px, truth.principal_point_px, atol=1e-4)
@@ -77,10 +76,9 @@ def test_ideal_pinhole_no_noise_recovers_focal(he_points):
 
 def test_classic_pinhole_estimate_is_biased_by_distortion(he_points):
     s_nom, pixels, _ = he_points
-    centre = geometry.array_centre_px(N_PX, N_PX)
     meas = noisy(pixels, seed=1)
-    lms = lms_focal(meas, s_nom, PITCH_UM, centre, 51.0, max_pairs=MAX_PAIRS)
-    ekf = ekf_focal(meas, s_nom, PITCH_UM, centre, 51.0, max_pairs=MAX_PAIRS)
+    lms = lms_focal(meas, s_nom, SENSOR, max_pairs=MAX_PAIRS)
+    ekf = ekf_focal(meas, s_nom, SENSOR, max_pairs=MAX_PAIRS)
     # paper: +82 um; outward (positive k1) distortion inflates f by tens of micrometres
     for est in (lms, ekf):
         assert 20e-3 < est.focal_mm - F_MM < 150e-3
@@ -88,21 +86,16 @@ def test_classic_pinhole_estimate_is_biased_by_distortion(he_points):
 
 def _distortion_first_errors_um(s_nom, pixels, seed, truth, focal_guess_mm=51.0):
     meas = noisy(pixels, seed)
-    fit = fit_camera_model(
-        "brown",
-        s_nom,
-        meas,
-        SensorGeometry(truth.pitch_um, truth.width_px, truth.height_px, focal_guess_mm),
-    )
+    sensor = SensorGeometry(truth.pitch_um, truth.width_px, truth.height_px, focal_guess_mm)
+    fit = fit_camera_model("brown", s_nom, meas, sensor)
     corrected = fit.undistort(meas)
     pp = fit.principal_point_px
     lms, ekf = (
         estimator(
             corrected,
             s_nom,
-            truth.pitch_um,
+            sensor,
             pp,
-            focal_guess_mm,
             fix_principal_point=True,
             max_pairs=MAX_PAIRS,
             seed=seed,
@@ -129,15 +122,13 @@ def test_other_sensor_25deg_1024px_opposite_distortion():
     spec = DistortionSpec(k1=-2.0e-4, k2=-3.0e-7, k3=0.0, p1=2.0e-5, p2=1.5e-5, p3=0.0)
     truth = CameraTruth(f_mm, pitch_um, 1024, 1024, (-4.0, 6.0), spec)
     s_nom, pixels, _ = control_points(truth, grid=25, margin_px=15.0)
-    centre = geometry.array_centre_px(1024, 1024)
-    classic = lms_focal(noisy(pixels, 3), s_nom, pitch_um, centre, 19.5, max_pairs=MAX_PAIRS)
+    sensor = SensorGeometry(pitch_um, 1024, 1024, 19.5)
+    classic = lms_focal(noisy(pixels, 3), s_nom, sensor, max_pairs=MAX_PAIRS)
     assert classic.focal_mm - f_mm < -5e-3  # inward distortion biases f low
     errs = np.array([_distortion_first_errors_um(s_nom, pixels, s, truth, 19.5) for s in range(8)])
     assert np.median(np.abs(errs)) < 0.5 * abs(classic.focal_mm - f_mm) * 1e3
     assert np.median(np.abs(errs)) < 3.0
-    fit = fit_camera_model(
-        "brown", s_nom, noisy(pixels, 4), SensorGeometry(pitch_um, 1024, 1024, 19.5)
-    )
+    fit = fit_camera_model("brown", s_nom, noisy(pixels, 4), sensor)
     assert np.all(
         np.abs(fit.principal_point_px - truth.principal_point_px)
         < 4 * fit.principal_point_sigma_px + 0.05
