@@ -163,7 +163,18 @@ class CameraModelFit:
 
     # -- forward and inverse ---------------------------------------------------------------
     def distort_mm(self, ideal_mm: np.ndarray) -> np.ndarray:
-        """Distorted points [n, 2] mm of ideal points [n, 2] mm (about the principal point)."""
+        """Distorted points [n, 2] mm of ideal points [n, 2] mm (about the principal point).
+
+        Parameters
+        ----------
+        ideal_mm : array [n, 2]
+            Ideal (pinhole) image points (mm) about the principal point.
+
+        Returns
+        -------
+        array [n, 2]
+            ``ideal + delta(ideal)`` (mm), with the model-free correction if the fit has one.
+        """
         ideal_mm = np.atleast_2d(np.asarray(ideal_mm, dtype=float))
         out = ideal_mm + self.distortion.delta(ideal_mm, self.distortion_params)
         if self.correction is not None:
@@ -177,7 +188,20 @@ class CameraModelFit:
         return jac
 
     def undistort_mm(self, distorted_mm: np.ndarray, iterations: int = 20) -> np.ndarray:
-        """Ideal points [n, 2] mm whose distorted image is `distorted_mm` [n, 2] (Newton)."""
+        """Ideal points [n, 2] mm whose distorted image is `distorted_mm` [n, 2] (Newton).
+
+        Parameters
+        ----------
+        distorted_mm : array [n, 2]
+            Distorted image points (mm) about the principal point.
+        iterations : int
+            Most Newton steps; stops earlier once the distortion residual is below 1e-12 mm.
+
+        Returns
+        -------
+        array [n, 2]
+            The ideal points (mm): the inverse of `distort_mm`.
+        """
         target = np.atleast_2d(np.asarray(distorted_mm, dtype=float))
         ideal = target.copy()
         for _ in range(iterations):
@@ -188,29 +212,84 @@ class CameraModelFit:
         return ideal
 
     def project(self, directions_sensor: np.ndarray) -> np.ndarray:
-        """Pixels [n, 2] of directions [n, 3] in the sensor frame."""
+        """Pixels [n, 2] of directions [n, 3] in the sensor frame.
+
+        Parameters
+        ----------
+        directions_sensor : array [n, 3]
+            Directions in the (misaligned) sensor frame, ``s_z > 0``.
+
+        Returns
+        -------
+        array [n, 2]
+            Model pixels ``(x, y)`` in px (pixel centres at integers).
+        """
         ideal = geometry.direction_to_ideal_mm(directions_sensor, self.focal_mm)
         return self.principal_point_px + self.distort_mm(ideal) / self.pitch_mm
 
     def project_nominal(self, directions_nominal: np.ndarray) -> np.ndarray:
-        """Pixels [n, 2] of nominal (stage, M = I) directions [n, 3], applying the misalignment."""
+        """Pixels [n, 2] of nominal (stage, M = I) directions [n, 3], applying the misalignment.
+
+        Parameters
+        ----------
+        directions_nominal : array [n, 3]
+            Directions as the stage poses give them with M = I.
+
+        Returns
+        -------
+        array [n, 2]
+            Model pixels ``(x, y)`` in px.
+        """
         return self.project(geometry.apply_misalignment(directions_nominal, self.misalignment_deg))
 
     def undistort(self, pixels: np.ndarray) -> np.ndarray:
-        """Pinhole-equivalent pixels [n, 2] (distortion removed) of measured pixels [n, 2]."""
+        """Pinhole-equivalent pixels [n, 2] (distortion removed) of measured pixels [n, 2].
+
+        Parameters
+        ----------
+        pixels : array [n, 2]
+            Measured points ``(x, y)`` in px.
+
+        Returns
+        -------
+        array [n, 2]
+            The pinhole image ``cx + x_ideal_mm / pitch`` of the same directions (px).
+        """
         dist_mm = geometry.pixels_to_mm(pixels, self.principal_point_px, self.pitch_um)
         return self.principal_point_px + self.undistort_mm(dist_mm) / self.pitch_mm
 
     def inverse(self, pixels: np.ndarray, nominal: bool = False) -> np.ndarray:
         """Unit directions [n, 3] of measured pixels [n, 2]: sensor frame (eq. 1), or the nominal
-        stage frame (misalignment removed) with ``nominal=True``."""
+        stage frame (misalignment removed) with ``nominal=True``.
+
+        Parameters
+        ----------
+        pixels : array [n, 2]
+            Measured points ``(x, y)`` in px.
+        nominal : bool
+            Rotate the directions into the nominal stage frame by the fitted misalignment.
+
+        Returns
+        -------
+        array [n, 3]
+            Unit directions.
+        """
         dist_mm = geometry.pixels_to_mm(pixels, self.principal_point_px, self.pitch_um)
         w = geometry.ideal_mm_to_direction(self.undistort_mm(dist_mm), self.focal_mm)
         return w @ geometry.rotation_uvw(*self.misalignment_deg).T if nominal else w
 
     # -- exports ---------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready summary: parameters, standard errors, covariance, residual RMS."""
+        """JSON-ready summary: parameters, standard errors, covariance, residual RMS.
+
+        Returns
+        -------
+        dict
+            Plain floats and lists: ``params`` and ``param_sigma`` by name (mm, px, deg),
+            ``covariance`` over ``param_names``, ``focal_mm``, ``principal_point_px``,
+            ``misalignment_deg`` and their sigmas, ``rms_px``, the sensor size, the correction, the
+            fixed parameters, identifiability and the mounting prior (None if none).
+        """
         return {
             "model": self.name,
             "options": dict(self.options),
@@ -244,6 +323,18 @@ class CameraModelFit:
         ``k3_cv = k3 f^6``, ``p1_cv = f p2`` and ``p2_cv = f p1`` (swapped). OpenCV has no p3: it
         is dropped, which is allowed only if it moves no point of the array by more than
         `max_p3_error_px`. Other models raise `AnalysisError`: use `lookup_grid` for them.
+
+        Parameters
+        ----------
+        max_p3_error_px : float
+            Largest shift (px) that dropping p3 may cause at the array's corners.
+
+        Returns
+        -------
+        K : array [3, 3]
+            Camera matrix in px (``fx = fy``, ``cx``, ``cy``).
+        dist : array [5]
+            OpenCV's ``(k1, k2, p1, p2, k3)`` (dimensionless); zeros for pinhole.
         """
         if self.name not in ("pinhole", "brown") or self.correction is not None:
             label = self.name + (" with a residual correction" if self.correction else "")
@@ -270,7 +361,18 @@ class CameraModelFit:
         return np.array([self.width_px, self.height_px]) * 0.5 * self.pitch_mm
 
     def lookup_grid(self, n: int = 33) -> DistortionGrid:
-        """Correction LUT on an n x n grid of measured pixels spanning the whole array."""
+        """Correction LUT on an n x n grid of measured pixels spanning the whole array.
+
+        Parameters
+        ----------
+        n : int
+            Nodes per axis, from pixel 0 to ``W - 1`` (``H - 1``).
+
+        Returns
+        -------
+        DistortionGrid
+            Node positions (px) and ``ideal - measured`` corrections [n, n] (px) at ``[row, col]``.
+        """
         xs = np.linspace(0.0, self.width_px - 1.0, n)
         ys = np.linspace(0.0, self.height_px - 1.0, n)
         gx, gy = np.meshgrid(xs, ys)

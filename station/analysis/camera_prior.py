@@ -41,7 +41,23 @@ class MountingPrior:
 
     @classmethod
     def parse(cls, text: str) -> MountingPrior:
-        """From ``"u,v,w;sigma_arcsec"`` (deg; arcsec), the form of ``-p mounting_prior=...``."""
+        """From ``"u,v,w;sigma_arcsec"`` (deg; arcsec), the form of ``-p mounting_prior=...``.
+
+        Parameters
+        ----------
+        text : str
+            ``"u,v,w;sigma_arcsec"``: attitude angles in deg, their standard uncertainty in arcsec.
+
+        Returns
+        -------
+        MountingPrior
+            The prior.
+
+        Raises
+        ------
+        AnalysisError
+            The text is not of that form (the message shows it).
+        """
         try:
             angles, sigma = text.split(";")
             u, v, w = (float(a) for a in angles.split(","))
@@ -53,4 +69,11 @@ class MountingPrior:
             ) from None
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form.
+
+        Returns
+        -------
+        dict
+            ``attitude_deg`` (list of 3, deg) and ``sigma_arcsec`` (arcsec).
+        """
         return {"attitude_deg": list(self.attitude_deg), "sigma_arcsec": self.sigma_arcsec}

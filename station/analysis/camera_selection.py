@@ -59,7 +59,18 @@ class ModelSelection:
         (`ModelScore.heldout_sigma_px`, of the best) of the best one and of the same kind as
         `label` (with a residual spline or without: a spline's split is its parametric model's,
         and a parametric pick is compared with parametric models); `label` (the model used) is
-        always among them."""
+        always among them.
+
+        Parameters
+        ----------
+        label : str or None
+            The model used; None: the best.
+
+        Returns
+        -------
+        list of ModelScore
+            The equally good candidates, in the order of `scores`.
+        """
         best = self.best
         limit = best.heldout_rms_px + EQUALLY_GOOD_SIGMAS * best.heldout_sigma_px
         kind = bool(
@@ -85,7 +96,21 @@ class ModelSelection:
         ``|sigma_a**2 - sigma_b**2|`` (the difference of their fit variances; equality for nested
         models when the smaller one holds, as in Hausman's test). So the part of a difference d
         that the noise does not explain is ``sqrt(max(d**2 - |sigma_a**2 - sigma_b**2|, 0))``: an
-        estimate of the bias between the two models, 0 where they agree within their noise."""
+        estimate of the bias between the two models, 0 where they agree within their noise.
+
+        Parameters
+        ----------
+        label : str
+            The candidate the spread is taken about (the model used).
+
+        Returns
+        -------
+        dict
+            ``model``, ``models`` (the equally good labels), ``focal_mm`` (mm),
+            ``principal_point_px`` [2] (px), ``misalignment_deg`` [3] (deg), and
+            ``focal_mm_beyond_noise`` (mm), ``principal_point_px_beyond_noise`` [2] (px); all 0
+            where only `label` is equally good.
+        """
         ref = next(s for s in self.scores if s.label == label)
         group = self.equally_good(label)
 
@@ -114,6 +139,14 @@ class ModelSelection:
         }
 
     def table(self) -> list[dict[str, Any]]:
+        """The model-selection table, one row per scored candidate.
+
+        Returns
+        -------
+        list of dict
+            ``model`` (label), ``n_params``, ``train_rms_px`` and ``heldout_rms_px`` (px per
+            coordinate).
+        """
         return [
             {
                 "model": s.label,

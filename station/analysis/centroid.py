@@ -31,7 +31,18 @@ class NoiseModel:
 
     def variance_adu2(self, value_adu: np.ndarray) -> np.ndarray:
         """Variance (ADU^2) of pixels whose expected value is ``value_adu`` (ADU, bias included);
-        a fresh array (the fits call this once per reweighting step, on 25 pixels)."""
+        a fresh array (the fits call this once per reweighting step, on 25 pixels).
+
+        Parameters
+        ----------
+        value_adu : array, any shape
+            Expected pixel values (ADU, bias included).
+
+        Returns
+        -------
+        array, same shape
+            ``read_noise_adu**2 + max(value - bias_adu, 0) / gain_e_per_adu`` (ADU^2).
+        """
         value = np.asarray(value_adu, float)
         signal = np.maximum(value - self.bias_adu if self.bias_adu else value, 0.0)
         signal /= self.gain_e_per_adu
@@ -150,7 +161,26 @@ def _offsets(value: np.ndarray | float, n: int) -> np.ndarray:
 def weighted_cog(
     weights: np.ndarray, col0: np.ndarray, row0: np.ndarray, var_adu2: np.ndarray | None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """CoG of ``weights [n, h, w]``: ``x, y, sigma_x, sigma_y, sum``; sigmas from ``var_adu2``."""
+    """CoG of ``weights [n, h, w]``: ``x, y, sigma_x, sigma_y, sum``; sigmas from ``var_adu2``.
+
+    Parameters
+    ----------
+    weights : array [n, h, w]
+        Non-negative weights per window pixel (ADU, background removed and thresholded).
+    col0, row0 : array [n]
+        Sensor position (px) of window pixel ``[0, 0]`` (pixel centres at integers).
+    var_adu2 : array [n, h, w] or None
+        Variance of each weight (ADU^2); None: no sigmas.
+
+    Returns
+    -------
+    x, y : array [n]
+        Centroids in sensor px; nan for a window whose weights sum to 0.
+    sigma_x, sigma_y : array [n]
+        Their standard errors (px) propagated from `var_adu2`; nan without it.
+    total : array [n]
+        Sum of the weights (ADU).
+    """
     n, h, w = weights.shape
     xs = col0[:, None] + np.arange(w)[None, :]
     ys = row0[:, None] + np.arange(h)[None, :]
@@ -178,7 +208,18 @@ class CogCentroider(Centroider):
 
 
 def border_pixels(data: np.ndarray) -> np.ndarray:
-    """The outer ring of each window, ``[n, 2 (h + w) - 4]``."""
+    """The outer ring of each window, ``[n, 2 (h + w) - 4]``.
+
+    Parameters
+    ----------
+    data : array [n, h, w]
+        Windows (ADU), h, w >= 2.
+
+    Returns
+    -------
+    array [n, 2 (h + w) - 4]
+        The border pixels of each window: top row, bottom row, then left and right columns.
+    """
     return np.concatenate(
         [data[:, 0, :], data[:, -1, :], data[:, 1:-1, 0], data[:, 1:-1, -1]], axis=1
     )
@@ -186,7 +227,27 @@ def border_pixels(data: np.ndarray) -> np.ndarray:
 
 def estimate_background(data: np.ndarray, method: str = "border") -> tuple[np.ndarray, np.ndarray]:
     """Per-window background level and pixel noise (ADU): border median and 1.4826 MAD, or a
-    3-sigma-clipped median/MAD of the whole window (``method="sigma_clip"``)."""
+    3-sigma-clipped median/MAD of the whole window (``method="sigma_clip"``).
+
+    Parameters
+    ----------
+    data : array [n, h, w]
+        Windows (ADU).
+    method : str
+        ``"border"`` or ``"sigma_clip"`` (5 iterations of 3-sigma clipping).
+
+    Returns
+    -------
+    level : array [n]
+        Background level per window (ADU).
+    noise : array [n]
+        Pixel noise per window (ADU, 1.4826 MAD; 0 for a flat border).
+
+    Raises
+    ------
+    AnalysisError
+        An unknown `method`.
+    """
     if method == "border":
         ring = border_pixels(data)
         level = np.median(ring, axis=1)
@@ -246,6 +307,18 @@ class SineCompensation:
     b: tuple[float, ...]
 
     def bias_px(self, frac: np.ndarray) -> np.ndarray:
+        """The modelled S-curve bias ``measured - true`` (px) at true pixel fractions `frac`.
+
+        Parameters
+        ----------
+        frac : array, any shape
+            True positions (px); only their fraction of a pixel matters (period 1 px).
+
+        Returns
+        -------
+        array, same shape
+            ``sum_k a_k sin(2 pi k t) + b_k cos(2 pi k t)`` (px).
+        """
         t = np.asarray(frac, float)
         out = np.zeros_like(t)
         for k, (ak, bk) in enumerate(zip(self.a, self.b, strict=True), start=1):
@@ -253,7 +326,20 @@ class SineCompensation:
         return out
 
     def correct(self, measured_px: np.ndarray, n_iter: int = 8) -> np.ndarray:
-        """Invert ``measured = true + bias(true)`` by fixed-point iteration (px)."""
+        """Invert ``measured = true + bias(true)`` by fixed-point iteration (px).
+
+        Parameters
+        ----------
+        measured_px : array, any shape
+            Measured positions (px, one coordinate).
+        n_iter : int
+            Fixed-point iterations (converges where the bias slope is below 1).
+
+        Returns
+        -------
+        array, same shape
+            The compensated positions (px).
+        """
         m = np.asarray(measured_px, float)
         x = m.copy()
         for _ in range(n_iter):
@@ -265,7 +351,25 @@ def fit_sine_compensation(
     true_frac: np.ndarray, measured_frac: np.ndarray, harmonics: int = 1
 ) -> SineCompensation:
     """Least-squares sine model of the S-curve from true and measured positions (px; only the
-    fraction of a pixel matters, differences are wrapped to [-0.5, 0.5))."""
+    fraction of a pixel matters, differences are wrapped to [-0.5, 0.5)).
+
+    Parameters
+    ----------
+    true_frac, measured_frac : array, any shape (same size)
+        True and measured positions (px, one coordinate).
+    harmonics : int
+        Number of harmonics k = 1..harmonics (2 coefficients each).
+
+    Returns
+    -------
+    SineCompensation
+        The coefficients ``a_k``, ``b_k`` (px).
+
+    Raises
+    ------
+    AnalysisError
+        Fewer points than ``2 harmonics + 1``, or phases that do not determine the harmonics.
+    """
     t = np.asarray(true_frac, float).ravel()
     err = (np.asarray(measured_frac, float).ravel() - t + 0.5) % 1.0 - 0.5
     cols = []

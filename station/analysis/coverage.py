@@ -36,12 +36,36 @@ class Quantity:
 
 
 def coverage_probability(k: float) -> float:
-    """Probability that a normal error lies within +-k standard deviations."""
+    """Probability that a normal error lies within +-k standard deviations.
+
+    Parameters
+    ----------
+    k : float
+        Coverage factor (standard deviations).
+
+    Returns
+    -------
+    float
+        ``P(|z| <= k)`` for a standard normal z (0.9545 for k = 2).
+    """
     return float(stats.norm.cdf(k) - stats.norm.cdf(-k))
 
 
 def binomial_interval(hits: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
-    """Clopper-Pearson interval of a binomial proportion ``hits / n``."""
+    """Clopper-Pearson interval of a binomial proportion ``hits / n``.
+
+    Parameters
+    ----------
+    hits, n : int
+        Successes and trials.
+    confidence : float
+        Two-sided confidence level of the interval.
+
+    Returns
+    -------
+    (float, float)
+        Lower and upper bound of the proportion in [0, 1]; (nan, nan) for ``n <= 0``.
+    """
     if n <= 0:
         return (float("nan"), float("nan"))
     alpha = 1.0 - confidence
@@ -69,6 +93,14 @@ class Coverage:
     probability_u: float  # nominal coverage probability of U under a normal distribution
 
     def to_dict(self) -> dict:
+        """JSON-ready form (keys as the study report reads them).
+
+        Returns
+        -------
+        dict
+            The fields by name (errors and sigmas in `unit`; fractions in [0, 1] with their 95 %
+            intervals as lists; ``nominal_1_sigma`` and ``nominal_U`` the normal probabilities).
+        """
         return {
             "name": self.name,
             "unit": self.unit,
@@ -91,7 +123,23 @@ def scalar_coverage(
     name: str, unit: str, errors: np.ndarray, sigmas: np.ndarray, k: float = 2.0
 ) -> Coverage:
     """Coverage of ``sigmas`` (stated standard uncertainties) for ``errors`` (estimate - truth);
-    trials with a non-finite error or sigma, or sigma <= 0, are left out."""
+    trials with a non-finite error or sigma, or sigma <= 0, are left out.
+
+    Parameters
+    ----------
+    name, unit : str
+        The quantity and the unit of its errors and sigmas.
+    errors, sigmas : array [n]
+        Per trial: estimate - truth and the stated standard uncertainty (same unit).
+    k : float
+        Coverage factor of the expanded uncertainty ``U = k u``.
+
+    Returns
+    -------
+    Coverage
+        Bias, spread, mean sigma, RMS of ``error / sigma``, the fractions within 1 sigma and
+        within U with Clopper-Pearson intervals; all nan (0 trials) if no trial is usable.
+    """
     errors = np.asarray(errors, float)
     sigmas = np.asarray(sigmas, float)
     keep = np.isfinite(errors) & np.isfinite(sigmas) & (sigmas > 0)
@@ -125,7 +173,24 @@ def region_coverage(
 ) -> dict[str, float | int | list[float]]:
     """Coverage of the 2-D region ``sum((e / sigma)^2) <= chi2_2(probability)`` for errors and
     sigmas ``[n, 2]`` (independent coordinates): the fraction of trials whose truth lies inside
-    the stated ellipse of that probability."""
+    the stated ellipse of that probability.
+
+    Parameters
+    ----------
+    name : str
+        The quantity (e.g. a principal point).
+    errors, sigmas : array [n, 2]
+        Per trial: estimate - truth and the stated standard uncertainty of each coordinate (same
+        unit); trials with a non-finite value or a sigma <= 0 are left out.
+    probability : float
+        Probability of the stated ellipse (e.g. 0.95).
+
+    Returns
+    -------
+    dict
+        ``name``, ``trials``, ``nominal`` (`probability`), ``within`` (fraction; nan for 0 trials)
+        and ``ci95`` (its Clopper-Pearson interval).
+    """
     errors = np.asarray(errors, float).reshape(-1, 2)
     sigmas = np.asarray(sigmas, float).reshape(-1, 2)
     keep = np.all(np.isfinite(errors) & np.isfinite(sigmas) & (sigmas > 0), axis=1)

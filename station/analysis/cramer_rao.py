@@ -32,7 +32,24 @@ def epsf_pixel_model(
     reference: ReferenceEpsf, col0: float, row0: float, height: int, width: int
 ) -> Callable[[float, float], tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Unit-flux pixel values of a window and their x, y derivatives from a reference ePSF,
-    for a star whose CoG centroid is at ``(x, y)`` sensor px."""
+    for a star whose CoG centroid is at ``(x, y)`` sensor px.
+
+    Parameters
+    ----------
+    reference : ReferenceEpsf
+        The reference ePSF (its CoG centroid is the star position's origin).
+    col0, row0 : float
+        Sensor position (px) of window pixel ``[0, 0]`` (pixel centres at integers).
+    height, width : int
+        Window size (px).
+
+    Returns
+    -------
+    callable
+        ``model(x, y) -> (p, dp_dx, dp_dy)``: arrays [height, width], the unit-flux pixel values
+        (sum about 1 for a window that holds the star) and their derivatives (per px) at the CoG
+        centroid ``(x, y)`` (sensor px).
+    """
     table = reference.sampled()
     xs = (col0 + np.arange(width, dtype=float))[None]
     ys = (row0 + np.arange(height, dtype=float))[None]
@@ -106,7 +123,25 @@ def cramer_rao_position(
 
 def fit_flux_background(p: np.ndarray, window: np.ndarray) -> tuple[float, float]:
     """Least-squares ``(flux, background)`` of ``window ~ flux * p + background`` (same units as
-    ``window``; ``p`` the unit-flux pixel model)."""
+    ``window``; ``p`` the unit-flux pixel model).
+
+    Parameters
+    ----------
+    p : array [h, w]
+        Unit-flux pixel model of the window.
+    window : array [h, w]
+        The window's pixel values (ADU or electrons).
+
+    Returns
+    -------
+    (float, float)
+        ``(flux, background)`` in the units of `window` (background per pixel).
+
+    Raises
+    ------
+    AnalysisError
+        The model is flat over the window, so flux and background are not separable.
+    """
     p = np.asarray(p, float).ravel()
     design = np.column_stack([p, np.ones_like(p)])
     flux, background = solve_least_squares(
@@ -175,5 +210,16 @@ def scan_bounds_px(
 def pooled_bound_px(sigma_px: np.ndarray) -> np.ndarray:
     """The bound of a scatter pooled over positions (`station.analysis.scurve.error_stats`:
     sqrt of the mean per-position variance): sqrt of the mean of the per-position bounds squared
-    (px, per axis), NaN positions left out."""
+    (px, per axis), NaN positions left out.
+
+    Parameters
+    ----------
+    sigma_px : array [m, 2]
+        Per-position bounds ``(sigma_x, sigma_y)`` (px); nan where a position has none.
+
+    Returns
+    -------
+    array [2]
+        The pooled bound per axis (px); nan for an axis with no finite position.
+    """
     return np.sqrt(np.nanmean(np.asarray(sigma_px, float) ** 2, axis=0))
