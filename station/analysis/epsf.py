@@ -55,13 +55,27 @@ class ReferenceEpsf:
         return 1.0 / self.oversampling
 
     def sampled(self) -> SampledEpsf:
-        """The table in the form the resampling kernels use."""
+        """The table in the form the resampling kernels use.
+
+        Returns
+        -------
+        SampledEpsf
+            The samples [M h, M w], their origin (px), spacing ``1 / M`` (px) and kernel half-width.
+        """
         return SampledEpsf(
             self.samples, self.origin_x_px, self.origin_y_px, self.spacing_px, self.half_width
         )
 
     def grid_px(self) -> tuple[np.ndarray, np.ndarray]:
-        """Sample positions ``u [cols]``, ``v [rows]`` in px relative to the reference position."""
+        """Sample positions ``u [cols]``, ``v [rows]`` in px relative to the reference position.
+
+        Returns
+        -------
+        u : array [M w]
+            Sample x positions (px) relative to the reference position.
+        v : array [M h]
+            Sample y positions (px).
+        """
         rows, cols = self.samples.shape
         return (
             self.origin_x_px + self.spacing_px * np.arange(cols),
@@ -69,7 +83,15 @@ class ReferenceEpsf:
         )
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain arrays and numbers, for a run file."""
+        """Plain arrays and numbers, for a run file.
+
+        Returns
+        -------
+        dict
+            ``samples`` (array [M h, M w]), ``oversampling``, ``origin_x_px``,
+            ``origin_y_px``, ``centroid_x_px``, ``centroid_y_px`` (px), ``flux_adu`` (ADU),
+            ``half_width`` (samples, or None) and ``provenance``.
+        """
         return {
             "samples": np.asarray(self.samples, dtype=float),
             "oversampling": int(self.oversampling),
@@ -84,6 +106,18 @@ class ReferenceEpsf:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ReferenceEpsf:
+        """The reference ePSF a run file stored (`to_dict`).
+
+        Parameters
+        ----------
+        d : dict
+            The `to_dict` fields (``half_width`` and ``provenance`` may be absent).
+
+        Returns
+        -------
+        ReferenceEpsf
+            The reference.
+        """
         hw = d.get("half_width")
         return cls(
             samples=np.asarray(d["samples"], dtype=float),
@@ -319,7 +353,25 @@ class EpsfSpectrum:
 def epsf_spectrum(reference: ReferenceEpsf, threshold: float = 1e-5) -> EpsfSpectrum:
     """Spectrum of the reference ePSF, its energy above the grid's Nyquist frequency and the
     smallest oversampling M whose Nyquist frequency leaves less than ``threshold`` of the energy
-    above it."""
+    above it.
+
+    Parameters
+    ----------
+    reference : ReferenceEpsf
+        The reference ePSF (at least 5 px wide).
+    threshold : float
+        Largest energy fraction above Nyquist that counts as unaliased.
+
+    Returns
+    -------
+    EpsfSpectrum
+        The spectrum (cycles/px), the power-law slope and the fractions above Nyquist per M.
+
+    Raises
+    ------
+    AnalysisError
+        The reference is too small for the power-law fit.
+    """
     s = reference.samples
     m = reference.oversampling
     rows, cols = s.shape

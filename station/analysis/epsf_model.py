@@ -65,12 +65,34 @@ PIXEL_CYCLES = 12  # registration cycles with free pixel-response terms
 
 
 def free_pixel_terms(optics: PupilOptics) -> tuple[str, ...]:
-    """The pixel-response terms a fit frees: those the optics set to non-zero (a grown model)."""
+    """The pixel-response terms a fit frees: those the optics set to non-zero (a grown model).
+
+    Parameters
+    ----------
+    optics : PupilOptics
+        The optics with their pixel-response terms.
+
+    Returns
+    -------
+    tuple of str
+        The names among `PIXEL_TERMS` whose value is not 0, in that order.
+    """
     return tuple(k for k in PIXEL_TERMS if getattr(optics, k) != 0.0)
 
 
 def noll_to_nm(j: int) -> tuple[int, int]:
-    """Noll index -> (n, m); m > 0 cosine (even j), m < 0 sine (odd j)."""
+    """Noll index -> (n, m); m > 0 cosine (even j), m < 0 sine (odd j).
+
+    Parameters
+    ----------
+    j : int
+        Noll index (1: piston).
+
+    Returns
+    -------
+    (int, int)
+        Radial order n and azimuthal frequency m.
+    """
     n = 0
     while (n + 1) * (n + 2) // 2 < j:
         n += 1
@@ -82,7 +104,20 @@ def noll_to_nm(j: int) -> tuple[int, int]:
 
 
 def zernike(j: int, rho: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """Noll-normalised Zernike polynomial (unit RMS over the unit disc)."""
+    """Noll-normalised Zernike polynomial (unit RMS over the unit disc).
+
+    Parameters
+    ----------
+    j : int
+        Noll index.
+    rho, theta : array, any shape (the same)
+        Pupil radius (1 at the edge) and azimuth (rad).
+
+    Returns
+    -------
+    array, same shape
+        The polynomial's value (waves per wave RMS of the term).
+    """
     n, m = noll_to_nm(j)
     ma = abs(m)
     radial = np.zeros_like(rho)
@@ -221,7 +256,13 @@ class PupilModel:
 
     def parameter_vector(self) -> np.ndarray:
         """The fit's parameters: Zernike terms (waves RMS, in ``optics.noll`` order), the square
-        root of the fill factor (the aperture side, px) and the shift (px)."""
+        root of the fill factor (the aperture side, px) and the shift (px).
+
+        Returns
+        -------
+        array [len(optics.noll) + 3]
+            ``(z_j..., sqrt(fill_factor), shift_x_px, shift_y_px)``.
+        """
         return np.r_[
             [self.zernike_waves_rms.get(j, 0.0) for j in self.optics.noll],
             math.sqrt(self.fill_factor),
@@ -234,7 +275,22 @@ class PupilModel:
         cls, optics: PupilOptics, params, lin, rms_residual: float, info: dict
     ) -> PupilModel:
         """The model of `parameter_vector` ``params`` (its first ``len(optics.noll) + 3``
-        values), with ``lin = (flux, background)`` from the linear solve."""
+        values), with ``lin = (flux, background)`` from the linear solve.
+
+        Parameters
+        ----------
+        optics : PupilOptics
+            The optics the parameters belong to.
+        params, lin : array [>= len(optics.noll) + 3], (float, float)
+            `parameter_vector` values (waves RMS, px); flux and background (sample units).
+        rms_residual, info : float, dict
+            RMS residual of the fit relative to the reference's peak; fit diagnostics.
+
+        Returns
+        -------
+        PupilModel
+            The model.
+        """
         n_z = len(optics.noll)
         return cls(
             optics=optics,
@@ -250,7 +306,14 @@ class PupilModel:
 
     def start_parameters(self) -> dict:
         """What another fit can start from (`start_model`), JSON-ready: Zernike terms (waves
-        RMS, by Noll index), fill factor and shift (px)."""
+        RMS, by Noll index), fill factor and shift (px).
+
+        Returns
+        -------
+        dict
+            ``zernike_waves_rms`` (by Noll index as str), ``fill_factor``, ``shift_x_px``,
+            ``shift_y_px``.
+        """
         return {
             "zernike_waves_rms": {str(j): c for j, c in self.zernike_waves_rms.items()},
             "fill_factor": self.fill_factor,
@@ -263,7 +326,23 @@ class PupilModel:
     ) -> ReferenceEpsf:
         """The model ePSF on a grid ``oversampling`` times finer per px than the pixel, over the
         reference's span and in its coordinates, plus (optionally) the sinc-interpolated
-        residual of the reference from the model."""
+        residual of the reference from the model.
+
+        Parameters
+        ----------
+        reference : ReferenceEpsf
+            The measured reference: its span, origin and coordinates.
+        oversampling : int
+            Samples per px of the table.
+        residual_correction : bool
+            Add the reference's residual from the model, sinc-interpolated.
+
+        Returns
+        -------
+        ReferenceEpsf
+            The table [n_v, n_u] (sum ``oversampling**2``), Lanczos half-width 4, the model in its
+            provenance.
+        """
         rows, cols = reference.samples.shape
         m = reference.oversampling
         h_px = rows // m
@@ -315,7 +394,20 @@ class PupilModel:
 
 def start_model(parameters: dict, optics: PupilOptics) -> PupilModel:
     """A model to start `fit_pupil_model` from, from `PupilModel.start_parameters` (flux,
-    background and residual unknown: NaN)."""
+    background and residual unknown: NaN).
+
+    Parameters
+    ----------
+    parameters : dict
+        `PupilModel.start_parameters` of an earlier fit.
+    optics : PupilOptics
+        The optics of the new fit.
+
+    Returns
+    -------
+    PupilModel
+        The start model (flux, background and residual nan).
+    """
     zernike = {int(j): float(c) for j, c in parameters["zernike_waves_rms"].items()}
     nan = float("nan")
     return PupilModel(
@@ -339,7 +431,25 @@ def fit_pupil_model(
     """Fit Zernike terms, fill factor, shift and the optics' non-zero pixel-response terms
     (`free_pixel_terms`, started from the optics' values) to the reference samples (flux and
     background solved linearly at each step). Starts from the best of a few defocus values,
-    both signs, or from ``start`` (a model fitted before, e.g. to a nearby reference)."""
+    both signs, or from ``start`` (a model fitted before, e.g. to a nearby reference).
+
+    Parameters
+    ----------
+    reference : ReferenceEpsf
+        The measured reference grid.
+    optics : PupilOptics
+        Known optics and the Noll terms to fit.
+    defocus_guesses_waves : tuple of float
+        Defocus starts (waves RMS); unused with `start`.
+    start : PupilModel or None
+        A model to start from instead.
+
+    Returns
+    -------
+    PupilModel
+        Zernike terms (waves RMS), fill factor, shift (px), flux, background, relative RMS
+        residual; its optics carry the fitted pixel-response terms.
+    """
     rows, cols = reference.samples.shape
     m = reference.oversampling
     engine = _Engine(optics, max(rows, cols) // m, m)

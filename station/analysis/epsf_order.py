@@ -51,7 +51,22 @@ def reference_variance(
 ) -> np.ndarray:
     """Noise variance of every reference sample (sample units, ``[rows, cols]``) for grid images
     that are means of ``n_frames`` frames with pixel noise ``noise`` (ADU), less the mean of
-    ``n_dark`` dark frames (their read noise; 0: none subtracted)."""
+    ``n_dark`` dark frames (their read noise; 0: none subtracted).
+
+    Parameters
+    ----------
+    reference : ReferenceEpsf
+        The reference (samples sum to M**2; `flux_adu` converts them to ADU).
+    noise : NoiseModel
+        Pixel noise of one frame (ADU).
+    n_frames, n_dark : int
+        Frames averaged per grid image; dark frames averaged and subtracted (0: none).
+
+    Returns
+    -------
+    array [rows, cols]
+        Variance of each sample (sample units squared).
+    """
     flux = reference.flux_adu
     var_adu = noise.variance_adu2(np.maximum(reference.samples, 0.0) * flux) / max(int(n_frames), 1)
     if n_dark > 0:
@@ -63,7 +78,22 @@ def noise_reached(chi2_dof: float, dof: int, noise_present: float = 1.0) -> bool
     """chi2/dof within 4 sigma of what the noise alone gives: ``noise_present`` (the fraction of
     the modelled noise variance that the data carry: 1 for frames with the noise they are
     judged against, 0 for noise-free simulated frames judged against a stated noise) plus the
-    misfit that noise would hide, ``4 sqrt(2 / dof)``."""
+    misfit that noise would hide, ``4 sqrt(2 / dof)``.
+
+    Parameters
+    ----------
+    chi2_dof : float
+        chi2 per degree of freedom of the fit, against the modelled noise.
+    dof : int
+        Degrees of freedom.
+    noise_present : float
+        Fraction of the modelled noise variance in the data (0 to 1).
+
+    Returns
+    -------
+    bool
+        True when the fit is as good as the noise allows.
+    """
     return chi2_dof <= noise_present + 4.0 * math.sqrt(2.0 / max(dof, 1))
 
 
@@ -77,6 +107,13 @@ class OrderStep:
     bic: float
 
     def to_dict(self) -> dict:
+        """JSON-ready form of the step.
+
+        Returns
+        -------
+        dict
+            ``added`` (the term added; None for the base model), ``chi2``, ``dof``, ``bic``.
+        """
         return {"added": self.added, "chi2": self.chi2, "dof": self.dof, "bic": self.bic}
 
 
@@ -102,7 +139,14 @@ class OrderSelection:
         return noise_reached(self.chi2_dof, self.dof, self.noise_present)
 
     def terms(self) -> dict:
-        """The model's free terms: Noll indices and fitted pixel-response values."""
+        """The model's free terms: Noll indices and fitted pixel-response values.
+
+        Returns
+        -------
+        dict
+            ``noll`` (list of Noll indices), ``pixel_response`` (non-zero terms by name: px**2,
+            per px), ``dropped_terms`` (candidates the data did not determine, with the reason).
+        """
         o = self.model.optics
         return {
             "noll": list(o.noll),
