@@ -59,7 +59,18 @@ STENCILS = {  # weights of the samples at +-s (in 1/M px) predicting the one lef
 
 
 def stencil_order(m: int) -> int:
-    """Highest stencil order whose samples all belong to other images (+-s not 0 mod M)."""
+    """Highest stencil order whose samples all belong to other images (+-s not 0 mod M).
+
+    Parameters
+    ----------
+    m : int
+        Grid images per axis (M), at least 2.
+
+    Returns
+    -------
+    int
+        The stencil order (2, 4 or 6) of `STENCILS` used to predict a left-out image.
+    """
     return max(order for order in STENCILS if order // 2 < m)
 
 
@@ -164,7 +175,35 @@ def register_grid_offsets(
     The stencil's truncation error is estimated by measuring again with the next lower order
     (M >= 3): the RMS difference over images and axes is added in quadrature to each measured
     offset's standard error before the measurement is combined with the prior (per image and
-    axis)."""
+    axis).
+
+    Parameters
+    ----------
+    images : array [M*M, h, w]
+        The grid images (ADU), averaged and dark-subtracted.
+    dx_px, dy_px : array [M*M]
+        Commanded spot offsets (px on the detector).
+    prior_sigma_px : float or None
+        Stage accuracy (px, 1 sigma); None or <= 0: estimated from the data.
+    star_x, star_y : float or None
+        Star position in the window (px, pixel centres at integers); None: the window centre.
+    n_iter : int
+        Registration passes.
+    relative_flux : array [M*M] or None
+        Relative source fluxes (scaled to mean 1 here); None: all 1.
+
+    Returns
+    -------
+    RegisteredOffsets
+        The offsets (px; mean error 0 over the grid) with their 1-sigma uncertainties (px), the
+        prior used, the RMS residual (ADU per pixel), the stencil order and the truncation RMS
+        (px; None for M < 3).
+
+    Raises
+    ------
+    AnalysisError
+        Images not ``[M*M, h, w]``, fewer than 2 offsets per axis, or images that do not register.
+    """
     imgs = np.asarray(images, float)
     if imgs.ndim != 3:
         raise AnalysisError(f"images must be [M*M, h, w], got shape {imgs.shape}.")

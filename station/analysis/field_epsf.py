@@ -42,7 +42,20 @@ class ChiefRayCentroider:
 
 
 def chief_ray_centroider(centroider: ResamplingCentroider, model: PupilModel) -> ChiefRayCentroider:
-    """`centroider` moved from its reference's centre of gravity to `model`'s chief ray."""
+    """`centroider` moved from its reference's centre of gravity to `model`'s chief ray.
+
+    Parameters
+    ----------
+    centroider : ResamplingCentroider
+        A centroider on a reference ePSF.
+    model : PupilModel
+        The pupil model fitted to that reference (its shift in px).
+
+    Returns
+    -------
+    ChiefRayCentroider
+        The centroider whose positions (px) are moved by ``model.shift - reference CoG``.
+    """
     ref = centroider.reference
     return ChiefRayCentroider(
         centroider, (model.shift_x_px - ref.centroid_x_px, model.shift_y_px - ref.centroid_y_px)
@@ -51,7 +64,20 @@ def chief_ray_centroider(centroider: ResamplingCentroider, model: PupilModel) ->
 
 def field_basis(h: np.ndarray, n_refs: int) -> np.ndarray:
     """Quadratic field terms [n, k] of normalised field points h [n, 2]; the cross term only with
-    at least 6 references (4 on the axes + the centre determine the other 5 exactly)."""
+    at least 6 references (4 on the axes + the centre determine the other 5 exactly).
+
+    Parameters
+    ----------
+    h : array [n, 2]
+        Normalised field points (+-1 at the array edges).
+    n_refs : int
+        Number of references (at most that many terms are kept).
+
+    Returns
+    -------
+    array [n, k]
+        Columns ``1, hx, hy, hx^2, hy^2[, hx hy]``, the first ``k = max(1, min(n_refs, 6))``.
+    """
     hx, hy = h[:, 0], h[:, 1]
     terms = [np.ones_like(hx), hx, hy, hx**2, hy**2]
     if n_refs >= 6:
@@ -60,7 +86,20 @@ def field_basis(h: np.ndarray, n_refs: int) -> np.ndarray:
 
 
 def field_h_of_pixels(pixels, width_px: int, height_px: int) -> np.ndarray:
-    """Normalised field [n, 2] of pixels [n, 2]: +-1 at the array edges."""
+    """Normalised field [n, 2] of pixels [n, 2]: +-1 at the array edges.
+
+    Parameters
+    ----------
+    pixels : array [n, 2]
+        Points ``(x, y)`` in px (pixel centres at integers).
+    width_px, height_px : int
+        Size of the array (px).
+
+    Returns
+    -------
+    array [n, 2]
+        ``(pixels - centre) / centre``, centre ``((W - 1) / 2, (H - 1) / 2)``.
+    """
     centre = geometry.array_centre_px(width_px, height_px)
     return (np.atleast_2d(np.asarray(pixels, dtype=float)) - centre) / centre
 
@@ -124,6 +163,18 @@ class FieldCentroiders:
             ).coef
 
     def nearest(self, h) -> int:
+        """Index of the reference nearest the field point `h`.
+
+        Parameters
+        ----------
+        h : array [2]
+            Normalised field point.
+
+        Returns
+        -------
+        int
+            Index into `references` (Euclidean distance in h).
+        """
         return int(np.argmin(np.linalg.norm(self.field_h - np.asarray(h), axis=1)))
 
     def __call__(self, h):
@@ -152,6 +203,14 @@ class FieldCentroiders:
         return self._cache[key]
 
     def summary(self) -> dict[str, Any]:
+        """What the run file records of the field references.
+
+        Returns
+        -------
+        dict
+            ``mode`` (``nearest`` or ``interpolate``), ``field_h`` ([n, 2] normalised) and, for
+            ``epsf_model``, ``zernike_waves_rms`` per reference (waves RMS by Noll index).
+        """
         out: dict[str, Any] = {"mode": self.mode, "field_h": self.field_h.tolist()}
         if self.models:
             out["zernike_waves_rms"] = [

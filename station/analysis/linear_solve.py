@@ -53,10 +53,30 @@ def solve_least_squares(
 ) -> LinearFit:
     """Least-squares ``design [n, p] @ coef = target [n] or [n, k]``, checked determined.
 
-    quantity: what is being fitted (named in any error); acquire: what data would determine it
-    (the error's advice); names: the ``p`` unknowns' names (default ``c0..``).
-    `AnalysisError` when there are fewer equations than unknowns, a value is not finite, a
-    column is zero, or a scaled singular value is at or below `RELATIVE_SINGULAR_MIN`.
+    Solved by SVD of the column-scaled design.
+
+    Parameters
+    ----------
+    design : array [n, p]
+        The design matrix, n >= p.
+    target : array [n] or [n, k]
+        The data (one column per right-hand side).
+    quantity, acquire : str
+        What is being fitted, named in any error; what data would determine it (the advice).
+    names : sequence of str or None
+        The ``p`` unknowns' names, for the error message (default ``c0..``).
+
+    Returns
+    -------
+    LinearFit
+        ``coef`` [p] or [p, k] in the design's units, ``normal_inverse`` [p, p], the relative
+        singular values, the residual sum of squares and the degrees of freedom.
+
+    Raises
+    ------
+    AnalysisError
+        Fewer equations than unknowns, a non-finite value, a zero column, or a scaled singular
+        value at or below `RELATIVE_SINGULAR_MIN` (naming the unknowns involved).
     """
     a = np.asarray(design, dtype=float)
     b = np.asarray(target, dtype=float)
@@ -101,14 +121,40 @@ def solve_least_squares(
 
 def normal_inverse(design: np.ndarray, quantity: str, acquire: str) -> np.ndarray:
     """``(A^T A)^-1`` ``[p, p]`` of ``design [n, p]``, checked determined like
-    `solve_least_squares` (the covariance of its solution, per unit target variance)."""
+    `solve_least_squares` (the covariance of its solution, per unit target variance).
+
+    Parameters
+    ----------
+    design : array [n, p]
+        The design matrix.
+    quantity, acquire : str
+        What is being fitted, named in any error; what data would determine it (the advice).
+
+    Returns
+    -------
+    array [p, p]
+        ``(A^T A)^-1`` in the inverse squared units of the design's columns.
+    """
     a = np.asarray(design, dtype=float)
     return solve_least_squares(a, np.zeros(len(a)), quantity, acquire).normal_inverse
 
 
 def require_invertible(matrix: np.ndarray, quantity: str, acquire: str) -> None:
     """`AnalysisError` unless the square ``matrix`` (rows and columns scaled to unit norm) has
-    every singular value above `RELATIVE_SINGULAR_MIN` of the largest, and is finite."""
+    every singular value above `RELATIVE_SINGULAR_MIN` of the largest, and is finite.
+
+    Parameters
+    ----------
+    matrix : array [p, p]
+        A square matrix (e.g. a Fisher or normal matrix).
+    quantity, acquire : str
+        What is being fitted, named in any error; what data would determine it (the advice).
+
+    Raises
+    ------
+    AnalysisError
+        A non-finite value, a zero row or column, or a too small scaled singular value.
+    """
     m = np.asarray(matrix, dtype=float)
     if not np.all(np.isfinite(m)):
         raise AnalysisError(f"{quantity}: non-finite values; {acquire}")
@@ -128,7 +174,24 @@ def require_small(
     quantity: str, values_px, limit_px: float = ERROR_LIMIT_PX, what: str = ""
 ) -> None:
     """The sanity guard on a result that must be small (px): `AnalysisError` naming `quantity`
-    when a value is not finite or its magnitude exceeds `limit_px`. ``what`` adds the advice."""
+    when a value is not finite or its magnitude exceeds `limit_px`. ``what`` adds the advice.
+
+    Parameters
+    ----------
+    quantity : str
+        What the values are, named in the error.
+    values_px : array, any shape
+        The values (px).
+    limit_px : float
+        Largest magnitude allowed (px).
+    what : str
+        The advice in the error; empty: a default one.
+
+    Raises
+    ------
+    AnalysisError
+        A value is not finite or exceeds `limit_px` in magnitude.
+    """
     v = np.asarray(values_px, dtype=float)
     advice = what or "the fit is not determined by these data; scan more positions"
     if not np.all(np.isfinite(v)):

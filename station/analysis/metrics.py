@@ -78,7 +78,24 @@ class AngleSetDeviation:
 
 
 def angle_set_deviation(measured: np.ndarray, reference: np.ndarray) -> AngleSetDeviation:
-    """Angle-set deviation J of eq. 14, signed and absolute, over the pairs i < j."""
+    """Angle-set deviation J of eq. 14, signed and absolute, over the pairs i < j.
+
+    Parameters
+    ----------
+    measured, reference : array [n, 3]
+        Matching direction sets (normalised here), n >= 2; any frames (only angles count).
+
+    Returns
+    -------
+    AngleSetDeviation
+        Signed and absolute sums of ``sin Theta_ij - sin theta_ij`` (dimensionless) and the
+        number of pairs ``n (n - 1) / 2``.
+
+    Raises
+    ------
+    AnalysisError
+        The sets do not match or hold fewer than 2 vectors.
+    """
     w, v = _checked(measured, reference)
     iu = np.triu_indices(len(w), k=1)
     diff = np.sin(_pair_angles(v)[iu]) - np.sin(_pair_angles(w)[iu])
@@ -150,7 +167,18 @@ def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle_rad(rotation: np.ndarray) -> float:
-    """Rotation angle (rad) of a 3 x 3 rotation matrix (atan2 form, precise near zero)."""
+    """Rotation angle (rad) of a 3 x 3 rotation matrix (atan2 form, precise near zero).
+
+    Parameters
+    ----------
+    rotation : array [3, 3]
+        A rotation matrix.
+
+    Returns
+    -------
+    float
+        The angle in [0, pi] (rad).
+    """
     r = np.asarray(rotation, dtype=float)
     sin_half2 = 0.5 * np.linalg.norm([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
     return float(np.arctan2(sin_half2, (np.trace(r) - 1.0) / 2.0))
@@ -167,6 +195,25 @@ def quest_attitude_errors_rad(
     Each set's QUEST matrix A (measured ~ A @ reference) is compared with `true_attitude`
     (identity by default: reference already in the sensor frame); the error is the rotation angle
     of ``A @ true_attitude.T``. Leftover pairs that do not fill a set are not used.
+
+    Parameters
+    ----------
+    measured, reference : array [n, 3]
+        Matching direction sets (normalised here): sensor frame and reference frame.
+    set_size : int
+        Vector pairs per QUEST solution (>= 2).
+    true_attitude : array [3, 3] or None
+        The attitude the sets are compared with (measured ~ A @ reference); None: identity.
+
+    Returns
+    -------
+    array [n // set_size]
+        The attitude error of each set (rad).
+
+    Raises
+    ------
+    AnalysisError
+        ``set_size < 2`` or fewer than `set_size` pairs.
     """
     w, v = _checked(measured, reference)
     if set_size < 2 or len(w) < set_size:

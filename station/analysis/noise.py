@@ -20,7 +20,19 @@ from station.analysis.centroid import NoiseModel
 
 def median_variance(stack: np.ndarray) -> float:
     """Unbiased median estimate of a common per-pixel variance (ADU^2) from a stack
-    ``[n, rows, cols]`` of n >= 2 frames (module docstring)."""
+    ``[n, rows, cols]`` of n >= 2 frames (module docstring).
+
+    Parameters
+    ----------
+    stack : array [n, rows, cols]
+        Frames of the same scene (ADU), n >= 2.
+
+    Returns
+    -------
+    float
+        The variance (ADU^2): the median per-pixel sample variance over the median of
+        ``chi2_{n-1} / (n - 1)``.
+    """
     n = len(stack)
     per_pixel = np.asarray(stack, dtype=float).var(axis=0, ddof=1)
     return float(np.median(per_pixel) / (chi2.ppf(0.5, n - 1) / (n - 1)))
@@ -82,7 +94,22 @@ def noise_present_fraction(
     frames over N, plus that of the ``dark_stack`` over its count) summed over every pixel of
     every stack, over the same sum modelled by ``noise`` (ADU; signal = lit mean - dark mean).
     About 1 for frames with the modelled noise, 0 for noise-free simulated frames judged
-    against a stated noise; 1 when a stack has a single frame (nothing to measure)."""
+    against a stated noise; 1 when a stack has a single frame (nothing to measure).
+
+    Parameters
+    ----------
+    lit_stacks : list of array [N, rows, cols]
+        Frames of each lit image (ADU), all of one window size.
+    dark_stack : array [N_dark, rows, cols]
+        Dark frames (ADU).
+    noise : NoiseModel
+        The modelled pixel noise (ADU).
+
+    Returns
+    -------
+    float
+        Measured over modelled variance (dimensionless).
+    """
     dark = np.asarray(dark_stack, float)
     if dark.shape[0] < 2 or any(len(s) < 2 for s in lit_stacks):
         return 1.0
