@@ -76,6 +76,21 @@ def fit_circle_kasa(points: np.ndarray) -> CircleFit:
 
     Biased towards smaller radii for short arcs; use `fit_circle` for the final answer. The
     covariance is the geometric one evaluated at the Kasa solution.
+
+    Parameters
+    ----------
+    points : array [n, 2]
+        Points ``(x, y)`` in px, n >= 3.
+
+    Returns
+    -------
+    CircleFit
+        Centre (px), radius (px), covariance over (cx, cy, r) (px^2), residual RMS (px).
+
+    Raises
+    ------
+    AnalysisError
+        Fewer than 3 points, or points that are collinear or coincident.
     """
     p = _points(points)
     a = np.column_stack([p, np.ones(len(p))])
@@ -104,7 +119,21 @@ def _geometric_summary(p: np.ndarray, centre: np.ndarray, radius: float) -> Circ
 
 
 def fit_circle(points: np.ndarray, max_iter: int = 50) -> CircleFit:
-    """Geometric circle fit (Gauss-Newton on point-to-circle distances), Kasa start."""
+    """Geometric circle fit (Gauss-Newton on point-to-circle distances), Kasa start.
+
+    Parameters
+    ----------
+    points : array [n, 2]
+        Points ``(x, y)`` in px, n >= 3.
+    max_iter : int
+        Most Gauss-Newton steps (stops when a step is below 1e-12 of the radius).
+
+    Returns
+    -------
+    CircleFit
+        Centre (px), radius (px), covariance over (cx, cy, r) scaled by the residual variance
+        (px^2), residual RMS (px).
+    """
     p = _points(points)
     start = fit_circle_kasa(p)
     centre, radius = start.centre_px.copy(), start.radius_px
@@ -231,6 +260,18 @@ def circle_method_bias_px(
     The rings are conics, not circles, once the roll axis is not normal to the detector, and
     asymmetric distortion (prism, tilt, decentring) bends them further; this is the centre's
     error those effects cause on this plan, as far as `project` describes the lens.
+
+    Parameters
+    ----------
+    project : callable
+        Nominal platform-frame unit directions [n, 3] -> pixels [n, 2] (px).
+    ring_directions : sequence of array [n_k, 3]
+        Each ring's star directions, at least 3 per ring.
+
+    Returns
+    -------
+    array [2]
+        Fitted centre minus the roll-axis image ``(dx, dy)`` in px.
     """
     rings = [project(np.asarray(d, dtype=float)) for d in ring_directions]
     axis_px = project(np.array([[0.0, 0.0, 1.0]]))[0]

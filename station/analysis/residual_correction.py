@@ -47,6 +47,18 @@ class SmoothResidualField:
     cv_rms_mm: dict[float, float]
 
     def delta_mm(self, ideal_mm: np.ndarray) -> np.ndarray:
+        """The spline's displacement (mm) at ideal points.
+
+        Parameters
+        ----------
+        ideal_mm : array [n, 2]
+            Ideal image points (mm) about the principal point.
+
+        Returns
+        -------
+        array [n, 2]
+            The correction (mm) to add to the parametric model's distorted point.
+        """
         return self.interpolator(np.atleast_2d(ideal_mm) / self.norm_mm)
 
     @property
@@ -54,6 +66,14 @@ class SmoothResidualField:
         return int(round(self.effective_params))
 
     def to_dict(self) -> dict[str, Any]:
+        """What the run file records of the spline.
+
+        Returns
+        -------
+        dict
+            JSON-ready fields: ``kind``, ``kernel``, ``smoothing``, ``effective_params`` and
+            ``cv_rms_mm`` (cross-validated RMS in mm by smoothing value).
+        """
         return {
             "kind": "thin-plate smoothing spline of the residuals",
             "kernel": KERNEL,
@@ -124,7 +144,26 @@ class OrthogonalCorrection:
     def fit(
         cls, inner: Any, fields_px: Callable, ideal_mm: np.ndarray, pitch_mm: float
     ) -> OrthogonalCorrection:
-        """The part of `inner` orthogonal (at the points `ideal_mm`) to the model's fields."""
+        """The part of `inner` orthogonal (at the points `ideal_mm`) to the model's fields.
+
+        Parameters
+        ----------
+        inner : object
+            The correction (`SmoothResidualField`, `PartitionCorrection`): ``delta_mm``,
+            ``n_params``, ``to_dict``.
+        fields_px : callable
+            ``fields_px(ideal_mm [n, 2]) -> [n, 2, p]``: the model's d pixel / d parameter (px per
+            parameter unit).
+        ideal_mm : array [n, 2]
+            The fitted points' ideal positions (mm).
+        pitch_mm : float
+            Pixel pitch (mm).
+
+        Returns
+        -------
+        OrthogonalCorrection
+            `inner` with the fields' least-squares combination at the points removed.
+        """
         fields = fields_px(ideal_mm).reshape(2 * len(ideal_mm), -1)
         target_px = (inner.delta_mm(ideal_mm) / pitch_mm).ravel()
         # equilibrated columns, near-null combinations (principal point against mount) cut: they
@@ -138,12 +177,35 @@ class OrthogonalCorrection:
         return cls(inner, fields_px, scaled / norms, float(pitch_mm))
 
     def delta_mm(self, ideal_mm: np.ndarray) -> np.ndarray:
+        """The correction (mm) at ideal points: `inner`'s minus the removed field combination.
+
+        Parameters
+        ----------
+        ideal_mm : array [n, 2]
+            Ideal image points (mm) about the principal point.
+
+        Returns
+        -------
+        array [n, 2]
+            The correction (mm).
+        """
         ideal_mm = np.atleast_2d(ideal_mm)
         removed_px = np.einsum("ncp,p->nc", self.fields_px(ideal_mm), self.coefficients)
         return self.inner.delta_mm(ideal_mm) - removed_px * self.pitch_mm
 
     def jac_xy(self, ideal_mm: np.ndarray) -> np.ndarray:
-        """d delta / d ideal [n, 2, 2] by central differences (step `DIFF_STEP_MM`)."""
+        """d delta / d ideal [n, 2, 2] by central differences (step `DIFF_STEP_MM`).
+
+        Parameters
+        ----------
+        ideal_mm : array [n, 2]
+            Ideal image points (mm).
+
+        Returns
+        -------
+        array [n, 2, 2]
+            ``[point, component, coordinate]`` derivatives (mm per mm).
+        """
         ideal_mm = np.atleast_2d(ideal_mm)
         cols = []
         for axis in range(2):
@@ -158,6 +220,14 @@ class OrthogonalCorrection:
         return self.inner.n_params
 
     def to_dict(self) -> dict[str, Any]:
+        """What the run file records: `inner`'s fields, marked orthogonal.
+
+        Returns
+        -------
+        dict
+            ``inner.to_dict()`` plus ``orthogonal_to_parametric_fields`` (True) and
+            ``removed_field_coefficients`` [p] (parameter units).
+        """
         return {
             **self.inner.to_dict(),
             "orthogonal_to_parametric_fields": True,
