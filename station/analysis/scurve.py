@@ -43,6 +43,13 @@ class ScurveStats:
     random_y_px: float
 
     def to_dict(self) -> dict[str, float]:
+        """JSON-ready form.
+
+        Returns
+        -------
+        dict of str to float
+            The six fields by name (px); random errors nan without repeated frames.
+        """
         return asdict(self)
 
 
@@ -72,7 +79,21 @@ class ScurveFit:
 
 
 def error_stats(errors_px: np.ndarray, frames_px: np.ndarray | None = None) -> ScurveStats:
-    """Statistics of systematic errors `[n, 2]` and of single-frame centroids `[n, f, 2]`."""
+    """Statistics of systematic errors `[n, 2]` and of single-frame centroids `[n, f, 2]`.
+
+    Parameters
+    ----------
+    errors_px : array [n, 2]
+        Systematic error per position ``(x, y)`` (px).
+    frames_px : array [n, f, 2] or None
+        Single-frame centroids per position (px); None or f = 1: no random error.
+
+    Returns
+    -------
+    ScurveStats
+        RMS about the mean and peak-to-valley of the errors, and the random error (single-frame
+        scatter pooled over positions; nan without frames), per axis (px).
+    """
     errors_px = np.asarray(errors_px, dtype=float)
     centred = errors_px - errors_px.mean(axis=0)
     rms = np.sqrt(np.mean(centred**2, axis=0))
@@ -108,7 +129,20 @@ def _harmonics(phase_px: np.ndarray, kept: list[list[int]]) -> tuple[np.ndarray,
 
 def distinct_count(values_px: np.ndarray, period_px: float | None = None) -> int:
     """Number of distinct values (px) at `PHASE_TOLERANCE_PX`; with `period_px`, of the values
-    modulo the period (a phase and the same phase one period on count once)."""
+    modulo the period (a phase and the same phase one period on count once).
+
+    Parameters
+    ----------
+    values_px : array, any shape
+        Positions (px).
+    period_px : float or None
+        Count phases modulo this period (px); None: plain values.
+
+    Returns
+    -------
+    int
+        The number of distinct values (0 for none).
+    """
     v = np.asarray(values_px, dtype=float).ravel()
     if period_px is not None:
         v = np.mod(v, period_px)
@@ -136,7 +170,24 @@ def resolvable_harmonics(
     constant and k sines and cosines), and when the stage scale is fitted 2k + 2 distinct
     positions (points of distinct commanded position or phase on that axis: the linear term
     takes one more). Harmonic k is kept only with every lower one.
-    Returns ``kept[axis]`` (list of k) and ``dropped`` as ``{"term", "reason"}`` dicts.
+
+    Parameters
+    ----------
+    commanded_px : array [n, 2]
+        Commanded spot positions (px).
+    n_harmonics : int
+        Harmonics wanted per axis.
+    scale_fitted : bool
+        Whether the stage scale is fitted (one more position per harmonic).
+    matrix : array [2, 2] or None
+        Current stage-to-detector mapping; None: identity.
+
+    Returns
+    -------
+    kept : list of 2 lists of int
+        The harmonics k kept on x and on y.
+    dropped : list of dict
+        ``{"term", "reason"}`` of each harmonic dropped.
     """
     kept: list[list[int]] = [[], []]
     dropped: list[dict[str, str]] = []
@@ -274,7 +325,29 @@ class PhaseScurve:
 
 def phase_scurve(node: np.ndarray, phase_px: np.ndarray, errors_px: np.ndarray) -> PhaseScurve:
     """Average per-visit errors `[n, 2]` over the visits of each node (`node [n]` integer
-    labels, `phase_px [n, 2]` each visit's node phase); every node needs >= 2 visits."""
+    labels, `phase_px [n, 2]` each visit's node phase); every node needs >= 2 visits.
+
+    Parameters
+    ----------
+    node : array [n]
+        Integer node label of each visit.
+    phase_px : array [n, 2]
+        The node's sub-pixel phase ``(x, y)`` of each visit (px).
+    errors_px : array [n, 2]
+        Per-visit error (px).
+
+    Returns
+    -------
+    PhaseScurve
+        Per node [m]: phase, mean error and its standard error, visits (px); the pooled visit
+        scatter and its dof; RMS (plain and debiased for the nodes' own noise) and peak-to-valley
+        per axis (px).
+
+    Raises
+    ------
+    AnalysisError
+        A node has fewer than 2 visits.
+    """
     node = np.asarray(node)
     errors_px = np.asarray(errors_px, dtype=float)
     labels, inverse, visits = np.unique(node, return_inverse=True, return_counts=True)
@@ -318,7 +391,25 @@ def scatter_budget(curve: PhaseScurve, stage_px: float | None, noise_px: np.ndar
     rather than the phase, a steep S-curve, which moves the centroid by (1 + dS/dx) times the
     stage's error, or a stage worse than stated). `stage_measured_px` is the stage
     accuracy the data imply; `stage_consistent` whether the scatter's variance agrees with
-    stage + noise within 4 sigma of its own spread (sqrt(2 / dof) relative)."""
+    stage + noise within 4 sigma of its own spread (sqrt(2 / dof) relative).
+
+    Parameters
+    ----------
+    curve : PhaseScurve
+        The phase S-curve (its visit scatter, px, and dof).
+    stage_px : float or None
+        Stated stage accuracy on the detector (px, 1 sigma); None: not stated.
+    noise_px : array [2]
+        The mean's noise per axis (px).
+
+    Returns
+    -------
+    dict
+        ``visit_scatter_px``, ``noise_part_px``, ``stage_measured_px`` ([2] px each),
+        ``visit_scatter_dof``, ``stage_stated_px``; with a stated stage also
+        ``stage_fraction`` [2], ``unexplained_px`` [2] (px) and ``stage_consistent`` (bool), else
+        None.
+    """
     scatter = curve.visit_scatter_px
     noise = np.asarray(noise_px, dtype=float)
     out: dict = {
@@ -343,12 +434,23 @@ def scatter_budget(curve: PhaseScurve, stage_px: float | None, noise_px: np.ndar
 def random_error_coverage(frames_px: np.ndarray, sigmas_px: np.ndarray) -> dict[str, float]:
     """How often the stated single-frame sigmas cover the frame-to-frame scatter.
 
-    `frames_px` ``[n, f, 2]`` single-frame centroids at n positions, `sigmas_px` ``[n, f, 2]``
-    their stated standard errors. A frame's deviation from its position's mean, scaled by
-    ``sqrt(f / (f - 1))``, has the single-frame error's distribution when the star does not move
-    between the frames of a position (true on a bench whose stage is still during the frames).
-    Returns, per axis, the fraction of frames within 1 and 2 stated sigmas (nominal 68.27 % and
-    95.45 %), the RMS of deviation / sigma and the number of frames used.
+    A frame's deviation from its position's mean, scaled by ``sqrt(f / (f - 1))``, has the
+    single-frame error's distribution when the star does not move between the frames of a position
+    (true on a bench whose stage is still during the frames).
+
+    Parameters
+    ----------
+    frames_px : array [n, f, 2]
+        Single-frame centroids at n positions (px).
+    sigmas_px : array [n, f, 2]
+        Their stated standard errors (px); non-finite or <= 0 ones are left out.
+
+    Returns
+    -------
+    dict
+        Per axis (``_x``, ``_y``): ``within_1_sigma``, ``within_2_sigma`` (fractions, nominal
+        68.27 % and 95.45 %), ``z_rms`` (RMS of deviation / sigma) and ``frames`` (count); empty
+        for f < 2, an axis left out when it has no usable frame.
     """
     frames_px = np.asarray(frames_px, dtype=float)
     sigmas_px = np.asarray(sigmas_px, dtype=float)
