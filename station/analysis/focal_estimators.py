@@ -77,7 +77,22 @@ def _check(points_px: np.ndarray, refs: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 def star_pairs(n: int, max_pairs: int | None = None, seed: int = 0) -> np.ndarray:
-    """Index pairs [m, 2] with i < j; a random subset of `max_pairs` if given (keyed by `seed`)."""
+    """Index pairs [m, 2] with i < j; a random subset of `max_pairs` if given (keyed by `seed`).
+
+    Parameters
+    ----------
+    n : int
+        Number of stars.
+    max_pairs : int or None
+        Keep at most this many pairs (a random subset, in index order); None: all.
+    seed : int
+        Seed of the subset draw.
+
+    Returns
+    -------
+    array [m, 2]
+        Integer index pairs (i, j), ``m = min(n (n - 1) / 2, max_pairs)``.
+    """
     i, j = np.triu_indices(n, k=1)
     pairs = np.column_stack([i, j])
     if max_pairs is not None and len(pairs) > max_pairs:

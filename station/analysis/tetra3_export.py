@@ -31,7 +31,18 @@ ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
 
 
 def poly_terms(order: int) -> list[tuple[int, int]]:
-    """(p, q) exponents in tetra3rs's coefficient order: degree 0..order, p from high to low."""
+    """(p, q) exponents in tetra3rs's coefficient order: degree 0..order, p from high to low.
+
+    Parameters
+    ----------
+    order : int
+        Highest total degree ``p + q``.
+
+    Returns
+    -------
+    list of (int, int)
+        The ``(order + 1) (order + 2) / 2`` exponent pairs ``(p, q)`` of ``x^p y^q``.
+    """
     return [(p, d - p) for d in range(order + 1) for p in range(d, -1, -1)]
 
 
@@ -56,7 +67,20 @@ def _lstsq_scaled(design: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 
 def radial_distort(xy: np.ndarray, coeffs: np.ndarray) -> np.ndarray:
-    """tetra3rs `RadialDistortion` forward, pixels about its centre; coeffs (k1, k2, k3, p1, p2)."""
+    """tetra3rs `RadialDistortion` forward, pixels about its centre; coeffs (k1, k2, k3, p1, p2).
+
+    Parameters
+    ----------
+    xy : array [n, 2]
+        Undistorted points (px) about the distortion centre.
+    coeffs : array [5]
+        ``(k1, k2, k3, p1, p2)`` in px units (k1 px^-2, k2 px^-4, k3 px^-6, p1 and p2 px^-1).
+
+    Returns
+    -------
+    array [n, 2]
+        Distorted points (px) about the same centre.
+    """
     k1, k2, k3, p1, p2 = coeffs
     x, y = xy[:, 0], xy[:, 1]
     r2 = x * x + y * y
@@ -77,7 +101,24 @@ def _radial_design(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def poly_apply(xy: np.ndarray, a: np.ndarray, b: np.ndarray, scale: float, order: int):
-    """``xy + s * (design @ a, design @ b)``: tetra3rs's polynomial step (px)."""
+    """``xy + s * (design @ a, design @ b)``: tetra3rs's polynomial step (px).
+
+    Parameters
+    ----------
+    xy : array [n, 2]
+        Points (px) about crpix.
+    a, b : array [k]
+        Coefficients of x and y in `poly_terms` order (dimensionless).
+    scale : float
+        The normalisation s (px, W / 2).
+    order : int
+        Highest total degree.
+
+    Returns
+    -------
+    array [n, 2]
+        The mapped points (px).
+    """
     design = _poly_design(xy, scale, order)
     return xy + scale * np.column_stack([design @ a, design @ b])
 
@@ -99,6 +140,14 @@ class Tetra3Export:
     fit: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form, with the frame convention spelled out.
+
+        Returns
+        -------
+        dict
+            ``focal_length_px``, ``crpix`` [2] (px), ``image_width``, ``image_height`` (px),
+            ``distortion``, ``fit`` and ``frame`` (text).
+        """
         return {
             "focal_length_px": self.focal_length_px,
             "crpix": list(self.crpix),
@@ -113,6 +162,18 @@ class Tetra3Export:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Tetra3Export:
+        """The export a `to_dict` wrote.
+
+        Parameters
+        ----------
+        data : dict
+            The `to_dict` fields (``fit`` may be absent; ``frame`` is not read).
+
+        Returns
+        -------
+        Tetra3Export
+            The export.
+        """
         return cls(
             float(data["focal_length_px"]),
             [float(v) for v in data["crpix"]],
@@ -123,7 +184,18 @@ class Tetra3Export:
         )
 
     def project_px(self, directions: np.ndarray) -> np.ndarray:
-        """Pixels [n, 2] (station convention, full-array) of sensor-frame directions [n, 3]."""
+        """Pixels [n, 2] (station convention, full-array) of sensor-frame directions [n, 3].
+
+        Parameters
+        ----------
+        directions : array [n, 3]
+            Directions in the station's sensor frame (``s_z > 0``).
+
+        Returns
+        -------
+        array [n, 2]
+            Pixels ``(x, y)`` in px, pixel centres at integers, origin at pixel [0, 0].
+        """
         d = np.atleast_2d(np.asarray(directions, dtype=float))
         ideal = self.focal_length_px * np.column_stack([-d[:, 0] / d[:, 2], -d[:, 1] / d[:, 2]])
         dist = self.distortion

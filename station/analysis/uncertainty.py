@@ -62,6 +62,13 @@ class Contribution:
             raise AnalysisError(f"contribution {self.name!r}: dof must be > 0, got {self.dof}")
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form of the line.
+
+        Returns
+        -------
+        dict
+            The fields by name; ``dof`` None for an exactly known input (inf).
+        """
         return {
             "name": self.name,
             "type": self.type,
@@ -85,7 +92,31 @@ def propagated(
     dof: float = math.inf,
 ) -> Contribution:
     """Contribution ``|sensitivity| * input_uncertainty``; an input that is None was not stated
-    (u = 0, ``stated=False``)."""
+    (u = 0, ``stated=False``).
+
+    Parameters
+    ----------
+    name : str
+        The contribution.
+    type_ : {"A", "B"}
+        GUM type of the evaluation.
+    input_uncertainty : float or None
+        Standard uncertainty of the input (in `input_unit`); None: not stated.
+    sensitivity : float
+        Sensitivity coefficient (result unit per input unit).
+    input_unit : str
+        Unit of the input.
+    source : str
+        Where the input comes from (for a None input: why it is missing).
+    dof : float
+        Degrees of freedom of the input (inf: exactly known).
+
+    Returns
+    -------
+    Contribution
+        ``u = |sensitivity| * input_uncertainty`` in the result's unit (0 and ``stated=False``
+        for a None input).
+    """
     if input_uncertainty is None:
         return Contribution(
             name, type_, 0.0, f"not stated: {source}", sensitivity, None, input_unit, dof, False
@@ -158,10 +189,26 @@ class Budget:
         return float(stats.t.ppf(0.5 + NORMAL_COVERAGE_K2 / 2, nu))
 
     def warnings(self) -> list[str]:
-        """One line per contribution whose input was not stated or not recorded."""
+        """One line per contribution whose input was not stated or not recorded.
+
+        Returns
+        -------
+        list of str
+            ``"name: source (counted as 0)"`` per such contribution; empty if all were stated.
+        """
         return [f"{c.name}: {c.source} (counted as 0)" for c in self.contributions if not c.stated]
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form of the budget, with its combined and expanded uncertainty.
+
+        Returns
+        -------
+        dict
+            ``quantity``, ``unit``, ``value``, ``contributions``, ``correlation`` (None: identity),
+            ``combined_standard_uncertainty`` and ``expanded_uncertainty`` (in `unit`),
+            ``effective_dof`` (None: infinite), ``coverage_factor``, ``coverage_probability``,
+            ``k_95`` and ``warnings``.
+        """
         nu = self.effective_dof
         return {
             "quantity": self.quantity,
@@ -185,7 +232,27 @@ def rms_uncertainty_from_noise(rms: float, noise_sigma: float, n: int) -> float:
     """Standard uncertainty of an RMS ``sqrt(mean e_i^2)`` over `n` values when each e_i carries
     an independent error of standard deviation `noise_sigma`: the scatter ``sigma / sqrt(n)``
     (``d rms = sum e_i d e_i / (n rms)``) and the upward bias ``sigma^2 / (2 rms)`` in
-    quadrature, capped at `noise_sigma` (the RMS cannot be more uncertain than one value)."""
+    quadrature, capped at `noise_sigma` (the RMS cannot be more uncertain than one value).
+
+    Parameters
+    ----------
+    rms : float
+        The RMS (any unit).
+    noise_sigma : float
+        Standard deviation of each value's error (same unit).
+    n : int
+        Number of values (>= 1).
+
+    Returns
+    -------
+    float
+        The standard uncertainty (unit of `rms`).
+
+    Raises
+    ------
+    AnalysisError
+        ``n < 1``.
+    """
     if n < 1:
         raise AnalysisError(f"need at least one value for an RMS, got {n}")
     sigma = float(noise_sigma)
@@ -195,12 +262,41 @@ def rms_uncertainty_from_noise(rms: float, noise_sigma: float, n: int) -> float:
 
 def std_uncertainty(std: float, dof: float) -> float:
     """Standard uncertainty of a sample standard deviation with `dof` degrees of freedom
-    (normal data): ``s / sqrt(2 dof)``."""
+    (normal data): ``s / sqrt(2 dof)``.
+
+    Parameters
+    ----------
+    std : float
+        The sample standard deviation (any unit).
+    dof : float
+        Its degrees of freedom (> 0).
+
+    Returns
+    -------
+    float
+        ``std / sqrt(2 dof)`` (unit of `std`).
+
+    Raises
+    ------
+    AnalysisError
+        ``dof <= 0``.
+    """
     if not dof > 0:
         raise AnalysisError(f"a standard deviation needs dof > 0, got {dof}")
     return float(std / math.sqrt(2.0 * dof))
 
 
 def budgets_dict(budgets: Sequence[Budget]) -> dict[str, dict[str, Any]]:
-    """JSON-ready {quantity: budget dict}."""
+    """JSON-ready {quantity: budget dict}.
+
+    Parameters
+    ----------
+    budgets : sequence of Budget
+        The budgets (one per quantity).
+
+    Returns
+    -------
+    dict of str to dict
+        `Budget.to_dict` of each, keyed by its quantity.
+    """
     return {b.quantity: b.to_dict() for b in budgets}

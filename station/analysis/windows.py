@@ -13,7 +13,20 @@ from station.errors import AnalysisError, SaturatedFrame, StarNotFound
 
 
 def brightest_pixel(frame: np.ndarray, smooth: bool = True) -> tuple[int, int]:
-    """(col, row) of the brightest pixel, after a 3 x 3 box sum if `smooth` (hot pixels)."""
+    """(col, row) of the brightest pixel, after a 3 x 3 box sum if `smooth` (hot pixels).
+
+    Parameters
+    ----------
+    frame : array [rows, cols]
+        A frame (ADU).
+    smooth : bool
+        Take the maximum of the 3 x 3 box sum (edge pixels repeated) instead of single pixels.
+
+    Returns
+    -------
+    (int, int)
+        ``(col, row)`` of that pixel in frame coordinates.
+    """
     image = np.asarray(frame, dtype=float)
     if smooth and min(image.shape) >= 3:
         padded = np.pad(image, 1, mode="edge")
@@ -29,7 +42,27 @@ def brightest_pixel(frame: np.ndarray, smooth: bool = True) -> tuple[int, int]:
 def locate_star(
     frame: np.ndarray, background_adu: float | None = None, min_snr: float = 5.0
 ) -> tuple[int, int]:
-    """(col, row) of the star in `frame`; `StarNotFound` if nothing stands out of the noise."""
+    """(col, row) of the star in `frame`; `StarNotFound` if nothing stands out of the noise.
+
+    Parameters
+    ----------
+    frame : array [rows, cols]
+        A frame (ADU).
+    background_adu : float or None
+        Background level (ADU); None: the frame's median.
+    min_snr : float
+        How far (in units of the 1.4826 MAD noise, at least 1 ADU) the star must stand out.
+
+    Returns
+    -------
+    (int, int)
+        ``(col, row)`` of the brightest (3 x 3 smoothed) pixel in frame coordinates.
+
+    Raises
+    ------
+    StarNotFound
+        Nothing stands `min_snr` above the background.
+    """
     image = np.asarray(frame, dtype=float)
     if background_adu is None:
         background_adu = float(np.median(image))
@@ -55,10 +88,34 @@ def cut_windows(
     """Cut `size_px` x `size_px` windows from `frames [n, rows, cols]`.
 
     Each window is centred on that frame's brightest pixel (as a star sensor does), or on
-    `centres [n, 2]` (col, row in frame coordinates) if given. Returns
-    `(windows [n, size, size] float64, col0 [n], row0 [n])` with sensor offsets.
-    Raises `StarNotFound` when a window would leave the frame and `SaturatedFrame` when a
-    window reaches `saturation_adu`.
+    `centres` if given.
+
+    Parameters
+    ----------
+    frames : array [n, rows, cols] or [rows, cols]
+        Frames of a readout window (ADU).
+    col0, row0 : int
+        Sensor position (px) of the frames' pixel ``[0, 0]``.
+    size_px : int
+        Window side (px; odd sizes centre exactly).
+    centres : array [n, 2] or None
+        ``(col, row)`` per frame in frame coordinates; None: each frame's brightest pixel.
+    saturation_adu : float or None
+        Refuse windows that reach this value (ADU); None: no check.
+
+    Returns
+    -------
+    windows : array [n, size_px, size_px]
+        The windows (float64, ADU).
+    col0, row0 : array [n]
+        Sensor position (px) of each window's pixel ``[0, 0]``.
+
+    Raises
+    ------
+    StarNotFound
+        A window would leave the frame.
+    SaturatedFrame
+        A window reaches `saturation_adu`.
     """
     frames = np.asarray(frames)
     if frames.ndim == 2:
@@ -96,7 +153,22 @@ def cut_windows(
 def dark_over(dark_frame: np.ndarray, dark_col0: int, dark_row0: int, roi) -> np.ndarray:
     """The part of a mean dark frame (ADU, top-left pixel at sensor `(dark_col0, dark_row0)`)
     that covers the readout window `roi` (`col0, row0, width, height`); `AnalysisError` if the
-    dark does not cover it."""
+    dark does not cover it.
+
+    Parameters
+    ----------
+    dark_frame : array [rows, cols]
+        Mean dark frame (ADU, bias included).
+    dark_col0, dark_row0 : int
+        Sensor position (px) of its pixel ``[0, 0]``.
+    roi : readout window
+        ``col0``, ``row0``, ``width``, ``height`` in sensor px.
+
+    Returns
+    -------
+    array [roi.height, roi.width]
+        The dark over the readout window (ADU, a view of `dark_frame`).
+    """
     dark = np.asarray(dark_frame, dtype=float)
     c, r = roi.col0 - dark_col0, roi.row0 - dark_row0
     if c < 0 or r < 0 or c + roi.width > dark.shape[1] or r + roi.height > dark.shape[0]:
@@ -116,11 +188,33 @@ def cut_position_windows(
     Placement rule: one window for the position, centred on the brightest pixel (3 x 3 box
     sum) of the position's dark-subtracted mean frame, the same for every frame, so the window
     cannot flip between neighbouring pixels from frame to frame at a half-pixel position.
-    `dark` is the mean dark frame `[rows, cols]` (ADU, bias included) of the same readout
-    window; None: frames are used as they are. Returns `(windows [n, size, size] float64 ADU,
-    col0 [n], row0 [n], raw_max_adu [n])`, the last the brightest raw pixel of each window
-    (before the dark is subtracted, for the saturation check). Raises `StarNotFound` when the
-    window would leave the frame.
+
+    Parameters
+    ----------
+    frames : array [n, rows, cols] or [rows, cols]
+        Frames of a readout window at one position (ADU).
+    col0, row0 : int
+        Sensor position (px) of the frames' pixel ``[0, 0]``.
+    size_px : int
+        Window side (px).
+    dark : array [rows, cols] or None
+        Mean dark frame of the same readout window (ADU, bias included); None: frames used as
+        they are.
+
+    Returns
+    -------
+    windows : array [n, size_px, size_px]
+        Dark-subtracted windows (float64, ADU).
+    col0, row0 : array [n]
+        Sensor position (px) of each window's pixel ``[0, 0]`` (all the same).
+    raw_max_adu : array [n]
+        The brightest raw pixel of each window before the dark is subtracted (for the
+        saturation check).
+
+    Raises
+    ------
+    StarNotFound
+        The window would leave the frame.
     """
     frames = np.asarray(frames)
     if frames.ndim == 2:
@@ -135,7 +229,21 @@ def cut_position_windows(
 
 def quick_centroid(frame: np.ndarray, size_px: int = 5) -> tuple[float, float] | None:
     """Rough star position (x, y) in frame coordinates for live displays: centre of gravity of a
-    `size_px` window on the brightest pixel, median background removed. None if no star fits."""
+    `size_px` window on the brightest pixel, median background removed. None if no star fits.
+
+    Parameters
+    ----------
+    frame : array [rows, cols]
+        A frame (ADU).
+    size_px : int
+        Window side (px, odd).
+
+    Returns
+    -------
+    (float, float) or None
+        ``(x, y)`` in frame px (pixel centres at integers); None when the window would leave the
+        frame or holds no signal above the median.
+    """
     image = np.asarray(frame, dtype=float)
     col, row = brightest_pixel(image)
     half = size_px // 2
