@@ -45,12 +45,12 @@ def rot_y(angle_deg: float) -> np.ndarray:
     Parameters
     ----------
     angle_deg : float
-        Rotation angle (deg), right-handed about +Y.
+        Angle in degrees; a positive angle turns +Z towards +X.
 
     Returns
     -------
     array [3, 3]
-        The rotation matrix (applied as ``R @ v``).
+        ``R`` with ``R @ (0, 0, 1) = (sin a, 0, cos a)``.
     """
     c, s = np.cos(np.radians(angle_deg)), np.sin(np.radians(angle_deg))
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
@@ -62,12 +62,12 @@ def rot_z(angle_deg: float) -> np.ndarray:
     Parameters
     ----------
     angle_deg : float
-        Rotation angle (deg), right-handed about +Z.
+        Angle (deg) about the boresight axis: +X turns towards +Y (the stage's W).
 
     Returns
     -------
     array [3, 3]
-        The rotation matrix (applied as ``R @ v``).
+        Matrix applied to column vectors; its transpose undoes it.
     """
     c, s = np.cos(np.radians(angle_deg)), np.sin(np.radians(angle_deg))
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -306,10 +306,8 @@ def mm_to_pixels(
     ----------
     points_mm : array [n, 2]
         Image points (mm) about the principal point.
-    principal_point_px : array [2]
-        Principal point ``(cx, cy)`` in px.
-    pitch_um : float
-        Pixel pitch (um).
+    principal_point_px, pitch_um : array [2], float
+        As `pixels_to_mm` takes them (px, um).
 
     Returns
     -------

@@ -172,7 +172,7 @@ def rotation_angle_rad(rotation: np.ndarray) -> float:
     Parameters
     ----------
     rotation : array [3, 3]
-        A rotation matrix.
+        A proper orthogonal matrix (det +1).
 
     Returns
     -------

@@ -182,7 +182,7 @@ class OrthogonalCorrection:
         Parameters
         ----------
         ideal_mm : array [n, 2]
-            Ideal image points (mm) about the principal point.
+            Where to evaluate it: ideal points, mm.
 
         Returns
         -------
