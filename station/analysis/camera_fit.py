@@ -38,8 +38,8 @@ from station.analysis.distortion_models import (
     BrownDistortion,
     PolynomialDistortion,
     ZernikeDistortion,
-    fit_partition_correction,
 )
+from station.analysis.partition_correction import fit_partition_correction
 from station.analysis.residual_correction import OrthogonalCorrection, fit_smooth_residuals
 from station.errors import AnalysisError
 

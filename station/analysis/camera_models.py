@@ -27,7 +27,7 @@ import numpy as np
 
 from station.analysis import geometry
 from station.analysis.camera_prior import MountingPrior
-from station.analysis.distortion_models import PartitionCorrection
+from station.analysis.partition_correction import PartitionCorrection
 from station.analysis.residual_correction import OrthogonalCorrection
 from station.errors import AnalysisError
 

@@ -7,7 +7,7 @@ point (``distorted = ideal + delta_parametric(ideal) + delta_correction(ideal)``
 
 - `SmoothResidualField`: a thin-plate smoothing spline (`scipy.interpolate.RBFInterpolator`)
   of the residuals, its smoothing chosen by k-fold cross-validation on the fitted points;
-- the partition model's regional affine corrections (`distortion_models.PartitionCorrection`).
+- the partition model's regional affine corrections (`partition_correction.PartitionCorrection`).
 
 Either is wrapped in `OrthogonalCorrection`, which removes from it the least-squares combination
 of the parametric model's own fields (d pixel / d parameter: focal length, principal point,
