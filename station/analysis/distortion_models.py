@@ -49,11 +49,34 @@ class BrownDistortion:
         return len(self.names)
 
     def coefficients(self, d: np.ndarray) -> tuple[float, ...]:
-        """(k1, k2, k3, p1, p2, p3) from the parameter vector (p3 = 0 when not fitted)."""
+        """(k1, k2, k3, p1, p2, p3) from the parameter vector (p3 = 0 when not fitted).
+
+        Parameters
+        ----------
+        d : array [n_params]
+            ``(k1, k2, k3, p1, p2[, p3])`` in mm units (mm^-2, mm^-4, mm^-6, mm^-1, mm^-1, mm^-2).
+
+        Returns
+        -------
+        tuple of 6 float
+            ``(k1, k2, k3, p1, p2, p3)``.
+        """
         d = np.asarray(d, dtype=float)
         return (*d[:5], d[5] if self.fit_p3 else 0.0)
 
     def delta(self, xy_mm: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Eq. 8 displacement: radial ``(x, y) (k1 r^2 + k2 r^4 + k3 r^6)`` plus decentring.
+
+        Parameters
+        ----------
+        xy_mm, d : array [n, 2], array [n_params]
+            Ideal points (mm) about the principal point; the parameters (`coefficients`).
+
+        Returns
+        -------
+        array [n, 2]
+            The displacement (mm): *distorted = ideal + delta*.
+        """
         k1, k2, k3, p1, p2, p3 = self.coefficients(d)
         x, y = xy_mm[:, 0], xy_mm[:, 1]
         r2 = x * x + y * y
@@ -64,6 +87,18 @@ class BrownDistortion:
         return np.column_stack([x * radial + tx * dec, y * radial + ty * dec])
 
     def jac_params(self, xy_mm: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """d delta / d parameters at ideal points (the decentring part depends on p3).
+
+        Parameters
+        ----------
+        xy_mm, d : array [n, 2], array [n_params]
+            Ideal points in mm and the parameter vector.
+
+        Returns
+        -------
+        array [n, 2, n_params]
+            ``[point, component, parameter]`` (mm per parameter unit).
+        """
         _, _, _, p1, p2, p3 = self.coefficients(d)
         x, y = xy_mm[:, 0], xy_mm[:, 1]
         r2 = x * x + y * y
@@ -82,6 +117,20 @@ class BrownDistortion:
         return np.stack([np.stack(c, axis=-1) for c in cols], axis=-1)
 
     def jac_xy(self, xy_mm: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """d delta / d ideal point, for Newton inversions and the fit's Jacobian.
+
+        Parameters
+        ----------
+        xy_mm : array [n, 2]
+            Where: ideal points, mm.
+        d : array [n_params]
+            Parameter vector of `coefficients`.
+
+        Returns
+        -------
+        array [n, 2, 2]
+            ``[point, component, coordinate]``, dimensionless (mm per mm).
+        """
         k1, k2, k3, p1, p2, p3 = self.coefficients(d)
         x, y = xy_mm[:, 0], xy_mm[:, 1]
         r2 = x * x + y * y
@@ -256,7 +305,20 @@ class PolynomialDistortion(_MonomialFieldDistortion):
 
 
 def zernike_radial(n: int, m: int, rho: np.ndarray) -> np.ndarray:
-    """Zernike radial polynomial ``R_n^|m|(rho)``."""
+    """Zernike radial polynomial ``R_n^|m|(rho)``.
+
+    Parameters
+    ----------
+    n, m : int
+        Radial order and azimuthal frequency (its sign is ignored), ``n - |m|`` even.
+    rho : array, any shape
+        Normalised radius.
+
+    Returns
+    -------
+    array, same shape
+        The polynomial (1 at rho = 1), not normalised.
+    """
     m = abs(m)
     out = np.zeros_like(np.asarray(rho, dtype=float))
     for k in range((n - m) // 2 + 1):
@@ -267,7 +329,20 @@ def zernike_radial(n: int, m: int, rho: np.ndarray) -> np.ndarray:
 
 
 def zernike(n: int, m: int, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Zernike term ``U_n^m`` (eq. 10) at normalised points: cos(m theta) for m >= 0, else sin."""
+    """Zernike term ``U_n^m`` (eq. 10) at normalised points: cos(m theta) for m >= 0, else sin.
+
+    Parameters
+    ----------
+    n, m : int
+        Radial order and signed azimuthal frequency.
+    x, y : array, any shape (the same)
+        Points normalised by the field radius (the unit circle).
+
+    Returns
+    -------
+    array, same shape
+        ``R_n^|m|(rho) cos(m theta)`` or ``R_n^|m|(rho) sin(|m| theta)``.
+    """
     rho = np.hypot(x, y)
     theta = np.arctan2(y, x)
     ang = np.cos(m * theta) if m >= 0 else np.sin(-m * theta)

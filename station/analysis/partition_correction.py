@@ -42,16 +42,51 @@ class PartitionCorrection:
         return 6 * self.n_groups
 
     def cells(self, xy_mm: np.ndarray) -> np.ndarray:
-        """Flat cell index (row-major, y then x) of points [n, 2] mm, clipped to the grid."""
+        """Flat cell index (row-major, y then x) of points [n, 2] mm, clipped to the grid.
+
+        Parameters
+        ----------
+        xy_mm : array [n, 2]
+            Ideal points (mm); outside `bounds_mm` they fall in the nearest edge cell.
+
+        Returns
+        -------
+        array [n] of int
+            ``j * grid + i`` for cell column i (x) and row j (y).
+        """
         lo, hi = self.bounds_mm
         ij = np.floor((xy_mm - lo) / (hi - lo) * self.grid).astype(int)
         ij = np.clip(ij, 0, self.grid - 1)
         return ij[:, 1] * self.grid + ij[:, 0]
 
     def groups(self, xy_mm: np.ndarray) -> np.ndarray:
+        """Group of each point's cell (-1: uncorrected).
+
+        Parameters
+        ----------
+        xy_mm : array [n, 2]
+            Ideal image points, mm.
+
+        Returns
+        -------
+        array [n] of int
+            Index into `coef` and `origin_mm`, or -1.
+        """
         return self.group_of_cell.ravel()[self.cells(xy_mm)]
 
     def delta_mm(self, xy_mm: np.ndarray) -> np.ndarray:
+        """The regional affine correction (mm) at ideal points; 0 in uncorrected cells.
+
+        Parameters
+        ----------
+        xy_mm : array [n, 2]
+            Ideal points (mm) about the principal point.
+
+        Returns
+        -------
+        array [n, 2]
+            The correction in mm.
+        """
         g = self.groups(xy_mm)
         out = np.zeros_like(xy_mm)
         ok = g >= 0
@@ -62,6 +97,18 @@ class PartitionCorrection:
         return out
 
     def jac_xy(self, xy_mm: np.ndarray) -> np.ndarray:
+        """d correction / d ideal point: each group's affine slope (0 where uncorrected).
+
+        Parameters
+        ----------
+        xy_mm : array [n, 2]
+            Points in mm.
+
+        Returns
+        -------
+        array [n, 2, 2]
+            ``[point, component, coordinate]`` (mm per mm).
+        """
         g = self.groups(xy_mm)
         out = np.zeros((len(xy_mm), 2, 2))
         ok = g >= 0
@@ -69,6 +116,14 @@ class PartitionCorrection:
         return out
 
     def to_dict(self) -> dict:
+        """What the run file records of the regions.
+
+        Returns
+        -------
+        dict
+            ``grid``, ``bounds_mm``, ``group_of_cell`` [grid, grid], ``origin_mm`` [g, 2] and
+            ``coef_mm`` [g, 2, 3] (mm), ``scale_mm``.
+        """
         return {
             "grid": self.grid,
             "bounds_mm": [np.asarray(b).tolist() for b in self.bounds_mm],
