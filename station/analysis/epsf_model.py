@@ -116,7 +116,7 @@ def zernike(j: int, rho: np.ndarray, theta: np.ndarray) -> np.ndarray:
     Returns
     -------
     array, same shape
-        The polynomial's value (waves per wave RMS of the term).
+        The polynomial (unit RMS: a coefficient in waves RMS times it gives waves).
     """
     n, m = noll_to_nm(j)
     ma = abs(m)
