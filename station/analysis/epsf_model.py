@@ -428,28 +428,17 @@ def fit_pupil_model(
     defocus_guesses_waves: tuple[float, ...] = (0.15, 0.35, 0.6, 0.9, 1.3),
     start: PupilModel | None = None,
 ) -> PupilModel:
-    """Fit Zernike terms, fill factor, shift and the optics' non-zero pixel-response terms
-    (`free_pixel_terms`, started from the optics' values) to the reference samples (flux and
-    background solved linearly at each step). Starts from the best of a few defocus values,
-    both signs, or from ``start`` (a model fitted before, e.g. to a nearby reference).
+    """Fit the pupil model to `reference`'s samples, flux and background solved linearly.
 
     Parameters
     ----------
-    reference : ReferenceEpsf
-        The measured reference grid.
-    optics : PupilOptics
-        Known optics and the Noll terms to fit.
-    defocus_guesses_waves : tuple of float
-        Defocus starts (waves RMS); unused with `start`.
-    start : PupilModel or None
-        A model to start from instead.
+    reference, optics, defocus_guesses_waves, start
+        The grid; the optics with the terms to fit; defocus starts (waves RMS); a start model.
 
     Returns
     -------
     PupilModel
-        Zernike terms (waves RMS), fill factor, shift (px), flux, background, relative RMS
-        residual; its optics carry the fitted pixel-response terms.
-    """
+        Zernike terms (waves RMS), fill factor, shift (px); its optics hold the pixel terms."""
     rows, cols = reference.samples.shape
     m = reference.oversampling
     engine = _Engine(optics, max(rows, cols) // m, m)

@@ -163,47 +163,26 @@ def register_grid_offsets(
     n_iter: int = 3,
     relative_flux: np.ndarray | None = None,
 ) -> RegisteredOffsets:
-    """Actual offsets (relative fluxes as given) and uncertainties of the grid images
-    ``[M*M, h, w]`` (averaged, dark-subtracted) at commanded ``dx_px, dy_px`` (see module
-    docstring). ``prior_sigma_px``: 1-sigma stage accuracy in px on the detector; None: not
-    stated, the prior's width is estimated from the data (empirical Bayes: the RMS of the
-    measured errors beyond their uncertainties, at the commanded offsets, at most
-    `WIDE_PRIOR_PX`; near 0 when the data cannot tell the offsets from the commanded ones).
-    ``relative_flux``: the images' relative source fluxes measured apart from the images (e.g.
-    a lamp monitor; scaled to mean 1); None: a steady lamp (all 1).
-
-    The stencil's truncation error is estimated by measuring again with the next lower order
-    (M >= 3): the RMS difference over images and axes is added in quadrature to each measured
-    offset's standard error before the measurement is combined with the prior (per image and
-    axis).
+    """Actual offsets and uncertainties of the grid images (module docstring); the stencil's
+    truncation error (RMS change with the next lower order) joins each offset's standard error.
 
     Parameters
     ----------
-    images : array [M*M, h, w]
-        The grid images (ADU), averaged and dark-subtracted.
-    dx_px, dy_px : array [M*M]
-        Commanded spot offsets (px on the detector).
+    images, dx_px, dy_px : array [M*M, h, w], array [M*M], array [M*M]
+        Grid images (ADU, averaged, dark-subtracted); commanded offsets (px on the detector).
     prior_sigma_px : float or None
-        Stage accuracy (px, 1 sigma); None or <= 0: estimated from the data.
-    star_x, star_y : float or None
-        Star position in the window (px, pixel centres at integers); None: the window centre.
-    n_iter : int
-        Registration passes.
+        Stage accuracy (px, 1 sigma); None or <= 0: estimated from the data (empirical Bayes:
+        the RMS of the errors beyond their uncertainties, at most `WIDE_PRIOR_PX`).
+    star_x, star_y, n_iter : float or None, float or None, int
+        Star position in the window (px; None: the window centre); registration passes.
     relative_flux : array [M*M] or None
-        Relative source fluxes (scaled to mean 1 here); None: all 1.
+        Source fluxes measured apart from the images (a lamp monitor; scaled to mean 1); None: 1.
 
     Returns
     -------
     RegisteredOffsets
-        The offsets (px; mean error 0 over the grid) with their 1-sigma uncertainties (px), the
-        prior used, the RMS residual (ADU per pixel), the stencil order and the truncation RMS
-        (px; None for M < 3).
-
-    Raises
-    ------
-    AnalysisError
-        Images not ``[M*M, h, w]``, fewer than 2 offsets per axis, or images that do not register.
-    """
+        Offsets (px, mean error 0), 1-sigma uncertainties (px), the prior, the RMS residual (ADU
+        per pixel), the stencil order and the truncation RMS (px; None for M < 3)."""
     imgs = np.asarray(images, float)
     if imgs.ndim != 3:
         raise AnalysisError(f"images must be [M*M, h, w], got shape {imgs.shape}.")
