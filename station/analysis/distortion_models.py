@@ -26,7 +26,6 @@ decentring terms (as in eq. 8): expect principal-point standard errors of pixels
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from math import comb, factorial
 
 import numpy as np
@@ -50,11 +49,34 @@ class BrownDistortion:
         return len(self.names)
 
     def coefficients(self, d: np.ndarray) -> tuple[float, ...]:
-        """(k1, k2, k3, p1, p2, p3) from the parameter vector (p3 = 0 when not fitted)."""
+        """(k1, k2, k3, p1, p2, p3) from the parameter vector (p3 = 0 when not fitted).
+
+        Parameters
+        ----------
+        d : array [n_params]
+            ``(k1, k2, k3, p1, p2[, p3])`` in mm units (mm^-2, mm^-4, mm^-6, mm^-1, mm^-1, mm^-2).
+
+        Returns
+        -------
+        tuple of 6 float
+            ``(k1, k2, k3, p1, p2, p3)``.
+        """
         d = np.asarray(d, dtype=float)
         return (*d[:5], d[5] if self.fit_p3 else 0.0)
 
     def delta(self, xy_mm: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Eq. 8 displacement: radial ``(x, y) (k1 r^2 + k2 r^4 + k3 r^6)`` plus decentring.
+
+        Parameters
+        ----------
+        xy_mm, d : array [n, 2], array [n_params]
+            Ideal points (mm) about the principal point; the parameters (`coefficients`).
+
+        Returns
+        -------
+        array [n, 2]
+            The displacement (mm): *distorted = ideal + delta*.
+        """
         k1, k2, k3, p1, p2, p3 = self.coefficients(d)
         x, y = xy_mm[:, 0], xy_mm[:, 1]
         r2 = x * x + y * y
@@ -65,6 +87,18 @@ class BrownDistortion:
         return np.column_stack([x * radial + tx * dec, y * radial + ty * dec])
 
     def jac_params(self, xy_mm: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """d delta / d parameters at ideal points (the decentring part depends on p3).
+
+        Parameters
+        ----------
+        xy_mm, d : array [n, 2], array [n_params]
+            Ideal points in mm and the parameter vector.
+
+        Returns
+        -------
+        array [n, 2, n_params]
+            ``[point, component, parameter]`` (mm per parameter unit).
+        """
         _, _, _, p1, p2, p3 = self.coefficients(d)
         x, y = xy_mm[:, 0], xy_mm[:, 1]
         r2 = x * x + y * y
@@ -83,6 +117,20 @@ class BrownDistortion:
         return np.stack([np.stack(c, axis=-1) for c in cols], axis=-1)
 
     def jac_xy(self, xy_mm: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """d delta / d ideal point, for Newton inversions and the fit's Jacobian.
+
+        Parameters
+        ----------
+        xy_mm : array [n, 2]
+            Where: ideal points, mm.
+        d : array [n_params]
+            Parameter vector of `coefficients`.
+
+        Returns
+        -------
+        array [n, 2, 2]
+            ``[point, component, coordinate]``, dimensionless (mm per mm).
+        """
         k1, k2, k3, p1, p2, p3 = self.coefficients(d)
         x, y = xy_mm[:, 0], xy_mm[:, 1]
         r2 = x * x + y * y
@@ -257,7 +305,20 @@ class PolynomialDistortion(_MonomialFieldDistortion):
 
 
 def zernike_radial(n: int, m: int, rho: np.ndarray) -> np.ndarray:
-    """Zernike radial polynomial ``R_n^|m|(rho)``."""
+    """Zernike radial polynomial ``R_n^|m|(rho)``.
+
+    Parameters
+    ----------
+    n, m : int
+        Radial order and azimuthal frequency (its sign is ignored), ``n - |m|`` even.
+    rho : array, any shape
+        Normalised radius.
+
+    Returns
+    -------
+    array, same shape
+        The polynomial (1 at rho = 1), not normalised.
+    """
     m = abs(m)
     out = np.zeros_like(np.asarray(rho, dtype=float))
     for k in range((n - m) // 2 + 1):
@@ -268,7 +329,20 @@ def zernike_radial(n: int, m: int, rho: np.ndarray) -> np.ndarray:
 
 
 def zernike(n: int, m: int, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Zernike term ``U_n^m`` (eq. 10) at normalised points: cos(m theta) for m >= 0, else sin."""
+    """Zernike term ``U_n^m`` (eq. 10) at normalised points: cos(m theta) for m >= 0, else sin.
+
+    Parameters
+    ----------
+    n, m : int
+        Radial order and signed azimuthal frequency.
+    x, y : array, any shape (the same)
+        Points normalised by the field radius (the unit circle).
+
+    Returns
+    -------
+    array, same shape
+        ``R_n^|m|(rho) cos(m theta)`` or ``R_n^|m|(rho) sin(|m| theta)``.
+    """
     rho = np.hypot(x, y)
     theta = np.arctan2(y, x)
     ang = np.cos(m * theta) if m >= 0 else np.sin(-m * theta)
@@ -330,207 +404,3 @@ def _independent(terms: np.ndarray, names: list[str]) -> tuple[np.ndarray, list[
         if s[-1] > 1e-8 * s[0]:
             kept.append(i)
     return terms[kept], [names[i] for i in kept]
-
-
-@dataclass
-class PartitionCorrection:
-    """Piecewise affine correction in mm (section 3.2.4) on a grid of regions of the ideal plane.
-
-    Cell ``(i, j)`` of the ``grid x grid`` split of `bounds_mm` belongs to group
-    ``group_of_cell[j, i]`` (-1: no correction, too few points). Group ``g`` adds
-    ``coef[g] @ (1, (x - x0) / scale, (y - y0) / scale)`` mm with ``(x0, y0) = origin_mm[g]``.
-    `covariance[g]` (6 x 6, order ``coef[g].ravel()``) is conditional on the global model.
-    """
-
-    bounds_mm: tuple[np.ndarray, np.ndarray]
-    grid: int
-    group_of_cell: np.ndarray
-    origin_mm: np.ndarray
-    coef: np.ndarray
-    covariance: np.ndarray
-    scale_mm: float
-
-    @property
-    def n_groups(self) -> int:
-        return len(self.coef)
-
-    @property
-    def n_params(self) -> int:
-        return 6 * self.n_groups
-
-    def cells(self, xy_mm: np.ndarray) -> np.ndarray:
-        """Flat cell index (row-major, y then x) of points [n, 2] mm, clipped to the grid."""
-        lo, hi = self.bounds_mm
-        ij = np.floor((xy_mm - lo) / (hi - lo) * self.grid).astype(int)
-        ij = np.clip(ij, 0, self.grid - 1)
-        return ij[:, 1] * self.grid + ij[:, 0]
-
-    def groups(self, xy_mm: np.ndarray) -> np.ndarray:
-        return self.group_of_cell.ravel()[self.cells(xy_mm)]
-
-    def delta_mm(self, xy_mm: np.ndarray) -> np.ndarray:
-        g = self.groups(xy_mm)
-        out = np.zeros_like(xy_mm)
-        ok = g >= 0
-        if np.any(ok):
-            loc = (xy_mm[ok] - self.origin_mm[g[ok]]) / self.scale_mm
-            feats = np.column_stack([np.ones(ok.sum()), loc])
-            out[ok] = np.einsum("nck,nk->nc", self.coef[g[ok]], feats)
-        return out
-
-    def jac_xy(self, xy_mm: np.ndarray) -> np.ndarray:
-        g = self.groups(xy_mm)
-        out = np.zeros((len(xy_mm), 2, 2))
-        ok = g >= 0
-        out[ok] = self.coef[g[ok]][:, :, 1:] / self.scale_mm
-        return out
-
-    def to_dict(self) -> dict:
-        return {
-            "grid": self.grid,
-            "bounds_mm": [np.asarray(b).tolist() for b in self.bounds_mm],
-            "group_of_cell": self.group_of_cell.tolist(),
-            "origin_mm": self.origin_mm.tolist(),
-            "coef_mm": self.coef.tolist(),
-            "scale_mm": self.scale_mm,
-        }
-
-
-def _affine_fit(xy_mm, target_mm, origin, scale, sigma_mm):
-    """Least-squares affine field [2, 3] and its 6 x 6 covariance."""
-    a = np.column_stack([np.ones(len(xy_mm)), (xy_mm - origin) / scale])
-    fit = solve_least_squares(
-        a,
-        target_mm,
-        "a region's affine correction",
-        "the region's points are collinear: measure more points spread over it",
-        ["offset", "x", "y"],
-    )
-    coef = fit.coef
-    resid = target_mm - a @ coef
-    dof = max(2 * len(xy_mm) - 6, 1)
-    s2 = float(np.sum(resid**2) / dof) if sigma_mm is None else sigma_mm**2
-    cov3 = fit.normal_inverse * s2
-    return coef.T, np.kron(np.eye(2), cov3)
-
-
-def _cell_fits(ideal_mm, target_mm, cell, layout, min_points):
-    """``{cell: (origin_mm, coef [2, 3])}``: the affine field of each grid cell with at least
-    `min_points` points that determine one; ``layout = (lo_mm, size_mm, scale_mm, grid)``."""
-    lo, size, scale, grid = layout
-    fits: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    for c in range(grid * grid):
-        sel = cell == c
-        if sel.sum() >= min_points:
-            origin = lo + (np.array([c % grid, c // grid]) + 0.5) * size
-            try:
-                coef = _affine_fit(ideal_mm[sel], target_mm[sel], origin, scale, None)[0]
-            except AnalysisError:
-                continue  # its points do not determine an affine field: uncorrected, like too few
-            fits[c] = (origin, coef)
-    return fits
-
-
-def _merged_cells(fits, layout, merge_tol_mm):
-    """``root(cell) -> cell``: the group of each fitted cell after merging 4-neighbours whose
-    fields differ by less than `merge_tol_mm` at their corners (union-find in cell order)."""
-    lo, size, scale, grid = layout
-    parent = {c: c for c in fits}
-
-    def root(c: int) -> int:
-        while parent[c] != c:
-            c = parent[c]
-        return c
-
-    def field_at(c: int, pts: np.ndarray) -> np.ndarray:
-        origin, coef = fits[c]
-        return np.column_stack([np.ones(len(pts)), (pts - origin) / scale]) @ coef.T
-
-    for c in fits:
-        for nb in (c + 1 if (c + 1) % grid else -1, c + grid):
-            if nb not in fits:
-                continue
-            corners = []
-            for k in (c, nb):
-                x0 = lo + np.array([k % grid, k // grid]) * size
-                corners += [x0, x0 + [size[0], 0], x0 + [0, size[1]], x0 + size]
-            pts = np.array(corners)
-            if np.max(np.linalg.norm(field_at(c, pts) - field_at(nb, pts), axis=1)) < merge_tol_mm:
-                parent[root(nb)] = root(c)
-    return root
-
-
-def fit_partition_correction(
-    ideal_mm: np.ndarray,
-    target_mm: np.ndarray,
-    bounds_mm: tuple[np.ndarray, np.ndarray],
-    grid: int = 4,
-    merge_tol_mm: float = 0.0,
-    min_points: int = 12,
-    sigma_mm: float | None = None,
-) -> PartitionCorrection:
-    """Fit per-cell affine corrections, merge 4-neighbour cells whose fields differ by less than
-    `merge_tol_mm` at their corners, and refit each merged group as one region. A cell with
-    fewer than `min_points` points, or whose points do not determine an affine field
-    (collinear), stays uncorrected (group -1).
-
-    Parameters
-    ----------
-    ideal_mm : array [n, 2]
-        Ideal image points (mm, about the principal point).
-    target_mm : array [n, 2]
-        The correction wanted at each point (mm).
-    bounds_mm : (array [2], array [2])
-        Lower and upper corner (x, y) of the gridded area (mm).
-    grid : int
-        Cells per side.
-    merge_tol_mm : float
-        Largest corner difference (mm) of two neighbours' fields that are merged.
-    min_points : int
-        Fewest points of a corrected cell.
-    sigma_mm : float or None
-        Known point noise (mm); None scales the covariances by the residual variance.
-
-    Returns
-    -------
-    PartitionCorrection
-        The regions, their affine fields [g, 2, 3] and covariances [g, 6, 6].
-    """
-    if grid < 1:
-        raise AnalysisError(f"partition grid must be >= 1, got {grid}.")
-    lo, hi = (np.asarray(b, dtype=float) for b in bounds_mm)
-    scale = float(np.max(hi - lo) / grid)
-    shell = PartitionCorrection(
-        (lo, hi),
-        grid,
-        np.zeros((grid, grid), int),
-        np.zeros((0, 2)),
-        np.zeros((0, 2, 3)),
-        np.zeros((0, 6, 6)),
-        scale,
-    )
-    cell = shell.cells(ideal_mm)
-    size = (hi - lo) / grid
-    fits = _cell_fits(ideal_mm, target_mm, cell, (lo, size, scale, grid), min_points)
-    root = _merged_cells(fits, (lo, size, scale, grid), merge_tol_mm)
-    roots = sorted({root(c) for c in fits})
-    group_of_cell = -np.ones(grid * grid, dtype=int)
-    origins, coefs, covs = [], [], []
-    for g, r in enumerate(roots):
-        members = [c for c in fits if root(c) == r]
-        group_of_cell[members] = g
-        sel = np.isin(cell, members)
-        origin = ideal_mm[sel].mean(axis=0)
-        coef, cov = _affine_fit(ideal_mm[sel], target_mm[sel], origin, scale, sigma_mm)
-        origins.append(origin)
-        coefs.append(coef)
-        covs.append(cov)
-    return PartitionCorrection(
-        (lo, hi),
-        grid,
-        group_of_cell.reshape(grid, grid),
-        np.array(origins).reshape(-1, 2),
-        np.array(coefs).reshape(-1, 2, 3),
-        np.array(covs).reshape(-1, 6, 6),
-        scale,
-    )

@@ -59,7 +59,18 @@ STENCILS = {  # weights of the samples at +-s (in 1/M px) predicting the one lef
 
 
 def stencil_order(m: int) -> int:
-    """Highest stencil order whose samples all belong to other images (+-s not 0 mod M)."""
+    """Highest stencil order whose samples all belong to other images (+-s not 0 mod M).
+
+    Parameters
+    ----------
+    m : int
+        Grid images per axis (M), at least 2.
+
+    Returns
+    -------
+    int
+        The stencil order (2, 4 or 6) of `STENCILS` used to predict a left-out image.
+    """
     return max(order for order in STENCILS if order // 2 < m)
 
 
@@ -152,19 +163,26 @@ def register_grid_offsets(
     n_iter: int = 3,
     relative_flux: np.ndarray | None = None,
 ) -> RegisteredOffsets:
-    """Actual offsets (relative fluxes as given) and uncertainties of the grid images
-    ``[M*M, h, w]`` (averaged, dark-subtracted) at commanded ``dx_px, dy_px`` (see module
-    docstring). ``prior_sigma_px``: 1-sigma stage accuracy in px on the detector; None: not
-    stated, the prior's width is estimated from the data (empirical Bayes: the RMS of the
-    measured errors beyond their uncertainties, at the commanded offsets, at most
-    `WIDE_PRIOR_PX`; near 0 when the data cannot tell the offsets from the commanded ones).
-    ``relative_flux``: the images' relative source fluxes measured apart from the images (e.g.
-    a lamp monitor; scaled to mean 1); None: a steady lamp (all 1).
+    """Actual offsets and uncertainties of the grid images (module docstring); the stencil's
+    truncation error (RMS change with the next lower order) joins each offset's standard error.
 
-    The stencil's truncation error is estimated by measuring again with the next lower order
-    (M >= 3): the RMS difference over images and axes is added in quadrature to each measured
-    offset's standard error before the measurement is combined with the prior (per image and
-    axis)."""
+    Parameters
+    ----------
+    images, dx_px, dy_px : array [M*M, h, w], array [M*M], array [M*M]
+        Grid images (ADU, averaged, dark-subtracted); commanded offsets (px on the detector).
+    prior_sigma_px : float or None
+        Stage accuracy (px, 1 sigma); None or <= 0: estimated from the data (empirical Bayes:
+        the RMS of the errors beyond their uncertainties, at most `WIDE_PRIOR_PX`).
+    star_x, star_y, n_iter : float or None, float or None, int
+        Star position in the window (px; None: the window centre); registration passes.
+    relative_flux : array [M*M] or None
+        Source fluxes measured apart from the images (a lamp monitor; scaled to mean 1); None: 1.
+
+    Returns
+    -------
+    RegisteredOffsets
+        Offsets (px, mean error 0), 1-sigma uncertainties (px), the prior, the RMS residual (ADU
+        per pixel), the stencil order and the truncation RMS (px; None for M < 3)."""
     imgs = np.asarray(images, float)
     if imgs.ndim != 3:
         raise AnalysisError(f"images must be [M*M, h, w], got shape {imgs.shape}.")
