@@ -180,9 +180,12 @@ class WindowModel:
         parity = (1.0 - 2.0 * (ai % 2))[:, :, None] * sign_j
         inv = 1.0 / x
         kap = np.empty((n, 2, 2, len(j)))  # axis, (w, dw/dstar), sample
-        kap[:, :, 0] = np.sin(np.pi * fr)[:, :, None] * parity * inv * (1.0 / np.pi)
-        kap[:, :, 1] = (np.cos(np.pi * fr)[:, :, None] * parity - kap[:, :, 0]) * inv
-        kap[:, :, 1] *= -self.m
+        w_, dw_ = kap[:, :, 0], kap[:, :, 1]
+        ang = np.pi * fr
+        np.multiply(np.sin(ang)[:, :, None] * parity * inv, 1.0 / np.pi, out=w_)
+        np.subtract(np.cos(ang)[:, :, None] * parity, w_, out=dw_)
+        dw_ *= inv
+        dw_ *= -self.m
         flat = kap.reshape(n, -1)
         ky = flat.take(rows_y, axis=1)  # [n, (kind, r), sample]
         kx = flat.take(rows_x, axis=1)
@@ -198,16 +201,18 @@ class WindowModel:
         hw = self.epsf.half_width
         base = np.floor(a)  # taps at floor(a) + q: x = a - floor(a) - q
         frac = np.maximum(a - base, 1e-9)
-        ang = np.pi * frac
-        s, c = np.sin(ang), np.cos(ang)
-        ang /= hw
-        sw, cw = np.sin(ang), np.cos(ang)
-        coef = np.empty((n, 2, 6))  # (S Sw, S Cw, C Sw, C Cw, f, 1) per star and axis
-        for i, (u, v) in enumerate(((s, sw), (s, cw), (c, sw), (c, cw))):
-            np.multiply(u, v, out=coef[..., i])
-        coef[..., 4] = frac
-        coef[..., 5] = 1.0
-        num = (coef @ basis).reshape(n, 2, 4, t)  # star, axis, (numerators, x), tap
+        ang = np.empty((n, 2, 2))  # star, axis, (pi f, pi f / a)
+        np.multiply(frac, np.pi, out=ang[..., 0])
+        np.divide(ang[..., 0], hw, out=ang[..., 1])
+        trig = np.empty((n, 2, 2, 2))  # star, axis, angle, (sin, cos)
+        np.sin(ang, out=trig[..., 0])
+        np.cos(ang, out=trig[..., 1])
+        # (S Sw, S Cw, C Sw, C Cw, f, 1) per star and axis: (S, C) x (Sw, Cw), then f and 1
+        coef = np.empty((n, 2, 3, 2))
+        np.multiply(trig[:, :, 0, :, None], trig[:, :, 1, None, :], out=coef[:, :, :2])
+        coef[:, :, 2, 0] = frac
+        coef[:, :, 2, 1] = 1.0
+        num = (coef.reshape(n, 2, 6) @ basis).reshape(n, 2, 4, t)  # star, axis, (nums, x), tap
         x = num[:, :, 3]
         inv = 1.0 / x
         ker = np.empty((n, 2, 2, t))  # axis, (w, dw/dstar), tap: numerators, then over x^2
@@ -218,9 +223,8 @@ class WindowModel:
         if hw != math.ceil(hw):
             ker *= (np.abs(x) < hw)[:, :, None]
         # the window's first table row and column (bases kept inside the padding) as one index
-        start = np.clip(base, lo, hi) @ to_start
+        start = np.minimum(np.maximum(base, lo), hi) @ to_start
         block = expanded.take(start.astype(np.intp)[:, None] + gather, axis=0)
-        t = len(taps)
         t1 = ker[:, 1][:, None] @ block.reshape(n, h, t, w * t)  # [n, r, a, (c, i)]
         t2 = t1.reshape(n, h * 2 * w, t) @ ker[:, 0].transpose(0, 2, 1)
         return t2.reshape(n, h, 2, w, 2).transpose(0, 1, 3, 2, 4)
