@@ -1,6 +1,7 @@
 """The batched shift fit (Cao et al. eq. 11): flux, background and star position of each window
-by Gauss-Newton against one sampled ePSF (`shift_model.WindowModel`), batched, or one window at a
-time in Python floats (same steps, stops and results to rounding, far fewer numpy calls)."""
+by Gauss-Newton against one sampled ePSF, batched, or one window at a time with the normal
+equations in Python floats (same steps, stops and results to rounding, far fewer numpy calls).
+Both evaluate the window model by the one implementation, `shift_model.WindowModel.design`."""
 
 from __future__ import annotations
 
@@ -216,7 +217,8 @@ class ShiftFit:
 class ShiftFitter:
     """The shift fit (eq. 11) against one sampled ePSF, batched or one window at a time, on the
     one window model `WindowModel.design` (prepared once per table and window shape: build one
-    fitter per table and reuse it; the model and its derivatives are those of `render`).
+    fitter per table and reuse it; the model and its derivatives are those of `render`, to
+    1e-9 of their scale, 1e-7 for the Lanczos kernel's derivatives).
     One-window fits (`fit_one`) work in the model's buffers: one fitter (and the centroider that
     holds it) must not fit single windows in several threads at once; build one per thread.
 
