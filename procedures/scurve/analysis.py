@@ -206,6 +206,7 @@ def _score_algorithm(name, centroider, data: ScanData, inputs: ScurveInputs, arr
         rotation_deg=fit.rotation_deg,
         scale=fit.scale,
         bad_windows=int((~result.ok | data.saturated).sum()),
+        constrained_fits=None if result.constrained is None else int(result.constrained.sum()),
         stated_random_x_px=_nanmedian(sigmas[..., 0]),
         stated_random_y_px=_nanmedian(sigmas[..., 1]),
         **_frame_kurtosis(xy),

@@ -97,7 +97,9 @@ class AlgorithmFigures(_PhaseRow, ErrorFigures):
     """One algorithm's row of ``algorithms``, scored against the commanded spot positions.
 
     `rotation_deg` / `scale`: the fitted stage-to-detector mapping (0 / 1 where the config
-    fixes it); `bad_windows`: frames rejected (saturated or failed); `stated_random_*_px`: the
+    fixes it); `bad_windows`: frames rejected (saturated or failed); `constrained_fits`: frames
+    whose fit fixed a term they could not identify (gauss: a collapsed width, fitted again at the
+    batch median; None: the algorithm never does); `stated_random_*_px`: the
     median of the algorithm's own per-frame sigmas; `random_kurtosis_*`: of the frames' scatter
     (normal 3); `crb_ratio_*`: random error over the Cramer-Rao bound (None: not computed).
     """
@@ -105,6 +107,7 @@ class AlgorithmFigures(_PhaseRow, ErrorFigures):
     rotation_deg: Any = None
     scale: Any = None
     bad_windows: Any = None
+    constrained_fits: Any = None
     stated_random_x_px: Any = None
     stated_random_y_px: Any = None
     random_kurtosis_x: Any = None

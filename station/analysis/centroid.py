@@ -61,6 +61,8 @@ class CentroidResult:
     flux: np.ndarray | None = None  # ADU summed over the star
     background: np.ndarray | None = None  # ADU per pixel
     ok: np.ndarray | None = None
+    constrained: np.ndarray | None = None  # True where a fit fixed a term the frame could not
+    # identify (gauss: its width, `GaussCentroider`); None: the algorithm never does
 
 
 class Centroider:

@@ -189,9 +189,25 @@ def _pixel_integrals(pix, centre, sigma):
     return e, de_dc, de_ds
 
 
+# A frame's free width counts as collapsed when it lies this many scaled MADs below the batch
+# median (a spot narrower than the optics make it).
+WIDTH_COLLAPSE_MADS = 5.0
+_ALL_TERMS = (0, 1, 2, 3, 4, 5)
+_FIXED_WIDTH_TERMS = (0, 1, 4, 5)
+
+
 class GaussCentroider(Centroider):
     """Pixel-integrated 2-D Gaussian (axis-aligned, sigma_x, sigma_y) plus background, fitted by
-    Levenberg-Marquardt over the batch; noise weighting with a `NoiseModel`."""
+    Levenberg-Marquardt over the batch; noise weighting with a `NoiseModel`.
+
+    On an undersampled spot (width about 0.3 px) that straddles a pixel edge, the free width is
+    not identified: the fit can collapse to a width near 0.1 px and move the centre by several
+    hundredths of a pixel (docs/study.md, "Random error"). Such a frame (its width more than
+    `WIDTH_COLLAPSE_MADS` scaled MADs below the batch median, in a batch of at least 8) is
+    fitted again with the width fixed at the batch median; `CentroidResult.constrained` marks
+    those frames. Chi-square does not arbitrate: the Gaussian is not the spot's true profile, and
+    the collapsed fit of such a frame is often the lower one by more than its noise.
+    """
 
     name = "gauss"
 
@@ -229,35 +245,13 @@ class GaussCentroider(Centroider):
         mxx = np.einsum("nrc,nc->n", signal, (xs - x0[:, None]) ** 2) / safe
         myy = np.einsum("nrc,nr->n", signal, (ys - y0[:, None]) ** 2) / safe
         sg0 = np.sqrt(np.clip(0.5 * (mxx + myy) - 1 / 12, 0.09, 4.0))
-        theta = np.stack([x0, y0, sg0, sg0, total, level], axis=1)
+        start = np.stack([x0, y0, sg0, sg0, total, level], axis=1)
         d = data.reshape(n, -1)
-        var_fn = None if self.noise is None else self.noise.variance_adu2
-        wts = np.ones_like(d) if var_fn is None else 1.0 / var_fn(d)
-        lam = np.full(n, 1e-3)
-        model, jac = self._model(theta, xs, ys)
-        chi2 = np.sum(wts * (d - model) ** 2, 1)
-        for _ in range(self.n_iter):
-            jw = jac * wts[:, :, None]
-            hess = np.matmul(jw.transpose(0, 2, 1), jac)
-            grad = np.einsum("npk,np->nk", jw, d - model)
-            damp = hess + lam[:, None, None] * np.eye(6) * np.diagonal(hess, 0, 1, 2)[:, :, None]
-            step = solve_regularised(damp, grad)
-            trial = theta + step
-            trial[:, 2:4] = np.clip(trial[:, 2:4], 0.05, 10.0)
-            m_t, j_t = self._model(trial, xs, ys)
-            chi2_t = np.sum(wts * (d - m_t) ** 2, 1)
-            better = chi2_t < chi2
-            theta = np.where(better[:, None], trial, theta)
-            model = np.where(better[:, None], m_t, model)
-            jac = np.where(better[:, None, None], j_t, jac)
-            chi2 = np.where(better, chi2_t, chi2)
-            lam = np.where(better, lam * 0.3, lam * 10.0)
-            if var_fn is not None:
-                wts = 1.0 / var_fn(model)
-                chi2 = np.sum(wts * (d - model) ** 2, 1)
+        theta, jac, wts, chi2 = self._fit(d, xs, ys, start, _ALL_TERMS)
+        constrained = self._refit_collapsed_widths(d, xs, ys, start, theta, jac, wts, chi2)
         jw = jac * wts[:, :, None]
         cov = solve_regularised(np.matmul(jw.transpose(0, 2, 1), jac), None)
-        if var_fn is None:
+        if self.noise is None:
             cov = cov * (chi2 / max(h * w - 6, 1))[:, None, None]
         return CentroidResult(
             theta[:, 0],
@@ -267,4 +261,67 @@ class GaussCentroider(Centroider):
             flux=theta[:, 4],
             background=theta[:, 5],
             ok=theta[:, 4] > 0,
+            constrained=constrained,
         )
+
+    def _fit(self, d, xs, ys, theta, terms):
+        """Levenberg-Marquardt over the batch from `theta` ``[n, 6]``, moving only `terms`
+        (indices into x, y, sigma_x, sigma_y, flux, background). Returns theta, the Jacobian of
+        the moved terms ``[n, p, k]``, the weights ``[n, p]`` and chi-square ``[n]``."""
+        free = list(terms)
+        var_fn = None if self.noise is None else self.noise.variance_adu2
+        wts = np.ones_like(d) if var_fn is None else 1.0 / var_fn(d)
+        lam = np.full(len(d), 1e-3)
+        model, jac = self._model(theta, xs, ys)
+        jac = jac[:, :, free]
+        chi2 = np.sum(wts * (d - model) ** 2, 1)
+        eye = np.eye(len(free))
+        for _ in range(self.n_iter):
+            jw = jac * wts[:, :, None]
+            hess = np.matmul(jw.transpose(0, 2, 1), jac)
+            grad = np.einsum("npk,np->nk", jw, d - model)
+            damp = hess + lam[:, None, None] * eye * np.diagonal(hess, 0, 1, 2)[:, :, None]
+            trial = theta.copy()
+            trial[:, free] += solve_regularised(damp, grad)
+            trial[:, 2:4] = np.clip(trial[:, 2:4], 0.05, 10.0)
+            m_t, j_t = self._model(trial, xs, ys)
+            chi2_t = np.sum(wts * (d - m_t) ** 2, 1)
+            better = chi2_t < chi2
+            theta = np.where(better[:, None], trial, theta)
+            model = np.where(better[:, None], m_t, model)
+            jac = np.where(better[:, None, None], j_t[:, :, free], jac)
+            chi2 = np.where(better, chi2_t, chi2)
+            lam = np.where(better, lam * 0.3, lam * 10.0)
+            if var_fn is not None:
+                wts = 1.0 / var_fn(model)
+                chi2 = np.sum(wts * (d - model) ** 2, 1)
+        return theta, jac, wts, chi2
+
+    def _refit_collapsed_widths(self, d, xs, ys, start, theta, jac, wts, chi2):
+        """Fit the frames whose free width collapsed (see the class docstring) again with the
+        batch-median width; `theta`, `jac`, `wts` and `chi2` are updated in place (the width's
+        Jacobian columns zeroed: it is no longer fitted). Returns the mask of those frames
+        ``[n]``."""
+        constrained = np.zeros(len(d), bool)
+        if len(d) < 8:
+            return constrained
+        widths = theta[:, 2:4]
+        median = np.median(widths, axis=0)
+        mad = 1.4826 * np.median(np.abs(widths - median), axis=0)
+        collapsed = np.any(widths < median - WIDTH_COLLAPSE_MADS * mad, axis=1)
+        if not collapsed.any():
+            return constrained
+        k = np.flatnonzero(collapsed)
+        again = start[k].copy()
+        again[:, 2:4] = median
+        fixed, fixed_jac, fixed_wts, fixed_chi2 = self._fit(
+            d[k], xs[k], ys[k], again, _FIXED_WIDTH_TERMS
+        )
+        theta[k] = fixed
+        full_jac = np.zeros((len(k),) + jac.shape[1:])
+        full_jac[:, :, list(_FIXED_WIDTH_TERMS)] = fixed_jac
+        jac[k] = full_jac
+        wts[k] = fixed_wts
+        chi2[k] = fixed_chi2
+        constrained[k] = True
+        return constrained

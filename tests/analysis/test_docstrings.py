@@ -17,9 +17,6 @@ import station.analysis
 
 ANALYSIS = Path(station.analysis.__file__).parent
 
-# Being rewritten on other branches right now; they are documented there and join this test
-# when merged (issue 20).
-PENDING = {"shift_fit.py", "shift_model.py", "epsf_resample.py", "centroid_fit.py"}
 
 _PARAMETERS = re.compile(r"^Parameters\n-{3,}$", re.M)
 _RETURNS = re.compile(r"^(Returns|Yields)\n-{3,}$", re.M)
@@ -141,7 +138,7 @@ def _private(a):
 
 
 def test_public_analysis_functions_have_parameters_and_returns_sections():
-    modules = sorted(p for p in ANALYSIS.glob("*.py") if p.name not in PENDING)
+    modules = sorted(p for p in ANALYSIS.glob("*.py"))
     assert len(modules) > 20
     missing = [
         f"{path.name}: {entry}"
@@ -149,8 +146,3 @@ def test_public_analysis_functions_have_parameters_and_returns_sections():
         for entry in missing_sections(path.read_text(encoding="utf-8"))
     ]
     assert not missing, "undocumented public functions:\n" + "\n".join(missing)
-
-
-def test_pending_modules_exist():
-    """A module leaves PENDING when it is documented; a name here that no longer exists is stale."""
-    assert all((ANALYSIS / name).is_file() for name in PENDING)
