@@ -119,3 +119,19 @@ class RunFileDamaged(RunFileError):
             f"{path}: {problem}; run `station verify {self.run}` and restore the file from the "
             "run's export (`station export`) or a backup"
         )
+
+
+class ResultsSchemaTooNew(RunFileError):
+    """A results section states a ``schema_version`` newer than this station reads: the run was
+    analysed by a newer station. `section` names it, `version` is what it states, `known` the
+    newest this station reads."""
+
+    def __init__(self, section: str, version: int, known: int) -> None:
+        self.section = section
+        self.version = version
+        self.known = known
+        super().__init__(
+            f"results section {section!r} has schema_version {version}, newer than this station "
+            f"reads ({known}): the run was written by a newer station; upgrade the station "
+            "(`pip install --upgrade star-calibration-station`) to read it"
+        )

@@ -7,9 +7,10 @@ key or a value of the wrong JSON type reads as None (or an empty table), never a
 `to_json` writes the section key for key as the analysis always has; a field marked optional is
 left out when None (the rotation-method keys without roll circles, `truth` without a simulator).
 
-Schema 1 is the layout every run so far holds; the section carries no version key of its own
-(runs written before the schema was named hold the same keys), so a section without one is read
-as schema 1 and one that states another is refused.
+Schema 1 is the layout every run so far holds. `DistortionResults.to_json` writes it as
+``schema_version`` (last); `from_json` reads a section without one (the runs analysed before the
+key was written, the same keys otherwise) as schema 1 and refuses a newer one with
+`ResultsSchemaTooNew` (`procedures.results_schema`).
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ import types
 import typing
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar, get_args, get_origin
+
+from procedures.results_schema import SCHEMA_KEY, schema_version
 
 SCHEMA_VERSION = 1
 LINES = ("classic", "calibrated")  # the vector sets compared: pinhole LMS, the camera model
@@ -265,13 +268,13 @@ class DistortionResults(Record):
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> DistortionResults:
-        """Read a stored section; `ValueError` if it states a schema other than this one's."""
-        version = data.get("schema_version", SCHEMA_VERSION)
-        if version != SCHEMA_VERSION:
-            raise ValueError(
-                f"distortion results schema {version!r}; this station reads {SCHEMA_VERSION}"
-            )
+        """Read a stored section; `ResultsSchemaTooNew` when a newer station wrote it."""
+        schema_version("distortion", data, SCHEMA_VERSION)
         return super().from_json(data)
+
+    def to_json(self) -> dict[str, Any]:
+        """The section as results.json holds it, its schema version last."""
+        return {**super().to_json(), SCHEMA_KEY: SCHEMA_VERSION}
 
     @property
     def budgets(self) -> Uncertainty:

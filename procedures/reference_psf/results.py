@@ -6,14 +6,19 @@ it, `from_json` reads a stored one, tolerating a missing key (None) or a value o
 (kept as stored; the report shows a dash). ``offset_registration`` (the record of
 `procedures.reference_psf.analysis.register_offsets`) stays a JSON object.
 
-`SCHEMA_VERSION` 1 is the section as the station has written it since the offset registration;
-the stored section holds no version key (the runs written before this module are version 1).
+`SCHEMA_VERSION` 1 is the section as the station has written it since the offset registration.
+`to_json` writes it as ``schema_version``; `from_json` reads a section without one (the runs
+analysed before the key was written) as version 1 and refuses a newer one
+(`procedures.results_schema`). The field types are what the analysis writes; a hand-edited value
+of another type is kept as stored, not checked.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
 from typing import Any
+
+from procedures.results_schema import SCHEMA_KEY, schema_version
 
 SCHEMA_VERSION = 1
 SECTION = "reference-psf"
@@ -29,11 +34,11 @@ class ReferenceTruth:
     ``[n, 2]`` and the RMS (over images and both axes) of the commanded, the estimated and
     either registration method's offsets minus the true ones."""
 
-    true_offsets_px: Any = None
-    commanded_offset_error_rms_px: Any = None
-    estimated_offset_error_rms_px: Any = None
-    model_free_offset_error_rms_px: Any = None
-    pupil_model_offset_error_rms_px: Any = None
+    true_offsets_px: list[list[float]] | None = None
+    commanded_offset_error_rms_px: float | None = None
+    estimated_offset_error_rms_px: float | None = None
+    model_free_offset_error_rms_px: float | None = None
+    pupil_model_offset_error_rms_px: float | None = None
 
     def to_json(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -51,24 +56,26 @@ class ReferencePsfResults:
     (mean 1) and the reference's total `flux_adu`.
     """
 
-    oversampling: Any = None
-    window_px: Any = None
-    centroid_px: Any = None
-    window_origin_px: Any = None
-    energy_above_nyquist: Any = None
-    m_sufficient: Any = None
-    recommended_m: Any = None
-    spectrum_slope: Any = None
-    estimated_offsets_px: Any = None
-    commanded_offsets_px: Any = None
-    flux_relative: Any = None
-    flux_adu: Any = None
+    oversampling: int | None = None
+    window_px: int | None = None
+    centroid_px: list[float] | None = None
+    window_origin_px: list[int] | None = None
+    energy_above_nyquist: float | None = None
+    m_sufficient: bool | None = None
+    recommended_m: int | None = None
+    spectrum_slope: float | None = None
+    estimated_offsets_px: list[list[float]] | None = None
+    commanded_offsets_px: list[list[float]] | None = None
+    flux_relative: list[float] | None = None
+    flux_adu: float | None = None
     offset_registration: dict[str, Any] = field(default_factory=dict)
     truth: ReferenceTruth | None = None
 
     @classmethod
     def from_json(cls, data: Any) -> ReferencePsfResults:
-        """Read a stored section (tolerant: see the module docstring)."""
+        """Read a stored section (tolerant: see the module docstring); `ResultsSchemaTooNew`
+        when it was written by a newer station."""
+        schema_version(SECTION, data, SCHEMA_VERSION)
         data = _dict(data)
         names = {f.name for f in fields(cls)} - {"offset_registration", "truth"}
         truth = data.get("truth")
@@ -82,8 +89,9 @@ class ReferencePsfResults:
         )
 
     def to_json(self) -> dict[str, Any]:
-        """The section as results.json holds it (``truth`` only on a simulated bench)."""
+        """The section as results.json holds it (``truth`` only on a simulated bench), its
+        schema version last."""
         out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "truth"}
         if self.truth is not None:
             out["truth"] = self.truth.to_json()
-        return out
+        return {**out, SCHEMA_KEY: SCHEMA_VERSION}

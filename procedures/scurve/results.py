@@ -8,14 +8,19 @@ shows a dash for it). Sub-tables that other modules own (``uncertainty``: the bu
 `procedures.budgets`; ``default_choice``; ``epsf_model_fit``; ``cramer_rao``; the registration
 record of the reference grid) stay JSON objects.
 
-`SCHEMA_VERSION` 1 is the section as the station has written it since the phase scan; the
-stored section holds no version key (the runs written before this module are version 1).
+`SCHEMA_VERSION` 1 is the section as the station has written it since the phase scan. `to_json`
+writes it as ``schema_version``; `from_json` reads a section without one (the runs analysed
+before the key was written) as version 1 and refuses a newer one (`procedures.results_schema`).
+The field types are what the analysis writes; a hand-edited value of another type is kept as
+stored, not checked.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
 from typing import Any, TypeVar
+
+from procedures.results_schema import SCHEMA_KEY, schema_version
 
 SCHEMA_VERSION = 1
 SECTION = "scurve"
@@ -42,11 +47,11 @@ class PhaseFigures:
     one visit's scatter into stage, noise and the rest (`station.analysis.scurve.scatter_budget`;
     key ``stage_consistent`` inside)."""
 
-    rms_debiased_x_px: Any = None
-    rms_debiased_y_px: Any = None
-    node_sigma_x_px: Any = None
-    node_sigma_y_px: Any = None
-    scatter: Any = None
+    rms_debiased_x_px: float | None = None
+    rms_debiased_y_px: float | None = None
+    node_sigma_x_px: float | None = None
+    node_sigma_y_px: float | None = None
+    scatter: dict[str, Any] | None = None
 
     @classmethod
     def from_row(cls, row: dict[str, Any]) -> PhaseFigures | None:
@@ -84,12 +89,12 @@ class ErrorFigures:
     """S-curve statistics per axis (px): the systematic RMS and peak-to-valley over the scan
     positions (or phase nodes), and the random error of one frame."""
 
-    rms_x_px: Any = None
-    rms_y_px: Any = None
-    pv_x_px: Any = None
-    pv_y_px: Any = None
-    random_x_px: Any = None
-    random_y_px: Any = None
+    rms_x_px: float | None = None
+    rms_y_px: float | None = None
+    pv_x_px: float | None = None
+    pv_y_px: float | None = None
+    random_x_px: float | None = None
+    random_y_px: float | None = None
 
 
 @dataclass
@@ -102,15 +107,15 @@ class AlgorithmFigures(_PhaseRow, ErrorFigures):
     (normal 3); `crb_ratio_*`: random error over the Cramer-Rao bound (None: not computed).
     """
 
-    rotation_deg: Any = None
-    scale: Any = None
-    bad_windows: Any = None
-    stated_random_x_px: Any = None
-    stated_random_y_px: Any = None
-    random_kurtosis_x: Any = None
-    random_kurtosis_y: Any = None
-    crb_ratio_x: Any = None
-    crb_ratio_y: Any = None
+    rotation_deg: float | None = None
+    scale: float | None = None
+    bad_windows: int | None = None
+    stated_random_x_px: float | None = None
+    stated_random_y_px: float | None = None
+    random_kurtosis_x: float | None = None
+    random_kurtosis_y: float | None = None
+    crb_ratio_x: float | None = None
+    crb_ratio_y: float | None = None
     phase: PhaseFigures | None = None
 
     @property
@@ -124,7 +129,7 @@ class TruthFigures(_PhaseRow, ErrorFigures):
     """One algorithm's row of ``truth``: the same frames scored against the simulator's true
     spot positions, and how often its stated sigmas cover the frames' scatter."""
 
-    random_coverage: Any = None
+    random_coverage: dict[str, float] | None = None
     phase: PhaseFigures | None = None
 
 
@@ -133,10 +138,10 @@ class NoiseFigures:
     """The pixel noise model of the dark-subtracted scan frames (ADU, e-/ADU) and the dark's
     median level (ADU)."""
 
-    read_noise_adu: Any = None
-    gain_e_per_adu: Any = None
-    bias_adu: Any = None
-    dark_level_adu: Any = None
+    read_noise_adu: float | None = None
+    gain_e_per_adu: float | None = None
+    bias_adu: float | None = None
+    dark_level_adu: float | None = None
 
 
 @dataclass
@@ -144,24 +149,24 @@ class PhaseScan:
     """A phase scan's layout: its nodes, the fewest visits of a node, and the stage's stated
     1-sigma accuracy as a spot displacement (px; None when the config does not state it)."""
 
-    nodes: Any = None
-    visits_per_node: Any = None
-    stage_accuracy_stated_px: Any = None
+    nodes: int | None = None
+    visits_per_node: int | None = None
+    stage_accuracy_stated_px: float | None = None
 
 
 @dataclass
 class ScurveResults:
     """The section ``scurve``."""
 
-    default_algorithm: Any = None
+    default_algorithm: str | None = None
     default_choice: dict[str, Any] = field(default_factory=dict)
     algorithms: dict[str, AlgorithmFigures] = field(default_factory=dict)
-    paper: dict[str, Any] = field(default_factory=dict)
-    scan: Any = None
-    positions: Any = None
-    frames_per_position: Any = None
+    paper: dict[str, float] = field(default_factory=dict)
+    scan: str | None = None  # "phase" or "grid"
+    positions: int | None = None
+    frames_per_position: int | None = None
     noise_model: NoiseFigures = field(default_factory=NoiseFigures)
-    dropped_terms: Any = None
+    dropped_terms: list[dict[str, str]] | None = None
     cramer_rao: dict[str, Any] = field(default_factory=dict)
     uncertainty: dict[str, Any] = field(default_factory=dict)
     epsf_model_fit: dict[str, Any] | None = None
@@ -171,7 +176,9 @@ class ScurveResults:
 
     @classmethod
     def from_json(cls, data: Any) -> ScurveResults:
-        """Read a stored section (tolerant: see the module docstring)."""
+        """Read a stored section (tolerant: see the module docstring); `ResultsSchemaTooNew`
+        when it was written by a newer station."""
+        schema_version(SECTION, data, SCHEMA_VERSION)
         data = _dict(data)
         truth = data.get("truth")
         phase = data.get("phase")
@@ -199,7 +206,8 @@ class ScurveResults:
         )
 
     def to_json(self) -> dict[str, Any]:
-        """The section as results.json holds it (optional tables only where present)."""
+        """The section as results.json holds it (optional tables only where present), its
+        schema version last."""
         out: dict[str, Any] = {
             "default_algorithm": self.default_algorithm,
             "default_choice": self.default_choice,
@@ -222,6 +230,7 @@ class ScurveResults:
             out["phase"] = _fields_json(self.phase)
         if self.reference_registration is not None:
             out["reference_registration"] = self.reference_registration
+        out[SCHEMA_KEY] = SCHEMA_VERSION
         return out
 
     def budgets(self, algorithm: str) -> dict[str, Any]:

@@ -5,6 +5,10 @@ Lines (`LINES`): ``calibrated`` (this station's pixel -> direction map), ``class
 the config's nominal focal length, the array centre), ``self_calibrated`` (tetra3rs
 `calibrate_camera` fitted on the even-indexed sky frames). Pooled figures are over the
 held-out (odd-indexed) frames, where all three lines are scored on the same stars.
+
+`SCHEMA_VERSION` 1: the section has always carried it (``schema_version``, the dataclass's last
+field). `from_json` reads a section without one as version 1 and refuses a newer one with
+`ResultsSchemaTooNew` (`procedures.results_schema`).
 """
 
 from __future__ import annotations
@@ -12,6 +16,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
+from procedures.results_schema import schema_version
+from station.errors import RunFileError
 from station.report.rundata import CalibrationCheck
 
 SCHEMA_VERSION = 1
@@ -81,12 +87,12 @@ class SkyResults:
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> SkyResults:
-        """Read a stored section (refuses another schema version with a `ValueError`)."""
-        version = data.get("schema_version")
-        if version != SCHEMA_VERSION:
-            raise ValueError(f"sky results schema {version!r}; this station reads {SCHEMA_VERSION}")
+        """Read a stored section; `ResultsSchemaTooNew` when a newer station wrote it, a
+        `KeyError` or `TypeError` when it is not this layout."""
+        version = schema_version("sky", data, SCHEMA_VERSION)
         names = {f.name for f in fields(cls)}
         values = {k: v for k, v in data.items() if k in names}
+        values["schema_version"] = version
         values["attitude_sigma_arcsec"] = _sigmas(data["attitude_sigma_arcsec"])
         values["frames"] = [
             FrameFigures(**{**f, "attitude_sigma_arcsec": _sigmas(f["attitude_sigma_arcsec"])})
@@ -102,9 +108,10 @@ def _sigmas(table: dict[str, Any]) -> dict[str, AttitudeSigma]:
 def calibration_check(section: dict[str, Any]) -> CalibrationCheck | None:
     """The section read as the check of its calibration run, which the report of that run lists
     beside it: the run the calibration came from and the pooled residual RMS of each line
-    (arcsec). None when the section is not this schema (a sky check is extra evidence)."""
+    (arcsec). None when the section is not this layout, or a newer station wrote it (a sky check
+    is extra evidence: the calibration's report is written without it)."""
     try:
         results = SkyResults.from_json(section)
-    except (ValueError, KeyError, TypeError):
+    except (RunFileError, KeyError, TypeError):  # ResultsSchemaTooNew is a RunFileError
         return None
     return CalibrationCheck(str(results.calibration.get("run") or ""), results.residual_rms_arcsec)

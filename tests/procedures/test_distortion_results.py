@@ -12,6 +12,7 @@ import pytest
 from procedures.distortion import Distortion
 from procedures.distortion.calibration_file import calibration_figures
 from procedures.distortion.results import SCHEMA_VERSION, DistortionResults, read_section
+from station.errors import ResultsSchemaTooNew
 
 
 def _section() -> dict:
@@ -110,6 +111,7 @@ def _section() -> dict:
             "focal_error_uncertainties": -1.98,
             "classic_focal_error_um": 56.6,
         },
+        "schema_version": SCHEMA_VERSION,
     }
 
 
@@ -137,8 +139,8 @@ def test_wrong_types_and_missing_keys_read_as_none():
     assert r.model_score().holdout_sigma_px is None
 
 
-def test_another_schema_is_refused_and_a_failed_section_is_none():
-    with pytest.raises(ValueError, match="schema"):
+def test_a_newer_schema_is_refused_and_a_failed_section_is_none():
+    with pytest.raises(ResultsSchemaTooNew, match="newer station"):
         DistortionResults.from_json({"schema_version": SCHEMA_VERSION + 1})
     assert read_section({"distortion": {"error": {"type": "AnalysisError"}}}) is None
     assert read_section({}) is None

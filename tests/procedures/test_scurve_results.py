@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import copy
 
+from procedures.reference_psf.results import SCHEMA_VERSION as REFERENCE_SCHEMA
 from procedures.reference_psf.results import ReferencePsfResults
 from procedures.scurve import Scurve
-from procedures.scurve.results import CAO_SIMULATION_PX, ScurveResults
+from procedures.scurve.results import CAO_SIMULATION_PX, SCHEMA_VERSION, ScurveResults
 
 
 def _row(rms_px: float, phase: bool) -> dict:
@@ -69,6 +70,7 @@ def _section(phase: bool) -> dict:
         "uncertainty": {"algorithms": {"resampling": {"random_x_px": {"value": 0.002}}}},
         "truth": {"cog": _truth(0.039, phase), "resampling": _truth(0.005, phase)},
         "reference_registration": {"method": "model-free"},
+        "schema_version": SCHEMA_VERSION,
     }
     if phase:
         section["phase"] = {"nodes": 100, "visits_per_node": 4, "stage_accuracy_stated_px": None}
@@ -123,6 +125,7 @@ def test_the_reference_section_writes_back_key_for_key():
         "flux_relative": [1.0],
         "flux_adu": 3987.0,
         "offset_registration": {"method": "pupil-model", "noise_source": "estimated"},
+        "schema_version": REFERENCE_SCHEMA,
     }
     assert ReferencePsfResults.from_json(copy.deepcopy(section)).to_json() == section
     truth = {

@@ -232,7 +232,7 @@ def test_sky_runs_beside_the_calibration_are_found(base_results, tmp_path):
     _sky_run(out, "sky-other", str(out / "another-cal"), {"calibrated": 99.0})
     _sky_run(out, "sky-failed", str(calibration), None)
     _sky_run(out, "sky-unrecorded", None, {"calibrated": 98.0})
-    # a section not of the sky results' schema (no schema_version) is not read
+    # a section not of the sky results' layout (keys missing) is not read
     foreign = _sky_run(out, "sky-foreign", str(calibration), {"calibrated": 97.0})
     (foreign / "results.json").write_text(json.dumps({"sky": {"residual_rms_arcsec": {}}}))
     broken = out / "sky-broken"

@@ -8,8 +8,15 @@ import pytest
 from click.testing import CliRunner
 
 from procedures.sky.places import Site, apparent_directions, refraction_variation_arcsec
-from procedures.sky.results import SCHEMA_VERSION, AttitudeSigma, FrameFigures, SkyResults
+from procedures.sky.results import (
+    SCHEMA_VERSION,
+    AttitudeSigma,
+    FrameFigures,
+    SkyResults,
+    calibration_check,
+)
 from station.app.cli import main
+from station.errors import ResultsSchemaTooNew, RunFileError
 
 ARCSEC = 180 / np.pi * 3600
 
@@ -61,10 +68,21 @@ def test_results_round_trip_through_json():
                          {"calibrated": AttitudeSigma(0.1, 0.9)}, {"median": 0.2}, 0.68, {}, {},
                          {}, {}, {}, {}, {}, [frame])  # fmt: skip
     data = results.to_json()
-    assert data["schema_version"] == SCHEMA_VERSION
+    assert list(data)[-1] == "schema_version" and data["schema_version"] == SCHEMA_VERSION
     assert SkyResults.from_json(data) == results
-    with pytest.raises(ValueError, match="schema"):
-        SkyResults.from_json({**data, "schema_version": 0})
+    assert SkyResults.from_json(data).to_json() == data
+    # a section without the key is version 1
+    old = {k: v for k, v in data.items() if k != "schema_version"}
+    assert SkyResults.from_json(old) == results
+    newer = {**data, "schema_version": SCHEMA_VERSION + 1}
+    with pytest.raises(ResultsSchemaTooNew, match="newer station.*upgrade"):
+        SkyResults.from_json(newer)
+    for bad in (0, "1", True):
+        with pytest.raises(RunFileError, match="not a schema version"):
+            SkyResults.from_json({**data, "schema_version": bad})
+    # as the check beside a calibration: read, and left out when a newer station wrote it
+    assert calibration_check(data).residual_rms_arcsec == {"calibrated": 1.0}
+    assert calibration_check(newer) is None
 
 
 def test_cli_refuses_a_calibration_without_calibration_json(tmp_path):
