@@ -8,7 +8,7 @@ key or a value of the wrong JSON type reads as None (or an empty table), never a
 left out when None (the rotation-method keys without roll circles, `truth` without a simulator).
 
 Schema 1 is the layout every run so far holds. `DistortionResults.to_json` writes it as
-``schema_version`` (last); `from_json` reads a section without one (the runs analysed before the
+``schema_version``; `from_json` reads a section without one (the runs analysed before the
 key was written, the same keys otherwise) as schema 1 and refuses a newer one with
 `ResultsSchemaTooNew` (`procedures.results_schema`).
 """
@@ -273,7 +273,7 @@ class DistortionResults(Record):
         return super().from_json(data)
 
     def to_json(self) -> dict[str, Any]:
-        """The section as results.json holds it, its schema version last."""
+        """The section as results.json holds it, with its schema version."""
         return {**super().to_json(), SCHEMA_KEY: SCHEMA_VERSION}
 
     @property

@@ -89,8 +89,8 @@ class ReferencePsfResults:
         )
 
     def to_json(self) -> dict[str, Any]:
-        """The section as results.json holds it (``truth`` only on a simulated bench), its
-        schema version last."""
+        """The section as results.json holds it (``truth`` only on a simulated bench), with
+        its schema version."""
         out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "truth"}
         if self.truth is not None:
             out["truth"] = self.truth.to_json()

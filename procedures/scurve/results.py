@@ -206,8 +206,8 @@ class ScurveResults:
         )
 
     def to_json(self) -> dict[str, Any]:
-        """The section as results.json holds it (optional tables only where present), its
-        schema version last."""
+        """The section as results.json holds it (optional tables only where present), with
+        its schema version."""
         out: dict[str, Any] = {
             "default_algorithm": self.default_algorithm,
             "default_choice": self.default_choice,

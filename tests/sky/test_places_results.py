@@ -68,7 +68,7 @@ def test_results_round_trip_through_json():
                          {"calibrated": AttitudeSigma(0.1, 0.9)}, {"median": 0.2}, 0.68, {}, {},
                          {}, {}, {}, {}, {}, [frame])  # fmt: skip
     data = results.to_json()
-    assert list(data)[-1] == "schema_version" and data["schema_version"] == SCHEMA_VERSION
+    assert data["schema_version"] == SCHEMA_VERSION
     assert SkyResults.from_json(data) == results
     assert SkyResults.from_json(data).to_json() == data
     # a section without the key is version 1
