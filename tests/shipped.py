@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import json
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from station.config import load_config, load_config_dict
+from station.config import load_config
 from station.configs import shipped_config
 
 _HE = load_config(shipped_config("sim-he2011"))  # He et al. 2011 wide-field sensor
@@ -22,18 +23,19 @@ HE_PRINCIPAL_OFFSET_PX = _HE.sim.geometry.principal_offset_px
 HE_MISALIGNMENT_DEG = _HE.sim.geometry.mounting_misalignment_deg
 
 
-def noise_free_scurve(out: Path, params: dict[str, Any], name: str) -> tuple[Path, dict, dict]:
-    """A finished S-curve run of sim-cao2019 with the detector noise off, its `params`, written
-    under `out` quietly and without a report: (run directory, its ``scurve`` section, the bench's
-    TOML data as run). The section must hold no error."""
-    from station.app.runner import run_single
+# `sim_run(..., config_edits=NOISE_OFF)`: a shipped bench with the detector noise off
+NOISE_OFF: dict[str, Any] = {"sim": {"detector": {"noise": False}}}
 
+
+def noise_free_scurve(
+    sim_run: Callable[..., Path], params: dict[str, Any]
+) -> tuple[Path, dict, dict]:
+    """The shared finished S-curve run (`sim_run`, read only) of sim-cao2019 with the detector
+    noise off and `params`: (run directory, its ``scurve`` section, the bench's TOML data as
+    run). The section must hold no error."""
     data = tomllib.loads(shipped_config("sim-cao2019").read_text(encoding="utf-8"))
     data["sim"]["detector"]["noise"] = False
-    config = load_config_dict(data, "sim-cao2019")
-    run_dir = run_single(
-        "scurve", config, out, params, name=name, progress_mode="quiet", report=False
-    )
+    run_dir = sim_run("sim-cao2019", "scurve", config_edits=NOISE_OFF, **params)
     section = json.loads((run_dir / "results.json").read_text())["scurve"]
     assert "error" not in section, section
     return run_dir, section, data

@@ -1,5 +1,6 @@
 """Targets of issue 11 on the lens benches outside the Brown model (configs/sim-lens-*.toml), on
-reduced runs (7 x 7 points, 3 frames, no roll circles; fixed seeds, the configs' `[sim] seed`):
+reduced runs (the `sim_run` preset ``grid7`` without its roll circles: 7 x 7 points, 3 frames;
+fixed seeds, the configs' `[sim] seed`):
 hold-out RMS, focal length within 3 stated sigma (the budget's u_c), and the principal point
 either reported as not identified or, with a mounting prior of 5 arcsec on the true mounting,
 within 3 stated sigma of the axis point. The test plays the theodolite: it reads the true
@@ -9,6 +10,7 @@ reads `[sim.*]`. Full-size figures: bench/distortion_chain.py (docs/results.md).
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -16,16 +18,14 @@ import pytest
 
 from procedures.distortion import Distortion
 from procedures.engine import analyze_run
-from station.app.runner import run_single
 from station.config import load_config
+from station.configs import shipped_config
 from station.runfile import Run
 
 # 2.2 min CPU in all (measured on a loaded machine: 131 s user); the
 # timeout (wall) leaves room for a loaded one
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
-CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
-REDUCED = {"grid_n": 7, "frames_per_point": 3, "reference.frames_per_position": 3, "roll_steps": 0}
 PRIOR_ARCSEC = 5.0
 # Hold-out RMS target (issue 11). The map bench's local bump (sigma 0.2 of the half width, 0.5 px)
 # falls between the 7 x 7 points (360 px apart) and cannot be predicted there; at full size
@@ -46,25 +46,25 @@ def _results(run_dir: Path) -> tuple[dict, dict]:
     return section, json.loads((run_dir / "calibration.json").read_text())
 
 
-def _run(tmp_path_factory, bench: str, prior: bool) -> Path:
-    config = load_config(CONFIGS / f"sim-{bench}.toml")
-    params = dict(REDUCED, mounting_prior=_prior_text(config) if prior else "")
-    out = tmp_path_factory.mktemp(bench)
-    return run_single(
-        "distortion", config, out, params, name=bench, progress_mode="quiet", report=False
-    )
+def _run(sim_run, bench: str, prior: bool) -> Path:
+    """The shared reduced run of sim-`bench` (read only), with the mounting prior or without."""
+    config = load_config(shipped_config(f"sim-{bench}"))
+    stated = _prior_text(config) if prior else ""
+    return sim_run(f"sim-{bench}", "distortion", "grid7", roll_steps=0, mounting_prior=stated)
 
 
 @pytest.fixture(scope="module")
-def ftheta(tmp_path_factory):
-    """sim-lens-ftheta without a prior, then the same data reanalysed with the prior."""
-    run_dir = _run(tmp_path_factory, "lens-ftheta", prior=False)
+def ftheta(sim_run, tmp_path_factory):
+    """sim-lens-ftheta without a prior, then a copy of the same data reanalysed with the prior."""
+    run_dir = _run(sim_run, "lens-ftheta", prior=False)
     free = _results(run_dir)
-    run = Run.open(run_dir)
+    copy = tmp_path_factory.mktemp("ftheta") / "run"
+    shutil.copytree(run_dir, copy)
+    run = Run.open(copy)
     values = {key: entry["value"] for key, entry in run.params.items()}
-    values["mounting_prior"] = _prior_text(load_config(CONFIGS / "sim-lens-ftheta.toml"))
-    analyze_run(run_dir, Distortion(**values))
-    return free, _results(run_dir)
+    values["mounting_prior"] = _prior_text(load_config(shipped_config("sim-lens-ftheta")))
+    analyze_run(copy, Distortion(**values))
+    return free, _results(copy)
 
 
 def _check_prior_targets(section: dict, calibration: dict, holdout_max_px: float) -> None:
@@ -116,8 +116,8 @@ def test_ftheta_with_prior_recovers_the_axis_point(ftheta):
 
 
 @pytest.mark.parametrize("bench", ["lens-radial", "lens-decentred", "lens-map"])
-def test_other_benches_with_prior(tmp_path_factory, bench):
-    section, calibration = _results(_run(tmp_path_factory, bench, prior=True))
+def test_other_benches_with_prior(sim_run, bench):
+    section, calibration = _results(_run(sim_run, bench, prior=True))
     _check_prior_targets(
         section, calibration, HOLDOUT_MAX_PX.get(bench, MAP_REDUCED_HOLDOUT_MAX_PX)
     )

@@ -6,34 +6,23 @@ Reduced run: 9 x 9 points x 3 frames, Gaussian centroids, no rolls."""
 from __future__ import annotations
 
 import json
-import re
-from pathlib import Path
+import tomllib
 
 import pytest
 
-from station.app.presets import preset
-from station.app.runner import run_single
-from station.config import load_config_text
+from station.configs import shipped_config
 
-CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
+# sim-he2011 without its decentring terms, on a draw on which the brown fit used to fail
+RADIAL = {"sim": {"seed": 1, "geometry": {"distortion": {"p1": 0.0, "p2": 0.0, "p3": 0.0}}}}
 
 
 @pytest.mark.timeout(300)
-def test_radial_only_lens_is_calibrated_with_p3_fixed(tmp_path):
-    text = (CONFIGS / "sim-he2011.toml").read_text()
-    text, n = re.subn(r"(?m)^(p[123]) = .*$", r"\1 = 0.0", text)
-    assert n == 3 and "seed = 2011" in text
-    text = text.replace("seed = 2011", "seed = 1")  # a draw on which the brown fit used to fail
-    params = preset("distortion", "sky-small")  # 9 x 9 points x 3 frames, gauss, no rolls
-    run_dir = run_single(
-        "distortion",
-        load_config_text(text, "sim-he2011-radial.toml"),
-        tmp_path,
-        params,
-        name="radial",
-        progress_mode="quiet",
-        report=False,
-    )
+def test_radial_only_lens_is_calibrated_with_p3_fixed(sim_run):
+    shipped = tomllib.loads(shipped_config("sim-he2011").read_text(encoding="utf-8"))["sim"]
+    assert shipped["seed"] == 2011  # the edits replace the shipped terms, none is added
+    assert all(shipped["geometry"]["distortion"][p] != 0 for p in ("p1", "p2", "p3"))
+    # 9 x 9 points x 3 frames, gauss, no rolls
+    run_dir = sim_run("sim-he2011", "distortion", "sky-small", config_edits=RADIAL)
     section = json.loads((run_dir / "results.json").read_text())["distortion"]
     assert "error" not in section, section["error"]["message"]
     assert section["models_dropped"] == {}

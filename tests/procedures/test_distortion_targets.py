@@ -13,30 +13,12 @@ import pytest
 
 from procedures.distortion.plan import reference_field_pixels, tagged
 from procedures.steps import Acquire
-from station.app.runner import run_single
-from station.config import load_config
-
-CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 
 
 def _section(run_dir: Path) -> dict:
     section = json.loads((run_dir / "results.json").read_text())["distortion"]
     assert "error" not in section, section
     return section
-
-
-def _run(tmp_path_factory, config: str, params: dict) -> dict:
-    out = tmp_path_factory.mktemp(config)
-    run_dir = run_single(
-        "distortion",
-        load_config(CONFIGS / f"{config}.toml"),
-        out,
-        params,
-        name=config,
-        progress_mode="quiet",
-        report=False,
-    )
-    return _section(run_dir)
 
 
 def _assert_targets(section: dict, focal_max_um: float, pp_sigma_max_px: float) -> None:
@@ -73,9 +55,9 @@ def test_tagged_sub_plan_forwards_records_and_returns_its_value():
 
 
 @pytest.mark.timeout(900)  # wall time: room for a loaded machine
-def test_full_size_he2011_meets_the_targets(tmp_path_factory):
+def test_full_size_he2011_meets_the_targets(sim_run):
     """Default plan: 21 x 21 points x 20 frames, rolls, reference built in the run."""
-    section = _run(tmp_path_factory, "sim-he2011", {})
+    section = _section(sim_run("sim-he2011", "distortion"))
     _assert_targets(section, focal_max_um=0.5, pp_sigma_max_px=0.25)
     assert section["model"] in ("brown", "partition")
     # the rotation method's roll centre agrees with the joint fit's image of the roll axis
@@ -83,15 +65,15 @@ def test_full_size_he2011_meets_the_targets(tmp_path_factory):
 
 
 @pytest.mark.timeout(900)  # wall time: room for a loaded machine
-def test_reduced_run_on_another_sensor_meets_the_targets(tmp_path_factory):
+def test_reduced_run_on_another_sensor_meets_the_targets(sim_run):
     """25 deg field, 2048 px, barrel distortion: 11 x 11 points x 10 frames."""
     params = {"grid_n": 11, "frames_per_point": 10, "roll_steps": 0}
-    section = _run(tmp_path_factory, "sim-wide25", params)
+    section = _section(sim_run("sim-wide25", "distortion", **params))
     _assert_targets(section, focal_max_um=0.5, pp_sigma_max_px=0.25)
 
 
 @pytest.mark.timeout(900)  # wall time: room for a loaded machine
-def test_field_reference_library_on_a_field_dependent_psf(tmp_path_factory):
+def test_field_reference_library_on_a_field_dependent_psf(sim_run):
     """Coma and astigmatism growing to the edge: 4 field references (pupil model interpolated
     across the field) recover the chief-ray geometry; 7 x 7 points x 5 frames."""
     params = {
@@ -102,7 +84,7 @@ def test_field_reference_library_on_a_field_dependent_psf(tmp_path_factory):
         "roll_steps": 0,
         "reference.field_points": 4,
     }
-    section = _run(tmp_path_factory, "sim-fieldpsf", params)
+    section = _section(sim_run("sim-fieldpsf", "distortion", **params))
     assert section["references"]["mode"] == "interpolate"
     assert len(section["references"]["field_h"]) == 5
     # the off-axis references see the field astigmatism (Noll 5: 0.2 waves x 0.7^2 at 0.7),

@@ -34,8 +34,8 @@ BEFORE_PX = {
 
 
 @pytest.fixture(scope="module")
-def section(tmp_path_factory):
-    _, section, _ = noise_free_scurve(tmp_path_factory.mktemp("baseline"), PARAMS, "clean")
+def section(sim_run):
+    _, section, _ = noise_free_scurve(sim_run, PARAMS)
     return section
 
 

@@ -16,12 +16,13 @@ truth by a few per cent). Full-size figures: ``bench/robustness.py --noise on``.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from bench.robustness import config_of, true_cramer_rao
-from station.app.runner import run_single
+from bench.robustness import true_cramer_rao
+from tests.shipped import NOISE_OFF
 
 pytestmark = pytest.mark.slow
 
@@ -39,23 +40,15 @@ RATIO_MIN = 1 - 4 / np.sqrt(2 * DOF) - 0.03
 BOUND_TOLERANCE = 0.10  # relative, estimated against true ePSF bound
 
 
-def _run(tmp_path, noise: bool, params: dict):
-    values = {"algorithms": ",".join(WEIGHTED_FITS), **params}
-    run_dir = run_single(
-        "scurve",
-        config_of("sim-cao2019", noise),
-        tmp_path,
-        values,
-        name="noisy" if noise else "clean",
-        progress_mode="quiet",
-        report=False,
-    )
-    return run_dir, json.loads((run_dir / "results.json").read_text())["scurve"]
+def _section(run_dir: Path) -> dict:
+    return json.loads((run_dir / "results.json").read_text())["scurve"]
 
 
-def test_weighted_fits_reach_the_cramer_rao_bound(tmp_path):
+def test_weighted_fits_reach_the_cramer_rao_bound(sim_run):
     assert 4 / np.sqrt(2 * DOF) <= RATIO_MAX - 1  # the target is meaningful at this size
-    run_dir, section = _run(tmp_path, True, SCAN)
+    # the shipped bench, noise on
+    run_dir = sim_run("sim-cao2019", "scurve", algorithms=",".join(WEIGHTED_FITS), **SCAN)
+    section = _section(run_dir)
     bound = section["cramer_rao"]
     assert bound["from"] == "estimated reference ePSF" and bound["positions"] == 64
     estimated = np.array([bound["sigma_x_px"], bound["sigma_y_px"]])
@@ -73,11 +66,15 @@ def test_weighted_fits_reach_the_cramer_rao_bound(tmp_path):
             assert ratio_true >= RATIO_MIN  # no fit beats the bound
 
 
-def test_noise_free_run_states_the_bound_but_no_ratio(tmp_path):
+def test_noise_free_run_states_the_bound_but_no_ratio(sim_run):
     """Noise off, noise stated: the bound is that of the stated noise; the frames of a position
     are identical, so the random error is 0 and the ratio is null."""
     params = {**SCAN, "frames_per_position": 2, "read_noise_adu": 2.5, "gain_e_per_adu": 2.0}
-    _, section = _run(tmp_path, False, params)
+    algorithms = ",".join(WEIGHTED_FITS)
+    run_dir = sim_run(
+        "sim-cao2019", "scurve", config_edits=NOISE_OFF, algorithms=algorithms, **params
+    )
+    section = _section(run_dir)
     bound = section["cramer_rao"]
     assert bound["read_noise_adu"] == 2.5 and bound["gain_e_per_adu"] == 2.0
     assert 0.001 < bound["sigma_x_px"] < 0.01 and 0.001 < bound["sigma_y_px"] < 0.01

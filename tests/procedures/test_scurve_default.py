@@ -11,8 +11,6 @@ results and the report carry.
 from __future__ import annotations
 
 import json
-import tomllib
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -31,12 +29,10 @@ from station.analysis.centroid import NoiseModel
 from station.analysis.epsf import build_reference_epsf
 from station.analysis.epsf_model import PupilOptics, fit_pupil_model
 from station.analysis.epsf_order import reference_variance, select_model_order
-from station.app.runner import run_single
-from station.config import load_config_dict
 from station.report.html import Note, Table
 from station.runfile import Run
+from tests.shipped import NOISE_OFF
 
-CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 NAMES = ["cog", "resampling", "epsf_model"]
 
 
@@ -112,9 +108,7 @@ def test_without_epsf_model_the_first_algorithm():
 
 
 @pytest.fixture(scope="module")
-def clean_run(tmp_path_factory):
-    data = tomllib.loads((CONFIGS / "sim-cao2019.toml").read_text(encoding="utf-8"))
-    data["sim"]["detector"]["noise"] = False
+def clean_run(sim_run):
     params = {
         "scan": "grid",
         "step_px": 0.25,
@@ -128,9 +122,7 @@ def clean_run(tmp_path_factory):
         "read_noise_adu": 2.5,
         "gain_e_per_adu": 2.0,
     }
-    out = tmp_path_factory.mktemp("default")
-    config = load_config_dict(data, "sim-cao2019")
-    run_dir = run_single("scurve", config, out, params, progress_mode="quiet", report=False)
+    run_dir = sim_run("sim-cao2019", "scurve", config_edits=NOISE_OFF, **params)
     section = json.loads((run_dir / "results.json").read_text())["scurve"]
     assert "error" not in section, section
     return section, Run.open(run_dir).load_array("scurve")

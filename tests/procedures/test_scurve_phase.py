@@ -35,8 +35,8 @@ NODES = PHASES_PER_AXIS**2
 
 
 @pytest.fixture(scope="module")
-def phase_run(tmp_path_factory):
-    run_dir, section, data = noise_free_scurve(tmp_path_factory.mktemp("phase"), PARAMS, "phase")
+def phase_run(sim_run):
+    run_dir, section, data = noise_free_scurve(sim_run, PARAMS)
     return section, Run.open(run_dir).load_array("scurve"), data
 
 

@@ -30,10 +30,9 @@ import pytest
 
 from procedures.engine import analyze_run
 from procedures.scurve import Scurve
-from station.app.runner import run_single
-from station.config import load_config_dict
 from station.files import record_written
 from station.runfile import Run
+from tests.shipped import NOISE_OFF
 
 CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
 ALGORITHMS = "cog,cog_sine,resampling,epsf_model"
@@ -42,14 +41,12 @@ FRAMES = 20
 AXES = ("x", "y")
 
 
-def _config(name: str, noise: bool):
+def _shipped(name: str) -> dict:
+    """The TOML data of shipped config `name`; its detector noise is on (the noisy runs are the
+    shipped bench's)."""
     data = tomllib.loads((CONFIGS / name).read_text(encoding="utf-8"))
-    data["sim"]["detector"]["noise"] = noise
-    return load_config_dict(data, name), data
-
-
-def _run(config, out: Path, name: str, params: dict) -> Path:
-    return run_single("scurve", config, out, params, name=name, progress_mode="quiet", report=False)
+    assert data["sim"]["detector"]["noise"] is True
+    return data
 
 
 def _load(run_dir: Path) -> tuple[dict, dict]:
@@ -71,11 +68,10 @@ def _noisy_reference_clean_scan(noisy: Path, clean: Path, out: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def cao(tmp_path_factory):
+def cao(sim_run, tmp_path_factory):
     out = tmp_path_factory.mktemp("cao")
-    noisy_config, data = _config("sim-cao2019.toml", True)
-    clean_config, _ = _config("sim-cao2019.toml", False)
-    noisy = _run(noisy_config, out, "noisy", {"scan": "grid", "algorithms": ALGORITHMS})
+    data = _shipped("sim-cao2019.toml")
+    noisy = sim_run("sim-cao2019", "scurve", scan="grid", algorithms=ALGORITHMS)
     model = _load(noisy)[0]["noise_model"]
     fixed = {
         "scan": "grid",
@@ -83,7 +79,7 @@ def cao(tmp_path_factory):
         "read_noise_adu": model["read_noise_adu"],
         "gain_e_per_adu": model["gain_e_per_adu"],
     }
-    clean = _run(clean_config, out, "clean", fixed)
+    clean = sim_run("sim-cao2019", "scurve", config_edits=NOISE_OFF, **fixed)
     mixed = _noisy_reference_clean_scan(noisy, clean, out / "mixed")
     analyze_run(mixed, Scurve(**fixed))
     paths = {"noisy": noisy, "clean": clean, "mixed": mixed}
@@ -205,11 +201,11 @@ def test_commanded_scoring_is_limited_by_the_stage_accuracy(cao):
         assert section["algorithms"]["epsf_model"][f"rms_{axis}_px"] > floor
 
 
-def test_lab_bench_ranks_the_algorithms_like_the_paper(tmp_path):
+def test_lab_bench_ranks_the_algorithms_like_the_paper(sim_run):
     """Cao et al. 2019 lab: CoG 0.148, CoG + sine 0.024, resampling 0.008 px (reduced scan)."""
-    config, _ = _config("sim-cao2019-lab.toml", True)
+    _shipped("sim-cao2019-lab.toml")
     params = {"scan": "grid", "algorithms": ALGORITHMS, "span_x_px": 1.0, "span_y_px": 0.5}
-    section, _ = _load(_run(config, tmp_path, "lab", params))
+    section, _ = _load(sim_run("sim-cao2019-lab", "scurve", **params))
     assert section["positions"] == 66
     worst = {
         name: max(stats["rms_x_px"], stats["rms_y_px"]) for name, stats in section["truth"].items()

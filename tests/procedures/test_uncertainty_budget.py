@@ -4,15 +4,13 @@ uncertainty budget, with the operator-side specifications of the config propagat
 from __future__ import annotations
 
 import json
-import tomllib
-from pathlib import Path
 
 import pytest
 
-from station.app.runner import run_single
-from station.config import load_config_dict
+from station.config import load_config_text
+from station.runfile import Run
 
-CONFIGS = Path(__file__).resolve().parents[2] / "station" / "configs"
+# the operator-side specifications, merged over the shipped config (`sim_run` config_edits)
 SPECS = {
     "stage": {
         "accuracy_um": 0.06,
@@ -29,18 +27,11 @@ SPECS = {
 }
 
 
-def _with_specs(name: str):
-    data = tomllib.loads((CONFIGS / name).read_text())
-    for section, keys in SPECS.items():
-        data[section].update(keys)
-    return load_config_dict(data, name)
-
-
 def _line(budget: dict, name: str) -> dict:
     return next(c for c in budget["contributions"] if c["name"] == name)
 
 
-def test_distortion_results_and_calibration_carry_the_budget(tmp_path):
+def test_distortion_results_and_calibration_carry_the_budget(sim_run):
     params = {
         "grid_n": 6,
         "frames_per_point": 2,
@@ -50,10 +41,7 @@ def test_distortion_results_and_calibration_carry_the_budget(tmp_path):
         "model": "brown",
         "algorithm": "resampling",
     }
-    config = _with_specs("sim-he2011.toml")
-    run_dir = run_single(
-        "distortion", config, tmp_path, params, name="d", progress_mode="quiet", report=False
-    )
+    run_dir = sim_run("sim-he2011", "distortion", config_edits=SPECS, **params)
     section = json.loads((run_dir / "results.json").read_text())["distortion"]
     assert "error" not in section, section
     unc = section["uncertainty"]
@@ -91,7 +79,7 @@ def test_distortion_results_and_calibration_carry_the_budget(tmp_path):
     assert held["calibrated"] < held["classic"]
 
 
-def test_scurve_results_carry_the_budget(tmp_path):
+def test_scurve_results_carry_the_budget(sim_run):
     params = {
         "scan": "grid",
         "frames_per_position": 3,
@@ -103,10 +91,8 @@ def test_scurve_results_carry_the_budget(tmp_path):
         "reference.frames_per_position": 2,
         "dark_frames": 2,
     }
-    config = _with_specs("sim-cao2019.toml")
-    run_dir = run_single(
-        "scurve", config, tmp_path, params, name="s", progress_mode="quiet", report=False
-    )
+    run_dir = sim_run("sim-cao2019", "scurve", config_edits=SPECS, **params)
+    config = load_config_text(Run.open(run_dir).config_text())
     section = json.loads((run_dir / "results.json").read_text())["scurve"]
     assert "error" not in section, section
     stats = section["algorithms"]["cog"]
