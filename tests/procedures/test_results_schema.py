@@ -43,7 +43,7 @@ def stored(request, sim_run):
     return name, cls, version, run_dir, section
 
 
-def test_a_section_ends_with_its_schema_version_and_round_trips(stored):
+def test_a_section_holds_its_schema_version_and_round_trips(stored):
     _, cls, version, _, section = stored
     assert section[SCHEMA_KEY] == version == 1
     results = cls.from_json(section)
