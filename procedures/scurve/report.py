@@ -67,6 +67,25 @@ def _rms_table(res: ScurveResults) -> Table:
     return Table(headers, rows, caption)
 
 
+def _constrained_fit_notes(res: ScurveResults) -> list[Note]:
+    """One line per algorithm that fixed a term some frames could not identify (gauss: a width
+    that collapsed on an undersampled spot at a pixel edge)."""
+    frames = res.positions * res.frames_per_position if res.positions else None
+    notes = []
+    for name, fig in res.algorithms.items():
+        if fig.constrained_fits:
+            of = f" of {frames}" if frames else ""
+            notes.append(
+                Note(
+                    f"{name}: {fig.constrained_fits}{of} frames fitted a width far below the "
+                    "batch's (an undersampled spot at a pixel edge, where the width is not "
+                    "identified) and were fitted again with the batch-median width; their "
+                    "centroids are the refitted ones."
+                )
+            )
+    return notes
+
+
 def _scurve_truth_table(res: ScurveResults) -> Table | None:
     """Every truth-scored figure beside the commanded-scored one of the same name."""
     rows = []
@@ -90,7 +109,8 @@ def scurve_section(run: RunData, prefix: str, content: RunContent) -> None:
     if res is None:
         return
     choice = default_choice_blocks(res)
-    section = Section(title, [_rms_table(res), *(b for b in choice if isinstance(b, Note))], anchor)
+    notes = [*_constrained_fit_notes(res), *(b for b in choice if isinstance(b, Note))]
+    section = Section(title, [_rms_table(res), *notes], anchor)
     fit_blocks = [b for b in choice if not isinstance(b, Note)]
     fit_title = f"S-curve: the pupil model's fit and the Cramer-Rao bound — {run.title}"
     sections.add_appendix(

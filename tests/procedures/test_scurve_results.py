@@ -22,6 +22,7 @@ def _row(rms_px: float, phase: bool) -> dict:
         "rotation_deg": 0.0,
         "scale": 1.0,
         "bad_windows": 0,
+        "constrained_fits": None,
         "stated_random_x_px": None,
         "stated_random_y_px": 0.0019,
         "random_kurtosis_x": 3.1,
