@@ -21,20 +21,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class SampledEpsf:
-    """The table and its grid (px, relative to the star's reference position).
-
-    Parameters
-    ----------
-    samples : array [rows, cols]
-        ``samples[l, k]``: the ePSF at ``(u_k, v_l)`` (table units: sum-normalised, so that a
-        star's flux is in window ADU for a unit-sum ePSF).
-    origin_x_px, origin_y_px : float
-        ``u_0`` and ``v_0``: the first sample's offset from the star (px).
-    spacing_px : float
-        Sample spacing ``1 / M`` (px).
-    half_width : float or None
-        Lanczos half-width in samples; None: the plain sinc.
-    """
+    """The table and its grid (px, relative to the star's reference position)."""
 
     samples: np.ndarray  # float [rows, cols]
     origin_x_px: float

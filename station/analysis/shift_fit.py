@@ -1,7 +1,6 @@
 """The batched shift fit (Cao et al. eq. 11): flux, background and star position of each window
-by Gauss-Newton against one sampled ePSF, batched, or one window at a time with the normal
-equations in Python floats (same steps, stops and results to rounding, far fewer numpy calls).
-Both evaluate the window model by the one implementation, `shift_model.WindowModel.design`."""
+by Gauss-Newton against one sampled ePSF (`shift_model.WindowModel`), batched, or one window at a
+time in Python floats (same steps, stops and results to rounding, far fewer numpy calls)."""
 
 from __future__ import annotations
 
@@ -151,58 +150,9 @@ def _clipped_ratio(num: float, den: float) -> float:
     return min(max(r, -0.5), 0.5)
 
 
-def _secant_cut(r: float, prev: float) -> float:
-    """A step ``r`` (px) that reverses the previous one ``prev`` on its axis, cut to the secant
-    estimate of where the two meet (as `ShiftFitter.fit` does for a batch)."""
-    back = abs(prev)
-    if r * prev < -0.0625 * back * back:
-        return r * back / (back + abs(r) + 1e-300)
-    return r
-
-
-def _shift_sigma(var_s: float, c0: float) -> float:
-    """Standard error of a shift (px) from the variance ``var_s`` of ``c0`` times it: NaN or
-    infinite where the flux ``c0`` is 0 or the variance negative, as in the batch."""
-    root = math.sqrt(var_s) if var_s >= 0.0 else math.nan
-    return root / abs(c0) if c0 != 0.0 else (math.inf if root > 0 else math.nan)
-
-
-def _covariance_one(upper: tuple, resid_var: float, c0: float) -> list[list[float]]:
-    """Covariance [4][4] over (flux, background, sx, sy) from the upper triangle ``upper`` of
-    the inverse normal matrix over (c0, c1, c2, c3) (c1, c2 being c0 times the shifts), times
-    ``resid_var``; x / 0 in IEEE arithmetic where the flux ``c0`` is 0, as in the batch."""
-    i00, i01, i02, i03, i11, i12, i13, i22, i23, i33 = upper
-    f = resid_var / c0 if c0 != 0.0 else resid_var * math.copysign(math.inf, c0)
-    ff = f / c0 if c0 != 0.0 else resid_var * math.inf
-    return [
-        [i00 * resid_var, i03 * resid_var, i01 * f, i02 * f],
-        [i03 * resid_var, i33 * resid_var, i13 * f, i23 * f],
-        [i01 * f, i13 * f, i11 * ff, i12 * ff],
-        [i02 * f, i23 * f, i12 * ff, i22 * ff],
-    ]
-
-
 @dataclass(frozen=True)
 class ShiftFit:
-    """Batched fit result (`ShiftFitter.fit`).
-
-    Parameters
-    ----------
-    sx, sy : arrays [n]
-        Star reference positions (sensor px).
-    flux : array [n]
-        Flux in the table's sum-normalised units (window ADU for a unit-sum ePSF).
-    background : array [n]
-        Background (ADU per pixel).
-    cov : array [n, 4, 4]
-        Covariance over (flux, background, sx, sy), in those units (px for the positions).
-    chi2 : array [n]
-        Weighted residual sum of squares (unweighted: ADU^2).
-    converged : array [n] of bool
-        The last step was below ``tol_px`` or 10 % of the standard error.
-    iterations : array [n] of int
-        Gauss-Newton steps taken.
-    """
+    """Batched fit result: star reference positions (sensor px), flux, background, covariance."""
 
     sx: np.ndarray  # [n]
     sy: np.ndarray  # [n]
@@ -216,17 +166,10 @@ class ShiftFit:
 
 class ShiftFitter:
     """The shift fit (eq. 11) against one sampled ePSF, batched or one window at a time, on the
-    one window model `WindowModel.design` (prepared once per table and window shape: build one
-    fitter per table and reuse it; the model and its derivatives are those of `render`, to
-    1e-9 of their scale, 1e-7 for the Lanczos kernel's derivatives).
-    One-window fits (`fit_one`) work in the model's buffers: one fitter (and the centroider that
-    holds it) must not fit single windows in several threads at once; build one per thread.
-
-    Parameters
-    ----------
-    epsf : SampledEpsf
-        The table (spacing ``1 / M`` px, ``M`` an integer).
-    """
+    window model `WindowModel` (prepared once per table and window shape: build one fitter per
+    table and reuse it; the model and its derivatives are exactly those of `render`). One-window
+    fits (`fit_one`) work in the model's buffers: one fitter (and the centroider that holds it)
+    must not fit single windows in several threads at once; build one per thread."""
 
     def __init__(self, epsf: SampledEpsf) -> None:
         self.model = WindowModel(epsf)
@@ -237,54 +180,35 @@ class ShiftFitter:
     def fit_one(
         self, d, col0, row0, sx, sy, variance_fn=None, n_iter: int = 10, tol_px: float = 1e-4
     ) -> tuple:
-        """`fit` of one window, its scalar parts in Python floats, on the same model
-        (`WindowModel.design`, a batch of one): the same steps and stops as the batch, and its
-        results to rounding (the normal equations are solved in Python floats).
-
-        Parameters
-        ----------
-        d : array [h, w]
-            Pixel values (ADU).
-        col0, row0 : float
-            Sensor position (px) of the window's pixel [0, 0].
-        sx, sy : float
-            Starting star position (sensor px).
-        variance_fn : callable or None
-            ``variance_fn(model_adu [h*w]) -> variance_adu2 [h*w]`` (may work in place); None:
-            unweighted, the covariance scaled by the residual variance.
-        n_iter, tol_px : int, float
-            Most Gauss-Newton steps; convergence step (px).
-
-        Returns
-        -------
-        values : tuple of 7 floats
-            ``(sx, sy, flux, background, chi2, converged, iterations)``: star position (px),
-            flux (table units), background (ADU per pixel), weighted residual sum of squares,
-            1.0 or 0.0, and the steps taken.
-        cov : list [4][4] of floats
-            Covariance over (flux, background, sx, sy) (NaN or infinite where the flux is 0, as
-            in the batch).
-        """
-        (h, w), m = d.shape, self.m
-        # g: the design with the window as its fifth column; g_w: its transpose over the weights
-        g, model_out, g_w = self.model.one_window_buffers(h, w)
-        g[:, 4] = d.ravel()
-        a = np.empty((1, 2))
-        a0x, a0y = (col0 - self.epsf.origin_x_px) * m, (row0 - self.epsf.origin_y_px) * m
+        """`fit` of one window ``d [h, w]``, its scalar parts in Python floats: the same
+        steps, stops and results as the batch (to rounding). Returns ``(sx, sy, flux,
+        background, chi2, converged, iterations)`` as floats and ``cov [4, 4]`` as lists
+        (NaN or infinite where the flux is 0, as in the batch)."""
+        h, w = d.shape
+        m = self.m
+        # data: the design's fifth column; g_w: the design's transpose times the weights
+        design, consts, data, g_w = self.model.prepared_one(h, w)
+        data[:] = d.ravel()
+        a0x = (col0 - self.epsf.origin_x_px) * m
+        a0y = (row0 - self.epsf.origin_y_px) * m
         weighted = variance_fn is not None
         dof = max(h * w - 4, 1)
         var = None  # pixel variances of the weights; the first step is unweighted
         prev_x = prev_y = 0.0
         n_iter = max(n_iter, 1)
         for it in range(n_iter):
-            a[0, 0], a[0, 1] = a0x - sx * m, a0y - sy * m
-            self.model.design(a, h, w, out=model_out)  # g: [P, Px, Py, 1, d]
+            g = design(consts, a0x - sx * m, a0y - sy * m)  # [P, Px, Py, 1, d]
             g_t = g.T if var is None else np.divide(g.T, var, out=g_w)
             normal = g_t.dot(g).ravel().tolist()
             (c0, c1, c2, c3), i11, i22, inverse = _solve4(normal)
             rx, ry = _clipped_ratio(c1, c0), _clipped_ratio(c2, c0)
             if it:
-                rx, ry = _secant_cut(rx, prev_x), _secant_cut(ry, prev_y)
+                back = abs(prev_x)
+                if rx * prev_x < -0.0625 * back * back:
+                    rx = rx * back / (back + abs(rx) + 1e-300)
+                back = abs(prev_y)
+                if ry * prev_y < -0.0625 * back * back:
+                    ry = ry * back / (back + abs(ry) + 1e-300)
             sx, sy = sx + rx, sy + ry
             # the linearised model at the new shift, with (P, Px, Py, 1, d) . this = d - model
             step_coef = [-c0, -c0 * rx, -c0 * ry, -c3, 1.0]
@@ -293,11 +217,13 @@ class ShiftFitter:
                 resid = g.dot(step_coef)
                 chi2 = float(resid.dot(resid))
                 var_s *= chi2 / dof
-            sig = _shift_sigma(var_s, c0)
+            root = math.sqrt(var_s) if var_s >= 0.0 else math.nan
+            sig = root / abs(c0) if c0 != 0.0 else (math.inf if root > 0 else math.nan)
             step = max(abs(rx), abs(ry))
             bound = STOP_SIGMA * sig
             done = bound == bound and step < max(tol_px * 1e-2, bound)
-            done = done and (var is not None or not weighted)  # weighted: after a weighted step
+            if weighted and var is None:
+                done = False
             if done or it == n_iter - 1:
                 break
             prev_x, prev_y = rx, ry
@@ -309,7 +235,18 @@ class ShiftFitter:
             resid = g.dot(step_coef)
             chi2 = float((resid if var is None else resid / var).dot(resid))
         resid_var = 1.0 if weighted else chi2 / dof
-        cov = _covariance_one(inverse(), resid_var, c0)
+        # covariance over (flux, background, sx, sy) from that over (c0, c1, c2, c3), c1 and c2
+        # being c0 times the shifts
+        i00, i01, i02, i03, i11, i12, i13, i22, i23, i33 = inverse()
+        # (x / 0 in IEEE arithmetic where the flux is 0, as in the batch)
+        f = resid_var / c0 if c0 != 0.0 else resid_var * math.copysign(math.inf, c0)
+        ff = f / c0 if c0 != 0.0 else resid_var * math.inf
+        cov = [
+            [i00 * resid_var, i03 * resid_var, i01 * f, i02 * f],
+            [i03 * resid_var, i33 * resid_var, i13 * f, i23 * f],
+            [i01 * f, i13 * f, i11 * ff, i12 * ff],
+            [i02 * f, i23 * f, i12 * ff, i22 * ff],
+        ]
         sig0 = 0.0 if sig != sig else min(sig, _FLOAT_MAX)
         converged = step < max(tol_px, 0.1 * sig0)
         return (sx, sy, c0, c3, chi2, float(converged), float(it + 1)), cov
