@@ -34,7 +34,7 @@ from procedures.reference_psf import ReferenceGrid, ReferencePsf
 from station.analysis.coverage import Quantity
 from station.report.signoff import ARCSEC_PER_RAD, UM_PER_MM, Extracted, LimitSpec
 
-from . import calibration_file, report
+from . import calibration_file, certificate_rows, report
 from .analysis import analyze_distortion
 from .plan import distortion_plan
 from .results import DistortionResults, Truth, finite
@@ -115,7 +115,7 @@ class Distortion(Procedure):
     mounts: ClassVar[tuple[str, ...]] = ("sensor",)
     calibrates = True  # its calibration.json is what a sky check scores
     report_section = staticmethod(report.distortion_section)
-    summary_figures = staticmethod(report.distortion_figures)
+    summary_figures = staticmethod(certificate_rows.distortion_figures)
     study_scored = staticmethod(scored_quantities)
     # what `station compare` reads from calibration.json (`station.compare.CalibrationFigures`)
     calibration_figures = staticmethod(calibration_file.calibration_figures)

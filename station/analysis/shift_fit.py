@@ -164,6 +164,30 @@ class ShiftFit:
     iterations: np.ndarray  # [n] Gauss-Newton steps taken
 
 
+def _secant_cut(step: float, previous: float) -> float:
+    """`ShiftFitter.fit_one`'s step on one axis, cut where it reverses the previous step by more
+    than a sixteenth of its square (an oscillation): the secant's share of it."""
+    back = abs(previous)
+    if step * previous < -0.0625 * back * back:
+        return step * back / (back + abs(step) + 1e-300)
+    return step
+
+
+def _one_window_covariance(inverse: tuple, c0: float, resid_var: float) -> list:
+    """Covariance ``[4][4]`` over (flux, background, sx, sy) of one window from the inverse
+    normal matrix's upper triangle over (c0, c1, c2, c3), c1 and c2 being c0 times the shifts,
+    scaled by `resid_var` (x / 0 in IEEE arithmetic where the flux is 0, as in the batch)."""
+    i00, i01, i02, i03, i11, i12, i13, i22, i23, i33 = inverse
+    f = resid_var / c0 if c0 != 0.0 else resid_var * math.copysign(math.inf, c0)
+    ff = f / c0 if c0 != 0.0 else resid_var * math.inf
+    return [
+        [i00 * resid_var, i03 * resid_var, i01 * f, i02 * f],
+        [i03 * resid_var, i33 * resid_var, i13 * f, i23 * f],
+        [i01 * f, i13 * f, i11 * ff, i12 * ff],
+        [i02 * f, i23 * f, i12 * ff, i22 * ff],
+    ]
+
+
 class ShiftFitter:
     """The shift fit (eq. 11) against one sampled ePSF, batched or one window at a time, on the
     window model `WindowModel` (prepared once per table and window shape: build one fitter per
@@ -181,9 +205,31 @@ class ShiftFitter:
         self, d, col0, row0, sx, sy, variance_fn=None, n_iter: int = 10, tol_px: float = 1e-4
     ) -> tuple:
         """`fit` of one window ``d [h, w]``, its scalar parts in Python floats: the same
-        steps, stops and results as the batch (to rounding). Returns ``(sx, sy, flux,
-        background, chi2, converged, iterations)`` as floats and ``cov [4, 4]`` as lists
-        (NaN or infinite where the flux is 0, as in the batch)."""
+        steps, stops and results as the batch (to rounding).
+
+        Parameters
+        ----------
+        d : array [h, w]
+            Pixel values (ADU).
+        col0, row0 : float
+            Sensor position (px) of the window's pixel [0, 0].
+        sx, sy : float
+            Starting star position (sensor px).
+        variance_fn : callable or None
+            ``variance_fn(model_adu) -> variance_adu2`` (as in `fit`); None: unweighted.
+        n_iter : int
+            Most Gauss-Newton steps.
+        tol_px : float
+            Convergence step (px).
+
+        Returns
+        -------
+        tuple
+            ``((sx, sy, flux, background, chi2, converged, iterations), cov)``: the first as
+            floats (px, table units, ADU per pixel, chi-square, 1.0 / 0.0, count), ``cov`` the
+            4 x 4 covariance over (flux, background, sx, sy) as lists (NaN or infinite where
+            the flux is 0, as in the batch).
+        """
         h, w = d.shape
         m = self.m
         # data: the design's fifth column; g_w: the design's transpose times the weights
@@ -203,12 +249,7 @@ class ShiftFitter:
             (c0, c1, c2, c3), i11, i22, inverse = _solve4(normal)
             rx, ry = _clipped_ratio(c1, c0), _clipped_ratio(c2, c0)
             if it:
-                back = abs(prev_x)
-                if rx * prev_x < -0.0625 * back * back:
-                    rx = rx * back / (back + abs(rx) + 1e-300)
-                back = abs(prev_y)
-                if ry * prev_y < -0.0625 * back * back:
-                    ry = ry * back / (back + abs(ry) + 1e-300)
+                rx, ry = _secant_cut(rx, prev_x), _secant_cut(ry, prev_y)
             sx, sy = sx + rx, sy + ry
             # the linearised model at the new shift, with (P, Px, Py, 1, d) . this = d - model
             step_coef = [-c0, -c0 * rx, -c0 * ry, -c3, 1.0]
@@ -234,19 +275,7 @@ class ShiftFitter:
         if weighted:
             resid = g.dot(step_coef)
             chi2 = float((resid if var is None else resid / var).dot(resid))
-        resid_var = 1.0 if weighted else chi2 / dof
-        # covariance over (flux, background, sx, sy) from that over (c0, c1, c2, c3), c1 and c2
-        # being c0 times the shifts
-        i00, i01, i02, i03, i11, i12, i13, i22, i23, i33 = inverse()
-        # (x / 0 in IEEE arithmetic where the flux is 0, as in the batch)
-        f = resid_var / c0 if c0 != 0.0 else resid_var * math.copysign(math.inf, c0)
-        ff = f / c0 if c0 != 0.0 else resid_var * math.inf
-        cov = [
-            [i00 * resid_var, i03 * resid_var, i01 * f, i02 * f],
-            [i03 * resid_var, i33 * resid_var, i13 * f, i23 * f],
-            [i01 * f, i13 * f, i11 * ff, i12 * ff],
-            [i02 * f, i23 * f, i12 * ff, i22 * ff],
-        ]
+        cov = _one_window_covariance(inverse(), c0, 1.0 if weighted else chi2 / dof)
         sig0 = 0.0 if sig != sig else min(sig, _FLOAT_MAX)
         converged = step < max(tol_px, 0.1 * sig0)
         return (sx, sy, c0, c3, chi2, float(converged), float(it + 1)), cov

@@ -115,7 +115,22 @@ class WindowModel:
 
     def design(self, a: np.ndarray, h: int, w: int) -> np.ndarray:
         """Unit-flux model and its derivatives ``G [n, h*w, 4] = (P, dP/dsx, dP/dsy, 1)`` for
-        ``a [n, 2] = (pixel [0, 0] - star - origin) * M`` (x, y), in table samples."""
+        ``a [n, 2] = (pixel [0, 0] - star - origin) * M`` (x, y), in table samples.
+
+        Parameters
+        ----------
+        a : array [n, 2]
+            Offsets (x, y) of each window's pixel [0, 0] from its star and the table origin, in
+            table samples (px times the oversampling M).
+        h, w : int
+            Window shape (px).
+
+        Returns
+        -------
+        array [n, h*w, 4]
+            Per pixel (row-major): the unit-flux model P (table units), its derivatives by the
+            star's x and y (per px) and 1 (the background's column).
+        """
         n = len(a)
         prep = self._prepared(h, w)
         if self.epsf.half_width is None:
@@ -178,7 +193,21 @@ class WindowModel:
         with the flat indices ``gidx`` that lay it out as ``[P, dP/dsx, dP/dsy, 1, d]`` per
         pixel, and the design itself), the window's part of ``buf`` and a buffer for the weighted
         transposed design. The buffers are overwritten by every call: a `ShiftFitter` must not
-        fit single windows in several threads at once."""
+        fit single windows in several threads at once.
+
+        Parameters
+        ----------
+        h, w : int
+            Window shape (px).
+
+        Returns
+        -------
+        tuple
+            ``(design, consts, data, g_w)``: ``design(consts, ax, ay) -> [h*w, 5]`` (the
+            columns P, dP/dsx, dP/dsy, 1 and the window's pixels, for the offsets ``ax, ay`` in
+            table samples), its constants, the window's buffer ``[h*w]`` (ADU) to fill before
+            each call, and a ``[5, h*w]`` buffer for the weighted transposed design.
+        """
         key = (h, w, 1)
         if key in self._shapes:
             return self._shapes[key]
