@@ -268,14 +268,14 @@ class GaussCentroider(Centroider):
         """Levenberg-Marquardt over the batch from `theta` ``[n, 6]``, moving only `terms`
         (indices into x, y, sigma_x, sigma_y, flux, background). Returns theta, the Jacobian of
         the moved terms ``[n, p, k]``, the weights ``[n, p]`` and chi-square ``[n]``."""
-        free = list(terms)
+        free = slice(None) if len(terms) == 6 else list(terms)  # a slice: views, no copies
         var_fn = None if self.noise is None else self.noise.variance_adu2
         wts = np.ones_like(d) if var_fn is None else 1.0 / var_fn(d)
         lam = np.full(len(d), 1e-3)
         model, jac = self._model(theta, xs, ys)
         jac = jac[:, :, free]
         chi2 = np.sum(wts * (d - model) ** 2, 1)
-        eye = np.eye(len(free))
+        eye = np.eye(len(terms))
         for _ in range(self.n_iter):
             jw = jac * wts[:, :, None]
             hess = np.matmul(jw.transpose(0, 2, 1), jac)
