@@ -220,6 +220,25 @@ def pooled_std_uncertainty(
     return float(std * math.sqrt((excess / f + 2.0 / (f - 1)) / n_positions) / 2.0)
 
 
+def _dark_line(spread_px: float | None, repeats: int | None) -> Contribution:
+    """The random error's line for the noise of the run's own dark (type A, by a parametric
+    bootstrap over `repeats` draws: `procedures.scurve.analysis.dark_random_spread`); 0 where
+    the run has none."""
+    if spread_px is None or not repeats or not math.isfinite(spread_px):
+        return Contribution(
+            "the dark frames' noise", "A", 0.0, "not evaluated (fewer than 2 dark frames)"
+        )
+    return Contribution(
+        "the dark frames' noise",
+        "A",
+        float(spread_px),
+        f"the random error's spread over {repeats} re-centroidings of the scan, each with a "
+        "fresh draw of the mean dark's residual (common to all frames of a position, so their "
+        "scatter cannot show it)",
+        dof=float(repeats - 1),
+    )
+
+
 def _scurve_budgets(
     stats: dict[str, Any], n_positions: int, n_frames: int, config, temps: np.ndarray | None
 ) -> list[Budget]:
@@ -273,6 +292,7 @@ def _scurve_budgets(
                 ),
                 dof=float(dof),
             ),
+            _dark_line(stats.get(f"random_dark_sd_{axis}_px"), stats.get("random_dark_repeats")),
             propagated(
                 "intensity stability",
                 "B",

@@ -106,7 +106,10 @@ class AlgorithmFigures(_PhaseRow, ErrorFigures):
     whose fit fixed a term they could not identify (gauss: a collapsed width, fitted again at the
     batch median; None: the algorithm never does); `stated_random_*_px`: the
     median of the algorithm's own per-frame sigmas; `random_kurtosis_*`: of the frames' scatter
-    (normal 3); `crb_ratio_*`: random error over the Cramer-Rao bound (None: not computed).
+    (normal 3); `random_dark_sd_*_px`: the random error's spread when the scan is centroided with
+    fresh draws of the dark's residual, `random_dark_repeats` of them
+    (`analysis.dark_random_spread`); `crb_ratio_*`: random error over the Cramer-Rao bound
+    (None: not computed).
     """
 
     rotation_deg: float | None = None
@@ -117,6 +120,9 @@ class AlgorithmFigures(_PhaseRow, ErrorFigures):
     stated_random_y_px: float | None = None
     random_kurtosis_x: float | None = None
     random_kurtosis_y: float | None = None
+    random_dark_sd_x_px: float | None = None
+    random_dark_sd_y_px: float | None = None
+    random_dark_repeats: int | None = None
     crb_ratio_x: float | None = None
     crb_ratio_y: float | None = None
     phase: PhaseFigures | None = None

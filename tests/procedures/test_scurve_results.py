@@ -27,6 +27,9 @@ def _row(rms_px: float, phase: bool) -> dict:
         "stated_random_y_px": 0.0019,
         "random_kurtosis_x": 3.1,
         "random_kurtosis_y": None,
+        "random_dark_sd_x_px": 0.0001,
+        "random_dark_sd_y_px": None,
+        "random_dark_repeats": 8,
         "crb_ratio_x": 1.2,
         "crb_ratio_y": None,
     }
