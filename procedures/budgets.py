@@ -222,7 +222,7 @@ def pooled_std_uncertainty(
 
 def _dark_line(spread_px: float | None, repeats: int | None) -> Contribution:
     """The random error's line for the noise of the run's own dark (type A, by a parametric
-    bootstrap over `repeats` draws: `procedures.scurve.analysis.dark_random_spread`); 0 where
+    bootstrap over `repeats` draws: `procedures.scurve.dark.dark_random_spread`); 0 where
     the run has none."""
     if spread_px is None or not repeats or not math.isfinite(spread_px):
         return Contribution(

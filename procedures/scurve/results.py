@@ -108,7 +108,7 @@ class AlgorithmFigures(_PhaseRow, ErrorFigures):
     median of the algorithm's own per-frame sigmas; `random_kurtosis_*`: of the frames' scatter
     (normal 3); `random_dark_sd_*_px`: the random error's spread when the scan is centroided with
     fresh draws of the dark's residual, `random_dark_repeats` of them
-    (`analysis.dark_random_spread`); `crb_ratio_*`: random error over the Cramer-Rao bound
+    (`dark.dark_random_spread`); `crb_ratio_*`: random error over the Cramer-Rao bound
     (None: not computed).
     """
 
