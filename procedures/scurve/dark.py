@@ -9,6 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from station.analysis.scurve import pooled_random_px
+
 # Re-centroidings of the scan, each with a fresh draw of the dark's residual: the random error's
 # "dark frames' noise" line (`dark_random_spread`), 7 degrees of freedom.
 DARK_REPEATS = 8
@@ -72,7 +74,7 @@ def dark_random_spread(centroider, data) -> dict[str, float | None]:
         pattern = np.random.default_rng([k, 20260]).normal(0.0, dark.sd_adu, dark.shape)
         result = centroider(data.windows - pattern[rows, cols], data.col0, data.row0)
         xy = np.column_stack([result.x_px, result.y_px]).reshape(data.n_pos, data.n_frames, 2)
-        randoms.append(np.sqrt(np.mean(np.var(xy, axis=1, ddof=1), axis=0)))
+        randoms.append(pooled_random_px(xy))
     spread = np.std(randoms, axis=0, ddof=1)
     return {
         "random_dark_sd_x_px": float(spread[0]),

@@ -78,6 +78,24 @@ class ScurveFit:
         return float(np.sqrt(abs(np.linalg.det(self.matrix))))
 
 
+def pooled_random_px(frames_px: np.ndarray) -> np.ndarray:
+    """The single-frame random error pooled over positions: the root mean of each position's
+    frame variance (``ddof = 1``).
+
+    Parameters
+    ----------
+    frames_px : array [n, f, 2]
+        Single-frame centroids (x, y) at n positions, f >= 2 frames each (px).
+
+    Returns
+    -------
+    array [2]
+        The random error per axis (x, y) (px).
+    """
+    frames_px = np.asarray(frames_px, dtype=float)
+    return np.sqrt(np.mean(np.var(frames_px, axis=1, ddof=1), axis=0))
+
+
 def error_stats(errors_px: np.ndarray, frames_px: np.ndarray | None = None) -> ScurveStats:
     """Statistics of systematic errors `[n, 2]` and of single-frame centroids `[n, f, 2]`.
 
@@ -100,8 +118,7 @@ def error_stats(errors_px: np.ndarray, frames_px: np.ndarray | None = None) -> S
     pv = errors_px.max(axis=0) - errors_px.min(axis=0)
     random = np.array([np.nan, np.nan])
     if frames_px is not None and np.asarray(frames_px).shape[1] > 1:
-        frames_px = np.asarray(frames_px, dtype=float)
-        random = np.sqrt(np.mean(np.var(frames_px, axis=1, ddof=1), axis=0))
+        random = pooled_random_px(frames_px)
     return ScurveStats(
         rms_x_px=float(rms[0]),
         rms_y_px=float(rms[1]),
