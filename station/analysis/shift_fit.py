@@ -1,6 +1,8 @@
 """The batched shift fit (Cao et al. eq. 11): flux, background and star position of each window
-by Gauss-Newton against one sampled ePSF (`shift_model.WindowModel`), batched, or one window at a
-time in Python floats (same steps, stops and results to rounding, far fewer numpy calls)."""
+by Gauss-Newton against one sampled ePSF. The model is one implementation,
+`shift_model.WindowModel.fill`; the Gauss-Newton steps run batched, or for one window at a time
+with its scalars in Python floats (same steps, stops and results to rounding, far fewer numpy
+calls)."""
 
 from __future__ import annotations
 
@@ -191,9 +193,9 @@ def _one_window_covariance(inverse: tuple, c0: float, resid_var: float) -> list:
 class ShiftFitter:
     """The shift fit (eq. 11) against one sampled ePSF, batched or one window at a time, on the
     window model `WindowModel` (prepared once per table and window shape: build one fitter per
-    table and reuse it; the model and its derivatives are exactly those of `render`). One-window
-    fits (`fit_one`) work in the model's buffers: one fitter (and the centroider that holds it)
-    must not fit single windows in several threads at once; build one per thread."""
+    table and reuse it; the model and its derivatives are those of `render`). One-window fits
+    (`fit_one`) work in the model's kept one-window buffers: one fitter (and the centroider that
+    holds it) must not fit single windows in several threads at once; build one per thread."""
 
     def __init__(self, epsf: SampledEpsf) -> None:
         self.model = WindowModel(epsf)
@@ -232,9 +234,10 @@ class ShiftFitter:
         """
         h, w = d.shape
         m = self.m
-        # data: the design's fifth column; g_w: the design's transpose times the weights
-        design, consts, data, g_w = self.model.prepared_one(h, w)
-        data[:] = d.ravel()
+        # the window's pixels: the design's fifth column; g_w: its transpose over the variances
+        window = self.model.one_window(h, w)
+        window.data[0] = d.ravel()
+        g_w = window.g_over_var[0]
         a0x = (col0 - self.epsf.origin_x_px) * m
         a0y = (row0 - self.epsf.origin_y_px) * m
         weighted = variance_fn is not None
@@ -243,7 +246,7 @@ class ShiftFitter:
         prev_x = prev_y = 0.0
         n_iter = max(n_iter, 1)
         for it in range(n_iter):
-            g = design(consts, a0x - sx * m, a0y - sy * m)  # [P, Px, Py, 1, d]
+            g = self.model.fill(window, a0x - sx * m, a0y - sy * m)[0]  # [P, Px, Py, 1, d]
             g_t = g.T if var is None else np.divide(g.T, var, out=g_w)
             normal = g_t.dot(g).ravel().tolist()
             (c0, c1, c2, c3), i11, i22, inverse = _solve4(normal)
@@ -363,7 +366,8 @@ class ShiftFitter:
     def _fit_chunk(self, data, pix0, s, variance_fn, n_iter, tol_px) -> ShiftFit:
         n, h, w = data.shape
         m = self.m
-        d = data.reshape(n, h * w, 1)
+        window = self.model.window_design(n, h, w)
+        window.data[:] = data.reshape(n, h * w)
         a0 = (pix0 - self._origin_px) * m
         weighted = variance_fn is not None
         coef = np.empty((n, 4))
@@ -374,15 +378,17 @@ class ShiftFitter:
         iterations = np.empty(n, int)
         dof = max(h * w - 4, 1)
         k = np.arange(n)
-        s_k, a_k, d_k = s, a0, d
+        s_k, a_k = s, a0
         w_k = None  # the first step is unweighted
         prev = np.zeros((n, 2))
         for it in range(max(n_iter, 1)):
-            g = self.model.design(a_k - s_k * m, h, w)
+            a_star = a_k - s_k * m
+            g = self.model.fill(window, a_star[:, 0], a_star[:, 1])  # [P, Px, Py, 1, d]
             gwt = (g if w_k is None else g * w_k).transpose(0, 2, 1)
-            hess = gwt @ g
-            inv = _inverse4_batch(hess)  # with a 1e-12 ridge: an empty window stays finite
-            c = inv @ (gwt @ d_k)  # [n, 4, 1]: (flux, flux dsx, flux dsy, background)
+            normal = gwt @ g  # [n, 5, 5]: the normal matrix, then the right-hand side
+            inv = _inverse4_batch(normal[:, :4, :4])  # a 1e-12 ridge: an empty window is finite
+            c = inv @ normal[:, :4, 4:]  # [n, 4, 1]: (flux, flux dsx, flux dsy, background)
+            d_k = g[:, :, 4:]
             raw = np.fmin(np.fmax(c[:, 1:3, 0] / c[:, :1, 0], -0.5), 0.5)  # NaN: -0.5
             if it:
                 # A step that reverses the previous one on an axis (Gauss-Newton overshooting
@@ -395,7 +401,7 @@ class ShiftFitter:
                 step = raw
             s_k = s_k + step
             c[:, 1:3, 0] = c[:, :1, 0] * step
-            model = g @ c  # the linearised model at the new shift, [n, h*w, 1]
+            model = g[:, :, :4] @ c  # the linearised model at the new shift, [n, h*w, 1]
             resid = d_k - model
             r2 = resid * resid if w_k is None else w_k * resid * resid
             chi2_k = r2.sum(axis=(1, 2))
@@ -417,9 +423,12 @@ class ShiftFitter:
                 if final or done.all():
                     break
                 keep = ~done
-                k, s_k, a_k, d_k = k[keep], s_k[keep], a_k[keep], d_k[keep]
+                k, s_k, a_k = k[keep], s_k[keep], a_k[keep]
                 step, model, c = step[keep], model[keep], c[keep]
                 w_k = None if w_k is None else w_k[keep]
+                remaining = window.head(len(k))  # its memory: the windows go first
+                remaining.data[:] = window.data[keep]
+                window = remaining
             prev = step
             if weighted and it < REWEIGHT_STEPS:
                 # the expected value of a pixel is never below the background
