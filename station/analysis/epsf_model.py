@@ -438,7 +438,8 @@ def fit_pupil_model(
     Returns
     -------
     PupilModel
-        Zernike terms (waves RMS), fill factor, shift (px); its optics hold the pixel terms."""
+        Zernike terms (waves RMS; of the two twins, the one with defocus >= 0), fill factor,
+        shift (px); its optics hold the pixel terms."""
     rows, cols = reference.samples.shape
     m = reference.oversampling
     engine = _Engine(optics, max(rows, cols) // m, m)
@@ -493,15 +494,29 @@ def fit_pupil_model(
         )
         if best is None or sol.cost < best.cost:
             best = sol
-    _, lin = model_and_linear(best.x)
-    fitted = dict(zip(free, map(float, best.x[n_z + 3 :]), strict=True))
+    x = _defocus_positive(best.x, optics.noll)
+    _, lin = model_and_linear(x)
+    fitted = dict(zip(free, map(float, x[n_z + 3 :]), strict=True))
     return PupilModel.from_parameters(
         replace(optics, **fitted),
-        best.x,
+        x,
         lin,
         float(np.sqrt(np.mean(best.fun**2)) / data.max()),
         {"nfev": int(best.nfev), "fft_size": engine.size, "samples_per_px": engine.q},
     )
+
+
+def _defocus_positive(params: np.ndarray, noll: tuple[int, ...]) -> np.ndarray:
+    """The fit's twin with defocus >= 0: on this centro-symmetric pupil, flipping the sign of
+    every even-order term (n even: defocus, astigmatism, spherical) gives the same PSF, so an
+    image cannot tell the two apart and the fit lands on either by rounding; the one reported
+    is fixed by convention. ``params``: `PupilModel.parameter_vector` order (terms in ``noll``
+    order first)."""
+    if 4 not in noll or params[noll.index(4)] >= 0.0:
+        return params
+    z = params[: len(noll)]
+    even = [noll_to_nm(j)[0] % 2 == 0 for j in noll]
+    return np.r_[np.where(even, -z, z), params[len(noll) :]]
 
 
 def register_with_pupil_model(

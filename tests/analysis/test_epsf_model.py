@@ -4,6 +4,8 @@ lamp fluxes."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -72,6 +74,27 @@ def test_model_recovers_simulator_optics(coma_bench):
     assert max(abs(z[j]) for j in (5, 6, 7, 11)) < 0.01
     assert model.fill_factor == pytest.approx(0.81, abs=0.01)
     assert model.rms_residual < 1e-3
+
+
+@pytest.mark.parametrize("defocus_waves", [0.6, -0.6])
+def test_the_fit_reports_the_twin_with_defocus_positive(coma_bench, defocus_waves):
+    """On the model's centro-symmetric pupil a wavefront and its twin (every even-order term
+    negated) give one PSF, so the sign the fit lands on is rounding's choice; it reports the
+    twin with defocus >= 0 whatever the truth's sign, and both twins tabulate the same ePSF."""
+    _, dx, dy, optics = coma_bench
+    rend = SpotRenderer(
+        OpticsSpec(1.2, (600.0,), (1.0,), {4: defocus_waves, 8: 0.05}), PixelSpec(10.0, 0.81)
+    )
+    reference = build_reference_epsf(grid(rend, dx, dy), dx, dy)
+    model = fit_pupil_model(reference, optics)
+    assert model.zernike_waves_rms[4] == pytest.approx(0.6, abs=0.01)
+    flipped = {
+        j: -c if noll_to_nm(j)[0] % 2 == 0 else c for j, c in model.zernike_waves_rms.items()
+    }
+    twin = replace(model, zernike_waves_rms=flipped)
+    table = model.tabulate(reference, 4, residual_correction=False).samples
+    twin_table = twin.tabulate(reference, 4, residual_correction=False).samples
+    assert np.abs(twin_table - table).max() <= 1e-9 * table.max()
 
 
 def test_offsets_and_fluxes_estimated_from_the_grid(coma_bench):
