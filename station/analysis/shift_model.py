@@ -438,16 +438,31 @@ def _stacked_product(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
         np.matmul(a, b, out=out)
 
 
-def _sinc_buffers(n: int, h: int, w: int, n_j: int, size: int, rows: tuple) -> dict:
-    """`WindowModel._fill_sinc`'s buffers for ``n`` windows: the basis product ``[n, (sin /
-    pi, -m cos, m sin / pi, x), axis, sample]``, a temporary, the kernel ``[n, kind (w,
-    dw/dstar), axis, sample]``, the y kernel matrices and them times the table, the x kernel
-    matrices, and the flat indices that gather the kernel matrices of every window."""
-    star = np.arange(n)[:, None, None] * (2 * 2 * n_j)
+def _kernel_buffers(n: int, samples: int) -> dict:
+    """The buffers both kernels compute in, for ``n`` windows and ``samples`` kernel samples
+    (or taps) per axis: the basis product ``[n, (numerators..., x), axis, sample]``, a
+    temporary ``[n, axis, sample]`` and the kernel ``[n, kind (w, dw/dstar), axis, sample]``."""
     return {
-        "num": np.empty((n, 4, 2, n_j)),
-        "tmp": np.empty((n, 2, n_j)),
-        "kernel": np.empty((n, 2, 2, n_j)),
+        "num": np.empty((n, 4, 2, samples)),
+        "tmp": np.empty((n, 2, samples)),
+        "kernel": np.empty((n, 2, 2, samples)),
+    }
+
+
+def _basis_product_views(num: np.ndarray) -> tuple:
+    """The basis product ``num`` (`_kernel_buffers`) flat per window, the two numerators the
+    kernel divides by its ``x`` power, the derivative's numerator, its term over ``x``, and
+    ``x``."""
+    return (num.reshape(len(num), -1), num[:, :2], num[:, 1], num[:, 2], num[:, 3])
+
+
+def _sinc_buffers(n: int, h: int, w: int, n_j: int, size: int, rows: tuple) -> dict:
+    """`WindowModel._fill_sinc`'s buffers for ``n`` windows: `_kernel_buffers` (the basis
+    product's parts: ``sin / pi, -m cos, m sin / pi, x``), the y kernel matrices and them times
+    the table, the x kernel matrices, and the flat indices that gather the kernel matrices of
+    every window."""
+    star = np.arange(n)[:, None, None] * (2 * 2 * n_j)
+    return _kernel_buffers(n, n_j) | {
         "ky": np.empty((n, 2 * h, size)),
         "kyt": np.empty((n, 2 * h, size)),
         "kx": np.empty((n, 2 * w, size)),
@@ -462,21 +477,16 @@ def _sinc_views(b: dict) -> tuple:
     the y kernel matrices (and flat) and them times the table (and flat), the x kernel matrices
     and their transpose, and the gathering indices."""
     num, kernel, ky, kyt, kx = b["num"], b["kernel"], b["ky"], b["kyt"], b["kx"]
-    views = (num.reshape(len(num), -1), num[:, :2], num[:, 1], num[:, 2], num[:, 3])
-    views += (num[:, 3, None], b["tmp"], kernel, kernel.reshape(-1))
+    views = _basis_product_views(num) + (num[:, 3, None], b["tmp"], kernel, kernel.reshape(-1))
     views += (ky, ky.reshape(-1, ky.shape[2]), kyt, kyt.reshape(-1, kyt.shape[2]))
     return views + (kx, kx.transpose(0, 2, 1), b["rows_y"], b["rows_x"])
 
 
 def _lanczos_buffers(n: int, h: int, w: int, t: int) -> dict:
-    """`WindowModel._fill_lanczos`'s buffers for ``n`` windows: the basis product ``[n,
-    (numerators, x), axis, tap]``, ``x^2`` and a temporary, the kernel ``[n, kind (w,
-    dw/dstar), axis, tap]``, and the window weighted by the y taps."""
-    return {
-        "num": np.empty((n, 4, 2, t)),
+    """`WindowModel._fill_lanczos`'s buffers for ``n`` windows: `_kernel_buffers` over the
+    ``t`` taps, ``x^2``, and the window weighted by the y taps."""
+    return _kernel_buffers(n, t) | {
         "x2": np.empty((n, 2, t)),
-        "tmp": np.empty((n, 2, t)),
-        "kernel": np.empty((n, 2, 2, t)),
         "t1": np.empty((n, h, 2, w * t)),
     }
 
@@ -486,7 +496,6 @@ def _lanczos_views(b: dict) -> tuple:
     product flat and its parts, ``x^2`` (and with an axis for the kind), the temporary, the
     kernel with its y taps and transposed x taps, and the weighted window (and by pixel)."""
     num, x2, kernel, t1 = b["num"], b["x2"], b["kernel"], b["t1"]
-    views = (num.reshape(len(num), -1), num[:, :2], num[:, 1], num[:, 2], num[:, 3])
-    views += (x2, x2[:, None], b["tmp"], kernel)
+    views = _basis_product_views(num) + (x2, x2[:, None], b["tmp"], kernel)
     views += (kernel[:, None, :, 1], kernel[:, :, 0].transpose(0, 2, 1), t1)
     return views + (np.reshape(t1, (len(t1), -1, kernel.shape[-1]), copy=False),)
